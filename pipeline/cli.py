@@ -1,0 +1,215 @@
+"""The ``latticecad`` command line: a thin layer over the Python API.
+
+Only this module configures logging output; the library logs to
+``logging.getLogger("latticecad")`` and prints nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+import time
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Sequence
+
+from latticecad.rendering import LatticeCADError
+
+log = logging.getLogger("latticecad")
+
+
+def _version() -> str:
+    try:
+        return version("latticecad")
+    except PackageNotFoundError:  # running from a source tree without installing
+        return "unknown"
+
+
+def _configure_logging(verbosity: int) -> None:
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("latticecad")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+# --------------------------------------------------------------------------
+# phantom
+# --------------------------------------------------------------------------
+def _cmd_phantom(args: argparse.Namespace) -> int:
+    from latticecad.pipeline.dicom_io import write_dicom_series
+    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
+
+    options = {}
+    if args.handles is not None:
+        options["handles"] = args.handles
+    if args.collapse:
+        options["collapsed"] = True
+    if args.no_fluid:
+        options["fluid"] = False
+    if args.polyps is not None:
+        options["n_polyps"] = args.polyps
+    if args.mimics is not None:
+        options["n_mimics"] = args.mimics
+    if args.colon_length is not None:
+        options["colon_length_mm"] = args.colon_length
+    start = time.perf_counter()
+    phantom = make_phantom(args.seed, args.preset, **options)
+    out = write_phantom_study(phantom, args.out, write_dicom_series, overwrite=args.force)
+    t = phantom.truth
+    print(
+        f"phantom: preset {t.preset.name}, seed {t.seed}, volume {'x'.join(map(str, phantom.volume.shape))} "
+        f"(z, y, x) at {phantom.volume.spacing_mm} mm, colon {t.colon_length_mm:.0f} mm, "
+        f"{len(t.polyps)} polyps, {len(t.mimics)} mimics, {len(t.fluid_pools)} fluid pools "
+        f"({time.perf_counter() - start:.1f} s)"
+    )
+    print(f"wrote {out / 'dicom'} ({phantom.volume.shape[0]} files), {out / 'truth.json'}, {out / 'truth_masks.npz'}")
+    return 0
+
+
+# --------------------------------------------------------------------------
+# info
+# --------------------------------------------------------------------------
+def _info_dict(folder: str, series_uid: str | None) -> dict:
+    from latticecad.pipeline.dicom_io import load_dicom_study
+
+    study = load_dicom_study(folder, series_uid)
+    v = study.volume
+    out = study.scan.summary()
+    out["chosen_series_uid"] = study.series.series_uid
+    out["volume"] = {
+        **v.geometry_dict(),
+        "dtype": str(v.data.dtype),
+        "hu_min": float(v.data.min()),
+        "hu_max": float(v.data.max()),
+    }
+    return out
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    info = _info_dict(args.folder, args.series_uid)
+    if args.json:
+        json.dump(info, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    print(f"folder: {info['folder']}")
+    for s in info["series"]:
+        mark = "*" if s["series_uid"] == info["chosen_series_uid"] else " "
+        why = f"  skipped: {s['skip_reason']}" if s["skip_reason"] else ""
+        print(f" {mark} {s['series_uid']}  {s['modality']:<3} {s['n_files']:>5} files  "
+              f"{s['description'] or '(no description)'}{why}")
+    if info["skipped_files"]:
+        print(f"   {len(info['skipped_files'])} non-DICOM files skipped")
+    v = info["volume"]
+    print(f"chosen: {info['chosen_series_uid']}")
+    print(f"shape (z, y, x): {tuple(v['shape_zyx'])}")
+    print(f"spacing (z, y, x) mm: {tuple(round(s, 6) for s in v['spacing_mm_zyx'])}")
+    print(f"origin LPS mm: {tuple(round(o, 4) for o in v['origin_lps_mm'])}")
+    print("direction (columns x, y, z in LPS): " + json.dumps([[round(c, 6) for c in r] for r in v["direction"]]))
+    print(f"HU range: {v['hu_min']:g} .. {v['hu_max']:g} ({v['dtype']})")
+    return 0
+
+
+# --------------------------------------------------------------------------
+# demo
+# --------------------------------------------------------------------------
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from latticecad.pipeline.dicom_io import load_dicom_study, write_dicom_series
+    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
+
+    if args.out is None:
+        workdir = Path(tempfile.mkdtemp(prefix="latticecad-demo-"))
+        out = workdir / f"phantom-{args.preset}-seed{args.seed}"
+    else:
+        out = Path(args.out)
+    start = time.perf_counter()
+    phantom = make_phantom(args.seed, args.preset)
+    write_phantom_study(phantom, out, write_dicom_series, overwrite=args.force)
+    t_gen = time.perf_counter() - start
+    start = time.perf_counter()
+    study = load_dicom_study(out / "dicom")
+    t_read = time.perf_counter() - start
+    v = study.volume
+    truth = phantom.truth
+    same = bool((v.data == phantom.volume.data).all()) and v.spacing_mm == phantom.volume.spacing_mm
+    print(f"latticecad {_version()} demo: built-in phantom (preset {args.preset}, seed {args.seed})")
+    print(f"study folder: {out}")
+    print(f"generated and written as DICOM in {t_gen:.1f} s; read back in {t_read:.1f} s")
+    print(f"series: {study.series.series_uid} ({study.series.n_files} slices, {study.series.description})")
+    print(f"volume (z, y, x): {v.shape}, spacing {v.spacing_mm} mm, origin LPS {v.origin_lps_mm} mm")
+    print(f"HU range {int(v.data.min())} .. {int(v.data.max())}; identical to the generated volume: {same}")
+    print(f"truth: colon {truth.colon_length_mm:.0f} mm, {len(truth.fluid_pools)} fluid pools, "
+          f"{len(truth.mimics)} stool mimics, {len(truth.polyps)} polyps:")
+    for p in truth.polyps:
+        where = ("on a fold, " if p.on_fold else "") + ("under tagged fluid, " if p.submerged else "")
+        x, y, z = p.centre_lps_mm
+        print(f"  polyp {p.id}: {p.type:<12} {p.diameter_mm:5.1f} mm, {where}{p.segment} colon, "
+              f"centre LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm")
+    print("The CAD stages (segmentation, flattening, biopsy rendering, detection) are not built yet; "
+          "this demo covers DICOM I/O and the phantoms.")
+    return 0 if same else 1
+
+
+# --------------------------------------------------------------------------
+# parser
+# --------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="latticecad",
+        description="Colon polyp CAD for CT colonography on a lattice volume-rendering core.",
+    )
+    parser.add_argument("--version", action="version", version=f"latticecad {_version()}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    from latticecad.synthetic_phantoms.presets import PRESETS
+
+    p = sub.add_parser("phantom", help="write a synthetic CT colonography study with ground truth")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    p.add_argument("--out", required=True, help="study folder to create (dicom/, truth.json, truth_masks.npz)")
+    p.add_argument("--handles", type=int, default=None, help="number of fenestrated folds (topological handles)")
+    p.add_argument("--collapse", action="store_true", help="collapse a segment, splitting the lumen in two")
+    p.add_argument("--no-fluid", action="store_true", help="no tagged fluid")
+    p.add_argument("--polyps", type=int, default=None, help="number of polyps (default: the preset's)")
+    p.add_argument("--mimics", type=int, default=None, help="number of stool mimics (default: the preset's)")
+    p.add_argument("--colon-length", type=float, default=None, metavar="MM", help="centre-line length in mm")
+    p.add_argument("--force", action="store_true", help="replace an existing study folder")
+    p.set_defaults(func=_cmd_phantom)
+
+    p = sub.add_parser("info", help="describe the CT series in a DICOM folder")
+    p.add_argument("folder", help="folder holding the study (searched recursively)")
+    p.add_argument("--series-uid", default=None, help="read this SeriesInstanceUID")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("demo", help="run the main job on a built-in phantom study")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
+    p.add_argument("--out", default=None, help="study folder (default: a new temporary folder)")
+    p.add_argument("--force", action="store_true", help="replace an existing study folder")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (0 success, 1 bad input, 2 usage)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    _configure_logging(args.verbose)
+    try:
+        return int(args.func(args))
+    except (LatticeCADError, FileExistsError, FileNotFoundError, ValueError) as exc:
+        print(f"latticecad {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

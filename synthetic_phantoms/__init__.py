@@ -1,0 +1,25 @@
+"""Synthetic CT colonography phantoms with exact ground truth: the project's regression base.
+
+Depends only on :mod:`latticecad.rendering`.
+"""
+
+from .generator import FluidPool, MimicTruth, Phantom, PhantomMasks, PhantomTruth, PolypTruth, make_phantom
+from .presets import PRESETS, PhantomPreset, get_preset
+from .study_io import TRUTH_SCHEMA_VERSION, load_truth_masks, truth_to_dict, write_phantom_study
+
+__all__ = [
+    "FluidPool",
+    "MimicTruth",
+    "PRESETS",
+    "Phantom",
+    "PhantomMasks",
+    "PhantomPreset",
+    "PhantomTruth",
+    "PolypTruth",
+    "TRUTH_SCHEMA_VERSION",
+    "get_preset",
+    "load_truth_masks",
+    "make_phantom",
+    "truth_to_dict",
+    "write_phantom_study",
+]
