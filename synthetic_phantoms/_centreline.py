@@ -9,9 +9,11 @@ frames, which the tube model needs for its angle around the centre line.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter1d
 
 # (x / a, y / b, z / Z) in LPS: +x patient left, +y posterior, +z superior.
 # Rectum (posterior pelvis) -> sigmoid -> descending (left) -> splenic flexure
@@ -119,13 +121,16 @@ def build_centreline(
     step_mm: float,
     shrink: float = 1.0,
     meander_mm: float = 0.0,
-    meander_wavelength_mm: float = 90.0,
+    meander_wavelength_mm: float = 160.0,
+    clearance_mm: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> CentreLine:
     """Sample the anatomical path.
 
     ``shrink`` (< 1) pulls the path towards the abdomen's centre and
     ``meander_mm`` adds a sinusoidal redundancy, which is how the colon length
-    is made configurable.
+    is made configurable. ``clearance_mm(param)`` is the tube's outer radius:
+    bends tighter than 1.3 times it are smoothed open, because the tube would
+    overlap itself on the inside of such a bend.
     """
     a, b = semi_axes_mm
     z0, z1 = z_range_mm
@@ -153,6 +158,8 @@ def build_centreline(
         # Taper to zero at both ends so that the rectum and cecum stay in place.
         taper = np.sin(np.pi * np.clip(s / s[-1], 0, 1)) ** 2
         dense = dense + side * (meander_mm * taper * np.sin(2 * np.pi * s / meander_wavelength_mm))[:, None]
+    if clearance_mm is not None:
+        dense, dense_u = _open_tight_bends(dense, dense_u, clearance_mm)
     seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     n = max(int(np.floor(s[-1] / step_mm)) + 1, 2)
@@ -163,6 +170,36 @@ def build_centreline(
     tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
     normals, binormals = _rotation_minimising_frames(points, tangents)
     return CentreLine(points, tangents, normals, binormals, arc, param, float(arc[1] - arc[0]))
+
+
+def bend_radius_mm(points: np.ndarray) -> np.ndarray:
+    """Radius of curvature at each point of a (roughly uniformly sampled) polyline."""
+    d1 = np.gradient(points, axis=0)
+    d2 = np.gradient(d1, axis=0)
+    speed = np.linalg.norm(d1, axis=1)
+    curvature = np.linalg.norm(np.cross(d1, d2), axis=1) / np.maximum(speed, 1e-12) ** 3
+    return 1.0 / np.maximum(curvature, 1e-12)
+
+
+def _open_tight_bends(points, param, clearance_mm, factor: float = 1.3, max_iterations: int = 400):
+    """Smooth the polyline locally until every bend radius exceeds ``factor * clearance``."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    m = max(int(s[-1]), 8)  # work on a 1 mm polyline
+    arc = np.linspace(0.0, s[-1], m)
+    pts = np.column_stack([np.interp(arc, s, points[:, k]) for k in range(3)])
+    par = np.interp(arc, s, param)
+    need_r = factor * clearance_mm(par)
+    step = arc[1] - arc[0]
+    for _ in range(max_iterations):
+        tight = bend_radius_mm(pts) / step < need_r
+        if not tight[1:-1].any():
+            break
+        weight = np.clip(gaussian_filter1d(tight.astype(np.float64), 4.0) * 3.0, 0.0, 1.0)
+        weight[[0, -1]] = 0.0  # the rectum and the cecum stay where they are
+        smooth = gaussian_filter1d(pts, 2.0, axis=0, mode="nearest")
+        pts = pts + weight[:, None] * (smooth - pts)
+    return pts, par
 
 
 def lumen_radius_mm(param: np.ndarray, scale: float) -> np.ndarray:

@@ -259,8 +259,10 @@ class _Tube:
         idx = np.searchsorted(f.arc_mm, s)
         for j in (idx - 1, idx):
             jj = np.clip(j, 0, f.arc_mm.size - 1)
-            x = (s - f.arc_mm[jj]) / f.half_thickness_mm[jj]
-            bump = np.sqrt(np.clip(1.0 - x * x, 0.0, None))
+            x = np.abs(s - f.arc_mm[jj]) / f.half_thickness_mm[jj]
+            # A flat-topped profile: the crest keeps a thickness of 1.2 half-widths, so
+            # that its voxelisation has no pinholes (handles) or loose crumbs (cavities).
+            bump = np.where(x <= 0.6, 1.0, np.cos(0.5 * np.pi * np.clip((x - 0.6) / 0.4, 0.0, 1.0)) ** 2)
             depth = np.maximum(depth, f.height_frac[jj] * radius * crescent * bump)
         return depth
 
@@ -300,18 +302,23 @@ def _build_tube(
 ) -> _Tube:
     scale = preset.anatomy_scale
     step = min(preset.spacing_mm) / 2.0
-    line = build_centreline(semi_axes, body_centre, z_range, step)
-    target = preset.colon_length_mm
-    if target is not None:
-        line = _fit_length(semi_axes, body_centre, z_range, step, target, line.length_mm)
     max_sp = max(preset.spacing_mm)
     min_radius = 5.0 * max(preset.spacing_mm[1:])
+    wall = max(2.5, 1.6 * max_sp)
+
+    def clearance(param: np.ndarray) -> np.ndarray:  # outer radius, with the wobble's head room
+        return np.maximum(lumen_radius_mm(param, scale) * 1.25, min_radius) + wall
+
+    line = build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance)
+    target = preset.colon_length_mm
+    if target is not None:
+        line = _fit_length(semi_axes, body_centre, z_range, step, target, line.length_mm, clearance)
     base_r = lumen_radius_mm(line.param, scale)
-    wobble = 1.0 + 0.08 * _smooth_noise(rng, len(base_r), int(40.0 / line.step_mm))
+    wobble = 1.0 + np.clip(0.08 * _smooth_noise(rng, len(base_r), int(40.0 / line.step_mm)), -0.2, 0.2)
     radius = np.maximum(base_r * wobble, min_radius)
 
     # Haustral folds, absent in the rectum and lower sigmoid.
-    half_thickness = max(1.5, 1.25 * max_sp)
+    half_thickness = max(1.5, 1.5 * max_sp)
     spacing = max(28.0 * scale, 8.0 * half_thickness)
     s_start = float(line.arc_mm[np.argmax(~fold_free(line.param))]) + spacing / 2
     s_end = line.length_mm - 1.2 * spacing
@@ -340,42 +347,54 @@ def _build_tube(
         factor = np.where(d <= 0, 0.0, np.where(d >= taper, 1.0, 0.5 - 0.5 * np.cos(np.pi * d / taper)))
         radius = radius * factor
         zones.append((a0, a1))
-    wall = max(2.5, 1.6 * max_sp)
     return _Tube(line, radius, wall, folds, tuple(zones))
 
 
-def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: float) -> CentreLine:
+def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: float, clearance) -> CentreLine:
     """Shrink the path (shorter colon) or add meanders (longer) to reach ``target`` mm."""
     if target <= 0:
         raise ValueError(f"colon_length_mm must be positive, got {target}")
     if abs(target - natural) / natural < 0.005:
-        return build_centreline(semi_axes, body_centre, z_range, step)
+        return build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance)
     if target < natural:
         lo, hi = 0.2, 1.0
-        if build_centreline(semi_axes, body_centre, z_range, step, shrink=lo).length_mm > target:
+        if build_centreline(semi_axes, body_centre, z_range, step, shrink=lo, clearance_mm=clearance).length_mm > target:
             raise ValueError(
                 f"colon_length_mm={target:g} is too short for this body; the shortest is about "
-                f"{build_centreline(semi_axes, body_centre, z_range, step, shrink=lo).length_mm:.0f} mm"
+                f"{build_centreline(semi_axes, body_centre, z_range, step, shrink=lo, clearance_mm=clearance).length_mm:.0f} mm"
             )
         key = "shrink"
     else:
-        lo, hi = 0.0, 0.25 * 90.0 * 1.5
-        if build_centreline(semi_axes, body_centre, z_range, step, meander_mm=hi).length_mm < target:
+        lo, hi = 0.0, 48.0  # meander amplitude (mm) at a 160 mm wavelength
+        if build_centreline(semi_axes, body_centre, z_range, step, meander_mm=hi, clearance_mm=clearance).length_mm < target:
             raise ValueError(
                 f"colon_length_mm={target:g} is too long for this body; the longest is about "
-                f"{build_centreline(semi_axes, body_centre, z_range, step, meander_mm=hi).length_mm:.0f} mm"
+                f"{build_centreline(semi_axes, body_centre, z_range, step, meander_mm=hi, clearance_mm=clearance).length_mm:.0f} mm"
             )
         key = "meander_mm"
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        length = build_centreline(semi_axes, body_centre, z_range, step, **{key: mid}).length_mm
-        if (length < target) == (key == "shrink"):
-            lo = mid
-        else:
-            hi = mid
+    def length_at(value: float) -> float:
+        return build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance, **{key: value}).length_mm
+
+    # Opening tight bends makes the length only roughly monotonic in the knob: scan a
+    # grid for the first crossing of the target, then bisect inside that bracket.
+    grid = np.linspace(lo, hi, 17)
+    lengths = np.array([length_at(g) for g in grid])
+    first = int(np.argmax(lengths >= target))  # the length grows with both knobs
+    a, b = (grid[first - 1], grid[first]) if first > 0 else (grid[0], grid[0])
+    for _ in range(30):
+        mid = 0.5 * (a + b)
+        length = length_at(mid)
         if abs(length - target) < 0.5:
             break
-    return build_centreline(semi_axes, body_centre, z_range, step, **{key: 0.5 * (lo + hi)})
+        if length < target:
+            a = mid
+        else:
+            b = mid
+    best = 0.5 * (a + b)
+    line = build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance, **{key: best})
+    if abs(line.length_mm - target) > 0.01 * target:
+        raise ValueError(f"colon_length_mm={target:g} cannot be reached in this body (got {line.length_mm:.0f} mm)")
+    return line
 
 
 # --------------------------------------------------------------------------
@@ -716,6 +735,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         wall.ravel()[fi[rho < outer]] = True
         lumen.ravel()[fi[in_lumen]] = True
         arc_of_voxel[b0 : b0 + batch] = s
+    _remove_voxel_crumbs(lumen)
     # Wall tissue, then lumen air (the wall encloses the lumen everywhere).
     hu_wall = HU_WALL + rng.uniform(-5, 5)
     hu[wall] = hu_wall
@@ -951,3 +971,27 @@ def _solid_voxels(solid: _Solid, grid, shape) -> np.ndarray:
     pts = np.column_stack([xs[I.ravel()], ys[J.ravel()], zs[K.ravel()]])
     inside = solid.contains(pts)
     return np.ravel_multi_index((K.ravel()[inside], J.ravel()[inside], I.ravel()[inside]), shape)
+
+
+def _remove_voxel_crumbs(lumen: np.ndarray) -> None:
+    """Drop lumen specks cut off by the voxel grid and fill tissue specks floating in it.
+
+    Where the wall is rough at the scale of a voxel (between fold bases, at the
+    crescents' tips) the voxelised lumen can shed single voxels, and a fold's
+    edge can leave a loose voxel of tissue; neither is anatomy, and both would
+    make the truth's topology wrong. Uses the (6, 26) connectivity pair.
+    """
+    labels, n = ndimage.label(lumen)
+    if n > 1:
+        sizes = ndimage.sum(lumen, labels, np.arange(1, n + 1))
+        small = np.nonzero(sizes < max(50.0, 0.002 * sizes.sum()))[0] + 1
+        lumen[np.isin(labels, small)] = False
+    zs, ys, xs = ndimage.find_objects(lumen.astype(np.uint8))[0]
+    box = (slice(max(zs.start - 1, 0), zs.stop + 1), slice(max(ys.start - 1, 0), ys.stop + 1),
+           slice(max(xs.start - 1, 0), xs.stop + 1))
+    sub = lumen[box]
+    tissue, m = ndimage.label(~sub, structure=np.ones((3, 3, 3)))
+    if m > 1:
+        sizes = ndimage.sum(~sub, tissue, np.arange(1, m + 1))
+        main = int(np.argmax(sizes)) + 1
+        sub[(tissue > 0) & (tissue != main)] = True
