@@ -312,7 +312,7 @@ def _build_tube(
     line = build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance)
     target = preset.colon_length_mm
     if target is not None:
-        line = _fit_length(semi_axes, body_centre, z_range, step, target, line.length_mm, clearance)
+        line = _fit_length(semi_axes, body_centre, z_range, step, target, line, clearance)
     base_r = lumen_radius_mm(line.param, scale)
     wobble = 1.0 + np.clip(0.08 * _smooth_noise(rng, len(base_r), int(40.0 / line.step_mm)), -0.2, 0.2)
     radius = np.maximum(base_r * wobble, min_radius)
@@ -350,36 +350,34 @@ def _build_tube(
     return _Tube(line, radius, wall, folds, tuple(zones))
 
 
-def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: float, clearance) -> CentreLine:
+def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: CentreLine, clearance) -> CentreLine:
     """Shrink the path (shorter colon) or add meanders (longer) to reach ``target`` mm."""
     if target <= 0:
         raise ValueError(f"colon_length_mm must be positive, got {target}")
-    if abs(target - natural) / natural < 0.005:
-        return build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance)
-    if target < natural:
-        lo, hi = 0.2, 1.0
-        if build_centreline(semi_axes, body_centre, z_range, step, shrink=lo, clearance_mm=clearance).length_mm > target:
-            raise ValueError(
-                f"colon_length_mm={target:g} is too short for this body; the shortest is about "
-                f"{build_centreline(semi_axes, body_centre, z_range, step, shrink=lo, clearance_mm=clearance).length_mm:.0f} mm"
-            )
-        key = "shrink"
+    if abs(target - natural.length_mm) / natural.length_mm < 0.005:
+        return natural
+    if target < natural.length_mm:
+        key, lo, hi = "shrink", 0.2, 1.0
     else:
-        lo, hi = 0.0, 48.0  # meander amplitude (mm) at a 160 mm wavelength
-        if build_centreline(semi_axes, body_centre, z_range, step, meander_mm=hi, clearance_mm=clearance).length_mm < target:
-            raise ValueError(
-                f"colon_length_mm={target:g} is too long for this body; the longest is about "
-                f"{build_centreline(semi_axes, body_centre, z_range, step, meander_mm=hi, clearance_mm=clearance).length_mm:.0f} mm"
-            )
-        key = "meander_mm"
+        key, lo, hi = "meander_mm", 0.0, 48.0  # meander amplitude (mm) at a 160 mm wavelength
+
     def length_at(value: float) -> float:
         return build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance, **{key: value}).length_mm
 
     # Opening tight bends makes the length only roughly monotonic in the knob: scan a
     # grid for the first crossing of the target, then bisect inside that bracket.
+    # The length grows with both knobs, so the grid's ends are the reachable range.
     grid = np.linspace(lo, hi, 17)
     lengths = np.array([length_at(g) for g in grid])
-    first = int(np.argmax(lengths >= target))  # the length grows with both knobs
+    if key == "shrink" and lengths[0] > target:
+        raise ValueError(
+            f"colon_length_mm={target:g} is too short for this body; the shortest is about {lengths[0]:.0f} mm"
+        )
+    if key == "meander_mm" and lengths[-1] < target:
+        raise ValueError(
+            f"colon_length_mm={target:g} is too long for this body; the longest is about {lengths[-1]:.0f} mm"
+        )
+    first = int(np.argmax(lengths >= target))
     a, b = (grid[first - 1], grid[first]) if first > 0 else (grid[0], grid[0])
     for _ in range(30):
         mid = 0.5 * (a + b)
@@ -840,10 +838,8 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     tagged = np.zeros(shape, dtype=bool)
     pool_records = []
     if pools:
-        arc_full = np.full(flat.size, -1.0, dtype=np.float32)
-        arc_full[:] = arc_of_voxel
         in_lumen = lumen.ravel()[flat]
-        fl, arcs = flat[in_lumen], arc_full[in_lumen]
+        fl, arcs = flat[in_lumen], arc_of_voxel[in_lumen]
         _, jj, _ = np.unravel_index(fl, shape)
         y = ys[jj]
         for pid, pool in enumerate(pools, start=1):
