@@ -1,0 +1,221 @@
+"""Lattices (ch. 1.1, 4.2) and lattice volumes (ch. 4.3, 4.6), against brute force."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from latticecad.rendering import (
+    BCC,
+    CC,
+    FCC,
+    FCC_LINK_VECTORS,
+    Volume,
+    VolumeError,
+    fcc_closest_link,
+    fcc_inverse_link,
+    fcc_nearest_site,
+    fcc_neighbour,
+    fcc_site_position,
+    marschner_lobb,
+    reconstruct,
+    resample_volume,
+)
+
+coord = st.floats(-20, 20, allow_nan=False)
+point = st.tuples(coord, coord, coord)
+
+
+def _brute_force_fcc_sites(centre: np.ndarray, r: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    base = np.floor(centre).astype(int)
+    kc = int(np.floor(centre[2] / FCC_VZ_Z))
+    i, j, k = np.meshgrid(
+        np.arange(base[0] - r, base[0] + r + 1),
+        np.arange(base[1] - r, base[1] + r + 1),
+        np.arange(kc - r, kc + r + 1),
+        indexing="ij",
+    )
+    ijk = np.stack([i, j, k], -1).reshape(-1, 3)
+    return ijk, fcc_site_position(ijk)
+
+
+FCC_VZ_Z = np.sqrt(2) / 2
+
+
+@pytest.mark.parametrize(
+    "lattice, counts, distances",
+    [
+        (CC, (6, 12, 8), (1, np.sqrt(2), np.sqrt(3))),
+        (BCC, (8, 6, 12), (np.sqrt(3) / 2, 1, np.sqrt(2))),
+        (FCC, (12, 6, 24), (np.sqrt(0.5), 1, np.sqrt(1.5))),
+    ],
+)
+def test_neighbour_shells(lattice, counts, distances):
+    for shell, (count, dist) in enumerate(zip(counts, distances), start=1):
+        offsets = lattice.neighbour_offsets(shell)
+        assert offsets.shape == (count, 3)
+        np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), dist)
+        assert lattice.shell_distance(shell) == pytest.approx(dist)
+    assert lattice.sites_per_unit_volume == pytest.approx({"cc": 1, "bcc": 2, "fcc": 4}[lattice.name])
+
+
+def test_generator_matrices_are_the_dissertations():
+    # Columns of M_BCC and M_FCC (ch. 1.1).
+    np.testing.assert_array_equal(BCC.generator, [[1, 0, 0.5], [0, 1, 0.5], [0, 0, 0.5]])
+    np.testing.assert_array_equal(FCC.generator, [[0.5, 0, 0.5], [0, 0.5, 0.5], [0.5, 0.5, 0]])
+    # Each FCC site is the centre of a cube face or a corner: coordinates sum to an integer.
+    sites = FCC.site(np.array([[1, 2, 3], [-4, 0, 7]]))
+    assert np.allclose(np.mod(sites.sum(1), 1), 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(point, st.sampled_from([CC, BCC, FCC]))
+def test_generic_nearest_site_is_brute_force_nearest(p, lattice):
+    p = np.array(p)
+    found = lattice.site(lattice.nearest_site(p))
+    n = np.stack(np.meshgrid(*[np.arange(-4, 5)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    guess = np.rint(lattice.lattice_coordinates(p)).astype(int)
+    brute = lattice.site(guess + n)
+    assert np.linalg.norm(found - p) <= np.linalg.norm(brute - p, axis=1).min() + 1e-12
+
+
+def test_fcc_layered_storage_eq_4_1():
+    np.testing.assert_allclose(fcc_site_position([0, 0, 0]), [0, 0, 0])
+    np.testing.assert_allclose(fcc_site_position([2, 3, 1]), [2.5, 3.5, np.sqrt(2) / 2])
+    np.testing.assert_allclose(fcc_site_position([2, 3, 2]), [2, 3, np.sqrt(2)])
+    # The layered lattice is the ch. 1.1 FCC rotated by pi/4 about z and scaled to unit
+    # neighbour distance: both have 12 neighbours at distance 1 after scaling.
+    ijk = np.array([[0, 0, 0]])
+    neighbours = fcc_site_position(fcc_neighbour(np.repeat(ijk, 12, 0), np.arange(12)))
+    np.testing.assert_allclose(np.linalg.norm(neighbours, axis=1), 1.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(point)
+def test_fcc_two_layer_nearest_site_equals_brute_force(p):
+    p = np.array(p)
+    found = fcc_site_position(fcc_nearest_site(p))
+    _, sites = _brute_force_fcc_sites(p)
+    assert np.linalg.norm(found - p) <= np.linalg.norm(sites - p, axis=1).min() + 1e-12
+
+
+def test_fcc_nearest_site_vectorised_matches_scalar():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-10, 10, (500, 3))
+    vec = fcc_nearest_site(pts)
+    for q, s in zip(pts[:50], vec[:50]):
+        np.testing.assert_array_equal(fcc_nearest_site(q), s)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(-50, 50), st.integers(-50, 50), st.integers(-50, 50), st.integers(0, 11))
+def test_fcc_link_there_and_back(i, j, k, link):
+    site = np.array([i, j, k])
+    there = fcc_neighbour(site, link)
+    # The neighbour lies along the link vector of Table 4.1, at distance 1.
+    np.testing.assert_allclose(fcc_site_position(there) - fcc_site_position(site), FCC_LINK_VECTORS[link], atol=1e-12)
+    back = fcc_neighbour(there, fcc_inverse_link(link))
+    np.testing.assert_array_equal(back, site)
+
+
+def test_fcc_link_vectors_inverse_is_11_minus_i():
+    np.testing.assert_allclose(FCC_LINK_VECTORS[::-1], -FCC_LINK_VECTORS)
+    np.testing.assert_allclose(np.linalg.norm(FCC_LINK_VECTORS, axis=1), 1.0)
+    with pytest.raises(ValueError, match="0..11"):
+        fcc_neighbour([0, 0, 0], 12)
+
+
+direction = st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 3).filter(lambda v: np.linalg.norm(v) > 1e-3)
+
+
+@settings(max_examples=400, deadline=None)
+@given(direction, st.sampled_from(["projection", "sign"]))
+def test_fcc_closest_link_is_argmax_of_dot_product(d, method):
+    d = np.array(d)
+    link = fcc_closest_link(d, method=method)
+    dots = FCC_LINK_VECTORS @ d
+    assert dots[link] >= dots.max() - 1e-12
+
+
+def test_fcc_closest_link_of_each_link_is_itself():
+    for method in ("projection", "sign"):
+        np.testing.assert_array_equal(fcc_closest_link(FCC_LINK_VECTORS, method=method), np.arange(12))
+    with pytest.raises(ValueError, match="method"):
+        fcc_closest_link([1, 0, 0], method="nearest")
+
+
+# -- lattice volumes ---------------------------------------------------------
+
+
+def _ml_volume(n: int) -> tuple[Volume, float]:
+    spacing = 2.0 / (n - 1)
+    g = np.linspace(-1, 1, n)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    data = marschner_lobb(np.stack([x, y, z], -1))
+    return Volume(data, (spacing,) * 3, (-1.0, -1.0, -1.0)), spacing
+
+
+@pytest.mark.parametrize("kind", ["cc", "bcc", "fcc"])
+def test_resampling_keeps_sample_count_and_constants(kind):
+    vol = Volume(np.full((20, 24, 22), 7.5), (1.0, 1.2, 0.9))
+    lv = resample_volume(vol, kind)
+    assert abs(lv.n_sites / vol.data.size - 1) < 0.25
+    np.testing.assert_allclose(lv.data, 7.5)
+    pts = lv.site_positions_mm()
+    extent = (np.array(vol.shape[::-1]) - 1) * np.array(vol.spacing_mm[::-1])
+    assert pts.min() >= -1e-9 and np.all(pts.max(0) <= extent + 1e-9)
+    rng = np.random.default_rng(1)
+    q = rng.uniform(2, 15, (200, 3))
+    np.testing.assert_allclose(reconstruct(lv, q), 7.5)
+
+
+@pytest.mark.parametrize("kind", ["bcc", "fcc"])
+def test_resampled_sites_hold_the_source_signal(kind):
+    """Sites resampled from a smooth field carry it; the windowed sinc beats trilinear."""
+    n = 24
+    g = np.arange(n) * 1.0
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+
+    def field(p):
+        return np.sin(p[..., 0] / 4) * np.cos(p[..., 1] / 5) + 0.1 * p[..., 2]
+
+    vol = Volume(field(np.stack([x, y, z], -1)), (1.0, 1.0, 1.0))
+    err = {}
+    for filter in ("sinc", "trilinear"):
+        lv = resample_volume(vol, kind, filter=filter)
+        pts = lv.site_positions_mm()
+        inner = np.all((pts > 4) & (pts < n - 5), axis=1)
+        err[filter] = np.abs(lv.sample_values()[inner] - field(pts[inner])).max()
+    # Trilinear loses about (pi/12.5)^2/8 of a 25-voxel sine; Lanczos-3 about half of that.
+    assert err["trilinear"] < 2e-2
+    assert err["sinc"] < 0.6 * err["trilinear"]
+
+
+def test_trilinear_reconstruction_is_exact_for_linear_fields():
+    vol = Volume(np.fromfunction(lambda z, y, x: 2 * x - y + 0.5 * z, (6, 7, 8)), (1.0, 1.0, 1.0))
+    lv = resample_volume(vol, "cc", unit_mm=1.0, filter="trilinear")
+    pts = np.random.default_rng(2).uniform(0, 5, (100, 3))
+    np.testing.assert_allclose(reconstruct(lv, pts, "trilinear"), 2 * pts[:, 0] - pts[:, 1] + 0.5 * pts[:, 2])
+    with pytest.raises(VolumeError, match="CC lattice"):
+        reconstruct(resample_volume(vol, "fcc"), pts, "trilinear")
+
+
+def test_marschner_lobb_reconstruction_improves_with_resolution():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.8, 0.8, (3000, 3))
+    truth = marschner_lobb(pts)
+    errors = {}
+    for n in (24, 48):
+        vol, _ = _ml_volume(n)
+        lv = resample_volume(vol, "fcc")
+        errors[n] = np.sqrt(np.mean((reconstruct(lv, pts - vol.origin_lps_mm) - truth) ** 2))
+    assert errors[48] < 0.7 * errors[24]
+
+
+def test_resampling_refuses_nan():
+    data = np.zeros((4, 4, 4))
+    data[1, 2, 3] = np.nan
+    with pytest.raises(VolumeError, match="NaN"):
+        resample_volume(Volume(data, (1, 1, 1)), "fcc")
