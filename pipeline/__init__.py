@@ -15,6 +15,7 @@ from .dicom_io import (
     scan_dicom_folder,
     write_dicom_series,
 )
+from .volume_io import VolumeFileError, load_volume, read_metaimage, read_nifti
 
 __all__ = [
     "AmbiguousSeriesError",
@@ -26,6 +27,10 @@ __all__ = [
     "MissingDecoderError",
     "SeriesGeometryError",
     "SeriesInfo",
+    "VolumeFileError",
+    "load_volume",
+    "read_metaimage",
+    "read_nifti",
     "load_dicom_study",
     "read_dicom_series",
     "scan_dicom_folder",

@@ -155,6 +155,39 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------
+# render
+# --------------------------------------------------------------------------
+def _cmd_render(args: argparse.Namespace) -> int:
+    from latticecad.pipeline.volume_io import load_volume
+    from latticecad.rendering import (
+        RenderSettings,
+        ShadingModel,
+        orbit_camera,
+        render,
+        save_png,
+        transfer_function_preset,
+    )
+
+    tf = transfer_function_preset(args.preset)
+    volume = load_volume(args.volume, args.series_uid)
+    width, height = args.size
+    camera = orbit_camera(volume, args.azimuth, args.elevation, args.zoom, (width, height), args.projection)
+    settings = RenderSettings(
+        step_voxels=args.step,
+        ert_threshold=args.ert,
+        shading=ShadingModel() if args.shade else None,
+        ess_block=args.ess_block,
+    )
+    result = render(volume, tf, camera, settings, backend=args.backend)
+    out = save_png(result.image, args.out)
+    where = result.stats.get("device", "numpy float64")
+    print(f"volume (z, y, x): {volume.shape} at {volume.spacing_mm} mm; preset {tf.name}; {width}x{height} on {where}")
+    print(f"render: {result.render_seconds:.3f} s ({result.stats['samples'] / 1e6:.2f} M samples)")
+    print(f"wrote {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------
 # parser
 # --------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
@@ -193,6 +226,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="study folder (default: a new temporary folder)")
     p.add_argument("--force", action="store_true", help="replace an existing study folder")
     p.set_defaults(func=_cmd_demo)
+
+    from latticecad.rendering import TRANSFER_FUNCTION_PRESETS
+
+    p = sub.add_parser("render", help="ray cast a DICOM folder, NIfTI or MetaImage volume to a PNG image")
+    p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header")
+    p.add_argument("--preset", choices=sorted(TRANSFER_FUNCTION_PRESETS), default="ct-bone", help="transfer function")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--size", type=int, nargs=2, default=(512, 512), metavar=("W", "H"))
+    p.add_argument("--azimuth", type=float, default=0.0, metavar="DEG", help="turn about the superior axis")
+    p.add_argument("--elevation", type=float, default=0.0, metavar="DEG", help="lift the eye towards superior")
+    p.add_argument("--zoom", type=float, default=1.0, help="1 fits the whole volume")
+    p.add_argument("--projection", choices=("perspective", "orthographic"), default="perspective")
+    p.add_argument("--step", type=float, default=0.5, metavar="VOXELS", help="ray step in smallest voxel spacings")
+    p.add_argument("--ert", type=float, default=0.99, help="early ray termination opacity (1 disables)")
+    p.add_argument("--ess-block", type=int, default=8, metavar="VOXELS", help="empty-space-skipping brick (0 disables)")
+    p.add_argument("--shade", action="store_true", help="Blinn-Phong shading with gradients")
+    p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
+    p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
+    p.set_defaults(func=_cmd_render)
     return parser
 
 

@@ -27,9 +27,52 @@ from .lattice_volume import (
     reconstruct,
     resample_volume,
 )
+from .camera import Camera, CameraError, orbit_camera
+from .image_io import save_png, to_rgb8
+from .opencl_backend import OpenCLBackend, OpenCLUnavailableError, opencl_backend
+from .raycaster import (
+    BRICK_EMPTY,
+    BRICK_OPAQUE,
+    BRICK_TRANSLUCENT,
+    MinMaxBricks,
+    OpenCLRayCaster,
+    build_minmax_bricks,
+    classify_bricks,
+    render,
+)
+from .reference import render_reference
+from .sampling import trilinear
+from .scene import RenderError, RenderResult, RenderSettings, ShadingModel
+from .transfer import TRANSFER_FUNCTION_PRESETS, TransferFunction, TransferFunctionError, transfer_function_preset
 from .volume import ORTHONORMAL_TOLERANCE, Volume
 
 __all__ = [
+    "BRICK_EMPTY",
+    "BRICK_OPAQUE",
+    "BRICK_TRANSLUCENT",
+    "Camera",
+    "CameraError",
+    "MinMaxBricks",
+    "OpenCLBackend",
+    "OpenCLRayCaster",
+    "OpenCLUnavailableError",
+    "RenderError",
+    "RenderResult",
+    "RenderSettings",
+    "ShadingModel",
+    "TRANSFER_FUNCTION_PRESETS",
+    "TransferFunction",
+    "TransferFunctionError",
+    "build_minmax_bricks",
+    "classify_bricks",
+    "opencl_backend",
+    "orbit_camera",
+    "render",
+    "render_reference",
+    "save_png",
+    "to_rgb8",
+    "transfer_function_preset",
+    "trilinear",
     "BCC",
     "CC",
     "FCC",

@@ -24,6 +24,7 @@ import numpy as np
 
 from .errors import VolumeError
 from .lattice import FCC_VZ
+from .sampling import trilinear
 from .volume import Volume
 
 __all__ = [
@@ -210,7 +211,7 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, filter: st
     if filter == "trilinear":
         if lv.kind != "cc":
             raise VolumeError(f"trilinear reconstruction is defined on the CC lattice, not {lv.kind!r}")
-        return _trilinear(np.asarray(lv.data, np.float64), flat / lv.unit_mm).reshape(pts.shape[:-1])
+        return trilinear(np.asarray(lv.data, np.float64), flat / lv.unit_mm).reshape(pts.shape[:-1])
     if filter != "gaussian":
         raise VolumeError(f"filter must be 'gaussian' or 'trilinear', got {filter!r}")
     nn = nearest_neighbour_distance_mm(lv.kind, lv.unit_mm)
@@ -235,25 +236,6 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, filter: st
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(wsum > 0, acc / wsum, np.nan)
     return out.reshape(pts.shape[:-1])
-
-
-def _trilinear(data: np.ndarray, xyz_vox: np.ndarray) -> np.ndarray:
-    """Trilinear interpolation of ``data[z, y, x]`` at voxel coordinates ``(n, 3)`` (x y z), clamped."""
-    n_xyz = np.array(data.shape[::-1])
-    p = np.clip(xyz_vox, 0, n_xyz - 1)
-    i0 = np.minimum(np.floor(p).astype(np.int64), np.maximum(n_xyz - 2, 0))
-    f = p - i0
-    i1 = np.minimum(i0 + 1, n_xyz - 1)
-    out = np.zeros(len(p))
-    for cx in (0, 1):
-        for cy in (0, 1):
-            for cz in (0, 1):
-                w = (f[:, 0] if cx else 1 - f[:, 0]) * (f[:, 1] if cy else 1 - f[:, 1]) * (f[:, 2] if cz else 1 - f[:, 2])
-                ix = i1[:, 0] if cx else i0[:, 0]
-                iy = i1[:, 1] if cy else i0[:, 1]
-                iz = i1[:, 2] if cz else i0[:, 2]
-                out += w * data[iz, iy, ix]
-    return out
 
 
 def marschner_lobb(points: np.ndarray, f_m: float = 6.0, alpha: float = 0.25) -> np.ndarray:

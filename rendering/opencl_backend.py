@@ -1,0 +1,118 @@
+"""The one place where OpenCL is set up: device choice, context, queue, program builds.
+
+pyopencl finds the platforms installed on the machine: PoCL on the CPU here
+and in CI (the ``pocl-binary-distribution`` wheel), a GPU vendor's driver
+where one exists. ``LATTICECAD_OPENCL_DEVICE`` picks a device: ``gpu``,
+``cpu``, or a substring of the device name; by default a GPU is preferred.
+Kernels are the ``.cl`` files in ``rendering/kernels/``; builds are cached
+per source and compile options.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from .scene import RenderError
+
+__all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "KERNEL_DIR"]
+
+log = logging.getLogger("latticecad.rendering")
+KERNEL_DIR = Path(__file__).resolve().parent / "kernels"
+
+
+class OpenCLUnavailableError(RenderError):
+    """No usable OpenCL platform or device."""
+
+
+@dataclass(frozen=True, eq=False)
+class OpenCLBackend:
+    context: object
+    queue: object
+    device: object
+
+    @property
+    def description(self) -> str:
+        d = self.device
+        return f"{d.name.strip()} ({d.platform.name.strip()}, OpenCL {d.version.strip()})"
+
+    @property
+    def max_alloc_bytes(self) -> int:
+        return int(self.device.max_mem_alloc_size)
+
+
+def _cl():
+    try:
+        import pyopencl as cl
+    except ImportError as exc:  # pragma: no cover - pyopencl is a dependency
+        raise OpenCLUnavailableError(
+            "pyopencl is not installed; install it with `pip install pyopencl pocl-binary-distribution` "
+            "(PoCL gives a CPU OpenCL device), or use backend='reference'"
+        ) from exc
+    return cl
+
+
+@lru_cache(maxsize=None)
+def opencl_backend(preference: str | None = None) -> OpenCLBackend:
+    """The shared OpenCL context and queue (created once per device preference)."""
+    cl = _cl()
+    preference = (preference or os.environ.get("LATTICECAD_OPENCL_DEVICE") or "").strip().lower()
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:
+        platforms = []
+        reason = str(exc)
+    else:
+        reason = "no platform reported any device"
+    devices = []
+    for platform in platforms:
+        try:
+            devices.extend(platform.get_devices())
+        except cl.Error:
+            continue
+    if not devices:
+        raise OpenCLUnavailableError(
+            f"no OpenCL device found ({reason}); install an OpenCL driver (on a CPU: "
+            "`pip install pocl-binary-distribution`) or use backend='reference'"
+        )
+    if preference in ("gpu", "cpu"):
+        kind = cl.device_type.GPU if preference == "gpu" else cl.device_type.CPU
+        chosen = [d for d in devices if d.type & kind]
+    elif preference:
+        chosen = [d for d in devices if preference in d.name.lower()]
+    else:
+        chosen = [d for d in devices if d.type & cl.device_type.GPU] or devices
+    if not chosen:
+        names = ", ".join(d.name.strip() for d in devices)
+        raise OpenCLUnavailableError(f"LATTICECAD_OPENCL_DEVICE={preference!r} matches no device; found: {names}")
+    device = chosen[0]
+    context = cl.Context([device])
+    backend = OpenCLBackend(context, cl.CommandQueue(context), device)
+    log.info("OpenCL device: %s", backend.description)
+    return backend
+
+
+@lru_cache(maxsize=64)
+def _build(context, source_name: str, options: tuple[str, ...]):
+    cl = _cl()
+    source = (KERNEL_DIR / source_name).read_text()
+    with warnings.catch_warnings():
+        # Compiler chatter is not an error; keep it in the debug log.
+        warnings.simplefilter("ignore", cl.CompilerWarning)
+        try:
+            program = cl.Program(context, source).build(options=list(options))
+        except cl.RuntimeError as exc:
+            raise RenderError(f"OpenCL build of {source_name} with {list(options)} failed:\n{exc}") from exc
+    return program
+
+
+def build_program(backend: OpenCLBackend, source_name: str, defines: dict[str, str | None]):
+    """Build ``kernels/<source_name>`` with ``-D`` defines (None: a bare ``-D NAME``)."""
+    options = ["-cl-mad-enable"]
+    for key, value in sorted(defines.items()):
+        options.append(f"-D{key}" if value is None else f"-D{key}={value}")
+    return _build(backend.context, source_name, tuple(options))

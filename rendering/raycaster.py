@@ -1,0 +1,284 @@
+"""The fast ray caster: OpenCL kernels with early ray termination and empty-space skipping.
+
+:class:`OpenCLRayCaster` uploads a volume once and renders it many times.
+Empty-space skipping uses a grid of min-max bricks (the leaf level of the
+min-max octree of section 2.2.1): each brick stores the smallest and largest
+voxel over its cells, and a transfer function classifies it as empty,
+translucent or opaque. Voxel ranges are computed once per volume and brick
+size; the classification is redone only when the transfer function (or the
+step, which sets the opacity of a sample) changes. A brick is empty when no
+entry of the kernel's own lookup table within its value range has non-zero
+opacity, so skipping it never changes the image.
+
+:func:`render` is the one-call entry point for either backend.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .opencl_backend import OpenCLBackend, build_program, opencl_backend
+from .reference import render_reference
+from .scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
+from .transfer import TransferFunction
+from .volume import Volume
+
+__all__ = [
+    "BRICK_EMPTY",
+    "BRICK_TRANSLUCENT",
+    "BRICK_OPAQUE",
+    "MinMaxBricks",
+    "OpenCLRayCaster",
+    "build_minmax_bricks",
+    "classify_bricks",
+    "render",
+]
+
+log = logging.getLogger("latticecad.rendering")
+
+BRICK_EMPTY, BRICK_TRANSLUCENT, BRICK_OPAQUE = 0, 1, 2
+TABLE_SIZE = 4096
+_LOCAL_SIZE = (8, 8)
+# Parameter block layout: see the P_* defines in kernels/raycast.cl.
+_P = {"eye": 0, "f_idx": 3, "r_idx": 6, "u_idx": 9, "f_w": 12, "r_w": 15, "u_w": 18, "ainv": 21, "lo": 30,
+      "hi": 33, "step": 36, "ert": 37, "ortho": 38, "tf_lo": 39, "tf_scale": 40, "ka": 41, "kd": 42, "ks": 43,
+      "shine": 44, "w2": 45, "cam_up": 46, "count": 49}
+_VOXEL_TYPES = {
+    np.dtype(np.uint8): "uchar",
+    np.dtype(np.int8): "char",
+    np.dtype(np.uint16): "ushort",
+    np.dtype(np.int16): "short",
+    np.dtype(np.float32): "float",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class MinMaxBricks:
+    """Per-brick voxel range: brick ``b`` covers voxel indices ``b*block .. (b+1)*block`` (inclusive) per axis."""
+
+    block: int
+    minimum: np.ndarray  # (bz, by, bx)
+    maximum: np.ndarray
+
+
+def _block_reduce(a: np.ndarray, axis: int, block: int, reduce) -> np.ndarray:
+    n = a.shape[axis]
+    nb = max(1, -(-(n - 1) // block))
+    pad = nb * block + 1 - n
+    if pad > 0:
+        widths = [(0, 0)] * a.ndim
+        widths[axis] = (0, pad)
+        a = np.pad(a, widths, mode="edge")
+    body = np.take(a, np.arange(nb * block), axis=axis)
+    shape = body.shape[:axis] + (nb, block) + body.shape[axis + 1 :]
+    inner = reduce(body.reshape(shape), axis=axis + 1)
+    # Each brick also needs the first voxel of the next one: trilinear cells span it.
+    boundary = np.take(a, np.arange(1, nb + 1) * block, axis=axis)
+    return reduce(np.stack([inner, boundary]), axis=0)
+
+
+def build_minmax_bricks(data: np.ndarray, block: int) -> MinMaxBricks:
+    """Min and max voxel value of every brick of ``block`` cells per axis."""
+    if block < 1:
+        raise RenderError(f"brick size must be at least 1 voxel, got {block}")
+    mins = maxs = data
+    for axis in range(3):
+        mins = _block_reduce(mins, axis, block, np.min)
+        maxs = _block_reduce(maxs, axis, block, np.max)
+    return MinMaxBricks(block, mins.astype(np.float64), maxs.astype(np.float64))
+
+
+def classify_bricks(
+    bricks: MinMaxBricks, table_lo: float, table_scale: float, table_alpha: np.ndarray, opaque_threshold: float
+) -> np.ndarray:
+    """Brick classes (uint8): empty (no table entry in range has opacity), opaque (all exceed the threshold), translucent."""
+    n = len(table_alpha)
+    i_lo = np.clip(np.floor((bricks.minimum - table_lo) * table_scale), 0, n - 1).astype(np.int64)
+    i_hi = np.clip(np.ceil((bricks.maximum - table_lo) * table_scale), 0, n - 1).astype(np.int64)
+    nonzero = np.concatenate([[0], np.cumsum(table_alpha > 0)])
+    below = np.concatenate([[0], np.cumsum(table_alpha < opaque_threshold)])
+    empty = nonzero[i_hi + 1] - nonzero[i_lo] == 0
+    opaque = below[i_hi + 1] - below[i_lo] == 0
+    classes = np.full(bricks.minimum.shape, BRICK_TRANSLUCENT, dtype=np.uint8)
+    classes[opaque] = BRICK_OPAQUE
+    classes[empty] = BRICK_EMPTY
+    return classes
+
+
+class OpenCLRayCaster:
+    """A volume resident on an OpenCL device, ready to be ray cast.
+
+    Parameters
+    ----------
+    volume : Volume
+        Finite values; uint8, int8, uint16, int16 and float32 are kept as
+        they are on the device, other types are converted to float32.
+    backend : OpenCLBackend, optional
+        Defaults to :func:`~.opencl_backend.opencl_backend`.
+    """
+
+    def __init__(self, volume: Volume, backend: OpenCLBackend | None = None):
+        import pyopencl as cl
+
+        check_finite_volume(volume)
+        self.volume = volume
+        self.backend = backend or opencl_backend()
+        data = volume.data
+        if data.dtype not in _VOXEL_TYPES:
+            data = data.astype(np.float32)
+        data = np.ascontiguousarray(data)
+        if data.nbytes > self.backend.max_alloc_bytes:
+            raise RenderError(
+                f"volume of {data.size} voxels ({data.nbytes / 2**30:.2f} GiB as {data.dtype}) exceeds the largest "
+                f"buffer this OpenCL device allows ({self.backend.max_alloc_bytes / 2**30:.2f} GiB on "
+                f"{self.backend.description}); crop or downsample it, or store it as a narrower type"
+            )
+        self._data = data
+        self._voxel_type = _VOXEL_TYPES[data.dtype]
+        mf = cl.mem_flags
+        self._volume_buffer = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=data)
+        self._bricks: dict[int, MinMaxBricks] = {}
+        self._classes: dict[tuple, tuple[np.ndarray, object]] = {}
+        self._warm: set[tuple] = set()
+
+    def bricks(self, block: int) -> MinMaxBricks:
+        """Min-max bricks of this volume (computed once per block size)."""
+        if block not in self._bricks:
+            self._bricks[block] = build_minmax_bricks(self._data, block)
+        return self._bricks[block]
+
+    def _brick_classes(self, tf: TransferFunction, lo: float, scale: float, table: np.ndarray, settings, step_mm):
+        import pyopencl as cl
+
+        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm, settings.ess_block, settings.ert_threshold)
+        if key not in self._classes:
+            classes = classify_bricks(self.bricks(settings.ess_block), lo, scale, table[:, 3], settings.ert_threshold)
+            mf = cl.mem_flags
+            buf = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=classes)
+            self._classes = {key: (classes, buf)}  # keep only the current transfer function
+        return self._classes[key]
+
+    def render(
+        self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings()
+    ) -> RenderResult:
+        """Ray cast the resident volume; see :mod:`.scene` for what the image means."""
+        import pyopencl as cl
+
+        ctx, queue = self.backend.context, self.backend.queue
+        volume = self.volume
+        defines = {"VOXEL_T": self._voxel_type}
+        if settings.shading is not None:
+            defines["SHADING"] = None
+        if settings.ess_block > 0:
+            defines["ESS"] = None
+        program = build_program(self.backend, "raycast.cl", defines)
+        kernel = cl.Kernel(program, "raycast")
+
+        start = time.perf_counter()
+        step = settings.step_mm(volume)
+        lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
+        scale = (TABLE_SIZE - 1) / (hi - lo)
+        mf = cl.mem_flags
+        table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+        if settings.ess_block > 0:
+            classes, classes_buf = self._brick_classes(transfer_function, lo, scale, table, settings, step)
+            bnz, bny, bnx = classes.shape
+            block = settings.ess_block
+        else:
+            classes = None
+            classes_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.zeros(1, np.uint8))
+            bnz = bny = bnx = block = 1
+        params = self._parameters(camera, settings, step, lo, scale)
+        params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
+        w, h = camera.width, camera.height
+        image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
+        count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 4)
+        nz, ny, nx = volume.shape
+
+        def launch(width: int, height: int):
+            kernel.set_args(
+                self._volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz), table_buf, np.int32(TABLE_SIZE),
+                classes_buf, np.int32(bnx), np.int32(bny), np.int32(bnz), np.int32(block), params_buf,
+                np.int32(width), np.int32(height), image_buf, count_buf,
+            )
+            gsize = tuple(-(-n // l) * l for n, l in zip((width, height), _LOCAL_SIZE))
+            return cl.enqueue_nd_range_kernel(queue, kernel, gsize, _LOCAL_SIZE)
+
+        key = tuple(sorted(defines.items(), key=lambda kv: kv[0]))
+        if key not in self._warm:
+            # PoCL finishes compiling a kernel for its work-group size at the first launch:
+            # do that on one tile, outside the timed render.
+            warm_start = time.perf_counter()
+            launch(1, 1).wait()
+            self._warm.add(key)
+            start += time.perf_counter() - warm_start
+        kernel_start = time.perf_counter()
+        launch(w, h).wait()
+        kernel_seconds = time.perf_counter() - kernel_start
+        image = np.empty((h, w, 4), np.float32)
+        counts = np.empty(w * h, np.int32)
+        cl.enqueue_copy(queue, image, image_buf)
+        cl.enqueue_copy(queue, counts, count_buf)
+        elapsed = time.perf_counter() - start
+        stats = {
+            "samples": int(counts.sum(dtype=np.int64)),
+            "rays": w * h,
+            "kernel_seconds": kernel_seconds,
+            "step_mm": step,
+            "device": self.backend.description,
+        }
+        if classes is not None:
+            stats["bricks"] = {
+                "block": block,
+                "empty": int((classes == BRICK_EMPTY).sum()),
+                "translucent": int((classes == BRICK_TRANSLUCENT).sum()),
+                "opaque": int((classes == BRICK_OPAQUE).sum()),
+            }
+        return RenderResult(image, elapsed, "opencl", stats)
+
+    def _parameters(self, camera: Camera, settings: RenderSettings, step: float, tf_lo: float, tf_scale: float):
+        a, a_inv, origin = index_frame(self.volume)
+        forward, right_half, up_half = camera.image_plane()
+        eye_idx = a_inv @ (np.array(camera.position_lps_mm) - origin)
+        lo, hi = index_box(self.volume)
+        p = np.zeros(_P["count"], np.float64)
+        p[0:3] = eye_idx
+        p[3:6] = a_inv @ forward
+        p[6:9] = a_inv @ right_half
+        p[9:12] = a_inv @ up_half
+        p[12:15], p[15:18], p[18:21] = forward, right_half, up_half
+        p[21:30] = a_inv.reshape(-1)
+        p[30:33], p[33:36] = lo, hi
+        p[_P["step"]] = step
+        p[_P["ert"]] = settings.ert_threshold
+        p[_P["ortho"]] = camera.projection == "orthographic"
+        p[_P["tf_lo"]] = tf_lo
+        p[_P["tf_scale"]] = tf_scale
+        if settings.shading is not None:
+            s = settings.shading
+            p[41:46] = (s.ambient, s.diffuse, s.specular, s.shininess, s.second_light)
+        p[46:49] = camera.basis()[2]
+        return p.astype(np.float32)
+
+
+def render(
+    volume: Volume,
+    transfer_function: TransferFunction,
+    camera: Camera,
+    settings: RenderSettings = RenderSettings(),
+    backend: str = "opencl",
+) -> RenderResult:
+    """Ray cast ``volume`` once with the ``"opencl"`` or the float64 ``"reference"`` backend.
+
+    For repeated renders of one volume keep an :class:`OpenCLRayCaster`.
+    """
+    if backend == "reference":
+        return render_reference(volume, transfer_function, camera, settings)
+    if backend == "opencl":
+        return OpenCLRayCaster(volume).render(transfer_function, camera, settings)
+    raise RenderError(f"backend must be 'opencl' or 'reference', got {backend!r}")
