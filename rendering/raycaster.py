@@ -125,19 +125,20 @@ class OpenCLRayCaster:
     def __init__(self, volume: Volume, backend: OpenCLBackend | None = None):
         import pyopencl as cl
 
-        check_finite_volume(volume)
         self.volume = volume
         self.backend = backend or opencl_backend()
         data = volume.data
-        if data.dtype not in _VOXEL_TYPES:
-            data = data.astype(np.float32)
-        data = np.ascontiguousarray(data)
-        if data.nbytes > self.backend.max_alloc_bytes:
+        device_dtype = data.dtype if data.dtype in _VOXEL_TYPES else np.dtype(np.float32)
+        nbytes = data.size * device_dtype.itemsize
+        # Check the size first: it is free, while checking values or copying a huge array is not.
+        if nbytes > self.backend.max_alloc_bytes:
             raise RenderError(
-                f"volume of {data.size} voxels ({data.nbytes / 2**30:.2f} GiB as {data.dtype}) exceeds the largest "
+                f"volume of {data.size} voxels ({nbytes / 2**30:.2f} GiB as {device_dtype}) exceeds the largest "
                 f"buffer this OpenCL device allows ({self.backend.max_alloc_bytes / 2**30:.2f} GiB on "
                 f"{self.backend.description}); crop or downsample it, or store it as a narrower type"
             )
+        check_finite_volume(volume)
+        data = np.ascontiguousarray(data, dtype=device_dtype)
         self._data = data
         self._voxel_type = _VOXEL_TYPES[data.dtype]
         mf = cl.mem_flags

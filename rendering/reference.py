@@ -61,7 +61,7 @@ def render_reference(
     Returns
     -------
     RenderResult
-        ``image`` is ``(H, W, 4)`` float32, premultiplied RGBA.
+        ``image`` is ``(H, W, 4)`` float64, premultiplied RGBA.
     """
     check_finite_volume(volume)
     start = time.perf_counter()
@@ -107,7 +107,7 @@ def render_reference(
     image = np.concatenate([colour, alpha[:, None]], axis=1).reshape(camera.height, camera.width, 4)
     elapsed = time.perf_counter() - start
     return RenderResult(
-        image.astype(np.float32),
+        image,
         elapsed,
         "reference",
         {"samples": int(samples), "rays": int(len(o)), "rays_hit": int((n_segments > 0).sum()), "step_mm": step},

@@ -85,7 +85,7 @@ class RenderResult:
 
     Attributes
     ----------
-    image : (H, W, 4) float32
+    image : (H, W, 4) float32 (OpenCL) or float64 (reference)
         Premultiplied RGBA; alpha is the accumulated opacity.
     render_seconds : float
         Time of the render itself (no loading, no kernel compilation).

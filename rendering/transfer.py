@@ -79,9 +79,10 @@ class TransferFunction:
         """Opacity of a segment of ``length_mm`` with per-unit opacity ``alpha`` (exact for alpha 0 and 1)."""
         a = np.asarray(alpha, dtype=np.float64)
         ratio = np.asarray(length_mm, dtype=np.float64) / self.unit_length_mm
-        with np.errstate(divide="ignore"):
-            # 1 - exp(ratio * log1p(-a)) keeps precision for tiny alpha and tiny steps.
-            return np.where(a >= 1.0, np.where(ratio > 0, 1.0, 0.0), -np.expm1(ratio * np.log1p(-np.minimum(a, 1.0))))
+        opaque = a >= 1.0
+        # 1 - exp(ratio * log1p(-a)) keeps precision for tiny alpha and tiny steps.
+        partial = -np.expm1(ratio * np.log1p(-np.where(opaque, 0.0, a)))
+        return np.where(opaque, np.where(ratio > 0, 1.0, 0.0), partial)
 
     def table(self, n: int = 4096, step_mm: float | None = None) -> tuple[float, float, np.ndarray]:
         """Sampled lookup table ``(lo, hi, rgba (n, 4) float32)`` over the control-point range.

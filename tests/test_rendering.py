@@ -1,0 +1,397 @@
+"""Ray casting: analytic scenes, the OpenCL caster against the float64 reference, and the extremes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from latticecad.pipeline import load_volume
+from latticecad.rendering import (
+    BRICK_EMPTY,
+    BRICK_OPAQUE,
+    BRICK_TRANSLUCENT,
+    Camera,
+    CameraError,
+    OpenCLRayCaster,
+    OpenCLUnavailableError,
+    RenderError,
+    RenderSettings,
+    ShadingModel,
+    TransferFunction,
+    TransferFunctionError,
+    Volume,
+    VolumeError,
+    build_minmax_bricks,
+    opencl_backend,
+    orbit_camera,
+    render,
+    render_reference,
+    transfer_function_preset,
+)
+
+BACKENDS = ["reference", "opencl"]
+NO_ERT = RenderSettings(step_voxels=0.5, ert_threshold=1.0)
+
+
+def flat_tf(alpha: float, colour=(0.2, 0.6, 1.0), lo=-10.0, hi=10.0) -> TransferFunction:
+    return TransferFunction([lo, hi], [[*colour, alpha], [*colour, alpha]])
+
+
+def looking_down_z(volume: Volume, size=(16, 16), height_mm=None) -> Camera:
+    """Orthographic camera above the box, looking along +z (index axis z is LPS z here)."""
+    nz, ny, nx = volume.shape
+    sz, sy, sx = volume.spacing_mm
+    centre = (0.5 * (nx - 1) * sx, 0.5 * (ny - 1) * sy, 0.5 * (nz - 1) * sz)
+    return Camera(
+        (centre[0], centre[1], -50.0), centre, (0, -1, 0), size[0], size[1], "orthographic",
+        ortho_height_mm=height_mm or 0.5 * min((nx - 1) * sx, (ny - 1) * sy),
+    )
+
+
+# -- analytic scenes ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("step_voxels", [0.01, 0.3, 0.5, 4.0])
+def test_homogeneous_slab_transmittance(backend, step_voxels):
+    """Opacity exp(-sigma L) for any step: the last short segment gets its own length."""
+    vol = Volume(np.zeros((11, 12, 13), np.float32), (0.7, 1.0, 1.0))
+    alpha = 0.3
+    image = render(vol, flat_tf(alpha), looking_down_z(vol, (4, 4)), RenderSettings(step_voxels, 1.0), backend).image
+    thickness = 10 * 0.7
+    expect = 1 - (1 - alpha) ** thickness
+    np.testing.assert_allclose(image[..., 3], expect, rtol=2e-4 if backend == "opencl" else 1e-10)
+    np.testing.assert_allclose(image[..., :3], np.multiply.outer(image[..., 3], (0.2, 0.6, 1.0)), rtol=1e-3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_two_media_composite_front_to_back(backend):
+    """Slab of medium 1 in front of medium 2: C = c1 a1 + (1 - a1) c2 a2."""
+    data = np.zeros((21, 6, 6), np.float32)
+    data[11:] = 1.0  # front half (small z, the camera side) is 0, back half 1
+    vol = Volume(data, (1.0, 1.0, 1.0))
+    tf = TransferFunction([0, 1], [[1, 0, 0, 0.1], [0, 0, 1, 0.5]])
+    # Step 0.5 puts no sample midpoint on the interface cell [10, 11]: every sample is pure.
+    image = render(vol, tf, looking_down_z(vol, (2, 2), 2.0), RenderSettings(0.5, 1.0), backend).image
+    # The cell z in [10, 11] mixes linearly; integrate it with the same midpoint rule by hand.
+    t = np.arange(0.25, 20, 0.5)
+    v = np.clip(t - 10, 0, 1)
+    a = 1 - (1 - (0.1 + 0.4 * v)) ** 0.5
+    c = np.stack([1 - v, 0 * v, v], -1)
+    acc_c, acc_a = np.zeros(3), 0.0
+    for ai, ci in zip(a, c):
+        acc_c += (1 - acc_a) * ai * ci
+        acc_a += (1 - acc_a) * ai
+    np.testing.assert_allclose(image[0, 0, 3], acc_a, rtol=1e-4)
+    np.testing.assert_allclose(image[0, 0, :3], acc_c, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sphere_silhouette(backend):
+    n = 41
+    g = np.arange(n) - 20.0
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    radius = 12.0
+    vol = Volume((np.sqrt(x**2 + y**2 + z**2) <= radius).astype(np.float32), (1.0, 1.0, 1.0))
+    tf = TransferFunction([0, 0.5, 1], [[1, 1, 1, 0], [1, 1, 1, 1], [1, 1, 1, 1]])
+    cam = looking_down_z(vol, (64, 64), height_mm=40.0)
+    alpha = render(vol, tf, cam, RenderSettings(0.25), backend).image[..., 3]
+    pixel_mm = 40.0 / 64
+    area_mm2 = (alpha > 0.5).sum() * pixel_mm**2
+    # The trilinear 0.5 isosurface of a voxelised ball sits within half a voxel of its radius.
+    assert np.pi * (radius - 0.6) ** 2 < area_mm2 < np.pi * (radius + 0.6) ** 2
+    # Rays far outside the ball see nothing.
+    assert alpha[0, 0] == 0.0 and alpha[-1, -1] == 0.0
+
+
+def test_halving_the_step_changes_the_image_only_by_discretisation_error():
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine")
+    cam = orbit_camera(vol, 30, 20, 1.2, (48, 48))
+    images = {s: render(vol, tf, cam, RenderSettings(s, 1.0), "reference").image for s in (1.0, 0.5, 0.25)}
+    coarse = np.abs(images[1.0] - images[0.25]).max()
+    fine = np.abs(images[0.5] - images[0.25]).max()
+    assert fine < 0.1  # same picture
+    assert fine < 0.7 * coarse  # and converging as the step shrinks
+
+
+# -- the OpenCL caster against the reference ----------------------------------
+
+
+def _engine_crop() -> Volume:
+    vol = load_volume(shared_data("engine.nii.gz"))
+    return Volume(np.ascontiguousarray(vol.data[32:96, 64:192, 64:192]), vol.spacing_mm, vol.origin_lps_mm, vol.direction)
+
+
+@pytest.mark.parametrize("shading", [None, ShadingModel()])
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_opencl_matches_reference_on_engine(shading, projection):
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine")
+    cam = orbit_camera(vol, 35, 25, 1.1, (64, 48), projection)
+    settings = RenderSettings(0.5, 0.99, shading)
+    ref = render(vol, tf, cam, settings, "reference").image
+    fast = render(vol, tf, cam, settings, "opencl").image
+    assert ref[..., 3].max() > 0.9  # the engine is in view
+    # float32 against float64: a few 1e-4; a ray that crosses ERT a sample earlier or later
+    # on float32 rounding changes by at most 1 - 0.99.
+    diff = np.abs(fast - ref)
+    assert np.quantile(diff, 0.999) < 2e-3
+    assert diff.max() < 2e-2
+
+
+def test_opencl_matches_reference_on_headsq():
+    vol = load_volume(shared_data("headsq/headsq.mhd"))
+    tf = TransferFunction([0, 500, 1100, 4000], [[0, 0, 0, 0], [0.9, 0.6, 0.5, 0.02], [1, 1, 0.9, 0.6], [1, 1, 1, 0.9]])
+    cam = orbit_camera(vol, 90, 10, 1.0, (48, 48))
+    for settings in (RenderSettings(0.5, 1.0), RenderSettings(0.5, 0.99, ShadingModel())):
+        ref = render(vol, tf, cam, settings, "reference").image
+        fast = render(vol, tf, cam, settings, "opencl").image
+        assert ref[..., 3].max() > 0.5
+        assert np.quantile(np.abs(fast - ref), 0.999) < 2e-3
+
+
+def test_empty_space_skipping_does_not_change_the_image():
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine")
+    cam = orbit_camera(vol, -20, 40, 1.0, (64, 64))
+    caster = OpenCLRayCaster(vol)
+    images, samples = {}, {}
+    for block in (0, 4, 8, 16):
+        result = caster.render(tf, cam, RenderSettings(0.5, 0.99, ess_block=block))
+        images[block], samples[block] = result.image, result.stats["samples"]
+    for block in (4, 8, 16):
+        np.testing.assert_array_equal(images[block], images[0])
+        assert samples[block] < samples[0]
+
+
+def test_brick_classification_is_rebuilt_only_when_the_transfer_function_changes():
+    vol = _engine_crop()
+    caster = OpenCLRayCaster(vol)
+    cam = orbit_camera(vol, 0, 0, 1.0, (16, 16))
+    engine = transfer_function_preset("engine")
+    settings = RenderSettings(0.5, ess_block=8)
+    caster.render(engine, cam, settings)
+    first = next(iter(caster._classes.values()))[0]
+    caster.render(engine, orbit_camera(vol, 90, 0, 1.0, (16, 16)), settings)  # new camera, same TF
+    assert next(iter(caster._classes.values()))[0] is first
+    stats = caster.render(transfer_function_preset("bonsai"), cam, settings).stats
+    assert next(iter(caster._classes.values()))[0] is not first
+    assert stats["bricks"]["empty"] + stats["bricks"]["translucent"] + stats["bricks"]["opaque"] == first.size
+
+
+def test_minmax_bricks_match_brute_force():
+    rng = np.random.default_rng(5)
+    data = rng.integers(0, 1000, (13, 17, 10)).astype(np.int16)
+    block = 4
+    bricks = build_minmax_bricks(data, block)
+    assert bricks.minimum.shape == (3, 4, 3)
+    for bz, by, bx in np.ndindex(bricks.minimum.shape):
+        cell = data[bz * block : bz * block + block + 1, by * block : by * block + block + 1, bx * block : bx * block + block + 1]
+        assert bricks.minimum[bz, by, bx] == cell.min()
+        assert bricks.maximum[bz, by, bx] == cell.max()
+
+
+def test_brick_classes_empty_translucent_opaque():
+    data = np.zeros((17, 9, 9), np.float32)
+    data[9:] = 1.0  # upper bricks all 1, lower all 0; the middle brick straddles
+    caster = OpenCLRayCaster(Volume(data, (1, 1, 1)))
+    tf = TransferFunction([0, 0.2, 1], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 1, 1]])
+    stats = caster.render(tf, looking_down_z(caster.volume, (4, 4)), RenderSettings(0.5, ess_block=4)).stats
+    classes = next(iter(caster._classes.values()))[0]
+    assert classes[0].ravel().tolist() == [BRICK_EMPTY] * 4
+    assert classes[2].ravel().tolist() == [BRICK_TRANSLUCENT] * 4  # z 8..12 holds 0 and 1
+    assert classes[3].ravel().tolist() == [BRICK_OPAQUE] * 4
+    assert stats["bricks"] == {"block": 4, "empty": 8, "translucent": 4, "opaque": 4}
+
+
+# -- extremes --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_opacity_zero_everywhere_gives_an_empty_image(backend):
+    vol = Volume(np.random.default_rng(0).uniform(-5, 5, (9, 10, 11)).astype(np.float32), (1, 1, 1))
+    image = render(vol, flat_tf(0.0), orbit_camera(vol, 10, 10, 1.0, (12, 12)), NO_ERT, backend).image
+    assert np.all(image == 0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_opacity_one_everywhere_is_opaque_at_the_first_sample(backend):
+    vol = Volume(np.zeros((9, 10, 11), np.float32), (1, 1, 1))
+    result = render(vol, flat_tf(1.0, (0.5, 0.25, 1.0)), looking_down_z(vol, (6, 6)), NO_ERT, backend)
+    np.testing.assert_array_equal(result.image[..., 3], 1.0)
+    np.testing.assert_allclose(result.image[..., :3], np.broadcast_to([0.5, 0.25, 1.0], (6, 6, 3)), rtol=1e-6)
+    assert result.stats["samples"] == 36  # one sample a ray: nothing behind an opaque sample is computed
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 7, 9), (7, 1, 9), (6, 6, 6)])
+def test_single_voxel_slices_and_constant_volumes(backend, shape):
+    """A single-sample axis has one voxel's thickness; constant volumes render as slabs."""
+    vol = Volume(np.full(shape, 3.0, np.float32), (2.0, 1.0, 1.0))
+    cx, cy = (shape[2] - 1) / 2, (shape[1] - 1) / 2
+    cam = Camera((cx, cy, -40.0), (cx, cy, 0.0), (0, -1, 0), 3, 3, "orthographic", ortho_height_mm=0.4)
+    image = render(vol, flat_tf(0.2), cam, NO_ERT, backend).image
+    thickness = 2.0 * (shape[0] - 1) if shape[0] > 1 else 2.0
+    np.testing.assert_allclose(image[..., 3], 1 - 0.8**thickness, rtol=3e-4)
+    for model in (ShadingModel(),):  # zero gradient: lit as facing the viewer, never NaN
+        shaded = render(vol, flat_tf(0.2), cam, RenderSettings(0.5, 1.0, model), backend).image
+        assert np.all(np.isfinite(shaded))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_axis_parallel_and_grazing_rays(backend):
+    vol = Volume(np.ones((8, 8, 8), np.float32), (1, 1, 1))
+    # Looking exactly along +x: the direction has two exact zeros. The 3x3 image's middle
+    # column and row sit exactly on the box faces y = 0 and z = 0 (grazing).
+    cam = Camera((-20.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0, 0, 1), 3, 3, "orthographic", ortho_height_mm=3.0)
+    result = render(vol, flat_tf(0.1), cam, NO_ERT, backend)
+    image = result.image
+    assert np.all(np.isfinite(image))
+    inside = 1 - 0.9**7
+    # The view's right is -y and its up +z: columns sit at y = 1, 0, -1 and rows at z = 1, 0, -1.
+    np.testing.assert_allclose(image[0, 0, 3], inside, rtol=3e-4)
+    np.testing.assert_allclose(image[1, 1, 3], inside, rtol=3e-4)  # along the edge y = z = 0
+    np.testing.assert_allclose(image[0, 1, 3], inside, rtol=3e-4)  # along the face y = 0
+    np.testing.assert_allclose(image[1, 0, 3], inside, rtol=3e-4)  # along the face z = 0
+    assert np.all(image[:, 2] == 0) and np.all(image[2, :] == 0)  # just outside
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_camera_inside_the_volume(backend):
+    """Fly-through: each ray integrates from the eye to the wall it exits through."""
+    n = 21
+    vol = Volume(np.zeros((n, n, n), np.float32), (1, 1, 1))
+    eye = np.array([10.0, 10.0, 10.0])
+    cam = Camera(tuple(eye), (10.0, 10.0, 20.0), (0, -1, 0), 9, 9, "perspective", fov_y_deg=90)
+    image = render(vol, flat_tf(0.05), cam, RenderSettings(0.25, 1.0), backend).image
+    _, d = cam.rays()
+    # Distance from the centre of the cube to its boundary along d: 10 / max|d_i|.
+    dist = 10.0 / np.abs(d).max(-1)
+    np.testing.assert_allclose(image[..., 3], 1 - 0.95**dist, rtol=5e-4)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nan_or_inf_in_the_volume_is_refused(backend, bad):
+    data = np.zeros((5, 5, 5), np.float32)
+    data[2, 3, 4] = bad
+    with pytest.raises(VolumeError, match=r"NaN or Inf.*\(2, 3, 4\)"):
+        render(Volume(data, (1, 1, 1)), flat_tf(0.5), orbit_camera(Volume(data, (1, 1, 1))), NO_ERT, backend)
+
+
+def test_volume_larger_than_the_device_allows_is_refused_before_copying():
+    backend = opencl_backend()
+    voxels = backend.max_alloc_bytes // 4 + 1
+    side = int(np.ceil(voxels ** (1 / 3)))
+    huge = np.broadcast_to(np.float32(0), (side, side, side))  # no memory behind it
+    assert huge.size > 2**31 or backend.max_alloc_bytes < 2**33
+    with pytest.raises(RenderError, match="exceeds the largest buffer"):
+        OpenCLRayCaster(Volume(huge, (1, 1, 1)))
+
+
+@pytest.mark.slow
+def test_more_than_2_31_voxels_are_addressed_with_64_bit_indices():
+    """A uint8 volume of 1291^3 > 2^31 voxels: only its last slice is bright."""
+    side = 1291
+    data = np.zeros((side, side, side), np.uint8)
+    data[-1] = 200
+    vol = Volume(data, (1, 1, 1))
+    tf = TransferFunction([0, 100, 255], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0, 0, 1]])
+    cam = Camera((645.0, 645.0, -10.0), (645.0, 645.0, 0.0), (0, -1, 0), 8, 8, "orthographic", ortho_height_mm=1200.0)
+    image = render(vol, tf, cam, RenderSettings(4.0)).image
+    assert image[..., 3].min() > 0.99  # every ray reached the far slice, past index 2^31
+    np.testing.assert_allclose(image[..., 0], image[..., 3], rtol=1e-6)
+
+
+# -- building blocks -------------------------------------------------------------
+
+
+def test_transfer_function_opacity_correction_and_validation():
+    tf = TransferFunction([0, 10], [[1, 1, 1, 0.5], [1, 1, 1, 0.5]], unit_length_mm=2.0)
+    # Two half steps equal one full step.
+    half = tf.opacity_for_length(0.5, 1.0)
+    assert 1 - (1 - half) ** 2 == pytest.approx(0.5)
+    assert tf.opacity_for_length(1.0, 1e-9) == 1.0
+    assert tf.opacity_for_length(1.0, 0.0) == 0.0
+    assert tf.opacity_for_length(0.0, 1e9) == 0.0
+    assert tf.opacity_for_length(1e-12, 1e-6) == pytest.approx(5e-19, rel=1e-6)  # no cancellation
+    with pytest.raises(TransferFunctionError, match="increase strictly"):
+        TransferFunction([0, 0], [[0, 0, 0, 0]] * 2)
+    with pytest.raises(TransferFunctionError, match=r"\[0, 1\]"):
+        TransferFunction([0, 1], [[0, 0, 0, 2]] * 2)
+    with pytest.raises(TransferFunctionError, match="unknown transfer function preset 'nope'"):
+        transfer_function_preset("nope")
+
+
+def test_transfer_function_opacity_range_is_exact():
+    tf = transfer_function_preset("colon-biopsy")
+    rng = np.random.default_rng(4)
+    lo = rng.uniform(-1100, 3100, 200)
+    hi = lo + rng.uniform(0, 800, 200)
+    amin, amax = tf.opacity_range(lo, hi)
+    for a, b, mn, mx in zip(lo, hi, amin, amax):
+        dense = tf(np.linspace(a, b, 20001))[:, 3]
+        assert mn <= dense.min() + 1e-12 and mx >= dense.max() - 1e-12
+        assert mn >= dense.min() - 1e-3 and mx <= dense.max() + 1e-3
+
+
+def test_camera_rays_and_errors():
+    cam = Camera((0.0, -100.0, 0.0), (0.0, 0.0, 0.0), (0, 0, 1), 5, 3, "perspective", fov_y_deg=60)
+    o, d = cam.rays()
+    assert o.shape == d.shape == (3, 5, 3)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0)
+    assert d[0, 2, 2] > 0 and d[2, 2, 2] < 0  # top row looks up (superior)
+    assert d[1, 4, 0] > 0  # right column looks to the viewer's right: patient left (+x) from the front
+    ortho = Camera((0.0, -100.0, 0.0), (0.0, 0.0, 0.0), (0, 0, 1), 4, 4, "orthographic", ortho_height_mm=10)
+    o, d = ortho.rays()
+    np.testing.assert_allclose(d, np.broadcast_to([0, 1, 0], d.shape))
+    assert np.ptp(o[..., 2]) == pytest.approx(7.5)
+    with pytest.raises(CameraError, match="parallel"):
+        Camera((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0, 0, 1))
+    with pytest.raises(CameraError, match="differ"):
+        Camera((1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
+    with pytest.raises(CameraError, match="1x1"):
+        Camera((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), width=0)
+
+
+def test_orbit_camera_centres_the_volume():
+    vol = Volume(np.zeros((10, 20, 30), np.float32), (2.0, 1.0, 0.5), (100.0, -50.0, 20.0))
+    for az, el in ((0, 0), (90, 0), (45, 89.9), (0, -90)):
+        cam = orbit_camera(vol, az, el, 1.0, (32, 32))
+        forward, right, up = cam.basis()
+        np.testing.assert_allclose(cam.look_at_lps_mm, vol.index_to_lps(np.array([4.5, 9.5, 14.5])), atol=1e-9)
+        assert abs(forward @ up) < 1e-9
+    front = orbit_camera(vol, 0, 0)
+    assert front.position_lps_mm[1] < front.look_at_lps_mm[1]  # anterior (-y in LPS) of the volume
+
+
+def test_unknown_backend_and_bad_settings():
+    vol = Volume(np.zeros((3, 3, 3), np.float32), (1, 1, 1))
+    with pytest.raises(RenderError, match="backend"):
+        render(vol, flat_tf(0.1), orbit_camera(vol), backend="vulkan")
+    with pytest.raises(RenderError, match="step_voxels"):
+        RenderSettings(step_voxels=0)
+    with pytest.raises(RenderError, match="ert_threshold"):
+        RenderSettings(ert_threshold=1.5)
+
+
+def test_opencl_device_choice_errors(monkeypatch):
+    import pyopencl as cl
+
+    with pytest.raises(OpenCLUnavailableError, match="matches no device"):
+        opencl_backend.__wrapped__("no-such-device-name")
+    monkeypatch.setattr(cl, "get_platforms", lambda: [])
+    with pytest.raises(OpenCLUnavailableError, match="no OpenCL device found"):
+        opencl_backend.__wrapped__(None)
+
+
+def test_reference_and_opencl_count_the_same_samples_without_ess():
+    vol = _engine_crop()
+    tf = TransferFunction([0, 100, 255], [[1, 1, 1, 0], [1, 1, 1, 0.05], [1, 1, 1, 0.3]])
+    cam = orbit_camera(vol, 10, 10, 1.0, (24, 24))
+    settings = RenderSettings(1.0, 1.0, ess_block=0)
+    assert render(vol, tf, cam, settings, "opencl").stats["samples"] == pytest.approx(
+        render(vol, tf, cam, settings, "reference").stats["samples"], rel=1e-3
+    )
