@@ -240,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--projection", choices=("perspective", "orthographic"), default="perspective")
     p.add_argument("--step", type=float, default=0.5, metavar="VOXELS", help="ray step in smallest voxel spacings")
     p.add_argument("--ert", type=float, default=0.99, help="early ray termination opacity (1 disables)")
-    p.add_argument("--ess-block", type=int, default=8, metavar="VOXELS", help="empty-space-skipping brick (0 disables)")
+    p.add_argument("--ess-block", type=int, default=4, metavar="VOXELS", help="empty-space-skipping brick (0 disables)")
     p.add_argument("--shade", action="store_true", help="Blinn-Phong shading with gradients")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")

@@ -29,7 +29,7 @@ from .lattice_volume import (
 )
 from .camera import Camera, CameraError, orbit_camera
 from .image_io import save_png, to_rgb8
-from .opencl_backend import OpenCLBackend, OpenCLUnavailableError, opencl_backend
+from .backend import OpenCLBackend, OpenCLUnavailableError, opencl_backend
 from .raycaster import (
     BRICK_EMPTY,
     BRICK_OPAQUE,

@@ -4,7 +4,9 @@
 Empty-space skipping uses a grid of min-max bricks (the leaf level of the
 min-max octree of section 2.2.1): each brick stores the smallest and largest
 voxel over its cells, and a transfer function classifies it as empty,
-translucent or opaque. Voxel ranges are computed once per volume and brick
+translucent or opaque. Instead of the octree's upper levels, each empty brick
+stores its chessboard distance to the nearest non-empty one, so a ray leaves
+a whole cube of empty bricks in one jump. Voxel ranges are computed once per volume and brick
 size; the classification is redone only when the transfer function (or the
 step, which sets the opacity of a sample) changes. A brick is empty when no
 entry of the kernel's own lookup table within its value range has non-zero
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera
-from .opencl_backend import OpenCLBackend, build_program, opencl_backend
+from .backend import OpenCLBackend, build_program, opencl_backend
 from .reference import render_reference
 from .scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from .transfer import TransferFunction
@@ -36,6 +38,7 @@ __all__ = [
     "OpenCLRayCaster",
     "build_minmax_bricks",
     "classify_bricks",
+    "empty_skip_distance",
     "render",
 ]
 
@@ -110,6 +113,24 @@ def classify_bricks(
     return classes
 
 
+def empty_skip_distance(classes: np.ndarray) -> np.ndarray:
+    """Per brick, the chessboard distance (in bricks, uint8, capped at 255) to the nearest non-empty brick.
+
+    0 marks a brick that must be sampled. A ray in an empty brick at distance
+    ``k`` may jump out of the cube of bricks within ``k - 1`` of it, all empty
+    (a proximity cloud over the brick grid), instead of stepping brick by brick.
+    """
+    from scipy.ndimage import distance_transform_cdt
+
+    empty = classes == BRICK_EMPTY
+    if empty.all():
+        return np.full(classes.shape, 255, np.uint8)
+    if not empty.any():
+        return np.zeros(classes.shape, np.uint8)
+    distance = distance_transform_cdt(empty, metric="chessboard")
+    return np.minimum(distance, 255).astype(np.uint8)
+
+
 class OpenCLRayCaster:
     """A volume resident on an OpenCL device, ready to be ray cast.
 
@@ -119,7 +140,7 @@ class OpenCLRayCaster:
         Finite values; uint8, int8, uint16, int16 and float32 are kept as
         they are on the device, other types are converted to float32.
     backend : OpenCLBackend, optional
-        Defaults to :func:`~.opencl_backend.opencl_backend`.
+        Defaults to :func:`~.backend.opencl_backend`.
     """
 
     def __init__(self, volume: Volume, backend: OpenCLBackend | None = None):
@@ -159,8 +180,9 @@ class OpenCLRayCaster:
         key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm, settings.ess_block, settings.ert_threshold)
         if key not in self._classes:
             classes = classify_bricks(self.bricks(settings.ess_block), lo, scale, table[:, 3], settings.ert_threshold)
+            skip = empty_skip_distance(classes)
             mf = cl.mem_flags
-            buf = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=classes)
+            buf = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=skip)
             self._classes = {key: (classes, buf)}  # keep only the current transfer function
         return self._classes[key]
 

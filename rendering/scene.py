@@ -65,7 +65,7 @@ class RenderSettings:
     step_voxels: float = 0.5
     ert_threshold: float = 0.99
     shading: ShadingModel | None = None
-    ess_block: int = 8
+    ess_block: int = 4
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step_voxels) and self.step_voxels > 0):

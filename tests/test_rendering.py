@@ -293,15 +293,16 @@ def test_volume_larger_than_the_device_allows_is_refused_before_copying():
 
 @pytest.mark.slow
 def test_more_than_2_31_voxels_are_addressed_with_64_bit_indices():
-    """A uint8 volume of 1291^3 > 2^31 voxels: only its last slice is bright."""
-    side = 1291
+    """A uint8 volume of 1300^3 > 2^31 voxels: only its last slices, past index 2^31, are bright."""
+    side = 1300
     data = np.zeros((side, side, side), np.uint8)
-    data[-1] = 200
+    data[-6:] = 255
+    assert (side - 6) * side * side > 2**31
     vol = Volume(data, (1, 1, 1))
     tf = TransferFunction([0, 100, 255], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0, 0, 1]])
-    cam = Camera((645.0, 645.0, -10.0), (645.0, 645.0, 0.0), (0, -1, 0), 8, 8, "orthographic", ortho_height_mm=1200.0)
-    image = render(vol, tf, cam, RenderSettings(4.0)).image
-    assert image[..., 3].min() > 0.99  # every ray reached the far slice, past index 2^31
+    cam = Camera((649.5, 649.5, -10.0), (649.5, 649.5, 0.0), (0, -1, 0), 8, 8, "orthographic", ortho_height_mm=1200.0)
+    image = render(vol, tf, cam, RenderSettings(1.0)).image
+    assert image[..., 3].min() > 0.99  # every ray reached the far slices
     np.testing.assert_allclose(image[..., 0], image[..., 3], rtol=1e-6)
 
 
