@@ -149,8 +149,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         x, y, z = p.centre_lps_mm
         print(f"  polyp {p.id}: {p.type:<12} {p.diameter_mm:5.1f} mm, {where}{p.segment} colon, "
               f"centre LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm")
+    from latticecad.rendering import RenderSettings, ShadingModel, orbit_camera, render, save_png
+    from latticecad.rendering import transfer_function_preset
+
+    camera = orbit_camera(v, azimuth_deg=30, elevation_deg=20, size=(512, 512))
+    result = render(v, transfer_function_preset("ct-bone"), camera, RenderSettings(shading=ShadingModel()))
+    overview = save_png(result.image, out / "overview.png")
+    print(f"overview rendering (ct-bone, shaded, 512x512 on {result.stats['device']}): {overview}")
+    print(f"render: {result.render_seconds:.3f} s")
     print("The CAD stages (segmentation, flattening, biopsy rendering, detection) are not built yet; "
-          "this demo covers DICOM I/O and the phantoms.")
+          "this demo covers DICOM I/O, the phantoms and the rendering core.")
     return 0 if same else 1
 
 

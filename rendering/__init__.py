@@ -26,6 +26,7 @@ from .lattice_volume import (
     nearest_neighbour_distance_mm,
     reconstruct,
     resample_volume,
+    sample_function,
 )
 from .camera import Camera, CameraError, orbit_camera
 from .image_io import save_png, to_rgb8
@@ -69,6 +70,7 @@ __all__ = [
     "orbit_camera",
     "render",
     "render_reference",
+    "sample_function",
     "save_png",
     "to_rgb8",
     "transfer_function_preset",

@@ -31,6 +31,7 @@ __all__ = [
     "LatticeVolume",
     "resample_volume",
     "reconstruct",
+    "sample_function",
     "equal_count_unit_mm",
     "nearest_neighbour_distance_mm",
     "marschner_lobb",
@@ -166,19 +167,29 @@ def resample_volume(
     if unit_mm is None:
         unit_mm = equal_count_unit_mm(kind, float(np.prod(spacing_xyz) ** (1 / 3)))
     extent_xyz = (np.array(volume.shape[::-1]) - 1) * spacing_xyz
-    template = LatticeVolume(kind, np.zeros((2, 1, 1, 1) if kind == "bcc" else (1, 1, 1)), unit_mm)
     grids = []
-    for offset, step, _ in template.sub_grids():
-        counts = np.floor((extent_xyz - offset) / step + 1e-9).astype(int) + 1
-        if np.any(counts < 1):
-            counts = np.maximum(counts, 1)
+    for axes in _sub_grid_axes(kind, float(unit_mm), extent_xyz):
         sampled = data
         # Apply the 1-D matrices along z, y, x in turn (arrays are (z, y, x)).
         for axis_zyx, axis_xyz in ((0, 2), (1, 1), (2, 0)):
-            targets = (offset[axis_xyz] + np.arange(counts[axis_xyz]) * step[axis_xyz]) / spacing_xyz[axis_xyz]
-            w = _axis_weights(targets, data.shape[axis_zyx], filter, sinc_lobes)
+            w = _axis_weights(axes[axis_xyz] / spacing_xyz[axis_xyz], data.shape[axis_zyx], filter, sinc_lobes)
             sampled = np.moveaxis(np.tensordot(w, sampled, axes=([1], [axis_zyx])), 0, axis_zyx)
         grids.append(sampled)
+    return _assemble(kind, grids, float(unit_mm), volume.origin_lps_mm, volume.direction)
+
+
+def _sub_grid_axes(kind: str, unit_mm: float, extent_xyz: np.ndarray) -> list[list[np.ndarray]]:
+    """Per sub-grid, the site coordinates (mm) along x, y and z inside ``[0, extent]``."""
+    template = LatticeVolume(kind, np.zeros((2, 1, 1, 1) if kind == "bcc" else (1, 1, 1)), unit_mm)
+    out = []
+    for offset, step, _ in template.sub_grids():
+        counts = np.maximum(np.floor((extent_xyz - offset) / step + 1e-9).astype(int) + 1, 1)
+        out.append([offset[a] + np.arange(counts[a]) * step[a] for a in range(3)])
+    return out
+
+
+def _assemble(kind: str, grids: list[np.ndarray], unit_mm: float, origin, direction) -> LatticeVolume:
+    """Pack per-sub-grid arrays into the lattice's storage (trimming to a common size)."""
     if kind == "cc":
         out = grids[0]
     elif kind == "bcc":
@@ -191,7 +202,22 @@ def resample_volume(
         out = np.empty((nk, ny, nx))
         out[0::2] = even[:, :ny, :nx]
         out[1::2] = odd[: nk // 2, :ny, :nx]
-    return LatticeVolume(kind, out, float(unit_mm), volume.origin_lps_mm, volume.direction)
+    return LatticeVolume(kind, out, unit_mm, origin, direction)
+
+
+def sample_function(kind: str, extent_mm: tuple[float, float, float], unit_mm: float, function) -> LatticeVolume:
+    """Sample ``function(points (..., 3) x y z mm) -> values`` exactly at the sites of a lattice.
+
+    The lattice covers the box ``[0, extent_mm]`` (x, y, z) of its grid frame;
+    use it to compare lattices and filters on analytic signals.
+    """
+    if kind not in _KINDS:
+        raise VolumeError(f"lattice kind must be one of {_KINDS}, got {kind!r}")
+    grids = []
+    for ax, ay, az in _sub_grid_axes(kind, float(unit_mm), np.asarray(extent_mm, dtype=np.float64)):
+        z, y, x = np.meshgrid(az, ay, ax, indexing="ij")
+        grids.append(np.asarray(function(np.stack([x, y, z], -1)), dtype=np.float64))
+    return _assemble(kind, grids, float(unit_mm), (0.0, 0.0, 0.0), np.eye(3))
 
 
 def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, filter: str = "gaussian") -> np.ndarray:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 
+import numpy as np
 import pytest
 
 from latticecad.pipeline.cli import main
@@ -45,6 +47,8 @@ def test_demo_round_trips_the_builtin_study(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "identical to the generated volume: True" in out
     assert "polyp 1:" in out
+    assert re.search(r"^render: \d+\.\d{3} s", out, re.MULTILINE)
+    assert _read_png(tmp_path / "d" / "overview.png").shape == (512, 512, 3)
 
 
 def test_version_and_help(capsys):
@@ -52,3 +56,46 @@ def test_version_and_help(capsys):
         main(["--version"])
     assert exc.value.code == 0 and "latticecad" in capsys.readouterr().out
     assert main([]) == 2
+
+
+def _read_png(path):
+    import imageio.v3 as iio
+
+    return iio.imread(path)
+
+
+def test_render_nifti_prints_the_render_time_and_writes_a_png(tmp_path, capsys):
+    from conftest import shared_data
+
+    engine = shared_data("engine.nii.gz")
+    out = tmp_path / "engine.png"
+    args = ["render", str(engine), "--preset", "engine", "--out", str(out), "--size", "64", "48",
+            "--azimuth", "30", "--elevation", "20", "--shade"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"^render: \d+\.\d{3} s", text, re.MULTILINE)
+    image = _read_png(out)
+    assert image.shape == (48, 64, 3) and image.max() > 100  # the engine is in view
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_render_dicom_folder_with_both_backends(tiny_study, tmp_path, capsys):
+    images = {}
+    for backend in ("opencl", "reference"):
+        out = tmp_path / f"{backend}.png"
+        assert main(["render", str(tiny_study / "dicom"), "--preset", "ct-soft-tissue", "--out", str(out),
+                     "--size", "32", "32", "--backend", backend, "--zoom", "1.5"]) == 0
+        images[backend] = _read_png(out).astype(int)
+    assert images["reference"].max() > 50
+    assert np.abs(images["opencl"] - images["reference"]).max() <= 2  # 8-bit rounding apart
+    assert "numpy float64" in capsys.readouterr().out
+
+
+def test_render_bad_input_names_the_file(tmp_path, capsys):
+    assert main(["render", str(tmp_path / "missing.nii.gz"), "--out", str(tmp_path / "x.png")]) == 1
+    assert "missing.nii.gz" in capsys.readouterr().err
+    odd = tmp_path / "volume.xyz"
+    odd.write_bytes(b"123")
+    assert main(["render", str(odd), "--out", str(tmp_path / "x.png")]) == 1
+    assert "unknown volume format" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()

@@ -22,6 +22,7 @@ from latticecad.rendering import (
     marschner_lobb,
     reconstruct,
     resample_volume,
+    sample_function,
 )
 
 coord = st.floats(-20, 20, allow_nan=False)
@@ -219,3 +220,14 @@ def test_resampling_refuses_nan():
     data[1, 2, 3] = np.nan
     with pytest.raises(VolumeError, match="NaN"):
         resample_volume(Volume(data, (1, 1, 1)), "fcc")
+
+
+@pytest.mark.parametrize("kind", ["cc", "bcc", "fcc"])
+def test_sampled_function_matches_resampled_volume_sites(kind):
+    """Sites from sample_function sit where resample_volume puts them, with the function's values."""
+    vol, spacing = _ml_volume(20)
+    lv = resample_volume(vol, kind)
+    exact = sample_function(kind, (2.0, 2.0, 2.0), lv.unit_mm, lambda p: marschner_lobb(p - 1.0))
+    assert exact.data.shape == lv.data.shape
+    np.testing.assert_allclose(exact.site_positions_mm(), lv.site_positions_mm(), atol=1e-12)
+    np.testing.assert_allclose(exact.sample_values(), marschner_lobb(exact.site_positions_mm() - 1.0))
