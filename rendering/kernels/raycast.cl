@@ -10,6 +10,10 @@
  *
  * Sampling is trilinear by hand from a plain buffer with 64-bit indices, so volumes of
  * more than 2^31 voxels address correctly.
+ *
+ * The hot paths use the macros and helpers below instead of the builtins min, max,
+ * clamp, fmin, fmax, fabs, floor and ceil: PoCL's CPU device compiles those builtins as
+ * out-of-line calls, which made the sampling loop 1.6x slower than the same C code.
  */
 
 /* Stands for "no limit" in ray parameters; finite so fast-math builds keep it. */
@@ -18,6 +22,11 @@
 #ifndef VOXEL_T
 #define VOXEL_T float
 #endif
+
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+#define MINF(a, b) ((a) < (b) ? (a) : (b))
+#define MAXF(a, b) ((a) > (b) ? (a) : (b))
+#define ABSF(a) ((a) < 0.0f ? -(a) : (a))
 
 /* Layout of the __constant float parameter block; keep in step with raycaster.py. */
 #define P_EYE 0       /* 3: eye (perspective) or view centre (orthographic), voxel index space */
@@ -43,17 +52,31 @@
 #define P_CAM_UP 46   /* 3: unit view-up, LPS */
 #define P_COUNT 49
 
-inline float voxel(__global const VOXEL_T *vol, long i) { return (float)vol[i]; }
-
-inline float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny, int nz, float3 p)
+/* floor and ceil of a float of moderate size (|x| < 2^31), as int. */
+ALWAYS_INLINE int ifloor(float x)
 {
-    /* Scalar code on purpose: PoCL vectorises float3 arithmetic poorly here. */
-    float x = clamp(p.x, 0.0f, (float)(nx - 1));
-    float y = clamp(p.y, 0.0f, (float)(ny - 1));
-    float z = clamp(p.z, 0.0f, (float)(nz - 1));
-    int x0 = min((int)x, max(nx - 2, 0));
-    int y0 = min((int)y, max(ny - 2, 0));
-    int z0 = min((int)z, max(nz - 2, 0));
+    int i = (int)x;
+    return i - (((float)i > x) ? 1 : 0);
+}
+
+ALWAYS_INLINE int iceil(float x)
+{
+    int i = (int)x;
+    return i + (((float)i < x) ? 1 : 0);
+}
+
+ALWAYS_INLINE float voxel(__global const VOXEL_T *c, long i) { return (float)c[i]; }
+
+/* Trilinear interpolation at voxel coordinates (x, y, z), clamped to the grid; an axis of
+ * one voxel is constant. */
+ALWAYS_INLINE float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z)
+{
+    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
+    x = MINF(MAXF(x, 0.0f), hx);
+    y = MINF(MAXF(y, 0.0f), hy);
+    z = MINF(MAXF(z, 0.0f), hz);
+    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
+    int x0 = MINF((int)x, lx), y0 = MINF((int)y, ly), z0 = MINF((int)z, lz);
     float fx = x - (float)x0, fy = y - (float)y0, fz = z - (float)z0;
     long dx = (nx > 1) ? 1 : 0;
     long dy = (ny > 1) ? (long)nx : 0;
@@ -67,21 +90,19 @@ inline float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny, int n
     return c0 + fz * (c1 - c0);
 }
 
-inline float3 vec3_at(__constant float *P, int i) { return (float3)(P[i], P[i + 1], P[i + 2]); }
-
-/* Entry and exit of the box, t >= 0; axis-parallel rays without NaN. */
-inline float2 box_interval(float3 o, float3 d, float3 lo, float3 hi)
+/* Entry and exit of the box [lo, hi], t >= 0; axis-parallel rays without NaN.
+ * Returns t1 <= t0 on a miss. */
+ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant float *P)
 {
     float t0 = 0.0f, t1 = FAR_T;
-    float oa[3] = {o.x, o.y, o.z}, da[3] = {d.x, d.y, d.z};
-    float la[3] = {lo.x, lo.y, lo.z}, ha[3] = {hi.x, hi.y, hi.z};
     for (int a = 0; a < 3; ++a) {
-        if (fabs(da[a]) < 1e-30f) {
-            if (oa[a] < la[a] || oa[a] > ha[a]) return (float2)(1.0f, 0.0f);
+        float lo = P[P_LO + a], hi = P[P_HI + a];
+        if (ABSF(d[a]) < 1e-30f) {
+            if (o[a] < lo || o[a] > hi) return (float2)(1.0f, 0.0f);
         } else {
-            float ta = (la[a] - oa[a]) / da[a], tb = (ha[a] - oa[a]) / da[a];
-            t0 = fmax(t0, fmin(ta, tb));
-            t1 = fmin(t1, fmax(ta, tb));
+            float ta = (lo - o[a]) / d[a], tb = (hi - o[a]) / d[a];
+            t0 = MAXF(t0, MINF(ta, tb));
+            t1 = MINF(t1, MAXF(ta, tb));
         }
     }
     return (float2)(t0, t1);
@@ -98,32 +119,39 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
     float u = ((float)px + 0.5f) / (float)width * 2.0f - 1.0f;
     float v = 1.0f - ((float)py + 0.5f) / (float)height * 2.0f;
 
-    float3 o, d, dw;
+    /* Ray in voxel index space: o + t d, t in mm; dw is its unit direction in LPS. */
+    float o[3], d[3], dw[3];
     if (P[P_ORTHO] > 0.5f) {
-        o = vec3_at(P, P_EYE) + u * vec3_at(P, P_R_IDX) + v * vec3_at(P, P_U_IDX);
-        d = vec3_at(P, P_F_IDX);
-        dw = vec3_at(P, P_F_W);
+        for (int a = 0; a < 3; ++a) {
+            o[a] = P[P_EYE + a] + u * P[P_R_IDX + a] + v * P[P_U_IDX + a];
+            d[a] = P[P_F_IDX + a];
+            dw[a] = P[P_F_W + a];
+        }
     } else {
-        dw = vec3_at(P, P_F_W) + u * vec3_at(P, P_R_W) + v * vec3_at(P, P_U_W);
-        float inv = 1.0f / length(dw);
-        dw *= inv;
-        o = vec3_at(P, P_EYE);
-        d = (vec3_at(P, P_F_IDX) + u * vec3_at(P, P_R_IDX) + v * vec3_at(P, P_U_IDX)) * inv;
+        for (int a = 0; a < 3; ++a) dw[a] = P[P_F_W + a] + u * P[P_R_W + a] + v * P[P_U_W + a];
+        float inv = rsqrt(dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2]);
+        for (int a = 0; a < 3; ++a) {
+            dw[a] *= inv;
+            o[a] = P[P_EYE + a];
+            d[a] = (P[P_F_IDX + a] + u * P[P_R_IDX + a] + v * P[P_U_IDX + a]) * inv;
+        }
     }
-    float2 span = box_interval(o, d, vec3_at(P, P_LO), vec3_at(P, P_HI));
+    float2 span = box_interval(o, d, P);
     float t_enter = span.x, t_exit = span.y;
     float step = P[P_STEP], ert = P[P_ERT];
-    float tf_lo = P[P_TF_LO], tf_scale = P[P_TF_SCALE];
-    float3 rgb = (float3)(0.0f);
-    float acc = 0.0f;
+    float tf_lo = P[P_TF_LO], tf_scale = P[P_TF_SCALE], tf_top = (float)(tf_n - 1);
+    float r_acc = 0.0f, g_acc = 0.0f, b_acc = 0.0f, acc = 0.0f;
     int taken = 0;
     if (t_exit > t_enter) {
-        int n_seg = (int)ceil((t_exit - t_enter) / step);
+        int n_seg = iceil((t_exit - t_enter) / step);
+        float inv_step = 1.0f / step;
 #ifdef SHADING
-        float3 to_eye = -dw;
-        float3 second = -vec3_at(P, P_CAM_UP);
+        float3 to_eye = -(float3)(dw[0], dw[1], dw[2]);
+        float3 second = -(float3)(P[P_CAM_UP], P[P_CAM_UP + 1], P[P_CAM_UP + 2]);
         float3 h2 = normalize(to_eye + second);
-        float3 a0 = vec3_at(P, P_AINV), a1 = vec3_at(P, P_AINV + 3), a2 = vec3_at(P, P_AINV + 6);
+        float3 a0 = (float3)(P[P_AINV], P[P_AINV + 1], P[P_AINV + 2]);
+        float3 a1 = (float3)(P[P_AINV + 3], P[P_AINV + 4], P[P_AINV + 5]);
+        float3 a2 = (float3)(P[P_AINV + 6], P[P_AINV + 7], P[P_AINV + 8]);
 #endif
         int i = 0;
 #ifdef ESS
@@ -132,25 +160,26 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
          * empty brick at skip distance k > 1, jump out of the whole empty cube of
          * bricks within k - 1 and re-enter the grid there. */
         float fb = (float)brick;
-        float inv_brick = 1.0f / fb, inv_step = 1.0f / step;
-        float od[3] = {o.x, o.y, o.z}, dd[3] = {d.x, d.y, d.z};
+        float inv_brick = 1.0f / fb;
         int bn[3] = {bnx, bny, bnz};
         float inv_d[3], t_delta[3], t_max[3];
         int b[3], sgn[3];
         for (int a = 0; a < 3; ++a) {
-            inv_d[a] = (fabs(dd[a]) > 1e-30f) ? 1.0f / dd[a] : 0.0f;
+            inv_d[a] = (ABSF(d[a]) > 1e-30f) ? 1.0f / d[a] : 0.0f;
             sgn[a] = (inv_d[a] > 0.0f) ? 1 : ((inv_d[a] < 0.0f) ? -1 : 0);
-            t_delta[a] = (sgn[a] != 0) ? fb * fabs(inv_d[a]) : FAR_T;
+            t_delta[a] = (sgn[a] != 0) ? fb * ABSF(inv_d[a]) : FAR_T;
         }
+        float last = (float)(n_seg - 1);
         bool seed = true;
         while (i < n_seg) {
             if (seed) {
                 /* Find the brick of segment i's midpoint and its faces along the ray. */
                 float ta0 = t_enter + (float)i * step;
-                float tm = 0.5f * (ta0 + fmin(ta0 + step, t_exit));
+                float tm = 0.5f * (ta0 + MINF(ta0 + step, t_exit));
                 for (int a = 0; a < 3; ++a) {
-                    b[a] = clamp((int)floor((od[a] + tm * dd[a]) * inv_brick), 0, bn[a] - 1);
-                    t_max[a] = (sgn[a] != 0) ? ((float)(b[a] + (sgn[a] > 0)) * fb - od[a]) * inv_d[a] : FAR_T;
+                    int bi = ifloor((o[a] + tm * d[a]) * inv_brick);
+                    b[a] = (bi < 0) ? 0 : ((bi > bn[a] - 1) ? bn[a] - 1 : bi);
+                    t_max[a] = (sgn[a] != 0) ? ((float)(b[a] + (sgn[a] > 0)) * fb - o[a]) * inv_d[a] : FAR_T;
                 }
                 seed = false;
             }
@@ -159,18 +188,18 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
                 int r = skip - 1;
                 float t_out = FAR_T;
                 for (int a = 0; a < 3; ++a)
-                    if (sgn[a] != 0) t_out = fmin(t_out, ((float)(b[a] + ((sgn[a] > 0) ? r + 1 : -r)) * fb - od[a]) * inv_d[a]);
-                float next = ceil((t_out - t_enter) * inv_step - 0.5f);
+                    if (sgn[a] != 0) t_out = MINF(t_out, ((float)(b[a] + ((sgn[a] > 0) ? r + 1 : -r)) * fb - o[a]) * inv_d[a]);
+                float next = (t_out - t_enter) * inv_step - 0.5f; /* first midpoint past it: ceil(next) */
                 if (next > (float)i) {
-                    i = (next >= (float)n_seg) ? n_seg : (int)next;
+                    i = (next > last) ? n_seg : iceil(next);
                     seed = true;
                     continue;
                 }
                 /* No segment midpoint got past: treat it as one plain empty brick. */
             }
-            float t_leave = fmin(t_max[0], fmin(t_max[1], t_max[2]));
-            float next = ceil((t_leave - t_enter) * inv_step - 0.5f);
-            int i_end = (next >= (float)n_seg) ? n_seg : max(i, (int)next);
+            float t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
+            float next = (t_leave - t_enter) * inv_step - 0.5f;
+            int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
             if (skip == 0) {
 #else
         {
@@ -179,36 +208,50 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
 #endif
             for (; i < i_end; ++i) {
                 float ta = t_enter + (float)i * step;
-                float tb = fmin(ta + step, t_exit);
-                float3 p = o + (0.5f * (ta + tb)) * d;
-                float value = sample_trilinear(vol, nx, ny, nz, p);
+                float tb = MINF(ta + step, t_exit);
+                float tm = 0.5f * (ta + tb);
+                float px_ = o[0] + tm * d[0], py_ = o[1] + tm * d[1], pz_ = o[2] + tm * d[2];
+                float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
                 ++taken;
                 /* Opacity first; the colour is fetched only for samples that show. */
-                float x = clamp((value - tf_lo) * tf_scale, 0.0f, (float)(tf_n - 1));
-                int k = min((int)x, tf_n - 2);
+                float x = MINF(MAXF((value - tf_lo) * tf_scale, 0.0f), tf_top);
+                int k = MINF((int)x, tf_n - 2);
                 float fr = x - (float)k;
-                float a = tf[k].w + fr * (tf[k + 1].w - tf[k].w);
+                float4 e0 = tf[k], e1 = tf[k + 1];
+                float a = e0.w + fr * (e1.w - e0.w);
                 if (a > 0.0f) {
-                    if (tb - ta < step) a = 1.0f - pow(1.0f - a, (tb - ta) / step);
-                    float3 col = mix(tf[k].xyz, tf[k + 1].xyz, fr);
+                    if (tb - ta < step) a = 1.0f - pow(1.0f - a, (tb - ta) * inv_step);
+                    float cr = e0.x + fr * (e1.x - e0.x);
+                    float cg = e0.y + fr * (e1.y - e0.y);
+                    float cb = e0.z + fr * (e1.z - e0.z);
 #ifdef SHADING
-                    float gx = sample_trilinear(vol, nx, ny, nz, p + (float3)(1.0f, 0.0f, 0.0f)) -
-                               sample_trilinear(vol, nx, ny, nz, p - (float3)(1.0f, 0.0f, 0.0f));
-                    float gy = sample_trilinear(vol, nx, ny, nz, p + (float3)(0.0f, 1.0f, 0.0f)) -
-                               sample_trilinear(vol, nx, ny, nz, p - (float3)(0.0f, 1.0f, 0.0f));
-                    float gz = sample_trilinear(vol, nx, ny, nz, p + (float3)(0.0f, 0.0f, 1.0f)) -
-                               sample_trilinear(vol, nx, ny, nz, p - (float3)(0.0f, 0.0f, 1.0f));
+                    float gx = sample_trilinear(vol, nx, ny, nz, px_ + 1.0f, py_, pz_) -
+                               sample_trilinear(vol, nx, ny, nz, px_ - 1.0f, py_, pz_);
+                    float gy = sample_trilinear(vol, nx, ny, nz, px_, py_ + 1.0f, pz_) -
+                               sample_trilinear(vol, nx, ny, nz, px_, py_ - 1.0f, pz_);
+                    float gz = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_ + 1.0f) -
+                               sample_trilinear(vol, nx, ny, nz, px_, py_, pz_ - 1.0f);
                     /* LPS gradient = A^-T g_index: rows a0..a2 of A^-1 weighted by g. */
                     float3 g = 0.5f * (gx * a0 + gy * a1 + gz * a2);
-                    float gl = length(g);
-                    float3 n = (gl > 1e-12f) ? g / gl : to_eye;
-                    float ndl1 = fabs(dot(n, to_eye)), ndl2 = fabs(dot(n, second)), ndh2 = fabs(dot(n, h2));
+                    float gl2 = g.x * g.x + g.y * g.y + g.z * g.z;
+                    float3 n = (gl2 > 1e-24f) ? g * rsqrt(gl2) : to_eye;
+                    float ndl1 = n.x * to_eye.x + n.y * to_eye.y + n.z * to_eye.z;
+                    float ndl2 = n.x * second.x + n.y * second.y + n.z * second.z;
+                    float ndh2 = n.x * h2.x + n.y * h2.y + n.z * h2.z;
+                    ndl1 = ABSF(ndl1);
+                    ndl2 = ABSF(ndl2);
+                    ndh2 = ABSF(ndh2);
                     float w2 = P[P_W2], shine = P[P_SHINE];
-                    col = col * (P[P_KA] + P[P_KD] * (ndl1 + w2 * ndl2)) +
-                          P[P_KS] * (pow(ndl1, shine) + w2 * pow(ndh2, shine));
+                    float lit = P[P_KA] + P[P_KD] * (ndl1 + w2 * ndl2);
+                    float spec = P[P_KS] * (pow(ndl1, shine) + w2 * pow(ndh2, shine));
+                    cr = cr * lit + spec;
+                    cg = cg * lit + spec;
+                    cb = cb * lit + spec;
 #endif
                     float w = (1.0f - acc) * a;
-                    rgb += w * col;
+                    r_acc += w * cr;
+                    g_acc += w * cg;
+                    b_acc += w * cb;
                     acc += w;
                     if (acc >= ert) {
                         i = n_seg;
@@ -217,21 +260,21 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
                 }
             }
             }
-            i = max(i, i_end);
+            i = MAXF(i, i_end);
 #ifdef ESS
             /* Step to the neighbouring brick through the nearest face; beyond the grid the
              * edge brick stands for the outside (sampling clamps there too). */
-            int a = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
-            int nb = b[a] + sgn[a];
-            if (nb >= 0 && nb < bn[a]) {
-                b[a] = nb;
-                t_max[a] += t_delta[a];
+            int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
+            int nb = b[ax] + sgn[ax];
+            if (nb >= 0 && nb < bn[ax]) {
+                b[ax] = nb;
+                t_max[ax] += t_delta[ax];
             } else {
-                t_max[a] = FAR_T;
+                t_max[ax] = FAR_T;
             }
 #endif
         }
     }
-    image[(long)py * width + px] = (float4)(rgb, acc);
+    image[(long)py * width + px] = (float4)(r_acc, g_acc, b_acc, acc);
     sample_count[(long)py * width + px] = taken;
 }
