@@ -267,18 +267,32 @@ def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: 
         # Our fastest configuration whose error is no worse than VTK's at its default-like step 0.5.
         eligible = [r for r in ours if r["error"]["rmse"] <= vtk_base["error"]["rmse"]]
         best = min(eligible, key=lambda r: r["seconds"]) if eligible else None
+        # The strictest comparison: VTK's fastest step against our fastest run that is at
+        # least as accurate as that VTK image.
+        vtk_fastest = min(vtk_rows, key=lambda r: r["seconds"])
+        eligible_fast = [r for r in ours if r["error"]["rmse"] <= vtk_fastest["error"]["rmse"]]
+        best_fast = min(eligible_fast, key=lambda r: r["seconds"]) if eligible_fast else None
         summary = {
             "vtk_step_0.5": vtk_base,
             "ours_same_settings": unshaded,
             "speedup_same_settings": vtk_base["seconds"] / unshaded["seconds"],
             "ours_fastest_at_or_below_vtk_error": best,
             "speedup_at_equal_or_lower_error": (vtk_base["seconds"] / best["seconds"]) if best else None,
+            "vtk_fastest": vtk_fastest,
+            "ours_fastest_at_or_below_vtk_fastest_error": best_fast,
+            "speedup_vs_vtk_fastest_at_equal_or_lower_error": (
+                vtk_fastest["seconds"] / best_fast["seconds"] if best_fast else None
+            ),
         }
         print(f"speed-up over VTK at step 0.5: {summary['speedup_same_settings']:.2f}x "
               f"(rmse ours {unshaded['error']['rmse']:.5f}, vtk {vtk_base['error']['rmse']:.5f})")
         if best:
-            print(f"fastest of ours at or below VTK's error: {best['seconds'] * 1e3:.1f} ms "
+            print(f"fastest of ours at or below VTK's step-0.5 error: {best['seconds'] * 1e3:.1f} ms "
                   f"({summary['speedup_at_equal_or_lower_error']:.2f}x)")
+        if best_fast:
+            print(f"VTK's fastest (step {vtk_fastest['step_voxels']}, {vtk_fastest['seconds'] * 1e3:.1f} ms) against "
+                  f"our fastest at or below its error ({best_fast['seconds'] * 1e3:.1f} ms): "
+                  f"{summary['speedup_vs_vtk_fastest_at_equal_or_lower_error']:.2f}x")
     no_ess = [r for r in ours if r["ess_block"] == 0 and r["step_voxels"] == 0.5 and r["ert_threshold"] == 0.99]
     return {
         "dataset": name,

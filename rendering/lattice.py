@@ -83,7 +83,7 @@ class Lattice:
         true nearest site is always among them (checked against brute force
         in the tests). Ties go to the first candidate found.
         """
-        pts = np.asarray(points, dtype=np.float64)
+        pts = _finite_points(points, "points")
         guess = np.rint(self.lattice_coordinates(pts)).astype(np.int64)
         offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
         candidates = guess[..., None, :] + offsets  # (..., 27, 3)
@@ -188,6 +188,15 @@ _TABLE_4_2 = {
 }
 
 
+def _finite_points(points, name: str) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.shape[-1:] != (3,):
+        raise ValueError(f"{name} must end in a dimension of 3, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be finite; got NaN or Inf in {np.count_nonzero(~np.isfinite(p))} coordinate(s)")
+    return p
+
+
 def fcc_site_position(ijk: np.ndarray) -> np.ndarray:
     """Eq. 4.1: Cartesian position ``(..., 3)`` of layered FCC sites ``(i, j, k)``."""
     ijk = np.asarray(ijk)
@@ -203,7 +212,7 @@ def fcc_nearest_site(points: np.ndarray) -> np.ndarray:
     is rounded in that layer's own 2-D grid, and the closer of the two sites
     wins (eq. 4.8: ties go to the upper layer ``k1``).
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = _finite_points(points, "points")
     x, y, z = p[..., 0], p[..., 1], p[..., 2]
     kz = z / FCC_VZ[2]
     k0 = np.floor(kz).astype(np.int64)
@@ -264,9 +273,9 @@ def fcc_closest_link(directions: np.ndarray, method: str = "projection") -> np.n
         of ``d`` (``l[2 + b.x + 2 b.y + 4 b.z]`` with ``b = d < 0``) against
         the in-plane link ``l[(d'.x < 0) + 10 (d'.y < 0)]``.
     """
-    d = np.asarray(directions, dtype=np.float64)
-    if d.shape[-1:] != (3,):
-        raise ValueError(f"directions must end in a dimension of 3, got shape {d.shape}")
+    d = _finite_points(directions, "directions")
+    if np.any(np.all(d == 0, axis=-1)):
+        raise ValueError("a zero direction has no closest link")
     dp = d @ FCC_ROTATION.T
     if method == "projection":
         planes = {"x'y'": (dp[..., 0], dp[..., 1]), "y'z'": (dp[..., 1], dp[..., 2]), "z'x'": (dp[..., 2], dp[..., 0])}

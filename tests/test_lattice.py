@@ -231,3 +231,15 @@ def test_sampled_function_matches_resampled_volume_sites(kind):
     assert exact.data.shape == lv.data.shape
     np.testing.assert_allclose(exact.site_positions_mm(), lv.site_positions_mm(), atol=1e-12)
     np.testing.assert_allclose(exact.sample_values(), marschner_lobb(exact.site_positions_mm() - 1.0))
+
+
+def test_non_finite_points_and_zero_directions_are_refused():
+    with pytest.raises(ValueError, match="finite"):
+        fcc_nearest_site([0.0, np.nan, 1.0])
+    with pytest.raises(ValueError, match="finite"):
+        FCC.nearest_site([[np.inf, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="zero direction"):
+        fcc_closest_link([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    # Huge but finite coordinates still work (int64 indices).
+    site = fcc_nearest_site([1e12, -1e12, 1e12])
+    assert np.linalg.norm(fcc_site_position(site) - [1e12, -1e12, 1e12]) < 1.0

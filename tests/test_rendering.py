@@ -396,3 +396,26 @@ def test_reference_and_opencl_count_the_same_samples_without_ess():
     assert render(vol, tf, cam, settings, "opencl").stats["samples"] == pytest.approx(
         render(vol, tf, cam, settings, "reference").stats["samples"], rel=1e-3
     )
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_camera_looking_away_gives_an_empty_image(backend):
+    vol = Volume(np.ones((6, 6, 6), np.float32), (1, 1, 1))
+    cam = Camera((2.5, 2.5, -10.0), (2.5, 2.5, -20.0), (0, 1, 0), 8, 8)  # volume behind the eye
+    result = render(vol, flat_tf(1.0), cam, NO_ERT, backend)
+    assert np.all(result.image == 0) and result.stats["samples"] == 0
+
+
+def test_single_pixel_image_and_png_edge_cases(tmp_path):
+    from latticecad.rendering import save_png
+
+    vol = Volume(np.ones((6, 6, 6), np.float32), (1, 1, 1))
+    cam = Camera((2.5, 2.5, -10.0), (2.5, 2.5, 2.5), (0, 1, 0), 1, 1, "orthographic", ortho_height_mm=1.0)
+    image = render(vol, flat_tf(0.5), cam, NO_ERT).image
+    assert image.shape == (1, 1, 4) and image[0, 0, 3] == pytest.approx(1 - 0.5**5, rel=3e-4)
+    assert save_png(image, tmp_path / "one.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="empty image"):
+        save_png(np.zeros((0, 4, 4), np.float32), tmp_path / "empty.png")
+    with pytest.raises(ValueError, match=r"\(H, W, 4\)"):
+        save_png(np.zeros((4, 4), np.float32), tmp_path / "flat.png")
+    assert not (tmp_path / "empty.png").exists()
