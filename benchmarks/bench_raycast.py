@@ -44,7 +44,6 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.pipeline import load_volume
-from latticecad.rendering.raycaster import TABLE_SIZE
 from latticecad.rendering import (
     OpenCLRayCaster,
     RenderSettings,
@@ -55,6 +54,7 @@ from latticecad.rendering import (
     to_rgb8,
     transfer_function_preset,
 )
+from latticecad.rendering.raycaster import TABLE_SIZE
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"

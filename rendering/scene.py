@@ -88,7 +88,9 @@ class RenderResult:
     image : (H, W, 4) float32 (OpenCL) or float64 (reference)
         Premultiplied RGBA; alpha is the accumulated opacity.
     render_seconds : float
-        Time of the render itself (no loading, no kernel compilation).
+        Time of the render itself: no loading, no kernel compilation or
+        first launch; a changed transfer function's brick classification
+        counts.
     backend : str
     stats : dict
         Samples taken, rays, empty-space-skipping counts and the like.
