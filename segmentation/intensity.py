@@ -1,0 +1,186 @@
+"""Intensity models estimated from the study itself: the body, gas, soft tissue and tagged material.
+
+Nothing here assumes fixed HU values beyond the sign conventions of CT (gas
+is darkest, tagged contrast brightest): thresholds are found on the study's
+own histogram (Otsu between modes), so another scanner calibration or
+another contrast concentration moves them with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from skimage.filters import threshold_otsu
+
+from latticecad.rendering import LatticeCADError, Volume
+
+__all__ = [
+    "SegmentationError",
+    "NoColonFoundError",
+    "IntensityModel",
+    "check_ct_volume",
+    "body_mask",
+    "estimate_intensity_model",
+]
+
+
+class SegmentationError(LatticeCADError, ValueError):
+    """A volume the segmentation cannot work on as given."""
+
+
+class NoColonFoundError(SegmentationError):
+    """No distended (gas-filled) colon was found in the volume."""
+
+
+@dataclass(frozen=True)
+class IntensityModel:
+    """Class means (HU) and the thresholds between them, all estimated from one study.
+
+    ``gas_threshold_hu`` separates gas from soft tissue (their midpoint, the
+    50 % partial-volume level); ``tagged_threshold_hu`` separates soft tissue
+    from tagged material; it is None when the study holds no tagged material
+    next to the gas.
+    """
+
+    gas_hu: float
+    tissue_hu: float
+    tagged_hu: float | None
+    gas_threshold_hu: float
+    tagged_threshold_hu: float | None
+
+    @property
+    def has_tagging(self) -> bool:
+        return self.tagged_hu is not None
+
+
+def check_ct_volume(volume: Volume) -> np.ndarray:
+    """The volume's data as float32 after checks that name what is wrong."""
+    data = volume.data
+    if min(volume.shape) < 3:
+        raise SegmentationError(f"volume of shape {volume.shape} is too small to hold a colon (need 3+ voxels per axis)")
+    if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
+        bad = int(np.count_nonzero(~np.isfinite(data)))
+        raise SegmentationError(f"the volume holds {bad} NaN or Inf voxel(s); segmentation needs finite HU values")
+    lo, hi = float(data.min()), float(data.max())
+    if hi - lo < 200:
+        raise SegmentationError(
+            f"the volume is (nearly) constant ({lo:g} .. {hi:g}); a CT colonography study spans gas to soft tissue"
+        )
+    return np.asarray(data, dtype=np.float32)
+
+
+def _subsample(values: np.ndarray, n: int = 2_000_000, seed: int = 0) -> np.ndarray:
+    if values.size <= n:
+        return values
+    rng = np.random.default_rng(seed)
+    return values[rng.integers(0, values.size, n)]
+
+
+def _mode(values: np.ndarray, bins: int = 256) -> float:
+    """Histogram peak (lightly smoothed): the most common value of a class."""
+    counts, edges = np.histogram(values, bins=bins)
+    peak = int(np.argmax(ndimage.gaussian_filter1d(counts.astype(float), 2)))
+    return float(0.5 * (edges[peak] + edges[peak + 1]))
+
+
+def body_mask(hu: np.ndarray, gas_threshold_hu: float) -> np.ndarray:
+    """Voxels inside the body: everything but the outside air connected to the lateral faces.
+
+    Only the four lateral faces (x and y) count as outside; the axial end
+    faces cut through the body and must not.
+    """
+    air = hu < gas_threshold_hu
+    # Outside air reaches the lateral faces of the field of view.
+    seeds = np.zeros_like(air)
+    seeds[:, 0, :] = seeds[:, -1, :] = True
+    seeds[:, :, 0] = seeds[:, :, -1] = True
+    seeds &= air
+    labels, n = ndimage.label(air)
+    outside_ids = np.unique(labels[seeds])
+    outside_ids = outside_ids[outside_ids > 0]
+    outside = np.isin(labels, outside_ids) if outside_ids.size else np.zeros_like(air)
+    return ~outside
+
+
+@dataclass(frozen=True)
+class _GasTissue:
+    gas_hu: float
+    tissue_hu: float
+    gas_threshold_hu: float
+    noise_sd: float
+
+
+def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.ndarray]:
+    """Gas and wall-tissue intensities, the body mask and the HU array (float32)."""
+    hu = check_ct_volume(volume)
+    # Gas against everything else: Otsu on the histogram clipped to the soft-tissue range,
+    # so that bone and contrast do not pull the threshold up.
+    sample = _subsample(hu.ravel())
+    hi_clip = float(np.percentile(sample, 99.0))
+    lo_clip = float(sample.min())
+    clipped = np.clip(sample, lo_clip, min(hi_clip, lo_clip + 0.6 * (hi_clip - lo_clip) + 1))
+    first = float(threshold_otsu(clipped))
+    body = body_mask(hu, first)
+    inside = hu[body]
+    gas = inside[inside < first]
+    if gas.size < 100 or inside.size - gas.size < 100:
+        raise NoColonFoundError(
+            f"no gas inside the body (threshold {first:.0f} HU found {gas.size} gas voxels): no distended colon"
+        )
+    gas_hu = _mode(gas)
+    # The soft tissue that matters is the wall right next to the gas, not the body's fat;
+    # it sits about as far above the gas threshold as the gas sits below it.
+    gas_mask = body & (hu < first)
+    ring = ndimage.binary_dilation(gas_mask, iterations=2) & ~gas_mask & body
+    around = hu[ring]
+    tissue_like = around[(around > first) & (around < first + 2 * (first - gas_hu))]
+    if tissue_like.size < 100:
+        tissue_like = inside[(inside > first) & (inside < first + 2 * (first - gas_hu))]
+    tissue_hu = _mode(tissue_like)
+    # Noise: from differences of neighbouring soft-tissue voxels, which are pure noise away
+    # from edges (the median ignores the edges): sd = median|d| / (0.6745 sqrt 2).
+    a, b = hu[:, :, 1:], hu[:, :, :-1]
+    lo_t, hi_t = first, first + 2 * (first - gas_hu)
+    pair = (a > lo_t) & (a < hi_t) & (b > lo_t) & (b < hi_t)
+    diffs = _subsample(np.abs(a - b)[pair])
+    noise_sd = float(np.median(diffs)) / (0.6745 * np.sqrt(2.0)) if diffs.size > 50 else 20.0
+    return _GasTissue(gas_hu, tissue_hu, 0.5 * (gas_hu + tissue_hu), noise_sd), body, hu
+
+
+def estimate_tagging(
+    hu: np.ndarray, colon_gas: np.ndarray, body: np.ndarray, base: _GasTissue, spacing_mm
+) -> tuple[float | None, float | None, np.ndarray]:
+    """Tagged-material intensity and threshold from the bright regions touching the colon gas.
+
+    Returns ``(tagged_hu, tagged_threshold_hu, tagged_mask)``; the first two
+    are None and the mask empty when nothing bright enough touches the gas.
+    The mask holds the bright regions within about 4 mm of the colon gas;
+    bone, which does not touch the colon's gas, stays out.
+    """
+    margin = max(100.0, 5.0 * base.noise_sd)
+    reach = max(2, int(np.ceil(4.0 / min(spacing_mm))))
+    near = ndimage.binary_dilation(colon_gas, iterations=reach) & ~colon_gas & body
+    bright = (hu > base.tissue_hu + margin) & body
+    seeds = bright & near
+    empty = np.zeros(hu.shape, dtype=bool)
+    if seeds.sum() < 50:
+        return None, None, empty
+    labels, _ = ndimage.label(bright)
+    ids = np.unique(labels[seeds])
+    region = np.isin(labels, ids[ids > 0])
+    core = ndimage.binary_erosion(region, iterations=1)
+    values = hu[core] if core.sum() > 100 else hu[region]
+    peak = _mode(values)
+    if peak < base.tissue_hu + 1.5 * margin:
+        return None, None, empty
+    return peak, 0.5 * (base.tissue_hu + peak), region
+
+
+def estimate_intensity_model(volume: Volume, colon_gas: np.ndarray | None = None) -> IntensityModel:
+    """The study's intensity model; tagging is looked for next to ``colon_gas`` (default: all body gas)."""
+    base, body, hu = estimate_gas_and_tissue(volume)
+    gas = colon_gas if colon_gas is not None else body & (hu < base.gas_threshold_hu)
+    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, gas, body, base, volume.spacing_mm)
+    return IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)

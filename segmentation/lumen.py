@@ -1,0 +1,247 @@
+"""Find the colon lumen: gas inside the body that forms a tube, with the tagged fluid it holds.
+
+Gas in the body is not all colon: the lung bases (at the superior edge of a
+CT colonography scan, denser than colon gas) and the stomach (a blob rather
+than a tube) are set aside, and so are specks below a size threshold. Every
+component that is kept is a lumen *segment* (a collapsed colon falls apart
+into several). Tagged fluid joins the segment whose gas it touches, together
+with the thin air/tagged partial-volume layer at its level, which has
+tissue-like HU and would otherwise look like a wall across the lumen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from latticecad.rendering import Volume
+
+from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging
+
+__all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "LumenResult", "find_colon_lumen"]
+
+#: Material codes of :attr:`LumenResult.materials`.
+GAS, TAGGED, AIR_TAGGED_LAYER = 1, 2, 3
+#: A bright region counts as tagged fluid when at least this share of its upper surface
+#: lies under colon gas (its level); bone beside the colon does not come close.
+TAGGED_LEVEL_SHARE = 0.25
+
+
+@dataclass(frozen=True)
+class LumenSegment:
+    """One connected piece of colon lumen."""
+
+    label: int
+    n_voxels: int
+    volume_ml: float
+    gas_ml: float
+    tagged_ml: float
+    centroid_lps_mm: tuple[float, float, float]
+    elongation: float
+
+
+@dataclass(frozen=True)
+class DroppedGas:
+    """A gas component inside the body that was not taken as colon, and why."""
+
+    reason: str
+    volume_ml: float
+    centroid_lps_mm: tuple[float, float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class LumenResult:
+    """Where the colon lumen is.
+
+    Attributes
+    ----------
+    labels : (Z, Y, X) int32
+        0 outside the lumen, segment labels 1..n (largest first) inside.
+    materials : (Z, Y, X) uint8
+        0 none, :data:`GAS`, :data:`TAGGED`, :data:`AIR_TAGGED_LAYER`.
+    body : (Z, Y, X) bool
+    model : IntensityModel
+    gravity_axis : tuple[int, int]
+        ``(array axis, sign)``: the direction in which fluid settles, found
+        from the data (array axis 1 and sign +1 for a supine patient).
+    segments, dropped
+        What was kept and what was set aside.
+    """
+
+    labels: np.ndarray
+    materials: np.ndarray
+    body: np.ndarray
+    model: IntensityModel
+    gravity_axis: tuple[int, int]
+    segments: tuple[LumenSegment, ...]
+    dropped: tuple[DroppedGas, ...] = field(default_factory=tuple)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.labels > 0
+
+
+def _centroids(labels: np.ndarray, n: int) -> np.ndarray:
+    idx = np.arange(1, n + 1)
+    return np.array(ndimage.center_of_mass(np.ones_like(labels, dtype=np.uint8), labels, idx)).reshape(-1, 3)
+
+
+def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
+    """Length over diameter of the tube that has this component's volume and thickness.
+
+    The thickness comes from the distance transform: over a tube's cross
+    section the mean distance to the wall is a third of the radius. A ball
+    scores about 1.6, a colon segment 3 and more.
+    """
+    step = 2 if local.size > 8_000_000 else 1  # a shape statistic: half resolution is plenty
+    mask = local[::step, ::step, ::step]
+    sp = spacing_mm * step
+    if mask.sum() < 10:
+        return 0.0
+    dist = ndimage.distance_transform_edt(np.pad(mask, 1), sampling=sp)[1:-1, 1:-1, 1:-1]
+    radius = 3.0 * float(dist[mask].mean())
+    length = mask.sum() * float(np.prod(sp)) / (np.pi * radius**2)
+    return float(length / (2 * radius))
+
+
+def _gravity(gas: np.ndarray, tagged: np.ndarray, reach: int) -> tuple[int, int]:
+    """The array axis and sign pointing from the gas into the fluid at air-fluid levels."""
+    best, best_count = (1, 1), -1
+    for axis in range(3):
+        for sign in (1, -1):
+            # Tagged voxels that have gas within `reach` steps against the direction.
+            up = np.zeros_like(gas)
+            for k in range(1, reach + 1):
+                up |= np.roll(gas, sign * k, axis=axis)
+            count = int(np.count_nonzero(up & tagged))
+            if count > best_count:
+                best, best_count = (axis, sign), count
+    return best
+
+
+def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation: float = 2.5) -> LumenResult:
+    """Segment the colon lumen (gas and tagged fluid) of a CT colonography volume in HU.
+
+    Parameters
+    ----------
+    volume : Volume
+        CT in HU.
+    min_segment_ml : float
+        Gas components smaller than this are dropped (and reported).
+    min_elongation : float
+        Gas components less elongated than this (principal extent over
+        thickness) are taken for the stomach or other non-tubular gas.
+
+    Raises
+    ------
+    NoColonFoundError
+        When no gas component passes (a head CT, a non-insufflated abdomen).
+    """
+    base, body, hu = estimate_gas_and_tissue(volume)
+    voxel_ml = float(np.prod(volume.spacing_mm)) / 1000.0
+    gas = body & (hu < base.gas_threshold_hu)
+    labels, n = ndimage.label(gas)
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    superior_end = -1 if volume.direction[2, 2] >= 0 else 0
+    touching_top = set(np.unique(labels[superior_end]).tolist()) - {0}
+    objects = ndimage.find_objects(labels)
+    spacing = np.array(volume.spacing_mm)
+    kept, dropped = [], []
+    lung_level = base.gas_hu + 0.12 * (base.tissue_hu - base.gas_hu)
+    for i, sl in enumerate(objects, start=1):
+        ml = sizes[i] * voxel_ml
+        if sl is None:
+            continue
+        local = labels[sl] == i
+        coords = np.argwhere(local) + [s.start for s in sl]
+        centroid = tuple(volume.index_to_lps(coords.mean(0)).tolist())
+        if ml < min_segment_ml:
+            dropped.append(DroppedGas(f"smaller than {min_segment_ml:g} ml", ml, centroid))
+            continue
+        median_hu = float(np.median(hu[sl][local]))
+        if i in touching_top or median_hu > lung_level:
+            dropped.append(DroppedGas(
+                f"lung (touches the superior edge or median {median_hu:.0f} HU > {lung_level:.0f})", ml, centroid))
+            continue
+        elong = _elongation(local, spacing)
+        if elong < min_elongation:
+            dropped.append(DroppedGas(f"not tubular (elongation {elong:.1f} < {min_elongation:g})", ml, centroid))
+            continue
+        kept.append((i, elong))
+    if not kept:
+        why = "; ".join(f"{d.volume_ml:.1f} ml: {d.reason}" for d in sorted(dropped, key=lambda d: -d.volume_ml)[:5])
+        raise NoColonFoundError(f"no distended colon found: no gas component passes ({why or 'no gas in the body'})")
+    colon_gas = np.isin(labels, [i for i, _ in kept])
+
+    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, volume.spacing_mm)
+    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)
+    reach = max(2, int(np.ceil(3.0 / float(spacing.min()))))
+    materials = np.zeros(hu.shape, dtype=np.uint8)
+    materials[colon_gas] = GAS
+    gravity = (1, 1)
+    if model.has_tagging:
+        bright = body & (hu > tagged_threshold)
+        near = ndimage.binary_dilation(colon_gas, iterations=reach)
+        blabels, _ = ndimage.label(bright)
+        ids = np.unique(blabels[near & bright])
+        candidates = np.isin(blabels, ids[ids > 0])
+        gravity = _gravity(colon_gas, candidates, reach)
+        axis, sign = gravity
+        # Gas within `reach` voxels above each voxel (np.roll by +sign looks against gravity).
+        above = np.zeros_like(colon_gas)
+        for k in range(1, reach + 1):
+            above |= np.roll(colon_gas, sign * k, axis=axis)
+        # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
+        # its level, under gas. Bone next to the colon has wall and fat above it instead.
+        top = candidates & ~np.roll(candidates, sign, axis=axis)
+        top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
+        under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
+        keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
+        tagged = np.isin(blabels, keep) if keep else np.zeros_like(candidates)
+        materials[tagged] = TAGGED
+        if tagged.any():
+            # The air/tagged layer: between gas above and fluid below along gravity, with
+            # values between the two (it crosses the tissue range).
+            below = np.zeros_like(tagged)
+            for k in range(1, reach + 1):
+                below |= np.roll(tagged, -sign * k, axis=axis)
+            layer = above & below & ~colon_gas & ~tagged & body
+            # T-junction guard: a layer voxel lies in a horizontal sheet; most of its
+            # neighbours across gravity are gas, fluid or layer too. A wall voxel where
+            # air, fluid and wall meet has wall beside it and stays tissue.
+            lumenish = (layer | colon_gas | tagged).astype(np.uint8)
+            footprint = np.ones((3, 3, 3), dtype=bool)
+            footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = False
+            share = ndimage.convolve(lumenish, footprint.astype(np.uint8), mode="nearest")
+            layer &= share >= 7  # of the 8 neighbours in the plane across gravity
+            materials[layer] = AIR_TAGGED_LAYER
+
+    lumen = materials > 0
+    seg_labels, n_seg = ndimage.label(lumen)
+    gas_per = np.bincount(seg_labels[colon_gas], minlength=n_seg + 1)
+    good = [s for s in range(1, n_seg + 1) if gas_per[s] > 0]
+    sizes_seg = np.bincount(seg_labels.ravel(), minlength=n_seg + 1)
+    good.sort(key=lambda s: -sizes_seg[s])
+    remap = np.zeros(n_seg + 1, dtype=np.int32)
+    remap[good] = np.arange(1, len(good) + 1)
+    out_labels = remap[seg_labels]
+    materials[out_labels == 0] = 0
+    centroids = _centroids(out_labels, len(good))
+    elong_of = dict(kept)
+    segments = []
+    for new, old in enumerate(good, start=1):
+        sel = out_labels == new
+        gas_ids = np.unique(labels[sel & colon_gas])
+        elong = max((elong_of.get(int(g), 0.0) for g in gas_ids if g), default=0.0)
+        segments.append(LumenSegment(
+            new,
+            int(sizes_seg[old]),
+            float(sizes_seg[old] * voxel_ml),
+            float(np.count_nonzero(sel & colon_gas) * voxel_ml),
+            float(np.count_nonzero(sel & (materials == TAGGED)) * voxel_ml),
+            tuple(volume.index_to_lps(centroids[new - 1]).tolist()),
+            elong,
+        ))
+    return LumenResult(out_labels, materials, body, model, gravity, tuple(segments), tuple(dropped))
