@@ -83,9 +83,12 @@ class LumenResult:
         return self.labels > 0
 
 
-def _centroids(labels: np.ndarray, n: int) -> np.ndarray:
-    idx = np.arange(1, n + 1)
-    return np.array(ndimage.center_of_mass(np.ones_like(labels, dtype=np.uint8), labels, idx)).reshape(-1, 3)
+def _select(labels: np.ndarray, ids) -> np.ndarray:
+    """Mask of the voxels whose label is in ``ids`` (a lookup table: much faster than np.isin)."""
+    table = np.zeros(int(labels.max()) + 1, dtype=bool)
+    ids = np.asarray(ids, dtype=np.int64)
+    table[ids[(ids > 0) & (ids < table.size)]] = True
+    return table[labels]
 
 
 def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
@@ -95,7 +98,7 @@ def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
     section the mean distance to the wall is a third of the radius. A ball
     scores about 1.6, a colon segment 3 and more.
     """
-    step = 2 if local.size > 8_000_000 else 1  # a shape statistic: half resolution is plenty
+    step = 2 if local.size > 2_000_000 else 1  # a shape statistic: half resolution is plenty
     mask = local[::step, ::step, ::step]
     sp = spacing_mm * step
     if mask.sum() < 10:
@@ -173,7 +176,7 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     if not kept:
         why = "; ".join(f"{d.volume_ml:.1f} ml: {d.reason}" for d in sorted(dropped, key=lambda d: -d.volume_ml)[:5])
         raise NoColonFoundError(f"no distended colon found: no gas component passes ({why or 'no gas in the body'})")
-    colon_gas = np.isin(labels, [i for i, _ in kept])
+    colon_gas = _select(labels, [i for i, _ in kept])
 
     tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, volume.spacing_mm)
     model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)
@@ -186,7 +189,7 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
         near = ndimage.binary_dilation(colon_gas, iterations=reach)
         blabels, _ = ndimage.label(bright)
         ids = np.unique(blabels[near & bright])
-        candidates = np.isin(blabels, ids[ids > 0])
+        candidates = _select(blabels, ids[ids > 0])
         gravity = _gravity(colon_gas, candidates, reach)
         axis, sign = gravity
         # Gas within `reach` voxels above each voxel (np.roll by +sign looks against gravity).
@@ -199,7 +202,7 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
         top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
         under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
         keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
-        tagged = np.isin(blabels, keep) if keep else np.zeros_like(candidates)
+        tagged = _select(blabels, keep)
         materials[tagged] = TAGGED
         if tagged.any():
             # The air/tagged layer: between gas above and fluid below along gravity, with
@@ -228,20 +231,21 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     remap[good] = np.arange(1, len(good) + 1)
     out_labels = remap[seg_labels]
     materials[out_labels == 0] = 0
-    centroids = _centroids(out_labels, len(good))
     elong_of = dict(kept)
     segments = []
-    for new, old in enumerate(good, start=1):
-        sel = out_labels == new
-        gas_ids = np.unique(labels[sel & colon_gas])
+    boxes = ndimage.find_objects(out_labels)
+    for new, (old, sl) in enumerate(zip(good, boxes), start=1):
+        sel = out_labels[sl] == new
+        gas_ids = np.unique(labels[sl][sel & colon_gas[sl]])
         elong = max((elong_of.get(int(g), 0.0) for g in gas_ids if g), default=0.0)
+        centroid = np.argwhere(sel).mean(0) + [s.start for s in sl]
         segments.append(LumenSegment(
             new,
             int(sizes_seg[old]),
             float(sizes_seg[old] * voxel_ml),
-            float(np.count_nonzero(sel & colon_gas) * voxel_ml),
-            float(np.count_nonzero(sel & (materials == TAGGED)) * voxel_ml),
-            tuple(volume.index_to_lps(centroids[new - 1]).tolist()),
+            float(np.count_nonzero(sel & colon_gas[sl]) * voxel_ml),
+            float(np.count_nonzero(sel & (materials[sl] == TAGGED)) * voxel_ml),
+            tuple(volume.index_to_lps(centroid).tolist()),
             elong,
         ))
     return LumenResult(out_labels, materials, body, model, gravity, tuple(segments), tuple(dropped))

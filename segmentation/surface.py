@@ -1,0 +1,327 @@
+"""The colon wall as a triangle mesh: sub-voxel extraction, repair, and opening into a cylinder.
+
+For each (topologically cleaned) lumen segment:
+
+1. marching cubes on the partial-volume tissue fraction at its 0.5 level,
+   with the cleaned labels imposed (cut handle voxels count as tissue,
+   filled cavities as lumen), in physical spacing;
+2. repair and improvement with pymeshlab: duplicate and degenerate
+   elements, non-manifold edges and vertices, small pieces, isotropic
+   remeshing to about the voxel size, and a few steps of Taubin smoothing
+   (which does not shrink polyps the way Laplacian smoothing does); the
+   closed surface is checked to be a genus-0 manifold (manifold3d);
+3. the two ends of the segment, found as the two geodesically farthest
+   points of its lumen, are cut off across the centre line at a few
+   millimetres from each tip, leaving a topological cylinder: one
+   component, genus 0, exactly two boundary loops.
+
+Vertices are in patient coordinates (LPS mm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from skimage.graph import MCP_Geometric
+from skimage.measure import marching_cubes
+
+from latticecad.rendering import Volume
+
+from .intensity import SegmentationError
+
+__all__ = ["SurfaceError", "ColonSurface", "extract_wall_surface", "open_segment_ends", "boundary_loops", "mesh_topology"]
+
+
+class SurfaceError(SegmentationError):
+    """A wall surface that cannot be built with the required topology."""
+
+
+@dataclass(frozen=True, eq=False)
+class ColonSurface:
+    """The inner colon wall of one lumen segment as an open cylinder.
+
+    Attributes
+    ----------
+    label : int
+        The lumen segment.
+    vertices_lps_mm : (n, 3) float64
+    faces : (m, 3) int32
+        Counter-clockwise seen from the lumen.
+    boundary_loops : tuple of (k,) int arrays
+        The two cut loops, the one nearer the rectal end (more inferior) first.
+    end_points_lps_mm : (2, 3) float64
+        The segment's tips, in the same order.
+    closed_faces : int
+        Faces of the closed surface before the ends were opened.
+    """
+
+    label: int
+    vertices_lps_mm: np.ndarray
+    faces: np.ndarray
+    boundary_loops: tuple[np.ndarray, ...]
+    end_points_lps_mm: np.ndarray
+    closed_faces: int
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The boundary cycles of a triangle mesh (edges used by exactly one face), as vertex lists."""
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(edges, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    border = edges[counts[inverse.ravel()] == 1]
+    nxt = {}
+    for a, b in border:
+        if a in nxt:  # a vertex with two outgoing border edges: not a simple boundary
+            raise SurfaceError(f"boundary vertex {a} is non-manifold")
+        nxt[int(a)] = int(b)
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        v = nxt[start]
+        while v != start:
+            if v in seen or v not in nxt:
+                raise SurfaceError("boundary edges do not close into simple loops")
+            loop.append(v)
+            seen.add(v)
+            v = nxt[v]
+        loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+def mesh_topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """Components, Euler characteristic, boundary loops, genus and manifoldness of a mesh."""
+    import igl
+
+    f = np.asarray(faces, dtype=np.int64)
+    used = np.unique(f)
+    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    chi = int(used.size - len(edges) + len(f))
+    loops = boundary_loops(f)
+    n_comp = int(np.unique(igl.vertex_components(f.astype(np.int32))[used]).size) if len(f) else 0
+    genus = (2 * n_comp - chi - len(loops)) // 2
+    edge_manifold = bool(igl.is_edge_manifold(f.astype(np.int32)))
+    vm = igl.is_vertex_manifold(f.astype(np.int32))
+    vertex_manifold = bool(np.all(vm[0] if isinstance(vm, tuple) else vm))
+    return {"components": n_comp, "euler": chi, "boundary_loops": len(loops), "genus": int(genus),
+            "edge_manifold": edge_manifold, "vertex_manifold": vertex_manifold}
+
+
+def _crop(mask: np.ndarray, margin: int) -> tuple[slice, ...]:
+    sl = ndimage.find_objects(mask.astype(np.uint8))[0]
+    return tuple(slice(max(s.start - margin, 0), min(s.stop + margin, n)) for s, n in zip(sl, mask.shape))
+
+
+def _to_lps(volume: Volume, verts_zyx_vox: np.ndarray) -> np.ndarray:
+    return volume.index_to_lps(verts_zyx_vox)
+
+
+def extract_wall_surface(
+    volume: Volume,
+    labels: np.ndarray,
+    tissue_fraction: np.ndarray,
+    label: int,
+    edge_mm: float | None = None,
+    smoothing_steps: int = 6,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The closed wall surface of one segment: ``(vertices (n, 3) LPS mm, faces (m, 3) int32)``.
+
+    Parameters
+    ----------
+    edge_mm : float, optional
+        Target edge length of the isotropic remeshing; default: the mean voxel spacing.
+    smoothing_steps : int
+        Taubin smoothing steps (lambda 0.5, mu -0.53) after remeshing.
+    """
+    import pymeshlab
+
+    mask = labels == label
+    if not mask.any():
+        raise SurfaceError(f"segment {label} is empty")
+    box = _crop(mask, 3)
+    seg = mask[box]
+    # Topology from the cleaned voxels: marching cubes on the binary mask at a level above
+    # 0.5 resolves every ambiguous face and cube by separating the lumen voxels, which is
+    # exactly the (6, 26) topology the cleanup guaranteed (marching the continuous field
+    # instead lets sub-voxel bridges add handles).
+    binary = np.pad(seg.astype(np.float32), 1)
+    verts, faces, _, _ = marching_cubes(binary, 0.6, allow_degenerate=False)
+    verts = verts - 1 + [s.start for s in box]  # voxel indices (z, y, x) of the full volume
+    # Accuracy from the partial-volume model: move each vertex along the tissue-fraction
+    # gradient to the 0.5 level of the trilinear field, within a voxel.
+    verts = _project_to_level(verts, tissue_fraction, 0.5)
+    spacing = np.array(volume.spacing_mm)
+    edge = float(edge_mm) if edge_mm is not None else float(spacing.mean())
+    ms = pymeshlab.MeshSet()
+    # pymeshlab works in millimetres of the grid frame (index times spacing), so lengths are physical.
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=(verts * spacing).astype(np.float64), face_matrix=faces.astype(np.int32)))
+    ms.meshing_remove_duplicate_vertices()
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_null_faces()
+    ms.meshing_repair_non_manifold_edges()
+    ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_remove_connected_component_by_diameter(mincomponentdiag=pymeshlab.PercentageValue(10))
+    ms.meshing_isotropic_explicit_remeshing(iterations=3, targetlen=pymeshlab.PureValue(edge))
+    if smoothing_steps > 0:
+        ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=int(smoothing_steps))
+    topo = ms.get_topological_measures()
+    if not (topo["is_mesh_two_manifold"] and topo["connected_components_number"] == 1 and topo["genus"] == 0
+            and topo["boundary_edges"] == 0):
+        raise SurfaceError(
+            f"segment {label}: the closed wall surface is not a genus-0 manifold sphere "
+            f"(components {topo['connected_components_number']}, genus {topo['genus']}, "
+            f"boundary edges {topo['boundary_edges']}, manifold {topo['is_mesh_two_manifold']})"
+        )
+    m = ms.current_mesh()
+    v = m.vertex_matrix() / spacing
+    f = m.face_matrix().astype(np.int32)
+    _check_closed_manifold(v * spacing, f, label)
+    # Orient the faces counter-clockwise seen from the lumen (normals into the lumen).
+    f = _orient_towards(v, f, seg_centroid=np.argwhere(mask[box]).mean(0) + [s.start for s in box])
+    return _to_lps(volume, v), f
+
+
+def _project_to_level(verts: np.ndarray, field: np.ndarray, level: float, reach: float = 1.0) -> np.ndarray:
+    """Move points (voxel index space) along the field's gradient to the nearest crossing of ``level``."""
+    from scipy.ndimage import map_coordinates
+
+    f = field.astype(np.float32)
+    grad = np.stack([map_coordinates(g, verts.T, order=1, mode="nearest") for g in np.gradient(f)], axis=1)
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    direction = np.where(norm > 1e-6, grad / np.maximum(norm, 1e-6), 0.0)
+    steps = np.linspace(-reach, reach, 21)
+    samples = np.stack(
+        [map_coordinates(f, (verts + s * direction).T, order=1, mode="nearest") for s in steps], axis=1
+    ) - level
+    # The crossing nearest to the start: between consecutive samples of opposite sign.
+    sign_change = np.signbit(samples[:, :-1]) != np.signbit(samples[:, 1:])
+    centre = len(steps) // 2
+    distance = np.abs(np.arange(len(steps) - 1) + 0.5 - centre)
+    score = np.where(sign_change, distance, np.inf)
+    k = np.argmin(score, axis=1)
+    found = np.isfinite(score[np.arange(len(k)), k])
+    a, b = samples[np.arange(len(k)), k], samples[np.arange(len(k)), k + 1]
+    frac = np.where(np.abs(a - b) > 1e-12, a / (a - b + 1e-30), 0.5)
+    offset = steps[k] + frac * (steps[1] - steps[0])
+    return verts + np.where(found[:, None], offset[:, None] * direction, 0.0)
+
+
+def _check_closed_manifold(v_mm: np.ndarray, f: np.ndarray, label: int) -> None:
+    import manifold3d
+
+    mesh = manifold3d.Mesh(vert_properties=np.ascontiguousarray(v_mm, dtype=np.float32), tri_verts=np.ascontiguousarray(f, dtype=np.uint32))
+    status = manifold3d.Manifold(mesh).status()
+    if status != manifold3d.Error.NoError:
+        raise SurfaceError(f"segment {label}: manifold3d rejects the closed wall surface ({status})")
+
+
+def _orient_towards(v: np.ndarray, f: np.ndarray, seg_centroid: np.ndarray) -> np.ndarray:
+    # Signed volume: positive when faces are counter-clockwise seen from outside.
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    signed = np.einsum("ij,ij->i", a, np.cross(b, c)).sum()
+    # marching_cubes on the lumen field gives normals pointing out of the lumen already
+    # (towards decreasing field); we want them into the lumen, i.e. inward: flip if outward.
+    return f[:, ::-1].copy() if signed > 0 else f
+
+
+def _geodesic(mask: np.ndarray, start: tuple[int, ...], sampling: np.ndarray) -> np.ndarray:
+    costs = np.where(mask, 1.0, np.inf)
+    mcp = MCP_Geometric(costs, sampling=tuple(sampling))
+    dist, _ = mcp.find_costs([start])
+    return dist
+
+
+def open_segment_ends(
+    volume: Volume,
+    labels: np.ndarray,
+    label: int,
+    vertices_lps_mm: np.ndarray,
+    faces: np.ndarray,
+    cut_mm: float | None = None,
+) -> ColonSurface:
+    """Cut the two ends off a closed segment surface, leaving a cylinder with two boundary loops.
+
+    The ends are the two geodesically farthest points of the segment's lumen
+    (a double sweep on a grid of about 2 mm); each cap is the part of the
+    surface within ``cut_mm`` of its end along the lumen (default: the
+    lumen's largest inscribed radius near that end, at least 4 mm).
+    """
+    mask = labels == label
+    spacing = np.array(volume.spacing_mm)
+    factor = max(1, int(round(2.0 / spacing.min())))
+    box = _crop(mask, factor)
+    coarse = mask[box][::factor, ::factor, ::factor]
+    # Block "any": a coarse voxel is lumen when its sample is; fill gaps from subsampling.
+    coarse = ndimage.binary_closing(coarse) & ndimage.binary_dilation(coarse)
+    labels_c, n = ndimage.label(coarse)
+    if n > 1:
+        coarse = labels_c == (np.argmax(np.bincount(labels_c.ravel())[1:]) + 1)
+    csp = spacing * factor
+    depth = ndimage.distance_transform_edt(coarse, sampling=csp)
+    start = np.unravel_index(int(np.argmax(depth)), coarse.shape)
+    d0 = _geodesic(coarse, start, csp)
+    a = np.unravel_index(int(np.argmax(np.where(np.isfinite(d0), d0, -1))), coarse.shape)
+    da = _geodesic(coarse, a, csp)
+    b = np.unravel_index(int(np.argmax(np.where(np.isfinite(da), da, -1))), coarse.shape)
+    db = _geodesic(coarse, b, csp)
+
+    # Geodesic distances at the vertices: from the nearest coarse lumen voxel.
+    origin = np.array([s.start for s in box])
+    vz = volume.lps_to_index(vertices_lps_mm)
+    cidx = np.clip(np.rint((vz - origin) / factor).astype(np.int64), 0, np.array(coarse.shape) - 1)
+    _, nearest = ndimage.distance_transform_edt(~coarse, sampling=csp, return_indices=True)
+    ni = nearest[:, cidx[:, 0], cidx[:, 1], cidx[:, 2]]
+    dist_a = da[ni[0], ni[1], ni[2]]
+    dist_b = db[ni[0], ni[1], ni[2]]
+    ends = [volume.index_to_lps(np.array(p) * factor + origin) for p in (a, b)]
+    radius_a = float(depth[a] if np.isfinite(depth[a]) else 0)
+    radius_b = float(depth[b] if np.isfinite(depth[b]) else 0)
+    # The caps: near each tip the inscribed radius is small; use the largest one within 20 mm.
+    near_a = np.isfinite(da) & (da < 20.0)
+    near_b = np.isfinite(db) & (db < 20.0)
+    radius_a = float(depth[near_a].max()) if near_a.any() else radius_a
+    radius_b = float(depth[near_b].max()) if near_b.any() else radius_b
+
+    tries = [1.0, 1.5, 2.0, 0.7] if cut_mm is None else [cut_mm]
+    last_problem = ""
+    for scale in tries:
+        ca = max(4.0, scale * radius_a) if cut_mm is None else cut_mm
+        cb = max(4.0, scale * radius_b) if cut_mm is None else cut_mm
+        drop = (dist_a < ca) | (dist_b < cb)
+        keep_face = ~np.any(drop[faces], axis=1)
+        f = faces[keep_face]
+        f, verts = _largest_component(f, vertices_lps_mm)
+        try:
+            loops = boundary_loops(f)
+        except SurfaceError as exc:
+            last_problem = str(exc)
+            continue
+        topo = mesh_topology(verts, f)
+        if len(loops) == 2 and topo["components"] == 1 and topo["genus"] == 0 and topo["edge_manifold"]:
+            # Order: the loop nearer the more inferior end first (the rectal side).
+            order = [0, 1] if ends[0][2] <= ends[1][2] else [1, 0]
+            end_pts = np.array([ends[i] for i in order])
+            centres = [verts[l].mean(0) for l in loops]
+            if np.linalg.norm(centres[0] - end_pts[0]) > np.linalg.norm(centres[1] - end_pts[0]):
+                loops = loops[::-1]
+            return ColonSurface(label, verts, f, tuple(loops), end_pts, int(len(faces)))
+        last_problem = f"{len(loops)} boundary loops, {topo['components']} components, genus {topo['genus']}"
+    raise SurfaceError(f"segment {label}: cutting the ends did not give a cylinder ({last_problem})")
+
+
+def _largest_component(faces: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import igl
+
+    if len(faces) == 0:
+        raise SurfaceError("no faces left after cutting the ends")
+    comp = igl.facet_components(faces.astype(np.int32))
+    comp = np.asarray(comp[-1] if isinstance(comp, tuple) else comp)  # (count, labels) in libigl 2.6
+    biggest = np.argmax(np.bincount(comp))
+    f = faces[comp == biggest]
+    used, inverse = np.unique(f, return_inverse=True)
+    return inverse.reshape(f.shape).astype(np.int32), vertices[used]

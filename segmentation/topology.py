@@ -1,0 +1,250 @@
+"""Topological cleanup of the lumen: each segment becomes a solid ball (boundary genus 0).
+
+Fenestrated folds, touching folds and noise leave handles (tunnels) and
+cavities in the lumen; the flattening stage needs a surface of genus 0.
+The cleanup keeps as much of the segmentation as it can:
+
+1. cavities (tissue specks enclosed by lumen) are filled into the lumen;
+2. the lumen is regrown from its deepest voxel by adding only *simple*
+   voxels (ones whose addition changes no topology: one 26-connected
+   object component and one 6-connected background component in their
+   neighbourhood), deepest first, in the eight parity subfields so that
+   voxels added together never touch. The growth reaches everything but a
+   thin cut across each handle, placed where the lumen is thinnest (the
+   hole in a fold), since thin places come last;
+3. the result is checked with the Euler characteristic (1 for a ball).
+
+This is topology-preserving region growing in the sense of the
+dissertation's [53, 55] (Han, Xu and Prince; Wood et al.): the minimal change
+for handles through thin structures. The simple-point test is computed per
+26-neighbourhood configuration and cached.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy import ndimage
+from skimage.measure import euler_number
+
+__all__ = ["TopologyReport", "euler_characteristic", "is_simple_configuration", "clean_topology"]
+
+# The 26 neighbours of a voxel in a fixed order; bit i of a configuration is neighbour i.
+_OFFSETS = np.array([(dz, dy, dx) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dz, dy, dx) != (0, 0, 0)])
+_ADJ26 = [
+    [j for j in range(26) if j != i and np.abs(_OFFSETS[i] - _OFFSETS[j]).max() == 1] for i in range(26)
+]
+_N18 = [i for i in range(26) if np.abs(_OFFSETS[i]).sum() <= 2]
+_N6 = [i for i in range(26) if np.abs(_OFFSETS[i]).sum() == 1]
+_ADJ6_IN18 = {
+    i: [j for j in _N18 if j != i and np.abs(_OFFSETS[i] - _OFFSETS[j]).sum() == 1] for i in _N18
+}
+
+
+@lru_cache(maxsize=1 << 20)
+def is_simple_configuration(code: int) -> bool:
+    """Whether the centre voxel is simple given its 26 neighbours (bit i set: neighbour i is object).
+
+    Simple (for 26-connected object, 6-connected background): the object in
+    the neighbourhood forms exactly one 26-component, and the background in
+    the 18-neighbourhood has exactly one 6-component touching the centre's
+    6-neighbours.
+    """
+    obj = [i for i in range(26) if code >> i & 1]
+    if not obj:
+        return False
+    # One 26-connected object component.
+    seen = {obj[0]}
+    stack = [obj[0]]
+    while stack:
+        i = stack.pop()
+        for j in _ADJ26[i]:
+            if code >> j & 1 and j not in seen:
+                seen.add(j)
+                stack.append(j)
+    if len(seen) != len(obj):
+        return False
+    # One 6-connected background component (in N18) among those touching the 6-neighbours.
+    bg6 = [i for i in _N6 if not code >> i & 1]
+    if not bg6:
+        return False
+    seen = {bg6[0]}
+    stack = [bg6[0]]
+    while stack:
+        i = stack.pop()
+        for j in _ADJ6_IN18[i]:
+            if not code >> j & 1 and j not in seen:
+                seen.add(j)
+                stack.append(j)
+    return all(i in seen for i in bg6)
+
+
+def _structure(connectivity: int) -> np.ndarray:
+    return ndimage.generate_binary_structure(3, 1 if connectivity == 6 else 3)
+
+
+def _cavities(mask: np.ndarray, connectivity: int) -> np.ndarray:
+    """Background voxels not connected to the outside (with the background's connectivity)."""
+    background_conn = 26 if connectivity == 6 else 6
+    labels, _ = ndimage.label(np.pad(~mask, 1, constant_values=True), structure=_structure(background_conn))
+    outside = labels[0, 0, 0]
+    return (labels != outside)[1:-1, 1:-1, 1:-1] & ~mask
+
+
+def euler_characteristic(mask: np.ndarray, connectivity: int = 6) -> int:
+    """Euler characteristic of a binary solid: components - tunnels + cavities.
+
+    ``connectivity`` is the object's (6 or 26); the background takes the other.
+    """
+    return int(euler_number(np.pad(mask, 1), connectivity=1 if connectivity == 6 else 3))
+
+
+@dataclass(frozen=True)
+class TopologyReport:
+    """What the cleanup did to one segment."""
+
+    label: int
+    euler_before: int
+    euler_after: int
+    cavities_filled_voxels: int
+    handle_cut_voxels: int
+
+
+def _neighbour_codes(obj_flat: np.ndarray, idx: np.ndarray, strides: np.ndarray) -> np.ndarray:
+    code = np.zeros(idx.shape, dtype=np.int64)
+    for bit, off in enumerate(_OFFSETS):
+        code |= obj_flat[idx + int(off @ strides)].astype(np.int64) << bit
+    return code
+
+
+_ALL26 = (1 << 26) - 1
+
+
+def _simple(codes: np.ndarray, object_connectivity: int) -> np.ndarray:
+    uniq, inverse = np.unique(codes, return_inverse=True)
+    if object_connectivity == 26:
+        ok = np.fromiter((is_simple_configuration(int(c)) for c in uniq), dtype=bool, count=uniq.size)
+    else:  # (6, 26): by duality, simple for the object iff (26, 6)-simple for its complement
+        ok = np.fromiter((is_simple_configuration(_ALL26 ^ int(c)) for c in uniq), dtype=bool, count=uniq.size)
+    return ok[inverse]
+
+
+def _ball_core(target: np.ndarray, depth: np.ndarray, connectivity: int) -> np.ndarray | None:
+    """A deep part of ``target`` that is already a topological ball, to start the growth from.
+
+    Growing voxel by voxel is the slow part; the deep interior of a colon
+    segment is usually a plain solid tube. The deepest threshold whose
+    6-connected core around the deepest voxel has Euler characteristic 1
+    and no cavities is taken (None when none qualifies).
+    """
+    inside = depth[target]
+    if inside.size < 1000:
+        return None
+    seed = np.unravel_index(int(np.argmax(np.where(target, depth, -1))), target.shape)
+    for q in (0.35, 0.5, 0.65, 0.8):
+        level = float(np.quantile(inside, q))
+        core = target & (depth >= level)
+        labels, _ = ndimage.label(core, structure=_structure(connectivity))
+        if labels[seed] == 0:
+            continue
+        core = labels == labels[seed]
+        if euler_characteristic(core, connectivity) == 1 and not _cavities(core, connectivity).any():
+            return core
+    return None
+
+
+def _grow_ball(target: np.ndarray, depth: np.ndarray, connectivity: int, levels: int = 24) -> np.ndarray:
+    """The largest set of ``target`` voxels reachable from a ball by simple additions, deepest first.
+
+    ``target`` must be padded by one voxel of background on every side.
+    """
+    shape = target.shape
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
+    tgt = target.ravel()
+    dep = depth.ravel()
+    core = _ball_core(target, depth, connectivity)
+    if core is None:
+        obj = np.zeros(target.size, dtype=bool)
+        obj[int(np.argmax(np.where(tgt, dep, -1)))] = True
+    else:
+        obj = core.ravel().copy()
+    six = np.array([int(o @ strides) for o in _OFFSETS[_N6]])
+    queued = np.zeros(target.size, dtype=bool)
+
+    def enqueue(added: np.ndarray) -> np.ndarray:
+        new = (added[:, None] + six[None, :]).ravel()
+        new = new[tgt[new] & ~obj[new] & ~queued[new]]
+        new = np.unique(new)
+        queued[new] = True
+        return new
+
+    # The initial frontier: the 6-neighbours of the starting object (its shell).
+    shell = ndimage.binary_dilation(obj.reshape(shape)) & target & ~obj.reshape(shape)
+    frontier = np.flatnonzero(shell)
+    queued[frontier] = True
+    remaining = dep[tgt & ~obj]
+    thresholds = np.quantile(remaining, np.linspace(1, 0, levels + 1)[1:]) if remaining.size else []
+    for level in thresholds:
+        while True:
+            frontier = frontier[~obj[frontier]]
+            ready = frontier[dep[frontier] >= level]
+            if ready.size == 0:
+                break
+            coords = np.unravel_index(ready, shape)
+            subfield = (coords[0] % 2) * 4 + (coords[1] % 2) * 2 + coords[2] % 2
+            added_any = False
+            for field in range(8):
+                cand = ready[subfield == field]
+                if cand.size == 0:
+                    continue
+                ok = cand[_simple(_neighbour_codes(obj, cand, strides), connectivity)]
+                if ok.size:
+                    obj[ok] = True
+                    added_any = True
+                    frontier = np.concatenate([frontier, enqueue(ok)])
+            if not added_any:
+                break
+    return obj.reshape(shape)
+
+
+def clean_topology(
+    labels: np.ndarray, spacing_mm=(1.0, 1.0, 1.0), connectivity: int = 6
+) -> tuple[np.ndarray, tuple[TopologyReport, ...]]:
+    """Make every lumen segment of ``labels`` a topological ball.
+
+    Parameters
+    ----------
+    labels : (Z, Y, X) int
+        Segment labels (0 background), e.g. :attr:`~.lumen.LumenResult.labels`.
+
+    Returns
+    -------
+    cleaned : (Z, Y, X) int32
+        The same labels with cavities filled and handles cut.
+    reports : tuple of TopologyReport
+    """
+    out = np.zeros(labels.shape, dtype=np.int32)
+    reports = []
+    for label, sl in enumerate(ndimage.find_objects(labels.astype(np.int32)), start=1):
+        if sl is None:
+            continue
+        # Crop with a margin of one voxel of background.
+        box = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(sl, labels.shape))
+        seg = np.pad(labels[box] == label, 1)
+        before = euler_characteristic(seg, connectivity)
+        filled = seg | _cavities(seg, connectivity)
+        # Keep other segments' voxels out of the filling.
+        others = np.pad((labels[box] != label) & (labels[box] != 0), 1)
+        filled &= ~others
+        cavities = int(np.count_nonzero(filled & ~seg))
+        depth = ndimage.distance_transform_edt(filled, sampling=spacing_mm)
+        ball = _grow_ball(filled, depth, connectivity)
+        cut = int(np.count_nonzero(filled & ~ball))
+        after = euler_characteristic(ball, connectivity)
+        core = ball[1:-1, 1:-1, 1:-1]
+        region = out[box]
+        region[core] = label
+        reports.append(TopologyReport(label, before, after, cavities, cut))
+    return out, tuple(reports)
