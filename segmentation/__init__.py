@@ -1,7 +1,39 @@
-"""Segmentation stage: electronic cleansing, topology cleanup and the colon wall surface.
+"""Segmentation: colon lumen, electronic cleansing, topology cleanup and the wall surface (ch. 5.1).
 
-Builds on :mod:`latticecad.rendering`. Its functions arrive with the
-segmentation issue; the package exists now so that the import root is complete.
+Each step is a plain function usable on its own; :func:`segment_colon` runs them in order.
 """
 
-__all__: list[str] = []
+from .cleansing import CleansingResult, cleanse
+from .intensity import IntensityModel, NoColonFoundError, SegmentationError, estimate_intensity_model
+from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, DroppedGas, LumenResult, LumenSegment, find_colon_lumen
+from .pipeline import SegmentationResult, segment_colon
+from .surface import ColonSurface, SurfaceError, boundary_loops, extract_wall_surface, mesh_topology, open_segment_ends
+from .topology import TopologyReport, clean_topology, euler_characteristic, is_simple_configuration
+
+__all__ = [
+    "AIR_TAGGED_LAYER",
+    "CleansingResult",
+    "ColonSurface",
+    "DroppedGas",
+    "GAS",
+    "IntensityModel",
+    "LumenResult",
+    "LumenSegment",
+    "NoColonFoundError",
+    "SegmentationError",
+    "SegmentationResult",
+    "SurfaceError",
+    "TAGGED",
+    "TopologyReport",
+    "boundary_loops",
+    "clean_topology",
+    "cleanse",
+    "estimate_intensity_model",
+    "euler_characteristic",
+    "extract_wall_surface",
+    "find_colon_lumen",
+    "is_simple_configuration",
+    "mesh_topology",
+    "open_segment_ends",
+    "segment_colon",
+]

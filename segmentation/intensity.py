@@ -98,10 +98,10 @@ def body_mask(hu: np.ndarray, gas_threshold_hu: float) -> np.ndarray:
     seeds[:, :, 0] = seeds[:, :, -1] = True
     seeds &= air
     labels, n = ndimage.label(air)
-    outside_ids = np.unique(labels[seeds])
-    outside_ids = outside_ids[outside_ids > 0]
-    outside = np.isin(labels, outside_ids) if outside_ids.size else np.zeros_like(air)
-    return ~outside
+    table = np.zeros(n + 1, dtype=bool)
+    table[np.unique(labels[seeds])] = True
+    table[0] = False
+    return ~table[labels]
 
 
 @dataclass(frozen=True)
@@ -141,10 +141,14 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
     tissue_hu = _mode(tissue_like)
     # Noise: from differences of neighbouring soft-tissue voxels, which are pure noise away
     # from edges (the median ignores the edges): sd = median|d| / (0.6745 sqrt 2).
-    a, b = hu[:, :, 1:], hu[:, :, :-1]
+    rng = np.random.default_rng(0)
+    flat = hu.ravel()
+    pick = rng.integers(0, flat.size - 1, min(2_000_000, flat.size - 1))
+    pick = pick[(pick + 1) % hu.shape[2] != 0]  # pairs along x inside a row
+    a, b = flat[pick], flat[pick + 1]
     lo_t, hi_t = first, first + 2 * (first - gas_hu)
     pair = (a > lo_t) & (a < hi_t) & (b > lo_t) & (b < hi_t)
-    diffs = _subsample(np.abs(a - b)[pair])
+    diffs = np.abs(a - b)[pair]
     noise_sd = float(np.median(diffs)) / (0.6745 * np.sqrt(2.0)) if diffs.size > 50 else 20.0
     return _GasTissue(gas_hu, tissue_hu, 0.5 * (gas_hu + tissue_hu), noise_sd), body, hu
 
@@ -167,15 +171,28 @@ def estimate_tagging(
     empty = np.zeros(hu.shape, dtype=bool)
     if seeds.sum() < 50:
         return None, None, empty
-    labels, _ = ndimage.label(bright)
-    ids = np.unique(labels[seeds])
-    region = np.isin(labels, ids[ids > 0])
+    labels, n = ndimage.label(bright)
+    table = np.zeros(n + 1, dtype=bool)
+    table[np.unique(labels[seeds])] = True
+    table[0] = False
+    region = table[labels]
     core = ndimage.binary_erosion(region, iterations=1)
     values = hu[core] if core.sum() > 100 else hu[region]
     peak = _mode(values)
     if peak < base.tissue_hu + 1.5 * margin:
         return None, None, empty
     return peak, 0.5 * (base.tissue_hu + peak), region
+
+
+def pure_material_hu(hu: np.ndarray, region: np.ndarray) -> float:
+    """The pure intensity of a bright material from its voxels: the median of their upper quarter.
+
+    Shallow pools are blurred all through, so their mode underestimates the
+    contrast; the upper quarter is the least mixed part.
+    """
+    core = ndimage.binary_erosion(region, iterations=1)
+    values = hu[core] if core.sum() > 100 else hu[region]
+    return float(np.median(values[values >= np.percentile(values, 75)]))
 
 
 def estimate_intensity_model(volume: Volume, colon_gas: np.ndarray | None = None) -> IntensityModel:

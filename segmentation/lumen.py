@@ -18,7 +18,7 @@ from scipy import ndimage
 
 from latticecad.rendering import Volume
 
-from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging
+from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
 
 __all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "LumenResult", "find_colon_lumen"]
 
@@ -124,6 +124,63 @@ def _gravity(gas: np.ndarray, tagged: np.ndarray, reach: int) -> tuple[int, int]
     return best
 
 
+def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base, spacing):
+    """Tagged fluid and the air/tagged layer next to the colon gas: (model, gravity, materials)."""
+    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, spacing)
+    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)
+    reach = max(2, int(np.ceil(3.0 / float(np.min(spacing)))))
+    materials = np.zeros(hu.shape, dtype=np.uint8)
+    materials[colon_gas] = GAS
+    gravity = (1, 1)
+    if model.has_tagging:
+        bright = body & (hu > tagged_threshold)
+        near = ndimage.binary_dilation(colon_gas, iterations=reach)
+        blabels, _ = ndimage.label(bright)
+        ids = np.unique(blabels[near & bright])
+        candidates = _select(blabels, ids[ids > 0])
+        gravity = _gravity(colon_gas, candidates, reach)
+        axis, sign = gravity
+        # Gas within `reach` voxels above each voxel (np.roll by +sign looks against gravity).
+        above = np.zeros_like(colon_gas)
+        for k in range(1, reach + 1):
+            above |= np.roll(colon_gas, sign * k, axis=axis)
+        # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
+        # its level, under gas. Bone next to the colon has wall and fat above it instead.
+        top = candidates & ~np.roll(candidates, sign, axis=axis)
+        top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
+        under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
+        keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
+        tagged = _select(blabels, keep)
+        if tagged.any():
+            # Refine the tagged intensity on the fluid itself (bone is out now).
+            refined = pure_material_hu(hu, tagged)
+            model = IntensityModel(model.gas_hu, model.tissue_hu, refined, model.gas_threshold_hu,
+                                   0.5 * (model.tissue_hu + refined))
+        materials[tagged] = TAGGED
+        if not tagged.any():
+            # Bright material next to the gas, but none of it under a fluid level (bone):
+            # the study has no tagging as far as the colon is concerned.
+            model = IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None)
+        if tagged.any():
+            # The air/tagged layer: between gas above and fluid below along gravity, with
+            # values between the two (it crosses the tissue range).
+            below = np.zeros_like(tagged)
+            for k in range(1, reach + 1):
+                below |= np.roll(tagged, -sign * k, axis=axis)
+            layer = above & below & ~colon_gas & ~tagged & body
+            # T-junction guard: a layer voxel lies in a horizontal sheet; most of its
+            # neighbours across gravity are gas, fluid or layer too. A wall voxel where
+            # air, fluid and wall meet has wall beside it and stays tissue.
+            lumenish = (layer | colon_gas | tagged).astype(np.uint8)
+            footprint = np.ones((3, 3, 3), dtype=bool)
+            footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = False
+            share = ndimage.convolve(lumenish, footprint.astype(np.uint8), mode="nearest")
+            layer &= share >= 7  # of the 8 neighbours in the plane across gravity
+            materials[layer] = AIR_TAGGED_LAYER
+
+    return model, gravity, materials
+
+
 def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation: float = 2.5) -> LumenResult:
     """Segment the colon lumen (gas and tagged fluid) of a CT colonography volume in HU.
 
@@ -178,49 +235,13 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
         raise NoColonFoundError(f"no distended colon found: no gas component passes ({why or 'no gas in the body'})")
     colon_gas = _select(labels, [i for i, _ in kept])
 
-    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, volume.spacing_mm)
-    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)
-    reach = max(2, int(np.ceil(3.0 / float(spacing.min()))))
+    # Everything from here on happens next to the colon gas: work in its bounding box with a
+    # margin deep enough for the fluid pools under it (4 cm).
+    margin = np.ceil(40.0 / spacing).astype(int)
+    gas_box = ndimage.find_objects(colon_gas.astype(np.uint8))[0]
+    box = tuple(slice(max(sl.start - m, 0), min(sl.stop + m, n)) for sl, m, n in zip(gas_box, margin, hu.shape))
     materials = np.zeros(hu.shape, dtype=np.uint8)
-    materials[colon_gas] = GAS
-    gravity = (1, 1)
-    if model.has_tagging:
-        bright = body & (hu > tagged_threshold)
-        near = ndimage.binary_dilation(colon_gas, iterations=reach)
-        blabels, _ = ndimage.label(bright)
-        ids = np.unique(blabels[near & bright])
-        candidates = _select(blabels, ids[ids > 0])
-        gravity = _gravity(colon_gas, candidates, reach)
-        axis, sign = gravity
-        # Gas within `reach` voxels above each voxel (np.roll by +sign looks against gravity).
-        above = np.zeros_like(colon_gas)
-        for k in range(1, reach + 1):
-            above |= np.roll(colon_gas, sign * k, axis=axis)
-        # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
-        # its level, under gas. Bone next to the colon has wall and fat above it instead.
-        top = candidates & ~np.roll(candidates, sign, axis=axis)
-        top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
-        under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
-        keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
-        tagged = _select(blabels, keep)
-        materials[tagged] = TAGGED
-        if tagged.any():
-            # The air/tagged layer: between gas above and fluid below along gravity, with
-            # values between the two (it crosses the tissue range).
-            below = np.zeros_like(tagged)
-            for k in range(1, reach + 1):
-                below |= np.roll(tagged, -sign * k, axis=axis)
-            layer = above & below & ~colon_gas & ~tagged & body
-            # T-junction guard: a layer voxel lies in a horizontal sheet; most of its
-            # neighbours across gravity are gas, fluid or layer too. A wall voxel where
-            # air, fluid and wall meet has wall beside it and stays tissue.
-            lumenish = (layer | colon_gas | tagged).astype(np.uint8)
-            footprint = np.ones((3, 3, 3), dtype=bool)
-            footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = False
-            share = ndimage.convolve(lumenish, footprint.astype(np.uint8), mode="nearest")
-            layer &= share >= 7  # of the 8 neighbours in the plane across gravity
-            materials[layer] = AIR_TAGGED_LAYER
-
+    model, gravity, materials[box] = _tag_and_layer(hu[box], body[box], colon_gas[box], base, spacing)
     lumen = materials > 0
     seg_labels, n_seg = ndimage.label(lumen)
     gas_per = np.bincount(seg_labels[colon_gas], minlength=n_seg + 1)

@@ -154,7 +154,8 @@ def extract_wall_surface(
     verts = verts - 1 + [s.start for s in box]  # voxel indices (z, y, x) of the full volume
     # Accuracy from the partial-volume model: move each vertex along the tissue-fraction
     # gradient to the 0.5 level of the trilinear field, within a voxel.
-    verts = _project_to_level(verts, tissue_fraction, 0.5)
+    origin = np.array([s.start for s in box])
+    verts = _project_to_level(verts - origin, tissue_fraction[box], 0.5) + origin
     spacing = np.array(volume.spacing_mm)
     edge = float(edge_mm) if edge_mm is not None else float(spacing.mean())
     ms = pymeshlab.MeshSet()
@@ -166,7 +167,9 @@ def extract_wall_surface(
     ms.meshing_repair_non_manifold_edges()
     ms.meshing_repair_non_manifold_vertices()
     ms.meshing_remove_connected_component_by_diameter(mincomponentdiag=pymeshlab.PercentageValue(10))
-    ms.meshing_isotropic_explicit_remeshing(iterations=3, targetlen=pymeshlab.PureValue(edge))
+    # One pass of split/collapse/flip/relax: enough to even out marching-cubes slivers (more
+    # passes cost seconds per 100k faces and change little).
+    ms.meshing_isotropic_explicit_remeshing(iterations=1, targetlen=pymeshlab.PureValue(edge), checksurfdist=False)
     if smoothing_steps > 0:
         ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=int(smoothing_steps))
     topo = ms.get_topological_measures()

@@ -150,7 +150,8 @@ def _ball_core(target: np.ndarray, depth: np.ndarray, connectivity: int) -> np.n
         if labels[seed] == 0:
             continue
         core = labels == labels[seed]
-        if euler_characteristic(core, connectivity) == 1 and not _cavities(core, connectivity).any():
+        box = ndimage.find_objects(core.astype(np.uint8))[0]
+        if euler_characteristic(core[box], connectivity) == 1 and not _cavities(core[box], connectivity).any():
             return core
     return None
 

@@ -1,0 +1,98 @@
+"""The whole segmentation stage in one call: lumen, cleansing, topology cleanup, wall surfaces."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from latticecad.rendering import Volume
+
+from .cleansing import CleansingResult, cleanse
+from .lumen import LumenResult, find_colon_lumen
+from .surface import ColonSurface, extract_wall_surface, open_segment_ends
+from .topology import TopologyReport, clean_topology
+
+__all__ = ["SegmentationResult", "segment_colon"]
+
+log = logging.getLogger("latticecad.segmentation")
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentationResult:
+    """Everything the segmentation stage produces for one study.
+
+    Attributes
+    ----------
+    lumen : LumenResult
+        Segments, materials and the intensity model (labels before cleanup).
+    cleansing : CleansingResult
+        Cleansed volume, lumen mask and tissue fraction.
+    labels : (Z, Y, X) int32
+        Segment labels after topology cleanup (each segment a ball).
+    topology : tuple of TopologyReport
+    surfaces : tuple of ColonSurface
+        One open cylinder per segment, in LPS mm.
+    seconds : dict
+        Wall time of each step.
+    """
+
+    lumen: LumenResult
+    cleansing: CleansingResult
+    labels: np.ndarray
+    topology: tuple[TopologyReport, ...]
+    surfaces: tuple[ColonSurface, ...]
+    seconds: dict = field(default_factory=dict)
+
+
+def segment_colon(
+    volume: Volume,
+    min_segment_ml: float = 5.0,
+    edge_mm: float | None = None,
+    surfaces: bool = True,
+) -> SegmentationResult:
+    """Run the segmentation stage on a CT colonography volume (HU).
+
+    Parameters
+    ----------
+    volume : Volume
+    min_segment_ml : float
+        Smallest gas component kept as a colon segment.
+    edge_mm : float, optional
+        Target edge length of the wall meshes (default: the mean voxel spacing).
+    surfaces : bool
+        False stops after the topology cleanup (no meshes).
+
+    Raises
+    ------
+    NoColonFoundError
+        When the volume holds no distended colon.
+    SegmentationError
+        For volumes that cannot be segmented (constant, NaN, too small).
+    """
+    seconds = {}
+    start = time.perf_counter()
+    lumen = find_colon_lumen(volume, min_segment_ml)
+    seconds["lumen"] = time.perf_counter() - start
+    log.info("lumen: %d segment(s), %d gas component(s) dropped (%.1f s)", len(lumen.segments), len(lumen.dropped),
+             seconds["lumen"])
+
+    start = time.perf_counter()
+    cleansed = cleanse(volume, lumen)
+    seconds["cleansing"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    labels, reports = clean_topology(lumen.labels, volume.spacing_mm)
+    seconds["topology"] = time.perf_counter() - start
+
+    meshes = []
+    if surfaces:
+        start = time.perf_counter()
+        closed = [extract_wall_surface(volume, labels, cleansed.tissue_fraction, s.label, edge_mm) for s in lumen.segments]
+        seconds["surface"] = time.perf_counter() - start
+        start = time.perf_counter()
+        meshes = [open_segment_ends(volume, labels, s.label, v, f) for s, (v, f) in zip(lumen.segments, closed)]
+        seconds["open_ends"] = time.perf_counter() - start
+    return SegmentationResult(lumen, cleansed, labels, reports, tuple(meshes), seconds)
