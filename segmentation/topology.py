@@ -210,6 +210,15 @@ def _grow_ball(target: np.ndarray, depth: np.ndarray, connectivity: int, levels:
     return obj.reshape(shape)
 
 
+def _depth(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Distance to the background in mm; it only orders the growth, so large crops use half resolution."""
+    if mask.size < 4_000_000:
+        return ndimage.distance_transform_edt(mask, sampling=spacing)
+    coarse = ndimage.distance_transform_edt(mask[::2, ::2, ::2], sampling=spacing * 2)
+    full = np.repeat(np.repeat(np.repeat(coarse, 2, 0), 2, 1), 2, 2)[: mask.shape[0], : mask.shape[1], : mask.shape[2]]
+    return np.where(mask, np.maximum(full, 1e-3), 0.0)
+
+
 def clean_topology(
     labels: np.ndarray, spacing_mm=(1.0, 1.0, 1.0), connectivity: int = 6
 ) -> tuple[np.ndarray, tuple[TopologyReport, ...]]:
@@ -240,7 +249,7 @@ def clean_topology(
         others = np.pad((labels[box] != label) & (labels[box] != 0), 1)
         filled &= ~others
         cavities = int(np.count_nonzero(filled & ~seg))
-        depth = ndimage.distance_transform_edt(filled, sampling=spacing_mm)
+        depth = _depth(filled, np.asarray(spacing_mm, dtype=float))
         ball = _grow_ball(filled, depth, connectivity)
         cut = int(np.count_nonzero(filled & ~ball))
         after = euler_characteristic(ball, connectivity)
