@@ -23,10 +23,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
-
 from latticecad.rendering import Volume
 
+from scipy import ndimage
+
+from ._morphology import dilate_box
 from .intensity import check_ct_volume
 from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
 
@@ -70,35 +71,52 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         Width of the band around the tagged material read as tissue/tagged
         mixture (about the scanner's blur plus a voxel).
     """
-    hu = check_ct_volume(volume)
-    if hu.shape != lumen.labels.shape:
-        raise ValueError(f"lumen labels {lumen.labels.shape} do not match the volume {hu.shape}")
+    check_ct_volume(volume)
+    data = volume.data
+    if data.shape != lumen.labels.shape:
+        raise ValueError(f"lumen labels {lumen.labels.shape} do not match the volume {data.shape}")
     m = lumen.model
     gas_hu, tissue_hu = m.gas_hu, m.tissue_hu
-    t = np.clip((hu - gas_hu) / (tissue_hu - gas_hu), 0.0, 1.0).astype(np.float32)
-    materials = lumen.materials
-    tagged = materials == TAGGED
-    removed = tagged | (materials == AIR_TAGGED_LAYER)
-    if m.has_tagging and tagged.any():
+    # Gas/tissue reading everywhere, slab by slab to keep temporaries small.
+    t = np.empty(data.shape, dtype=np.float32)
+    scale = np.float32(1.0 / (tissue_hu - gas_hu))
+    for k in range(0, data.shape[0], 32):
+        np.clip((data[k : k + 32].astype(np.float32) - np.float32(gas_hu)) * scale, 0.0, 1.0, out=t[k : k + 32])
+    if data.dtype == np.int16:
+        cleansed = data.copy()
+    else:  # round, not truncate, and keep within int16
+        cleansed = np.clip(np.rint(data), -32768, 32767).astype(np.int16)
+    removed_count = 0
+    if (lumen.labels > 0).any():
+        # Everything else happens next to the lumen: work in its box.
         reach = max(1, int(np.ceil(reach_mm / min(volume.spacing_mm))))
-        band = ndimage.binary_dilation(tagged, iterations=reach) & ~removed & (materials != GAS) & lumen.body
-        above_tissue = band & (hu > tissue_hu)
-        t[above_tissue] = np.clip((m.tagged_hu - hu[above_tissue]) / (m.tagged_hu - tissue_hu), 0.0, 1.0)
-    t[removed] = 0.0
-    t[materials == GAS] = np.minimum(t[materials == GAS], 0.5)  # gas voxels are lumen by construction
-
-    # Rewrite the voxels whose reading changed: tagged, layer and the tissue/tagged band.
-    cleansed = hu.copy()
-    near = removed.copy()
-    if m.has_tagging and tagged.any():
-        near |= band
-    cleansed[near] = gas_hu + t[near] * (tissue_hu - gas_hu)
-    out = np.clip(np.rint(cleansed), -32768, 32767).astype(np.int16)
+        box = ndimage.find_objects((lumen.labels > 0).astype(np.uint8))[0]
+        box = tuple(slice(max(b.start - reach - 1, 0), min(b.stop + reach + 1, n)) for b, n in zip(box, data.shape))
+        hu = data[box].astype(np.float32)
+        materials = lumen.materials[box]
+        tb = t[box]
+        tagged = materials == TAGGED
+        removed = tagged | (materials == AIR_TAGGED_LAYER)
+        near = removed.copy()
+        if m.has_tagging and tagged.any():
+            band = dilate_box(tagged, reach) & ~removed & (materials != GAS) & lumen.body[box]
+            above_tissue = band & (hu > tissue_hu)
+            tb[above_tissue] = np.clip((m.tagged_hu - hu[above_tissue]) / (m.tagged_hu - tissue_hu), 0.0, 1.0)
+            near |= band
+        tb[removed] = 0.0
+        gas = materials == GAS
+        tb[gas] = np.minimum(tb[gas], 0.5)  # gas voxels are lumen by construction
+        # Rewrite the voxels whose reading changed: tagged, layer and the tissue/tagged band.
+        values = np.rint(gas_hu + tb[near] * (tissue_hu - gas_hu))
+        region = cleansed[box]
+        region[near] = np.clip(values, -32768, 32767).astype(np.int16)
+        removed_count = int(np.count_nonzero(removed))
+    out = cleansed
     lumen_mask = lumen.labels > 0
     voxel_ml = float(np.prod(volume.spacing_mm)) / 1000.0
     return CleansingResult(
         Volume(out, volume.spacing_mm, volume.origin_lps_mm, volume.direction),
         lumen_mask,
         t,
-        float(np.count_nonzero(removed) * voxel_ml),
+        float(removed_count * voxel_ml),
     )

@@ -16,6 +16,8 @@ from skimage.filters import threshold_otsu
 
 from latticecad.rendering import LatticeCADError, Volume
 
+from ._morphology import dilate_box
+
 __all__ = [
     "SegmentationError",
     "NoColonFoundError",
@@ -133,7 +135,7 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
     # The soft tissue that matters is the wall right next to the gas, not the body's fat;
     # it sits about as far above the gas threshold as the gas sits below it.
     gas_mask = body & (hu < first)
-    ring = ndimage.binary_dilation(gas_mask, iterations=2) & ~gas_mask & body
+    ring = dilate_box(gas_mask, 2) & ~gas_mask & body
     around = hu[ring]
     tissue_like = around[(around > first) & (around < first + 2 * (first - gas_hu))]
     if tissue_like.size < 100:
@@ -165,7 +167,7 @@ def estimate_tagging(
     """
     margin = max(100.0, 5.0 * base.noise_sd)
     reach = max(2, int(np.ceil(4.0 / min(spacing_mm))))
-    near = ndimage.binary_dilation(colon_gas, iterations=reach) & ~colon_gas & body
+    near = dilate_box(colon_gas, reach) & ~colon_gas & body
     bright = (hu > base.tissue_hu + margin) & body
     seeds = bright & near
     empty = np.zeros(hu.shape, dtype=bool)

@@ -18,6 +18,7 @@ from scipy import ndimage
 
 from latticecad.rendering import Volume
 
+from ._morphology import dilate_box, within_steps
 from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
 
 __all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "LumenResult", "find_colon_lumen"]
@@ -114,11 +115,8 @@ def _gravity(gas: np.ndarray, tagged: np.ndarray, reach: int) -> tuple[int, int]
     best, best_count = (1, 1), -1
     for axis in range(3):
         for sign in (1, -1):
-            # Tagged voxels that have gas within `reach` steps against the direction.
-            up = np.zeros_like(gas)
-            for k in range(1, reach + 1):
-                up |= np.roll(gas, sign * k, axis=axis)
-            count = int(np.count_nonzero(up & tagged))
+            # Tagged voxels with gas within `reach` steps against the direction.
+            count = int(np.count_nonzero(within_steps(gas, axis, -sign, reach) & tagged))
             if count > best_count:
                 best, best_count = (axis, sign), count
     return best
@@ -134,19 +132,20 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
     gravity = (1, 1)
     if model.has_tagging:
         bright = body & (hu > tagged_threshold)
-        near = ndimage.binary_dilation(colon_gas, iterations=reach)
+        near = dilate_box(colon_gas, reach)
         blabels, _ = ndimage.label(bright)
         ids = np.unique(blabels[near & bright])
         candidates = _select(blabels, ids[ids > 0])
-        gravity = _gravity(colon_gas, candidates, reach)
+        if candidates.any():
+            cb = ndimage.find_objects(candidates.astype(np.uint8))[0]
+            cb = tuple(slice(max(x.start - reach, 0), min(x.stop + reach, n)) for x, n in zip(cb, candidates.shape))
+            gravity = _gravity(colon_gas[cb], candidates[cb], reach)
         axis, sign = gravity
-        # Gas within `reach` voxels above each voxel (np.roll by +sign looks against gravity).
-        above = np.zeros_like(colon_gas)
-        for k in range(1, reach + 1):
-            above |= np.roll(colon_gas, sign * k, axis=axis)
+        # Gas within `reach` voxels above each voxel (against gravity).
+        above = within_steps(colon_gas, axis, -sign, reach)
         # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
         # its level, under gas. Bone next to the colon has wall and fat above it instead.
-        top = candidates & ~np.roll(candidates, sign, axis=axis)
+        top = candidates & ~within_steps(candidates, axis, -sign, 1)
         top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
         under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
         keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
@@ -164,18 +163,19 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
         if tagged.any():
             # The air/tagged layer: between gas above and fluid below along gravity, with
             # values between the two (it crosses the tissue range).
-            below = np.zeros_like(tagged)
-            for k in range(1, reach + 1):
-                below |= np.roll(tagged, -sign * k, axis=axis)
+            below = within_steps(tagged, axis, sign, reach)
             layer = above & below & ~colon_gas & ~tagged & body
             # T-junction guard: a layer voxel lies in a horizontal sheet; most of its
             # neighbours across gravity are gas, fluid or layer too. A wall voxel where
             # air, fluid and wall meet has wall beside it and stays tissue.
-            lumenish = (layer | colon_gas | tagged).astype(np.uint8)
-            footprint = np.ones((3, 3, 3), dtype=bool)
-            footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = False
-            share = ndimage.convolve(lumenish, footprint.astype(np.uint8), mode="nearest")
-            layer &= share >= 7  # of the 8 neighbours in the plane across gravity
+            if layer.any():
+                lb = ndimage.find_objects(layer.astype(np.uint8))[0]
+                lb = tuple(slice(max(x.start - 1, 0), min(x.stop + 1, n)) for x, n in zip(lb, layer.shape))
+                lumenish = (layer[lb] | colon_gas[lb] | tagged[lb]).astype(np.uint8)
+                footprint = np.ones((3, 3, 3), dtype=np.uint8)
+                footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = 0
+                share = ndimage.convolve(lumenish, footprint, mode="nearest")
+                layer[lb] &= share >= 7  # of the 8 neighbours in the plane across gravity
             materials[layer] = AIR_TAGGED_LAYER
 
     return model, gravity, materials

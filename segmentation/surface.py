@@ -65,13 +65,19 @@ class ColonSurface:
     closed_faces: int
 
 
+def _edge_keys(edges: np.ndarray) -> np.ndarray:
+    """One int64 per undirected edge (1-D keys sort far faster than rows)."""
+    lo, hi = np.minimum(edges[:, 0], edges[:, 1]), np.maximum(edges[:, 0], edges[:, 1])
+    return lo * (int(hi.max(initial=0)) + 1) + hi
+
+
 def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     """The boundary cycles of a triangle mesh (edges used by exactly one face), as vertex lists."""
     f = np.asarray(faces, dtype=np.int64)
     edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = np.sort(edges, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    border = edges[counts[inverse.ravel()] == 1]
+    key = _edge_keys(edges)
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    border = edges[counts[inverse] == 1]
     nxt = {}
     for a, b in border:
         if a in nxt:  # a vertex with two outgoing border edges: not a simple boundary
@@ -100,8 +106,8 @@ def mesh_topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
 
     f = np.asarray(faces, dtype=np.int64)
     used = np.unique(f)
-    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
-    chi = int(used.size - len(edges) + len(f))
+    n_edges = np.unique(_edge_keys(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]))).size
+    chi = int(used.size - n_edges + len(f))
     loops = boundary_loops(f)
     n_comp = int(np.unique(igl.vertex_components(f.astype(np.int32))[used]).size) if len(f) else 0
     genus = (2 * n_comp - chi - len(loops)) // 2
@@ -193,11 +199,15 @@ def _project_to_level(verts: np.ndarray, field: np.ndarray, level: float, reach:
     """Move points (voxel index space) along the field's gradient to the nearest crossing of ``level``."""
     from scipy.ndimage import map_coordinates
 
-    f = field.astype(np.float32)
-    grad = np.stack([map_coordinates(g, verts.T, order=1, mode="nearest") for g in np.gradient(f)], axis=1)
+    f = field.astype(np.float32, copy=False)
+    # Central differences of the trilinear field at the points themselves (no full gradient volume).
+    grad = np.stack([
+        map_coordinates(f, (verts + e).T, order=1, mode="nearest") - map_coordinates(f, (verts - e).T, order=1, mode="nearest")
+        for e in np.eye(3) * 0.5
+    ], axis=1)
     norm = np.linalg.norm(grad, axis=1, keepdims=True)
     direction = np.where(norm > 1e-6, grad / np.maximum(norm, 1e-6), 0.0)
-    steps = np.linspace(-reach, reach, 21)
+    steps = np.linspace(-reach, reach, 11)
     samples = np.stack(
         [map_coordinates(f, (verts + s * direction).T, order=1, mode="nearest") for s in steps], axis=1
     ) - level
@@ -207,8 +217,9 @@ def _project_to_level(verts: np.ndarray, field: np.ndarray, level: float, reach:
     distance = np.abs(np.arange(len(steps) - 1) + 0.5 - centre)
     score = np.where(sign_change, distance, np.inf)
     k = np.argmin(score, axis=1)
-    found = np.isfinite(score[np.arange(len(k)), k])
-    a, b = samples[np.arange(len(k)), k], samples[np.arange(len(k)), k + 1]
+    rows = np.arange(len(k))
+    found = np.isfinite(score[rows, k])
+    a, b = samples[rows, k], samples[rows, k + 1]
     frac = np.where(np.abs(a - b) > 1e-12, a / (a - b + 1e-30), 0.5)
     offset = steps[k] + frac * (steps[1] - steps[0])
     return verts + np.where(found[:, None], offset[:, None] * direction, 0.0)

@@ -1,0 +1,30 @@
+"""Fast binary morphology for large volumes (separable max filters in C instead of repeated passes)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+
+def dilate_box(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Dilation by a cube of half-width ``radius`` voxels (separable, one pass per axis)."""
+    if radius <= 0:
+        return mask.copy()
+    return ndimage.maximum_filter(mask.view(np.uint8), size=2 * radius + 1, mode="constant") > 0
+
+
+def within_steps(mask: np.ndarray, axis: int, direction: int, reach: int) -> np.ndarray:
+    """Voxels ``i`` with a ``mask`` voxel at ``i + direction * k`` for some ``k`` in 1..reach (no wrap-around)."""
+    u8 = mask.view(np.uint8)
+    out = np.zeros(mask.shape, dtype=bool)
+    dst = [slice(None)] * mask.ndim
+    src = [slice(None)] * mask.ndim
+    n = mask.shape[axis]
+    if direction > 0:  # forward window [j, j + reach - 1] taken at j = i + 1
+        window = ndimage.maximum_filter1d(u8, size=reach, axis=axis, origin=-(reach // 2), mode="constant")
+        dst[axis], src[axis] = slice(0, n - 1), slice(1, n)
+    else:  # backward window [j - reach + 1, j] taken at j = i - 1
+        window = ndimage.maximum_filter1d(u8, size=reach, axis=axis, origin=(reach - 1) // 2, mode="constant")
+        dst[axis], src[axis] = slice(1, n), slice(0, n - 1)
+    out[tuple(dst)] = window[tuple(src)] > 0
+    return out
