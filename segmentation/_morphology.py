@@ -6,11 +6,12 @@ import numpy as np
 from scipy import ndimage
 
 
-def dilate_box(mask: np.ndarray, radius: int) -> np.ndarray:
-    """Dilation by a cube of half-width ``radius`` voxels (separable, one pass per axis)."""
-    if radius <= 0:
+def dilate_box(mask: np.ndarray, radius) -> np.ndarray:
+    """Dilation by a box of half-width ``radius`` voxels (one number, or one per axis); separable."""
+    r = np.broadcast_to(np.asarray(radius, dtype=int), (mask.ndim,))
+    if not np.any(r > 0):
         return mask.copy()
-    return ndimage.maximum_filter(mask.view(np.uint8), size=2 * radius + 1, mode="constant") > 0
+    return ndimage.maximum_filter(mask.view(np.uint8), size=tuple(2 * r + 1), mode="constant") > 0
 
 
 def within_steps(mask: np.ndarray, axis: int, direction: int, reach: int) -> np.ndarray:

@@ -58,7 +58,7 @@ class IntensityModel:
 
 
 def check_ct_volume(volume: Volume) -> np.ndarray:
-    """The volume's data as float32 after checks that name what is wrong."""
+    """The volume's data (not copied) after checks that name what is wrong."""
     data = volume.data
     if min(volume.shape) < 3:
         raise SegmentationError(f"volume of shape {volume.shape} is too small to hold a colon (need 3+ voxels per axis)")
@@ -70,7 +70,7 @@ def check_ct_volume(volume: Volume) -> np.ndarray:
         raise SegmentationError(
             f"the volume is (nearly) constant ({lo:g} .. {hi:g}); a CT colonography study spans gas to soft tissue"
         )
-    return np.asarray(data, dtype=np.float32)
+    return data
 
 
 def _subsample(values: np.ndarray, n: int = 2_000_000, seed: int = 0) -> np.ndarray:
@@ -94,16 +94,22 @@ def body_mask(hu: np.ndarray, gas_threshold_hu: float) -> np.ndarray:
     faces cut through the body and must not.
     """
     air = hu < gas_threshold_hu
-    # Outside air reaches the lateral faces of the field of view.
-    seeds = np.zeros_like(air)
+    # Outside air reaches the lateral faces of the field of view. Its connectivity is found
+    # on every second voxel (the air around a patient is no thin channel) and carried back.
+    coarse = air[::2, ::2, ::2]
+    seeds = np.zeros_like(coarse)
     seeds[:, 0, :] = seeds[:, -1, :] = True
     seeds[:, :, 0] = seeds[:, :, -1] = True
-    seeds &= air
-    labels, n = ndimage.label(air)
+    seeds &= coarse
+    labels, n = ndimage.label(coarse)
     table = np.zeros(n + 1, dtype=bool)
     table[np.unique(labels[seeds])] = True
     table[0] = False
-    return ~table[labels]
+    outside = table[labels]
+    for axis in range(3):
+        outside = np.repeat(outside, 2, axis=axis)
+    outside = outside[: air.shape[0], : air.shape[1], : air.shape[2]]
+    return ~(outside & air)
 
 
 @dataclass(frozen=True)
@@ -125,7 +131,9 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
     clipped = np.clip(sample, lo_clip, min(hi_clip, lo_clip + 0.6 * (hi_clip - lo_clip) + 1))
     first = float(threshold_otsu(clipped))
     body = body_mask(hu, first)
-    inside = hu[body]
+    # Class statistics from a fixed random sample of voxels: a few million are plenty.
+    pick_all = np.random.default_rng(1).integers(0, hu.size, min(4_000_000, hu.size))
+    inside = hu.ravel()[pick_all][body.ravel()[pick_all]]
     gas = inside[inside < first]
     if gas.size < 100 or inside.size - gas.size < 100:
         raise NoColonFoundError(
@@ -134,9 +142,11 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
     gas_hu = _mode(gas)
     # The soft tissue that matters is the wall right next to the gas, not the body's fat;
     # it sits about as far above the gas threshold as the gas sits below it.
-    gas_mask = body & (hu < first)
-    ring = dilate_box(gas_mask, 2) & ~gas_mask & body
-    around = hu[ring]
+    # Every fourth slice is enough to find the wall's mode.
+    hu_s, body_s = hu[::4], body[::4]
+    gas_mask = body_s & (hu_s < first)
+    ring = dilate_box(gas_mask, (0, 2, 2)) & ~gas_mask & body_s  # in-plane: the slices are 4 apart
+    around = hu_s[ring]
     tissue_like = around[(around > first) & (around < first + 2 * (first - gas_hu))]
     if tissue_like.size < 100:
         tissue_like = inside[(inside > first) & (inside < first + 2 * (first - gas_hu))]

@@ -150,11 +150,16 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
         under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
         keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
         tagged = _select(blabels, keep)
-        if tagged.any():
-            # Refine the tagged intensity on the fluid itself (bone is out now).
+        for _ in range(2):
+            if not tagged.any():
+                break
+            # Refine the tagged intensity on the fluid itself (bone is out now), then the
+            # fluid with the refined threshold: the first estimate can sit low enough to
+            # take in the blurred edge of a submerged polyp.
             refined = pure_material_hu(hu, tagged)
             model = IntensityModel(model.gas_hu, model.tissue_hu, refined, model.gas_threshold_hu,
                                    0.5 * (model.tissue_hu + refined))
+            tagged &= hu > model.tagged_threshold_hu
         materials[tagged] = TAGGED
         if not tagged.any():
             # Bright material next to the gas, but none of it under a fluid level (bone):
@@ -203,7 +208,6 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     voxel_ml = float(np.prod(volume.spacing_mm)) / 1000.0
     gas = body & (hu < base.gas_threshold_hu)
     labels, n = ndimage.label(gas)
-    sizes = np.bincount(labels.ravel(), minlength=n + 1)
     superior_end = -1 if volume.direction[2, 2] >= 0 else 0
     touching_top = set(np.unique(labels[superior_end]).tolist()) - {0}
     objects = ndimage.find_objects(labels)
@@ -211,10 +215,10 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     kept, dropped = [], []
     lung_level = base.gas_hu + 0.12 * (base.tissue_hu - base.gas_hu)
     for i, sl in enumerate(objects, start=1):
-        ml = sizes[i] * voxel_ml
         if sl is None:
             continue
         local = labels[sl] == i
+        ml = np.count_nonzero(local) * voxel_ml
         coords = np.argwhere(local) + [s.start for s in sl]
         centroid = tuple(volume.index_to_lps(coords.mean(0)).tolist())
         if ml < min_segment_ml:
@@ -242,16 +246,21 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     box = tuple(slice(max(sl.start - m, 0), min(sl.stop + m, n)) for sl, m, n in zip(gas_box, margin, hu.shape))
     materials = np.zeros(hu.shape, dtype=np.uint8)
     model, gravity, materials[box] = _tag_and_layer(hu[box], body[box], colon_gas[box], base, spacing)
-    lumen = materials > 0
-    seg_labels, n_seg = ndimage.label(lumen)
-    gas_per = np.bincount(seg_labels[colon_gas], minlength=n_seg + 1)
-    good = [s for s in range(1, n_seg + 1) if gas_per[s] > 0]
-    sizes_seg = np.bincount(seg_labels.ravel(), minlength=n_seg + 1)
-    good.sort(key=lambda s: -sizes_seg[s])
+    # Segments: connected lumen (in the box; nothing of it lies outside) that holds colon gas.
+    seg_local, n_seg = ndimage.label(materials[box] > 0)
+    gas_per = np.bincount(seg_local[colon_gas[box]], minlength=n_seg + 1)
+    local_boxes = ndimage.find_objects(seg_local)
+    sizes_seg = np.zeros(n_seg + 1, dtype=np.int64)
+    for k, lb in enumerate(local_boxes, start=1):
+        if lb is not None:
+            sizes_seg[k] = np.count_nonzero(seg_local[lb] == k)
+    good = [k for k in range(1, n_seg + 1) if gas_per[k] > 0]
+    good.sort(key=lambda k: -sizes_seg[k])
     remap = np.zeros(n_seg + 1, dtype=np.int32)
     remap[good] = np.arange(1, len(good) + 1)
-    out_labels = remap[seg_labels]
-    materials[out_labels == 0] = 0
+    out_labels = np.zeros(hu.shape, dtype=np.int32)
+    out_labels[box] = remap[seg_local]
+    materials[box][out_labels[box] == 0] = 0
     elong_of = dict(kept)
     segments = []
     boxes = ndimage.find_objects(out_labels)

@@ -12,7 +12,7 @@ from latticecad.rendering import Volume
 
 from .cleansing import CleansingResult, cleanse
 from .lumen import LumenResult, find_colon_lumen
-from .surface import ColonSurface, extract_wall_surface, open_segment_ends
+from .surface import ColonSurface, SurfaceError, extract_wall_surface, open_segment_ends
 from .topology import TopologyReport, clean_topology
 
 __all__ = ["SegmentationResult", "segment_colon"]
@@ -35,6 +35,8 @@ class SegmentationResult:
     topology : tuple of TopologyReport
     surfaces : tuple of ColonSurface
         One open cylinder per segment, in LPS mm.
+    surface_errors : tuple of (label, message)
+        Segments whose wall could not be made a cylinder (they have no surface).
     seconds : dict
         Wall time of each step.
     """
@@ -44,6 +46,7 @@ class SegmentationResult:
     labels: np.ndarray
     topology: tuple[TopologyReport, ...]
     surfaces: tuple[ColonSurface, ...]
+    surface_errors: tuple[tuple[int, str], ...] = ()
     seconds: dict = field(default_factory=dict)
 
 
@@ -87,12 +90,20 @@ def segment_colon(
     labels, reports = clean_topology(lumen.labels, volume.spacing_mm)
     seconds["topology"] = time.perf_counter() - start
 
-    meshes = []
+    meshes, errors = [], []
     if surfaces:
-        start = time.perf_counter()
-        closed = [extract_wall_surface(volume, labels, cleansed.tissue_fraction, s.label, edge_mm) for s in lumen.segments]
-        seconds["surface"] = time.perf_counter() - start
-        start = time.perf_counter()
-        meshes = [open_segment_ends(volume, labels, s.label, v, f) for s, (v, f) in zip(lumen.segments, closed)]
-        seconds["open_ends"] = time.perf_counter() - start
-    return SegmentationResult(lumen, cleansed, labels, reports, tuple(meshes), seconds)
+        seconds["surface"] = seconds["open_ends"] = 0.0
+        for segment in lumen.segments:
+            # A segment whose wall cannot be made a cylinder is reported, not fatal: the
+            # other segments of the study still go on to flattening.
+            try:
+                start = time.perf_counter()
+                v, f = extract_wall_surface(volume, labels, cleansed.tissue_fraction, segment.label, edge_mm)
+                seconds["surface"] += time.perf_counter() - start
+                start = time.perf_counter()
+                meshes.append(open_segment_ends(volume, labels, segment.label, v, f))
+                seconds["open_ends"] += time.perf_counter() - start
+            except SurfaceError as exc:
+                log.warning("segment %d: no cylinder surface: %s", segment.label, exc)
+                errors.append((segment.label, str(exc)))
+    return SegmentationResult(lumen, cleansed, labels, reports, tuple(meshes), tuple(errors), seconds)

@@ -196,6 +196,7 @@ def _true_wall_points(phantom) -> np.ndarray:
 def test_wall_surfaces_are_cylinders_on_the_true_wall(run, request):
     phantom, result = request.getfixturevalue(run)
     assert len(result.surfaces) == len(result.lumen.segments)
+    assert result.surface_errors == ()
     truth = cKDTree(_true_wall_points(phantom))
     for surface in result.surfaces:
         topo = mesh_topology(surface.vertices_lps_mm, surface.faces)
@@ -257,3 +258,6 @@ def test_real_abdomen_without_insufflation_does_not_crash():
         assert "no distended colon" in str(exc) or "no gas" in str(exc)
     else:
         assert all(s.volume_ml >= 5.0 for s in result.lumen.segments)
+        # Every segment has a cylinder, or a stated reason why not.
+        assert len(result.surfaces) + len(result.surface_errors) == len(result.lumen.segments)
+        assert all("segment" in message for _, message in result.surface_errors)
