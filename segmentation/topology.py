@@ -97,8 +97,22 @@ def euler_characteristic(mask: np.ndarray, connectivity: int = 6) -> int:
     """Euler characteristic of a binary solid: components - tunnels + cavities.
 
     ``connectivity`` is the object's (6 or 26); the background takes the other.
+    For 6-connectivity the voxel centres span a cubical complex whose cells
+    are counted directly: voxels - face-adjacent pairs + 2x2 squares - 2x2x2
+    blocks (a few boolean passes, much faster than a lookup-table filter).
     """
-    return int(euler_number(np.pad(mask, 1), connectivity=1 if connectivity == 6 else 3))
+    if connectivity != 6:
+        return int(euler_number(np.pad(mask, 1), connectivity=3))
+    m = np.asarray(mask, dtype=bool)
+    chi = int(np.count_nonzero(m))
+    pairs = [m[1:] & m[:-1], m[:, 1:] & m[:, :-1], m[:, :, 1:] & m[:, :, :-1]]
+    chi -= sum(int(np.count_nonzero(p)) for p in pairs)
+    zy = pairs[0][:, 1:] & pairs[0][:, :-1]  # squares in the z-y planes
+    zx = pairs[0][:, :, 1:] & pairs[0][:, :, :-1]
+    yx = pairs[1][:, :, 1:] & pairs[1][:, :, :-1]
+    chi += int(np.count_nonzero(zy)) + int(np.count_nonzero(zx)) + int(np.count_nonzero(yx))
+    chi -= int(np.count_nonzero(zy[:, :, 1:] & zy[:, :, :-1]))  # 2x2x2 blocks
+    return chi
 
 
 @dataclass(frozen=True)
@@ -142,7 +156,7 @@ def _ball_core(target: np.ndarray, depth: np.ndarray, connectivity: int) -> np.n
     inside = depth[target]
     if inside.size < 1000:
         return None
-    seed = np.unravel_index(int(np.argmax(np.where(target, depth, -1))), target.shape)
+    seed = np.unravel_index(int(np.argmax(np.where(target, depth, 0))), target.shape)  # depth: uint16, 0 outside
     for q in (0.35, 0.5, 0.65, 0.8):
         level = float(np.quantile(inside, q))
         core = target & (depth >= level)
@@ -168,7 +182,7 @@ def _grow_ball(target: np.ndarray, depth: np.ndarray, connectivity: int, levels:
     core = _ball_core(target, depth, connectivity)
     if core is None:
         obj = np.zeros(target.size, dtype=bool)
-        obj[int(np.argmax(np.where(tgt, dep, -1)))] = True
+        obj[int(np.argmax(np.where(tgt, dep, 0)))] = True
     else:
         obj = core.ravel().copy()
     six = np.array([int(o @ strides) for o in _OFFSETS[_N6]])
@@ -211,12 +225,21 @@ def _grow_ball(target: np.ndarray, depth: np.ndarray, connectivity: int, levels:
 
 
 def _depth(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """Distance to the background in mm; it only orders the growth, so large crops use half resolution."""
+    """Distance to the background in quarter millimetres (uint16).
+
+    It only orders the growth, so large crops take it at half resolution and
+    carry it back by repetition; inside the mask it is at least 1.
+    """
     if mask.size < 4_000_000:
-        return ndimage.distance_transform_edt(mask, sampling=spacing)
-    coarse = ndimage.distance_transform_edt(mask[::2, ::2, ::2], sampling=spacing * 2)
-    full = np.repeat(np.repeat(np.repeat(coarse, 2, 0), 2, 1), 2, 2)[: mask.shape[0], : mask.shape[1], : mask.shape[2]]
-    return np.where(mask, np.maximum(full, 1e-3), 0.0)
+        dist = ndimage.distance_transform_edt(mask, sampling=spacing)
+    else:
+        dist = ndimage.distance_transform_edt(mask[::2, ::2, ::2], sampling=spacing * 2)
+    q = np.minimum(np.rint(dist * 4), 65535).astype(np.uint16)
+    if mask.size >= 4_000_000:
+        for axis in range(3):
+            q = np.repeat(q, 2, axis=axis)
+        q = q[: mask.shape[0], : mask.shape[1], : mask.shape[2]]
+    return np.where(mask, np.maximum(q, 1), 0).astype(np.uint16)
 
 
 def clean_topology(
