@@ -3,7 +3,16 @@
 Each step is a plain function usable on its own; :func:`segment_colon` runs them in order.
 """
 
-from .cleansing import CleansingResult, cleanse
+from .cleansing import (
+    CLASS_AIR,
+    CLASS_AIR_TAGGED,
+    CLASS_AIR_TISSUE,
+    CLASS_TAGGED,
+    CLASS_TISSUE,
+    CLASS_TISSUE_TAGGED,
+    CleansingResult,
+    cleanse,
+)
 from .intensity import IntensityModel, NoColonFoundError, SegmentationError, estimate_intensity_model
 from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, DroppedGas, LumenResult, LumenSegment, find_colon_lumen
 from .pipeline import SegmentationResult, segment_colon
@@ -11,6 +20,12 @@ from .surface import ColonSurface, SurfaceError, boundary_loops, extract_wall_su
 from .topology import TopologyReport, clean_topology, euler_characteristic, is_simple_configuration
 
 __all__ = [
+    "CLASS_AIR",
+    "CLASS_AIR_TAGGED",
+    "CLASS_AIR_TISSUE",
+    "CLASS_TAGGED",
+    "CLASS_TISSUE",
+    "CLASS_TISSUE_TAGGED",
     "AIR_TAGGED_LAYER",
     "CleansingResult",
     "ColonSurface",

@@ -31,7 +31,19 @@ from ._morphology import dilate_box
 from .intensity import check_ct_volume
 from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
 
-__all__ = ["CleansingResult", "cleanse"]
+__all__ = [
+    "CleansingResult",
+    "cleanse",
+    "CLASS_TISSUE",
+    "CLASS_AIR",
+    "CLASS_TAGGED",
+    "CLASS_AIR_TISSUE",
+    "CLASS_AIR_TAGGED",
+    "CLASS_TISSUE_TAGGED",
+]
+
+#: Partial-volume classes of :attr:`CleansingResult.classes`.
+CLASS_TISSUE, CLASS_AIR, CLASS_TAGGED, CLASS_AIR_TISSUE, CLASS_AIR_TAGGED, CLASS_TISSUE_TAGGED = 0, 1, 2, 3, 4, 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,12 +62,17 @@ class CleansingResult:
         is the sub-voxel wall surface.
     tagged_removed_ml : float
         Volume of tagged material and air/tagged layer turned into gas.
+    classes : (Z, Y, X) uint8
+        Per voxel near the lumen: ``CLASS_AIR``, ``CLASS_TAGGED``,
+        ``CLASS_AIR_TISSUE``, ``CLASS_AIR_TAGGED``, ``CLASS_TISSUE_TAGGED``;
+        ``CLASS_TISSUE`` elsewhere.
     """
 
     volume: Volume
     lumen: np.ndarray
     tissue_fraction: np.ndarray
     tagged_removed_ml: float
+    classes: np.ndarray
 
 
 def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> CleansingResult:
@@ -87,6 +104,7 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
     else:  # round, not truncate, and keep within int16
         cleansed = np.clip(np.rint(data), -32768, 32767).astype(np.int16)
     removed_count = 0
+    classes = np.zeros(data.shape, dtype=np.uint8)
     if (lumen.labels > 0).any():
         # Everything else happens next to the lumen: work in its box.
         reach = max(1, int(np.ceil(reach_mm / min(volume.spacing_mm))))
@@ -106,6 +124,15 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         tb[removed] = 0.0
         gas = materials == GAS
         tb[gas] = np.minimum(tb[gas], 0.5)  # gas voxels are lumen by construction
+        # The partial-volume classes near the lumen.
+        cls = classes[box]
+        partial = (tb > 0.0) & (tb < 1.0)
+        cls[partial] = CLASS_AIR_TISSUE
+        cls[gas & (tb <= 0.0)] = CLASS_AIR
+        if m.has_tagging and tagged.any():
+            cls[band & partial & (hu > tissue_hu)] = CLASS_TISSUE_TAGGED
+        cls[tagged] = CLASS_TAGGED
+        cls[materials == AIR_TAGGED_LAYER] = CLASS_AIR_TAGGED
         # Rewrite the voxels whose reading changed: tagged, layer and the tissue/tagged band.
         values = np.rint(gas_hu + tb[near] * (tissue_hu - gas_hu))
         region = cleansed[box]
@@ -119,4 +146,5 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         lumen_mask,
         t,
         float(removed_count * voxel_ml),
+        classes,
     )

@@ -170,30 +170,25 @@ def estimate_tagging(
 ) -> tuple[float | None, float | None, np.ndarray]:
     """Tagged-material intensity and threshold from the bright regions touching the colon gas.
 
-    Returns ``(tagged_hu, tagged_threshold_hu, tagged_mask)``; the first two
-    are None and the mask empty when nothing bright enough touches the gas.
-    The mask holds the bright regions within about 4 mm of the colon gas;
-    bone, which does not touch the colon's gas, stays out.
+    Returns ``(tagged_hu, tagged_threshold_hu, seeds)``; the first two are
+    None and the mask empty when nothing bright enough lies within about
+    4 mm of the colon gas. Bone near the colon can pass here; the lumen step
+    keeps only bright regions under a gas level and refines the value on them.
     """
     margin = max(100.0, 5.0 * base.noise_sd)
-    reach = max(2, int(np.ceil(4.0 / min(spacing_mm))))
+    reach = np.maximum(2, np.ceil(4.0 / np.asarray(spacing_mm, dtype=float)).astype(int))
     near = dilate_box(colon_gas, reach) & ~colon_gas & body
-    bright = (hu > base.tissue_hu + margin) & body
-    seeds = bright & near
+    seeds = near & (hu > base.tissue_hu + margin)
     empty = np.zeros(hu.shape, dtype=bool)
     if seeds.sum() < 50:
         return None, None, empty
-    labels, n = ndimage.label(bright)
-    table = np.zeros(n + 1, dtype=bool)
-    table[np.unique(labels[seeds])] = True
-    table[0] = False
-    region = table[labels]
-    core = ndimage.binary_erosion(region, iterations=1)
-    values = hu[core] if core.sum() > 100 else hu[region]
-    peak = _mode(values)
+    # Within 4 mm of the level the fluid is already pure below its blurred top layer:
+    # the seeds' upper quarter gives its intensity (refined later on the whole fluid).
+    values = hu[seeds]
+    peak = float(np.median(values[values >= np.percentile(values, 75)]))
     if peak < base.tissue_hu + 1.5 * margin:
         return None, None, empty
-    return peak, 0.5 * (base.tissue_hu + peak), region
+    return peak, 0.5 * (base.tissue_hu + peak), seeds
 
 
 def pure_material_hu(hu: np.ndarray, region: np.ndarray) -> float:

@@ -64,7 +64,7 @@ def segment_colon(
     min_segment_ml : float
         Smallest gas component kept as a colon segment.
     edge_mm : float, optional
-        Target edge length of the wall meshes (default: the mean voxel spacing).
+        Target edge length of the wall meshes (default: the largest voxel spacing).
     surfaces : bool
         False stops after the topology cleanup (no meshes).
 

@@ -140,7 +140,7 @@ def extract_wall_surface(
     Parameters
     ----------
     edge_mm : float, optional
-        Target edge length of the isotropic remeshing; default: the mean voxel spacing.
+        Target edge length of the isotropic remeshing; default: the largest voxel spacing.
     smoothing_steps : int
         Taubin smoothing steps (lambda 0.5, mu -0.53) after remeshing.
     """
@@ -163,7 +163,7 @@ def extract_wall_surface(
     origin = np.array([s.start for s in box])
     verts = _project_to_level(verts - origin, tissue_fraction[box], 0.5) + origin
     spacing = np.array(volume.spacing_mm)
-    edge = float(edge_mm) if edge_mm is not None else float(spacing.mean())
+    edge = float(edge_mm) if edge_mm is not None else float(spacing.max())
     ms = pymeshlab.MeshSet()
     # pymeshlab works in millimetres of the grid frame (index times spacing), so lengths are physical.
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=(verts * spacing).astype(np.float64), face_matrix=faces.astype(np.int32)))

@@ -12,6 +12,11 @@ from conftest import shared_data
 from latticecad.pipeline import load_volume
 from latticecad.rendering import Volume
 from latticecad.segmentation import (
+    CLASS_AIR,
+    CLASS_AIR_TAGGED,
+    CLASS_AIR_TISSUE,
+    CLASS_TAGGED,
+    CLASS_TISSUE_TAGGED,
     GAS,
     TAGGED,
     NoColonFoundError,
@@ -102,6 +107,13 @@ def test_cleansing_removes_tagged_material_and_keeps_polyps(run, request):
     for polyp in phantom.truth.polyps:
         inside = masks.polyp_labels == polyp.id
         assert np.mean(t[inside] > 0.5) > 0.95, f"polyp {polyp.id} (submerged={polyp.submerged}) lost in cleansing"
+    # All five partial-volume classes appear, and each agrees with the tissue fraction.
+    classes = result.cleansing.classes
+    for code in (CLASS_AIR, CLASS_TAGGED, CLASS_AIR_TISSUE, CLASS_AIR_TAGGED, CLASS_TISSUE_TAGGED):
+        assert (classes == code).any(), code
+    assert np.all(t[classes == CLASS_AIR] == 0) and np.all(t[classes == CLASS_TAGGED] == 0)
+    mixed = (classes == CLASS_AIR_TISSUE) | (classes == CLASS_TISSUE_TAGGED)
+    assert np.all((t[mixed] > 0) & (t[mixed] < 1))
 
 
 def _tube_with_fluid_and_junction_polyp(seed: int = 0):
