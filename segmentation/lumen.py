@@ -99,7 +99,8 @@ def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
     section the mean distance to the wall is a third of the radius. A ball
     scores about 1.6, a colon segment 3 and more.
     """
-    step = 2 if local.size > 2_000_000 else 1  # a shape statistic: half resolution is plenty
+    # A shape statistic: a coarse grid of at most ~3 M voxels is plenty.
+    step = max(1, int(np.ceil((local.size / 3_000_000) ** (1 / 3))))
     mask = local[::step, ::step, ::step]
     sp = spacing_mm * step
     if mask.sum() < 10:
@@ -122,6 +123,53 @@ def _gravity(gas: np.ndarray, tagged: np.ndarray, reach: int) -> tuple[int, int]
     return best
 
 
+def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, materials):
+    """Keep the bright regions that lie under a gas level, refine their intensity, find the layer."""
+    gravity = _gravity(colon_gas, candidates, reach)
+    axis, sign = gravity
+    # Gas within `reach` voxels above each voxel (against gravity).
+    above = within_steps(colon_gas, axis, -sign, reach)
+    # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
+    # its level, under gas. Bone next to the colon has wall and fat above it instead.
+    top = candidates & ~within_steps(candidates, axis, -sign, 1)
+    top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
+    under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
+    keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
+    tagged = _select(blabels, keep) & candidates
+    for _ in range(2):
+        if not tagged.any():
+            break
+        # Refine the tagged intensity on the fluid itself (bone is out now), then the
+        # fluid with the refined threshold: the first estimate can sit low enough to
+        # take in the blurred edge of a submerged polyp.
+        refined = pure_material_hu(hu, tagged)
+        model = IntensityModel(model.gas_hu, model.tissue_hu, refined, model.gas_threshold_hu,
+                               0.5 * (model.tissue_hu + refined))
+        tagged &= hu > model.tagged_threshold_hu
+    if not tagged.any():
+        # Bright material next to the gas, but none of it under a fluid level (bone):
+        # the study has no tagging as far as the colon is concerned.
+        return IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None), gravity
+    materials[tagged] = TAGGED
+    # The air/tagged layer: between gas above and fluid below along gravity, with
+    # values between the two (it crosses the tissue range).
+    below = within_steps(tagged, axis, sign, reach)
+    layer = above & below & ~colon_gas & ~tagged & body
+    # T-junction guard: a layer voxel lies in a horizontal sheet; most of its
+    # neighbours across gravity are gas, fluid or layer too. A wall voxel where
+    # air, fluid and wall meet has wall beside it and stays tissue.
+    if layer.any():
+        lb = ndimage.find_objects(layer.astype(np.uint8))[0]
+        lb = tuple(slice(max(x.start - 1, 0), min(x.stop + 1, n)) for x, n in zip(lb, layer.shape))
+        lumenish = (layer[lb] | colon_gas[lb] | tagged[lb]).astype(np.uint8)
+        footprint = np.ones((3, 3, 3), dtype=np.uint8)
+        footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = 0
+        share = ndimage.convolve(lumenish, footprint, mode="nearest")
+        layer[lb] &= share >= 7  # of the 8 neighbours in the plane across gravity
+    materials[layer] = AIR_TAGGED_LAYER
+    return model, gravity
+
+
 def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base, spacing):
     """Tagged fluid and the air/tagged layer next to the colon gas: (model, gravity, materials)."""
     tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, spacing)
@@ -137,51 +185,14 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
         ids = np.unique(blabels[near & bright])
         candidates = _select(blabels, ids[ids > 0])
         if candidates.any():
+            # From here on everything lies within `reach` of the bright candidates: work in
+            # their box (views, so the results land in `materials`).
             cb = ndimage.find_objects(candidates.astype(np.uint8))[0]
             cb = tuple(slice(max(x.start - reach, 0), min(x.stop + reach, n)) for x, n in zip(cb, candidates.shape))
-            gravity = _gravity(colon_gas[cb], candidates[cb], reach)
-        axis, sign = gravity
-        # Gas within `reach` voxels above each voxel (against gravity).
-        above = within_steps(colon_gas, axis, -sign, reach)
-        # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
-        # its level, under gas. Bone next to the colon has wall and fat above it instead.
-        top = candidates & ~within_steps(candidates, axis, -sign, 1)
-        top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
-        under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
-        keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
-        tagged = _select(blabels, keep)
-        for _ in range(2):
-            if not tagged.any():
-                break
-            # Refine the tagged intensity on the fluid itself (bone is out now), then the
-            # fluid with the refined threshold: the first estimate can sit low enough to
-            # take in the blurred edge of a submerged polyp.
-            refined = pure_material_hu(hu, tagged)
-            model = IntensityModel(model.gas_hu, model.tissue_hu, refined, model.gas_threshold_hu,
-                                   0.5 * (model.tissue_hu + refined))
-            tagged &= hu > model.tagged_threshold_hu
-        materials[tagged] = TAGGED
-        if not tagged.any():
-            # Bright material next to the gas, but none of it under a fluid level (bone):
-            # the study has no tagging as far as the colon is concerned.
+            model, gravity = _fluid_in_box(hu[cb], body[cb], colon_gas[cb], candidates[cb], blabels[cb], ids, model,
+                                           reach, materials[cb])
+        else:
             model = IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None)
-        if tagged.any():
-            # The air/tagged layer: between gas above and fluid below along gravity, with
-            # values between the two (it crosses the tissue range).
-            below = within_steps(tagged, axis, sign, reach)
-            layer = above & below & ~colon_gas & ~tagged & body
-            # T-junction guard: a layer voxel lies in a horizontal sheet; most of its
-            # neighbours across gravity are gas, fluid or layer too. A wall voxel where
-            # air, fluid and wall meet has wall beside it and stays tissue.
-            if layer.any():
-                lb = ndimage.find_objects(layer.astype(np.uint8))[0]
-                lb = tuple(slice(max(x.start - 1, 0), min(x.stop + 1, n)) for x, n in zip(lb, layer.shape))
-                lumenish = (layer[lb] | colon_gas[lb] | tagged[lb]).astype(np.uint8)
-                footprint = np.ones((3, 3, 3), dtype=np.uint8)
-                footprint[tuple(slice(None) if a != axis else slice(0, 3, 2) for a in range(3))] = 0
-                share = ndimage.convolve(lumenish, footprint, mode="nearest")
-                layer[lb] &= share >= 7  # of the 8 neighbours in the plane across gravity
-            materials[layer] = AIR_TAGGED_LAYER
 
     return model, gravity, materials
 
