@@ -166,7 +166,7 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
 
 
 def estimate_tagging(
-    hu: np.ndarray, colon_gas: np.ndarray, body: np.ndarray, base: _GasTissue, spacing_mm
+    hu: np.ndarray, colon_gas: np.ndarray, body: np.ndarray, base: _GasTissue, spacing_mm, near: np.ndarray | None = None
 ) -> tuple[float | None, float | None, np.ndarray]:
     """Tagged-material intensity and threshold from the bright regions touching the colon gas.
 
@@ -176,8 +176,9 @@ def estimate_tagging(
     keeps only bright regions under a gas level and refines the value on them.
     """
     margin = max(100.0, 5.0 * base.noise_sd)
-    reach = np.maximum(2, np.ceil(4.0 / np.asarray(spacing_mm, dtype=float)).astype(int))
-    near = dilate_box(colon_gas, reach) & ~colon_gas & body
+    if near is None:
+        near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing_mm, dtype=float)).astype(int)))
+    near = near & ~colon_gas & body
     seeds = near & (hu > base.tissue_hu + margin)
     empty = np.zeros(hu.shape, dtype=bool)
     if seeds.sum() < 50:

@@ -172,7 +172,9 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, m
 
 def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base, spacing):
     """Tagged fluid and the air/tagged layer next to the colon gas: (model, gravity, materials)."""
-    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, spacing)
+    # One neighbourhood of the gas (about 4 mm) serves both the estimate and the fluid search.
+    near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing, dtype=float)).astype(int)))
+    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, spacing, near=near)
     model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)
     reach = max(2, int(np.ceil(3.0 / float(np.min(spacing)))))
     materials = np.zeros(hu.shape, dtype=np.uint8)
@@ -180,7 +182,6 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
     gravity = (1, 1)
     if model.has_tagging:
         bright = body & (hu > tagged_threshold)
-        near = dilate_box(colon_gas, reach)
         blabels, _ = ndimage.label(bright)
         ids = np.unique(blabels[near & bright])
         candidates = _select(blabels, ids[ids > 0])
@@ -253,7 +254,8 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     # Everything from here on happens next to the colon gas: work in its bounding box with a
     # margin deep enough for the fluid pools under it (4 cm).
     margin = np.ceil(40.0 / spacing).astype(int)
-    gas_box = ndimage.find_objects(colon_gas.astype(np.uint8))[0]
+    kept_boxes = [objects[i - 1] for i, _ in kept]
+    gas_box = tuple(slice(min(b[a].start for b in kept_boxes), max(b[a].stop for b in kept_boxes)) for a in range(3))
     box = tuple(slice(max(sl.start - m, 0), min(sl.stop + m, n)) for sl, m, n in zip(gas_box, margin, hu.shape))
     materials = np.zeros(hu.shape, dtype=np.uint8)
     model, gravity, materials[box] = _tag_and_layer(hu[box], body[box], colon_gas[box], base, spacing)
@@ -274,7 +276,8 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     materials[box][out_labels[box] == 0] = 0
     elong_of = dict(kept)
     segments = []
-    boxes = ndimage.find_objects(out_labels)
+    offset = [b.start for b in box]
+    boxes = [tuple(slice(x.start + o, x.stop + o) for x, o in zip(b, offset)) for b in ndimage.find_objects(out_labels[box])]
     for new, (old, sl) in enumerate(zip(good, boxes), start=1):
         sel = out_labels[sl] == new
         gas_ids = np.unique(labels[sl][sel & colon_gas[sl]])
