@@ -56,29 +56,26 @@ def is_simple_configuration(code: int) -> bool:
     if not obj:
         return False
     # One 26-connected object component.
-    seen = {obj[0]}
-    stack = [obj[0]]
-    while stack:
-        i = stack.pop()
-        for j in _ADJ26[i]:
-            if code >> j & 1 and j not in seen:
-                seen.add(j)
-                stack.append(j)
-    if len(seen) != len(obj):
+    if len(_flood(obj[0], _ADJ26, lambda j: code >> j & 1)) != len(obj):
         return False
     # One 6-connected background component (in N18) among those touching the 6-neighbours.
     bg6 = [i for i in _N6 if not code >> i & 1]
     if not bg6:
         return False
-    seen = {bg6[0]}
-    stack = [bg6[0]]
+    seen = _flood(bg6[0], _ADJ6_IN18, lambda j: not code >> j & 1)
+    return all(i in seen for i in bg6)
+
+
+def _flood(start: int, adjacency, member) -> set[int]:
+    """Neighbour positions reachable from ``start`` through positions where ``member`` holds."""
+    seen = {start}
+    stack = [start]
     while stack:
-        i = stack.pop()
-        for j in _ADJ6_IN18[i]:
-            if not code >> j & 1 and j not in seen:
+        for j in adjacency[stack.pop()]:
+            if j not in seen and member(j):
                 seen.add(j)
                 stack.append(j)
-    return all(i in seen for i in bg6)
+    return seen
 
 
 def _structure(connectivity: int) -> np.ndarray:
