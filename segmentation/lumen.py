@@ -208,8 +208,9 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     min_segment_ml : float
         Gas components smaller than this are dropped (and reported).
     min_elongation : float
-        Gas components less elongated than this (principal extent over
-        thickness) are taken for the stomach or other non-tubular gas.
+        Gas components less elongated than this (length over diameter of
+        the tube of the same volume and thickness; a ball scores about 1.6)
+        are taken for the stomach or other non-tubular gas.
 
     Raises
     ------

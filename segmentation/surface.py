@@ -48,7 +48,7 @@ class ColonSurface:
         The lumen segment.
     vertices_lps_mm : (n, 3) float64
     faces : (m, 3) int32
-        Counter-clockwise seen from the lumen.
+        Counter-clockwise seen from the lumen: normals point into the lumen.
     boundary_loops : tuple of (k,) int arrays
         The two cut loops, the one nearer the rectal end (more inferior) first.
     end_points_lps_mm : (2, 3) float64
@@ -190,9 +190,8 @@ def extract_wall_surface(
     v = m.vertex_matrix() / spacing
     f = m.face_matrix().astype(np.int32)
     _check_closed_manifold(v * spacing, f, label)
-    # Orient the faces counter-clockwise seen from the lumen (normals into the lumen).
-    f = _orient_towards(v, f, seg_centroid=np.argwhere(mask[box]).mean(0) + [s.start for s in box])
-    return _to_lps(volume, v), f
+    lps = _to_lps(volume, v)
+    return lps, _normals_into_lumen(lps, f)
 
 
 def _project_to_level(verts: np.ndarray, field: np.ndarray, level: float, reach: float = 1.0) -> np.ndarray:
@@ -234,12 +233,14 @@ def _check_closed_manifold(v_mm: np.ndarray, f: np.ndarray, label: int) -> None:
         raise SurfaceError(f"segment {label}: manifold3d rejects the closed wall surface ({status})")
 
 
-def _orient_towards(v: np.ndarray, f: np.ndarray, seg_centroid: np.ndarray) -> np.ndarray:
-    # Signed volume: positive when faces are counter-clockwise seen from outside.
+def _normals_into_lumen(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Faces of a closed surface around the lumen, counter-clockwise seen from the lumen.
+
+    In patient coordinates (a right-handed frame) a positive signed volume
+    means outward normals; the wall's normals should point into the lumen.
+    """
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     signed = np.einsum("ij,ij->i", a, np.cross(b, c)).sum()
-    # marching_cubes on the lumen field gives normals pointing out of the lumen already
-    # (towards decreasing field); we want them into the lumen, i.e. inward: flip if outward.
     return f[:, ::-1].copy() if signed > 0 else f
 
 

@@ -215,6 +215,13 @@ def test_wall_surfaces_are_cylinders_on_the_true_wall(run, request):
         assert topo == {"components": 1, "euler": 0, "boundary_loops": 2, "genus": 0,
                         "edge_manifold": True, "vertex_manifold": True}
         assert len(surface.boundary_loops) == 2
+        # Faces are counter-clockwise seen from the lumen: a step along each normal enters it.
+        v, f = surface.vertices_lps_mm, surface.faces
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        normal = np.cross(b - a, c - a)
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        step = np.rint(phantom.volume.lps_to_index((a + b + c) / 3 + 0.8 * normal)).astype(int)
+        assert np.mean(result.labels[step[:, 0], step[:, 1], step[:, 2]] == surface.label) > 0.95
         assert surface.end_points_lps_mm[0][2] <= surface.end_points_lps_mm[1][2]  # rectal (inferior) end first
         d, _ = truth.query(surface.vertices_lps_mm)
         stool = phantom.truth.masks.mimic_labels > 0
