@@ -157,8 +157,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     overview = save_png(result.image, out / "overview.png")
     print(f"overview rendering (ct-bone, shaded, 512x512 on {result.stats['device']}): {overview}")
     print(f"render: {result.render_seconds:.3f} s")
-    print("The CAD stages (segmentation, flattening, biopsy rendering, detection) are not built yet; "
-          "this demo covers DICOM I/O, the phantoms and the rendering core.")
+
+    from latticecad.segmentation import mesh_topology, segment_colon
+
+    seg = segment_colon(v)
+    stool = truth.masks.mimic_labels > 0
+    ours, true_lumen = seg.cleansing.lumen & ~stool, truth.masks.lumen & ~stool
+    dice = 2 * (ours & true_lumen).sum() / max(ours.sum() + true_lumen.sum(), 1)
+    print(f"segmentation ({sum(seg.seconds.values()):.1f} s): {len(seg.lumen.segments)} lumen segment(s), "
+          f"lumen Dice {dice:.4f} against the truth, {seg.cleansing.tagged_removed_ml:.1f} ml of tagged fluid cleansed "
+          f"(tagging {seg.lumen.model.tagged_hu or 0:.0f} HU estimated)")
+    for surface in seg.surfaces:
+        topo = mesh_topology(surface.vertices_lps_mm, surface.faces)
+        print(f"  wall of segment {surface.label}: {len(surface.faces)} faces, genus {topo['genus']}, "
+              f"{topo['boundary_loops']} boundary loops (a cylinder, ready for flattening)")
+    for label, message in seg.surface_errors:
+        print(f"  segment {label}: no wall surface ({message})")
+    print("The later CAD stages (flattening, biopsy rendering, detection) are not built yet.")
     return 0 if same else 1
 
 

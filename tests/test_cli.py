@@ -49,6 +49,7 @@ def test_demo_round_trips_the_builtin_study(tmp_path, capsys):
     assert "polyp 1:" in out
     assert re.search(r"^render: \d+\.\d{3} s", out, re.MULTILINE)
     assert _read_png(tmp_path / "d" / "overview.png").shape == (512, 512, 3)
+    assert re.search(r"lumen Dice 0\.9\d+", out) and "genus 0, 2 boundary loops" in out
 
 
 def test_version_and_help(capsys):
