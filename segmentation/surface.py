@@ -270,9 +270,9 @@ def open_segment_ends(
     spacing = np.array(volume.spacing_mm)
     factor = max(1, int(round(2.0 / spacing.min())))
     box = _crop(mask, factor)
+    # Every factor-th voxel; a closing mends the gaps subsampling leaves at thin places.
     coarse = mask[box][::factor, ::factor, ::factor]
-    # Block "any": a coarse voxel is lumen when its sample is; fill gaps from subsampling.
-    coarse = ndimage.binary_closing(coarse) & ndimage.binary_dilation(coarse)
+    coarse |= ndimage.binary_closing(coarse)
     labels_c, n = ndimage.label(coarse)
     if n > 1:
         coarse = labels_c == (np.argmax(np.bincount(labels_c.ravel())[1:]) + 1)
