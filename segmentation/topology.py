@@ -114,13 +114,19 @@ def euler_characteristic(mask: np.ndarray, connectivity: int = 6) -> int:
 
 @dataclass(frozen=True)
 class TopologyReport:
-    """What the cleanup did to one segment."""
+    """What the cleanup did to one segment.
+
+    ``handle_cut_voxels`` left the lumen (cuts across lumen handles, such as
+    the hole of a fenestrated fold); ``bridge_removed_voxels`` joined it
+    (cuts through tissue bridges across the lumen, such as touching folds).
+    """
 
     label: int
     euler_before: int
     euler_after: int
     cavities_filled_voxels: int
     handle_cut_voxels: int
+    bridge_removed_voxels: int = 0
 
 
 def _neighbour_codes(obj_flat: np.ndarray, idx: np.ndarray, strides: np.ndarray) -> np.ndarray:
@@ -167,16 +173,20 @@ def _ball_core(target: np.ndarray, depth: np.ndarray, connectivity: int) -> np.n
     return None
 
 
-def _grow_ball(target: np.ndarray, depth: np.ndarray, connectivity: int, levels: int = 24) -> np.ndarray:
-    """The largest set of ``target`` voxels reachable from a ball by simple additions, deepest first.
+def _grow_ball(
+    target: np.ndarray, depth: np.ndarray, connectivity: int, levels: int = 24, start: np.ndarray | None = None
+) -> np.ndarray:
+    """The largest set of ``target`` voxels reachable by simple additions, deepest first.
 
-    ``target`` must be padded by one voxel of background on every side.
+    The growth starts from ``start`` when given (its topology is kept), else
+    from a deep core that is a ball. Outside ``start`` the array must have a
+    layer of non-target voxels on every side.
     """
     shape = target.shape
     strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
     tgt = target.ravel()
     dep = depth.ravel()
-    core = _ball_core(target, depth, connectivity)
+    core = start if start is not None else _ball_core(target, depth, connectivity)
     if core is None:
         obj = np.zeros(target.size, dtype=bool)
         obj[int(np.argmax(np.where(tgt, dep, 0)))] = True
@@ -272,9 +282,60 @@ def clean_topology(
         depth = _depth(filled, np.asarray(spacing_mm, dtype=float))
         ball = _grow_ball(filled, depth, connectivity)
         cut = int(np.count_nonzero(filled & ~ball))
+        bridges = 0
+        if cut > BRIDGE_CHECK_VOXELS:
+            # A large cut may be the lumen side of a tissue bridge (touching folds): removing
+            # the bridge instead is the smaller change. Try the tissue side and keep the smaller.
+            alternative = _cut_tissue_bridges(filled, others, connectivity)
+            if alternative is not None and np.count_nonzero(alternative & ~filled) < cut:
+                bridges = int(np.count_nonzero(alternative & ~filled))
+                ball, cut = alternative, 0
         after = euler_characteristic(ball, connectivity)
         core = ball[1:-1, 1:-1, 1:-1]
         region = out[box]
         region[core] = label
-        reports.append(TopologyReport(label, before, after, cavities, cut))
+        reports.append(TopologyReport(label, before, after, cavities, cut, bridges))
     return out, tuple(reports)
+
+
+#: Cuts across the lumen smaller than this are taken as they are (they are as thin as
+#: cuts get); larger ones are compared with removing tissue bridges instead.
+BRIDGE_CHECK_VOXELS = 20
+#: How far from the lumen (voxels) tissue may be opened to cut a bridge.
+BRIDGE_BAND_VOXELS = 3
+
+
+def _cut_tissue_bridges(lumen: np.ndarray, others: np.ndarray, connectivity: int) -> np.ndarray | None:
+    """The lumen plus the thinnest cuts through tissue bridges, or None if that does not give a ball.
+
+    The tissue (the dual object, with the other connectivity) is regrown by
+    simple points from everything farther than a few voxels from the lumen,
+    farthest first; the band voxels it cannot reach without closing a loop
+    are the cuts through the bridges, and join the lumen.
+    """
+    # Room for the band and one more layer around it, so the growth never meets the edge.
+    pad = BRIDGE_BAND_VOXELS + 1
+    lumen = np.pad(lumen, pad)
+    others = np.pad(others, pad)
+    tissue = ~lumen
+    rings = [lumen]
+    for _ in range(BRIDGE_BAND_VOXELS):
+        rings.append(ndimage.binary_dilation(rings[-1]))
+    band = rings[-1] & tissue & ~others
+    if not band.any():
+        return None
+    # Depth in the band: 1 next to the lumen, growing outwards (farthest first).
+    depth = np.zeros(lumen.shape, dtype=np.uint16)
+    for k in range(BRIDGE_BAND_VOXELS, 0, -1):
+        depth[rings[k] & ~rings[k - 1] & band] = BRIDGE_BAND_VOXELS + 1 - k
+    depth[tissue & ~band] = BRIDGE_BAND_VOXELS + 2
+    tissue_conn = 26 if connectivity == 6 else 6
+    grown = _grow_ball(tissue, depth, tissue_conn, levels=BRIDGE_BAND_VOXELS + 1, start=tissue & ~band)
+    result = lumen | (band & ~grown)
+    if euler_characteristic(result, connectivity) != 1 or _cavities(result, connectivity).any():
+        return None
+    inner = np.zeros(result.shape, dtype=bool)
+    inner[pad:-pad, pad:-pad, pad:-pad] = True
+    if (result & ~lumen & ~inner).any():
+        return None  # a cut would fall outside the crop: keep the lumen-side cut instead
+    return result[pad:-pad, pad:-pad, pad:-pad]

@@ -280,3 +280,16 @@ def test_real_abdomen_without_insufflation_does_not_crash():
         # Every segment has a cylinder, or a stated reason why not.
         assert len(result.surfaces) + len(result.surface_errors) == len(result.lumen.segments)
         assert all("segment" in message for _, message in result.surface_errors)
+
+
+def test_a_tissue_bridge_across_the_lumen_is_removed_not_cut_around():
+    """Touching folds: a thin tissue rod across a tube is a handle; removing the rod is the least change."""
+    z, y, x = np.indices((30, 30, 60))
+    tube = (np.hypot(z - 15, y - 15) < 9) & (x > 3) & (x < 56)
+    rod = (np.hypot(z - 15, x - 30) <= 1.0) & tube  # along y, through the middle of the lumen
+    lumen = (tube & ~rod).astype(np.int32)
+    assert euler_characteristic(lumen > 0) == 0  # the rod makes a handle
+    cleaned, (rep,) = clean_topology(lumen)
+    assert rep.euler_after == 1 and euler_characteristic(cleaned > 0) == 1
+    assert rep.handle_cut_voxels == 0 and 0 < rep.bridge_removed_voxels <= rod.sum()
+    assert np.all(cleaned[tube & ~rod] == 1)  # nothing of the lumen was cut away
