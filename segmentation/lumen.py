@@ -232,8 +232,7 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
             continue
         local = labels[sl] == i
         ml = np.count_nonzero(local) * voxel_ml
-        coords = np.argwhere(local) + [s.start for s in sl]
-        centroid = tuple(volume.index_to_lps(coords.mean(0)).tolist())
+        centroid = tuple(volume.index_to_lps(np.array(ndimage.center_of_mass(local)) + [s.start for s in sl]).tolist())
         if ml < min_segment_ml:
             dropped.append(DroppedGas(f"smaller than {min_segment_ml:g} ml", ml, centroid))
             continue

@@ -6,8 +6,8 @@ For each (topologically cleaned) lumen segment:
    with the cleaned labels imposed (cut handle voxels count as tissue,
    filled cavities as lumen), in physical spacing;
 2. repair and improvement with pymeshlab: duplicate and degenerate
-   elements, non-manifold edges and vertices, small pieces, isotropic
-   remeshing to about the voxel size, and a few steps of Taubin smoothing
+   elements (and non-manifold elements and small pieces, should marching
+   cubes ever leave any), isotropic remeshing to about the voxel size, and a few steps of Taubin smoothing
    (which does not shrink polyps the way Laplacian smoothing does); the
    closed surface is checked to be a genus-0 manifold (manifold3d);
 3. the two ends of the segment, found as the two geodesically farthest
@@ -170,9 +170,14 @@ def extract_wall_surface(
     ms.meshing_remove_duplicate_vertices()
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
-    ms.meshing_repair_non_manifold_edges()
-    ms.meshing_repair_non_manifold_vertices()
-    ms.meshing_remove_connected_component_by_diameter(mincomponentdiag=pymeshlab.PercentageValue(10))
+    # Marching cubes on one cleaned binary component gives one closed manifold piece; repair
+    # only if the mesh says otherwise (the checks below reject what repair cannot fix).
+    first = ms.get_topological_measures()
+    if not first["is_mesh_two_manifold"]:
+        ms.meshing_repair_non_manifold_edges()
+        ms.meshing_repair_non_manifold_vertices()
+    if first["connected_components_number"] > 1:
+        ms.meshing_remove_connected_component_by_diameter(mincomponentdiag=pymeshlab.PercentageValue(10))
     # One pass of split/collapse/flip/relax: enough to even out marching-cubes slivers (more
     # passes cost seconds per 100k faces and change little).
     ms.meshing_isotropic_explicit_remeshing(iterations=1, targetlen=pymeshlab.PureValue(edge), checksurfdist=False)
