@@ -63,9 +63,10 @@ class CleansingResult:
     tagged_removed_ml : float
         Volume of tagged material and air/tagged layer turned into gas.
     classes : (Z, Y, X) uint8
-        Per voxel near the lumen: ``CLASS_AIR``, ``CLASS_TAGGED``,
-        ``CLASS_AIR_TISSUE``, ``CLASS_AIR_TAGGED``, ``CLASS_TISSUE_TAGGED``;
-        ``CLASS_TISSUE`` elsewhere.
+        ``CLASS_AIR`` (the gas), ``CLASS_TAGGED``, ``CLASS_AIR_TAGGED`` (the
+        layer at the fluid level), and on the lumen's one-voxel rim the
+        mixtures ``CLASS_AIR_TISSUE`` and ``CLASS_TISSUE_TAGGED``;
+        ``CLASS_TISSUE`` everywhere else.
     """
 
     volume: Volume
@@ -124,13 +125,17 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         tb[removed] = 0.0
         gas = materials == GAS
         tb[gas] = np.minimum(tb[gas], 0.5)  # gas voxels are lumen by construction
-        # The partial-volume classes near the lumen.
+        # The partial-volume classes: gas is air; mixtures live on the lumen's one-voxel rim
+        # (deeper in, a value off the class mean is noise, or fat, not a mixture).
         cls = classes[box]
+        inside = lumen.labels[box] > 0
+        rim = dilate_box(inside, 1) & ~(~dilate_box(~inside, 1))
         partial = (tb > 0.0) & (tb < 1.0)
-        cls[partial] = CLASS_AIR_TISSUE
-        cls[gas & (tb <= 0.0)] = CLASS_AIR
+        cls[gas] = CLASS_AIR
+        cls[rim & partial & ~gas] = CLASS_AIR_TISSUE
+        cls[rim & partial & gas & (tb > 0.25)] = CLASS_AIR_TISSUE
         if m.has_tagging and tagged.any():
-            cls[band & partial & (hu > tissue_hu)] = CLASS_TISSUE_TAGGED
+            cls[rim & band & partial & (hu > tissue_hu)] = CLASS_TISSUE_TAGGED
         cls[tagged] = CLASS_TAGGED
         cls[materials == AIR_TAGGED_LAYER] = CLASS_AIR_TAGGED
         # Rewrite the voxels whose reading changed: tagged, layer and the tissue/tagged band.

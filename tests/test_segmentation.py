@@ -111,9 +111,13 @@ def test_cleansing_removes_tagged_material_and_keeps_polyps(run, request):
     classes = result.cleansing.classes
     for code in (CLASS_AIR, CLASS_TAGGED, CLASS_AIR_TISSUE, CLASS_AIR_TAGGED, CLASS_TISSUE_TAGGED):
         assert (classes == code).any(), code
-    assert np.all(t[classes == CLASS_AIR] == 0) and np.all(t[classes == CLASS_TAGGED] == 0)
+    assert np.all(t[classes == CLASS_AIR] <= 0.5) and np.all(t[classes == CLASS_TAGGED] == 0)
+    assert np.median(t[classes == CLASS_AIR]) < 0.05  # gas is gas; the rim holds the mixtures
     mixed = (classes == CLASS_AIR_TISSUE) | (classes == CLASS_TISSUE_TAGGED)
     assert np.all((t[mixed] > 0) & (t[mixed] < 1))
+    cube = np.ones((3, 3, 3), dtype=bool)
+    rim = ndimage.binary_dilation(result.cleansing.lumen, cube) & ~ndimage.binary_erosion(result.cleansing.lumen, cube)
+    assert np.all(rim[mixed])
 
 
 def _tube_with_fluid_and_junction_polyp(seed: int = 0):
