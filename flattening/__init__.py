@@ -1,7 +1,8 @@
-"""Flattening stage: centre line, camera registration and conformal flattening (Ricci flow).
+"""Flattening: the colon centre line and cameras, and conformal flattening (ch. 5.1-5.2).
 
-Builds on :mod:`latticecad.rendering`. Its functions arrive with the flattening
-issue; the package exists now so that the import root is complete.
+So far: the centre line (:func:`extract_centreline`); the Ricci-flow flattening follows.
 """
 
-__all__: list[str] = []
+from .centreline import CentreLine, CentreLineError, extract_centreline
+
+__all__ = ["CentreLine", "CentreLineError", "extract_centreline"]
