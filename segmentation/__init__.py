@@ -13,7 +13,8 @@ from .cleansing import (
     CleansingResult,
     cleanse,
 )
-from .intensity import IntensityModel, NoColonFoundError, SegmentationError, estimate_intensity_model
+from .ends import SegmentEnds, find_segment_ends
+from .intensity import IntensityModel, NoColonFoundError, SegmentationError
 from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, DroppedGas, LumenResult, LumenSegment, find_colon_lumen
 from .pipeline import SegmentationResult, segment_colon
 from .surface import ColonSurface, SurfaceError, boundary_loops, extract_wall_surface, mesh_topology, open_segment_ends
@@ -36,6 +37,7 @@ __all__ = [
     "LumenSegment",
     "NoColonFoundError",
     "SegmentationError",
+    "SegmentEnds",
     "SegmentationResult",
     "SurfaceError",
     "TAGGED",
@@ -43,9 +45,9 @@ __all__ = [
     "boundary_loops",
     "clean_topology",
     "cleanse",
-    "estimate_intensity_model",
     "euler_characteristic",
     "extract_wall_surface",
+    "find_segment_ends",
     "find_colon_lumen",
     "is_simple_configuration",
     "mesh_topology",

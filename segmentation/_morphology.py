@@ -29,3 +29,11 @@ def within_steps(mask: np.ndarray, axis: int, direction: int, reach: int) -> np.
         dst[axis], src[axis] = slice(1, n), slice(0, n - 1)
     out[tuple(dst)] = window[tuple(src)] > 0
     return out
+
+
+def select_labels(labels: np.ndarray, ids) -> np.ndarray:
+    """Mask of the voxels whose label is in ``ids`` (0 never is); a lookup table, much faster than np.isin."""
+    table = np.zeros(int(labels.max()) + 1, dtype=bool)
+    ids = np.asarray(ids, dtype=np.int64).ravel()
+    table[ids[(ids > 0) & (ids < table.size)]] = True
+    return table[labels]

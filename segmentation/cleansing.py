@@ -106,10 +106,11 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         cleansed = np.clip(np.rint(data), -32768, 32767).astype(np.int16)
     removed_count = 0
     classes = np.zeros(data.shape, dtype=np.uint8)
-    if (lumen.labels > 0).any():
+    lumen_mask = lumen.labels > 0
+    if lumen_mask.any():
         # Everything else happens next to the lumen: work in its box.
         reach = max(1, int(np.ceil(reach_mm / min(volume.spacing_mm))))
-        box = ndimage.find_objects((lumen.labels > 0).astype(np.uint8))[0]
+        box = ndimage.find_objects(lumen_mask.astype(np.uint8))[0]
         box = tuple(slice(max(b.start - reach - 1, 0), min(b.stop + reach + 1, n)) for b, n in zip(box, data.shape))
         hu = data[box].astype(np.float32)
         materials = lumen.materials[box]
@@ -128,7 +129,7 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         # The partial-volume classes: gas is air; mixtures live on the lumen's one-voxel rim
         # (deeper in, a value off the class mean is noise, or fat, not a mixture).
         cls = classes[box]
-        inside = lumen.labels[box] > 0
+        inside = lumen_mask[box]
         rim = dilate_box(inside, 1) & ~(~dilate_box(~inside, 1))
         partial = (tb > 0.0) & (tb < 1.0)
         cls[gas] = CLASS_AIR
@@ -144,7 +145,6 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
         region[near] = np.clip(values, -32768, 32767).astype(np.int16)
         removed_count = int(np.count_nonzero(removed))
     out = cleansed
-    lumen_mask = lumen.labels > 0
     voxel_ml = float(np.prod(volume.spacing_mm)) / 1000.0
     return CleansingResult(
         Volume(out, volume.spacing_mm, volume.origin_lps_mm, volume.direction),

@@ -16,7 +16,7 @@ from skimage.filters import threshold_otsu
 
 from latticecad.rendering import LatticeCADError, Volume
 
-from ._morphology import dilate_box
+from ._morphology import dilate_box, select_labels
 
 __all__ = [
     "SegmentationError",
@@ -24,7 +24,6 @@ __all__ = [
     "IntensityModel",
     "check_ct_volume",
     "body_mask",
-    "estimate_intensity_model",
 ]
 
 
@@ -101,11 +100,8 @@ def body_mask(hu: np.ndarray, gas_threshold_hu: float) -> np.ndarray:
     seeds[:, 0, :] = seeds[:, -1, :] = True
     seeds[:, :, 0] = seeds[:, :, -1] = True
     seeds &= coarse
-    labels, n = ndimage.label(coarse)
-    table = np.zeros(n + 1, dtype=bool)
-    table[np.unique(labels[seeds])] = True
-    table[0] = False
-    outside = table[labels]
+    labels, _ = ndimage.label(coarse)
+    outside = select_labels(labels, np.unique(labels[seeds]))
     for axis in range(3):
         outside = np.repeat(outside, 2, axis=axis)
     outside = outside[: air.shape[0], : air.shape[1], : air.shape[2]]
@@ -201,11 +197,3 @@ def pure_material_hu(hu: np.ndarray, region: np.ndarray) -> float:
     core = ndimage.binary_erosion(region, iterations=1)
     values = hu[core] if core.sum() > 100 else hu[region]
     return float(np.median(values[values >= np.percentile(values, 75)]))
-
-
-def estimate_intensity_model(volume: Volume, colon_gas: np.ndarray | None = None) -> IntensityModel:
-    """The study's intensity model; tagging is looked for next to ``colon_gas`` (default: all body gas)."""
-    base, body, hu = estimate_gas_and_tissue(volume)
-    gas = colon_gas if colon_gas is not None else body & (hu < base.gas_threshold_hu)
-    tagged_hu, tagged_threshold, _ = estimate_tagging(hu, gas, body, base, volume.spacing_mm)
-    return IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)

@@ -18,7 +18,7 @@ from scipy import ndimage
 
 from latticecad.rendering import Volume
 
-from ._morphology import dilate_box, within_steps
+from ._morphology import dilate_box, select_labels, within_steps
 from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
 
 __all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "LumenResult", "find_colon_lumen"]
@@ -84,14 +84,6 @@ class LumenResult:
         return self.labels > 0
 
 
-def _select(labels: np.ndarray, ids) -> np.ndarray:
-    """Mask of the voxels whose label is in ``ids`` (a lookup table: much faster than np.isin)."""
-    table = np.zeros(int(labels.max()) + 1, dtype=bool)
-    ids = np.asarray(ids, dtype=np.int64)
-    table[ids[(ids > 0) & (ids < table.size)]] = True
-    return table[labels]
-
-
 def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
     """Length over diameter of the tube that has this component's volume and thickness.
 
@@ -135,7 +127,7 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, m
     top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
     under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
     keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
-    tagged = _select(blabels, keep) & candidates
+    tagged = select_labels(blabels, keep) & candidates
     for _ in range(2):
         if not tagged.any():
             break
@@ -184,7 +176,7 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
         bright = body & (hu > tagged_threshold)
         blabels, _ = ndimage.label(bright)
         ids = np.unique(blabels[near & bright])
-        candidates = _select(blabels, ids[ids > 0])
+        candidates = select_labels(blabels, ids[ids > 0])
         if candidates.any():
             # From here on everything lies within `reach` of the bright candidates: work in
             # their box (views, so the results land in `materials`).
@@ -249,7 +241,7 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     if not kept:
         why = "; ".join(f"{d.volume_ml:.1f} ml: {d.reason}" for d in sorted(dropped, key=lambda d: -d.volume_ml)[:5])
         raise NoColonFoundError(f"no distended colon found: no gas component passes ({why or 'no gas in the body'})")
-    colon_gas = _select(labels, [i for i, _ in kept])
+    colon_gas = select_labels(labels, [i for i, _ in kept])
 
     # Everything from here on happens next to the colon gas: work in its bounding box with a
     # margin deep enough for the fluid pools under it (4 cm).

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from skimage.graph import MCP_Geometric
 from skimage.measure import marching_cubes
 
 from latticecad.rendering import Volume
 
+from .ends import find_segment_ends
 from .intensity import SegmentationError
 
 __all__ = ["SurfaceError", "ColonSurface", "extract_wall_surface", "open_segment_ends", "boundary_loops", "mesh_topology"]
@@ -71,15 +71,17 @@ def _edge_keys(edges: np.ndarray) -> np.ndarray:
     return lo * (int(hi.max(initial=0)) + 1) + hi
 
 
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """The boundary cycles of a triangle mesh (edges used by exactly one face), as vertex lists."""
+def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Directed edges of the faces, how many faces use each one's undirected edge, and the edge count."""
     f = np.asarray(faces, dtype=np.int64)
     edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = _edge_keys(edges)
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    border = edges[counts[inverse] == 1]
+    unique, inverse, counts = np.unique(_edge_keys(edges), return_inverse=True, return_counts=True)
+    return edges, counts[inverse], int(unique.size)
+
+
+def _loops(edges: np.ndarray, uses: np.ndarray) -> list[np.ndarray]:
     nxt = {}
-    for a, b in border:
+    for a, b in edges[uses == 1]:
         if a in nxt:  # a vertex with two outgoing border edges: not a simple boundary
             raise SurfaceError(f"boundary vertex {a} is non-manifold")
         nxt[int(a)] = int(b)
@@ -100,31 +102,38 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
-def mesh_topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
-    """Components, Euler characteristic, boundary loops, genus and manifoldness of a mesh."""
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The boundary cycles of a triangle mesh (edges used by exactly one face), as vertex lists."""
+    edges, uses, _ = _edges(faces)
+    return _loops(edges, uses)
+
+
+def _topology(faces: np.ndarray) -> tuple[dict, list[np.ndarray]]:
     import igl
 
     f = np.asarray(faces, dtype=np.int64)
     used = np.unique(f)
-    n_edges = np.unique(_edge_keys(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]))).size
+    edges, uses, n_edges = _edges(f)
     chi = int(used.size - n_edges + len(f))
-    loops = boundary_loops(f)
+    loops = _loops(edges, uses)
     n_comp = int(np.unique(igl.vertex_components(f.astype(np.int32))[used]).size) if len(f) else 0
     genus = (2 * n_comp - chi - len(loops)) // 2
     edge_manifold = bool(igl.is_edge_manifold(f.astype(np.int32)))
     vm = igl.is_vertex_manifold(f.astype(np.int32))
     vertex_manifold = bool(np.all(vm[0] if isinstance(vm, tuple) else vm))
-    return {"components": n_comp, "euler": chi, "boundary_loops": len(loops), "genus": int(genus),
+    topo = {"components": n_comp, "euler": chi, "boundary_loops": len(loops), "genus": int(genus),
             "edge_manifold": edge_manifold, "vertex_manifold": vertex_manifold}
+    return topo, loops
+
+
+def mesh_topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """Components, Euler characteristic, boundary loops, genus and manifoldness of a mesh."""
+    return _topology(faces)[0]
 
 
 def _crop(mask: np.ndarray, margin: int) -> tuple[slice, ...]:
     sl = ndimage.find_objects(mask.astype(np.uint8))[0]
     return tuple(slice(max(s.start - margin, 0), min(s.stop + margin, n)) for s, n in zip(sl, mask.shape))
-
-
-def _to_lps(volume: Volume, verts_zyx_vox: np.ndarray) -> np.ndarray:
-    return volume.index_to_lps(verts_zyx_vox)
 
 
 def extract_wall_surface(
@@ -195,7 +204,7 @@ def extract_wall_surface(
     v = m.vertex_matrix() / spacing
     f = m.face_matrix().astype(np.int32)
     _check_closed_manifold(v * spacing, f, label)
-    lps = _to_lps(volume, v)
+    lps = volume.index_to_lps(v)
     return lps, _normals_into_lumen(lps, f)
 
 
@@ -249,13 +258,6 @@ def _normals_into_lumen(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return f[:, ::-1].copy() if signed > 0 else f
 
 
-def _geodesic(mask: np.ndarray, start: tuple[int, ...], sampling: np.ndarray) -> np.ndarray:
-    costs = np.where(mask, 1.0, np.inf)
-    mcp = MCP_Geometric(costs, sampling=tuple(sampling))
-    dist, _ = mcp.find_costs([start])
-    return dist
-
-
 def open_segment_ends(
     volume: Volume,
     labels: np.ndarray,
@@ -267,45 +269,29 @@ def open_segment_ends(
     """Cut the two ends off a closed segment surface, leaving a cylinder with two boundary loops.
 
     The ends are the two geodesically farthest points of the segment's lumen
-    (a double sweep on a grid of about 2 mm); each cap is the part of the
+    (:func:`~.ends.find_segment_ends`); each cap is the part of the
     surface within ``cut_mm`` of its end along the lumen (default: the
     lumen's largest inscribed radius near that end, at least 4 mm).
     """
-    mask = labels == label
-    spacing = np.array(volume.spacing_mm)
-    factor = max(1, int(round(2.0 / spacing.min())))
-    box = _crop(mask, factor)
-    # Every factor-th voxel; a closing mends the gaps subsampling leaves at thin places.
-    coarse = mask[box][::factor, ::factor, ::factor]
-    coarse |= ndimage.binary_closing(coarse)
-    labels_c, n = ndimage.label(coarse)
-    if n > 1:
-        coarse = labels_c == (np.argmax(np.bincount(labels_c.ravel())[1:]) + 1)
-    csp = spacing * factor
-    depth = ndimage.distance_transform_edt(coarse, sampling=csp)
-    start = np.unravel_index(int(np.argmax(depth)), coarse.shape)
-    d0 = _geodesic(coarse, start, csp)
-    a = np.unravel_index(int(np.argmax(np.where(np.isfinite(d0), d0, -1))), coarse.shape)
-    da = _geodesic(coarse, a, csp)
-    b = np.unravel_index(int(np.argmax(np.where(np.isfinite(da), da, -1))), coarse.shape)
-    db = _geodesic(coarse, b, csp)
+    try:
+        found = find_segment_ends(volume, labels, label)
+    except SegmentationError as exc:
+        raise SurfaceError(str(exc)) from exc
+    coarse, csp, depth = found.mask, found.spacing_mm, found.depth_mm
+    (a, b), da, db = found.ends, found.from_a_mm, found.from_b_mm
 
     # Geodesic distances at the vertices: from the nearest coarse lumen voxel.
-    origin = np.array([s.start for s in box])
     vz = volume.lps_to_index(vertices_lps_mm)
-    cidx = np.clip(np.rint((vz - origin) / factor).astype(np.int64), 0, np.array(coarse.shape) - 1)
+    cidx = np.clip(np.rint((vz - found.origin) / found.factor).astype(np.int64), 0, np.array(coarse.shape) - 1)
     _, nearest = ndimage.distance_transform_edt(~coarse, sampling=csp, return_indices=True)
     ni = nearest[:, cidx[:, 0], cidx[:, 1], cidx[:, 2]]
     dist_a = da[ni[0], ni[1], ni[2]]
     dist_b = db[ni[0], ni[1], ni[2]]
-    ends = [volume.index_to_lps(np.array(p) * factor + origin) for p in (a, b)]
-    radius_a = float(depth[a] if np.isfinite(depth[a]) else 0)
-    radius_b = float(depth[b] if np.isfinite(depth[b]) else 0)
-    # The caps: near each tip the inscribed radius is small; use the largest one within 20 mm.
-    near_a = np.isfinite(da) & (da < 20.0)
-    near_b = np.isfinite(db) & (db < 20.0)
-    radius_a = float(depth[near_a].max()) if near_a.any() else radius_a
-    radius_b = float(depth[near_b].max()) if near_b.any() else radius_b
+    ends = [volume.index_to_lps(found.to_full_index(p)) for p in (a, b)]
+    # The caps: near each tip the inscribed radius is small; use the largest one within 20 mm
+    # (the region always holds the tip itself).
+    radius_a = float(depth[da < 20.0].max())
+    radius_b = float(depth[db < 20.0].max())
 
     tries = [1.0, 1.5, 2.0, 0.7] if cut_mm is None else [cut_mm]
     last_problem = ""
@@ -317,11 +303,10 @@ def open_segment_ends(
         f = faces[keep_face]
         f, verts = _largest_component(f, vertices_lps_mm)
         try:
-            loops = boundary_loops(f)
+            topo, loops = _topology(f)
         except SurfaceError as exc:
             last_problem = str(exc)
             continue
-        topo = mesh_topology(verts, f)
         if len(loops) == 2 and topo["components"] == 1 and topo["genus"] == 0 and topo["edge_manifold"]:
             # Order: the loop nearer the more inferior end first (the rectal side).
             order = [0, 1] if ends[0][2] <= ends[1][2] else [1, 0]

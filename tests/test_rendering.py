@@ -26,7 +26,6 @@ from latticecad.rendering import (
     opencl_backend,
     orbit_camera,
     render,
-    render_reference,
     transfer_function_preset,
 )
 

@@ -156,8 +156,6 @@ def test_simple_point_configurations():
     assert not is_simple_configuration(0)  # an isolated voxel
     assert is_simple_configuration(1 << 12)  # one neighbour
     # Two opposite face neighbours only: adding the centre joins two components.
-    centre_faces = [i for i, bit in enumerate(range(26))]
-    del centre_faces
     offsets = [(dz, dy, dx) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dz, dy, dx) != (0, 0, 0)]
     left, right = offsets.index((0, 0, -1)), offsets.index((0, 0, 1))
     assert not is_simple_configuration((1 << left) | (1 << right))
