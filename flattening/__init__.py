@@ -1,8 +1,37 @@
 """Flattening: the colon centre line and cameras, and conformal flattening (ch. 5.1-5.2).
 
-So far: the centre line (:func:`extract_centreline`); the Ricci-flow flattening follows.
+- :func:`extract_centreline`: the centred path through a lumen segment as a B-spline, sampled every ~1 mm.
+- :func:`flatten_colon` / :func:`flatten_surface`: intrinsic Delaunay flips, discrete Ricci flow
+  (vertex scaling) to a flat cylinder, cut and layout onto a rectangle, with built-in checks
+  against a harmonic map.
+- :func:`intrinsic_delaunay`, :func:`ricci_flow`, :func:`harmonic_cylinder_map`: the steps on their own.
 """
 
+from ._mesh import FlatteningError, lobachevsky
 from .centreline import CentreLine, CentreLineError, extract_centreline
+from .flatten import Distortion, FlattenedColon, FlatteningChecks, flatten_colon, flatten_surface, mesh_distortion
+from .harmonic import HarmonicCheck, harmonic_cylinder_map
+from .intrinsic import IntrinsicTriangulation, intrinsic_delaunay, is_delaunay
+from .ricci import RicciFlowResult, cylinder_targets, ricci_flow
 
-__all__ = ["CentreLine", "CentreLineError", "extract_centreline"]
+__all__ = [
+    "CentreLine",
+    "CentreLineError",
+    "Distortion",
+    "FlattenedColon",
+    "FlatteningChecks",
+    "FlatteningError",
+    "HarmonicCheck",
+    "IntrinsicTriangulation",
+    "RicciFlowResult",
+    "cylinder_targets",
+    "extract_centreline",
+    "flatten_colon",
+    "flatten_surface",
+    "harmonic_cylinder_map",
+    "intrinsic_delaunay",
+    "is_delaunay",
+    "lobachevsky",
+    "mesh_distortion",
+    "ricci_flow",
+]

@@ -1,0 +1,264 @@
+"""Discrete surface Ricci flow in the vertex-scaling form (discrete Yamabe flow, CETM).
+
+The metric is scaled at each vertex: an edge ``ij`` of length ``l_ij`` gets
+``l_ij exp((u_i + u_j) / 2)``, a discrete conformal change (Luo 2004;
+Springborn, Schröder and Pinkall 2008, "Conformal equivalence of triangle
+meshes"). Unlike tangential circle packing (the dissertation's circle-packing
+metric), it represents any triangulation exactly, slivers and obtuse
+triangles included. The angle sums reach their targets ``Θ`` at the unique
+minimum of the convex energy (SSP 2008, eq. 9)
+
+    E(u) = Σ_T [ Σ_k (α_k - π/2) λ_k + 2 Л(α_k) ] + Σ_i Θ_i u_i,
+    λ_k = 2 log l_k + u_a + u_b  (side k from a to b),
+
+whose gradient is ``Θ_i - Σ θ_i`` (target minus angle sum) and whose Hessian
+is the cotangent Laplacian of the current metric. Newton's method with an
+Armijo line search on ``E`` itself finds it; triangles that break the
+triangle inequality on the way get angles (π, 0, 0), the continuous extension
+that keeps ``E`` convex (Bobenko, Pinkall and Springborn 2015), and must all
+be proper again at the solution.
+
+``E`` is unchanged by adding a constant to ``u`` when the targets sum to the
+Gauss-Bonnet total, so one vertex is pinned at ``u = 0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+from ._mesh import (
+    FlatteningError,
+    corner_angles,
+    cotan_laplacian,
+    cotangents,
+    lobachevsky,
+    vertex_angle_sums,
+)
+from .intrinsic import IntrinsicTriangulation
+
+__all__ = ["RicciFlowResult", "ricci_flow", "cylinder_targets"]
+
+
+@dataclass(frozen=True, eq=False)
+class RicciFlowResult:
+    """The flat metric found by the flow.
+
+    Attributes
+    ----------
+    log_scale : (n,) float64
+        The conformal factor ``u`` per vertex (lengths scale by ``exp((u_i + u_j) / 2)``).
+    lengths : (m, 3) float64
+        The flat side lengths, for the triangulation's faces.
+    iterations : int
+        Newton steps taken.
+    max_angle_error_rad : float
+        max |Θ_i - Σ θ_i| at the solution.
+    history_rad : tuple of float
+        The same before each step (the first entry is the input mesh's).
+    min_angle_rad : float
+        The smallest corner angle of the flat metric.
+    factorizations : int
+        Sparse Cholesky-type factorizations done (the rest of the steps reuse one as a preconditioner).
+    """
+
+    log_scale: np.ndarray
+    lengths: np.ndarray
+    iterations: int
+    max_angle_error_rad: float
+    history_rad: tuple[float, ...]
+    min_angle_rad: float
+    factorizations: int
+
+
+def cylinder_targets(n_vertices: int, boundary_vertices: np.ndarray) -> np.ndarray:
+    """Angle-sum targets of a flat cylinder with geodesic boundaries: 2π inside, π on the boundary."""
+    theta = np.full(n_vertices, 2.0 * np.pi)
+    theta[np.asarray(boundary_vertices, dtype=np.int64)] = np.pi
+    return theta
+
+
+def scaled_lengths(tri: IntrinsicTriangulation, u: np.ndarray) -> np.ndarray:
+    f = tri.faces
+    return tri.lengths * np.exp(0.5 * (u[f] + u[f[:, [1, 2, 0]]]))
+
+
+def _energy(tri: IntrinsicTriangulation, log_len0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple[float, float]:
+    """E(u) and a bound on its rounding error."""
+    f = tri.faces
+    lam = 2.0 * log_len0 + u[f] + u[f[:, [1, 2, 0]]]  # λ of sides 0, 1, 2
+    angles, _ = corner_angles(np.exp(0.5 * lam))
+    opposite = angles[:, [2, 0, 1]]  # angle opposite side k sits at corner k + 2
+    terms = (opposite - 0.5 * np.pi) * lam + 2.0 * lobachevsky(opposite)
+    vertex_terms = theta * u
+    total = float(terms.sum() + vertex_terms.sum())
+    scale = float(np.abs(terms).sum() + np.abs(vertex_terms).sum())
+    return total, 64.0 * np.finfo(float).eps * scale
+
+
+def _gradient(tri: IntrinsicTriangulation, lengths: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    angles, degenerate = corner_angles(lengths)
+    return theta - vertex_angle_sums(tri.faces, angles, tri.n_vertices), degenerate
+
+
+class _PinnedSolver:
+    """Solves ``H x = b`` on the free vertices; a factorization is reused as a PCG preconditioner.
+
+    Between Newton steps the Hessian changes little, so conjugate gradients
+    preconditioned by the last factorization converge in a few iterations,
+    each costing two triangular solves instead of a new factorization.
+    """
+
+    def __init__(self, free: np.ndarray, max_pcg: int = 12):
+        self.free = free
+        self.lu = None
+        self.max_pcg = max_pcg
+        self.factorizations = 0
+
+    def _factor(self, h: sp.csc_matrix) -> None:
+        self.lu = splu(h, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self.factorizations += 1
+
+    def solve(self, hessian: sp.csr_matrix, rhs: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
+        h = hessian[self.free][:, self.free].tocsc()
+        b = rhs[self.free]
+        x = None
+        if self.lu is not None:
+            x = self._pcg(h, b, rtol)
+        if x is None:
+            self._factor(h)
+            x = self.lu.solve(b)
+        out = np.zeros_like(rhs)
+        out[self.free] = x
+        return out
+
+    def _pcg(self, h: sp.csc_matrix, b: np.ndarray, rtol: float) -> np.ndarray | None:
+        x = self.lu.solve(b)
+        r = b - h @ x
+        b_norm = np.linalg.norm(b)
+        if b_norm == 0:
+            return x
+        z = self.lu.solve(r)
+        p = z.copy()
+        rz = r @ z
+        for _ in range(self.max_pcg):
+            if np.linalg.norm(r) <= rtol * b_norm:
+                return x
+            hp = h @ p
+            denom = p @ hp
+            if not denom > 0:
+                return None
+            alpha = rz / denom
+            x += alpha * p
+            r -= alpha * hp
+            z = self.lu.solve(r)
+            rz_new = r @ z
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        return x if np.linalg.norm(r) <= rtol * b_norm else None
+
+
+def ricci_flow(
+    tri: IntrinsicTriangulation,
+    target_angle_sums: np.ndarray,
+    pinned_vertex: int = 0,
+    tol_rad: float = 1e-8,
+    max_iterations: int = 100,
+) -> RicciFlowResult:
+    """Find the conformal factors whose metric has the target angle sums.
+
+    Parameters
+    ----------
+    tri : IntrinsicTriangulation
+        Ideally intrinsic Delaunay (:func:`latticecad.flattening.intrinsic_delaunay`).
+    target_angle_sums : (n,) float
+        Θ per vertex, e.g. :func:`cylinder_targets`. Must sum to π times the face count.
+    pinned_vertex : int
+        The vertex whose conformal factor stays 0.
+    tol_rad : float
+        Stop when max |Θ_i - Σ θ_i| is below this.
+
+    Raises
+    ------
+    FlatteningError
+        Targets that violate Gauss-Bonnet, a flow that does not converge, or a
+        solution with degenerate triangles (the metric needs different
+        combinatorics); the message says which and by how much.
+    """
+    theta = np.asarray(target_angle_sums, dtype=np.float64)
+    n = tri.n_vertices
+    if theta.shape != (n,):
+        raise FlatteningError(f"target_angle_sums must have one value per vertex ({n}), got shape {theta.shape}")
+    gauss_bonnet = theta.sum() - np.pi * len(tri.faces)
+    if abs(gauss_bonnet) > 1e-6 * max(1.0, np.pi * len(tri.faces)):
+        raise FlatteningError(
+            f"the target angle sums miss the Gauss-Bonnet total by {gauss_bonnet:.3g} rad; "
+            "a flat metric with these targets does not exist (wrong boundary or topology)"
+        )
+    if not 0 <= pinned_vertex < n:
+        raise FlatteningError(f"pinned_vertex must be in [0, {n}), got {pinned_vertex}")
+    used = np.zeros(n, dtype=bool)
+    used[tri.faces.ravel()] = True
+    if not used.all():
+        raise FlatteningError(f"{int((~used).sum())} vertices belong to no face")
+    log_len0 = np.log(tri.lengths)
+    u = np.zeros(n)
+    lengths = tri.lengths
+    grad, degenerate = _gradient(tri, lengths, theta)
+    free = np.setdiff1d(np.arange(n), [pinned_vertex])
+    solver = _PinnedSolver(free)
+    history = [float(np.abs(grad).max())]
+    energy, energy_noise = _energy(tri, log_len0, u, theta)
+    iteration = 0
+    while history[-1] > tol_rad:
+        if iteration >= max_iterations:
+            raise FlatteningError(
+                f"the Ricci flow did not reach {tol_rad:g} rad in {max_iterations} Newton steps "
+                f"(max angle-sum error {history[-1]:.3g} rad; {int(degenerate.sum())} degenerate triangles)"
+            )
+        hessian = cotan_laplacian(tri.faces, cotangents(lengths, degenerate), n)
+        step = solver.solve(hessian, -grad)
+        slope = float(grad @ step)
+        if not np.isfinite(slope) or slope >= 0:
+            raise FlatteningError(
+                f"the Newton step is not a descent direction at step {iteration} (slope {slope:.3g}); "
+                "the Hessian is singular: the mesh may be disconnected"
+            )
+        t = 1.0
+        while True:
+            trial = u + t * step
+            trial_energy, _ = _energy(tri, log_len0, trial, theta)
+            if trial_energy <= energy + 1e-4 * t * slope + energy_noise:
+                break
+            t *= 0.5
+            if t < 1e-10:
+                raise FlatteningError(
+                    f"the line search stalled at Newton step {iteration} "
+                    f"(max angle-sum error {history[-1]:.3g} rad)"
+                )
+        u = trial
+        energy, energy_noise = _energy(tri, log_len0, u, theta)
+        lengths = scaled_lengths(tri, u)
+        grad, degenerate = _gradient(tri, lengths, theta)
+        history.append(float(np.abs(grad).max()))
+        iteration += 1
+        if not np.isfinite(history[-1]):
+            raise FlatteningError(f"the Ricci flow produced non-finite angles at step {iteration}")
+    if degenerate.any():
+        raise FlatteningError(
+            f"the flat metric has {int(degenerate.sum())} degenerate triangles; it cannot be "
+            "realised on this triangulation (flip to intrinsic Delaunay first)"
+        )
+    angles, _ = corner_angles(lengths)
+    return RicciFlowResult(
+        log_scale=u,
+        lengths=lengths,
+        iterations=iteration,
+        max_angle_error_rad=history[-1],
+        history_rad=tuple(history),
+        min_angle_rad=float(angles.min()),
+        factorizations=solver.factorizations,
+    )
