@@ -23,7 +23,7 @@ from ._mesh import FlatteningError, corner_angles, side_lengths, triangle_areas
 from .harmonic import HarmonicCheck, harmonic_cylinder_map
 from .intrinsic import IntrinsicTriangulation, intrinsic_delaunay
 from .layout import _local_corners, layout_disk, seam_copies, shortest_seam
-from .ricci import RicciFlowResult, cylinder_targets, ricci_flow
+from .ricci import LaplacianSolver, RicciFlowResult, cylinder_targets, ricci_flow
 
 __all__ = ["FlatteningChecks", "Distortion", "FlattenedColon", "flatten_surface", "flatten_colon", "mesh_distortion"]
 
@@ -139,7 +139,8 @@ class FlattenedColon:
         return np.exp(-2.0 * self.log_scale)
 
 
-def _check_cylinder(vertices: np.ndarray, faces: np.ndarray, loops) -> tuple[np.ndarray, np.ndarray]:
+def _check_cylinder(tri: IntrinsicTriangulation, loops) -> tuple[np.ndarray, np.ndarray]:
+    """The two boundary loops as arrays, after checking that the mesh is one cylinder bounded by them."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -150,18 +151,33 @@ def _check_cylinder(vertices: np.ndarray, faces: np.ndarray, loops) -> tuple[np.
         raise FlatteningError(f"boundary loops need at least 3 vertices, got {first.size} and {second.size}")
     if np.intersect1d(first, second).size:
         raise FlatteningError("the two boundary loops share vertices")
-    n = len(vertices)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    n_edges = np.unique(np.sort(edges, axis=1), axis=0).shape[0]
+    faces, twin, n = tri.faces, tri.twin, tri.n_vertices
+    h = np.arange(twin.size)
+    n_edges = int(np.sum(twin > h) + np.sum(twin < 0))
     used = np.unique(faces)
     euler = used.size - n_edges + len(faces)
     if euler != 0:
         raise FlatteningError(f"the mesh is not a cylinder: Euler characteristic {euler}, expected 0")
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    n_comp, comp = connected_components(graph, directed=False)
+    boundary = np.unique(faces.ravel()[twin < 0])
+    given = np.union1d(first, second)
+    if boundary.size != given.size or not np.array_equal(boundary, given):
+        raise FlatteningError(
+            f"the boundary loops given ({given.size} vertices) are not the mesh's boundary ({boundary.size} vertices)"
+        )
+    tail, head = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    graph = coo_matrix((np.ones(tail.size), (tail, head)), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
     if len(np.unique(comp[used])) != 1:
         raise FlatteningError("the mesh has more than one connected component")
     return first, second
+
+
+def _unwrapped(uv: np.ndarray, faces: np.ndarray, width: float) -> np.ndarray:
+    """(m, 3, 2) face corners with t shifted by multiples of the width to lie near corner 0's."""
+    face_uv = uv[faces].copy()
+    t_rel = face_uv[..., 1] - face_uv[:, :1, 1]
+    face_uv[..., 1] -= width * np.round(t_rel / width)
+    return face_uv
 
 
 def mesh_distortion(vertices_3d: np.ndarray, faces: np.ndarray, face_uv: np.ndarray) -> Distortion:
@@ -226,20 +242,23 @@ def flatten_surface(
     vertices = np.asarray(vertices_lps_mm, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     tri: IntrinsicTriangulation = intrinsic_delaunay(vertices, faces)
-    first, second = _check_cylinder(vertices, faces, boundary_loops)
+    first, second = _check_cylinder(tri, boundary_loops)
     n = len(vertices)
     timings["delaunay"] = time.perf_counter() - clock
     clock = time.perf_counter()
     theta = cylinder_targets(n, np.r_[first, second])
-    flow = ricci_flow(tri, theta, pinned_vertex=int(first[0]), tol_rad=tol_rad, max_iterations=max_iterations)
+    solver = LaplacianSolver(n, int(first[0]))
+    flow = ricci_flow(
+        tri, theta, pinned_vertex=int(first[0]), tol_rad=tol_rad, max_iterations=max_iterations, solver=solver
+    )
     timings["ricci_flow"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    seam, seam_halfedges = shortest_seam(tri.faces, flow.lengths, n, first, second)
-    corner_vertex, cut_to_vertex, pos = layout_disk(tri.faces, flow.lengths, tri.twin, seam_halfedges)
+    seam, seam_halfedges = shortest_seam(flow.faces, flow.lengths, n, first, second)
+    corner_vertex, cut_to_vertex, pos = layout_disk(flow.faces, flow.lengths, flow.twin, seam_halfedges)
     copies = seam_copies(cut_to_vertex, seam)
     # The circumference translation: the same for every seam vertex, up to which copy is which.
     jumps = pos[copies[:, 1]] - pos[copies[:, 0]]
-    jumps *= np.where(jumps @ jumps[0] >= 0, 1.0, -1.0)[:, None]
+    jumps[jumps @ jumps[0] < 0] *= -1.0
     translation = jumps.mean(axis=0)
     width = float(np.linalg.norm(translation))
     # Rotate so that the first boundary is at s = 0 and the second at s = H > 0.
@@ -267,9 +286,7 @@ def flatten_surface(
     uv = np.zeros((n, 2))
     uv[cut_to_vertex, 0] = s_c
     uv[cut_to_vertex, 1] = np.mod(t_c, width)
-    face_uv = uv[faces].copy()
-    t_rel = face_uv[..., 1] - face_uv[:, :1, 1]
-    face_uv[..., 1] -= width * np.round(t_rel / width)
+    face_uv = _unwrapped(uv, faces, width)
     log_scale = flow.log_scale + np.log(scale)
     timings["layout"] = time.perf_counter() - clock
     clock = time.perf_counter()
@@ -278,9 +295,10 @@ def flatten_surface(
     modulus = width / height
     harmonic: HarmonicCheck | None = None
     if harmonic_check:
-        harmonic = harmonic_cylinder_map(
-            tri.faces, tri.lengths, n, first, second, corner_vertex, seam, cut_to_vertex
-        )
+        # Independent of the flow but for the gauge: any function rising by 1 around the colon
+        # seeds the periodic harmonic one; the flat t / W is a smooth one.
+        around_seed = _unwrapped(uv, tri.faces, width)[..., 1] / width
+        harmonic = harmonic_cylinder_map(tri.faces, tri.lengths, n, first, second, around_seed, solver=solver)
     timings["checks"] = time.perf_counter() - clock
     checks = FlatteningChecks(
         boundary_straightness=straightness,

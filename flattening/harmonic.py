@@ -1,13 +1,17 @@
-"""The linear cross-check of the flattening: a harmonic function across the cylinder and its conjugate.
+"""The linear cross-check of the flattening: a harmonic function around the cylinder and its conjugate.
 
-``h`` is harmonic with ``h = 0`` on the first boundary and ``1`` on the
-second; its conjugate ``g`` (``∇g = J ∇h``, solved in the least-squares sense
-on the cut-open mesh) jumps by the flux of ``∇h`` across the seam. Together
-they map the cylinder conformally onto a ``P × 1`` rectangle, so the width to
-height ratio of the flat cylinder (a conformal invariant, its modulus) must
-equal the period ``P``, which also equals the Dirichlet energy of ``h``.
-Two sparse solves, on the cotangent Laplacian of the intrinsic Delaunay
-triangulation (non-negative weights, so ``h`` obeys the maximum principle).
+``g`` is harmonic on the cylinder with period 1 around it (it jumps by 1
+across the seam) and free (Neumann) boundaries; its conjugate ``h``
+(``∇h = J ∇g``, solved in the least-squares sense) is single-valued and
+constant on each boundary. Together they map the cylinder conformally onto
+a ``1 × (h_B - h_A)`` rectangle, so the width/height ratio of the flat
+cylinder (its modulus, a conformal invariant) is ``1 / |h_B - h_A|``; the
+Dirichlet energy of ``g`` gives it a second time.
+
+Both are Neumann problems on the cotangent Laplacian of the original metric
+on the intrinsic Delaunay triangulation: the Ricci flow's first Hessian, so
+the flow's factorization serves again (two sparse solves, each a few
+preconditioned conjugate-gradient iterations).
 """
 
 from __future__ import annotations
@@ -15,10 +19,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse.linalg import splu
 
 from ._mesh import FlatteningError, cotan_laplacian, cotangents, triangle_areas
-from .layout import _local_corners, seam_copies
+from .layout import _local_corners
+from .ricci import LaplacianSolver
 
 __all__ = ["HarmonicCheck", "harmonic_cylinder_map"]
 
@@ -30,23 +34,22 @@ class HarmonicCheck:
     Attributes
     ----------
     modulus_conjugate : float
-        Width / height from the conjugate's period.
+        Width / height from the conjugate's rise between the boundaries.
     modulus_energy : float
-        Width / height from the Dirichlet energy of ``h``.
-    height_function : (n,) float64
-        ``h`` per vertex (0 on the first boundary, 1 on the second).
-    conjugate : (k,) float64
-        ``g`` per cut-mesh vertex.
+        Width / height from the Dirichlet energy of the periodic function.
+    boundary_spread : float
+        Largest spread of the conjugate along a boundary, relative to its rise (0 when exact).
+    around : (m, 3) float64
+        The periodic function per face corner (rising by 1 around the colon).
+    along : (n,) float64
+        Its conjugate per vertex (from 0 on the first boundary).
     """
 
     modulus_conjugate: float
     modulus_energy: float
-    height_function: np.ndarray
-    conjugate: np.ndarray
-
-
-def _factor(matrix):
-    return splu(matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    boundary_spread: float
+    around: np.ndarray
+    along: np.ndarray
 
 
 def harmonic_cylinder_map(
@@ -55,42 +58,55 @@ def harmonic_cylinder_map(
     n_vertices: int,
     first_loop: np.ndarray,
     second_loop: np.ndarray,
-    corner_vertex: np.ndarray,
-    seam: np.ndarray,
-    cut_to_vertex: np.ndarray,
+    around_seed: np.ndarray,
+    solver: LaplacianSolver | None = None,
 ) -> HarmonicCheck:
-    """Solve for ``h`` and its conjugate on a triangulated cylinder (see the module docstring)."""
+    """Solve for the periodic harmonic function and its conjugate.
+
+    Parameters
+    ----------
+    faces, lengths : the triangulation and its (original) metric.
+    first_loop, second_loop : the boundary vertices.
+    around_seed : (m, 3) float
+        Per face corner, any function that rises by exactly 1 once around the colon
+        (face-wise continuous; e.g. a flat map's circumferential coordinate over its period).
+        The result does not depend on it beyond a constant.
+    solver : LaplacianSolver, optional
+        Reuse a factorization of a nearby Laplacian (e.g. the Ricci flow's).
+    """
+    faces = np.asarray(faces, dtype=np.int64)
     cot = cotangents(lengths)
-    lap = cotan_laplacian(faces, cot, n_vertices)
-    fixed = np.zeros(n_vertices, dtype=bool)
-    fixed[first_loop] = True
-    fixed[second_loop] = True
-    h = np.zeros(n_vertices)
-    h[second_loop] = 1.0
-    free = np.flatnonzero(~fixed)
-    lap_csr = lap.tocsr()
-    rhs = -(lap_csr[free][:, np.flatnonzero(fixed)] @ h[fixed])
-    h[free] = _factor(lap_csr[free][:, free]).solve(rhs)
-    modulus_energy = float(h @ (lap_csr @ h))
-    # The conjugate: least squares for ∇g = J ∇h on the cut mesh.
-    local = _local_corners(lengths)
     area = triangle_areas(lengths)
     if np.any(area <= 0):
         raise FlatteningError("the triangulation has degenerate triangles; the harmonic map is undefined")
+    lap = cotan_laplacian(faces, cot, n_vertices)
+    if solver is None:
+        solver = LaplacianSolver(n_vertices, int(first_loop[0]))
+    # g = g~ + chi with g~ single-valued: g has chi's period.
+    chi = np.asarray(around_seed, dtype=np.float64)
+    if chi.shape != faces.shape:
+        raise FlatteningError(f"around_seed must be (m, 3) like the faces, got {chi.shape}")
+    w = 0.5 * cot  # weight of side i (corner i -> i+1)
+    d_chi = np.roll(chi, -1, axis=1) - chi
+    head, tail = faces[:, [1, 2, 0]].ravel(), faces.ravel()
+    flux = (w * d_chi).ravel()
+    b = np.bincount(head, weights=flux, minlength=n_vertices) - np.bincount(tail, weights=flux, minlength=n_vertices)
+    g_tilde = solver.solve(lap, -b)
+    g_corner = g_tilde[faces] + chi
+    d_g = np.roll(g_corner, -1, axis=1) - g_corner
+    energy = float(np.sum(w * d_g**2))
+    # Conjugate: least squares for ∇h = J ∇g.
+    local = _local_corners(lengths)
     opposite = np.roll(local, -2, axis=1) - np.roll(local, -1, axis=1)  # e_i = c_{i+2} - c_{i+1}
-    rot_opp = np.stack([-opposite[..., 1], opposite[..., 0]], axis=-1)  # J e_i
-    grad_phi = rot_opp / (2.0 * area)[:, None, None]  # ∇φ_i in the face frame
-    grad_h = np.einsum("mi,mic->mc", h[faces], grad_phi)
-    target = np.stack([-grad_h[:, 1], grad_h[:, 0]], axis=1)  # J ∇h
-    k = len(cut_to_vertex)
-    b = np.bincount(
-        corner_vertex.ravel(), weights=(area[:, None] * np.einsum("mic,mc->mi", grad_phi, target)).ravel(), minlength=k
+    grad_phi = np.stack([-opposite[..., 1], opposite[..., 0]], axis=-1) / (2.0 * area)[:, None, None]
+    grad_g = np.einsum("mi,mic->mc", g_corner, grad_phi)
+    target = np.stack([-grad_g[:, 1], grad_g[:, 0]], axis=1)
+    c = np.bincount(
+        faces.ravel(), weights=(area[:, None] * np.einsum("mic,mc->mi", grad_phi, target)).ravel(), minlength=n_vertices
     )
-    lap_cut = cotan_laplacian(corner_vertex, cot, k).tocsr()
-    g = np.zeros(k)
-    g[1:] = _factor(lap_cut[1:][:, 1:]).solve(b[1:])
-    # Period across the seam: each seam vertex has two copies.
-    copies = seam_copies(cut_to_vertex, seam)
-    jumps = g[copies[:, 1]] - g[copies[:, 0]]
-    modulus_conjugate = float(np.abs(jumps).mean())
-    return HarmonicCheck(modulus_conjugate, modulus_energy, h, g)
+    h = solver.solve(lap, c)
+    h_a, h_b = h[first_loop], h[second_loop]
+    rise = float(h_b.mean() - h_a.mean())
+    spread = float(max(np.ptp(h_a), np.ptp(h_b)) / abs(rise))
+    along = (h - h_a.mean()) * np.sign(rise)
+    return HarmonicCheck(1.0 / abs(rise), 1.0 / energy, spread, g_corner, along)

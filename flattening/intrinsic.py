@@ -49,19 +49,30 @@ class IntrinsicTriangulation:
     flips: int = 0
 
 
-def _flip_round(faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: float) -> int:
-    """Flip one independent set of non-Delaunay interior edges in place; return how many."""
+def _flip_round(
+    faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: float, log_scale: np.ndarray | None = None
+) -> int:
+    """Flip one independent set of non-Delaunay interior edges in place; return how many.
+
+    Without ``log_scale``: Euclidean flips of the metric ``lengths`` (the surface is unchanged).
+    With it: the Delaunay test is made in the scaled metric ``l exp((u_i + u_j) / 2)`` and the new
+    diagonal's base length comes from Ptolemy's relation, which keeps the discrete conformal
+    class (Bobenko, Pinkall and Springborn 2015; Gillespie, Springborn and Crane 2021).
+    """
     m = len(faces)
-    cot = cotangents(lengths)
+    metric = lengths if log_scale is None else lengths * np.exp(0.5 * (log_scale[faces] + log_scale[faces[:, [1, 2, 0]]]))
+    angles, _ = corner_angles(metric)
+    opposite = angles[:, [2, 0, 1]].ravel()  # angle facing side i sits at corner i + 2
     h = np.arange(3 * m)
     t = twin
     interior = (t > h) & (t // 3 != h // 3)  # each interior edge once, never a face with itself
     cand = h[interior]
-    cot_sum = cot.ravel()[cand] + cot.ravel()[t[cand]]
-    bad = cot_sum < -tol
-    cand, cot_sum = cand[bad], cot_sum[bad]
+    excess = opposite[cand] + opposite[t[cand]] - np.pi
+    bad = excess > tol
+    cand, excess = cand[bad], excess[bad]
     if cand.size == 0:
         return 0
+    cot_sum = -excess  # worst (largest excess) first
     # Independent set: every face is claimed by its worst candidate edge.
     order = np.argsort(cot_sum, kind="stable")
     cand = cand[order]
@@ -82,11 +93,14 @@ def _flip_round(faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: f
     t1, t2 = 3 * g + (j + 1) % 3, 3 * g + (j + 2) % 3  # u->x, x->v
     lf = lengths.ravel()
     l_uv, l_vw, l_wu, l_ux, l_xv = lf[h0], lf[h1], lf[h2], lf[t1], lf[t2]
-    # New diagonal w-x from the two triangles laid out on either side of u-v.
-    ang_f, _ = corner_angles(np.stack([l_uv, l_vw, l_wu], axis=1))  # corners u, v, w
-    ang_g, _ = corner_angles(np.stack([l_uv, l_ux, l_xv], axis=1))  # corners v, u, x
-    angle_at_u = ang_f[:, 0] + ang_g[:, 1]
-    l_wx = np.sqrt(np.maximum(l_wu**2 + l_ux**2 - 2.0 * l_wu * l_ux * np.cos(angle_at_u), 0.0))
+    if log_scale is None:
+        # New diagonal w-x from the two triangles laid out on either side of u-v.
+        ang_f, _ = corner_angles(np.stack([l_uv, l_vw, l_wu], axis=1))  # corners u, v, w
+        ang_g, _ = corner_angles(np.stack([l_uv, l_ux, l_xv], axis=1))  # corners v, u, x
+        angle_at_u = ang_f[:, 0] + ang_g[:, 1]
+        l_wx = np.sqrt(np.maximum(l_wu**2 + l_ux**2 - 2.0 * l_wu * l_ux * np.cos(angle_at_u), 0.0))
+    else:
+        l_wx = (l_wu * l_xv + l_vw * l_ux) / l_uv  # Ptolemy: the quad's diagonals
     old_twin = twin.copy()
     # f' = (w, u, x): sides w->u (old h2), u->x (old t1), x->w (new).
     # g' = (x, v, w): sides x->v (old t2), v->w (old h1), w->x (new).
@@ -105,6 +119,24 @@ def _flip_round(faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: f
     return int(h0.size)
 
 
+def flip_to_delaunay(
+    faces: np.ndarray,
+    lengths: np.ndarray,
+    twin: np.ndarray,
+    log_scale: np.ndarray | None = None,
+    max_rounds: int = 1000,
+    tol: float = 1e-12,
+) -> int:
+    """Flip (in place) until Delaunay; Ptolemy flips in the scaled metric when ``log_scale`` is given."""
+    flips = 0
+    for _ in range(max_rounds):
+        n = _flip_round(faces, lengths, twin, tol, log_scale)
+        flips += n
+        if n == 0:
+            return flips
+    raise FlatteningError(f"Delaunay flipping did not finish in {max_rounds} rounds ({flips} flips)")
+
+
 def intrinsic_delaunay(
     vertices: np.ndarray, faces: np.ndarray, max_rounds: int = 1000, tol: float = 1e-12
 ) -> IntrinsicTriangulation:
@@ -118,7 +150,7 @@ def intrinsic_delaunay(
     max_rounds : int
         Safety bound on flip rounds (each flips many edges).
     tol : float
-        An edge is flipped when its cotangent weight sum is below ``-tol``.
+        An edge is flipped when its two opposite angles exceed pi by more than ``tol`` (rad).
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces_arr = np.array(faces, dtype=np.int64, copy=True)
@@ -140,14 +172,7 @@ def intrinsic_delaunay(
             f"{lengths[bad[0]].tolist()}); remove degenerate triangles before flattening"
         )
     twin = halfedge_twins(faces_arr)
-    flips = 0
-    for _ in range(max_rounds):
-        n = _flip_round(faces_arr, lengths, twin, tol)
-        flips += n
-        if n == 0:
-            break
-    else:
-        raise FlatteningError(f"intrinsic Delaunay flipping did not finish in {max_rounds} rounds ({flips} flips)")
+    flips = flip_to_delaunay(faces_arr, lengths, twin, max_rounds=max_rounds, tol=tol)
     return IntrinsicTriangulation(faces_arr, lengths, twin, len(vertices), flips)
 
 

@@ -38,9 +38,9 @@ from ._mesh import (
     lobachevsky,
     vertex_angle_sums,
 )
-from .intrinsic import IntrinsicTriangulation
+from .intrinsic import IntrinsicTriangulation, flip_to_delaunay
 
-__all__ = ["RicciFlowResult", "ricci_flow", "cylinder_targets"]
+__all__ = ["LaplacianSolver", "RicciFlowResult", "ricci_flow", "cylinder_targets"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,7 +62,13 @@ class RicciFlowResult:
     min_angle_rad : float
         The smallest corner angle of the flat metric.
     factorizations : int
-        Sparse Cholesky-type factorizations done (the rest of the steps reuse one as a preconditioner).
+        Sparse factorizations done (the other steps reuse one as a preconditioner).
+    faces : (m, 3) int64
+        The triangulation of the flat metric (the input's, changed by ``flips`` Ptolemy flips).
+    twin : (3 m,) int64
+        Its half-edge twins.
+    flips : int
+        Ptolemy flips made during the flow.
     """
 
     log_scale: np.ndarray
@@ -72,6 +78,9 @@ class RicciFlowResult:
     history_rad: tuple[float, ...]
     min_angle_rad: float
     factorizations: int
+    faces: np.ndarray
+    twin: np.ndarray
+    flips: int
 
 
 def cylinder_targets(n_vertices: int, boundary_vertices: np.ndarray) -> np.ndarray:
@@ -81,14 +90,14 @@ def cylinder_targets(n_vertices: int, boundary_vertices: np.ndarray) -> np.ndarr
     return theta
 
 
-def scaled_lengths(tri: IntrinsicTriangulation, u: np.ndarray) -> np.ndarray:
-    f = tri.faces
-    return tri.lengths * np.exp(0.5 * (u[f] + u[f[:, [1, 2, 0]]]))
+def scaled_lengths(faces: np.ndarray, lengths: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Side lengths ``l_ij exp((u_i + u_j) / 2)``."""
+    return lengths * np.exp(0.5 * (u[faces] + u[faces[:, [1, 2, 0]]]))
 
 
-def _energy(tri: IntrinsicTriangulation, log_len0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple[float, float]:
+def _energy(faces: np.ndarray, log_len0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple[float, float]:
     """E(u) and a bound on its rounding error."""
-    f = tri.faces
+    f = faces
     lam = 2.0 * log_len0 + u[f] + u[f[:, [1, 2, 0]]]  # λ of sides 0, 1, 2
     angles, _ = corner_angles(np.exp(0.5 * lam))
     opposite = angles[:, [2, 0, 1]]  # angle opposite side k sits at corner k + 2
@@ -99,34 +108,58 @@ def _energy(tri: IntrinsicTriangulation, log_len0: np.ndarray, u: np.ndarray, th
     return total, 64.0 * np.finfo(float).eps * scale
 
 
-def _gradient(tri: IntrinsicTriangulation, lengths: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _gradient(faces: np.ndarray, lengths: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     angles, degenerate = corner_angles(lengths)
-    return theta - vertex_angle_sums(tri.faces, angles, tri.n_vertices), degenerate
+    return theta - vertex_angle_sums(faces, angles, len(theta)), degenerate
 
 
-class _PinnedSolver:
-    """Solves ``H x = b`` on the free vertices; a factorization is reused as a PCG preconditioner.
+class LaplacianSolver:
+    """Solves ``L x = b`` for cotangent Laplacians of one mesh, one vertex pinned at 0.
 
-    Between Newton steps the Hessian changes little, so conjugate gradients
-    preconditioned by the last factorization converge in a few iterations,
-    each costing two triangular solves instead of a new factorization.
+    The first matrix is factored; later ones (the Newton steps' Hessians) are
+    solved by conjugate gradients preconditioned with the latest
+    factorization. Between Newton steps the Hessian changes little, so a few
+    iterations, each two triangular solves, replace a new factorization; it
+    refactors only when they do not suffice. The first matrix's factorization
+    is kept: solving with that matrix again (the harmonic check's Laplacian
+    is the flow's first Hessian) is a direct solve.
     """
 
-    def __init__(self, free: np.ndarray, max_pcg: int = 12):
-        self.free = free
+    def __init__(self, n_vertices: int, pinned_vertex: int, max_pcg: int = 12):
+        self.free = np.setdiff1d(np.arange(n_vertices), [pinned_vertex])
+        self.pinned_vertex = pinned_vertex
         self.lu = None
+        self.first: tuple[sp.csc_matrix, object] | None = None
         self.max_pcg = max_pcg
         self.factorizations = 0
+        self.pcg_iterations = 0
 
     def _factor(self, h: sp.csc_matrix) -> None:
         self.lu = splu(h, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         self.factorizations += 1
+        if self.first is None:
+            self.first = (h, self.lu)
+
+    def _is_first(self, h: sp.csc_matrix) -> bool:
+        if self.first is None:
+            return False
+        h0 = self.first[0]
+        return (
+            h.nnz == h0.nnz
+            and np.array_equal(h.indptr, h0.indptr)
+            and np.array_equal(h.indices, h0.indices)
+            and np.array_equal(h.data, h0.data)
+        )
 
     def solve(self, hessian: sp.csr_matrix, rhs: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
+        """Solve with the pinned vertex's value 0; ``rtol`` bounds the relative residual."""
         h = hessian[self.free][:, self.free].tocsc()
+        h.sort_indices()
         b = rhs[self.free]
         x = None
-        if self.lu is not None:
+        if self._is_first(h):
+            x = self.first[1].solve(b)
+        elif self.lu is not None:
             x = self._pcg(h, b, rtol)
         if x is None:
             self._factor(h)
@@ -147,6 +180,7 @@ class _PinnedSolver:
         for _ in range(self.max_pcg):
             if np.linalg.norm(r) <= rtol * b_norm:
                 return x
+            self.pcg_iterations += 1
             hp = h @ p
             denom = p @ hp
             if not denom > 0:
@@ -167,6 +201,8 @@ def ricci_flow(
     pinned_vertex: int = 0,
     tol_rad: float = 1e-8,
     max_iterations: int = 100,
+    solver: LaplacianSolver | None = None,
+    flip: bool = True,
 ) -> RicciFlowResult:
     """Find the conformal factors whose metric has the target angle sums.
 
@@ -180,6 +216,14 @@ def ricci_flow(
         The vertex whose conformal factor stays 0.
     tol_rad : float
         Stop when max |Θ_i - Σ θ_i| is below this.
+    max_iterations : int
+        Newton steps before giving up.
+    solver : LaplacianSolver, optional
+        Pass one (pinned at ``pinned_vertex``) to reuse its factorization afterwards.
+    flip : bool
+        Keep the triangulation Delaunay in the evolving metric by Ptolemy flips (the
+        conformal class is unchanged). Without flips, a metric that needs them ends
+        with degenerate triangles, and the flow raises FlatteningError.
 
     Raises
     ------
@@ -204,23 +248,29 @@ def ricci_flow(
     used[tri.faces.ravel()] = True
     if not used.all():
         raise FlatteningError(f"{int((~used).sum())} vertices belong to no face")
-    log_len0 = np.log(tri.lengths)
+    # The triangulation evolves by Ptolemy flips; start from the (Delaunay) input.
+    faces, base, twin = tri.faces.copy(), tri.lengths.copy(), tri.twin.copy()
+    log_len0 = np.log(base)
     u = np.zeros(n)
-    lengths = tri.lengths
-    grad, degenerate = _gradient(tri, lengths, theta)
-    free = np.setdiff1d(np.arange(n), [pinned_vertex])
-    solver = _PinnedSolver(free)
+    lengths = base
+    grad, degenerate = _gradient(faces, lengths, theta)
+    if solver is None:
+        solver = LaplacianSolver(n, pinned_vertex)
+    elif solver.pinned_vertex != pinned_vertex:
+        raise FlatteningError(f"the solver pins vertex {solver.pinned_vertex}, the flow pins {pinned_vertex}")
+    factorizations_before = solver.factorizations
     history = [float(np.abs(grad).max())]
-    energy, energy_noise = _energy(tri, log_len0, u, theta)
-    iteration = 0
+    energy, energy_noise = _energy(faces, log_len0, u, theta)
+    iteration = flips = 0
     while history[-1] > tol_rad:
         if iteration >= max_iterations:
             raise FlatteningError(
                 f"the Ricci flow did not reach {tol_rad:g} rad in {max_iterations} Newton steps "
                 f"(max angle-sum error {history[-1]:.3g} rad; {int(degenerate.sum())} degenerate triangles)"
             )
-        hessian = cotan_laplacian(tri.faces, cotangents(lengths, degenerate), n)
-        step = solver.solve(hessian, -grad)
+        hessian = cotan_laplacian(faces, cotangents(lengths, degenerate), n)
+        # Inexact Newton: the step needs about as many digits as the gradient has lost.
+        step = solver.solve(hessian, -grad, rtol=float(np.clip(history[-1], 1e-12, 1e-3)))
         slope = float(grad @ step)
         if not np.isfinite(slope) or slope >= 0:
             raise FlatteningError(
@@ -230,7 +280,7 @@ def ricci_flow(
         t = 1.0
         while True:
             trial = u + t * step
-            trial_energy, _ = _energy(tri, log_len0, trial, theta)
+            trial_energy, trial_noise = _energy(faces, log_len0, trial, theta)
             if trial_energy <= energy + 1e-4 * t * slope + energy_noise:
                 break
             t *= 0.5
@@ -239,18 +289,25 @@ def ricci_flow(
                     f"the line search stalled at Newton step {iteration} "
                     f"(max angle-sum error {history[-1]:.3g} rad)"
                 )
-        u = trial
-        energy, energy_noise = _energy(tri, log_len0, u, theta)
-        lengths = scaled_lengths(tri, u)
-        grad, degenerate = _gradient(tri, lengths, theta)
+        u, energy, energy_noise = trial, trial_energy, trial_noise
+        if flip:
+            # Keep the triangulation Delaunay in the current metric: no triangle stays degenerate,
+            # the Hessian keeps non-negative weights, and the energy is the same function of u.
+            new_flips = flip_to_delaunay(faces, base, twin, log_scale=u)
+            if new_flips:
+                flips += new_flips
+                log_len0 = np.log(base)
+                energy, energy_noise = _energy(faces, log_len0, u, theta)
+        lengths = scaled_lengths(faces, base, u)
+        grad, degenerate = _gradient(faces, lengths, theta)
         history.append(float(np.abs(grad).max()))
         iteration += 1
         if not np.isfinite(history[-1]):
             raise FlatteningError(f"the Ricci flow produced non-finite angles at step {iteration}")
     if degenerate.any():
         raise FlatteningError(
-            f"the flat metric has {int(degenerate.sum())} degenerate triangles; it cannot be "
-            "realised on this triangulation (flip to intrinsic Delaunay first)"
+            f"the flat metric has {int(degenerate.sum())} degenerate triangles on this triangulation; "
+            "it cannot be realised without flips (run with flip=True)"
         )
     angles, _ = corner_angles(lengths)
     return RicciFlowResult(
@@ -260,5 +317,8 @@ def ricci_flow(
         max_angle_error_rad=history[-1],
         history_rad=tuple(history),
         min_angle_rad=float(angles.min()),
-        factorizations=solver.factorizations,
+        factorizations=solver.factorizations - factorizations_before,
+        faces=faces,
+        twin=twin,
+        flips=flips,
     )
