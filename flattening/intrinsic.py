@@ -61,18 +61,21 @@ def _flip_round(
     """
     m = len(faces)
     metric = lengths if log_scale is None else lengths * np.exp(0.5 * (log_scale[faces] + log_scale[faces[:, [1, 2, 0]]]))
-    angles, _ = corner_angles(metric)
-    opposite = angles[:, [2, 0, 1]].ravel()  # angle facing side i sits at corner i + 2
+    # Delaunay test in lengths alone (Gillespie, Springborn and Crane 2021, eq. 9): side e with the
+    # other sides a, b of its face contributes (a^2 + b^2 - e^2) / (a b), twice the cosine of the
+    # opposite angle; the edge is Delaunay when the two contributions sum to >= 0. Unlike angles,
+    # this is meaningful when a scaled triangle breaks the triangle inequality.
+    a, b = np.roll(metric, -1, axis=1), np.roll(metric, -2, axis=1)
+    cosine = ((a * a + b * b - metric * metric) / (a * b)).ravel()
     h = np.arange(3 * m)
     t = twin
     interior = (t > h) & (t // 3 != h // 3)  # each interior edge once, never a face with itself
     cand = h[interior]
-    excess = opposite[cand] + opposite[t[cand]] - np.pi
-    bad = excess > tol
-    cand, excess = cand[bad], excess[bad]
+    cot_sum = cosine[cand] + cosine[t[cand]]
+    bad = cot_sum < -tol
+    cand, cot_sum = cand[bad], cot_sum[bad]
     if cand.size == 0:
         return 0
-    cot_sum = -excess  # worst (largest excess) first
     # Independent set: every face is claimed by its worst candidate edge.
     order = np.argsort(cot_sum, kind="stable")
     cand = cand[order]
@@ -150,7 +153,7 @@ def intrinsic_delaunay(
     max_rounds : int
         Safety bound on flip rounds (each flips many edges).
     tol : float
-        An edge is flipped when its two opposite angles exceed pi by more than ``tol`` (rad).
+        An edge is flipped when the sum of its two opposite angles' doubled cosines is below ``-tol``.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces_arr = np.array(faces, dtype=np.int64, copy=True)

@@ -280,24 +280,36 @@ def ricci_flow(
         t = 1.0
         while True:
             trial = u + t * step
-            trial_energy, trial_noise = _energy(faces, log_len0, trial, theta)
-            if trial_energy <= energy + 1e-4 * t * slope + energy_noise:
-                break
+            if flip:
+                # The energy of the Delaunay triangulation of the trial metric (GSC 2021): Ptolemy
+                # flips keep the conformal class, make every interior triangle valid, and keep the
+                # Hessian's weights non-negative. Boundary sides cannot be flipped, so a step that
+                # breaks a triangle along the boundary is shortened instead.
+                t_faces, t_base, t_twin = faces.copy(), base.copy(), twin.copy()
+                try:
+                    t_flips = flip_to_delaunay(t_faces, t_base, t_twin, log_scale=trial, max_rounds=200)
+                except FlatteningError:  # rounding-level cycling in an extreme trial metric
+                    valid = False
+                else:
+                    _, t_deg = corner_angles(scaled_lengths(t_faces, t_base, trial))
+                    valid = not np.any(t_deg & np.any(t_twin.reshape(-1, 3) < 0, axis=1))
+            else:
+                t_faces, t_base, t_twin, t_flips, valid = faces, base, twin, 0, True
+            if valid:
+                t_log_len0 = np.log(t_base) if t_flips else log_len0
+                trial_energy, trial_noise = _energy(t_faces, t_log_len0, trial, theta)
+                if trial_energy <= energy + 1e-4 * t * slope + energy_noise:
+                    break
             t *= 0.5
             if t < 1e-10:
                 raise FlatteningError(
                     f"the line search stalled at Newton step {iteration} "
                     f"(max angle-sum error {history[-1]:.3g} rad)"
+                    + ("" if valid else "; every shorter step breaks a triangle along the boundary")
                 )
         u, energy, energy_noise = trial, trial_energy, trial_noise
-        if flip:
-            # Keep the triangulation Delaunay in the current metric: no triangle stays degenerate,
-            # the Hessian keeps non-negative weights, and the energy is the same function of u.
-            new_flips = flip_to_delaunay(faces, base, twin, log_scale=u)
-            if new_flips:
-                flips += new_flips
-                log_len0 = np.log(base)
-                energy, energy_noise = _energy(faces, log_len0, u, theta)
+        faces, base, twin, log_len0 = t_faces, t_base, t_twin, t_log_len0
+        flips += t_flips
         lengths = scaled_lengths(faces, base, u)
         grad, degenerate = _gradient(faces, lengths, theta)
         history.append(float(np.abs(grad).max()))

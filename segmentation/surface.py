@@ -192,6 +192,7 @@ def extract_wall_surface(
     ms.meshing_isotropic_explicit_remeshing(iterations=1, targetlen=pymeshlab.PureValue(edge), checksurfdist=False)
     if smoothing_steps > 0:
         ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=int(smoothing_steps))
+    _repair_spikes(ms, edge)
     topo = ms.get_topological_measures()
     if not (topo["is_mesh_two_manifold"] and topo["connected_components_number"] == 1 and topo["genus"] == 0
             and topo["boundary_edges"] == 0):
@@ -206,6 +207,70 @@ def extract_wall_surface(
     _check_closed_manifold(v * spacing, f, label)
     lps = volume.index_to_lps(v)
     return lps, _normals_into_lumen(lps, f)
+
+
+def _spike_vertices(v_mm: np.ndarray, faces: np.ndarray, max_defect_rad: float = 1.0) -> np.ndarray:
+    """Vertices of needles and fold-overs, with their rings (a closed mesh).
+
+    At this mesh resolution (about a voxel) no anatomy gives a vertex an
+    angle defect ``|2 pi - angle sum|`` over a radian, nor makes two
+    neighbouring faces face opposite ways. Where remeshing leaves such a fin
+    or needle (a few vertices in a thousand), conformal flattening would
+    have to blow the cone up by orders of magnitude.
+    """
+    v = np.asarray(v_mm, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(v)
+    normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    angles = np.empty((len(f), 3))
+    for c in range(3):
+        a = v[f[:, (c + 1) % 3]] - v[f[:, c]]
+        b = v[f[:, (c + 2) % 3]] - v[f[:, c]]
+        angles[:, c] = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b))
+    bad = np.abs(2 * np.pi - np.bincount(f.ravel(), weights=angles.ravel(), minlength=n)) > max_defect_rad
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    same = sorted_key[:-1] == sorted_key[1:]
+    fa, fb = order[:-1][same] % len(f), order[1:][same] % len(f)  # the two faces of each interior edge
+    folded = np.einsum("ij,ij->i", normal[fa], normal[fb]) < -0.5
+    bad[f[fa[folded]].ravel()] = True
+    bad[f[fb[folded]].ravel()] = True
+    ring = np.zeros(n, dtype=bool)
+    ring[f[np.any(bad[f], axis=1)].ravel()] = True
+    return ring
+
+
+def _repair_spikes(ms, edge_mm: float, rounds: int = 4) -> int:
+    """Cut out needles and fold-overs, fill the holes and relax the fill; returns the vertices removed."""
+    import pymeshlab
+
+    removed = 0
+    for _ in range(rounds):
+        m = ms.current_mesh()
+        bad = _spike_vertices(m.vertex_matrix(), m.face_matrix())
+        if not bad.any() or bad.mean() > 0.1:
+            break  # nothing to do, or a surface too small or rough for local repair
+        removed += int(bad.sum())
+        ms.add_mesh(
+            pymeshlab.Mesh(
+                vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix(), v_scalar_array=bad.astype(np.float64)
+            )
+        )
+        ms.compute_selection_by_condition_per_vertex(condselect="(q > 0.5)")
+        ms.meshing_remove_selected_vertices()
+        ms.meshing_remove_unreferenced_vertices()
+        ms.meshing_close_holes(
+            maxholesize=200, selfintersection=False, refinehole=True,
+            refineholeedgelen=pymeshlab.PureValue(edge_mm), newfaceselected=True,
+        )
+        # The fill is a fan over a crooked rim; relax it (and one ring around) to a smooth patch.
+        ms.compute_selection_transfer_face_to_vertex(inclusive=True)
+        ms.apply_selection_dilatation()
+        ms.apply_coord_laplacian_smoothing(stepsmoothnum=10, cotangentweight=False, selected=True)
+    return removed
 
 
 def _project_to_level(verts: np.ndarray, field: np.ndarray, level: float, reach: float = 1.0) -> np.ndarray:
@@ -285,8 +350,11 @@ def open_segment_ends(
     cidx = np.clip(np.rint((vz - found.origin) / found.factor).astype(np.int64), 0, np.array(coarse.shape) - 1)
     _, nearest = ndimage.distance_transform_edt(~coarse, sampling=csp, return_indices=True)
     ni = nearest[:, cidx[:, 0], cidx[:, 1], cidx[:, 2]]
-    dist_a = da[ni[0], ni[1], ni[2]]
-    dist_b = db[ni[0], ni[1], ni[2]]
+    # The coarse grid makes these piecewise constant; smoothed over the mesh, their level
+    # lines are smooth loops, and the ends are cut exactly along them (no staircase rim,
+    # whose sharp teeth the conformal flattening would have to straighten).
+    dist_a = _smooth_on_mesh(da[ni[0], ni[1], ni[2]], faces)
+    dist_b = _smooth_on_mesh(db[ni[0], ni[1], ni[2]], faces)
     ends = [volume.index_to_lps(found.to_full_index(p)) for p in (a, b)]
     # The caps: near each tip the inscribed radius is small; use the largest one within 20 mm
     # (the region always holds the tip itself).
@@ -298,10 +366,9 @@ def open_segment_ends(
     for scale in tries:
         ca = max(4.0, scale * radius_a) if cut_mm is None else cut_mm
         cb = max(4.0, scale * radius_b) if cut_mm is None else cut_mm
-        drop = (dist_a < ca) | (dist_b < cb)
-        keep_face = ~np.any(drop[faces], axis=1)
-        f = faces[keep_face]
-        f, verts = _largest_component(f, vertices_lps_mm)
+        verts, f, fields = _cut_at_level(vertices_lps_mm, faces, dist_a - ca, [dist_b])
+        verts, f, _ = _cut_at_level(verts, f, fields[0] - cb, [])
+        f, verts = _largest_component(f, verts)
         try:
             topo, loops = _topology(f)
         except SurfaceError as exc:
@@ -317,6 +384,70 @@ def open_segment_ends(
             return ColonSurface(label, verts, f, tuple(loops), end_pts, int(len(faces)))
         last_problem = f"{len(loops)} boundary loops, {topo['components']} components, genus {topo['genus']}"
     raise SurfaceError(f"segment {label}: cutting the ends did not give a cylinder ({last_problem})")
+
+
+def _smooth_on_mesh(values: np.ndarray, faces: np.ndarray, iterations: int = 30) -> np.ndarray:
+    """Jacobi smoothing of a vertex field with uniform weights (half-step, so it never oscillates)."""
+    from scipy import sparse
+
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(values)
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    adj = sparse.coo_matrix((np.ones(2 * i.size), (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+    degree = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1.0)
+    x = np.asarray(values, dtype=np.float64).copy()
+    finite = np.isfinite(x)
+    x[~finite] = np.nanmax(np.where(finite, x, np.nan)) if finite.any() else 0.0
+    for _ in range(iterations):
+        x = 0.5 * x + 0.5 * (adj @ x) / degree
+    return x
+
+
+def _cut_at_level(
+    vertices: np.ndarray, faces: np.ndarray, level: np.ndarray, carried: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Keep the part of the mesh where ``level >= 0``, splitting the faces the zero line crosses.
+
+    New vertices sit on the crossed edges at the interpolated zero (kept 2 %
+    of the edge away from its ends, so that no triangle has zero area; the
+    thin ones that remain are harmless to the intrinsic flattening);
+    ``carried`` vertex fields are interpolated to them likewise. Orientation is kept.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    v = np.asarray(vertices, dtype=np.float64)
+    keep = level >= 0
+    n_kept = keep[f].sum(axis=1)
+    whole = f[n_kept == 3]
+    mixed = f[(n_kept == 1) | (n_kept == 2)]
+    if mixed.size == 0:
+        return v, whole, carried
+    mk = keep[mixed]
+    # Rotate each crossed face so that its odd vertex (the lone kept or lone dropped one) is first.
+    odd_kept = mk.sum(axis=1) == 1
+    odd_pos = np.where(odd_kept, np.argmax(mk, axis=1), np.argmin(mk, axis=1))
+    roll = (odd_pos[:, None] + np.arange(3)) % 3
+    r = np.take_along_axis(mixed, roll, axis=1)
+    a, b, c = r[:, 0], r[:, 1], r[:, 2]
+    # One new vertex per crossed edge (a-b and a-c), shared by the faces on both sides.
+    lo = np.minimum(np.r_[a, a], np.r_[b, c])
+    hi = np.maximum(np.r_[a, a], np.r_[b, c])
+    keys, edge_of = np.unique(lo * len(v) + hi, return_inverse=True)
+    e_lo, e_hi = keys // len(v), keys % len(v)
+    t = np.clip(level[e_lo] / (level[e_lo] - level[e_hi]), 0.02, 0.98)
+    new_v = v[e_lo] + t[:, None] * (v[e_hi] - v[e_lo])
+    new_fields = [np.r_[fld, fld[e_lo] + t * (fld[e_hi] - fld[e_lo])] for fld in carried]
+    p_ab = len(v) + edge_of[: len(a)]
+    p_ac = len(v) + edge_of[len(a):]
+    ok = odd_kept  # kept corner a: triangle (a, p_ab, p_ac)
+    tri_one = np.stack([a[ok], p_ab[ok], p_ac[ok]], axis=1)
+    tk = ~odd_kept  # dropped corner a, kept b and c: quad (p_ab, b, c, p_ac)
+    quad = np.r_[
+        np.stack([p_ab[tk], b[tk], c[tk]], axis=1),
+        np.stack([p_ab[tk], c[tk], p_ac[tk]], axis=1),
+    ]
+    out_faces = np.concatenate([whole, tri_one, quad])
+    return np.concatenate([v, new_v]), out_faces, new_fields
 
 
 def _largest_component(faces: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
