@@ -4,17 +4,27 @@
 - :func:`flatten_colon` / :func:`flatten_surface`: intrinsic Delaunay flips, discrete Ricci flow
   (vertex scaling) to a flat cylinder, cut and layout onto a rectangle, with built-in checks
   against a harmonic map.
+- :func:`register_cameras`: each wall vertex's camera on the centre line (band registration, §5.2).
 - :func:`intrinsic_delaunay`, :func:`ricci_flow`, :func:`harmonic_cylinder_map`: the steps on their own.
 """
 
 from ._mesh import FlatteningError, lobachevsky
+from .cameras import CameraRegistration, register_cameras, sight_line_clear
 from .centreline import CentreLine, CentreLineError, extract_centreline
-from .flatten import Distortion, FlattenedColon, FlatteningChecks, flatten_colon, flatten_surface, mesh_distortion
+from .flatten import (
+    Distortion,
+    FlattenedColon,
+    FlatteningChecks,
+    flatten_colon,
+    flatten_surface,
+    mesh_distortion,
+)
 from .harmonic import HarmonicCheck, harmonic_cylinder_map
 from .intrinsic import IntrinsicTriangulation, intrinsic_delaunay, is_delaunay
 from .ricci import RicciFlowResult, cylinder_targets, ricci_flow
 
 __all__ = [
+    "CameraRegistration",
     "CentreLine",
     "CentreLineError",
     "Distortion",
@@ -33,5 +43,7 @@ __all__ = [
     "is_delaunay",
     "lobachevsky",
     "mesh_distortion",
+    "register_cameras",
     "ricci_flow",
+    "sight_line_clear",
 ]

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-
 from latticecad.rendering import LatticeCADError
 
 __all__ = ["FlatteningError"]
@@ -25,7 +24,10 @@ def side_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) lengths of sides 0, 1, 2 of each face, in float64."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
-    return np.stack([np.linalg.norm(v[f[:, (i + 1) % 3]] - v[f[:, i]], axis=1) for i in range(3)], axis=1)
+    return np.stack(
+        [np.linalg.norm(v[f[:, (i + 1) % 3]] - v[f[:, i]], axis=1) for i in range(3)],
+        axis=1,
+    )
 
 
 def halfedge_twins(faces: np.ndarray) -> np.ndarray:
@@ -42,7 +44,9 @@ def halfedge_twins(faces: np.ndarray) -> np.ndarray:
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
     if np.any(sorted_key[1:] == sorted_key[:-1]):
-        raise FlatteningError("the mesh is not an oriented manifold: a directed edge is used twice")
+        raise FlatteningError(
+            "the mesh is not an oriented manifold: a directed edge is used twice"
+        )
     reverse = head * n + tail
     pos = np.searchsorted(sorted_key, reverse)
     pos = np.minimum(pos, 3 * m - 1)
@@ -75,7 +79,8 @@ def corner_angles(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         opposite = (c + 1) % 3  # the side facing corner c
         o1, o2 = (opposite + 1) % 3, (opposite + 2) % 3
         angles[:, c] = 2.0 * np.arctan2(
-            np.sqrt(slack_pos[:, o1] * slack_pos[:, o2]), np.sqrt(s[:, 0] * slack_pos[:, opposite])
+            np.sqrt(slack_pos[:, o1] * slack_pos[:, o2]),
+            np.sqrt(s[:, 0] * slack_pos[:, opposite]),
         )
     if degenerate.any():
         bad = np.flatnonzero(degenerate)
@@ -95,24 +100,34 @@ def cotangents(lengths: np.ndarray, degenerate: np.ndarray | None = None) -> np.
     cot = np.empty_like(a2)
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
-        cot[:, i] = (a2[:, j] + a2[:, k] - a2[:, i]) / np.where(area > 0, 4.0 * area, 1.0)
+        cot[:, i] = (a2[:, j] + a2[:, k] - a2[:, i]) / np.where(
+            area > 0, 4.0 * area, 1.0
+        )
     cot[degenerate | (area <= 0)] = 0.0
     return cot
 
 
-def cotan_laplacian(faces: np.ndarray, cot: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+def cotan_laplacian(
+    faces: np.ndarray, cot: np.ndarray, n_vertices: int
+) -> sp.csr_matrix:
     """The positive semi-definite cotangent Laplacian ``L = D - W``, ``W_ij = (cot a + cot b) / 2``."""
     f = np.asarray(faces, dtype=np.int64)
     i = f.ravel()
     j = f[:, [1, 2, 0]].ravel()
     w = 0.5 * cot.ravel()
-    weights = sp.coo_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(n_vertices, n_vertices)).tocsr()
+    weights = sp.coo_matrix(
+        (np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(n_vertices, n_vertices)
+    ).tocsr()
     return (sp.diags(np.asarray(weights.sum(axis=1)).ravel()) - weights).tocsr()
 
 
-def vertex_angle_sums(faces: np.ndarray, angles: np.ndarray, n_vertices: int) -> np.ndarray:
+def vertex_angle_sums(
+    faces: np.ndarray, angles: np.ndarray, n_vertices: int
+) -> np.ndarray:
     """Sum of corner angles at each vertex."""
-    return np.bincount(np.asarray(faces).ravel(), weights=angles.ravel(), minlength=n_vertices)
+    return np.bincount(
+        np.asarray(faces).ravel(), weights=angles.ravel(), minlength=n_vertices
+    )
 
 
 def triangle_areas(lengths: np.ndarray) -> np.ndarray:
@@ -140,7 +155,9 @@ def lobachevsky(x: np.ndarray) -> np.ndarray:
     for c in _CLAUSEN_COEFFS[::-1]:
         poly = poly * t2 + c
     abs_theta = np.abs(theta)
-    log_term = np.where(abs_theta > 0, theta * np.log(np.where(abs_theta > 0, abs_theta, 1.0)), 0.0)
+    log_term = np.where(
+        abs_theta > 0, theta * np.log(np.where(abs_theta > 0, abs_theta, 1.0)), 0.0
+    )
     return 0.5 * (theta - log_term + theta * t2 * poly)
 
 
@@ -151,9 +168,14 @@ def _clausen_coefficients(n_terms: int = 30) -> np.ndarray:
 
     bernoulli = [Fraction(1)]
     for m in range(1, 2 * n_terms + 1):
-        bernoulli.append(-sum(comb(m + 1, k) * bernoulli[k] for k in range(m)) / Fraction(m + 1))
+        bernoulli.append(
+            -sum(comb(m + 1, k) * bernoulli[k] for k in range(m)) / Fraction(m + 1)
+        )
     return np.array(
-        [float(abs(bernoulli[2 * k]) / (2 * k * factorial(2 * k + 1))) for k in range(1, n_terms + 1)]
+        [
+            float(abs(bernoulli[2 * k]) / (2 * k * factorial(2 * k + 1)))
+            for k in range(1, n_terms + 1)
+        ]
     )
 
 

@@ -16,9 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-
 from latticecad.rendering import Volume
+from scipy.spatial import cKDTree
 
 from ._mesh import FlatteningError
 from .centreline import CentreLine
@@ -55,16 +54,23 @@ class CameraRegistration:
 def _contour_centroids(flat: FlattenedColon, levels: np.ndarray) -> np.ndarray:
     """Centroid of the points where each line ``s = level`` crosses the mesh edges (NaN if none)."""
     f = flat.faces
-    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    edges = np.unique(
+        np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1),
+        axis=0,
+    )
     s = flat.uv_mm[:, 0]
     s0, s1 = s[edges[:, 0]], s[edges[:, 1]]
     lo, hi = np.minimum(s0, s1), np.maximum(s0, s1)
-    first = np.searchsorted(levels, lo, side="right")  # levels strictly between lo and hi
+    first = np.searchsorted(
+        levels, lo, side="right"
+    )  # levels strictly between lo and hi
     count = np.searchsorted(levels, hi, side="left") - first
     sums = np.zeros((len(levels), 3))
     counts = np.zeros(len(levels))
     v = flat.vertices_lps_mm
-    for offset in range(int(count.max(initial=0))):  # edges are far shorter than a band: 1 or 2
+    for offset in range(
+        int(count.max(initial=0))
+    ):  # edges are far shorter than a band: 1 or 2
         ok = count > offset
         k = first[ok] + offset
         e = edges[ok]
@@ -137,15 +143,19 @@ def register_cameras(
     if (volume is None) != (lumen is None):
         raise FlatteningError("pass both volume and lumen, or neither")
     if lumen is not None and lumen.shape != volume.shape:
-        raise FlatteningError(f"lumen mask {lumen.shape} does not match the volume {volume.shape}")
+        raise FlatteningError(
+            f"lumen mask {lumen.shape} does not match the volume {volume.shape}"
+        )
     height = flat.height_mm
     if n_bands is None:
-        n_bands = max(1, int(round(height / 10.0)))
+        n_bands = max(1, round(height / 10.0))
     if n_bands < 1:
         raise FlatteningError(f"n_bands must be at least 1, got {n_bands}")
     # Band edges in s, and the camera registered at each.
     edges_s = np.linspace(0.0, height, n_bands + 1)
-    centroids = _contour_centroids(flat, edges_s[1:-1]) if n_bands > 1 else np.zeros((0, 3))
+    centroids = (
+        _contour_centroids(flat, edges_s[1:-1]) if n_bands > 1 else np.zeros((0, 3))
+    )
     tree = cKDTree(cams)
     band_cams = np.empty(n_bands + 1, dtype=np.int64)
     band_cams[0], band_cams[-1] = 0, len(cams) - 1
@@ -155,7 +165,9 @@ def register_cameras(
         idx[found] = tree.query(centroids[found])[1]
         # Lines with no crossing (cannot happen on a proper flattening) take their neighbour's.
         if not found.all():
-            idx = np.interp(np.arange(n_bands - 1), np.flatnonzero(found), idx[found]).astype(np.int64)
+            idx = np.interp(
+                np.arange(n_bands - 1), np.flatnonzero(found), idx[found]
+            ).astype(np.int64)
         band_cams[1:-1] = np.maximum.accumulate(idx)  # in order along the colon
     band_cams = np.maximum.accumulate(band_cams)
     s = flat.uv_mm[:, 0]
@@ -169,7 +181,9 @@ def register_cameras(
         if wall_tolerance_voxels > 0:
             from scipy.ndimage import binary_dilation
 
-            lumen_bool = binary_dilation(lumen_bool, iterations=int(wall_tolerance_voxels))
+            lumen_bool = binary_dilation(
+                lumen_bool, iterations=int(wall_tolerance_voxels)
+            )
     for b in range(n_bands):
         members = np.flatnonzero(band == b)
         if members.size == 0:
@@ -178,7 +192,7 @@ def register_cameras(
         hi = band_cams[min(b + 2, n_bands)]
         window = np.arange(lo, hi + 1)
         k = min(candidates if lumen is not None else 1, window.size)
-        dist, near = cKDTree(cams[window]).query(flat.vertices_lps_mm[members], k=k)
+        _, near = cKDTree(cams[window]).query(flat.vertices_lps_mm[members], k=k)
         near = window[near.reshape(members.size, k)]
         if lumen_bool is None:
             camera[members] = near[:, 0]
@@ -189,7 +203,12 @@ def register_cameras(
             todo = ~seen
             if not todo.any():
                 break
-            ok = sight_line_clear(cams[near[todo, j]], flat.vertices_lps_mm[members[todo]], volume, lumen_bool)
+            ok = sight_line_clear(
+                cams[near[todo, j]],
+                flat.vertices_lps_mm[members[todo]],
+                volume,
+                lumen_bool,
+            )
             hit = np.flatnonzero(todo)[ok]
             chosen[hit] = near[hit, j]
             seen[hit] = True
@@ -205,8 +224,12 @@ def register_cameras(
         for j in range(k):
             if todo.size == 0:
                 break
-            ok = sight_line_clear(cams[near[:, j]], flat.vertices_lps_mm[todo], volume, lumen_bool)
+            ok = sight_line_clear(
+                cams[near[:, j]], flat.vertices_lps_mm[todo], volume, lumen_bool
+            )
             camera[todo[ok]] = near[ok, j]
             visible[todo[ok]] = True
             todo, near = todo[~ok], near[~ok]
-    return CameraRegistration(camera, centreline.spline_parameter[camera], band, band_cams, visible)
+    return CameraRegistration(
+        camera, centreline.spline_parameter[camera], band, band_cams, visible
+    )

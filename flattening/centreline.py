@@ -16,13 +16,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from latticecad.rendering import LatticeCADError, Volume
+from latticecad.segmentation import SegmentationError, find_segment_ends
 from scipy.interpolate import splev, splprep
 from skimage.graph import MCP_Geometric
 
-from latticecad.rendering import LatticeCADError, Volume
-from latticecad.segmentation import SegmentationError, find_segment_ends
-
-__all__ = ["CentreLineError", "CentreLine", "extract_centreline"]
+__all__ = ["CentreLine", "CentreLineError", "extract_centreline"]
 
 
 class CentreLineError(LatticeCADError, ValueError):
@@ -58,7 +57,9 @@ class CentreLine:
         return float(self.arc_mm[-1])
 
 
-def extract_centreline(volume: Volume, labels: np.ndarray, label: int = 1, step_mm: float = 1.0) -> CentreLine:
+def extract_centreline(
+    volume: Volume, labels: np.ndarray, label: int = 1, step_mm: float = 1.0
+) -> CentreLine:
     """Trace, smooth and resample the centre line of lumen segment ``label``.
 
     Parameters
@@ -72,7 +73,9 @@ def extract_centreline(volume: Volume, labels: np.ndarray, label: int = 1, step_
     """
     mask = np.asarray(labels) == label
     if mask.shape != volume.shape:
-        raise CentreLineError(f"labels {mask.shape} do not match the volume {volume.shape}")
+        raise CentreLineError(
+            f"labels {mask.shape} do not match the volume {volume.shape}"
+        )
     if not mask.any():
         raise CentreLineError(f"segment {label} is empty")
     if not (np.isfinite(step_mm) and step_mm > 0):
@@ -88,7 +91,9 @@ def extract_centreline(volume: Volume, labels: np.ndarray, label: int = 1, step_
     mcp.find_costs([a], [b])
     path = np.array(mcp.traceback(b), dtype=float)
     if len(path) < 4:
-        raise CentreLineError(f"segment {label} is too short for a centre line ({len(path)} grid points)")
+        raise CentreLineError(
+            f"segment {label} is too short for a centre line ({len(path)} grid points)"
+        )
     pts = volume.index_to_lps(found.to_full_index(path))
     if pts[0, 2] > pts[-1, 2]:
         pts = pts[::-1]

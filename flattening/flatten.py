@@ -25,7 +25,14 @@ from .intrinsic import IntrinsicTriangulation, intrinsic_delaunay
 from .layout import _local_corners, layout_disk, seam_copies, shortest_seam
 from .ricci import LaplacianSolver, RicciFlowResult, cylinder_targets, ricci_flow
 
-__all__ = ["FlatteningChecks", "Distortion", "FlattenedColon", "flatten_surface", "flatten_colon", "mesh_distortion"]
+__all__ = [
+    "Distortion",
+    "FlattenedColon",
+    "FlatteningChecks",
+    "flatten_colon",
+    "flatten_surface",
+    "mesh_distortion",
+]
 
 
 @dataclass(frozen=True)
@@ -86,8 +93,12 @@ class Distortion:
             "max_angle_error_deg": float(np.degrees(err.max())),
             "mean_quasi_conformal": float(self.quasi_conformal.mean()),
             "max_quasi_conformal": float(self.quasi_conformal.max()),
-            "area_scale_range_log": float(self.log_area_scale.max() - self.log_area_scale.min()),
-            "area_scale_p1_p99_log": float(np.subtract(*np.percentile(self.log_area_scale, [99, 1]))),
+            "area_scale_range_log": float(
+                self.log_area_scale.max() - self.log_area_scale.min()
+            ),
+            "area_scale_p1_p99_log": float(
+                np.subtract(*np.percentile(self.log_area_scale, [99, 1]))
+            ),
         }
 
 
@@ -139,16 +150,22 @@ class FlattenedColon:
         return np.exp(-2.0 * self.log_scale)
 
 
-def _check_cylinder(tri: IntrinsicTriangulation, loops) -> tuple[np.ndarray, np.ndarray]:
+def _check_cylinder(
+    tri: IntrinsicTriangulation, loops
+) -> tuple[np.ndarray, np.ndarray]:
     """The two boundary loops as arrays, after checking that the mesh is one cylinder bounded by them."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     if len(loops) != 2:
-        raise FlatteningError(f"a colon segment to flatten needs exactly 2 boundary loops, got {len(loops)}")
+        raise FlatteningError(
+            f"a colon segment to flatten needs exactly 2 boundary loops, got {len(loops)}"
+        )
     first, second = (np.asarray(loop, dtype=np.int64) for loop in loops)
     if first.size < 3 or second.size < 3:
-        raise FlatteningError(f"boundary loops need at least 3 vertices, got {first.size} and {second.size}")
+        raise FlatteningError(
+            f"boundary loops need at least 3 vertices, got {first.size} and {second.size}"
+        )
     if np.intersect1d(first, second).size:
         raise FlatteningError("the two boundary loops share vertices")
     faces, twin, n = tri.faces, tri.twin, tri.n_vertices
@@ -157,7 +174,9 @@ def _check_cylinder(tri: IntrinsicTriangulation, loops) -> tuple[np.ndarray, np.
     used = np.unique(faces)
     euler = used.size - n_edges + len(faces)
     if euler != 0:
-        raise FlatteningError(f"the mesh is not a cylinder: Euler characteristic {euler}, expected 0")
+        raise FlatteningError(
+            f"the mesh is not a cylinder: Euler characteristic {euler}, expected 0"
+        )
     boundary = np.unique(faces.ravel()[twin < 0])
     given = np.union1d(first, second)
     if boundary.size != given.size or not np.array_equal(boundary, given):
@@ -180,7 +199,9 @@ def _unwrapped(uv: np.ndarray, faces: np.ndarray, width: float) -> np.ndarray:
     return face_uv
 
 
-def mesh_distortion(vertices_3d: np.ndarray, faces: np.ndarray, face_uv: np.ndarray) -> Distortion:
+def mesh_distortion(
+    vertices_3d: np.ndarray, faces: np.ndarray, face_uv: np.ndarray
+) -> Distortion:
     """Angle error, quasi-conformal ratio and log area scale of a flat map, per face."""
     len3 = side_lengths(vertices_3d, faces)
     ang3, _ = corner_angles(len3)
@@ -191,10 +212,14 @@ def mesh_distortion(vertices_3d: np.ndarray, faces: np.ndarray, face_uv: np.ndar
         (flat[:, 1, 0] - flat[:, 0, 0]) * (flat[:, 2, 1] - flat[:, 0, 1])
         - (flat[:, 2, 0] - flat[:, 0, 0]) * (flat[:, 1, 1] - flat[:, 0, 1])
     )
-    ang2 = np.where(signed2[:, None] > 0, ang2, -ang2)  # reversed faces count as badly wrong
+    ang2 = np.where(
+        signed2[:, None] > 0, ang2, -ang2
+    )  # reversed faces count as badly wrong
     # Linear map from the 3D face (in its own frame) to the flat face.
     p = _local_corners(len3)
-    pe = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=2)  # (m, 2, 2) columns are edges
+    pe = np.stack(
+        [p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=2
+    )  # (m, 2, 2) columns are edges
     qe = np.stack([flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0]], axis=2)
     with np.errstate(divide="ignore", invalid="ignore"):
         jac = qe @ np.linalg.inv(pe)
@@ -249,12 +274,19 @@ def flatten_surface(
     theta = cylinder_targets(n, np.r_[first, second])
     solver = LaplacianSolver(n, int(first[0]))
     flow = ricci_flow(
-        tri, theta, pinned_vertex=int(first[0]), tol_rad=tol_rad, max_iterations=max_iterations, solver=solver
+        tri,
+        theta,
+        pinned_vertex=int(first[0]),
+        tol_rad=tol_rad,
+        max_iterations=max_iterations,
+        solver=solver,
     )
     timings["ricci_flow"] = time.perf_counter() - clock
     clock = time.perf_counter()
     seam, seam_halfedges = shortest_seam(flow.faces, flow.lengths, n, first, second)
-    corner_vertex, cut_to_vertex, pos = layout_disk(flow.faces, flow.lengths, flow.twin, seam_halfedges)
+    _, cut_to_vertex, pos = layout_disk(
+        flow.faces, flow.lengths, flow.twin, seam_halfedges
+    )
     copies = seam_copies(cut_to_vertex, seam)
     # The circumference translation: the same for every seam vertex, up to which copy is which.
     jumps = pos[copies[:, 1]] - pos[copies[:, 0]]
@@ -298,7 +330,9 @@ def flatten_surface(
         # Independent of the flow but for the gauge: any function rising by 1 around the colon
         # seeds the periodic harmonic one; the flat t / W is a smooth one.
         around_seed = _unwrapped(uv, tri.faces, width)[..., 1] / width
-        harmonic = harmonic_cylinder_map(tri.faces, tri.lengths, n, first, second, around_seed, solver=solver)
+        harmonic = harmonic_cylinder_map(
+            tri.faces, tri.lengths, n, first, second, around_seed, solver=solver
+        )
     timings["checks"] = time.perf_counter() - clock
     checks = FlatteningChecks(
         boundary_straightness=straightness,
@@ -328,8 +362,14 @@ def flatten_surface(
     )
 
 
-def flatten_colon(surface, tol_rad: float = 1e-10, harmonic_check: bool = True) -> FlattenedColon:
+def flatten_colon(
+    surface, tol_rad: float = 1e-10, harmonic_check: bool = True
+) -> FlattenedColon:
     """Flatten a :class:`latticecad.segmentation.ColonSurface` (rectal end at ``s = 0``)."""
     return flatten_surface(
-        surface.vertices_lps_mm, surface.faces, surface.boundary_loops, tol_rad=tol_rad, harmonic_check=harmonic_check
+        surface.vertices_lps_mm,
+        surface.faces,
+        surface.boundary_loops,
+        tol_rad=tol_rad,
+        harmonic_check=harmonic_check,
     )

@@ -78,31 +78,44 @@ def harmonic_cylinder_map(
     cot = cotangents(lengths)
     area = triangle_areas(lengths)
     if np.any(area <= 0):
-        raise FlatteningError("the triangulation has degenerate triangles; the harmonic map is undefined")
+        raise FlatteningError(
+            "the triangulation has degenerate triangles; the harmonic map is undefined"
+        )
     lap = cotan_laplacian(faces, cot, n_vertices)
     if solver is None:
         solver = LaplacianSolver(n_vertices, int(first_loop[0]))
     # g = g~ + chi with g~ single-valued: g has chi's period.
     chi = np.asarray(around_seed, dtype=np.float64)
     if chi.shape != faces.shape:
-        raise FlatteningError(f"around_seed must be (m, 3) like the faces, got {chi.shape}")
+        raise FlatteningError(
+            f"around_seed must be (m, 3) like the faces, got {chi.shape}"
+        )
     w = 0.5 * cot  # weight of side i (corner i -> i+1)
     d_chi = np.roll(chi, -1, axis=1) - chi
     head, tail = faces[:, [1, 2, 0]].ravel(), faces.ravel()
     flux = (w * d_chi).ravel()
-    b = np.bincount(head, weights=flux, minlength=n_vertices) - np.bincount(tail, weights=flux, minlength=n_vertices)
+    b = np.bincount(head, weights=flux, minlength=n_vertices) - np.bincount(
+        tail, weights=flux, minlength=n_vertices
+    )
     g_tilde = solver.solve(lap, -b)
     g_corner = g_tilde[faces] + chi
     d_g = np.roll(g_corner, -1, axis=1) - g_corner
     energy = float(np.sum(w * d_g**2))
     # Conjugate: least squares for ∇h = J ∇g.
     local = _local_corners(lengths)
-    opposite = np.roll(local, -2, axis=1) - np.roll(local, -1, axis=1)  # e_i = c_{i+2} - c_{i+1}
-    grad_phi = np.stack([-opposite[..., 1], opposite[..., 0]], axis=-1) / (2.0 * area)[:, None, None]
+    opposite = np.roll(local, -2, axis=1) - np.roll(
+        local, -1, axis=1
+    )  # e_i = c_{i+2} - c_{i+1}
+    grad_phi = (
+        np.stack([-opposite[..., 1], opposite[..., 0]], axis=-1)
+        / (2.0 * area)[:, None, None]
+    )
     grad_g = np.einsum("mi,mic->mc", g_corner, grad_phi)
     target = np.stack([-grad_g[:, 1], grad_g[:, 0]], axis=1)
     c = np.bincount(
-        faces.ravel(), weights=(area[:, None] * np.einsum("mic,mc->mi", grad_phi, target)).ravel(), minlength=n_vertices
+        faces.ravel(),
+        weights=(area[:, None] * np.einsum("mic,mc->mi", grad_phi, target)).ravel(),
+        minlength=n_vertices,
     )
     h = solver.solve(lap, c)
     h_a, h_b = h[first_loop], h[second_loop]

@@ -20,7 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._mesh import FlatteningError, corner_angles, cotangents, halfedge_twins, side_lengths
+from ._mesh import (
+    FlatteningError,
+    corner_angles,
+    cotangents,
+    halfedge_twins,
+    side_lengths,
+)
 
 __all__ = ["IntrinsicTriangulation", "intrinsic_delaunay"]
 
@@ -50,7 +56,11 @@ class IntrinsicTriangulation:
 
 
 def _flip_round(
-    faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: float, log_scale: np.ndarray | None = None
+    faces: np.ndarray,
+    lengths: np.ndarray,
+    twin: np.ndarray,
+    tol: float,
+    log_scale: np.ndarray | None = None,
 ) -> int:
     """Flip one independent set of non-Delaunay interior edges in place; return how many.
 
@@ -60,7 +70,11 @@ def _flip_round(
     class (Bobenko, Pinkall and Springborn 2015; Gillespie, Springborn and Crane 2021).
     """
     m = len(faces)
-    metric = lengths if log_scale is None else lengths * np.exp(0.5 * (log_scale[faces] + log_scale[faces[:, [1, 2, 0]]]))
+    metric = (
+        lengths
+        if log_scale is None
+        else lengths * np.exp(0.5 * (log_scale[faces] + log_scale[faces[:, [1, 2, 0]]]))
+    )
     # Delaunay test in lengths alone (Gillespie, Springborn and Crane 2021, eq. 9): side e with the
     # other sides a, b of its face contributes (a^2 + b^2 - e^2) / (a b), twice the cosine of the
     # opposite angle; the edge is Delaunay when the two contributions sum to >= 0. Unlike angles,
@@ -69,7 +83,9 @@ def _flip_round(
     cosine = ((a * a + b * b - metric * metric) / (a * b)).ravel()
     h = np.arange(3 * m)
     t = twin
-    interior = (t > h) & (t // 3 != h // 3)  # each interior edge once, never a face with itself
+    interior = (t > h) & (
+        t // 3 != h // 3
+    )  # each interior edge once, never a face with itself
     cand = h[interior]
     cot_sum = cosine[cand] + cosine[t[cand]]
     bad = cot_sum < -tol
@@ -98,10 +114,16 @@ def _flip_round(
     l_uv, l_vw, l_wu, l_ux, l_xv = lf[h0], lf[h1], lf[h2], lf[t1], lf[t2]
     if log_scale is None:
         # New diagonal w-x from the two triangles laid out on either side of u-v.
-        ang_f, _ = corner_angles(np.stack([l_uv, l_vw, l_wu], axis=1))  # corners u, v, w
-        ang_g, _ = corner_angles(np.stack([l_uv, l_ux, l_xv], axis=1))  # corners v, u, x
+        ang_f, _ = corner_angles(
+            np.stack([l_uv, l_vw, l_wu], axis=1)
+        )  # corners u, v, w
+        ang_g, _ = corner_angles(
+            np.stack([l_uv, l_ux, l_xv], axis=1)
+        )  # corners v, u, x
         angle_at_u = ang_f[:, 0] + ang_g[:, 1]
-        l_wx = np.sqrt(np.maximum(l_wu**2 + l_ux**2 - 2.0 * l_wu * l_ux * np.cos(angle_at_u), 0.0))
+        l_wx = np.sqrt(
+            np.maximum(l_wu**2 + l_ux**2 - 2.0 * l_wu * l_ux * np.cos(angle_at_u), 0.0)
+        )
     else:
         l_wx = (l_wu * l_xv + l_vw * l_ux) / l_uv  # Ptolemy: the quad's diagonals
     old_twin = twin.copy()
@@ -137,7 +159,9 @@ def flip_to_delaunay(
         flips += n
         if n == 0:
             return flips
-    raise FlatteningError(f"Delaunay flipping did not finish in {max_rounds} rounds ({flips} flips)")
+    raise FlatteningError(
+        f"Delaunay flipping did not finish in {max_rounds} rounds ({flips} flips)"
+    )
 
 
 def intrinsic_delaunay(
@@ -158,11 +182,15 @@ def intrinsic_delaunay(
     vertices = np.asarray(vertices, dtype=np.float64)
     faces_arr = np.array(faces, dtype=np.int64, copy=True)
     if faces_arr.ndim != 2 or faces_arr.shape[1] != 3 or len(faces_arr) == 0:
-        raise FlatteningError(f"faces must be a non-empty (m, 3) array, got shape {faces_arr.shape}")
+        raise FlatteningError(
+            f"faces must be a non-empty (m, 3) array, got shape {faces_arr.shape}"
+        )
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise FlatteningError(f"vertices must be (n, 3), got shape {vertices.shape}")
     if faces_arr.min() < 0 or faces_arr.max() >= len(vertices):
-        raise FlatteningError(f"face indices must lie in [0, {len(vertices)}), got [{faces_arr.min()}, {faces_arr.max()}]")
+        raise FlatteningError(
+            f"face indices must lie in [0, {len(vertices)}), got [{faces_arr.min()}, {faces_arr.max()}]"
+        )
     if not np.all(np.isfinite(vertices)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(vertices), axis=1))[0])
         raise FlatteningError(f"vertex {bad} is not finite: {vertices[bad].tolist()}")

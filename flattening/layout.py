@@ -21,7 +21,7 @@ from scipy.sparse.linalg import splu
 
 from ._mesh import FlatteningError, corner_angles
 
-__all__ = ["CutLayout", "shortest_seam", "cut_along", "layout_disk"]
+__all__ = ["CutLayout", "cut_along", "layout_disk", "shortest_seam"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,7 +49,9 @@ class CutLayout:
     seam_halfedges: np.ndarray
 
 
-def _halfedge_graph(faces: np.ndarray, lengths: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
+def _halfedge_graph(
+    faces: np.ndarray, lengths: np.ndarray, n: int
+) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
     """The edge graph with, per vertex pair, the shortest half-edge (intrinsic meshes may have multi-edges)."""
     tail = faces.ravel()
     head = faces[:, [1, 2, 0]].ravel()
@@ -63,7 +65,11 @@ def _halfedge_graph(faces: np.ndarray, lengths: np.ndarray, n: int) -> tuple[sp.
 
 
 def shortest_seam(
-    faces: np.ndarray, lengths: np.ndarray, n_vertices: int, start: np.ndarray, end: np.ndarray
+    faces: np.ndarray,
+    lengths: np.ndarray,
+    n_vertices: int,
+    start: np.ndarray,
+    end: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The shortest edge path from vertex set ``start`` to vertex set ``end``.
 
@@ -73,10 +79,14 @@ def shortest_seam(
     graph, halfedge_of, keys = _halfedge_graph(faces, lengths, n_vertices)
     # With every start vertex at distance 0, the traced path leaves the start set once and
     # stops at the first end vertex: the seam touches each boundary only at its ends.
-    dist, pred, _ = dijkstra(graph, indices=np.asarray(start), min_only=True, return_predecessors=True)
+    dist, pred, _ = dijkstra(
+        graph, indices=np.asarray(start), min_only=True, return_predecessors=True
+    )
     end = np.asarray(end)
     if not np.isfinite(dist[end]).any():
-        raise FlatteningError("the two boundary loops are not connected through the mesh")
+        raise FlatteningError(
+            "the two boundary loops are not connected through the mesh"
+        )
     v = int(end[np.argmin(dist[end])])
     path = [v]
     while pred[v] >= 0:
@@ -88,7 +98,9 @@ def shortest_seam(
     return path, halfedge_of[pos]
 
 
-def cut_along(faces: np.ndarray, twin: np.ndarray, seam_halfedges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cut_along(
+    faces: np.ndarray, twin: np.ndarray, seam_halfedges: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Split the vertices along the seam: corners joined across uncut edges are one cut-mesh vertex.
 
     Returns ``corner_vertex`` (m, 3) and ``cut_to_vertex``.
@@ -105,7 +117,9 @@ def cut_along(faces: np.ndarray, twin: np.ndarray, seam_halfedges: np.ndarray) -
     g, j = t // 3, t % 3
     a = np.r_[3 * f + i, 3 * f + (i + 1) % 3]
     b = np.r_[3 * g + (j + 1) % 3, 3 * g + j]
-    corners = sp.coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(3 * m, 3 * m))
+    corners = sp.coo_matrix(
+        (np.ones(a.size, dtype=np.int8), (a, b)), shape=(3 * m, 3 * m)
+    )
     _, comp = connected_components(corners, directed=False)
     comp = comp.astype(np.int64)
     cut_to_vertex = np.zeros(comp.max() + 1, dtype=np.int64)
@@ -124,17 +138,24 @@ def _local_corners(lengths: np.ndarray) -> np.ndarray:
     return c
 
 
-def _tree_rotations(lengths: np.ndarray, twin: np.ndarray, cut: np.ndarray, local: np.ndarray) -> np.ndarray:
+def _tree_rotations(
+    lengths: np.ndarray, twin: np.ndarray, cut: np.ndarray, local: np.ndarray
+) -> np.ndarray:
     """Rotation of each face's frame so that shared (uncut) edges agree, over a dual spanning tree."""
     m = len(lengths)
     h = np.arange(3 * m)
     joined = (twin >= 0) & ~cut
-    dual = sp.coo_matrix((np.ones(int(joined.sum())), (h[joined] // 3, twin[joined] // 3)), shape=(m, m)).tocsr()
+    dual = sp.coo_matrix(
+        (np.ones(int(joined.sum())), (h[joined] // 3, twin[joined] // 3)), shape=(m, m)
+    ).tocsr()
     order, pred = breadth_first_order(dual, 0, directed=False, return_predecessors=True)
     if order.size != m:
-        raise FlatteningError(f"the cut mesh is not connected ({order.size} of {m} faces reachable)")
+        raise FlatteningError(
+            f"the cut mesh is not connected ({order.size} of {m} faces reachable)"
+        )
     side_dir = np.arctan2(
-        np.roll(local, -1, axis=1)[..., 1] - local[..., 1], np.roll(local, -1, axis=1)[..., 0] - local[..., 0]
+        np.roll(local, -1, axis=1)[..., 1] - local[..., 1],
+        np.roll(local, -1, axis=1)[..., 0] - local[..., 0],
     )  # (m, 3): direction of side i in its face's frame
     # For each non-root face g: the side j whose twin lies in its parent (and is not cut).
     child = order[1:]
@@ -171,7 +192,9 @@ def layout_disk(
     local = _local_corners(lengths)
     rotation = _tree_rotations(lengths, twin, cut, local)
     cos, sin = np.cos(rotation)[:, None], np.sin(rotation)[:, None]
-    edge = np.roll(local, -1, axis=1) - local  # (m, 3, 2): side i vector in the face frame
+    edge = (
+        np.roll(local, -1, axis=1) - local
+    )  # (m, 3, 2): side i vector in the face frame
     ex = cos * edge[..., 0] - sin * edge[..., 1]
     ey = sin * edge[..., 0] + cos * edge[..., 1]
     # Least squares: p[head] - p[tail] = rotated edge, one row per half-edge.
@@ -180,11 +203,20 @@ def layout_disk(
     head = corner_vertex[:, [1, 2, 0]].ravel()
     rows = np.arange(3 * m)
     a = sp.coo_matrix(
-        (np.r_[np.ones(3 * m), -np.ones(3 * m)], (np.r_[rows, rows], np.r_[head, tail])), shape=(3 * m, k)
+        (
+            np.r_[np.ones(3 * m), -np.ones(3 * m)],
+            (np.r_[rows, rows], np.r_[head, tail]),
+        ),
+        shape=(3 * m, k),
     ).tocsc()
     normal = (a.T @ a).tocsc()[1:, 1:]  # vertex 0 pinned at the origin
     rhs = a.T @ np.stack([ex.ravel(), ey.ravel()], axis=1)
-    lu = splu(normal, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    lu = splu(
+        normal,
+        permc_spec="MMD_AT_PLUS_A",
+        diag_pivot_thresh=0.0,
+        options={"SymmetricMode": True},
+    )
     positions = np.zeros((k, 2))
     positions[1:] = lu.solve(np.ascontiguousarray(rhs[1:]))
     return corner_vertex, cut_to_vertex, positions
@@ -196,5 +228,7 @@ def seam_copies(cut_to_vertex: np.ndarray, seam: np.ndarray) -> np.ndarray:
     start = np.searchsorted(cut_to_vertex[order], seam, side="left")
     stop = np.searchsorted(cut_to_vertex[order], seam, side="right")
     if np.any(stop - start != 2):
-        raise FlatteningError("the seam does not split each of its vertices in two (is the mesh a cylinder?)")
+        raise FlatteningError(
+            "the seam does not split each of its vertices in two (is the mesh a cylinder?)"
+        )
     return np.stack([order[start], order[start + 1]], axis=1)

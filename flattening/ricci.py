@@ -40,7 +40,7 @@ from ._mesh import (
 )
 from .intrinsic import IntrinsicTriangulation, flip_to_delaunay
 
-__all__ = ["LaplacianSolver", "RicciFlowResult", "ricci_flow", "cylinder_targets"]
+__all__ = ["LaplacianSolver", "RicciFlowResult", "cylinder_targets", "ricci_flow"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,7 +95,9 @@ def scaled_lengths(faces: np.ndarray, lengths: np.ndarray, u: np.ndarray) -> np.
     return lengths * np.exp(0.5 * (u[faces] + u[faces[:, [1, 2, 0]]]))
 
 
-def _energy(faces: np.ndarray, log_len0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple[float, float]:
+def _energy(
+    faces: np.ndarray, log_len0: np.ndarray, u: np.ndarray, theta: np.ndarray
+) -> tuple[float, float]:
     """E(u) and a bound on its rounding error."""
     f = faces
     lam = 2.0 * log_len0 + u[f] + u[f[:, [1, 2, 0]]]  # λ of sides 0, 1, 2
@@ -108,7 +110,9 @@ def _energy(faces: np.ndarray, log_len0: np.ndarray, u: np.ndarray, theta: np.nd
     return total, 64.0 * np.finfo(float).eps * scale
 
 
-def _gradient(faces: np.ndarray, lengths: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _gradient(
+    faces: np.ndarray, lengths: np.ndarray, theta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     angles, degenerate = corner_angles(lengths)
     return theta - vertex_angle_sums(faces, angles, len(theta)), degenerate
 
@@ -135,7 +139,12 @@ class LaplacianSolver:
         self.pcg_iterations = 0
 
     def _factor(self, h: sp.csc_matrix) -> None:
-        self.lu = splu(h, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self.lu = splu(
+            h,
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
         self.factorizations += 1
         if self.first is None:
             self.first = (h, self.lu)
@@ -151,7 +160,9 @@ class LaplacianSolver:
             and np.array_equal(h.data, h0.data)
         )
 
-    def solve(self, hessian: sp.csr_matrix, rhs: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
+    def solve(
+        self, hessian: sp.csr_matrix, rhs: np.ndarray, rtol: float = 1e-12
+    ) -> np.ndarray:
         """Solve with the pinned vertex's value 0; ``rtol`` bounds the relative residual."""
         h = hessian[self.free][:, self.free].tocsc()
         h.sort_indices()
@@ -235,7 +246,9 @@ def ricci_flow(
     theta = np.asarray(target_angle_sums, dtype=np.float64)
     n = tri.n_vertices
     if theta.shape != (n,):
-        raise FlatteningError(f"target_angle_sums must have one value per vertex ({n}), got shape {theta.shape}")
+        raise FlatteningError(
+            f"target_angle_sums must have one value per vertex ({n}), got shape {theta.shape}"
+        )
     gauss_bonnet = theta.sum() - np.pi * len(tri.faces)
     if abs(gauss_bonnet) > 1e-6 * max(1.0, np.pi * len(tri.faces)):
         raise FlatteningError(
@@ -257,7 +270,9 @@ def ricci_flow(
     if solver is None:
         solver = LaplacianSolver(n, pinned_vertex)
     elif solver.pinned_vertex != pinned_vertex:
-        raise FlatteningError(f"the solver pins vertex {solver.pinned_vertex}, the flow pins {pinned_vertex}")
+        raise FlatteningError(
+            f"the solver pins vertex {solver.pinned_vertex}, the flow pins {pinned_vertex}"
+        )
     factorizations_before = solver.factorizations
     history = [float(np.abs(grad).max())]
     energy, energy_noise = _energy(faces, log_len0, u, theta)
@@ -270,7 +285,9 @@ def ricci_flow(
             )
         hessian = cotan_laplacian(faces, cotangents(lengths, degenerate), n)
         # Inexact Newton: the step needs about as many digits as the gradient has lost.
-        step = solver.solve(hessian, -grad, rtol=float(np.clip(history[-1], 1e-12, 1e-3)))
+        step = solver.solve(
+            hessian, -grad, rtol=float(np.clip(history[-1], 1e-12, 1e-3))
+        )
         slope = float(grad @ step)
         if not np.isfinite(slope) or slope >= 0:
             raise FlatteningError(
@@ -287,12 +304,18 @@ def ricci_flow(
                 # breaks a triangle along the boundary is shortened instead.
                 t_faces, t_base, t_twin = faces.copy(), base.copy(), twin.copy()
                 try:
-                    t_flips = flip_to_delaunay(t_faces, t_base, t_twin, log_scale=trial, max_rounds=200)
-                except FlatteningError:  # rounding-level cycling in an extreme trial metric
+                    t_flips = flip_to_delaunay(
+                        t_faces, t_base, t_twin, log_scale=trial, max_rounds=200
+                    )
+                except (
+                    FlatteningError
+                ):  # rounding-level cycling in an extreme trial metric
                     valid = False
                 else:
                     _, t_deg = corner_angles(scaled_lengths(t_faces, t_base, trial))
-                    valid = not np.any(t_deg & np.any(t_twin.reshape(-1, 3) < 0, axis=1))
+                    valid = not np.any(
+                        t_deg & np.any(t_twin.reshape(-1, 3) < 0, axis=1)
+                    )
             else:
                 t_faces, t_base, t_twin, t_flips, valid = faces, base, twin, 0, True
             if valid:
@@ -305,7 +328,11 @@ def ricci_flow(
                 raise FlatteningError(
                     f"the line search stalled at Newton step {iteration} "
                     f"(max angle-sum error {history[-1]:.3g} rad)"
-                    + ("" if valid else "; every shorter step breaks a triangle along the boundary")
+                    + (
+                        ""
+                        if valid
+                        else "; every shorter step breaks a triangle along the boundary"
+                    )
                 )
         u, energy, energy_noise = trial, trial_energy, trial_noise
         faces, base, twin, log_len0 = t_faces, t_base, t_twin, t_log_len0
@@ -315,7 +342,9 @@ def ricci_flow(
         history.append(float(np.abs(grad).max()))
         iteration += 1
         if not np.isfinite(history[-1]):
-            raise FlatteningError(f"the Ricci flow produced non-finite angles at step {iteration}")
+            raise FlatteningError(
+                f"the Ricci flow produced non-finite angles at step {iteration}"
+            )
     if degenerate.any():
         raise FlatteningError(
             f"the flat metric has {int(degenerate.sum())} degenerate triangles on this triangulation; "

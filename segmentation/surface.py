@@ -23,15 +23,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from latticecad.rendering import Volume
 from scipy import ndimage
 from skimage.measure import marching_cubes
-
-from latticecad.rendering import Volume
 
 from .ends import find_segment_ends
 from .intensity import SegmentationError
 
-__all__ = ["SurfaceError", "ColonSurface", "extract_wall_surface", "open_segment_ends", "boundary_loops", "mesh_topology"]
+__all__ = ["ColonSurface", "SurfaceError", "boundary_loops", "extract_wall_surface", "mesh_topology", "open_segment_ends"]
 
 
 class SurfaceError(SegmentationError):
@@ -381,7 +380,7 @@ def open_segment_ends(
             centres = [verts[l].mean(0) for l in loops]
             if np.linalg.norm(centres[0] - end_pts[0]) > np.linalg.norm(centres[1] - end_pts[0]):
                 loops = loops[::-1]
-            return ColonSurface(label, verts, f, tuple(loops), end_pts, int(len(faces)))
+            return ColonSurface(label, verts, f, tuple(loops), end_pts, len(faces))
         last_problem = f"{len(loops)} boundary loops, {topo['components']} components, genus {topo['genus']}"
     raise SurfaceError(f"segment {label}: cutting the ends did not give a cylinder ({last_problem})")
 

@@ -4,6 +4,7 @@ Depends only on :mod:`latticecad.rendering`.
 """
 
 from .generator import FluidPool, MimicTruth, Phantom, PhantomMasks, PhantomTruth, PolypTruth, make_phantom
+from .meshes import TubeMesh, tube_mesh
 from .presets import PRESETS, PhantomPreset, get_preset
 from .study_io import TRUTH_SCHEMA_VERSION, load_truth_masks, truth_to_dict, write_phantom_study
 
@@ -17,9 +18,11 @@ __all__ = [
     "PhantomTruth",
     "PolypTruth",
     "TRUTH_SCHEMA_VERSION",
+    "TubeMesh",
     "get_preset",
     "load_truth_masks",
     "make_phantom",
     "truth_to_dict",
+    "tube_mesh",
     "write_phantom_study",
 ]

@@ -67,7 +67,9 @@ def tube_mesh(
         Random tangential jitter of vertex positions, in units of the edge length.
     slivers : int
         Rings squeezed against their neighbour (their spacing made 1/200 of the
-        normal one), giving triangles with angles well under 1 degree.
+        normal one: flat obtuse triangles of a few degrees), and as many vertices
+        moved to 1/100 of a step from their ring neighbour (needles with angles
+        well under 1 degree).
     seed : int
         For the bumps' placement and the jitter.
     """
@@ -75,11 +77,13 @@ def tube_mesh(
         raise ValueError(f"n_around must be at least 3, got {n_around}")
     rng = np.random.default_rng(seed)
     if n_along is None:
-        n_along = max(2, int(round(length_mm / (2 * np.pi * radius_mm / n_around))) + 1)
+        n_along = max(2, round(length_mm / (2 * np.pi * radius_mm / n_around)) + 1)
     s = np.linspace(0.0, length_mm, n_along)
     if slivers:
         ds = np.diff(s)
-        squeeze = rng.choice(np.arange(1, n_along - 2), size=min(slivers, n_along - 3), replace=False)
+        squeeze = rng.choice(
+            np.arange(1, n_along - 2), size=min(slivers, n_along - 3), replace=False
+        )
         ds[squeeze] *= 1.0 / 200.0
         s = np.r_[0.0, np.cumsum(ds)] * (length_mm / ds.sum())
     # Axis: a planar arc in the x-z plane (z = superior), turning by `bend`.
@@ -89,7 +93,9 @@ def tube_mesh(
     else:
         rad = length_mm / bend
         phi = s / rad
-        axis = np.stack([rad * (1 - np.cos(phi)), np.zeros_like(s), rad * np.sin(phi)], axis=1)
+        axis = np.stack(
+            [rad * (1 - np.cos(phi)), np.zeros_like(s), rad * np.sin(phi)], axis=1
+        )
         tangent = np.stack([np.sin(phi), np.zeros_like(s), np.cos(phi)], axis=1)
     normal = np.tile([0.0, 1.0, 0.0], (n_along, 1))
     binormal = np.cross(tangent, normal)
@@ -112,14 +118,24 @@ def tube_mesh(
         interior = np.arange(1, n_along - 1)
         s_j = np.broadcast_to(s[:, None], ang.shape).copy()
         ds_min = np.diff(s).min()
-        s_j[interior] += jitter * ds_min * rng.uniform(-0.5, 0.5, (len(interior), n_around))
+        s_j[interior] += (
+            jitter * ds_min * rng.uniform(-0.5, 0.5, (len(interior), n_around))
+        )
     else:
         s_j = np.broadcast_to(s[:, None], ang.shape)
+    if slivers:
+        rows = rng.choice(
+            np.arange(1, n_along - 1), size=min(slivers, n_along - 2), replace=False
+        )
+        cols = rng.integers(1, n_around, size=rows.size)
+        ang[rows, cols] = ang[rows, cols - 1] + 0.01 * (2 * np.pi / n_around)
     # Place each vertex on its ring's frame (axis position from its own s).
     axis_at = np.stack([np.interp(s_j, s, axis[:, k]) for k in range(3)], axis=-1)
     nrm = normal[0]
     bin_at = np.stack([np.interp(s_j, s, binormal[:, k]) for k in range(3)], axis=-1)
-    verts = axis_at + radius[..., None] * (np.cos(ang)[..., None] * nrm + np.sin(ang)[..., None] * bin_at)
+    verts = axis_at + radius[..., None] * (
+        np.cos(ang)[..., None] * nrm + np.sin(ang)[..., None] * bin_at
+    )
     verts = verts.reshape(-1, 3)
     idx = np.arange(n_along * n_around).reshape(n_along, n_around)
     faces = []
