@@ -55,41 +55,42 @@ class IntrinsicTriangulation:
     flips: int = 0
 
 
+def non_delaunay_edges(
+    faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: float = 1e-12, log_scale: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Interior half-edges (one per edge) that fail the Delaunay test, and their test values (< -tol).
+
+    The test works in lengths alone (Gillespie, Springborn and Crane 2021, eq. 9): side e with
+    the other sides a, b of its face contributes (a^2 + b^2 - e^2) / (a b), twice the cosine of
+    the opposite angle; the edge is Delaunay when the two contributions sum to >= 0. Unlike
+    angles, this stays meaningful when a scaled triangle breaks the triangle inequality. With
+    ``log_scale``, the test is made in the scaled metric ``l exp((u_i + u_j) / 2)``.
+    """
+    m = len(faces)
+    metric = lengths if log_scale is None else lengths * np.exp(0.5 * (log_scale[faces] + log_scale[faces[:, [1, 2, 0]]]))
+    a, b = np.roll(metric, -1, axis=1), np.roll(metric, -2, axis=1)
+    cosine = ((a * a + b * b - metric * metric) / (a * b)).ravel()
+    h = np.arange(3 * m)
+    interior = (twin > h) & (twin // 3 != h // 3)  # each interior edge once, never a face with itself
+    cand = h[interior]
+    value = cosine[cand] + cosine[twin[cand]]
+    bad = value < -tol
+    return cand[bad], value[bad]
+
+
 def _flip_round(
-    faces: np.ndarray,
-    lengths: np.ndarray,
-    twin: np.ndarray,
-    tol: float,
-    log_scale: np.ndarray | None = None,
+    faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, tol: float, log_scale: np.ndarray | None = None
 ) -> int:
     """Flip one independent set of non-Delaunay interior edges in place; return how many.
 
     Without ``log_scale``: Euclidean flips of the metric ``lengths`` (the surface is unchanged).
-    With it: the Delaunay test is made in the scaled metric ``l exp((u_i + u_j) / 2)`` and the new
-    diagonal's base length comes from Ptolemy's relation, which keeps the discrete conformal
-    class (Bobenko, Pinkall and Springborn 2015; Gillespie, Springborn and Crane 2021).
+    With it: the Delaunay test is made in the scaled metric and the new diagonal's base length
+    comes from Ptolemy's relation, which keeps the discrete conformal class (Bobenko, Pinkall
+    and Springborn 2015; Gillespie, Springborn and Crane 2021).
     """
     m = len(faces)
-    metric = (
-        lengths
-        if log_scale is None
-        else lengths * np.exp(0.5 * (log_scale[faces] + log_scale[faces[:, [1, 2, 0]]]))
-    )
-    # Delaunay test in lengths alone (Gillespie, Springborn and Crane 2021, eq. 9): side e with the
-    # other sides a, b of its face contributes (a^2 + b^2 - e^2) / (a b), twice the cosine of the
-    # opposite angle; the edge is Delaunay when the two contributions sum to >= 0. Unlike angles,
-    # this is meaningful when a scaled triangle breaks the triangle inequality.
-    a, b = np.roll(metric, -1, axis=1), np.roll(metric, -2, axis=1)
-    cosine = ((a * a + b * b - metric * metric) / (a * b)).ravel()
-    h = np.arange(3 * m)
     t = twin
-    interior = (t > h) & (
-        t // 3 != h // 3
-    )  # each interior edge once, never a face with itself
-    cand = h[interior]
-    cot_sum = cosine[cand] + cosine[t[cand]]
-    bad = cot_sum < -tol
-    cand, cot_sum = cand[bad], cot_sum[bad]
+    cand, cot_sum = non_delaunay_edges(faces, lengths, twin, tol, log_scale)
     if cand.size == 0:
         return 0
     # Independent set: every face is claimed by its worst candidate edge.

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra
-from scipy.sparse.linalg import splu
 
 from ._mesh import FlatteningError, corner_angles
 
@@ -138,49 +137,75 @@ def _local_corners(lengths: np.ndarray) -> np.ndarray:
     return c
 
 
-def _tree_rotations(
-    lengths: np.ndarray, twin: np.ndarray, cut: np.ndarray, local: np.ndarray
-) -> np.ndarray:
-    """Rotation of each face's frame so that shared (uncut) edges agree, over a dual spanning tree."""
+def _sum_to_root(delta: np.ndarray, pred: np.ndarray, root: int) -> np.ndarray:
+    """Sum of ``delta`` over each node's path to the root, by pointer jumping (log2(depth) passes)."""
+    total = delta.copy()
+    ancestor = pred.copy()
+    ancestor[root] = root
+    while np.any(ancestor != root):
+        up = ancestor != root
+        total[up] += total[ancestor[up]]
+        ancestor = ancestor[ancestor]
+    return total
+
+
+def _develop(lengths: np.ndarray, twin: np.ndarray, cut: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """World positions (m, 3, 2) of every face corner, developed over a spanning tree of the dual graph.
+
+    A child face's rotation and translation follow from its parent's through their
+    shared (uncut) edge; both are sums along the tree path, so all faces are placed
+    at once by pointer jumping.
+    """
     m = len(lengths)
     h = np.arange(3 * m)
     joined = (twin >= 0) & ~cut
-    dual = sp.coo_matrix(
-        (np.ones(int(joined.sum())), (h[joined] // 3, twin[joined] // 3)), shape=(m, m)
-    ).tocsr()
+    dual = sp.coo_matrix((np.ones(int(joined.sum())), (h[joined] // 3, twin[joined] // 3)), shape=(m, m)).tocsr()
     order, pred = breadth_first_order(dual, 0, directed=False, return_predecessors=True)
     if order.size != m:
-        raise FlatteningError(
-            f"the cut mesh is not connected ({order.size} of {m} faces reachable)"
-        )
-    side_dir = np.arctan2(
-        np.roll(local, -1, axis=1)[..., 1] - local[..., 1],
-        np.roll(local, -1, axis=1)[..., 0] - local[..., 0],
-    )  # (m, 3): direction of side i in its face's frame
+        raise FlatteningError(f"the cut mesh is not connected ({order.size} of {m} faces reachable)")
+    root = int(order[0])
+    side = np.roll(local, -1, axis=1) - local
+    side_dir = np.arctan2(side[..., 1], side[..., 0])  # (m, 3): direction of side i in its face's frame
     # For each non-root face g: the side j whose twin lies in its parent (and is not cut).
     child = order[1:]
     parent = pred[child]
     twin_face = np.where(twin >= 0, twin // 3, -1).reshape(m, 3)
     match = (twin_face[child] == parent[:, None]) & ~cut.reshape(m, 3)[child]
     j = np.argmax(match, axis=1)
-    t = twin.reshape(m, 3)[child, j]  # the parent's half-edge
+    i = twin.reshape(m, 3)[child, j] % 3  # the parent's side
     delta = np.zeros(m)
-    delta[child] = side_dir[parent, t % 3] + np.pi - side_dir[child, j]
-    # Sum of deltas up to the root by pointer jumping (log2(depth) vector passes).
-    rotation = delta
-    ancestor = pred.copy()
-    ancestor[order[0]] = order[0]
-    root = order[0]
-    while np.any(ancestor != root):
-        rotation = rotation + np.where(ancestor != root, rotation[ancestor], 0.0)
-        ancestor = ancestor[ancestor]
-    return rotation
+    delta[child] = side_dir[parent, i] + np.pi - side_dir[child, j]
+    rotation = _sum_to_root(delta, pred, root)
+    cos, sin = np.cos(rotation), np.sin(rotation)
+
+    def rotate(faces_idx, points):
+        c, s_ = cos[faces_idx], sin[faces_idx]
+        return np.stack([c * points[:, 0] - s_ * points[:, 1], s_ * points[:, 0] + c * points[:, 1]], axis=1)
+
+    # The child's corner j+1 is the parent's corner i: T_g = T_f + R_f c_f[i] - R_g c_g[j+1].
+    shift = np.zeros((m, 2))
+    shift[child] = rotate(parent, local[parent, i]) - rotate(child, local[child, (j + 1) % 3])
+    translation = _sum_to_root(shift, pred, root)
+    flat_idx = np.repeat(np.arange(m), 3)
+    world = rotate(flat_idx, local.reshape(-1, 2)) + translation[flat_idx]
+    return world.reshape(m, 3, 2)
 
 
 def layout_disk(
-    faces: np.ndarray, lengths: np.ndarray, twin: np.ndarray, seam_halfedges: np.ndarray
+    faces: np.ndarray,
+    lengths: np.ndarray,
+    twin: np.ndarray,
+    seam_halfedges: np.ndarray,
+    polish_tol: float = 1e-14,
+    max_iterations: int = 20,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lay out the triangulation cut along ``seam_halfedges``.
+
+    The faces are developed over a dual spanning tree; then the vertex
+    positions solve the least-squares problem ``p[head] - p[tail] = developed
+    edge`` for every half-edge (conjugate gradients from the developed
+    positions, which are already within rounding of the solution), which
+    spreads the flow's residual over the whole mesh instead of along tree paths.
 
     Returns ``corner_vertex``, ``cut_to_vertex`` and the cut-mesh positions (k, 2).
     """
@@ -189,37 +214,53 @@ def layout_disk(
     cut = np.zeros(3 * m, dtype=bool)
     cut[seam_halfedges] = True
     cut[twin[seam_halfedges]] = True
-    local = _local_corners(lengths)
-    rotation = _tree_rotations(lengths, twin, cut, local)
-    cos, sin = np.cos(rotation)[:, None], np.sin(rotation)[:, None]
-    edge = (
-        np.roll(local, -1, axis=1) - local
-    )  # (m, 3, 2): side i vector in the face frame
-    ex = cos * edge[..., 0] - sin * edge[..., 1]
-    ey = sin * edge[..., 0] + cos * edge[..., 1]
-    # Least squares: p[head] - p[tail] = rotated edge, one row per half-edge.
+    world = _develop(lengths, twin, cut, _local_corners(lengths))
     k = len(cut_to_vertex)
+    counts = np.bincount(corner_vertex.ravel(), minlength=k)
+    start = np.stack(
+        [np.bincount(corner_vertex.ravel(), weights=world[..., d].ravel(), minlength=k) / counts for d in range(2)],
+        axis=1,
+    )
+    edge = np.roll(world, -1, axis=1) - world  # developed side vectors
     tail = corner_vertex.ravel()
     head = corner_vertex[:, [1, 2, 0]].ravel()
     rows = np.arange(3 * m)
     a = sp.coo_matrix(
-        (
-            np.r_[np.ones(3 * m), -np.ones(3 * m)],
-            (np.r_[rows, rows], np.r_[head, tail]),
-        ),
-        shape=(3 * m, k),
-    ).tocsc()
-    normal = (a.T @ a).tocsc()[1:, 1:]  # vertex 0 pinned at the origin
-    rhs = a.T @ np.stack([ex.ravel(), ey.ravel()], axis=1)
-    lu = splu(
-        normal,
-        permc_spec="MMD_AT_PLUS_A",
-        diag_pivot_thresh=0.0,
-        options={"SymmetricMode": True},
-    )
-    positions = np.zeros((k, 2))
-    positions[1:] = lu.solve(np.ascontiguousarray(rhs[1:]))
+        (np.r_[np.ones(3 * m), -np.ones(3 * m)], (np.r_[rows, rows], np.r_[head, tail])), shape=(3 * m, k)
+    ).tocsr()
+    full = (a.T @ a).tocsr()
+    normal = full[1:][:, 1:]  # vertex 0 stays where the development put it
+    pin_column = full[1:][:, [0]].toarray().ravel()
+    positions = start.copy()
+    diag = normal.diagonal()
+    for d in range(2):
+        rhs = (a.T @ edge[..., d].ravel())[1:] - pin_column * start[0, d]
+        positions[1:, d] = _jacobi_cg(normal, rhs, start[1:, d], diag, polish_tol, max_iterations)
     return corner_vertex, cut_to_vertex, positions
+
+
+def _jacobi_cg(
+    matrix: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray, diag: np.ndarray, tol: float, max_iterations: int
+) -> np.ndarray:
+    """Conjugate gradients with a diagonal preconditioner, stopping at ``tol`` relative residual."""
+    x = x0.copy()
+    r = rhs - matrix @ x
+    scale = max(np.linalg.norm(rhs), 1e-300)
+    z = r / diag
+    p = z.copy()
+    rz = r @ z
+    for _ in range(max_iterations):
+        if np.linalg.norm(r) <= tol * scale:
+            break
+        q = matrix @ p
+        alpha = rz / (p @ q)
+        x += alpha * p
+        r -= alpha * q
+        z = r / diag
+        rz_new = r @ z
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x
 
 
 def seam_copies(cut_to_vertex: np.ndarray, seam: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from ._mesh import (
     lobachevsky,
     vertex_angle_sums,
 )
-from .intrinsic import IntrinsicTriangulation, flip_to_delaunay
+from .intrinsic import IntrinsicTriangulation, flip_to_delaunay, non_delaunay_edges
 
 __all__ = ["LaplacianSolver", "RicciFlowResult", "cylinder_targets", "ricci_flow"]
 
@@ -302,15 +302,16 @@ def ricci_flow(
                 # flips keep the conformal class, make every interior triangle valid, and keep the
                 # Hessian's weights non-negative. Boundary sides cannot be flipped, so a step that
                 # breaks a triangle along the boundary is shortened instead.
-                t_faces, t_base, t_twin = faces.copy(), base.copy(), twin.copy()
+                if non_delaunay_edges(faces, base, twin, log_scale=trial)[0].size == 0:
+                    t_faces, t_base, t_twin = faces, base, twin  # nothing to flip: no copies
+                else:
+                    t_faces, t_base, t_twin = faces.copy(), base.copy(), twin.copy()
                 try:
                     t_flips = flip_to_delaunay(
                         t_faces, t_base, t_twin, log_scale=trial, max_rounds=200
                     )
-                except (
-                    FlatteningError
-                ):  # rounding-level cycling in an extreme trial metric
-                    valid = False
+                except FlatteningError:
+                    valid = False  # rounding-level cycling in an extreme trial metric
                 else:
                     _, t_deg = corner_angles(scaled_lengths(t_faces, t_base, trial))
                     valid = not np.any(
