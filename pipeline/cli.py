@@ -167,13 +167,29 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(f"segmentation ({sum(seg.seconds.values()):.1f} s): {len(seg.lumen.segments)} lumen segment(s), "
           f"lumen Dice {dice:.4f} against the truth, {seg.cleansing.tagged_removed_ml:.1f} ml of tagged fluid cleansed "
           f"(tagging {seg.lumen.model.tagged_hu or 0:.0f} HU estimated)")
+    from latticecad.flattening import FlatteningError, extract_centreline, flatten_colon, register_cameras
+
     for surface in seg.surfaces:
         topo = mesh_topology(surface.vertices_lps_mm, surface.faces)
         print(f"  wall of segment {surface.label}: {len(surface.faces)} faces, genus {topo['genus']}, "
-              f"{topo['boundary_loops']} boundary loops (a cylinder, ready for flattening)")
+              f"{topo['boundary_loops']} boundary loops (a cylinder)")
+        start = time.perf_counter()
+        try:
+            flat = flatten_colon(surface)
+        except FlatteningError as exc:
+            print(f"  segment {surface.label}: not flattened ({exc})")
+            continue
+        line = extract_centreline(v, seg.labels, surface.label)
+        cameras = register_cameras(flat, line, volume=v, lumen=seg.labels == surface.label)
+        c, d = flat.checks, flat.distortion.summary()
+        print(f"  flattened in {time.perf_counter() - start:.1f} s (with the centre line and cameras): "
+              f"{flat.height_mm:.0f} x {flat.width_mm:.0f} mm rectangle, Ricci flow {flat.flow.iterations} Newton steps "
+              f"to {c.max_angle_error_rad:.0e} rad; width/height {c.modulus:.5f} (harmonic check "
+              f"{c.modulus_harmonic:.5f}); mean angle error {d['mean_angle_error_deg']:.2f} deg; "
+              f"{line.length_mm:.0f} mm centre line, every vertex seen by its camera: {bool(cameras.visible.all())}")
     for label, message in seg.surface_errors:
         print(f"  segment {label}: no wall surface ({message})")
-    print("The later CAD stages (flattening, biopsy rendering, detection) are not built yet.")
+    print("The later CAD stages (biopsy rendering, detection) are not built yet.")
     return 0 if same else 1
 
 

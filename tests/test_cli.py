@@ -50,6 +50,8 @@ def test_demo_round_trips_the_builtin_study(tmp_path, capsys):
     assert re.search(r"^render: \d+\.\d{3} s", out, re.MULTILINE)
     assert _read_png(tmp_path / "d" / "overview.png").shape == (512, 512, 3)
     assert re.search(r"lumen Dice 0\.9\d+", out) and "genus 0, 2 boundary loops" in out
+    flattened = re.search(r"flattened in .* (\d+) x (\d+) mm rectangle.*every vertex seen by its camera: True", out)
+    assert flattened and int(flattened[1]) > 4 * int(flattened[2])  # the long side runs along the colon
 
 
 def test_version_and_help(capsys):
