@@ -53,7 +53,11 @@ class FlatteningChecks:
     max_angle_error_rad : float
         The flow's final max |target - angle sum|.
     inverted_faces : int
-        Input faces whose flat image is reversed (should be 0).
+        Input faces whose flat image (through their vertices' flat positions) is reversed:
+        0 on good meshes, a few where a sliver's neighbourhood had to be re-triangulated.
+    inverted_flat_faces : int
+        Faces of the flat triangulation (``flat_faces``) that are reversed: always 0 for an
+        exact layout, so an image rasterised from it has no overlaps.
     """
 
     boundary_straightness: float
@@ -63,6 +67,7 @@ class FlatteningChecks:
     modulus_relative_difference: float | None
     max_angle_error_rad: float
     inverted_faces: int
+    inverted_flat_faces: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +129,13 @@ class FlattenedColon:
         Vertices at ``s = 0`` and ``s = height_mm``.
     seam : (p,) int64
         The vertex path along which the cylinder was cut.
+    flat_faces : (k, 3) int64
+        The triangulation the flat metric lives on (the input's after intrinsic and
+        Ptolemy flips, over the same vertices). Rasterise this one: its faces tile the
+        rectangle without overlap; a point's 3D position interpolated over it is a
+        chord of the wall, within a fraction of an edge of the surface.
+    flat_face_uv_mm : (k, 3, 2) float64
+        Its corners' flat coordinates, ``t`` unwrapped per face.
     checks : FlatteningChecks
     distortion : Distortion
     flow : RicciFlowResult
@@ -139,6 +151,8 @@ class FlattenedColon:
     log_scale: np.ndarray
     boundary_loops: tuple[np.ndarray, np.ndarray]
     seam: np.ndarray
+    flat_faces: np.ndarray
+    flat_face_uv_mm: np.ndarray
     checks: FlatteningChecks
     distortion: Distortion
     flow: RicciFlowResult
@@ -191,6 +205,12 @@ def _check_cylinder(
     return first, second
 
 
+def _signed_area(face_uv: np.ndarray) -> np.ndarray:
+    e1 = face_uv[:, 1] - face_uv[:, 0]
+    e2 = face_uv[:, 2] - face_uv[:, 0]
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
 def _unwrapped(uv: np.ndarray, faces: np.ndarray, width: float) -> np.ndarray:
     """(m, 3, 2) face corners with t shifted by multiples of the width to lie near corner 0's."""
     face_uv = uv[faces].copy()
@@ -208,10 +228,7 @@ def mesh_distortion(
     flat = np.asarray(face_uv, dtype=np.float64)
     len2 = np.linalg.norm(np.roll(flat, -1, axis=1) - flat, axis=2)
     ang2, _ = corner_angles(len2)
-    signed2 = 0.5 * (
-        (flat[:, 1, 0] - flat[:, 0, 0]) * (flat[:, 2, 1] - flat[:, 0, 1])
-        - (flat[:, 2, 0] - flat[:, 0, 0]) * (flat[:, 1, 1] - flat[:, 0, 1])
-    )
+    signed2 = _signed_area(flat)
     ang2 = np.where(
         signed2[:, None] > 0, ang2, -ang2
     )  # reversed faces count as badly wrong
@@ -324,6 +341,8 @@ def flatten_surface(
     clock = time.perf_counter()
     distortion = mesh_distortion(vertices, faces, face_uv)
     inverted = int(distortion.inverted.sum())
+    flat_face_uv = _unwrapped(uv, flow.faces, width)
+    inverted_flat = int(np.sum(_signed_area(flat_face_uv) <= 0))
     modulus = width / height
     harmonic: HarmonicCheck | None = None
     if harmonic_check:
@@ -344,6 +363,7 @@ def flatten_surface(
         else abs(modulus - harmonic.modulus_conjugate) / harmonic.modulus_conjugate,
         max_angle_error_rad=flow.max_angle_error_rad,
         inverted_faces=inverted,
+        inverted_flat_faces=inverted_flat,
     )
     return FlattenedColon(
         vertices_lps_mm=vertices,
@@ -355,6 +375,8 @@ def flatten_surface(
         log_scale=log_scale,
         boundary_loops=(first, second),
         seam=seam,
+        flat_faces=flow.faces,
+        flat_face_uv_mm=flat_face_uv,
         checks=checks,
         distortion=distortion,
         flow=flow,

@@ -40,6 +40,11 @@ from ._mesh import (
 )
 from .intrinsic import IntrinsicTriangulation, flip_to_delaunay, non_delaunay_edges
 
+# Largest change of a conformal factor per Newton step (lengths change by at most e^2): the
+# first steps on a mesh with near-cusps would otherwise overshoot into metrics that take
+# many Ptolemy flips and steps to come back from.
+MAX_STEP = 2.0
+
 __all__ = ["LaplacianSolver", "RicciFlowResult", "cylinder_targets", "ricci_flow"]
 
 
@@ -294,7 +299,7 @@ def ricci_flow(
                 f"the Newton step is not a descent direction at step {iteration} (slope {slope:.3g}); "
                 "the Hessian is singular: the mesh may be disconnected"
             )
-        t = 1.0
+        t = min(1.0, MAX_STEP / max(float(np.abs(step).max()), 1e-300))
         while True:
             trial = u + t * step
             if flip:

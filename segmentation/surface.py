@@ -191,7 +191,7 @@ def extract_wall_surface(
     ms.meshing_isotropic_explicit_remeshing(iterations=1, targetlen=pymeshlab.PureValue(edge), checksurfdist=False)
     if smoothing_steps > 0:
         ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=int(smoothing_steps))
-    _repair_spikes(ms, edge)
+    _repair_spikes(ms)
     topo = ms.get_topological_measures()
     if not (topo["is_mesh_two_manifold"] and topo["connected_components_number"] == 1 and topo["genus"] == 0
             and topo["boundary_edges"] == 0):
@@ -208,14 +208,18 @@ def extract_wall_surface(
     return lps, _normals_into_lumen(lps, f)
 
 
-def _spike_vertices(v_mm: np.ndarray, faces: np.ndarray, max_defect_rad: float = 1.0) -> np.ndarray:
-    """Vertices of needles and fold-overs, with their rings (a closed mesh).
+def _spike_vertices(
+    v_mm: np.ndarray, faces: np.ndarray, max_defect_rad: float = 2.5, fold_cosine: float = -0.9
+) -> np.ndarray:
+    """Vertices of needles and fins, with their rings (a closed mesh).
 
-    At this mesh resolution (about a voxel) no anatomy gives a vertex an
-    angle defect ``|2 pi - angle sum|`` over a radian, nor makes two
-    neighbouring faces face opposite ways. Where remeshing leaves such a fin
-    or needle (a few vertices in a thousand), conformal flattening would
-    have to blow the cone up by orders of magnitude.
+    A needle is a vertex whose angle defect ``|2 pi - angle sum|`` exceeds
+    2.5 rad (its faces span less than 0.6 of a flat disk, or more than 1.4
+    disks); a fin is an edge whose two faces point nearly opposite ways
+    (cosine below -0.9). At a mesh resolution of about a voxel no anatomy
+    does either (a polyp's neck or a fold's crest stays well inside); where
+    remeshing leaves them (a few vertices in a thousand), conformal
+    flattening would have to blow the cone up by orders of magnitude.
     """
     v = np.asarray(v_mm, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -234,7 +238,7 @@ def _spike_vertices(v_mm: np.ndarray, faces: np.ndarray, max_defect_rad: float =
     sorted_key = key[order]
     same = sorted_key[:-1] == sorted_key[1:]
     fa, fb = order[:-1][same] % len(f), order[1:][same] % len(f)  # the two faces of each interior edge
-    folded = np.einsum("ij,ij->i", normal[fa], normal[fb]) < -0.5
+    folded = np.einsum("ij,ij->i", normal[fa], normal[fb]) < fold_cosine
     bad[f[fa[folded]].ravel()] = True
     bad[f[fb[folded]].ravel()] = True
     ring = np.zeros(n, dtype=bool)
@@ -242,16 +246,28 @@ def _spike_vertices(v_mm: np.ndarray, faces: np.ndarray, max_defect_rad: float =
     return ring
 
 
-def _repair_spikes(ms, edge_mm: float, rounds: int = 4) -> int:
-    """Cut out needles and fold-overs, fill the holes and relax the fill; returns the vertices removed."""
+RELAX_STEPS = 3
+
+
+def _repair_spikes(ms, rounds: int = 6) -> int:
+    """Cut out needles and fold-overs, fill the holes and relax the fill; returns the vertices removed.
+
+    pymeshlab's hole filling (minimum-weight ear cutting, without its slow
+    refinement) closes each hole; a cotangent-free Laplacian relaxation of the
+    fill and one ring around it then evens it out. Each round catches most
+    of what is left; it stops when nothing is, or when a repair would touch
+    more than a tenth of the surface (then the topology checks decide).
+    """
     import pymeshlab
 
+    before = ms.current_mesh()
+    original = (before.vertex_matrix().copy(), before.face_matrix().copy())
     removed = 0
     for _ in range(rounds):
         m = ms.current_mesh()
         bad = _spike_vertices(m.vertex_matrix(), m.face_matrix())
         if not bad.any() or bad.mean() > 0.1:
-            break  # nothing to do, or a surface too small or rough for local repair
+            break
         removed += int(bad.sum())
         ms.add_mesh(
             pymeshlab.Mesh(
@@ -261,14 +277,16 @@ def _repair_spikes(ms, edge_mm: float, rounds: int = 4) -> int:
         ms.compute_selection_by_condition_per_vertex(condselect="(q > 0.5)")
         ms.meshing_remove_selected_vertices()
         ms.meshing_remove_unreferenced_vertices()
-        ms.meshing_close_holes(
-            maxholesize=200, selfintersection=False, refinehole=True,
-            refineholeedgelen=pymeshlab.PureValue(edge_mm), newfaceselected=True,
-        )
-        # The fill is a fan over a crooked rim; relax it (and one ring around) to a smooth patch.
+        ms.meshing_close_holes(maxholesize=400, selfintersection=False, newfaceselected=True)
         ms.compute_selection_transfer_face_to_vertex(inclusive=True)
-        ms.apply_selection_dilatation()
-        ms.apply_coord_laplacian_smoothing(stepsmoothnum=10, cotangentweight=False, selected=True)
+        ms.apply_coord_laplacian_smoothing(stepsmoothnum=RELAX_STEPS, cotangentweight=False, selected=True)
+    if removed:
+        topo = ms.get_topological_measures()
+        if topo["connected_components_number"] > 1 or topo["genus"] != 0 or not topo["is_mesh_two_manifold"]:
+            # The repair cut something off (it could be a polyp on its stalk) or broke the
+            # topology: keep the surface as it was rather than lose wall.
+            ms.add_mesh(pymeshlab.Mesh(vertex_matrix=original[0], face_matrix=original[1]))
+            return 0
     return removed
 
 

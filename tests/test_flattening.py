@@ -239,7 +239,7 @@ def test_bumpy_tube_is_a_rectangle_that_the_harmonic_map_confirms(bumpy_tube):
     assert (
         c.modulus_relative_difference < 5e-3
     )  # a 6k-face mesh; ~1e-3 at 100k faces (benchmark)
-    assert c.inverted_faces == 0
+    assert c.inverted_faces == 0 and c.inverted_flat_faces == 0
     # The rectangle: s from 0 (first loop) to the height, t periodic in [0, width).
     s, t = flat.uv_mm[:, 0], flat.uv_mm[:, 1]
     np.testing.assert_allclose(s[m.boundary_loops[0]], 0.0, atol=1e-8 * flat.height_mm)
