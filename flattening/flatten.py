@@ -334,7 +334,8 @@ def flatten_surface(
     # Per input vertex: any copy, t wrapped into [0, W).
     uv = np.zeros((n, 2))
     uv[cut_to_vertex, 0] = s_c
-    uv[cut_to_vertex, 1] = np.mod(t_c, width)
+    t_wrapped = np.mod(t_c, width)
+    uv[cut_to_vertex, 1] = np.where(t_wrapped >= width, 0.0, t_wrapped)  # mod can round up to width
     face_uv = _unwrapped(uv, faces, width)
     log_scale = flow.log_scale + np.log(scale)
     timings["layout"] = time.perf_counter() - clock
