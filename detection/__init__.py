@@ -1,7 +1,10 @@
 """Detection stage: electronic biopsy image, PCA clustering and false-positive reduction.
 
-Builds on :mod:`latticecad.rendering`. Its functions arrive with the detection
-issue; the package exists now so that the import root is complete.
+Builds on :mod:`latticecad.rendering`. So far: :func:`rasterize_flat_mesh`, which
+maps every pixel of the flattened image to the wall point it shows; the biopsy
+ray casting, clustering and false-positive reduction follow.
 """
 
-__all__: list[str] = []
+from .raster import FlatRaster, RasterError, rasterize_flat_mesh
+
+__all__ = ["FlatRaster", "RasterError", "rasterize_flat_mesh"]

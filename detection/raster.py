@@ -1,0 +1,142 @@
+"""Rasterising the flattened colon: per pixel, the wall point it shows (ch. 5.2).
+
+The flattened wall is a ``height_mm × width_mm`` rectangle, periodic around
+the colon. Each pixel centre is located in a triangle of the flat
+triangulation and gets, interpolated barycentrically, the 3D position of
+the wall point it shows, any per-vertex attribute (the camera's B-spline
+parameter, the wall area per flat area) and the triangle it fell in. The
+image's columns run along the colon (``s``, rectal end at column 0), its
+rows around it (``t``); a whole colon is of the order of 4000 × 200 pixels at
+0.4 mm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from latticecad.rendering import LatticeCADError
+
+__all__ = ["FlatRaster", "RasterError", "rasterize_flat_mesh"]
+
+
+class RasterError(LatticeCADError, ValueError):
+    """Bad input to the rasteriser."""
+
+
+@dataclass(frozen=True, eq=False)
+class FlatRaster:
+    """The wall seen through each pixel of the flattened image.
+
+    Attributes
+    ----------
+    column_mm, row_mm : float
+        Pixel pitch along and around the colon, in flat millimetres (flat area equals
+        wall area on average); both within a fraction of a percent of the requested size.
+    covered : (rows, cols) bool
+        Pixels whose centre lies in a triangle (all of them for a proper flattening).
+    face : (rows, cols) int64
+        The flat triangle of each pixel (-1 where not covered).
+    barycentric : (rows, cols, 3) float64
+    position_lps_mm : (rows, cols, 3) float64
+        The interpolated 3D point (a chord point of the wall triangle, NaN where not covered).
+    attributes : dict of (rows, cols) float64
+        Each per-vertex attribute passed in, interpolated (NaN where not covered).
+    """
+
+    column_mm: float
+    row_mm: float
+    covered: np.ndarray
+    face: np.ndarray
+    barycentric: np.ndarray
+    position_lps_mm: np.ndarray
+    attributes: dict
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.covered.shape
+
+
+def rasterize_flat_mesh(
+    vertices_lps_mm: np.ndarray,
+    faces: np.ndarray,
+    face_uv_mm: np.ndarray,
+    height_mm: float,
+    width_mm: float,
+    pixel_mm: float = 0.4,
+    attributes: dict[str, np.ndarray] | None = None,
+) -> FlatRaster:
+    """Locate every pixel centre of the flat image in the flat triangulation.
+
+    Parameters
+    ----------
+    vertices_lps_mm : (n, 3) float
+    faces : (m, 3) int
+        The flat triangulation (``FlattenedColon.flat_faces``).
+    face_uv_mm : (m, 3, 2) float
+        Its corners' ``(s, t)``, ``t`` unwrapped per face (``FlattenedColon.flat_face_uv_mm``).
+    height_mm, width_mm : float
+        The rectangle: ``s`` in [0, height], ``t`` periodic with period ``width``.
+    pixel_mm : float
+        Pixel size; columns = round(height / pixel), rows = round(width / pixel), the
+        pitches adjusted so that the columns span the length and the rows close up
+        around the colon exactly.
+    attributes : dict, optional
+        Per-vertex arrays (n,) to interpolate, e.g. the camera parameter.
+    """
+    v = np.asarray(vertices_lps_mm, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    uv = np.asarray(face_uv_mm, dtype=np.float64)
+    if not (np.isfinite(pixel_mm) and pixel_mm > 0):
+        raise RasterError(f"pixel_mm must be positive, got {pixel_mm!r}")
+    if not (height_mm > 0 and width_mm > 0):
+        raise RasterError(f"the rectangle must have positive sides, got {height_mm!r} x {width_mm!r} mm")
+    if uv.shape != (len(f), 3, 2):
+        raise RasterError(f"face_uv_mm must be ({len(f)}, 3, 2) like the faces, got {uv.shape}")
+    attributes = dict(attributes or {})
+    for name, values in attributes.items():
+        if np.shape(values) != (len(v),):
+            raise RasterError(f"attribute {name!r} must have one value per vertex ({len(v)}), got {np.shape(values)}")
+    cols = max(1, round(height_mm / pixel_mm))
+    rows = max(1, round(width_mm / pixel_mm))
+    col_pitch, row_pitch = height_mm / cols, width_mm / rows
+    face_of = np.full((rows, cols), -1, dtype=np.int64)
+    bary = np.zeros((rows, cols, 3))
+    # Pixel centres: s = (c + 0.5) col_pitch, t = (r + 0.5) row_pitch. Each triangle tests the
+    # centres inside its bounding box (a few per triangle), all triangles at once.
+    s_lo, s_hi = uv[..., 0].min(axis=1), uv[..., 0].max(axis=1)
+    t_lo, t_hi = uv[..., 1].min(axis=1), uv[..., 1].max(axis=1)
+    c0 = np.ceil(s_lo / col_pitch - 0.5).astype(np.int64)
+    c1 = np.floor(s_hi / col_pitch - 0.5).astype(np.int64)
+    r0 = np.ceil(t_lo / row_pitch - 0.5).astype(np.int64)
+    r1 = np.floor(t_hi / row_pitch - 0.5).astype(np.int64)
+    nc, nr = np.maximum(c1 - c0 + 1, 0), np.maximum(r1 - r0 + 1, 0)
+    count = nc * nr
+    tri = np.repeat(np.arange(len(f)), count)
+    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    col = c0[tri] + local % np.maximum(nc[tri], 1)
+    row = r0[tri] + local // np.maximum(nc[tri], 1)
+    ps = (col + 0.5) * col_pitch
+    pt = (row + 0.5) * row_pitch
+    a, b, c = uv[tri, 0], uv[tri, 1], uv[tri, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l1 = ((ps - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (pt - a[:, 1])) / det
+        l2 = ((b[:, 0] - a[:, 0]) * (pt - a[:, 1]) - (ps - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    l0 = 1.0 - l1 - l2
+    eps = -1e-12  # centres on a shared edge: both triangles accept; the last one written wins
+    inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (det > 0) & (col >= 0) & (col < cols)
+    row_w = np.mod(row[inside], rows)
+    face_of[row_w, col[inside]] = tri[inside]
+    bary[row_w, col[inside]] = np.clip(np.stack([l0, l1, l2], axis=1)[inside], 0.0, 1.0)
+    covered = face_of >= 0
+    position = np.full((rows, cols, 3), np.nan)
+    corners = v[f[face_of[covered]]]  # (k, 3, 3)
+    position[covered] = np.einsum("kc,kcd->kd", bary[covered], corners)
+    interpolated = {}
+    for name, values in attributes.items():
+        out = np.full((rows, cols), np.nan)
+        out[covered] = np.einsum("kc,kc->k", bary[covered], np.asarray(values, dtype=np.float64)[f[face_of[covered]]])
+        interpolated[name] = out
+    return FlatRaster(float(col_pitch), float(row_pitch), covered, face_of, bary, position, interpolated)

@@ -1,0 +1,93 @@
+"""The detection stage, first piece: rasterising the flattened colon."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from latticecad.detection import RasterError, rasterize_flat_mesh
+from latticecad.flattening import flatten_surface
+from latticecad.synthetic_phantoms import tube_mesh
+
+
+@pytest.fixture(scope="module")
+def flat_tube():
+    m = tube_mesh(40, 6, 20, bend=1.0, fold_depth=0.2, bumps=1, jitter=0.3, seed=5)
+    return m, flatten_surface(m.vertices_lps_mm, m.faces, m.boundary_loops, harmonic_check=False)
+
+
+def _raster(flat, pixel_mm, attributes=None):
+    return rasterize_flat_mesh(
+        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm, attributes
+    )
+
+
+def _brute_force(flat, raster):
+    """For each pixel centre, the first flat triangle (periodic in t) containing it, by testing every triangle."""
+    rows, cols = raster.shape
+    uv = flat.flat_face_uv_mm
+    faces = np.full((rows, cols), -1)
+    for r in range(rows):
+        for c in range(cols):
+            p = np.array([(c + 0.5) * raster.column_mm, (r + 0.5) * raster.row_mm])
+            for shift in (-flat.width_mm, 0.0, flat.width_mm):
+                q = p + [0.0, shift]
+                a, b, cc = uv[:, 0], uv[:, 1], uv[:, 2]
+                det = (b[:, 0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (cc[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+                l1 = ((q[0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (cc[:, 0] - a[:, 0]) * (q[1] - a[:, 1])) / det
+                l2 = ((b[:, 0] - a[:, 0]) * (q[1] - a[:, 1]) - (q[0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+                hit = np.flatnonzero((l1 >= -1e-9) & (l2 >= -1e-9) & (1 - l1 - l2 >= -1e-9))
+                if hit.size:
+                    faces[r, c] = hit[0]
+                    break
+    return faces
+
+
+def test_every_pixel_finds_its_triangle_as_brute_force_does(flat_tube):
+    m, flat = flat_tube
+    raster = _raster(flat, 1.5)
+    assert raster.covered.all()
+    reference = _brute_force(flat, raster)
+    same = raster.face == reference
+    # On a shared edge either triangle is right; then the interpolated points agree.
+    if not same.all():
+        r, c = np.nonzero(~same)
+        uv = flat.flat_face_uv_mm
+        for rr, cc in zip(r, c, strict=True):
+            centre = np.array([(cc + 0.5) * raster.column_mm, (rr + 0.5) * raster.row_mm])
+            for tri in (raster.face[rr, cc], reference[rr, cc]):
+                lo, hi = uv[tri].min(axis=0), uv[tri].max(axis=0)
+                assert np.all(centre[0] >= lo[0] - 1e-9) and np.all(centre[0] <= hi[0] + 1e-9)
+    assert same.mean() > 0.99
+
+
+def test_interpolation_is_exact_for_linear_attributes(flat_tube):
+    _, flat = flat_tube
+    raster = _raster(flat, 0.5, {"s": flat.uv_mm[:, 0]})
+    rows, cols = raster.shape
+    expected = (np.arange(cols) + 0.5) * raster.column_mm
+    np.testing.assert_allclose(raster.attributes["s"], np.broadcast_to(expected, (rows, cols)), atol=1e-9)
+    assert raster.column_mm == pytest.approx(0.5, rel=0.02) and raster.row_mm == pytest.approx(0.5, rel=0.02)
+    assert rows * raster.row_mm == pytest.approx(flat.width_mm) and cols * raster.column_mm == pytest.approx(flat.height_mm)
+    np.testing.assert_allclose(raster.barycentric.sum(axis=2), 1.0, atol=1e-9)
+
+
+def test_pixels_show_points_on_the_wall(flat_tube):
+    m, flat = flat_tube
+    raster = _raster(flat, 0.5)
+    from scipy.spatial import cKDTree
+
+    # A chord point of a wall triangle: within a small fraction of an edge of the mesh's vertices' surface.
+    distance, _ = cKDTree(m.vertices_lps_mm).query(raster.position_lps_mm.reshape(-1, 3))
+    edge = np.linalg.norm(m.vertices_lps_mm[m.faces[:, 1]] - m.vertices_lps_mm[m.faces[:, 0]], axis=1).mean()
+    assert distance.max() < edge
+
+
+def test_raster_errors_name_the_value(flat_tube):
+    _, flat = flat_tube
+    with pytest.raises(RasterError, match="pixel_mm"):
+        _raster(flat, 0.0)
+    with pytest.raises(RasterError, match="attribute 'camera'"):
+        _raster(flat, 1.0, {"camera": np.zeros(3)})
+    with pytest.raises(RasterError, match="face_uv_mm"):
+        rasterize_flat_mesh(flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm[:-1], flat.height_mm, flat.width_mm)
