@@ -44,7 +44,7 @@ def _brute_force(flat, raster):
 
 
 def test_every_pixel_finds_its_triangle_as_brute_force_does(flat_tube):
-    m, flat = flat_tube
+    _, flat = flat_tube
     raster = _raster(flat, 1.5)
     assert raster.covered.all()
     reference = _brute_force(flat, raster)
