@@ -20,6 +20,12 @@ be proper again at the solution.
 
 ``E`` is unchanged by adding a constant to ``u`` when the targets sum to the
 Gauss-Bonnet total, so one vertex is pinned at ``u = 0``.
+
+Between Newton steps the triangulation is kept Delaunay in the current
+metric by Ptolemy flips (Gillespie, Springborn and Crane 2021), which keep
+the discrete conformal class: without them a fixed triangulation often
+cannot realise the flat metric (triangles end degenerate), as on jittered
+or marching-cubes meshes.
 """
 
 from __future__ import annotations
