@@ -113,23 +113,35 @@ def rasterize_flat_mesh(
     r1 = np.floor(t_hi / row_pitch - 0.5).astype(np.int64)
     nc, nr = np.maximum(c1 - c0 + 1, 0), np.maximum(r1 - r0 + 1, 0)
     count = nc * nr
+    # Barycentric coordinates as affine functions of the pixel centre, per triangle:
+    # l_k = ps * ds_k + pt * dt_k + e_k (l0 = 1 - l1 - l2), so each candidate gathers 6 numbers.
+    a, b, c = uv[:, 0], uv[:, 1], uv[:, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    proper = det > 0
+    inv = np.where(proper, 1.0 / np.where(proper, det, 1.0), 0.0)
+    ds1, dt1 = (c[:, 1] - a[:, 1]) * inv, -(c[:, 0] - a[:, 0]) * inv
+    e1 = -(a[:, 0] * ds1 + a[:, 1] * dt1)
+    ds2, dt2 = -(b[:, 1] - a[:, 1]) * inv, (b[:, 0] - a[:, 0]) * inv
+    e2 = -(a[:, 0] * ds2 + a[:, 1] * dt2)
+    count = np.where(proper, count, 0)
     tri = np.repeat(np.arange(len(f)), count)
     local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    col = c0[tri] + local % np.maximum(nc[tri], 1)
-    row = r0[tri] + local // np.maximum(nc[tri], 1)
+    width_of = np.maximum(nc, 1)[tri]
+    col = c0[tri] + local % width_of
+    row = r0[tri] + local // width_of
     ps = (col + 0.5) * col_pitch
     pt = (row + 0.5) * row_pitch
-    a, b, c = uv[tri, 0], uv[tri, 1], uv[tri, 2]
-    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        l1 = ((ps - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (pt - a[:, 1])) / det
-        l2 = ((b[:, 0] - a[:, 0]) * (pt - a[:, 1]) - (ps - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    l1 = ps * ds1[tri] + pt * dt1[tri] + e1[tri]
+    l2 = ps * ds2[tri] + pt * dt2[tri] + e2[tri]
     l0 = 1.0 - l1 - l2
     eps = -1e-12  # centres on a shared edge: both triangles accept; the last one written wins
-    inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (det > 0) & (col >= 0) & (col < cols)
+    inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (col >= 0) & (col < cols)
     row_w = np.mod(row[inside], rows)
-    face_of[row_w, col[inside]] = tri[inside]
-    bary[row_w, col[inside]] = np.clip(np.stack([l0, l1, l2], axis=1)[inside], 0.0, 1.0)
+    col_in, tri_in = col[inside], tri[inside]
+    face_of[row_w, col_in] = tri_in
+    bary[row_w, col_in, 0] = np.clip(l0[inside], 0.0, 1.0)
+    bary[row_w, col_in, 1] = np.clip(l1[inside], 0.0, 1.0)
+    bary[row_w, col_in, 2] = np.clip(l2[inside], 0.0, 1.0)
     covered = face_of >= 0
     position = np.full((rows, cols, 3), np.nan)
     corners = v[f[face_of[covered]]]  # (k, 3, 3)
