@@ -96,10 +96,26 @@ def opencl_backend(preference: str | None = None) -> OpenCLBackend:
     return backend
 
 
+def _with_includes(source_name: str) -> str:
+    """The kernel source with each ``#include "name.cl"`` line replaced by that file (once)."""
+    import re
+
+    seen: set[str] = set()
+
+    def expand(name: str) -> str:
+        if name in seen:
+            return ""
+        seen.add(name)
+        text = (KERNEL_DIR / name).read_text()
+        return re.sub(r'^#include "([\w.]+\.cl)"\s*$', lambda m: expand(m[1]), text, flags=re.MULTILINE)
+
+    return expand(source_name)
+
+
 @lru_cache(maxsize=64)
 def _build(context, source_name: str, options: tuple[str, ...]):
     cl = _cl()
-    source = (KERNEL_DIR / source_name).read_text()
+    source = _with_includes(source_name)
     with warnings.catch_warnings():
         # Compiler chatter is not an error; keep it in the debug log.
         warnings.simplefilter("ignore", cl.CompilerWarning)

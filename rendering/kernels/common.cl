@@ -1,0 +1,56 @@
+/* Helpers shared by the ray-casting kernels (included textually by backend.build_program).
+ *
+ * The hot paths use the macros and helpers below instead of the builtins min, max,
+ * clamp, fmin, fmax, fabs, floor and ceil: PoCL's CPU device compiles those builtins as
+ * out-of-line calls, which made the sampling loop 1.6x slower than the same C code.
+ */
+
+/* Stands for "no limit" in ray parameters; finite so fast-math builds keep it. */
+#define FAR_T 3.0e38f
+
+#ifndef VOXEL_T
+#define VOXEL_T float
+#endif
+
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+#define MINF(a, b) ((a) < (b) ? (a) : (b))
+#define MAXF(a, b) ((a) > (b) ? (a) : (b))
+#define ABSF(a) ((a) < 0.0f ? -(a) : (a))
+
+/* floor and ceil of a float of moderate size (|x| < 2^31), as int. */
+ALWAYS_INLINE int ifloor(float x)
+{
+    int i = (int)x;
+    return i - (((float)i > x) ? 1 : 0);
+}
+
+ALWAYS_INLINE int iceil(float x)
+{
+    int i = (int)x;
+    return i + (((float)i < x) ? 1 : 0);
+}
+
+ALWAYS_INLINE float voxel(__global const VOXEL_T *c, long i) { return (float)c[i]; }
+
+/* Trilinear interpolation at voxel coordinates (x, y, z), clamped to the grid; an axis of
+ * one voxel is constant. */
+ALWAYS_INLINE float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z)
+{
+    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
+    x = MINF(MAXF(x, 0.0f), hx);
+    y = MINF(MAXF(y, 0.0f), hy);
+    z = MINF(MAXF(z, 0.0f), hz);
+    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
+    int x0 = MINF((int)x, lx), y0 = MINF((int)y, ly), z0 = MINF((int)z, lz);
+    float fx = x - (float)x0, fy = y - (float)y0, fz = z - (float)z0;
+    long dx = (nx > 1) ? 1 : 0;
+    long dy = (ny > 1) ? (long)nx : 0;
+    long dz = (nz > 1) ? (long)nx * (long)ny : 0;
+    __global const VOXEL_T *c = vol + ((long)z0 * (long)ny + (long)y0) * (long)nx + (long)x0;
+    float c00 = voxel(c, 0) + fx * (voxel(c, dx) - voxel(c, 0));
+    float c10 = voxel(c, dy) + fx * (voxel(c, dy + dx) - voxel(c, dy));
+    float c01 = voxel(c, dz) + fx * (voxel(c, dz + dx) - voxel(c, dz));
+    float c11 = voxel(c, dz + dy) + fx * (voxel(c, dz + dy + dx) - voxel(c, dz + dy));
+    float c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
+    return c0 + fz * (c1 - c0);
+}
