@@ -42,12 +42,16 @@ from .raycaster import (
     render,
 )
 from .reference import render_reference
+from .biopsy import BiopsyRenderer, BiopsyResult, BiopsySettings, render_biopsy, render_biopsy_reference
 from .sampling import trilinear
 from .scene import RenderError, RenderResult, RenderSettings, ShadingModel
 from .transfer import TRANSFER_FUNCTION_PRESETS, TransferFunction, TransferFunctionError, transfer_function_preset
 from .volume import ORTHONORMAL_TOLERANCE, Volume
 
 __all__ = [
+    "BiopsyRenderer",
+    "BiopsyResult",
+    "BiopsySettings",
     "BRICK_EMPTY",
     "BRICK_OPAQUE",
     "BRICK_TRANSLUCENT",
@@ -69,6 +73,8 @@ __all__ = [
     "opencl_backend",
     "orbit_camera",
     "render",
+    "render_biopsy",
+    "render_biopsy_reference",
     "render_reference",
     "sample_function",
     "save_png",

@@ -1,0 +1,239 @@
+"""The electronic biopsy renderer: constrained ray casting from the colon wall (ch. 5.2).
+
+Each ray starts at a wall point and runs a fixed number of fixed steps along
+its own direction (the dissertation: 0.5 mm, 40 steps, a 20 mm layer),
+compositing a translucent transfer function front to back; with a lumen
+mask, a ray that re-enters the lumen stops there (the wall protrudes into
+it at folds and polyps). The sample at step ``k`` is taken at ``(k + 1/2)``
+steps, and each sample carries the opacity of one step's length. There is no
+shading: the biopsy shows density in colour, and its endoscopic variant uses
+an opaque transfer function.
+
+:func:`render_biopsy_reference` is the float64 numpy definition the OpenCL
+kernel (``kernels/biopsy.cl``) is tested against.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import LatticeCADError
+from .raycaster import TABLE_SIZE, OpenCLRayCaster
+from .sampling import trilinear
+from .scene import RenderError, index_frame
+from .transfer import TransferFunction
+from .volume import Volume
+
+__all__ = ["BiopsyRenderer", "BiopsyResult", "BiopsySettings", "render_biopsy", "render_biopsy_reference"]
+
+
+@dataclass(frozen=True)
+class BiopsySettings:
+    """Ray parameters: ``step_mm`` per step, at most ``max_steps``, early termination at ``ert_threshold``."""
+
+    step_mm: float = 0.5
+    max_steps: int = 40
+    ert_threshold: float = 0.99
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.step_mm) and self.step_mm > 0):
+            raise RenderError(f"step_mm must be positive, got {self.step_mm!r}")
+        if int(self.max_steps) != self.max_steps or self.max_steps < 0:
+            raise RenderError(f"max_steps must be a non-negative integer, got {self.max_steps!r}")
+        if not 0 < self.ert_threshold <= 1:
+            raise RenderError(f"ert_threshold must be in (0, 1], got {self.ert_threshold!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class BiopsyResult:
+    """Premultiplied RGBA per ray, in the shape of the input points (``(..., 4)`` float32)."""
+
+    image: np.ndarray
+    render_seconds: float
+    backend: str
+    stats: dict
+
+
+def _rays_in_index_space(volume: Volume, origins_lps_mm, directions_lps) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Origins (n, 3) and unit-mm directions (n, 3) in voxel index space (x, y, z), float64."""
+    o = np.asarray(origins_lps_mm, dtype=np.float64)
+    d = np.asarray(directions_lps, dtype=np.float64)
+    if o.shape != d.shape or o.shape[-1:] != (3,):
+        raise RenderError(f"origins {o.shape} and directions {d.shape} must both be (..., 3)")
+    shape = o.shape[:-1]
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    _, a_inv, origin = index_frame(volume)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = np.where(norm > 0, d / norm, np.nan)
+    return (o - origin) @ a_inv.T, unit @ a_inv.T, shape
+
+
+def _check_lumen(volume: Volume, lumen) -> np.ndarray | None:
+    if lumen is None:
+        return None
+    mask = np.asarray(lumen)
+    if mask.shape != volume.shape:
+        raise RenderError(f"lumen mask {mask.shape} does not match the volume {volume.shape}")
+    return np.ascontiguousarray(mask, dtype=np.uint8)
+
+
+def render_biopsy_reference(
+    volume: Volume,
+    origins_lps_mm: np.ndarray,
+    directions_lps: np.ndarray,
+    transfer_function: TransferFunction,
+    settings: BiopsySettings = BiopsySettings(),
+    lumen: np.ndarray | None = None,
+) -> BiopsyResult:
+    """The biopsy image in float64 numpy: the definition (see the module docstring)."""
+    start = time.perf_counter()
+    o, d, shape = _rays_in_index_space(volume, origins_lps_mm, directions_lps)
+    mask = _check_lumen(volume, lumen)
+    n = len(o)
+    valid = np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1)
+    alive = valid.copy()
+    left_lumen = np.zeros(n, dtype=bool)
+    rgb = np.zeros((n, 3))
+    acc = np.zeros(n)
+    taken = np.zeros(n, dtype=np.int64)
+    grid = np.array(volume.shape[::-1])
+    data = volume.data
+    for k in range(int(settings.max_steps)):
+        if not alive.any():
+            break
+        p = o + ((k + 0.5) * settings.step_mm) * np.where(alive[:, None], d, 0.0)
+        idx = np.floor(np.where(alive[:, None], p, 0.0) + 0.5).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < grid), axis=1)
+        alive &= inside
+        step_ok = alive.copy()
+        if mask is not None:
+            safe = np.clip(idx, 0, grid - 1)
+            in_lumen = mask[safe[:, 2], safe[:, 1], safe[:, 0]].astype(bool) & alive
+            alive &= ~(in_lumen & left_lumen)  # re-entered the lumen: stop
+            step_ok = alive & ~in_lumen  # still before the wall: skip
+            left_lumen |= step_ok
+        rays = np.flatnonzero(step_ok)
+        if rays.size == 0:
+            continue
+        values = trilinear(data, p[rays])
+        colour = transfer_function(values)
+        alpha = transfer_function.opacity_for_length(colour[:, 3], settings.step_mm)
+        weight = (1.0 - acc[rays]) * alpha
+        rgb[rays] += weight[:, None] * colour[:, :3]
+        acc[rays] += weight
+        taken[rays] += 1
+        alive[rays[acc[rays] >= settings.ert_threshold]] = False
+    image = np.concatenate([rgb, acc[:, None]], axis=1).reshape(*shape, 4)
+    stats = {"samples": int(taken.sum()), "rays": n, "invalid_rays": int((~valid).sum())}
+    return BiopsyResult(image, time.perf_counter() - start, "reference", stats)
+
+
+class BiopsyRenderer:
+    """A (cleansed) volume and its lumen mask resident on the OpenCL device, for biopsy images.
+
+    Parameters
+    ----------
+    volume : Volume or OpenCLRayCaster
+        An existing ray caster shares its device copy of the volume.
+    lumen : (Z, Y, X) bool, optional
+        Rays stop where they re-enter it.
+    """
+
+    def __init__(self, volume: Volume | OpenCLRayCaster, lumen: np.ndarray | None = None):
+        import pyopencl as cl
+
+        self.caster = volume if isinstance(volume, OpenCLRayCaster) else OpenCLRayCaster(volume)
+        self.volume = self.caster.volume
+        self.backend = self.caster.backend
+        mask = _check_lumen(self.volume, lumen)
+        mf = cl.mem_flags
+        host = mask if mask is not None else np.zeros(1, np.uint8)
+        self._lumen_buffer = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
+        self._has_lumen = mask is not None
+        self._warm = False
+
+    def render(
+        self,
+        origins_lps_mm: np.ndarray,
+        directions_lps: np.ndarray,
+        transfer_function: TransferFunction,
+        settings: BiopsySettings = BiopsySettings(),
+    ) -> BiopsyResult:
+        """One ray per point (``(..., 3)`` arrays; NaN points give empty pixels)."""
+        import pyopencl as cl
+
+        ctx, queue = self.backend.context, self.backend.queue
+        defines = {"VOXEL_T": self.caster._voxel_type}
+        if self._has_lumen:
+            defines["LUMEN"] = None
+        from .backend import build_program
+
+        kernel = cl.Kernel(build_program(self.backend, "biopsy.cl", defines), "biopsy")
+        start = time.perf_counter()
+        o, d, shape = _rays_in_index_space(self.volume, origins_lps_mm, directions_lps)
+        n = len(o)
+        lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=settings.step_mm)
+        scale = (TABLE_SIZE - 1) / (hi - lo)
+        mf = cl.mem_flags
+        table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+        o32, d32 = np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)
+        if n == 0:
+            return BiopsyResult(np.zeros((*shape, 4), np.float32), 0.0, "opencl", {"samples": 0, "rays": 0})
+        o_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o32)
+        d_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d32)
+        image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 16)
+        count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 4)
+        nz, ny, nx = self.volume.shape
+
+        def launch(rays: int):
+            kernel.set_args(
+                self.caster._volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz),
+                table_buf, np.int32(TABLE_SIZE), np.float32(lo), np.float32(scale), self._lumen_buffer,
+                o_buf, d_buf, np.int32(rays), np.float32(settings.step_mm), np.int32(settings.max_steps),
+                np.float32(settings.ert_threshold), image_buf, count_buf,
+            )  # fmt: skip
+            local = 64
+            return cl.enqueue_nd_range_kernel(queue, kernel, (-(-rays // local) * local,), (local,))
+
+        if not self._warm:
+            # PoCL finishes compiling at the first launch: do that outside the timed render.
+            warm_start = time.perf_counter()
+            launch(1).wait()
+            self._warm = True
+            start += time.perf_counter() - warm_start
+        kernel_start = time.perf_counter()
+        launch(n).wait()
+        kernel_seconds = time.perf_counter() - kernel_start
+        image = np.empty((n, 4), np.float32)
+        counts = np.empty(n, np.int32)
+        cl.enqueue_copy(queue, image, image_buf)
+        cl.enqueue_copy(queue, counts, count_buf)
+        stats = {
+            "samples": int(counts.sum(dtype=np.int64)),
+            "rays": n,
+            "invalid_rays": int(np.sum(~(np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1)))),
+            "kernel_seconds": kernel_seconds,
+            "device": self.backend.description,
+        }
+        return BiopsyResult(image.reshape(*shape, 4), time.perf_counter() - start, "opencl", stats)
+
+
+def render_biopsy(
+    volume: Volume,
+    origins_lps_mm: np.ndarray,
+    directions_lps: np.ndarray,
+    transfer_function: TransferFunction,
+    settings: BiopsySettings = BiopsySettings(),
+    lumen: np.ndarray | None = None,
+    backend: str = "opencl",
+) -> BiopsyResult:
+    """Render a biopsy image once with the ``"opencl"`` or the float64 ``"reference"`` backend."""
+    if backend == "reference":
+        return render_biopsy_reference(volume, origins_lps_mm, directions_lps, transfer_function, settings, lumen)
+    if backend != "opencl":
+        raise LatticeCADError(f"backend must be 'opencl' or 'reference', got {backend!r}")
+    return BiopsyRenderer(volume, lumen).render(origins_lps_mm, directions_lps, transfer_function, settings)

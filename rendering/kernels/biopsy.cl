@@ -1,0 +1,74 @@
+/* Constrained ray casting for the electronic biopsy image (dissertation ch. 5.2).
+ *
+ * One ray per pixel, from a point on the colon wall along a given direction into the
+ * wall: fixed steps (0.5 mm in the dissertation), at most max_steps of them (40: a 20 mm
+ * layer), front-to-back compositing of a transfer function's colour and opacity, early
+ * ray termination. With a lumen mask, a ray that has left the lumen stops when it enters
+ * it again (the wall protrudes into the lumen at folds and polyps); samples in the lumen
+ * before the ray first leaves it are skipped. Unshaded: the biopsy colours density.
+ *
+ * biopsy.py holds the float64 reference this kernel is tested against.
+ *
+ * Compile-time options: VOXEL_T (voxel type), LUMEN (defined: use the lumen mask).
+ */
+
+#include "common.cl"
+
+/* Nearest voxel of (x, y, z), or -1 outside the grid. */
+ALWAYS_INLINE long nearest_voxel(int nx, int ny, int nz, float x, float y, float z)
+{
+    int i = ifloor(x + 0.5f), j = ifloor(y + 0.5f), k = ifloor(z + 0.5f);
+    if (i < 0 || j < 0 || k < 0 || i >= nx || j >= ny || k >= nz) return -1;
+    return ((long)k * (long)ny + (long)j) * (long)nx + (long)i;
+}
+
+__kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
+                     __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
+                     __global const uchar *lumen,
+                     __global const float *origin, __global const float *direction, int n_rays,
+                     float step_mm, int max_steps, float ert,
+                     __global float4 *image, __global int *sample_count)
+{
+    int r = get_global_id(0);
+    if (r >= n_rays) return;
+    /* Origin in voxel index space (x, y, z); direction in index units per mm. */
+    float ox = origin[3 * r], oy = origin[3 * r + 1], oz = origin[3 * r + 2];
+    float dx = direction[3 * r], dy = direction[3 * r + 1], dz = direction[3 * r + 2];
+    float r_acc = 0.0f, g_acc = 0.0f, b_acc = 0.0f, acc = 0.0f;
+    int taken = 0;
+    /* NaN (an uncovered pixel) or a zero direction: an empty ray. */
+    bool valid = (ox == ox) && (oy == oy) && (oz == oz) && (dx == dx) && (dy == dy) && (dz == dz) &&
+                 (dx != 0.0f || dy != 0.0f || dz != 0.0f);
+    float tf_top = (float)(tf_n - 1);
+    bool left_lumen = false;
+    for (int k = 0; valid && k < max_steps; ++k) {
+        float t = ((float)k + 0.5f) * step_mm;
+        float x = ox + t * dx, y = oy + t * dy, z = oz + t * dz;
+        long at = nearest_voxel(nx, ny, nz, x, y, z);
+        if (at < 0) break; /* left the volume */
+#ifdef LUMEN
+        if (lumen[at]) {
+            if (left_lumen) break; /* re-entered the lumen */
+            continue;
+        }
+        left_lumen = true;
+#endif
+        float value = sample_trilinear(vol, nx, ny, nz, x, y, z);
+        ++taken;
+        float s = MINF(MAXF((value - tf_lo) * tf_scale, 0.0f), tf_top);
+        int e = MINF((int)s, tf_n - 2);
+        float fr = s - (float)e;
+        float4 e0 = tf[e], e1 = tf[e + 1];
+        float a = e0.w + fr * (e1.w - e0.w);
+        if (a > 0.0f) {
+            float w = (1.0f - acc) * a;
+            r_acc += w * (e0.x + fr * (e1.x - e0.x));
+            g_acc += w * (e0.y + fr * (e1.y - e0.y));
+            b_acc += w * (e0.z + fr * (e1.z - e0.z));
+            acc += w;
+            if (acc >= ert) break;
+        }
+    }
+    image[r] = (float4)(r_acc, g_acc, b_acc, acc);
+    sample_count[r] = taken;
+}

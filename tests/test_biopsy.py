@@ -1,0 +1,131 @@
+"""The electronic biopsy renderer: OpenCL kernel against the float64 reference, and the extremes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from latticecad.rendering import (
+    BiopsyRenderer,
+    BiopsySettings,
+    RenderError,
+    TransferFunction,
+    Volume,
+    render_biopsy,
+    render_biopsy_reference,
+    transfer_function_preset,
+)
+from latticecad.synthetic_phantoms import make_phantom
+
+
+def _uniform_tf(alpha_per_mm: float) -> TransferFunction:
+    return TransferFunction(np.array([0.0, 1000.0]), np.array([[1.0, 0.5, 0.25, alpha_per_mm]] * 2))
+
+
+@pytest.fixture(scope="module")
+def phantom_rays():
+    """Rays from lumen voxels next to the wall of a phantom, into the wall."""
+    phantom = make_phantom(seed=1, preset="tiny")
+    lumen = phantom.truth.masks.lumen
+    from scipy import ndimage
+
+    rim = lumen & ~ndimage.binary_erosion(lumen)
+    idx = np.argwhere(rim)
+    rng = np.random.default_rng(0)
+    pick = idx[rng.choice(len(idx), 3000, replace=False)]
+    vol = phantom.volume
+    # Wall points are not voxel centres (and exact half-voxel ties would test rounding, not rendering).
+    origins = vol.index_to_lps(pick + rng.uniform(-0.4, 0.4, pick.shape))
+    depth = ndimage.distance_transform_edt(lumen)
+    grad = np.stack(np.gradient(depth), axis=-1)[pick[:, 0], pick[:, 1], pick[:, 2]]  # (z, y, x), into the lumen
+    into_wall = -(vol.index_to_lps(pick + grad) - origins)
+    return vol, lumen, origins, into_wall
+
+
+@pytest.mark.parametrize("with_lumen", [False, True])
+def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen):
+    vol, lumen, origins, directions = phantom_rays
+    tf = transfer_function_preset("colon-biopsy")
+    mask = lumen if with_lumen else None
+    ref = render_biopsy_reference(vol, origins, directions, tf, lumen=mask)
+    got = render_biopsy(vol, origins, directions, tf, lumen=mask)
+    assert got.image.shape == (len(origins), 4) and got.image.dtype == np.float32
+    diff = np.abs(got.image - ref.image)
+    assert np.percentile(diff, 99.9) < 2e-3 and diff.max() < 2e-2
+    assert ref.image[:, 3].max() > 0.3  # the rays do see the wall
+    # Sample counts agree except where a sample sits on a voxel boundary of the mask.
+    assert abs(got.stats["samples"] - ref.stats["samples"]) <= 0.002 * ref.stats["samples"]
+
+
+def test_a_uniform_layer_gives_the_analytic_opacity():
+    vol = Volume(np.full((30, 30, 30), 500.0, np.float32), (1.0, 1.0, 1.0))
+    origin = vol.index_to_lps(np.array([[2.0, 15.0, 15.0]]))
+    direction = np.array([[0.0, 0.0, 1.0]])  # +z in LPS is +k for the identity direction
+    for alpha in (0.0, 0.02, 1.0):
+        settings = BiopsySettings(step_mm=0.5, max_steps=40, ert_threshold=1.0)
+        expected = 1.0 - (1.0 - alpha) ** 20  # 20 mm of the layer
+        for backend in ("reference", "opencl"):
+            out = render_biopsy(vol, origin, direction, _uniform_tf(alpha), settings, backend=backend)
+            assert out.image[0, 3] == pytest.approx(expected, abs=2e-6)
+            assert out.image[0, 0] == pytest.approx(expected, abs=2e-6)  # premultiplied red (1.0)
+            # Opacity 1 ends the ray at its first sample, even with ERT at 1.
+            assert out.stats["samples"] == (1 if alpha == 1.0 else 40)
+
+
+def test_rays_stop_where_they_reenter_the_lumen():
+    data = np.full((40, 8, 8), 500.0, np.float32)
+    lumen = np.zeros(data.shape, bool)
+    lumen[:5] = True  # the ray starts here, in the lumen
+    lumen[15:20] = True  # a fold's far side: the lumen again
+    vol = Volume(data, (1.0, 1.0, 1.0))
+    origin = vol.index_to_lps(np.array([[1.0, 4.0, 4.0]]))
+    direction = np.array([[0.0, 0.0, 1.0]])
+    settings = BiopsySettings(step_mm=1.0, max_steps=40, ert_threshold=1.0)
+    for backend in ("reference", "opencl"):
+        out = render_biopsy(vol, origin, direction, _uniform_tf(0.01), settings, lumen=lumen, backend=backend)
+        # Samples at z = 1.5, 2.5, ...: skipped while in the lumen (z < 4.5), taken in the wall
+        # (z = 5.5 .. 14.5), stopped at z = 15.5.
+        assert out.stats["samples"] == 10
+        assert out.image[0, 3] == pytest.approx(1 - 0.99**10, abs=1e-6)
+
+
+def test_extremes_empty_rays_steps_and_errors(phantom_rays):
+    vol, lumen, origins, directions = phantom_rays
+    tf = transfer_function_preset("colon-biopsy")
+    o = origins[:4].copy()
+    d = directions[:4].copy()
+    o[0] = np.nan  # an uncovered pixel
+    d[1] = 0.0  # no direction
+    for backend in ("reference", "opencl"):
+        out = render_biopsy(vol, o, d, tf, backend=backend)
+        np.testing.assert_array_equal(out.image[:2], 0.0)
+        assert out.stats["invalid_rays"] == 2
+        # No steps: nothing; a huge step leaves the volume at once.
+        assert np.all(render_biopsy(vol, o, d, tf, BiopsySettings(max_steps=0), backend=backend).image == 0)
+        huge = render_biopsy(vol, o, d, tf, BiopsySettings(step_mm=1e6), backend=backend)
+        assert huge.stats["samples"] == 0
+        tiny = render_biopsy(vol, o, d, tf, BiopsySettings(step_mm=1e-4, max_steps=40), backend=backend)
+        assert np.all(np.isfinite(tiny.image)) and tiny.image[:, 3].max() < 0.05
+    # The image keeps the points' shape (a 2-D grid of pixels).
+    grid = render_biopsy(vol, origins[:12].reshape(3, 4, 3), directions[:12].reshape(3, 4, 3), tf)
+    assert grid.image.shape == (3, 4, 4)
+    assert render_biopsy(vol, origins[:0], directions[:0], tf).image.shape == (0, 4)
+    with pytest.raises(RenderError, match="step_mm"):
+        BiopsySettings(step_mm=0)
+    with pytest.raises(RenderError, match="max_steps"):
+        BiopsySettings(max_steps=-1)
+    with pytest.raises(RenderError, match="lumen mask"):
+        render_biopsy(vol, origins, directions, tf, lumen=lumen[:-1])
+    with pytest.raises(RenderError, match="must both be"):
+        render_biopsy(vol, origins, directions[:, :2], tf)
+
+
+def test_renderer_reuses_the_device_volume(phantom_rays):
+    vol, lumen, origins, directions = phantom_rays
+    renderer = BiopsyRenderer(vol, lumen)
+    tf = transfer_function_preset("colon-biopsy")
+    a = renderer.render(origins, directions, tf)
+    b = renderer.render(origins, directions, tf)
+    assert a.image.tobytes() == b.image.tobytes()  # deterministic
+    endoscopic = renderer.render(origins, directions, transfer_function_preset("colon-endoscopic"))
+    assert endoscopic.image[:, 3].mean() > a.image[:, 3].mean()  # opaque wall
