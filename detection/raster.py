@@ -64,7 +64,7 @@ def rasterize_flat_mesh(
     face_uv_mm: np.ndarray,
     height_mm: float,
     width_mm: float,
-    pixel_mm: float = 0.4,
+    pixel_mm: float | tuple[float, float] = 0.4,
     attributes: dict[str, np.ndarray] | None = None,
 ) -> FlatRaster:
     """Locate every pixel centre of the flat image in the flat triangulation.
@@ -78,8 +78,8 @@ def rasterize_flat_mesh(
         Its corners' ``(s, t)``, ``t`` unwrapped per face (``FlattenedColon.flat_face_uv_mm``).
     height_mm, width_mm : float
         The rectangle: ``s`` in [0, height], ``t`` periodic with period ``width``.
-    pixel_mm : float
-        Pixel size; columns = round(height / pixel), rows = round(width / pixel), the
+    pixel_mm : float or (along, around)
+        Pixel size; columns = round(height / along), rows = round(width / around), the
         pitches adjusted so that the columns span the length and the rows close up
         around the colon exactly.
     attributes : dict, optional
@@ -88,7 +88,8 @@ def rasterize_flat_mesh(
     v = np.asarray(vertices_lps_mm, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     uv = np.asarray(face_uv_mm, dtype=np.float64)
-    if not (np.isfinite(pixel_mm) and pixel_mm > 0):
+    along_mm, around_mm = (pixel_mm, pixel_mm) if np.ndim(pixel_mm) == 0 else pixel_mm
+    if not all(np.isfinite(x) and x > 0 for x in (along_mm, around_mm)):
         raise RasterError(f"pixel_mm must be positive, got {pixel_mm!r}")
     if not (height_mm > 0 and width_mm > 0):
         raise RasterError(f"the rectangle must have positive sides, got {height_mm!r} x {width_mm!r} mm")
@@ -98,8 +99,8 @@ def rasterize_flat_mesh(
     for name, values in attributes.items():
         if np.shape(values) != (len(v),):
             raise RasterError(f"attribute {name!r} must have one value per vertex ({len(v)}), got {np.shape(values)}")
-    cols = max(1, round(height_mm / pixel_mm))
-    rows = max(1, round(width_mm / pixel_mm))
+    cols = max(1, round(height_mm / along_mm))
+    rows = max(1, round(width_mm / around_mm))
     col_pitch, row_pitch = height_mm / cols, width_mm / rows
     face_of = np.full((rows, cols), -1, dtype=np.int64)
     bary = np.zeros((rows, cols, 3))

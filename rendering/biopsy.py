@@ -27,6 +27,9 @@ from .scene import RenderError, index_frame
 from .transfer import TransferFunction
 from .volume import Volume
 
+# Work-items per group: PoCL vectorises across a group.
+_LOCAL_SIZE = 64
+
 __all__ = ["BiopsyRenderer", "BiopsyResult", "BiopsySettings", "render_biopsy", "render_biopsy_reference"]
 
 
@@ -174,17 +177,23 @@ class BiopsyRenderer:
 
         kernel = cl.Kernel(build_program(self.backend, "biopsy.cl", defines), "biopsy")
         start = time.perf_counter()
-        o, d, shape = _rays_in_index_space(self.volume, origins_lps_mm, directions_lps)
-        n = len(o)
+        o32 = np.ascontiguousarray(origins_lps_mm, dtype=np.float32)
+        d32 = np.ascontiguousarray(directions_lps, dtype=np.float32)
+        if o32.shape != d32.shape or o32.shape[-1:] != (3,):
+            raise RenderError(f"origins {o32.shape} and directions {d32.shape} must both be (..., 3)")
+        shape = o32.shape[:-1]
+        n = int(np.prod(shape))
+        _, a_inv, grid_origin = index_frame(self.volume)
+        frame = np.r_[grid_origin, a_inv.ravel()].astype(np.float32)
         lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=settings.step_mm)
         scale = (TABLE_SIZE - 1) / (hi - lo)
         mf = cl.mem_flags
         table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
-        o32, d32 = np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)
         if n == 0:
             return BiopsyResult(np.zeros((*shape, 4), np.float32), 0.0, "opencl", {"samples": 0, "rays": 0})
         o_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o32)
         d_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d32)
+        frame_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=frame)
         image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 16)
         count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 4)
         nz, ny, nx = self.volume.shape
@@ -193,10 +202,10 @@ class BiopsyRenderer:
             kernel.set_args(
                 self.caster._volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz),
                 table_buf, np.int32(TABLE_SIZE), np.float32(lo), np.float32(scale), self._lumen_buffer,
-                o_buf, d_buf, np.int32(rays), np.float32(settings.step_mm), np.int32(settings.max_steps),
+                o_buf, d_buf, np.int32(rays), frame_buf, np.float32(settings.step_mm), np.int32(settings.max_steps),
                 np.float32(settings.ert_threshold), image_buf, count_buf,
             )  # fmt: skip
-            local = 64
+            local = _LOCAL_SIZE
             return cl.enqueue_nd_range_kernel(queue, kernel, (-(-rays // local) * local,), (local,))
 
         if not self._warm:
@@ -212,10 +221,11 @@ class BiopsyRenderer:
         counts = np.empty(n, np.int32)
         cl.enqueue_copy(queue, image, image_buf)
         cl.enqueue_copy(queue, counts, count_buf)
+        invalid = counts < 0
         stats = {
-            "samples": int(counts.sum(dtype=np.int64)),
+            "samples": int(counts.sum(dtype=np.int64) + invalid.sum()),
             "rays": n,
-            "invalid_rays": int(np.sum(~(np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1)))),
+            "invalid_rays": int(invalid.sum()),
             "kernel_seconds": kernel_seconds,
             "device": self.backend.description,
         }

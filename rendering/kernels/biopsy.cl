@@ -26,19 +26,27 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
                      __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
                      __global const uchar *lumen,
                      __global const float *origin, __global const float *direction, int n_rays,
-                     float step_mm, int max_steps, float ert,
+                     __constant float *frame, float step_mm, int max_steps, float ert,
                      __global float4 *image, __global int *sample_count)
 {
     int r = get_global_id(0);
     if (r >= n_rays) return;
-    /* Origin in voxel index space (x, y, z); direction in index units per mm. */
-    float ox = origin[3 * r], oy = origin[3 * r + 1], oz = origin[3 * r + 2];
-    float dx = direction[3 * r], dy = direction[3 * r + 1], dz = direction[3 * r + 2];
+    /* Origin and direction in LPS mm; frame = (origin of the grid (3), A^-1 row major (9))
+     * takes them to voxel index space (x, y, z), the direction normalised to 1 mm. */
+    float px = origin[3 * r] - frame[0], py = origin[3 * r + 1] - frame[1], pz = origin[3 * r + 2] - frame[2];
+    float wx = direction[3 * r], wy = direction[3 * r + 1], wz = direction[3 * r + 2];
+    float wl2 = wx * wx + wy * wy + wz * wz;
     float r_acc = 0.0f, g_acc = 0.0f, b_acc = 0.0f, acc = 0.0f;
     int taken = 0;
-    /* NaN (an uncovered pixel) or a zero direction: an empty ray. */
-    bool valid = (ox == ox) && (oy == oy) && (oz == oz) && (dx == dx) && (dy == dy) && (dz == dz) &&
-                 (dx != 0.0f || dy != 0.0f || dz != 0.0f);
+    /* NaN (an uncovered pixel) or a zero direction: an empty ray, counted as -1 samples. */
+    bool valid = (px == px) && (py == py) && (pz == pz) && (wl2 == wl2) && (wl2 > 0.0f);
+    float inv = valid ? rsqrt(wl2) : 0.0f;
+    wx *= inv;
+    wy *= inv;
+    wz *= inv;
+    __constant float *m = frame + 3;
+    float ox = m[0] * px + m[1] * py + m[2] * pz, oy = m[3] * px + m[4] * py + m[5] * pz, oz = m[6] * px + m[7] * py + m[8] * pz;
+    float dx = m[0] * wx + m[1] * wy + m[2] * wz, dy = m[3] * wx + m[4] * wy + m[5] * wz, dz = m[6] * wx + m[7] * wy + m[8] * wz;
     float tf_top = (float)(tf_n - 1);
     bool left_lumen = false;
     for (int k = 0; valid && k < max_steps; ++k) {
@@ -70,5 +78,5 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
         }
     }
     image[r] = (float4)(r_acc, g_acc, b_acc, acc);
-    sample_count[r] = taken;
+    sample_count[r] = valid ? taken : -1;
 }
