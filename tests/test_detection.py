@@ -91,3 +91,79 @@ def test_raster_errors_name_the_value(flat_tube):
         _raster(flat, 1.0, {"camera": np.zeros(3)})
     with pytest.raises(RasterError, match="face_uv_mm"):
         rasterize_flat_mesh(flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm[:-1], flat.height_mm, flat.width_mm)
+
+
+# --- The biopsy image on a phantom --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def phantom_flat():
+    from latticecad.flattening import extract_centreline, flatten_colon, register_cameras
+    from latticecad.segmentation import segment_colon
+    from latticecad.synthetic_phantoms import make_phantom
+
+    phantom = make_phantom(seed=3, preset="tiny")
+    seg = segment_colon(phantom.volume)
+    (surface,) = seg.surfaces
+    flat = flatten_colon(surface, harmonic_check=False)
+    line = extract_centreline(phantom.volume, seg.labels, surface.label)
+    cams = register_cameras(flat, line)
+    return phantom, seg, surface, flat, line, cams
+
+
+def test_gradient_directions_point_into_the_wall(phantom_flat):
+    from latticecad.detection import wall_gradient_directions
+
+    phantom, seg, surface, *_ = phantom_flat
+    d = wall_gradient_directions(phantom.volume.with_data(seg.cleansing.tissue_fraction), surface.vertices_lps_mm)
+    # The mesh's normals point into the lumen: the gradient into the wall is opposite.
+    v, f = surface.vertices_lps_mm, surface.faces
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], n)
+    vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+    cosine = np.einsum("ij,ij->i", d, -vn)
+    assert np.nanmedian(cosine) > 0.9 and np.mean(cosine > 0) > 0.97
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1)[np.isfinite(d[:, 0])], 1.0)
+    assert np.all(np.isnan(wall_gradient_directions(phantom.volume, np.full((2, 3), np.nan))))
+
+
+@pytest.mark.parametrize("direction", ["gradient", "camera"])
+def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
+    from latticecad.detection import biopsy_image
+    from latticecad.rendering import render_biopsy_reference, transfer_function_preset
+
+    phantom, seg, surface, flat, line, cams = phantom_flat
+    lumen = seg.labels == surface.label
+    image = biopsy_image(
+        flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
+        direction=direction, cameras=cams, centreline=line,
+    )  # fmt: skip
+    rows, cols = image.raster.shape
+    assert image.rgba.shape == (rows, cols, 4) and cols > 4 * rows
+    assert image.raster.covered.all() and np.isfinite(image.directions_lps).all()
+    assert np.mean(image.rgba[..., 3] > 0.05) > 0.95  # every ray sees wall beneath the surface
+    # Pixel areas add up to the wall's area.
+    wall_area = 0.5 * np.linalg.norm(
+        np.cross(surface.vertices_lps_mm[surface.faces[:, 1]] - surface.vertices_lps_mm[surface.faces[:, 0]],
+                 surface.vertices_lps_mm[surface.faces[:, 2]] - surface.vertices_lps_mm[surface.faces[:, 0]]), axis=1
+    ).sum()  # fmt: skip
+    assert image.wall_mm2_per_pixel.sum() == pytest.approx(wall_area, rel=0.05)
+    # The kernel's image is the reference's on a strip of pixels.
+    strip = np.s_[:, :40]
+    ref = render_biopsy_reference(
+        seg.cleansing.volume, image.raster.position_lps_mm[strip], image.directions_lps[strip],
+        transfer_function_preset("colon-biopsy"), lumen=lumen,
+    )  # fmt: skip
+    assert np.percentile(np.abs(ref.image - image.rgba[strip]), 99) < 2e-3
+
+
+def test_biopsy_image_options_are_checked(phantom_flat):
+    from latticecad.detection import biopsy_image
+
+    phantom, seg, surface, flat, line, cams = phantom_flat
+    with pytest.raises(RasterError, match="direction"):
+        biopsy_image(flat, seg.cleansing.volume, direction="sideways")
+    with pytest.raises(RasterError, match="camera registration"):
+        biopsy_image(flat, seg.cleansing.volume, direction="camera")

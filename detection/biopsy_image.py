@@ -1,0 +1,158 @@
+"""The flattened electronic biopsy image of a colon segment (ch. 5.2).
+
+Each pixel of the flattened wall (:func:`~.raster.rasterize_flat_mesh`) casts
+one ray into the wall from the point it shows: along the gradient of the
+tissue fraction there (the default, "constrained ray casting"), or away from
+its registered camera on the centre line. The rays are cast by
+:class:`latticecad.rendering.BiopsyRenderer` (0.5 mm steps, at most 40,
+stopping where a ray re-enters the lumen) with a translucent transfer
+function that colours density beneath the surface, or the opaque
+endoscopic one for viewing.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+
+from latticecad.rendering import (
+    BiopsyRenderer,
+    BiopsySettings,
+    TransferFunction,
+    Volume,
+    transfer_function_preset,
+)
+from latticecad.rendering.scene import index_frame
+
+from .raster import FlatRaster, RasterError, rasterize_flat_mesh
+
+__all__ = ["BiopsyImage", "biopsy_image", "wall_gradient_directions"]
+
+
+@dataclass(frozen=True, eq=False)
+class BiopsyImage:
+    """A rendered biopsy image and what each pixel stands for.
+
+    Attributes
+    ----------
+    rgba : (rows, cols, 4) float32
+        Premultiplied colour and opacity; columns along the colon from the rectal end.
+    raster : FlatRaster
+        Per pixel: the wall point, its flat triangle and interpolated attributes.
+    directions_lps : (rows, cols, 3) float64
+        Unit ray directions (NaN where a pixel has none).
+    wall_mm2_per_pixel : (rows, cols) float64
+        The colon-wall area each pixel covers (for sizes in millimetres).
+    timings_s : dict
+    """
+
+    rgba: np.ndarray
+    raster: FlatRaster
+    directions_lps: np.ndarray
+    wall_mm2_per_pixel: np.ndarray
+    timings_s: dict = field(default_factory=dict)
+
+
+def wall_gradient_directions(field_volume: Volume, points_lps_mm: np.ndarray) -> np.ndarray:
+    """Unit gradient of a field (tissue fraction or cleansed CT) at points: the direction into the wall.
+
+    Central differences of the trilinear field half a voxel either side, mapped
+    to LPS with the inverse transpose of the grid's index-to-LPS matrix. NaN
+    where the points are NaN or the field is flat.
+    """
+    p = np.asarray(points_lps_mm, dtype=np.float64)
+    shape = p.shape[:-1]
+    p = p.reshape(-1, 3)
+    _, a_inv, origin = index_frame(field_volume)
+    xyz = (p - origin) @ a_inv.T
+    ok = np.all(np.isfinite(xyz), axis=1)
+    zyx = xyz[ok][:, ::-1].T
+    data = np.asarray(field_volume.data, dtype=np.float32)
+    grad_idx = np.zeros((int(ok.sum()), 3))
+    for axis_xyz in range(3):
+        axis_zyx = 2 - axis_xyz
+        hi, lo = zyx.copy(), zyx.copy()
+        hi[axis_zyx] += 0.5
+        lo[axis_zyx] -= 0.5
+        grad_idx[:, axis_xyz] = map_coordinates(data, hi, order=1, mode="nearest") - map_coordinates(
+            data, lo, order=1, mode="nearest"
+        )
+    grad = grad_idx @ a_inv  # d/dLPS = A^-T d/dindex, as rows
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    out = np.full((len(p), 3), np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[ok] = np.where(norm > 1e-12, grad / norm, np.nan)
+    return out.reshape(*shape, 3)
+
+
+def biopsy_image(
+    flat,
+    volume: Volume,
+    lumen: np.ndarray | None = None,
+    tissue_fraction: np.ndarray | None = None,
+    pixel_mm: float | tuple[float, float] = 0.4,
+    transfer_function: TransferFunction | str = "colon-biopsy",
+    settings: BiopsySettings = BiopsySettings(),
+    direction: str = "gradient",
+    cameras=None,
+    centreline=None,
+    renderer: BiopsyRenderer | None = None,
+) -> BiopsyImage:
+    """Render the biopsy image of a flattened colon segment.
+
+    Parameters
+    ----------
+    flat : latticecad.flattening.FlattenedColon
+    volume : Volume
+        The cleansed CT (HU) the rays sample.
+    lumen : (Z, Y, X) bool, optional
+        The segment's lumen: rays stop where they re-enter it.
+    tissue_fraction : (Z, Y, X) float, optional
+        Its gradient gives the ray directions (default: the cleansed CT's gradient).
+    pixel_mm : float or (along, around)
+        Pixel size in flat millimetres.
+    transfer_function : TransferFunction or preset name
+        ``"colon-biopsy"`` (translucent, density in colour) or ``"colon-endoscopic"``.
+    direction : {"gradient", "camera"}
+        Rays along the field's gradient at the wall, or away from each pixel's camera
+        (then ``cameras`` (a CameraRegistration) and ``centreline`` are required).
+    renderer : BiopsyRenderer, optional
+        Reuse a renderer that holds this volume and lumen on the device.
+    """
+    timings: dict[str, float] = {}
+    if direction not in ("gradient", "camera"):
+        raise RasterError(f"direction must be 'gradient' or 'camera', got {direction!r}")
+    if direction == "camera" and (cameras is None or centreline is None):
+        raise RasterError("direction='camera' needs the camera registration and the centre line")
+    tf = transfer_function_preset(transfer_function) if isinstance(transfer_function, str) else transfer_function
+    clock = time.perf_counter()
+    attributes = {"wall_area": flat.wall_area_per_flat_area}
+    if cameras is not None:
+        attributes["camera"] = cameras.camera_index.astype(np.float64)
+    raster = rasterize_flat_mesh(
+        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm,
+        attributes,
+    )  # fmt: skip
+    timings["raster"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    points = raster.position_lps_mm
+    if direction == "gradient":
+        field_volume = volume if tissue_fraction is None else volume.with_data(np.asarray(tissue_fraction))
+        directions = wall_gradient_directions(field_volume, points)
+    else:
+        cams = centreline.points_lps_mm
+        index = np.clip(np.rint(np.nan_to_num(raster.attributes["camera"])), 0, len(cams) - 1).astype(np.int64)
+        away = points - cams[index]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            directions = away / np.linalg.norm(away, axis=-1, keepdims=True)
+    timings["directions"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    if renderer is None:
+        renderer = BiopsyRenderer(volume, lumen)
+    result = renderer.render(points, directions, tf, settings)
+    timings["render"] = time.perf_counter() - clock
+    wall = raster.column_mm * raster.row_mm * raster.attributes["wall_area"]
+    return BiopsyImage(result.image, raster, directions, wall, timings)
