@@ -2,10 +2,10 @@
 
 The dissertation renders a 4000 x 196 biopsy image in about 300 ms on a 2006
 GPU (ch. 5.2). Here: a ``standard`` phantom is segmented and cleansed, its
-wall flattened and rasterised to 4000 columns, and one ray per pixel runs
-from the wall point away from its registered camera (0.5 mm steps, at most
-40, the ``colon-biopsy`` transfer function, stopping where a ray re-enters
-the lumen). Figures: kernel and total time of the OpenCL renderer (PoCL on
+wall flattened and rasterised to 4000 x 196 pixels, and one ray per pixel
+runs from the wall point along the tissue-fraction gradient into the wall
+(0.5 mm steps, at most 40, the ``colon-biopsy`` transfer function, stopping
+where a ray re-enters the lumen). Figures: kernel and total time of the OpenCL renderer (PoCL on
 this machine's CPU, or the GPU's driver where one exists), the float64
 numpy reference on the same rays, and their difference.
 
@@ -24,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import rasterize_flat_mesh
-from latticecad.flattening import extract_centreline, flatten_colon, register_cameras
+from latticecad.detection import biopsy_image
+from latticecad.flattening import flatten_colon
 from latticecad.rendering import BiopsyRenderer, BiopsySettings, render_biopsy_reference, transfer_function_preset
+from latticecad.rendering.scene import index_frame
 from latticecad.segmentation import segment_colon
 from latticecad.synthetic_phantoms import make_phantom
 
@@ -46,41 +47,49 @@ def main(argv=None) -> int:
     surface = seg.surfaces[0]
     flat = flatten_colon(surface, harmonic_check=False)
     lumen = seg.labels == surface.label
-    line = extract_centreline(phantom.volume, seg.labels, surface.label)
-    cams = register_cameras(flat, line)
     pixel = (flat.height_mm / args.columns, flat.width_mm / args.rows)
-    start = time.perf_counter()
-    raster = rasterize_flat_mesh(
-        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel,
-        {"camera": cams.camera_index.astype(float)},
-    )  # fmt: skip
-    raster_s = time.perf_counter() - start
-    points = raster.position_lps_mm
-    camera = line.points_lps_mm[np.clip(np.rint(raster.attributes["camera"]), 0, len(line.points_lps_mm) - 1).astype(int)]
-    directions = points - camera
-    rows, cols = raster.shape
-    print(f"biopsy image {cols} x {rows} ({rows * cols:,} rays), pixel {raster.column_mm:.3f} x {raster.row_mm:.3f} mm; "
-          f"rasterised in {raster_s:.3f} s")
-
     volume = seg.cleansing.volume
     tf = transfer_function_preset("colon-biopsy")
     settings = BiopsySettings(step_mm=0.5, max_steps=40)
     renderer = BiopsyRenderer(volume, lumen)
-    results = [renderer.render(points, directions, tf, settings) for _ in range(args.repeats + 1)][1:]
+    # The whole stage, as the detector calls it (rays along the tissue-fraction gradient).
+    stage = [
+        biopsy_image(flat, volume, lumen, seg.cleansing.tissue_fraction, pixel, tf, settings, renderer=renderer)
+        for _ in range(args.repeats + 1)
+    ][1:]
+    steps = {k: float(np.median([b.timings_s[k] for b in stage])) for k in stage[0].timings_s}
+    image = stage[-1]
+    rows, cols = image.raster.shape
+    print(f"biopsy image {cols} x {rows} ({rows * cols:,} rays), pixel {image.raster.column_mm:.3f} x "
+          f"{image.raster.row_mm:.3f} mm; stage steps (median s): {steps}")
+    points, directions = image.raster.position_lps_mm, image.directions_lps
+    results = [renderer.render(points, directions, tf, settings) for _ in range(args.repeats)]
     kernel = float(np.median([r.stats["kernel_seconds"] for r in results]))
     total = float(np.median([r.render_seconds for r in results]))
     got = results[-1]
+    samples = got.stats["samples"]
+    print(f"OpenCL ({got.stats['device']}): kernel {kernel * 1e3:.1f} ms, with transfers {total * 1e3:.1f} ms "
+          f"({samples:,} samples, {samples / kernel / 1e6:.0f} M samples/s)")
     start = time.perf_counter()
     ref = render_biopsy_reference(volume, points, directions, tf, settings, lumen)
     ref_s = time.perf_counter() - start
     diff = np.abs(got.image - ref.image)
     samples = got.stats["samples"]
-    print(f"OpenCL ({got.stats['device']}): kernel {kernel * 1e3:.1f} ms, with transfers {total * 1e3:.1f} ms "
-          f"({samples:,} samples, {samples / kernel / 1e6:.0f} M samples/s)")
-    off = int(np.sum(diff.max(axis=-1) > 1e-2))
+    off_rays = np.argwhere(diff.max(axis=-1) > 1e-2)
+    off = len(off_rays)
+    # Why they differ: a sample within rounding of a voxel edge, where the nearest-voxel
+    # lumen test can go either way in float32.
+    _, a_inv, grid_origin = index_frame(volume)
+    edge_gap = 0.0
+    for r, c in off_rays:
+        o = (points[r, c] - grid_origin) @ a_inv.T
+        u = directions[r, c] @ a_inv.T
+        p = o + ((np.arange(settings.max_steps) + 0.5) * settings.step_mm)[:, None] * u
+        edge_gap = max(edge_gap, float(np.abs(p - np.floor(p) - 0.5).min()))
     print(f"float64 reference: {ref_s:.2f} s ({ref_s / total:.0f}x slower); |difference| 99.9th percentile "
-          f"{np.percentile(diff, 99.9):.1e}, max {diff.max():.1e} ({off} rays off by > 0.01: a sample on a mask "
-          f"voxel's edge, rounded the other way in float32); the dissertation's anchor: ~300 ms on a 2006 GPU")
+          f"{np.percentile(diff, 99.9):.1e}, max {diff.max():.1e}; {off} rays off by > 0.01, each with a sample "
+          f"within {edge_gap:.1e} voxel of a voxel edge (the lumen test rounds either way in float32); "
+          f"the dissertation's anchor: ~300 ms on a 2006 GPU")
     result = {
         "benchmark": "biopsy",
         "cpus": os.cpu_count(),
@@ -88,13 +97,14 @@ def main(argv=None) -> int:
         "image": [cols, rows],
         "rays": rows * cols,
         "samples": samples,
-        "raster_seconds": raster_s,
+        "stage_steps_seconds": steps,
         "kernel_seconds": kernel,
         "render_seconds": total,
         "reference_seconds": ref_s,
         "difference_p999": float(np.percentile(diff, 99.9)),
         "difference_max": float(diff.max()),
         "rays_off_by_more_than_0.01": off,
+        "off_rays_max_distance_to_voxel_edge": edge_gap,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
