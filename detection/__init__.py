@@ -1,12 +1,46 @@
 """Detection stage: electronic biopsy image, PCA clustering and false-positive reduction.
 
-Builds on :mod:`latticecad.rendering`. So far: :func:`rasterize_flat_mesh`, which
-maps every pixel of the flattened image to the wall point it shows, and
-:func:`biopsy_image`, which casts one constrained ray per pixel into the wall; the
-clustering and false-positive reduction follow.
+Builds on :mod:`latticecad.rendering`. So far:
+
+- :func:`rasterize_flat_mesh` maps every pixel of the flattened image to the wall point it shows;
+- :func:`biopsy_image` casts one constrained ray per pixel into the wall;
+- :func:`pixel_features`, :func:`fit_cluster_model`, :func:`cluster_mask` and
+  :func:`suspicious_patches` cluster polyp-coloured pixels and keep patches of at
+  least 5 mm on the wall.
+
+Training on phantoms, the shipped model and false-positive reduction follow.
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
+from .clustering import (
+    NEIGHBOUR_OFFSETS,
+    ClusterModel,
+    ClusterModelError,
+    Patch,
+    cluster_mask,
+    fit_cluster_model,
+    load_cluster_model,
+    pixel_features,
+    save_cluster_model,
+    suspicious_patches,
+)
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 
-__all__ = ["BiopsyImage", "FlatRaster", "RasterError", "biopsy_image", "rasterize_flat_mesh", "wall_gradient_directions"]
+__all__ = [
+    "NEIGHBOUR_OFFSETS",
+    "BiopsyImage",
+    "ClusterModel",
+    "ClusterModelError",
+    "FlatRaster",
+    "Patch",
+    "RasterError",
+    "biopsy_image",
+    "cluster_mask",
+    "fit_cluster_model",
+    "load_cluster_model",
+    "pixel_features",
+    "rasterize_flat_mesh",
+    "save_cluster_model",
+    "suspicious_patches",
+    "wall_gradient_directions",
+]

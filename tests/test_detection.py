@@ -167,3 +167,102 @@ def test_biopsy_image_options_are_checked(phantom_flat):
         biopsy_image(flat, seg.cleansing.volume, direction="sideways")
     with pytest.raises(RasterError, match="camera registration"):
         biopsy_image(flat, seg.cleansing.volume, direction="camera")
+
+
+# --- Features, the K-L transform, clustering and the size filter ----------------------------
+
+from latticecad.detection import (  # noqa: E402
+    NEIGHBOUR_OFFSETS,
+    ClusterModelError,
+    cluster_mask,
+    fit_cluster_model,
+    load_cluster_model,
+    pixel_features,
+    save_cluster_model,
+    suspicious_patches,
+)
+
+
+def test_features_are_the_pixel_and_its_twelve_nearest_neighbours():
+    assert len(NEIGHBOUR_OFFSETS) == 13 and len(set(NEIGHBOUR_OFFSETS)) == 13
+    assert all(dr * dr + dc * dc <= 4 for dr, dc in NEIGHBOUR_OFFSETS)
+    assert [dr * dr + dc * dc for dr, dc in NEIGHBOUR_OFFSETS] == sorted(dr * dr + dc * dc for dr, dc in NEIGHBOUR_OFFSETS)
+    img = np.zeros((6, 7, 3), np.float32)
+    img[0, 3] = (1, 2, 3)  # on the first row: its upper neighbours wrap to the last rows
+    f = pixel_features(img)
+    assert f.shape == (6, 7, 39)
+    np.testing.assert_array_equal(f[0, 3, :3], (1, 2, 3))
+    for k, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
+        # The pixel at (0, 3) appears in slot k of the pixel at (-dr, 3 - dc), rows modulo 6.
+        np.testing.assert_array_equal(f[(-dr) % 6, 3 - dc, 3 * k : 3 * k + 3], (1, 2, 3))
+    # Columns repeat their edge instead of wrapping.
+    edge = np.zeros((4, 5, 3), np.float32)
+    edge[:, 0] = 1.0
+    fe = pixel_features(edge)
+    assert fe[0, 0, 3 * NEIGHBOUR_OFFSETS.index((0, -2))] == 1.0
+    assert fe[0, 4, 3 * NEIGHBOUR_OFFSETS.index((0, 2))] == 0.0
+    with pytest.raises(ClusterModelError, match="RGB image"):
+        pixel_features(np.zeros((4, 4)))
+
+
+def _disk_image(seed, centres_radii, rows=60, cols=200):
+    """Noisy wall colour with disks of a polyp colour; returns the image and the disk mask."""
+    rng = np.random.default_rng(seed)
+    img = np.empty((rows, cols, 3), np.float32)
+    img[:] = (0.8, 0.35, 0.3)
+    img += rng.normal(0, 0.04, img.shape).astype(np.float32)
+    r, c = np.indices((rows, cols))
+    disks = np.zeros((rows, cols), bool)
+    for (rc, cc), radius in centres_radii:
+        dr = np.minimum(np.abs(r - rc), rows - np.abs(r - rc))  # around the colon
+        disks |= dr**2 + (c - cc) ** 2 <= radius**2
+    img[disks] = (0.35, 0.75, 0.35) + rng.normal(0, 0.04, (int(disks.sum()), 3))
+    return img, disks
+
+
+def test_pca_matches_an_svd_reference_and_keeps_the_stated_variance():
+    img, disks = _disk_image(0, [((30, 50), 8)])
+    f = pixel_features(img).reshape(-1, 39).astype(np.float64)
+    model = fit_cluster_model(f, disks.ravel())
+    k = model.components.shape[0]
+    assert model.explained_variance_ratio.sum() >= 0.965 - 1e-12 and 1 <= k <= 39
+    np.testing.assert_allclose(model.components @ model.components.T, np.eye(k), atol=1e-10)
+    # Reference: SVD of the centred data, float64.
+    centred = f - f.mean(axis=0)
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    ratio = s**2 / np.sum(s**2)
+    assert int(np.searchsorted(np.cumsum(ratio), 0.965) + 1) == k
+    np.testing.assert_allclose(np.abs(model.components @ vt[:k].T), np.eye(k), atol=1e-6)
+    np.testing.assert_allclose(model.explained_variance_ratio, ratio[:k], rtol=1e-8)
+
+
+def test_clustering_finds_large_polyps_and_the_size_filter_works_in_millimetres(tmp_path):
+    train_img, train_disks = _disk_image(1, [((30, 40), 7), ((10, 150), 5)])
+    model = fit_cluster_model(pixel_features(train_img).reshape(-1, 39), train_disks.ravel(), threshold_scale=2.0)
+    # A new study: a big polyp, a small one, and one across the row seam.
+    img, disks = _disk_image(2, [((20, 60), 6), ((40, 120), 1.5), ((0, 170), 5)])
+    mask = cluster_mask(pixel_features(img), model)
+    assert mask[disks].mean() > 0.9 and mask[~disks].mean() < 0.01
+    pixel_area = np.full(mask.shape, 0.25)  # 0.5 mm pixels
+    labels, patches = suspicious_patches(mask, pixel_area, min_diameter_mm=5.0)
+    # The 3 mm one is dropped; the seam one is a single patch.
+    assert len(patches) == 2
+    diameters = sorted(p.diameter_mm for p in patches)
+    assert diameters[0] == pytest.approx(2 * 0.5 * 5, rel=0.15) and diameters[1] == pytest.approx(2 * 0.5 * 6, rel=0.15)
+    seam = [p for p in patches if p.bbox[2] > mask.shape[0]]
+    assert len(seam) == 1 and seam[0].centroid_pixel[0] == pytest.approx(60, abs=1.5)
+    assert set(np.unique(labels)) == {0, 1, 2}
+    # The same patch in millimetres needs a smaller threshold when pixels cover more wall.
+    _, bigger = suspicious_patches(mask, pixel_area * 4, min_diameter_mm=5.0)
+    assert len(bigger) == 2 and min(p.diameter_mm for p in bigger) == pytest.approx(2 * diameters[0], rel=1e-9)
+    # Saving and loading gives the same model; a bad file says what is wrong.
+    path = save_cluster_model(model, tmp_path / "model.json", {"seed": 1})
+    loaded = load_cluster_model(path)
+    np.testing.assert_array_equal(cluster_mask(pixel_features(img), loaded), mask)
+    (tmp_path / "bad.json").write_text('{"format": "something-else"}')
+    with pytest.raises(ClusterModelError, match="bad.json: not a latticecad-cluster-model"):
+        load_cluster_model(tmp_path / "bad.json")
+    with pytest.raises(ClusterModelError, match="needs polyp pixels"):
+        fit_cluster_model(pixel_features(img).reshape(-1, 39), np.zeros(mask.size, bool))
+    empty_labels, none = suspicious_patches(np.zeros((5, 5), bool), np.ones((5, 5)))
+    assert none == [] and not empty_labels.any()
