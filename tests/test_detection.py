@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from latticecad.detection import RasterError, rasterize_flat_mesh
 from latticecad.flattening import flatten_surface
 from latticecad.synthetic_phantoms import tube_mesh
@@ -98,7 +97,11 @@ def test_raster_errors_name_the_value(flat_tube):
 
 @pytest.fixture(scope="module")
 def phantom_flat():
-    from latticecad.flattening import extract_centreline, flatten_colon, register_cameras
+    from latticecad.flattening import (
+        extract_centreline,
+        flatten_colon,
+        register_cameras,
+    )
     from latticecad.segmentation import segment_colon
     from latticecad.synthetic_phantoms import make_phantom
 
@@ -171,7 +174,7 @@ def test_biopsy_image_options_are_checked(phantom_flat):
 
 # --- Features, the K-L transform, clustering and the size filter ----------------------------
 
-from latticecad.detection import (  # noqa: E402
+from latticecad.detection import (
     NEIGHBOUR_OFFSETS,
     ClusterModelError,
     cluster_mask,
