@@ -100,6 +100,7 @@ def biopsy_image(
     cameras=None,
     centreline=None,
     renderer: BiopsyRenderer | None = None,
+    start_offset_mm: float = 0.0,
 ) -> BiopsyImage:
     """Render the biopsy image of a flattened colon segment.
 
@@ -121,6 +122,10 @@ def biopsy_image(
         (then ``cameras`` (a CameraRegistration) and ``centreline`` are required).
     renderer : BiopsyRenderer, optional
         Reuse a renderer that holds this volume and lumen on the device.
+    start_offset_mm : float
+        Start each ray this far before its wall point (back along the ray, into the
+        lumen): the endoscopic view (``direction="camera"``, an opaque transfer
+        function, ``settings.shading`` set) then meets the wall surface itself.
     """
     timings: dict[str, float] = {}
     if direction not in ("gradient", "camera"):
@@ -152,7 +157,8 @@ def biopsy_image(
     clock = time.perf_counter()
     if renderer is None:
         renderer = BiopsyRenderer(volume, lumen)
-    result = renderer.render(points, directions, tf, settings)
+    origins = points - start_offset_mm * directions if start_offset_mm else points
+    result = renderer.render(origins, directions, tf, settings)
     timings["render"] = time.perf_counter() - clock
     wall = raster.column_mm * raster.row_mm * raster.attributes["wall_area"]
     return BiopsyImage(result.image, raster, directions, wall, timings)

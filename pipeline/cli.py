@@ -187,9 +187,26 @@ def _cmd_demo(args: argparse.Namespace) -> int:
               f"to {c.max_angle_error_rad:.0e} rad; width/height {c.modulus:.5f} (harmonic check "
               f"{c.modulus_harmonic:.5f}); mean angle error {d['mean_angle_error_deg']:.2f} deg; "
               f"{line.length_mm:.0f} mm centre line, every vertex seen by its camera: {bool(cameras.visible.all())}")
+        from latticecad.detection import biopsy_image
+        from latticecad.rendering import BiopsySettings
+
+        lumen = seg.labels == surface.label
+        views = {
+            # Translucent, along the wall's gradient: density beneath the surface in colour.
+            "biopsy": dict(transfer_function="colon-biopsy"),
+            # Opaque and shaded, from each pixel's camera: the wall's shape, as in an endoscope.
+            "endoscopic": dict(transfer_function="colon-endoscopic", direction="camera", cameras=cameras,
+                               centreline=line, start_offset_mm=3.0, settings=BiopsySettings(shading=ShadingModel())),
+        }
+        for name, view in views.items():
+            image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5, **view)
+            path = save_png(image.rgba, out / f"{name}_segment{surface.label}.png")
+            rows, cols = image.raster.shape
+            print(f"  {name} image {cols} x {rows} px (0.5 mm, rectal end on the left) in "
+                  f"{sum(image.timings_s.values()):.2f} s: {path}")
     for label, message in seg.surface_errors:
         print(f"  segment {label}: no wall surface ({message})")
-    print("The later CAD stages (biopsy rendering, detection) are not built yet.")
+    print("The later CAD stages (polyp clustering and false-positive reduction) are not built yet.")
     return 0 if same else 1
 
 

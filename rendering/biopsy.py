@@ -16,14 +16,15 @@ kernel (``kernels/biopsy.cl``) is tested against.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .errors import LatticeCADError
 from .raycaster import TABLE_SIZE, OpenCLRayCaster
 from .sampling import trilinear
-from .scene import RenderError, index_frame
+from .reference import shade_blinn_phong
+from .scene import RenderError, ShadingModel, index_frame
 from .transfer import TransferFunction
 from .volume import Volume
 
@@ -35,11 +36,18 @@ __all__ = ["BiopsyRenderer", "BiopsyResult", "BiopsySettings", "render_biopsy", 
 
 @dataclass(frozen=True)
 class BiopsySettings:
-    """Ray parameters: ``step_mm`` per step, at most ``max_steps``, early termination at ``ert_threshold``."""
+    """Ray parameters: ``step_mm`` per step, at most ``max_steps``, early termination at ``ert_threshold``.
+
+    ``shading`` (None: none, no gradients computed) lights each sample with a
+    headlight along its own ray (two-sided Blinn-Phong; the model's second
+    light is not used): the opaque endoscopic view needs it to show shape,
+    the translucent biopsy does not.
+    """
 
     step_mm: float = 0.5
     max_steps: int = 40
     ert_threshold: float = 0.99
+    shading: ShadingModel | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step_mm) and self.step_mm > 0):
@@ -95,6 +103,8 @@ def render_biopsy_reference(
     """The biopsy image in float64 numpy: the definition (see the module docstring)."""
     start = time.perf_counter()
     o, d, shape = _rays_in_index_space(volume, origins_lps_mm, directions_lps)
+    _, a_inv, _ = index_frame(volume)
+    d_lps = d @ np.linalg.inv(a_inv).T  # unit LPS directions, for the headlight
     mask = _check_lumen(volume, lumen)
     n = len(o)
     valid = np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1)
@@ -125,8 +135,13 @@ def render_biopsy_reference(
         values = trilinear(data, p[rays])
         colour = transfer_function(values)
         alpha = transfer_function.opacity_for_length(colour[:, 3], settings.step_mm)
+        c = colour[:, :3]
+        if settings.shading is not None:
+            g = np.stack([(trilinear(data, p[rays] + e) - trilinear(data, p[rays] - e)) / 2 for e in np.eye(3)], axis=-1)
+            headlight = replace(settings.shading, second_light=0.0)
+            c = shade_blinn_phong(c, g @ a_inv, d_lps[rays], np.array([0.0, 0.0, 1.0]), headlight)
         weight = (1.0 - acc[rays]) * alpha
-        rgb[rays] += weight[:, None] * colour[:, :3]
+        rgb[rays] += weight[:, None] * c
         acc[rays] += weight
         taken[rays] += 1
         alive[rays[acc[rays] >= settings.ert_threshold]] = False
@@ -157,7 +172,7 @@ class BiopsyRenderer:
         host = mask if mask is not None else np.zeros(1, np.uint8)
         self._lumen_buffer = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
         self._has_lumen = mask is not None
-        self._warm = False
+        self._warm: set[tuple] = set()
 
     def render(
         self,
@@ -173,6 +188,9 @@ class BiopsyRenderer:
         defines = {"VOXEL_T": self.caster._voxel_type}
         if self._has_lumen:
             defines["LUMEN"] = None
+        shading = settings.shading
+        if shading is not None:
+            defines["SHADING"] = None
         from .backend import build_program
 
         kernel = cl.Kernel(build_program(self.backend, "biopsy.cl", defines), "biopsy")
@@ -203,16 +221,20 @@ class BiopsyRenderer:
                 self.caster._volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz),
                 table_buf, np.int32(TABLE_SIZE), np.float32(lo), np.float32(scale), self._lumen_buffer,
                 o_buf, d_buf, np.int32(rays), frame_buf, np.float32(settings.step_mm), np.int32(settings.max_steps),
-                np.float32(settings.ert_threshold), image_buf, count_buf,
+                np.float32(settings.ert_threshold),
+                *(np.float32(x) for x in ((shading.ambient, shading.diffuse, shading.specular, shading.shininess)
+                                          if shading is not None else (0, 0, 0, 1))),
+                image_buf, count_buf,
             )  # fmt: skip
             local = _LOCAL_SIZE
             return cl.enqueue_nd_range_kernel(queue, kernel, (-(-rays // local) * local,), (local,))
 
-        if not self._warm:
+        key = tuple(sorted(defines))
+        if key not in self._warm:
             # PoCL finishes compiling at the first launch: do that outside the timed render.
             warm_start = time.perf_counter()
             launch(1).wait()
-            self._warm = True
+            self._warm.add(key)
             start += time.perf_counter() - warm_start
         kernel_start = time.perf_counter()
         launch(n).wait()

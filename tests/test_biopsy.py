@@ -9,6 +9,7 @@ from latticecad.rendering import (
     BiopsyRenderer,
     BiopsySettings,
     RenderError,
+    ShadingModel,
     TransferFunction,
     Volume,
     render_biopsy,
@@ -42,17 +43,26 @@ def phantom_rays():
     return vol, lumen, origins, into_wall
 
 
-@pytest.mark.parametrize("with_lumen", [False, True])
-def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen):
+@pytest.mark.parametrize(
+    "with_lumen, shaded", [(False, False), (True, False), (True, True)], ids=["plain", "lumen", "shaded-endoscopic"]
+)
+def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen, shaded):
     vol, lumen, origins, directions = phantom_rays
-    tf = transfer_function_preset("colon-biopsy")
+    tf = transfer_function_preset("colon-endoscopic" if shaded else "colon-biopsy")
+    settings = BiopsySettings(shading=ShadingModel() if shaded else None)
     mask = lumen if with_lumen else None
-    ref = render_biopsy_reference(vol, origins, directions, tf, lumen=mask)
-    got = render_biopsy(vol, origins, directions, tf, lumen=mask)
+    if shaded:  # the endoscopic view: from 3 mm inside the lumen, obliquely onto the wall
+        rng = np.random.default_rng(1)
+        directions = directions + rng.normal(0, 0.5, directions.shape) * np.linalg.norm(directions, axis=1, keepdims=True)
+        origins = origins - 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    ref = render_biopsy_reference(vol, origins, directions, tf, settings, lumen=mask)
+    got = render_biopsy(vol, origins, directions, tf, settings, lumen=mask)
     assert got.image.shape == (len(origins), 4) and got.image.dtype == np.float32
     diff = np.abs(got.image - ref.image)
     assert np.percentile(diff, 99.9) < 2e-3 and diff.max() < 2e-2
     assert ref.image[:, 3].max() > 0.3  # the rays do see the wall
+    if shaded:  # shading varies with the angle of incidence: the image is not one flat colour
+        assert np.std(ref.image[ref.image[:, 3] > 0.9, 0]) > 0.03
     # Sample counts agree except where a sample sits on a voxel boundary of the mask.
     assert abs(got.stats["samples"] - ref.stats["samples"]) <= 0.002 * ref.stats["samples"]
 

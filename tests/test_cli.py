@@ -52,6 +52,9 @@ def test_demo_round_trips_the_builtin_study(tmp_path, capsys):
     assert re.search(r"lumen Dice 0\.9\d+", out) and "genus 0, 2 boundary loops" in out
     flattened = re.search(r"flattened in .* (\d+) x (\d+) mm rectangle.*every vertex seen by its camera: True", out)
     assert flattened and int(flattened[1]) > 4 * int(flattened[2])  # the long side runs along the colon
+    biopsy = _read_png(tmp_path / "d" / "biopsy_segment1.png")
+    assert biopsy.shape[1] > 4 * biopsy.shape[0] and biopsy.std() > 5  # along the colon, not blank
+    assert (tmp_path / "d" / "endoscopic_segment1.png").exists()
 
 
 def test_version_and_help(capsys):

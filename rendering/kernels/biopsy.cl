@@ -9,7 +9,9 @@
  *
  * biopsy.py holds the float64 reference this kernel is tested against.
  *
- * Compile-time options: VOXEL_T (voxel type), LUMEN (defined: use the lumen mask).
+ * Compile-time options: VOXEL_T (voxel type), LUMEN (defined: use the lumen mask),
+ * SHADING (defined: two-sided Blinn-Phong with a headlight along each ray, on central-
+ * difference gradients; for the opaque endoscopic view, where shape is all there is).
  */
 
 #include "common.cl"
@@ -27,6 +29,7 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
                      __global const uchar *lumen,
                      __global const float *origin, __global const float *direction, int n_rays,
                      __constant float *frame, float step_mm, int max_steps, float ert,
+                     float ka, float kd, float ks, float shine,
                      __global float4 *image, __global int *sample_count)
 {
     int r = get_global_id(0);
@@ -70,9 +73,26 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
         float a = e0.w + fr * (e1.w - e0.w);
         if (a > 0.0f) {
             float w = (1.0f - acc) * a;
-            r_acc += w * (e0.x + fr * (e1.x - e0.x));
-            g_acc += w * (e0.y + fr * (e1.y - e0.y));
-            b_acc += w * (e0.z + fr * (e1.z - e0.z));
+            float cr = e0.x + fr * (e1.x - e0.x), cg = e0.y + fr * (e1.y - e0.y), cb = e0.z + fr * (e1.z - e0.z);
+#ifdef SHADING
+            float gx = sample_trilinear(vol, nx, ny, nz, x + 1.0f, y, z) - sample_trilinear(vol, nx, ny, nz, x - 1.0f, y, z);
+            float gy = sample_trilinear(vol, nx, ny, nz, x, y + 1.0f, z) - sample_trilinear(vol, nx, ny, nz, x, y - 1.0f, z);
+            float gz = sample_trilinear(vol, nx, ny, nz, x, y, z + 1.0f) - sample_trilinear(vol, nx, ny, nz, x, y, z - 1.0f);
+            /* LPS gradient = A^-T g_index: rows of A^-1 weighted by g. */
+            float nlx = 0.5f * (gx * m[0] + gy * m[3] + gz * m[6]);
+            float nly = 0.5f * (gx * m[1] + gy * m[4] + gz * m[7]);
+            float nlz = 0.5f * (gx * m[2] + gy * m[5] + gz * m[8]);
+            float gl2 = nlx * nlx + nly * nly + nlz * nlz;
+            /* The headlight looks along the ray: n . l = -n . w; a flat field faces the light. */
+            float ndl = (gl2 > 1e-24f) ? ABSF(nlx * wx + nly * wy + nlz * wz) * rsqrt(gl2) : 1.0f;
+            float lit = ka + kd * ndl, spec = ks * pow(ndl, shine);
+            cr = cr * lit + spec;
+            cg = cg * lit + spec;
+            cb = cb * lit + spec;
+#endif
+            r_acc += w * cr;
+            g_acc += w * cg;
+            b_acc += w * cb;
             acc += w;
             if (acc >= ert) break;
         }
