@@ -6,7 +6,8 @@ Builds on :mod:`latticecad.rendering`. So far:
 - :func:`biopsy_image` casts one constrained ray per pixel into the wall;
 - :func:`pixel_features`, :func:`fit_cluster_model`, :func:`cluster_mask` and
   :func:`suspicious_patches` cluster polyp-coloured pixels and keep patches of at
-  least 5 mm on the wall.
+  least 5 mm on the wall;
+- :func:`shape_index_curvedness` measures the wall's shape where asked (the patches).
 
 Training on phantoms, the shipped model and false-positive reduction follow.
 """
@@ -25,6 +26,7 @@ from .clustering import (
     suspicious_patches,
 )
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
+from .shape import ShapeError, shape_index_curvedness
 
 __all__ = [
     "NEIGHBOUR_OFFSETS",
@@ -34,6 +36,7 @@ __all__ = [
     "FlatRaster",
     "Patch",
     "RasterError",
+    "ShapeError",
     "biopsy_image",
     "cluster_mask",
     "fit_cluster_model",
@@ -41,6 +44,7 @@ __all__ = [
     "pixel_features",
     "rasterize_flat_mesh",
     "save_cluster_model",
+    "shape_index_curvedness",
     "suspicious_patches",
     "wall_gradient_directions",
 ]

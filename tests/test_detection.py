@@ -269,3 +269,56 @@ def test_clustering_finds_large_polyps_and_the_size_filter_works_in_millimetres(
         fit_cluster_model(pixel_features(img).reshape(-1, 39), np.zeros(mask.size, bool))
     empty_labels, none = suspicious_patches(np.zeros((5, 5), bool), np.ones((5, 5)))
     assert none == [] and not empty_labels.any()
+
+
+# --- Shape index and curvedness ------------------------------------------------------------
+
+from latticecad.detection import ShapeError, shape_index_curvedness  # noqa: E402
+from latticecad.rendering import Volume  # noqa: E402
+
+
+def _wall_phantom():
+    """Tissue (40 HU) below z = 20 mm, gas above; a cap (r 5), a fold (a half cylinder, r 3), a cup (r 5).
+
+    Anisotropic voxels (1.0 x 0.7 x 0.8 mm), partial volume by a Gaussian blur like a scanner's.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    spacing = (1.0, 0.7, 0.8)
+    shape = (40, 100, 120)
+    z, y, x = (np.indices(shape)[k] * spacing[k] for k in range(3))  # mm
+    tissue = z < 20.0
+    tissue |= (z - 20.0) ** 2 + (y - 35.0) ** 2 + (x - 25.0) ** 2 < 5.0**2  # cap
+    tissue |= ((z - 20.0) ** 2 + (x - 60.0) ** 2 < 3.0**2) & (y > 10) & (y < 60)  # fold along y
+    tissue &= ~((z - 20.0) ** 2 + (y - 35.0) ** 2 + (x - 85.0) ** 2 < 5.0**2)  # cup (a dimple)
+    hu = np.where(tissue, 40.0, -1000.0)
+    hu = gaussian_filter(hu, np.array([0.6, 0.6, 0.6]) / np.array(spacing))
+    return Volume(hu.astype(np.float32), spacing)
+
+
+def test_shape_index_tells_a_cap_from_a_fold_and_a_cup():
+    vol = _wall_phantom()
+
+    def lps(z, y, x):  # physical (z, y, x) mm to LPS through the volume's own geometry
+        return vol.index_to_lps(np.array([[z, y, x]]) / np.array(vol.spacing_mm))[0]
+
+    points = np.array([lps(25.0, 35.0, 25.0), lps(23.0, 35.0, 60.0), lps(15.0, 35.0, 85.0), lps(20.0, 5.0, 10.0)])
+    si, cv = shape_index_curvedness(vol, points, sigma_mm=1.0)
+    assert si[0] > 0.9  # cap
+    assert 0.65 < si[1] < 0.85  # ridge
+    assert si[2] < 0.1  # cup
+    assert np.isnan(si[3]) and cv[3] < 1e-3  # flat wall: no shape
+    assert 0.05 < cv[0] < 0.4 and 0.05 < cv[1] < 0.4  # curved, on the scale of the shapes
+    # Curvedness in 1/mm on an isolated ball of tissue (r 8 mm), sampled at its surface.
+    spacing = np.array([1.0, 0.7, 0.8])
+    z, y, x = (np.indices((40, 50, 45))[k] * spacing[k] for k in range(3))
+    ball = np.where((z - 20) ** 2 + (y - 17) ** 2 + (x - 18) ** 2 < 64, 40.0, -1000.0).astype(np.float32)
+    bvol = Volume(ball, tuple(spacing))
+    on_ball = bvol.index_to_lps(np.array([[20.0, 17.0, 26.0]]) / spacing)
+    bsi, bcv = shape_index_curvedness(bvol, on_ball, sigma_mm=1.0)
+    assert bsi[0] > 0.9 and bcv[0] == pytest.approx(1 / 8.0, rel=0.15)
+    # NaN and outside points give NaN; a bad scale is refused.
+    si2, _ = shape_index_curvedness(vol, np.array([[np.nan] * 3, [1e6, 0, 0]]))
+    assert np.isnan(si2).all()
+    with pytest.raises(ShapeError, match="sigma_mm"):
+        shape_index_curvedness(vol, points, sigma_mm=0)

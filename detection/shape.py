@@ -1,0 +1,116 @@
+"""Shape index and curvedness of the colon wall, from the smoothed CT (Koenderink and van Doorn 1992).
+
+Computed only where asked (the suspicious patches), on a crop of the volume:
+the wall is an iso-surface of the Gaussian-smoothed CT, whose principal
+curvatures at a point come from the gradient ``g`` and Hessian ``H`` there:
+the two non-zero eigenvalues ``k1 >= k2`` of ``-P H P / |g|``, ``P`` the
+projection onto the tangent plane.
+
+Sign convention: the normal ``g / |g|`` points into the tissue (CT increases
+from the lumen into the wall), so a surface convex towards the lumen has
+positive curvatures. With Yoshida and Näppi's (2001) scale,
+
+    SI = 1/2 + (1/pi) arctan((k1 + k2) / (k1 - k2))  in [0, 1]
+
+a polyp cap scores 1, a fold (ridge) 0.75, a saddle 0.5, a rut 0.25 and a cup
+0. Curvedness ``CV = sqrt((k1^2 + k2^2) / 2)`` (1/mm) is ``1 / r`` on a sphere
+of radius ``r`` and ``1 / (r sqrt 2)`` on a cylinder. Where the surface is
+flat (``CV`` below ``flat_curvedness``) the shape index is undefined (NaN).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import gaussian_filter, map_coordinates
+
+from latticecad.rendering import LatticeCADError, Volume
+from latticecad.rendering.scene import index_frame
+
+__all__ = ["ShapeError", "shape_index_curvedness"]
+
+
+class ShapeError(LatticeCADError, ValueError):
+    """Bad input to the shape analysis."""
+
+
+def shape_index_curvedness(
+    volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shape index and curvedness (1/mm) of the smoothed CT's iso-surface at each point.
+
+    Parameters
+    ----------
+    volume : Volume
+        The (cleansed) CT; only a crop around the points is smoothed.
+    points_lps_mm : (n, 3) float
+        Points on or near the wall.
+    sigma_mm : float
+        Gaussian smoothing scale (physical, per axis converted with the spacing).
+
+    Returns
+    -------
+    shape_index : (n,) float64 in [0, 1] (NaN where flat or outside the volume)
+    curvedness : (n,) float64
+    """
+    p = np.asarray(points_lps_mm, dtype=np.float64).reshape(-1, 3)
+    if not (np.isfinite(sigma_mm) and sigma_mm > 0):
+        raise ShapeError(f"sigma_mm must be positive, got {sigma_mm!r}")
+    n = len(p)
+    si = np.full(n, np.nan)
+    cv = np.full(n, np.nan)
+    ok = np.all(np.isfinite(p), axis=1)
+    if not ok.any():
+        return si, cv
+    zyx = volume.lps_to_index(p[ok])
+    shape = np.array(volume.shape)
+    inside = np.all((zyx >= -0.5) & (zyx <= shape - 0.5), axis=1)
+    if not inside.any():
+        return si, cv
+    spacing = np.array(volume.spacing_mm, dtype=np.float64)  # (z, y, x)
+    sigma_vox = sigma_mm / spacing
+    margin = np.ceil(4 * sigma_vox).astype(int) + 2
+    lo = np.maximum(np.floor(zyx[inside].min(axis=0)).astype(int) - margin, 0)
+    hi = np.minimum(np.ceil(zyx[inside].max(axis=0)).astype(int) + margin + 1, shape)
+    crop = np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float64)
+    coords = (zyx[inside] - lo).T
+    # Derivatives of the smoothed crop in index space (z, y, x), sampled at the points.
+    first = np.zeros((coords.shape[1], 3))
+    second = np.zeros((coords.shape[1], 3, 3))
+    for a in range(3):
+        order = [0, 0, 0]
+        order[a] = 1
+        first[:, a] = map_coordinates(gaussian_filter(crop, sigma_vox, order=order), coords, order=1, mode="nearest")
+        for b in range(a, 3):
+            order = [0, 0, 0]
+            order[a] += 1
+            order[b] += 1
+            val = map_coordinates(gaussian_filter(crop, sigma_vox, order=order), coords, order=1, mode="nearest")
+            second[:, a, b] = second[:, b, a] = val
+    # To LPS: index (z, y, x) -> (x, y, z) ordering, then d/dp = A^-T d/di, H_p = A^-T H_i A^-1.
+    _, a_inv, _ = index_frame(volume)
+    perm = [2, 1, 0]
+    g_idx = first[:, perm]
+    h_idx = second[:, perm][:, :, perm]
+    g = g_idx @ a_inv
+    h = np.einsum("ki,nkl,lj->nij", a_inv, h_idx, a_inv)
+    gnorm = np.linalg.norm(g, axis=1)
+    valid = gnorm > 1e-9
+    normal = np.where(valid[:, None], g / np.where(valid, gnorm, 1.0)[:, None], 0.0)
+    proj = np.eye(3) - np.einsum("ni,nj->nij", normal, normal)
+    shape_op = -np.einsum("nij,njk,nkl->nil", proj, h, proj) / np.where(valid, gnorm, 1.0)[:, None, None]
+    eig = np.linalg.eigvalsh(shape_op)  # ascending; one of them (the normal's) is ~0
+    # Drop the eigenvalue of the normal direction: the one nearest zero in the normal's sense.
+    normal_value = np.einsum("ni,nij,nj->n", normal, shape_op, normal)
+    drop = np.argmin(np.abs(eig - normal_value[:, None]), axis=1)
+    keep = np.ones_like(eig, dtype=bool)
+    keep[np.arange(len(eig)), drop] = False
+    k = eig[keep].reshape(-1, 2)
+    k2, k1 = k[:, 0], k[:, 1]
+    curvedness = np.sqrt(0.5 * (k1**2 + k2**2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        index = 0.5 + np.arctan2(k1 + k2, k1 - k2) / np.pi
+    index = np.where((curvedness > flat_curvedness) & valid, index, np.nan)
+    where = np.flatnonzero(ok)[inside]
+    si[where] = np.clip(index, 0.0, 1.0)
+    cv[where] = np.where(valid, curvedness, np.nan)
+    return si, cv
