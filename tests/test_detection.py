@@ -273,8 +273,8 @@ def test_clustering_finds_large_polyps_and_the_size_filter_works_in_millimetres(
 
 # --- Shape index and curvedness ------------------------------------------------------------
 
-from latticecad.detection import ShapeError, shape_index_curvedness  # noqa: E402
-from latticecad.rendering import Volume  # noqa: E402
+from latticecad.detection import ShapeError, shape_index_curvedness
+from latticecad.rendering import Volume
 
 
 def _wall_phantom():
