@@ -7,12 +7,14 @@ Builds on :mod:`latticecad.rendering`. So far:
 - :func:`pixel_features`, :func:`fit_cluster_model`, :func:`cluster_mask` and
   :func:`suspicious_patches` cluster polyp-coloured pixels and keep patches of at
   least 5 mm on the wall;
-- :func:`shape_index_curvedness` measures the wall's shape where asked (the patches).
+- :func:`shape_index_curvedness` measures the wall's shape where asked (the patches);
+- :func:`find_candidates` maps the patches back to the wall with their shape and texture features.
 
 Training on phantoms, the shipped model and false-positive reduction follow.
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
+from .candidates import Candidate, find_candidates
 from .clustering import (
     NEIGHBOUR_OFFSETS,
     ClusterModel,
@@ -31,6 +33,7 @@ from .shape import ShapeError, shape_index_curvedness
 __all__ = [
     "NEIGHBOUR_OFFSETS",
     "BiopsyImage",
+    "Candidate",
     "ClusterModel",
     "ClusterModelError",
     "FlatRaster",
@@ -39,6 +42,7 @@ __all__ = [
     "ShapeError",
     "biopsy_image",
     "cluster_mask",
+    "find_candidates",
     "fit_cluster_model",
     "load_cluster_model",
     "pixel_features",

@@ -322,3 +322,40 @@ def test_shape_index_tells_a_cap_from_a_fold_and_a_cup():
     assert np.isnan(si2).all()
     with pytest.raises(ShapeError, match="sigma_mm"):
         shape_index_curvedness(vol, points, sigma_mm=0)
+
+
+def test_candidates_map_patches_back_to_the_wall(phantom_flat):
+    """A patch painted on the biopsy image over a polyp comes back as a candidate at that polyp."""
+    import dataclasses
+
+    from latticecad.detection import biopsy_image, find_candidates
+
+    phantom, seg, surface, flat, _, _ = phantom_flat
+    lumen = seg.labels == surface.label
+    image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5)
+    polyp = max(phantom.truth.polyps, key=lambda p: p.diameter_mm)
+    pos = image.raster.position_lps_mm
+    dist = np.linalg.norm(pos - polyp.tip_lps_mm, axis=-1)
+    r0, c0 = np.unravel_index(np.argmin(dist), dist.shape)
+    rows, cols = dist.shape
+    rr, cc = np.indices(dist.shape)
+    dr = np.minimum(np.abs(rr - r0), rows - np.abs(rr - r0))
+    disk = dr**2 + (cc - c0) ** 2 <= 6**2  # 3 mm radius at 0.5 mm pixels
+    rgba = image.rgba.copy()
+    rgba[disk, :3] = (0.1, 0.2, 0.9)  # a colour nothing else has
+    painted = dataclasses.replace(image, rgba=rgba)
+    model = fit_cluster_model(pixel_features(rgba[..., :3]).reshape(-1, 39), disk.ravel(), threshold_scale=1.0)
+    found = find_candidates(painted, model, seg.cleansing.volume)
+    assert len(found) == 1
+    (cand,) = found
+    assert cand.id == "C1" and 0 < cand.score <= 1
+    w = image.wall_mm2_per_pixel[disk]
+    expected = np.average(pos[disk], axis=0, weights=w)
+    # The patch is the disk less its rim (rim pixels' neighbourhoods mix in the wall's colour).
+    assert np.linalg.norm(np.array(cand.position_lps_mm) - expected) < 1.0
+    assert np.linalg.norm(np.array(cand.position_lps_mm) - polyp.tip_lps_mm) < polyp.diameter_mm / 2 + 5
+    assert 0.6 * 2 * np.sqrt(w.sum() / np.pi) < cand.diameter_mm <= 2 * np.sqrt(w.sum() / np.pi)
+    assert set(cand.features) >= {"cap_fraction", "mean_curvedness_per_mm", "ct_mean_hu"}
+    assert cand.features["mean_shape_index"] > 0.5  # on a polyp: convex, not the wall's rut
+    again = find_candidates(painted, model, seg.cleansing.volume)
+    assert again == found  # seeded subsample: the same features

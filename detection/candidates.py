@@ -1,0 +1,126 @@
+"""Polyp candidates: clustered patches of the biopsy image mapped back to the colon wall.
+
+For each patch that passed the 5 mm filter, the candidate's position is the
+area-weighted centroid of the wall points its pixels show (LPS mm), its size
+the diameter of the disk of the patch's wall area, its score the mean
+closeness of the patch's pixels to the polyp representative (1 at ``V``, 0
+at the threshold ``T``). Shape is measured only here, on the patch's own
+wall points (a subsample): the shape index distribution (the share of cap-
+like points, Koenderink's 'cap' above 0.875), the mean curvedness, and the
+CT statistics beneath the surface, the features a false-positive classifier
+works on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from latticecad.rendering import Volume
+
+from .biopsy_image import BiopsyImage
+from .clustering import ClusterModel, pixel_features, suspicious_patches
+from .shape import shape_index_curvedness
+
+__all__ = ["Candidate", "find_candidates"]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A suspicious patch on the colon wall.
+
+    Attributes
+    ----------
+    id : str
+        ``C1``, ``C2``, ... in order of decreasing score.
+    position_lps_mm : tuple of float
+        Area-weighted centroid of the patch's wall points.
+    diameter_mm : float
+        Diameter of the disk with the patch's wall area.
+    score : float
+        Mean cluster closeness of the patch's pixels, in [0, 1].
+    bbox : tuple of int
+        ``(row0, col0, row1, col1)`` in the biopsy image (rows may run past the seam).
+    features : dict
+        ``area_mm2``, ``pixels``, ``cap_fraction``, ``ridge_fraction``, ``mean_shape_index``,
+        ``mean_curvedness_per_mm``, ``ct_mean_hu``, ``ct_std_hu`` (the CT 1-3 mm beneath the surface).
+    """
+
+    id: str
+    position_lps_mm: tuple[float, float, float]
+    diameter_mm: float
+    score: float
+    bbox: tuple[int, int, int, int]
+    features: dict
+
+
+def find_candidates(
+    image: BiopsyImage,
+    model: ClusterModel,
+    volume: Volume,
+    min_diameter_mm: float = 5.0,
+    shape_points: int = 200,
+    sigma_mm: float = 1.5,
+    seed: int = 0,
+) -> list[Candidate]:
+    """Cluster the biopsy image and describe each surviving patch on the wall.
+
+    Parameters
+    ----------
+    image : BiopsyImage
+    model : ClusterModel
+    volume : Volume
+        The cleansed CT, for the shape and texture features.
+    shape_points : int
+        Wall points per patch at which the shape index is measured (a seeded subsample).
+    """
+    rgb = image.rgba[..., :3]
+    features = pixel_features(rgb)
+    projected = model.transform(features)
+    distance = np.sqrt(np.sum((projected - model.representative) ** 2, axis=-1))
+    mask = distance <= model.threshold
+    labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm)
+    closeness = np.clip(1.0 - distance / max(model.threshold, 1e-300), 0.0, 1.0)
+    rng = np.random.default_rng(seed)
+    points = image.raster.position_lps_mm
+    directions = image.directions_lps
+    area = np.nan_to_num(image.wall_mm2_per_pixel)
+    found = []
+    for patch in patches:
+        sel = labels == patch.label
+        w = area[sel]
+        p = points[sel]
+        ok = np.all(np.isfinite(p), axis=1)
+        weight = w[ok] if w[ok].sum() > 0 else np.ones(int(ok.sum()))
+        centroid = np.average(p[ok], axis=0, weights=weight)
+        score = float(np.mean(closeness[sel]))
+        pick = rng.choice(int(ok.sum()), size=min(shape_points, int(ok.sum())), replace=False)
+        sample = p[ok][pick]
+        si, cv = shape_index_curvedness(volume, sample, sigma_mm=sigma_mm)
+        d = directions[sel][ok][pick]
+        beneath = np.concatenate([sample + t * d for t in (1.0, 2.0, 3.0)])
+        idx = np.rint(volume.lps_to_index(beneath[np.all(np.isfinite(beneath), axis=1)])).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.array(volume.shape)), axis=1)
+        ct = np.asarray(volume.data)[tuple(idx[inside].T)].astype(np.float64) if inside.any() else np.array([np.nan])
+        defined = np.isfinite(si)
+        found.append(
+            dict(
+                position_lps_mm=tuple(float(x) for x in centroid),
+                diameter_mm=patch.diameter_mm,
+                score=score,
+                bbox=patch.bbox,
+                features={
+                    "area_mm2": patch.area_mm2,
+                    "pixels": patch.pixels,
+                    "cap_fraction": float(np.mean(si[defined] > 0.875)) if defined.any() else 0.0,
+                    "ridge_fraction": float(np.mean((si[defined] > 0.625) & (si[defined] <= 0.875))) if defined.any() else 0.0,
+                    "mean_shape_index": float(np.mean(si[defined])) if defined.any() else float("nan"),
+                    "mean_curvedness_per_mm": float(np.nanmean(cv)) if np.isfinite(cv).any() else float("nan"),
+                    "ct_mean_hu": float(np.mean(ct)),
+                    "ct_std_hu": float(np.std(ct)),
+                },
+            )
+        )
+    found.sort(key=lambda c: -c["score"])
+    return [Candidate(id=f"C{i}", **c) for i, c in enumerate(found, start=1)]
