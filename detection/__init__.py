@@ -27,6 +27,7 @@ from .clustering import (
     save_cluster_model,
     suspicious_patches,
 )
+from .detector import Detector, TrainingStudy, detect_polyps, load_detector, match_candidates, save_detector, train_detector
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 from .shape import ShapeError, shape_index_curvedness
 
@@ -36,19 +37,26 @@ __all__ = [
     "Candidate",
     "ClusterModel",
     "ClusterModelError",
+    "Detector",
     "FlatRaster",
     "Patch",
     "RasterError",
     "ShapeError",
+    "TrainingStudy",
     "biopsy_image",
     "cluster_mask",
+    "detect_polyps",
     "find_candidates",
     "fit_cluster_model",
     "load_cluster_model",
+    "load_detector",
+    "match_candidates",
     "pixel_features",
     "rasterize_flat_mesh",
     "save_cluster_model",
+    "save_detector",
     "shape_index_curvedness",
     "suspicious_patches",
+    "train_detector",
     "wall_gradient_directions",
 ]

@@ -255,10 +255,9 @@ def suspicious_patches(
     return relabel[labels], patches
 
 
-def save_cluster_model(model: ClusterModel, path: str | os.PathLike, training: dict | None = None) -> Path:
-    """Write the model as a small versioned JSON file (atomically); ``training`` records how it was made."""
-    path = Path(path)
-    doc = {
+def cluster_model_to_dict(model: ClusterModel) -> dict:
+    """The model's fields as plain JSON types (with the format tag and version)."""
+    return {
         "format": MODEL_FORMAT,
         "version": MODEL_VERSION,
         "mean": model.mean.tolist(),
@@ -267,25 +266,16 @@ def save_cluster_model(model: ClusterModel, path: str | os.PathLike, training: d
         "representative": model.representative.tolist(),
         "threshold": model.threshold,
         "variance_kept": model.variance_kept,
-        "training": training or {},
     }
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    tmp.replace(path)
-    return path
 
 
-def load_cluster_model(path: str | os.PathLike) -> ClusterModel:
-    """Read a model written by :func:`save_cluster_model`; errors name the file and what is wrong."""
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ClusterModelError(f"{path}: cannot read a cluster model ({exc})") from exc
+def cluster_model_from_dict(doc, source: str) -> ClusterModel:
+    """Inverse of :func:`cluster_model_to_dict`; errors name ``source`` and what is wrong."""
     if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
-        raise ClusterModelError(f"{path}: not a {MODEL_FORMAT} file (format {doc.get('format') if isinstance(doc, dict) else None!r})")
+        found = doc.get("format") if isinstance(doc, dict) else None
+        raise ClusterModelError(f"{source}: not a {MODEL_FORMAT} (format {found!r})")
     if doc.get("version") != MODEL_VERSION:
-        raise ClusterModelError(f"{path}: model version {doc.get('version')!r}, this latticecad reads {MODEL_VERSION}")
+        raise ClusterModelError(f"{source}: model version {doc.get('version')!r}, this latticecad reads {MODEL_VERSION}")
     try:
         mean = np.asarray(doc["mean"], dtype=np.float64)
         components = np.asarray(doc["components"], dtype=np.float64)
@@ -298,10 +288,37 @@ def load_cluster_model(path: str | os.PathLike) -> ClusterModel:
             float(doc["variance_kept"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
-        raise ClusterModelError(f"{path}: missing or malformed field ({exc})") from exc
+        raise ClusterModelError(f"{source}: missing or malformed field ({exc})") from exc
     k = len(model.representative)
     if mean.shape != (39,) or components.shape != (k, 39) or model.explained_variance_ratio.shape != (k,):
         raise ClusterModelError(
-            f"{path}: inconsistent shapes (mean {mean.shape}, components {components.shape}, V ({k},))"
+            f"{source}: inconsistent shapes (mean {mean.shape}, components {components.shape}, V ({k},))"
         )
     return model
+
+
+def write_json_atomically(doc: dict, path: str | os.PathLike) -> Path:
+    """Write JSON to a temporary name beside ``path``, then rename: never a half-written file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(path)
+    return path
+
+
+def read_json(path: str | os.PathLike, what: str):
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ClusterModelError(f"{path}: cannot read a {what} ({exc})") from exc
+
+
+def save_cluster_model(model: ClusterModel, path: str | os.PathLike, training: dict | None = None) -> Path:
+    """Write the model as a small versioned JSON file (atomically); ``training`` records how it was made."""
+    return write_json_atomically({**cluster_model_to_dict(model), "training": training or {}}, path)
+
+
+def load_cluster_model(path: str | os.PathLike) -> ClusterModel:
+    """Read a model written by :func:`save_cluster_model`; errors name the file and what is wrong."""
+    return cluster_model_from_dict(read_json(path, "cluster model"), str(path))

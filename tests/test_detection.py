@@ -359,3 +359,63 @@ def test_candidates_map_patches_back_to_the_wall(phantom_flat):
     assert cand.features["mean_shape_index"] > 0.5  # on a polyp: convex, not the wall's rut
     again = find_candidates(painted, model, seg.cleansing.volume)
     assert again == found  # seeded subsample: the same features
+
+
+def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_path):
+    """Painted patches over two polyps and over plain wall: the false-positive rule keeps only the polyps."""
+    import dataclasses
+
+    from latticecad.detection import (
+        TrainingStudy,
+        biopsy_image,
+        detect_polyps,
+        load_detector,
+        match_candidates,
+        save_detector,
+        train_detector,
+    )
+
+    phantom, seg, surface, flat, _, _ = phantom_flat
+    lumen = seg.labels == surface.label
+    image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5)
+    pos = image.raster.position_lps_mm
+    rows, cols = pos.shape[:2]
+    rr, cc = np.indices((rows, cols))
+
+    def disk_at(r0, c0, radius=8):  # 4 mm at 0.5 mm pixels: past the 5 mm filter without its rim
+        dr = np.minimum(np.abs(rr - r0), rows - np.abs(rr - r0))
+        return dr**2 + (cc - c0) ** 2 <= radius**2
+
+    # Polyps whose tip the flat image shows (a pedunculated head can shrink out of sight in
+    # a conformal map: its stalk is a narrow neck).
+    polyps = [p for p in phantom.truth.polyps if np.min(np.linalg.norm(pos - p.tip_lps_mm, axis=-1)) < 1.0]
+    assert polyps
+    on_polyps = np.zeros((rows, cols), bool)
+    for p in polyps:
+        r0, c0 = np.unravel_index(np.argmin(np.linalg.norm(pos - p.tip_lps_mm, axis=-1)), (rows, cols))
+        on_polyps |= disk_at(r0, c0)
+    # Plain wall: the pixel farthest from every polyp, away from the ends.
+    far = np.min([np.linalg.norm(pos - p.centre_lps_mm, axis=-1) for p in phantom.truth.polyps], axis=0)
+    far[:, : cols // 10] = far[:, -cols // 10 :] = 0
+    r0, c0 = np.unravel_index(np.argmax(far), far.shape)
+    on_wall = disk_at(r0, c0)
+    rgba = image.rgba.copy()
+    rgba[on_polyps | on_wall, :3] = (0.1, 0.2, 0.9)
+    painted = dataclasses.replace(image, rgba=rgba)
+    study = TrainingStudy(painted, on_polyps, seg.cleansing.volume, tuple(phantom.truth.polyps))
+    detector = train_detector([study], threshold_scale=1.0, training={"note": "painted test"})
+    assert detector.training["true_positive_candidates"] == len(polyps)
+    assert detector.training["false_positive_candidates"] == 1 and detector.training["false_positives_kept"] == 0
+    found = detect_polyps(painted, detector, seg.cleansing.volume)
+    assert sorted(m for m in match_candidates(found, phantom.truth.polyps)) == sorted(p.id for p in polyps)
+    assert [c.id for c in found] == [f"C{i}" for i in range(1, len(polyps) + 1)]
+    assert all(a.score >= b.score for a, b in zip(found, found[1:]))
+    path = save_detector(detector, tmp_path / "detector.json")
+    again = load_detector(path)
+    assert again.min_cap_fraction == detector.min_cap_fraction
+    assert [c.position_lps_mm for c in detect_polyps(painted, again, seg.cleansing.volume)] == [
+        c.position_lps_mm for c in found
+    ]
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(ClusterModelError, match="other.json: not a latticecad-detector"):
+        load_detector(tmp_path / "other.json")

@@ -1,0 +1,180 @@
+"""The trained detector: polyp-pixel clustering plus shape-based false-positive reduction.
+
+Training takes studies whose polyps are known (phantoms): it fits the
+cluster model on all their biopsy pixels (the polyp pixels marked), finds
+the candidates on each training study, matches them to the true polyps
+(a candidate matches a polyp when it lies within the polyp's radius + 5 mm
+of its centre), and sets the false-positive rule from them: a candidate is
+kept when the share of cap-like points on its wall patch reaches
+``min_cap_fraction``. On standard phantoms the share separates polyps (0.15
+to 0.5) from folds and plain wall (0 to 0.01); the threshold is put
+halfway (in log) between the largest false-positive and the smallest
+true-positive value. A candidate's final score is its cap share times its
+cluster closeness; thresholding the score traces the FROC curve.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from latticecad.rendering import Volume
+
+from .biopsy_image import BiopsyImage
+from .candidates import Candidate, find_candidates
+from .clustering import (
+    ClusterModel,
+    ClusterModelError,
+    cluster_model_from_dict,
+    cluster_model_to_dict,
+    fit_cluster_model,
+    pixel_features,
+    read_json,
+    write_json_atomically,
+)
+
+__all__ = [
+    "Detector",
+    "TrainingStudy",
+    "detect_polyps",
+    "load_detector",
+    "match_candidates",
+    "save_detector",
+    "train_detector",
+]
+
+DETECTOR_FORMAT = "latticecad-detector"
+DETECTOR_VERSION = 1
+MATCH_MARGIN_MM = 5.0
+
+
+@dataclass(frozen=True, eq=False)
+class Detector:
+    """A trained detector.
+
+    Attributes
+    ----------
+    cluster : ClusterModel
+    min_cap_fraction : float
+        False-positive rule: the least share of cap-like patch points a candidate needs.
+    min_diameter_mm : float
+        The size filter on patches.
+    training : dict
+        How it was trained (studies, seeds, figures), for the record.
+    """
+
+    cluster: ClusterModel
+    min_cap_fraction: float
+    min_diameter_mm: float = 5.0
+    training: dict | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class TrainingStudy:
+    """A study with known polyps, rendered.
+
+    Attributes
+    ----------
+    image : BiopsyImage
+    polyp_pixels : (rows, cols) bool
+        Pixels whose wall point lies on a polyp.
+    volume : Volume
+        The cleansed CT.
+    polyps : sequence
+        Objects with ``id``, ``centre_lps_mm`` and ``diameter_mm`` (e.g. a phantom's truth).
+    """
+
+    image: BiopsyImage
+    polyp_pixels: np.ndarray
+    volume: Volume
+    polyps: tuple
+
+
+def match_candidates(candidates: list[Candidate], polyps) -> list[int | None]:
+    """For each candidate, the id of the nearest polyp it lies within radius + 5 mm of, or None."""
+    out = []
+    for c in candidates:
+        p = np.asarray(c.position_lps_mm)
+        best, best_d = None, np.inf
+        for polyp in polyps:
+            d = float(np.linalg.norm(p - np.asarray(polyp.centre_lps_mm)))
+            if d < polyp.diameter_mm / 2 + MATCH_MARGIN_MM and d < best_d:
+                best, best_d = polyp.id, d
+        out.append(best)
+    return out
+
+
+def _rescored(candidates: list[Candidate], min_cap_fraction: float) -> list[Candidate]:
+    kept = [c for c in candidates if c.features["cap_fraction"] >= min_cap_fraction]
+    scored = [replace(c, score=float(c.score * c.features["cap_fraction"])) for c in kept]
+    scored.sort(key=lambda c: -c.score)
+    return [replace(c, id=f"C{i}") for i, c in enumerate(scored, start=1)]
+
+
+def train_detector(
+    studies: list[TrainingStudy], threshold_scale: float = 1.5, min_diameter_mm: float = 5.0, training: dict | None = None
+) -> Detector:
+    """Fit the cluster model and the false-positive rule on studies with known polyps."""
+    if not studies:
+        raise ClusterModelError("training needs at least one study")
+    features = np.concatenate([pixel_features(s.image.rgba[..., :3]).reshape(-1, 39) for s in studies])
+    polyp = np.concatenate([np.asarray(s.polyp_pixels, dtype=bool).ravel() for s in studies])
+    cluster = fit_cluster_model(features, polyp, threshold_scale=threshold_scale)
+    tp, fp = [], []
+    for s in studies:
+        found = find_candidates(s.image, cluster, s.volume, min_diameter_mm)
+        for c, match in zip(found, match_candidates(found, s.polyps), strict=True):
+            (tp if match is not None else fp).append(c.features["cap_fraction"])
+    if not tp:
+        raise ClusterModelError("no training candidate matched a polyp: the cluster model finds none")
+    # Halfway in log between the largest false positive and the smallest true positive (or below
+    # the smallest true positive when they overlap: sensitivity first).
+    lowest_tp = min(tp)
+    highest_fp = max([x for x in fp if x < lowest_tp], default=0.0)
+    floor = 1e-3
+    threshold = float(np.sqrt(max(highest_fp, floor) * max(lowest_tp, floor)))
+    record = dict(training or {})
+    record.update(
+        studies=len(studies),
+        true_positive_candidates=len(tp),
+        false_positive_candidates=len(fp),
+        false_positives_kept=int(sum(x >= threshold for x in fp)),
+    )
+    return Detector(cluster, threshold, min_diameter_mm, record)
+
+
+def detect_polyps(image: BiopsyImage, detector: Detector, volume: Volume, seed: int = 0) -> list[Candidate]:
+    """Candidates of one study after false-positive reduction, best first (ids ``C1``, ``C2``, ...)."""
+    found = find_candidates(image, detector.cluster, volume, detector.min_diameter_mm, seed=seed)
+    return _rescored(found, detector.min_cap_fraction)
+
+
+def save_detector(detector: Detector, path: str | os.PathLike) -> Path:
+    """A small versioned JSON file (written atomically)."""
+    doc = {
+        "format": DETECTOR_FORMAT,
+        "version": DETECTOR_VERSION,
+        "cluster": cluster_model_to_dict(detector.cluster),
+        "false_positive_rule": {"min_cap_fraction": detector.min_cap_fraction},
+        "min_diameter_mm": detector.min_diameter_mm,
+        "training": detector.training or {},
+    }
+    return write_json_atomically(doc, path)
+
+
+def load_detector(path: str | os.PathLike) -> Detector:
+    """Read a detector written by :func:`save_detector`; errors name the file and the problem."""
+    doc = read_json(path, "detector")
+    if not isinstance(doc, dict) or doc.get("format") != DETECTOR_FORMAT:
+        raise ClusterModelError(f"{path}: not a {DETECTOR_FORMAT} file")
+    if doc.get("version") != DETECTOR_VERSION:
+        raise ClusterModelError(f"{path}: detector version {doc.get('version')!r}, this latticecad reads {DETECTOR_VERSION}")
+    try:
+        rule = float(doc["false_positive_rule"]["min_cap_fraction"])
+        size = float(doc["min_diameter_mm"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ClusterModelError(f"{path}: missing or malformed field ({exc})") from exc
+    return Detector(cluster_model_from_dict(doc.get("cluster"), f"{path} (cluster)"), rule, size, doc.get("training"))
