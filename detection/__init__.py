@@ -27,17 +27,20 @@ from .clustering import (
     save_cluster_model,
     suspicious_patches,
 )
+from .evaluation import SIZE_BINS, Evaluation, evaluate_detections, froc_image
 from .detector import Detector, TrainingStudy, detect_polyps, load_detector, match_candidates, save_detector, train_detector
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 from .shape import ShapeError, shape_index_curvedness
 
 __all__ = [
     "NEIGHBOUR_OFFSETS",
+    "SIZE_BINS",
     "BiopsyImage",
     "Candidate",
     "ClusterModel",
     "ClusterModelError",
     "Detector",
+    "Evaluation",
     "FlatRaster",
     "Patch",
     "RasterError",
@@ -46,8 +49,10 @@ __all__ = [
     "biopsy_image",
     "cluster_mask",
     "detect_polyps",
+    "evaluate_detections",
     "find_candidates",
     "fit_cluster_model",
+    "froc_image",
     "load_cluster_model",
     "load_detector",
     "match_candidates",

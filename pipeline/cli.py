@@ -16,6 +16,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from latticecad.rendering import LatticeCADError
 
 log = logging.getLogger("latticecad")
@@ -213,6 +215,55 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 # render
 # --------------------------------------------------------------------------
+def _cmd_train(args: argparse.Namespace) -> int:
+    from latticecad.detection import save_detector, train_detector
+    from latticecad.pipeline.training import phantom_study
+
+    studies = []
+    for seed in args.seeds:
+        study, timings = phantom_study(seed, args.preset)
+        studies.append(study)
+        print(f"phantom seed {seed} ({args.preset}): {sum(timings.values()):.1f} s")
+    record = {"command": "latticecad " + " ".join(args.argv), "seeds": args.seeds,
+              "preset": args.preset, "version": _version()}
+    detector = train_detector(studies, threshold_scale=args.threshold_scale, training=record)
+    path = save_detector(detector, args.out)
+    t = detector.training
+    print(f"detector: {path} ({detector.cluster.components.shape[0]} K-L components, false-positive rule: "
+          f"cap share >= {detector.min_cap_fraction:.4f}; training candidates {t['true_positive_candidates']} on "
+          f"polyps, {t['false_positive_candidates']} not, {t['false_positives_kept']} of those kept)")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from latticecad.detection import detect_polyps, evaluate_detections, froc_image, load_detector
+    from latticecad.pipeline.training import phantom_study
+    from latticecad.rendering import save_png
+
+    detector = load_detector(args.model)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, seconds = [], []
+    for seed in args.seeds:
+        study, timings = phantom_study(seed, args.preset)
+        start = time.perf_counter()
+        found = detect_polyps(study.image, detector, study.volume)
+        seconds.append(timings["biopsy_image"] + time.perf_counter() - start)
+        results.append((f"{args.preset}-seed{seed}", found, study.polyps))
+    evaluation = evaluate_detections(results)
+    doc = {**evaluation.to_dict(), "model": str(args.model), "seeds": args.seeds, "preset": args.preset,
+           "detection_seconds_per_study": float(np.mean(seconds))}
+    tmp = out / "evaluation.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2))
+    tmp.replace(out / "evaluation.json")
+    png = save_png(froc_image(evaluation), out / "froc.png")
+    sens = ", ".join(f"{k} {v['found']}/{v['polyps']}" for k, v in evaluation.sensitivity.items())
+    print(f"sensitivity per polyp: {sens}; {evaluation.fp_per_study:.2f} false positives per study; "
+          f"detection (biopsy image and candidates) {np.mean(seconds):.2f} s per study")
+    print(f"wrote {out / 'evaluation.json'} and {png}")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     from latticecad.pipeline.volume_io import load_volume
     from latticecad.rendering import (
@@ -283,6 +334,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing study folder")
     p.set_defaults(func=_cmd_demo)
 
+    p = sub.add_parser("train", help="train the detector on phantom studies with known polyps")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="phantom seeds to train on")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
+    p.add_argument("--threshold-scale", type=float, default=1.5, help="cluster threshold T in RMS distances")
+    p.add_argument("--out", required=True, help="detector file to write (JSON)")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("evaluate", help="per-polyp sensitivity, false positives and FROC on held-out phantoms")
+    p.add_argument("--model", required=True, help="detector file from 'latticecad train'")
+    p.add_argument("--seeds", type=int, nargs="+", default=[3, 4], help="phantom seeds not used for training")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
+    p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")
+    p.set_defaults(func=_cmd_evaluate)
+
     from latticecad.rendering import TRANSFER_FUNCTION_PRESETS
 
     p = sub.add_parser("render", help="ray cast a DICOM folder, NIfTI or MetaImage volume to a PNG image")
@@ -308,6 +373,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 success, 1 bad input, 2 usage)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if args.command is None:
         parser.print_help()
         return 2

@@ -105,3 +105,26 @@ def test_render_bad_input_names_the_file(tmp_path, capsys):
     assert main(["render", str(odd), "--out", str(tmp_path / "x.png")]) == 1
     assert "unknown volume format" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.slow
+def test_train_and_evaluate_on_standard_phantoms(tmp_path, capsys):
+    """About a minute: two training studies and one held-out study of the standard preset."""
+    import json
+
+    model = tmp_path / "detector.json"
+    assert main(["train", "--seeds", "0", "1", "--out", str(model)]) == 0
+    assert "false-positive rule" in capsys.readouterr().out
+    doc = json.loads(model.read_text())
+    assert doc["format"] == "latticecad-detector" and doc["training"]["seeds"] == [0, 1]
+    assert doc["training"]["command"].startswith("latticecad train")
+    assert main(["evaluate", "--model", str(model), "--seeds", "2", "--out", str(tmp_path / "eval")]) == 0
+    out = capsys.readouterr().out
+    assert "sensitivity per polyp" in out
+    ev = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
+    assert ev["studies"] == 1 and len(ev["polyps"]) == 6 and ev["froc"]
+    assert _read_png(tmp_path / "eval" / "froc.png").shape == (360, 480, 3)
+    # The same seeds give the same model, byte for byte.
+    again = tmp_path / "again.json"
+    assert main(["train", "--seeds", "0", "1", "--out", str(again)]) == 0
+    assert json.loads(again.read_text())["cluster"] == doc["cluster"]

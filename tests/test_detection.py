@@ -419,3 +419,38 @@ def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_pat
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(ClusterModelError, match="other.json: not a latticecad-detector"):
         load_detector(tmp_path / "other.json")
+
+
+def test_evaluation_counts_per_polyp_by_size_and_traces_the_froc():
+    from types import SimpleNamespace
+
+    from latticecad.detection import Candidate, evaluate_detections, froc_image
+
+    def polyp(i, d, x):
+        return SimpleNamespace(id=i, diameter_mm=d, centre_lps_mm=(x, 0.0, 0.0))
+
+    def cand(x, score):
+        return Candidate("C", (x, 0.0, 0.0), 8.0, score, (0, 0, 1, 1), {})
+
+    polyps_a = (polyp(1, 12.0, 0.0), polyp(2, 7.0, 100.0), polyp(3, 4.0, 200.0))
+    polyps_b = (polyp(1, 8.0, 0.0),)
+    results = [
+        ("a", [cand(3.0, 0.9), cand(100.0 + 8.0, 0.5), cand(500.0, 0.7), cand(2.0, 0.2)], polyps_a),
+        ("b", [cand(300.0, 0.4)], polyps_b),
+    ]
+    ev = evaluate_detections(results)
+    # Polyp a1 found (3 mm < 6 + 5), a2 at 8 mm < 3.5 + 5 found, a3 missed; b1 missed.
+    assert ev.sensitivity == {"<6 mm": {"found": 0, "polyps": 1}, "6-9 mm": {"found": 1, "polyps": 2},
+                              ">=10 mm": {"found": 1, "polyps": 1}}  # fmt: skip
+    assert ev.fp_per_study == pytest.approx(2 / 2)  # a: x=500; b: x=300
+    # FROC: thresholds increase, sensitivity and FP per study never increase with them.
+    sens = [p["sensitivity_6mm_plus"] for p in ev.froc]
+    fps = [p["fp_per_study"] for p in ev.froc]
+    assert sens == sorted(sens, reverse=True) and fps == sorted(fps, reverse=True)
+    assert ev.froc[0]["sensitivity_6mm_plus"] == pytest.approx(2 / 3) and ev.froc[0]["fp_per_study"] == 1.0
+    high = [p for p in ev.froc if p["threshold"] == 0.9][0]
+    assert high["sensitivity_6mm_plus"] == pytest.approx(1 / 3) and high["fp_per_study"] == 0.0
+    img = froc_image(ev)
+    assert img.shape == (360, 480, 3) and img.dtype == np.uint8 and (img == (200, 30, 30)).all(axis=-1).any()
+    empty = evaluate_detections([])
+    assert empty.fp_per_study == 0 and froc_image(empty).shape == (360, 480, 3)
