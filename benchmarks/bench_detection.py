@@ -26,29 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import TrainingStudy, biopsy_image, detect_polyps, match_candidates, train_detector
-from latticecad.flattening import flatten_colon
-from latticecad.segmentation import segment_colon
-from latticecad.synthetic_phantoms import make_phantom
+from latticecad.detection import TrainingStudy, detect_polyps, match_candidates, train_detector
+from latticecad.pipeline.training import phantom_study
 
 HERE = Path(__file__).resolve().parent
 BINS = ((0.0, 6.0, "<6 mm"), (6.0, 10.0, "6-9 mm"), (10.0, np.inf, ">=10 mm"))
 
 
 def build_study(seed: int, preset: str) -> tuple[TrainingStudy, float]:
-    phantom = make_phantom(seed=seed, preset=preset)
-    seg = segment_colon(phantom.volume)
-    surface = max(seg.surfaces, key=lambda s: len(s.faces))
-    flat = flatten_colon(surface, harmonic_check=False)
-    lumen = seg.labels == surface.label
-    start = time.perf_counter()
-    image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5)
-    image_s = time.perf_counter() - start
-    labels = phantom.truth.masks.polyp_labels
-    below = np.nan_to_num(image.raster.position_lps_mm + 1.0 * image.directions_lps).reshape(-1, 3)
-    idx = np.clip(np.rint(phantom.volume.lps_to_index(below)).astype(int), 0, np.array(labels.shape) - 1)
-    polyp_pixels = (labels[idx[:, 0], idx[:, 1], idx[:, 2]] > 0).reshape(image.raster.shape)
-    return TrainingStudy(image, polyp_pixels, seg.cleansing.volume, tuple(phantom.truth.polyps)), image_s
+    study, timings = phantom_study(seed, preset)
+    return study, timings["biopsy_image"]
 
 
 def main(argv=None) -> int:
@@ -65,7 +52,7 @@ def main(argv=None) -> int:
     for seed in args.test:
         study, image_s = build_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume)
+        found = detect_polyps(study.image, detector, study.volume, study.flat)
         detect_s = time.perf_counter() - start
         times.append(image_s + detect_s)
         matches = match_candidates(found, study.polyps)

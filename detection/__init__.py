@@ -14,7 +14,7 @@ Training on phantoms, the shipped model and false-positive reduction follow.
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
-from .candidates import Candidate, find_candidates
+from .candidates import Candidate, find_candidates, protrusion_candidates
 from .clustering import (
     NEIGHBOUR_OFFSETS,
     ClusterModel,
@@ -57,6 +57,7 @@ __all__ = [
     "load_detector",
     "match_candidates",
     "pixel_features",
+    "protrusion_candidates",
     "rasterize_flat_mesh",
     "save_cluster_model",
     "save_detector",

@@ -23,7 +23,7 @@ from .biopsy_image import BiopsyImage
 from .clustering import ClusterModel, pixel_features, suspicious_patches
 from .shape import shape_index_curvedness
 
-__all__ = ["Candidate", "find_candidates"]
+__all__ = ["Candidate", "find_candidates", "protrusion_candidates"]
 
 
 @dataclass(frozen=True)
@@ -124,3 +124,80 @@ def find_candidates(
         )
     found.sort(key=lambda c: -c["score"])
     return [Candidate(id=f"C{i}", **c) for i, c in enumerate(found, start=1)]
+
+
+def protrusion_candidates(
+    flat,
+    volume: Volume,
+    factor: float = 8.0,
+    min_diameter_mm: float = 5.0,
+    shape_points: int = 200,
+    sigma_mm: float = 1.5,
+    seed: int = 0,
+) -> list[Candidate]:
+    """Candidates the flat image cannot show: protrusions the conformal map shrank to a point.
+
+    A head on a narrow stalk (a pedunculated polyp) is a near-sphere joined
+    by a thin neck; the conformal map scales its area down by orders of
+    magnitude (measured: 10^3 to 10^5 times the median on standard phantoms),
+    so it vanishes between pixels. The flattening's area scale finds it
+    instead: connected groups of wall vertices whose wall area per flat area
+    exceeds ``factor`` times the median, away from the cut ends, at least
+    ``min_diameter_mm`` across (from their wall area). Each gets the same
+    shape features as an image candidate (ids ``P1``, ``P2``, ...; score 1, as
+    they have no cluster closeness).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v = flat.vertices_lps_mm
+    f = np.asarray(flat.faces, dtype=np.int64)
+    scale = flat.wall_area_per_flat_area
+    high = scale > factor * np.median(scale)
+    ends = np.zeros(len(v), dtype=bool)
+    for loop in flat.boundary_loops:
+        ends[loop] = True
+    # Vertex areas: a third of each incident face's wall area.
+    face_area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    vertex_area = np.bincount(f.ravel(), weights=np.repeat(face_area / 3.0, 3), minlength=len(v))
+    both = high[f[:, [0, 1, 2]]]
+    edges = np.concatenate([f[:, [0, 1]][both[:, 0] & both[:, 1]], f[:, [1, 2]][both[:, 1] & both[:, 2]],
+                            f[:, [2, 0]][both[:, 2] & both[:, 0]]])  # fmt: skip
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(v), len(v)))
+    _, comp = connected_components(graph, directed=False)
+    rng = np.random.default_rng(seed)
+    found = []
+    for c in np.unique(comp[high]):
+        members = np.flatnonzero((comp == c) & high)
+        if ends[members].any():
+            continue  # the tapering cut ends, not a protrusion
+        area = float(vertex_area[members].sum())
+        diameter = 2.0 * np.sqrt(area / np.pi)
+        if diameter < min_diameter_mm:
+            continue
+        centroid = np.average(v[members], axis=0, weights=vertex_area[members])
+        pick = members[rng.choice(members.size, size=min(shape_points, members.size), replace=False)]
+        si, cv = shape_index_curvedness(volume, v[pick], sigma_mm=sigma_mm)
+        defined = np.isfinite(si)
+        cap = float(np.mean(si[defined] > 0.875)) if defined.any() else 0.0
+        found.append(
+            {
+                "position_lps_mm": tuple(float(x) for x in centroid),
+                "diameter_mm": float(diameter),
+                "score": 1.0,  # no cluster closeness: the detector's score becomes the cap share
+                "bbox": (-1, -1, -1, -1),  # not in the image
+                "features": {
+                    "area_mm2": area,
+                    "pixels": 0,
+                    "vertices": int(members.size),
+                    "max_area_scale": float(scale[members].max() / np.median(scale)),
+                    "cap_fraction": cap,
+                    "ridge_fraction": float(np.mean((si[defined] > 0.625) & (si[defined] <= 0.875))) if defined.any() else 0.0,
+                    "mean_shape_index": float(np.mean(si[defined])) if defined.any() else float("nan"),
+                    "mean_curvedness_per_mm": float(np.nanmean(cv)) if np.isfinite(cv).any() else float("nan"),
+                    "source": "area scale",
+                },
+            }
+        )
+    found.sort(key=lambda c: -c["features"]["cap_fraction"])
+    return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]

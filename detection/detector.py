@@ -6,7 +6,9 @@ the candidates on each training study, matches them to the true polyps
 (a candidate matches a polyp when it lies within the polyp's radius + 5 mm
 of its centre), and sets the false-positive rule from them: a candidate is
 kept when the share of cap-like points on its wall patch reaches
-``min_cap_fraction``. On standard phantoms the share separates polyps (0.15
+``min_cap_fraction``. Besides the image's patches, protrusions that the
+conformal map shrank out of the image (pedunculated heads) are candidates
+when the study's flattening is given (:func:`~.candidates.protrusion_candidates`). On standard phantoms the share separates polyps (0.15
 to 0.5) from folds and plain wall (0 to 0.01); the threshold is put
 halfway (in log) between the largest false-positive and the smallest
 true-positive value. A candidate's final score is its cap share times its
@@ -24,7 +26,7 @@ import numpy as np
 from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
-from .candidates import Candidate, find_candidates
+from .candidates import Candidate, find_candidates, protrusion_candidates
 from .clustering import (
     ClusterModel,
     ClusterModelError,
@@ -85,12 +87,15 @@ class TrainingStudy:
         The cleansed CT.
     polyps : sequence
         Objects with ``id``, ``centre_lps_mm`` and ``diameter_mm`` (e.g. a phantom's truth).
+    flat : FlattenedColon, optional
+        When given, protrusions the flat image cannot show are candidates too.
     """
 
     image: BiopsyImage
     polyp_pixels: np.ndarray
     volume: Volume
     polyps: tuple
+    flat: object = None
 
 
 def match_candidates(candidates: list[Candidate], polyps) -> list[int | None]:
@@ -105,6 +110,13 @@ def match_candidates(candidates: list[Candidate], polyps) -> list[int | None]:
                 best, best_d = polyp.id, d
         out.append(best)
     return out
+
+
+def _all_candidates(image, cluster, volume, min_diameter_mm, flat, seed=0) -> list[Candidate]:
+    found = find_candidates(image, cluster, volume, min_diameter_mm, seed=seed)
+    if flat is not None:
+        found += protrusion_candidates(flat, volume, min_diameter_mm=min_diameter_mm, seed=seed)
+    return found
 
 
 def _rescored(candidates: list[Candidate], min_cap_fraction: float) -> list[Candidate]:
@@ -125,7 +137,7 @@ def train_detector(
     cluster = fit_cluster_model(features, polyp, threshold_scale=threshold_scale)
     tp, fp = [], []
     for s in studies:
-        found = find_candidates(s.image, cluster, s.volume, min_diameter_mm)
+        found = _all_candidates(s.image, cluster, s.volume, min_diameter_mm, s.flat)
         for c, match in zip(found, match_candidates(found, s.polyps), strict=True):
             (tp if match is not None else fp).append(c.features["cap_fraction"])
     if not tp:
@@ -146,9 +158,15 @@ def train_detector(
     return Detector(cluster, threshold, min_diameter_mm, record)
 
 
-def detect_polyps(image: BiopsyImage, detector: Detector, volume: Volume, seed: int = 0) -> list[Candidate]:
-    """Candidates of one study after false-positive reduction, best first (ids ``C1``, ``C2``, ...)."""
-    found = find_candidates(image, detector.cluster, volume, detector.min_diameter_mm, seed=seed)
+def detect_polyps(
+    image: BiopsyImage, detector: Detector, volume: Volume, flat=None, seed: int = 0
+) -> list[Candidate]:
+    """Candidates of one study after false-positive reduction, best first (ids ``C1``, ``C2``, ...).
+
+    With ``flat`` (the study's FlattenedColon), protrusions the flat image cannot
+    show (heads on narrow stalks) are candidates too.
+    """
+    found = _all_candidates(image, detector.cluster, volume, detector.min_diameter_mm, flat, seed)
     return _rescored(found, detector.min_cap_fraction)
 
 

@@ -247,7 +247,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for seed in args.seeds:
         study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume)
+        found = detect_polyps(study.image, detector, study.volume, study.flat)
         seconds.append(timings["biopsy_image"] + time.perf_counter() - start)
         results.append((f"{args.preset}-seed{seed}", found, study.polyps))
     evaluation = evaluate_detections(results)

@@ -47,4 +47,5 @@ def phantom_study(seed: int, preset: str = "standard", pixel_mm: float = 0.5) ->
     below = np.nan_to_num(image.raster.position_lps_mm + 1.0 * image.directions_lps).reshape(-1, 3)
     idx = np.clip(np.rint(phantom.volume.lps_to_index(below)).astype(int), 0, np.array(labels.shape) - 1)
     polyp_pixels = (labels[idx[:, 0], idx[:, 1], idx[:, 2]] > 0).reshape(image.raster.shape)
-    return TrainingStudy(image, polyp_pixels, seg.cleansing.volume, tuple(phantom.truth.polyps)), timings
+    study = TrainingStudy(image, polyp_pixels, seg.cleansing.volume, tuple(phantom.truth.polyps), flat)
+    return study, timings

@@ -454,3 +454,18 @@ def test_evaluation_counts_per_polyp_by_size_and_traces_the_froc():
     assert img.shape == (360, 480, 3) and img.dtype == np.uint8 and (img == (200, 30, 30)).all(axis=-1).any()
     empty = evaluate_detections([])
     assert empty.fp_per_study == 0 and froc_image(empty).shape == (360, 480, 3)
+
+
+def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_scale(phantom_flat):
+    from latticecad.detection import match_candidates, protrusion_candidates
+
+    phantom, seg, _, flat, _, _ = phantom_flat
+    (head,) = [p for p in phantom.truth.polyps if p.type == "pedunculated"]
+    # The conformal map shrinks the head: no image pixel at 0.5 mm comes near its tip.
+    found = protrusion_candidates(flat, seg.cleansing.volume)
+    assert match_candidates(found, phantom.truth.polyps) == [head.id]
+    (cand,) = found
+    assert cand.features["max_area_scale"] > 100 and cand.features["cap_fraction"] > 0.5
+    assert cand.bbox == (-1, -1, -1, -1) and cand.id == "P1"
+    # With a factor no vertex reaches, there is nothing.
+    assert protrusion_candidates(flat, seg.cleansing.volume, factor=1e12) == []
