@@ -129,21 +129,22 @@ def find_candidates(
 def protrusion_candidates(
     flat,
     volume: Volume,
-    factor: float = 8.0,
+    factor: float = 2.0,
     min_diameter_mm: float = 5.0,
     shape_points: int = 200,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:
-    """Candidates the flat image cannot show: protrusions the conformal map shrank to a point.
+    """Candidates from the flattening's area scale: protrusions the conformal map shrank.
 
-    A head on a narrow stalk (a pedunculated polyp) is a near-sphere joined
-    by a thin neck; the conformal map scales its area down by orders of
-    magnitude (measured: 10^3 to 10^5 times the median on standard phantoms),
-    so it vanishes between pixels. The flattening's area scale finds it
-    instead: connected groups of wall vertices whose wall area per flat area
-    exceeds ``factor`` times the median, away from the cut ends, at least
-    ``min_diameter_mm`` across (from their wall area). Each gets the same
+    A conformal map shrinks whatever sticks out of the wall: a sessile polyp
+    by a few times (2-5 on standard phantoms), a head on a narrow stalk (a
+    pedunculated polyp) by orders of magnitude (10^3 to 10^5), so that it
+    vanishes between the flat image's pixels. Connected groups of wall
+    vertices whose wall area per flat area exceeds ``factor`` times the median,
+    away from the cut ends and at least ``min_diameter_mm`` across (from their
+    wall area), are candidates; most are plain wall or folds (a cap share near
+    0), which the detector's rule removes. Each gets the same
     shape features as an image candidate (ids ``P1``, ``P2``, ...; score 1, as
     they have no cluster closeness).
     """

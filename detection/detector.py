@@ -6,12 +6,11 @@ the candidates on each training study, matches them to the true polyps
 (a candidate matches a polyp when it lies within the polyp's radius + 5 mm
 of its centre), and sets the false-positive rule from them: a candidate is
 kept when the share of cap-like points on its wall patch reaches
-``min_cap_fraction``. Besides the image's patches, protrusions that the
+``min_cap_fraction``, chosen to find the most training polyps within a
+false-positive budget per study. Besides the image's patches, protrusions that the
 conformal map shrank out of the image (pedunculated heads) are candidates
-when the study's flattening is given (:func:`~.candidates.protrusion_candidates`). On standard phantoms the share separates polyps (0.15
-to 0.5) from folds and plain wall (0 to 0.01); the threshold is put
-halfway (in log) between the largest false-positive and the smallest
-true-positive value. A candidate's final score is its cap share times its
+when the study's flattening is given (:func:`~.candidates.protrusion_candidates`). On standard phantoms the share separates polyps (0.2
+to 1) from folds and plain wall (mostly 0). A candidate's final score is its cap share times its
 cluster closeness; thresholding the score traces the FROC curve.
 """
 
@@ -120,40 +119,76 @@ def _all_candidates(image, cluster, volume, min_diameter_mm, flat, seed=0) -> li
 
 
 def _rescored(candidates: list[Candidate], min_cap_fraction: float) -> list[Candidate]:
+    """Apply the rule, score (cap share x cluster closeness), merge duplicates, renumber."""
     kept = [c for c in candidates if c.features["cap_fraction"] >= min_cap_fraction]
-    scored = [replace(c, score=float(c.score * c.features["cap_fraction"])) for c in kept]
-    scored.sort(key=lambda c: -c.score)
-    return [replace(c, id=f"C{i}") for i, c in enumerate(scored, start=1)]
+    scored = sorted(
+        (replace(c, score=float(c.score * c.features["cap_fraction"])) for c in kept), key=lambda c: -c.score
+    )
+    # The image and the area scale can both find one polyp: keep the better of two candidates
+    # closer than 5 mm or than the smaller one's radius.
+    merged: list[Candidate] = []
+    for c in scored:
+        p = np.asarray(c.position_lps_mm)
+        if all(np.linalg.norm(p - np.asarray(m.position_lps_mm)) >= max(MATCH_MARGIN_MM, c.diameter_mm / 2) for m in merged):
+            merged.append(c)
+    return [replace(c, id=f"C{i}") for i, c in enumerate(merged, start=1)]
+
+
+def _choose_rule(candidates: list[tuple[float, int | None, int]], n_studies: int, fp_budget: float) -> float:
+    """The cap-share threshold that finds the most training polyps within ``fp_budget`` FP per study.
+
+    ``candidates`` are ``(cap share, matched polyp id or None, study index)``. Thresholds
+    are tried halfway (geometric) between consecutive distinct values; among the best,
+    the highest (the most margin over the false positives) wins.
+    """
+    values = sorted({v for v, _, _ in candidates})
+    floor = 1e-3
+    trials = [max(values[0], floor) / 2 if values else floor]
+    trials += [float(np.sqrt(max(a, floor) * max(b, floor))) for a, b in zip(values[:-1], values[1:], strict=True)]
+    best, best_key = trials[0], None
+    for t in trials:
+        found = {(study, m) for v, m, study in candidates if v >= t and m is not None}
+        fp = sum(1 for v, m, _ in candidates if v >= t and m is None) / max(n_studies, 1)
+        key = (fp <= fp_budget, len(found), -fp, t)
+        if best_key is None or key > best_key:
+            best, best_key = t, key
+    return float(best)
 
 
 def train_detector(
-    studies: list[TrainingStudy], threshold_scale: float = 1.5, min_diameter_mm: float = 5.0, training: dict | None = None
+    studies: list[TrainingStudy],
+    threshold_scale: float = 1.5,
+    min_diameter_mm: float = 5.0,
+    training: dict | None = None,
+    fp_budget: float = 1.0,
 ) -> Detector:
-    """Fit the cluster model and the false-positive rule on studies with known polyps."""
+    """Fit the cluster model and the false-positive rule on studies with known polyps.
+
+    The rule's threshold finds the most training polyps while keeping at most
+    ``fp_budget`` false-positive candidates per training study.
+    """
     if not studies:
         raise ClusterModelError("training needs at least one study")
     features = np.concatenate([pixel_features(s.image.rgba[..., :3]).reshape(-1, 39) for s in studies])
     polyp = np.concatenate([np.asarray(s.polyp_pixels, dtype=bool).ravel() for s in studies])
     cluster = fit_cluster_model(features, polyp, threshold_scale=threshold_scale)
-    tp, fp = [], []
-    for s in studies:
+    scored = []
+    for k, s in enumerate(studies):
         found = _all_candidates(s.image, cluster, s.volume, min_diameter_mm, s.flat)
         for c, match in zip(found, match_candidates(found, s.polyps), strict=True):
-            (tp if match is not None else fp).append(c.features["cap_fraction"])
-    if not tp:
+            scored.append((c.features["cap_fraction"], match, k))
+    if not any(m is not None for _, m, _ in scored):
         raise ClusterModelError("no training candidate matched a polyp: the cluster model finds none")
-    # Halfway in log between the largest false positive and the smallest true positive (or below
-    # the smallest true positive when they overlap: sensitivity first).
-    lowest_tp = min(tp)
-    highest_fp = max([x for x in fp if x < lowest_tp], default=0.0)
-    floor = 1e-3
-    threshold = float(np.sqrt(max(highest_fp, floor) * max(lowest_tp, floor)))
+    threshold = _choose_rule(scored, len(studies), fp_budget)
     record = dict(training or {})
     record.update(
         studies=len(studies),
-        true_positive_candidates=len(tp),
-        false_positive_candidates=len(fp),
-        false_positives_kept=int(sum(x >= threshold for x in fp)),
+        true_positive_candidates=sum(m is not None for _, m, _ in scored),
+        false_positive_candidates=sum(m is None for _, m, _ in scored),
+        false_positives_kept=sum(m is None and v >= threshold for v, m, _ in scored),
+        polyps_found=len({(k, m) for v, m, k in scored if m is not None and v >= threshold}),
+        polyps=sum(len(s.polyps) for s in studies),
+        fp_budget_per_study=fp_budget,
     )
     return Detector(cluster, threshold, min_diameter_mm, record)
 
