@@ -462,10 +462,16 @@ def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_sca
     phantom, seg, _, flat, _, _ = phantom_flat
     (head,) = [p for p in phantom.truth.polyps if p.type == "pedunculated"]
     # The conformal map shrinks the head: no image pixel at 0.5 mm comes near its tip.
-    found = protrusion_candidates(flat, seg.cleansing.volume)
+    # Its area shrinks by orders of magnitude: above 8 times the median, it is the only group.
+    found = protrusion_candidates(flat, seg.cleansing.volume, factor=8.0)
     assert match_candidates(found, phantom.truth.polyps) == [head.id]
     (cand,) = found
     assert cand.features["max_area_scale"] > 100 and cand.features["cap_fraction"] > 0.5
     assert cand.bbox == (-1, -1, -1, -1) and cand.id == "P1"
+    # At the default (2x, which also catches sessile polyps) the wall adds groups, but the
+    # head has the largest cap share, and the wall's are small.
+    wide = protrusion_candidates(flat, seg.cleansing.volume)
+    assert match_candidates(wide[:1], phantom.truth.polyps) == [head.id]
+    assert all(c.features["cap_fraction"] < 0.3 for c, m in zip(wide, match_candidates(wide, phantom.truth.polyps)) if m is None)
     # With a factor no vertex reaches, there is nothing.
     assert protrusion_candidates(flat, seg.cleansing.volume, factor=1e12) == []
