@@ -28,11 +28,22 @@ from .clustering import (
     suspicious_patches,
 )
 from .evaluation import SIZE_BINS, Evaluation, evaluate_detections, froc_image
-from .detector import Detector, TrainingStudy, detect_polyps, load_detector, match_candidates, save_detector, train_detector
+from .detector import (
+    DEFAULT_DETECTOR,
+    Detector,
+    TrainingStudy,
+    detect_polyps,
+    load_default_detector,
+    load_detector,
+    match_candidates,
+    save_detector,
+    train_detector,
+)
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 from .shape import ShapeError, shape_index_curvedness
 
 __all__ = [
+    "DEFAULT_DETECTOR",
     "NEIGHBOUR_OFFSETS",
     "SIZE_BINS",
     "BiopsyImage",
@@ -54,6 +65,7 @@ __all__ = [
     "fit_cluster_model",
     "froc_image",
     "load_cluster_model",
+    "load_default_detector",
     "load_detector",
     "match_candidates",
     "pixel_features",

@@ -40,7 +40,9 @@ from .clustering import (
 __all__ = [
     "Detector",
     "TrainingStudy",
+    "DEFAULT_DETECTOR",
     "detect_polyps",
+    "load_default_detector",
     "load_detector",
     "match_candidates",
     "save_detector",
@@ -203,6 +205,18 @@ def detect_polyps(
     """
     found = _all_candidates(image, detector.cluster, volume, detector.min_diameter_mm, flat, seed)
     return _rescored(found, detector.min_cap_fraction)
+
+
+DEFAULT_DETECTOR = Path(__file__).with_name("models") / "default_detector.json"
+
+
+def load_default_detector() -> Detector:
+    """The detector shipped with latticecad, trained on standard phantoms seeds 0-2.
+
+    Made by ``latticecad train --seeds 0 1 2 --out detection/models/default_detector.json``
+    (the command is recorded in the file); retraining with the same seeds gives the same model.
+    """
+    return load_detector(DEFAULT_DETECTOR)
 
 
 def save_detector(detector: Detector, path: str | os.PathLike) -> Path:

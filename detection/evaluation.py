@@ -116,4 +116,7 @@ def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360)) -> np
             ys = np.clip(np.rint(np.linspace(y0, y1, n)).astype(int), 0, height - 1)
             for dy in (-1, 0, 1):
                 img[np.clip(ys + dy, 0, height - 1), xs] = red
+    for fp, sens in points:  # the operating points themselves, as small squares
+        x, y = (int(round(v)) for v in xy(fp, sens))
+        img[max(y - 3, 0) : y + 4, max(x - 3, 0) : x + 4] = red
     return img

@@ -240,7 +240,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from latticecad.pipeline.training import phantom_study
     from latticecad.rendering import save_png
 
-    detector = load_detector(args.model)
+    from latticecad.detection import DEFAULT_DETECTOR
+
+    model = args.model or DEFAULT_DETECTOR
+    detector = load_detector(model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, seconds = [], []
@@ -251,7 +254,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         seconds.append(timings["biopsy_image"] + time.perf_counter() - start)
         results.append((f"{args.preset}-seed{seed}", found, study.polyps))
     evaluation = evaluate_detections(results)
-    doc = {**evaluation.to_dict(), "model": str(args.model), "seeds": args.seeds, "preset": args.preset,
+    doc = {**evaluation.to_dict(), "model": str(model), "seeds": args.seeds, "preset": args.preset,
            "detection_seconds_per_study": float(np.mean(seconds))}
     tmp = out / "evaluation.json.tmp"
     tmp.write_text(json.dumps(doc, indent=2))
@@ -342,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="per-polyp sensitivity, false positives and FROC on held-out phantoms")
-    p.add_argument("--model", required=True, help="detector file from 'latticecad train'")
+    p.add_argument("--model", default=None, help="detector file from 'latticecad train' (default: the shipped one)")
     p.add_argument("--seeds", type=int, nargs="+", default=[3, 4], help="phantom seeds not used for training")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")

@@ -128,3 +128,21 @@ def test_train_and_evaluate_on_standard_phantoms(tmp_path, capsys):
     again = tmp_path / "again.json"
     assert main(["train", "--seeds", "0", "1", "--out", str(again)]) == 0
     assert json.loads(again.read_text())["cluster"] == doc["cluster"]
+
+
+@pytest.mark.slow
+def test_the_shipped_detector_is_reproduced_by_its_training_command(tmp_path):
+    """About a minute: retrain with the recorded seeds; the cluster model and rule come out the same."""
+    import json
+
+    from latticecad.detection import DEFAULT_DETECTOR
+
+    shipped = json.loads(DEFAULT_DETECTOR.read_text())
+    assert main(["train", "--seeds", "0", "1", "2", "--out", str(tmp_path / "d.json")]) == 0
+    fresh = json.loads((tmp_path / "d.json").read_text())
+    # Same bytes on the machine that made it; elsewhere LAPACK may differ in the last digits.
+    for key in ("mean", "components", "representative"):
+        np.testing.assert_allclose(fresh["cluster"][key], shipped["cluster"][key], rtol=1e-6, atol=1e-9)
+    assert fresh["false_positive_rule"]["min_cap_fraction"] == pytest.approx(
+        shipped["false_positive_rule"]["min_cap_fraction"], rel=1e-6
+    )

@@ -475,3 +475,12 @@ def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_sca
     assert all(c.features["cap_fraction"] < 0.3 for c, m in zip(wide, match_candidates(wide, phantom.truth.polyps)) if m is None)
     # With a factor no vertex reaches, there is nothing.
     assert protrusion_candidates(flat, seg.cleansing.volume, factor=1e12) == []
+
+
+def test_the_shipped_detector_loads_and_records_how_it_was_made():
+    from latticecad.detection import load_default_detector
+
+    detector = load_default_detector()
+    assert detector.training["command"] == "latticecad train --seeds 0 1 2 --out detection/models/default_detector.json"
+    assert detector.training["seeds"] == [0, 1, 2] and detector.training["preset"] == "standard"
+    assert detector.cluster.components.shape[1] == 39 and 0 < detector.min_cap_fraction < 1
