@@ -200,15 +200,27 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             "endoscopic": dict(transfer_function="colon-endoscopic", direction="camera", cameras=cameras,
                                centreline=line, start_offset_mm=3.0, settings=BiopsySettings(shading=ShadingModel())),
         }
+        images = {}
         for name, view in views.items():
             image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5, **view)
+            images[name] = image
             path = save_png(image.rgba, out / f"{name}_segment{surface.label}.png")
             rows, cols = image.raster.shape
             print(f"  {name} image {cols} x {rows} px (0.5 mm, rectal end on the left) in "
                   f"{sum(image.timings_s.values()):.2f} s: {path}")
+        from latticecad.detection import detect_polyps, load_default_detector, match_candidates
+
+        start = time.perf_counter()
+        found = detect_polyps(images["biopsy"], load_default_detector(), seg.cleansing.volume, flat)
+        matches = match_candidates(found, truth.polyps)
+        print(f"  detection (shipped detector) in {time.perf_counter() - start:.2f} s: {len(found)} candidate(s)")
+        for c, m in zip(found, matches, strict=True):
+            x, y, z = c.position_lps_mm
+            print(f"    {c.id}: {c.diameter_mm:.1f} mm, score {c.score:.2f}, LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm: "
+                  + (f"polyp {m}" if m is not None else "no polyp (a false positive)"))
     for label, message in seg.surface_errors:
         print(f"  segment {label}: no wall surface ({message})")
-    print("The later CAD stages (polyp clustering and false-positive reduction) are not built yet.")
+    print("Detection is trained for the standard preset; the batch pipeline (latticecad run) is not built yet.")
     return 0 if same else 1
 
 

@@ -55,6 +55,7 @@ def test_demo_round_trips_the_builtin_study(tmp_path, capsys):
     biopsy = _read_png(tmp_path / "d" / "biopsy_segment1.png")
     assert biopsy.shape[1] > 4 * biopsy.shape[0] and biopsy.std() > 5  # along the colon, not blank
     assert (tmp_path / "d" / "endoscopic_segment1.png").exists()
+    assert re.search(r"detection \(shipped detector\) in \d+\.\d+ s: \d+ candidate", out)
 
 
 def test_version_and_help(capsys):
