@@ -19,23 +19,17 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import TrainingStudy, detect_polyps, match_candidates, train_detector
+from latticecad.detection import detect_polyps, evaluate_detections, train_detector
+from latticecad.detection.clustering import write_json_atomically
 from latticecad.pipeline.training import phantom_study
 
 HERE = Path(__file__).resolve().parent
-BINS = ((0.0, 6.0, "<6 mm"), (6.0, 10.0, "6-9 mm"), (10.0, np.inf, ">=10 mm"))
-
-
-def build_study(seed: int, preset: str) -> tuple[TrainingStudy, float]:
-    study, timings = phantom_study(seed, preset)
-    return study, timings["biopsy_image"]
 
 
 def main(argv=None) -> int:
@@ -45,47 +39,34 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="standard")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "detection.json")
     args = parser.parse_args(argv)
-    train = [build_study(s, args.preset)[0] for s in args.train]
+    train = [phantom_study(s, args.preset)[0] for s in args.train]
     detector = train_detector(train, training={"seeds": args.train, "preset": args.preset})
     print(f"trained on seeds {args.train}: rule min cap share {detector.min_cap_fraction:.4f}; {detector.training}")
-    per_polyp, fps, times, scores = [], [], [], []
+    results, times, details = [], [], {}
     for seed in args.test:
-        study, image_s = build_study(seed, args.preset)
+        study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
         found = detect_polyps(study.image, detector, study.volume, study.flat)
         detect_s = time.perf_counter() - start
-        times.append(image_s + detect_s)
-        matches = match_candidates(found, study.polyps)
-        fps.append(sum(m is None for m in matches))
+        times.append(timings["biopsy_image"] + detect_s)
+        name = f"seed {seed}"
+        results.append((name, found, study.polyps))
         pos = study.image.raster.position_lps_mm
-        for polyp in study.polyps:
-            hits = [c.score for c, m in zip(found, matches, strict=True) if m == polyp.id]
-            shown = float(np.nanmin(np.linalg.norm(pos - polyp.tip_lps_mm, axis=-1)))
-            per_polyp.append(
-                {"seed": seed, "id": polyp.id, "type": polyp.type, "diameter_mm": polyp.diameter_mm,
-                 "submerged": polyp.submerged, "found": bool(hits), "best_score": max(hits, default=None),
-                 "tip_to_nearest_pixel_mm": shown}
-            )  # fmt: skip
-        scores += [(c.score, m is not None) for c, m in zip(found, matches, strict=True)]
-        print(f"seed {seed}: {len(found)} candidates, {fps[-1]} false positives; image {image_s:.2f} s + "
-              f"detection {detect_s:.2f} s")
-    sensitivity = {}
-    for lo, hi, name in BINS:
-        group = [p for p in per_polyp if lo <= p["diameter_mm"] < hi]
-        sensitivity[name] = {"found": sum(p["found"] for p in group), "polyps": len(group)}
-    fp_per_study = float(np.mean(fps))
-    # FROC: for each score threshold, sensitivity (>= 6 mm) and false positives per study.
-    big = [p for p in per_polyp if p["diameter_mm"] >= 6.0]
-    froc = []
-    for t in sorted({s for s, _ in scores} | {0.0}):
-        sens = np.mean([p["found"] and p["best_score"] >= t for p in big]) if big else 0.0
-        fp = sum(1 for s, tp in scores if s >= t and not tp) / len(args.test)
-        froc.append({"threshold": t, "sensitivity_6mm_plus": float(sens), "fp_per_study": fp})
-    print("sensitivity by size:", {k: f"{v['found']}/{v['polyps']}" for k, v in sensitivity.items()},
-          f"; {fp_per_study:.1f} false positives per study; {np.mean(times):.2f} s per study (image + detection)")
+        for polyp in study.polyps:  # what the evaluation does not know: why a miss was missed
+            details[(name, polyp.id)] = {
+                "type": polyp.type,
+                "submerged": polyp.submerged,
+                "tip_to_nearest_pixel_mm": float(np.nanmin(np.linalg.norm(pos - polyp.tip_lps_mm, axis=-1))),
+            }
+        print(f"{name}: {len(found)} candidates; image {timings['biopsy_image']:.2f} s + detection {detect_s:.2f} s")
+    evaluation = evaluate_detections(results)
+    per_polyp = [{**p, **details[(p["study"], p["id"])]} for p in evaluation.polyps]
+    print("sensitivity by size:", {k: f"{v['found']}/{v['polyps']}" for k, v in evaluation.sensitivity.items()},
+          f"; {evaluation.fp_per_study:.1f} false positives per study; {np.mean(times):.2f} s per study "
+          "(image + detection)")
     for p in per_polyp:
         if not p["found"]:
-            print(f"  missed: seed {p['seed']} polyp {p['id']} ({p['type']}, {p['diameter_mm']:.1f} mm"
+            print(f"  missed: {p['study']} polyp {p['id']} ({p['type']}, {p['diameter_mm']:.1f} mm"
                   f"{', submerged' if p['submerged'] else ''}); the flat image's nearest pixel is "
                   f"{p['tip_to_nearest_pixel_mm']:.1f} mm from its tip")
     result = {
@@ -95,16 +76,14 @@ def main(argv=None) -> int:
         "train_seeds": args.train,
         "test_seeds": args.test,
         "rule_min_cap_fraction": detector.min_cap_fraction,
-        "sensitivity": sensitivity,
-        "fp_per_study": fp_per_study,
+        "sensitivity": evaluation.sensitivity,
+        "fp_per_study": evaluation.fp_per_study,
         "seconds_per_study": float(np.mean(times)),
         "polyps": per_polyp,
-        "froc": froc,
+        "froc": evaluation.froc,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(args.out)
+    write_json_atomically(result, args.out)
     print(f"wrote {args.out}")
     return 0
 

@@ -20,7 +20,7 @@ import numpy as np
 from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
-from .clustering import ClusterModel, pixel_features, suspicious_patches
+from .clustering import ClusterModel, cluster_distance, pixel_features, suspicious_patches
 from .shape import shape_index_curvedness
 
 __all__ = ["Candidate", "find_candidates", "protrusion_candidates"]
@@ -75,10 +75,7 @@ def find_candidates(
     shape_points : int
         Wall points per patch at which the shape index is measured (a seeded subsample).
     """
-    rgb = image.rgba[..., :3]
-    features = pixel_features(rgb)
-    projected = model.transform(features)
-    distance = np.sqrt(np.sum((projected - model.representative) ** 2, axis=-1))
+    distance = cluster_distance(pixel_features(image.rgba[..., :3]), model)
     mask = distance <= model.threshold
     labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm)
     closeness = np.clip(1.0 - distance / max(model.threshold, 1e-300), 0.0, 1.0)

@@ -176,10 +176,15 @@ def fit_cluster_model(
     return ClusterModel(mean, components, ratio[:k], representative, threshold_scale * rms, float(variance_kept))
 
 
+def cluster_distance(features: np.ndarray, model: ClusterModel) -> np.ndarray:
+    """Distance of each transformed feature to ``V``."""
+    projected = model.transform(features)
+    return np.sqrt(np.sum((projected - model.representative) ** 2, axis=-1))
+
+
 def cluster_mask(features: np.ndarray, model: ClusterModel) -> np.ndarray:
     """Pixels whose transformed feature lies within ``T`` of ``V``."""
-    projected = model.transform(features)
-    return np.sum((projected - model.representative) ** 2, axis=-1) <= model.threshold**2
+    return cluster_distance(features, model) <= model.threshold
 
 
 def suspicious_patches(

@@ -268,9 +268,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     evaluation = evaluate_detections(results)
     doc = {**evaluation.to_dict(), "model": str(model), "seeds": args.seeds, "preset": args.preset,
            "detection_seconds_per_study": float(np.mean(seconds))}
-    tmp = out / "evaluation.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2))
-    tmp.replace(out / "evaluation.json")
+    from latticecad.detection.clustering import write_json_atomically
+
+    write_json_atomically(doc, out / "evaluation.json")
     png = save_png(froc_image(evaluation), out / "froc.png")
     sens = ", ".join(f"{k} {v['found']}/{v['polyps']}" for k, v in evaluation.sensitivity.items())
     print(f"sensitivity per polyp: {sens}; {evaluation.fp_per_study:.2f} false positives per study; "

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .backend import build_program
 from .errors import LatticeCADError
 from .raycaster import TABLE_SIZE, OpenCLRayCaster
 from .sampling import trilinear
@@ -191,8 +192,6 @@ class BiopsyRenderer:
         shading = settings.shading
         if shading is not None:
             defines["SHADING"] = None
-        from .backend import build_program
-
         kernel = cl.Kernel(build_program(self.backend, "biopsy.cl", defines), "biopsy")
         start = time.perf_counter()
         o32 = np.ascontiguousarray(origins_lps_mm, dtype=np.float32)
@@ -201,14 +200,14 @@ class BiopsyRenderer:
             raise RenderError(f"origins {o32.shape} and directions {d32.shape} must both be (..., 3)")
         shape = o32.shape[:-1]
         n = int(np.prod(shape))
+        if n == 0:
+            return BiopsyResult(np.zeros((*shape, 4), np.float32), 0.0, "opencl", {"samples": 0, "rays": 0})
         _, a_inv, grid_origin = index_frame(self.volume)
         frame = np.r_[grid_origin, a_inv.ravel()].astype(np.float32)
         lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=settings.step_mm)
         scale = (TABLE_SIZE - 1) / (hi - lo)
         mf = cl.mem_flags
         table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
-        if n == 0:
-            return BiopsyResult(np.zeros((*shape, 4), np.float32), 0.0, "opencl", {"samples": 0, "rays": 0})
         o_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o32)
         d_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d32)
         frame_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=frame)

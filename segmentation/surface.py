@@ -233,7 +233,7 @@ def _spike_vertices(
         angles[:, c] = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b))
     bad = np.abs(2 * np.pi - np.bincount(f.ravel(), weights=angles.ravel(), minlength=n)) > max_defect_rad
     edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
+    key = _edge_keys(edges)
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
     same = sorted_key[:-1] == sorted_key[1:]
