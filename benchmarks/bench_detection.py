@@ -4,16 +4,19 @@ Each study: a ``standard`` phantom is segmented and cleansed, its wall
 flattened, its biopsy image rendered (0.5 mm pixels, rays along the
 tissue-fraction gradient); the polyp pixels for training come from the
 truth (the wall point 1 mm beneath each pixel lies in a polyp). The
-detector (cluster model + cap-share false-positive rule) is trained on the
+detector (cluster model + false-positive classifier) is trained on the
 training seeds and run on the held-out ones. A candidate matches a polyp
 when it lies within the polyp's radius + 5 mm of its centre. Figures: per
-size bin (< 6, 6-9, >= 10 mm) sensitivity, false positives per study, the
-FROC points as the score threshold moves, the detection time per study, and
-for each missed polyp whether the flat image shows its tip at all.
+size bin (< 6, 6-9, >= 10 mm) sensitivity and false positives per study at
+the detector's operating threshold, the FROC curve as the threshold moves
+(JSON and PNG), the detection time per study (biopsy image + candidates +
+classifier), and for each missed polyp its best score and whether the flat
+image shows its tip at all. With ``--speed-preset full`` the stage is also
+timed on a ``full`` phantom (the issue's speed target: under 2 s).
 
 Usage::
 
-    python benchmarks/bench_detection.py [--train 0 1 2] [--test 3 4] [--preset standard]
+    python benchmarks/bench_detection.py [--train 0 ... 7] [--test 8 ... 13] [--speed-preset full]
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import detect_polyps, evaluate_detections, train_detector
+from latticecad.detection import detect_polyps, evaluate_detections, froc_image, train_detector
 from latticecad.detection.clustering import write_json_atomically
 from latticecad.pipeline.training import phantom_study
 
@@ -34,19 +37,20 @@ HERE = Path(__file__).resolve().parent
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--train", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--test", type=int, nargs="+", default=[3, 4])
+    parser.add_argument("--train", type=int, nargs="+", default=list(range(8)))
+    parser.add_argument("--test", type=int, nargs="+", default=list(range(8, 14)))
     parser.add_argument("--preset", default="standard")
+    parser.add_argument("--speed-preset", default=None, help="also time the stage on one phantom of this preset")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "detection.json")
     args = parser.parse_args(argv)
     train = [phantom_study(s, args.preset)[0] for s in args.train]
     detector = train_detector(train, training={"seeds": args.train, "preset": args.preset})
-    print(f"trained on seeds {args.train}: rule min cap share {detector.min_cap_fraction:.4f}; {detector.training}")
+    print(f"trained on seeds {args.train}: threshold {detector.threshold:.3f}; {detector.training}")
     results, times, details = [], [], {}
     for seed in args.test:
         study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat)
+        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0)  # all: the FROC
         detect_s = time.perf_counter() - start
         times.append(timings["biopsy_image"] + detect_s)
         name = f"seed {seed}"
@@ -59,32 +63,51 @@ def main(argv=None) -> int:
                 "tip_to_nearest_pixel_mm": float(np.nanmin(np.linalg.norm(pos - polyp.tip_lps_mm, axis=-1))),
             }
         print(f"{name}: {len(found)} candidates; image {timings['biopsy_image']:.2f} s + detection {detect_s:.2f} s")
-    evaluation = evaluate_detections(results)
+    evaluation = evaluate_detections(results, threshold=detector.threshold)
     per_polyp = [{**p, **details[(p["study"], p["id"])]} for p in evaluation.polyps]
     print("sensitivity by size:", {k: f"{v['found']}/{v['polyps']}" for k, v in evaluation.sensitivity.items()},
           f"; {evaluation.fp_per_study:.1f} false positives per study; {np.mean(times):.2f} s per study "
           "(image + detection)")
     for p in per_polyp:
         if not p["found"]:
+            best = "no candidate" if p["best_score"] is None else f"best score {p['best_score']:.3f}"
             print(f"  missed: {p['study']} polyp {p['id']} ({p['type']}, {p['diameter_mm']:.1f} mm"
-                  f"{', submerged' if p['submerged'] else ''}); the flat image's nearest pixel is "
+                  f"{', submerged' if p['submerged'] else ''}; {best}); the flat image's nearest pixel is "
                   f"{p['tip_to_nearest_pixel_mm']:.1f} mm from its tip")
+    speed = None
+    if args.speed_preset:
+        study, timings = phantom_study(args.test[0], args.speed_preset)
+        start = time.perf_counter()
+        found = detect_polyps(study.image, detector, study.volume, study.flat)
+        detect_s = time.perf_counter() - start
+        rows, cols = study.image.raster.shape
+        speed = {"preset": args.speed_preset, "seed": args.test[0], "image_px": [cols, rows],
+                 "biopsy_image_s": timings["biopsy_image"], "candidates_s": detect_s,
+                 "total_s": timings["biopsy_image"] + detect_s, "candidates": len(found)}
+        print(f"{args.speed_preset} phantom seed {args.test[0]}: {cols} x {rows} px biopsy image "
+              f"{timings['biopsy_image']:.2f} s + candidates and classifier {detect_s:.2f} s = "
+              f"{speed['total_s']:.2f} s ({len(found)} candidates)")
     result = {
         "benchmark": "detection",
         "cpus": os.cpu_count(),
         "preset": args.preset,
         "train_seeds": args.train,
         "test_seeds": args.test,
-        "rule_min_cap_fraction": detector.min_cap_fraction,
+        "threshold": detector.threshold,
+        "training": detector.training,
         "sensitivity": evaluation.sensitivity,
         "fp_per_study": evaluation.fp_per_study,
         "seconds_per_study": float(np.mean(times)),
         "polyps": per_polyp,
         "froc": evaluation.froc,
+        "speed": speed,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomically(result, args.out)
-    print(f"wrote {args.out}")
+    from latticecad.rendering import save_png
+
+    png = save_png(froc_image(evaluation), args.out.with_suffix(".froc.png"))
+    print(f"wrote {args.out} and {png}")
     return 0
 
 

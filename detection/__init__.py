@@ -1,20 +1,24 @@
 """Detection stage: electronic biopsy image, PCA clustering and false-positive reduction.
 
-Builds on :mod:`latticecad.rendering`. So far:
+Builds on :mod:`latticecad.rendering`. In pipeline order:
 
 - :func:`rasterize_flat_mesh` maps every pixel of the flattened image to the wall point it shows;
 - :func:`biopsy_image` casts one constrained ray per pixel into the wall;
 - :func:`pixel_features`, :func:`fit_cluster_model`, :func:`cluster_mask` and
   :func:`suspicious_patches` cluster polyp-coloured pixels and keep patches of at
   least 5 mm on the wall;
-- :func:`shape_index_curvedness` measures the wall's shape where asked (the patches);
-- :func:`find_candidates` maps the patches back to the wall with their shape and texture features.
-
-Training on phantoms, the shipped model and false-positive reduction follow.
+- :func:`find_candidates` and :func:`protrusion_candidates` split the suspicious regions at
+  their caps and describe each on the wall (:func:`wall_shape`: shape index, curvedness;
+  the CT beneath);
+- :func:`train_detector` fits the cluster model and the false-positive classifier
+  (:func:`fit_logistic`) on phantoms with known polyps; :func:`detect_polyps` runs a
+  detector (:func:`load_default_detector`: the shipped one) on a study;
+- :func:`evaluate_detections` scores detections per polyp and draws the FROC curve.
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
 from .candidates import Candidate, find_candidates, protrusion_candidates
+from .classifier import CANDIDATE_FEATURES, LogisticModel, candidate_feature_matrix, fit_logistic
 from .clustering import (
     NEIGHBOUR_OFFSETS,
     ClusterModel,
@@ -40,9 +44,10 @@ from .detector import (
     train_detector,
 )
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
-from .shape import ShapeError, shape_index_curvedness
+from .shape import ShapeError, WallShape, shape_index_curvedness, wall_shape
 
 __all__ = [
+    "CANDIDATE_FEATURES",
     "DEFAULT_DETECTOR",
     "NEIGHBOUR_OFFSETS",
     "SIZE_BINS",
@@ -53,16 +58,20 @@ __all__ = [
     "Detector",
     "Evaluation",
     "FlatRaster",
+    "LogisticModel",
     "Patch",
     "RasterError",
     "ShapeError",
     "TrainingStudy",
+    "WallShape",
     "biopsy_image",
+    "candidate_feature_matrix",
     "cluster_mask",
     "detect_polyps",
     "evaluate_detections",
     "find_candidates",
     "fit_cluster_model",
+    "fit_logistic",
     "froc_image",
     "load_cluster_model",
     "load_default_detector",
@@ -77,4 +86,5 @@ __all__ = [
     "suspicious_patches",
     "train_detector",
     "wall_gradient_directions",
+    "wall_shape",
 ]

@@ -1,14 +1,32 @@
-"""Polyp candidates: clustered patches of the biopsy image mapped back to the colon wall.
+"""Polyp candidates: suspicious wall regions, split at their cap-shaped parts and described.
 
-For each patch that passed the 5 mm filter, the candidate's position is the
-area-weighted centroid of the wall points its pixels show (LPS mm), its size
-the diameter of the disk of the patch's wall area, its score the mean
-closeness of the patch's pixels to the polyp representative (1 at ``V``, 0
-at the threshold ``T``). Shape is measured only here, on the patch's own
-wall points (a subsample): the shape index distribution (the share of cap-
-like points, Koenderink's 'cap' above 0.875), the mean curvedness, and the
-CT statistics beneath the surface, the features a false-positive classifier
-works on.
+Suspicious regions come from two places:
+
+- the biopsy image's clustered patches that passed the 5 mm filter
+  (:func:`find_candidates`), and
+- groups of wall vertices the conformal map shrank (:func:`protrusion_candidates`):
+  whatever sticks out of the wall is shrunk, a head on a narrow stalk so much
+  that it vanishes between the image's pixels.
+
+Shape is measured only on these regions, at a seeded sample of their wall
+points (about one per mm² of wall): shape index, curvedness and the wall
+normal from the smoothed CT (:func:`~.shape.wall_shape`). A region is
+large when it joins a polyp to the wall and folds around it, so its
+centroid can lie far from the polyp: each connected group of cap-like
+samples (shape index above 0.875, curved more than a 25 mm sphere) of at
+least 5 mm² becomes a candidate of its own, centred on the cap; a region
+with no cap is one candidate, centred on its area centroid.
+
+Each candidate carries the features the detector's classifier works on
+(all measured around it, within 5 mm or the cap's radius):
+``cap_fraction``, ``ridge_fraction``, ``mean_shape_index``,
+``mean_curvedness_per_mm``, the CT statistics 1.5-3.5 mm beneath the surface
+(``ct_mean_hu``, ``ct_median_hu``, ``ct_std_hu``, ``ct_gas_fraction``: stool
+is darker than tissue and mottled with gas),
+``log_area_scale`` (how much the flattening shrank the wall there against
+the study's median: polyps stick out), ``closeness`` (the mean cluster
+closeness of the biopsy pixels there, 0 for area-scale candidates),
+``cap_area_mm2`` and the region's size.
 """
 
 from __future__ import annotations
@@ -16,14 +34,27 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
 from .clustering import ClusterModel, cluster_distance, pixel_features, suspicious_patches
-from .shape import shape_index_curvedness
+from .shape import wall_shape
 
 __all__ = ["Candidate", "find_candidates", "protrusion_candidates"]
+
+CAP_SHAPE_INDEX = 0.875  # Koenderink's cap: SI in (7/8, 1]
+RIDGE_SHAPE_INDEX = 0.625  # ridge: SI in (5/8, 7/8]
+MIN_CAP_CURVEDNESS_PER_MM = 0.04  # flatter than a 25 mm sphere: an undulation of the wall, not a cap
+MIN_CAP_AREA_MM2 = 5.0
+NEIGHBOURHOOD_MM = 5.0
+SAMPLE_MM2 = 1.0  # one shape sample per mm² of wall ...
+MIN_SAMPLES, MAX_SAMPLES = 200, 3000  # ... within these bounds per region
+BENEATH_MM = (1.5, 2.5, 3.5)  # past the partial-volume blur of the surface, inside a 6 mm polyp
+GAS_HU = -400.0  # gas inside stool
 
 
 @dataclass(frozen=True)
@@ -33,18 +64,20 @@ class Candidate:
     Attributes
     ----------
     id : str
-        ``C1``, ``C2``, ... in order of decreasing score.
+        ``C1``, ``C2``, ... (biopsy image) or ``P1``, ... (area scale); the detector renumbers its output.
     position_lps_mm : tuple of float
-        Area-weighted centroid of the patch's wall points.
+        On the wall: the centroid of the candidate's cap samples, or of its region when it has no cap.
     diameter_mm : float
-        Diameter of the disk with the patch's wall area.
+        The cap's extent (twice its farthest sample from the centroid), or the diameter of the disk
+        of the region's wall area when it has no cap.
     score : float
-        Mean cluster closeness of the patch's pixels, in [0, 1].
+        In [0, 1]: the region's mean cluster closeness here; the detector's classifier replaces it.
     bbox : tuple of int
-        ``(row0, col0, row1, col1)`` in the biopsy image (rows may run past the seam).
+        ``(row0, col0, row1, col1)`` of the region in the biopsy image (rows may run past the seam);
+        ``(-1, -1, -1, -1)`` for area-scale candidates.
     features : dict
-        ``area_mm2``, ``pixels``, ``cap_fraction``, ``ridge_fraction``, ``mean_shape_index``,
-        ``mean_curvedness_per_mm``, ``ct_mean_hu``, ``ct_std_hu`` (the CT 1-3 mm beneath the surface).
+        See the module docstring; also ``source`` ("biopsy image" or "area scale"), ``region_area_mm2``,
+        ``region_diameter_mm`` and ``pixels``.
     """
 
     id: str
@@ -55,16 +88,136 @@ class Candidate:
     features: dict
 
 
+@dataclass(frozen=True, eq=False)
+class _Region:
+    """Wall points of one suspicious region, with what each stands for."""
+
+    points: np.ndarray  # (n, 3) LPS mm
+    area_mm2: np.ndarray  # (n,) wall area each point stands for
+    closeness: np.ndarray | None  # (n,) cluster closeness (image regions)
+    log_area_scale: np.ndarray  # (n,) log(wall area per flat area / study median)
+    bbox: tuple[int, int, int, int]
+    source: str
+    pixels: int
+
+
+def _nan_mean(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+def _cap_groups(points: np.ndarray, cap: np.ndarray, link_mm: float) -> list[np.ndarray]:
+    """Indices of cap samples grouped by single linkage at ``link_mm``."""
+    idx = np.flatnonzero(cap)
+    if idx.size == 0:
+        return []
+    pairs = cKDTree(points[idx]).query_pairs(link_mm, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(idx.size, idx.size))
+    _, comp = connected_components(graph, directed=False)
+    return [idx[comp == c] for c in range(comp.max() + 1)]
+
+
+def _ct_beneath(volume: Volume, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(n, depths) CT at each point moved 1.5, 2.5 and 3.5 mm along its normal (NaN outside the volume)."""
+    out = np.full((len(points), len(BENEATH_MM)), np.nan)
+    for j, t in enumerate(BENEATH_MM):
+        q = points + t * normals
+        ok = np.all(np.isfinite(q), axis=1)
+        if not ok.any():
+            continue
+        idx = np.rint(volume.lps_to_index(q[ok])).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.array(volume.shape)), axis=1)
+        rows = np.flatnonzero(ok)[inside]
+        out[rows, j] = np.asarray(volume.data)[tuple(idx[inside].T)]
+    return out
+
+
+def _describe_region(region: _Region, volume: Volume, rng: np.random.Generator, sigma_mm: float) -> list[dict]:
+    """Sample the region's wall, measure its shape, and make one candidate per cap (or one for the region)."""
+    ok = np.all(np.isfinite(region.points), axis=1) & np.isfinite(region.area_mm2) & (region.area_mm2 > 0)
+    if not ok.any():
+        return []
+    points, area = region.points[ok], region.area_mm2[ok]
+    total_area = float(area.sum())
+    n = int(np.clip(total_area / SAMPLE_MM2, MIN_SAMPLES, MAX_SAMPLES))
+    n = min(n, len(points))
+    # Area-uniform sample: pixels and vertices stand for unequal pieces of wall.
+    pick = rng.choice(len(points), size=n, replace=False, p=area / total_area)
+    sample = points[pick]
+    shape = wall_shape(volume, sample, sigma_mm=sigma_mm)
+    si, cv, normal = shape.shape_index, shape.curvedness_per_mm, shape.normal_lps
+    sample_area = total_area / n
+    cap = np.nan_to_num(si) > CAP_SHAPE_INDEX
+    link = max(1.5, 2.5 * np.sqrt(sample_area))
+    groups = [g for g in _cap_groups(sample, cap & (np.nan_to_num(cv) > MIN_CAP_CURVEDNESS_PER_MM), link)
+              if g.size * sample_area >= MIN_CAP_AREA_MM2]  # fmt: skip
+    closeness = region.closeness[ok][pick] if region.closeness is not None else None
+    log_scale = region.log_area_scale[ok][pick]
+    region_diameter = 2.0 * np.sqrt(total_area / np.pi)
+    tree = cKDTree(sample)
+    found = []
+    for group in groups or [None]:
+        if group is None:  # no cap: the region is one candidate
+            centre = np.average(points, axis=0, weights=area)
+            near = np.arange(n)
+            core = near
+            diameter = region_diameter
+            cap_area = 0.0
+        else:
+            centre = sample[group].mean(axis=0)
+            radius = float(np.max(np.linalg.norm(sample[group] - centre, axis=1)))
+            near = np.asarray(tree.query_ball_point(centre, max(NEIGHBOURHOOD_MM, radius)), dtype=np.int64)
+            core = group
+            diameter = min(2.0 * radius, region_diameter) if radius > 0 else np.sqrt(sample_area)
+            cap_area = group.size * sample_area
+        defined = np.isfinite(si[near])
+        s_near = si[near][defined]
+        depth_ct = _ct_beneath(volume, sample[core], normal[core])  # (points, depths)
+        ct = depth_ct[np.isfinite(depth_ct)] if np.isfinite(depth_ct).any() else np.array([np.nan])
+        with np.errstate(all="ignore"):
+            peak = np.nanmax(np.where(np.isfinite(depth_ct), depth_ct, -np.inf), axis=1)
+        peak = peak[np.isfinite(peak)]
+        near_closeness = float(np.mean(closeness[near])) if closeness is not None else 0.0
+        found.append(
+            dict(
+                position_lps_mm=tuple(float(x) for x in centre),
+                diameter_mm=float(diameter),
+                score=near_closeness,
+                bbox=region.bbox,
+                features={
+                    "source": region.source,
+                    "region_area_mm2": total_area,
+                    "region_diameter_mm": float(region_diameter),
+                    "pixels": region.pixels,
+                    "samples": int(near.size),
+                    "cap_area_mm2": float(cap_area),
+                    "cap_fraction": float(np.mean(s_near > CAP_SHAPE_INDEX)) if s_near.size else 0.0,
+                    "ridge_fraction": float(np.mean((s_near > RIDGE_SHAPE_INDEX) & (s_near <= CAP_SHAPE_INDEX)))
+                    if s_near.size else 0.0,  # fmt: skip
+                    "mean_shape_index": float(s_near.mean()) if s_near.size else float("nan"),
+                    "mean_curvedness_per_mm": _nan_mean(cv[core]),
+                    "ct_mean_hu": _nan_mean(ct),
+                    "ct_median_hu": float(np.median(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
+                    "ct_gas_fraction": float(np.mean(ct[np.isfinite(ct)] < GAS_HU)) if np.isfinite(ct).any() else float("nan"),
+                    "ct_peak_hu": float(np.median(peak)) if peak.size else float("nan"),
+                    "ct_std_hu": float(np.std(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
+                    "log_area_scale": _nan_mean(log_scale[near]),
+                    "closeness": near_closeness,
+                },
+            )
+        )
+    return found
+
+
 def find_candidates(
     image: BiopsyImage,
     model: ClusterModel,
     volume: Volume,
     min_diameter_mm: float = 5.0,
-    shape_points: int = 200,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:
-    """Cluster the biopsy image and describe each surviving patch on the wall.
+    """Cluster the biopsy image and make candidates of the patches that pass the size filter.
 
     Parameters
     ----------
@@ -72,53 +225,34 @@ def find_candidates(
     model : ClusterModel
     volume : Volume
         The cleansed CT, for the shape and texture features.
-    shape_points : int
-        Wall points per patch at which the shape index is measured (a seeded subsample).
+    min_diameter_mm : float
+        Patches with less wall area than a disk this wide are dropped.
+    sigma_mm : float
+        Smoothing scale of the shape analysis.
+    seed : int
+        Seeds the wall sample the shape is measured at.
+
+    Returns
+    -------
+    list of Candidate
+        Ids ``C1``, ``C2``, ... in order of decreasing cluster closeness.
     """
     distance = cluster_distance(pixel_features(image.rgba[..., :3]), model)
     mask = distance <= model.threshold
     labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm)
     closeness = np.clip(1.0 - distance / max(model.threshold, 1e-300), 0.0, 1.0)
     rng = np.random.default_rng(seed)
-    points = image.raster.position_lps_mm
-    directions = image.directions_lps
     area = np.nan_to_num(image.wall_mm2_per_pixel)
+    covered = area > 0
+    median = float(np.median(area[covered])) if covered.any() else 1.0
+    with np.errstate(divide="ignore"):
+        log_scale = np.log(np.where(covered, area, np.nan) / median)
     found = []
     for patch in patches:
         sel = labels == patch.label
-        w = area[sel]
-        p = points[sel]
-        ok = np.all(np.isfinite(p), axis=1)
-        weight = w[ok] if w[ok].sum() > 0 else np.ones(int(ok.sum()))
-        centroid = np.average(p[ok], axis=0, weights=weight)
-        score = float(np.mean(closeness[sel]))
-        pick = rng.choice(int(ok.sum()), size=min(shape_points, int(ok.sum())), replace=False)
-        sample = p[ok][pick]
-        si, cv = shape_index_curvedness(volume, sample, sigma_mm=sigma_mm)
-        d = directions[sel][ok][pick]
-        beneath = np.concatenate([sample + t * d for t in (1.0, 2.0, 3.0)])
-        idx = np.rint(volume.lps_to_index(beneath[np.all(np.isfinite(beneath), axis=1)])).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < np.array(volume.shape)), axis=1)
-        ct = np.asarray(volume.data)[tuple(idx[inside].T)].astype(np.float64) if inside.any() else np.array([np.nan])
-        defined = np.isfinite(si)
-        found.append(
-            dict(
-                position_lps_mm=tuple(float(x) for x in centroid),
-                diameter_mm=patch.diameter_mm,
-                score=score,
-                bbox=patch.bbox,
-                features={
-                    "area_mm2": patch.area_mm2,
-                    "pixels": patch.pixels,
-                    "cap_fraction": float(np.mean(si[defined] > 0.875)) if defined.any() else 0.0,
-                    "ridge_fraction": float(np.mean((si[defined] > 0.625) & (si[defined] <= 0.875))) if defined.any() else 0.0,
-                    "mean_shape_index": float(np.mean(si[defined])) if defined.any() else float("nan"),
-                    "mean_curvedness_per_mm": float(np.nanmean(cv)) if np.isfinite(cv).any() else float("nan"),
-                    "ct_mean_hu": float(np.mean(ct)),
-                    "ct_std_hu": float(np.std(ct)),
-                },
-            )
-        )
+        region = _Region(image.raster.position_lps_mm[sel], area[sel], closeness[sel], log_scale[sel],
+                         patch.bbox, "biopsy image", patch.pixels)  # fmt: skip
+        found += _describe_region(region, volume, rng, sigma_mm)
     found.sort(key=lambda c: -c["score"])
     return [Candidate(id=f"C{i}", **c) for i, c in enumerate(found, start=1)]
 
@@ -128,7 +262,6 @@ def protrusion_candidates(
     volume: Volume,
     factor: float = 2.0,
     min_diameter_mm: float = 5.0,
-    shape_points: int = 200,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:
@@ -140,18 +273,15 @@ def protrusion_candidates(
     vanishes between the flat image's pixels. Connected groups of wall
     vertices whose wall area per flat area exceeds ``factor`` times the median,
     away from the cut ends and at least ``min_diameter_mm`` across (from their
-    wall area), are candidates; most are plain wall or folds (a cap share near
-    0), which the detector's rule removes. Each gets the same
-    shape features as an image candidate (ids ``P1``, ``P2``, ...; score 1, as
-    they have no cluster closeness).
+    wall area), are regions, described like the image's patches (ids ``P1``,
+    ``P2``, ...; closeness 0). Most are plain wall or folds, which the
+    detector's classifier removes.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     v = flat.vertices_lps_mm
     f = np.asarray(flat.faces, dtype=np.int64)
-    scale = flat.wall_area_per_flat_area
-    high = scale > factor * np.median(scale)
+    scale = np.asarray(flat.wall_area_per_flat_area, dtype=np.float64)
+    median = float(np.median(scale))
+    high = scale > factor * median
     ends = np.zeros(len(v), dtype=bool)
     for loop in flat.boundary_loops:
         ends[loop] = True
@@ -164,38 +294,18 @@ def protrusion_candidates(
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(v), len(v)))
     _, comp = connected_components(graph, directed=False)
     rng = np.random.default_rng(seed)
+    log_scale = np.log(np.maximum(scale, 1e-300) / median)
     found = []
     for c in np.unique(comp[high]):
         members = np.flatnonzero((comp == c) & high)
         if ends[members].any():
             continue  # the tapering cut ends, not a protrusion
-        area = float(vertex_area[members].sum())
-        diameter = 2.0 * np.sqrt(area / np.pi)
-        if diameter < min_diameter_mm:
+        if 2.0 * np.sqrt(vertex_area[members].sum() / np.pi) < min_diameter_mm:
             continue
-        centroid = np.average(v[members], axis=0, weights=vertex_area[members])
-        pick = members[rng.choice(members.size, size=min(shape_points, members.size), replace=False)]
-        si, cv = shape_index_curvedness(volume, v[pick], sigma_mm=sigma_mm)
-        defined = np.isfinite(si)
-        cap = float(np.mean(si[defined] > 0.875)) if defined.any() else 0.0
-        found.append(
-            {
-                "position_lps_mm": tuple(float(x) for x in centroid),
-                "diameter_mm": float(diameter),
-                "score": 1.0,  # no cluster closeness: the detector's score becomes the cap share
-                "bbox": (-1, -1, -1, -1),  # not in the image
-                "features": {
-                    "area_mm2": area,
-                    "pixels": 0,
-                    "vertices": int(members.size),
-                    "max_area_scale": float(scale[members].max() / np.median(scale)),
-                    "cap_fraction": cap,
-                    "ridge_fraction": float(np.mean((si[defined] > 0.625) & (si[defined] <= 0.875))) if defined.any() else 0.0,
-                    "mean_shape_index": float(np.mean(si[defined])) if defined.any() else float("nan"),
-                    "mean_curvedness_per_mm": float(np.nanmean(cv)) if np.isfinite(cv).any() else float("nan"),
-                    "source": "area scale",
-                },
-            }
-        )
+        region = _Region(v[members], vertex_area[members], None, log_scale[members], (-1, -1, -1, -1),
+                         "area scale", 0)  # fmt: skip
+        for d in _describe_region(region, volume, rng, sigma_mm):
+            d["features"]["vertices"] = int(members.size)
+            found.append(d)
     found.sort(key=lambda c: -c["features"]["cap_fraction"])
     return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]

@@ -1,17 +1,20 @@
-"""The trained detector: polyp-pixel clustering plus shape-based false-positive reduction.
+"""The trained detector: polyp-pixel clustering, candidates on the wall, a false-positive classifier.
 
-Training takes studies whose polyps are known (phantoms): it fits the
-cluster model on all their biopsy pixels (the polyp pixels marked), finds
-the candidates on each training study, matches them to the true polyps
-(a candidate matches a polyp when it lies within the polyp's radius + 5 mm
-of its centre), and sets the false-positive rule from them: a candidate is
-kept when the share of cap-like points on its wall patch reaches
-``min_cap_fraction``, chosen to find the most training polyps within a
-false-positive budget per study. Besides the image's patches, protrusions that the
-conformal map shrank out of the image (pedunculated heads) are candidates
-when the study's flattening is given (:func:`~.candidates.protrusion_candidates`). On standard phantoms the share separates polyps (0.2
-to 1) from folds and plain wall (mostly 0). A candidate's final score is its cap share times its
-cluster closeness; thresholding the score traces the FROC curve.
+Training takes studies whose polyps are known (phantoms):
+
+1. the cluster model is fitted on all their biopsy pixels (the polyp pixels marked);
+2. the candidates of each training study (:mod:`~.candidates`: the image's
+   patches split at their caps, and, when the study's flattening is given,
+   the protrusions the conformal map shrank) are matched to the true polyps
+   (within the polyp's radius + 5 mm of its centre);
+3. a logistic regression (:mod:`~.classifier`) learns from their shape and
+   texture features which are polyps: folds are ridges, plain wall is flat,
+   stool is a cap that is dark and holds gas;
+4. the operating threshold on its probability is the middle one of those
+   that find the most training polyps of 6 mm or more within the
+   false-positive budget per study (1 by default).
+
+A candidate's score is that probability; thresholding it traces the FROC curve.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
 from .candidates import Candidate, find_candidates, protrusion_candidates
+from .classifier import LogisticModel, candidate_feature_matrix, fit_logistic
 from .clustering import (
     ClusterModel,
     ClusterModelError,
@@ -50,8 +54,9 @@ __all__ = [
 ]
 
 DETECTOR_FORMAT = "latticecad-detector"
-DETECTOR_VERSION = 1
+DETECTOR_VERSION = 2  # 1: a cap-share rule instead of the classifier
 MATCH_MARGIN_MM = 5.0
+CLINICAL_SIZE_MM = 6.0  # polyps the operating point is chosen to find
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,8 +66,10 @@ class Detector:
     Attributes
     ----------
     cluster : ClusterModel
-    min_cap_fraction : float
-        False-positive rule: the least share of cap-like patch points a candidate needs.
+    classifier : LogisticModel
+        False-positive reduction: ``P(polyp)`` from a candidate's features.
+    threshold : float
+        The operating point: candidates with a lower probability are dropped.
     min_diameter_mm : float
         The size filter on patches.
     training : dict
@@ -70,7 +77,8 @@ class Detector:
     """
 
     cluster: ClusterModel
-    min_cap_fraction: float
+    classifier: LogisticModel
+    threshold: float
     min_diameter_mm: float = 5.0
     training: dict | None = None
 
@@ -120,41 +128,51 @@ def _all_candidates(image, cluster, volume, min_diameter_mm, flat, seed=0) -> li
     return found
 
 
-def _rescored(candidates: list[Candidate], min_cap_fraction: float) -> list[Candidate]:
-    """Apply the rule, score (cap share x cluster closeness), merge duplicates, renumber."""
-    kept = [c for c in candidates if c.features["cap_fraction"] >= min_cap_fraction]
-    scored = sorted(
-        (replace(c, score=float(c.score * c.features["cap_fraction"])) for c in kept), key=lambda c: -c.score
-    )
-    # The image and the area scale can both find one polyp: keep the better of two candidates
-    # closer than 5 mm or than the smaller one's radius.
+def _scored(candidates: list[Candidate], classifier: LogisticModel) -> list[Candidate]:
+    """Score by the classifier, best first, with duplicates merged (not yet thresholded)."""
+    if not candidates:
+        return []
+    p = classifier.probability(candidate_feature_matrix(candidates))
+    ranked = sorted((replace(c, score=float(s)) for c, s in zip(candidates, p, strict=True)), key=lambda c: -c.score)
+    # The image and the area scale (or two caps of one region) can find one polyp: keep the better of
+    # two candidates closer than 5 mm or than the lower one's radius.
     merged: list[Candidate] = []
-    for c in scored:
-        p = np.asarray(c.position_lps_mm)
-        if all(np.linalg.norm(p - np.asarray(m.position_lps_mm)) >= max(MATCH_MARGIN_MM, c.diameter_mm / 2) for m in merged):
+    for c in ranked:
+        q = np.asarray(c.position_lps_mm)
+        if all(np.linalg.norm(q - np.asarray(m.position_lps_mm)) >= max(MATCH_MARGIN_MM, c.diameter_mm / 2) for m in merged):
             merged.append(c)
-    return [replace(c, id=f"C{i}") for i, c in enumerate(merged, start=1)]
+    return merged
 
 
-def _choose_rule(candidates: list[tuple[float, int | None, int]], n_studies: int, fp_budget: float) -> float:
-    """The cap-share threshold that finds the most training polyps within ``fp_budget`` FP per study.
+def _renumbered(candidates: list[Candidate]) -> list[Candidate]:
+    return [replace(c, id=f"C{i}") for i, c in enumerate(candidates, start=1)]
 
-    ``candidates`` are ``(cap share, matched polyp id or None, study index)``. Thresholds
-    are tried halfway (geometric) between consecutive distinct values; among the best,
-    the highest (the most margin over the false positives) wins.
+
+def _choose_threshold(studies: list[tuple[list[Candidate], tuple]], fp_budget: float) -> tuple[float, dict]:
+    """The operating threshold on the training studies' scored candidates, and its figures.
+
+    Among the thresholds (the candidates' scores) that find the most polyps of
+    6 mm or more with at most ``fp_budget`` false positives per study, the
+    middle one: margin both ways, towards missed polyps and towards extra false positives.
     """
-    values = sorted({v for v, _, _ in candidates})
-    floor = 1e-3
-    trials = [max(values[0], floor) / 2 if values else floor]
-    trials += [float(np.sqrt(max(a, floor) * max(b, floor))) for a, b in zip(values[:-1], values[1:], strict=True)]
-    best, best_key = trials[0], None
-    for t in trials:
-        found = {(study, m) for v, m, study in candidates if v >= t and m is not None}
-        fp = sum(1 for v, m, _ in candidates if v >= t and m is None) / max(n_studies, 1)
-        key = (fp <= fp_budget, len(found), -fp, t)
-        if best_key is None or key > best_key:
-            best, best_key = t, key
-    return float(best)
+    rows = []  # (score, study, matched polyp id or None)
+    clinical = {(k, p.id) for k, (_, polyps) in enumerate(studies) for p in polyps if p.diameter_mm >= CLINICAL_SIZE_MM}
+    for k, (candidates, polyps) in enumerate(studies):
+        for c, m in zip(candidates, match_candidates(candidates, polyps), strict=True):
+            rows.append((c.score, k, m))
+    n = max(len(studies), 1)
+    trials = []
+    for t in sorted({r[0] for r in rows}):
+        found = {(k, m) for s, k, m in rows if s >= t and m is not None} & clinical
+        fp = sum(1 for s, _, m in rows if s >= t and m is None) / n
+        trials.append((t, len(found), fp))
+    within = [x for x in trials if x[2] <= fp_budget]
+    if not within:
+        raise ClusterModelError(f"no threshold keeps the training false positives within {fp_budget} per study")
+    most = max(x[1] for x in within)
+    best = [x for x in within if x[1] == most]
+    t, found, fp = best[len(best) // 2]
+    return float(t), {"polyps_found_6mm_plus": found, "polyps_6mm_plus": len(clinical), "fp_per_study": fp}
 
 
 def train_detector(
@@ -163,57 +181,85 @@ def train_detector(
     min_diameter_mm: float = 5.0,
     training: dict | None = None,
     fp_budget: float = 1.0,
+    l2: float = 1.0,
 ) -> Detector:
-    """Fit the cluster model and the false-positive rule on studies with known polyps.
+    """Fit the cluster model, the false-positive classifier and its operating threshold.
 
-    The rule's threshold finds the most training polyps while keeping at most
-    ``fp_budget`` false-positive candidates per training study.
+    Parameters
+    ----------
+    studies : list of TrainingStudy
+    threshold_scale : float
+        The cluster threshold ``T`` in RMS distances of the polyp pixels to ``V``.
+    min_diameter_mm : float
+        The size filter on patches.
+    training : dict, optional
+        Recorded in the detector (command, seeds, ...).
+    fp_budget : float
+        False positives per training study the operating point may keep.
+    l2 : float
+        The classifier's ridge penalty.
     """
     if not studies:
         raise ClusterModelError("training needs at least one study")
     features = np.concatenate([pixel_features(s.image.rgba[..., :3]).reshape(-1, 39) for s in studies])
     polyp = np.concatenate([np.asarray(s.polyp_pixels, dtype=bool).ravel() for s in studies])
     cluster = fit_cluster_model(features, polyp, threshold_scale=threshold_scale)
-    scored = []
-    for k, s in enumerate(studies):
-        found = _all_candidates(s.image, cluster, s.volume, min_diameter_mm, s.flat)
-        for c, match in zip(found, match_candidates(found, s.polyps), strict=True):
-            scored.append((c.features["cap_fraction"], match, k))
-    if not any(m is not None for _, m, _ in scored):
+    del features
+    found = [_all_candidates(s.image, cluster, s.volume, min_diameter_mm, s.flat) for s in studies]
+    labels = [m is not None for f, s in zip(found, studies, strict=True) for m in match_candidates(f, s.polyps)]
+    if not any(labels):
         raise ClusterModelError("no training candidate matched a polyp: the cluster model finds none")
-    threshold = _choose_rule(scored, len(studies), fp_budget)
+    classifier = fit_logistic(candidate_feature_matrix([c for f in found for c in f]), np.array(labels), l2=l2)
+    scored = [(_scored(f, classifier), s.polyps) for f, s in zip(found, studies, strict=True)]
+    threshold, figures = _choose_threshold(scored, fp_budget)
     record = dict(training or {})
     record.update(
         studies=len(studies),
-        true_positive_candidates=sum(m is not None for _, m, _ in scored),
-        false_positive_candidates=sum(m is None for _, m, _ in scored),
-        false_positives_kept=sum(m is None and v >= threshold for v, m, _ in scored),
-        polyps_found=len({(k, m) for v, m, k in scored if m is not None and v >= threshold}),
+        candidates=len(labels),
+        candidates_on_polyps=int(sum(labels)),
         polyps=sum(len(s.polyps) for s in studies),
         fp_budget_per_study=fp_budget,
+        operating_point=figures,
     )
-    return Detector(cluster, threshold, min_diameter_mm, record)
+    return Detector(cluster, classifier, threshold, min_diameter_mm, record)
 
 
 def detect_polyps(
-    image: BiopsyImage, detector: Detector, volume: Volume, flat=None, seed: int = 0
+    image: BiopsyImage,
+    detector: Detector,
+    volume: Volume,
+    flat=None,
+    seed: int = 0,
+    threshold: float | None = None,
 ) -> list[Candidate]:
     """Candidates of one study after false-positive reduction, best first (ids ``C1``, ``C2``, ...).
 
-    With ``flat`` (the study's FlattenedColon), protrusions the flat image cannot
-    show (heads on narrow stalks) are candidates too.
+    Parameters
+    ----------
+    image : BiopsyImage
+    detector : Detector
+    volume : Volume
+        The cleansed CT.
+    flat : FlattenedColon, optional
+        With it, protrusions the flat image cannot show (heads on narrow stalks) are candidates too.
+    seed : int
+        Seeds the wall samples of the shape analysis.
+    threshold : float, optional
+        Keep candidates scoring at least this; default the detector's operating point
+        (0 keeps all, for an FROC curve).
     """
     found = _all_candidates(image, detector.cluster, volume, detector.min_diameter_mm, flat, seed)
-    return _rescored(found, detector.min_cap_fraction)
+    t = detector.threshold if threshold is None else float(threshold)
+    return _renumbered([c for c in _scored(found, detector.classifier) if c.score >= t])
 
 
 DEFAULT_DETECTOR = Path(__file__).with_name("models") / "default_detector.json"
 
 
 def load_default_detector() -> Detector:
-    """The detector shipped with latticecad, trained on standard phantoms seeds 0-2.
+    """The detector shipped with latticecad, trained on standard phantoms seeds 0-7.
 
-    Made by ``latticecad train --seeds 0 1 2 --out detection/models/default_detector.json``
+    Made by ``latticecad train --seeds 0 1 2 3 4 5 6 7 --out detection/models/default_detector.json``
     (the command is recorded in the file); retraining with the same seeds gives the same model.
     """
     return load_detector(DEFAULT_DETECTOR)
@@ -225,7 +271,8 @@ def save_detector(detector: Detector, path: str | os.PathLike) -> Path:
         "format": DETECTOR_FORMAT,
         "version": DETECTOR_VERSION,
         "cluster": cluster_model_to_dict(detector.cluster),
-        "false_positive_rule": {"min_cap_fraction": detector.min_cap_fraction},
+        "classifier": detector.classifier.to_dict(),
+        "threshold": detector.threshold,
         "min_diameter_mm": detector.min_diameter_mm,
         "training": detector.training or {},
     }
@@ -240,8 +287,15 @@ def load_detector(path: str | os.PathLike) -> Detector:
     if doc.get("version") != DETECTOR_VERSION:
         raise ClusterModelError(f"{path}: detector version {doc.get('version')!r}, this latticecad reads {DETECTOR_VERSION}")
     try:
-        rule = float(doc["false_positive_rule"]["min_cap_fraction"])
+        threshold = float(doc["threshold"])
         size = float(doc["min_diameter_mm"])
+        classifier_doc = doc["classifier"]
     except (KeyError, TypeError, ValueError) as exc:
         raise ClusterModelError(f"{path}: missing or malformed field ({exc})") from exc
-    return Detector(cluster_model_from_dict(doc.get("cluster"), f"{path} (cluster)"), rule, size, doc.get("training"))
+    return Detector(
+        cluster_model_from_dict(doc.get("cluster"), f"{path} (cluster)"),
+        LogisticModel.from_dict(classifier_doc, f"{path} (classifier)"),
+        threshold,
+        size,
+        doc.get("training"),
+    )

@@ -3,8 +3,10 @@
 A candidate matches a polyp when it lies within the polyp's radius + 5 mm of
 its centre (:func:`~.detector.match_candidates`). Sensitivity is per polyp,
 in size bins (< 6, 6-9, >= 10 mm); false positives are unmatched candidates,
-per study. The FROC curve lists, for every score threshold, the sensitivity
-for polyps of 6 mm or more against false positives per study.
+per study, at an operating threshold on the candidates' scores. The FROC
+curve lists, for every score threshold, the sensitivity for polyps of 6 mm
+or more against false positives per study: pass all candidates
+(``detect_polyps(..., threshold=0)``) for the whole curve.
 """
 
 from __future__ import annotations
@@ -27,13 +29,16 @@ class Evaluation:
     Attributes
     ----------
     sensitivity : dict
-        Per size bin: ``{"found": int, "polyps": int}``.
+        Per size bin: ``{"found": int, "polyps": int}``, at ``threshold``.
     fp_per_study : float
+        At ``threshold``.
     froc : list of dict
         ``{"threshold", "sensitivity_6mm_plus", "fp_per_study"}``, thresholds increasing.
     polyps : list of dict
-        Per polyp: study, id, diameter, found, best score.
+        Per polyp: study, id, diameter, found (at ``threshold``), best score.
     studies : int
+    threshold : float
+        The operating threshold.
     """
 
     sensitivity: dict
@@ -41,9 +46,11 @@ class Evaluation:
     froc: list
     polyps: list
     studies: int
+    threshold: float = 0.0
 
     def to_dict(self) -> dict:
         return {
+            "threshold": self.threshold,
             "sensitivity": self.sensitivity,
             "fp_per_study": self.fp_per_study,
             "froc": self.froc,
@@ -52,19 +59,24 @@ class Evaluation:
         }
 
 
-def evaluate_detections(results) -> Evaluation:
-    """Score detections: ``results`` is a sequence of ``(study_name, candidates, polyps)``."""
+def evaluate_detections(results, threshold: float = 0.0) -> Evaluation:
+    """Score detections: ``results`` is a sequence of ``(study_name, candidates, polyps)``.
+
+    Sensitivity and false positives count the candidates scoring at least ``threshold``;
+    the FROC curve runs over all of them.
+    """
     per_polyp, scored, n_fp = [], [], 0
     results = list(results)
     for name, candidates, polyps in results:
         matches = match_candidates(candidates, polyps)
-        n_fp += sum(m is None for m in matches)
+        n_fp += sum(m is None and c.score >= threshold for c, m in zip(candidates, matches, strict=True))
         scored += [(c.score, m is not None) for c, m in zip(candidates, matches, strict=True)]
         for polyp in polyps:
             hits = [c.score for c, m in zip(candidates, matches, strict=True) if m == polyp.id]
+            best = max(hits, default=None)
             per_polyp.append(
                 {"study": name, "id": polyp.id, "diameter_mm": float(polyp.diameter_mm),
-                 "found": bool(hits), "best_score": max(hits, default=None)}
+                 "found": best is not None and best >= threshold, "best_score": best}
             )  # fmt: skip
     n = max(len(results), 1)
     sensitivity = {}
@@ -74,17 +86,18 @@ def evaluate_detections(results) -> Evaluation:
     big = [p for p in per_polyp if p["diameter_mm"] >= 6.0]
     froc = []
     for t in sorted({0.0} | {s for s, _ in scored}):
-        sens = float(np.mean([p["found"] and p["best_score"] >= t for p in big])) if big else 0.0
+        sens = float(np.mean([p["best_score"] is not None and p["best_score"] >= t for p in big])) if big else 0.0
         fp = sum(1 for s, tp in scored if s >= t and not tp) / n
         froc.append({"threshold": float(t), "sensitivity_6mm_plus": sens, "fp_per_study": fp})
-    return Evaluation(sensitivity, n_fp / n, froc, per_polyp, len(results))
+    return Evaluation(sensitivity, n_fp / n, froc, per_polyp, len(results), float(threshold))
 
 
 def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360)) -> np.ndarray:
     """The FROC curve drawn as an RGB image (uint8): sensitivity (0-1) up, FP per study right.
 
-    Axes with ticks every 1 FP and 0.1 sensitivity; the curve as a step line.
-    Drawn here so that writing it needs no plotting library.
+    Axes with ticks every 1 FP and 0.1 sensitivity; the curve as a step line,
+    the operating threshold's point as a larger blue square. Drawn here so that
+    writing it needs no plotting library.
     """
     width, height = size
     img = np.full((height, width, 3), 255, np.uint8)
@@ -119,4 +132,8 @@ def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360)) -> np
     for fp, sens in points:  # the operating points themselves, as small squares
         x, y = (int(round(v)) for v in xy(fp, sens))
         img[max(y - 3, 0) : y + 4, max(x - 3, 0) : x + 4] = red
+    at = [p for p in evaluation.froc if p["threshold"] >= evaluation.threshold]
+    if at:
+        x, y = (int(round(v)) for v in xy(at[0]["fp_per_study"], at[0]["sensitivity_6mm_plus"]))
+        img[max(y - 5, 0) : y + 6, max(x - 5, 0) : x + 6] = (30, 60, 200)
     return img

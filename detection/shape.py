@@ -20,23 +20,50 @@ flat (``CV`` below ``flat_curvedness``) the shape index is undefined (NaN).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.ndimage import gaussian_filter, map_coordinates
 
 from latticecad.rendering import LatticeCADError, Volume
 from latticecad.rendering.scene import index_frame
 
-__all__ = ["ShapeError", "shape_index_curvedness"]
+__all__ = ["ShapeError", "WallShape", "shape_index_curvedness", "wall_shape"]
 
 
 class ShapeError(LatticeCADError, ValueError):
     """Bad input to the shape analysis."""
 
 
+@dataclass(frozen=True, eq=False)
+class WallShape:
+    """Local shape of the wall at sample points (see the module docstring for the conventions).
+
+    Attributes
+    ----------
+    shape_index : (n,) float64 in [0, 1]; NaN where flat or outside the volume
+    curvedness_per_mm : (n,) float64
+    normal_lps : (n, 3) float64
+        Unit gradient of the smoothed CT: the direction into the tissue (NaN where undefined).
+    """
+
+    shape_index: np.ndarray
+    curvedness_per_mm: np.ndarray
+    normal_lps: np.ndarray
+
+
 def shape_index_curvedness(
     volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Shape index and curvedness (1/mm) of the smoothed CT's iso-surface at each point.
+    """Shape index and curvedness (1/mm) at each point: :func:`wall_shape` without the normals."""
+    shape = wall_shape(volume, points_lps_mm, sigma_mm, flat_curvedness)
+    return shape.shape_index, shape.curvedness_per_mm
+
+
+def wall_shape(
+    volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
+) -> WallShape:
+    """Shape index, curvedness (1/mm) and normal of the smoothed CT's iso-surface at each point.
 
     Parameters
     ----------
@@ -49,8 +76,7 @@ def shape_index_curvedness(
 
     Returns
     -------
-    shape_index : (n,) float64 in [0, 1] (NaN where flat or outside the volume)
-    curvedness : (n,) float64
+    WallShape
     """
     p = np.asarray(points_lps_mm, dtype=np.float64).reshape(-1, 3)
     if not (np.isfinite(sigma_mm) and sigma_mm > 0):
@@ -58,14 +84,15 @@ def shape_index_curvedness(
     n = len(p)
     si = np.full(n, np.nan)
     cv = np.full(n, np.nan)
+    nv = np.full((n, 3), np.nan)
     ok = np.all(np.isfinite(p), axis=1)
     if not ok.any():
-        return si, cv
+        return WallShape(si, cv, nv)
     zyx = volume.lps_to_index(p[ok])
     shape = np.array(volume.shape)
     inside = np.all((zyx >= -0.5) & (zyx <= shape - 0.5), axis=1)
     if not inside.any():
-        return si, cv
+        return WallShape(si, cv, nv)
     spacing = np.array(volume.spacing_mm, dtype=np.float64)  # (z, y, x)
     sigma_vox = sigma_mm / spacing
     margin = np.ceil(4 * sigma_vox).astype(int) + 2
@@ -113,4 +140,5 @@ def shape_index_curvedness(
     where = np.flatnonzero(ok)[inside]
     si[where] = np.clip(index, 0.0, 1.0)
     cv[where] = np.where(valid, curvedness, np.nan)
-    return si, cv
+    nv[where] = np.where(valid[:, None], normal, np.nan)
+    return WallShape(si, cv, nv)

@@ -241,9 +241,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     detector = train_detector(studies, threshold_scale=args.threshold_scale, training=record)
     path = save_detector(detector, args.out)
     t = detector.training
-    print(f"detector: {path} ({detector.cluster.components.shape[0]} K-L components, false-positive rule: "
-          f"cap share >= {detector.min_cap_fraction:.4f}; training candidates {t['true_positive_candidates']} on "
-          f"polyps, {t['false_positive_candidates']} not, {t['false_positives_kept']} of those kept)")
+    op = t["operating_point"]
+    print(f"detector: {path} ({detector.cluster.components.shape[0]} K-L components; classifier threshold "
+          f"{detector.threshold:.3f}; {t['candidates']} training candidates, {t['candidates_on_polyps']} on polyps; "
+          f"at the threshold {op['polyps_found_6mm_plus']}/{op['polyps_6mm_plus']} training polyps >= 6 mm found "
+          f"with {op['fp_per_study']:.2f} false positives per study)")
     return 0
 
 
@@ -262,10 +264,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for seed in args.seeds:
         study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat)
+        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0)  # all: the FROC
         seconds.append(timings["biopsy_image"] + time.perf_counter() - start)
         results.append((f"{args.preset}-seed{seed}", found, study.polyps))
-    evaluation = evaluate_detections(results)
+    evaluation = evaluate_detections(results, threshold=detector.threshold)
     doc = {**evaluation.to_dict(), "model": str(model), "seeds": args.seeds, "preset": args.preset,
            "detection_seconds_per_study": float(np.mean(seconds))}
     from latticecad.detection.clustering import write_json_atomically
@@ -350,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("train", help="train the detector on phantom studies with known polyps")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="phantom seeds to train on")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(range(8)), help="phantom seeds to train on")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--threshold-scale", type=float, default=1.5, help="cluster threshold T in RMS distances")
     p.add_argument("--out", required=True, help="detector file to write (JSON)")
@@ -358,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="per-polyp sensitivity, false positives and FROC on held-out phantoms")
     p.add_argument("--model", default=None, help="detector file from 'latticecad train' (default: the shipped one)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[3, 4], help="phantom seeds not used for training")
+    p.add_argument("--seeds", type=int, nargs="+", default=[8, 9], help="phantom seeds not used for training")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")
     p.set_defaults(func=_cmd_evaluate)

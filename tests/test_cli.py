@@ -115,7 +115,7 @@ def test_train_and_evaluate_on_standard_phantoms(tmp_path, capsys):
 
     model = tmp_path / "detector.json"
     assert main(["train", "--seeds", "0", "1", "--out", str(model)]) == 0
-    assert "false-positive rule" in capsys.readouterr().out
+    assert "classifier threshold" in capsys.readouterr().out
     doc = json.loads(model.read_text())
     assert doc["format"] == "latticecad-detector" and doc["training"]["seeds"] == [0, 1]
     assert doc["training"]["command"].startswith("latticecad train")
@@ -133,17 +133,16 @@ def test_train_and_evaluate_on_standard_phantoms(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_the_shipped_detector_is_reproduced_by_its_training_command(tmp_path):
-    """About a minute: retrain with the recorded seeds; the cluster model and rule come out the same."""
+    """A few minutes: retrain with the recorded seeds; the cluster model and classifier come out the same."""
     import json
 
     from latticecad.detection import DEFAULT_DETECTOR
 
     shipped = json.loads(DEFAULT_DETECTOR.read_text())
-    assert main(["train", "--seeds", "0", "1", "2", "--out", str(tmp_path / "d.json")]) == 0
+    assert main(["train", "--seeds", *map(str, shipped["training"]["seeds"]), "--out", str(tmp_path / "d.json")]) == 0
     fresh = json.loads((tmp_path / "d.json").read_text())
     # Same bytes on the machine that made it; elsewhere LAPACK may differ in the last digits.
     for key in ("mean", "components", "representative"):
         np.testing.assert_allclose(fresh["cluster"][key], shipped["cluster"][key], rtol=1e-6, atol=1e-9)
-    assert fresh["false_positive_rule"]["min_cap_fraction"] == pytest.approx(
-        shipped["false_positive_rule"]["min_cap_fraction"], rel=1e-6
-    )
+    np.testing.assert_allclose(fresh["classifier"]["weights"], shipped["classifier"]["weights"], rtol=1e-5, atol=1e-8)
+    assert fresh["threshold"] == pytest.approx(shipped["threshold"], rel=1e-5)

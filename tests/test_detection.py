@@ -355,14 +355,14 @@ def test_candidates_map_patches_back_to_the_wall(phantom_flat):
     assert np.linalg.norm(np.array(cand.position_lps_mm) - expected) < 1.0
     assert np.linalg.norm(np.array(cand.position_lps_mm) - polyp.tip_lps_mm) < polyp.diameter_mm / 2 + 5
     assert 0.6 * 2 * np.sqrt(w.sum() / np.pi) < cand.diameter_mm <= 2 * np.sqrt(w.sum() / np.pi)
-    assert set(cand.features) >= {"cap_fraction", "mean_curvedness_per_mm", "ct_mean_hu"}
+    assert set(cand.features) >= {"cap_fraction", "mean_curvedness_per_mm", "ct_peak_hu", "ct_gas_fraction"}
     assert cand.features["mean_shape_index"] > 0.5  # on a polyp: convex, not the wall's rut
     again = find_candidates(painted, model, seg.cleansing.volume)
     assert again == found  # seeded subsample: the same features
 
 
 def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_path):
-    """Painted patches over two polyps and over plain wall: the false-positive rule keeps only the polyps."""
+    """Painted patches over the polyps and over plain wall: the classifier keeps only the polyps."""
     import dataclasses
 
     from latticecad.detection import (
@@ -403,22 +403,39 @@ def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_pat
     rgba[on_polyps | on_wall, :3] = (0.1, 0.2, 0.9)
     painted = dataclasses.replace(image, rgba=rgba)
     study = TrainingStudy(painted, on_polyps, seg.cleansing.volume, tuple(phantom.truth.polyps))
-    detector = train_detector([study], threshold_scale=1.0, training={"note": "painted test"})
-    assert detector.training["true_positive_candidates"] == len(polyps)
-    assert detector.training["false_positive_candidates"] == 1 and detector.training["false_positives_kept"] == 0
+    detector = train_detector([study], threshold_scale=1.0, training={"note": "painted test"}, fp_budget=0.0)
+    t = detector.training
+    assert t["note"] == "painted test" and t["candidates_on_polyps"] >= len(polyps)
+    assert t["candidates"] > t["candidates_on_polyps"] and t["operating_point"]["fp_per_study"] == 0
     found = detect_polyps(painted, detector, seg.cleansing.volume)
     assert sorted(m for m in match_candidates(found, phantom.truth.polyps)) == sorted(p.id for p in polyps)
+    # Below the operating point the wall patch is still there, scored lowest.
+    every = detect_polyps(painted, detector, seg.cleansing.volume, threshold=0.0)
+    assert len(every) > len(found) and match_candidates(every[-1:], phantom.truth.polyps) == [None]
     assert [c.id for c in found] == [f"C{i}" for i in range(1, len(polyps) + 1)]
     assert all(a.score >= b.score for a, b in zip(found, found[1:]))
     path = save_detector(detector, tmp_path / "detector.json")
     again = load_detector(path)
-    assert again.min_cap_fraction == detector.min_cap_fraction
+    assert again.threshold == detector.threshold
+    np.testing.assert_array_equal(again.classifier.weights, detector.classifier.weights)
     assert [c.position_lps_mm for c in detect_polyps(painted, again, seg.cleansing.volume)] == [
         c.position_lps_mm for c in found
     ]
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(ClusterModelError, match="other.json: not a latticecad-detector"):
         load_detector(tmp_path / "other.json")
+    import json
+
+    old = json.loads(path.read_text())
+    old["version"] = 1
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    with pytest.raises(ClusterModelError, match="old.json: detector version 1, this latticecad reads 2"):
+        load_detector(tmp_path / "old.json")
+    bad = json.loads(path.read_text())
+    bad["classifier"]["features"] = bad["classifier"]["features"][:-1]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(ClusterModelError, match="bad.json .classifier.: classifier reads features"):
+        load_detector(tmp_path / "bad.json")
 
 
 def test_evaluation_counts_per_polyp_by_size_and_traces_the_froc():
@@ -438,6 +455,9 @@ def test_evaluation_counts_per_polyp_by_size_and_traces_the_froc():
         ("a", [cand(3.0, 0.9), cand(100.0 + 8.0, 0.5), cand(500.0, 0.7), cand(2.0, 0.2)], polyps_a),
         ("b", [cand(300.0, 0.4)], polyps_b),
     ]
+    at = evaluate_detections(results, threshold=0.45)  # an operating point: a2 (0.5) stays, a1's 0.9 too
+    assert at.sensitivity["6-9 mm"]["found"] == 1 and at.fp_per_study == pytest.approx(1 / 2)  # a: x=500 (0.7)
+    assert at.froc == evaluate_detections(results).froc and at.threshold == 0.45
     ev = evaluate_detections(results)
     # Polyp a1 found (3 mm < 6 + 5), a2 at 8 mm < 3.5 + 5 found, a3 missed; b1 missed.
     assert ev.sensitivity == {"<6 mm": {"found": 0, "polyps": 1}, "6-9 mm": {"found": 1, "polyps": 2},
@@ -464,9 +484,10 @@ def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_sca
     # The conformal map shrinks the head: no image pixel at 0.5 mm comes near its tip.
     # Its area shrinks by orders of magnitude: above 8 times the median, it is the only group.
     found = protrusion_candidates(flat, seg.cleansing.volume, factor=8.0)
-    assert match_candidates(found, phantom.truth.polyps) == [head.id]
-    (cand,) = found
-    assert cand.features["max_area_scale"] > 100 and cand.features["cap_fraction"] > 0.5
+    assert set(match_candidates(found, phantom.truth.polyps)) == {head.id}  # one candidate per cap of it
+    cand = found[0]
+    assert cand.features["log_area_scale"] > np.log(100) and cand.features["cap_fraction"] > 0.5
+    assert cand.features["source"] == "area scale" and cand.features["closeness"] == 0
     assert cand.bbox == (-1, -1, -1, -1) and cand.id == "P1"
     # At the default (2x, which also catches sessile polyps) the wall adds groups, but the
     # head has the largest cap share, and the wall's are small.
@@ -481,6 +502,120 @@ def test_the_shipped_detector_loads_and_records_how_it_was_made():
     from latticecad.detection import load_default_detector
 
     detector = load_default_detector()
-    assert detector.training["command"] == "latticecad train --seeds 0 1 2 --out detection/models/default_detector.json"
-    assert detector.training["seeds"] == [0, 1, 2] and detector.training["preset"] == "standard"
-    assert detector.cluster.components.shape[1] == 39 and 0 < detector.min_cap_fraction < 1
+    seeds = list(range(8))
+    command = "latticecad train --seeds " + " ".join(map(str, seeds)) + " --out detection/models/default_detector.json"
+    assert detector.training["command"] == command
+    assert detector.training["seeds"] == seeds and detector.training["preset"] == "standard"
+    assert detector.cluster.components.shape[1] == 39 and 0 < detector.threshold < 1
+    op = detector.training["operating_point"]
+    assert op["fp_per_study"] <= 1.0 and op["polyps_found_6mm_plus"] >= 0.9 * op["polyps_6mm_plus"]
+
+
+# --------------------------------------------------------------------------
+# candidates split at their caps; the false-positive classifier
+# --------------------------------------------------------------------------
+def _bumpy_wall(bumps):
+    """Tissue below the plane z = 0 (0 HU air above, 40 HU below) with spherical bumps on it."""
+    from latticecad.rendering import Volume
+
+    n, h = 64, 0.5
+    z, y, x = (np.indices((n, n, n)) - n // 2) * h
+    tissue = z < 0
+    for cx, cy, r in bumps:
+        tissue |= (x - cx) ** 2 + (y - cy) ** 2 + z**2 < r**2
+    data = np.where(tissue, 40.0, -1000.0).astype(np.float32)
+    from scipy.ndimage import gaussian_filter
+
+    data = gaussian_filter(data, 1.0)  # a scanner's blur
+    return Volume(data, (h, h, h), origin_lps_mm=(-n // 2 * h,) * 3)
+
+
+def _wall_points(bumps, spacing=0.25, half=12.0):
+    """Points on the plane and the bumps' caps, with the wall area each stands for."""
+    g = np.arange(-half, half + 1e-9, spacing)
+    x, y = np.meshgrid(g, g)
+    z = np.zeros_like(x)
+    for cx, cy, r in bumps:
+        d2 = (x - cx) ** 2 + (y - cy) ** 2
+        z = np.where(d2 < r**2, np.sqrt(np.maximum(r**2 - d2, 0)), z)
+    pts = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    return pts, np.full(len(pts), spacing**2)
+
+
+def test_a_region_holding_two_bumps_gives_a_candidate_on_each():
+    from latticecad.detection.candidates import _describe_region, _Region
+
+    bumps = [(-6.0, 0.0, 3.5), (6.0, 2.0, 3.0)]
+    vol = _bumpy_wall(bumps)
+    pts, area = _wall_points(bumps)
+    region = _Region(pts, area, np.full(len(pts), 0.5), np.zeros(len(pts)), (0, 0, 1, 1), "biopsy image", len(pts))
+    found = _describe_region(region, vol, np.random.default_rng(0), sigma_mm=1.0)
+    assert len(found) == 2
+    for (cx, cy, r) in bumps:
+        near = [c for c in found if np.hypot(c["position_lps_mm"][0] - cx, c["position_lps_mm"][1] - cy) < 1.5]
+        assert len(near) == 1
+        f = near[0]["features"]
+        assert f["cap_area_mm2"] > 5 and f["cap_fraction"] > 0.3
+        assert 1.0 * r < near[0]["diameter_mm"] < 2.6 * r
+        assert f["ct_peak_hu"] > 20  # tissue beneath the cap
+    # The same region without bumps: one candidate at its area centroid, no cap.
+    flat_vol = _bumpy_wall([])
+    pts, area = _wall_points([])
+    plain = _Region(pts, area, None, np.zeros(len(pts)), (0, 0, 1, 1), "area scale", 0)
+    (only,) = _describe_region(plain, flat_vol, np.random.default_rng(0), sigma_mm=1.0)
+    assert only["features"]["cap_area_mm2"] == 0 and only["features"]["closeness"] == 0
+    np.testing.assert_allclose(only["position_lps_mm"], (0, 0, 0), atol=1e-9)
+    # Nothing usable (NaN points) gives nothing.
+    nan = _Region(np.full((5, 3), np.nan), np.ones(5), None, np.zeros(5), (0, 0, 1, 1), "area scale", 0)
+    assert _describe_region(nan, flat_vol, np.random.default_rng(0), 1.0) == []
+
+
+def _logistic_objective(beta, a, t, w, l2):
+    f = a @ beta
+    return float(np.sum(w * np.logaddexp(0.0, -t * f)) + 0.5 * l2 * np.sum(beta[1:] ** 2))
+
+
+def test_logistic_fit_is_the_minimum_of_its_objective():
+    """Against a general-purpose minimiser of the same objective (float64 reference)."""
+    from scipy.optimize import minimize
+
+    from latticecad.detection import fit_logistic
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(300, 4)) * [1.0, 10.0, 0.1, 3.0] + [0, 5, 0, -2]
+    y = (x[:, 0] + 0.2 * x[:, 1] - 20 * x[:, 2] + rng.normal(size=300) > 1.5)
+    model = fit_logistic(x, y, l2=0.5)
+    z = (x - model.mean) / model.scale
+    a = np.column_stack([np.ones(len(z)), z])
+    t = np.where(y, 1.0, -1.0)
+    w = np.where(y, len(y) / (2.0 * y.sum()), len(y) / (2.0 * (~y).sum()))
+    ref = minimize(_logistic_objective, np.zeros(5), args=(a, t, w, 0.5), method="BFGS", options={"gtol": 1e-10})
+    np.testing.assert_allclose(np.r_[model.bias, model.weights], ref.x, atol=1e-5)
+    assert _logistic_objective(np.r_[model.bias, model.weights], a, t, w, 0.5) <= ref.fun + 1e-9
+    p = model.probability(x)
+    assert np.all((p >= 0) & (p <= 1)) and np.mean((p > 0.5) == y) > 0.8
+
+
+def test_logistic_extremes_separable_nan_constant_and_huge_log_odds():
+    from latticecad.detection import ClusterModelError, LogisticModel, fit_logistic
+
+    x = np.array([[0.0, 1.0], [1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])  # separable; a constant column
+    y = np.array([False, False, True, True])
+    model = fit_logistic(x, y, l2=1e-3)
+    assert np.all(np.isfinite(model.weights)) and model.weights[1] == 0.0  # the constant says nothing
+    assert model.probability(x[:2]).max() < 0.5 < model.probability(x[2:]).min()
+    # A missing value is the training mean: no effect on the log-odds.
+    assert model.decision(np.array([[np.nan, 1.0]]))[0] == pytest.approx(model.bias)
+    # Huge log-odds give 0 and 1, never NaN or an overflow warning.
+    with np.errstate(all="raise"):
+        p = model.probability(np.array([[1e6, 1.0], [-1e6, 1.0]]))
+    assert p[0] == 1.0 and 0.0 <= p[1] < 1e-300
+    with pytest.raises(ClusterModelError, match="both polyp and other"):
+        fit_logistic(x, np.ones(4, bool))
+    with pytest.raises(ClusterModelError, match="l2 must be positive"):
+        fit_logistic(x, y, l2=0.0)
+    with pytest.raises(ClusterModelError, match="do not match"):
+        fit_logistic(x, y[:3])
+    doc = model.to_dict()
+    with pytest.raises(ClusterModelError, match="here: classifier reads features"):
+        LogisticModel.from_dict(doc, "here")  # two features named x0, x1: not what candidates give

@@ -1,0 +1,195 @@
+"""The false-positive classifier: L2-regularised logistic regression on candidate features.
+
+Small on purpose: a handful of training studies give a few hundred
+candidates, most of them folds and plain wall, and a linear model on
+standardised features is what that much data supports; its weights can be
+read (which feature speaks for a polyp) and it is a few numbers in the
+model file. Fitted by Newton's method (iteratively reweighted least
+squares) in float64 on the exact, strictly convex objective
+
+    sum_i w_i * log(1 + exp(-y_i f(x_i))) + l2 / 2 * |beta|^2,
+
+with the two classes weighted to equal total weight (polyps are the rare
+class). Missing features (NaN: e.g. no CT sample beneath a patch) take
+the training mean, i.e. 0 after standardisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .clustering import ClusterModelError
+
+__all__ = ["CANDIDATE_FEATURES", "LogisticModel", "candidate_feature_matrix", "fit_logistic"]
+
+SOFT_TISSUE_HU = 20.0
+
+# What the classifier reads of a candidate, in this order (transforms in candidate_feature_matrix).
+CANDIDATE_FEATURES = (
+    "log_diameter_mm",
+    "log_cap_area_mm2",
+    "cap_fraction",
+    "ridge_fraction",
+    "mean_shape_index",
+    "mean_curvedness_per_mm",
+    "ct_median_hu",
+    "ct_std_hu",
+    "ct_gas_fraction",
+    "log_area_scale",
+    "closeness",
+    "from_image",
+    "ct_peak_hu",
+    "raised_x_ct_darkness",
+    "raised_x_ct_gas",
+)
+
+
+def candidate_feature_matrix(candidates) -> np.ndarray:
+    """(n, len(CANDIDATE_FEATURES)) float64 from candidates' ``features`` (NaN where missing)."""
+    rows = []
+    for c in candidates:
+        f = c.features
+        cap = np.log1p(f.get("cap_area_mm2", 0.0))
+        # How much the candidate stands out of the wall, by shape or by the flattening's shrinking.
+        raised = cap + max(0.0, f.get("log_area_scale", 0.0))
+        # How far the tissue beneath falls short of soft tissue (polyps are 20-60 HU; stool is darker).
+        darkness = max(0.0, SOFT_TISSUE_HU - f.get("ct_peak_hu", SOFT_TISSUE_HU)) / 100.0
+        rows.append(
+            [
+                np.log(max(c.diameter_mm, 1e-3)),
+                cap,
+                f.get("cap_fraction", np.nan),
+                f.get("ridge_fraction", np.nan),
+                f.get("mean_shape_index", np.nan),
+                f.get("mean_curvedness_per_mm", np.nan),
+                f.get("ct_median_hu", np.nan) / 100.0,
+                f.get("ct_std_hu", np.nan) / 100.0,
+                f.get("ct_gas_fraction", np.nan),
+                f.get("log_area_scale", np.nan),
+                f.get("closeness", np.nan),
+                1.0 if f.get("source") == "biopsy image" else 0.0,
+                f.get("ct_peak_hu", np.nan) / 100.0,
+                # Texture matters where the shape says polyp: a ball of stool is dark and has gas in it.
+                raised * darkness,
+                raised * f.get("ct_gas_fraction", np.nan),
+            ]
+        )
+    return np.asarray(rows, dtype=np.float64).reshape(-1, len(CANDIDATE_FEATURES))
+
+
+@dataclass(frozen=True, eq=False)
+class LogisticModel:
+    """``P(polyp | x) = 1 / (1 + exp(-(bias + weights . (x - mean) / scale)))``.
+
+    Attributes
+    ----------
+    feature_names : tuple of str
+    mean, scale : (d,) float64
+        Standardisation from the training candidates.
+    weights : (d,) float64
+    bias : float
+    l2 : float
+        The regularisation it was fitted with.
+    """
+
+    feature_names: tuple[str, ...]
+    mean: np.ndarray
+    scale: np.ndarray
+    weights: np.ndarray
+    bias: float
+    l2: float
+
+    def decision(self, x: np.ndarray) -> np.ndarray:
+        """The linear score ``f(x)`` (log-odds) of each row of ``x``."""
+        z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
+        z = np.where(np.isfinite(z), z, 0.0)
+        return self.bias + z @ self.weights
+
+    def probability(self, x: np.ndarray) -> np.ndarray:
+        """``P(polyp)`` of each row, computed without overflow for any log-odds."""
+        f = self.decision(x)
+        e = np.exp(-np.minimum(np.abs(f), 700.0))  # exp(-700) is still a normal float64: no underflow
+        return np.where(f >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+    def to_dict(self) -> dict:
+        return {
+            "kind": "logistic regression",
+            "features": list(self.feature_names),
+            "mean": self.mean.tolist(),
+            "scale": self.scale.tolist(),
+            "weights": self.weights.tolist(),
+            "bias": self.bias,
+            "l2": self.l2,
+        }
+
+    @classmethod
+    def from_dict(cls, doc, source: str) -> LogisticModel:
+        try:
+            names = tuple(str(n) for n in doc["features"])
+            model = cls(
+                names,
+                np.asarray(doc["mean"], dtype=np.float64),
+                np.asarray(doc["scale"], dtype=np.float64),
+                np.asarray(doc["weights"], dtype=np.float64),
+                float(doc["bias"]),
+                float(doc["l2"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ClusterModelError(f"{source}: missing or malformed classifier field ({exc})") from exc
+        d = len(names)
+        if names != CANDIDATE_FEATURES:
+            raise ClusterModelError(f"{source}: classifier reads features {list(names)}, this latticecad makes "
+                                    f"{list(CANDIDATE_FEATURES)}")  # fmt: skip
+        if not (model.mean.shape == model.scale.shape == model.weights.shape == (d,)) or not np.all(model.scale > 0):
+            raise ClusterModelError(f"{source}: classifier arrays do not match its {d} features")
+        return model
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, max_iter: int = 100, tol: float = 1e-10) -> LogisticModel:
+    """Fit :class:`LogisticModel` on rows ``x`` with labels ``y`` (True: polyp).
+
+    Parameters
+    ----------
+    x : (n, d) float
+        NaN entries are treated as missing (the training mean).
+    y : (n,) bool
+        Needs both classes.
+    l2 : float
+        Ridge penalty on the weights (not the bias), > 0: keeps the fit finite on separable data.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=bool)
+    if x.ndim != 2 or len(x) != len(y):
+        raise ClusterModelError(f"classifier training: features {x.shape} and labels {y.shape} do not match")
+    if y.all() or not y.any():
+        raise ClusterModelError(f"classifier training needs both polyp and other candidates; got {int(y.sum())} "
+                                f"polyp of {len(y)}")  # fmt: skip
+    if not (np.isfinite(l2) and l2 > 0):
+        raise ClusterModelError(f"l2 must be positive, got {l2!r}")
+    mean = np.array([np.nanmean(c) if np.isfinite(c).any() else 0.0 for c in x.T])
+    std = np.array([np.nanstd(c) if np.isfinite(c).any() else 0.0 for c in x.T])
+    scale = np.where(std > 1e-12, std, 1.0)  # a constant feature stays 0 after standardisation
+    z = (x - mean) / scale
+    z = np.where(np.isfinite(z), z, 0.0)
+    a = np.column_stack([np.ones(len(z)), z])
+    # Equal total weight per class, summing to n.
+    w = np.where(y, len(y) / (2.0 * y.sum()), len(y) / (2.0 * (~y).sum()))
+    t = np.where(y, 1.0, -1.0)
+    penalty = np.full(a.shape[1], l2)
+    penalty[0] = 0.0
+    beta = np.zeros(a.shape[1])
+    for _ in range(max_iter):
+        f = a @ beta
+        p = 0.5 * (1.0 + np.tanh(0.5 * t * f))  # sigma(t f), stable
+        grad = -(a.T @ (w * t * (1.0 - p))) + penalty * beta
+        hess = (a.T * (w * p * (1.0 - p))) @ a + np.diag(penalty)
+        step = np.linalg.solve(hess + 1e-12 * np.eye(len(beta)), grad)
+        beta -= step
+        if np.max(np.abs(step)) < tol:
+            break
+    else:
+        raise ClusterModelError(f"classifier training did not converge in {max_iter} Newton steps")
+    return LogisticModel(CANDIDATE_FEATURES if x.shape[1] == len(CANDIDATE_FEATURES) else tuple(
+        f"x{i}" for i in range(x.shape[1])), mean, scale, beta[1:].copy(), float(beta[0]), float(l2))  # fmt: skip
