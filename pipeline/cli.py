@@ -281,6 +281,30 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from latticecad.pipeline.batch import find_study_folders, run_batch
+    from latticecad.pipeline.config import config_from_dict, load_config, preset_config
+
+    config = preset_config(args.preset or "balanced")
+    if args.config:
+        config = load_config(args.config, base=config)
+        if args.preset:  # the command line wins over the file's preset
+            config = config_from_dict({**config.to_dict(), "preset": args.preset}, "--preset")
+    inputs = []
+    for folder in args.inputs:
+        inputs += find_study_folders(folder) if args.recursive else [Path(folder)]
+    print(f"latticecad {_version()} run: {len(inputs)} stud{'y' if len(inputs) == 1 else 'ies'}, preset "
+          f"{config.preset}, {'scheduler ' + args.scheduler if args.scheduler else f'{args.workers} local worker(s)'}")
+    summary = run_batch(inputs, args.out, config, workers=args.workers, scheduler=args.scheduler,
+                        memory_limit=args.memory_limit)  # fmt: skip
+    ok = len(summary.outcomes) - len(summary.failed)
+    print(f"{ok} of {len(summary.outcomes)} studies succeeded in {summary.seconds:.1f} s; results: {summary.out_root}, "
+          f"database {summary.database}")
+    for o in summary.failed:
+        print(f"  failed: {o.study} at {o.stage}: {o.reason}", file=sys.stderr)
+    return 0 if not summary.failed else 1
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     from latticecad.pipeline.volume_io import load_volume
     from latticecad.rendering import (
@@ -364,6 +388,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("run", help="run the CAD pipeline over DICOM folders (one output folder per study)")
+    p.add_argument("inputs", nargs="+", metavar="DICOM_DIR", help="study folders (or roots, with --recursive)")
+    p.add_argument("--out", required=True, help="output root: a folder per study and results.sqlite")
+    p.add_argument("--config", default=None, help="TOML or YAML configuration file")
+    p.add_argument("--preset", choices=("fast", "balanced", "accurate"), default=None,
+                   help="speed/accuracy preset (default balanced, or the config file's)")
+    p.add_argument("--recursive", action="store_true", help="each input is a root holding one folder per study")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, default=2, help="local Dask worker processes (default 2)")
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler, tcp://host:8786")
+    p.add_argument("--memory-limit", default="6GiB", help="per local worker (default 6GiB)")
+    p.set_defaults(func=_cmd_run)
 
     from latticecad.rendering import TRANSFER_FUNCTION_PRESETS
 

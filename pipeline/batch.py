@@ -1,0 +1,264 @@
+"""Batches of studies on Dask: one task per study, on a local cluster or an existing scheduler.
+
+``run_batch(inputs, out_root, config, workers=2)`` starts an in-process
+local cluster of ``workers`` worker processes (one thread each, with a
+memory limit per worker) unless a ``scheduler`` address is given. Each
+study runs :func:`~latticecad.pipeline.run_study` into ``out_root/<name>``
+(the input folder's name, sanitised), with its log in ``<name>/log.txt``,
+and records its outcome in the cohort database
+(:mod:`~latticecad.pipeline.results_db`). A study that fails (unreadable
+DICOM, no colon, a stage that does not converge) is recorded with its stage
+and reason and the batch goes on; a worker that dies mid-study (killed, out
+of memory) makes Dask run the study again elsewhere, and the study's
+resumable stages pick up from what was finished. A rerun of the whole
+batch skips what is done.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from latticecad.rendering import LatticeCADError
+
+from .config import PipelineConfig
+from .results_db import RESULTS_DB, record_study
+from .run import STAGES, StudyFailed, run_study, software_version
+
+__all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "run_batch"]
+
+log = logging.getLogger("latticecad.pipeline")
+
+
+class BatchError(LatticeCADError, ValueError):
+    """A batch that cannot start: bad inputs or no scheduler."""
+
+
+@dataclass(frozen=True)
+class StudyOutcome:
+    """One study's result in a batch: ``status`` is ``"ok"`` or ``"failed"`` (with ``stage`` and ``reason``)."""
+
+    study: str
+    input_dir: str
+    status: str
+    stage: str | None = None
+    reason: str | None = None
+    candidates: int = 0
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class BatchSummary:
+    outcomes: tuple[StudyOutcome, ...]
+    out_root: Path
+    database: Path
+    seconds: float
+
+    @property
+    def failed(self) -> tuple[StudyOutcome, ...]:
+        return tuple(o for o in self.outcomes if o.status != "ok")
+
+
+def output_name(folder: str | os.PathLike) -> str:
+    """A safe output folder name from an input folder's name (letters, digits, ``.``, ``_``, ``-``)."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(folder).resolve().name).strip("._") or "study"
+    return name[:100]
+
+
+def find_study_folders(root: str | os.PathLike) -> list[Path]:
+    """The immediate sub-folders of ``root`` (each one study), sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        raise BatchError(f"{root}: not a folder")
+    found = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if not found:
+        raise BatchError(f"{root}: holds no study folders")
+    return found
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Linux: the study's process gets SIGKILL when its worker dies, so a retry never races a leftover."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str) -> dict:
+    """Runs in a Dask worker: one study in its own process, then its database rows. Never raises for a failed study.
+
+    The study runs in a child process's main thread (``python -m latticecad.pipeline.study_process``):
+    native libraries get a clean process per study, a crash in one fails that study only, and its
+    memory is returned when it ends.
+    """
+    import subprocess
+    import sys
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    attempts = _count_attempt(out)
+    start = time.perf_counter()
+    outcome_path = out / ".outcome.json"
+    outcome_path.unlink(missing_ok=True)
+    cmd = [sys.executable, "-m", "latticecad.pipeline.study_process", dicom_dir, out_dir, json.dumps(config)]
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                          preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)  # fmt: skip
+    seconds = time.perf_counter() - start
+    try:
+        doc = json.loads(outcome_path.read_text())
+    except (OSError, ValueError):
+        tail = (proc.stderr or "").strip().splitlines()[-3:]
+        why = f"the study's process ended with status {proc.returncode}" + (f": {' | '.join(tail)}" if tail else "")
+        doc = {"status": "failed", "stage": "process", "reason": why, "candidates": [], "study_instance_uid": ""}
+    outcome = StudyOutcome(out.name, dicom_dir, doc["status"], doc.get("stage"), doc.get("reason"),
+                           candidates=len(doc.get("candidates", [])), seconds=seconds)  # fmt: skip
+    record_study(database, outcome.study, dicom_dir, outcome.status, study_instance_uid=doc.get("study_instance_uid", ""),
+                 failed_stage=outcome.stage, reason=outcome.reason, seconds=seconds, attempts=attempts,
+                 stages=_stage_rows(out, doc.get("stages", {})), candidates=doc.get("candidates", []), software_version=software_version(),
+                 preset=config.get("preset", ""))  # fmt: skip
+    return outcome.__dict__
+
+
+def _count_attempt(out: Path) -> int:
+    """How many times this study has been started in this folder (a retried study counts again)."""
+    path = out / ".attempts"
+    try:
+        n = int(path.read_text()) + 1
+    except (OSError, ValueError):
+        n = 1
+    from .artefacts import write_text_atomically
+
+    write_text_atomically(path, str(n))
+    return n
+
+
+def _stage_rows(out: Path, statuses: dict) -> dict:
+    """Per stage: ``ran`` or ``skipped`` (this run), ``failed``, or ``done`` (recorded, not reached this run)."""
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    rows = {}
+    for stage, info in manifest.get("stages", {}).items():
+        rows[stage] = {"status": statuses.get(stage, "done"), "seconds": info.get("seconds"),
+                       "peak_rss_mb": info.get("peak_rss_mb")}  # fmt: skip
+    err = manifest.get("error") or {}
+    if err.get("stage") in STAGES:
+        rows[err["stage"]] = {"status": "failed", "seconds": None, "peak_rss_mb": None}
+    return rows
+
+
+def _stage_progress(out: Path) -> str | None:
+    """The last stage a running study's manifest records (for the progress display)."""
+    try:
+        stages = json.loads((out / "manifest.json").read_text()).get("stages", {})
+    except (OSError, ValueError):
+        return None
+    done = [s for s in STAGES if s in stages]
+    return done[-1] if done else None
+
+
+def run_batch(
+    inputs: Sequence[str | os.PathLike],
+    out_root: str | os.PathLike,
+    config: PipelineConfig = PipelineConfig(),
+    workers: int = 2,
+    scheduler: str | None = None,
+    memory_limit: str = "6GiB",
+    progress: Callable[[str], None] | None = print,
+    allowed_failures: int = 2,
+) -> BatchSummary:
+    """Run every study folder in ``inputs`` into ``out_root`` on Dask; see the module docstring.
+
+    Parameters
+    ----------
+    inputs : sequence of path
+        DICOM folders, one study each.
+    out_root : path
+        Gets one folder per study and ``results.sqlite``.
+    workers : int
+        Worker processes of the local cluster (ignored with ``scheduler``).
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://host:8786``); its workers must see ``out_root``.
+    memory_limit : str
+        Per local worker; a worker past it is restarted and its study retried.
+    progress : callable, optional
+        Receives one line per study event (stage finished, study done or failed).
+    allowed_failures : int
+        How many times a study may take its worker down before it is marked failed.
+    """
+    import dask
+    from distributed import Client, LocalCluster, as_completed
+    from distributed.client import FutureCancelledError
+
+    start = time.perf_counter()
+    folders = [Path(p) for p in inputs]
+    missing = [str(p) for p in folders if not p.is_dir()]
+    if missing:
+        raise BatchError(f"not folders: {missing}")
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    names = [output_name(p) for p in folders]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise BatchError(f"several inputs would write the same output folder(s) {dupes}: rename the inputs")
+    database = out_root / RESULTS_DB
+    say = progress or (lambda line: None)
+    outcomes: dict[str, StudyOutcome] = {}
+    with dask.config.set({"distributed.scheduler.allowed-failures": allowed_failures,
+                          "distributed.worker.daemon": False}):  # fmt: skip
+        if scheduler:
+            client = Client(scheduler, timeout="30s")
+            cluster = None
+        else:
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                                   memory_limit=memory_limit, dashboard_address=None)  # fmt: skip
+            client = Client(cluster)
+        try:
+            futures = {}
+            for folder, name in zip(folders, names, strict=True):
+                fut = client.submit(_study_task, str(folder), str(out_root / name), config.to_dict(), str(database),
+                                    key=f"study-{name}-{time.time_ns()}", pure=False)  # fmt: skip
+                futures[fut] = (folder, name)
+            shown: dict[str, str | None] = {}
+            pending = set(futures)
+            done_iter = as_completed(futures, with_results=False)
+            while pending:
+                for fut in done_iter.next_batch(block=False) if done_iter.has_ready() else []:
+                    pending.discard(fut)
+                    folder, name = futures[fut]
+                    try:
+                        o = StudyOutcome(**fut.result())
+                    except (FutureCancelledError, Exception) as exc:  # the task itself died (KilledWorker, ...)
+                        o = StudyOutcome(name, str(folder), "failed", "worker", f"{type(exc).__name__}: {exc}")
+                        record_study(database, name, str(folder), "failed", failed_stage="worker", reason=o.reason,
+                                     software_version=software_version(), preset=config.preset)  # fmt: skip
+                    outcomes[name] = o
+                    n = len(outcomes)
+                    if o.status == "ok":
+                        say(f"[{n}/{len(folders)}] {name}: ok, {o.candidates} candidate(s), {o.seconds:.1f} s")
+                    else:
+                        say(f"[{n}/{len(folders)}] {name}: FAILED at {o.stage}: {o.reason}")
+                for fut in pending:  # stage progress of the running ones, from their manifests
+                    _, name = futures[fut]
+                    stage = _stage_progress(out_root / name)
+                    if stage and shown.get(name) != stage:
+                        shown[name] = stage
+                        say(f"    {name}: {stage} done")
+                if pending:
+                    time.sleep(0.25)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    ordered = tuple(outcomes[n] for n in names)
+    return BatchSummary(ordered, out_root, database, time.perf_counter() - start)

@@ -1,0 +1,125 @@
+"""The pipeline's stages as plain functions, in order: each takes the previous one's output.
+
+    ingest -> segment -> flatten -> render_biopsy -> detect
+
+Each is callable on its own; :func:`latticecad.pipeline.run_study` chains
+them with caching, manifests and exports. Outputs are small frozen
+dataclasses of arrays (and :class:`~latticecad.rendering.Volume`), so the
+run can cache them as ``.npz`` files.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from latticecad.detection import BiopsyImage, Candidate, biopsy_image, detect_polyps, load_default_detector, load_detector
+from latticecad.flattening import FlattenedColon, flatten_colon
+from latticecad.rendering import BiopsySettings, Volume
+from latticecad.segmentation import ColonSurface, NoColonFoundError, segment_colon
+
+from .config import PipelineConfig
+from .dicom_io import load_dicom_study
+
+__all__ = ["Ingested", "Segmented", "detect", "flatten", "ingest", "render_biopsy", "segment"]
+
+
+@dataclass(frozen=True, eq=False)
+class Ingested:
+    """A read CT series.
+
+    Attributes
+    ----------
+    volume : Volume
+        Hounsfield units, with its LPS geometry.
+    study_instance_uid, series_instance_uid : str
+    slice_files : int
+        How many files the series has.
+    """
+
+    volume: Volume
+    study_instance_uid: str
+    series_instance_uid: str
+    slice_files: int
+
+
+@dataclass(frozen=True, eq=False)
+class Segmented:
+    """The colon segment the later stages work on, after electronic cleansing.
+
+    Attributes
+    ----------
+    cleansed : Volume
+        The CT with tagged fluid replaced by air.
+    lumen : (z, y, x) bool
+        The chosen segment's lumen.
+    tissue_fraction : (z, y, x) float32
+        Partial-volume tissue fraction (for the biopsy rays' directions).
+    surface : ColonSurface
+        The segment's wall mesh (a cylinder, LPS mm).
+    segments : int
+        How many lumen segments were found (the largest wall is used).
+    tagged_removed_ml : float
+    """
+
+    cleansed: Volume
+    lumen: np.ndarray
+    tissue_fraction: np.ndarray
+    surface: ColonSurface
+    segments: int
+    tagged_removed_ml: float
+
+
+def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None) -> Ingested:
+    """Read the CT series of a DICOM folder (see :func:`~latticecad.pipeline.load_dicom_study`)."""
+    study = load_dicom_study(dicom_dir, series_uid)
+    return Ingested(study.volume, study.series.study_uid, study.series.series_uid, len(study.slice_files))
+
+
+def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Segmented:
+    """Segment and cleanse; keep the segment with the largest wall mesh.
+
+    Raises
+    ------
+    NoColonFoundError
+        When no segment yields a wall surface (the reasons per segment are in the message).
+    """
+    seg = segment_colon(ingested.volume, min_segment_ml=config.min_segment_ml, edge_mm=config.mesh_edge_mm)
+    if not seg.surfaces:
+        why = "; ".join(f"segment {label}: {message}" for label, message in seg.surface_errors) or "no segment"
+        raise NoColonFoundError(f"no colon wall surface could be built ({why})")
+    surface = max(seg.surfaces, key=lambda s: len(s.faces))
+    return Segmented(
+        seg.cleansing.volume,
+        seg.labels == surface.label,
+        np.asarray(seg.cleansing.tissue_fraction, dtype=np.float32),
+        surface,
+        len(seg.surfaces) + len(seg.surface_errors),
+        float(seg.cleansing.tagged_removed_ml),
+    )
+
+
+def flatten(segmented: Segmented, config: PipelineConfig = PipelineConfig()) -> FlattenedColon:
+    """Ricci-flow flattening of the wall (see :func:`~latticecad.flattening.flatten_colon`)."""
+    return flatten_colon(segmented.surface, tol_rad=config.flatten_tol_rad, harmonic_check=config.harmonic_check)
+
+
+def render_biopsy(segmented: Segmented, flat: FlattenedColon, config: PipelineConfig = PipelineConfig()) -> BiopsyImage:
+    """The electronic biopsy image of the flattened wall."""
+    settings = BiopsySettings(step_mm=config.biopsy_step_mm, max_steps=config.biopsy_max_steps)
+    return biopsy_image(flat, segmented.cleansed, segmented.lumen, segmented.tissue_fraction,
+                        pixel_mm=config.biopsy_pixel_mm, settings=settings)  # fmt: skip
+
+
+def detect(
+    image: BiopsyImage, segmented: Segmented, flat: FlattenedColon, config: PipelineConfig = PipelineConfig()
+) -> list[Candidate]:
+    """Polyp candidates after false-positive reduction, best first."""
+    detector = load_detector(config.detector) if config.detector else load_default_detector()
+    if config.min_patch_diameter_mm != detector.min_diameter_mm:
+        from dataclasses import replace
+
+        detector = replace(detector, min_diameter_mm=config.min_patch_diameter_mm)
+    return detect_polyps(image, detector, segmented.cleansed, flat, threshold=config.score_threshold)

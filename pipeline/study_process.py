@@ -1,0 +1,43 @@
+"""One study in its own process: ``python -m latticecad.pipeline.study_process DICOM_DIR OUT_DIR CONFIG_JSON``.
+
+Used by the batch runner (:mod:`~.batch`). Logs to ``OUT_DIR/log.txt``;
+writes the outcome (status, failed stage and reason, candidates) to
+``OUT_DIR/.outcome.json`` atomically; exits 0 when the study succeeded and
+1 when it failed with a recorded reason.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str]) -> int:
+    from .artefacts import write_text_atomically
+    from .config import config_from_dict
+    from .run import StudyFailed, run_study
+
+    dicom_dir, out_dir, config_json = argv
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "log.txt")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("latticecad")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO)
+    config = config_from_dict(json.loads(config_json), "batch configuration")
+    try:
+        result = run_study(dicom_dir, out, config)
+        doc = {"status": "ok", "study_instance_uid": result.study_instance_uid, "candidates": result.candidates,
+               "stages": result.stages}  # fmt: skip
+    except StudyFailed as exc:
+        root.error("%s", exc)
+        doc = {"status": "failed", "stage": exc.stage, "reason": exc.reason, "candidates": []}
+    write_text_atomically(out / ".outcome.json", json.dumps(doc))
+    return 0 if doc["status"] == "ok" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
