@@ -147,9 +147,9 @@ def config_from_dict(doc: dict, source: str = "configuration", base: PipelineCon
     unknown = sorted(set(doc) - known)
     if unknown:
         raise ConfigError(f"{source}: unknown setting(s) {unknown}; known: {sorted(known)}")
+    if "preset" in doc and (not isinstance(doc["preset"], str) or doc["preset"] not in PRESETS):
+        raise ConfigError(f"{source}: preset = {doc['preset']!r}: expected one of {sorted(PRESETS)}")
     start = preset_config(doc["preset"]) if "preset" in doc else (base or PRESETS["balanced"])
-    if "preset" in doc and not isinstance(doc["preset"], str):
-        raise ConfigError(f"{source}: preset = {doc['preset']!r}: expected a preset name")
     values = {k: _check_value(source, k, v, getattr(start, k)) for k, v in doc.items() if k != "preset"}
     return replace(start, **values)
 
