@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
-from .clustering import ClusterModel, cluster_distance, pixel_features, suspicious_patches
+from .clustering import ClusterModel, image_cluster_distance, suspicious_patches
 from .shape import wall_shape
 
 __all__ = ["Candidate", "find_candidates", "protrusion_candidates"]
@@ -132,20 +132,45 @@ def _ct_beneath(volume: Volume, points: np.ndarray, normals: np.ndarray) -> np.n
     return out
 
 
-def _describe_region(region: _Region, volume: Volume, rng: np.random.Generator, sigma_mm: float) -> list[dict]:
-    """Sample the region's wall, measure its shape, and make one candidate per cap (or one for the region)."""
+def _sample_region(region: _Region, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+    """An area-uniform sample of the region's usable points (about one per mm²): (usable mask, picked indices)."""
     ok = np.all(np.isfinite(region.points), axis=1) & np.isfinite(region.area_mm2) & (region.area_mm2 > 0)
     if not ok.any():
+        return None
+    area = region.area_mm2[ok]
+    n = min(int(np.clip(area.sum() / SAMPLE_MM2, MIN_SAMPLES, MAX_SAMPLES)), int(ok.sum()))
+    # Area-uniform: pixels and vertices stand for unequal pieces of wall.
+    return ok, rng.choice(int(ok.sum()), size=n, replace=False, p=area / area.sum())
+
+
+def _describe_regions(regions: list[_Region], volume: Volume, rng: np.random.Generator, sigma_mm: float) -> list[dict]:
+    """Sample every region, measure the shape at all samples at once (shared smoothing), describe each."""
+    sampled = [(r, _sample_region(r, rng)) for r in regions]
+    sampled = [(r, s) for r, s in sampled if s is not None]
+    if not sampled:
         return []
+    points = np.concatenate([r.points[ok][pick] for r, (ok, pick) in sampled])
+    shape = wall_shape(volume, points, sigma_mm=sigma_mm)
+    found, start = [], 0
+    for region, (ok, pick) in sampled:
+        part = slice(start, start + len(pick))
+        start += len(pick)
+        found += _describe_sampled(region, ok, pick, shape.shape_index[part], shape.curvedness_per_mm[part],
+                                   shape.normal_lps[part], volume)  # fmt: skip
+    return found
+
+
+def _describe_region(region: _Region, volume: Volume, rng: np.random.Generator, sigma_mm: float) -> list[dict]:
+    """One region's candidates (see :func:`_describe_regions`)."""
+    return _describe_regions([region], volume, rng, sigma_mm)
+
+
+def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume) -> list[dict]:
+    """One candidate per cap of the sampled region (or one for the region when it has none)."""
     points, area = region.points[ok], region.area_mm2[ok]
     total_area = float(area.sum())
-    n = int(np.clip(total_area / SAMPLE_MM2, MIN_SAMPLES, MAX_SAMPLES))
-    n = min(n, len(points))
-    # Area-uniform sample: pixels and vertices stand for unequal pieces of wall.
-    pick = rng.choice(len(points), size=n, replace=False, p=area / total_area)
+    n = len(pick)
     sample = points[pick]
-    shape = wall_shape(volume, sample, sigma_mm=sigma_mm)
-    si, cv, normal = shape.shape_index, shape.curvedness_per_mm, shape.normal_lps
     sample_area = total_area / n
     cap = np.nan_to_num(si) > CAP_SHAPE_INDEX
     link = max(1.5, 2.5 * np.sqrt(sample_area))
@@ -237,7 +262,7 @@ def find_candidates(
     list of Candidate
         Ids ``C1``, ``C2``, ... in order of decreasing cluster closeness.
     """
-    distance = cluster_distance(pixel_features(image.rgba[..., :3]), model)
+    distance = image_cluster_distance(image.rgba[..., :3], model)
     mask = distance <= model.threshold
     labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm)
     closeness = np.clip(1.0 - distance / max(model.threshold, 1e-300), 0.0, 1.0)
@@ -247,12 +272,12 @@ def find_candidates(
     median = float(np.median(area[covered])) if covered.any() else 1.0
     with np.errstate(divide="ignore"):
         log_scale = np.log(np.where(covered, area, np.nan) / median)
-    found = []
+    regions = []
     for patch in patches:
         sel = labels == patch.label
-        region = _Region(image.raster.position_lps_mm[sel], area[sel], closeness[sel], log_scale[sel],
-                         patch.bbox, "biopsy image", patch.pixels)  # fmt: skip
-        found += _describe_region(region, volume, rng, sigma_mm)
+        regions.append(_Region(image.raster.position_lps_mm[sel], area[sel], closeness[sel], log_scale[sel],
+                               patch.bbox, "biopsy image", patch.pixels))  # fmt: skip
+    found = _describe_regions(regions, volume, rng, sigma_mm)
     found.sort(key=lambda c: -c["score"])
     return [Candidate(id=f"C{i}", **c) for i, c in enumerate(found, start=1)]
 
@@ -295,17 +320,17 @@ def protrusion_candidates(
     _, comp = connected_components(graph, directed=False)
     rng = np.random.default_rng(seed)
     log_scale = np.log(np.maximum(scale, 1e-300) / median)
-    found = []
+    regions = []
     for c in np.unique(comp[high]):
         members = np.flatnonzero((comp == c) & high)
         if ends[members].any():
             continue  # the tapering cut ends, not a protrusion
         if 2.0 * np.sqrt(vertex_area[members].sum() / np.pi) < min_diameter_mm:
             continue
-        region = _Region(v[members], vertex_area[members], None, log_scale[members], (-1, -1, -1, -1),
-                         "area scale", 0)  # fmt: skip
-        for d in _describe_region(region, volume, rng, sigma_mm):
-            d["features"]["vertices"] = int(members.size)
-            found.append(d)
+        regions.append(_Region(v[members], vertex_area[members], None, log_scale[members], (-1, -1, -1, -1),
+                               "area scale", int(members.size)))  # fmt: skip
+    found = _describe_regions(regions, volume, rng, sigma_mm)
+    for d in found:
+        d["features"]["vertices"] = d["features"].pop("pixels")  # for area-scale regions: their vertices
     found.sort(key=lambda c: -c["features"]["cap_fraction"])
     return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]

@@ -32,6 +32,7 @@ __all__ = [
     "Patch",
     "cluster_mask",
     "fit_cluster_model",
+    "image_cluster_distance",
     "load_cluster_model",
     "pixel_features",
     "save_cluster_model",
@@ -180,6 +181,30 @@ def cluster_distance(features: np.ndarray, model: ClusterModel) -> np.ndarray:
     """Distance of each transformed feature to ``V``."""
     projected = model.transform(features)
     return np.sqrt(np.sum((projected - model.representative) ** 2, axis=-1))
+
+
+def image_cluster_distance(rgb: np.ndarray, model: ClusterModel) -> np.ndarray:
+    """``cluster_distance(pixel_features(rgb), model)`` without building the 39-D features.
+
+    The K-L transform is linear, so the projection of a pixel's features is the
+    sum over its 13 neighbourhood offsets of that neighbour's RGB times the
+    offset's 3 x k block of the components: 13 small (3 -> k) projections of
+    the image, shifted and added, in float32 (a tenth of the memory traffic).
+    Agrees with the feature path (float64) to ~1e-5 of the threshold.
+    """
+    img = np.asarray(rgb, dtype=np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ClusterModelError(f"expected an (rows, cols, 3) RGB image, got shape {img.shape}")
+    k = model.components.shape[0]
+    blocks = model.components.reshape(k, len(NEIGHBOUR_OFFSETS), 3).astype(np.float32)  # (k, offset, rgb)
+    rows, cols, _ = img.shape
+    # Rows wrap around the colon, columns repeat their edge (as in pixel_features).
+    padded = np.pad(np.pad(img, ((2, 2), (0, 0), (0, 0)), mode="wrap"), ((0, 0), (2, 2), (0, 0)), mode="edge")
+    projected = np.empty((rows, cols, k), np.float32)
+    projected[...] = -(model.mean @ model.components.T + model.representative).astype(np.float32)
+    for j, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
+        projected += padded[2 + dr : 2 + dr + rows, 2 + dc : 2 + dc + cols] @ blocks[:, j, :].T
+    return np.sqrt(np.einsum("rck,rck->rc", projected, projected))
 
 
 def cluster_mask(features: np.ndarray, model: ClusterModel) -> np.ndarray:

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter, map_coordinates
+from scipy.ndimage import gaussian_filter1d, map_coordinates
 
 from latticecad.rendering import LatticeCADError, Volume
 from latticecad.rendering.scene import index_frame
@@ -52,6 +52,19 @@ class WallShape:
     normal_lps: np.ndarray
 
 
+def _gaussian_derivatives(crop: np.ndarray, sigma_vox: np.ndarray) -> dict:
+    """The nine first and second Gaussian derivatives of ``crop``, keyed by derivative order (z, y, x).
+
+    Separable passes are shared: 3 along z, 6 along y, 9 along x (18 passes, not the 27 of nine
+    separate ``gaussian_filter`` calls); each result equals ``gaussian_filter(crop, sigma, order)``.
+    """
+    wanted = [o for o in np.ndindex(3, 3, 3) if sum(o) in (1, 2)]
+    along_z = {a: gaussian_filter1d(crop, sigma_vox[0], axis=0, order=a, mode="reflect") for a in range(3)}
+    along_zy = {(a, b): gaussian_filter1d(along_z[a], sigma_vox[1], axis=1, order=b, mode="reflect")
+                for a, b in {(o[0], o[1]) for o in wanted}}  # fmt: skip
+    return {o: gaussian_filter1d(along_zy[o[0], o[1]], sigma_vox[2], axis=2, order=o[2], mode="reflect") for o in wanted}
+
+
 def shape_index_curvedness(
     volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -61,7 +74,11 @@ def shape_index_curvedness(
 
 
 def wall_shape(
-    volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
+    volume: Volume,
+    points_lps_mm: np.ndarray,
+    sigma_mm: float = 1.5,
+    flat_curvedness: float = 1e-3,
+    tile_voxels: int = 48,
 ) -> WallShape:
     """Shape index, curvedness (1/mm) and normal of the smoothed CT's iso-surface at each point.
 
@@ -73,6 +90,8 @@ def wall_shape(
         Points on or near the wall.
     sigma_mm : float
         Gaussian smoothing scale (physical, per axis converted with the spacing).
+    tile_voxels : int
+        The volume is smoothed in tiles of this edge that hold points (plus the kernel's margin).
 
     Returns
     -------
@@ -96,23 +115,32 @@ def wall_shape(
     spacing = np.array(volume.spacing_mm, dtype=np.float64)  # (z, y, x)
     sigma_vox = sigma_mm / spacing
     margin = np.ceil(4 * sigma_vox).astype(int) + 2
-    lo = np.maximum(np.floor(zyx[inside].min(axis=0)).astype(int) - margin, 0)
-    hi = np.minimum(np.ceil(zyx[inside].max(axis=0)).astype(int) + margin + 1, shape)
-    crop = np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float64)
-    coords = (zyx[inside] - lo).T
-    # Derivatives of the smoothed crop in index space (z, y, x), sampled at the points.
-    first = np.zeros((coords.shape[1], 3))
-    second = np.zeros((coords.shape[1], 3, 3))
-    for a in range(3):
-        order = [0, 0, 0]
-        order[a] = 1
-        first[:, a] = map_coordinates(gaussian_filter(crop, sigma_vox, order=order), coords, order=1, mode="nearest")
-        for b in range(a, 3):
+    pts = zyx[inside]
+    first = np.zeros((len(pts), 3))
+    second = np.zeros((len(pts), 3, 3))
+    # Smooth only tiles that hold points (the wall is a sheet: a bounding box would be mostly
+    # lumen and tissue far from it), each with the kernel's margin, so a tile's values equal
+    # those of smoothing the whole volume except within a margin of the volume's faces.
+    tiles = np.floor(pts / tile_voxels).astype(np.int64)
+    keys, which = np.unique(tiles, axis=0, return_inverse=True)
+    for t, key in enumerate(keys):
+        sel = np.flatnonzero(which.ravel() == t)
+        lo = np.maximum(np.floor(pts[sel].min(axis=0)).astype(int) - margin, 0)
+        hi = np.minimum(np.ceil(pts[sel].max(axis=0)).astype(int) + margin + 2, shape)
+        # float32 filtering: the same kernels at half the memory traffic (shape index to ~1e-6).
+        crop = np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float32)
+        coords = (pts[sel] - lo).T
+        derivs = _gaussian_derivatives(crop, sigma_vox)
+        for a in range(3):
             order = [0, 0, 0]
-            order[a] += 1
-            order[b] += 1
-            val = map_coordinates(gaussian_filter(crop, sigma_vox, order=order), coords, order=1, mode="nearest")
-            second[:, a, b] = second[:, b, a] = val
+            order[a] = 1
+            first[sel, a] = map_coordinates(derivs[tuple(order)], coords, order=1, mode="nearest")
+            for b in range(a, 3):
+                order = [0, 0, 0]
+                order[a] += 1
+                order[b] += 1
+                value = map_coordinates(derivs[tuple(order)], coords, order=1, mode="nearest")
+                second[sel, a, b] = second[sel, b, a] = value
     # To LPS: index (z, y, x) -> (x, y, z) ordering, then d/dp = A^-T d/di, H_p = A^-T H_i A^-1.
     _, a_inv, _ = index_frame(volume)
     perm = [2, 1, 0]

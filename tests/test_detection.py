@@ -619,3 +619,39 @@ def test_logistic_extremes_separable_nan_constant_and_huge_log_odds():
     doc = model.to_dict()
     with pytest.raises(ClusterModelError, match="here: classifier reads features"):
         LogisticModel.from_dict(doc, "here")  # two features named x0, x1: not what candidates give
+
+
+def test_shared_pass_gaussian_derivatives_equal_separate_filters():
+    from scipy.ndimage import gaussian_filter
+
+    from latticecad.detection.shape import _gaussian_derivatives
+
+    crop = np.random.default_rng(1).normal(size=(12, 17, 21))
+    sigma = np.array([0.8, 1.6, 2.1])
+    derivs = _gaussian_derivatives(crop, sigma)
+    assert sorted(derivs) == sorted(o for o in np.ndindex(3, 3, 3) if sum(o) in (1, 2))
+    for order, value in derivs.items():
+        np.testing.assert_allclose(value, gaussian_filter(crop, sigma, order=list(order)), rtol=0, atol=1e-12)
+
+
+def test_image_cluster_distance_equals_the_39_feature_path():
+    from latticecad.detection.clustering import cluster_distance, image_cluster_distance
+
+    rng = np.random.default_rng(4)
+    rgb = rng.random((23, 31, 3)).astype(np.float32)
+    polyp = np.zeros((23, 31), bool)
+    polyp[5:12, 8:20] = True
+    rgb[polyp] *= 0.3
+    features = pixel_features(rgb).reshape(-1, 39)
+    model = fit_cluster_model(features, polyp.ravel())
+    reference = cluster_distance(pixel_features(rgb), model)  # float64, through the 39-vectors
+    fast = image_cluster_distance(rgb, model)
+    np.testing.assert_allclose(fast, reference, rtol=0, atol=1e-5 * model.threshold)
+    assert fast.shape == (23, 31) and fast.dtype == np.float32
+    # Rows wrap around (the seam), columns repeat their edge: a one-row or one-column image works too.
+    for shape in ((1, 9, 3), (9, 1, 3)):
+        tiny = rng.random(shape).astype(np.float32)
+        np.testing.assert_allclose(image_cluster_distance(tiny, model), cluster_distance(pixel_features(tiny), model),
+                                   atol=1e-5 * model.threshold)  # fmt: skip
+    with pytest.raises(ClusterModelError, match="RGB image"):
+        image_cluster_distance(rgb[..., :2], model)
