@@ -9,6 +9,8 @@ The study's output folder holds what a user opens elsewhere and what a rerun tru
 ``surface.ply``        the colon wall, vertices in LPS mm
 ``flattened.ply``      the wall with its flattened (s, t) mm as texture_u, texture_v
 ``biopsy.png``         the electronic biopsy image
+``report.html``        a self-contained page: the biopsy image (pan, zoom) with the
+                       candidates marked, their table and an endoscopic view of each
 ``manifest.json``      software version, configuration, and per stage its key,
                        parameters, input hashes, seconds, peak memory, device
                        and artefact hashes
@@ -61,7 +63,7 @@ __all__ = ["STAGES", "StudyFailed", "StudyResult", "run_study", "software_versio
 
 log = logging.getLogger("latticecad.pipeline")
 
-STAGES = ("ingest", "segmentation", "flattening", "biopsy", "detection")
+STAGES = ("ingest", "segmentation", "flattening", "biopsy", "detection", "report")
 MANIFEST_FORMAT = "latticecad-study-manifest"
 
 # Which configuration fields each stage reads (a change redoes it and everything after it).
@@ -71,14 +73,19 @@ _STAGE_PARAMS = {
     "flattening": ("flatten_tol_rad", "harmonic_check"),
     "biopsy": ("biopsy_pixel_mm", "biopsy_step_mm", "biopsy_max_steps"),
     "detection": ("detector", "score_threshold", "min_patch_diameter_mm"),
+    "report": (),
 }
+# The stage outputs each stage reads ...
 _STAGE_INPUTS = {
     "ingest": (),
     "segmentation": ("ingest",),
     "flattening": ("segmentation",),
     "biopsy": ("segmentation", "flattening"),
     "detection": ("segmentation", "flattening", "biopsy"),
+    "report": ("segmentation", "biopsy"),
 }
+# ... and the stages whose results it depends on (the report reads candidates.json, not the candidates).
+_STAGE_KEY_INPUTS = {**_STAGE_INPUTS, "report": ("segmentation", "biopsy", "detection")}
 
 
 class StudyFailed(LatticeCADError):
@@ -182,7 +189,7 @@ class _StudyRun:
     def key(self, stage: str) -> str:
         if stage not in self.keys:
             params = {p: getattr(self.config, p) for p in _STAGE_PARAMS[stage]}
-            upstream = [self.key(s) for s in _STAGE_INPUTS[stage]] or [self.input_sha]
+            upstream = [self.key(s) for s in _STAGE_KEY_INPUTS[stage]] or [self.input_sha]
             self.keys[stage] = _key(stage, self.version, params, upstream)
         return self.keys[stage]
 
@@ -238,7 +245,7 @@ class _StudyRun:
         self.stages[stage] = {
             "key": self.key(stage),
             "parameters": {p: getattr(self.config, p) for p in _STAGE_PARAMS[stage]},
-            "inputs": {s: self.key(s) for s in _STAGE_INPUTS[stage]} or {"dicom_sha256": self.input_sha},
+            "inputs": {s: self.key(s) for s in _STAGE_KEY_INPUTS[stage]} or {"dicom_sha256": self.input_sha},
             "seconds": round(seconds, 3),
             "peak_rss_mb": round(_peak_rss_mb(), 1),
             "artefacts": {name: file_sha256(self.out / name) for name in artefacts},
@@ -305,8 +312,17 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
     return found, ["candidates.json"], {"candidates": len(found)}
 
 
+def _run_report(run: _StudyRun, seg: stages.Segmented, image: BiopsyImage):
+    from .report import endoscopic_views, write_study_report
+
+    doc = json.loads((run.out / "candidates.json").read_text())
+    views = endoscopic_views(seg.cleansed, doc["candidates"])
+    write_study_report(run.out / "report.html", run.out.name, doc, image.rgba, views, run.version)
+    return None, ["report.html"], {"views": len(views)}
+
+
 _RUN = {"ingest": _run_ingest, "segmentation": _run_segmentation, "flattening": _run_flattening,
-        "biopsy": _run_biopsy, "detection": _run_detection}  # fmt: skip
+        "biopsy": _run_biopsy, "detection": _run_detection, "report": _run_report}  # fmt: skip
 # Stage outputs cached as .npz (the biopsy image is recomputed when needed: ~0.5 s).
 _CACHED = {"ingest": stages.Ingested, "segmentation": stages.Segmented, "flattening": FlattenedColon}
 

@@ -29,7 +29,7 @@ from .lattice_volume import (
     sample_function,
 )
 from .camera import Camera, CameraError, orbit_camera
-from .image_io import save_png, to_rgb8
+from .image_io import png_bytes, save_png, to_rgb8
 from .backend import OpenCLBackend, OpenCLUnavailableError, opencl_backend
 from .raycaster import (
     BRICK_EMPTY,
@@ -77,6 +77,7 @@ __all__ = [
     "render_biopsy_reference",
     "render_reference",
     "sample_function",
+    "png_bytes",
     "save_png",
     "to_rgb8",
     "transfer_function_preset",

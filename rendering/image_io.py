@@ -26,8 +26,8 @@ def _chunk(tag: bytes, payload: bytes) -> bytes:
     return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload) & 0xFFFFFFFF)
 
 
-def save_png(image: np.ndarray, path: str | os.PathLike, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
-    """Write an RGBA float image (premultiplied) or a uint8 RGB image as an 8-bit RGB PNG, atomically."""
+def png_bytes(image: np.ndarray, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
+    """An RGBA float image (premultiplied) or a uint8 RGB image encoded as an 8-bit RGB PNG."""
     arr = np.asarray(image)
     rgb = arr if (arr.dtype == np.uint8 and arr.ndim == 3 and arr.shape[2] == 3) else to_rgb8(arr, background)
     h, w, _ = rgb.shape
@@ -35,7 +35,12 @@ def save_png(image: np.ndarray, path: str | os.PathLike, background: tuple[float
         raise ValueError(f"cannot save an empty image of shape {rgb.shape}")
     raw = b"".join(b"\x00" + rgb[r].tobytes() for r in range(h))
     data = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-    data += _chunk(b"IDAT", zlib.compress(raw, 6)) + _chunk(b"IEND", b"")
+    return data + _chunk(b"IDAT", zlib.compress(raw, 6)) + _chunk(b"IEND", b"")
+
+
+def save_png(image: np.ndarray, path: str | os.PathLike, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
+    """Write an RGBA float image (premultiplied) or a uint8 RGB image as an 8-bit RGB PNG, atomically."""
+    data = png_bytes(image, background)
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:

@@ -238,9 +238,10 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     dicom = tiny_studies["good"][0]
     out = tmp_path / "patient_0"
     result = run_study(dicom, out, PipelineConfig())
-    assert result.stages == dict.fromkeys(("ingest", "segmentation", "flattening", "biopsy", "detection"), "ran")
+    assert result.stages == dict.fromkeys(("ingest", "segmentation", "flattening", "biopsy", "detection", "report"),
+                                          "ran")  # fmt: skip
     for name in ("candidates.json", "lumen_mask.nii.gz", "cleansed.nii.gz", "surface.ply", "flattened.ply",
-                 "biopsy.png", "manifest.json"):  # fmt: skip
+                 "biopsy.png", "report.html", "manifest.json"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     doc = json.loads((out / "candidates.json").read_text())
     uid = pydicom.dcmread(next(dicom.iterdir()), stop_before_pixels=True).StudyInstanceUID
@@ -267,7 +268,7 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     # A detection parameter changes: the image is rendered again (not cached) and detection reruns.
     stricter = run_study(dicom, out, config_from_dict({"score_threshold": 0.99}))
     assert stricter.stages == {"ingest": "skipped", "segmentation": "skipped", "flattening": "skipped",
-                               "biopsy": "ran", "detection": "ran"}  # fmt: skip
+                               "biopsy": "ran", "detection": "ran", "report": "ran"}  # fmt: skip
     assert all(c["score"] >= 0.99 for c in stricter.candidates)
     # A damaged cache is not trusted: its hash no longer matches the manifest.
     cache = out / ".cache" / "flattening.npz"
@@ -281,6 +282,42 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     assert last.stages["detection"] == "ran" and json.loads((out / "candidates.json").read_text())["candidates"] == [
         c for c in last.candidates
     ]
+
+
+def test_the_report_page_is_self_contained_and_lists_every_candidate(tiny_studies, tmp_path):
+    import re
+
+    out = tmp_path / "study"
+    result = run_study(tiny_studies["good"][1], out)
+    page = (out / "report.html").read_text()
+    assert "http://" not in page and "https://" not in page  # nothing to fetch: it opens offline
+    listed = re.findall(r"<tr><td>(C\d+)</td>", page)
+    assert listed == [c["id"] for c in result.candidates]
+    embedded = json.loads(re.search(r'<script id="candidates-json" type="application/json">(.*?)</script>', page, re.S)[1])
+    assert [c["id"] for c in embedded] == listed
+    views = re.findall(r'alt="endoscopic view of (C\d+)"', page)
+    assert views == listed
+    shown = [c["id"] for c in result.candidates if c["biopsy_bbox"][0] >= 0]
+    assert set(re.findall(r'class="marker" data-id="(C\d+)"', page)) == set(shown)
+
+
+def test_the_report_loads_in_a_headless_browser_and_shows_the_candidates(tiny_studies, tmp_path):
+    playwright = pytest.importorskip("playwright.sync_api", reason="Playwright is not installed")
+    out = tmp_path / "study"
+    result = run_study(tiny_studies["good"][1], out)
+    with playwright.sync_playwright() as p:
+        try:
+            browser = p.chromium.launch(executable_path=shutil.which("chromium") or None)
+        except Exception as exc:  # no browser binary on this machine
+            pytest.skip(f"no headless Chromium to drive: {exc}")
+        page = browser.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto((out / "report.html").as_uri())
+        assert page.locator("#candidates tr").count() == len(result.candidates) + 1
+        assert page.evaluate("document.getElementById('biopsy').naturalWidth") > 0
+        browser.close()
+    assert errors == []
 
 
 def result_origin(dicom: Path):
