@@ -56,6 +56,28 @@ class BiopsyImage:
     timings_s: dict = field(default_factory=dict)
 
 
+def _ray_box(volume: Volume, points_lps_mm: np.ndarray, reach_mm: float) -> tuple[slice, slice, slice]:
+    """Index slices (z, y, x) of the voxels within ``reach_mm`` (+ 2 voxels) of any finite point."""
+    p = np.asarray(points_lps_mm, dtype=np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) == 0:
+        return (slice(0, 1),) * 3
+    zyx = volume.lps_to_index(p)
+    margin = np.ceil(reach_mm / np.asarray(volume.spacing_mm, dtype=np.float64)) + 2
+    lo = np.clip(np.floor(zyx.min(axis=0) - margin), 0, None).astype(int)
+    hi = np.minimum(np.ceil(zyx.max(axis=0) + margin).astype(int) + 1, volume.shape)
+    lo = np.minimum(lo, np.array(volume.shape) - 1)
+    return tuple(slice(int(a), int(max(b, a + 1))) for a, b in zip(lo, hi, strict=True))
+
+
+def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
+    """The sub-volume ``box`` with its origin moved to its first voxel (same spacing, direction)."""
+    start = np.array([s.start for s in box], dtype=np.float64)
+    origin = volume.index_to_lps(start)
+    return Volume(np.ascontiguousarray(volume.data[box]), volume.spacing_mm, tuple(float(o) for o in origin),
+                  volume.direction)  # fmt: skip
+
+
 def wall_gradient_directions(field_volume: Volume, points_lps_mm: np.ndarray) -> np.ndarray:
     """Unit gradient of a field (tissue fraction or cleansed CT) at points: the direction into the wall.
 
@@ -156,7 +178,11 @@ def biopsy_image(
     timings["directions"] = time.perf_counter() - clock
     clock = time.perf_counter()
     if renderer is None:
-        renderer = BiopsyRenderer(volume, lumen)
+        # Upload only the part of the volume the rays can reach: their start points plus the
+        # deepest a ray goes (and the trilinear neighbour), usually well under the whole CT.
+        reach_mm = settings.step_mm * settings.max_steps + abs(start_offset_mm)
+        box = _ray_box(volume, points, reach_mm)
+        renderer = BiopsyRenderer(_cropped(volume, box), None if lumen is None else np.asarray(lumen)[box])
     origins = points - start_offset_mm * directions if start_offset_mm else points
     result = renderer.render(origins, directions, tf, settings)
     timings["render"] = time.perf_counter() - clock

@@ -21,8 +21,10 @@ Each candidate carries the features the detector's classifier works on
 (all measured around it, within 5 mm or the cap's radius):
 ``cap_fraction``, ``ridge_fraction``, ``mean_shape_index``,
 ``mean_curvedness_per_mm``, the CT statistics 1.5-3.5 mm beneath the surface
-(``ct_mean_hu``, ``ct_median_hu``, ``ct_std_hu``, ``ct_gas_fraction``: stool
-is darker than tissue and mottled with gas),
+(``ct_mean_hu``, ``ct_median_hu``, ``ct_std_hu``, ``ct_gas_fraction``,
+``ct_peak_hu`` (the median over the cap of the highest HU along its normal),
+``ct_median_by_depth_hu`` (at 1.5, 2.5 and 3.5 mm): stool is darker than
+tissue and mottled with gas),
 ``log_area_scale`` (how much the flattening shrank the wall there against
 the study's median: polyps stick out), ``closeness`` (the mean cluster
 closeness of the biopsy pixels there, 0 for area-scale candidates),
@@ -225,6 +227,8 @@ def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume)
                     "ct_median_hu": float(np.median(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
                     "ct_gas_fraction": float(np.mean(ct[np.isfinite(ct)] < GAS_HU)) if np.isfinite(ct).any() else float("nan"),
                     "ct_peak_hu": float(np.median(peak)) if peak.size else float("nan"),
+                    "ct_median_by_depth_hu": [float(np.median(c[np.isfinite(c)])) if np.isfinite(c).any() else float("nan")
+                                              for c in depth_ct.T],  # fmt: skip
                     "ct_std_hu": float(np.std(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
                     "log_area_scale": _nan_mean(log_scale[near]),
                     "closeness": near_closeness,

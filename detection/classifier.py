@@ -43,6 +43,9 @@ CANDIDATE_FEATURES = (
     "ct_peak_hu",
     "raised_x_ct_darkness",
     "raised_x_ct_gas",
+    "ct_shallow_median_hu",
+    "ct_shallow_darkness",
+    "raised_x_ct_shallow_darkness",
 )
 
 
@@ -56,6 +59,8 @@ def candidate_feature_matrix(candidates) -> np.ndarray:
         raised = cap + max(0.0, f.get("log_area_scale", 0.0))
         # How far the tissue beneath falls short of soft tissue (polyps are 20-60 HU; stool is darker).
         darkness = max(0.0, SOFT_TISSUE_HU - f.get("ct_peak_hu", SOFT_TISSUE_HU)) / 100.0
+        shallow = (f.get("ct_median_by_depth_hu") or [np.nan])[0]
+        shallow_dark = max(0.0, SOFT_TISSUE_HU - shallow) / 100.0 if np.isfinite(shallow) else 0.0
         rows.append(
             [
                 np.log(max(c.diameter_mm, 1e-3)),
@@ -74,6 +79,10 @@ def candidate_feature_matrix(candidates) -> np.ndarray:
                 # Texture matters where the shape says polyp: a ball of stool is dark and has gas in it.
                 raised * darkness,
                 raised * f.get("ct_gas_fraction", np.nan),
+                # The same at the shallowest depth (1.5 mm), where most of a small ball's interior is.
+                shallow / 100.0,
+                shallow_dark,
+                raised * shallow_dark,
             ]
         )
     return np.asarray(rows, dtype=np.float64).reshape(-1, len(CANDIDATE_FEATURES))

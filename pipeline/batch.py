@@ -6,7 +6,8 @@ memory limit per worker) unless a ``scheduler`` address is given. Each
 study runs :func:`~latticecad.pipeline.run_study` into ``out_root/<name>``
 (the input folder's name, sanitised), with its log in ``<name>/log.txt``,
 and records its outcome in the cohort database
-(:mod:`~latticecad.pipeline.results_db`). A study that fails (unreadable
+(:mod:`~latticecad.pipeline.results_db`); ``out_root/index.html``
+summarises the cohort (:mod:`~.cohort`). A study that fails (unreadable
 DICOM, no colon, a stage that does not converge) is recorded with its stage
 and reason and the batch goes on; a worker that dies mid-study (killed, out
 of memory) makes Dask run the study again elsewhere, and the study's
@@ -261,4 +262,7 @@ def run_batch(
             if cluster is not None:
                 cluster.close()
     ordered = tuple(outcomes[n] for n in names)
+    from .cohort import write_cohort_summary
+
+    write_cohort_summary(out_root, ordered)
     return BatchSummary(ordered, out_root, database, time.perf_counter() - start)

@@ -160,6 +160,15 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
         transfer_function_preset("colon-biopsy"), lumen=lumen,
     )  # fmt: skip
     assert np.percentile(np.abs(ref.image - image.rgba[strip]), 99) < 2e-3
+    # Only the reachable part of the volume is uploaded; the whole volume gives the same image.
+    from latticecad.rendering import BiopsyRenderer
+
+    whole = biopsy_image(
+        flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
+        direction=direction, cameras=cams, centreline=line, renderer=BiopsyRenderer(seg.cleansing.volume, lumen),
+    )  # fmt: skip
+    # (float32 index arithmetic differs by the crop offset: rounding apart, nothing more)
+    np.testing.assert_allclose(whole.rgba, image.rgba, rtol=0, atol=1e-4)
 
 
 def test_biopsy_image_options_are_checked(phantom_flat):

@@ -203,24 +203,24 @@ def test_ply_meshes_with_texture_coordinates(tmp_path):
 # --------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_studies(tmp_path_factory):
-    """Three tiny phantom DICOM folders, plus a truncated and a gapped copy."""
+    """Three tiny phantom study folders (dicom/ and truth.json), plus a truncated and a gapped copy."""
     from latticecad.pipeline.dicom_io import write_dicom_series
-    from latticecad.synthetic_phantoms import make_phantom
+    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
 
     root = tmp_path_factory.mktemp("studies")
     folders = []
     for seed in (0, 1, 2):
         phantom = make_phantom(seed=seed, preset="tiny")
         folder = root / f"patient {seed}"  # a space: the output name is sanitised
-        write_dicom_series(phantom.volume, folder, series_description=f"tiny {seed}")
+        write_phantom_study(phantom, folder, write_dicom_series)
         folders.append(folder)
     truncated = root / "truncated"
     shutil.copytree(folders[0], truncated)
-    victim = sorted(truncated.iterdir())[40]
+    victim = sorted((truncated / "dicom").iterdir())[40]
     victim.write_bytes(victim.read_bytes()[:2000])
     gapped = root / "gapped"
     shutil.copytree(folders[1], gapped)
-    sorted(gapped.iterdir())[60].unlink()
+    sorted((gapped / "dicom").iterdir())[60].unlink()
     return {"good": folders, "truncated": truncated, "gapped": gapped, "root": root}
 
 
@@ -244,7 +244,7 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
                  "biopsy.png", "report.html", "manifest.json"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     doc = json.loads((out / "candidates.json").read_text())
-    uid = pydicom.dcmread(next(dicom.iterdir()), stop_before_pixels=True).StudyInstanceUID
+    uid = pydicom.dcmread(next((dicom / "dicom").iterdir()), stop_before_pixels=True).StudyInstanceUID
     assert doc["study"] == "patient_0" and doc["study_instance_uid"] == uid
     for c in doc["candidates"]:
         assert set(c) >= {"id", "position_lps_mm", "diameter_mm", "score"} and len(c["position_lps_mm"]) == 3
@@ -375,6 +375,11 @@ def test_a_batch_on_two_local_workers_records_results_and_failures(tiny_studies,
         assert sorted(c for s, c in candidates if s == name) == sorted(c["id"] for c in doc["candidates"])
         assert (tmp_path / "out" / name / "log.txt").read_text().count("detection") >= 1
     assert ("patient_0", "detection", "ran") in stages and ("truncated", "ingest", "failed") in stages
+    # The cohort page: every study, the failures with their reasons, and (phantoms have truth) the FROC.
+    index = (tmp_path / "out" / "index.html").read_text()
+    assert "2 of 4 studies succeeded" in index and 'href="patient_0/report.html"' in index
+    assert "may be truncated or corrupt" in index and "missing slices" in index
+    assert "Against the ground truth" in index and 'id="froc"' in index
     # Logs never carry patient identity (the writer puts none in, but the folder's name and UIDs are all we log).
     log_text = (tmp_path / "out" / "patient_0" / "log.txt").read_text()
     assert "PatientName" not in log_text and "PatientID" not in log_text

@@ -1,0 +1,83 @@
+"""The cohort summary page (``OUT/index.html``): every study's outcome, and detection figures when truth is known.
+
+For each study: its status (with the failed stage and reason), its
+candidates and a link to its report. When every succeeded study's input
+folder (or the folder above it) holds a phantom's ``truth.json``, the page
+adds per-polyp sensitivity by size, false positives per study and the FROC
+curve (the candidates' scores as the threshold), computed by
+:func:`latticecad.detection.evaluate_detections`.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+from pathlib import Path
+from types import SimpleNamespace
+
+from latticecad.detection import Candidate, evaluate_detections, froc_image
+from latticecad.rendering import png_bytes
+
+from .artefacts import write_text_atomically
+
+__all__ = ["find_truth", "write_cohort_summary"]
+
+
+def find_truth(input_dir: str | os.PathLike) -> list | None:
+    """The polyps of a phantom's ``truth.json`` in ``input_dir`` or its parent, or None."""
+    for folder in (Path(input_dir), Path(input_dir).parent):
+        path = folder / "truth.json"
+        if path.is_file():
+            try:
+                doc = json.loads(path.read_text())
+                return [SimpleNamespace(id=p["id"], diameter_mm=float(p["diameter_mm"]),
+                                        centre_lps_mm=tuple(p["centre_lps_mm"])) for p in doc["polyps"]]  # fmt: skip
+            except (OSError, ValueError, KeyError, TypeError):
+                return None
+    return None
+
+
+def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
+    """Write ``out_root/index.html`` from the batch's outcomes (see the module docstring)."""
+    out_root = Path(out_root)
+    rows, evaluated, truth_everywhere = [], [], True
+    for o in outcomes:
+        name = html.escape(o.study)
+        if o.status == "ok":
+            doc = json.loads((out_root / o.study / "candidates.json").read_text())
+            cands = doc["candidates"]
+            best = max((c["score"] for c in cands), default=None)
+            rows.append(f'<tr><td><a href="{name}/report.html">{name}</a></td><td>ok</td><td>{len(cands)}</td>'
+                        f"<td>{'' if best is None else f'{best:.3f}'}</td><td>{o.seconds:.1f}</td><td></td></tr>")  # fmt: skip
+            polyps = find_truth(o.input_dir)
+            if polyps is None:
+                truth_everywhere = False
+            else:
+                found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"],
+                                   tuple(c.get("biopsy_bbox", (-1, -1, -1, -1))), {}) for c in cands]  # fmt: skip
+                evaluated.append((o.study, found, polyps))
+        else:
+            rows.append(f"<tr><td>{name}</td><td>failed</td><td></td><td></td><td>{o.seconds:.1f}</td>"
+                        f"<td>{html.escape(str(o.stage))}: {html.escape(str(o.reason))}</td></tr>")  # fmt: skip
+    figures = ""
+    if evaluated and truth_everywhere:
+        ev = evaluate_detections(evaluated)
+        sens = ", ".join(f"{k}: {v['found']}/{v['polyps']}" for k, v in ev.sensitivity.items())
+        froc = base64.b64encode(png_bytes(froc_image(ev))).decode("ascii")
+        figures = (f"<h2>Against the ground truth</h2><p>Per-polyp sensitivity {html.escape(sens)}; "
+                   f"{ev.fp_per_study:.2f} false positives per study ({ev.studies} studies).</p>"
+                   f'<img id="froc" alt="FROC curve" src="data:image/png;base64,{froc}">'
+                   f'<script id="evaluation-json" type="application/json">{json.dumps(ev.to_dict())}</script>')  # fmt: skip
+    ok = sum(o.status == "ok" for o in outcomes)
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>latticecad cohort</title>
+<style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} td, th {{ border: 1px solid #ccc;
+padding: 3px 8px; }} table {{ border-collapse: collapse; }}</style></head><body>
+<h1>Cohort: {ok} of {len(outcomes)} studies succeeded</h1>
+<table id="studies"><tr><th>study</th><th>status</th><th>candidates</th><th>best score</th><th>seconds</th>
+<th>failure</th></tr>{"".join(rows)}</table>{figures}
+<p>Results database: results.sqlite (tables studies, stages, candidates).</p></body></html>
+"""
+    return write_text_atomically(out_root / "index.html", page)
