@@ -120,7 +120,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
 # demo
 # --------------------------------------------------------------------------
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from latticecad.detection import Candidate, match_candidates
+    from latticecad.pipeline.config import preset_config
     from latticecad.pipeline.dicom_io import load_dicom_study, write_dicom_series
+    from latticecad.pipeline.run import run_study
     from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
 
     if args.out is None:
@@ -132,18 +135,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     phantom = make_phantom(args.seed, args.preset)
     write_phantom_study(phantom, out, write_dicom_series, overwrite=args.force)
     t_gen = time.perf_counter() - start
-    start = time.perf_counter()
     study = load_dicom_study(out / "dicom")
-    t_read = time.perf_counter() - start
     v = study.volume
     truth = phantom.truth
     same = bool((v.data == phantom.volume.data).all()) and v.spacing_mm == phantom.volume.spacing_mm
     print(f"latticecad {_version()} demo: built-in phantom (preset {args.preset}, seed {args.seed})")
-    print(f"study folder: {out}")
-    print(f"generated and written as DICOM in {t_gen:.1f} s; read back in {t_read:.1f} s")
-    print(f"series: {study.series.series_uid} ({study.series.n_files} slices, {study.series.description})")
-    print(f"volume (z, y, x): {v.shape}, spacing {v.spacing_mm} mm, origin LPS {v.origin_lps_mm} mm")
-    print(f"HU range {int(v.data.min())} .. {int(v.data.max())}; identical to the generated volume: {same}")
+    print(f"study folder: {out} (DICOM series in dicom/, ground truth in truth.json), made in {t_gen:.1f} s")
+    print(f"volume (z, y, x): {v.shape}, spacing {v.spacing_mm} mm; read back identical to the generated volume: {same}")
     print(f"truth: colon {truth.colon_length_mm:.0f} mm, {len(truth.fluid_pools)} fluid pools, "
           f"{len(truth.mimics)} stool mimics, {len(truth.polyps)} polyps:")
     for p in truth.polyps:
@@ -151,76 +149,25 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         x, y, z = p.centre_lps_mm
         print(f"  polyp {p.id}: {p.type:<12} {p.diameter_mm:5.1f} mm, {where}{p.segment} colon, "
               f"centre LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm")
-    from latticecad.rendering import RenderSettings, ShadingModel, orbit_camera, render, save_png
-    from latticecad.rendering import transfer_function_preset
-
-    camera = orbit_camera(v, azimuth_deg=30, elevation_deg=20, size=(512, 512))
-    result = render(v, transfer_function_preset("ct-bone"), camera, RenderSettings(shading=ShadingModel()))
-    overview = save_png(result.image, out / "overview.png")
-    print(f"overview rendering (ct-bone, shaded, 512x512 on {result.stats['device']}): {overview}")
-    print(f"render: {result.render_seconds:.3f} s")
-
-    from latticecad.segmentation import mesh_topology, segment_colon
-
-    seg = segment_colon(v)
-    stool = truth.masks.mimic_labels > 0
-    ours, true_lumen = seg.cleansing.lumen & ~stool, truth.masks.lumen & ~stool
-    dice = 2 * (ours & true_lumen).sum() / max(ours.sum() + true_lumen.sum(), 1)
-    print(f"segmentation ({sum(seg.seconds.values()):.1f} s): {len(seg.lumen.segments)} lumen segment(s), "
-          f"lumen Dice {dice:.4f} against the truth, {seg.cleansing.tagged_removed_ml:.1f} ml of tagged fluid cleansed "
-          f"(tagging {seg.lumen.model.tagged_hu or 0:.0f} HU estimated)")
-    from latticecad.flattening import FlatteningError, extract_centreline, flatten_colon, register_cameras
-
-    for surface in seg.surfaces:
-        topo = mesh_topology(surface.vertices_lps_mm, surface.faces)
-        print(f"  wall of segment {surface.label}: {len(surface.faces)} faces, genus {topo['genus']}, "
-              f"{topo['boundary_loops']} boundary loops (a cylinder)")
-        start = time.perf_counter()
-        try:
-            flat = flatten_colon(surface)
-        except FlatteningError as exc:
-            print(f"  segment {surface.label}: not flattened ({exc})")
-            continue
-        line = extract_centreline(v, seg.labels, surface.label)
-        cameras = register_cameras(flat, line, volume=v, lumen=seg.labels == surface.label)
-        c, d = flat.checks, flat.distortion.summary()
-        print(f"  flattened in {time.perf_counter() - start:.1f} s (with the centre line and cameras): "
-              f"{flat.height_mm:.0f} x {flat.width_mm:.0f} mm rectangle, Ricci flow {flat.flow.iterations} Newton steps "
-              f"to {c.max_angle_error_rad:.0e} rad; width/height {c.modulus:.5f} (harmonic check "
-              f"{c.modulus_harmonic:.5f}); mean angle error {d['mean_angle_error_deg']:.2f} deg; "
-              f"{line.length_mm:.0f} mm centre line, every vertex seen by its camera: {bool(cameras.visible.all())}")
-        from latticecad.detection import biopsy_image
-        from latticecad.rendering import BiopsySettings
-
-        lumen = seg.labels == surface.label
-        views = {
-            # Translucent, along the wall's gradient: density beneath the surface in colour.
-            "biopsy": dict(transfer_function="colon-biopsy"),
-            # Opaque and shaded, from each pixel's camera: the wall's shape, as in an endoscope.
-            "endoscopic": dict(transfer_function="colon-endoscopic", direction="camera", cameras=cameras,
-                               centreline=line, start_offset_mm=3.0, settings=BiopsySettings(shading=ShadingModel())),
-        }
-        images = {}
-        for name, view in views.items():
-            image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5, **view)
-            images[name] = image
-            path = save_png(image.rgba, out / f"{name}_segment{surface.label}.png")
-            rows, cols = image.raster.shape
-            print(f"  {name} image {cols} x {rows} px (0.5 mm, rectal end on the left) in "
-                  f"{sum(image.timings_s.values()):.2f} s: {path}")
-        from latticecad.detection import detect_polyps, load_default_detector, match_candidates
-
-        start = time.perf_counter()
-        found = detect_polyps(images["biopsy"], load_default_detector(), seg.cleansing.volume, flat)
-        matches = match_candidates(found, truth.polyps)
-        print(f"  detection (shipped detector) in {time.perf_counter() - start:.2f} s: {len(found)} candidate(s)")
-        for c, m in zip(found, matches, strict=True):
-            x, y, z = c.position_lps_mm
-            print(f"    {c.id}: {c.diameter_mm:.1f} mm, score {c.score:.2f}, LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm: "
-                  + (f"polyp {m}" if m is not None else "no polyp (a false positive)"))
-    for label, message in seg.surface_errors:
-        print(f"  segment {label}: no wall surface ({message})")
-    print("Detection is trained for the standard preset; the batch pipeline (latticecad run) is not built yet.")
+    results = out / "results"
+    print(f"running the pipeline (preset {args.pipeline_preset}) into {results}:")
+    result = run_study(out / "dicom", results, preset_config(args.pipeline_preset))
+    manifest = json.loads((results / "manifest.json").read_text())
+    for stage, info in manifest["stages"].items():
+        extra = {k: info[k] for k in ("segments", "tagged_removed_ml", "height_mm", "width_mm", "max_angle_error_rad",
+                                      "image_px", "candidates", "views") if k in info}  # fmt: skip
+        facts = ", ".join(f"{k} {v}" for k, v in extra.items())
+        print(f"  {stage:<13} {result.stages[stage]:<7} {info['seconds']:6.2f} s  peak {info['peak_rss_mb']:.0f} MB"
+              + (f"  ({facts})" if facts else ""))
+    found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"], tuple(c["biopsy_bbox"]), {})
+             for c in result.candidates]  # fmt: skip
+    print(f"{len(found)} candidate(s) (shipped detector; it is trained for the standard phantom preset):")
+    for c, m in zip(found, match_candidates(found, truth.polyps), strict=True):
+        x, y, z = c.position_lps_mm
+        print(f"  {c.id}: {c.diameter_mm:.1f} mm, score {c.score:.2f}, LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm: "
+              + (f"polyp {m}" if m is not None else "no polyp (a false positive)"))
+    print(f"outputs: {', '.join(sorted(p.name for p in results.iterdir() if p.is_file() and not p.name.startswith('.')))}")
+    print(f"report: {results / 'report.html'}")
     return 0 if same else 1
 
 
@@ -305,7 +252,35 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0 if not summary.failed else 1
 
 
+def _render_candidate(args: argparse.Namespace) -> int:
+    """The endoscopic view of one candidate of a finished study (its output folder)."""
+    from latticecad.pipeline.report import endoscopic_views
+    from latticecad.pipeline.volume_io import read_nifti
+    from latticecad.rendering import save_png
+
+    folder = Path(args.volume)
+    try:
+        doc = json.loads((folder / "candidates.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{folder}: not a finished study folder of 'latticecad run' (candidates.json: {exc})") from exc
+    chosen = [c for c in doc.get("candidates", []) if c.get("id") == args.candidate]
+    if not chosen:
+        ids = [c.get("id") for c in doc.get("candidates", [])]
+        raise ValueError(f"{folder / 'candidates.json'}: no candidate {args.candidate!r}; it has {ids or 'none'}")
+    volume = read_nifti(folder / "cleansed.nii.gz")
+    width, height = args.size
+    (view,) = endoscopic_views(volume, chosen, size=max(width, height))
+    out = save_png(view, args.out)
+    c = chosen[0]
+    print(f"candidate {c['id']} of {doc.get('study')}: {c['diameter_mm']:.1f} mm, score {c['score']:.3f}, "
+          f"LPS {tuple(round(x, 1) for x in c['position_lps_mm'])} mm")
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
+    if args.candidate is not None:
+        return _render_candidate(args)
     from latticecad.pipeline.volume_io import load_volume
     from latticecad.rendering import (
         RenderSettings,
@@ -368,10 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_info)
 
-    p = sub.add_parser("demo", help="run the main job on a built-in phantom study")
+    p = sub.add_parser("demo", help="run the whole pipeline on a built-in phantom study and write its report")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--out", default=None, help="study folder (default: a new temporary folder)")
+    p.add_argument("--pipeline-preset", choices=("fast", "balanced", "accurate"), default="balanced",
+                   help="the pipeline's speed/accuracy preset")
     p.add_argument("--force", action="store_true", help="replace an existing study folder")
     p.set_defaults(func=_cmd_demo)
 
@@ -405,7 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
     from latticecad.rendering import TRANSFER_FUNCTION_PRESETS
 
     p = sub.add_parser("render", help="ray cast a DICOM folder, NIfTI or MetaImage volume to a PNG image")
-    p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header")
+    p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header (with --candidate: a study's "
+                                  "output folder from 'latticecad run')")  # fmt: skip
+    p.add_argument("--candidate", default=None, metavar="ID", help="endoscopic view of this candidate (e.g. C1)")
     p.add_argument("--preset", choices=sorted(TRANSFER_FUNCTION_PRESETS), default="ct-bone", help="transfer function")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--size", type=int, nargs=2, default=(512, 512), metavar=("W", "H"))

@@ -3,8 +3,9 @@
 It shows the flattened biopsy image (drag to pan, wheel to zoom, double-click to
 reset) with a marker for each candidate the image shows, a table of all
 candidates, and for each an endoscopic view rendered at its position: the eye
-12 mm from the candidate into the lumen, looking at it along the wall normal,
-with the shaded opaque ``colon-endoscopic`` transfer function.
+20 mm from the candidate into the lumen, 30 degrees off the wall's normal so
+that the headlight shows its outline, with the shaded opaque
+``colon-endoscopic`` transfer function.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from .artefacts import write_text_atomically
 
 __all__ = ["endoscopic_views", "write_study_report"]
 
-EYE_DISTANCE_MM = 12.0
+EYE_DISTANCE_MM = 20.0
+OBLIQUE_DEG = 30.0  # off the normal, so that a headlight shows the candidate's outline
 
 
 def _png_base64(rgba: np.ndarray) -> str:
@@ -42,10 +44,11 @@ def endoscopic_views(volume: Volume, candidates: list[dict], size: int = 192) ->
     """For each candidate (``position_lps_mm``), an endoscopic RGBA view looking at it from the lumen."""
     if not candidates:
         return []
-    from latticecad.detection import wall_gradient_directions
+    from latticecad.detection import wall_shape
 
     positions = np.array([c["position_lps_mm"] for c in candidates], dtype=np.float64)
-    normals = wall_gradient_directions(volume, positions)  # into the tissue
+    # The wall's normal at the scale of a polyp (the CT smoothed over 2 mm), into the tissue.
+    normals = wall_shape(volume, positions, sigma_mm=2.0).normal_lps
     caster = OpenCLRayCaster(volume)
     tf = transfer_function_preset("colon-endoscopic")
     settings = RenderSettings(step_voxels=0.5, shading=ShadingModel())
@@ -53,11 +56,14 @@ def endoscopic_views(volume: Volume, candidates: list[dict], size: int = 192) ->
     for p, n in zip(positions, normals, strict=True):
         if not np.all(np.isfinite(n)):
             n = np.array([0.0, 1.0, 0.0])  # flat CT here: look from anterior
-        eye = p - EYE_DISTANCE_MM * n
-        up = np.cross(n, [1.0, 0.0, 0.0])
-        if np.linalg.norm(up) < 1e-3:
-            up = np.cross(n, [0.0, 1.0, 0.0])
-        camera = Camera(tuple(eye), tuple(p), tuple(up), size, size, "perspective", 70.0)
+        side = np.cross(n, [1.0, 0.0, 0.0])
+        if np.linalg.norm(side) < 1e-3:
+            side = np.cross(n, [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        a = np.deg2rad(OBLIQUE_DEG)
+        eye = p - EYE_DISTANCE_MM * (np.cos(a) * n + np.sin(a) * side)
+        up = -n
+        camera = Camera(tuple(eye), tuple(p), tuple(up), size, size, "perspective", 90.0)
         views.append(caster.render(tf, camera, settings).image)
     return views
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,20 +43,29 @@ def test_phantom_command_writes_a_study(tmp_path, capsys):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
-def test_demo_round_trips_the_builtin_study(tmp_path, capsys):
+def test_demo_runs_the_whole_pipeline_and_says_where_the_report_is(tmp_path, capsys):
     assert main(["demo", "--preset", "tiny", "--out", str(tmp_path / "d")]) == 0
     out = capsys.readouterr().out
     assert "identical to the generated volume: True" in out
     assert "polyp 1:" in out
-    assert re.search(r"^render: \d+\.\d{3} s", out, re.MULTILINE)
-    assert _read_png(tmp_path / "d" / "overview.png").shape == (512, 512, 3)
-    assert re.search(r"lumen Dice 0\.9\d+", out) and "genus 0, 2 boundary loops" in out
-    flattened = re.search(r"flattened in .* (\d+) x (\d+) mm rectangle.*every vertex seen by its camera: True", out)
-    assert flattened and int(flattened[1]) > 4 * int(flattened[2])  # the long side runs along the colon
-    biopsy = _read_png(tmp_path / "d" / "biopsy_segment1.png")
+    for stage in ("ingest", "segmentation", "flattening", "biopsy", "detection", "report"):
+        assert re.search(rf"^  {stage} +ran +\d+\.\d+ s", out, re.MULTILINE), stage
+    report = re.search(r"^report: (.*)$", out, re.MULTILINE)
+    assert report and Path(report[1]) == tmp_path / "d" / "results" / "report.html" and Path(report[1]).exists()
+    biopsy = _read_png(tmp_path / "d" / "results" / "biopsy.png")
     assert biopsy.shape[1] > 4 * biopsy.shape[0] and biopsy.std() > 5  # along the colon, not blank
-    assert (tmp_path / "d" / "endoscopic_segment1.png").exists()
-    assert re.search(r"detection \(shipped detector\) in \d+\.\d+ s: \d+ candidate", out)
+    for name in ("candidates.json", "lumen_mask.nii.gz", "cleansed.nii.gz", "surface.ply", "flattened.ply"):
+        assert (tmp_path / "d" / "results" / name).exists()
+    assert re.search(r"^\d+ candidate\(s\)", out, re.MULTILINE)
+    # The endoscopic view of a candidate of the finished run.
+    results = tmp_path / "d" / "results"
+    first = json.loads((results / "candidates.json").read_text())["candidates"][0]["id"]
+    assert main(["render", str(results), "--candidate", first, "--size", "96", "96", "--out", str(tmp_path / "c.png")]) == 0
+    view = _read_png(tmp_path / "c.png")
+    assert view.shape == (96, 96, 3) and view.std() > 3  # the wall, shaded: not a flat colour
+    capsys.readouterr()
+    assert main(["render", str(results), "--candidate", "C999", "--out", str(tmp_path / "x.png")]) == 1
+    assert "no candidate 'C999'; it has ['C1'" in capsys.readouterr().err and not (tmp_path / "x.png").exists()
 
 
 def test_version_and_help(capsys):
