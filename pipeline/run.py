@@ -11,6 +11,8 @@ The study's output folder holds what a user opens elsewhere and what a rerun tru
 ``biopsy.png``         the electronic biopsy image
 ``report.html``        a self-contained page: the biopsy image (pan, zoom) with the
                        candidates marked, their table and an endoscopic view of each
+``candidates_sr.dcm``  the candidates as a DICOM SR (TID 1500) on the source series
+                       (with the optional highdicom: ``pip install "latticecad[sr]"``)
 ``manifest.json``      software version, configuration, and per stage its key,
                        parameters, input hashes, seconds, peak memory, device
                        and artefact hashes
@@ -315,10 +317,28 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
 def _run_report(run: _StudyRun, seg: stages.Segmented, image: BiopsyImage):
     from .report import endoscopic_views, write_study_report
 
+    from .dicom_sr import SRUnavailableError, write_candidates_sr
+
     doc = json.loads((run.out / "candidates.json").read_text())
     views = endoscopic_views(seg.cleansed, doc["candidates"])
     write_study_report(run.out / "report.html", run.out.name, doc, image.rgba, views, run.version)
-    return None, ["report.html"], {"views": len(views)}
+    artefacts = ["report.html"]
+    try:
+        write_candidates_sr(doc["candidates"], _series_files(run), run.out / "candidates_sr.dcm", run.version)
+        artefacts.append("candidates_sr.dcm")
+    except SRUnavailableError as exc:
+        log.info("%s: no DICOM SR (%s)", run.out.name, exc)
+    return None, artefacts, {"views": len(views)}
+
+
+def _series_files(run: _StudyRun) -> list[Path]:
+    """The source series' files (the series the ingest stage read), for the SR's evidence."""
+    uid = (run.stages.get("ingest") or run.old.get("stages", {}).get("ingest", {})).get("series_instance_uid")
+    scan = scan_dicom_folder(run.dicom_dir)
+    for series in scan.series:
+        if series.series_uid == uid:
+            return list(series.files)
+    raise LatticeCADError(f"{run.dicom_dir}: series {uid} is no longer there")
 
 
 _RUN = {"ingest": _run_ingest, "segmentation": _run_segmentation, "flattening": _run_flattening,

@@ -320,6 +320,29 @@ def test_the_report_loads_in_a_headless_browser_and_shows_the_candidates(tiny_st
     assert errors == []
 
 
+def test_candidates_export_as_a_dicom_sr_on_the_source_series(tiny_studies, tmp_path):
+    pytest.importorskip("highdicom", reason="highdicom (the [sr] extra) is not installed")
+    import highdicom as hd
+    import pydicom
+
+    out = tmp_path / "study"
+    result = run_study(tiny_studies["good"][2], out)
+    sr = hd.sr.srread(out / "candidates_sr.dcm")
+    source = pydicom.dcmread(next((tiny_studies["good"][2] / "dicom").iterdir()), stop_before_pixels=True)
+    assert sr.SOPClassUID == "1.2.840.10008.5.1.4.1.1.88.34"  # Comprehensive 3D SR
+    assert sr.StudyInstanceUID == source.StudyInstanceUID and sr.PatientID == source.PatientID
+    groups = sr.content.get_planar_roi_measurement_groups()
+    assert [str(g.tracking_identifier) for g in groups] == [c["id"] for c in result.candidates]
+    for g, c in zip(groups, result.candidates, strict=True):
+        np.testing.assert_allclose(g.roi.value[0], c["position_lps_mm"], atol=1e-3)
+        assert g.roi.frame_of_reference_uid == source.FrameOfReferenceUID
+        (diameter,) = [m for m in g.get_measurements() if m.name.meaning == "Diameter"]
+        assert diameter.value == pytest.approx(c["diameter_mm"], abs=1e-6) and diameter.unit.value == "mm"
+    referenced = {r.ReferencedSOPInstanceUID for s in sr.CurrentRequestedProcedureEvidenceSequence
+                  for ser in s.ReferencedSeriesSequence for r in ser.ReferencedSOPSequence}  # fmt: skip
+    assert source.SOPInstanceUID in referenced and len(referenced) == len(list((tiny_studies["good"][2] / "dicom").iterdir()))
+
+
 def result_origin(dicom: Path):
     from latticecad.pipeline import read_dicom_series
 
