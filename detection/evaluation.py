@@ -92,17 +92,21 @@ def evaluate_detections(results, threshold: float = 0.0) -> Evaluation:
     return Evaluation(sensitivity, n_fp / n, froc, per_polyp, len(results), float(threshold))
 
 
-def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360)) -> np.ndarray:
+def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360), fp_max: float | None = 5.0) -> np.ndarray:
     """The FROC curve drawn as an RGB image (uint8): sensitivity (0-1) up, FP per study right.
 
-    Axes with ticks every 1 FP and 0.1 sensitivity; the curve as a step line,
-    the operating threshold's point as a larger blue square. Drawn here so that
-    writing it needs no plotting library.
+    Axes with ticks every 1 FP and 0.1 sensitivity, labelled; the curve as a
+    step line up to ``fp_max`` false positives per study (None: all of it), the
+    operating threshold's point as a larger blue square. Drawn with OpenCV's
+    primitives, so that writing it needs no plotting library.
     """
+    import cv2
+
     width, height = size
     img = np.full((height, width, 3), 255, np.uint8)
-    left, bottom, right, top = 40, height - 30, width - 15, 15
-    fp_max = max(1.0, np.ceil(max((p["fp_per_study"] for p in evaluation.froc), default=1.0)))
+    left, bottom, right, top = 46, height - 40, width - 15, 28
+    largest = max(1.0, np.ceil(max((p["fp_per_study"] for p in evaluation.froc), default=1.0)))
+    fp_max = largest if fp_max is None else float(max(1.0, min(np.ceil(fp_max), largest)))
 
     def xy(fp, sens):
         return left + (right - left) * fp / fp_max, bottom - (bottom - top) * sens
@@ -116,8 +120,19 @@ def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360)) -> np
         img[int(round(y)), left:right] = grey
     img[top:bottom + 1, left] = black
     img[bottom, left:right + 1] = black
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.38
+    step = max(1, int(fp_max) // 10)
+    for k in range(0, int(fp_max) + 1, step):
+        x, _ = xy(k, 0)
+        cv2.putText(img, str(k), (int(round(x)) - 4, bottom + 14), font, scale, black, 1, cv2.LINE_AA)
+    for k in (0, 5, 10):
+        _, y = xy(0, k / 10)
+        cv2.putText(img, f"{k / 10:.1f}", (8, int(round(y)) + 4), font, scale, black, 1, cv2.LINE_AA)
+    cv2.putText(img, "false positives per study", (left + (right - left) // 2 - 80, height - 8), font, 0.42, black, 1,
+                cv2.LINE_AA)  # fmt: skip
+    cv2.putText(img, "sensitivity, polyps >= 6 mm", (8, 16), font, 0.42, black, 1, cv2.LINE_AA)
     # Operating points from high to low threshold: sensitivity and FPs both grow.
-    points = sorted(((p["fp_per_study"], p["sensitivity_6mm_plus"]) for p in evaluation.froc))
+    points = sorted((p["fp_per_study"], p["sensitivity_6mm_plus"]) for p in evaluation.froc if p["fp_per_study"] <= fp_max)
     path = [(0.0, 0.0)] + points
     for (f0, s0), (f1, s1) in zip(path[:-1], path[1:], strict=True):
         segs = [((f0, s0), (f1, s0)), ((f1, s0), (f1, s1))]  # step: FP first, then sensitivity
