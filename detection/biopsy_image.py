@@ -16,7 +16,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 from latticecad.rendering import (
     BiopsyRenderer,
@@ -81,27 +80,34 @@ def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
 def wall_gradient_directions(field_volume: Volume, points_lps_mm: np.ndarray) -> np.ndarray:
     """Unit gradient of a field (tissue fraction or cleansed CT) at points: the direction into the wall.
 
-    Central differences of the trilinear field half a voxel either side, mapped
-    to LPS with the inverse transpose of the grid's index-to-LPS matrix. NaN
-    where the points are NaN or the field is flat.
+    The exact gradient of the field's trilinear interpolant at each point (from
+    the 8 voxels around it), mapped to LPS with the inverse transpose of the
+    grid's index-to-LPS matrix. NaN where the points are NaN or outside the
+    grid, or the field is flat there.
     """
     p = np.asarray(points_lps_mm, dtype=np.float64)
     shape = p.shape[:-1]
     p = p.reshape(-1, 3)
     _, a_inv, origin = index_frame(field_volume)
     xyz = (p - origin) @ a_inv.T
-    ok = np.all(np.isfinite(xyz), axis=1)
-    zyx = xyz[ok][:, ::-1].T
-    data = np.asarray(field_volume.data, dtype=np.float32)
-    grad_idx = np.zeros((int(ok.sum()), 3))
-    for axis_xyz in range(3):
-        axis_zyx = 2 - axis_xyz
-        hi, lo = zyx.copy(), zyx.copy()
-        hi[axis_zyx] += 0.5
-        lo[axis_zyx] -= 0.5
-        grad_idx[:, axis_xyz] = map_coordinates(data, hi, order=1, mode="nearest") - map_coordinates(
-            data, lo, order=1, mode="nearest"
-        )
+    dims = np.array(field_volume.shape[::-1])  # (x, y, z) sizes
+    ok = np.all(np.isfinite(xyz), axis=1) & np.all((xyz >= 0) & (xyz <= dims - 1), axis=1)
+    data = np.asarray(field_volume.data)
+    q = xyz[ok]
+    base = np.minimum(np.floor(q).astype(np.int64), np.maximum(dims - 2, 0))
+    f = q - base  # fractions in [0, 1]
+    x0, y0, z0 = base.T
+    x1, y1, z1 = (np.minimum(base + 1, dims - 1)).T
+    c = {(i, j, k): data[zz, yy, xx].astype(np.float64)
+         for i, xx in ((0, x0), (1, x1)) for j, yy in ((0, y0), (1, y1)) for k, zz in ((0, z0), (1, z1))}  # fmt: skip
+    fx, fy, fz = f.T
+    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+    # d/dx of the trilinear interpolant: the x-differences of the corners, weighted in y and z; and so on.
+    grad_idx = np.column_stack([
+        sum((c[1, j, k] - c[0, j, k]) * (fy if j else gy) * (fz if k else gz) for j in (0, 1) for k in (0, 1)),
+        sum((c[i, 1, k] - c[i, 0, k]) * (fx if i else gx) * (fz if k else gz) for i in (0, 1) for k in (0, 1)),
+        sum((c[i, j, 1] - c[i, j, 0]) * (fx if i else gx) * (fy if j else gy) for i in (0, 1) for j in (0, 1)),
+    ])  # fmt: skip
     grad = grad_idx @ a_inv  # d/dLPS = A^-T d/dindex, as rows
     norm = np.linalg.norm(grad, axis=1, keepdims=True)
     out = np.full((len(p), 3), np.nan)

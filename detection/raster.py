@@ -106,8 +106,10 @@ def rasterize_flat_mesh(
     bary = np.zeros((rows, cols, 3))
     # Pixel centres: s = (c + 0.5) col_pitch, t = (r + 0.5) row_pitch. Each triangle tests the
     # centres inside its bounding box (a few per triangle), all triangles at once.
-    s_lo, s_hi = uv[..., 0].min(axis=1), uv[..., 0].max(axis=1)
-    t_lo, t_hi = uv[..., 1].min(axis=1), uv[..., 1].max(axis=1)
+    s0, s1, s2 = uv[:, 0, 0], uv[:, 1, 0], uv[:, 2, 0]  # three columns: cheaper than a strided min/max
+    t0, t1, t2 = uv[:, 0, 1], uv[:, 1, 1], uv[:, 2, 1]
+    s_lo, s_hi = np.minimum(np.minimum(s0, s1), s2), np.maximum(np.maximum(s0, s1), s2)
+    t_lo, t_hi = np.minimum(np.minimum(t0, t1), t2), np.maximum(np.maximum(t0, t1), t2)
     c0 = np.ceil(s_lo / col_pitch - 0.5).astype(np.int64)
     c1 = np.floor(s_hi / col_pitch - 0.5).astype(np.int64)
     r0 = np.ceil(t_lo / row_pitch - 0.5).astype(np.int64)
@@ -144,12 +146,14 @@ def rasterize_flat_mesh(
     bary[row_w, col_in, 1] = np.clip(l1[inside], 0.0, 1.0)
     bary[row_w, col_in, 2] = np.clip(l2[inside], 0.0, 1.0)
     covered = face_of >= 0
+    corner_ids = f[face_of[covered]]  # (k, 3)
+    weights = bary[covered]  # (k, 3)
     position = np.full((rows, cols, 3), np.nan)
-    corners = v[f[face_of[covered]]]  # (k, 3, 3)
-    position[covered] = np.einsum("kc,kcd->kd", bary[covered], corners)
+    position[covered] = sum(weights[:, j, None] * v[corner_ids[:, j]] for j in range(3))
     interpolated = {}
     for name, values in attributes.items():
+        values = np.asarray(values, dtype=np.float64)
         out = np.full((rows, cols), np.nan)
-        out[covered] = np.einsum("kc,kc->k", bary[covered], np.asarray(values, dtype=np.float64)[f[face_of[covered]]])
+        out[covered] = sum(weights[:, j] * values[corner_ids[:, j]] for j in range(3))
         interpolated[name] = out
     return FlatRaster(float(col_pitch), float(row_pitch), covered, face_of, bary, position, interpolated)

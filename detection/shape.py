@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d, map_coordinates
+from scipy.ndimage import map_coordinates
 
 from latticecad.rendering import LatticeCADError, Volume
 from latticecad.rendering.scene import index_frame
@@ -52,17 +52,46 @@ class WallShape:
     normal_lps: np.ndarray
 
 
-def _gaussian_derivatives(crop: np.ndarray, sigma_vox: np.ndarray) -> dict:
+# Gaussian kernels cut at 3 sigma, with their moments corrected: the order-0 kernel sums to 1, the
+# order-1 one takes a ramp's slope exactly, the order-2 one sums to 0 and takes a parabola's
+# curvature exactly. Cut but uncorrected (scipy's kernels at 3 sigma) the second-derivative kernel
+# leaks the 1000 HU step from gas to tissue: a cap's shape index falls from 0.93 to 0.84.
+TRUNCATE_SIGMAS = 3.0
+
+
+def gaussian_derivative_kernels(sigma: float, truncate: float = TRUNCATE_SIGMAS) -> tuple[np.ndarray, ...]:
+    """Correlation weights for the Gaussian's derivatives of order 0, 1, 2 (moment-corrected, float64)."""
+    radius = max(1, int(np.ceil(truncate * sigma)))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (x / sigma) ** 2)
+    k0 = g / g.sum()
+    # (f * G')(i) = sum_x f(i + x) G'(-x): correlation weights x / sigma^2 G(x); exact on f = t.
+    k1 = x * k0
+    k1 /= np.sum(x * k1)
+    # G'' is even; remove its sum (constants give 0), then scale so a parabola t^2 gives 2.
+    k2 = (x**2 / sigma**4 - 1.0 / sigma**2) * k0
+    k2 -= k2.sum() * k0
+    k2 *= 2.0 / np.sum(x**2 * k2)
+    return k0, k1, k2
+
+
+def _gaussian_derivatives(crop: np.ndarray, sigma_vox: np.ndarray, truncate: float = TRUNCATE_SIGMAS) -> dict:
     """The nine first and second Gaussian derivatives of ``crop``, keyed by derivative order (z, y, x).
 
     Separable passes are shared: 3 along z, 6 along y, 9 along x (18 passes, not the 27 of nine
-    separate ``gaussian_filter`` calls); each result equals ``gaussian_filter(crop, sigma, order)``.
+    separate 3-D filters), with :func:`gaussian_derivative_kernels`.
     """
+    from scipy.ndimage import correlate1d
+
     wanted = [o for o in np.ndindex(3, 3, 3) if sum(o) in (1, 2)]
-    along_z = {a: gaussian_filter1d(crop, sigma_vox[0], axis=0, order=a, mode="reflect") for a in range(3)}
-    along_zy = {(a, b): gaussian_filter1d(along_z[a], sigma_vox[1], axis=1, order=b, mode="reflect")
-                for a, b in {(o[0], o[1]) for o in wanted}}  # fmt: skip
-    return {o: gaussian_filter1d(along_zy[o[0], o[1]], sigma_vox[2], axis=2, order=o[2], mode="reflect") for o in wanted}
+    kernels = [gaussian_derivative_kernels(float(s), truncate) for s in sigma_vox]
+
+    def g(a, axis, order):
+        return correlate1d(a, kernels[axis][order], axis=axis, mode="reflect")
+
+    along_z = {a: g(crop, 0, a) for a in range(3)}
+    along_zy = {(a, b): g(along_z[a], 1, b) for a, b in {(o[0], o[1]) for o in wanted}}
+    return {o: g(along_zy[o[0], o[1]], 2, o[2]) for o in wanted}
 
 
 def shape_index_curvedness(
@@ -114,7 +143,7 @@ def wall_shape(
         return WallShape(si, cv, nv)
     spacing = np.array(volume.spacing_mm, dtype=np.float64)  # (z, y, x)
     sigma_vox = sigma_mm / spacing
-    margin = np.ceil(4 * sigma_vox).astype(int) + 2
+    margin = np.ceil(TRUNCATE_SIGMAS * sigma_vox).astype(int) + 2
     pts = zyx[inside]
     first = np.zeros((len(pts), 3))
     second = np.zeros((len(pts), 3, 3))

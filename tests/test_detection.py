@@ -630,17 +630,40 @@ def test_logistic_extremes_separable_nan_constant_and_huge_log_odds():
         LogisticModel.from_dict(doc, "here")  # two features named x0, x1: not what candidates give
 
 
-def test_shared_pass_gaussian_derivatives_equal_separate_filters():
+def test_gaussian_derivative_kernels_are_exact_on_polynomials_and_close_to_scipys():
     from scipy.ndimage import gaussian_filter
 
-    from latticecad.detection.shape import _gaussian_derivatives
+    from latticecad.detection.shape import _gaussian_derivatives, gaussian_derivative_kernels
 
-    crop = np.random.default_rng(1).normal(size=(12, 17, 21))
-    sigma = np.array([0.8, 1.6, 2.1])
-    derivs = _gaussian_derivatives(crop, sigma)
-    assert sorted(derivs) == sorted(o for o in np.ndindex(3, 3, 3) if sum(o) in (1, 2))
-    for order, value in derivs.items():
-        np.testing.assert_allclose(value, gaussian_filter(crop, sigma, order=list(order)), rtol=0, atol=1e-12)
+    for sigma in (0.6, 1.0, 2.3, 4.0):
+        k0, k1, k2 = gaussian_derivative_kernels(sigma)
+        x = np.arange(len(k0)) - len(k0) // 2
+        assert k0.sum() == pytest.approx(1, abs=1e-14) and np.sum(x * k1) == pytest.approx(1, abs=1e-13)
+        assert k1.sum() == pytest.approx(0, abs=1e-14) and k2.sum() == pytest.approx(0, abs=1e-14)
+        assert np.sum(x**2 * k2) == pytest.approx(2, abs=1e-12) and np.sum(x * k2) == pytest.approx(0, abs=1e-14)
+    # On a field: a constant gives zero derivatives; a quadratic its exact ones (away from the crop's faces).
+    z, y, x = np.indices((30, 31, 32), dtype=np.float64)
+    quad = 3.0 + 0.5 * x - 0.2 * y + 0.1 * z + 0.05 * x * x - 0.03 * y * z + 0.02 * z * z
+    sigma = np.array([1.2, 1.7, 2.1])
+    d = _gaussian_derivatives(quad, sigma)
+    inner = np.s_[12:18, 12:19, 12:20]
+    exact = {(0, 0, 1): 0.5 + 0.1 * x, (0, 1, 0): -0.2 - 0.03 * z, (1, 0, 0): 0.1 - 0.03 * y + 0.04 * z,
+             (0, 0, 2): 0.1 + 0 * x, (0, 2, 0): 0 * x, (2, 0, 0): 0.04 + 0 * x, (1, 1, 0): -0.03 + 0 * x,
+             (0, 1, 1): 0 * x, (1, 0, 1): 0 * x}  # fmt: skip
+    for order, value in exact.items():
+        np.testing.assert_allclose(d[order][inner], value[inner], atol=1e-9, err_msg=str(order))
+    constant = _gaussian_derivatives(np.full((20, 20, 20), 40.0), sigma)
+    assert max(np.abs(v).max() for v in constant.values()) < 1e-10
+    # On a smooth random field, within a few percent of scipy's 4-sigma Gaussian derivatives (the cut and
+    # corrected kernels are a slightly different discretisation of the same operator).
+    from scipy.ndimage import gaussian_filter as smooth
+
+    field = smooth(np.random.default_rng(1).normal(size=(40, 41, 42)), 2.0)
+    d = _gaussian_derivatives(field, sigma)
+    inner = np.s_[10:30, 10:31, 10:32]
+    for order, value in d.items():
+        ref = gaussian_filter(field, sigma, order=list(order))[inner]
+        assert np.abs(value[inner] - ref).max() < 0.05 * np.abs(ref).max(), order
 
 
 def test_image_cluster_distance_equals_the_39_feature_path():
@@ -664,3 +687,36 @@ def test_image_cluster_distance_equals_the_39_feature_path():
                                    atol=1e-5 * model.threshold)  # fmt: skip
     with pytest.raises(ClusterModelError, match="RGB image"):
         image_cluster_distance(rgb[..., :2], model)
+
+
+def test_gradient_directions_are_the_trilinear_interpolants_gradient():
+    """Against central differences (h = 1e-4 voxel) of scipy's trilinear interpolation, in float64."""
+    from scipy.ndimage import map_coordinates
+
+    from latticecad.detection import wall_gradient_directions
+    from latticecad.rendering import Volume
+
+    rng = np.random.default_rng(7)
+    data = rng.random((9, 11, 13)).astype(np.float32)
+    c, s = np.cos(0.4), np.sin(0.4)
+    vol = Volume(data, (1.5, 0.8, 0.6), (10.0, -5.0, 3.0), np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]))
+    zyx = rng.uniform([0.2, 0.2, 0.2], [7.8, 9.8, 11.8], size=(200, 3))
+    points = vol.index_to_lps(zyx)
+    got = wall_gradient_directions(vol, points)
+    h = 1e-4
+    grad_idx = np.zeros((len(zyx), 3))  # d/d(z, y, x index)
+    for a in range(3):
+        step = np.zeros(3)
+        step[a] = h
+        grad_idx[:, a] = (map_coordinates(data.astype(np.float64), (zyx + step).T, order=1)
+                          - map_coordinates(data.astype(np.float64), (zyx - step).T, order=1)) / (2 * h)  # fmt: skip
+    # Index (z, y, x) derivatives to LPS: d/dp = M^-T d/di with M the index-to-LPS matrix.
+    m = vol.index_to_lps_matrix()[:3, :3]
+    grad = np.linalg.solve(m.T, grad_idx.T).T
+    expected = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    # Outside the grid and NaN points give NaN; a flat field too.
+    out = wall_gradient_directions(vol, np.array([[1e4, 0, 0], [np.nan, 0, 0]]))
+    assert np.isnan(out).all()
+    flat = Volume(np.ones((4, 4, 4), np.float32), (1.0, 1.0, 1.0))
+    assert np.isnan(wall_gradient_directions(flat, flat.index_to_lps(np.array([[1.5, 1.5, 1.5]])))).all()
