@@ -25,7 +25,9 @@ skips a stage whose key is unchanged and whose artefacts are there with
 the recorded hashes; everything else is redone. Every file is written to a
 temporary name and renamed, and the manifest is updated after each stage,
 so a killed run leaves nothing half-written that a rerun would trust.
-Patient names and IDs are never written: only UIDs, the folder name and numbers.
+Patient names and IDs are never written to logs, manifests or
+``candidates.json`` (only UIDs, the folder name and numbers); the DICOM SR
+carries the source series' patient module, as a PACS needs to file it.
 """
 
 from __future__ import annotations
@@ -137,6 +139,15 @@ def _peak_rss_mb() -> float:
     """The process's peak resident memory so far (Linux reports KiB)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 1024.0 if sys.platform != "darwin" else peak / 2**20
+
+
+def _device(stage: str) -> str:
+    """Where a stage computed: the OpenCL device for the ray-casting stages, else the CPU (numpy)."""
+    if stage in ("biopsy", "report"):
+        from latticecad.rendering.backend import opencl_backend
+
+        return f"OpenCL: {opencl_backend().description}"
+    return f"CPU ({platform.machine()}, numpy)"
 
 
 def _inputs_hash(dicom_dir: Path) -> tuple[str, int]:
@@ -251,6 +262,7 @@ class _StudyRun:
             "seconds": round(seconds, 3),
             "peak_rss_mb": round(_peak_rss_mb(), 1),
             "artefacts": {name: file_sha256(self.out / name) for name in artefacts},
+            "device": _device(stage),
             **extra,
         }
         self.write_manifest("running")
@@ -295,7 +307,7 @@ def _run_biopsy(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon):
     image = stages.render_biopsy(seg, flat, run.config)
     save_png(image.rgba, run.out / "biopsy.png")
     rows, cols = image.raster.shape
-    return image, ["biopsy.png"], {"image_px": [cols, rows], "device": image.timings_s.get("device", "OpenCL")}
+    return image, ["biopsy.png"], {"image_px": [cols, rows]}
 
 
 def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, image: BiopsyImage):

@@ -252,7 +252,9 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "ok" and manifest["software"]["latticecad"]
     for stage, info in manifest["stages"].items():
-        assert info["seconds"] >= 0 and info["peak_rss_mb"] > 0 and info["key"], stage
+        assert info["seconds"] >= 0 and info["peak_rss_mb"] > 0 and info["key"] and info["device"], stage
+    assert manifest["stages"]["biopsy"]["device"].startswith("OpenCL: ")
+    assert manifest["stages"]["ingest"]["inputs"]["dicom_sha256"] == manifest["input"]["sha256"]
     # The exports line up: the lumen mask is on the CT's grid, in its patient frame.
     mask = read_nifti(out / "lumen_mask.nii.gz")
     ct = read_nifti(out / "cleansed.nii.gz")
