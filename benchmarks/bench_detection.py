@@ -17,6 +17,7 @@ timed on a ``full`` phantom (the issue's speed target: under 2 s).
 Usage::
 
     python benchmarks/bench_detection.py [--train 0 ... 7] [--test 8 ... 13] [--speed-preset full]
+    python benchmarks/bench_detection.py --cv 4      # 4-fold cross-validation over seeds 0-13
 """
 
 from __future__ import annotations
@@ -41,8 +42,12 @@ def main(argv=None) -> int:
     parser.add_argument("--test", type=int, nargs="+", default=list(range(8, 14)))
     parser.add_argument("--preset", default="standard")
     parser.add_argument("--speed-preset", default=None, help="also time the stage on one phantom of this preset")
+    parser.add_argument("--cv", type=int, default=0, metavar="K",
+                        help="instead: K-fold cross-validation over the train and test seeds together")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "detection.json")
     args = parser.parse_args(argv)
+    if args.cv:
+        return cross_validate(args)
     train = [phantom_study(s, args.preset)[0] for s in args.train]
     detector = train_detector(train, training={"seeds": args.train, "preset": args.preset})
     print(f"trained on seeds {args.train}: threshold {detector.threshold:.3f}; {detector.training}")
@@ -108,6 +113,36 @@ def main(argv=None) -> int:
 
     png = save_png(froc_image(evaluation), args.out.with_suffix(".froc.png"))
     print(f"wrote {args.out} and {png}")
+    return 0
+
+
+def cross_validate(args) -> int:
+    """K folds over all the seeds: train on the others, evaluate at the operating point, pool the figures."""
+    seeds = sorted(set(args.train) | set(args.test))
+    studies = {s: phantom_study(s, args.preset)[0] for s in seeds}
+    folds = [seeds[k :: args.cv] for k in range(args.cv)]
+    pooled, per_fold = [], []
+    for fold in folds:
+        detector = train_detector([studies[s] for s in seeds if s not in fold])
+        results = [(f"seed {s}", detect_polyps(studies[s].image, detector, studies[s].volume, studies[s].flat),
+                    studies[s].polyps) for s in fold]  # fmt: skip
+        ev = evaluate_detections(results)
+        big = [p for p in ev.polyps if p["diameter_mm"] >= 6]
+        per_fold.append({"test_seeds": fold, "found_6mm_plus": sum(p["found"] for p in big), "polyps_6mm_plus": len(big),
+                         "fp_per_study": ev.fp_per_study, "threshold": detector.threshold})  # fmt: skip
+        pooled += results
+        print(f"fold {fold}: {per_fold[-1]['found_6mm_plus']}/{len(big)} polyps >= 6 mm, "
+              f"{ev.fp_per_study:.2f} FP per study (threshold {detector.threshold:.3f})")
+    ev = evaluate_detections(pooled)
+    big = [p for p in ev.polyps if p["diameter_mm"] >= 6]
+    found = sum(p["found"] for p in big)
+    print(f"{args.cv}-fold cross-validation over seeds {seeds}: {found}/{len(big)} polyps >= 6 mm, "
+          f"{ev.fp_per_study:.2f} false positives per study")
+    out = args.out.with_name(args.out.stem + f"_cv{args.cv}.json")
+    write_json_atomically({"benchmark": "detection cross-validation", "preset": args.preset, "seeds": seeds,
+                           "folds": per_fold, "found_6mm_plus": found, "polyps_6mm_plus": len(big),
+                           "fp_per_study": ev.fp_per_study, "sensitivity": ev.sensitivity}, out)  # fmt: skip
+    print(f"wrote {out}")
     return 0
 
 

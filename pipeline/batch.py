@@ -30,7 +30,7 @@ from latticecad.rendering import LatticeCADError
 
 from .config import PipelineConfig
 from .results_db import RESULTS_DB, record_study
-from .run import STAGES, StudyFailed, run_study, software_version
+from .run import STAGES, software_version
 
 __all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "run_batch"]
 
