@@ -29,7 +29,7 @@ import numpy as np
 
 from latticecad.detection import Candidate, evaluate_detections
 from latticecad.detection.clustering import write_json_atomically
-from latticecad.pipeline import preset_config, run_study
+from latticecad.pipeline import StudyFailed, preset_config, run_study
 from latticecad.pipeline.dicom_io import write_dicom_series
 from latticecad.synthetic_phantoms import make_phantom
 
@@ -53,10 +53,15 @@ def main(argv=None) -> int:
             truths[seed] = phantom.truth.polyps
         for name in args.presets:
             config = preset_config(name)
-            results, seconds, stage_seconds = [], [], {}
+            results, seconds, stage_seconds, failures = [], [], {}, []
             for seed in args.seeds:
                 start = time.perf_counter()
-                result = run_study(tmp / "dicom" / f"seed{seed}", tmp / name / f"seed{seed}", config)
+                try:
+                    result = run_study(tmp / "dicom" / f"seed{seed}", tmp / name / f"seed{seed}", config)
+                except StudyFailed as exc:  # part of the trade: a preset that fails a study
+                    failures.append({"seed": seed, "stage": exc.stage, "reason": exc.reason})
+                    print(f"{name}: seed {seed} failed at {exc.stage}: {exc.reason}")
+                    continue
                 seconds.append(time.perf_counter() - start)
                 manifest = (tmp / name / f"seed{seed}" / "manifest.json").read_text()
                 for stage, info in json.loads(manifest)["stages"].items():
@@ -74,11 +79,13 @@ def main(argv=None) -> int:
                 "polyps_6mm_plus": len(big),
                 "sensitivity": ev.sensitivity,
                 "fp_per_study": ev.fp_per_study,
+                "failed_studies": failures,
             }
             r = rows[name]
             stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stage_seconds"].items())
             print(f"{name:>9}: {r['seconds_per_study']:6.1f} s per study ({stages}); polyps >= 6 mm "
-                  f"{sum(p['found'] for p in big)}/{len(big)}, {r['fp_per_study']:.2f} FP per study")
+                  f"{sum(p['found'] for p in big)}/{len(big)}, {r['fp_per_study']:.2f} FP per study"
+                  + (f"; {len(failures)} failed" if failures else ""))
     base = rows.get("balanced")
     if base:
         for name, r in rows.items():

@@ -85,7 +85,8 @@ PRESETS: dict[str, PipelineConfig] = {
     "fast": PipelineConfig(preset="fast", mesh_edge_mm=1.6, flatten_tol_rad=1e-7, biopsy_pixel_mm=0.7,
                            biopsy_step_mm=0.7, biopsy_max_steps=28),  # fmt: skip
     "balanced": PipelineConfig(),
-    "accurate": PipelineConfig(preset="accurate", mesh_edge_mm=0.8, flatten_tol_rad=1e-12, harmonic_check=True,
+    # 1e-10 rad is the flattening's floor on large meshes: rounding leaves angle sums ~3e-11 off.
+    "accurate": PipelineConfig(preset="accurate", mesh_edge_mm=0.8, flatten_tol_rad=1e-10, harmonic_check=True,
                                biopsy_pixel_mm=0.35, biopsy_step_mm=0.25, biopsy_max_steps=80),  # fmt: skip
 }
 

@@ -44,7 +44,8 @@ def test_presets_trade_speed_for_accuracy_in_the_stated_direction():
     fast, balanced, accurate = PRESETS["fast"], PRESETS["balanced"], PRESETS["accurate"]
     assert fast.biopsy_pixel_mm > balanced.biopsy_pixel_mm > accurate.biopsy_pixel_mm
     assert fast.biopsy_step_mm > balanced.biopsy_step_mm > accurate.biopsy_step_mm
-    assert fast.flatten_tol_rad > balanced.flatten_tol_rad > accurate.flatten_tol_rad
+    assert fast.flatten_tol_rad > balanced.flatten_tol_rad >= accurate.flatten_tol_rad
+    assert fast.mesh_edge_mm > accurate.mesh_edge_mm and accurate.harmonic_check and not fast.harmonic_check
     # The ray depth is kept (about 20 mm) whatever the step.
     for p in PRESETS.values():
         assert p.biopsy_step_mm * p.biopsy_max_steps == pytest.approx(20.0, rel=0.05)
