@@ -215,8 +215,7 @@ def run_batch(
     database = out_root / RESULTS_DB
     say = progress or (lambda line: None)
     outcomes: dict[str, StudyOutcome] = {}
-    with dask.config.set({"distributed.scheduler.allowed-failures": allowed_failures,
-                          "distributed.worker.daemon": False}):  # fmt: skip
+    with dask.config.set({"distributed.scheduler.allowed-failures": allowed_failures}):
         if scheduler:
             client = Client(scheduler, timeout="30s")
             cluster = None
