@@ -11,14 +11,22 @@ Builds on :mod:`latticecad.rendering`. In pipeline order:
   their caps and describe each on the wall (:func:`wall_shape`: shape index, curvedness;
   the CT beneath);
 - :func:`train_detector` fits the cluster model and the false-positive classifier
-  (:func:`fit_logistic`) on phantoms with known polyps; :func:`detect_polyps` runs a
+  (:func:`fit_boosted_trees` or :func:`fit_logistic`) on phantoms with known polyps; :func:`detect_polyps` runs a
   detector (:func:`load_default_detector`: the shipped one) on a study;
 - :func:`evaluate_detections` scores detections per polyp and draws the FROC curve.
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
 from .candidates import Candidate, find_candidates, protrusion_candidates
-from .classifier import CANDIDATE_FEATURES, LogisticModel, candidate_feature_matrix, fit_logistic
+from .classifier import (
+    CANDIDATE_FEATURES,
+    BoostedTrees,
+    LogisticModel,
+    candidate_feature_matrix,
+    classifier_from_dict,
+    fit_boosted_trees,
+    fit_logistic,
+)
 from .clustering import (
     NEIGHBOUR_OFFSETS,
     ClusterModel,
@@ -52,6 +60,7 @@ __all__ = [
     "NEIGHBOUR_OFFSETS",
     "SIZE_BINS",
     "BiopsyImage",
+    "BoostedTrees",
     "Candidate",
     "ClusterModel",
     "ClusterModelError",
@@ -66,10 +75,12 @@ __all__ = [
     "WallShape",
     "biopsy_image",
     "candidate_feature_matrix",
+    "classifier_from_dict",
     "cluster_mask",
     "detect_polyps",
     "evaluate_detections",
     "find_candidates",
+    "fit_boosted_trees",
     "fit_cluster_model",
     "fit_logistic",
     "froc_image",

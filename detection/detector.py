@@ -7,9 +7,10 @@ Training takes studies whose polyps are known (phantoms):
    patches split at their caps, and, when the study's flattening is given,
    the protrusions the conformal map shrank) are matched to the true polyps
    (within the polyp's radius + 5 mm of its centre);
-3. a logistic regression (:mod:`~.classifier`) learns from their shape and
-   texture features which are polyps: folds are ridges, plain wall is flat,
-   stool is a cap that is dark and holds gas;
+3. a classifier (:mod:`~.classifier`: boosted trees by default, or a logistic
+   regression) learns from their shape and texture features which are
+   polyps: folds are ridges, plain wall is flat, stool is a cap that is dark
+   and holds gas;
 4. the operating threshold on its probability is the middle one of those
    that find the most training polyps of 6 mm or more within the
    false-positive budget per study (1 by default).
@@ -29,7 +30,14 @@ from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
 from .candidates import Candidate, find_candidates, protrusion_candidates
-from .classifier import LogisticModel, candidate_feature_matrix, fit_logistic
+from .classifier import (
+    BoostedTrees,
+    LogisticModel,
+    candidate_feature_matrix,
+    classifier_from_dict,
+    fit_boosted_trees,
+    fit_logistic,
+)
 from .clustering import (
     ClusterModel,
     ClusterModelError,
@@ -54,7 +62,7 @@ __all__ = [
 ]
 
 DETECTOR_FORMAT = "latticecad-detector"
-DETECTOR_VERSION = 2  # 1: a cap-share rule instead of the classifier
+DETECTOR_VERSION = 2  # 1: a cap-share rule instead of a classifier
 MATCH_MARGIN_MM = 5.0
 CLINICAL_SIZE_MM = 6.0  # polyps the operating point is chosen to find
 
@@ -66,7 +74,7 @@ class Detector:
     Attributes
     ----------
     cluster : ClusterModel
-    classifier : LogisticModel
+    classifier : BoostedTrees or LogisticModel
         False-positive reduction: ``P(polyp)`` from a candidate's features.
     threshold : float
         The operating point: candidates with a lower probability are dropped.
@@ -77,7 +85,7 @@ class Detector:
     """
 
     cluster: ClusterModel
-    classifier: LogisticModel
+    classifier: BoostedTrees | LogisticModel
     threshold: float
     min_diameter_mm: float = 5.0
     training: dict | None = None
@@ -128,7 +136,7 @@ def _all_candidates(image, cluster, volume, min_diameter_mm, flat, seed=0) -> li
     return found
 
 
-def _scored(candidates: list[Candidate], classifier: LogisticModel) -> list[Candidate]:
+def _scored(candidates: list[Candidate], classifier: BoostedTrees | LogisticModel) -> list[Candidate]:
     """Score by the classifier, best first, with duplicates merged (not yet thresholded)."""
     if not candidates:
         return []
@@ -181,6 +189,7 @@ def train_detector(
     min_diameter_mm: float = 5.0,
     training: dict | None = None,
     fp_budget: float = 1.0,
+    classifier: str = "trees",
     l2: float = 1.0,
 ) -> Detector:
     """Fit the cluster model, the false-positive classifier and its operating threshold.
@@ -196,6 +205,8 @@ def train_detector(
         Recorded in the detector (command, seeds, ...).
     fp_budget : float
         False positives per training study the operating point may keep.
+    classifier : {"trees", "logistic"}
+        Boosted trees (:func:`~.classifier.fit_boosted_trees`, defaults) or a logistic regression.
     l2 : float
         The classifier's ridge penalty.
     """
@@ -209,8 +220,14 @@ def train_detector(
     labels = [m is not None for f, s in zip(found, studies, strict=True) for m in match_candidates(f, s.polyps)]
     if not any(labels):
         raise ClusterModelError("no training candidate matched a polyp: the cluster model finds none")
-    classifier = fit_logistic(candidate_feature_matrix([c for f in found for c in f]), np.array(labels), l2=l2)
-    scored = [(_scored(f, classifier), s.polyps) for f, s in zip(found, studies, strict=True)]
+    x, y = candidate_feature_matrix([c for f in found for c in f]), np.array(labels)
+    if classifier == "trees":
+        model = fit_boosted_trees(x, y, l2=l2)
+    elif classifier == "logistic":
+        model = fit_logistic(x, y, l2=l2)
+    else:
+        raise ClusterModelError(f"classifier must be 'trees' or 'logistic', got {classifier!r}")
+    scored = [(_scored(f, model), s.polyps) for f, s in zip(found, studies, strict=True)]
     threshold, figures = _choose_threshold(scored, fp_budget)
     record = dict(training or {})
     record.update(
@@ -221,7 +238,7 @@ def train_detector(
         fp_budget_per_study=fp_budget,
         operating_point=figures,
     )
-    return Detector(cluster, classifier, threshold, min_diameter_mm, record)
+    return Detector(cluster, model, threshold, min_diameter_mm, record)
 
 
 def detect_polyps(
@@ -294,7 +311,7 @@ def load_detector(path: str | os.PathLike) -> Detector:
         raise ClusterModelError(f"{path}: missing or malformed field ({exc})") from exc
     return Detector(
         cluster_model_from_dict(doc.get("cluster"), f"{path} (cluster)"),
-        LogisticModel.from_dict(classifier_doc, f"{path} (classifier)"),
+        classifier_from_dict(classifier_doc, f"{path} (classifier)"),
         threshold,
         size,
         doc.get("training"),

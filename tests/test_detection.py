@@ -412,7 +412,11 @@ def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_pat
     rgba[on_polyps | on_wall, :3] = (0.1, 0.2, 0.9)
     painted = dataclasses.replace(image, rgba=rgba)
     study = TrainingStudy(painted, on_polyps, seg.cleansing.volume, tuple(phantom.truth.polyps))
-    detector = train_detector([study], threshold_scale=1.0, training={"note": "painted test"}, fp_budget=0.0)
+    # A handful of candidates: too few for trees' leaves of 5, so the linear classifier.
+    detector = train_detector([study], threshold_scale=1.0, training={"note": "painted test"}, fp_budget=0.0,
+                              classifier="logistic")  # fmt: skip
+    with pytest.raises(ClusterModelError, match="classifier must be 'trees' or 'logistic'"):
+        train_detector([study], classifier="svm")
     t = detector.training
     assert t["note"] == "painted test" and t["candidates_on_polyps"] >= len(polyps)
     assert t["candidates"] > t["candidates_on_polyps"] and t["operating_point"]["fp_per_study"] == 0
@@ -720,3 +724,70 @@ def test_gradient_directions_are_the_trilinear_interpolants_gradient():
     assert np.isnan(out).all()
     flat = Volume(np.ones((4, 4, 4), np.float32), (1.0, 1.0, 1.0))
     assert np.isnan(wall_gradient_directions(flat, flat.index_to_lps(np.array([[1.5, 1.5, 1.5]])))).all()
+
+
+def test_boosted_trees_learn_an_interaction_a_line_cannot_and_round_trip():
+    from latticecad.detection import BoostedTrees, classifier_from_dict, fit_boosted_trees, fit_logistic
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(600, 3))
+    y = (x[:, 0] > 0.3) & (x[:, 1] < -0.2)  # "raised and dark": an AND of two features
+    trees = fit_boosted_trees(x, y)
+    line = fit_logistic(x, y)
+    test = rng.normal(size=(2000, 3))
+    truth = (test[:, 0] > 0.3) & (test[:, 1] < -0.2)
+    assert np.mean((trees.probability(test) > 0.5) == truth) > 0.95
+    assert np.mean((trees.probability(test) > 0.5) == truth) > np.mean((line.probability(test) > 0.5) == truth)
+    # Deterministic: the same data, the same model.
+    again = fit_boosted_trees(x, y)
+    assert all(np.array_equal(a[k], b[k]) for a, b in zip(trees.trees, again.trees, strict=True) for k in a)
+    # A missing value takes the training median; huge inputs give finite probabilities.
+    probe = np.array([[np.nan, -1.0, 0.0], [np.median(x[:, 0]), -1.0, 0.0], [1e300, -1e300, 0.0]])
+    p = trees.probability(probe)
+    assert p[0] == p[1] and np.all(np.isfinite(p)) and np.all((p >= 0) & (p <= 1))
+    # Round trip through the detector file's form; the wrong features are refused.
+    doc = trees.to_dict()
+    assert doc["kind"] == "boosted trees"
+    with pytest.raises(ClusterModelError, match="here: classifier reads features"):
+        classifier_from_dict(doc, "here")  # named x0, x1, x2: not what candidates give
+    from latticecad.detection import CANDIDATE_FEATURES
+
+    wide = np.column_stack([x, np.zeros((len(x), len(CANDIDATE_FEATURES) - 3))])
+    model = fit_boosted_trees(wide, y, n_trees=5)
+    back = classifier_from_dict(model.to_dict(), "file")
+    assert isinstance(back, BoostedTrees)
+    np.testing.assert_array_equal(back.decision(wide), model.decision(wide))
+    broken = model.to_dict()
+    broken["trees"][0]["left"][0] = 999
+    with pytest.raises(ClusterModelError, match="malformed tree"):
+        classifier_from_dict(broken, "file")
+    with pytest.raises(ClusterModelError, match="unknown classifier kind"):
+        classifier_from_dict({"kind": "forest"}, "file")
+    with pytest.raises(ClusterModelError, match="bad boosting parameters"):
+        fit_boosted_trees(x, y, learning_rate=0.0)
+
+
+def test_a_boosted_tree_stump_takes_the_best_split_a_brute_force_search_finds():
+    """One tree of depth 1: its split has the largest Newton gain over every (feature, quantile threshold)."""
+    from latticecad.detection import fit_boosted_trees
+    from latticecad.detection.classifier import _split_candidates
+
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(300, 4))
+    y = x[:, 2] + 0.5 * rng.normal(size=300) > 0.4
+    model = fit_boosted_trees(x, y, n_trees=1, depth=1, learning_rate=1.0, min_leaf=5)
+    (tree,) = model.trees
+    w = np.where(y, len(y) / (2.0 * y.sum()), len(y) / (2.0 * (~y).sum()))
+    g, h = w * (0.5 - y), w * 0.25  # at log-odds 0
+    best = (-np.inf, None, None)
+    for j, thresholds in enumerate(_split_candidates(x, 32)):
+        for t in thresholds:
+            left = x[:, j] <= t
+            if left.sum() < 5 or (~left).sum() < 5:
+                continue
+            gain = g[left].sum() ** 2 / (h[left].sum() + 1) + g[~left].sum() ** 2 / (h[~left].sum() + 1)
+            if gain > best[0]:
+                best = (gain, j, t)
+    assert tree["feature"][0] == best[1] == 2 and tree["threshold"][0] == pytest.approx(best[2])
+    left = x[:, 2] <= tree["threshold"][0]
+    np.testing.assert_allclose(tree["value"][tree["left"][0]], -g[left].sum() / (h[left].sum() + 1))
