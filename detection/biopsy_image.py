@@ -184,11 +184,16 @@ def biopsy_image(
     timings["directions"] = time.perf_counter() - clock
     clock = time.perf_counter()
     if renderer is None:
-        # Upload only the part of the volume the rays can reach: their start points plus the
-        # deepest a ray goes (and the trilinear neighbour), usually well under the whole CT.
-        reach_mm = settings.step_mm * settings.max_steps + abs(start_offset_mm)
-        box = _ray_box(volume, points, reach_mm)
-        renderer = BiopsyRenderer(_cropped(volume, box), None if lumen is None else np.asarray(lumen)[box])
+        from latticecad.rendering.backend import opencl_backend
+
+        if opencl_backend().host_memory:  # a CPU device reads the arrays in place: nothing to upload
+            renderer = BiopsyRenderer(volume, lumen)
+        else:
+            # Upload only the part of the volume the rays can reach: their start points plus the
+            # deepest a ray goes (and the trilinear neighbour), usually well under the whole CT.
+            reach_mm = settings.step_mm * settings.max_steps + abs(start_offset_mm)
+            box = _ray_box(volume, points, reach_mm)
+            renderer = BiopsyRenderer(_cropped(volume, box), None if lumen is None else np.asarray(lumen)[box])
     origins = points - start_offset_mm * directions if start_offset_mm else points
     result = renderer.render(origins, directions, tf, settings)
     timings["render"] = time.perf_counter() - clock

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
+
 from .scene import RenderError
 
 __all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "KERNEL_DIR"]
@@ -43,6 +45,20 @@ class OpenCLBackend:
     @property
     def max_alloc_bytes(self) -> int:
         return int(self.device.max_mem_alloc_size)
+
+    @property
+    def host_memory(self) -> bool:
+        """True for a CPU device: buffers can use host arrays in place (no copy), and should."""
+        return bool(self.device.type & _cl().device_type.CPU)
+
+    def read_only_buffer(self, host: np.ndarray):
+        """A read-only device buffer of ``host`` (C-contiguous): in place on a CPU device, copied to a GPU.
+
+        In place, the buffer reads ``host`` for as long as it lives: keep ``host`` alive and unchanged.
+        """
+        cl = _cl()
+        flags = cl.mem_flags.READ_ONLY | (cl.mem_flags.USE_HOST_PTR if self.host_memory else cl.mem_flags.COPY_HOST_PTR)
+        return cl.Buffer(self.context, flags, hostbuf=host)
 
 
 def _cl():

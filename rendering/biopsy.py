@@ -90,6 +90,8 @@ def _check_lumen(volume: Volume, lumen) -> np.ndarray | None:
     mask = np.asarray(lumen)
     if mask.shape != volume.shape:
         raise RenderError(f"lumen mask {mask.shape} does not match the volume {volume.shape}")
+    if mask.dtype == bool and mask.flags.c_contiguous:
+        return mask.view(np.uint8)  # the same bytes: no copy
     return np.ascontiguousarray(mask, dtype=np.uint8)
 
 
@@ -169,9 +171,8 @@ class BiopsyRenderer:
         self.volume = self.caster.volume
         self.backend = self.caster.backend
         mask = _check_lumen(self.volume, lumen)
-        mf = cl.mem_flags
-        host = mask if mask is not None else np.zeros(1, np.uint8)
-        self._lumen_buffer = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
+        self._lumen_host = mask if mask is not None else np.zeros(1, np.uint8)  # kept alive: the buffer may use it
+        self._lumen_buffer = self.backend.read_only_buffer(self._lumen_host)
         self._has_lumen = mask is not None
         self._warm: set[tuple] = set()
 

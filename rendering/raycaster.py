@@ -162,8 +162,7 @@ class OpenCLRayCaster:
         data = np.ascontiguousarray(data, dtype=device_dtype)
         self._data = data
         self._voxel_type = _VOXEL_TYPES[data.dtype]
-        mf = cl.mem_flags
-        self._volume_buffer = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=data)
+        self._volume_buffer = self.backend.read_only_buffer(data)  # in place on a CPU: no copy of a big volume
         self._bricks: dict[int, MinMaxBricks] = {}
         self._classes: dict[tuple, tuple[np.ndarray, object]] = {}
         self._warm: set[tuple] = set()

@@ -160,12 +160,17 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
         transfer_function_preset("colon-biopsy"), lumen=lumen,
     )  # fmt: skip
     assert np.percentile(np.abs(ref.image - image.rgba[strip]), 99) < 2e-3
-    # Only the reachable part of the volume is uploaded; the whole volume gives the same image.
+    # On a GPU only the reachable part of the volume is uploaded (a CPU reads it in place): the
+    # cropped volume gives the same image as the whole one.
+    from latticecad.detection.biopsy_image import _cropped, _ray_box
     from latticecad.rendering import BiopsyRenderer
 
+    box = _ray_box(seg.cleansing.volume, image.raster.position_lps_mm, 20.0)
+    assert np.prod([b.stop - b.start for b in box]) < np.prod(seg.cleansing.volume.shape)
+    cropped = BiopsyRenderer(_cropped(seg.cleansing.volume, box), lumen[box])
     whole = biopsy_image(
         flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
-        direction=direction, cameras=cams, centreline=line, renderer=BiopsyRenderer(seg.cleansing.volume, lumen),
+        direction=direction, cameras=cams, centreline=line, renderer=cropped,
     )  # fmt: skip
     # (float32 index arithmetic differs by the crop offset: rounding apart, nothing more)
     np.testing.assert_allclose(whole.rgba, image.rgba, rtol=0, atol=1e-4)
