@@ -316,9 +316,20 @@ def test_the_report_loads_in_a_headless_browser_and_shows_the_candidates(tiny_st
         page = browser.new_page()
         errors = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.goto((out / "report.html").as_uri())
         assert page.locator("#candidates tr").count() == len(result.candidates) + 1
         assert page.evaluate("document.getElementById('biopsy').naturalWidth") > 0
+        shown = {c["id"] for c in result.candidates if c["biopsy_bbox"][0] >= 0}
+        assert {m.get_attribute("data-id") for m in page.locator(".marker").all()} == shown
+        for view in page.locator(".views img").all():  # every endoscopic view decoded
+            assert view.evaluate("img => img.naturalWidth") > 0
+        # Zooming with the wheel scales the layer.
+        box = page.locator("#viewport").bounding_box()
+        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        before = page.evaluate("getComputedStyle(document.getElementById('layer')).transform")
+        page.mouse.wheel(0, -200)
+        assert page.evaluate("getComputedStyle(document.getElementById('layer')).transform") != before
         browser.close()
     assert errors == []
 
@@ -475,3 +486,41 @@ def test_kill_9_of_the_whole_run_and_a_rerun_gives_every_result_exactly_once(tin
         doc = json.loads((out / name / "candidates.json").read_text())
         assert sorted(c for s, c in candidates if s == name) == sorted(c["id"] for c in doc["candidates"])
         assert json.loads((out / name / "manifest.json").read_text())["status"] == "ok"
+
+
+@pytest.mark.slow
+def test_a_cohort_of_20_with_2_broken_survives_kill_9_and_gives_18_results_exactly_once(tmp_path):
+    """A few minutes: 18 tiny phantoms, a truncated file and missing slices; kill -9 mid-way; rerun."""
+    from latticecad.pipeline.dicom_io import write_dicom_series
+    from latticecad.synthetic_phantoms import make_phantom
+
+    cohort = tmp_path / "cohort"
+    for seed in range(18):
+        write_dicom_series(make_phantom(seed=seed, preset="tiny").volume, cohort / f"study{seed:02d}")
+    shutil.copytree(cohort / "study00", cohort / "broken_truncated")
+    victim = sorted((cohort / "broken_truncated").iterdir())[50]
+    victim.write_bytes(victim.read_bytes()[:1500])
+    shutil.copytree(cohort / "study01", cohort / "broken_missing")
+    for f in sorted((cohort / "broken_missing").iterdir())[40:43]:
+        f.unlink()
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "latticecad.pipeline.cli", "run", "--recursive", str(cohort), "--out", str(out),
+           "--workers", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and len(list(out.glob("study*/candidates.json"))) < 6:
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)  # mid-way: some done, some running, some not started
+    proc.wait(timeout=30)
+    assert len(list(out.glob("study*/candidates.json"))) < 18
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert rerun.returncode == 1 and "18 of 20 studies succeeded" in rerun.stdout
+    studies, candidates, _ = _db_rows(out / "results.sqlite")
+    assert len(studies) == 20 and len({s for s, *_ in studies}) == 20
+    assert sorted((s, st, fs) for s, st, fs, _ in studies if st == "failed") == [
+        ("broken_missing", "failed", "ingest"), ("broken_truncated", "failed", "ingest")]  # fmt: skip
+    assert len(candidates) == len(set(candidates))
+    for s, status, *_ in studies:
+        if status == "ok":
+            doc = json.loads((out / s / "candidates.json").read_text())
+            assert sorted(c for st, c in candidates if st == s) == sorted(c["id"] for c in doc["candidates"])
