@@ -230,13 +230,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from latticecad.pipeline.batch import find_study_folders, run_batch
-    from latticecad.pipeline.config import config_from_dict, load_config, preset_config
+    from latticecad.pipeline.config import load_config, preset_config
 
-    config = preset_config(args.preset or "balanced")
-    if args.config:
-        config = load_config(args.config, base=config)
-        if args.preset:  # the command line wins over the file's preset
-            config = config_from_dict({**config.to_dict(), "preset": args.preset}, "--preset")
+    if args.config:  # the command line's preset wins over the file's; the file's settings over both
+        config = load_config(args.config, preset=args.preset)
+    else:
+        config = preset_config(args.preset or "balanced")
     inputs = []
     for folder in args.inputs:
         inputs += find_study_folders(folder) if args.recursive else [Path(folder)]

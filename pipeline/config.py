@@ -155,8 +155,12 @@ def config_from_dict(doc: dict, source: str = "configuration", base: PipelineCon
     return replace(start, **values)
 
 
-def load_config(path: str | os.PathLike, base: PipelineConfig | None = None) -> PipelineConfig:
-    """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) configuration file (data only, never code)."""
+def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, preset: str | None = None) -> PipelineConfig:
+    """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) configuration file (data only, never code).
+
+    ``preset`` (e.g. from the command line) replaces the file's ``preset``; the file's other
+    settings still override that preset's values.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -182,4 +186,6 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None) -> 
         doc = {} if doc is None else doc
     else:
         raise ConfigError(f"{path}: unknown configuration format {suffix!r}; expected .toml, .yaml or .yml")
+    if preset is not None and isinstance(doc, dict):
+        doc = {**doc, "preset": preset}
     return config_from_dict(doc, str(path), base)

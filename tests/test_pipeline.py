@@ -82,6 +82,10 @@ def test_config_files_are_data_and_errors_name_the_key(tmp_path):
         load_config(tmp_path / "x.ini") if (tmp_path / "x.ini").write_text("") == 0 else None
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "missing.toml")
+    # A preset given beside the file (the command line's) replaces the file's; its settings still apply.
+    toml.write_text('preset = "accurate"\nbiopsy_pixel_mm = 0.4\n')
+    both = load_config(toml, preset="fast")
+    assert both.preset == "fast" and both.biopsy_pixel_mm == 0.4 and both.biopsy_step_mm == PRESETS["fast"].biopsy_step_mm
     # A config round-trips through its dict (how the batch hands it to workers).
     assert config_from_dict(PRESETS["fast"].to_dict()) == PRESETS["fast"]
 
