@@ -83,23 +83,32 @@ def find_study_folders(root: str | os.PathLike) -> list[Path]:
     return found
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    """Linux: the study's process gets SIGKILL when its worker dies, so a retry never races a leftover."""
-    try:
-        import ctypes
+def _child_setup(memory_bytes: int | None):
+    """What the study's process sets before it starts (Linux; runs in the child before exec)."""
+
+    def setup() -> None:  # pragma: no cover - runs in the child
+        import resource
         import signal
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+        try:  # SIGKILL when its worker dies, so a retry never races a leftover
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+        if memory_bytes:  # the worker's memory limit holds for the study's own process too
+            resource.setrlimit(resource.RLIMIT_DATA, (memory_bytes, memory_bytes))
+
+    return setup
 
 
-def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str) -> dict:
+def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memory_bytes: int | None = None) -> dict:
     """Runs in a Dask worker: one study in its own process, then its database rows. Never raises for a failed study.
 
     The study runs in a child process's main thread (``python -m latticecad.pipeline.study_process``):
     native libraries get a clean process per study, a crash in one fails that study only, and its
-    memory is returned when it ends.
+    memory is returned when it ends. ``memory_bytes`` caps that process's data segment (the
+    worker's limit would not see it): a study that needs more fails with a MemoryError, recorded.
     """
     import subprocess
     import sys
@@ -112,13 +121,20 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str) -> di
     outcome_path.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "latticecad.pipeline.study_process", dicom_dir, out_dir, json.dumps(config)]
     proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                          preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)  # fmt: skip
+                          preexec_fn=_child_setup(memory_bytes) if sys.platform.startswith("linux") else None)  # fmt: skip
     seconds = time.perf_counter() - start
     try:
         doc = json.loads(outcome_path.read_text())
     except (OSError, ValueError):
-        tail = (proc.stderr or "").strip().splitlines()[-3:]
-        why = f"the study's process ended with status {proc.returncode}" + (f": {' | '.join(tail)}" if tail else "")
+        import signal
+
+        last = [line.strip() for line in (proc.stderr or "").splitlines() if line.strip()][-1:]
+        if proc.returncode < 0:  # a native library crashed, or something killed it
+            why = f"the study's process was killed by {signal.Signals(-proc.returncode).name}"
+        else:
+            why = f"the study's process ended with status {proc.returncode}" + (f": {last[0]}" if last else "")
+        if memory_bytes:
+            why += f" (its memory limit: {memory_bytes / 2**20:.0f} MiB)"
         doc = {"status": "failed", "stage": "process", "reason": why, "candidates": [], "study_instance_uid": ""}
     outcome = StudyOutcome(out.name, dicom_dir, doc["status"], doc.get("stage"), doc.get("reason"),
                            candidates=len(doc.get("candidates", [])), seconds=seconds)  # fmt: skip
@@ -191,7 +207,8 @@ def run_batch(
     scheduler : str, optional
         Address of an existing Dask scheduler (``tcp://host:8786``); its workers must see ``out_root``.
     memory_limit : str
-        Per local worker; a worker past it is restarted and its study retried.
+        Per study (and per local worker): a study's process cannot allocate more (it fails with a
+        MemoryError, recorded); a local worker past it is restarted and its study retried.
     progress : callable, optional
         Receives one line per study event (stage finished, study done or failed).
     allowed_failures : int
@@ -213,6 +230,12 @@ def run_batch(
     if dupes:
         raise BatchError(f"several inputs would write the same output folder(s) {dupes}: rename the inputs")
     database = out_root / RESULTS_DB
+    from dask.utils import parse_bytes
+
+    try:
+        memory_bytes = parse_bytes(memory_limit) if memory_limit else None
+    except ValueError as exc:
+        raise BatchError(f"memory limit {memory_limit!r}: expected a size such as '6GiB' ({exc})") from exc
     say = progress or (lambda line: None)
     outcomes: dict[str, StudyOutcome] = {}
     with dask.config.set({"distributed.scheduler.allowed-failures": allowed_failures}):
@@ -227,7 +250,7 @@ def run_batch(
             futures = {}
             for folder, name in zip(folders, names, strict=True):
                 fut = client.submit(_study_task, str(folder), str(out_root / name), config.to_dict(), str(database),
-                                    key=f"study-{name}-{time.time_ns()}", pure=False)  # fmt: skip
+                                    memory_bytes, key=f"study-{name}-{time.time_ns()}", pure=False)  # fmt: skip
                 futures[fut] = (folder, name)
             shown: dict[str, str | None] = {}
             pending = set(futures)

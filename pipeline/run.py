@@ -249,6 +249,9 @@ class _StudyRun:
             value, artefacts, extra = _RUN[stage](self, *inputs)
         except LatticeCADError as exc:
             raise StudyFailed(self.out.name, stage, str(exc)) from exc
+        except MemoryError as exc:
+            raise StudyFailed(self.out.name, stage, "out of memory (MemoryError): the study's memory limit, or the "
+                                                    "machine's, is too small for it") from exc  # fmt: skip
         seconds = time.perf_counter() - start
         if stage in _CACHED:
             save_dataclass(value, cache)

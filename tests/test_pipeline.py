@@ -431,6 +431,17 @@ def test_a_batch_on_two_local_workers_records_results_and_failures(tiny_studies,
     assert ("patient_0", "segmentation", "skipped") in stages2
 
 
+def test_a_study_over_its_memory_limit_fails_with_a_reason_and_the_batch_goes_on(tiny_studies, tmp_path):
+    summary = run_batch([tiny_studies["good"][0]], tmp_path / "out", workers=1, memory_limit="250MB", progress=None)
+    (outcome,) = summary.outcomes
+    # Python says MemoryError; a native library that cannot allocate may crash instead (SIGSEGV).
+    assert outcome.status == "failed" and "memory" in outcome.reason.lower()
+    studies, _, _ = _db_rows(tmp_path / "out" / "results.sqlite")
+    assert studies[0][:2] == ("patient_0", "failed")
+    with pytest.raises(Exception, match="memory limit 'lots'"):
+        run_batch([tiny_studies["good"][0]], tmp_path / "out2", memory_limit="lots")
+
+
 def test_a_worker_killed_mid_study_is_retried_and_nothing_is_lost(tiny_studies, tmp_path):
     import threading
 
