@@ -17,7 +17,7 @@ Builds on :mod:`latticecad.rendering`. In pipeline order:
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
-from .candidates import Candidate, find_candidates, protrusion_candidates
+from .candidates import Candidate, find_candidates, protrusion_candidates, wall_candidates
 from .classifier import (
     CANDIDATE_FEATURES,
     BoostedTrees,
@@ -97,5 +97,6 @@ __all__ = [
     "suspicious_patches",
     "train_detector",
     "wall_gradient_directions",
+    "wall_candidates",
     "wall_shape",
 ]

@@ -46,7 +46,7 @@ from .biopsy_image import BiopsyImage
 from .clustering import ClusterModel, image_cluster_distance, suspicious_patches
 from .shape import wall_shape
 
-__all__ = ["Candidate", "find_candidates", "protrusion_candidates"]
+__all__ = ["Candidate", "find_candidates", "protrusion_candidates", "wall_candidates"]
 
 CAP_SHAPE_INDEX = 0.875  # Koenderink's cap: SI in (7/8, 1]
 RIDGE_SHAPE_INDEX = 0.625  # ridge: SI in (5/8, 7/8]
@@ -145,26 +145,31 @@ def _sample_region(region: _Region, rng: np.random.Generator) -> tuple[np.ndarra
     return ok, rng.choice(int(ok.sum()), size=n, replace=False, p=area / area.sum())
 
 
-def _describe_regions(regions: list[_Region], volume: Volume, rng: np.random.Generator, sigma_mm: float) -> list[dict]:
-    """Sample every region, measure the shape at all samples at once (shared smoothing), describe each."""
-    sampled = [(r, _sample_region(r, rng)) for r in regions]
-    sampled = [(r, s) for r, s in sampled if s is not None]
-    if not sampled:
-        return []
-    points = np.concatenate([r.points[ok][pick] for r, (ok, pick) in sampled])
+def _describe_groups(groups: list[tuple[list[_Region], np.random.Generator]], volume: Volume,
+                     sigma_mm: float) -> list[list[dict]]:  # fmt: skip
+    """Sample every region (each group with its own generator), measure the shape at all samples at
+    once (the smoothing of a tile of the CT serves every region in it), and describe each; per group."""
+    sampled = [[(r, s) for r in regions if (s := _sample_region(r, rng)) is not None] for regions, rng in groups]
+    flat = [item for group in sampled for item in group]
+    if not flat:
+        return [[] for _ in groups]
+    points = np.concatenate([r.points[ok][pick] for r, (ok, pick) in flat])
     shape = wall_shape(volume, points, sigma_mm=sigma_mm)
-    found, start = [], 0
-    for region, (ok, pick) in sampled:
-        part = slice(start, start + len(pick))
-        start += len(pick)
-        found += _describe_sampled(region, ok, pick, shape.shape_index[part], shape.curvedness_per_mm[part],
-                                   shape.normal_lps[part], volume)  # fmt: skip
-    return found
+    out, start = [], 0
+    for group in sampled:
+        found = []
+        for region, (ok, pick) in group:
+            part = slice(start, start + len(pick))
+            start += len(pick)
+            found += _describe_sampled(region, ok, pick, shape.shape_index[part], shape.curvedness_per_mm[part],
+                                       shape.normal_lps[part], volume)  # fmt: skip
+        out.append(found)
+    return out
 
 
 def _describe_region(region: _Region, volume: Volume, rng: np.random.Generator, sigma_mm: float) -> list[dict]:
-    """One region's candidates (see :func:`_describe_regions`)."""
-    return _describe_regions([region], volume, rng, sigma_mm)
+    """One region's candidates (see :func:`_describe_groups`)."""
+    return _describe_groups([([region], rng)], volume, sigma_mm)[0]
 
 
 def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume) -> list[dict]:
@@ -266,11 +271,22 @@ def find_candidates(
     list of Candidate
         Ids ``C1``, ``C2``, ... in order of decreasing cluster closeness.
     """
+    (found,) = _describe_groups([(_image_regions(image, model, min_diameter_mm), np.random.default_rng(seed))],
+                                volume, sigma_mm)  # fmt: skip
+    return _image_candidates(found)
+
+
+def _image_candidates(found: list[dict]) -> list[Candidate]:
+    found.sort(key=lambda c: -c["score"])
+    return [Candidate(id=f"C{i}", **c) for i, c in enumerate(found, start=1)]
+
+
+def _image_regions(image: BiopsyImage, model: ClusterModel, min_diameter_mm: float) -> list[_Region]:
+    """The clustered patches of the biopsy image that pass the size filter, as wall regions."""
     distance = image_cluster_distance(image.rgba[..., :3], model)
     mask = distance <= model.threshold
     labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm)
     closeness = np.clip(1.0 - distance / max(model.threshold, 1e-300), 0.0, 1.0)
-    rng = np.random.default_rng(seed)
     area = np.nan_to_num(image.wall_mm2_per_pixel)
     covered = area > 0
     median = float(np.median(area[covered])) if covered.any() else 1.0
@@ -281,9 +297,7 @@ def find_candidates(
         sel = labels == patch.label
         regions.append(_Region(image.raster.position_lps_mm[sel], area[sel], closeness[sel], log_scale[sel],
                                patch.bbox, "biopsy image", patch.pixels))  # fmt: skip
-    found = _describe_regions(regions, volume, rng, sigma_mm)
-    found.sort(key=lambda c: -c["score"])
-    return [Candidate(id=f"C{i}", **c) for i, c in enumerate(found, start=1)]
+    return regions
 
 
 def protrusion_candidates(
@@ -306,6 +320,20 @@ def protrusion_candidates(
     ``P2``, ...; closeness 0). Most are plain wall or folds, which the
     detector's classifier removes.
     """
+    (found,) = _describe_groups([(_protrusion_regions(flat, factor, min_diameter_mm), np.random.default_rng(seed))],
+                                volume, sigma_mm)  # fmt: skip
+    return _protrusion_candidates(found)
+
+
+def _protrusion_candidates(found: list[dict]) -> list[Candidate]:
+    for d in found:
+        d["features"]["vertices"] = d["features"].pop("pixels")  # for area-scale regions: their vertices
+    found.sort(key=lambda c: -c["features"]["cap_fraction"])
+    return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]
+
+
+def _protrusion_regions(flat, factor: float, min_diameter_mm: float) -> list[_Region]:
+    """Connected groups of wall vertices the flattening shrank (see :func:`protrusion_candidates`)."""
     v = flat.vertices_lps_mm
     f = np.asarray(flat.faces, dtype=np.int64)
     scale = np.asarray(flat.wall_area_per_flat_area, dtype=np.float64)
@@ -322,7 +350,6 @@ def protrusion_candidates(
                             f[:, [2, 0]][both[:, 2] & both[:, 0]]])  # fmt: skip
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(v), len(v)))
     _, comp = connected_components(graph, directed=False)
-    rng = np.random.default_rng(seed)
     log_scale = np.log(np.maximum(scale, 1e-300) / median)
     regions = []
     for c in np.unique(comp[high]):
@@ -333,8 +360,26 @@ def protrusion_candidates(
             continue
         regions.append(_Region(v[members], vertex_area[members], None, log_scale[members], (-1, -1, -1, -1),
                                "area scale", int(members.size)))  # fmt: skip
-    found = _describe_regions(regions, volume, rng, sigma_mm)
-    for d in found:
-        d["features"]["vertices"] = d["features"].pop("pixels")  # for area-scale regions: their vertices
-    found.sort(key=lambda c: -c["features"]["cap_fraction"])
-    return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]
+    return regions
+
+
+def wall_candidates(
+    image: BiopsyImage,
+    model: ClusterModel,
+    volume: Volume,
+    flat=None,
+    min_diameter_mm: float = 5.0,
+    factor: float = 2.0,
+    sigma_mm: float = 1.5,
+    seed: int = 0,
+) -> list[Candidate]:
+    """:func:`find_candidates` and (with ``flat``) :func:`protrusion_candidates` at once.
+
+    The same candidates, features and ids as the two calls give; their wall samples share one
+    shape measurement, so the CT around a polyp both find is smoothed once.
+    """
+    groups = [(_image_regions(image, model, min_diameter_mm), np.random.default_rng(seed))]
+    if flat is not None:
+        groups.append((_protrusion_regions(flat, factor, min_diameter_mm), np.random.default_rng(seed)))
+    described = _describe_groups(groups, volume, sigma_mm)
+    return _image_candidates(described[0]) + (_protrusion_candidates(described[1]) if flat is not None else [])

@@ -29,7 +29,7 @@ import numpy as np
 from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
-from .candidates import Candidate, find_candidates, protrusion_candidates
+from .candidates import Candidate, wall_candidates
 from .classifier import (
     BoostedTrees,
     LogisticModel,
@@ -130,10 +130,7 @@ def match_candidates(candidates: list[Candidate], polyps) -> list[int | None]:
 
 
 def _all_candidates(image, cluster, volume, min_diameter_mm, flat, seed=0) -> list[Candidate]:
-    found = find_candidates(image, cluster, volume, min_diameter_mm, seed=seed)
-    if flat is not None:
-        found += protrusion_candidates(flat, volume, min_diameter_mm=min_diameter_mm, seed=seed)
-    return found
+    return wall_candidates(image, cluster, volume, flat, min_diameter_mm=min_diameter_mm, seed=seed)
 
 
 def _scored(candidates: list[Candidate], classifier: BoostedTrees | LogisticModel) -> list[Candidate]:

@@ -796,3 +796,29 @@ def test_a_boosted_tree_stump_takes_the_best_split_a_brute_force_search_finds():
     assert tree["feature"][0] == best[1] == 2 and tree["threshold"][0] == pytest.approx(best[2])
     left = x[:, 2] <= tree["threshold"][0]
     np.testing.assert_allclose(tree["value"][tree["left"][0]], -g[left].sum() / (h[left].sum() + 1))
+
+
+def test_wall_candidates_equal_the_two_separate_searches(phantom_flat):
+    from latticecad.detection import (
+        biopsy_image,
+        find_candidates,
+        load_default_detector,
+        protrusion_candidates,
+        wall_candidates,
+    )
+
+    phantom, seg, surface, flat, _, _ = phantom_flat
+    image = biopsy_image(flat, seg.cleansing.volume, seg.labels == surface.label, seg.cleansing.tissue_fraction,
+                         pixel_mm=0.5)  # fmt: skip
+    cluster = load_default_detector().cluster
+    apart = find_candidates(image, cluster, seg.cleansing.volume) + protrusion_candidates(flat, seg.cleansing.volume)
+    together = wall_candidates(image, cluster, seg.cleansing.volume, flat)
+    import dataclasses
+    import json
+
+    def text(found):  # NaN-proof comparison, bit for bit in the printed floats
+        return json.dumps([dataclasses.asdict(c) for c in found])
+
+    assert [c.id for c in together] == [c.id for c in apart] and text(together) == text(apart)
+    assert text(wall_candidates(image, cluster, seg.cleansing.volume)) == text(find_candidates(image, cluster,
+                                                                                             seg.cleansing.volume))
