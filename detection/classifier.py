@@ -104,6 +104,18 @@ def candidate_feature_matrix(candidates) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64).reshape(-1, len(CANDIDATE_FEATURES))
 
 
+def _sigmoid(f: np.ndarray) -> np.ndarray:
+    """1 / (1 + exp(-f)) without overflow or underflow for any f."""
+    e = np.exp(-np.minimum(np.abs(f), 700.0))  # exp(-700) is still a normal float64
+    return np.where(f >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
+def _check_features(names: tuple[str, ...], source: str) -> None:
+    if names != CANDIDATE_FEATURES:
+        raise ClusterModelError(f"{source}: classifier reads features {list(names)}, this latticecad makes "
+                                f"{list(CANDIDATE_FEATURES)}")  # fmt: skip
+
+
 @dataclass(frozen=True, eq=False)
 class LogisticModel:
     """``P(polyp | x) = 1 / (1 + exp(-(bias + weights . (x - mean) / scale)))``.
@@ -134,9 +146,7 @@ class LogisticModel:
 
     def probability(self, x: np.ndarray) -> np.ndarray:
         """``P(polyp)`` of each row, computed without overflow for any log-odds."""
-        f = self.decision(x)
-        e = np.exp(-np.minimum(np.abs(f), 700.0))  # exp(-700) is still a normal float64: no underflow
-        return np.where(f >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+        return _sigmoid(self.decision(x))
 
     def to_dict(self) -> dict:
         return {
@@ -164,9 +174,7 @@ class LogisticModel:
         except (KeyError, TypeError, ValueError) as exc:
             raise ClusterModelError(f"{source}: missing or malformed classifier field ({exc})") from exc
         d = len(names)
-        if names != CANDIDATE_FEATURES:
-            raise ClusterModelError(f"{source}: classifier reads features {list(names)}, this latticecad makes "
-                                    f"{list(CANDIDATE_FEATURES)}")  # fmt: skip
+        _check_features(names, source)
         if not (model.mean.shape == model.scale.shape == model.weights.shape == (d,)) or not np.all(model.scale > 0):
             raise ClusterModelError(f"{source}: classifier arrays do not match its {d} features")
         return model
@@ -266,9 +274,8 @@ class BoostedTrees:
         return f
 
     def probability(self, x: np.ndarray) -> np.ndarray:
-        f = self.decision(x)
-        e = np.exp(-np.minimum(np.abs(f), 700.0))
-        return np.where(f >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+        """``P(polyp)`` of each row, computed without overflow for any log-odds."""
+        return _sigmoid(self.decision(x))
 
     def to_dict(self) -> dict:
         return {
@@ -292,9 +299,7 @@ class BoostedTrees:
             model = cls(names, np.asarray(doc["median"], float), trees, float(doc["learning_rate"]), float(doc["prior"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise ClusterModelError(f"{source}: missing or malformed classifier field ({exc})") from exc
-        if names != CANDIDATE_FEATURES:
-            raise ClusterModelError(f"{source}: classifier reads features {list(names)}, this latticecad makes "
-                                    f"{list(CANDIDATE_FEATURES)}")  # fmt: skip
+        _check_features(names, source)
         for t in trees:
             n = len(t["value"])
             inner = t["feature"] >= 0
