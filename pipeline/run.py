@@ -165,8 +165,19 @@ def _key(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def _json_safe(value):
+    """NaN and infinities as null, at any depth: candidates.json stays strict JSON."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def _candidate_doc(c: Candidate) -> dict:
-    features = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in c.features.items()}
+    features = _json_safe(c.features)
     return {
         "id": c.id,
         "position_lps_mm": [round(float(x), 3) for x in c.position_lps_mm],
@@ -325,7 +336,7 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
         "coordinates": "DICOM patient (LPS), mm",
         "candidates": [_candidate_doc(c) for c in found],
     }
-    write_text_atomically(run.out / "candidates.json", json.dumps(doc, indent=1))
+    write_text_atomically(run.out / "candidates.json", json.dumps(doc, indent=1, allow_nan=False))
     return found, ["candidates.json"], {"candidates": len(found)}
 
 

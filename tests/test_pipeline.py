@@ -248,7 +248,8 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     for name in ("candidates.json", "lumen_mask.nii.gz", "cleansed.nii.gz", "surface.ply", "flattened.ply",
                  "biopsy.png", "report.html", "manifest.json"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
-    doc = json.loads((out / "candidates.json").read_text())
+    # Strict JSON (no NaN or Infinity, which other tools reject).
+    doc = json.loads((out / "candidates.json").read_text(), parse_constant=lambda c: pytest.fail(f"JSON has {c}"))
     uid = pydicom.dcmread(next((dicom / "dicom").iterdir()), stop_before_pixels=True).StudyInstanceUID
     assert doc["study"] == "patient_0" and doc["study_instance_uid"] == uid
     for c in doc["candidates"]:
