@@ -154,5 +154,10 @@ def test_the_shipped_detector_is_reproduced_by_its_training_command(tmp_path):
     # Same bytes on the machine that made it; elsewhere LAPACK may differ in the last digits.
     for key in ("mean", "components", "representative"):
         np.testing.assert_allclose(fresh["cluster"][key], shipped["cluster"][key], rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(fresh["classifier"]["weights"], shipped["classifier"]["weights"], rtol=1e-5, atol=1e-8)
+    a, b = fresh["classifier"], shipped["classifier"]
+    assert a["kind"] == b["kind"] == "boosted trees" and len(a["trees"]) == len(b["trees"])
+    for ta, tb in zip(a["trees"], b["trees"], strict=True):  # the same splits, the same leaves
+        assert ta["feature"] == tb["feature"] and ta["left"] == tb["left"] and ta["right"] == tb["right"]
+        np.testing.assert_allclose(ta["threshold"], tb["threshold"], rtol=1e-5, atol=1e-8)
+        np.testing.assert_allclose(ta["value"], tb["value"], rtol=1e-5, atol=1e-8)
     assert fresh["threshold"] == pytest.approx(shipped["threshold"], rel=1e-5)
