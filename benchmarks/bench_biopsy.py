@@ -17,7 +17,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 from latticecad.detection import biopsy_image
 from latticecad.flattening import flatten_colon
 from latticecad.rendering import BiopsyRenderer, BiopsySettings, render_biopsy_reference, transfer_function_preset
+from latticecad.rendering.files import write_json_atomically
 from latticecad.rendering.scene import index_frame
 from latticecad.segmentation import segment_colon
 from latticecad.synthetic_phantoms import make_phantom
@@ -107,9 +107,7 @@ def main(argv=None) -> int:
         "off_rays_max_distance_to_voxel_edge": edge_gap,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(args.out)
+    write_json_atomically(result, args.out, indent=2)
     print(f"wrote {args.out}")
     return 0
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.detection import detect_polyps, evaluate_detections, froc_image, train_detector
-from latticecad.detection.clustering import write_json_atomically
+from latticecad.rendering.files import write_json_atomically
 from latticecad.pipeline.training import phantom_study
 
 HERE = Path(__file__).resolve().parent

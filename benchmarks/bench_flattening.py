@@ -25,7 +25,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -37,6 +36,7 @@ import numpy as np
 from latticecad.flattening import flatten_surface, mesh_distortion
 from latticecad.flattening._mesh import halfedge_twins, side_lengths
 from latticecad.flattening.layout import cut_along, shortest_seam
+from latticecad.rendering.files import write_json_atomically
 from latticecad.synthetic_phantoms import tube_mesh
 
 HERE = Path(__file__).resolve().parent
@@ -181,9 +181,7 @@ def main(argv=None) -> int:
         )
     result = {"benchmark": "flattening", "cpus": os.cpu_count(), "python": sys.version.split()[0], "meshes": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(args.out)
+    write_json_atomically(result, args.out, indent=2)
     print(f"\nwrote {args.out}")
     return 0
 

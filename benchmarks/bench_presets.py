@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.detection import Candidate, evaluate_detections
-from latticecad.detection.clustering import write_json_atomically
+from latticecad.rendering.files import write_json_atomically
 from latticecad.pipeline import StudyFailed, preset_config, run_study
 from latticecad.pipeline.dicom_io import write_dicom_series
 from latticecad.synthetic_phantoms import make_phantom

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.rendering import LatticeCADError
+from latticecad.rendering.files import write_json_atomically
 
 __all__ = [
     "ClusterModel",
@@ -325,15 +326,6 @@ def cluster_model_from_dict(doc, source: str) -> ClusterModel:
             f"{source}: inconsistent shapes (mean {mean.shape}, components {components.shape}, V ({k},))"
         )
     return model
-
-
-def write_json_atomically(doc: dict, path: str | os.PathLike) -> Path:
-    """Write JSON to a temporary name beside ``path``, then rename: never a half-written file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    tmp.replace(path)
-    return path
 
 
 def read_json(path: str | os.PathLike, what: str):

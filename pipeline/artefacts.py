@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from latticecad.rendering import LatticeCADError, Volume
+from latticecad.rendering.files import write_atomically as _write_atomically
 
 __all__ = [
     "ArtefactError",
@@ -41,17 +42,9 @@ class ArtefactError(LatticeCADError, ValueError):
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temporary path beside ``path``, then rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    """:func:`latticecad.rendering.files.write_atomically`, creating the folder first (artefacts go in new ones)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    return _write_atomically(path, write)
 
 
 def write_text_atomically(path: str | os.PathLike, text: str) -> Path:

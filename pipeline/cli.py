@@ -217,7 +217,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     evaluation = evaluate_detections(results, threshold=detector.threshold)
     doc = {**evaluation.to_dict(), "model": str(model), "seeds": args.seeds, "preset": args.preset,
            "detection_seconds_per_study": float(np.mean(seconds))}
-    from latticecad.detection.clustering import write_json_atomically
+    from latticecad.rendering.files import write_json_atomically
 
     write_json_atomically(doc, out / "evaluation.json")
     png = save_png(froc_image(evaluation), out / "froc.png")

@@ -165,7 +165,6 @@ class BiopsyRenderer:
     """
 
     def __init__(self, volume: Volume | OpenCLRayCaster, lumen: np.ndarray | None = None):
-        import pyopencl as cl
 
         self.caster = volume if isinstance(volume, OpenCLRayCaster) else OpenCLRayCaster(volume)
         self.volume = self.caster.volume

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import zlib
 from pathlib import Path
 
 import numpy as np
+
+from .files import write_atomically
 
 __all__ = ["to_rgb8", "save_png"]
 
@@ -41,16 +42,4 @@ def png_bytes(image: np.ndarray, background: tuple[float, float, float] = (0.0, 
 def save_png(image: np.ndarray, path: str | os.PathLike, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
     """Write an RGBA float image (premultiplied) or a uint8 RGB image as an 8-bit RGB PNG, atomically."""
     data = png_bytes(image, background)
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; an image is as readable as any file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomically(path, lambda tmp: tmp.write_bytes(data))

@@ -144,7 +144,6 @@ class OpenCLRayCaster:
     """
 
     def __init__(self, volume: Volume, backend: OpenCLBackend | None = None):
-        import pyopencl as cl
 
         self.volume = volume
         self.backend = backend or opencl_backend()
