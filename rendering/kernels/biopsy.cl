@@ -66,18 +66,16 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
 #endif
         float value = sample_trilinear(vol, nx, ny, nz, x, y, z);
         ++taken;
-        float s = MINF(MAXF((value - tf_lo) * tf_scale, 0.0f), tf_top);
-        int e = MINF((int)s, tf_n - 2);
-        float fr = s - (float)e;
+        float fr;
+        int e = tf_entry(value, tf_lo, tf_scale, tf_top, tf_n, &fr);
         float4 e0 = tf[e], e1 = tf[e + 1];
         float a = e0.w + fr * (e1.w - e0.w);
         if (a > 0.0f) {
             float w = (1.0f - acc) * a;
             float cr = e0.x + fr * (e1.x - e0.x), cg = e0.y + fr * (e1.y - e0.y), cb = e0.z + fr * (e1.z - e0.z);
 #ifdef SHADING
-            float gx = sample_trilinear(vol, nx, ny, nz, x + 1.0f, y, z) - sample_trilinear(vol, nx, ny, nz, x - 1.0f, y, z);
-            float gy = sample_trilinear(vol, nx, ny, nz, x, y + 1.0f, z) - sample_trilinear(vol, nx, ny, nz, x, y - 1.0f, z);
-            float gz = sample_trilinear(vol, nx, ny, nz, x, y, z + 1.0f) - sample_trilinear(vol, nx, ny, nz, x, y, z - 1.0f);
+            float3 gi = index_gradient_x2(vol, nx, ny, nz, x, y, z);
+            float gx = gi.x, gy = gi.y, gz = gi.z;
             /* LPS gradient = A^-T g_index: rows of A^-1 weighted by g. */
             float nlx = 0.5f * (gx * m[0] + gy * m[3] + gz * m[6]);
             float nly = 0.5f * (gx * m[1] + gy * m[4] + gz * m[7]);

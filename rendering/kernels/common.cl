@@ -54,3 +54,22 @@ ALWAYS_INLINE float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny
     float c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
     return c0 + fz * (c1 - c0);
 }
+
+/* Where a value falls in the transfer-function table: its entry k (0 .. tf_n - 2) and the
+ * fraction fr towards entry k + 1 (the table is linear between its entries). */
+ALWAYS_INLINE int tf_entry(float value, float tf_lo, float tf_scale, float tf_top, int tf_n, float *fr)
+{
+    float s = MINF(MAXF((value - tf_lo) * tf_scale, 0.0f), tf_top);
+    int k = MINF((int)s, tf_n - 2);
+    *fr = s - (float)k;
+    return k;
+}
+
+/* Central differences of the trilinear field one voxel either side along x, y, z: twice the
+ * gradient in index space (shading only). */
+ALWAYS_INLINE float3 index_gradient_x2(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z)
+{
+    return (float3)(sample_trilinear(vol, nx, ny, nz, x + 1.0f, y, z) - sample_trilinear(vol, nx, ny, nz, x - 1.0f, y, z),
+                    sample_trilinear(vol, nx, ny, nz, x, y + 1.0f, z) - sample_trilinear(vol, nx, ny, nz, x, y - 1.0f, z),
+                    sample_trilinear(vol, nx, ny, nz, x, y, z + 1.0f) - sample_trilinear(vol, nx, ny, nz, x, y, z - 1.0f));
+}

@@ -163,9 +163,8 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
                 float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
                 ++taken;
                 /* Opacity first; the colour is fetched only for samples that show. */
-                float x = MINF(MAXF((value - tf_lo) * tf_scale, 0.0f), tf_top);
-                int k = MINF((int)x, tf_n - 2);
-                float fr = x - (float)k;
+                float fr;
+                int k = tf_entry(value, tf_lo, tf_scale, tf_top, tf_n, &fr);
                 float4 e0 = tf[k], e1 = tf[k + 1];
                 float a = e0.w + fr * (e1.w - e0.w);
                 if (a > 0.0f) {
@@ -174,12 +173,8 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
                     float cg = e0.y + fr * (e1.y - e0.y);
                     float cb = e0.z + fr * (e1.z - e0.z);
 #ifdef SHADING
-                    float gx = sample_trilinear(vol, nx, ny, nz, px_ + 1.0f, py_, pz_) -
-                               sample_trilinear(vol, nx, ny, nz, px_ - 1.0f, py_, pz_);
-                    float gy = sample_trilinear(vol, nx, ny, nz, px_, py_ + 1.0f, pz_) -
-                               sample_trilinear(vol, nx, ny, nz, px_, py_ - 1.0f, pz_);
-                    float gz = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_ + 1.0f) -
-                               sample_trilinear(vol, nx, ny, nz, px_, py_, pz_ - 1.0f);
+                    float3 gi = index_gradient_x2(vol, nx, ny, nz, px_, py_, pz_);
+                    float gx = gi.x, gy = gi.y, gz = gi.z;
                     /* LPS gradient = A^-T g_index: rows a0..a2 of A^-1 weighted by g. */
                     float3 g = 0.5f * (gx * a0 + gy * a1 + gz * a2);
                     float gl2 = g.x * g.x + g.y * g.y + g.z * g.z;
