@@ -696,7 +696,9 @@ def _read_slice(path: Path) -> tuple[np.ndarray, float, float]:
     return pixels, 1.0 if slope is None else slope, 0.0 if intercept is None else intercept
 
 
-def load_dicom_study(folder: str | os.PathLike, series_uid: str | None = None) -> DicomStudy:
+def load_dicom_study(
+    folder: str | os.PathLike, series_uid: str | None = None, scan: DicomFolderScan | None = None
+) -> DicomStudy:
     """Read one CT series of a folder into a volume in Hounsfield units.
 
     Parameters
@@ -707,6 +709,9 @@ def load_dicom_study(folder: str | os.PathLike, series_uid: str | None = None) -
         SeriesInstanceUID to read; by default the axial CT series with the
         most slices (localizers, non-image objects and other modalities are
         skipped).
+    scan : DicomFolderScan, optional
+        This folder's :func:`scan_dicom_folder`, when the caller has it already (no second pass
+        over the headers).
 
     Returns
     -------
@@ -718,7 +723,7 @@ def load_dicom_study(folder: str | os.PathLike, series_uid: str | None = None) -
     DicomFileError, MissingDecoderError
         Each with a message naming the folder, series or file and what is wrong.
     """
-    scan = scan_dicom_folder(folder)
+    scan = scan if scan is not None else scan_dicom_folder(folder)
     info = scan.choose(series_uid)
     headers = scan._headers[info.series_uid]
     log.info(

@@ -150,9 +150,8 @@ def _device(stage: str) -> str:
     return f"CPU ({platform.machine()}, numpy)"
 
 
-def _inputs_hash(dicom_dir: Path) -> tuple[str, int]:
+def _inputs_hash(dicom_dir: Path, scan) -> tuple[str, int]:
     """sha256 over the DICOM files' relative names and contents (the scan's files, sorted)."""
-    scan = scan_dicom_folder(dicom_dir)
     files = sorted({f for s in scan.series for f in s.files})
     h = hashlib.sha256()
     for f in files:
@@ -201,7 +200,9 @@ class _StudyRun:
         self.outputs: dict[str, object] = {}
         self.status: dict[str, str] = {}
         self.keys: dict[str, str] = {}
-        self.input_sha, self.input_files = _inputs_hash(dicom_dir)
+        # One pass over the headers serves the input hash, the ingest stage and the SR's evidence.
+        self.scan = scan_dicom_folder(dicom_dir)
+        self.input_sha, self.input_files = _inputs_hash(dicom_dir, self.scan)
 
     def _read_manifest(self) -> dict:
         try:
@@ -294,7 +295,7 @@ class _StudyRun:
 
 
 def _run_ingest(run: _StudyRun):
-    ingested = stages.ingest(run.dicom_dir)
+    ingested = stages.ingest(run.dicom_dir, scan=run.scan)
     return ingested, [], {"study_instance_uid": ingested.study_instance_uid,
                           "series_instance_uid": ingested.series_instance_uid}  # fmt: skip
 
@@ -360,8 +361,7 @@ def _run_report(run: _StudyRun, seg: stages.Segmented, image: BiopsyImage):
 def _series_files(run: _StudyRun) -> list[Path]:
     """The source series' files (the series the ingest stage read), for the SR's evidence."""
     uid = (run.stages.get("ingest") or run.old.get("stages", {}).get("ingest", {})).get("series_instance_uid")
-    scan = scan_dicom_folder(run.dicom_dir)
-    for series in scan.series:
+    for series in run.scan.series:
         if series.series_uid == uid:
             return list(series.files)
     raise LatticeCADError(f"{run.dicom_dir}: series {uid} is no longer there")

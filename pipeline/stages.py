@@ -72,9 +72,10 @@ class Segmented:
     tagged_removed_ml: float
 
 
-def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None) -> Ingested:
-    """Read the CT series of a DICOM folder (see :func:`~latticecad.pipeline.load_dicom_study`)."""
-    study = load_dicom_study(dicom_dir, series_uid)
+def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None) -> Ingested:
+    """Read the CT series of a DICOM folder (see :func:`~latticecad.pipeline.load_dicom_study`; ``scan``:
+    the folder's scan, when already made)."""
+    study = load_dicom_study(dicom_dir, series_uid, scan)
     return Ingested(study.volume, study.series.study_uid, study.series.series_uid, len(study.slice_files))
 
 
