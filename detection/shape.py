@@ -1,7 +1,8 @@
 """Shape index and curvedness of the colon wall, from the smoothed CT (Koenderink and van Doorn 1992).
 
-Computed only where asked (the suspicious patches), on a crop of the volume:
-the wall is an iso-surface of the Gaussian-smoothed CT, whose principal
+Computed only where asked (the suspicious patches), at those points alone
+(:func:`latticecad.rendering.gaussian_derivatives_at_points`; no smoothed
+copy of the volume is made): the wall is an iso-surface of the Gaussian-smoothed CT, whose principal
 curvatures at a point come from the gradient ``g`` and Hessian ``H`` there:
 the two non-zero eigenvalues ``k1 >= k2`` of ``-P H P / |g|``, ``P`` the
 projection onto the tangent plane.
@@ -23,9 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 from latticecad.rendering import LatticeCADError, Volume
+from latticecad.rendering.derivatives import DERIVATIVE_ORDERS, gaussian_derivatives_at_points
 from latticecad.rendering.scene import index_frame
 
 __all__ = ["ShapeError", "WallShape", "shape_index_curvedness", "wall_shape"]
@@ -52,48 +53,6 @@ class WallShape:
     normal_lps: np.ndarray
 
 
-# Gaussian kernels cut at 3 sigma, with their moments corrected: the order-0 kernel sums to 1, the
-# order-1 one takes a ramp's slope exactly, the order-2 one sums to 0 and takes a parabola's
-# curvature exactly. Cut but uncorrected (scipy's kernels at 3 sigma) the second-derivative kernel
-# leaks the 1000 HU step from gas to tissue: a cap's shape index falls from 0.93 to 0.84.
-TRUNCATE_SIGMAS = 3.0
-
-
-def gaussian_derivative_kernels(sigma: float, truncate: float = TRUNCATE_SIGMAS) -> tuple[np.ndarray, ...]:
-    """Correlation weights for the Gaussian's derivatives of order 0, 1, 2 (moment-corrected, float64)."""
-    radius = max(1, int(np.ceil(truncate * sigma)))
-    x = np.arange(-radius, radius + 1, dtype=np.float64)
-    g = np.exp(-0.5 * (x / sigma) ** 2)
-    k0 = g / g.sum()
-    # (f * G')(i) = sum_x f(i + x) G'(-x): correlation weights x / sigma^2 G(x); exact on f = t.
-    k1 = x * k0
-    k1 /= np.sum(x * k1)
-    # G'' is even; remove its sum (constants give 0), then scale so a parabola t^2 gives 2.
-    k2 = (x**2 / sigma**4 - 1.0 / sigma**2) * k0
-    k2 -= k2.sum() * k0
-    k2 *= 2.0 / np.sum(x**2 * k2)
-    return k0, k1, k2
-
-
-def _gaussian_derivatives(crop: np.ndarray, sigma_vox: np.ndarray, truncate: float = TRUNCATE_SIGMAS) -> dict:
-    """The nine first and second Gaussian derivatives of ``crop``, keyed by derivative order (z, y, x).
-
-    Separable passes are shared: 3 along z, 6 along y, 9 along x (18 passes, not the 27 of nine
-    separate 3-D filters), with :func:`gaussian_derivative_kernels`.
-    """
-    from scipy.ndimage import correlate1d
-
-    wanted = [o for o in np.ndindex(3, 3, 3) if sum(o) in (1, 2)]
-    kernels = [gaussian_derivative_kernels(float(s), truncate) for s in sigma_vox]
-
-    def g(a, axis, order):
-        return correlate1d(a, kernels[axis][order], axis=axis, mode="reflect")
-
-    along_z = {a: g(crop, 0, a) for a in range(3)}
-    along_zy = {(a, b): g(along_z[a], 1, b) for a, b in {(o[0], o[1]) for o in wanted}}
-    return {o: g(along_zy[o[0], o[1]], 2, o[2]) for o in wanted}
-
-
 def shape_index_curvedness(
     volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +66,7 @@ def wall_shape(
     points_lps_mm: np.ndarray,
     sigma_mm: float = 1.5,
     flat_curvedness: float = 1e-3,
-    tile_voxels: int = 48,
+    backend: str = "opencl",
 ) -> WallShape:
     """Shape index, curvedness (1/mm) and normal of the smoothed CT's iso-surface at each point.
 
@@ -119,8 +78,9 @@ def wall_shape(
         Points on or near the wall.
     sigma_mm : float
         Gaussian smoothing scale (physical, per axis converted with the spacing).
-    tile_voxels : int
-        The volume is smoothed in tiles of this edge that hold points (plus the kernel's margin).
+    backend : {"opencl", "reference"}
+        How the Gaussian derivatives are computed
+        (:func:`latticecad.rendering.derivatives.gaussian_derivatives_at_points`).
 
     Returns
     -------
@@ -142,34 +102,17 @@ def wall_shape(
     if not inside.any():
         return WallShape(si, cv, nv)
     spacing = np.array(volume.spacing_mm, dtype=np.float64)  # (z, y, x)
-    sigma_vox = sigma_mm / spacing
-    margin = np.ceil(TRUNCATE_SIGMAS * sigma_vox).astype(int) + 2
     pts = zyx[inside]
+    # Only at the points: the derivatives of the smoothed CT, never a smoothed copy of the volume.
+    derivs = gaussian_derivatives_at_points(volume.data, pts, sigma_mm / spacing, backend=backend)
     first = np.zeros((len(pts), 3))
     second = np.zeros((len(pts), 3, 3))
-    # Smooth only tiles that hold points (the wall is a sheet: a bounding box would be mostly
-    # lumen and tissue far from it), each with the kernel's margin, so a tile's values equal
-    # those of smoothing the whole volume except within a margin of the volume's faces.
-    tiles = np.floor(pts / tile_voxels).astype(np.int64)
-    keys, which = np.unique(tiles, axis=0, return_inverse=True)
-    for t, key in enumerate(keys):
-        sel = np.flatnonzero(which.ravel() == t)
-        lo = np.maximum(np.floor(pts[sel].min(axis=0)).astype(int) - margin, 0)
-        hi = np.minimum(np.ceil(pts[sel].max(axis=0)).astype(int) + margin + 2, shape)
-        # float32 filtering: the same kernels at half the memory traffic (shape index to ~1e-6).
-        crop = np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float32)
-        coords = (pts[sel] - lo).T
-        derivs = _gaussian_derivatives(crop, sigma_vox)
-        for a in range(3):
-            order = [0, 0, 0]
-            order[a] = 1
-            first[sel, a] = map_coordinates(derivs[tuple(order)], coords, order=1, mode="nearest")
-            for b in range(a, 3):
-                order = [0, 0, 0]
-                order[a] += 1
-                order[b] += 1
-                value = map_coordinates(derivs[tuple(order)], coords, order=1, mode="nearest")
-                second[sel, a, b] = second[sel, b, a] = value
+    for column, order in enumerate(DERIVATIVE_ORDERS):
+        axes = [a for a in range(3) for _ in range(order[a])]
+        if len(axes) == 1:
+            first[:, axes[0]] = derivs[:, column]
+        else:
+            second[:, axes[0], axes[1]] = second[:, axes[1], axes[0]] = derivs[:, column]
     # To LPS: index (z, y, x) -> (x, y, z) ordering, then d/dp = A^-T d/di, H_p = A^-T H_i A^-1.
     _, a_inv, _ = index_frame(volume)
     perm = [2, 1, 0]

@@ -43,6 +43,7 @@ from .raycaster import (
 )
 from .reference import render_reference
 from .biopsy import BiopsyRenderer, BiopsyResult, BiopsySettings, render_biopsy, render_biopsy_reference
+from .derivatives import gaussian_derivative_kernels, gaussian_derivatives_at_points
 from .sampling import trilinear
 from .scene import RenderError, RenderResult, RenderSettings, ShadingModel
 from .transfer import TRANSFER_FUNCTION_PRESETS, TransferFunction, TransferFunctionError, transfer_function_preset
@@ -70,6 +71,8 @@ __all__ = [
     "TransferFunctionError",
     "build_minmax_bricks",
     "classify_bricks",
+    "gaussian_derivative_kernels",
+    "gaussian_derivatives_at_points",
     "opencl_backend",
     "orbit_camera",
     "render",

@@ -287,7 +287,7 @@ def test_clustering_finds_large_polyps_and_the_size_filter_works_in_millimetres(
 
 # --- Shape index and curvedness ------------------------------------------------------------
 
-from latticecad.detection import ShapeError, shape_index_curvedness
+from latticecad.detection import ShapeError, shape_index_curvedness, wall_shape
 from latticecad.rendering import Volume
 
 
@@ -318,6 +318,9 @@ def test_shape_index_tells_a_cap_from_a_fold_and_a_cup():
 
     points = np.array([lps(25.0, 35.0, 25.0), lps(23.0, 35.0, 60.0), lps(15.0, 35.0, 85.0), lps(20.0, 5.0, 10.0)])
     si, cv = shape_index_curvedness(vol, points, sigma_mm=1.0)
+    reference = wall_shape(vol, points, sigma_mm=1.0, backend="reference")  # float64 derivatives
+    np.testing.assert_allclose(si, reference.shape_index, atol=1e-5)
+    np.testing.assert_allclose(cv, reference.curvedness_per_mm, rtol=1e-5, atol=1e-6)
     assert si[0] > 0.9  # cap
     assert 0.65 < si[1] < 0.85  # ridge
     assert si[2] < 0.1  # cup
@@ -637,42 +640,6 @@ def test_logistic_extremes_separable_nan_constant_and_huge_log_odds():
     doc = model.to_dict()
     with pytest.raises(ClusterModelError, match="here: classifier reads features"):
         LogisticModel.from_dict(doc, "here")  # two features named x0, x1: not what candidates give
-
-
-def test_gaussian_derivative_kernels_are_exact_on_polynomials_and_close_to_scipys():
-    from scipy.ndimage import gaussian_filter
-
-    from latticecad.detection.shape import _gaussian_derivatives, gaussian_derivative_kernels
-
-    for sigma in (0.6, 1.0, 2.3, 4.0):
-        k0, k1, k2 = gaussian_derivative_kernels(sigma)
-        x = np.arange(len(k0)) - len(k0) // 2
-        assert k0.sum() == pytest.approx(1, abs=1e-14) and np.sum(x * k1) == pytest.approx(1, abs=1e-13)
-        assert k1.sum() == pytest.approx(0, abs=1e-14) and k2.sum() == pytest.approx(0, abs=1e-14)
-        assert np.sum(x**2 * k2) == pytest.approx(2, abs=1e-12) and np.sum(x * k2) == pytest.approx(0, abs=1e-14)
-    # On a field: a constant gives zero derivatives; a quadratic its exact ones (away from the crop's faces).
-    z, y, x = np.indices((30, 31, 32), dtype=np.float64)
-    quad = 3.0 + 0.5 * x - 0.2 * y + 0.1 * z + 0.05 * x * x - 0.03 * y * z + 0.02 * z * z
-    sigma = np.array([1.2, 1.7, 2.1])
-    d = _gaussian_derivatives(quad, sigma)
-    inner = np.s_[12:18, 12:19, 12:20]
-    exact = {(0, 0, 1): 0.5 + 0.1 * x, (0, 1, 0): -0.2 - 0.03 * z, (1, 0, 0): 0.1 - 0.03 * y + 0.04 * z,
-             (0, 0, 2): 0.1 + 0 * x, (0, 2, 0): 0 * x, (2, 0, 0): 0.04 + 0 * x, (1, 1, 0): -0.03 + 0 * x,
-             (0, 1, 1): 0 * x, (1, 0, 1): 0 * x}  # fmt: skip
-    for order, value in exact.items():
-        np.testing.assert_allclose(d[order][inner], value[inner], atol=1e-9, err_msg=str(order))
-    constant = _gaussian_derivatives(np.full((20, 20, 20), 40.0), sigma)
-    assert max(np.abs(v).max() for v in constant.values()) < 1e-10
-    # On a smooth random field, within a few percent of scipy's 4-sigma Gaussian derivatives (the cut and
-    # corrected kernels are a slightly different discretisation of the same operator).
-    from scipy.ndimage import gaussian_filter as smooth
-
-    field = smooth(np.random.default_rng(1).normal(size=(40, 41, 42)), 2.0)
-    d = _gaussian_derivatives(field, sigma)
-    inner = np.s_[10:30, 10:31, 10:32]
-    for order, value in d.items():
-        ref = gaussian_filter(field, sigma, order=list(order))[inner]
-        assert np.abs(value[inner] - ref).max() < 0.05 * np.abs(ref).max(), order
 
 
 def test_image_cluster_distance_equals_the_39_feature_path():
