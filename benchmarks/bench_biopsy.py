@@ -51,8 +51,9 @@ def main(argv=None) -> int:
     volume = seg.cleansing.volume
     tf = transfer_function_preset("colon-biopsy")
     settings = BiopsySettings(step_mm=0.5, max_steps=40)
-    renderer = BiopsyRenderer(volume, lumen)
-    # The whole stage, as the detector calls it (rays along the tissue-fraction gradient).
+    renderer = BiopsyRenderer(volume, lumen, seg.cleansing.tissue_fraction)
+    # The whole stage, as the detector calls it (rays along the tissue-fraction gradient, which the
+    # kernel takes at each ray's start).
     stage = [
         biopsy_image(flat, volume, lumen, seg.cleansing.tissue_fraction, pixel, tf, settings, renderer=renderer)
         for _ in range(args.repeats + 1)

@@ -24,7 +24,7 @@ from latticecad.rendering import (
     Volume,
     transfer_function_preset,
 )
-from latticecad.rendering.scene import index_frame
+from latticecad.rendering.biopsy import field_gradient_directions as wall_gradient_directions
 
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 
@@ -77,45 +77,6 @@ def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
                   volume.direction)  # fmt: skip
 
 
-def wall_gradient_directions(field_volume: Volume, points_lps_mm: np.ndarray) -> np.ndarray:
-    """Unit gradient of a field (tissue fraction or cleansed CT) at points: the direction into the wall.
-
-    The exact gradient of the field's trilinear interpolant at each point (from
-    the 8 voxels around it), mapped to LPS with the inverse transpose of the
-    grid's index-to-LPS matrix. NaN where the points are NaN or outside the
-    grid, or the field is flat there.
-    """
-    p = np.asarray(points_lps_mm, dtype=np.float64)
-    shape = p.shape[:-1]
-    p = p.reshape(-1, 3)
-    _, a_inv, origin = index_frame(field_volume)
-    xyz = (p - origin) @ a_inv.T
-    dims = np.array(field_volume.shape[::-1])  # (x, y, z) sizes
-    ok = np.all(np.isfinite(xyz), axis=1) & np.all((xyz >= 0) & (xyz <= dims - 1), axis=1)
-    data = np.asarray(field_volume.data)
-    q = xyz[ok]
-    base = np.minimum(np.floor(q).astype(np.int64), np.maximum(dims - 2, 0))
-    f = q - base  # fractions in [0, 1]
-    x0, y0, z0 = base.T
-    x1, y1, z1 = (np.minimum(base + 1, dims - 1)).T
-    c = {(i, j, k): data[zz, yy, xx].astype(np.float64)
-         for i, xx in ((0, x0), (1, x1)) for j, yy in ((0, y0), (1, y1)) for k, zz in ((0, z0), (1, z1))}  # fmt: skip
-    fx, fy, fz = f.T
-    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
-    # d/dx of the trilinear interpolant: the x-differences of the corners, weighted in y and z; and so on.
-    grad_idx = np.column_stack([
-        sum((c[1, j, k] - c[0, j, k]) * (fy if j else gy) * (fz if k else gz) for j in (0, 1) for k in (0, 1)),
-        sum((c[i, 1, k] - c[i, 0, k]) * (fx if i else gx) * (fz if k else gz) for i in (0, 1) for k in (0, 1)),
-        sum((c[i, j, 1] - c[i, j, 0]) * (fx if i else gx) * (fy if j else gy) for i in (0, 1) for j in (0, 1)),
-    ])  # fmt: skip
-    grad = grad_idx @ a_inv  # d/dLPS = A^-T d/dindex, as rows
-    norm = np.linalg.norm(grad, axis=1, keepdims=True)
-    out = np.full((len(p), 3), np.nan)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out[ok] = np.where(norm > 1e-12, grad / norm, np.nan)
-    return out.reshape(*shape, 3)
-
-
 def biopsy_image(
     flat,
     volume: Volume,
@@ -149,7 +110,8 @@ def biopsy_image(
         Rays along the field's gradient at the wall, or away from each pixel's camera
         (then ``cameras`` (a CameraRegistration) and ``centreline`` are required).
     renderer : BiopsyRenderer, optional
-        Reuse a renderer that holds this volume and lumen on the device.
+        Reuse a renderer that holds this volume and lumen on the device (and, for
+        gradient rays, the field: without one, the directions are computed on the host).
     start_offset_mm : float
         Start each ray this far before its wall point (back along the ray, into the
         lumen): the endoscopic view (``direction="camera"``, an opaque transfer
@@ -172,9 +134,12 @@ def biopsy_image(
     timings["raster"] = time.perf_counter() - clock
     clock = time.perf_counter()
     points = raster.position_lps_mm
+    gradient_field = None
+    directions = None
     if direction == "gradient":
-        field_volume = volume if tissue_fraction is None else volume.with_data(np.asarray(tissue_fraction))
-        directions = wall_gradient_directions(field_volume, points)
+        gradient_field = np.asarray(volume.data if tissue_fraction is None else tissue_fraction)
+        if renderer is not None and renderer.gradient_field is None:
+            directions = wall_gradient_directions(volume.with_data(gradient_field), points)  # on the host
     else:
         cams = centreline.points_lps_mm
         index = np.clip(np.rint(np.nan_to_num(raster.attributes["camera"])), 0, len(cams) - 1).astype(np.int64)
@@ -187,15 +152,18 @@ def biopsy_image(
         from latticecad.rendering.backend import opencl_backend
 
         if opencl_backend().host_memory:  # a CPU device reads the arrays in place: nothing to upload
-            renderer = BiopsyRenderer(volume, lumen)
+            renderer = BiopsyRenderer(volume, lumen, gradient_field)
         else:
             # Upload only the part of the volume the rays can reach: their start points plus the
             # deepest a ray goes (and the trilinear neighbour), usually well under the whole CT.
             reach_mm = settings.step_mm * settings.max_steps + abs(start_offset_mm)
             box = _ray_box(volume, points, reach_mm)
-            renderer = BiopsyRenderer(_cropped(volume, box), None if lumen is None else np.asarray(lumen)[box])
-    origins = points - start_offset_mm * directions if start_offset_mm else points
-    result = renderer.render(origins, directions, tf, settings)
+            renderer = BiopsyRenderer(_cropped(volume, box), None if lumen is None else np.asarray(lumen)[box],
+                                      None if gradient_field is None else gradient_field[box])  # fmt: skip
+    # Gradient rays: the kernel takes the directions from the field as it starts each ray.
+    result = renderer.render(points, directions, tf, settings, start_offset_mm)
+    if directions is None:
+        directions = result.directions_lps.astype(np.float64)
     timings["render"] = time.perf_counter() - clock
     wall = raster.column_mm * raster.row_mm * raster.attributes["wall_area"]
     return BiopsyImage(result.image, raster, directions, wall, timings)

@@ -31,8 +31,17 @@ from .volume import Volume
 
 # Work-items per group: PoCL vectorises across a group.
 _LOCAL_SIZE = 64
+_FIELD_TYPES = {np.dtype(np.float32): "float", np.dtype(np.uint8): "uchar", np.dtype(np.int16): "short",
+                np.dtype(np.uint16): "ushort"}  # fmt: skip
 
-__all__ = ["BiopsyRenderer", "BiopsyResult", "BiopsySettings", "render_biopsy", "render_biopsy_reference"]
+__all__ = [
+    "BiopsyRenderer",
+    "BiopsyResult",
+    "BiopsySettings",
+    "field_gradient_directions",
+    "render_biopsy",
+    "render_biopsy_reference",
+]
 
 
 @dataclass(frozen=True)
@@ -61,12 +70,56 @@ class BiopsySettings:
 
 @dataclass(frozen=True, eq=False)
 class BiopsyResult:
-    """Premultiplied RGBA per ray, in the shape of the input points (``(..., 4)`` float32)."""
+    """Premultiplied RGBA per ray, in the shape of the input points (``(..., 4)`` float32).
+
+    ``directions_lps`` (``(..., 3)``, NaN where a ray has none) holds the unit ray directions
+    when they were not given but taken from a gradient field; otherwise None.
+    """
 
     image: np.ndarray
     render_seconds: float
     backend: str
     stats: dict
+    directions_lps: np.ndarray | None = None
+
+
+def field_gradient_directions(field: Volume, points_lps_mm: np.ndarray) -> np.ndarray:
+    """Unit gradient of a field at points, float64: the rays' directions when a gradient field gives them.
+
+    The exact gradient of the field's trilinear interpolant at each point (from
+    the 8 voxels around it), mapped to LPS with the inverse transpose of the
+    grid's index-to-LPS matrix. NaN where the points are NaN or outside the
+    grid, or the field is flat there (|gradient| <= 1e-12 per mm).
+    """
+    p = np.asarray(points_lps_mm, dtype=np.float64)
+    shape = p.shape[:-1]
+    p = p.reshape(-1, 3)
+    _, a_inv, origin = index_frame(field)
+    xyz = (p - origin) @ a_inv.T
+    dims = np.array(field.shape[::-1])  # (x, y, z) sizes
+    ok = np.all(np.isfinite(xyz), axis=1) & np.all((xyz >= 0) & (xyz <= dims - 1), axis=1)
+    data = np.asarray(field.data)
+    q = xyz[ok]
+    base = np.minimum(np.floor(q).astype(np.int64), np.maximum(dims - 2, 0))
+    f = q - base  # fractions in [0, 1]
+    x0, y0, z0 = base.T
+    x1, y1, z1 = (np.minimum(base + 1, dims - 1)).T
+    c = {(i, j, k): data[zz, yy, xx].astype(np.float64)
+         for i, xx in ((0, x0), (1, x1)) for j, yy in ((0, y0), (1, y1)) for k, zz in ((0, z0), (1, z1))}  # fmt: skip
+    fx, fy, fz = f.T
+    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+    # d/dx of the trilinear interpolant: the x-differences of the corners, weighted in y and z; and so on.
+    grad_idx = np.column_stack([
+        sum((c[1, j, k] - c[0, j, k]) * (fy if j else gy) * (fz if k else gz) for j in (0, 1) for k in (0, 1)),
+        sum((c[i, 1, k] - c[i, 0, k]) * (fx if i else gx) * (fz if k else gz) for i in (0, 1) for k in (0, 1)),
+        sum((c[i, j, 1] - c[i, j, 0]) * (fx if i else gx) * (fy if j else gy) for i in (0, 1) for j in (0, 1)),
+    ])  # fmt: skip
+    grad = grad_idx @ a_inv  # d/dLPS = A^-T d/dindex, as rows
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    out = np.full((len(p), 3), np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[ok] = np.where(norm > 1e-12, grad / norm, np.nan)
+    return out.reshape(*shape, 3)
 
 
 def _rays_in_index_space(volume: Volume, origins_lps_mm, directions_lps) -> tuple[np.ndarray, np.ndarray, tuple]:
@@ -84,6 +137,18 @@ def _rays_in_index_space(volume: Volume, origins_lps_mm, directions_lps) -> tupl
     return (o - origin) @ a_inv.T, unit @ a_inv.T, shape
 
 
+def _check_field(volume: Volume, field) -> np.ndarray:
+    """A gradient field on the volume's grid, as the device reads it (float32 unless narrower kept)."""
+    data = np.asarray(field)
+    if data.shape != volume.shape:
+        raise RenderError(f"gradient field {data.shape} does not match the volume {volume.shape}")
+    if data.dtype not in _FIELD_TYPES:
+        data = data.astype(np.float32)
+    # NaN or infinite values are not refused: where they touch a ray's cell its direction is
+    # NaN and the ray is empty, in the kernel as in the reference.
+    return np.ascontiguousarray(data)
+
+
 def _check_lumen(volume: Volume, lumen) -> np.ndarray | None:
     if lumen is None:
         return None
@@ -98,13 +163,27 @@ def _check_lumen(volume: Volume, lumen) -> np.ndarray | None:
 def render_biopsy_reference(
     volume: Volume,
     origins_lps_mm: np.ndarray,
-    directions_lps: np.ndarray,
+    directions_lps: np.ndarray | None,
     transfer_function: TransferFunction,
     settings: BiopsySettings = BiopsySettings(),
     lumen: np.ndarray | None = None,
+    gradient_field: np.ndarray | None = None,
+    start_offset_mm: float = 0.0,
 ) -> BiopsyResult:
-    """The biopsy image in float64 numpy: the definition (see the module docstring)."""
+    """The biopsy image in float64 numpy: the definition (see the module docstring).
+
+    With ``directions_lps=None`` the rays run along the unit gradient of ``gradient_field``
+    (:func:`field_gradient_directions`, on the volume's grid) at their origins. Each ray
+    starts ``start_offset_mm`` before its origin, back along its direction.
+    """
     start = time.perf_counter()
+    given = directions_lps is not None
+    if not given:
+        if gradient_field is None:
+            raise RenderError("no ray directions: give directions_lps or a gradient_field")
+        directions_lps = field_gradient_directions(volume.with_data(_check_field(volume, gradient_field)),
+                                                   origins_lps_mm)  # fmt: skip
+    origins_lps_mm = _start_before(origins_lps_mm, directions_lps, start_offset_mm)
     o, d, shape = _rays_in_index_space(volume, origins_lps_mm, directions_lps)
     _, a_inv, _ = index_frame(volume)
     d_lps = d @ np.linalg.inv(a_inv).T  # unit LPS directions, for the headlight
@@ -150,7 +229,17 @@ def render_biopsy_reference(
         alive[rays[acc[rays] >= settings.ert_threshold]] = False
     image = np.concatenate([rgb, acc[:, None]], axis=1).reshape(*shape, 4)
     stats = {"samples": int(taken.sum()), "rays": n, "invalid_rays": int((~valid).sum())}
-    return BiopsyResult(image, time.perf_counter() - start, "reference", stats)
+    return BiopsyResult(image, time.perf_counter() - start, "reference", stats, None if given else directions_lps)
+
+
+def _start_before(origins_lps_mm, directions_lps, start_offset_mm: float) -> np.ndarray:
+    """Origins moved ``start_offset_mm`` back along their (unit) directions."""
+    if not start_offset_mm:
+        return origins_lps_mm
+    d = np.asarray(directions_lps, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    return np.asarray(origins_lps_mm, dtype=np.float64) - start_offset_mm * unit
 
 
 class BiopsyRenderer:
@@ -162,9 +251,13 @@ class BiopsyRenderer:
         An existing ray caster shares its device copy of the volume.
     lumen : (Z, Y, X) bool, optional
         Rays stop where they re-enter it.
+    gradient_field : (Z, Y, X) array, optional
+        Rays rendered without directions run along this field's unit gradient at their origins
+        (the tissue fraction: into the wall), computed in the kernel and returned with the image.
     """
 
-    def __init__(self, volume: Volume | OpenCLRayCaster, lumen: np.ndarray | None = None):
+    def __init__(self, volume: Volume | OpenCLRayCaster, lumen: np.ndarray | None = None,
+                 gradient_field: np.ndarray | None = None):  # fmt: skip
 
         self.caster = volume if isinstance(volume, OpenCLRayCaster) else OpenCLRayCaster(volume)
         self.volume = self.caster.volume
@@ -173,18 +266,35 @@ class BiopsyRenderer:
         self._lumen_host = mask if mask is not None else np.zeros(1, np.uint8)  # kept alive: the buffer may use it
         self._lumen_buffer = self.backend.read_only_buffer(self._lumen_host)
         self._has_lumen = mask is not None
+        self._field_host = None if gradient_field is None else _check_field(self.volume, gradient_field)
+        self._field_buffer = None if self._field_host is None else self.backend.read_only_buffer(self._field_host)
         self._warm: set[tuple] = set()
+
+    @property
+    def gradient_field(self) -> np.ndarray | None:
+        """The field whose gradient gives rays rendered without directions (None: none held)."""
+        return self._field_host
 
     def render(
         self,
         origins_lps_mm: np.ndarray,
-        directions_lps: np.ndarray,
+        directions_lps: np.ndarray | None,
         transfer_function: TransferFunction,
         settings: BiopsySettings = BiopsySettings(),
+        start_offset_mm: float = 0.0,
     ) -> BiopsyResult:
-        """One ray per point (``(..., 3)`` arrays; NaN points give empty pixels)."""
+        """One ray per point (``(..., 3)`` arrays; NaN points give empty pixels).
+
+        ``directions_lps=None``: along the renderer's gradient field (the result carries the
+        directions). Each ray starts ``start_offset_mm`` before its origin, back along itself.
+        """
         import pyopencl as cl
 
+        from_field = directions_lps is None
+        if from_field and self._field_buffer is None:
+            raise RenderError("no ray directions: give directions_lps, or a gradient_field to the renderer")
+        if not np.isfinite(start_offset_mm):
+            raise RenderError(f"start_offset_mm must be finite, got {start_offset_mm!r}")
         ctx, queue = self.backend.context, self.backend.queue
         defines = {"VOXEL_T": self.caster._voxel_type}
         if self._has_lumen:
@@ -192,16 +302,20 @@ class BiopsyRenderer:
         shading = settings.shading
         if shading is not None:
             defines["SHADING"] = None
+        if from_field:
+            defines["FIELD_T"] = _FIELD_TYPES[self._field_host.dtype]
         kernel = cl.Kernel(build_program(self.backend, "biopsy.cl", defines), "biopsy")
         start = time.perf_counter()
         o32 = np.ascontiguousarray(origins_lps_mm, dtype=np.float32)
-        d32 = np.ascontiguousarray(directions_lps, dtype=np.float32)
-        if o32.shape != d32.shape or o32.shape[-1:] != (3,):
-            raise RenderError(f"origins {o32.shape} and directions {d32.shape} must both be (..., 3)")
+        d32 = np.zeros(1, np.float32) if from_field else np.ascontiguousarray(directions_lps, dtype=np.float32)
+        if (not from_field and o32.shape != d32.shape) or o32.shape[-1:] != (3,):
+            given = "no directions" if from_field else f"directions {d32.shape}"
+            raise RenderError(f"origins {o32.shape} and {given} must both be (..., 3)")
         shape = o32.shape[:-1]
         n = int(np.prod(shape))
         if n == 0:
-            return BiopsyResult(np.zeros((*shape, 4), np.float32), 0.0, "opencl", {"samples": 0, "rays": 0})
+            empty = np.zeros((*shape, 3), np.float32) if from_field else None
+            return BiopsyResult(np.zeros((*shape, 4), np.float32), 0.0, "opencl", {"samples": 0, "rays": 0}, empty)
         _, a_inv, grid_origin = index_frame(self.volume)
         frame = np.r_[grid_origin, a_inv.ravel()].astype(np.float32)
         lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=settings.step_mm)
@@ -213,6 +327,7 @@ class BiopsyRenderer:
         frame_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=frame)
         image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 16)
         count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 4)
+        field_args = (self._field_buffer, cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 12)) if from_field else ()
         nz, ny, nx = self.volume.shape
 
         def launch(rays: int):
@@ -223,7 +338,7 @@ class BiopsyRenderer:
                 np.float32(settings.ert_threshold),
                 *(np.float32(x) for x in ((shading.ambient, shading.diffuse, shading.specular, shading.shininess)
                                           if shading is not None else (0, 0, 0, 1))),
-                image_buf, count_buf,
+                np.float32(start_offset_mm), *field_args, image_buf, count_buf,
             )  # fmt: skip
             local = _LOCAL_SIZE
             return cl.enqueue_nd_range_kernel(queue, kernel, (-(-rays // local) * local,), (local,))
@@ -242,6 +357,10 @@ class BiopsyRenderer:
         counts = np.empty(n, np.int32)
         cl.enqueue_copy(queue, image, image_buf)
         cl.enqueue_copy(queue, counts, count_buf)
+        directions = None
+        if from_field:
+            directions = np.empty((*shape, 3), np.float32)
+            cl.enqueue_copy(queue, directions, field_args[1])
         invalid = counts < 0
         stats = {
             "samples": int(counts.sum(dtype=np.int64) + invalid.sum()),
@@ -250,21 +369,28 @@ class BiopsyRenderer:
             "kernel_seconds": kernel_seconds,
             "device": self.backend.description,
         }
-        return BiopsyResult(image.reshape(*shape, 4), time.perf_counter() - start, "opencl", stats)
+        return BiopsyResult(image.reshape(*shape, 4), time.perf_counter() - start, "opencl", stats, directions)
 
 
 def render_biopsy(
     volume: Volume,
     origins_lps_mm: np.ndarray,
-    directions_lps: np.ndarray,
+    directions_lps: np.ndarray | None,
     transfer_function: TransferFunction,
     settings: BiopsySettings = BiopsySettings(),
     lumen: np.ndarray | None = None,
     backend: str = "opencl",
+    gradient_field: np.ndarray | None = None,
+    start_offset_mm: float = 0.0,
 ) -> BiopsyResult:
-    """Render a biopsy image once with the ``"opencl"`` or the float64 ``"reference"`` backend."""
+    """Render a biopsy image once with the ``"opencl"`` or the float64 ``"reference"`` backend.
+
+    ``directions_lps=None``: the rays run along ``gradient_field``'s unit gradient at their origins.
+    """
     if backend == "reference":
-        return render_biopsy_reference(volume, origins_lps_mm, directions_lps, transfer_function, settings, lumen)
+        return render_biopsy_reference(volume, origins_lps_mm, directions_lps, transfer_function, settings, lumen,
+                                       gradient_field, start_offset_mm)  # fmt: skip
     if backend != "opencl":
         raise LatticeCADError(f"backend must be 'opencl' or 'reference', got {backend!r}")
-    return BiopsyRenderer(volume, lumen).render(origins_lps_mm, directions_lps, transfer_function, settings)
+    renderer = BiopsyRenderer(volume, lumen, gradient_field)
+    return renderer.render(origins_lps_mm, directions_lps, transfer_function, settings, start_offset_mm)

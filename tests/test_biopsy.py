@@ -139,3 +139,41 @@ def test_renderer_reuses_the_device_volume(phantom_rays):
     assert a.image.tobytes() == b.image.tobytes()  # deterministic
     endoscopic = renderer.render(origins, directions, transfer_function_preset("colon-endoscopic"))
     assert endoscopic.image[:, 3].mean() > a.image[:, 3].mean()  # opaque wall
+
+
+def test_rays_along_a_gradient_field_match_the_reference(phantom_rays):
+    """Rays without directions: the kernel takes each from the field's trilinear gradient at its origin."""
+    from scipy import ndimage
+
+    vol, lumen, origins, _ = phantom_rays
+    # A smooth field rising into the wall (the tissue fraction's role): the blurred non-lumen.
+    field = ndimage.gaussian_filter((~lumen).astype(np.float32), 1.0)
+    o = origins.copy()
+    o[0] = np.nan  # an uncovered pixel
+    o[1] = vol.index_to_lps(np.array([[-3.0, 5.0, 5.0]]))[0]  # outside the grid: no gradient
+    tf = transfer_function_preset("colon-biopsy")
+    settings = BiopsySettings()
+    for offset in (0.0, 2.0):  # and started 2 mm back along each ray
+        ref = render_biopsy_reference(vol, o, None, tf, settings, lumen, gradient_field=field, start_offset_mm=offset)
+        got = BiopsyRenderer(vol, lumen, gradient_field=field).render(o, None, tf, settings, start_offset_mm=offset)
+        assert got.directions_lps.shape == o.shape and got.directions_lps.dtype == np.float32
+        assert np.isnan(got.directions_lps[:2]).all() and np.isnan(ref.directions_lps[:2]).all()
+        np.testing.assert_allclose(got.directions_lps[2:], ref.directions_lps[2:], atol=2e-5)
+        np.testing.assert_allclose(np.linalg.norm(got.directions_lps[2:], axis=1), 1.0, atol=1e-6)
+        assert got.stats["invalid_rays"] == ref.stats["invalid_rays"] == 2
+        diff = np.abs(got.image - ref.image)
+        assert np.percentile(diff, 99.9) < 2e-3 and diff.max() < 2e-2
+        assert ref.image[2:, 3].mean() > 0.3  # the rays go into the wall, not back into the lumen
+    # Given directions are the same rays: the result carries no directions then.
+    again = render_biopsy(vol, o[2:], got.directions_lps[2:], tf, settings, lumen, start_offset_mm=2.0)
+    assert again.directions_lps is None
+    np.testing.assert_allclose(again.image, got.image[2:], atol=2e-3)
+    # A flat field has no gradient: every ray is empty. Without a field there are no directions.
+    flat = BiopsyRenderer(vol, lumen, gradient_field=np.ones(vol.shape, np.float32)).render(o, None, tf)
+    assert np.isnan(flat.directions_lps).all() and np.all(flat.image == 0)
+    with pytest.raises(RenderError, match="no ray directions"):
+        BiopsyRenderer(vol, lumen).render(o, None, tf)
+    with pytest.raises(RenderError, match="no ray directions"):
+        render_biopsy_reference(vol, o, None, tf)
+    with pytest.raises(RenderError, match="gradient field"):
+        BiopsyRenderer(vol, lumen, gradient_field=field[:-1])

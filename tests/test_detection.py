@@ -134,7 +134,7 @@ def test_gradient_directions_point_into_the_wall(phantom_flat):
 
 @pytest.mark.parametrize("direction", ["gradient", "camera"])
 def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
-    from latticecad.detection import biopsy_image
+    from latticecad.detection import biopsy_image, wall_gradient_directions
     from latticecad.rendering import render_biopsy_reference, transfer_function_preset
 
     phantom, seg, surface, flat, line, cams = phantom_flat
@@ -167,13 +167,34 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
 
     box = _ray_box(seg.cleansing.volume, image.raster.position_lps_mm, 20.0)
     assert np.prod([b.stop - b.start for b in box]) < np.prod(seg.cleansing.volume.shape)
-    cropped = BiopsyRenderer(_cropped(seg.cleansing.volume, box), lumen[box])
+    field = seg.cleansing.tissue_fraction[box] if direction == "gradient" else None
+    cropped = BiopsyRenderer(_cropped(seg.cleansing.volume, box), lumen[box], field)
     whole = biopsy_image(
         flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
         direction=direction, cameras=cams, centreline=line, renderer=cropped,
     )  # fmt: skip
-    # (float32 index arithmetic differs by the crop offset: rounding apart, nothing more)
-    np.testing.assert_allclose(whole.rgba, image.rgba, rtol=0, atol=1e-4)
+    # Float32 index arithmetic differs by the crop offset: rounding apart, nothing more; a sample
+    # within rounding of a lumen voxel's edge can fall either way (a pixel in 10,000 here).
+    diff = np.abs(whole.rgba - image.rgba)
+    assert np.percentile(diff, 99.9) < 1e-4 and np.mean(diff.max(axis=-1) > 1e-4) < 1e-3
+    if direction == "gradient":
+        # The kernel's directions are the host's (float64) ones; a renderer without the field gets those.
+        host = wall_gradient_directions(seg.cleansing.volume.with_data(seg.cleansing.tissue_fraction),
+                                        image.raster.position_lps_mm)  # fmt: skip
+        off = np.abs(image.directions_lps - host).max(axis=-1) > 1e-4  # float32 rounding: ~2e-5 at most
+        assert np.mean(off) < 1e-3
+        # Where they differ, the point lies on a face between voxel cells (the mesh's vertices lie on
+        # grid edges): the trilinear gradient jumps there, and float32 rounding picks the other cell.
+        zyx = seg.cleansing.volume.lps_to_index(image.raster.position_lps_mm[off])
+        assert np.all(np.abs(zyx - np.rint(zyx)).min(axis=-1) < 1e-4)
+        on_host = biopsy_image(
+            flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
+            renderer=BiopsyRenderer(seg.cleansing.volume, lumen),
+        )  # fmt: skip
+        np.testing.assert_array_equal(on_host.directions_lps, host)
+        # Either way the same image, but where a sample is within rounding of a lumen voxel's edge.
+        diff = np.abs(on_host.rgba - image.rgba)
+        assert np.percentile(diff, 99.9) < 1e-4 and np.mean(diff.max(axis=-1) > 1e-4) < 1e-3
 
 
 def test_biopsy_image_options_are_checked(phantom_flat):
