@@ -43,10 +43,16 @@ def phantom_rays():
     return vol, lumen, origins, into_wall
 
 
+def _opencl(vol, origins, directions, tf, settings=BiopsySettings(), lumen=None, lanes=None, **kw):
+    """The OpenCL render with a chosen kernel: 1 ray per work-item, or 16 in vector lanes."""
+    return BiopsyRenderer(vol, lumen, simd_lanes=lanes).render(origins, directions, tf, settings, **kw)
+
+
+@pytest.mark.parametrize("lanes", [1, 16])
 @pytest.mark.parametrize(
     "with_lumen, shaded", [(False, False), (True, False), (True, True)], ids=["plain", "lumen", "shaded-endoscopic"]
 )
-def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen, shaded):
+def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen, shaded, lanes):
     vol, lumen, origins, directions = phantom_rays
     tf = transfer_function_preset("colon-endoscopic" if shaded else "colon-biopsy")
     settings = BiopsySettings(shading=ShadingModel() if shaded else None)
@@ -56,7 +62,11 @@ def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen
         directions = directions + rng.normal(0, 0.5, directions.shape) * np.linalg.norm(directions, axis=1, keepdims=True)
         origins = origins - 3.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     ref = render_biopsy_reference(vol, origins, directions, tf, settings, lumen=mask)
-    got = render_biopsy(vol, origins, directions, tf, settings, lumen=mask)
+    got = _opencl(vol, origins, directions, tf, settings, lumen=mask, lanes=lanes)
+    assert got.stats["rays_per_work_item"] == (1 if shaded else lanes)  # the lanes kernel does not shade
+    if lanes == 16 and not shaded:  # the two kernels give the same bits
+        one = _opencl(vol, origins, directions, tf, settings, lumen=mask, lanes=1)
+        assert got.image.tobytes() == one.image.tobytes() and got.stats["samples"] == one.stats["samples"]
     assert got.image.shape == (len(origins), 4) and got.image.dtype == np.float32
     diff = np.abs(got.image - ref.image)
     assert np.percentile(diff, 99.9) < 2e-3 and diff.max() < 2e-2
@@ -74,8 +84,11 @@ def test_a_uniform_layer_gives_the_analytic_opacity():
     for alpha in (0.0, 0.02, 1.0):
         settings = BiopsySettings(step_mm=0.5, max_steps=40, ert_threshold=1.0)
         expected = 1.0 - (1.0 - alpha) ** 20  # 20 mm of the layer
-        for backend in ("reference", "opencl"):
-            out = render_biopsy(vol, origin, direction, _uniform_tf(alpha), settings, backend=backend)
+        for backend in ("reference", 1, 16):
+            if backend == "reference":
+                out = render_biopsy(vol, origin, direction, _uniform_tf(alpha), settings, backend=backend)
+            else:
+                out = _opencl(vol, origin, direction, _uniform_tf(alpha), settings, lanes=backend)
             assert out.image[0, 3] == pytest.approx(expected, abs=2e-6)
             assert out.image[0, 0] == pytest.approx(expected, abs=2e-6)  # premultiplied red (1.0)
             # Opacity 1 ends the ray at its first sample, even with ERT at 1.
@@ -91,8 +104,11 @@ def test_rays_stop_where_they_reenter_the_lumen():
     origin = vol.index_to_lps(np.array([[1.0, 4.0, 4.0]]))
     direction = np.array([[0.0, 0.0, 1.0]])
     settings = BiopsySettings(step_mm=1.0, max_steps=40, ert_threshold=1.0)
-    for backend in ("reference", "opencl"):
-        out = render_biopsy(vol, origin, direction, _uniform_tf(0.01), settings, lumen=lumen, backend=backend)
+    for backend in ("reference", 1, 16):
+        if backend == "reference":
+            out = render_biopsy(vol, origin, direction, _uniform_tf(0.01), settings, lumen=lumen, backend=backend)
+        else:
+            out = _opencl(vol, origin, direction, _uniform_tf(0.01), settings, lumen=lumen, lanes=backend)
         # Samples at z = 1.5, 2.5, ...: skipped while in the lumen (z < 4.5), taken in the wall
         # (z = 5.5 .. 14.5), stopped at z = 15.5.
         assert out.stats["samples"] == 10
@@ -106,15 +122,20 @@ def test_extremes_empty_rays_steps_and_errors(phantom_rays):
     d = directions[:4].copy()
     o[0] = np.nan  # an uncovered pixel
     d[1] = 0.0  # no direction
-    for backend in ("reference", "opencl"):
-        out = render_biopsy(vol, o, d, tf, backend=backend)
+    for backend in ("reference", 1, 16):
+        def run(settings=BiopsySettings(), backend=backend):
+            if backend == "reference":
+                return render_biopsy(vol, o, d, tf, settings, backend="reference")
+            return _opencl(vol, o, d, tf, settings, lanes=backend)
+
+        out = run()
         np.testing.assert_array_equal(out.image[:2], 0.0)
         assert out.stats["invalid_rays"] == 2
         # No steps: nothing; a huge step leaves the volume at once.
-        assert np.all(render_biopsy(vol, o, d, tf, BiopsySettings(max_steps=0), backend=backend).image == 0)
-        huge = render_biopsy(vol, o, d, tf, BiopsySettings(step_mm=1e6), backend=backend)
+        assert np.all(run(BiopsySettings(max_steps=0)).image == 0)
+        huge = run(BiopsySettings(step_mm=1e6))
         assert huge.stats["samples"] == 0
-        tiny = render_biopsy(vol, o, d, tf, BiopsySettings(step_mm=1e-4, max_steps=40), backend=backend)
+        tiny = run(BiopsySettings(step_mm=1e-4, max_steps=40))
         assert np.all(np.isfinite(tiny.image)) and tiny.image[:, 3].max() < 0.05
     # The image keeps the points' shape (a 2-D grid of pixels).
     grid = render_biopsy(vol, origins[:12].reshape(3, 4, 3), directions[:12].reshape(3, 4, 3), tf)
@@ -128,6 +149,12 @@ def test_extremes_empty_rays_steps_and_errors(phantom_rays):
         render_biopsy(vol, origins, directions, tf, lumen=lumen[:-1])
     with pytest.raises(RenderError, match="must both be"):
         render_biopsy(vol, origins, directions[:, :2], tf)
+    with pytest.raises(RenderError, match="simd_lanes"):
+        BiopsyRenderer(vol, simd_lanes=8)
+    # A ray count that is not a multiple of the lanes: the last work-item's spare lanes write nothing.
+    for n in (1, 15, 17, 33):
+        np.testing.assert_array_equal(_opencl(vol, origins[:n], directions[:n], tf, lanes=16).image,
+                                      _opencl(vol, origins[:n], directions[:n], tf, lanes=1).image)  # fmt: skip
 
 
 def test_renderer_reuses_the_device_volume(phantom_rays):
@@ -153,9 +180,10 @@ def test_rays_along_a_gradient_field_match_the_reference(phantom_rays):
     o[1] = vol.index_to_lps(np.array([[-3.0, 5.0, 5.0]]))[0]  # outside the grid: no gradient
     tf = transfer_function_preset("colon-biopsy")
     settings = BiopsySettings()
-    for offset in (0.0, 2.0):  # and started 2 mm back along each ray
+    for offset, lanes in ((0.0, 1), (0.0, 16), (2.0, 16)):  # and started 2 mm back along each ray
         ref = render_biopsy_reference(vol, o, None, tf, settings, lumen, gradient_field=field, start_offset_mm=offset)
-        got = BiopsyRenderer(vol, lumen, gradient_field=field).render(o, None, tf, settings, start_offset_mm=offset)
+        renderer = BiopsyRenderer(vol, lumen, gradient_field=field, simd_lanes=lanes)
+        got = renderer.render(o, None, tf, settings, start_offset_mm=offset)
         assert got.directions_lps.shape == o.shape and got.directions_lps.dtype == np.float32
         assert np.isnan(got.directions_lps[:2]).all() and np.isnan(ref.directions_lps[:2]).all()
         np.testing.assert_allclose(got.directions_lps[2:], ref.directions_lps[2:], atol=2e-5)

@@ -7,14 +7,19 @@
  * it again (the wall protrudes into the lumen at folds and polyps); samples in the lumen
  * before the ray first leaves it are skipped. Unshaded: the biopsy colours density.
  *
- * biopsy.py holds the float64 reference this kernel is tested against.
+ * Two kernels give the same bits: biopsy, one ray per work-item (GPUs; and the shaded
+ * endoscopic view), and biopsy_lanes, 16 rays per work-item in float16 lanes, for CPU
+ * devices: PoCL runs a work-item's scalar loop as scalar code (the ray loop's exits keep
+ * it from vectorising across work-items), so the lanes are written out. biopsy.py holds
+ * the float64 reference both are tested against.
  *
  * Compile-time options: VOXEL_T (voxel type), LUMEN (defined: use the lumen mask),
- * SHADING (defined: two-sided Blinn-Phong with a headlight along each ray, on central-
- * difference gradients; for the opaque endoscopic view, where shape is all there is),
- * FIELD_T (defined: each ray's direction is not given but the unit gradient of the
- * field at its origin, the exact gradient of the field's trilinear interpolant, written
- * to direction_out; the wall's "constrained" rays along the tissue-fraction gradient).
+ * SHADING (defined, biopsy only: two-sided Blinn-Phong with a headlight along each ray,
+ * on central-difference gradients; for the opaque endoscopic view, where shape is all
+ * there is), FIELD_T (defined: each ray's direction is not given but the unit gradient
+ * of the field at its origin, the exact gradient of the field's trilinear interpolant,
+ * written to direction_out; the wall's "constrained" rays along the tissue-fraction
+ * gradient). Without FIELD_T the field and direction_out arguments are not read.
  */
 
 #include "common.cl"
@@ -27,7 +32,11 @@ ALWAYS_INLINE long nearest_voxel(int nx, int ny, int nz, float x, float y, float
     return ((long)k * (long)ny + (long)j) * (long)nx + (long)i;
 }
 
-#ifdef FIELD_T
+#ifndef FIELD_T
+#define FIELD_T float
+#define GIVEN_DIRECTIONS
+#endif
+
 /* The gradient of the trilinear interpolant of field at index point (x, y, z), from the 8
  * voxels around it (the cell's corners; a one-voxel axis has no gradient), or false outside
  * [0, n - 1] on any axis. */
@@ -50,27 +59,22 @@ ALWAYS_INLINE bool trilinear_gradient(__global const FIELD_T *f, int nx, int ny,
     *gz = ((c001 - c000) * ex + (c101 - c100) * fx) * ey + ((c011 - c010) * ex + (c111 - c110) * fx) * fy;
     return true;
 }
-#endif
 
-__kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
-                     __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
-                     __global const uchar *lumen,
-                     __global const float *origin, __global const float *direction, int n_rays,
-                     __constant float *frame, float step_mm, int max_steps, float ert,
-                     float ka, float kd, float ks, float shine, float start_offset_mm,
-#ifdef FIELD_T
-                     __global const FIELD_T *field, __global float *direction_out,
-#endif
-                     __global float4 *image, __global int *sample_count)
+/* Ray r's start in index space (o) and its unit-mm direction there (d), its unit LPS
+ * direction (w); false for an empty ray (NaN origin, no direction, no gradient). */
+ALWAYS_INLINE bool ray_start(int r, __global const float *origin, __global const float *direction,
+                             __constant float *frame, float start_offset_mm, __global const FIELD_T *field,
+                             int nx, int ny, int nz, __global float *direction_out, float *o, float *d, float *w)
 {
-    int r = get_global_id(0);
-    if (r >= n_rays) return;
-    /* Origin and direction in LPS mm; frame = (origin of the grid (3), A^-1 row major (9))
-     * takes them to voxel index space (x, y, z), the direction normalised to 1 mm. */
+    /* frame = (origin of the grid (3), A^-1 row major (9)) takes LPS mm to index space (x, y, z). */
     __constant float *m = frame + 3;
     float px = origin[3 * r] - frame[0], py = origin[3 * r + 1] - frame[1], pz = origin[3 * r + 2] - frame[2];
     float ox = m[0] * px + m[1] * py + m[2] * pz, oy = m[3] * px + m[4] * py + m[5] * pz, oz = m[6] * px + m[7] * py + m[8] * pz;
-#ifdef FIELD_T
+#ifdef GIVEN_DIRECTIONS
+    float wx = direction[3 * r], wy = direction[3 * r + 1], wz = direction[3 * r + 2];
+    float wl2 = wx * wx + wy * wy + wz * wz;
+    bool valid = (px == px) && (py == py) && (pz == pz) && (wl2 == wl2) && (wl2 > 0.0f);
+#else
     /* LPS gradient = A^-T g_index: rows of A^-1 weighted by g. NaN outside the grid. */
     float gx = NAN, gy = NAN, gz = NAN, wx = NAN, wy = NAN, wz = NAN;
     if (trilinear_gradient(field, nx, ny, nz, ox, oy, oz, &gx, &gy, &gz)) {
@@ -78,32 +82,48 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
         wy = gx * m[1] + gy * m[4] + gz * m[7];
         wz = gx * m[2] + gy * m[5] + gz * m[8];
     }
-#else
-    float wx = direction[3 * r], wy = direction[3 * r + 1], wz = direction[3 * r + 2];
-#endif
     float wl2 = wx * wx + wy * wy + wz * wz;
-    float r_acc = 0.0f, g_acc = 0.0f, b_acc = 0.0f, acc = 0.0f;
-    int taken = 0;
-    /* NaN (an uncovered pixel) or a zero direction: an empty ray, counted as -1 samples. */
-#ifdef FIELD_T
     bool valid = (px == px) && (py == py) && (pz == pz) && (wl2 == wl2) && (wl2 > 1e-24f); /* |g| > 1e-12: not flat */
-#else
-    bool valid = (px == px) && (py == py) && (pz == pz) && (wl2 == wl2) && (wl2 > 0.0f);
 #endif
     float inv = valid ? rsqrt(wl2) : 0.0f;
     wx *= inv;
     wy *= inv;
     wz *= inv;
-#ifdef FIELD_T
+#ifndef GIVEN_DIRECTIONS
     direction_out[3 * r] = valid ? wx : NAN;
     direction_out[3 * r + 1] = valid ? wy : NAN;
     direction_out[3 * r + 2] = valid ? wz : NAN;
 #endif
     float dx = m[0] * wx + m[1] * wy + m[2] * wz, dy = m[3] * wx + m[4] * wy + m[5] * wz, dz = m[6] * wx + m[7] * wy + m[8] * wz;
     /* Start the ray start_offset_mm before its point, back along it. */
-    ox -= start_offset_mm * dx;
-    oy -= start_offset_mm * dy;
-    oz -= start_offset_mm * dz;
+    o[0] = ox - start_offset_mm * dx;
+    o[1] = oy - start_offset_mm * dy;
+    o[2] = oz - start_offset_mm * dz;
+    d[0] = valid ? dx : 0.0f;
+    d[1] = valid ? dy : 0.0f;
+    d[2] = valid ? dz : 0.0f;
+    w[0] = wx;
+    w[1] = wy;
+    w[2] = wz;
+    return valid;
+}
+
+__kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
+                     __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
+                     __global const uchar *lumen,
+                     __global const float *origin, __global const float *direction, int n_rays,
+                     __constant float *frame, float step_mm, int max_steps, float ert,
+                     float ka, float kd, float ks, float shine, float start_offset_mm,
+                     __global const FIELD_T *field, __global float *direction_out,
+                     __global float4 *image, __global int *sample_count)
+{
+    int r = get_global_id(0);
+    if (r >= n_rays) return;
+    float o[3], d[3], w[3];
+    bool valid = ray_start(r, origin, direction, frame, start_offset_mm, field, nx, ny, nz, direction_out, o, d, w);
+    float ox = o[0], oy = o[1], oz = o[2], dx = d[0], dy = d[1], dz = d[2];
+    float r_acc = 0.0f, g_acc = 0.0f, b_acc = 0.0f, acc = 0.0f;
+    int taken = 0;
     float tf_top = (float)(tf_n - 1);
     bool left_lumen = false;
     for (int k = 0; valid && k < max_steps; ++k) {
@@ -125,9 +145,10 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
         float4 e0 = tf[e], e1 = tf[e + 1];
         float a = e0.w + fr * (e1.w - e0.w);
         if (a > 0.0f) {
-            float w = (1.0f - acc) * a;
+            float weight = (1.0f - acc) * a;
             float cr = e0.x + fr * (e1.x - e0.x), cg = e0.y + fr * (e1.y - e0.y), cb = e0.z + fr * (e1.z - e0.z);
 #ifdef SHADING
+            __constant float *m = frame + 3;
             float3 gi = index_gradient_x2(vol, nx, ny, nz, x, y, z);
             float gx = gi.x, gy = gi.y, gz = gi.z;
             /* LPS gradient = A^-T g_index: rows of A^-1 weighted by g. */
@@ -136,19 +157,152 @@ __kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
             float nlz = 0.5f * (gx * m[2] + gy * m[5] + gz * m[8]);
             float gl2 = nlx * nlx + nly * nly + nlz * nlz;
             /* The headlight looks along the ray: n . l = -n . w; a flat field faces the light. */
-            float ndl = (gl2 > 1e-24f) ? ABSF(nlx * wx + nly * wy + nlz * wz) * rsqrt(gl2) : 1.0f;
+            float ndl = (gl2 > 1e-24f) ? ABSF(nlx * w[0] + nly * w[1] + nlz * w[2]) * rsqrt(gl2) : 1.0f;
             float lit = ka + kd * ndl, spec = ks * pow(ndl, shine);
             cr = cr * lit + spec;
             cg = cg * lit + spec;
             cb = cb * lit + spec;
 #endif
-            r_acc += w * cr;
-            g_acc += w * cg;
-            b_acc += w * cb;
-            acc += w;
+            r_acc += weight * cr;
+            g_acc += weight * cg;
+            b_acc += weight * cb;
+            acc += weight;
             if (acc >= ert) break;
         }
     }
     image[r] = (float4)(r_acc, g_acc, b_acc, acc);
     sample_count[r] = valid ? taken : -1;
+}
+
+
+/* ---- 16 rays per work-item, in float16 lanes (CPU devices; no shading) ---- */
+
+/* The 16 values of p at the lanes' indices i, as floats. */
+#define GATHER16(p, i)                                                                                       \
+    (float16)((float)(p)[(i).s0], (float)(p)[(i).s1], (float)(p)[(i).s2], (float)(p)[(i).s3], (float)(p)[(i).s4], \
+              (float)(p)[(i).s5], (float)(p)[(i).s6], (float)(p)[(i).s7], (float)(p)[(i).s8], (float)(p)[(i).s9], \
+              (float)(p)[(i).sa], (float)(p)[(i).sb], (float)(p)[(i).sc], (float)(p)[(i).sd], (float)(p)[(i).se], \
+              (float)(p)[(i).sf])
+/* Component-wise min and max (vector comparisons select per lane; the builtins are calls in PoCL). */
+#define MINV(a, b) ((a) < (b) ? (a) : (b))
+#define MAXV(a, b) ((a) > (b) ? (a) : (b))
+
+ALWAYS_INLINE int16 ifloor16(float16 x)
+{
+    int16 i = convert_int16(x);
+    return i + (convert_float16(i) > x); /* a true comparison is -1 per lane */
+}
+
+ALWAYS_INLINE bool any16(int16 m)
+{
+    int8 a = m.lo | m.hi;
+    int4 b = a.lo | a.hi;
+    int2 c = b.lo | b.hi;
+    return (c.x | c.y) != 0;
+}
+
+/* Lane-wise: entry e's channel (x, y, z or w) of the 16 lanes' table entries t0..tf. */
+#define CHANNEL16(t, c)                                                                                              \
+    (float16)(t[0].c, t[1].c, t[2].c, t[3].c, t[4].c, t[5].c, t[6].c, t[7].c, t[8].c, t[9].c, t[10].c, t[11].c, t[12].c, \
+              t[13].c, t[14].c, t[15].c)
+
+__kernel void biopsy_lanes(__global const VOXEL_T *vol, int nx, int ny, int nz,
+                           __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
+                           __global const uchar *lumen,
+                           __global const float *origin, __global const float *direction, int n_rays,
+                           __constant float *frame, float step_mm, int max_steps, float ert,
+                           float ka, float kd, float ks, float shine, float start_offset_mm,
+                           __global const FIELD_T *field, __global float *direction_out,
+                           __global float4 *image, __global int *sample_count)
+{
+    /* Indices are int: the host uses this kernel only for volumes under 2^31 voxels. */
+    int first = get_global_id(0) * 16;
+    float o_[3][16], d_[3][16];
+    int valid_[16];
+    for (int l = 0; l < 16; ++l) {
+        float o[3] = {0.0f, 0.0f, 0.0f}, d[3] = {0.0f, 0.0f, 0.0f}, w[3];
+        bool valid = first + l < n_rays &&
+                     ray_start(first + l, origin, direction, frame, start_offset_mm, field, nx, ny, nz, direction_out, o, d, w);
+        for (int a = 0; a < 3; ++a) {
+            o_[a][l] = valid ? o[a] : 0.0f;
+            d_[a][l] = d[a];
+        }
+        valid_[l] = valid ? -1 : 0;
+    }
+    float16 ox = vload16(0, o_[0]), oy = vload16(0, o_[1]), oz = vload16(0, o_[2]);
+    float16 dx = vload16(0, d_[0]), dy = vload16(0, d_[1]), dz = vload16(0, d_[2]);
+    int16 valid = vload16(0, valid_);
+    int16 alive = valid, left_lumen = (int16)(0), taken = (int16)(0);
+    float16 r_acc = (float16)(0.0f), g_acc = r_acc, b_acc = r_acc, acc = r_acc;
+    float tf_top = (float)(tf_n - 1);
+    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
+    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
+    int sx = (nx > 1) ? 1 : 0, sy = (ny > 1) ? nx : 0, sz = (nz > 1) ? nx * ny : 0;
+    for (int k = 0; k < max_steps && any16(alive); ++k) {
+        float t = ((float)k + 0.5f) * step_mm;
+        float16 x = ox + t * dx, y = oy + t * dy, z = oz + t * dz;
+        /* The nearest voxel, as nearest_voxel: outside the grid the ray has left the volume. */
+        int16 i = ifloor16(x + 0.5f), j = ifloor16(y + 0.5f), kk = ifloor16(z + 0.5f);
+        alive &= (i >= 0) & (j >= 0) & (kk >= 0) & (i < nx) & (j < ny) & (kk < nz);
+        int16 sample = alive;
+#ifdef LUMEN
+        int16 at = alive ? (kk * ny + j) * nx + i : (int16)(0);
+        int16 in_lumen = (GATHER16(lumen, at) != 0.0f) & alive;
+        alive &= ~(in_lumen & left_lumen); /* re-entered the lumen: stop */
+        sample = alive & ~in_lumen;       /* still before the wall: skip */
+        left_lumen |= sample;
+#endif
+        if (!any16(sample)) continue;
+        /* sample_trilinear, lane-wise. */
+        float16 xc = MINV(MAXV(x, 0.0f), hx), yc = MINV(MAXV(y, 0.0f), hy), zc = MINV(MAXV(z, 0.0f), hz);
+        int16 x0 = MINV(convert_int16(xc), lx), y0 = MINV(convert_int16(yc), ly), z0 = MINV(convert_int16(zc), lz);
+        float16 fx = xc - convert_float16(x0), fy = yc - convert_float16(y0), fz = zc - convert_float16(z0);
+        int16 c = sample ? (z0 * ny + y0) * nx + x0 : (int16)(0);
+        float16 v0 = GATHER16(vol, c), v1 = GATHER16(vol, c + sx);
+        float16 c00 = v0 + fx * (v1 - v0);
+        v0 = GATHER16(vol, c + sy);
+        v1 = GATHER16(vol, c + sy + sx);
+        float16 c10 = v0 + fx * (v1 - v0);
+        v0 = GATHER16(vol, c + sz);
+        v1 = GATHER16(vol, c + sz + sx);
+        float16 c01 = v0 + fx * (v1 - v0);
+        v0 = GATHER16(vol, c + sz + sy);
+        v1 = GATHER16(vol, c + sz + sy + sx);
+        float16 c11 = v0 + fx * (v1 - v0);
+        float16 c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
+        float16 value = c0 + fz * (c1 - c0);
+        taken -= sample;
+        /* tf_entry, lane-wise, and the two table entries of each lane. */
+        float16 s = MINV(MAXV((value - tf_lo) * tf_scale, 0.0f), tf_top);
+        int16 e = MINV(convert_int16(s), tf_n - 2);
+        float16 fr = s - convert_float16(e);
+        e = sample ? e : (int16)(0);
+        float4 lo_[16], hi_[16];
+        int e_[16];
+        vstore16(e, 0, e_);
+        for (int l = 0; l < 16; ++l) {
+            lo_[l] = tf[e_[l]];
+            hi_[l] = tf[e_[l] + 1];
+        }
+        float16 a0 = CHANNEL16(lo_, w), a = a0 + fr * (CHANNEL16(hi_, w) - a0);
+        int16 hit = sample & (a > 0.0f);
+        float16 wgt = hit ? (1.0f - acc) * a : (float16)(0.0f);
+        float16 r0 = CHANNEL16(lo_, x), g0 = CHANNEL16(lo_, y), b0 = CHANNEL16(lo_, z);
+        r_acc += wgt * (r0 + fr * (CHANNEL16(hi_, x) - r0));
+        g_acc += wgt * (g0 + fr * (CHANNEL16(hi_, y) - g0));
+        b_acc += wgt * (b0 + fr * (CHANNEL16(hi_, z) - b0));
+        acc += wgt;
+        alive &= ~(hit & (acc >= ert));
+    }
+    float out_[4][16];
+    int count_[16];
+    vstore16(r_acc, 0, out_[0]);
+    vstore16(g_acc, 0, out_[1]);
+    vstore16(b_acc, 0, out_[2]);
+    vstore16(acc, 0, out_[3]);
+    vstore16(valid ? taken : (int16)(-1), 0, count_);
+    for (int l = 0; l < 16 && first + l < n_rays; ++l) {
+        image[first + l] = (float4)(out_[0][l], out_[1][l], out_[2][l], out_[3][l]);
+        sample_count[first + l] = count_[l];
+    }
 }
