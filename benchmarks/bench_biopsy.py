@@ -64,13 +64,22 @@ def main(argv=None) -> int:
     print(f"biopsy image {cols} x {rows} ({rows * cols:,} rays), pixel {image.raster.column_mm:.3f} x "
           f"{image.raster.row_mm:.3f} mm; stage steps (median s): {steps}")
     points, directions = image.raster.position_lps_mm, image.directions_lps
-    results = [renderer.render(points, directions, tf, settings) for _ in range(args.repeats)]
+    # The peer, in the same run: the one-ray-per-work-item kernel (what a GPU runs) on this device.
+    one_ray = BiopsyRenderer(volume, lumen, simd_lanes=1)
+    results, peers = [], []
+    for _ in range(args.repeats):  # interleaved, so both see the same machine
+        results.append(renderer.render(points, directions, tf, settings))
+        peers.append(one_ray.render(points, directions, tf, settings))
     kernel = float(np.median([r.stats["kernel_seconds"] for r in results]))
     total = float(np.median([r.render_seconds for r in results]))
+    peer_kernel = float(np.median([r.stats["kernel_seconds"] for r in peers]))
     got = results[-1]
     samples = got.stats["samples"]
-    print(f"OpenCL ({got.stats['device']}): kernel {kernel * 1e3:.1f} ms, with transfers {total * 1e3:.1f} ms "
-          f"({samples:,} samples, {samples / kernel / 1e6:.0f} M samples/s)")
+    same_bits = got.image.tobytes() == peers[-1].image.tobytes()
+    print(f"OpenCL ({got.stats['device']}), {got.stats['rays_per_work_item']} rays per work-item: kernel "
+          f"{kernel * 1e3:.1f} ms, with transfers {total * 1e3:.1f} ms ({samples:,} samples, "
+          f"{samples / kernel / 1e6:.0f} M samples/s; goal under 300 ms); one ray per work-item {peer_kernel * 1e3:.1f} "
+          f"ms ({peer_kernel / kernel:.2f}x); the same image bit for bit: {same_bits}")
     start = time.perf_counter()
     ref = render_biopsy_reference(volume, points, directions, tf, settings, lumen)
     ref_s = time.perf_counter() - start
@@ -99,8 +108,12 @@ def main(argv=None) -> int:
         "rays": rows * cols,
         "samples": samples,
         "stage_steps_seconds": steps,
+        "rays_per_work_item": got.stats["rays_per_work_item"],
         "kernel_seconds": kernel,
         "render_seconds": total,
+        "one_ray_per_work_item_kernel_seconds": peer_kernel,
+        "speedup_vs_one_ray_per_work_item": peer_kernel / kernel,
+        "same_image_as_one_ray_per_work_item": same_bits,
         "reference_seconds": ref_s,
         "difference_p999": float(np.percentile(diff, 99.9)),
         "difference_max": float(diff.max()),

@@ -139,21 +139,25 @@ def rasterize_flat_mesh(
     l0 = 1.0 - l1 - l2
     eps = -1e-12  # centres on a shared edge: both triangles accept; the last one written wins
     inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (col >= 0) & (col < cols)
-    row_w = np.mod(row[inside], rows)
-    col_in, tri_in = col[inside], tri[inside]
-    face_of[row_w, col_in] = tri_in
-    bary[row_w, col_in, 0] = np.clip(l0[inside], 0.0, 1.0)
-    bary[row_w, col_in, 1] = np.clip(l1[inside], 0.0, 1.0)
-    bary[row_w, col_in, 2] = np.clip(l2[inside], 0.0, 1.0)
+    accepted = np.flatnonzero(inside)
+    pixel = np.mod(row[accepted], rows) * cols + col[accepted]  # flat pixel index
+    winner = np.full(rows * cols, -1, dtype=np.int64)
+    winner[pixel] = accepted  # repeated pixels: the last (highest) triangle wins
+    hit = np.flatnonzero(winner >= 0)
+    won = winner[hit]
+    face_of.reshape(-1)[hit] = tri[won]
     covered = face_of >= 0
-    corner_ids = f[face_of[covered]]  # (k, 3)
-    weights = bary[covered]  # (k, 3)
+    weights = np.clip(np.column_stack([l0[won], l1[won], l2[won]]), 0.0, 1.0)  # (k, 3)
+    won = tri[won]
+    bary.reshape(-1, 3)[hit] = weights
+    corner_ids = f[won]  # (k, 3)
     position = np.full((rows, cols, 3), np.nan)
-    position[covered] = sum(weights[:, j, None] * v[corner_ids[:, j]] for j in range(3))
+    position.reshape(-1, 3)[hit] = np.einsum("kj,kjd->kd", weights, v[corner_ids])
     interpolated = {}
     for name, values in attributes.items():
         values = np.asarray(values, dtype=np.float64)
         out = np.full((rows, cols), np.nan)
-        out[covered] = sum(weights[:, j] * values[corner_ids[:, j]] for j in range(3))
+        at = values[corner_ids]
+        out.reshape(-1)[hit] = weights[:, 0] * at[:, 0] + weights[:, 1] * at[:, 1] + weights[:, 2] * at[:, 2]
         interpolated[name] = out
     return FlatRaster(float(col_pitch), float(row_pitch), covered, face_of, bary, position, interpolated)
