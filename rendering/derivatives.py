@@ -148,7 +148,7 @@ def gaussian_derivatives_at_points_reference(data: np.ndarray, points_zyx: np.nd
 
 
 def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sigma_vox,
-                                   backend: str = "opencl") -> np.ndarray:  # fmt: skip
+                                   backend: str = "opencl", crop: bool | None = None) -> np.ndarray:  # fmt: skip
     """The nine Gaussian derivatives at each point, by the OpenCL kernel (float32 sums) or the reference.
 
     Parameters
@@ -160,6 +160,9 @@ def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sig
     sigma_vox : float or (3,) float
         Sigma along (z, y, x) in voxels.
     backend : {"opencl", "reference"}
+    crop : bool, optional
+        Hand the device only the box the points' windows reach (the same result). None: on
+        a GPU, where the volume would be copied; a CPU device reads the whole array in place.
 
     Returns
     -------
@@ -177,9 +180,9 @@ def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sig
     kernels = [np.concatenate(gaussian_derivative_kernels(float(s))).astype(np.float32) for s in sigma]
     radii = [(len(k) // 3 - 1) // 2 for k in kernels]
     cl_backend = opencl_backend()
-    if not cl_backend.host_memory:
-        # A GPU gets only the box the windows reach (faces of the volume stay faces: the reflection
-        # there is the same); a CPU device reads the whole array in place.
+    if crop if crop is not None else not cl_backend.host_memory:
+        # Only the box the windows reach (faces of the volume stay faces: the reflection there is
+        # the same, and the windows never reach the box's other faces).
         lo = np.maximum(np.floor(points.min(axis=0)).astype(int) - np.array(radii) - 2, 0)
         hi = np.minimum(np.ceil(points.max(axis=0)).astype(int) + np.array(radii) + 3, data.shape)
         data = data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]

@@ -101,6 +101,13 @@ def test_opencl_kernel_matches_the_reference(shape, dtype, sigma):
     fast = gaussian_derivatives_at_points(data, pts, sigma)
     scale = max(np.abs(reference).max(), float(np.abs(data).max()))
     np.testing.assert_allclose(fast, reference, rtol=0, atol=1e-5 * scale)
+    # What a GPU gets: only the box the windows reach. The same numbers (points near a face included).
+    cropped = gaussian_derivatives_at_points(data, pts[4:40], sigma, crop=True)
+    np.testing.assert_allclose(cropped, fast[4:40], rtol=0, atol=1e-6 * scale)
+    inner = pts[(pts > 3).all(axis=1) & (pts < np.array(shape) - 4).all(axis=1)][:20]
+    if len(inner):
+        np.testing.assert_allclose(gaussian_derivatives_at_points(data, inner, sigma, crop=True),
+                                   gaussian_derivatives_at_points(data, inner, sigma), rtol=0, atol=1e-6 * scale)  # fmt: skip
     if shape == (1, 1, 1):
         assert np.abs(fast).max() <= 1e-6 * float(np.abs(data).max())
 
