@@ -2,8 +2,9 @@
 
 Computed only where asked (the suspicious patches), at those points alone
 (:func:`latticecad.rendering.gaussian_derivatives_at_points`; no smoothed
-copy of the volume is made): the wall is an iso-surface of the Gaussian-smoothed CT, whose principal
-curvatures at a point come from the gradient ``g`` and Hessian ``H`` there:
+copy of the volume is made): the wall is an iso-surface of the
+Gaussian-smoothed CT, whose principal curvatures at a point come from the
+gradient ``g`` and Hessian ``H`` there:
 the two non-zero eigenvalues ``k1 >= k2`` of ``-P H P / |g|``, ``P`` the
 projection onto the tangent plane.
 
