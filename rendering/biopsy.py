@@ -22,7 +22,7 @@ import numpy as np
 
 from .backend import build_program
 from .errors import LatticeCADError
-from .raycaster import TABLE_SIZE, OpenCLRayCaster
+from .raycaster import TABLE_SIZE, VOXEL_TYPES, OpenCLRayCaster
 from .sampling import trilinear
 from .reference import shade_blinn_phong
 from .scene import RenderError, ShadingModel, index_frame
@@ -31,8 +31,6 @@ from .volume import Volume
 
 # Work-items per group: PoCL vectorises across a group.
 _LOCAL_SIZE = 64
-_FIELD_TYPES = {np.dtype(np.float32): "float", np.dtype(np.uint8): "uchar", np.dtype(np.int16): "short",
-                np.dtype(np.uint16): "ushort"}  # fmt: skip
 
 __all__ = [
     "BiopsyRenderer",
@@ -142,7 +140,7 @@ def _check_field(volume: Volume, field) -> np.ndarray:
     data = np.asarray(field)
     if data.shape != volume.shape:
         raise RenderError(f"gradient field {data.shape} does not match the volume {volume.shape}")
-    if data.dtype not in _FIELD_TYPES:
+    if data.dtype not in VOXEL_TYPES:
         data = data.astype(np.float32)
     # NaN or infinite values are not refused: where they touch a ray's cell its direction is
     # NaN and the ray is empty, in the kernel as in the reference.
@@ -309,7 +307,7 @@ class BiopsyRenderer:
         if shading is not None:
             defines["SHADING"] = None
         if from_field:
-            defines["FIELD_T"] = _FIELD_TYPES[self._field_host.dtype]
+            defines["FIELD_T"] = VOXEL_TYPES[self._field_host.dtype]
         nz, ny, nx = self.volume.shape
         # On a CPU device 16 rays share a work-item's vector lanes (the same bits, about 1.5x
         # faster there); one ray per work-item on a GPU, and for the shaded view.

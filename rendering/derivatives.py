@@ -17,6 +17,7 @@ import numpy as np
 
 from .backend import build_program, opencl_backend
 from .errors import LatticeCADError
+from .raycaster import VOXEL_TYPES
 
 __all__ = [
     "DERIVATIVE_ORDERS",
@@ -38,13 +39,6 @@ TRUNCATE_SIGMAS = 3.0
 MAX_RADIUS_VOXELS = 64  # a window of 130^3 voxels per point: beyond it, filtering at points is the wrong tool
 
 _LOCAL_SIZE = 64
-_VOXEL_TYPES = {
-    np.dtype(np.uint8): "uchar",
-    np.dtype(np.int8): "char",
-    np.dtype(np.uint16): "ushort",
-    np.dtype(np.int16): "short",
-    np.dtype(np.float32): "float",
-}
 
 
 def gaussian_derivative_kernels(sigma: float, truncate: float = TRUNCATE_SIGMAS) -> tuple[np.ndarray, ...]:
@@ -187,10 +181,10 @@ def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sig
         hi = np.minimum(np.ceil(points.max(axis=0)).astype(int) + np.array(radii) + 3, data.shape)
         data = data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
         points = points - lo
-    if data.dtype not in _VOXEL_TYPES:
+    if data.dtype not in VOXEL_TYPES:
         data = data.astype(np.float32)
     data = np.ascontiguousarray(data)
-    defines = {"VOXEL_T": _VOXEL_TYPES[data.dtype], "RZ": str(radii[0]), "RY": str(radii[1]), "RX": str(radii[2])}
+    defines = {"VOXEL_T": VOXEL_TYPES[data.dtype], "RZ": str(radii[0]), "RY": str(radii[1]), "RX": str(radii[2])}
     program = build_program(cl_backend, "gaussian_derivatives.cl", defines)
     kernel = cl.Kernel(program, "gaussian_derivatives_at_points")
     ctx, queue = cl_backend.context, cl_backend.queue

@@ -51,7 +51,8 @@ _LOCAL_SIZE = (8, 8)
 _P = {"eye": 0, "f_idx": 3, "r_idx": 6, "u_idx": 9, "f_w": 12, "r_w": 15, "u_w": 18, "ainv": 21, "lo": 30,
       "hi": 33, "step": 36, "ert": 37, "ortho": 38, "tf_lo": 39, "tf_scale": 40, "ka": 41, "kd": 42, "ks": 43,
       "shine": 44, "w2": 45, "cam_up": 46, "count": 49}
-_VOXEL_TYPES = {
+# Voxel types the kernels read as they are (VOXEL_T); any other is converted to float32.
+VOXEL_TYPES = {
     np.dtype(np.uint8): "uchar",
     np.dtype(np.int8): "char",
     np.dtype(np.uint16): "ushort",
@@ -148,7 +149,7 @@ class OpenCLRayCaster:
         self.volume = volume
         self.backend = backend or opencl_backend()
         data = volume.data
-        device_dtype = data.dtype if data.dtype in _VOXEL_TYPES else np.dtype(np.float32)
+        device_dtype = data.dtype if data.dtype in VOXEL_TYPES else np.dtype(np.float32)
         nbytes = data.size * device_dtype.itemsize
         # Check the size first: it is free, while checking values or copying a huge array is not.
         if nbytes > self.backend.max_alloc_bytes:
@@ -160,7 +161,7 @@ class OpenCLRayCaster:
         check_finite_volume(volume)
         data = np.ascontiguousarray(data, dtype=device_dtype)
         self._data = data
-        self._voxel_type = _VOXEL_TYPES[data.dtype]
+        self._voxel_type = VOXEL_TYPES[data.dtype]
         self._volume_buffer = self.backend.read_only_buffer(data)  # in place on a CPU: no copy of a big volume
         self._bricks: dict[int, MinMaxBricks] = {}
         self._classes: dict[tuple, tuple[np.ndarray, object]] = {}

@@ -108,14 +108,18 @@ ALWAYS_INLINE bool ray_start(int r, __global const float *origin, __global const
     return valid;
 }
 
-__kernel void biopsy(__global const VOXEL_T *vol, int nx, int ny, int nz,
-                     __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
-                     __global const uchar *lumen,
-                     __global const float *origin, __global const float *direction, int n_rays,
-                     __constant float *frame, float step_mm, int max_steps, float ert,
-                     float ka, float kd, float ks, float shine, float start_offset_mm,
-                     __global const FIELD_T *field, __global float *direction_out,
-                     __global float4 *image, __global int *sample_count)
+/* The arguments of both kernels (the host sets the same list for either). */
+#define BIOPSY_ARGS \
+    __global const VOXEL_T *vol, int nx, int ny, int nz, \
+    __global const float4 *tf, int tf_n, float tf_lo, float tf_scale, \
+    __global const uchar *lumen, \
+    __global const float *origin, __global const float *direction, int n_rays, \
+    __constant float *frame, float step_mm, int max_steps, float ert, \
+    float ka, float kd, float ks, float shine, float start_offset_mm, \
+    __global const FIELD_T *field, __global float *direction_out, \
+    __global float4 *image, __global int *sample_count
+
+__kernel void biopsy(BIOPSY_ARGS)
 {
     int r = get_global_id(0);
     if (r >= n_rays) return;
@@ -206,14 +210,7 @@ ALWAYS_INLINE bool any16(int16 m)
     (float16)(t[0].c, t[1].c, t[2].c, t[3].c, t[4].c, t[5].c, t[6].c, t[7].c, t[8].c, t[9].c, t[10].c, t[11].c, t[12].c, \
               t[13].c, t[14].c, t[15].c)
 
-__kernel void biopsy_lanes(__global const VOXEL_T *vol, int nx, int ny, int nz,
-                           __global const float4 *tf, int tf_n, float tf_lo, float tf_scale,
-                           __global const uchar *lumen,
-                           __global const float *origin, __global const float *direction, int n_rays,
-                           __constant float *frame, float step_mm, int max_steps, float ert,
-                           float ka, float kd, float ks, float shine, float start_offset_mm,
-                           __global const FIELD_T *field, __global float *direction_out,
-                           __global float4 *image, __global int *sample_count)
+__kernel void biopsy_lanes(BIOPSY_ARGS)
 {
     /* Indices are int: the host uses this kernel only for volumes under 2^31 voxels. */
     int first = get_global_id(0) * 16;
