@@ -4,6 +4,7 @@
 - :func:`flatten_colon` / :func:`flatten_surface`: intrinsic Delaunay flips, discrete Ricci flow
   (vertex scaling) to a flat cylinder, cut and layout onto a rectangle, with built-in checks
   against a harmonic map.
+- :func:`cut_flat_mesh`: the flat map as a disk cut open along ``t = 0`` (for files other tools read).
 - :func:`register_cameras`: each wall vertex's camera on the centre line (band registration, §5.2).
 - :func:`intrinsic_delaunay`, :func:`ricci_flow`, :func:`harmonic_cylinder_map`: the steps on their own.
 """
@@ -11,6 +12,7 @@
 from ._mesh import FlatteningError, lobachevsky
 from .cameras import CameraRegistration, register_cameras, sight_line_clear
 from .centreline import CentreLine, CentreLineError, extract_centreline
+from .cut import CutMesh, cut_flat_mesh
 from .flatten import (
     Distortion,
     FlattenedColon,
@@ -27,6 +29,7 @@ __all__ = [
     "CameraRegistration",
     "CentreLine",
     "CentreLineError",
+    "CutMesh",
     "Distortion",
     "FlattenedColon",
     "FlatteningChecks",
@@ -34,6 +37,7 @@ __all__ = [
     "HarmonicCheck",
     "IntrinsicTriangulation",
     "RicciFlowResult",
+    "cut_flat_mesh",
     "cylinder_targets",
     "extract_centreline",
     "flatten_colon",

@@ -30,9 +30,10 @@ from latticecad.rendering import LatticeCADError
 
 from .config import PipelineConfig
 from .results_db import RESULTS_DB, record_study
-from .run import STAGES, software_version
+from .run import OK, OK_WITH_WARNINGS, STAGES, software_version
 
-__all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "run_batch"]
+__all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names",
+           "run_batch"]
 
 log = logging.getLogger("latticecad.pipeline")
 
@@ -43,7 +44,11 @@ class BatchError(LatticeCADError, ValueError):
 
 @dataclass(frozen=True)
 class StudyOutcome:
-    """One study's result in a batch: ``status`` is ``"ok"`` or ``"failed"`` (with ``stage`` and ``reason``)."""
+    """One study's result in a batch.
+
+    ``status`` is ``"ok"``, ``"ok with warnings"`` (the CAD result stands; ``warnings`` names each export
+    that failed and why) or ``"failed"`` (with ``stage`` and ``reason``). ``input_dir`` is the path as given.
+    """
 
     study: str
     input_dir: str
@@ -52,6 +57,11 @@ class StudyOutcome:
     reason: str | None = None
     candidates: int = 0
     seconds: float = 0.0
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def succeeded(self) -> bool:
+        return self.status in (OK, OK_WITH_WARNINGS)
 
 
 @dataclass(frozen=True)
@@ -63,13 +73,58 @@ class BatchSummary:
 
     @property
     def failed(self) -> tuple[StudyOutcome, ...]:
-        return tuple(o for o in self.outcomes if o.status != "ok")
+        return tuple(o for o in self.outcomes if not o.succeeded)
+
+    @property
+    def with_warnings(self) -> tuple[StudyOutcome, ...]:
+        return tuple(o for o in self.outcomes if o.status == OK_WITH_WARNINGS)
+
+
+def _safe_part(part: str) -> str:
+    # Letters of any script, digits, ".", "_", "-": UTF-8 names stay what they are, never collapse to one name.
+    return re.sub(r"[^\w.-]+", "_", part).strip("._")
 
 
 def output_name(folder: str | os.PathLike) -> str:
-    """A safe output folder name from an input folder's name (letters, digits, ``.``, ``_``, ``-``)."""
-    name = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(folder).resolve().name).strip("._") or "study"
-    return name[:100]
+    """A safe output folder name from an input folder's own name, as given (symlinks are not followed)."""
+    return output_names([folder])[0]
+
+
+def output_names(folders: Sequence[str | os.PathLike]) -> list[str]:
+    """Output folder names for a batch's inputs: each the shortest path suffix that tells it from the others.
+
+    Names come from the paths as given (made absolute, symlinks never resolved) and never from a
+    DICOM string: ``cohort/p01/dicom`` and ``cohort/p02/dicom`` give ``p01_dicom`` and ``p02_dicom``,
+    a lone ``study7/dicom`` gives ``dicom``. Each part keeps letters of any script, digits, ``.``, ``_``
+    and ``-``.
+
+    Raises
+    ------
+    BatchError
+        The same folder given twice.
+    """
+    from .volume_io import VOLUME_SUFFIXES
+
+    parts = []
+    for folder in folders:
+        raw = list(Path(os.path.abspath(folder)).parts[1:])
+        suffix = next((x for x in VOLUME_SUFFIXES if raw and raw[-1].lower().endswith(x)), None)
+        if suffix and len(raw[-1]) > len(suffix):  # a volume file: its name without the format's suffix
+            raw[-1] = raw[-1][: -len(suffix)]
+        kept = [q for q in (_safe_part(x) for x in raw) if q]
+        parts.append(kept or ["study"])
+    seen: dict[tuple, str] = {}
+    for folder, p in zip(folders, parts, strict=True):
+        if tuple(p) in seen:
+            raise BatchError(f"{folder}: given twice (also as {seen[tuple(p)]})")
+        seen[tuple(p)] = str(folder)
+    names = []
+    for i, p in enumerate(parts):
+        k = 1
+        while k < len(p) and any(j != i and q[-k:] == p[-k:] for j, q in enumerate(parts)):
+            k += 1
+        names.append("_".join(p[-k:])[-100:].lstrip("._") or "study")
+    return names
 
 
 def find_study_folders(root: str | os.PathLike) -> list[Path]:
@@ -129,17 +184,22 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
         import signal
 
         last = [line.strip() for line in (proc.stderr or "").splitlines() if line.strip()][-1:]
+        stage = _stage_reached(out)
         if proc.returncode < 0:  # a native library crashed, or something killed it
             why = f"the study's process was killed by {signal.Signals(-proc.returncode).name}"
+            if memory_bytes:  # a native library that cannot allocate may crash instead of raising
+                why += f" (its memory limit was {memory_bytes / 2**20:.0f} MiB)"
         else:
-            why = f"the study's process ended with status {proc.returncode}" + (f": {last[0]}" if last else "")
-        if memory_bytes:
-            why += f" (its memory limit: {memory_bytes / 2**20:.0f} MiB)"
-        doc = {"status": "failed", "stage": "process", "reason": why, "candidates": [], "study_instance_uid": ""}
+            why = f"the study's process ended with status {proc.returncode}" + (f": {last[0][:300]}" if last else "")
+            if memory_bytes and "MemoryError" in (proc.stderr or ""):
+                why += f" (its memory limit: {memory_bytes / 2**20:.0f} MiB)"
+        doc = {"status": "failed", "stage": stage, "reason": why, "candidates": [], "study_instance_uid": None}
     outcome = StudyOutcome(out.name, dicom_dir, doc["status"], doc.get("stage"), doc.get("reason"),
-                           candidates=len(doc.get("candidates", [])), seconds=seconds)  # fmt: skip
-    record_study(database, outcome.study, dicom_dir, outcome.status, study_instance_uid=doc.get("study_instance_uid", ""),
+                           candidates=len(doc.get("candidates", [])), seconds=seconds,
+                           warnings=tuple(doc.get("warnings", ())))  # fmt: skip
+    record_study(database, outcome.study, dicom_dir, outcome.status, study_instance_uid=doc.get("study_instance_uid"),
                  failed_stage=outcome.stage, reason=outcome.reason, seconds=seconds, attempts=attempts,
+                 warnings=list(outcome.warnings),
                  stages=_stage_rows(out, doc.get("stages", {})), candidates=doc.get("candidates", []), software_version=software_version(),
                  preset=config.get("preset", ""))  # fmt: skip
     return outcome.__dict__
@@ -172,6 +232,19 @@ def _stage_rows(out: Path, statuses: dict) -> dict:
     if err.get("stage") in STAGES:
         rows[err["stage"]] = {"status": "failed", "seconds": None, "peak_rss_mb": None}
     return rows
+
+
+def _stage_reached(out: Path) -> str:
+    """The stage a study's process was in when it died: the first one its manifest does not record as done."""
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return STAGES[0]
+    err = (manifest.get("error") or {}).get("stage")
+    if err in STAGES:
+        return err
+    done = manifest.get("stages", {})
+    return next((s for s in STAGES if s not in done), STAGES[-1])
 
 
 def _stage_progress(out: Path) -> str | None:
@@ -220,15 +293,14 @@ def run_batch(
 
     start = time.perf_counter()
     folders = [Path(p) for p in inputs]
-    missing = [str(p) for p in folders if not p.is_dir()]
+    from .volume_io import is_volume_file
+
+    missing = [str(p) for p in folders if not (p.is_dir() or p.is_file() and is_volume_file(p))]
     if missing:
-        raise BatchError(f"not folders: {missing}")
+        raise BatchError(f"neither DICOM folders nor volume files (.nii, .nii.gz, .nrrd, .nhdr, .mhd): {missing}")
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
-    names = [output_name(p) for p in folders]
-    dupes = sorted({n for n in names if names.count(n) > 1})
-    if dupes:
-        raise BatchError(f"several inputs would write the same output folder(s) {dupes}: rename the inputs")
+    names = output_names(folders)
     database = out_root / RESULTS_DB
     from dask.utils import parse_bytes
 
@@ -243,8 +315,11 @@ def run_batch(
             client = Client(scheduler, timeout="30s")
             cluster = None
         else:
+            # No dashboard; the scheduler's own HTTP endpoint (health, metrics) on a free port, so that
+            # a second run or another Dask on 8787 gives no "port in use" warning.
             cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                                   memory_limit=memory_limit, dashboard_address=None)  # fmt: skip
+                                   memory_limit=memory_limit, dashboard_address=None,
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # fmt: skip
             client = Client(cluster)
         try:
             futures = {}
@@ -262,13 +337,17 @@ def run_batch(
                     try:
                         o = StudyOutcome(**fut.result())
                     except (FutureCancelledError, Exception) as exc:  # the task itself died (KilledWorker, ...)
-                        o = StudyOutcome(name, str(folder), "failed", "worker", f"{type(exc).__name__}: {exc}")
-                        record_study(database, name, str(folder), "failed", failed_stage="worker", reason=o.reason,
+                        why = f"its worker died ({type(exc).__name__}: {exc})"[:400]
+                        o = StudyOutcome(name, str(folder), "failed", _stage_reached(out_root / name), why)
+                        record_study(database, name, str(folder), "failed", failed_stage=o.stage, reason=o.reason,
                                      software_version=software_version(), preset=config.preset)  # fmt: skip
                     outcomes[name] = o
                     n = len(outcomes)
-                    if o.status == "ok":
+                    if o.status == OK:
                         say(f"[{n}/{len(folders)}] {name}: ok, {o.candidates} candidate(s), {o.seconds:.1f} s")
+                    elif o.status == OK_WITH_WARNINGS:
+                        say(f"[{n}/{len(folders)}] {name}: ok with warnings, {o.candidates} candidate(s), "
+                            f"{o.seconds:.1f} s; " + "; ".join(o.warnings))
                     else:
                         say(f"[{n}/{len(folders)}] {name}: FAILED at {o.stage}: {o.reason}")
                 for fut in pending:  # stage progress of the running ones, from their manifests

@@ -22,6 +22,12 @@ from latticecad.rendering import LatticeCADError
 
 log = logging.getLogger("latticecad")
 
+# Exit statuses (``latticecad run`` uses all of them; the other commands 0, 1 and 2).
+EXIT_OK = 0  # everything succeeded
+EXIT_STUDIES_FAILED = 1  # bad input, or (run) at least one study failed
+EXIT_USAGE = 2  # the command line itself is wrong (argparse)
+EXIT_WARNINGS = 3  # (run) every study has its CAD result, but some export failed: see the warnings
+
 
 def _version() -> str:
     try:
@@ -89,6 +95,10 @@ def _info_dict(folder: str, series_uid: str | None) -> dict:
         "hu_min": float(v.data.min()),
         "hu_max": float(v.data.max()),
     }
+    out["gantry_tilt_corrected_deg"] = round(study.gantry_tilt_deg, 4)
+    from latticecad.pipeline.volume_io import hounsfield_warning
+
+    out["hu_warning"] = hounsfield_warning(v, study.raw_dtype)
     return out
 
 
@@ -113,6 +123,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"origin LPS mm: {tuple(round(o, 4) for o in v['origin_lps_mm'])}")
     print("direction (columns x, y, z in LPS): " + json.dumps([[round(c, 6) for c in r] for r in v["direction"]]))
     print(f"HU range: {v['hu_min']:g} .. {v['hu_max']:g} ({v['dtype']})")
+    if info.get("gantry_tilt_corrected_deg"):
+        print(f"gantry tilt: {info['gantry_tilt_corrected_deg']:.2f} deg, corrected (each slice shifted in its plane)")
+    if info.get("hu_warning"):
+        print(f"warning: {info['hu_warning']}")
     return 0
 
 
@@ -244,11 +258,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     summary = run_batch(inputs, args.out, config, workers=args.workers, scheduler=args.scheduler,
                         memory_limit=args.memory_limit)  # fmt: skip
     ok = len(summary.outcomes) - len(summary.failed)
-    print(f"{ok} of {len(summary.outcomes)} studies succeeded in {summary.seconds:.1f} s; results: {summary.out_root}, "
-          f"database {summary.database}")
+    warned = len(summary.with_warnings)
+    print(f"{ok} of {len(summary.outcomes)} studies succeeded" + (f" ({warned} with warnings)" if warned else "")
+          + f" in {summary.seconds:.1f} s; results: {summary.out_root}, database {summary.database}")  # fmt: skip
+    for o in summary.with_warnings:
+        for w in o.warnings:
+            print(f"  warning: {o.study}: {w}", file=sys.stderr)
     for o in summary.failed:
         print(f"  failed: {o.study} at {o.stage}: {o.reason}", file=sys.stderr)
-    return 0 if not summary.failed else 1
+    return EXIT_STUDIES_FAILED if summary.failed else EXIT_WARNINGS if warned else EXIT_OK
 
 
 def _render_candidate(args: argparse.Namespace) -> int:
@@ -269,6 +287,9 @@ def _render_candidate(args: argparse.Namespace) -> int:
     volume = read_nifti(folder / "cleansed.nii.gz")
     width, height = args.size
     (view,) = endoscopic_views(volume, chosen, size=max(width, height))
+    if view is None:
+        raise ValueError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no position with lumen "
+                         "around it to look from")  # fmt: skip
     out = save_png(view, args.out)
     c = chosen[0]
     print(f"candidate {c['id']} of {doc.get('study')}: {c['diameter_mm']:.1f} mm, score {c['score']:.3f}, "
@@ -365,8 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("run", help="run the CAD pipeline over DICOM folders (one output folder per study)")
-    p.add_argument("inputs", nargs="+", metavar="DICOM_DIR", help="study folders (or roots, with --recursive)")
+    p = sub.add_parser("run", help="run the CAD pipeline over DICOM folders or volume files (one output folder per "
+                                   "study)", description="Exit status: 0 all studies ok; 3 all have their CAD "
+                                   "result but some export failed (warnings); 1 some study failed or the run "
+                                   "could not start; 2 usage.")  # fmt: skip
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="study folders of DICOM files, or NIfTI (.nii, .nii.gz) / NRRD (.nrrd, .nhdr) / MetaImage "
+                        "(.mhd) volumes in HU (or, with --recursive, roots holding one folder per study)")  # fmt: skip
     p.add_argument("--out", required=True, help="output root: a folder per study and results.sqlite")
     p.add_argument("--config", default=None, help="TOML or YAML configuration file")
     p.add_argument("--preset", choices=("fast", "balanced", "accurate"), default=None,

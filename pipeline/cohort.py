@@ -16,6 +16,7 @@ import json
 import os
 from pathlib import Path
 from types import SimpleNamespace
+from urllib.parse import quote
 
 from latticecad.detection import Candidate, evaluate_detections, froc_image
 from latticecad.rendering import png_bytes
@@ -45,12 +46,17 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
     rows, evaluated, truth_everywhere = [], [], True
     for o in outcomes:
         name = html.escape(o.study)
-        if o.status == "ok":
+        given = html.escape(str(o.input_dir))
+        if o.status in ("ok", "ok with warnings"):
             doc = json.loads((out_root / o.study / "candidates.json").read_text())
             cands = doc["candidates"]
             best = max((c["score"] for c in cands), default=None)
-            rows.append(f'<tr><td><a href="{name}/report.html">{name}</a></td><td>ok</td><td>{len(cands)}</td>'
-                        f"<td>{'' if best is None else f'{best:.3f}'}</td><td>{o.seconds:.1f}</td><td></td></tr>")  # fmt: skip
+            notes = html.escape("; ".join(getattr(o, "warnings", ()) or ()))
+            link = (f'<a href="{quote(o.study)}/report.html">{name}</a>'
+                    if (out_root / o.study / "report.html").is_file() else name)  # fmt: skip
+            rows.append(f'<tr><td>{link}</td><td class="input">{given}</td><td>{html.escape(o.status)}</td>'
+                        f"<td>{len(cands)}</td><td>{'' if best is None else f'{best:.3f}'}</td>"
+                        f"<td>{o.seconds:.1f}</td><td>{notes}</td></tr>")  # fmt: skip
             polyps = find_truth(o.input_dir)
             if polyps is None:
                 truth_everywhere = False
@@ -59,8 +65,8 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
                                    tuple(c.get("biopsy_bbox", (-1, -1, -1, -1))), {}) for c in cands]  # fmt: skip
                 evaluated.append((o.study, found, polyps))
         else:
-            rows.append(f"<tr><td>{name}</td><td>failed</td><td></td><td></td><td>{o.seconds:.1f}</td>"
-                        f"<td>{html.escape(str(o.stage))}: {html.escape(str(o.reason))}</td></tr>")  # fmt: skip
+            rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>failed</td><td></td><td></td>'
+                        f"<td>{o.seconds:.1f}</td><td>{html.escape(str(o.stage))}: {html.escape(str(o.reason))}</td></tr>")  # fmt: skip
     figures = ""
     if evaluated and truth_everywhere:
         ev = evaluate_detections(evaluated)
@@ -70,14 +76,15 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
                    f"{ev.fp_per_study:.2f} false positives per study ({ev.studies} studies).</p>"
                    f'<img id="froc" alt="FROC curve" src="data:image/png;base64,{froc}">'
                    f'<script id="evaluation-json" type="application/json">{json.dumps(ev.to_dict())}</script>')  # fmt: skip
-    ok = sum(o.status == "ok" for o in outcomes)
+    ok = sum(o.status in ("ok", "ok with warnings") for o in outcomes)
+    warned = sum(o.status == "ok with warnings" for o in outcomes)
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>latticecad cohort</title>
 <style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} td, th {{ border: 1px solid #ccc;
 padding: 3px 8px; }} table {{ border-collapse: collapse; }}</style></head><body>
-<h1>Cohort: {ok} of {len(outcomes)} studies succeeded</h1>
-<table id="studies"><tr><th>study</th><th>status</th><th>candidates</th><th>best score</th><th>seconds</th>
-<th>failure</th></tr>{"".join(rows)}</table>{figures}
+<h1>Cohort: {ok} of {len(outcomes)} studies succeeded</h1>{f"<p>{warned} with warnings (an export failed; the CAD result stands).</p>" if warned else ""}
+<table id="studies"><tr><th>study</th><th>input</th><th>status</th><th>candidates</th><th>best score</th><th>seconds</th>
+<th>failure or warnings</th></tr>{"".join(rows)}</table>{figures}
 <p>Results database: results.sqlite (tables studies, stages, candidates).</p></body></html>
 """
     return write_text_atomically(out_root / "index.html", page)

@@ -140,6 +140,7 @@ class _Header:
     path: Path
     series_uid: str
     study_uid: str
+    frame_uid: str
     modality: str
     sop_class_uid: str
     image_type: tuple[str, ...]
@@ -182,6 +183,11 @@ class SeriesInfo:
         Transfer syntax of the first file.
     files : tuple of Path
         The series' files, in path order (not slice order).
+    frame_of_reference_uid : str
+        FrameOfReferenceUID of the first file ("" when absent).
+    has_series_uid : bool
+        False when the files carry no SeriesInstanceUID: ``series_uid`` is then the reader's
+        grouping key (``NO-UID/...``), not a UID.
     """
 
     series_uid: str
@@ -195,6 +201,8 @@ class SeriesInfo:
     columns: int | None
     transfer_syntax_uid: str
     files: tuple[Path, ...] = field(repr=False)
+    frame_of_reference_uid: str = ""
+    has_series_uid: bool = True
 
     @property
     def is_candidate(self) -> bool:
@@ -310,12 +318,19 @@ class DicomStudy:
         Everything the folder holds.
     slice_files : tuple of Path
         The files in slice order (index 0 first).
+    raw_dtype : str
+        The stored pixels' type before the rescale (``"uint16"``, ...).
+    gantry_tilt_deg : float
+        The gantry tilt that was corrected (0 when the slices were stacked along their normal): each
+        slice was shifted in its own plane onto an orthogonal grid (the dcm2niix method).
     """
 
     volume: Volume
     series: SeriesInfo
     scan: DicomFolderScan
     slice_files: tuple[Path, ...]
+    gantry_tilt_deg: float = 0.0
+    raw_dtype: str = "int16"
 
 
 # --------------------------------------------------------------------------
@@ -379,6 +394,7 @@ def _read_header(path: Path) -> _Header:
             path=path,
             series_uid=str(ds.get("SeriesInstanceUID") or ""),
             study_uid=str(ds.get("StudyInstanceUID") or ""),
+            frame_uid=str(ds.get("FrameOfReferenceUID") or ""),
             modality=str(ds.get("Modality") or ""),
             sop_class_uid=sop_class,
             image_type=image_type,
@@ -473,7 +489,7 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
             headers.append(_read_header(path))
         except InvalidDicomError:
             skipped.append((path, "not a DICOM file"))
-            log.warning("skipping %s: not a DICOM file", path)
+            log.debug("skipping %s: not a DICOM file", path)
         except Exception as exc:  # truncated or corrupt header
             if _looks_like_dicom(path):
                 raise DicomFileError(
@@ -482,7 +498,10 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
                     path,
                 ) from exc
             skipped.append((path, f"unreadable: {type(exc).__name__}"))
-            log.warning("skipping %s: unreadable (%s)", path, exc)
+            log.debug("skipping %s: unreadable (%s)", path, exc)
+    if skipped:  # one line, however many: the list is at debug level (-vv) and in `info --json`
+        log.warning("%s: skipped %d file(s) that are not DICOM images (e.g. %s)", root, len(skipped),
+                    skipped[0][0].relative_to(root))  # fmt: skip
     by_series: dict[str, list[_Header]] = {}
     for h in headers:
         key = h.series_uid or _fallback_series_key(h)
@@ -492,7 +511,7 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
         kind, reason = _classify(hs)
         first = hs[0]
         if not first.series_uid:
-            log.warning("%d files in %s have no SeriesInstanceUID; grouped as %r", len(hs), root, uid)
+            log.info("%d files in %s have no SeriesInstanceUID; grouped as %r", len(hs), root, uid)
         series.append(
             SeriesInfo(
                 series_uid=uid,
@@ -506,6 +525,8 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
                 columns=first.columns,
                 transfer_syntax_uid=first.transfer_syntax_uid,
                 files=tuple(h.path for h in hs),
+                frame_of_reference_uid=first.frame_uid,
+                has_series_uid=bool(first.series_uid),
             )
         )
     series.sort(key=lambda s: (-s.n_files, s.series_uid))
@@ -521,11 +542,32 @@ class _SeriesGeometry:
     spacing_mm: tuple[float, float, float]
     origin_lps_mm: tuple[float, float, float]
     direction: np.ndarray
+    # Gantry tilt: per slice (in slice order), the in-plane (row, column) pixel offset at which its
+    # pixels sample the orthogonal grid; None when the slices are stacked along their normal.
+    tilt_shift_px: np.ndarray | None = None
+    tilt_deg: float = 0.0
 
 
 def _few(items: Sequence, n: int = 4) -> str:
     shown = ", ".join(str(i) for i in items[:n])
     return shown + (f" and {len(items) - n} more" if len(items) > n else "")
+
+
+def _spacing_ranges(steps: np.ndarray) -> list[tuple[float, int]]:
+    """Runs of equal slice distances, ``(distance, count)``, when the steps form a few long runs; else []."""
+    runs: list[list] = []
+    for step in steps:
+        if runs and abs(step - runs[-1][0]) <= max(_SPACING_TOL_ABS_MM, _SPACING_TOL_REL * step):
+            runs[-1][1] += 1
+        else:
+            runs.append([float(step), 1])
+    long = [r for r in runs if r[1] >= 3]
+    # A run of one or two odd steps between long ones is the transition between ranges; two long runs
+    # of the same spacing with a longer step between them are a gap (missing slices), not two ranges.
+    distinct = all(abs(a[0] - b[0]) > max(_SPACING_TOL_ABS_MM, _SPACING_TOL_REL * a[0]) for a, b in zip(long, long[1:]))
+    if len(long) >= 2 and distinct and sum(r[1] for r in long) >= len(steps) - 2 * (len(long) - 1):
+        return [(r[0], r[1]) for r in long]
+    return []
 
 
 def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> _SeriesGeometry:
@@ -588,15 +630,28 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
         span = float(along[-1] - along[0])
         lateral_mm = float(np.linalg.norm(lateral[-1]))
         tilt_deg = math.degrees(math.atan2(lateral_mm, span)) if span > 0 else 0.0
-        tag_tilts = {h.gantry_tilt_deg for h in headers if h.gantry_tilt_deg}
+        tilt_shift = None
         if tilt_deg > _TILT_TOL_DEG:
-            tag = f" (GantryDetectorTilt {_few(sorted(tag_tilts))} deg)" if tag_tilts else ""
-            problems.append(
-                f"gantry tilt of {tilt_deg:.2f} deg{tag}: slice positions are sheared off the slice "
-                "normal; resample the series to an orthogonal grid first (e.g. dcm2niix corrects gantry tilt)"
-            )
+            # Gantry tilt: the table moved along z while the slices lie in tilted planes, so each slice
+            # is shifted in its own plane. Shift it back (the dcm2niix method): slice k's pixel (r, c)
+            # of the orthogonal grid is its raw pixel (r, c) + its offset along the column and row axes.
+            ps = np.asarray(first.pixel_spacing, dtype=np.float64)  # (between rows, between columns)
+            tilt_shift = np.column_stack([-(lateral @ col) / ps[0], -(lateral @ row) / ps[1]])
+            rows_cols = np.array([first.rows or 0, first.columns or 0], dtype=np.float64)
+            if np.any(np.abs(tilt_shift).max(axis=0) >= 0.5 * rows_cols):
+                problems.append(
+                    f"gantry tilt of {tilt_deg:.2f} deg shifts the slices by up to "
+                    f"{np.abs(tilt_shift).max():.0f} pixels in their planes, more than half the image"
+                )
         good_steps = steps[steps >= _DUPLICATE_TOL_MM]
-        if good_steps.size:
+        ranges = _spacing_ranges(good_steps) if good_steps.size == steps.size else []
+        if len(ranges) > 1:  # e.g. a head protocol: 4 mm slices through the skull base, then 7 mm
+            listing = ", then ".join(f"{count + 1} slices {step:.2f} mm apart" for step, count in ranges)
+            problems.append(
+                f"slices at {len(ranges)} different spacings ({listing}); read each range as a series "
+                "of its own or resample the series to one spacing"
+            )
+        elif good_steps.size:
             median = float(np.median(good_steps))
             gap_idx = np.nonzero(steps > _GAP_FACTOR * median)[0]
             if gap_idx.size:
@@ -637,6 +692,11 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
     direction = np.column_stack([row, col, normal])
     spacing = (dz, float(ps0[0]), float(ps0[1]))
     origin = tuple(float(v) for v in positions[0])
+    if n >= 2 and tilt_shift is not None:
+        log.info("series %s: gantry tilt %.2f deg corrected by shifting each slice in its plane",
+                 info.series_uid, tilt_deg)  # fmt: skip
+        return _SeriesGeometry(tuple(int(i) for i in order), spacing, origin, direction,  # type: ignore[arg-type]
+                               tilt_shift, tilt_deg)  # fmt: skip
     return _SeriesGeometry(tuple(int(i) for i in order), spacing, origin, direction)  # type: ignore[arg-type]
 
 
@@ -764,9 +824,29 @@ def load_dicom_study(
         data = np.empty((len(slices), rows, columns), dtype=np.float32)
         for k, (pixels, (slope, intercept)) in enumerate(zip(slices, rescales)):
             data[k] = pixels.astype(np.float64) * slope + intercept
+    if geometry.tilt_shift_px is not None:
+        data = shift_slices(data, geometry.tilt_shift_px)
     volume = Volume(data, geometry.spacing_mm, geometry.origin_lps_mm, geometry.direction)
     log.info("volume %s, spacing %s mm", volume.shape, volume.spacing_mm)
-    return DicomStudy(volume, info, scan, tuple(headers[i].path for i in geometry.order))
+    return DicomStudy(volume, info, scan, tuple(headers[i].path for i in geometry.order), geometry.tilt_deg,
+                      str(slices[0].dtype) if slices else "int16")  # fmt: skip
+
+
+def shift_slices(data: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
+    """Each slice ``k`` resampled at its pixels ``(r, c) + shift_px[k]`` (bilinear; outside: the data's minimum).
+
+    The gantry-tilt correction: a shear of the raw slices onto the orthogonal grid. Integer data stay
+    integers (rounded), so a volume in HU keeps its type.
+    """
+    from scipy.ndimage import shift as nd_shift
+
+    out = np.empty_like(data)
+    fill = float(data.min()) if data.size else 0.0
+    for k in range(data.shape[0]):
+        moved = nd_shift(data[k].astype(np.float64), -np.asarray(shift_px[k], dtype=np.float64), order=1,
+                         mode="constant", cval=fill, prefilter=False)  # fmt: skip
+        out[k] = np.rint(moved) if data.dtype.kind in "iu" else moved
+    return out
 
 
 def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None) -> Volume:

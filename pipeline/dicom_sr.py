@@ -15,12 +15,18 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 from pathlib import Path
 
 import numpy as np
+import pydicom
 
 from latticecad.rendering import LatticeCADError
+
+from .uids import StudyUIDs, derived_uid, is_valid_uid
+
+CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
 __all__ = ["SRUnavailableError", "write_candidates_sr"]
 
@@ -30,25 +36,51 @@ class SRUnavailableError(LatticeCADError, ImportError):
 
 
 def write_candidates_sr(
-    candidates: list[dict], slice_files: list[str | os.PathLike], path: str | os.PathLike, software_version: str
-) -> Path:
-    """Write ``candidates`` (as in ``candidates.json``) as a TID 1500 SR referencing ``slice_files`` (atomically)."""
+    candidates: list[dict],
+    slice_files: list[str | os.PathLike],
+    path: str | os.PathLike,
+    software_version: str,
+    *,
+    uids: StudyUIDs | None = None,
+) -> tuple[Path, list[str]]:
+    """Write ``candidates`` (as in ``candidates.json``) as a TID 1500 SR referencing ``slice_files`` (atomically).
+
+    Parameters
+    ----------
+    uids : StudyUIDs, optional
+        The study's UIDs (the headers' or content-derived substitutes); by default the first file's,
+        each substituted from the files' contents when missing or malformed.
+
+    Returns
+    -------
+    path : Path
+    notes : list of str
+        What was left out or substituted (a patient attribute that is not valid DICOM is left
+        empty; the note names the attribute, never its value).
+    """
     try:
         import highdicom as hd
         from highdicom.sr import CodedConcept
         from pydicom.sr.codedict import codes
     except ImportError:
         raise SRUnavailableError('DICOM SR export needs highdicom: pip install "latticecad[sr]"') from None
-    import pydicom
 
-    from .artefacts import write_atomically
+    from .artefacts import file_sha256, write_atomically
 
-    evidence = [pydicom.dcmread(f, stop_before_pixels=True) for f in slice_files]
-    if not evidence:
+    if not slice_files:
         raise LatticeCADError(f"{path}: no source images to reference")
-    frame = str(evidence[0].FrameOfReferenceUID)
+    notes: list[str] = []
+    headers = [_read_header(f) for f in slice_files]
+    if uids is None:
+        h = headers[0]
+        content = file_sha256(slice_files[0])
+        uids = StudyUIDs.from_headers(str(h.get("StudyInstanceUID", "")), str(h.get("SeriesInstanceUID", "")),
+                                      str(h.get("FrameOfReferenceUID", "")), content)  # fmt: skip
+    evidence = [_evidence(h, f, uids, notes if k == 0 else None) for k, (h, f) in enumerate(zip(headers, slice_files))]
+    if uids.derived:
+        notes.append("no valid " + ", ".join(uids.derived) + " in the series: the SR uses content-derived substitutes")
     # UIDs from the content, not from chance: the same candidates on the same series give the same UIDs.
-    content = json.dumps([str(evidence[0].SeriesInstanceUID), software_version, candidates], sort_keys=True)
+    content = json.dumps([uids.series, software_version, candidates], sort_keys=True)
 
     def uid(what: str) -> str:
         return pydicom.uid.generate_uid(entropy_srcs=[content, what])
@@ -64,10 +96,14 @@ def write_candidates_sr(
     colon = CodedConcept(value="71854001", scheme_designator="SCT", meaning="Colon structure")
     groups = []
     for c in candidates:
+        position = c.get("position_lps_mm")
+        if position is None or not np.all(np.isfinite(np.asarray(position, dtype=np.float64))):
+            notes.append(f"candidate {c.get('id')} has no finite position: left out of the SR")
+            continue
         region = hd.sr.ImageRegion3D(
             graphic_type=hd.sr.GraphicTypeValues3D.POINT,
-            graphic_data=np.asarray([c["position_lps_mm"]], dtype=np.float64),
-            frame_of_reference_uid=frame,
+            graphic_data=np.asarray([position], dtype=np.float64),
+            frame_of_reference_uid=uids.frame_of_reference,
         )
         measurements = [
             hd.sr.Measurement(name=codes.SCT.Diameter, value=float(c["diameter_mm"]), unit=codes.UCUM.Millimeter),
@@ -87,11 +123,91 @@ def write_candidates_sr(
         procedure_reported=CodedConcept(value="418714002", scheme_designator="SCT", meaning="CT colonography"),
         imaging_measurements=groups,
     )
+    try:
+        with warnings.catch_warnings():
+            # The source's patient name is copied as it is, whatever its form.
+            warnings.filterwarnings("ignore", message="The string .* is unlikely to represent the intended person name")
+            sr = _report(hd, evidence, report, uid("series"), uid("instance"))
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        # highdicom quotes offending values; a header value may identify the patient.
+        raise LatticeCADError(f"{path}: highdicom refused the SR ({type(exc).__name__}; its message is not "
+                              "shown, as it may quote header values)") from None  # fmt: skip
+    return write_atomically(path, lambda tmp: sr.save_as(tmp, enforce_file_format=True)), notes
+
+
+def _read_header(path) -> "pydicom.Dataset":
     with warnings.catch_warnings():
-        # The source's patient name is copied as it is, whatever its form.
-        warnings.filterwarnings("ignore", message="The string .* is unlikely to represent the intended person name")
-        sr = _report(hd, evidence, report, uid("series"), uid("instance"))
-    return write_atomically(path, lambda tmp: sr.save_as(tmp, enforce_file_format=True))
+        warnings.simplefilter("ignore")
+        return pydicom.dcmread(path, stop_before_pixels=True)
+
+
+# What the SR takes from its evidence: the patient and study modules (type 2: empty when absent) and the
+# references. Only these are copied into a clean dataset, each checked against its value representation,
+# so that an anonymiser's leftovers cannot make the export fail.
+_PATIENT_STUDY = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyDate", "StudyTime",
+                  "AccessionNumber", "StudyID", "ReferringPhysicianName", "StudyDescription")  # fmt: skip
+_SEX = {"M", "F", "O"}
+
+
+def _valid_value(keyword: str, value: str) -> str | None:
+    """The value as the SR may carry it ("" stays ""), or None when it is not valid for its VR."""
+    import datetime as dt
+
+    if value == "":
+        return ""
+    if "\\" in value:  # several values where the standard allows one
+        if keyword in ("PatientName", "ReferringPhysicianName") and "^" not in value:
+            value = "^".join(part for part in value.split("\\"))  # SMITH\JANE: family and given name
+        else:
+            return None
+    if keyword in ("PatientBirthDate", "StudyDate"):
+        try:
+            dt.datetime.strptime(value, "%Y%m%d")
+        except ValueError:
+            return None
+        return value if len(value) == 8 else None
+    if keyword == "StudyTime":
+        return value if re.fullmatch(r"[0-2][0-9]([0-5][0-9]([0-5][0-9](\.[0-9]{1,6})?)?)?", value) else None
+    if keyword == "PatientSex":
+        return value if value in _SEX else None
+    limit = {"PatientID": 64, "AccessionNumber": 16, "StudyID": 16, "StudyDescription": 64}.get(keyword, 64 * 5)
+    if len(value) > limit or any(ord(ch) < 32 for ch in value):
+        return None
+    return value
+
+
+def _evidence(header, path, uids: StudyUIDs, notes: list[str] | None) -> "pydicom.Dataset":
+    """A clean dataset standing for one source image: its references and valid patient/study values."""
+    from .artefacts import file_sha256
+
+    ds = pydicom.Dataset()
+    ds.SpecificCharacterSet = header.get("SpecificCharacterSet", "ISO_IR 100") or "ISO_IR 100"
+    for keyword in _PATIENT_STUDY:
+        raw = header.get(keyword)
+        if isinstance(raw, pydicom.multival.MultiValue):
+            raw = "\\".join(str(v) for v in raw)
+        value = _valid_value(keyword, "" if raw is None else str(raw))
+        if value is None:
+            value = ""
+            if notes is not None:
+                notes.append(f"{keyword} is not a valid DICOM value: left empty in the SR")
+        setattr(ds, keyword, value)
+    ds.StudyInstanceUID = uids.study
+    ds.SeriesInstanceUID = uids.series
+    ds.FrameOfReferenceUID = uids.frame_of_reference
+    ds.Modality = "CT"
+    meta = getattr(header, "file_meta", None)
+    sop_class = str(header.get("SOPClassUID") or getattr(meta, "MediaStorageSOPClassUID", "") or "")
+    ds.SOPClassUID = sop_class if is_valid_uid(sop_class) else CT_IMAGE_STORAGE
+    sop = str(header.get("SOPInstanceUID") or "")
+    if not is_valid_uid(sop):
+        sop = str(getattr(meta, "MediaStorageSOPInstanceUID", "") or "")
+    if not is_valid_uid(sop):
+        sop = derived_uid(file_sha256(path), "SOPInstanceUID")
+    ds.SOPInstanceUID = sop
+    manufacturer = _valid_value("Manufacturer", str(header.get("Manufacturer") or ""))
+    ds.Manufacturer = manufacturer or ""
+    return ds
 
 
 def _report(hd, evidence, report, series_uid: str, instance_uid: str):

@@ -5,11 +5,12 @@ Schema (plain SQL; one row per study, per study stage, per candidate)::
     studies(study TEXT PRIMARY KEY,       -- the output folder's name
             input_dir TEXT,               -- the DICOM folder as given
             study_instance_uid TEXT,
-            status TEXT,                  -- 'ok' | 'failed'
+            status TEXT,                  -- 'ok' | 'ok with warnings' | 'failed'
             failed_stage TEXT, reason TEXT,
             seconds REAL, attempts INTEGER,
             finished_utc TEXT,
-            software_version TEXT, preset TEXT)
+            software_version TEXT, preset TEXT,
+            warnings TEXT)                -- JSON list: each failed export and why (status 'ok with warnings')
     stages(study TEXT, stage TEXT,        -- PRIMARY KEY (study, stage)
            status TEXT,                   -- 'ran' | 'skipped' (this run) | 'failed' | 'done' (earlier)
            seconds REAL, peak_rss_mb REAL)
@@ -32,6 +33,7 @@ Example::
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import sqlite3
 from pathlib import Path
@@ -44,7 +46,7 @@ _SCHEMA = """
 CREATE TABLE IF NOT EXISTS studies (
     study TEXT PRIMARY KEY, input_dir TEXT, study_instance_uid TEXT, status TEXT NOT NULL,
     failed_stage TEXT, reason TEXT, seconds REAL, attempts INTEGER, finished_utc TEXT,
-    software_version TEXT, preset TEXT);
+    software_version TEXT, preset TEXT, warnings TEXT);
 CREATE TABLE IF NOT EXISTS stages (
     study TEXT NOT NULL, stage TEXT NOT NULL, status TEXT NOT NULL, seconds REAL, peak_rss_mb REAL,
     PRIMARY KEY (study, stage));
@@ -60,6 +62,9 @@ def connect_results(path: str | os.PathLike, timeout_s: float = 60.0) -> sqlite3
     conn.execute("PRAGMA journal_mode=WAL")
     conn.execute(f"PRAGMA busy_timeout={int(timeout_s * 1000)}")
     conn.executescript(_SCHEMA)
+    columns = {row[1] for row in conn.execute("PRAGMA table_info(studies)")}
+    if "warnings" not in columns:  # a database from before warnings were recorded
+        conn.execute("ALTER TABLE studies ADD COLUMN warnings TEXT")
     return conn
 
 
@@ -69,7 +74,7 @@ def record_study(
     input_dir: str,
     status: str,
     *,
-    study_instance_uid: str = "",
+    study_instance_uid: str | None = None,
     failed_stage: str | None = None,
     reason: str | None = None,
     seconds: float | None = None,
@@ -78,6 +83,7 @@ def record_study(
     candidates: list | None = None,
     software_version: str = "",
     preset: str = "",
+    warnings: list | None = None,
 ) -> None:
     """Replace one study's rows (study, stages, candidates) in a single transaction."""
     conn = connect_results(Path(path))
@@ -87,9 +93,11 @@ def record_study(
             for table in ("studies", "stages", "candidates"):
                 conn.execute(f"DELETE FROM {table} WHERE study = ?", (study,))
             conn.execute(
-                "INSERT INTO studies VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO studies (study, input_dir, study_instance_uid, status, failed_stage, reason, seconds, "
+                "attempts, finished_utc, software_version, preset, warnings) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (study, input_dir, study_instance_uid, status, failed_stage, reason, seconds, attempts,
-                 _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), software_version, preset),
+                 _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), software_version, preset,
+                 json.dumps(list(warnings or []))),
             )  # fmt: skip
             for stage, info in (stages or {}).items():
                 conn.execute("INSERT INTO stages VALUES (?, ?, ?, ?, ?)",

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.detection import BiopsyImage, Candidate
-from latticecad.flattening import FlattenedColon
+from latticecad.flattening import FlattenedColon, cut_flat_mesh
 from latticecad.rendering import LatticeCADError, save_png
 
 from . import stages
@@ -62,13 +62,18 @@ from .artefacts import (
 )
 from .config import PipelineConfig
 from .dicom_io import scan_dicom_folder
+from .uids import StudyUIDs
+from .volume_io import is_volume_file, volume_files
 
-__all__ = ["STAGES", "StudyFailed", "StudyResult", "run_study", "software_version"]
+__all__ = ["OK", "OK_WITH_WARNINGS", "STAGES", "StudyFailed", "StudyResult", "run_study", "software_version"]
 
 log = logging.getLogger("latticecad.pipeline")
 
 STAGES = ("ingest", "segmentation", "flattening", "biopsy", "detection", "report")
 MANIFEST_FORMAT = "latticecad-study-manifest"
+# A study's outcomes. "ok with warnings": the CAD result stands, but an export (the SR, a report
+# view, a NIfTI file, ...) could not be written; each warning names the export and why.
+OK, OK_WITH_WARNINGS = "ok", "ok with warnings"
 
 # Which configuration fields each stage reads (a change redoes it and everything after it).
 _STAGE_PARAMS = {
@@ -86,18 +91,25 @@ _STAGE_INPUTS = {
     "flattening": ("segmentation",),
     "biopsy": ("segmentation", "flattening"),
     "detection": ("segmentation", "flattening", "biopsy"),
-    "report": ("segmentation", "biopsy"),
+    "report": ("ingest", "segmentation", "flattening", "biopsy"),
 }
 # ... and the stages whose results it depends on (the report reads candidates.json, not the candidates).
-_STAGE_KEY_INPUTS = {**_STAGE_INPUTS, "report": ("segmentation", "biopsy", "detection")}
+_STAGE_KEY_INPUTS = {**_STAGE_INPUTS, "report": ("ingest", "segmentation", "flattening", "biopsy", "detection")}
 
 
 class StudyFailed(LatticeCADError):
     """A study that could not be run to the end: says which stage and why."""
 
-    def __init__(self, study: str, stage: str, reason: str):
+    def __init__(self, study: str, stage: str, reason: str, traceback_text: str | None = None):
         super().__init__(f"{study}: {stage} failed: {reason}")
         self.study, self.stage, self.reason = study, stage, reason
+        self.traceback = traceback_text
+
+
+def _short_reason(exc: BaseException, limit: int = 300) -> str:
+    """``Type: message`` on one line, at most ``limit`` characters (messages can quote huge values)."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 @dataclass(frozen=True)
@@ -107,23 +119,30 @@ class StudyResult:
     Attributes
     ----------
     study : str
-        The input folder's name (also the output folder's).
+        The output folder's name.
     out_dir : Path
-    study_instance_uid : str
+    study_instance_uid : str or None
+        The series' own StudyInstanceUID; None when its headers carry none.
     candidates : list of dict
         As written to ``candidates.json``.
     stages : dict
         Per stage: ``"ran"`` or ``"skipped"``.
     seconds : float
         Wall time of this run.
+    status : str
+        ``"ok"``, or ``"ok with warnings"`` when an export failed (see ``warnings``).
+    warnings : tuple of str
+        One per failed export: ``"<stage>: <export>: <why>"``.
     """
 
     study: str
     out_dir: Path
-    study_instance_uid: str
+    study_instance_uid: str | None
     candidates: list
     stages: dict
     seconds: float
+    status: str = OK
+    warnings: tuple[str, ...] = ()
 
 
 def software_version() -> str:
@@ -152,10 +171,13 @@ def _device(stage: str) -> str:
 
 def _inputs_hash(dicom_dir: Path, scan) -> tuple[str, int]:
     """sha256 over the DICOM files' relative names and contents (the scan's files, sorted)."""
-    files = sorted({f for s in scan.series for f in s.files})
+    return _files_hash(dicom_dir, sorted({f for s in scan.series for f in s.files}))
+
+
+def _files_hash(root: Path, files) -> tuple[str, int]:
     h = hashlib.sha256()
     for f in files:
-        h.update(str(Path(f).relative_to(dicom_dir)).encode())
+        h.update(str(Path(f).relative_to(root)).encode())
         h.update(file_sha256(f).encode())
     return h.hexdigest(), len(files)
 
@@ -200,9 +222,49 @@ class _StudyRun:
         self.outputs: dict[str, object] = {}
         self.status: dict[str, str] = {}
         self.keys: dict[str, str] = {}
-        # One pass over the headers serves the input hash, the ingest stage and the SR's evidence.
-        self.scan = scan_dicom_folder(dicom_dir)
-        self.input_sha, self.input_files = _inputs_hash(dicom_dir, self.scan)
+        self.warnings: dict[str, list[str]] = {}  # per stage, the exports that failed
+        self.current_stage = "ingest"
+        if dicom_dir.is_file() and is_volume_file(dicom_dir):  # a NIfTI / NRRD / MetaImage volume: no headers
+            self.scan = None
+            self.input_sha, self.input_files = _files_hash(dicom_dir.parent, volume_files(dicom_dir))
+        else:
+            # One pass over the headers serves the input hash, the ingest stage and the SR's evidence.
+            self.scan = scan_dicom_folder(dicom_dir)
+            self.input_sha, self.input_files = _inputs_hash(dicom_dir, self.scan)
+
+    def export(self, stage: str, name: str, write, artefacts: list) -> bool:
+        """Write one export of ``stage``; a failure is recorded as a warning, never fails the study.
+
+        The CAD result (candidates, and the stage outputs they come from) stands whatever happens to
+        the files other tools open; the warning names the export and why.
+        """
+        try:
+            write()
+        except (Exception, MemoryError) as exc:
+            why = _short_reason(exc)
+            self.warnings.setdefault(stage, []).append(f"{name}: {why}")
+            log.warning("%s: %s: export %s failed: %s", self.out.name, stage, name, why)
+            (self.out / name).unlink(missing_ok=True)  # nothing half-written or stale beside the result
+            return False
+        artefacts.append(name)
+        return True
+
+    def all_warnings(self) -> list[str]:
+        recorded = {s: info.get("warnings", []) for s, info in self._stage_records().items()}
+        return [f"{stage}: {w}" for stage in STAGES for w in recorded.get(stage, [])]
+
+    def _stage_records(self) -> dict:
+        return {**{k: v for k, v in self.old.get("stages", {}).items() if k in STAGES}, **self.stages}
+
+    def ingest_record(self) -> dict:
+        return self.stages.get("ingest") or self.old.get("stages", {}).get("ingest", {})
+
+    def uids(self) -> StudyUIDs:
+        doc = self.ingest_record().get("uids") or {}
+        value = {k: (doc.get(k) or {}).get("value", "") for k in ("StudyInstanceUID", "SeriesInstanceUID",
+                                                                   "FrameOfReferenceUID")}  # fmt: skip
+        derived = tuple(k for k in value if (doc.get(k) or {}).get("source") != "header")
+        return StudyUIDs(value["StudyInstanceUID"], value["SeriesInstanceUID"], value["FrameOfReferenceUID"], derived)
 
     def _read_manifest(self) -> dict:
         try:
@@ -220,8 +282,8 @@ class _StudyRun:
 
     def _still_valid(self, stage: str) -> bool:
         old = self.old.get("stages", {}).get(stage)
-        if not old or old.get("key") != self.key(stage):
-            return False
+        if not old or old.get("key") != self.key(stage) or old.get("warnings"):
+            return False  # changed, or an export failed last time: try it again
         for name, digest in old.get("artefacts", {}).items():
             path = self.out / name
             if not path.exists() or file_sha256(path) != digest:
@@ -234,11 +296,14 @@ class _StudyRun:
             "version": 1,
             "software": {"latticecad": self.version, "python": platform.python_version(), "numpy": np.__version__},
             "study": self.out.name,
-            "input": {"folder_name": self.dicom_dir.name, "files": self.input_files, "sha256": self.input_sha},
+            "input": {"path": str(self.dicom_dir), "folder_name": self.dicom_dir.name, "files": self.input_files,
+                      "sha256": self.input_sha},
+            "uids": self.ingest_record().get("uids"),
             "config": self.config.to_dict(),
             "status": status,
+            "warnings": self.all_warnings(),
             "error": error,
-            "stages": {**{k: v for k, v in self.old.get("stages", {}).items() if k in STAGES}, **self.stages},
+            "stages": self._stage_records(),
         }
         write_text_atomically(self.manifest_path, json.dumps(doc, indent=1))
 
@@ -257,6 +322,8 @@ class _StudyRun:
                 log.warning("%s: %s; redoing %s", self.out.name, exc, stage)
         inputs = [self.get(s) for s in _STAGE_INPUTS[stage]]
         start = time.perf_counter()
+        self.current_stage = stage
+        self.warnings.pop(stage, None)
         try:
             value, artefacts, extra = _RUN[stage](self, *inputs)
         except LatticeCADError as exc:
@@ -264,6 +331,9 @@ class _StudyRun:
         except MemoryError as exc:
             raise StudyFailed(self.out.name, stage, "out of memory (MemoryError): the study's memory limit, or the "
                                                     "machine's, is too small for it") from exc  # fmt: skip
+        except Exception as exc:  # a bug, not bad input: the stage and the reason, the traceback in the manifest
+            raise StudyFailed(self.out.name, stage, f"internal error, {_short_reason(exc)}",
+                              traceback.format_exc()) from exc  # fmt: skip
         seconds = time.perf_counter() - start
         if stage in _CACHED:
             save_dataclass(value, cache)
@@ -280,6 +350,8 @@ class _StudyRun:
             "device": _device(stage),
             **extra,
         }
+        if self.warnings.get(stage):
+            self.stages[stage]["warnings"] = list(self.warnings[stage])
         self.write_manifest("running")
         log.info("%s: %s %.1f s", self.out.name, stage, seconds)
         return value
@@ -296,42 +368,61 @@ class _StudyRun:
 
 def _run_ingest(run: _StudyRun):
     ingested = stages.ingest(run.dicom_dir, scan=run.scan)
-    return ingested, [], {"study_instance_uid": ingested.study_instance_uid,
-                          "series_instance_uid": ingested.series_instance_uid}  # fmt: skip
+    uids = StudyUIDs.from_headers(ingested.study_instance_uid, ingested.series_instance_uid,
+                                  ingested.frame_of_reference_uid, run.input_sha)  # fmt: skip
+    if uids.derived:
+        log.info("%s: no valid %s in the headers; exports use content-derived substitutes", run.out.name,
+                 ", ".join(uids.derived))  # fmt: skip
+    return ingested, [], {"study_instance_uid": uids.real("StudyInstanceUID"),
+                          "series_instance_uid": uids.real("SeriesInstanceUID"), "uids": uids.to_dict()}  # fmt: skip
 
 
 def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
     seg = stages.segment(ingested, run.config)
-    write_nifti(seg.cleansed, run.out / "lumen_mask.nii.gz", seg.lumen)
-    write_nifti(seg.cleansed, run.out / "cleansed.nii.gz")
-    write_ply(run.out / "surface.ply", seg.surface.vertices_lps_mm, seg.surface.faces)
-    return seg, ["lumen_mask.nii.gz", "cleansed.nii.gz", "surface.ply"], {
-        "segments": seg.segments, "tagged_removed_ml": round(seg.tagged_removed_ml, 2)}  # fmt: skip
+    artefacts: list[str] = []
+    run.export("segmentation", "lumen_mask.nii.gz", lambda: write_nifti(seg.cleansed, run.out / "lumen_mask.nii.gz",
+                                                                        seg.lumen), artefacts)  # fmt: skip
+    run.export("segmentation", "cleansed.nii.gz", lambda: write_nifti(seg.cleansed, run.out / "cleansed.nii.gz"),
+               artefacts)  # fmt: skip
+    run.export("segmentation", "surface.ply", lambda: write_ply(run.out / "surface.ply", seg.surface.vertices_lps_mm,
+                                                                seg.surface.faces), artefacts)  # fmt: skip
+    return seg, artefacts, {"segments": seg.segments, "tagged_removed_ml": round(seg.tagged_removed_ml, 2)}
 
 
 def _run_flattening(run: _StudyRun, seg: stages.Segmented):
     flat = stages.flatten(seg, run.config)
-    write_ply(run.out / "flattened.ply", flat.vertices_lps_mm, flat.faces, flat.uv_mm,
-              comment="vertices in LPS mm; texture_u, texture_v: flattened (s along, t around) in mm")  # fmt: skip
+
+    def write() -> None:
+        cut = cut_flat_mesh(flat)
+        write_ply(run.out / "flattened.ply", cut.vertices_lps_mm, cut.faces, cut.uv_mm,
+                  comment="SPACE=LPS; vertices in LPS mm; cut open along t = 0: texture_u, texture_v are the flat "
+                          f"(s along, t around) mm in [0, {flat.height_mm:.2f}] x [0, {flat.width_mm:.2f}]")  # fmt: skip
+
+    artefacts: list[str] = []
+    run.export("flattening", "flattened.ply", write, artefacts)
     c = flat.checks
-    return flat, ["flattened.ply"], {"height_mm": round(flat.height_mm, 2), "width_mm": round(flat.width_mm, 2),
-                                     "max_angle_error_rad": c.max_angle_error_rad}  # fmt: skip
+    return flat, artefacts, {"height_mm": round(flat.height_mm, 2), "width_mm": round(flat.width_mm, 2),
+                             "max_angle_error_rad": c.max_angle_error_rad}  # fmt: skip
 
 
 def _run_biopsy(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon):
     image = stages.render_biopsy(seg, flat, run.config)
-    save_png(image.rgba, run.out / "biopsy.png")
+    artefacts: list[str] = []
+    run.export("biopsy", "biopsy.png", lambda: save_png(image.rgba, run.out / "biopsy.png"), artefacts)
     rows, cols = image.raster.shape
-    return image, ["biopsy.png"], {"image_px": [cols, rows]}
+    return image, artefacts, {"image_px": [cols, rows]}
 
 
 def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, image: BiopsyImage):
     found = stages.detect(image, seg, flat, run.config)
-    ingest = run.stages.get("ingest") or run.old.get("stages", {}).get("ingest", {})
+    uids = run.uids()
     doc = {
         "study": run.out.name,
-        "study_instance_uid": ingest.get("study_instance_uid", ""),
-        "series_instance_uid": ingest.get("series_instance_uid", ""),
+        "input": str(run.dicom_dir),
+        # The series' own UIDs, or null: substitutes (recorded in manifest.json) are never passed off as real.
+        "study_instance_uid": uids.real("StudyInstanceUID"),
+        "series_instance_uid": uids.real("SeriesInstanceUID"),
+        "uids_missing_from_headers": list(uids.derived),
         "software": {"latticecad": run.version},
         "preset": run.config.preset,
         "coordinates": "DICOM patient (LPS), mm",
@@ -341,30 +432,64 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
     return found, ["candidates.json"], {"candidates": len(found)}
 
 
-def _run_report(run: _StudyRun, seg: stages.Segmented, image: BiopsyImage):
-    from .report import endoscopic_views, write_study_report
-
+def _run_report(run: _StudyRun, ingested: stages.Ingested, seg: stages.Segmented, flat: FlattenedColon,
+                image: BiopsyImage):
     from .dicom_sr import SRUnavailableError, write_candidates_sr
+    from .report import write_study_report
 
     doc = json.loads((run.out / "candidates.json").read_text())
-    views = endoscopic_views(seg.cleansed, doc["candidates"])
-    write_study_report(run.out / "report.html", run.out.name, doc, image.rgba, views, run.version)
-    artefacts = ["report.html"]
+    artefacts: list[str] = []
+    run.export("report", "report.html", lambda: write_study_report(
+        run.out / "report.html", doc, image, seg.cleansed, run.version, ct=ingested.volume,
+        study_title=_study_title(run), segment_label=int(seg.surface.label), height_mm=flat.height_mm, on_warning=lambda w: run.warnings.setdefault("report", []).append(w)), artefacts)  # fmt: skip
+
+    def write_sr() -> None:
+        if run.scan is None:
+            log.info("%s: no DICOM SR: the input is a volume file, not a DICOM series to reference", run.out.name)
+            raise _NotAnExport
+        try:
+            _, notes = write_candidates_sr(doc["candidates"], _series_files(run), run.out / "candidates_sr.dcm",
+                                           run.version, uids=run.uids())  # fmt: skip
+        except SRUnavailableError as exc:
+            log.info("%s: no DICOM SR (%s)", run.out.name, exc)
+            raise _NotAnExport from exc
+        for note in notes:
+            log.info("%s: DICOM SR: %s", run.out.name, note)
+
     try:
-        write_candidates_sr(doc["candidates"], _series_files(run), run.out / "candidates_sr.dcm", run.version)
-        artefacts.append("candidates_sr.dcm")
-    except SRUnavailableError as exc:
-        log.info("%s: no DICOM SR (%s)", run.out.name, exc)
-    return None, artefacts, {"views": len(views)}
+        run.export("report", "candidates_sr.dcm", write_sr, artefacts)
+    except _NotAnExport:
+        pass
+    return None, artefacts, {}
+
+
+class _NotAnExport(BaseException):
+    """An export that is switched off (its optional dependency is absent): neither written nor a warning."""
+
+
+def _study_title(run: _StudyRun) -> dict:
+    """What identifies the study to its reader, from the source's headers (shown escaped; never logged)."""
+    import pydicom
+
+    if run.scan is None:
+        return {}
+    try:
+        ds = pydicom.dcmread(_series_files(run)[0], stop_before_pixels=True)
+    except Exception:  # noqa: BLE001 - the title is a courtesy; the folder name stands in
+        return {}
+    out = {}
+    for keyword in ("StudyDescription", "SeriesDescription", "StudyDate", "AccessionNumber", "PatientID"):
+        value = ds.get(keyword)
+        if value not in (None, ""):
+            out[keyword] = " ".join(str(value).split())[:64]
+    return out
 
 
 def _series_files(run: _StudyRun) -> list[Path]:
     """The source series' files (the series the ingest stage read), for the SR's evidence."""
-    uid = (run.stages.get("ingest") or run.old.get("stages", {}).get("ingest", {})).get("series_instance_uid")
-    for series in run.scan.series:
-        if series.series_uid == uid:
-            return list(series.files)
-    raise LatticeCADError(f"{run.dicom_dir}: series {uid} is no longer there")
+    if run.scan is None:
+        return []
+    return list(run.scan.choose().files)
 
 
 _RUN = {"ingest": _run_ingest, "segmentation": _run_segmentation, "flattening": _run_flattening,
@@ -375,6 +500,11 @@ _CACHED = {"ingest": stages.Ingested, "segmentation": stages.Segmented, "flatten
 
 def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: PipelineConfig = PipelineConfig()) -> StudyResult:
     """Run every stage on one DICOM folder into ``out_dir`` (created), skipping what is still valid.
+
+    Returns
+    -------
+    StudyResult
+        ``status`` is ``"ok"``, or ``"ok with warnings"`` when an export failed (the CAD result stands).
 
     Raises
     ------
@@ -391,12 +521,15 @@ def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: 
     try:
         run.finish()
     except StudyFailed as exc:
-        run.write_manifest("failed", {"stage": exc.stage, "reason": exc.reason})
+        run.write_manifest("failed", {"stage": exc.stage, "reason": exc.reason,
+                                      **({"traceback": exc.traceback} if exc.traceback else {})})  # fmt: skip
         raise
-    except Exception as exc:  # a bug, not bad input: record it, then let it through
-        run.write_manifest("failed", {"stage": "unknown", "reason": repr(exc), "traceback": traceback.format_exc()})
+    except BaseException as exc:  # interrupted between stages (KeyboardInterrupt, ...): record where
+        run.write_manifest("failed", {"stage": run.current_stage, "reason": _short_reason(exc)})
         raise
-    run.write_manifest("ok")
+    warnings = run.all_warnings()
+    status = OK_WITH_WARNINGS if warnings else OK
+    run.write_manifest(status)
     doc = json.loads((out_dir / "candidates.json").read_text())
     return StudyResult(out_dir.name, out_dir, doc["study_instance_uid"], doc["candidates"], dict(run.status),
-                       time.perf_counter() - start)  # fmt: skip
+                       time.perf_counter() - start, status, tuple(warnings))  # fmt: skip

@@ -34,7 +34,8 @@ class Ingested:
     ----------
     volume : Volume
         Hounsfield units, with its LPS geometry.
-    study_instance_uid, series_instance_uid : str
+    study_instance_uid, series_instance_uid, frame_of_reference_uid : str
+        As the headers carry them ("" where absent: anonymised series lose them).
     slice_files : int
         How many files the series has.
     """
@@ -43,6 +44,7 @@ class Ingested:
     study_instance_uid: str
     series_instance_uid: str
     slice_files: int
+    frame_of_reference_uid: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,9 +76,17 @@ class Segmented:
 
 def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None) -> Ingested:
     """Read the CT series of a DICOM folder (see :func:`~latticecad.pipeline.load_dicom_study`; ``scan``:
-    the folder's scan, when already made)."""
+    the folder's scan, when already made), or a NIfTI, NRRD or MetaImage volume in HU (no UIDs)."""
+    from pathlib import Path
+
+    from .volume_io import is_volume_file, load_volume
+
+    if Path(dicom_dir).is_file() and is_volume_file(dicom_dir):
+        return Ingested(load_volume(dicom_dir), "", "", 1, "")
     study = load_dicom_study(dicom_dir, series_uid, scan)
-    return Ingested(study.volume, study.series.study_uid, study.series.series_uid, len(study.slice_files))
+    series = study.series
+    return Ingested(study.volume, series.study_uid, series.series_uid if series.has_series_uid else "",
+                    len(study.slice_files), series.frame_of_reference_uid)  # fmt: skip
 
 
 def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Segmented:
@@ -89,7 +99,8 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
     """
     seg = segment_colon(ingested.volume, min_segment_ml=config.min_segment_ml, edge_mm=config.mesh_edge_mm)
     if not seg.surfaces:
-        why = "; ".join(f"segment {label}: {message}" for label, message in seg.surface_errors) or "no segment"
+        why = "; ".join(message if message.startswith(f"segment {label}") else f"segment {label}: {message}"
+                        for label, message in seg.surface_errors) or "no segment"  # fmt: skip
         raise NoColonFoundError(f"no colon wall surface could be built ({why})")
     surface = max(seg.surfaces, key=lambda s: len(s.faces))
     return Segmented(

@@ -1,7 +1,7 @@
 """One study in its own process: ``python -m latticecad.pipeline.study_process DICOM_DIR OUT_DIR CONFIG_JSON``.
 
 Used by the batch runner (:mod:`~.batch`). Logs to ``OUT_DIR/log.txt``;
-writes the outcome (status, failed stage and reason, candidates) to
+writes the outcome (status, failed stage and reason, warnings, candidates) to
 ``OUT_DIR/.outcome.json`` atomically; exits 0 when the study succeeded and
 1 when it failed with a recorded reason.
 """
@@ -30,13 +30,15 @@ def main(argv: list[str]) -> int:
     config = config_from_dict(json.loads(config_json), "batch configuration")
     try:
         result = run_study(dicom_dir, out, config)
-        doc = {"status": "ok", "study_instance_uid": result.study_instance_uid, "candidates": result.candidates,
-               "stages": result.stages}  # fmt: skip
+        doc = {"status": result.status, "study_instance_uid": result.study_instance_uid,
+               "candidates": result.candidates, "stages": result.stages, "warnings": list(result.warnings)}  # fmt: skip
+        for warning in result.warnings:
+            root.warning("%s", warning)
     except StudyFailed as exc:
         root.error("%s", exc)
         doc = {"status": "failed", "stage": exc.stage, "reason": exc.reason, "candidates": []}
     write_text_atomically(out / ".outcome.json", json.dumps(doc))
-    return 0 if doc["status"] == "ok" else 1
+    return 0 if doc["status"] != "failed" else 1
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Reading volumes from NIfTI and MetaImage files, and one entry point for any volume path.
+"""Reading volumes from NIfTI, NRRD and MetaImage files, and one entry point for any volume path.
 
 NIfTI stores RAS world coordinates and ``(x, y, z)`` arrays; a
 :class:`~latticecad.rendering.Volume` is LPS and ``(z, y, x)``. The affine
@@ -15,7 +15,10 @@ import numpy as np
 
 from latticecad.rendering import LatticeCADError, Volume
 
-__all__ = ["VolumeFileError", "read_nifti", "read_metaimage", "load_volume"]
+__all__ = ["VOLUME_SUFFIXES", "VolumeFileError", "hounsfield_warning", "is_volume_file", "load_volume",
+           "read_metaimage", "read_nifti", "read_nrrd", "volume_files"]
+
+VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mhd")
 
 _RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0])
 _MET_TYPES = {
@@ -35,7 +38,9 @@ def _volume_from_xyz(data_xyz: np.ndarray, linear_lps: np.ndarray, origin_lps: n
     direction = linear_lps / spacing_xyz
     deviation = float(np.abs(direction.T @ direction - np.eye(3)).max())
     if deviation > 1e-4:
-        raise VolumeFileError(f"{path}: the affine is sheared (|D^T D - I| = {deviation:.3g}); only rigid grids are supported")
+        raise VolumeFileError(f"{path}: the affine is sheared (|D^T D - I| = {deviation:.3g}); only rigid grids are "
+                              "supported (for a gantry-tilted CT, give latticecad the DICOM folder: its reader "
+                              "corrects the tilt)")  # fmt: skip
     data = np.ascontiguousarray(np.asarray(data_xyz).transpose(2, 1, 0))
     return Volume(data, tuple(spacing_xyz[::-1]), tuple(origin_lps), direction)
 
@@ -100,6 +105,142 @@ def read_metaimage(path: str | Path) -> Volume:
     return Volume(data, (spacing[2], spacing[1], spacing[0]), tuple(origin), direction)
 
 
+_NRRD_TYPES = {
+    **dict.fromkeys(("signed char", "int8", "int8_t"), np.int8),
+    **dict.fromkeys(("uchar", "unsigned char", "uint8", "uint8_t"), np.uint8),
+    **dict.fromkeys(("short", "short int", "signed short", "signed short int", "int16", "int16_t"), np.int16),
+    **dict.fromkeys(("ushort", "unsigned short", "unsigned short int", "uint16", "uint16_t"), np.uint16),
+    **dict.fromkeys(("int", "signed int", "int32", "int32_t"), np.int32),
+    **dict.fromkeys(("uint", "unsigned int", "uint32", "uint32_t"), np.uint32),
+    "float": np.float32, "double": np.float64,
+}
+# NRRD "space" values whose axes are LPS up to sign flips (the 3D Slicer and ITK conventions).
+_NRRD_SPACES = {"left-posterior-superior": (1, 1, 1), "lps": (1, 1, 1), "right-anterior-superior": (-1, -1, 1),
+                "ras": (-1, -1, 1), "left-anterior-superior": (1, -1, 1), "las": (1, -1, 1)}  # fmt: skip
+
+
+def _nrrd_vector(text: str, path: Path, key: str) -> list[float]:
+    m = re.fullmatch(r"\(\s*([^()]*)\)", text.strip())
+    if not m:
+        raise VolumeFileError(f"{path}: NRRD field {key!r}: expected a vector like (1,0,0), got {text[:40]!r}")
+    try:
+        return [float(v) for v in m.group(1).split(",")]
+    except ValueError:
+        raise VolumeFileError(f"{path}: NRRD field {key!r}: not numbers: {text[:40]!r}") from None
+
+
+def read_nrrd(path: str | Path) -> Volume:
+    """A 3-D NRRD file (``.nrrd``, or a detached ``.nhdr`` header) as an LPS :class:`Volume`.
+
+    Raw or gzip encoding, either byte order, ``space`` LPS, RAS or LAS with ``space directions`` and
+    ``space origin`` (as 3D Slicer writes them); without a space, ``spacings`` and an LPS identity.
+    """
+    import gzip
+
+    path = Path(path)
+    raw = path.read_bytes()
+    end = raw.find(b"\n\n")
+    head = raw if end < 0 else raw[:end]
+    lines = head.decode("latin-1").splitlines()
+    if not lines or not lines[0].startswith("NRRD000"):
+        raise VolumeFileError(f"{path}: not a NRRD file (no NRRD000x magic line)")
+    fields: dict[str, str] = {}
+    for line in lines[1:]:
+        if line.startswith("#") or ":=" in line:
+            continue
+        if ": " in line:
+            key, value = line.split(": ", 1)
+            fields[key.strip().lower()] = value.strip()
+    try:
+        kind = _NRRD_TYPES[fields["type"].lower()]
+        sizes = [int(v) for v in fields["sizes"].split()]
+    except KeyError as exc:
+        raise VolumeFileError(f"{path}: NRRD header lacks or mis-states {exc.args[0]!r}") from None
+    except ValueError:
+        raise VolumeFileError(f"{path}: NRRD sizes {fields['sizes'][:40]!r}: expected integers") from None
+    if len(sizes) != 3 or min(sizes) < 1:
+        raise VolumeFileError(f"{path}: expected a 3-D scalar NRRD volume, got sizes {sizes}")
+    dtype = np.dtype(kind).newbyteorder(">" if fields.get("endian", "little") == "big" else "<")
+    space = fields.get("space", "").lower()
+    if "space directions" in fields:
+        if space not in _NRRD_SPACES:
+            raise VolumeFileError(f"{path}: NRRD space {space or '(none)'!r}: expected left-posterior-superior, "
+                                  "right-anterior-superior or left-anterior-superior")  # fmt: skip
+        dirs = re.findall(r"\([^()]*\)|none", fields["space directions"])
+        vectors = [_nrrd_vector(d, path, "space directions") for d in dirs if d != "none"]
+        if len(vectors) != 3 or any(len(v) != 3 for v in vectors):
+            raise VolumeFileError(f"{path}: NRRD space directions: expected three 3-vectors")
+        flip = np.array(_NRRD_SPACES[space], dtype=np.float64)
+        linear = (np.array(vectors, dtype=np.float64) * flip).T  # columns: the index axes in LPS mm
+        origin = np.array(_nrrd_vector(fields.get("space origin", "(0,0,0)"), path, "space origin")) * flip
+    else:
+        try:
+            spacing = [float(v) for v in fields.get("spacings", "1 1 1").split()]
+        except ValueError:
+            raise VolumeFileError(f"{path}: NRRD spacings {fields['spacings'][:40]!r}: expected numbers") from None
+        if len(spacing) != 3 or not all(np.isfinite(spacing)):
+            raise VolumeFileError(f"{path}: NRRD spacings: expected three finite numbers")
+        linear, origin = np.diag(spacing), np.zeros(3)
+    if not np.all(np.isfinite(linear)) or not np.all(np.isfinite(origin)):
+        raise VolumeFileError(f"{path}: NRRD geometry is not finite")
+    data_file = fields.get("data file") or fields.get("datafile")
+    if data_file:
+        target = (path.parent / data_file).resolve()
+        if target.parent != path.parent.resolve() or not target.is_file():
+            raise VolumeFileError(f"{path}: NRRD data file {data_file!r} must be a regular file beside the header")
+        payload = target.read_bytes()
+    elif end >= 0:
+        payload = raw[end + 2:]
+    else:
+        raise VolumeFileError(f"{path}: NRRD header has no data after it and no data file")
+    encoding = fields.get("encoding", "raw").lower()
+    want = int(np.prod(sizes)) * dtype.itemsize
+    if encoding in ("gzip", "gz"):
+        try:
+            payload = gzip.GzipFile(fileobj=__import__("io").BytesIO(payload)).read(want + 1)
+        except (OSError, EOFError) as exc:
+            raise VolumeFileError(f"{path}: NRRD gzip data cannot be decompressed ({exc})") from None
+    elif encoding != "raw":
+        raise VolumeFileError(f"{path}: NRRD encoding {encoding!r}: only raw and gzip are supported")
+    if len(payload) != want:
+        raise VolumeFileError(f"{path}: expected {want} bytes of {fields['type']} data for sizes {sizes}, "
+                              f"found {len(payload)}")  # fmt: skip
+    data_xyz = np.frombuffer(payload, dtype=dtype).astype(dtype.newbyteorder("=")).reshape(sizes[::-1]).transpose(2, 1, 0)
+    return _volume_from_xyz(data_xyz, linear, origin, path)
+
+
+def is_volume_file(path: str | Path) -> bool:
+    """True for a path whose name says it is a NIfTI, NRRD or MetaImage volume."""
+    return Path(path).name.lower().endswith(VOLUME_SUFFIXES)
+
+
+def volume_files(path: str | Path) -> list[Path]:
+    """The files a volume file consists of (a header and its detached data), for hashing an input."""
+    path = Path(path)
+    files = [path]
+    text = path.read_bytes()[:65536].decode("latin-1", "replace") if path.suffix.lower() in (".mhd", ".nhdr") else ""
+    for key in ("ElementDataFile", "data file", "datafile"):
+        m = re.search(rf"^{key}\s*[:=]\s*(\S+)\s*$", text, re.M | re.I)
+        if m and m.group(1) not in ("LOCAL",) and "%" not in m.group(1) and (path.parent / m.group(1)).is_file():
+            files.append(path.parent / m.group(1))
+    return files
+
+
+def hounsfield_warning(volume: Volume, stored_dtype: str | None = None) -> str | None:
+    """Why ``volume`` may not be CT in Hounsfield units (no air near -1000 HU, unsigned data), or None."""
+    data = volume.data
+    if data.size == 0:
+        return "the volume is empty"
+    low = float(np.percentile(data[:: max(1, data.shape[0] // 16)], 0.5))
+    unsigned = (stored_dtype or data.dtype.str).lstrip("<>=|").startswith(("u", "uint")) or data.dtype.kind == "u"
+    if low > -800.0:
+        why = f"no values near -1000 HU (air): the lowest are about {low:.0f}"
+        if unsigned and float(data.min()) >= 0:
+            why += f", and the data are unsigned ({data.dtype})"
+        return why + "; the values may not be Hounsfield units (a CT with a missing rescale, or not a CT)"
+    return None
+
+
 def load_volume(path: str | Path, series_uid: str | None = None) -> Volume:
     """A volume from a DICOM folder, a NIfTI file or a MetaImage header, by what ``path`` is."""
     path = Path(path)
@@ -114,4 +255,7 @@ def load_volume(path: str | Path, series_uid: str | None = None) -> Volume:
         return read_nifti(path)
     if name.endswith(".mhd"):
         return read_metaimage(path)
-    raise VolumeFileError(f"{path}: unknown volume format; expected a DICOM folder, .nii, .nii.gz or .mhd")
+    if name.endswith((".nrrd", ".nhdr")):
+        return read_nrrd(path)
+    raise VolumeFileError(f"{path}: unknown volume format; expected a DICOM folder, .nii, .nii.gz, .nrrd, .nhdr "
+                          "or .mhd")  # fmt: skip

@@ -230,8 +230,11 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
             continue
         median_hu = float(np.median(hu[sl][local]))
         if i in touching_top or median_hu > lung_level:
-            dropped.append(DroppedGas(
-                f"lung (touches the superior edge or median {median_hu:.0f} HU > {lung_level:.0f})", ml, centroid))
+            # Only the reasons that hold: "denser than colon gas" and "touches the edge" are separate facts.
+            why = [w for w, holds in (("touches the superior edge", i in touching_top),
+                                      (f"median {median_hu:.0f} HU > {lung_level:.0f} HU", median_hu > lung_level))
+                   if holds]  # fmt: skip
+            dropped.append(DroppedGas(f"lung ({'; '.join(why)})", ml, centroid))
             continue
         elong = _elongation(local, spacing)
         if elong < min_elongation:

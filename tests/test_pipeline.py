@@ -305,8 +305,12 @@ def test_the_report_page_is_self_contained_and_lists_every_candidate(tiny_studie
     assert [c["id"] for c in embedded] == listed
     views = re.findall(r'alt="endoscopic view of (C\d+)"', page)
     assert views == listed
-    shown = [c["id"] for c in result.candidates if c["biopsy_bbox"][0] >= 0]
-    assert set(re.findall(r'class="marker" data-id="(C\d+)"', page)) == set(shown)
+    # Every candidate is marked: an image patch by its box, an area-scale one at its nearest wall pixel.
+    on_image = [c["id"] for c in result.candidates if c["biopsy_bbox"][0] >= 0]
+    assert set(re.findall(r'class="marker" data-id="(C\d+)"', page)) == set(on_image)
+    assert set(re.findall(r'class="marker(?: nearest)?" data-id="(C\d+)"', page)) == set(listed)
+    for plane in ("axial", "coronal", "sagittal"):  # the CT at each candidate, as radiologists confirm it
+        assert re.findall(rf'alt="{plane} CT at (C\d+)"', page) == listed
 
 
 def test_the_report_loads_in_a_headless_browser_and_shows_the_candidates(tiny_studies, tmp_path):
@@ -325,10 +329,14 @@ def test_the_report_loads_in_a_headless_browser_and_shows_the_candidates(tiny_st
         page.goto((out / "report.html").as_uri())
         assert page.locator("#candidates tr").count() == len(result.candidates) + 1
         assert page.evaluate("document.getElementById('biopsy').naturalWidth") > 0
-        shown = {c["id"] for c in result.candidates if c["biopsy_bbox"][0] >= 0}
-        assert {m.get_attribute("data-id") for m in page.locator(".marker").all()} == shown
-        for view in page.locator(".views img").all():  # every endoscopic view decoded
+        assert {m.get_attribute("data-id") for m in page.locator(".marker").all()} == {c["id"] for c in result.candidates}
+        for view in page.locator(".views img").all():  # every endoscopic view and CT slice decoded
             assert view.evaluate("img => img.naturalWidth") > 0
+        assert page.locator(".views img.slice").count() == 3 * len(result.candidates)
+        # The biopsy image fills the viewport's width and the viewport fits the image: no black band.
+        vp = page.locator("#viewport").bounding_box()
+        img = page.locator("#biopsy").bounding_box()
+        assert img["width"] == pytest.approx(vp["width"] - 2, abs=2) and img["height"] >= vp["height"] - 3
         # Zooming with the wheel scales the layer.
         box = page.locator("#viewport").bounding_box()
         page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)

@@ -1,0 +1,76 @@
+"""The study's UIDs: the series' own where its headers carry valid ones, content-derived substitutes where not.
+
+Anonymised series routinely lose or empty StudyInstanceUID, SeriesInstanceUID,
+FrameOfReferenceUID and SOPInstanceUID. An export that must carry a UID (the
+DICOM SR) then uses a substitute derived from the DICOM files' contents (the
+same files give the same UID, ``2.25.<128-bit number>`` as PS3.5 B.2 allows);
+the manifest records which ones were derived. ``candidates.json`` and the
+results database carry only the series' real UIDs, or null.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+__all__ = ["StudyUIDs", "derived_uid", "is_valid_uid"]
+
+_UID = re.compile(r"(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*")
+
+
+def is_valid_uid(value) -> bool:
+    """True for a DICOM UID: dot-separated numbers without leading zeros, at most 64 characters."""
+    return isinstance(value, str) and 0 < len(value) <= 64 and _UID.fullmatch(value) is not None
+
+
+def derived_uid(content_sha256: str, what: str) -> str:
+    """A UID derived from the input's content hash and what it stands for (``2.25.`` + 128 bits)."""
+    from pydicom.uid import generate_uid
+
+    return str(generate_uid(prefix=None, entropy_srcs=["latticecad substitute UID", content_sha256, what]))
+
+
+@dataclass(frozen=True)
+class StudyUIDs:
+    """The UIDs a study's exports use.
+
+    Attributes
+    ----------
+    study, series, frame_of_reference : str
+        Always valid UIDs: the header's, or a content-derived substitute.
+    derived : tuple of str
+        The DICOM keywords whose value is a substitute (``"StudyInstanceUID"``, ...).
+    """
+
+    study: str
+    series: str
+    frame_of_reference: str
+    derived: tuple[str, ...] = ()
+
+    @classmethod
+    def from_headers(cls, study: str, series: str, frame_of_reference: str, content_sha256: str) -> "StudyUIDs":
+        """Keep each valid header UID; substitute the missing, empty or malformed ones."""
+        values, derived = {}, []
+        for name, keyword, value in (("study", "StudyInstanceUID", study), ("series", "SeriesInstanceUID", series),
+                                     ("frame_of_reference", "FrameOfReferenceUID", frame_of_reference)):  # fmt: skip
+            if is_valid_uid(value):
+                values[name] = value
+            else:
+                values[name] = derived_uid(content_sha256, keyword)
+                derived.append(keyword)
+        return cls(**values, derived=tuple(derived))
+
+    def real(self, keyword: str) -> str | None:
+        """The header's own value of ``keyword``, or None where it was substituted."""
+        value = {"StudyInstanceUID": self.study, "SeriesInstanceUID": self.series,
+                 "FrameOfReferenceUID": self.frame_of_reference}[keyword]  # fmt: skip
+        return None if keyword in self.derived else value
+
+    def to_dict(self) -> dict:
+        """For the manifest: each UID with where it came from."""
+        return {
+            keyword: {"value": value, "source": "derived from the DICOM files' contents" if keyword in self.derived
+                      else "header"}  # fmt: skip
+            for keyword, value in (("StudyInstanceUID", self.study), ("SeriesInstanceUID", self.series),
+                                   ("FrameOfReferenceUID", self.frame_of_reference))
+        }
