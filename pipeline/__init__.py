@@ -7,7 +7,7 @@
 """
 
 from . import stages
-from .batch import BatchError, BatchSummary, StudyOutcome, find_study_folders, output_name, run_batch
+from .batch import BatchError, BatchSummary, StudyOutcome, find_study_folders, output_name, output_names, run_batch
 from .config import PRESETS, ConfigError, PipelineConfig, config_from_dict, load_config, preset_config
 
 from .dicom_io import (
@@ -26,10 +26,12 @@ from .dicom_io import (
     write_dicom_series,
 )
 from .results_db import RESULTS_DB, connect_results, record_study
-from .run import STAGES, StudyFailed, StudyResult, run_study
-from .volume_io import VolumeFileError, load_volume, read_metaimage, read_nifti
+from .run import OK, OK_WITH_WARNINGS, STAGES, StudyFailed, StudyResult, run_study
+from .volume_io import VolumeFileError, load_volume, read_metaimage, read_nifti, read_nrrd
 
 __all__ = [
+    "OK",
+    "OK_WITH_WARNINGS",
     "PRESETS",
     "RESULTS_DB",
     "STAGES",
@@ -46,6 +48,7 @@ __all__ = [
     "find_study_folders",
     "load_config",
     "output_name",
+    "output_names",
     "preset_config",
     "record_study",
     "run_batch",
@@ -63,6 +66,7 @@ __all__ = [
     "load_volume",
     "read_metaimage",
     "read_nifti",
+    "read_nrrd",
     "load_dicom_study",
     "read_dicom_series",
     "scan_dicom_folder",

@@ -637,11 +637,15 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
             # of the orthogonal grid is its raw pixel (r, c) + its offset along the column and row axes.
             ps = np.asarray(first.pixel_spacing, dtype=np.float64)  # (between rows, between columns)
             tilt_shift = np.column_stack([-(lateral @ col) / ps[0], -(lateral @ row) / ps[1]])
+            # Positions are decimal strings: a shift a micro-pixel off a whole one is that whole one
+            # (else the first row of a slice shifted by exactly k rows would fall just outside it).
+            whole = np.rint(tilt_shift)
+            tilt_shift = np.where(np.abs(tilt_shift - whole) < 1e-4, whole, tilt_shift)
             rows_cols = np.array([first.rows or 0, first.columns or 0], dtype=np.float64)
-            if np.any(np.abs(tilt_shift).max(axis=0) >= 0.5 * rows_cols):
+            if np.any(np.abs(tilt_shift).max(axis=0) >= rows_cols):
                 problems.append(
                     f"gantry tilt of {tilt_deg:.2f} deg shifts the slices by up to "
-                    f"{np.abs(tilt_shift).max():.0f} pixels in their planes, more than half the image"
+                    f"{np.abs(tilt_shift).max():.0f} pixels in their planes, off the whole image"
                 )
         good_steps = steps[steps >= _DUPLICATE_TOL_MM]
         ranges = _spacing_ranges(good_steps) if good_steps.size == steps.size else []

@@ -76,7 +76,9 @@ def write_candidates_sr(
         content = file_sha256(slice_files[0])
         uids = StudyUIDs.from_headers(str(h.get("StudyInstanceUID", "")), str(h.get("SeriesInstanceUID", "")),
                                       str(h.get("FrameOfReferenceUID", "")), content)  # fmt: skip
-    evidence = [_evidence(h, f, uids, notes if k == 0 else None) for k, (h, f) in enumerate(zip(headers, slice_files))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pydicom warns, quoting them, about the values checked here
+        evidence = [_evidence(h, f, uids, notes if k == 0 else None) for k, (h, f) in enumerate(zip(headers, slice_files))]
     if uids.derived:
         notes.append("no valid " + ", ".join(uids.derived) + " in the series: the SR uses content-derived substitutes")
     # UIDs from the content, not from chance: the same candidates on the same series give the same UIDs.

@@ -106,6 +106,23 @@ class StudyFailed(LatticeCADError):
         self.traceback = traceback_text
 
 
+_ALLOCATION_FAILURES = ("cannot allocate memory", "bad_alloc", "out of memory", "pthread_create",
+                        "resource temporarily unavailable", "failed to allocate")  # fmt: skip
+
+
+def _allocation_failed(exc: BaseException) -> bool:
+    """Whether an exception from a native library says it could not get memory (or a thread's stack)."""
+    text = f"{type(exc).__name__}: {exc}".lower()
+    return isinstance(exc, MemoryError) or any(p in text for p in _ALLOCATION_FAILURES)
+
+
+def _memory_limit_text() -> str:
+    soft, _ = resource.getrlimit(resource.RLIMIT_DATA)
+    if soft != resource.RLIM_INFINITY:
+        return f"the study's memory limit ({soft / 2**20:.0f} MiB) is too small for it"
+    return "the machine's memory is too small for it"
+
+
 def _short_reason(exc: BaseException, limit: int = 300) -> str:
     """``Type: message`` on one line, at most ``limit`` characters (messages can quote huge values)."""
     text = " ".join(f"{type(exc).__name__}: {exc}".split())
@@ -244,7 +261,11 @@ class _StudyRun:
             why = _short_reason(exc)
             self.warnings.setdefault(stage, []).append(f"{name}: {why}")
             log.warning("%s: %s: export %s failed: %s", self.out.name, stage, name, why)
-            (self.out / name).unlink(missing_ok=True)  # nothing half-written or stale beside the result
+            try:  # nothing stale beside the result (the writers never leave a half-written file)
+                if (self.out / name).is_file():
+                    (self.out / name).unlink()
+            except OSError:
+                pass
             return False
         artefacts.append(name)
         return True
@@ -329,9 +350,11 @@ class _StudyRun:
         except LatticeCADError as exc:
             raise StudyFailed(self.out.name, stage, str(exc)) from exc
         except MemoryError as exc:
-            raise StudyFailed(self.out.name, stage, "out of memory (MemoryError): the study's memory limit, or the "
-                                                    "machine's, is too small for it") from exc  # fmt: skip
+            raise StudyFailed(self.out.name, stage, f"out of memory (MemoryError): {_memory_limit_text()}") from exc
         except Exception as exc:  # a bug, not bad input: the stage and the reason, the traceback in the manifest
+            if _allocation_failed(exc):  # a native library that could not allocate memory or a thread
+                raise StudyFailed(self.out.name, stage, f"out of memory ({_short_reason(exc)}): "
+                                                        f"{_memory_limit_text()}") from exc  # fmt: skip
             raise StudyFailed(self.out.name, stage, f"internal error, {_short_reason(exc)}",
                               traceback.format_exc()) from exc  # fmt: skip
         seconds = time.perf_counter() - start
@@ -471,17 +494,21 @@ def _study_title(run: _StudyRun) -> dict:
     """What identifies the study to its reader, from the source's headers (shown escaped; never logged)."""
     import pydicom
 
+    import warnings
+
     if run.scan is None:
         return {}
-    try:
-        ds = pydicom.dcmread(_series_files(run)[0], stop_before_pixels=True)
-    except Exception:  # noqa: BLE001 - the title is a courtesy; the folder name stands in
-        return {}
     out = {}
-    for keyword in ("StudyDescription", "SeriesDescription", "StudyDate", "AccessionNumber", "PatientID"):
-        value = ds.get(keyword)
-        if value not in (None, ""):
-            out[keyword] = " ".join(str(value).split())[:64]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pydicom's warnings quote the values
+        try:
+            ds = pydicom.dcmread(_series_files(run)[0], stop_before_pixels=True)
+            for keyword in ("StudyDescription", "SeriesDescription", "StudyDate", "AccessionNumber", "PatientID"):
+                value = ds.get(keyword)
+                if value not in (None, ""):
+                    out[keyword] = " ".join(str(value).split())[:64]
+        except Exception:  # noqa: BLE001 - the title is a courtesy; the folder name stands in
+            return out
     return out
 
 

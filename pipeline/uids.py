@@ -3,7 +3,7 @@
 Anonymised series routinely lose or empty StudyInstanceUID, SeriesInstanceUID,
 FrameOfReferenceUID and SOPInstanceUID. An export that must carry a UID (the
 DICOM SR) then uses a substitute derived from the DICOM files' contents (the
-same files give the same UID, ``2.25.<128-bit number>`` as PS3.5 B.2 allows);
+same files give the same UID: ``2.25.`` and a name-based UUID, as PS3.5 B.2 allows);
 the manifest records which ones were derived. ``candidates.json`` and the
 results database carry only the series' real UIDs, or null.
 """
@@ -25,9 +25,12 @@ def is_valid_uid(value) -> bool:
 
 def derived_uid(content_sha256: str, what: str) -> str:
     """A UID derived from the input's content hash and what it stands for (``2.25.`` + 128 bits)."""
-    from pydicom.uid import generate_uid
+    import uuid
 
-    return str(generate_uid(prefix=None, entropy_srcs=["latticecad substitute UID", content_sha256, what]))
+    # A name-based (version 5) UUID as a 2.25 UID: the same content and purpose, the same UID.
+    # (pydicom's generate_uid ignores its entropy for the 2.25 root and would give a random one.)
+    name = f"latticecad substitute UID/{content_sha256}/{what}"
+    return f"2.25.{uuid.uuid5(uuid.NAMESPACE_OID, name).int}"
 
 
 @dataclass(frozen=True)

@@ -292,12 +292,30 @@ def test_mixed_orientations_and_sizes(tmp_path):
         read_dicom_series(folder2)
 
 
-def test_synthetic_gantry_tilt_is_refused_with_its_angle(tmp_path):
+def test_synthetic_gantry_tilt_is_corrected_by_shifting_each_slice_in_its_plane(tmp_path):
+    from latticecad.pipeline import load_dicom_study
+
+    folder = _write(tmp_path, shape=(8, 12, 10), spacing=(2.0, 0.8, 0.7), origin=(0, 0, 0))
+    raw = read_dicom_series(folder).data.copy()
+    tilt = np.degrees(np.arctan(0.8 / 2.0))  # each slice one row (0.8 mm) further posterior
+    for k, f in enumerate(sorted(folder.iterdir())):
+        _edit(f, ImagePositionPatient=[0, k * 0.8, k * 2.0], GantryDetectorTilt=round(tilt, 4))
+    study = load_dicom_study(folder)
+    v = study.volume
+    assert study.gantry_tilt_deg == pytest.approx(tilt, abs=1e-3)
+    assert v.spacing_mm == (2.0, 0.8, 0.7) and np.array_equal(v.direction, np.eye(3))
+    for k in range(8):  # grid row r of slice k is raw row r - k of that slice; rows before it are fill
+        assert np.array_equal(v.data[k, k:], raw[k, : 12 - k]), k
+        assert np.all(v.data[k, :k] == raw.min())
+    # Every raw pixel keeps its patient position: slice k's first row sits at grid row k.
+    np.testing.assert_allclose(v.lps_to_index(np.array([[0.0, 0.8 * 3, 2.0 * 3]])), [[3.0, 3.0, 0.0]], atol=1e-9)
+
+
+def test_a_tilt_that_moves_slices_off_the_image_is_refused(tmp_path):
     folder = _write(tmp_path, shape=(8, 8, 10), spacing=(2.0, 0.8, 0.7), origin=(0, 0, 0))
     for k, f in enumerate(sorted(folder.iterdir())):
-        # Sheared stack: each slice moves posteriorly by dz * tan(15 deg).
-        _edit(f, ImagePositionPatient=[0, k * 2.0 * np.tan(np.radians(15)), k * 2.0], GantryDetectorTilt=15)
-    with pytest.raises(SeriesGeometryError, match=r"gantry tilt of 15.00 deg \(GantryDetectorTilt 15.0 deg\)"):
+        _edit(f, ImagePositionPatient=[0, k * 2.0 * np.tan(np.radians(40)), k * 2.0], GantryDetectorTilt=40)
+    with pytest.raises(SeriesGeometryError, match=r"gantry tilt of 40.00 deg shifts the slices by up to 15 pixels in their planes, off"):
         read_dicom_series(folder)
 
 
@@ -326,7 +344,7 @@ def test_non_dicom_files_are_skipped_with_a_warning(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="latticecad"):
         v = read_dicom_series(folder)
     assert v.shape == (6, 8, 10)
-    assert "README: not a DICOM file" in caplog.text
+    assert "skipped 2 file(s) that are not DICOM images (e.g. README)" in caplog.text  # one line for all
 
 
 # --------------------------------------------------------------------------
@@ -353,13 +371,12 @@ def test_real_siemens_jpeg2000_abdomen_series():
         assert np.all(np.rint(index) >= 0) and np.all(np.rint(index) < np.array(v.shape))
 
 
-def test_real_ge_series_with_gantry_tilt_and_irregular_spacing_is_refused():
+def test_real_ge_series_with_gantry_tilt_and_two_slice_spacings_is_refused_for_the_spacings():
     folder = shared_data("dcm_qa_ct_GE")
     with pytest.raises(SeriesGeometryError) as err:
         read_dicom_series(folder)
     message = str(err.value)
-    assert "gantry tilt of 18.50 deg" in message
-    assert "gaps larger than 1.5x" in message and "7.00 mm" in message
-    assert "non-uniform slice spacing" in message and "1.081" in message
+    assert "tilt" not in message  # corrected, not a problem (test_real_world checks the correction)
+    assert "slices at 2 different spacings (14 slices 4.00 mm apart, then 14 slices 7.00 mm apart)" in message
     scan = scan_dicom_folder(folder)
     assert [s.n_files for s in scan.candidates] == [28]
