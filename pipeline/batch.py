@@ -105,19 +105,22 @@ def output_names(folders: Sequence[str | os.PathLike]) -> list[str]:
     """
     from .volume_io import VOLUME_SUFFIXES
 
-    parts = []
-    for folder in folders:
+    def split(folder, strip: bool) -> list[str]:
         raw = list(Path(os.path.abspath(folder)).parts[1:])
         suffix = next((x for x in VOLUME_SUFFIXES if raw and raw[-1].lower().endswith(x)), None)
-        if suffix and len(raw[-1]) > len(suffix):  # a volume file: its name without the format's suffix
+        if strip and suffix and len(raw[-1]) > len(suffix):  # a volume file: its name without the format's suffix
             raw[-1] = raw[-1][: -len(suffix)]
-        kept = [q for q in (_safe_part(x) for x in raw) if q]
-        parts.append(kept or ["study"])
+        return [q for q in (_safe_part(x) for x in raw) if q] or ["study"]
+
+    full = [split(f, strip=False) for f in folders]
     seen: dict[tuple, str] = {}
-    for folder, p in zip(folders, parts, strict=True):
+    for folder, p in zip(folders, full, strict=True):
         if tuple(p) in seen:
             raise BatchError(f"{folder}: given twice (also as {seen[tuple(p)]})")
         seen[tuple(p)] = str(folder)
+    parts = [split(f, strip=True) for f in folders]
+    clash = {tuple(p) for p in parts if parts.count(p) > 1}  # ct.nii.gz beside a folder ct: keep the suffix
+    parts = [q if tuple(p) in clash else p for p, q in zip(parts, full, strict=True)]
     names = []
     for i, p in enumerate(parts):
         k = 1

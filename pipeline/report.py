@@ -335,7 +335,7 @@ def write_study_report(
     h, w = rgba.shape[:2]
     raster = image.raster
     length = float(height_mm) if height_mm else w * raster.column_mm
-    markers, rows, sections = [], [], []
+    markers, rows, sections, without_view = [], [], [], []
     try:
         views = endoscopic_views(volume, candidates)
     except Exception as exc:  # noqa: BLE001 - the views are a courtesy; the page stands without them
@@ -375,7 +375,7 @@ def write_study_report(
                            f'src="data:image/png;base64,{_png_base64(view)}"><figcaption>endoscopic</figcaption></figure>')  # fmt: skip
         else:
             figures.append(f'<figure class="warning">no endoscopic view of {cid}: no lumen around it</figure>')
-            warn(f"candidate {c['id']}: no endoscopic view (no finite position or no lumen around it)")
+            without_view.append(str(c["id"]))
         if finite:
             field = max(40.0, 4.0 * diameter) if np.isfinite(diameter) else 40.0
             for plane, crop in ct_crops(volume if ct is None else ct, position, field_mm=field).items():
@@ -385,6 +385,9 @@ def write_study_report(
         sections.append(f'<section class="candidate" id="candidate-{cid}"><h3>{cid}: {diameter:.1f} mm '
                         f"({html.escape(size_category(diameter))}), score {c['score']:.3f}, {where['region']}"
                         f"</h3>{''.join(figures)}</section>")  # fmt: skip
+    if without_view:  # one warning for all of them
+        shown = ", ".join(without_view[:5]) + (f" and {len(without_view) - 5} more" if len(without_view) > 5 else "")
+        warn(f"no endoscopic view of {len(without_view)} candidate(s) ({shown}): no lumen around them to look from")
     title, subtitle = _title(study_title or {}, str(candidates_doc.get("study", "")))
     uid = candidates_doc.get("study_instance_uid")
     subtitle += f"Study Instance UID {html.escape(str(uid))}; " if uid else "No Study Instance UID in the series; "

@@ -255,6 +255,7 @@ def test_output_names_are_the_shortest_distinct_suffix_of_the_path_as_given(tmp_
     assert output_names(["in/study 07", "in/ü-β/dicom"]) == ["study_07", "dicom"]
     assert output_names(["in/βήτα", "in/ελλάδα"]) == ["βήτα", "ελλάδα"]  # UTF-8 names kept, not collapsed
     assert output_names(["scans/ct1.nii.gz", "scans/ct2.nrrd"]) == ["ct1", "ct2"]
+    assert output_names(["scans/ct.nii.gz", "scans/ct"]) == ["ct.nii.gz", "ct"]
     (tmp_path / "data" / "x").mkdir(parents=True)
     (tmp_path / "study-07").symlink_to(tmp_path / "data" / "x")
     assert output_names([tmp_path / "study-07"]) == ["study-07"]  # the link's name, not its target's
