@@ -514,3 +514,25 @@ def test_run_takes_a_nifti_volume_as_a_study(tiny_phantom, tmp_path):
     manifest = json.loads((tmp_path / "out" / "ct7" / "manifest.json").read_text())
     assert manifest["input"]["path"] == str(path) and manifest["warnings"] == []
     assert result.candidates, "the phantom's polyps are found from a NIfTI volume too"
+
+
+def test_endoscopic_views_look_at_every_polyp_type_from_the_lumen():
+    from latticecad.pipeline.report import LUMEN_HU, _view_line, endoscopic_views
+    from latticecad.synthetic_phantoms import make_phantom
+
+    phantom = make_phantom(seed=3, preset="tiny", fluid=False)
+    vol = phantom.volume
+    polyps = phantom.truth.polyps
+    assert {p.type for p in polyps} == {"sessile", "pedunculated", "flat"}
+    for p in polyps:  # from the head's centre (inside the tissue), as a size-from-3D candidate would sit
+        line = _view_line(vol, np.asarray(p.centre_lps_mm), p.diameter_mm)
+        assert line is not None, p.type
+        eye, target = line
+        z, y, x = np.rint(vol.lps_to_index(eye[None])[0]).astype(int)
+        assert vol.data[z, y, x] < LUMEN_HU, p.type  # the eye is in the lumen, never inside the wall
+        assert np.linalg.norm(eye - target) >= 0.5 * p.diameter_mm
+    views = endoscopic_views(vol, [{"position_lps_mm": list(p.centre_lps_mm), "diameter_mm": p.diameter_mm}
+                                   for p in polyps])  # fmt: skip
+    for p, view in zip(polyps, views, strict=True):
+        luminance = view[..., :3].mean(axis=-1)
+        assert luminance.std() > 0.03, f"{p.type}: a blank view"  # shading shows a shape, not one colour
