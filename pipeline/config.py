@@ -103,6 +103,44 @@ _RANGES = {
 }
 
 
+def _short(value, limit: int = 60) -> str:
+    """A value as a message quotes it: its repr, cut short (a config value can be huge)."""
+    if isinstance(value, (dict, list, tuple)):
+        return f"<a {type(value).__name__} of {len(value)} items>"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+_MAX_CONFIG_BYTES = 1 << 20  # a configuration is a few lines; anything larger is not one
+
+
+def _yaml_loader():
+    """PyYAML's safe loader, refusing aliases (alias bombs) and duplicate keys (a silent override)."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.events.AliasEvent):  # *alias: the way to a billion laughs
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a configuration",
+                                              self.peek_event().start_mark)  # fmt: skip
+        return yaml.SafeLoader.compose_node(self, parent, index)
+
+    def mapping(loader, node, deep=False):
+        keys = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in keys:
+                raise yaml.constructor.ConstructorError(None, None, f"duplicate key {_short(key)}", key_node.start_mark)
+            keys.add(key)
+        return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+    Loader.compose_node = compose_node  # type: ignore[method-assign]
+    Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return Loader
+
+
 def preset_config(name: str) -> PipelineConfig:
     """The named preset (``fast``, ``balanced``, ``accurate``)."""
     try:
@@ -120,20 +158,20 @@ def _check_value(source: str, name: str, value, default):
         raise ConfigError(f"{source}: {name} must not be empty")
     if "bool" in str(kind):
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: {name} = {value!r}: expected true or false")
+            raise ConfigError(f"{source}: {name} = {_short(value)}: expected true or false")
         return value
     if "str" in str(kind):
         if not isinstance(value, str) or not value:
-            raise ConfigError(f"{source}: {name} = {value!r}: expected a non-empty string")
+            raise ConfigError(f"{source}: {name} = {_short(value)}: expected a non-empty string")
         return value
     integer = "int" in str(kind) and "float" not in str(kind)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
-        raise ConfigError(f"{source}: {name} = {value!r}: expected {'an integer' if integer else 'a number'}")
+        raise ConfigError(f"{source}: {name} = {_short(value)}: expected {'an integer' if integer else 'a number'}")
     if not math.isfinite(value):
-        raise ConfigError(f"{source}: {name} = {value!r}: expected a finite number")
+        raise ConfigError(f"{source}: {name} = {_short(value)}: expected a finite number")
     lo, hi = _RANGES.get(name, (None, None))
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ConfigError(f"{source}: {name} = {value!r}: expected a value in [{lo}, {hi if hi is not None else 'inf'}]")
+        raise ConfigError(f"{source}: {name} = {_short(value)}: expected a value in [{lo}, {hi if hi is not None else 'inf'}]")
     return int(value) if integer else float(value)
 
 
@@ -149,7 +187,7 @@ def config_from_dict(doc: dict, source: str = "configuration", base: PipelineCon
     if unknown:
         raise ConfigError(f"{source}: unknown setting(s) {unknown}; known: {sorted(known)}")
     if "preset" in doc and (not isinstance(doc["preset"], str) or doc["preset"] not in PRESETS):
-        raise ConfigError(f"{source}: preset = {doc['preset']!r}: expected one of {sorted(PRESETS)}")
+        raise ConfigError(f"{source}: preset = {_short(doc['preset'])}: expected one of {sorted(PRESETS)}")
     start = preset_config(doc["preset"]) if "preset" in doc else (base or PRESETS["balanced"])
     values = {k: _check_value(source, k, v, getattr(start, k)) for k, v in doc.items() if k != "preset"}
     return replace(start, **values)
@@ -163,7 +201,14 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, pre
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        if not path.is_file():
+            raise ConfigError(f"{path}: not a regular file (a configuration is a .toml or .yaml file)")
+        if path.stat().st_size > _MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: {path.stat().st_size:,} bytes, too large for a configuration "
+                              f"(at most {_MAX_CONFIG_BYTES:,})")  # fmt: skip
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); save the configuration as UTF-8") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the configuration ({exc.strerror or exc})") from exc
     suffix = path.suffix.lower()
@@ -173,16 +218,16 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, pre
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+            raise ConfigError(f"{path}: not valid TOML ({' '.join(str(exc).split())[:300]})") from None
     elif suffix in (".yaml", ".yml"):
         try:
             import yaml
         except ImportError:
             raise ConfigError(f"{path}: reading YAML needs PyYAML (pip install pyyaml); or write the file as TOML") from None
         try:
-            doc = yaml.safe_load(text)
+            doc = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a safe loader, minus aliases
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+            raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())[:300]})") from None
         doc = {} if doc is None else doc
     else:
         raise ConfigError(f"{path}: unknown configuration format {suffix!r}; expected .toml, .yaml or .yml")

@@ -156,6 +156,9 @@ class _Header:
     slice_thickness_mm: float | None
     spacing_between_slices_mm: float | None
     transfer_syntax_uid: str
+    # (slope, intercept), or the reason they cannot be used (named before any pixel is decoded).
+    rescale: tuple[float, float] | str = (1.0, 0.0)
+    bits_allocated: int = 16
 
 
 @dataclass(frozen=True)
@@ -410,7 +413,34 @@ def _read_header(path: Path) -> _Header:
             slice_thickness_mm=_float_or_none(ds.get("SliceThickness")),
             spacing_between_slices_mm=_float_or_none(ds.get("SpacingBetweenSlices")),
             transfer_syntax_uid=ts,
+            rescale=_rescale(ds),
+            bits_allocated=int(ds.get("BitsAllocated") or 16),
         )
+
+
+def _rescale(ds) -> tuple[float, float] | str:
+    """RescaleSlope and RescaleIntercept (1 and 0 when absent), or why they cannot be used."""
+    values = []
+    for keyword, default in (("RescaleSlope", 1.0), ("RescaleIntercept", 0.0)):
+        raw = ds.get(keyword)
+        if raw is None or raw == "":
+            values.append(default)
+            continue
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            return f"{keyword} {_short_repr(raw)} is not a number"
+        if not math.isfinite(value):
+            return f"{keyword} {_short_repr(raw)} is not finite"
+        values.append(value)
+    if values[0] == 0.0:
+        return "RescaleSlope is 0 (every pixel would read as the intercept)"
+    return values[0], values[1]
+
+
+def _short_repr(value, limit: int = 40) -> str:
+    text = repr(str(value))
+    return text if len(text) <= limit else text[: limit - 4] + "...'"
 
 
 def _fallback_series_key(h: _Header) -> str:
@@ -454,7 +484,10 @@ def _classify(headers: list[_Header]) -> tuple[str, str | None]:
     return "axial CT", None
 
 
-def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
+MAX_FILES = 50_000  # a study folder's files at most (a CT study has a few thousand slices)
+
+
+def scan_dicom_folder(folder: str | os.PathLike, *, max_files: int = MAX_FILES) -> DicomFolderScan:
     """Find the DICOM series in a folder (recursively), reading headers only.
 
     Parameters
@@ -471,8 +504,12 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
     DicomFolderError
         The folder does not exist or is not a folder.
     DicomFileError
-        A file carries the DICOM marker but cannot be parsed, so it cannot be
-        assigned to a series (it might belong to the one that would be chosen).
+        A file carries the DICOM marker but cannot be parsed, or cannot be read at all
+        (permissions, I/O error), so it cannot be assigned to a series (it might belong to
+        the one that would be chosen).
+    DicomFolderError
+        The folder holds more than ``max_files`` files (not a study folder: ``/usr``, a whole
+        archive); nothing is read then.
     """
     from pydicom.errors import InvalidDicomError
 
@@ -481,7 +518,16 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
         raise DicomFolderError(f"{root}: no such folder")
     if not root.is_dir():
         raise DicomFolderError(f"{root}: not a folder (give the folder that holds the series)")
-    paths = sorted(p for p in root.rglob("*") if p.is_file())
+    paths = []
+    for p in root.rglob("*"):
+        if p.is_file():
+            paths.append(p)
+            if len(paths) > max_files:
+                raise DicomFolderError(
+                    f"{root}: more than {max_files:,} files below it; that is not one study's folder "
+                    "(give the study's own folder, or raise max_files)"
+                )
+    paths.sort()
     headers: list[_Header] = []
     skipped: list[tuple[Path, str]] = []
     for path in paths:
@@ -490,6 +536,9 @@ def scan_dicom_folder(folder: str | os.PathLike) -> DicomFolderScan:
         except InvalidDicomError:
             skipped.append((path, "not a DICOM file"))
             log.debug("skipping %s: not a DICOM file", path)
+        except OSError as exc:  # unreadable (permissions, I/O): it may be a slice of the series
+            raise DicomFileError(f"{path}: cannot be read ({exc.strerror or type(exc).__name__}); fix its "
+                                 "permissions or remove it", path) from None  # fmt: skip
         except Exception as exc:  # truncated or corrupt header
             if _looks_like_dicom(path):
                 raise DicomFileError(
@@ -730,7 +779,8 @@ def _check_decoder(path: Path, ts_uid: str) -> None:
         )
 
 
-def _read_slice(path: Path) -> tuple[np.ndarray, float, float]:
+def _read_slice(path: Path) -> np.ndarray:
+    """One file's pixels as stored (before the rescale); every failure names the file."""
     import pydicom
 
     with warnings.catch_warnings():
@@ -738,30 +788,64 @@ def _read_slice(path: Path) -> tuple[np.ndarray, float, float]:
         try:
             ds = pydicom.dcmread(path)
         except Exception as exc:
-            raise DicomFileError(f"{path}: cannot be read ({type(exc).__name__}: {exc})", path) from exc
+            raise DicomFileError(f"{path}: cannot be read ({type(exc).__name__}: {_short(exc)})", path) from exc
         if "PixelData" not in ds:
             raise DicomFileError(f"{path}: has no PixelData", path)
         ts = str(ds.file_meta.TransferSyntaxUID)
         _check_decoder(path, ts)
         try:
             pixels = ds.pixel_array
-        except Exception as exc:
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # decoders written in Rust or C++ may panic (a BaseException)
             raise DicomFileError(
                 f"{path}: pixel data cannot be decoded, the file may be truncated or corrupt "
-                f"({type(exc).__name__}: {exc})",
+                f"({type(exc).__name__}: {_short(exc)})",
                 path,
-            ) from exc
+            ) from None
         if int(ds.get("SamplesPerPixel", 1)) != 1 or pixels.ndim != 2:
             raise DicomFileError(
                 f"{path}: expected one grey-scale frame, got pixel array shape {pixels.shape}", path
             )
-        slope = _float_or_none(ds.get("RescaleSlope"))
-        intercept = _float_or_none(ds.get("RescaleIntercept"))
-    return pixels, 1.0 if slope is None else slope, 0.0 if intercept is None else intercept
+    return pixels
+
+
+def _short(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# No CT stores values outside this range (int16 storage with any intercept, or the 16-bit extended scale).
+CT_VALUE_RANGE = (-32768.0, 65535.0)
+# Bytes per voxel the CAD pipeline needs at its peak (a full phantom: 3.2 GB for 120 M voxels, ~27).
+_PIPELINE_BYTES_PER_VOXEL = 32
+
+
+def default_max_voxels() -> int:
+    """The largest volume the reader accepts by default: what the machine's available memory can hold
+    through the whole CAD pipeline (at least 64 M voxels)."""
+    available = None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    available = int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    if available is None:
+        try:
+            available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            available = 16 * 2**30
+    return max(64 * 2**20, available // _PIPELINE_BYTES_PER_VOXEL)
 
 
 def load_dicom_study(
-    folder: str | os.PathLike, series_uid: str | None = None, scan: DicomFolderScan | None = None
+    folder: str | os.PathLike,
+    series_uid: str | None = None,
+    scan: DicomFolderScan | None = None,
+    *,
+    max_voxels: int | None = None,
 ) -> DicomStudy:
     """Read one CT series of a folder into a volume in Hounsfield units.
 
@@ -776,6 +860,9 @@ def load_dicom_study(
     scan : DicomFolderScan, optional
         This folder's :func:`scan_dicom_folder`, when the caller has it already (no second pass
         over the headers).
+    max_voxels : int, optional
+        Refuse a series whose headers claim more voxels (Rows x Columns x slices), before any pixel
+        is decoded; default :func:`default_max_voxels` (what the available memory can hold).
 
     Returns
     -------
@@ -804,36 +891,48 @@ def load_dicom_study(
     geometry = _series_geometry(scan.folder, info, headers)
 
     rows, columns = headers[0].rows, headers[0].columns
-    slices: list[np.ndarray] = []
-    rescales: list[tuple[float, float]] = []
-    for index in geometry.order:
+    n_slices = len(geometry.order)
+    voxels = int(rows) * int(columns) * n_slices
+    limit = default_max_voxels() if max_voxels is None else int(max_voxels)
+    if voxels > limit:
+        raise DicomFolderError(
+            f"{scan.folder}: series {info.series_uid} claims {rows} x {columns} x {n_slices} = {voxels:,} voxels "
+            f"({voxels * 2 / 2**30:.1f} GiB as int16), more than the limit of {limit:,} (from the available "
+            "memory; --max-voxels or max_voxels= changes it); nothing was decoded"
+        )
+    bad = [(headers[i].path, headers[i].rescale) for i in geometry.order if isinstance(headers[i].rescale, str)]
+    if bad:
+        raise DicomFileError(f"{bad[0][0]}: {bad[0][1]}" + (f" (and {len(bad) - 1} more files)" if len(bad) > 1 else ""),
+                             bad[0][0])  # fmt: skip
+    rescales = [headers[i].rescale for i in geometry.order]
+    integral = all(float(a).is_integer() and float(b).is_integer() for a, b in rescales)  # type: ignore[misc]
+    # One array of the final type, filled slice by slice: int16 when the rescale is integral (a wider
+    # result is moved to float32 only if a slice needs it), else float32.
+    data = np.empty((n_slices, rows, columns), dtype=np.int16 if integral else np.float32)
+    raw_dtype = "int16"
+    for k, index in enumerate(geometry.order):
         path = headers[index].path
-        pixels, slope, intercept = _read_slice(path)
+        pixels = _read_slice(path)
         if pixels.shape != (rows, columns):
             raise DicomFileError(f"{path}: pixel array {pixels.shape} != Rows x Columns {(rows, columns)}", path)
-        slices.append(pixels)
-        rescales.append((slope, intercept))
-
-    integral = all(float(s).is_integer() and float(i).is_integer() for s, i in rescales)
-    if integral:
-        hu = np.empty((len(slices), rows, columns), dtype=np.int32)
-        for k, (pixels, (slope, intercept)) in enumerate(zip(slices, rescales)):
-            hu[k] = pixels.astype(np.int32) * int(slope) + int(intercept)
-        info16 = np.iinfo(np.int16)
-        if hu.min(initial=0) >= info16.min and hu.max(initial=0) <= info16.max:
-            data = hu.astype(np.int16)
-        else:
-            data = hu.astype(np.float32)
-    else:
-        data = np.empty((len(slices), rows, columns), dtype=np.float32)
-        for k, (pixels, (slope, intercept)) in enumerate(zip(slices, rescales)):
-            data[k] = pixels.astype(np.float64) * slope + intercept
+        slope, intercept = rescales[k]  # type: ignore[misc]
+        hu = pixels.astype(np.float64) * slope + intercept  # float64: no integer wrap-around, whatever the slope
+        lo, hi = (float(hu.min()), float(hu.max())) if hu.size else (0.0, 0.0)
+        if lo < CT_VALUE_RANGE[0] or hi > CT_VALUE_RANGE[1]:
+            raise DicomFileError(
+                f"{path}: RescaleSlope {slope:g} and RescaleIntercept {intercept:g} give values {lo:g}..{hi:g}, "
+                f"outside any CT's range [{CT_VALUE_RANGE[0]:g}, {CT_VALUE_RANGE[1]:g}]", path)  # fmt: skip
+        if data.dtype == np.int16 and (lo < -32768 or hi > 32767):
+            data = data.astype(np.float32)  # the rare integral rescale beyond int16
+        data[k] = hu
+        raw_dtype = str(pixels.dtype)
+        del pixels, hu
     if geometry.tilt_shift_px is not None:
         data = shift_slices(data, geometry.tilt_shift_px)
     volume = Volume(data, geometry.spacing_mm, geometry.origin_lps_mm, geometry.direction)
     log.info("volume %s, spacing %s mm", volume.shape, volume.spacing_mm)
     return DicomStudy(volume, info, scan, tuple(headers[i].path for i in geometry.order), geometry.tilt_deg,
-                      str(slices[0].dtype) if slices else "int16")  # fmt: skip
+                      raw_dtype)  # fmt: skip
 
 
 def shift_slices(data: np.ndarray, shift_px: np.ndarray) -> np.ndarray:

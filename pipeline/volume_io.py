@@ -42,7 +42,10 @@ def _volume_from_xyz(data_xyz: np.ndarray, linear_lps: np.ndarray, origin_lps: n
                               "supported (for a gantry-tilted CT, give latticecad the DICOM folder: its reader "
                               "corrects the tilt)")  # fmt: skip
     data = np.ascontiguousarray(np.asarray(data_xyz).transpose(2, 1, 0))
-    return Volume(data, tuple(spacing_xyz[::-1]), tuple(origin_lps), direction)
+    try:
+        return Volume(data, tuple(spacing_xyz[::-1]), tuple(origin_lps), direction)
+    except (LatticeCADError, ValueError) as exc:
+        raise VolumeFileError(f"{path}: {exc}") from None
 
 
 def read_nifti(path: str | Path) -> Volume:
@@ -59,50 +62,123 @@ def read_nifti(path: str | Path) -> Volume:
         shape = shape[:3]
     if len(shape) != 3:
         raise VolumeFileError(f"{path}: expected a 3-D volume, got dimensions {img.shape}")
-    data = np.asarray(img.dataobj).reshape(shape)
+    if min(shape) < 1:
+        raise VolumeFileError(f"{path}: an axis of length 0 (dimensions {img.shape}): the volume is empty")
+    try:
+        data = np.asarray(img.dataobj).reshape(shape)
+    except Exception as exc:  # truncated or corrupt data: nibabel, gzip and numpy raise many types
+        raise VolumeFileError(f"{path}: the image data cannot be read, the file may be truncated "
+                              f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None  # fmt: skip
+    if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
+        slope = img.header.get("scl_slope")
+        raise VolumeFileError(f"{path}: {int(np.count_nonzero(~np.isfinite(data))):,} voxels are NaN or infinite "
+                              f"after the scaling (scl_slope {float(slope):g})")  # fmt: skip
     affine = _RAS_TO_LPS @ img.affine[:3, :4]
+    if not np.all(np.isfinite(affine)):
+        raise VolumeFileError(f"{path}: the affine is not finite")
     return _volume_from_xyz(data, affine[:, :3], affine[:, 3], path)
+
+
+_MAX_HEADER_BYTES = 1 << 20  # a MetaImage or NRRD header is a few hundred bytes
+
+
+def _data_file_beside(header: Path, name: str, what: str) -> Path:
+    """A data file named by a header: a regular file in the header's own folder, or VolumeFileError."""
+    if not name or Path(name).is_absolute() or Path(name).name != name:
+        raise VolumeFileError(f"{header}: {what} {name[:60]!r} must name a file beside the header (no folders, "
+                              "no absolute path)")  # fmt: skip
+    target = header.parent / name
+    if not target.exists() and not target.is_symlink():
+        raise VolumeFileError(f"{header}: {what} {name!r}: {target} is missing")
+    if not target.is_file():  # a device (/dev/zero), a folder, a dangling link
+        raise VolumeFileError(f"{header}: {what} {name!r} is not a regular file beside the header")
+    return target
 
 
 def read_metaimage(path: str | Path) -> Volume:
     """A MetaImage header (``.mhd``) with its raw data, including the slice-list form
-    ``ElementDataFile = name.%d first last step``. Coordinates are LPS as in ITK."""
+    ``ElementDataFile = name.%d first last step``. Coordinates are LPS as in ITK.
+
+    Data files must lie beside the header and hold exactly the bytes the header declares
+    (``HeaderSize`` skipped in each), so a header cannot make the reader read a device, another
+    folder or more than the volume.
+    """
     path = Path(path)
+    try:
+        if path.stat().st_size > _MAX_HEADER_BYTES:
+            raise VolumeFileError(f"{path}: {path.stat().st_size:,} bytes, too large for a MetaImage header")
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        raise VolumeFileError(f"{path}: not a MetaImage header (not text)") from None
+    except OSError as exc:
+        raise VolumeFileError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     fields = {}
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         if "=" in line:
             key, value = line.split("=", 1)
             fields[key.strip()] = value.strip()
-    try:
-        dims = [int(v) for v in fields["DimSize"].split()]
-        dtype = np.dtype(_MET_TYPES[fields["ElementType"]])
-        data_file = fields["ElementDataFile"]
-    except KeyError as exc:
-        raise VolumeFileError(f"{path}: MetaImage header lacks {exc.args[0]} or names an unknown type") from exc
-    if len(dims) != 3:
-        raise VolumeFileError(f"{path}: NDims/DimSize must describe 3 dimensions, got {dims}")
-    spacing = [float(v) for v in fields.get("ElementSpacing", fields.get("ElementSize", "1 1 1")).split()]
-    origin = [float(v) for v in fields.get("Offset", fields.get("Origin", "0 0 0")).split()]
-    matrix = [float(v) for v in fields.get("TransformMatrix", "1 0 0 0 1 0 0 0 1").split()]
+
+    def numbers(key: str, n: int, kind=float, default: str | None = None) -> list:
+        raw = fields.get(key, default)
+        if raw is None:
+            raise VolumeFileError(f"{path}: MetaImage header lacks {key}")
+        try:
+            values = [kind(v) for v in raw.split()]
+        except ValueError:
+            raise VolumeFileError(f"{path}: MetaImage {key} = {raw[:60]!r}: expected {n} numbers") from None
+        if len(values) != n or not all(np.isfinite(values)):
+            raise VolumeFileError(f"{path}: MetaImage {key} = {raw[:60]!r}: expected {n} finite numbers")
+        return values
+
+    if fields.get("NDims", "3").strip() != "3":
+        raise VolumeFileError(f"{path}: MetaImage NDims = {fields['NDims'][:20]!r}: only 3-D volumes are read")
+    dims = numbers("DimSize", 3, int)
+    if min(dims) < 1:
+        raise VolumeFileError(f"{path}: MetaImage DimSize = {fields['DimSize']!r}: every size must be at least 1")
+    if fields.get("ElementType") not in _MET_TYPES:
+        raise VolumeFileError(f"{path}: MetaImage ElementType {fields.get('ElementType', '(missing)')[:30]!r}: expected "
+                              f"one of {sorted(_MET_TYPES)}")  # fmt: skip
+    dtype = np.dtype(_MET_TYPES[fields["ElementType"]])
+    spacing = numbers("ElementSpacing" if "ElementSpacing" in fields else "ElementSize", 3, float, "1 1 1")
+    if min(spacing) <= 0:
+        raise VolumeFileError(f"{path}: MetaImage ElementSpacing {spacing}: every spacing must be positive")
+    origin = numbers("Offset" if "Offset" in fields else "Origin", 3, float, "0 0 0")
+    matrix = numbers("TransformMatrix", 9, float, "1 0 0 0 1 0 0 0 1")
     msb = fields.get("ElementByteOrderMSB", fields.get("BinaryDataByteOrderMSB", "False")).lower() == "true"
     dtype = dtype.newbyteorder(">" if msb else "<")
     nx, ny, nz = dims
+    data_file = fields.get("ElementDataFile", "")
+    header_size = numbers("HeaderSize", 1, int, "0")[0]
     m = re.fullmatch(r"(\S*%\S*)\s+(\d+)\s+(\d+)\s+(\d+)", data_file)
-    files = [path.parent / (m.group(1) % i) for i in range(int(m.group(2)), int(m.group(3)) + 1, int(m.group(4)))] if m else [path.parent / data_file]
-    header = int(fields.get("HeaderSize", "0"))
-    want = nx * ny * nz * dtype.itemsize
+    if m:
+        first, last, step = (int(m.group(i)) for i in (2, 3, 4))
+        count = (last - first) // step + 1 if step > 0 and last >= first else 0
+        if count != nz:  # checked before any name is made: "name.%d 1 100000000 1" costs nothing
+            raise VolumeFileError(f"{path}: ElementDataFile lists {count} slice files, DimSize says {nz}")
+        names = [m.group(1) % i for i in range(first, last + 1, step)]
+        per_file = nx * ny * dtype.itemsize
+    else:
+        names, per_file = [data_file], nx * ny * nz * dtype.itemsize
+    files = [_data_file_beside(path, name, "ElementDataFile") for name in names]
+    skip = max(header_size, 0)
     chunks = []
     for f in files:
-        if not f.exists():
-            raise VolumeFileError(f"{path}: data file {f} is missing")
-        raw = f.read_bytes()[max(header, 0):]
-        chunks.append(raw)
+        size = f.stat().st_size
+        if header_size == -1:  # MetaImage: the data are the last bytes of the file
+            skip = size - per_file
+        if size - skip != per_file:
+            raise VolumeFileError(f"{path}: {f.name} holds {size - skip} bytes of data after a {skip}-byte header; "
+                                  f"expected {per_file} bytes of {fields['ElementType']} for {dims}")  # fmt: skip
+        with open(f, "rb") as fh:
+            fh.seek(skip)
+            chunks.append(fh.read(per_file))
     raw = b"".join(chunks)
-    if len(raw) != want:
-        raise VolumeFileError(f"{path}: expected {want} bytes of {fields['ElementType']} data for {dims}, found {len(raw)}")
     data = np.frombuffer(raw, dtype=dtype).astype(dtype.newbyteorder("="), copy=True).reshape(nz, ny, nx)
     direction = np.array(matrix).reshape(3, 3).T  # MetaImage stores the matrix row-major by index axis
-    return Volume(data, (spacing[2], spacing[1], spacing[0]), tuple(origin), direction)
+    try:
+        return Volume(data, (spacing[2], spacing[1], spacing[0]), tuple(origin), direction)
+    except (LatticeCADError, ValueError) as exc:
+        raise VolumeFileError(f"{path}: {exc}") from None
 
 
 _NRRD_TYPES = {
