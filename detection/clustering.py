@@ -328,12 +328,20 @@ def cluster_model_from_dict(doc, source: str) -> ClusterModel:
     return model
 
 
+_MAX_MODEL_BYTES = 64 << 20  # a detector file is a few hundred kB
+
+
 def read_json(path: str | os.PathLike, what: str):
+    """A model file's JSON: a regular file of bounded size (``/dev/zero`` is refused, not read forever)."""
     path = Path(path)
+    if not path.is_file():
+        raise ClusterModelError(f"{path}: cannot read a {what} ({'not a regular file' if path.exists() else 'no such file'})")
     try:
-        return json.loads(path.read_text())
+        if path.stat().st_size > _MAX_MODEL_BYTES:
+            raise OSError(f"{path.stat().st_size:,} bytes, too large")
+        return json.loads(path.read_bytes().decode("utf-8"))
     except (OSError, ValueError) as exc:
-        raise ClusterModelError(f"{path}: cannot read a {what} ({exc})") from exc
+        raise ClusterModelError(f"{path}: cannot read a {what} ({' '.join(str(exc).split())[:200]})") from None
 
 
 def save_cluster_model(model: ClusterModel, path: str | os.PathLike, training: dict | None = None) -> Path:

@@ -38,6 +38,9 @@ __all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "
 log = logging.getLogger("latticecad.pipeline")
 
 
+MIN_MEMORY_LIMIT = 128 * 2**20
+
+
 class BatchError(LatticeCADError, ValueError):
     """A batch that cannot start: bad inputs or no scheduler."""
 
@@ -200,12 +203,86 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
     outcome = StudyOutcome(out.name, dicom_dir, doc["status"], doc.get("stage"), doc.get("reason"),
                            candidates=len(doc.get("candidates", [])), seconds=seconds,
                            warnings=tuple(doc.get("warnings", ())))  # fmt: skip
+    if doc.get("conflict"):  # the folder is another study's, or another run's: its database row is not ours
+        return outcome.__dict__
     record_study(database, outcome.study, dicom_dir, outcome.status, study_instance_uid=doc.get("study_instance_uid"),
                  failed_stage=outcome.stage, reason=outcome.reason, seconds=seconds, attempts=attempts,
                  warnings=list(outcome.warnings),
                  stages=_stage_rows(out, doc.get("stages", {})), candidates=doc.get("candidates", []), software_version=software_version(),
                  preset=config.get("preset", ""))  # fmt: skip
     return outcome.__dict__
+
+
+def _check_outside_inputs(out_root: Path, folders: Sequence[Path]) -> None:
+    """OUT may neither lie inside an input (its results would become input) nor hold one."""
+    out_abs = Path(os.path.abspath(out_root))
+    for folder in folders:
+        given = Path(os.path.abspath(folder))
+        real = Path(os.path.realpath(folder))
+        for inp in {given, real}:
+            if inp.is_dir() and (out_abs == inp or inp in out_abs.parents):
+                raise BatchError(f"{out_root}: the output folder lies inside the input {folder}; its results would "
+                                 "be read as input on the next run. Write them elsewhere")  # fmt: skip
+            if out_abs in inp.parents:
+                raise BatchError(f"{out_root}: the output folder holds the input {folder}; results would land "
+                                 "beside the DICOM files. Write them elsewhere")  # fmt: skip
+
+
+def _check_database(database: Path) -> None:
+    """The results database must be SQLite (or not exist yet): refused before any study runs."""
+    import sqlite3
+
+    from .results_db import connect_results
+
+    if database.exists() and not database.is_file():
+        raise BatchError(f"{database}: not a file; the results database must be a SQLite file")
+    try:
+        conn = connect_results(database, timeout_s=10.0)
+        conn.execute("SELECT count(*) FROM studies").fetchone()
+        conn.close()
+    except sqlite3.DatabaseError as exc:
+        raise BatchError(f"{database}: not a usable SQLite results database ({exc}); move it away or choose "
+                         "another --out; no study was started") from None  # fmt: skip
+
+
+def _recorded_input(folder: Path) -> str | None:
+    """The absolute input path an existing study folder was made from, or None (new, or not ours)."""
+    try:
+        doc = json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+    identity = doc.get("identity") or {}
+    return identity.get("input_path") or (os.path.abspath(doc["input"]["path"]) if doc.get("input", {}).get("path")
+                                          else None)  # fmt: skip
+
+
+def _resolve_conflicts(out_root: Path, folders: Sequence[Path], names: list[str], rename: bool) -> list[str]:
+    """Names whose folder holds another input's results: refused (all named), or renamed to ``name-2``, ..."""
+    taken = set(names)
+    resolved, conflicts = [], []
+    for folder, name in zip(folders, names, strict=True):
+        want = os.path.abspath(folder)
+        recorded = _recorded_input(out_root / name)
+        if recorded is None or recorded == want:
+            resolved.append(name)
+            continue
+        if not rename:
+            conflicts.append(f"{out_root / name} holds the results of {recorded}, not of {folder}")
+            resolved.append(name)
+            continue
+        k = 2
+        while True:  # the first free name, or the one this input already has
+            candidate = f"{name}-{k}"
+            other = _recorded_input(out_root / candidate)
+            if candidate not in taken and (other is None or other == want):
+                break
+            k += 1
+        taken.add(candidate)
+        resolved.append(candidate)
+    if conflicts:
+        raise BatchError("; ".join(conflicts) + ". Nothing was run: choose another --out, or --rename-on-conflict "
+                         "to give such studies a new folder name")  # fmt: skip
+    return resolved
 
 
 def _count_attempt(out: Path) -> int:
@@ -269,6 +346,7 @@ def run_batch(
     memory_limit: str = "6GiB",
     progress: Callable[[str], None] | None = print,
     allowed_failures: int = 2,
+    rename_on_conflict: bool = False,
 ) -> BatchSummary:
     """Run every study folder in ``inputs`` into ``out_root`` on Dask; see the module docstring.
 
@@ -289,6 +367,16 @@ def run_batch(
         Receives one line per study event (stage finished, study done or failed).
     allowed_failures : int
         How many times a study may take its worker down before it is marked failed.
+    rename_on_conflict : bool
+        When an output folder holds another input's results, write this study to ``<name>-2`` (or the
+        next free name) instead of refusing the batch.
+
+    Raises
+    ------
+    BatchError
+        Before any study starts: inputs that are neither folders nor volume files, an output root
+        that cannot be written, lies inside an input or holds one, an output folder that holds
+        another input's results, a results database that is not SQLite, an unreachable scheduler.
     """
     import dask
     from distributed import Client, LocalCluster, as_completed
@@ -302,20 +390,49 @@ def run_batch(
     if missing:
         raise BatchError(f"neither DICOM folders nor volume files (.nii, .nii.gz, .nrrd, .nhdr, .mhd): {missing}")
     out_root = Path(out_root)
-    out_root.mkdir(parents=True, exist_ok=True)
+    _check_outside_inputs(out_root, folders)
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+        probe = out_root / f".latticecad-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BatchError(f"{out_root}: cannot write there ({exc.strerror or exc}); no study was started") from None
     names = output_names(folders)
+    names = _resolve_conflicts(out_root, folders, names, rename_on_conflict)
     database = out_root / RESULTS_DB
+    _check_database(database)
+    from .cohort import cohort_outcomes, is_our_index, write_cohort_summary
+
+    if config.detector:  # a detector that cannot be read fails now, not after every study's segmentation
+        from latticecad.detection import load_detector
+
+        try:
+            load_detector(config.detector)
+        except (LatticeCADError, OSError, ValueError) as exc:
+            raise BatchError(f"detector {config.detector}: {' '.join(str(exc).split())[:300]}") from None
+
+    if not is_our_index(out_root / "index.html"):
+        raise BatchError(f"{out_root / 'index.html'} exists and was not written by latticecad; it would be "
+                         "replaced by the cohort page. Move it, or choose another --out")  # fmt: skip
     from dask.utils import parse_bytes
 
     try:
         memory_bytes = parse_bytes(memory_limit) if memory_limit else None
     except ValueError as exc:
         raise BatchError(f"memory limit {memory_limit!r}: expected a size such as '6GiB' ({exc})") from exc
+    if memory_bytes is not None and memory_bytes < MIN_MEMORY_LIMIT:
+        raise BatchError(f"memory limit {memory_limit!r}: at least {MIN_MEMORY_LIMIT // 2**20} MiB (a Python "
+                         "process with numpy needs that much before any study)")  # fmt: skip
     say = progress or (lambda line: None)
     outcomes: dict[str, StudyOutcome] = {}
     with dask.config.set({"distributed.scheduler.allowed-failures": allowed_failures}):
         if scheduler:
-            client = Client(scheduler, timeout="30s")
+            try:
+                client = Client(scheduler, timeout="10s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise BatchError(f"scheduler {scheduler}: cannot connect ({type(exc).__name__}: "
+                                 f"{' '.join(str(exc).split())[:200]}); no study was started") from None  # fmt: skip
             cluster = None
         else:
             # No dashboard; the scheduler's own HTTP endpoint (health, metrics) on a free port, so that
@@ -366,7 +483,6 @@ def run_batch(
             if cluster is not None:
                 cluster.close()
     ordered = tuple(outcomes[n] for n in names)
-    from .cohort import write_cohort_summary
-
-    write_cohort_summary(out_root, ordered)
+    # The page sums up every study the database holds, this batch's and earlier ones'.
+    write_cohort_summary(out_root, cohort_outcomes(database))
     return BatchSummary(ordered, out_root, database, time.perf_counter() - start)

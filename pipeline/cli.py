@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -19,6 +20,8 @@ from typing import Sequence
 import numpy as np
 
 from latticecad.rendering import LatticeCADError
+
+from latticecad.pipeline.logs import printable
 
 log = logging.getLogger("latticecad")
 
@@ -36,10 +39,44 @@ def _version() -> str:
         return "unknown"
 
 
+def _number(lo: float, hi: float):
+    """An argparse type: a finite number in [lo, hi] (NaN and infinities are refused)."""
+
+    def parse(text: str) -> float:
+        import math
+
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not a number") from None
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r}: expected a number from {lo:g} to {hi:g}")
+        return value
+
+    return parse
+
+
+def _integer(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not an integer") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r}: expected an integer from {lo} to {hi}")
+        return value
+
+    return parse
+
+
 def _configure_logging(verbosity: int) -> None:
+    from latticecad.pipeline.logs import SafeFormatter
+
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    handler.setFormatter(SafeFormatter("%(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("latticecad")
     root.handlers[:] = [handler]
     root.setLevel(level)
@@ -82,10 +119,10 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 # info
 # --------------------------------------------------------------------------
-def _info_dict(folder: str, series_uid: str | None) -> dict:
+def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = None) -> dict:
     from latticecad.pipeline.dicom_io import load_dicom_study
 
-    study = load_dicom_study(folder, series_uid)
+    study = load_dicom_study(folder, series_uid, max_voxels=max_voxels)
     v = study.volume
     out = study.scan.summary()
     out["chosen_series_uid"] = study.series.series_uid
@@ -103,21 +140,21 @@ def _info_dict(folder: str, series_uid: str | None) -> dict:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    info = _info_dict(args.folder, args.series_uid)
+    info = _info_dict(args.folder, args.series_uid, args.max_voxels)
     if args.json:
         json.dump(info, sys.stdout)
         sys.stdout.write("\n")
         return 0
-    print(f"folder: {info['folder']}")
+    print(printable(f"folder: {info['folder']}"))
     for s in info["series"]:
         mark = "*" if s["series_uid"] == info["chosen_series_uid"] else " "
         why = f"  skipped: {s['skip_reason']}" if s["skip_reason"] else ""
-        print(f" {mark} {s['series_uid']}  {s['modality']:<3} {s['n_files']:>5} files  "
-              f"{s['description'] or '(no description)'}{why}")
+        print(printable(f" {mark} {s['series_uid']}  {s['modality']:<3} {s['n_files']:>5} files  "
+              f"{s['description'] or '(no description)'}{why}"))
     if info["skipped_files"]:
         print(f"   {len(info['skipped_files'])} non-DICOM files skipped")
     v = info["volume"]
-    print(f"chosen: {info['chosen_series_uid']}")
+    print(printable(f"chosen: {info['chosen_series_uid']}"))
     print(f"shape (z, y, x): {tuple(v['shape_zyx'])}")
     print(f"spacing (z, y, x) mm: {tuple(round(s, 6) for s in v['spacing_mm_zyx'])}")
     print(f"origin LPS mm: {tuple(round(o, 4) for o in v['origin_lps_mm'])}")
@@ -192,6 +229,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from latticecad.detection import save_detector, train_detector
     from latticecad.pipeline.training import phantom_study
 
+    out_dir = Path(args.out).parent
+    if not out_dir.is_dir():  # validated before hours of training, not after
+        raise ValueError(f"{args.out}: its folder {out_dir} does not exist; create it first")
+    if not os.access(out_dir, os.W_OK):
+        raise ValueError(f"{args.out}: its folder {out_dir} is not writable")
     studies = []
     for seed in args.seeds:
         study, timings = phantom_study(seed, args.preset)
@@ -255,17 +297,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
         inputs += find_study_folders(folder) if args.recursive else [Path(folder)]
     print(f"latticecad {_version()} run: {len(inputs)} stud{'y' if len(inputs) == 1 else 'ies'}, preset "
           f"{config.preset}, {'scheduler ' + args.scheduler if args.scheduler else f'{args.workers} local worker(s)'}")
+    if args.max_voxels is not None:
+        from dataclasses import replace
+
+        config = replace(config, max_voxels=args.max_voxels)
     summary = run_batch(inputs, args.out, config, workers=args.workers, scheduler=args.scheduler,
-                        memory_limit=args.memory_limit)  # fmt: skip
+                        memory_limit=args.memory_limit, rename_on_conflict=args.rename_on_conflict,
+                        progress=lambda line: print(printable(line)))  # fmt: skip
     ok = len(summary.outcomes) - len(summary.failed)
     warned = len(summary.with_warnings)
     print(f"{ok} of {len(summary.outcomes)} studies succeeded" + (f" ({warned} with warnings)" if warned else "")
           + f" in {summary.seconds:.1f} s; results: {summary.out_root}, database {summary.database}")  # fmt: skip
     for o in summary.with_warnings:
         for w in o.warnings:
-            print(f"  warning: {o.study}: {w}", file=sys.stderr)
+            print(printable(f"  warning: {o.study}: {w}"), file=sys.stderr)
     for o in summary.failed:
-        print(f"  failed: {o.study} at {o.stage}: {o.reason}", file=sys.stderr)
+        print(printable(f"  failed: {o.study} at {o.stage}: {o.reason}"), file=sys.stderr)
     return EXIT_STUDIES_FAILED if summary.failed else EXIT_WARNINGS if warned else EXIT_OK
 
 
@@ -280,10 +327,18 @@ def _render_candidate(args: argparse.Namespace) -> int:
         doc = json.loads((folder / "candidates.json").read_text())
     except (OSError, ValueError) as exc:
         raise ValueError(f"{folder}: not a finished study folder of 'latticecad run' (candidates.json: {exc})") from exc
-    chosen = [c for c in doc.get("candidates", []) if c.get("id") == args.candidate]
+    chosen = [c for c in doc.get("candidates", []) if isinstance(c, dict) and c.get("id") == args.candidate]
     if not chosen:
         ids = [c.get("id") for c in doc.get("candidates", [])]
         raise ValueError(f"{folder / 'candidates.json'}: no candidate {args.candidate!r}; it has {ids or 'none'}")
+    position = chosen[0].get("position_lps_mm")
+    try:
+        finite = position is not None and len(position) == 3 and bool(np.all(np.isfinite(np.asarray(position, float))))
+    except (TypeError, ValueError):
+        finite = False
+    if not finite:
+        raise ValueError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no finite position "
+                         f"(position_lps_mm is {str(position)[:40]}), so there is nothing to look at")  # fmt: skip
     volume = read_nifti(folder / "cleansed.nii.gz")
     width, height = args.size
     (view,) = endoscopic_views(volume, chosen, size=max(width, height))
@@ -353,7 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-fluid", action="store_true", help="no tagged fluid")
     p.add_argument("--polyps", type=int, default=None, help="number of polyps (default: the preset's)")
     p.add_argument("--mimics", type=int, default=None, help="number of stool mimics (default: the preset's)")
-    p.add_argument("--colon-length", type=float, default=None, metavar="MM", help="centre-line length in mm")
+    p.add_argument("--colon-length", type=_number(100.0, 5000.0), default=None, metavar="MM",
+                   help="centre-line length in mm (100 to 5000)")
     p.add_argument("--force", action="store_true", help="replace an existing study folder")
     p.set_defaults(func=_cmd_phantom)
 
@@ -361,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folder", help="folder holding the study (searched recursively)")
     p.add_argument("--series-uid", default=None, help="read this SeriesInstanceUID")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--max-voxels", type=_integer(1, 10**12), default=None, metavar="N",
+                   help="refuse a series whose headers claim more voxels (default: from the available memory)")
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser("demo", help="run the whole pipeline on a built-in phantom study and write its report")
@@ -375,7 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train the detector on phantom studies with known polyps")
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(8)), help="phantom seeds to train on")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
-    p.add_argument("--threshold-scale", type=float, default=1.5, help="cluster threshold T in RMS distances")
+    p.add_argument("--threshold-scale", type=_number(0.01, 100.0), default=1.5,
+                   help="cluster threshold T in RMS distances")
     p.add_argument("--out", required=True, help="detector file to write (JSON)")
     p.set_defaults(func=_cmd_train)
 
@@ -399,9 +458,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="speed/accuracy preset (default balanced, or the config file's)")
     p.add_argument("--recursive", action="store_true", help="each input is a root holding one folder per study")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, default=2, help="local Dask worker processes (default 2)")
+    where.add_argument("--workers", type=_integer(1, 256), default=2, help="local Dask worker processes (default 2)")
     where.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler, tcp://host:8786")
-    p.add_argument("--memory-limit", default="6GiB", help="per local worker (default 6GiB)")
+    p.add_argument("--memory-limit", default="6GiB", help="per study and local worker (default 6GiB; at least 128MiB)")
+    p.add_argument("--max-voxels", type=_integer(1, 10**12), default=None, metavar="N",
+                   help="refuse a series whose headers claim more voxels, before decoding (default: what the "
+                        "available memory can hold)")
+    p.add_argument("--rename-on-conflict", action="store_true",
+                   help="when an output folder holds another input's results, use NAME-2 (...) instead of refusing")
     p.set_defaults(func=_cmd_run)
 
     from latticecad.rendering import TRANSFER_FUNCTION_PRESETS
@@ -412,14 +476,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidate", default=None, metavar="ID", help="endoscopic view of this candidate (e.g. C1)")
     p.add_argument("--preset", choices=sorted(TRANSFER_FUNCTION_PRESETS), default="ct-bone", help="transfer function")
     p.add_argument("--out", required=True, help="PNG file to write")
-    p.add_argument("--size", type=int, nargs=2, default=(512, 512), metavar=("W", "H"))
-    p.add_argument("--azimuth", type=float, default=0.0, metavar="DEG", help="turn about the superior axis")
-    p.add_argument("--elevation", type=float, default=0.0, metavar="DEG", help="lift the eye towards superior")
-    p.add_argument("--zoom", type=float, default=1.0, help="1 fits the whole volume")
+    p.add_argument("--size", type=_integer(1, 8192), nargs=2, default=(512, 512), metavar=("W", "H"),
+                   help="image size in pixels (1 to 8192 each)")
+    p.add_argument("--azimuth", type=_number(-3600.0, 3600.0), default=0.0, metavar="DEG",
+                   help="turn about the superior axis")
+    p.add_argument("--elevation", type=_number(-90.0, 90.0), default=0.0, metavar="DEG",
+                   help="lift the eye towards superior")
+    p.add_argument("--zoom", type=_number(0.01, 100.0), default=1.0, help="1 fits the whole volume")
     p.add_argument("--projection", choices=("perspective", "orthographic"), default="perspective")
-    p.add_argument("--step", type=float, default=0.5, metavar="VOXELS", help="ray step in smallest voxel spacings")
-    p.add_argument("--ert", type=float, default=0.99, help="early ray termination opacity (1 disables)")
-    p.add_argument("--ess-block", type=int, default=4, metavar="VOXELS", help="empty-space-skipping brick (0 disables)")
+    p.add_argument("--step", type=_number(0.01, 100.0), default=0.5, metavar="VOXELS",
+                   help="ray step in smallest voxel spacings (0.01 to 100)")
+    p.add_argument("--ert", type=_number(0.0, 1.0), default=0.99, help="early ray termination opacity (1 disables)")
+    p.add_argument("--ess-block", type=_integer(0, 256), default=4, metavar="VOXELS",
+                   help="empty-space-skipping brick (0 disables)")
     p.add_argument("--shade", action="store_true", help="Blinn-Phong shading with gradients")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
@@ -439,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (LatticeCADError, FileExistsError, FileNotFoundError, ValueError) as exc:
-        print(f"latticecad {args.command}: error: {exc}", file=sys.stderr)
+        print(printable(f"latticecad {args.command}: error: {exc}"), file=sys.stderr)
         return 1
 
 

@@ -23,7 +23,43 @@ from latticecad.rendering import png_bytes
 
 from .artefacts import write_text_atomically
 
-__all__ = ["find_truth", "write_cohort_summary"]
+__all__ = ["GENERATOR", "cohort_outcomes", "find_truth", "is_our_index", "write_cohort_summary"]
+
+GENERATOR = "latticecad cohort summary"
+
+
+def is_our_index(path: str | os.PathLike) -> bool:
+    """True when ``path`` does not exist or is a cohort page latticecad wrote (so it may be replaced)."""
+    path = Path(path)
+    if not path.exists():
+        return True
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return False
+    return f'<meta name="generator" content="{GENERATOR}">'.encode() in head
+
+
+def cohort_outcomes(database: str | os.PathLike) -> list:
+    """Every study the results database holds (not only the last batch's), as outcomes for the page."""
+    from .results_db import connect_results
+
+    conn = connect_results(database)
+    try:
+        rows = conn.execute("SELECT study, input_dir, status, failed_stage, reason, seconds, warnings "
+                            "FROM studies ORDER BY study").fetchall()  # fmt: skip
+    finally:
+        conn.close()
+    out = []
+    for study, input_dir, status, stage, reason, seconds, warnings in rows:
+        try:
+            notes = tuple(json.loads(warnings or "[]"))
+        except ValueError:
+            notes = ()
+        out.append(SimpleNamespace(study=study, input_dir=input_dir, status=status, stage=stage, reason=reason,
+                                   seconds=seconds or 0.0, warnings=notes))  # fmt: skip
+    return out
 
 
 def find_truth(input_dir: str | os.PathLike) -> list | None:
@@ -48,7 +84,10 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
         name = html.escape(o.study)
         given = html.escape(str(o.input_dir))
         if o.status in ("ok", "ok with warnings"):
-            doc = json.loads((out_root / o.study / "candidates.json").read_text())
+            try:
+                doc = json.loads((out_root / o.study / "candidates.json").read_text())
+            except (OSError, ValueError):
+                doc = {"candidates": []}  # its folder was moved or removed since
             cands = doc["candidates"]
             best = max((c["score"] for c in cands), default=None)
             notes = html.escape("; ".join(getattr(o, "warnings", ()) or ()))
@@ -79,7 +118,7 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
     ok = sum(o.status in ("ok", "ok with warnings") for o in outcomes)
     warned = sum(o.status == "ok with warnings" for o in outcomes)
     page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>latticecad cohort</title>
+<html lang="en"><head><meta charset="utf-8"><meta name="generator" content="{GENERATOR}"><title>latticecad cohort</title>
 <style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} td, th {{ border: 1px solid #ccc;
 padding: 3px 8px; }} table {{ border-collapse: collapse; }}</style></head><body>
 <h1>Cohort: {ok} of {len(outcomes)} studies succeeded</h1>{f"<p>{warned} with warnings (an export failed; the CAD result stands).</p>" if warned else ""}

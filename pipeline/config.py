@@ -63,6 +63,9 @@ class PipelineConfig:
         A detector file from ``latticecad train`` (None: the shipped one).
     score_threshold : float or None
         Keep candidates scoring at least this (None: the detector's operating point).
+    max_voxels : int or None
+        Refuse a series whose headers claim more voxels, before decoding (None: what the available
+        memory can hold through the pipeline).
     """
 
     preset: str = "balanced"
@@ -76,6 +79,7 @@ class PipelineConfig:
     min_patch_diameter_mm: float = 5.0
     detector: str | None = None
     score_threshold: float | None = None
+    max_voxels: int | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -100,6 +104,7 @@ _RANGES = {
     "biopsy_max_steps": (1, 10_000),
     "min_patch_diameter_mm": (0.0, 100.0),
     "score_threshold": (0.0, 1.0),
+    "max_voxels": (1, 10**12),
 }
 
 
@@ -201,8 +206,10 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, pre
     """
     path = Path(path)
     try:
+        if not path.exists():
+            raise ConfigError(f"{path}: cannot read the configuration (no such file)")
         if not path.is_file():
-            raise ConfigError(f"{path}: not a regular file (a configuration is a .toml or .yaml file)")
+            raise ConfigError(f"{path}: cannot read the configuration: not a regular file")
         if path.stat().st_size > _MAX_CONFIG_BYTES:
             raise ConfigError(f"{path}: {path.stat().st_size:,} bytes, too large for a configuration "
                               f"(at most {_MAX_CONFIG_BYTES:,})")  # fmt: skip

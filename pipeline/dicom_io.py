@@ -422,7 +422,13 @@ def _rescale(ds) -> tuple[float, float] | str:
     """RescaleSlope and RescaleIntercept (1 and 0 when absent), or why they cannot be used."""
     values = []
     for keyword, default in (("RescaleSlope", 1.0), ("RescaleIntercept", 0.0)):
-        raw = ds.get(keyword)
+        try:
+            raw = ds.get(keyword)
+        except (ValueError, TypeError, OverflowError):  # pydicom cannot even convert it: quote the raw bytes
+            item = ds.get_item(keyword)
+            value = item.value if item is not None else b""
+            text = value.decode("latin-1", "replace").strip() if isinstance(value, bytes) else str(value)
+            return f"{keyword} {_short_repr(text)} is not a number"
         if raw is None or raw == "":
             values.append(default)
             continue
@@ -929,7 +935,10 @@ def load_dicom_study(
         del pixels, hu
     if geometry.tilt_shift_px is not None:
         data = shift_slices(data, geometry.tilt_shift_px)
-    volume = Volume(data, geometry.spacing_mm, geometry.origin_lps_mm, geometry.direction)
+    try:
+        volume = Volume(data, geometry.spacing_mm, geometry.origin_lps_mm, geometry.direction)
+    except (LatticeCADError, ValueError) as exc:  # e.g. a PixelSpacing of 0
+        raise SeriesGeometryError(f"{scan.folder}: series {info.series_uid}: {exc}", [str(exc)]) from None
     log.info("volume %s, spacing %s mm", volume.shape, volume.spacing_mm)
     return DicomStudy(volume, info, scan, tuple(headers[i].path for i in geometry.order), geometry.tilt_deg,
                       raw_dtype)  # fmt: skip

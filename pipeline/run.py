@@ -37,6 +37,7 @@ import json
 import logging
 import os
 import platform
+import re
 import resource
 import sys
 import time
@@ -65,7 +66,8 @@ from .dicom_io import scan_dicom_folder
 from .uids import StudyUIDs
 from .volume_io import is_volume_file, volume_files
 
-__all__ = ["OK", "OK_WITH_WARNINGS", "STAGES", "StudyFailed", "StudyResult", "run_study", "software_version"]
+__all__ = ["OK", "OK_WITH_WARNINGS", "STAGES", "StudyConflict", "StudyFailed", "StudyResult", "run_study",
+           "software_version"]
 
 log = logging.getLogger("latticecad.pipeline")
 
@@ -121,6 +123,44 @@ def _memory_limit_text() -> str:
     if soft != resource.RLIM_INFINITY:
         return f"the study's memory limit ({soft / 2**20:.0f} MiB) is too small for it"
     return "the machine's memory is too small for it"
+
+
+class StudyConflict(StudyFailed):
+    """The output folder belongs to another study, or another run is writing it: nothing was touched."""
+
+    def __init__(self, study: str, reason: str):
+        super().__init__(study, "ingest", reason)
+
+
+# What a study folder may hold besides the recorded artefacts (a run that was killed early leaves these).
+_OWN_FILES = {".cache", ".attempts", ".outcome.json", ".lock", "log.txt", "manifest.json"}
+
+
+def _identity(dicom_dir: Path, scan) -> dict:
+    """What makes a study the same study: its series' own SeriesInstanceUID, else its input path (absolute)."""
+    from .uids import is_valid_uid
+
+    identity = {"input_path": os.path.abspath(dicom_dir)}
+    if scan is not None:
+        try:
+            series = scan.choose()
+        except LatticeCADError:
+            return identity  # ingest will say why
+        if series.has_series_uid and is_valid_uid(series.series_uid):
+            identity["series_instance_uid"] = series.series_uid
+    return identity
+
+
+def _describe(identity: dict) -> str:
+    if "series_instance_uid" in identity:
+        return f"series {identity['series_instance_uid']} from {identity.get('input_path')}"
+    return f"the input {identity.get('input_path')}"
+
+
+def _same_study(old: dict, new: dict) -> bool:
+    if "series_instance_uid" in old and "series_instance_uid" in new:
+        return old["series_instance_uid"] == new["series_instance_uid"]
+    return old.get("input_path") == new.get("input_path")
 
 
 def _short_reason(exc: BaseException, limit: int = 300) -> str:
@@ -248,6 +288,27 @@ class _StudyRun:
             # One pass over the headers serves the input hash, the ingest stage and the SR's evidence.
             self.scan = scan_dicom_folder(dicom_dir)
             self.input_sha, self.input_files = _inputs_hash(dicom_dir, self.scan)
+        self.identity = _identity(dicom_dir, self.scan)
+        old_identity = self.old.get("identity") or self.old.get("input", {}).get("identity")
+        if old_identity and not _same_study(old_identity, self.identity):
+            raise StudyConflict(out_dir.name, f"{out_dir} holds the results of another study ({_describe(old_identity)}); "
+                                f"{dicom_dir} is {_describe(self.identity)}. Nothing was changed: choose another "
+                                "output folder (or, in a batch, --rename-on-conflict)")  # fmt: skip
+
+    def discard_from(self, stage: str) -> None:
+        """Remove the artefacts of ``stage`` and every later stage (stale once it reruns or fails)."""
+        for later in STAGES[STAGES.index(stage):]:
+            for record in (self.old.get("stages", {}).get(later), self.stages.get(later)):
+                for name in (record or {}).get("artefacts", {}):
+                    target = self.out / name
+                    try:
+                        if target.is_file():
+                            target.unlink()
+                    except OSError:
+                        pass
+            self.old.get("stages", {}).pop(later, None)
+            self.stages.pop(later, None)
+            self.outputs.pop(later, None)
 
     def export(self, stage: str, name: str, write, artefacts: list) -> bool:
         """Write one export of ``stage``; a failure is recorded as a warning, never fails the study.
@@ -258,7 +319,7 @@ class _StudyRun:
         try:
             write()
         except (Exception, MemoryError) as exc:
-            why = _short_reason(exc)
+            why = self.scrub(_short_reason(exc))
             self.warnings.setdefault(stage, []).append(f"{name}: {why}")
             log.warning("%s: %s: export %s failed: %s", self.out.name, stage, name, why)
             try:  # nothing stale beside the result (the writers never leave a half-written file)
@@ -269,6 +330,14 @@ class _StudyRun:
             return False
         artefacts.append(name)
         return True
+
+    def scrub(self, text: str) -> str:
+        """``text`` with the source's identifying header values replaced (libraries quote them in errors)."""
+        if not hasattr(self, "_identifiers"):
+            self._identifiers = _identifying_values(_series_files(self)[:1])
+        for value in self._identifiers:
+            text = text.replace(value, "<header value>")
+        return text
 
     def all_warnings(self) -> list[str]:
         recorded = {s: info.get("warnings", []) for s, info in self._stage_records().items()}
@@ -307,7 +376,7 @@ class _StudyRun:
             return False  # changed, or an export failed last time: try it again
         for name, digest in old.get("artefacts", {}).items():
             path = self.out / name
-            if not path.exists() or file_sha256(path) != digest:
+            if not path.is_file() or file_sha256(path) != digest:
                 return False
         return True
 
@@ -319,6 +388,7 @@ class _StudyRun:
             "study": self.out.name,
             "input": {"path": str(self.dicom_dir), "folder_name": self.dicom_dir.name, "files": self.input_files,
                       "sha256": self.input_sha},
+            "identity": self.identity,
             "uids": self.ingest_record().get("uids"),
             "config": self.config.to_dict(),
             "status": status,
@@ -342,6 +412,12 @@ class _StudyRun:
             except ArtefactError as exc:
                 log.warning("%s: %s; redoing %s", self.out.name, exc, stage)
         inputs = [self.get(s) for s in _STAGE_INPUTS[stage]]
+        for name in self.old.get("stages", {}).get(stage, {}).get("artefacts", {}):  # stale from now on
+            try:
+                if (self.out / name).is_file():
+                    (self.out / name).unlink()
+            except OSError:
+                pass
         start = time.perf_counter()
         self.current_stage = stage
         self.warnings.pop(stage, None)
@@ -390,7 +466,7 @@ class _StudyRun:
 
 
 def _run_ingest(run: _StudyRun):
-    ingested = stages.ingest(run.dicom_dir, scan=run.scan)
+    ingested = stages.ingest(run.dicom_dir, scan=run.scan, max_voxels=run.config.max_voxels)
     uids = StudyUIDs.from_headers(ingested.study_instance_uid, ingested.series_instance_uid,
                                   ingested.frame_of_reference_uid, run.input_sha)  # fmt: skip
     if uids.derived:
@@ -512,6 +588,34 @@ def _study_title(run: _StudyRun) -> dict:
     return out
 
 
+_IDENTIFYING = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "OtherPatientIDs", "AccessionNumber",
+                "PatientAddress", "PatientTelephoneNumbers", "ReferringPhysicianName", "InstitutionName")  # fmt: skip
+
+
+def _identifying_values(files) -> list[str]:
+    """The identifying header values of a series (and their name components), longest first."""
+    import warnings
+
+    import pydicom
+
+    values: set[str] = set()
+    for f in files:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                ds = pydicom.dcmread(f, stop_before_pixels=True)
+            except Exception:  # noqa: BLE001 - nothing to scrub if it cannot be read
+                continue
+            for keyword in _IDENTIFYING:
+                raw = ds.get(keyword)
+                if raw in (None, ""):
+                    continue
+                text = str(raw) if not isinstance(raw, pydicom.multival.MultiValue) else "\\".join(map(str, raw))
+                values.add(text)
+                values.update(part for part in re.split(r"[\\^=]", text) if len(part) >= 2)
+    return sorted((v for v in values if len(v) >= 2), key=len, reverse=True)
+
+
 def _series_files(run: _StudyRun) -> list[Path]:
     """The source series' files (the series the ingest stage read), for the SR's evidence."""
     if run.scan is None:
@@ -540,14 +644,86 @@ def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: 
     """
     dicom_dir, out_dir = Path(dicom_dir), Path(out_dir)
     start = time.perf_counter()
+    _check_out_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    with _StudyLock(out_dir):
+        try:
+            run = _StudyRun(dicom_dir, out_dir, config)
+        except StudyConflict:
+            raise
+        except LatticeCADError as exc:
+            _discard_stale(dicom_dir, out_dir, str(exc))
+            raise StudyFailed(out_dir.name, "ingest", str(exc)) from exc
+        return _finish(run, dicom_dir, out_dir, start)
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """Refuse a folder that holds files latticecad did not write (they would be mixed with a study's)."""
+    if not out_dir.is_dir():
+        if out_dir.exists():
+            raise StudyConflict(out_dir.name, f"{out_dir} exists and is not a folder")
+        return
+    manifest = out_dir / "manifest.json"
+    if manifest.is_file():
+        return
+    foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in _OWN_FILES
+                     and not (p.name.startswith(".") and p.name.endswith(".tmp")))  # fmt: skip
+    if foreign:
+        raise StudyConflict(out_dir.name, f"{out_dir} is not empty and is no study folder of latticecad (it holds "
+                            f"{', '.join(foreign[:3])}{' ...' if len(foreign) > 3 else ''}); nothing was changed")  # fmt: skip
+
+
+def _discard_stale(dicom_dir: Path, out_dir: Path, reason: str) -> None:
+    """The input can no longer be read: results from an earlier run of the same input are stale, remove them."""
     try:
-        run = _StudyRun(dicom_dir, out_dir, config)
-    except LatticeCADError as exc:
-        raise StudyFailed(out_dir.name, "ingest", str(exc)) from exc
+        old = json.loads((out_dir / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return
+    if old.get("format") != MANIFEST_FORMAT or (old.get("identity") or {}).get("input_path") != os.path.abspath(dicom_dir):
+        return
+    for record in old.get("stages", {}).values():
+        for name in record.get("artefacts", {}):
+            try:
+                if (out_dir / name).is_file():
+                    (out_dir / name).unlink()
+            except OSError:
+                pass
+    doc = {**old, "status": "failed", "warnings": [], "error": {"stage": "ingest", "reason": reason}, "stages": {}}
+    write_text_atomically(out_dir / "manifest.json", json.dumps(doc, indent=1))
+
+
+class _StudyLock:
+    """An exclusive lock on a study folder for one run (``.lock``, flock): a second run is refused, not mixed in."""
+
+    def __init__(self, out_dir: Path):
+        self.path = out_dir / ".lock"
+        self.fh = None
+
+    def __enter__(self):
+        import fcntl
+
+        self.fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.fh.close()
+            raise StudyConflict(self.path.parent.name, f"{self.path.parent} is being written by another latticecad "
+                                "run right now; nothing was changed (wait for it, or use another output folder)") from None  # fmt: skip
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        fcntl.flock(self.fh, fcntl.LOCK_UN)
+        self.fh.close()
+        return False
+
+
+def _finish(run: "_StudyRun", dicom_dir: Path, out_dir: Path, start: float) -> StudyResult:
     try:
         run.finish()
     except StudyFailed as exc:
+        run.discard_from(exc.stage)  # nothing from an earlier run is left beside a failure
         run.write_manifest("failed", {"stage": exc.stage, "reason": exc.reason,
                                       **({"traceback": exc.traceback} if exc.traceback else {})})  # fmt: skip
         raise

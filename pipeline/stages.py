@@ -74,7 +74,8 @@ class Segmented:
     tagged_removed_ml: float
 
 
-def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None) -> Ingested:
+def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None, *,
+           max_voxels: int | None = None) -> Ingested:
     """Read the CT series of a DICOM folder (see :func:`~latticecad.pipeline.load_dicom_study`; ``scan``:
     the folder's scan, when already made), or a NIfTI, NRRD or MetaImage volume in HU (no UIDs)."""
     from pathlib import Path
@@ -83,7 +84,7 @@ def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=Non
 
     if Path(dicom_dir).is_file() and is_volume_file(dicom_dir):
         return Ingested(load_volume(dicom_dir), "", "", 1, "")
-    study = load_dicom_study(dicom_dir, series_uid, scan)
+    study = load_dicom_study(dicom_dir, series_uid, scan, max_voxels=max_voxels)
     series = study.series
     return Ingested(study.volume, series.study_uid, series.series_uid if series.has_series_uid else "",
                     len(study.slice_files), series.frame_of_reference_uid)  # fmt: skip

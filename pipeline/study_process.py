@@ -17,13 +17,14 @@ from pathlib import Path
 def main(argv: list[str]) -> int:
     from .artefacts import write_text_atomically
     from .config import config_from_dict
-    from .run import StudyFailed, run_study
+    from .logs import SafeFormatter
+    from .run import StudyConflict, StudyFailed, run_study
 
     dicom_dir, out_dir, config_json = argv
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "log.txt")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setFormatter(SafeFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("latticecad")
     root.handlers[:] = [handler]
     root.setLevel(logging.INFO)
@@ -36,7 +37,8 @@ def main(argv: list[str]) -> int:
             root.warning("%s", warning)
     except StudyFailed as exc:
         root.error("%s", exc)
-        doc = {"status": "failed", "stage": exc.stage, "reason": exc.reason, "candidates": []}
+        doc = {"status": "failed", "stage": exc.stage, "reason": exc.reason, "candidates": [],
+               "conflict": isinstance(exc, StudyConflict)}  # fmt: skip
     write_text_atomically(out / ".outcome.json", json.dumps(doc))
     return 0 if doc["status"] != "failed" else 1
 

@@ -64,15 +64,22 @@ def read_nifti(path: str | Path) -> Volume:
         raise VolumeFileError(f"{path}: expected a 3-D volume, got dimensions {img.shape}")
     if min(shape) < 1:
         raise VolumeFileError(f"{path}: an axis of length 0 (dimensions {img.shape}): the volume is empty")
+    import warnings
+
     try:
-        data = np.asarray(img.dataobj).reshape(shape)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an overflowing scl_slope warns; the finite check below says it
+            data = np.asarray(img.dataobj).reshape(shape)
     except Exception as exc:  # truncated or corrupt data: nibabel, gzip and numpy raise many types
         raise VolumeFileError(f"{path}: the image data cannot be read, the file may be truncated "
                               f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None  # fmt: skip
-    if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
-        slope = img.header.get("scl_slope")
-        raise VolumeFileError(f"{path}: {int(np.count_nonzero(~np.isfinite(data))):,} voxels are NaN or infinite "
-                              f"after the scaling (scl_slope {float(slope):g})")  # fmt: skip
+    if data.dtype.kind == "f":
+        # The renderers and stages compute in float32: a value beyond it is as unusable as NaN.
+        bad = ~np.isfinite(data) | (np.abs(data) > np.finfo(np.float32).max)
+        if bad.any():
+            slope = getattr(img.dataobj, "slope", float("nan"))
+            raise VolumeFileError(f"{path}: {int(np.count_nonzero(bad)):,} voxels are NaN or infinite (in float32) "
+                                  f"after the scaling (scl_slope {float(slope):g})")  # fmt: skip
     affine = _RAS_TO_LPS @ img.affine[:3, :4]
     if not np.all(np.isfinite(affine)):
         raise VolumeFileError(f"{path}: the affine is not finite")

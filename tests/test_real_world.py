@@ -222,9 +222,12 @@ def test_a_cohort_of_patient_dicom_folders_runs_with_names_warnings_and_exit_cod
     shutil.copytree(tiny_study / "dicom", cohort / "p01" / "dicom")
     (cohort / "p02" / "dicom").symlink_to(cohort / "p01" / "dicom", target_is_directory=True)
     out = tmp_path / "out"
-    # A fault on the output side: the report of p02 cannot be written (a folder is in its way).
-    (out / "p02_dicom" / "report.html").mkdir(parents=True)
     inputs = [str(cohort / "p01" / "dicom"), str(cohort / "p02" / "dicom")]
+    assert main(["run", *inputs, "--out", str(out), "--workers", "1"]) == 0
+    capsys.readouterr()
+    # A fault on the output side: the report of p02 cannot be written again (a folder is in its way).
+    (out / "p02_dicom" / "report.html").unlink()
+    (out / "p02_dicom" / "report.html").mkdir()
     with socket.socket() as busy:  # another Dask (or anything) on the dashboard's port: no warning from us
         try:
             busy.bind(("127.0.0.1", 8787))
