@@ -645,6 +645,13 @@ def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: 
     dicom_dir, out_dir = Path(dicom_dir), Path(out_dir)
     start = time.perf_counter()
     _check_out_dir(out_dir)
+    if config.detector:  # a detector that cannot be read fails now, not after the segmentation
+        from latticecad.detection import load_detector
+
+        try:
+            load_detector(config.detector)
+        except LatticeCADError as exc:
+            raise StudyFailed(out_dir.name, "detection", str(exc)) from exc
     out_dir.mkdir(parents=True, exist_ok=True)
     with _StudyLock(out_dir):
         try:
