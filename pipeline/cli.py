@@ -39,36 +39,30 @@ def _version() -> str:
         return "unknown"
 
 
-def _number(lo: float, hi: float):
-    """An argparse type: a finite number in [lo, hi] (NaN and infinities are refused)."""
+def _bounded(kind: type, lo, hi):
+    """An argparse type: a finite ``kind`` (int or float) in [lo, hi]; NaN and infinities are refused."""
+    import math
 
-    def parse(text: str) -> float:
-        import math
+    noun = "an integer" if kind is int else "a number"
 
+    def parse(text: str):
         try:
-            value = float(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not a number") from None
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not {noun}") from None
         if not math.isfinite(value) or not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{text[:40]!r}: expected a number from {lo:g} to {hi:g}")
+            raise argparse.ArgumentTypeError(f"{text[:40]!r}: expected {noun} from {lo:g} to {hi:g}")
         return value
 
     return parse
+
+
+def _number(lo: float, hi: float):
+    return _bounded(float, lo, hi)
 
 
 def _integer(lo: int, hi: int):
-    """An argparse type: an integer in [lo, hi]."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not an integer") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{text[:40]!r}: expected an integer from {lo} to {hi}")
-        return value
-
-    return parse
+    return _bounded(int, lo, hi)
 
 
 def _configure_logging(verbosity: int) -> None:

@@ -125,6 +125,15 @@ def _memory_limit_text() -> str:
     return "the machine's memory is too small for it"
 
 
+def _remove_file(path: Path) -> None:
+    """Remove a stale artefact; a folder in its place or a file that cannot be removed is left as it is."""
+    try:
+        if path.is_file():
+            path.unlink()
+    except OSError:
+        pass
+
+
 class StudyConflict(StudyFailed):
     """The output folder belongs to another study, or another run is writing it: nothing was touched."""
 
@@ -300,12 +309,7 @@ class _StudyRun:
         for later in STAGES[STAGES.index(stage):]:
             for record in (self.old.get("stages", {}).get(later), self.stages.get(later)):
                 for name in (record or {}).get("artefacts", {}):
-                    target = self.out / name
-                    try:
-                        if target.is_file():
-                            target.unlink()
-                    except OSError:
-                        pass
+                    _remove_file(self.out / name)
             self.old.get("stages", {}).pop(later, None)
             self.stages.pop(later, None)
             self.outputs.pop(later, None)
@@ -322,11 +326,7 @@ class _StudyRun:
             why = self.scrub(_short_reason(exc))
             self.warnings.setdefault(stage, []).append(f"{name}: {why}")
             log.warning("%s: %s: export %s failed: %s", self.out.name, stage, name, why)
-            try:  # nothing stale beside the result (the writers never leave a half-written file)
-                if (self.out / name).is_file():
-                    (self.out / name).unlink()
-            except OSError:
-                pass
+            _remove_file(self.out / name)  # nothing stale beside the result (writers leave nothing half-written)
             return False
         artefacts.append(name)
         return True
@@ -413,11 +413,7 @@ class _StudyRun:
                 log.warning("%s: %s; redoing %s", self.out.name, exc, stage)
         inputs = [self.get(s) for s in _STAGE_INPUTS[stage]]
         for name in self.old.get("stages", {}).get(stage, {}).get("artefacts", {}):  # stale from now on
-            try:
-                if (self.out / name).is_file():
-                    (self.out / name).unlink()
-            except OSError:
-                pass
+            _remove_file(self.out / name)
         start = time.perf_counter()
         self.current_stage = stage
         self.warnings.pop(stage, None)
@@ -690,11 +686,7 @@ def _discard_stale(dicom_dir: Path, out_dir: Path, reason: str) -> None:
         return
     for record in old.get("stages", {}).values():
         for name in record.get("artefacts", {}):
-            try:
-                if (out_dir / name).is_file():
-                    (out_dir / name).unlink()
-            except OSError:
-                pass
+            _remove_file(out_dir / name)
     doc = {**old, "status": "failed", "warnings": [], "error": {"stage": "ingest", "reason": reason}, "stages": {}}
     write_text_atomically(out_dir / "manifest.json", json.dumps(doc, indent=1))
 
