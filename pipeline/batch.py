@@ -213,19 +213,21 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
     return outcome.__dict__
 
 
-def _check_outside_inputs(out_root: Path, folders: Sequence[Path]) -> None:
-    """OUT may neither lie inside an input (its results would become input) nor hold one."""
+def _check_outside_inputs(out_root: Path, folders: Sequence[Path], names: Sequence[str] | None = None) -> None:
+    """OUT may not lie inside an input (its results would become input), and no study's output folder may be
+    an input, lie inside one or hold one (results would land among the DICOM files)."""
     out_abs = Path(os.path.abspath(out_root))
-    for folder in folders:
-        given = Path(os.path.abspath(folder))
-        real = Path(os.path.realpath(folder))
-        for inp in {given, real}:
+    for i, folder in enumerate(folders):
+        for inp in {Path(os.path.abspath(folder)), Path(os.path.realpath(folder))}:
             if inp.is_dir() and (out_abs == inp or inp in out_abs.parents):
                 raise BatchError(f"{out_root}: the output folder lies inside the input {folder}; its results would "
                                  "be read as input on the next run. Write them elsewhere")  # fmt: skip
-            if out_abs in inp.parents:
-                raise BatchError(f"{out_root}: the output folder holds the input {folder}; results would land "
-                                 "beside the DICOM files. Write them elsewhere")  # fmt: skip
+            if names is None:
+                continue
+            study_out = out_abs / names[i]
+            if study_out == inp or inp in study_out.parents or study_out in inp.parents:
+                raise BatchError(f"{out_root}: the output folder {study_out} of {folder} holds the input or lies "
+                                 "inside it; results would land among the DICOM files. Write them elsewhere")  # fmt: skip
 
 
 def _check_database(database: Path) -> None:
@@ -400,6 +402,7 @@ def run_batch(
         raise BatchError(f"{out_root}: cannot write there ({exc.strerror or exc}); no study was started") from None
     names = output_names(folders)
     names = _resolve_conflicts(out_root, folders, names, rename_on_conflict)
+    _check_outside_inputs(out_root, folders, names)
     database = out_root / RESULTS_DB
     _check_database(database)
     from .cohort import cohort_outcomes, is_our_index, write_cohort_summary

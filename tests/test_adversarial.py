@@ -214,7 +214,7 @@ CASES = [
     # Output-side faults, before any study starts.
     Case("out-inside-the-input", lambda t: ["run", str(_series(t)), "--out", str(t / "series" / "results")], 1,
          "lies inside the input"),
-    Case("recursive-out-is-the-cohort", _cohort_inside_out, 1, "holds the input"),
+    Case("recursive-out-is-the-cohort", _cohort_inside_out, 1, "holds the input or lies inside it"),
     Case("out-is-a-file", lambda t: (t / "f").write_text("x") and ["run", str(_series(t)), "--out", str(t / "f")], 1,
          "cannot write there"),
     Case("results-db-not-sqlite", _not_sqlite, 1, "not a usable SQLite results database"),
