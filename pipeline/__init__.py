@@ -26,10 +26,11 @@ from .dicom_io import (
     write_dicom_series,
 )
 from .results_db import RESULTS_DB, connect_results, record_study
-from .run import OK, OK_WITH_WARNINGS, STAGES, StudyFailed, StudyResult, run_study
+from .run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, StudyFailed, StudyNotApplicable, StudyResult, run_study
 from .volume_io import VolumeFileError, load_volume, read_metaimage, read_nifti, read_nrrd
 
 __all__ = [
+    "NOT_CTC",
     "OK",
     "OK_WITH_WARNINGS",
     "PRESETS",
@@ -41,6 +42,7 @@ __all__ = [
     "ConfigError",
     "PipelineConfig",
     "StudyFailed",
+    "StudyNotApplicable",
     "StudyOutcome",
     "StudyResult",
     "config_from_dict",

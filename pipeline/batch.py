@@ -30,7 +30,7 @@ from latticecad.rendering import LatticeCADError
 
 from .config import PipelineConfig
 from .results_db import RESULTS_DB, record_study
-from .run import OK, OK_WITH_WARNINGS, STAGES, software_version
+from .run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
 
 __all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names",
            "run_batch"]
@@ -50,7 +50,8 @@ class StudyOutcome:
     """One study's result in a batch.
 
     ``status`` is ``"ok"``, ``"ok with warnings"`` (the CAD result stands; ``warnings`` names each export
-    that failed and why) or ``"failed"`` (with ``stage`` and ``reason``). ``input_dir`` is the path as given.
+    that failed and why), ``"not a CT colonography study"`` (with ``reason``; no candidates) or
+    ``"failed"`` (with ``stage`` and ``reason``). ``input_dir`` is the path as given.
     """
 
     study: str
@@ -76,11 +77,16 @@ class BatchSummary:
 
     @property
     def failed(self) -> tuple[StudyOutcome, ...]:
-        return tuple(o for o in self.outcomes if not o.succeeded)
+        return tuple(o for o in self.outcomes if not o.succeeded and o.status != NOT_CTC)
 
     @property
     def with_warnings(self) -> tuple[StudyOutcome, ...]:
         return tuple(o for o in self.outcomes if o.status == OK_WITH_WARNINGS)
+
+    @property
+    def not_applicable(self) -> tuple[StudyOutcome, ...]:
+        """Studies refused as not CT colonography (not failures: nothing went wrong)."""
+        return tuple(o for o in self.outcomes if o.status == NOT_CTC)
 
 
 def _safe_part(part: str) -> str:
@@ -312,7 +318,8 @@ def _stage_rows(out: Path, statuses: dict) -> dict:
                        "peak_rss_mb": info.get("peak_rss_mb")}  # fmt: skip
     err = manifest.get("error") or {}
     if err.get("stage") in STAGES:
-        rows[err["stage"]] = {"status": "failed", "seconds": None, "peak_rss_mb": None}
+        refused = manifest.get("status") == NOT_CTC
+        rows[err["stage"]] = {"status": "refused" if refused else "failed", "seconds": None, "peak_rss_mb": None}
     return rows
 
 
@@ -468,6 +475,8 @@ def run_batch(
                     n = len(outcomes)
                     if o.status == OK:
                         say(f"[{n}/{len(folders)}] {name}: ok, {o.candidates} candidate(s), {o.seconds:.1f} s")
+                    elif o.status == NOT_CTC:
+                        say(f"[{n}/{len(folders)}] {name}: {NOT_CTC}: {o.reason}")
                     elif o.status == OK_WITH_WARNINGS:
                         say(f"[{n}/{len(folders)}] {name}: ok with warnings, {o.candidates} candidate(s), "
                             f"{o.seconds:.1f} s; " + "; ".join(o.warnings))

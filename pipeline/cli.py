@@ -30,6 +30,7 @@ EXIT_OK = 0  # everything succeeded
 EXIT_STUDIES_FAILED = 1  # bad input, or (run) at least one study failed
 EXIT_USAGE = 2  # the command line itself is wrong (argparse)
 EXIT_WARNINGS = 3  # (run) every study has its CAD result, but some export failed: see the warnings
+EXIT_NOT_COLONOGRAPHY = 4  # (run) none failed, but some study is not a CT colonography study (no candidates)
 
 
 def _version() -> str:
@@ -298,16 +299,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
     summary = run_batch(inputs, args.out, config, workers=args.workers, scheduler=args.scheduler,
                         memory_limit=args.memory_limit, rename_on_conflict=args.rename_on_conflict,
                         progress=lambda line: print(printable(line)))  # fmt: skip
-    ok = len(summary.outcomes) - len(summary.failed)
+    refused = len(summary.not_applicable)
+    ok = len(summary.outcomes) - len(summary.failed) - refused
     warned = len(summary.with_warnings)
     print(f"{ok} of {len(summary.outcomes)} studies succeeded" + (f" ({warned} with warnings)" if warned else "")
+          + (f", {refused} not CT colonography" if refused else "")
           + f" in {summary.seconds:.1f} s; results: {summary.out_root}, database {summary.database}")  # fmt: skip
     for o in summary.with_warnings:
         for w in o.warnings:
             print(printable(f"  warning: {o.study}: {w}"), file=sys.stderr)
     for o in summary.failed:
         print(printable(f"  failed: {o.study} at {o.stage}: {o.reason}"), file=sys.stderr)
-    return EXIT_STUDIES_FAILED if summary.failed else EXIT_WARNINGS if warned else EXIT_OK
+    for o in summary.not_applicable:
+        print(printable(f"  not a CT colonography study: {o.study}: {o.reason}"), file=sys.stderr)
+    if summary.failed:
+        return EXIT_STUDIES_FAILED
+    return EXIT_NOT_COLONOGRAPHY if refused else EXIT_WARNINGS if warned else EXIT_OK
 
 
 def _render_candidate(args: argparse.Namespace) -> int:
@@ -441,7 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run the CAD pipeline over DICOM folders or volume files (one output folder per "
                                    "study)", description="Exit status: 0 all studies ok; 3 all have their CAD "
-                                   "result but some export failed (warnings); 1 some study failed or the run "
+                                   "result but some export failed (warnings); 4 none failed but some study is "
+                                   "not a CT colonography study (no candidates); 1 some study failed or the run "
                                    "could not start; 2 usage.")  # fmt: skip
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="study folders of DICOM files, or NIfTI (.nii, .nii.gz) / NRRD (.nrrd, .nhdr) / MetaImage "

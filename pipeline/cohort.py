@@ -103,6 +103,9 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
                 found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"],
                                    tuple(c.get("biopsy_bbox", (-1, -1, -1, -1))), {}) for c in cands]  # fmt: skip
                 evaluated.append((o.study, found, polyps))
+        elif o.status == "not a CT colonography study":
+            rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>not a CT colonography study</td>'
+                        f"<td>0</td><td></td><td>{o.seconds:.1f}</td><td>{html.escape(str(o.reason))}</td></tr>")  # fmt: skip
         else:
             rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>failed</td><td></td><td></td>'
                         f"<td>{o.seconds:.1f}</td><td>{html.escape(str(o.stage))}: {html.escape(str(o.reason))}</td></tr>")  # fmt: skip
@@ -117,11 +120,12 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
                    f'<script id="evaluation-json" type="application/json">{json.dumps(ev.to_dict())}</script>')  # fmt: skip
     ok = sum(o.status in ("ok", "ok with warnings") for o in outcomes)
     warned = sum(o.status == "ok with warnings" for o in outcomes)
+    refused = sum(o.status == "not a CT colonography study" for o in outcomes)
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="generator" content="{GENERATOR}"><title>latticecad cohort</title>
 <style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} td, th {{ border: 1px solid #ccc;
 padding: 3px 8px; }} table {{ border-collapse: collapse; }}</style></head><body>
-<h1>Cohort: {ok} of {len(outcomes)} studies succeeded</h1>{f"<p>{warned} with warnings (an export failed; the CAD result stands).</p>" if warned else ""}
+<h1>Cohort: {ok} of {len(outcomes)} studies succeeded</h1>{f"<p>{warned} with warnings (an export failed; the CAD result stands).</p>" if warned else ""}{f"<p>{refused} not CT colonography studies (no candidates; the reason is given).</p>" if refused else ""}
 <table id="studies"><tr><th>study</th><th>input</th><th>status</th><th>candidates</th><th>best score</th><th>seconds</th>
 <th>failure or warnings</th></tr>{"".join(rows)}</table>{figures}
 <p>Results database: results.sqlite (tables studies, stages, candidates).</p></body></html>

@@ -50,6 +50,7 @@ import numpy as np
 from latticecad.detection import BiopsyImage, Candidate
 from latticecad.flattening import FlattenedColon, cut_flat_mesh
 from latticecad.rendering import LatticeCADError, save_png
+from latticecad.segmentation import NoColonFoundError
 
 from . import stages
 from .artefacts import (
@@ -61,13 +62,21 @@ from .artefacts import (
     write_ply,
     write_text_atomically,
 )
+from .applicability import (
+    NOT_CTC,
+    NotColonographyError,
+    body_volume_ml,
+    check_colon_length,
+    check_distension,
+    check_volume,
+)
 from .config import PipelineConfig
 from .dicom_io import scan_dicom_folder
 from .uids import StudyUIDs
 from .volume_io import is_volume_file, volume_files
 
-__all__ = ["OK", "OK_WITH_WARNINGS", "STAGES", "StudyConflict", "StudyFailed", "StudyResult", "run_study",
-           "software_version"]
+__all__ = ["NOT_CTC", "OK", "OK_WITH_WARNINGS", "STAGES", "StudyConflict", "StudyFailed", "StudyNotApplicable",
+           "StudyResult", "run_study", "software_version"]
 
 log = logging.getLogger("latticecad.pipeline")
 
@@ -134,6 +143,10 @@ def _remove_file(path: Path) -> None:
         pass
 
 
+class StudyNotApplicable(StudyFailed):
+    """Not a CT colonography study (see :mod:`~.applicability`): a status with its reason, not a failure."""
+
+
 class StudyConflict(StudyFailed):
     """The output folder belongs to another study, or another run is writing it: nothing was touched."""
 
@@ -196,9 +209,12 @@ class StudyResult:
     seconds : float
         Wall time of this run.
     status : str
-        ``"ok"``, or ``"ok with warnings"`` when an export failed (see ``warnings``).
+        ``"ok"``; ``"ok with warnings"`` when an export failed (see ``warnings``); ``"not a CT colonography
+        study"`` when the applicability check refused it (see ``reason``; no candidates).
     warnings : tuple of str
         One per failed export: ``"<stage>: <export>: <why>"``.
+    reason : str or None
+        Why the study is not a CT colonography study.
     """
 
     study: str
@@ -209,6 +225,7 @@ class StudyResult:
     seconds: float
     status: str = OK
     warnings: tuple[str, ...] = ()
+    reason: str | None = None
 
 
 def software_version() -> str:
@@ -419,6 +436,8 @@ class _StudyRun:
         self.warnings.pop(stage, None)
         try:
             value, artefacts, extra = _RUN[stage](self, *inputs)
+        except (NotColonographyError, NoColonFoundError) as exc:
+            raise StudyNotApplicable(self.out.name, stage, str(exc)) from exc
         except LatticeCADError as exc:
             raise StudyFailed(self.out.name, stage, str(exc)) from exc
         except MemoryError as exc:
@@ -473,7 +492,10 @@ def _run_ingest(run: _StudyRun):
 
 
 def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
+    check_volume(ingested.volume)  # HU and coverage: a head CT or an 8-bit volume stops here
     seg = stages.segment(ingested, run.config)
+    body_ml = body_volume_ml(ingested.volume)
+    check_distension(seg.lumen_ml, body_ml)  # the gas of a bowel that was not insufflated stops here
     artefacts: list[str] = []
     run.export("segmentation", "lumen_mask.nii.gz", lambda: write_nifti(seg.cleansed, run.out / "lumen_mask.nii.gz",
                                                                         seg.lumen), artefacts)  # fmt: skip
@@ -481,7 +503,8 @@ def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
                artefacts)  # fmt: skip
     run.export("segmentation", "surface.ply", lambda: write_ply(run.out / "surface.ply", seg.surface.vertices_lps_mm,
                                                                 seg.surface.faces), artefacts)  # fmt: skip
-    return seg, artefacts, {"segments": seg.segments, "tagged_removed_ml": round(seg.tagged_removed_ml, 2)}
+    return seg, artefacts, {"segments": seg.segments, "tagged_removed_ml": round(seg.tagged_removed_ml, 2),
+                            "lumen_ml": round(seg.lumen_ml, 1), "body_ml": round(body_ml, 1)}  # fmt: skip
 
 
 def _run_flattening(run: _StudyRun, seg: stages.Segmented):
@@ -509,6 +532,8 @@ def _run_biopsy(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon):
 
 
 def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, image: BiopsyImage):
+    # No candidate is reported for a study the CAD was not made for (the other segments count too).
+    check_colon_length([flat.height_mm, *seg.other_segment_lengths_mm])
     found = stages.detect(image, seg, flat, run.config)
     uids = run.uids()
     doc = {
@@ -721,6 +746,16 @@ class _StudyLock:
 def _finish(run: "_StudyRun", dicom_dir: Path, out_dir: Path, start: float) -> StudyResult:
     try:
         run.finish()
+    except StudyNotApplicable as exc:  # a status, not a failure: no candidates, and why
+        run.discard_from(exc.stage)
+        doc = {"study": out_dir.name, "input": str(dicom_dir), "status": NOT_CTC, "reason": exc.reason,
+               "study_instance_uid": run.uids().real("StudyInstanceUID") if run.ingest_record() else None,
+               "software": {"latticecad": run.version}, "candidates": []}  # fmt: skip
+        write_text_atomically(out_dir / "candidates.json", json.dumps(doc, indent=1))
+        run.write_manifest(NOT_CTC, {"stage": exc.stage, "reason": exc.reason})
+        log.info("%s: %s: %s", out_dir.name, NOT_CTC, exc.reason)
+        return StudyResult(out_dir.name, out_dir, doc["study_instance_uid"], [], dict(run.status),
+                           time.perf_counter() - start, NOT_CTC, (), exc.reason)  # fmt: skip
     except StudyFailed as exc:
         run.discard_from(exc.stage)  # nothing from an earlier run is left beside a failure
         run.write_manifest("failed", {"stage": exc.stage, "reason": exc.reason,

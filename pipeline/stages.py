@@ -64,6 +64,11 @@ class Segmented:
     segments : int
         How many lumen segments were found (the largest wall is used).
     tagged_removed_ml : float
+    other_segment_lengths_mm : tuple of float
+        The segments not analysed, each's length estimated from its volume and elongation (a tube
+        of length L and elongation e holds pi L^3 / (4 e^2)); for the applicability check.
+    lumen_ml : float
+        The lumen of every segment (gas and tagged fluid).
     """
 
     cleansed: Volume
@@ -72,6 +77,8 @@ class Segmented:
     surface: ColonSurface
     segments: int
     tagged_removed_ml: float
+    other_segment_lengths_mm: tuple = ()
+    lumen_ml: float = 0.0
 
 
 def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None, *,
@@ -104,6 +111,8 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
                         for label, message in seg.surface_errors) or "no segment"  # fmt: skip
         raise NoColonFoundError(f"no colon wall surface could be built ({why})")
     surface = max(seg.surfaces, key=lambda s: len(s.faces))
+    others = tuple(round(float((4.0 * g.elongation**2 * g.volume_ml * 1000.0 / np.pi) ** (1.0 / 3.0)), 1)
+                   for g in seg.lumen.segments if g.label != surface.label)  # fmt: skip
     return Segmented(
         seg.cleansing.volume,
         seg.labels == surface.label,
@@ -111,6 +120,8 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
         surface,
         len(seg.surfaces) + len(seg.surface_errors),
         float(seg.cleansing.tagged_removed_ml),
+        others,
+        float(sum(g.volume_ml for g in seg.lumen.segments)),
     )
 
 

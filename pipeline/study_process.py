@@ -32,7 +32,8 @@ def main(argv: list[str]) -> int:
     try:
         result = run_study(dicom_dir, out, config)
         doc = {"status": result.status, "study_instance_uid": result.study_instance_uid,
-               "candidates": result.candidates, "stages": result.stages, "warnings": list(result.warnings)}  # fmt: skip
+               "candidates": result.candidates, "stages": result.stages, "warnings": list(result.warnings),
+               "reason": result.reason}  # fmt: skip
         for warning in result.warnings:
             root.warning("%s", warning)
     except StudyFailed as exc:

@@ -335,7 +335,7 @@ def test_another_study_in_a_used_folder_is_refused_or_renamed(tiny_study, tmp_pa
         run_study(tmp_path / "B" / "p1", out / "p1")
     assert (out / "p1" / "candidates.json").read_bytes() == before
     status = main(["run", str(b), "--out", str(out), "--workers", "1", "--rename-on-conflict"])
-    assert status == 1  # B is not a colonography study: it fails, but in its own folder
+    assert status == 4  # B is not a colonography study: refused, in its own folder
     with sqlite3.connect(out / "results.sqlite") as conn:
         rows = dict(conn.execute("SELECT study, input_dir FROM studies").fetchall())
     assert rows == {"p1": str(a), "p1-2": str(b)}

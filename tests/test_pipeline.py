@@ -385,11 +385,15 @@ def test_failures_name_the_stage_and_the_reason(tiny_studies, tmp_path):
     assert manifest["status"] == "failed" and manifest["error"]["stage"] == "ingest"
     with pytest.raises(StudyFailed, match="ingest failed: .*missing slices"):
         run_study(tiny_studies["gapped"], tmp_path / "gapped")
-    # A body with no gas-filled colon in it.
-    solid = Volume(np.full((40, 48, 48), 40, dtype=np.int16), (1.5, 1.0, 1.0))
-    write_dicom_series(solid, tmp_path / "solid_dicom")
-    with pytest.raises(StudyFailed, match="solid: segmentation failed"):
-        run_study(tmp_path / "solid_dicom", tmp_path / "solid")
+    # A body with no gas-filled colon in it: not a failure, a study the CAD was not made for.
+    solid = np.full((120, 48, 48), -1000, dtype=np.int16)
+    solid[:, 4:44, 4:44] = 40
+    write_dicom_series(Volume(solid, (1.5, 1.0, 1.0)), tmp_path / "solid_dicom")
+    result = run_study(tmp_path / "solid_dicom", tmp_path / "solid")
+    assert result.status == "not a CT colonography study" and result.candidates == []
+    assert "no distended colon" in result.reason
+    manifest = json.loads((tmp_path / "solid" / "manifest.json").read_text())
+    assert manifest["status"] == "not a CT colonography study" and manifest["error"]["stage"] == "segmentation"
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(StudyFailed, match="ingest failed: .*empty"):

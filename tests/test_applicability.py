@@ -1,0 +1,91 @@
+"""The applicability check: studies that are not CT colonography end with that status and no candidates."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from latticecad.pipeline import NOT_CTC, run_study
+from latticecad.pipeline.applicability import (
+    MIN_COLON_LENGTH_MM,
+    NotColonographyError,
+    check_colon_length,
+    check_distension,
+    check_volume,
+)
+from latticecad.rendering import Volume
+
+
+@pytest.mark.parametrize(
+    "relative, reason",
+    [
+        ("totalsegmentator_example/example_ct.nii.gz", "% of the body in the scan"),  # gas loops, not insufflated
+        ("totalsegmentator_example/example_ct_dicom", "the scan covers 38 mm"),  # a 20-slice abdominal slab
+        ("headsq/headsq.mhd", "no values near -1000 HU"),  # a head CT stored without its rescale
+        ("engine.nii.gz", "the data are unsigned (uint8)"),  # industrial CT
+    ],
+)
+def test_real_scans_that_are_not_colonography_are_refused_with_no_candidates(relative, reason, tmp_path):
+    result = run_study(shared_data(relative), tmp_path / "out")
+    assert result.status == NOT_CTC and result.candidates == [] and reason in result.reason
+    doc = json.loads((tmp_path / "out" / "candidates.json").read_text())
+    assert doc["status"] == NOT_CTC and doc["candidates"] == [] and doc["reason"] == result.reason
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["status"] == NOT_CTC
+    assert not (tmp_path / "out" / "report.html").exists() and not (tmp_path / "out" / "candidates_sr.dcm").exists()
+
+
+def test_the_real_head_ct_is_refused_too(tmp_path):
+    ge = shared_data("dcm_qa_ct_GE")
+    folder = tmp_path / "head"
+    folder.mkdir()
+    for i in range(1, 15):  # the range the reader can read (4 mm slices, tilt corrected)
+        shutil.copy(ge / f"{i:02d}.dcm", folder)
+    result = run_study(folder, tmp_path / "out")
+    assert result.status == NOT_CTC and result.candidates == []
+
+
+def test_a_collapsed_colon_counts_all_its_segments_and_passes(tmp_path):
+    from latticecad.pipeline import write_dicom_series
+    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
+
+    phantom = make_phantom(seed=3, preset="tiny", collapsed=True)
+    study = write_phantom_study(phantom, tmp_path / "collapsed", write_dicom_series)
+    result = run_study(study / "dicom", tmp_path / "out")
+    assert result.status == "ok" and result.candidates
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["stages"]["segmentation"]["segments"] == 2
+
+
+def test_the_checks_at_their_edges():
+    hu = np.full((121, 8, 8), -1000, dtype=np.int16)
+    hu[:, 2:6, 2:6] = 40
+    check_volume(Volume(hu, (1.25, 1.0, 1.0)))  # 150 mm: just enough
+    with pytest.raises(NotColonographyError, match="covers 149 mm"):
+        check_volume(Volume(hu[:120], (1.25, 1.0, 1.0)))
+    # The coverage is the box's extent along the patient's axis, whatever the slice direction.
+    sagittal = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # index x runs along z
+    check_volume(Volume(np.ascontiguousarray(hu.transpose(2, 1, 0)), (1.0, 1.0, 1.25), direction=sagittal))
+    with pytest.raises(NotColonographyError, match="no values near -1000 HU"):
+        check_volume(Volume((hu + 1024).astype(np.uint16), (1.25, 1.0, 1.0)))
+    check_colon_length([MIN_COLON_LENGTH_MM])
+    for lengths in ([MIN_COLON_LENGTH_MM - 1], [], [100.0, 100.0]):
+        with pytest.raises(NotColonographyError, match="distended colon found is"):
+            check_colon_length(lengths)
+    check_colon_length([150.0, 110.0])  # segments add up
+    check_distension(15.0, 1000.0)
+    with pytest.raises(NotColonographyError, match="fills 1.49 % of the body"):
+        check_distension(14.9, 1000.0)
+
+
+def test_the_body_volume_counts_the_gas_inside_it():
+    from latticecad.pipeline.applicability import body_volume_ml
+
+    data = np.full((20, 60, 60), -1000, dtype=np.int16)
+    data[:, 10:50, 10:50] = 40  # a 40 x 40 mm body, 20 mm tall: 32 ml
+    data[:, 20:30, 20:30] = -1000  # with 2 ml of gas inside
+    assert body_volume_ml(Volume(data, (1.0, 1.0, 1.0))) == pytest.approx(32.0, rel=0.02)
