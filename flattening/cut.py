@@ -85,9 +85,15 @@ def cut_flat_mesh(flat) -> CutMesh:
             out_src.append(-1)
         return new_vertex[key]
 
+    # Faces inside the strip, all at once: each corner is (vertex, copy); copy 1 is a t = 0 vertex seen at t = W.
+    inside = ~crossing
+    copy = (corner_t[inside] > 0.5 * width) & (uv[faces[inside], 1] < 0.5 * width)
+    keys = faces[inside] * 2 + copy
+    unique, inverse = np.unique(keys.ravel(), return_inverse=True)
+    for key in unique.tolist():
+        corner(key // 2, width if key % 2 else uv[key // 2, 1])
     out_faces: list[tuple[int, int, int]] = []
-    for f in np.flatnonzero(~crossing):
-        out_faces.append(tuple(corner(int(faces[f, k]), corner_t[f, k]) for k in range(3)))  # type: ignore[arg-type]
+    inside_faces = inverse.reshape(-1, 3)  # corner() numbered the unique keys 0, 1, ... in order
     for f in np.flatnonzero(crossing):
         below: list[int] = []  # the polygon on t <= W, and (shifted by -W) the one on t >= W
         above: list[int] = []
@@ -104,13 +110,14 @@ def cut_flat_mesh(flat) -> CutMesh:
         for polygon in (below, above):
             for k in range(1, len(polygon) - 1):  # convex: a fan keeps the orientation
                 out_faces.append((polygon[0], polygon[k], polygon[k + 1]))
+    all_faces = np.vstack([inside_faces, np.array(out_faces, dtype=np.int64).reshape(-1, 3)])
     uv_out = np.array(out_uv, dtype=np.float64).reshape(-1, 2)
     # Rims are straight to rounding (flat.checks.boundary_straightness); the cut is exact.
     uv_out[:, 0] = np.clip(uv_out[:, 0], 0.0, height)
     uv_out[:, 1] = np.clip(uv_out[:, 1], 0.0, width)
     return CutMesh(
         np.array(out_xyz, dtype=np.float64).reshape(-1, 3),
-        np.array(out_faces, dtype=np.int64).reshape(-1, 3),
+        all_faces,
         uv_out,
         np.array(out_src, dtype=np.int64),
     )

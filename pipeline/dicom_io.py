@@ -158,7 +158,6 @@ class _Header:
     transfer_syntax_uid: str
     # (slope, intercept), or the reason they cannot be used (named before any pixel is decoded).
     rescale: tuple[float, float] | str = (1.0, 0.0)
-    bits_allocated: int = 16
 
 
 @dataclass(frozen=True)
@@ -414,7 +413,6 @@ def _read_header(path: Path) -> _Header:
             spacing_between_slices_mm=_float_or_none(ds.get("SpacingBetweenSlices")),
             transfer_syntax_uid=ts,
             rescale=_rescale(ds),
-            bits_allocated=int(ds.get("BitsAllocated") or 16),
         )
 
 

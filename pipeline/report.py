@@ -214,7 +214,8 @@ def ct_crops(volume: Volume, position_lps_mm, field_mm: float = 50.0, size: int 
     for name, (down, across) in planes.items():
         pts = p + a[..., None] * down + b[..., None] * across
         zyx = volume.lps_to_index(pts.reshape(-1, 3)).T
-        hu = map_coordinates(np.asarray(volume.data, dtype=np.float32), zyx, order=1, mode="constant",
+        # Sampled from the volume as stored (no float copy of the whole CT for each plane).
+        hu = map_coordinates(volume.data, zyx, output=np.float32, order=1, mode="constant",
                              cval=-1024.0).reshape(size, size)  # fmt: skip
         grey = np.clip((hu - (WINDOW_LEVEL_HU - WINDOW_WIDTH_HU / 2)) / WINDOW_WIDTH_HU, 0.0, 1.0)
         rgba = np.stack([grey, grey, grey, np.ones_like(grey)], axis=-1)
