@@ -338,7 +338,12 @@ def test_another_study_in_a_used_folder_is_refused_or_renamed(tiny_study, tmp_pa
     assert status == 4  # B is not a colonography study: refused, in its own folder
     with sqlite3.connect(out / "results.sqlite") as conn:
         rows = dict(conn.execute("SELECT study, input_dir FROM studies").fetchall())
+        status = dict(conn.execute("SELECT study, status FROM studies").fetchall())
     assert rows == {"p1": str(a), "p1-2": str(b)}
+    assert status == {"p1": "ok", "p1-2": "not a CT colonography study"}
+    index = (out / "index.html").read_text()  # the page sums up both runs, from the database
+    assert "1 of 2 studies succeeded" in index and "1 not CT colonography studies" in index
+    assert "the scan covers 14 mm" in index
     assert (out / "p1" / "candidates.json").read_bytes() == before
 
 
