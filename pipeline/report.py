@@ -253,7 +253,7 @@ drag to pan, wheel to zoom, double-click to reset. Solid boxes: candidates found
 the wall point nearest to a candidate found in 3D.</p>
 <div id="viewport"><div id="layer"><img id="biopsy" alt="biopsy image" width="{w}" height="{h}"
  src="data:image/png;base64,{biopsy}">{markers}</div></div>
-<table id="candidates"><tr><th>id</th><th>x</th><th>y</th><th>z</th><th>diameter mm</th><th>size</th>
+{skipped}<table id="candidates"><tr><th>id</th><th>x</th><th>y</th><th>z</th><th>diameter mm</th><th>size</th>
 <th>score</th><th>segment</th><th>region (estimated)</th><th>from rectal end mm</th><th>found by</th></tr>{rows}</table>
 <div class="views">{views}</div>
 <script id="candidates-json" type="application/json">{candidates_json}</script>
@@ -389,6 +389,10 @@ def write_study_report(
     if without_view:  # one warning for all of them
         shown = ", ".join(without_view[:5]) + (f" and {len(without_view) - 5} more" if len(without_view) > 5 else "")
         warn(f"no endoscopic view of {len(without_view)} candidate(s) ({shown}): no lumen around them to look from")
+    skipped_rows = [f"<li>segment {int(g['label'])} ({float(g['volume_ml']):.0f} ml): {html.escape(str(g['reason']))}</li>"
+                    for g in (candidates_doc.get("segments") or {}).get("skipped", [])]  # fmt: skip
+    skipped = (f'<div id="skipped-segments" class="warning"><p>Not searched (no candidates can come from '
+               f"these lumen segments):</p><ul>{''.join(skipped_rows)}</ul></div>" if skipped_rows else "")  # fmt: skip
     title, subtitle = _title(study_title or {}, str(candidates_doc.get("study", "")))
     uid = candidates_doc.get("study_instance_uid")
     subtitle += f"Study Instance UID {html.escape(str(uid))}; " if uid else "No Study Instance UID in the series; "
@@ -404,6 +408,7 @@ def write_study_report(
         markers="".join(markers),
         rows="".join(rows),
         views="".join(sections),
+        skipped=skipped,
         candidates_json=json.dumps(candidates).replace("</", "<\\/"),
     )
     return write_text_atomically(path, page)

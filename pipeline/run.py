@@ -503,7 +503,11 @@ def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
                artefacts)  # fmt: skip
     run.export("segmentation", "surface.ply", lambda: write_ply(run.out / "surface.ply", seg.surface.vertices_lps_mm,
                                                                 seg.surface.faces), artefacts)  # fmt: skip
-    return seg, artefacts, {"segments": seg.segments, "tagged_removed_ml": round(seg.tagged_removed_ml, 2),
+    for skipped in seg.skipped_segments:
+        log.warning("%s: segment %d (%.0f ml) skipped: %s", run.out.name, skipped["label"], skipped["volume_ml"],
+                    skipped["reason"])  # fmt: skip
+    return seg, artefacts, {"segments": seg.segments, "skipped_segments": list(seg.skipped_segments),
+                            "tagged_removed_ml": round(seg.tagged_removed_ml, 2),
                             "lumen_ml": round(seg.lumen_ml, 1), "body_ml": round(body_ml, 1)}  # fmt: skip
 
 
@@ -546,6 +550,8 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
         "software": {"latticecad": run.version},
         "preset": run.config.preset,
         "coordinates": "DICOM patient (LPS), mm",
+        # Which lumen segment was searched, and which were not (with why): a reader must know what was not seen.
+        "segments": {"analysed": int(seg.surface.label), "skipped": list(seg.skipped_segments)},
         "candidates": [_candidate_doc(c) for c in found],
     }
     write_text_atomically(run.out / "candidates.json", json.dumps(doc, indent=1, allow_nan=False))

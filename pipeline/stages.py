@@ -69,6 +69,9 @@ class Segmented:
         of length L and elongation e holds pi L^3 / (4 e^2)); for the applicability check.
     lumen_ml : float
         The lumen of every segment (gas and tagged fluid).
+    skipped_segments : tuple of dict
+        The segments not analysed: ``label``, ``volume_ml`` and ``reason`` (no wall surface, or not the
+        largest wall: only one segment is flattened and searched today).
     """
 
     cleansed: Volume
@@ -79,6 +82,7 @@ class Segmented:
     tagged_removed_ml: float
     other_segment_lengths_mm: tuple = ()
     lumen_ml: float = 0.0
+    skipped_segments: tuple = ()
 
 
 def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None, *,
@@ -113,6 +117,13 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
     surface = max(seg.surfaces, key=lambda s: len(s.faces))
     others = tuple(round(float((4.0 * g.elongation**2 * g.volume_ml * 1000.0 / np.pi) ** (1.0 / 3.0)), 1)
                    for g in seg.lumen.segments if g.label != surface.label)  # fmt: skip
+    errors = dict(seg.surface_errors)
+    skipped = tuple(
+        {"label": int(g.label), "volume_ml": round(float(g.volume_ml), 1),
+         "reason": errors.get(g.label, f"not analysed: only the largest wall (segment {surface.label}) is "
+                                       "flattened and searched")}  # fmt: skip
+        for g in seg.lumen.segments if g.label != surface.label
+    )
     return Segmented(
         seg.cleansing.volume,
         seg.labels == surface.label,
@@ -122,6 +133,7 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
         float(seg.cleansing.tagged_removed_ml),
         others,
         float(sum(g.volume_ml for g in seg.lumen.segments)),
+        skipped,
     )
 
 

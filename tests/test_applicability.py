@@ -59,6 +59,12 @@ def test_a_collapsed_colon_counts_all_its_segments_and_passes(tmp_path):
     assert result.status == "ok" and result.candidates
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert manifest["stages"]["segmentation"]["segments"] == 2
+    # The segment that was not searched is named, with why, in candidates.json and the report.
+    doc = json.loads((tmp_path / "out" / "candidates.json").read_text())
+    (skipped,) = doc["segments"]["skipped"]
+    assert skipped["label"] != doc["segments"]["analysed"] and "not analysed" in skipped["reason"]
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert 'id="skipped-segments"' in page and f"segment {skipped['label']} (" in page
 
 
 def test_the_checks_at_their_edges():
