@@ -29,6 +29,7 @@ from typing import Callable, Sequence
 from latticecad.rendering import LatticeCADError
 
 from .config import PipelineConfig
+from .logs import one_line
 from .results_db import RESULTS_DB, record_study
 from .run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
 
@@ -202,7 +203,7 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
             if memory_bytes:  # a native library that cannot allocate may crash instead of raising
                 why += f" (its memory limit was {memory_bytes / 2**20:.0f} MiB)"
         else:
-            why = f"the study's process ended with status {proc.returncode}" + (f": {last[0][:300]}" if last else "")
+            why = f"the study's process ended with status {proc.returncode}" + (f": {one_line(last[0])}" if last else "")
             if memory_bytes and "MemoryError" in (proc.stderr or ""):
                 why += f" (its memory limit: {memory_bytes / 2**20:.0f} MiB)"
         doc = {"status": "failed", "stage": stage, "reason": why, "candidates": [], "study_instance_uid": None}
@@ -420,7 +421,7 @@ def run_batch(
         try:
             load_detector(config.detector)
         except (LatticeCADError, OSError, ValueError) as exc:
-            raise BatchError(f"detector {config.detector}: {' '.join(str(exc).split())[:300]}") from None
+            raise BatchError(f"detector {config.detector}: {one_line(exc)}") from None
 
     if not is_our_index(out_root / "index.html"):
         raise BatchError(f"{out_root / 'index.html'} exists and was not written by latticecad; it would be "
@@ -442,7 +443,7 @@ def run_batch(
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError, ValueError) as exc:
                 raise BatchError(f"scheduler {scheduler}: cannot connect ({type(exc).__name__}: "
-                                 f"{' '.join(str(exc).split())[:200]}); no study was started") from None  # fmt: skip
+                                 f"{one_line(exc, 200)}); no study was started") from None  # fmt: skip
             cluster = None
         else:
             # No dashboard; the scheduler's own HTTP endpoint (health, metrics) on a free port, so that
@@ -467,7 +468,7 @@ def run_batch(
                     try:
                         o = StudyOutcome(**fut.result())
                     except (FutureCancelledError, Exception) as exc:  # the task itself died (KilledWorker, ...)
-                        why = f"its worker died ({type(exc).__name__}: {exc})"[:400]
+                        why = one_line(f"its worker died ({type(exc).__name__}: {exc})", 400)
                         o = StudyOutcome(name, str(folder), "failed", _stage_reached(out_root / name), why)
                         record_study(database, name, str(folder), "failed", failed_stage=o.stage, reason=o.reason,
                                      software_version=software_version(), preset=config.preset)  # fmt: skip

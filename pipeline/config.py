@@ -28,6 +28,8 @@ from pathlib import Path
 
 from latticecad.rendering import LatticeCADError
 
+from .logs import one_line
+
 __all__ = ["PRESETS", "ConfigError", "PipelineConfig", "config_from_dict", "load_config", "preset_config"]
 
 
@@ -112,8 +114,7 @@ def _short(value, limit: int = 60) -> str:
     """A value as a message quotes it: its repr, cut short (a config value can be huge)."""
     if isinstance(value, (dict, list, tuple)):
         return f"<a {type(value).__name__} of {len(value)} items>"
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    return one_line(repr(value), limit)
 
 
 _MAX_CONFIG_BYTES = 1 << 20  # a configuration is a few lines; anything larger is not one
@@ -225,7 +226,7 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, pre
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML ({' '.join(str(exc).split())[:300]})") from None
+            raise ConfigError(f"{path}: not valid TOML ({one_line(exc)})") from None
     elif suffix in (".yaml", ".yml"):
         try:
             import yaml
@@ -234,7 +235,7 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, pre
         try:
             doc = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a safe loader, minus aliases
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())[:300]})") from None
+            raise ConfigError(f"{path}: not valid YAML ({one_line(exc)})") from None
         doc = {} if doc is None else doc
     else:
         raise ConfigError(f"{path}: unknown configuration format {suffix!r}; expected .toml, .yaml or .yml")

@@ -25,6 +25,8 @@ import numpy as np
 
 from latticecad.rendering import LatticeCADError, Volume
 
+from .logs import one_line
+
 __all__ = [
     "AmbiguousSeriesError",
     "DicomError",
@@ -792,7 +794,7 @@ def _read_slice(path: Path) -> np.ndarray:
         try:
             ds = pydicom.dcmread(path)
         except Exception as exc:
-            raise DicomFileError(f"{path}: cannot be read ({type(exc).__name__}: {_short(exc)})", path) from exc
+            raise DicomFileError(f"{path}: cannot be read ({type(exc).__name__}: {one_line(exc, 200)})", path) from exc
         if "PixelData" not in ds:
             raise DicomFileError(f"{path}: has no PixelData", path)
         ts = str(ds.file_meta.TransferSyntaxUID)
@@ -804,7 +806,7 @@ def _read_slice(path: Path) -> np.ndarray:
         except BaseException as exc:  # decoders written in Rust or C++ may panic (a BaseException)
             raise DicomFileError(
                 f"{path}: pixel data cannot be decoded, the file may be truncated or corrupt "
-                f"({type(exc).__name__}: {_short(exc)})",
+                f"({type(exc).__name__}: {one_line(exc, 200)})",
                 path,
             ) from None
         if int(ds.get("SamplesPerPixel", 1)) != 1 or pixels.ndim != 2:
@@ -812,11 +814,6 @@ def _read_slice(path: Path) -> np.ndarray:
                 f"{path}: expected one grey-scale frame, got pixel array shape {pixels.shape}", path
             )
     return pixels
-
-
-def _short(exc: BaseException, limit: int = 200) -> str:
-    text = " ".join(str(exc).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # No CT stores values outside this range (int16 storage with any intercept, or the 16-bit extended scale).

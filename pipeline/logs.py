@@ -6,10 +6,19 @@ from __future__ import annotations
 import logging
 import re
 
-__all__ = ["SafeFormatter", "printable"]
+__all__ = ["SafeFormatter", "one_line", "printable"]
 
 # C0 controls but tab, DEL, and the C1 controls (CSI and friends); newlines inside one record included.
 _CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f-\x9f]")
+
+
+def one_line(text, limit: int = 300) -> str:
+    """``text`` on one line (runs of whitespace as one space), at most ``limit`` characters ("..." where cut).
+
+    For exception messages quoted in errors: a library's message can span lines or quote a huge value.
+    """
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def printable(text: str) -> str:

@@ -72,6 +72,7 @@ from .applicability import (
 )
 from .config import PipelineConfig
 from .dicom_io import scan_dicom_folder
+from .logs import one_line
 from .uids import StudyUIDs
 from .volume_io import is_volume_file, volume_files
 
@@ -185,10 +186,9 @@ def _same_study(old: dict, new: dict) -> bool:
     return old.get("input_path") == new.get("input_path")
 
 
-def _short_reason(exc: BaseException, limit: int = 300) -> str:
-    """``Type: message`` on one line, at most ``limit`` characters (messages can quote huge values)."""
-    text = " ".join(f"{type(exc).__name__}: {exc}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+def _short_reason(exc: BaseException) -> str:
+    """``Type: message`` on one line, cut short (messages can quote huge values)."""
+    return one_line(f"{type(exc).__name__}: {exc}")
 
 
 @dataclass(frozen=True)
@@ -609,7 +609,7 @@ def _study_title(run: _StudyRun) -> dict:
             for keyword in ("StudyDescription", "SeriesDescription", "StudyDate", "AccessionNumber", "PatientID"):
                 value = ds.get(keyword)
                 if value not in (None, ""):
-                    out[keyword] = " ".join(str(value).split())[:64]
+                    out[keyword] = one_line(value, 64)
         except Exception:  # noqa: BLE001 - the title is a courtesy; the folder name stands in
             return out
     return out

@@ -15,6 +15,8 @@ import numpy as np
 
 from latticecad.rendering import LatticeCADError, Volume
 
+from .logs import one_line
+
 __all__ = ["VOLUME_SUFFIXES", "VolumeFileError", "hounsfield_warning", "is_volume_file", "load_volume",
            "read_metaimage", "read_nifti", "read_nrrd", "volume_files"]
 
@@ -72,7 +74,7 @@ def read_nifti(path: str | Path) -> Volume:
             data = np.asarray(img.dataobj).reshape(shape)
     except Exception as exc:  # truncated or corrupt data: nibabel, gzip and numpy raise many types
         raise VolumeFileError(f"{path}: the image data cannot be read, the file may be truncated "
-                              f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None  # fmt: skip
+                              f"({type(exc).__name__}: {one_line(exc, 200)})") from None  # fmt: skip
     if data.dtype.kind == "f":
         # The renderers and stages compute in float32: a value beyond it is as unusable as NaN.
         bad = ~np.isfinite(data) | (np.abs(data) > np.finfo(np.float32).max)
