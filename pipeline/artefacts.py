@@ -27,6 +27,7 @@ from latticecad.rendering.files import write_atomically as _write_atomically
 
 __all__ = [
     "ArtefactError",
+    "candidate_position",
     "file_sha256",
     "load_dataclass",
     "save_dataclass",
@@ -196,3 +197,14 @@ def write_ply(
             out.write(face.tobytes())
 
     return write_atomically(path, write)
+
+
+def candidate_position(candidate) -> np.ndarray | None:
+    """A ``candidates.json`` candidate's ``position_lps_mm`` as three finite floats, or None (missing, null,
+    NaN, the wrong length, not numbers): every reader of the file asks this the same way."""
+    position = candidate.get("position_lps_mm") if isinstance(candidate, dict) else None
+    try:
+        p = np.asarray(position, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    return p if p.shape == (3,) and bool(np.all(np.isfinite(p))) else None

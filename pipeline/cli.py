@@ -319,6 +319,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _render_candidate(args: argparse.Namespace) -> int:
     """The endoscopic view of one candidate of a finished study (its output folder)."""
+    from latticecad.pipeline.artefacts import candidate_position
     from latticecad.pipeline.report import endoscopic_views
     from latticecad.pipeline.volume_io import read_nifti
     from latticecad.rendering import save_png
@@ -332,14 +333,10 @@ def _render_candidate(args: argparse.Namespace) -> int:
     if not chosen:
         ids = [c.get("id") for c in doc.get("candidates", [])]
         raise ValueError(f"{folder / 'candidates.json'}: no candidate {args.candidate!r}; it has {ids or 'none'}")
-    position = chosen[0].get("position_lps_mm")
-    try:
-        finite = position is not None and len(position) == 3 and bool(np.all(np.isfinite(np.asarray(position, float))))
-    except (TypeError, ValueError):
-        finite = False
-    if not finite:
+    if candidate_position(chosen[0]) is None:
         raise ValueError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no finite position "
-                         f"(position_lps_mm is {str(position)[:40]}), so there is nothing to look at")  # fmt: skip
+                         f"(position_lps_mm is {str(chosen[0].get('position_lps_mm'))[:40]}), so there is nothing "
+                         "to look at")  # fmt: skip
     volume = read_nifti(folder / "cleansed.nii.gz")
     width, height = args.size
     (view,) = endoscopic_views(volume, chosen, size=max(width, height))

@@ -24,9 +24,9 @@ import pydicom
 
 from latticecad.rendering import LatticeCADError
 
+from .artefacts import candidate_position
+from .dicom_io import CT_IMAGE_STORAGE
 from .uids import StudyUIDs, derived_uid, is_valid_uid
-
-CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
 __all__ = ["SRUnavailableError", "write_candidates_sr"]
 
@@ -98,8 +98,8 @@ def write_candidates_sr(
     colon = CodedConcept(value="71854001", scheme_designator="SCT", meaning="Colon structure")
     groups = []
     for c in candidates:
-        position = c.get("position_lps_mm")
-        if position is None or not np.all(np.isfinite(np.asarray(position, dtype=np.float64))):
+        position = candidate_position(c)
+        if position is None:
             notes.append(f"candidate {c.get('id')} has no finite position: left out of the SR")
             continue
         region = hd.sr.ImageRegion3D(

@@ -40,7 +40,8 @@ from latticecad.rendering import (
     transfer_function_preset,
 )
 
-from .artefacts import write_text_atomically
+from .artefacts import candidate_position, write_text_atomically
+from .logs import one_line
 
 __all__ = ["COLON_REGIONS", "candidate_context", "ct_crops", "endoscopic_views", "size_category",
            "write_study_report"]  # fmt: skip
@@ -181,8 +182,8 @@ def endoscopic_views(volume: Volume, candidates: list[dict], size: int = 192) ->
     settings = RenderSettings(step_voxels=0.5, shading=ShadingModel())
     views: list[np.ndarray | None] = []
     for c in candidates:
-        p = np.asarray(c.get("position_lps_mm") or [np.nan] * 3, dtype=np.float64)
-        line = _view_line(volume, p, float(c.get("diameter_mm") or 6.0)) if np.all(np.isfinite(p)) else None
+        p = candidate_position(c)
+        line = None if p is None else _view_line(volume, p, float(c.get("diameter_mm") or 6.0))
         if line is None:
             views.append(None)
             continue
@@ -340,13 +341,13 @@ def write_study_report(
     try:
         views = endoscopic_views(volume, candidates)
     except Exception as exc:  # noqa: BLE001 - the views are a courtesy; the page stands without them
-        warn(f"endoscopic views: {type(exc).__name__}: {exc}"[:300])
+        warn(one_line(f"endoscopic views: {type(exc).__name__}: {exc}"))
         views = [None] * len(candidates)
     for c, view in zip(candidates, views, strict=True):
         cid = html.escape(str(c["id"]))
-        position = c.get("position_lps_mm")
-        finite = position is not None and np.all(np.isfinite(np.asarray(position, dtype=np.float64)))
-        where = candidate_context(position, raster, length) if finite else candidate_context([np.nan] * 3, raster, 1)
+        position = candidate_position(c)
+        finite = position is not None
+        where = candidate_context([np.nan] * 3 if position is None else position, raster, length)
         r0, c0, r1, c1 = c.get("biopsy_bbox", (-1, -1, -1, -1))
         if r0 >= 0:
             for shift in (0, -h):  # a patch across the row seam shows at the top and the bottom

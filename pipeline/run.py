@@ -367,11 +367,7 @@ class _StudyRun:
         return self.stages.get("ingest") or self.old.get("stages", {}).get("ingest", {})
 
     def uids(self) -> StudyUIDs:
-        doc = self.ingest_record().get("uids") or {}
-        value = {k: (doc.get(k) or {}).get("value", "") for k in ("StudyInstanceUID", "SeriesInstanceUID",
-                                                                   "FrameOfReferenceUID")}  # fmt: skip
-        derived = tuple(k for k in value if (doc.get(k) or {}).get("source") != "header")
-        return StudyUIDs(value["StudyInstanceUID"], value["SeriesInstanceUID"], value["FrameOfReferenceUID"], derived)
+        return StudyUIDs.from_dict(self.ingest_record().get("uids") or {})
 
     def _read_manifest(self) -> dict:
         try:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 __all__ = ["StudyUIDs", "derived_uid", "is_valid_uid"]
 
+_KEYWORDS = ("StudyInstanceUID", "SeriesInstanceUID", "FrameOfReferenceUID")  # in the order of the fields
 _UID = re.compile(r"(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*")
 
 
@@ -53,27 +54,31 @@ class StudyUIDs:
     @classmethod
     def from_headers(cls, study: str, series: str, frame_of_reference: str, content_sha256: str) -> "StudyUIDs":
         """Keep each valid header UID; substitute the missing, empty or malformed ones."""
-        values, derived = {}, []
-        for name, keyword, value in (("study", "StudyInstanceUID", study), ("series", "SeriesInstanceUID", series),
-                                     ("frame_of_reference", "FrameOfReferenceUID", frame_of_reference)):  # fmt: skip
+        values, derived = [], []
+        for keyword, value in zip(_KEYWORDS, (study, series, frame_of_reference), strict=True):
             if is_valid_uid(value):
-                values[name] = value
+                values.append(value)
             else:
-                values[name] = derived_uid(content_sha256, keyword)
+                values.append(derived_uid(content_sha256, keyword))
                 derived.append(keyword)
-        return cls(**values, derived=tuple(derived))
+        return cls(*values, derived=tuple(derived))
 
     def real(self, keyword: str) -> str | None:
         """The header's own value of ``keyword``, or None where it was substituted."""
-        value = {"StudyInstanceUID": self.study, "SeriesInstanceUID": self.series,
-                 "FrameOfReferenceUID": self.frame_of_reference}[keyword]  # fmt: skip
+        value = dict(zip(_KEYWORDS, (self.study, self.series, self.frame_of_reference), strict=True))[keyword]
         return None if keyword in self.derived else value
+
+    @classmethod
+    def from_dict(cls, doc: dict) -> "StudyUIDs":
+        """Read back :meth:`to_dict` (a manifest's ``uids``)."""
+        value = {k: (doc.get(k) or {}).get("value", "") for k in _KEYWORDS}
+        derived = tuple(k for k in _KEYWORDS if (doc.get(k) or {}).get("source") != "header")
+        return cls(*(value[k] for k in _KEYWORDS), derived=derived)
 
     def to_dict(self) -> dict:
         """For the manifest: each UID with where it came from."""
         return {
             keyword: {"value": value, "source": "derived from the DICOM files' contents" if keyword in self.derived
                       else "header"}  # fmt: skip
-            for keyword, value in (("StudyInstanceUID", self.study), ("SeriesInstanceUID", self.series),
-                                   ("FrameOfReferenceUID", self.frame_of_reference))
+            for keyword, value in zip(_KEYWORDS, (self.study, self.series, self.frame_of_reference), strict=True)
         }

@@ -168,6 +168,7 @@ def test_study_uids_keep_valid_header_values_and_substitute_the_rest():
     assert uids.study == "1.2.3" and uids.derived == ("SeriesInstanceUID", "FrameOfReferenceUID")
     assert is_valid_uid(uids.series) and is_valid_uid(uids.frame_of_reference) and uids.series != uids.frame_of_reference
     assert uids.real("StudyInstanceUID") == "1.2.3" and uids.real("SeriesInstanceUID") is None
+    assert StudyUIDs.from_dict(uids.to_dict()) == uids  # the manifest's record reads back whole
     assert StudyUIDs.from_headers("", "", "", "abc") == StudyUIDs.from_headers("", "", "", "abc")
     assert StudyUIDs.from_headers("", "", "", "abc").study != StudyUIDs.from_headers("", "", "", "abd").study
     for bad in ("", "1..2", "1.2.", "a.1", "1." + "2" * 70, None):
