@@ -22,6 +22,7 @@ from latticecad.detection import Candidate, evaluate_detections, froc_image
 from latticecad.rendering import png_bytes
 
 from .artefacts import write_text_atomically
+from .run import NOT_CTC, OK, OK_WITH_WARNINGS
 
 __all__ = ["GENERATOR", "cohort_outcomes", "find_truth", "is_our_index", "write_cohort_summary"]
 
@@ -83,7 +84,7 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
     for o in outcomes:
         name = html.escape(o.study)
         given = html.escape(str(o.input_dir))
-        if o.status in ("ok", "ok with warnings"):
+        if o.status in (OK, OK_WITH_WARNINGS):
             try:
                 doc = json.loads((out_root / o.study / "candidates.json").read_text())
             except (OSError, ValueError):
@@ -103,8 +104,8 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
                 found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"],
                                    tuple(c.get("biopsy_bbox", (-1, -1, -1, -1))), {}) for c in cands]  # fmt: skip
                 evaluated.append((o.study, found, polyps))
-        elif o.status == "not a CT colonography study":
-            rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>not a CT colonography study</td>'
+        elif o.status == NOT_CTC:
+            rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>{NOT_CTC}</td>'
                         f"<td>0</td><td></td><td>{o.seconds:.1f}</td><td>{html.escape(str(o.reason))}</td></tr>")  # fmt: skip
         else:
             rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>failed</td><td></td><td></td>'
@@ -118,9 +119,9 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
                    f"{ev.fp_per_study:.2f} false positives per study ({ev.studies} studies).</p>"
                    f'<img id="froc" alt="FROC curve" src="data:image/png;base64,{froc}">'
                    f'<script id="evaluation-json" type="application/json">{json.dumps(ev.to_dict())}</script>')  # fmt: skip
-    ok = sum(o.status in ("ok", "ok with warnings") for o in outcomes)
-    warned = sum(o.status == "ok with warnings" for o in outcomes)
-    refused = sum(o.status == "not a CT colonography study" for o in outcomes)
+    ok = sum(o.status in (OK, OK_WITH_WARNINGS) for o in outcomes)
+    warned = sum(o.status == OK_WITH_WARNINGS for o in outcomes)
+    refused = sum(o.status == NOT_CTC for o in outcomes)
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="generator" content="{GENERATOR}"><title>latticecad cohort</title>
 <style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} td, th {{ border: 1px solid #ccc;

@@ -28,11 +28,18 @@ from .artefacts import candidate_position
 from .dicom_io import CT_IMAGE_STORAGE
 from .uids import StudyUIDs, derived_uid, is_valid_uid
 
-__all__ = ["SRUnavailableError", "write_candidates_sr"]
+__all__ = ["SRUnavailableError", "sr_available", "write_candidates_sr"]
 
 
 class SRUnavailableError(LatticeCADError, ImportError):
     """highdicom is not installed."""
+
+
+def sr_available() -> bool:
+    """Whether the optional highdicom is installed (checked without importing it)."""
+    import importlib.util
+
+    return importlib.util.find_spec("highdicom") is not None
 
 
 def write_candidates_sr(

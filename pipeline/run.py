@@ -144,6 +144,13 @@ def _remove_file(path: Path) -> None:
         pass
 
 
+def _remove_artefacts(out_dir: Path, *records: dict | None) -> None:
+    """Remove the artefacts that manifest stage records list (None records are skipped)."""
+    for record in records:
+        for name in (record or {}).get("artefacts", {}):
+            _remove_file(out_dir / name)
+
+
 class StudyNotApplicable(StudyFailed):
     """Not a CT colonography study (see :mod:`~.applicability`): a status with its reason, not a failure."""
 
@@ -324,9 +331,7 @@ class _StudyRun:
     def discard_from(self, stage: str) -> None:
         """Remove the artefacts of ``stage`` and every later stage (stale once it reruns or fails)."""
         for later in STAGES[STAGES.index(stage):]:
-            for record in (self.old.get("stages", {}).get(later), self.stages.get(later)):
-                for name in (record or {}).get("artefacts", {}):
-                    _remove_file(self.out / name)
+            _remove_artefacts(self.out, self.old.get("stages", {}).get(later), self.stages.get(later))
             self.old.get("stages", {}).pop(later, None)
             self.stages.pop(later, None)
             self.outputs.pop(later, None)
@@ -425,8 +430,7 @@ class _StudyRun:
             except ArtefactError as exc:
                 log.warning("%s: %s; redoing %s", self.out.name, exc, stage)
         inputs = [self.get(s) for s in _STAGE_INPUTS[stage]]
-        for name in self.old.get("stages", {}).get(stage, {}).get("artefacts", {}):  # stale from now on
-            _remove_file(self.out / name)
+        _remove_artefacts(self.out, self.old.get("stages", {}).get(stage))  # stale from now on
         start = time.perf_counter()
         self.current_stage = stage
         self.warnings.pop(stage, None)
@@ -533,7 +537,7 @@ def _run_biopsy(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon):
 
 def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, image: BiopsyImage):
     # No candidate is reported for a study the CAD was not made for (the other segments count too).
-    check_colon_length([flat.height_mm, *seg.other_segment_lengths_mm])
+    check_colon_length([flat.height_mm, *(g["length_mm"] for g in seg.skipped_segments)])
     found = stages.detect(image, seg, flat, run.config)
     uids = run.uids()
     doc = {
@@ -556,37 +560,32 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
 
 def _run_report(run: _StudyRun, ingested: stages.Ingested, seg: stages.Segmented, flat: FlattenedColon,
                 image: BiopsyImage):
-    from .dicom_sr import SRUnavailableError, write_candidates_sr
+    from .dicom_sr import sr_available, write_candidates_sr
     from .report import write_study_report
 
     doc = json.loads((run.out / "candidates.json").read_text())
     artefacts: list[str] = []
-    run.export("report", "report.html", lambda: write_study_report(
-        run.out / "report.html", doc, image, seg.cleansed, run.version, ct=ingested.volume,
-        study_title=_study_title(run), segment_label=int(seg.surface.label), height_mm=flat.height_mm, on_warning=lambda w: run.warnings.setdefault("report", []).append(w)), artefacts)  # fmt: skip
+
+    def write_report() -> None:
+        write_study_report(run.out / "report.html", doc, image, seg.cleansed, run.version, ct=ingested.volume,
+                           study_title=_study_title(run), segment_label=int(seg.surface.label),
+                           height_mm=flat.height_mm, on_warning=run.warnings.setdefault("report", []).append)  # fmt: skip
 
     def write_sr() -> None:
-        if run.scan is None:
-            log.info("%s: no DICOM SR: the input is a volume file, not a DICOM series to reference", run.out.name)
-            raise _NotAnExport
-        try:
-            _, notes = write_candidates_sr(doc["candidates"], _series_files(run), run.out / "candidates_sr.dcm",
-                                           run.version, uids=run.uids())  # fmt: skip
-        except SRUnavailableError as exc:
-            log.info("%s: no DICOM SR (%s)", run.out.name, exc)
-            raise _NotAnExport from exc
+        _, notes = write_candidates_sr(doc["candidates"], _series_files(run), run.out / "candidates_sr.dcm",
+                                       run.version, uids=run.uids())  # fmt: skip
         for note in notes:
             log.info("%s: DICOM SR: %s", run.out.name, note)
 
-    try:
+    run.export("report", "report.html", write_report, artefacts)
+    # The SR is switched off, not failed, where there is no series to reference or no highdicom.
+    if run.scan is None:
+        log.info("%s: no DICOM SR: the input is a volume file, not a DICOM series to reference", run.out.name)
+    elif not sr_available():
+        log.info('%s: no DICOM SR: it needs highdicom (pip install "latticecad[sr]")', run.out.name)
+    else:
         run.export("report", "candidates_sr.dcm", write_sr, artefacts)
-    except _NotAnExport:
-        pass
     return None, artefacts, {}
-
-
-class _NotAnExport(BaseException):
-    """An export that is switched off (its optional dependency is absent): neither written nor a warning."""
 
 
 def _study_title(run: _StudyRun) -> dict:
@@ -711,9 +710,7 @@ def _discard_stale(dicom_dir: Path, out_dir: Path, reason: str) -> None:
         return
     if old.get("format") != MANIFEST_FORMAT or (old.get("identity") or {}).get("input_path") != os.path.abspath(dicom_dir):
         return
-    for record in old.get("stages", {}).values():
-        for name in record.get("artefacts", {}):
-            _remove_file(out_dir / name)
+    _remove_artefacts(out_dir, *old.get("stages", {}).values())
     doc = {**old, "status": "failed", "warnings": [], "error": {"stage": "ingest", "reason": reason}, "stages": {}}
     write_text_atomically(out_dir / "manifest.json", json.dumps(doc, indent=1))
 

@@ -64,14 +64,12 @@ class Segmented:
     segments : int
         How many lumen segments were found (the largest wall is used).
     tagged_removed_ml : float
-    other_segment_lengths_mm : tuple of float
-        The segments not analysed, each's length estimated from its volume and elongation (a tube
-        of length L and elongation e holds pi L^3 / (4 e^2)); for the applicability check.
     lumen_ml : float
         The lumen of every segment (gas and tagged fluid).
     skipped_segments : tuple of dict
-        The segments not analysed: ``label``, ``volume_ml`` and ``reason`` (no wall surface, or not the
-        largest wall: only one segment is flattened and searched today).
+        The segments not analysed: ``label``, ``volume_ml``, ``length_mm`` (estimated from the volume and
+        elongation: a tube of length L and elongation e holds pi L^3 / (4 e^2)) and ``reason`` (no wall
+        surface, or not the largest wall: only one segment is flattened and searched today).
     """
 
     cleansed: Volume
@@ -80,7 +78,6 @@ class Segmented:
     surface: ColonSurface
     segments: int
     tagged_removed_ml: float
-    other_segment_lengths_mm: tuple = ()
     lumen_ml: float = 0.0
     skipped_segments: tuple = ()
 
@@ -115,11 +112,10 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
                         for label, message in seg.surface_errors) or "no segment"  # fmt: skip
         raise NoColonFoundError(f"no colon wall surface could be built ({why})")
     surface = max(seg.surfaces, key=lambda s: len(s.faces))
-    others = tuple(round(float((4.0 * g.elongation**2 * g.volume_ml * 1000.0 / np.pi) ** (1.0 / 3.0)), 1)
-                   for g in seg.lumen.segments if g.label != surface.label)  # fmt: skip
     errors = dict(seg.surface_errors)
     skipped = tuple(
         {"label": int(g.label), "volume_ml": round(float(g.volume_ml), 1),
+         "length_mm": round(float((4.0 * g.elongation**2 * g.volume_ml * 1000.0 / np.pi) ** (1.0 / 3.0)), 1),
          "reason": errors.get(g.label, f"not analysed: only the largest wall (segment {surface.label}) is "
                                        "flattened and searched")}  # fmt: skip
         for g in seg.lumen.segments if g.label != surface.label
@@ -131,7 +127,6 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
         surface,
         len(seg.surfaces) + len(seg.surface_errors),
         float(seg.cleansing.tagged_removed_ml),
-        others,
         float(sum(g.volume_ml for g in seg.lumen.segments)),
         skipped,
     )

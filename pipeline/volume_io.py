@@ -221,6 +221,7 @@ def read_nrrd(path: str | Path) -> Volume:
     ``space origin`` (as 3D Slicer writes them); without a space, ``spacings`` and an LPS identity.
     """
     import gzip
+    import io
 
     path = Path(path)
     raw = path.read_bytes()
@@ -270,10 +271,7 @@ def read_nrrd(path: str | Path) -> Volume:
         raise VolumeFileError(f"{path}: NRRD geometry is not finite")
     data_file = fields.get("data file") or fields.get("datafile")
     if data_file:
-        target = (path.parent / data_file).resolve()
-        if target.parent != path.parent.resolve() or not target.is_file():
-            raise VolumeFileError(f"{path}: NRRD data file {data_file!r} must be a regular file beside the header")
-        payload = target.read_bytes()
+        payload = _data_file_beside(path, data_file, "NRRD data file").read_bytes()
     elif end >= 0:
         payload = raw[end + 2:]
     else:
@@ -282,7 +280,7 @@ def read_nrrd(path: str | Path) -> Volume:
     want = int(np.prod(sizes)) * dtype.itemsize
     if encoding in ("gzip", "gz"):
         try:
-            payload = gzip.GzipFile(fileobj=__import__("io").BytesIO(payload)).read(want + 1)
+            payload = gzip.GzipFile(fileobj=io.BytesIO(payload)).read(want + 1)  # never more than declared
         except (OSError, EOFError) as exc:
             raise VolumeFileError(f"{path}: NRRD gzip data cannot be decompressed ({exc})") from None
     elif encoding != "raw":
@@ -335,6 +333,8 @@ def load_volume(path: str | Path, series_uid: str | None = None) -> Volume:
         from .dicom_io import load_dicom_study
 
         return load_dicom_study(path, series_uid).volume
+    if not path.is_file():  # a device or a FIFO behind a volume's name would be read forever
+        raise VolumeFileError(f"{path}: not a regular file")
     name = path.name.lower()
     if name.endswith(".nii") or name.endswith(".nii.gz"):
         return read_nifti(path)

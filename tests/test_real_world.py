@@ -503,8 +503,12 @@ def test_nrrd_volumes_read_in_lps_whatever_their_space(tiny_phantom, tmp_path):
         load_volume(bad)
     detached = tmp_path / "d.nhdr"
     detached.write_text("NRRD0004\ntype: short\ndimension: 3\nsizes: 2 2 2\ndata file: ../../etc/passwd\n")
-    with pytest.raises(VolumeFileError, match="must be a regular file beside the header"):
+    with pytest.raises(VolumeFileError, match="d.nhdr: NRRD data file '../../etc/passwd' must name a file beside the "
+                                              "header"):  # fmt: skip
         load_volume(detached)
+    (tmp_path / "zero.nrrd").symlink_to("/dev/zero")
+    with pytest.raises(VolumeFileError, match="zero.nrrd: not a regular file"):
+        load_volume(tmp_path / "zero.nrrd")
 
 
 def test_run_takes_a_nifti_volume_as_a_study(tiny_phantom, tmp_path):
