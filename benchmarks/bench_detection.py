@@ -55,7 +55,8 @@ def main(argv=None) -> int:
     for seed in args.test:
         study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0)  # all: the FROC
+        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0,
+                              measure_size=False)  # all: the FROC (sizes do not change it)
         detect_s = time.perf_counter() - start
         times.append(timings["biopsy_image"] + detect_s)
         name = f"seed {seed}"

@@ -30,6 +30,7 @@ from latticecad.rendering import Volume
 
 from .biopsy_image import BiopsyImage
 from .candidates import Candidate, wall_candidates
+from .size import head_diameter_mm
 from .classifier import (
     BoostedTrees,
     LogisticModel,
@@ -245,6 +246,7 @@ def detect_polyps(
     flat=None,
     seed: int = 0,
     threshold: float | None = None,
+    measure_size: bool = True,
 ) -> list[Candidate]:
     """Candidates of one study after false-positive reduction, best first (ids ``C1``, ``C2``, ...).
 
@@ -261,10 +263,36 @@ def detect_polyps(
     threshold : float, optional
         Keep candidates scoring at least this; default the detector's operating point
         (0 keeps all, for an FROC curve).
+    measure_size : bool
+        Measure each kept candidate's size in 3D (:func:`~latticecad.detection.size.head_diameter_mm`;
+        ``diameter_mm`` then holds it and ``features["cap_diameter_mm"]`` the cap's extent the
+        classifier used) and keep one candidate per head. Off, sizes are the caps' extents.
     """
     found = _all_candidates(image, detector.cluster, volume, detector.min_diameter_mm, flat, seed)
     t = detector.threshold if threshold is None else float(threshold)
-    return _renumbered([c for c in _scored(found, detector.classifier) if c.score >= t])
+    kept = [c for c in _scored(found, detector.classifier) if c.score >= t]
+    return _renumbered(_one_per_polyp([_sized(c, volume) for c in kept]) if measure_size else kept)
+
+
+def _sized(candidate: Candidate, volume: Volume) -> Candidate:
+    """The candidate with its size measured as the head's largest 3D diameter (the cap's extent where
+    the CT shows no closed head, as for a flat lesion)."""
+    head = head_diameter_mm(volume, candidate.position_lps_mm)
+    features = dict(candidate.features, cap_diameter_mm=candidate.diameter_mm,
+                    size_source="3d head" if np.isfinite(head) else "cap extent")  # fmt: skip
+    return replace(candidate, diameter_mm=float(head) if np.isfinite(head) else candidate.diameter_mm,
+                   features=features)  # fmt: skip
+
+
+def _one_per_polyp(candidates: list[Candidate]) -> list[Candidate]:
+    """Best first, drop a candidate that lies on the head of a better one (one polyp, one candidate)."""
+    kept: list[Candidate] = []
+    for c in candidates:
+        q = np.asarray(c.position_lps_mm)
+        if all(np.linalg.norm(q - np.asarray(k.position_lps_mm)) >= max(MATCH_MARGIN_MM, 0.5 * k.diameter_mm + 2.0)
+               for k in kept):  # fmt: skip
+            kept.append(c)
+    return kept
 
 
 DEFAULT_DETECTOR = Path(__file__).with_name("models") / "default_detector.json"

@@ -46,8 +46,15 @@ def cut_flat_mesh(flat) -> CutMesh:
     width, height = float(flat.width_mm), float(flat.height_mm)
     vertices = np.asarray(flat.vertices_lps_mm, dtype=np.float64)
     faces = np.asarray(flat.faces, dtype=np.int64)
-    uv = np.asarray(flat.uv_mm, dtype=np.float64)
+    uv = np.asarray(flat.uv_mm, dtype=np.float64).copy()
     corner_t = np.asarray(flat.face_uv_mm, dtype=np.float64)[..., 1].copy()
+    # A vertex a hair from the cut (either side) is put on it: cutting an edge next to its
+    # end point would leave a face of zero area there.
+    snap = 1e-6 * width
+    t_mod = np.mod(uv[:, 1], width)
+    near_cut = (t_mod < snap) | (t_mod > width - snap)
+    uv[near_cut, 1] = 0.0
+    corner_t = np.where(near_cut[faces], np.round(corner_t / width) * width, corner_t)
     # Each face shifted by a whole period so that its lowest corner lies in [0, W).
     corner_t -= width * np.floor(corner_t.min(axis=1, keepdims=True) / width)
     # The same vertex must get the same bits in every face: t = its own t plus a whole number of periods.

@@ -262,7 +262,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for seed in args.seeds:
         study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0)  # all: the FROC
+        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0,
+                              measure_size=False)  # all: the FROC (sizes do not change it)
         seconds.append(timings["biopsy_image"] + time.perf_counter() - start)
         results.append((f"{args.preset}-seed{seed}", found, study.polyps))
     evaluation = evaluate_detections(results, threshold=detector.threshold)

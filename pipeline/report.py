@@ -394,6 +394,11 @@ def write_study_report(
                     for g in (candidates_doc.get("segments") or {}).get("skipped", [])]  # fmt: skip
     skipped = (f'<div id="skipped-segments" class="warning"><p>Not searched (no candidates can come from '
                f"these lumen segments):</p><ul>{''.join(skipped_rows)}</ul></div>" if skipped_rows else "")  # fmt: skip
+    cut_at = [str(end) for end in candidates_doc.get("colon_cut_at") or []]
+    if cut_at:
+        skipped = (f'<div id="colon-incomplete" class="warning"><p>Incomplete colon: the scan range cuts through '
+                   f"the colon at its {html.escape(' and '.join(cut_at))} end. The colon beyond the field was not "
+                   "imaged and not searched.</p></div>" + skipped)  # fmt: skip
     title, subtitle = _title(study_title or {}, str(candidates_doc.get("study", "")))
     uid = candidates_doc.get("study_instance_uid")
     subtitle += f"Study Instance UID {html.escape(str(uid))}; " if uid else "No Study Instance UID in the series; "

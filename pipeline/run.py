@@ -503,10 +503,14 @@ def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
                artefacts)  # fmt: skip
     run.export("segmentation", "surface.ply", lambda: write_ply(run.out / "surface.ply", seg.surface.vertices_lps_mm,
                                                                 seg.surface.faces), artefacts)  # fmt: skip
+    if seg.colon_cut_at:
+        log.warning("%s: the scan range cuts the colon at its %s end: the colon is incomplete", run.out.name,
+                    " and ".join(seg.colon_cut_at))  # fmt: skip
     for skipped in seg.skipped_segments:
         log.warning("%s: segment %d (%.0f ml) skipped: %s", run.out.name, skipped["label"], skipped["volume_ml"],
                     skipped["reason"])  # fmt: skip
     return seg, artefacts, {"segments": seg.segments, "skipped_segments": list(seg.skipped_segments),
+                            "colon_cut_at": list(seg.colon_cut_at),
                             "tagged_removed_ml": round(seg.tagged_removed_ml, 2),
                             "lumen_ml": round(seg.lumen_ml, 1), "body_ml": round(body_ml, 1)}  # fmt: skip
 
@@ -552,6 +556,8 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
         "coordinates": "DICOM patient (LPS), mm",
         # Which lumen segment was searched, and which were not (with why): a reader must know what was not seen.
         "segments": {"analysed": int(seg.surface.label), "skipped": list(seg.skipped_segments)},
+        # The ends of the scan range that cut through the colon ([] for a complete colon).
+        "colon_cut_at": list(seg.colon_cut_at),
         "candidates": [_candidate_doc(c) for c in found],
     }
     write_text_atomically(run.out / "candidates.json", json.dumps(doc, indent=1, allow_nan=False))

@@ -70,6 +70,9 @@ class Segmented:
         The segments not analysed: ``label``, ``volume_ml``, ``length_mm`` (estimated from the volume and
         elongation: a tube of length L and elongation e holds pi L^3 / (4 e^2)) and ``reason`` (no wall
         surface, or not the largest wall: only one segment is flattened and searched today).
+    colon_cut_at : tuple of str
+        The ends of the scan range (``"superior"``, ``"inferior"``) that cut through the colon: the
+        colon is incomplete there, and nothing beyond the field was searched.
     """
 
     cleansed: Volume
@@ -80,6 +83,7 @@ class Segmented:
     tagged_removed_ml: float
     lumen_ml: float = 0.0
     skipped_segments: tuple = ()
+    colon_cut_at: tuple[str, ...] = ()
 
 
 def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=None, *,
@@ -129,6 +133,7 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
         float(seg.cleansing.tagged_removed_ml),
         float(sum(g.volume_ml for g in seg.lumen.segments)),
         skipped,
+        seg.lumen.colon_cut_at,
     )
 
 

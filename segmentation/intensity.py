@@ -27,6 +27,10 @@ __all__ = [
 ]
 
 
+#: The lowest value of a CT number scale (air is about -1000 HU); anything below is padding.
+HU_FLOOR = -1024
+
+
 class SegmentationError(LatticeCADError, ValueError):
     """A volume the segmentation cannot work on as given."""
 
@@ -86,26 +90,54 @@ def _mode(values: np.ndarray, bins: int = 256) -> float:
     return float(0.5 * (edges[peak] + edges[peak + 1]))
 
 
-def body_mask(hu: np.ndarray, gas_threshold_hu: float) -> np.ndarray:
-    """Voxels inside the body: everything but the outside air connected to the lateral faces.
+def _lowest_mode(values: np.ndarray, bins: int = 256, min_share: float = 0.15) -> float:
+    """The lowest clear histogram peak: pure gas, where the lungs' parenchyma makes a second, denser peak.
 
-    Only the four lateral faces (x and y) count as outside; the axial end
-    faces cut through the body and must not.
+    With little colon gas and large lung bases in the field, the lungs' peak is
+    the taller one; the gas the colon holds is still the darkest.
     """
-    air = hu < gas_threshold_hu
-    # Outside air reaches the lateral faces of the field of view. Its connectivity is found
-    # on every second voxel (the air around a patient is no thin channel) and carried back.
-    coarse = air[::2, ::2, ::2]
-    seeds = np.zeros_like(coarse)
-    seeds[:, 0, :] = seeds[:, -1, :] = True
-    seeds[:, :, 0] = seeds[:, :, -1] = True
-    seeds &= coarse
-    labels, _ = ndimage.label(coarse)
-    outside = select_labels(labels, np.unique(labels[seeds]))
+    counts, edges = np.histogram(values, bins=bins)
+    smooth = ndimage.gaussian_filter1d(counts.astype(float), 2)
+    peaks = [i for i in range(bins) if smooth[i] >= min_share * smooth.max()
+             and smooth[i] >= smooth[max(i - 1, 0)] and smooth[i] >= smooth[min(i + 1, bins - 1)]]  # fmt: skip
+    peak = peaks[0] if peaks else int(np.argmax(smooth))
+    return float(0.5 * (edges[peak] + edges[peak + 1]))
+
+
+def body_mask(hu: np.ndarray, gas_threshold_hu: float, *, spacing_mm=(1.0, 1.0, 1.0)) -> np.ndarray:
+    """Voxels inside the patient: the trunk's tissue with everything it encloses slice by slice.
+
+    The body is found by what it is, not by what air reaches the field's
+    faces: tissue (above the gas threshold) opened in-plane by a disk of about
+    3 mm, so that blankets, clothing, the table's shell and thin catheters
+    fall away, and the largest connected piece of what is left, with the
+    holes of each axial slice filled (gas in the colon, the lungs). Air
+    between the skin and a blanket, and the table, stay outside; so does an
+    axial end face that cuts through the body, which is no boundary at all.
+    The work is done on every second voxel (the body is no thin structure).
+    """
+    spacing = np.asarray(spacing_mm, dtype=float)
+    tissue = hu >= gas_threshold_hu
+    coarse = tissue[::2, ::2, ::2]
+    radius = max(1, int(round(3.0 / (2.0 * float(min(spacing[1], spacing[2]))))))
+    yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+    disk = (yy**2 + xx**2 <= radius**2)[None]
+    opened = ndimage.binary_opening(coarse, structure=disk)
+    labels, n = ndimage.label(opened)
+    if n == 0:
+        return np.zeros(hu.shape, dtype=bool)
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    trunk = labels == int(np.argmax(sizes))
+    for k in range(trunk.shape[0]):
+        if trunk[k].any():
+            trunk[k] = ndimage.binary_fill_holes(trunk[k])
+    # One coarse voxel in from the skin: the blocks carried back to the full grid would
+    # otherwise reach a voxel into the air around the patient.
+    body = ndimage.binary_erosion(trunk, structure=np.ones((1, 3, 3), dtype=bool))
     for axis in range(3):
-        outside = np.repeat(outside, 2, axis=axis)
-    outside = outside[: air.shape[0], : air.shape[1], : air.shape[2]]
-    return ~(outside & air)
+        body = np.repeat(body, 2, axis=axis)
+    return np.ascontiguousarray(body[: hu.shape[0], : hu.shape[1], : hu.shape[2]])
 
 
 @dataclass(frozen=True)
@@ -119,6 +151,10 @@ class _GasTissue:
 def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.ndarray]:
     """Gas and wall-tissue intensities, the body mask and the HU array (float32)."""
     hu = check_ct_volume(volume)
+    if float(hu.min()) < HU_FLOOR:
+        # Scanners fill the pixels outside the reconstruction circle with a padding value
+        # (-2048, -3024); it is air, not a class of its own to put a threshold against.
+        hu = np.maximum(hu, np.asarray(HU_FLOOR, dtype=hu.dtype))
     # Gas against everything else: Otsu on the histogram clipped to the soft-tissue range,
     # so that bone and contrast do not pull the threshold up.
     sample = _subsample(hu.ravel())
@@ -126,7 +162,7 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
     lo_clip = float(sample.min())
     clipped = np.clip(sample, lo_clip, min(hi_clip, lo_clip + 0.6 * (hi_clip - lo_clip) + 1))
     first = float(threshold_otsu(clipped))
-    body = body_mask(hu, first)
+    body = body_mask(hu, first, spacing_mm=volume.spacing_mm)
     # Class statistics from a fixed random sample of voxels: a few million are plenty.
     pick_all = np.random.default_rng(1).integers(0, hu.size, min(4_000_000, hu.size))
     inside = hu.ravel()[pick_all][body.ravel()[pick_all]]
@@ -135,7 +171,7 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
         raise NoColonFoundError(
             f"no gas inside the body (threshold {first:.0f} HU found {gas.size} gas voxels): no distended colon"
         )
-    gas_hu = _mode(gas)
+    gas_hu = _lowest_mode(gas)
     # The soft tissue that matters is the wall right next to the gas, not the body's fat;
     # it sits about as far above the gas threshold as the gas sits below it.
     # Every fourth slice is enough to find the wall's mode.

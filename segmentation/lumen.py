@@ -1,8 +1,11 @@
 """Find the colon lumen: gas inside the body that forms a tube, with the tagged fluid it holds.
 
-Gas in the body is not all colon: the lung bases (at the superior edge of a
-CT colonography scan, denser than colon gas) and the stomach (a blob rather
-than a tube) are set aside, and so are specks below a size threshold. Every
+Gas in the body is not all colon: the lung bases (parenchyma, denser than
+colon gas from its vessels and partial volume) and the stomach (a blob rather
+than a tube) are set aside, and so are specks below a size threshold. Where a
+component lies in the field (touching the first or last slice, say) decides
+nothing: a scan range that cuts through the splenic flexure or the rectum
+leaves a colon that is kept, and the segment says at which end it is cut. Every
 component that is kept is a lumen *segment* (a collapsed colon falls apart
 into several). Tagged fluid joins the segment whose gas it touches, together
 with the thin air/tagged partial-volume layer at its level, which has
@@ -41,6 +44,9 @@ class LumenSegment:
     tagged_ml: float
     centroid_lps_mm: tuple[float, float, float]
     elongation: float
+    #: The patient ends of the scan range this segment is cut by: ``"superior"``,
+    #: ``"inferior"`` (its lumen reaches the first or last axial slice), or empty.
+    cut_at: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,11 @@ class LumenResult:
     @property
     def mask(self) -> np.ndarray:
         return self.labels > 0
+
+    @property
+    def colon_cut_at(self) -> tuple[str, ...]:
+        """The ends of the scan range that cut the colon (``"superior"``, ``"inferior"``), if any."""
+        return tuple(end for end in ("superior", "inferior") if any(end in s.cut_at for s in self.segments))
 
 
 def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
@@ -213,8 +224,6 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     voxel_ml = float(np.prod(volume.spacing_mm)) / 1000.0
     gas = body & (hu < base.gas_threshold_hu)
     labels, n = ndimage.label(gas)
-    superior_end = -1 if volume.direction[2, 2] >= 0 else 0
-    touching_top = set(np.unique(labels[superior_end]).tolist()) - {0}
     objects = ndimage.find_objects(labels)
     spacing = np.array(volume.spacing_mm)
     kept, dropped = [], []
@@ -229,12 +238,10 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
             dropped.append(DroppedGas(f"smaller than {min_segment_ml:g} ml", ml, centroid))
             continue
         median_hu = float(np.median(hu[sl][local]))
-        if i in touching_top or median_hu > lung_level:
-            # Only the reasons that hold: "denser than colon gas" and "touches the edge" are separate facts.
-            why = [w for w, holds in (("touches the superior edge", i in touching_top),
-                                      (f"median {median_hu:.0f} HU > {lung_level:.0f} HU", median_hu > lung_level))
-                   if holds]  # fmt: skip
-            dropped.append(DroppedGas(f"lung ({'; '.join(why)})", ml, centroid))
+        if median_hu > lung_level:
+            # Lung parenchyma: vessels and partial volume keep it well above pure gas. Colon
+            # gas, even in a thin segment, is mostly pure gas.
+            dropped.append(DroppedGas(f"lung (median {median_hu:.0f} HU > {lung_level:.0f} HU)", ml, centroid))
             continue
         elong = _elongation(local, spacing)
         if elong < min_elongation:
@@ -270,6 +277,10 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
     out_labels[box] = remap[seg_local]
     materials[box][out_labels[box] == 0] = 0
     elong_of = dict(kept)
+    # The scan range's ends along the patient axis: the first and last array slices,
+    # superior being where the z axis points (LPS +z is superior).
+    superior_slice = hu.shape[0] - 1 if volume.direction[2, 2] >= 0 else 0
+    inferior_slice = hu.shape[0] - 1 - superior_slice
     segments = []
     offset = [b.start for b in box]
     boxes = [tuple(slice(x.start + o, x.stop + o) for x, o in zip(b, offset)) for b in ndimage.find_objects(out_labels[box])]
@@ -286,5 +297,7 @@ def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation
             float(np.count_nonzero(sel & (materials[sl] == TAGGED)) * voxel_ml),
             tuple(volume.index_to_lps(centroid).tolist()),
             elong,
+            tuple(end for end, k in (("superior", superior_slice), ("inferior", inferior_slice))
+                  if sl[0].start <= k < sl[0].stop and np.any(out_labels[k] == new)),
         ))
     return LumenResult(out_labels, materials, body, model, gravity, tuple(segments), tuple(dropped))

@@ -18,6 +18,7 @@ Same seed and options, same bytes.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -59,6 +60,14 @@ HU_CORTICAL = 700.0
 HU_MIN, HU_MAX = -1024, 3071
 
 POLYP_TYPES = ("sessile", "pedunculated", "flat")
+#: Where fluid settles for each patient position, in LPS (the table is below the patient).
+GRAVITY_LPS = {
+    "supine": (0.0, 1.0, 0.0),  # posterior
+    "prone": (0.0, -1.0, 0.0),  # anterior
+    "left_decubitus": (1.0, 0.0, 0.0),  # left side down (LPS +x is the patient's left)
+    "right_decubitus": (-1.0, 0.0, 0.0),
+}
+SCAN_RANGES = ("full", "cut_top", "cut_bottom")
 
 
 # --------------------------------------------------------------------------
@@ -141,15 +150,16 @@ class FluidPool:
     id : int
     arc_range_mm : (2,) float
         The part of the centre line the pool belongs to.
-    level_y_lps_mm : float
-        The air-fluid level: fluid fills the lumen where y (posterior) > level.
+    level_depth_mm : float
+        The air-fluid level: fluid fills the lumen where the depth along gravity,
+        ``dot(p, truth.gravity_lps)``, exceeds it (supine: ``y`` > level).
     tagged_hu : float
     n_voxels : int
     """
 
     id: int
     arc_range_mm: tuple[float, float]
-    level_y_lps_mm: float
+    level_depth_mm: float
     tagged_hu: float
     n_voxels: int
 
@@ -197,6 +207,10 @@ class PhantomTruth:
         Arc-length ranges where the lumen is closed.
     expected_lumen_components : int
     masks : PhantomMasks
+    gravity_lps : (3,) float
+        The direction fluid settles in (patient coordinates): ``(0, 1, 0)`` supine.
+    colon_cut_at : tuple of str
+        ``"superior"`` / ``"inferior"`` where the field of view cuts through the colon.
     """
 
     seed: int
@@ -211,6 +225,8 @@ class PhantomTruth:
     collapsed_segments: tuple[tuple[float, float], ...]
     expected_lumen_components: int
     masks: PhantomMasks = field(repr=False)
+    gravity_lps: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    colon_cut_at: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,10 +297,10 @@ class _Tube:
         h = float(self.fold_depth(np.array([s]), np.array([theta]), np.array([r]))[0])
         return r - h
 
-    def dependent_theta(self, s: float) -> float:
-        """Angle whose radial direction points most posterior (+y, down in a supine patient)."""
+    def dependent_theta(self, s: float, down: np.ndarray) -> float:
+        """Angle whose radial direction points most along gravity ``down`` (LPS unit vector)."""
         _, _, n, b = self.frame_at(s)
-        return math.atan2(b[1], n[1])
+        return math.atan2(float(b @ down), float(n @ down))
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, correlation: int) -> np.ndarray:
@@ -315,7 +331,7 @@ def _build_tube(
         line = _fit_length(semi_axes, body_centre, z_range, step, target, line, clearance)
     base_r = lumen_radius_mm(line.param, scale)
     wobble = 1.0 + np.clip(0.08 * _smooth_noise(rng, len(base_r), int(40.0 / line.step_mm)), -0.2, 0.2)
-    radius = np.maximum(base_r * wobble, min_radius)
+    radius = np.maximum(base_r * wobble * preset.distension, min_radius)
 
     # Haustral folds, absent in the rectum and lower sigmoid.
     half_thickness = max(1.5, 1.5 * max_sp)
@@ -412,6 +428,8 @@ def _paint_body(
     z_range: tuple[float, float],
     scale: float,
     rng: np.random.Generator,
+    fat_mm: float = 0.0,
+    down: np.ndarray = np.array([0.0, 1.0, 0.0]),
 ) -> None:
     a, b = semi_axes
     cx, cy = centre
@@ -435,10 +453,12 @@ def _paint_body(
         out = hu[k0 : k0 + chunk]
         ax = a * (0.9 + 0.1 * np.sin(np.pi * np.clip(zf, 0, 1)))
         r2 = ((x - cx) / ax) ** 2 + ((y - cy) / b) ** 2
-        inside = (r2 < 1.0) & (zf > -0.2) & (zf < 1.25)
+        # The skin: the muscle wall's ellipse, plus the subcutaneous fat of this habitus.
+        skin = ((x - cx) / (ax + fat_mm)) ** 2 + ((y - cy) / (b + fat_mm)) ** 2
+        inside = (skin < 1.0) & (zf > -0.2) & (zf < 1.25)
         val = np.full(np.broadcast_shapes(x.shape, y.shape, z.shape), HU_AIR, dtype=np.float32)
         val[inside] = HU_FAT
-        muscle_ring = inside & (r2 > (1.0 - 12.0 * scale / b) ** 2)
+        muscle_ring = inside & (r2 < 1.0) & (r2 > (1.0 - 12.0 * scale / b) ** 2)
         val[muscle_ring] = HU_MUSCLE
         # Psoas muscles beside the spine, below the kidneys.
         for side in (-1, 1):
@@ -463,7 +483,8 @@ def _paint_body(
         val[(stomach < 1.0) & inside] = HU_WALL
         lumen = (stomach < 0.75) & inside
         val[lumen] = HU_FLUID + 5.0
-        val[lumen & (y < sc[1] - 0.05 * b)] = HU_AIR
+        depth = (x - sc[0]) * down[0] + (y - sc[1]) * down[1]
+        val[lumen & (depth < -0.05 * b)] = HU_AIR
         # Lung bases: air domes at the top of the abdomen.
         for side in (-1, 1):
             lung = _ellipsoid(x, y, z, (cx + side * 0.5 * a, cy + 0.15 * b, z0 + 1.12 * height), (0.4 * a, 0.7 * b, 0.2 * height))
@@ -607,10 +628,10 @@ def _polyp_solid(kind: str, base: np.ndarray, normal: np.ndarray, diameter: floa
     raise ValueError(f"unknown polyp type {kind!r}")
 
 
-def _find_pools(tube: _Tube, rng, preset: PhantomPreset) -> list[dict]:
+def _find_pools(tube: _Tube, rng, preset: PhantomPreset, down: np.ndarray) -> list[dict]:
     """Split the colon at its crests (local highs of the lumen floor) into pools."""
     ln = tube.line
-    floor_y = ln.points[:, 1] + tube.radius_mm  # deepest lumen point per sample (posterior = +y)
+    floor_y = ln.points @ down + tube.radius_mm  # deepest lumen point per sample, as depth along gravity
     smooth = ndimage.gaussian_filter1d(floor_y, 10.0 / ln.step_mm, mode="nearest")
     crests, _ = find_peaks(-smooth, prominence=3.0 * preset.anatomy_scale, distance=int(60.0 / ln.step_mm))
     for zone in tube.collapse_zones:  # a collapsed segment separates pools too
@@ -653,6 +674,15 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         ``volume`` (int16 HU, identity direction, LPS) and ``truth``.
     """
     p = get_preset(preset).with_options(**options) if options else get_preset(preset)
+    _check_variation(p)
+    down = np.array(GRAVITY_LPS[p.position], dtype=float)
+    if p.fat_mm > 0:
+        # A larger patient needs a larger field of view (the colon stays where it is).
+        need_x = 2.1 * (165.0 * p.anatomy_scale + p.fat_mm)
+        need_y = 2.1 * (115.0 * p.anatomy_scale + p.fat_mm)
+        nz0, ny0, nx0 = p.shape_zyx
+        p = p.with_options(shape_zyx=(nz0, max(ny0, int(np.ceil(need_y / p.spacing_mm[1]))),
+                                      max(nx0, int(np.ceil(need_x / p.spacing_mm[2])))))  # fmt: skip
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if p.n_polyps < 0 or p.n_mimics < 0 or p.handles < 0:
@@ -682,7 +712,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
 
     # ---- body ----------------------------------------------------------
     hu = np.empty((nz, ny, nx), dtype=np.float32)
-    _paint_body(hu, xs, ys, zs, semi_axes, body_centre, z_range, scale, rng)
+    _paint_body(hu, xs, ys, zs, semi_axes, body_centre, z_range, scale, rng, p.fat_mm, down)
 
     # ---- fenestrated folds (handles) ------------------------------------
     fenestrations = []
@@ -740,8 +770,8 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     hu[lumen] = HU_AIR
 
     # ---- fluid pools ---------------------------------------------------
-    pools = _find_pools(tube, rng, p) if p.fluid else []
-    tagged_hu = float(rng.uniform(300.0, 900.0))
+    pools = _find_pools(tube, rng, p, down) if p.fluid else []
+    tagged_hu = float(rng.uniform(*p.tagged_hu_range))
 
     # ---- polyps --------------------------------------------------------
     polyp_labels = np.zeros(shape, dtype=np.uint8)
@@ -750,12 +780,15 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     n_sub = int(round(0.3 * p.n_polyps)) if pools else 0
     n_fold = int(round(0.3 * p.n_polyps)) if folds.arc_mm.size else 0
     types = [POLYP_TYPES[(i + int(rng.integers(3))) % 3] if i >= 3 else POLYP_TYPES[i] for i in range(p.n_polyps)]
+    if p.flat_share is not None:  # another mix of lesions: this share flat, the rest sessile or pedunculated
+        types = ["flat" if rng.random() < p.flat_share else ("sessile", "pedunculated")[int(rng.integers(2))]
+                 for _ in range(p.n_polyps)]  # fmt: skip
     roles = ["submerged"] * n_sub + ["fold"] * n_fold + ["wall"] * (p.n_polyps - n_sub - n_fold)
     used_arcs: list[float] = []
     forbidden = [(z0 - 25, z1 + 25) for z0, z1 in tube.collapse_zones]
     forbidden += [(fen["arc"] - 15, fen["arc"] + 15) for fen in fenestrations]
     end_margin = 0.08 * ln.length_mm
-    sub_pools = sorted(pools, key=lambda q: -(ln.points[q["deepest"], 1] + tube.radius_mm[q["deepest"]] - q["spill"]))
+    sub_pools = sorted(pools, key=lambda q: -(ln.points[q["deepest"]] @ down + tube.radius_mm[q["deepest"]] - q["spill"]))
 
     def free(s: float, gap: float) -> bool:
         if s < end_margin or s > ln.length_mm - end_margin:
@@ -781,7 +814,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
                 jitter = int(rng.integers(-8, 9) / ln.step_mm)
                 i_s = int(np.clip(pool["deepest"] + jitter, pool["a"], pool["b"]))
                 s_p = float(ln.arc_mm[i_s])
-                theta = tube.dependent_theta(s_p) + rng.uniform(-0.3, 0.3)
+                theta = tube.dependent_theta(s_p, down) + rng.uniform(-0.3, 0.3)
             elif role == "fold":
                 j = int(rng.integers(folds.arc_mm.size))
                 if j in handle_folds:
@@ -808,7 +841,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
                 continue
             if role == "submerged":
                 pool = next(q for q in pools if q["a"] <= round(s_p / ln.step_mm) <= q["b"])
-                needed = float(tip[1]) - 1.5 - 0.5 * diameter * (kind == "pedunculated")
+                needed = float(tip @ down) - 1.5 - 0.5 * diameter * (kind == "pedunculated")
                 if needed < pool["spill"] + 0.5:
                     continue
                 pool["level"] = min(pool["level"], needed)
@@ -840,21 +873,23 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     if pools:
         in_lumen = lumen.ravel()[flat]
         fl, arcs = flat[in_lumen], arc_of_voxel[in_lumen]
-        _, jj, _ = np.unravel_index(fl, shape)
-        y = ys[jj]
+        kk, jj, ii = np.unravel_index(fl, shape)
+        depth = xs[ii] * down[0] + ys[jj] * down[1] + zs[kk] * down[2]
         for pid, pool in enumerate(pools, start=1):
             a_mm, b_mm = float(ln.arc_mm[pool["a"]]), float(ln.arc_mm[pool["b"]])
-            sel = (arcs >= a_mm) & (arcs <= b_mm) & (y > pool["level"])
+            sel = (arcs >= a_mm) & (arcs <= b_mm) & (depth > pool["level"])
             tagged.ravel()[fl[sel]] = True
             pool_records.append(FluidPool(pid, (a_mm, b_mm), float(pool["level"]), tagged_hu, int(sel.sum())))
-        # Tagging is not perfectly uniform: a slowly varying +-5 %.
-        hu[tagged] = tagged_hu * (1.0 + 0.05 * np.sin(ys[np.nonzero(tagged)[1]] / 7.0)).astype(np.float32)
+        # Tagging is not perfectly uniform: a slowly varying +-5 % (more where it is poorly mixed).
+        uneven = p.tagging_unevenness
+        hu[tagged] = tagged_hu * (1.0 + uneven * np.sin(ys[np.nonzero(tagged)[1]] / 7.0)).astype(np.float32)
 
     # ---- stool mimics ----------------------------------------------------
     mimic_labels = np.zeros(shape, dtype=np.uint8)
     mimics: list[MimicTruth] = []
     for m in range(p.n_mimics):
-        kind = "tagged_stool" if m % 2 == 0 else "untagged_stool"
+        # Without a tagging agent (tagged_hu_range (0, 0)) no stool is tagged either.
+        kind = "tagged_stool" if m % 2 == 0 and p.tagged_hu_range[1] > 0 else "untagged_stool"
         drawn = float(rng.uniform(max(lo_d, 4.0), max(min(hi_d, 12.0), max(lo_d, 4.0))))
         for attempt in range(300):
             s_m = float(rng.uniform(0, ln.length_mm))
@@ -862,7 +897,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
             diameter = min(drawn, 0.7 * r_l)
             if diameter < 4.0 or not free(s_m, diameter + 8.0):
                 continue
-            theta = tube.dependent_theta(s_m) + rng.uniform(-0.4, 0.4)
+            theta = tube.dependent_theta(s_m, down) + rng.uniform(-0.4, 0.4)
             u = tube.direction(s_m, theta)
             base = tube.frame_at(s_m)[0] + u * tube.wall_radius(s_m, theta)
             centre = base - u * (0.42 * diameter)
@@ -893,7 +928,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
                 values[np.sum((pts - bc) ** 2, axis=1) < br * br] = -900.0
         hu.ravel()[voxels] = values.astype(np.float32)
         tagged.ravel()[voxels] = False
-        submerged = any(centre[1] > q.level_y_lps_mm for q in pool_records
+        submerged = any(float(centre @ down) > q.level_depth_mm for q in pool_records
                         if q.arc_range_mm[0] <= s_m <= q.arc_range_mm[1])
         mimics.append(MimicTruth(m + 1, kind, round(diameter, 3), tuple(float(v) for v in centre), round(s_m, 3),
                                  bool(submerged), int(voxels.size)))
@@ -912,7 +947,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         kk, jj, ii = np.unravel_index(info["voxels"], shape)
         centroid = (float(xs[ii].mean()), float(ys[jj].mean()), float(zs[kk].mean())) if info["voxels"].size else tuple(float(v) for v in info["base"])
         pool = next((q for q in pool_records if q.arc_range_mm[0] <= info["s"] <= q.arc_range_mm[1]), None)
-        submerged = bool(pool is not None and info["tip"][1] > pool.level_y_lps_mm)
+        submerged = bool(pool is not None and float(info["tip"] @ down) > pool.level_depth_mm)
         i_s = int(np.clip(round(info["s"] / ln.step_mm), 0, len(ln.param) - 1))
         polyp_truth.append(
             PolypTruth(
@@ -950,8 +985,102 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         collapsed_segments=tuple((round(a, 3), round(b, 3)) for a, b in tube.collapse_zones),
         expected_lumen_components=1 + len(tube.collapse_zones),
         masks=PhantomMasks(lumen, tagged, polyp_labels, mimic_labels),
+        gravity_lps=tuple(float(v) for v in down),
     )
+    phantom = Phantom(volume, truth)
+    if p.scan_range != "full":
+        phantom = _cut_scan_range(phantom, "superior" if p.scan_range == "cut_top" else "inferior")
+    if p.position == "prone":
+        phantom = _prone_orientation(phantom)
+    return phantom
+
+
+def _check_variation(p: PhantomPreset) -> None:
+    """Clear errors for variation options out of their range."""
+    if p.position not in GRAVITY_LPS:
+        raise ValueError(f"position must be one of {sorted(GRAVITY_LPS)}, got {p.position!r}")
+    if p.scan_range not in SCAN_RANGES:
+        raise ValueError(f"scan_range must be one of {list(SCAN_RANGES)}, got {p.scan_range!r}")
+    if not 0.4 <= p.distension <= 1.2:
+        raise ValueError(f"distension must be in [0.4, 1.2] (1 = well distended), got {p.distension}")
+    if not 0 <= p.fat_mm <= 120:
+        raise ValueError(f"fat_mm must be in [0, 120] mm, got {p.fat_mm}")
+    if p.flat_share is not None and not 0 <= p.flat_share <= 1:
+        raise ValueError(f"flat_share must be in [0, 1] or None, got {p.flat_share}")
+    lo, hi = p.tagged_hu_range
+    if not (0 <= lo <= hi <= 3000):
+        raise ValueError(f"tagged_hu_range must be 0 <= min <= max <= 3000 HU, got {p.tagged_hu_range}")
+    if p.fluid and hi < 150:
+        raise ValueError("tagged fluid needs tagged_hu_range above soft tissue (max >= 150 HU); "
+                         "for a study without tagging set fluid=False and tagged_hu_range=(0, 0)")
+    if not 0 <= p.tagging_unevenness <= 0.5:
+        raise ValueError(f"tagging_unevenness must be in [0, 0.5], got {p.tagging_unevenness}")
+
+
+def _cut_scan_range(phantom: Phantom, end: str) -> Phantom:
+    """The same study with a field of view that ends inside the colon at its ``end``.
+
+    The cut lies a centimetre (at adult scale) inside the lumen's extreme slice,
+    moved further in where it would split a polyp or a stool ball; what lies
+    beyond it is gone from the image and from the truth.
+    """
+    t, vol = phantom.truth, phantom.volume
+    m = t.masks
+    lumen_k = np.nonzero(m.lumen.any(axis=(1, 2)))[0]
+    depth = max(2, int(round(10.0 * t.preset.anatomy_scale / vol.spacing_mm[0])))
+    objects = [(lab, ndimage.find_objects(lab)) for lab in (m.polyp_labels, m.mimic_labels)]
+    extents = [(sl[0].start, sl[0].stop - 1) for _, objs in objects for sl in objs if sl is not None]
+    if end == "superior":
+        cut = int(lumen_k.max()) - depth  # keep slices [0, cut]
+        while any(a <= cut < b for a, b in extents):
+            cut = min(a for a, b in extents if a <= cut < b) - 1
+        keep = slice(0, cut + 1)
+    else:
+        cut = int(lumen_k.min()) + depth  # keep slices [cut, end)
+        while any(a < cut <= b for a, b in extents):
+            cut = max(b for a, b in extents if a < cut <= b) + 1
+        keep = slice(cut, vol.shape[0])
+
+    def crop_labels(labels: np.ndarray, records):
+        kept = [r for r in records if np.any(labels[keep] == r.id) and not np.any(np.delete(labels, np.r_[keep], 0) == r.id)]
+        table = np.zeros(int(labels.max()) + 1, dtype=np.uint8)
+        new_records = []
+        for new_id, r in enumerate(kept, start=1):
+            table[r.id] = new_id
+            new_records.append(dataclasses.replace(r, id=new_id))
+        return table[labels[keep]], tuple(new_records)
+
+    polyp_labels, polyps = crop_labels(m.polyp_labels, t.polyps)
+    mimic_labels, mimics = crop_labels(m.mimic_labels, t.mimics)
+    lumen, tagged = m.lumen[keep].copy(), m.tagged_fluid[keep].copy()
+    data = np.ascontiguousarray(vol.data[keep])
+    origin = vol.index_to_lps(np.array([[keep.start, 0, 0]], dtype=float))[0]
+    volume = Volume(data, vol.spacing_mm, tuple(float(v) for v in origin), vol.direction)
+    z_lo, z_hi = float(origin[2]), float(origin[2]) + (data.shape[0] - 1) * vol.spacing_mm[0]
+    inside = (t.centreline_lps_mm[:, 2] >= z_lo) & (t.centreline_lps_mm[:, 2] <= z_hi)
+    _, n_components = ndimage.label(lumen)
+    truth = dataclasses.replace(
+        t, polyps=polyps, mimics=mimics,  # the pools' voxel counts stay those of the whole colon
+        handles=tuple(h for h in t.handles if z_lo <= h["position_lps_mm"][2] <= z_hi),
+        expected_lumen_components=int(n_components),
+        masks=PhantomMasks(lumen, tagged, polyp_labels, mimic_labels),
+        colon_cut_at=t.colon_cut_at + (end,),
+    )
+    log.info("phantom cut at the %s end: %d of %d slices kept, %d centre-line samples in the field", end,
+             data.shape[0], vol.shape[0], int(inside.sum()))
     return Phantom(volume, truth)
+
+
+def _prone_orientation(phantom: Phantom) -> Phantom:
+    """Store the study as a prone scan is stored: rows and columns run the other way (IOP -1 0 0 0 -1 0)."""
+    vol, m = phantom.volume, phantom.truth.masks
+    flip = (slice(None), slice(None, None, -1), slice(None, None, -1))
+    origin = vol.index_to_lps(np.array([[0.0, vol.shape[1] - 1, vol.shape[2] - 1]]))[0]
+    direction = vol.direction @ np.diag([-1.0, -1.0, 1.0])
+    volume = Volume(np.ascontiguousarray(vol.data[flip]), vol.spacing_mm, tuple(float(v) for v in origin), direction)
+    masks = PhantomMasks(*(np.ascontiguousarray(a[flip]) for a in (m.lumen, m.tagged_fluid, m.polyp_labels,
+                                                                    m.mimic_labels)))  # fmt: skip
+    return Phantom(volume, dataclasses.replace(phantom.truth, masks=masks))
 
 
 def _solid_voxels(solid: _Solid, grid, shape) -> np.ndarray:

@@ -42,6 +42,23 @@ class PhantomPreset:
         Tagged fluid pools in the dependent parts.
     colon_length_mm : float or None
         Centre-line length; None keeps the natural length of the anatomy.
+    position : str
+        Patient position on the table, which decides where fluid settles: ``"supine"``
+        (posterior), ``"prone"`` (anterior; stored with the prone image orientation),
+        ``"left_decubitus"`` (left side down) or ``"right_decubitus"``.
+    tagged_hu_range : (2,) float
+        Range of the tagged fluid's mean HU.
+    tagging_unevenness : float
+        Relative amplitude of the slow variation of tagging inside a pool (poor mixing).
+    distension : float
+        Scale of the lumen radius: 1 for good insufflation, below 1 for an under-distended colon.
+    fat_mm : float
+        Extra subcutaneous fat around the abdomen (habitus; 0 is a slim adult).
+    flat_share : float or None
+        Share of polyps that are flat lesions (None: the default mix of types).
+    scan_range : str
+        ``"full"``, or ``"cut_top"`` / ``"cut_bottom"``: the field ends inside the colon
+        (through the splenic flexure, or above the rectum's end).
     """
 
     name: str
@@ -57,6 +74,13 @@ class PhantomPreset:
     collapsed: bool = False
     fluid: bool = True
     colon_length_mm: float | None = None
+    position: str = "supine"
+    tagged_hu_range: tuple[float, float] = (300.0, 900.0)
+    tagging_unevenness: float = 0.05
+    distension: float = 1.0
+    fat_mm: float = 0.0
+    flat_share: float | None = None
+    scan_range: str = "full"
 
     def with_options(self, **changes) -> "PhantomPreset":
         """A copy with some fields changed (unknown names raise TypeError)."""

@@ -342,6 +342,44 @@ def test_the_cut_mesh_of_a_tube_keeps_every_point_and_splits_the_seam():
     assert len(cut.faces) > len(flat.faces)  # the faces across t = 0 were split
 
 
+def test_a_vertex_a_hair_from_the_cut_leaves_no_zero_area_face():
+    from types import SimpleNamespace
+
+    from latticecad.flattening import cut_flat_mesh
+
+    # A cylinder's flat map as a regular grid: 4 rings of 8 vertices, t_j = j W / 8.
+    rings, around, width, height = 4, 8, 80.0, 30.0
+    s = np.repeat(np.arange(rings) * height / (rings - 1), around)
+    t = np.tile(np.arange(around) * width / around, rings)
+    for hair in (1e-10, -1e-10):  # the t = 0 column just after the cut, then just before it
+        own_t = t.copy()
+        own_t[::around] = hair % width
+        angle = 2 * np.pi * own_t / width
+        xyz = np.column_stack([10 * np.cos(angle), 10 * np.sin(angle), s])
+        faces, corners_t = [], []
+        for r in range(rings - 1):
+            for j in range(around):
+                a, b = r * around + j, r * around + (j + 1) % around
+                c, d = a + around, b + around
+                # Corner t unwrapped across the seam: column 0 (at t = 1e-10) seen from column 7 is at t + W.
+                ta, tb = own_t[a], own_t[b] + (width if j == around - 1 and hair > 0 else 0.0)
+                if hair < 0 and j == 0:
+                    ta -= width  # from this side the column sits just below 0
+                faces += [(a, b, d), (a, d, c)]
+                corners_t += [(ta, tb, tb), (ta, tb, ta)]
+        faces = np.array(faces)
+        face_uv = np.stack([s[faces], np.array(corners_t)], axis=-1)
+        flat = SimpleNamespace(width_mm=width, height_mm=height, vertices_lps_mm=xyz, faces=faces,
+                               uv_mm=np.column_stack([s, own_t]), face_uv_mm=face_uv)
+        cut = cut_flat_mesh(flat)
+        fu = cut.uv_mm[cut.faces]
+        e1, e2 = fu[:, 1] - fu[:, 0], fu[:, 2] - fu[:, 0]
+        area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        assert np.abs(area).min() > 1.0, hair  # no sliver: every face keeps a real share of its cell
+        assert np.all(np.sign(area) == np.sign(area.sum()))
+        assert abs(area.sum()) == pytest.approx(height * width, rel=1e-12)
+
+
 # --------------------------------------------------------------------------
 # 5. the report
 # --------------------------------------------------------------------------

@@ -1,0 +1,135 @@
+"""Polyp size as radiologists measure it: the largest diameter of the head in 3D, stalk excluded.
+
+The size comes from the candidate's own 3D extent in the cleansed CT, not
+from the biopsy image. From the candidate's point on the wall a line runs
+into the tissue along the local normal; at every depth along it, rays in
+the plane across the line look for the lumen on both sides. Where both rays
+of a pair leave the tissue within reach, the pair spans a chord of the
+protrusion at that depth; the head's diameter is the longest chord found.
+Below the wall's level the rays run inside the wall and meet no lumen, so
+the wall never counts; a stalk's cross-section is narrower than its head;
+a fold is a ridge, so rays along it find no lumen and only the chords
+across it count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from latticecad.rendering import Volume
+
+__all__ = ["head_diameter_mm"]
+
+#: Directions of the chords in each cross-section (half as many pairs).
+N_DIRECTIONS = 32
+#: Farthest a chord's half may reach (a head of up to 2 x this is measured).
+MAX_HALF_CHORD_MM = 16.0
+#: Deepest cross-section below the candidate's point.
+MAX_DEPTH_MM = 30.0
+STEP_MM = 0.25
+#: A cross-section counts while this share of its chords finds lumen on both sides: a section
+#: through the head is closed all round; at the wall's level the rays run along the wall.
+CLOSED_SHARE = 0.95
+#: How much the half-closed sections below the closed ones may widen the head.
+GROWTH_LIMIT = 1.2
+
+
+def _local_threshold(volume: Volume, centre_index: np.ndarray, radius_vox: np.ndarray) -> float:
+    """Midpoint between gas and soft tissue in the neighbourhood (the 50 % partial-volume level)."""
+    lo = np.maximum(np.floor(centre_index - radius_vox).astype(int), 0)
+    hi = np.minimum(np.ceil(centre_index + radius_vox).astype(int) + 1, np.array(volume.shape))
+    box = np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float32)
+    if box.size == 0:
+        return float("nan")
+    gas = float(np.percentile(box, 2))
+    dense = box[box > gas + 400.0]
+    tissue = float(np.median(dense[dense < 300.0])) if np.count_nonzero(dense < 300.0) > 10 else gas + 1000.0
+    return 0.5 * (gas + tissue)
+
+
+def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) -> float:
+    """The largest 3D diameter (mm) of the protrusion at ``position_lps_mm``, or NaN where none is found.
+
+    Parameters
+    ----------
+    volume : Volume
+        The cleansed CT (tagged fluid replaced by gas), HU.
+    position_lps_mm : (3,) float
+        A point on the candidate's surface (its cap), LPS mm.
+    reach_mm : float
+        How far around the point the lumen is looked for to find the wall's normal.
+    """
+    p = np.asarray(position_lps_mm, dtype=np.float64)
+    spacing = np.asarray(volume.spacing_mm, dtype=np.float64)
+    if not np.all(np.isfinite(p)):
+        return float("nan")
+    centre_idx = volume.lps_to_index(p[None])[0]
+    if np.any(centre_idx < 0) or np.any(centre_idx > np.array(volume.shape) - 1):
+        return float("nan")
+    radius_vox = (MAX_DEPTH_MM + MAX_HALF_CHORD_MM) / spacing
+    threshold = _local_threshold(volume, centre_idx, radius_vox)
+    if not np.isfinite(threshold):
+        return float("nan")
+
+    def sample(points_lps: np.ndarray) -> np.ndarray:
+        idx = volume.lps_to_index(points_lps.reshape(-1, 3)).T
+        values = ndimage.map_coordinates(np.asarray(volume.data, dtype=np.float32), idx, order=1, mode="nearest")
+        return values.reshape(points_lps.shape[:-1])
+
+    # The normal: away from the lumen around the point (the mean direction to nearby gas, reversed).
+    k = np.linspace(-reach_mm, reach_mm, 9)
+    offsets = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+    offsets = offsets[(np.linalg.norm(offsets, axis=1) <= reach_mm) & (np.linalg.norm(offsets, axis=1) > 0)]
+    gas = sample(p + offsets) < threshold
+    if not gas.any() or gas.all():
+        return float("nan")
+    towards_lumen = (offsets[gas] / np.linalg.norm(offsets[gas], axis=1, keepdims=True)).mean(axis=0)
+    if np.linalg.norm(towards_lumen) < 1e-6:
+        return float("nan")
+    normal = -towards_lumen / np.linalg.norm(towards_lumen)  # into the tissue
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    w = np.cross(normal, u)
+    angles = np.arange(N_DIRECTIONS) * (2 * np.pi / N_DIRECTIONS)
+    dirs = np.cos(angles)[:, None] * u + np.sin(angles)[:, None] * w  # (D, 3)
+    depths = np.arange(-1.0, MAX_DEPTH_MM + 1e-9, 0.5)
+    radii = np.arange(STEP_MM, MAX_HALF_CHORD_MM + 1e-9, STEP_MM)
+    # (T, D, R, 3) sample points: depth t along the normal, then radius r along each direction.
+    pts = p + depths[:, None, None, None] * normal + radii[None, None, :, None] * dirs[None, :, None, :]
+    values = sample(pts)
+    centre_tissue = sample(p + depths[:, None] * normal) >= threshold  # the line must be inside the protrusion
+    inside = values >= threshold
+    # Distance to the lumen along each ray: the first sample below the threshold (sub-sample by interpolation).
+    exits = np.argmax(~inside, axis=2)  # first gas sample, 0 where none
+    hit = ~inside[np.arange(len(depths))[:, None], np.arange(N_DIRECTIONS)[None, :], exits] & (exits > 0)
+    before = values[np.arange(len(depths))[:, None], np.arange(N_DIRECTIONS)[None, :], np.maximum(exits - 1, 0)]
+    after = values[np.arange(len(depths))[:, None], np.arange(N_DIRECTIONS)[None, :], exits]
+    frac = np.clip((before - threshold) / np.maximum(before - after, 1e-6), 0.0, 1.0)
+    half = np.where(hit, radii[np.maximum(exits - 1, 0)] + frac * STEP_MM, np.nan)  # (T, D)
+    half_opposite = np.roll(half, -N_DIRECTIONS // 2, axis=1)
+    chords = (half + half_opposite)[:, : N_DIRECTIONS // 2]  # NaN where either side found no lumen
+    chords[~centre_tissue] = np.nan
+    if not np.isfinite(chords).any():
+        return float("nan")
+    # Only the protrusion counts: from the top down, as long as its sections stay closed.
+    closed = np.mean(np.isfinite(chords), axis=1) >= CLOSED_SHARE
+    if not closed.any():
+        return float("nan")
+    first = int(np.argmax(closed))
+    last = first
+    while last + 1 < len(depths) and closed[last + 1]:
+        last += 1
+    diameter = float(np.nanmax(chords[first : last + 1]))
+    # On a curved wall (inside a tube) the section opens across the tube before it reaches the
+    # head's base, while along the tube it is still bounded by lumen: deeper sections that are
+    # at least half closed may still widen the head, by a bounded amount.
+    limit = GROWTH_LIMIT * diameter
+    k = last + 1
+    while k < len(depths) and np.mean(np.isfinite(chords[k])) >= 0.5:
+        row = chords[k][np.isfinite(chords[k]) & (chords[k] <= limit)]
+        if row.size:
+            diameter = max(diameter, float(row.max()))
+        k += 1
+    return diameter

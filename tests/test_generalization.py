@@ -1,0 +1,208 @@
+"""Generalization (issue 14): the CAD judges anatomy, not where things lie in the field or what one generator draws."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from conftest import shared_data
+from latticecad.rendering import Volume
+from latticecad.segmentation import find_colon_lumen
+from latticecad.segmentation.intensity import body_mask, estimate_gas_and_tissue
+
+
+# --------------------------------------------------------------------------
+# 1. lungs and body by anatomy, not by an edge
+# --------------------------------------------------------------------------
+def _real_abdomen():
+    nib = pytest.importorskip("nibabel")
+    from latticecad.pipeline.volume_io import load_volume
+
+    volume = load_volume(shared_data("totalsegmentator_example/example_ct.nii.gz"))
+    # TotalSegmentator's labels cover the top 30 slices (example_ct_sm is that slab; its affine is not).
+    seg = np.asarray(nib.load(shared_data("totalsegmentator_example/example_seg.nii.gz")).dataobj).transpose(2, 1, 0)
+    labels = np.zeros(volume.shape, dtype=np.uint8)
+    labels[-30:] = seg
+    return volume, labels
+
+
+def test_real_abdomen_keeps_the_colon_gas_at_the_top_slice_and_drops_lungs_and_outside_air():
+    volume, labels = _real_abdomen()
+    lumen = find_colon_lumen(volume)
+    colon, lungs = labels == 20, np.isin(labels, [10, 11, 12, 13, 14])
+    # The transverse colon runs out of the top of the slab: it is kept, and says so.
+    biggest = lumen.labels == 1
+    assert np.count_nonzero(biggest & colon) > 0.5 * np.count_nonzero(biggest[-30:])
+    assert "superior" in lumen.segments[0].cut_at and "superior" in lumen.colon_cut_at
+    assert np.count_nonzero(lumen.mask & lungs) == 0
+    lung_drops = [d for d in lumen.dropped if d.reason.startswith("lung")]
+    assert sum(d.volume_ml for d in lung_drops) > 80  # both lung bases (39 + 67 ml)
+    # No segment is air around the patient: every kept segment lies away from the skin.
+    body = lumen.body
+    depth = ndimage.distance_transform_edt(body, sampling=volume.spacing_mm)
+    for seg in lumen.segments:
+        assert np.median(depth[lumen.labels == seg.label]) > 15.0, seg
+
+
+def test_air_between_skin_and_a_blanket_is_outside_the_body():
+    z, y, x = np.mgrid[0:20, 0:120, 0:120]
+    r = np.hypot(y - 60, x - 60)
+    hu = np.full((20, 120, 120), -1000.0, dtype=np.float32)
+    hu[r < 40] = 40.0  # the patient
+    hu[(r > 46) & (r < 47.2)] = 0.0  # a blanket all round, 1 mm thick, 6 mm off the skin
+    hu[(r < 8)] = -1000.0  # gas inside
+    body = body_mask(hu, -500.0, spacing_mm=(1.0, 1.0, 1.0))
+    assert body[10, 60, 60] and body[10, 60, 25]  # the gas inside and the tissue
+    assert not body[10, 60, 60 + 43] and not body[10, 60, 60 - 43]  # the air gap under the blanket
+    gap = (r[0] > 41) & (r[0] < 46)
+    assert not body[:, gap].any()
+
+
+def test_padding_values_are_air_outside_the_body_not_a_class_of_their_own():
+    rng = np.random.default_rng(0)
+    data = np.full((24, 80, 80), -1000, dtype=np.int16)
+    yy, xx = np.mgrid[0:80, 0:80]
+    data[:, np.hypot(yy - 40, xx - 40) < 30] = 40
+    data[:, np.hypot(yy - 40, xx - 40) < 6] = -1000  # gas inside
+    data[:, np.hypot(yy - 40, xx - 40) > 38] = -3024  # outside the reconstruction circle
+    data = (data + rng.normal(0, 10, data.shape)).astype(np.int16)
+    base, body, hu = estimate_gas_and_tissue(Volume(data, (1.0, 1.0, 1.0)))
+    assert -1050 < base.gas_hu < -950 and 0 < base.tissue_hu < 80  # padding did not take the gas class
+    assert body[12, 40, 40] and not body[12, 2, 2] and not body[12, 40, 75]
+    assert hu.min() >= -1024
+
+
+# --------------------------------------------------------------------------
+# 1 and 5. a colon cut by the scan range, on the phantom family
+# --------------------------------------------------------------------------
+def test_a_colon_cut_at_the_top_of_the_field_is_kept_and_reported():
+    from latticecad.synthetic_phantoms import make_phantom, variation_options
+
+    phantom = make_phantom(5, "tiny", **variation_options("tiny", scan_range="cut_top"))
+    t = phantom.truth
+    assert t.colon_cut_at == ("superior",) and t.masks.lumen[-1].any()  # the lumen reaches the top slice
+    lumen = find_colon_lumen(phantom.volume)
+    assert lumen.colon_cut_at == ("superior",)
+    truth = t.masks.lumen | t.masks.tagged_fluid
+    dice = 2 * np.count_nonzero(lumen.mask & truth) / (lumen.mask.sum() + truth.sum())
+    assert dice > 0.98
+    # The uncut study says nothing is cut.
+    assert find_colon_lumen(make_phantom(5, "tiny").volume).colon_cut_at == ()
+
+
+def test_the_cut_bottom_and_the_polyps_beyond_a_cut_leave_the_truth():
+    from latticecad.synthetic_phantoms import make_phantom, variation_options
+
+    full = make_phantom(5, "tiny")
+    cut = make_phantom(5, "tiny", **variation_options("tiny", scan_range="cut_bottom"))
+    assert cut.truth.colon_cut_at == ("inferior",) and cut.volume.shape[0] < full.volume.shape[0]
+    # The cut keeps the superior slices: same values there, same LPS positions.
+    k = full.volume.shape[0] - cut.volume.shape[0]
+    np.testing.assert_array_equal(cut.volume.data, full.volume.data[k:])
+    np.testing.assert_allclose(cut.volume.origin_lps_mm, full.volume.index_to_lps(np.array([k, 0.0, 0.0])))
+    ids = np.unique(cut.truth.masks.polyp_labels)
+    assert ids[ids > 0].tolist() == [p.id for p in cut.truth.polyps]  # renumbered 1..n, no polyp split
+
+
+@pytest.mark.parametrize("position, axis, sign", [("supine", 1, 1), ("prone", 1, -1), ("left_decubitus", 0, 1)])
+def test_fluid_settles_where_the_position_puts_it(position, axis, sign):
+    from latticecad.synthetic_phantoms import make_phantom
+
+    phantom = make_phantom(5, "tiny", position=position)
+    m, vol = phantom.truth.masks, phantom.volume
+    assert phantom.truth.gravity_lps[axis] == sign
+    lps = lambda mask: vol.index_to_lps(np.argwhere(mask).astype(float)).mean(axis=0)  # noqa: E731
+    # Tagged fluid lies deeper along gravity than the lumen it fills.
+    assert sign * (lps(m.tagged_fluid)[axis] - lps(m.lumen)[axis]) > 2.0
+    if position == "prone":  # stored as a prone scan is: rows and columns reversed
+        np.testing.assert_array_equal(np.diag(vol.direction), [-1.0, -1.0, 1.0])
+
+
+def test_the_default_point_of_every_axis_is_todays_phantom():
+    from latticecad.synthetic_phantoms import VARIATION_AXES, make_phantom, variation_options
+
+    today = make_phantom(2, "tiny").volume.data
+    for axis, points in VARIATION_AXES.items():
+        default = next(iter(points))
+        assert variation_options("tiny", **{axis: default}) == {}, axis
+    np.testing.assert_array_equal(make_phantom(2, "tiny", **variation_options("tiny", habitus="slim")).volume.data, today)
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"position": "standing"}, "position must be one of"),
+        ({"scan_range": "half"}, "scan_range must be one of"),
+        ({"distension": 0.1}, "distension must be in"),
+        ({"fat_mm": -3.0}, "fat_mm must be in"),
+        ({"flat_share": 2.0}, "flat_share must be in"),
+        ({"tagged_hu_range": (0.0, 0.0)}, "for a study without tagging set fluid=False"),
+    ],
+)
+def test_variation_options_out_of_range_are_named(options, message):
+    from latticecad.synthetic_phantoms import make_phantom
+
+    with pytest.raises(ValueError, match=message):
+        make_phantom(0, "tiny", **options)
+
+
+def test_unknown_axes_and_points_are_named():
+    from latticecad.synthetic_phantoms import variation_options
+
+    with pytest.raises(ValueError, match="unknown variation axis 'weather'"):
+        variation_options("tiny", weather="rain")
+    with pytest.raises(ValueError, match="unknown point 'huge' of axis habitus"):
+        variation_options("tiny", habitus="huge")
+
+
+def test_habitus_grows_the_field_and_the_fat_not_the_colon():
+    from latticecad.synthetic_phantoms import make_phantom
+
+    slim, obese = make_phantom(4, "tiny"), make_phantom(4, "tiny", fat_mm=30.0)
+    assert obese.volume.shape[1] > slim.volume.shape[1] and obese.volume.shape[2] > slim.volume.shape[2]
+    assert obese.truth.colon_length_mm == slim.truth.colon_length_mm
+    assert obese.truth.masks.lumen.sum() == pytest.approx(slim.truth.masks.lumen.sum(), rel=0.02)
+
+
+# --------------------------------------------------------------------------
+# 4. size as radiologists measure it
+# --------------------------------------------------------------------------
+def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, spacing=(0.7, 0.7, 0.7)):
+    """A flat wall (tissue below z = 0) with a sphere on it, optionally on a stalk; gas above."""
+    n = 80
+    sp = np.asarray(spacing)
+    origin = -0.5 * (n - 1) * sp[::-1]
+    z, y, x = np.meshgrid(*(origin[::-1][a] + sp[a] * np.arange(n) for a in range(3)), indexing="ij")
+    tissue = z < 0
+    r = head_mm / 2
+    centre_z = stalk_mm + (r if stalk_mm else 0.6 * r)
+    tissue |= x**2 + y**2 + (z - centre_z) ** 2 < r**2
+    if stalk_mm:
+        tissue |= (x**2 + y**2 < (0.2 * head_mm) ** 2) & (z < centre_z)
+    from scipy.ndimage import gaussian_filter
+
+    hu = gaussian_filter(np.where(tissue, 40.0, -1000.0), 0.5 / sp[0]).astype(np.float32)
+    return Volume(hu, tuple(spacing), tuple(origin)), np.array([0.0, 0.0, centre_z + r])
+
+
+@pytest.mark.parametrize("head_mm, stalk_mm", [(6.0, 0.0), (10.0, 0.0), (16.0, 0.0), (8.0, 7.0), (14.0, 10.0)])
+def test_the_head_diameter_of_a_polyp_on_a_wall_is_its_largest_3d_diameter(head_mm, stalk_mm):
+    from latticecad.detection.size import head_diameter_mm
+
+    volume, tip = _wall_with(head_mm, stalk_mm=stalk_mm)
+    measured = head_diameter_mm(volume, tip)
+    # A sessile head sits 0.6 r above its centre: its widest closed section is a chord below the equator.
+    assert measured == pytest.approx(head_mm, abs=1.0)
+
+
+def test_head_diameter_at_the_extremes():
+    from latticecad.detection.size import head_diameter_mm
+
+    flat = Volume(np.full((20, 20, 20), 40.0, dtype=np.float32), (1.0, 1.0, 1.0))
+    assert np.isnan(head_diameter_mm(flat, (10.0, 10.0, 10.0)))  # constant: no lumen, no head
+    volume, tip = _wall_with(8.0)
+    assert np.isnan(head_diameter_mm(volume, (np.nan, 0.0, 0.0)))
+    assert np.isnan(head_diameter_mm(volume, (1e4, 0.0, 0.0)))  # outside the volume
+    gas = Volume(np.full((20, 20, 20), -1000.0, dtype=np.float32), (1.0, 1.0, 1.0))
+    assert np.isnan(head_diameter_mm(gas, (10.0, 10.0, 10.0)))  # all gas: nothing protrudes
