@@ -122,7 +122,9 @@ def body_mask(hu: np.ndarray, gas_threshold_hu: float, *, spacing_mm=(1.0, 1.0, 
     radius = max(1, int(round(3.0 / (2.0 * float(min(spacing[1], spacing[2]))))))
     yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
     disk = (yy**2 + xx**2 <= radius**2)[None]
-    opened = ndimage.binary_opening(coarse, structure=disk)
+    # The field's lateral faces are no skin: a body cut by them continues beyond (edge padding).
+    pad = ((0, 0), (radius, radius), (radius, radius))
+    opened = ndimage.binary_opening(np.pad(coarse, pad, mode="edge"), structure=disk)[:, radius:-radius, radius:-radius]
     labels, n = ndimage.label(opened)
     if n == 0:
         return np.zeros(hu.shape, dtype=bool)

@@ -31,7 +31,7 @@ from .generator import Phantom, PhantomMasks
 
 __all__ = ["TRUTH_SCHEMA_VERSION", "load_truth_masks", "truth_to_dict", "write_phantom_study"]
 
-TRUTH_SCHEMA_VERSION = 1
+TRUTH_SCHEMA_VERSION = 2  # 2: fluid pools carry level_depth_mm along gravity_lps; colon_cut_at
 
 
 def truth_to_dict(phantom: Phantom) -> dict:
@@ -45,11 +45,13 @@ def truth_to_dict(phantom: Phantom) -> dict:
         "conventions": {
             "coordinates": "DICOM patient LPS, millimetres, points as (x, y, z)",
             "array_order": "(z, y, x)",
-            "fluid_level": "tagged fluid fills the lumen where y_lps > level_y_lps_mm (posterior, supine)",
+            "fluid_level": "tagged fluid fills the lumen where dot(p_lps, gravity_lps) > level_depth_mm (supine: y > level)",
         },
         "volume": phantom.volume.geometry_dict(),
         "colon_length_mm": t.colon_length_mm,
         "expected_lumen_components": t.expected_lumen_components,
+        "gravity_lps": list(t.gravity_lps),
+        "colon_cut_at": list(t.colon_cut_at),
         "polyps": [dataclasses.asdict(p) for p in t.polyps],
         "mimics": [dataclasses.asdict(m) for m in t.mimics],
         "fluid_pools": [dataclasses.asdict(q) for q in t.fluid_pools],

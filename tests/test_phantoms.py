@@ -82,7 +82,7 @@ def test_tagged_fluid_lies_below_its_horizontal_level(tiny_phantom):
     assert fluid.sum() > 0 and not (fluid & ~t.masks.lumen).any()
     ys = v.origin_lps_mm[1] + v.spacing_mm[1] * np.arange(v.shape[1])
     y_of_fluid = ys[np.nonzero(fluid)[1]]
-    lowest_level = min(q.level_y_lps_mm for q in t.fluid_pools if q.n_voxels)
+    lowest_level = min(q.level_depth_mm for q in t.fluid_pools if q.n_voxels)
     assert y_of_fluid.min() > lowest_level  # no voxel above (anterior of) every level
     assert sum(q.n_voxels for q in t.fluid_pools) >= fluid.sum()
     core = ndimage.binary_erosion(fluid)
@@ -93,7 +93,7 @@ def test_tagged_fluid_lies_below_its_horizontal_level(tiny_phantom):
     for p in t.polyps:
         if p.submerged:
             pool = next(q for q in t.fluid_pools if q.arc_range_mm[0] <= p.arc_length_mm <= q.arc_range_mm[1])
-            assert p.tip_lps_mm[1] > pool.level_y_lps_mm
+            assert p.tip_lps_mm[1] > pool.level_depth_mm
 
 
 def test_lumen_is_air_and_the_body_has_other_air(tiny_phantom):

@@ -263,12 +263,17 @@ def test_constant_nan_and_tiny_volumes_are_refused():
         segment_colon(Volume(body, (1, 1, 1)))
 
 
-def test_head_ct_has_no_colon():
+def test_head_ct_in_hu_gets_no_candidates(tmp_path):
+    from latticecad.pipeline import NOT_CTC, run_study
+    from latticecad.pipeline.artefacts import write_nifti
+
     head = load_volume(shared_data("headsq/headsq.mhd"))
-    # headsq is unsigned (0 = air, ~1000 = soft tissue): shift it to HU.
+    # headsq is unsigned (0 = air, ~1000 = soft tissue): shift it to HU. Its airways are gas tubes
+    # (the segmentation judges anatomy, not where gas lies), so the applicability check refuses it.
     hu = Volume(head.data.astype(np.int16) - 1024, head.spacing_mm, head.origin_lps_mm, head.direction)
-    with pytest.raises(NoColonFoundError, match="no distended colon"):
-        segment_colon(hu)
+    write_nifti(hu, tmp_path / "head.nii.gz")
+    result = run_study(tmp_path / "head.nii.gz", tmp_path / "out")
+    assert result.status == NOT_CTC and result.candidates == [] and "the scan covers 138 mm" in result.reason
 
 
 def test_real_abdomen_without_insufflation_does_not_crash():
