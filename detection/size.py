@@ -35,11 +35,15 @@ CLOSED_SHARE = 0.95
 GROWTH_LIMIT = 1.2
 
 
-def _local_threshold(volume: Volume, centre_index: np.ndarray, radius_vox: np.ndarray) -> float:
-    """Midpoint between gas and soft tissue in the neighbourhood (the 50 % partial-volume level)."""
+def _neighbourhood(volume: Volume, centre_index: np.ndarray, radius_vox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The CT (float32) in a box around the point, and the box's first index: every sample lies in it."""
     lo = np.maximum(np.floor(centre_index - radius_vox).astype(int), 0)
     hi = np.minimum(np.ceil(centre_index + radius_vox).astype(int) + 1, np.array(volume.shape))
-    box = np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float32)
+    return np.asarray(volume.data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=np.float32), lo
+
+
+def _local_threshold(box: np.ndarray) -> float:
+    """Midpoint between gas and soft tissue in the neighbourhood (the 50 % partial-volume level)."""
     if box.size == 0:
         return float("nan")
     gas = float(np.percentile(box, 2))
@@ -68,13 +72,15 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     if np.any(centre_idx < 0) or np.any(centre_idx > np.array(volume.shape) - 1):
         return float("nan")
     radius_vox = (MAX_DEPTH_MM + MAX_HALF_CHORD_MM) / spacing
-    threshold = _local_threshold(volume, centre_idx, radius_vox)
+    # One box of the CT serves the threshold and every sample (the samples lie within its radius).
+    box, box_origin = _neighbourhood(volume, centre_idx, radius_vox)
+    threshold = _local_threshold(box)
     if not np.isfinite(threshold):
         return float("nan")
 
     def sample(points_lps: np.ndarray) -> np.ndarray:
-        idx = volume.lps_to_index(points_lps.reshape(-1, 3)).T
-        values = ndimage.map_coordinates(np.asarray(volume.data, dtype=np.float32), idx, order=1, mode="nearest")
+        idx = (volume.lps_to_index(points_lps.reshape(-1, 3)) - box_origin).T
+        values = ndimage.map_coordinates(box, idx, order=1, mode="nearest")
         return values.reshape(points_lps.shape[:-1])
 
     # The normal: away from the lumen around the point (the mean direction to nearby gas, reversed).

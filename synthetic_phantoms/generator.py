@@ -1042,7 +1042,12 @@ def _cut_scan_range(phantom: Phantom, end: str) -> Phantom:
         keep = slice(cut, vol.shape[0])
 
     def crop_labels(labels: np.ndarray, records):
-        kept = [r for r in records if np.any(labels[keep] == r.id) and not np.any(np.delete(labels, np.r_[keep], 0) == r.id)]
+        # A record stays when all of its voxels are inside the kept slices (the cut moved off any it would split).
+        beyond = np.ones(labels.shape[0], dtype=bool)
+        beyond[keep] = False
+        outside_ids = set(np.unique(labels[beyond]).tolist())
+        inside_ids = set(np.unique(labels[keep]).tolist())
+        kept = [r for r in records if r.id in inside_ids and r.id not in outside_ids]
         table = np.zeros(int(labels.max()) + 1, dtype=np.uint8)
         new_records = []
         for new_id, r in enumerate(kept, start=1):
