@@ -69,6 +69,10 @@ def _flatten(prefix: str, value, out: dict) -> None:
             _flatten(f"{prefix}{f.name}.", getattr(value, f.name), out)
     elif isinstance(value, np.ndarray):
         out[prefix[:-1]] = value
+    elif isinstance(value, (tuple, list)) and value and all(dataclasses.is_dataclass(v) for v in value):
+        out[prefix + "__len__"] = np.array(len(value))  # one dataclass per stored index
+        for i, v in enumerate(value):
+            _flatten(f"{prefix}{i}.", v, out)
     elif isinstance(value, (tuple, list)) and all(isinstance(v, np.ndarray) for v in value):
         out[prefix + "__len__"] = np.array(len(value))
         for i, v in enumerate(value):
@@ -96,7 +100,12 @@ def _unflatten(cls, prefix: str, data) -> object:
             else:
                 values[f.name] = arr
         elif key + ".__len__" in data:
-            values[f.name] = tuple(data[f"{key}.{i}"] for i in range(int(data[key + ".__len__"])))
+            count = int(data[key + ".__len__"])
+            item = (typing.get_args(hint) or (None,))[0]
+            if dataclasses.is_dataclass(item):  # a tuple of dataclasses (``tuple[X, ...]``)
+                values[f.name] = tuple(_unflatten(item, f"{key}.{i}.", data) for i in range(count))
+            else:
+                values[f.name] = tuple(data[f"{key}.{i}"] for i in range(count))
         elif key + ".__json__" in data:
             doc = json.loads(str(data[key + ".__json__"]))
             values[f.name] = tuple(doc) if typing.get_origin(hint) is tuple and isinstance(doc, list) else doc

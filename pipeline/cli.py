@@ -220,6 +220,20 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 # render
 # --------------------------------------------------------------------------
+def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
+    """Each seed's point on the variation axes: ``--variation range`` covers the range in turn (see
+    :func:`~latticecad.synthetic_phantoms.variation_range`); ``axis=point`` pairs hold for every seed."""
+    from latticecad.synthetic_phantoms import parse_variation, variation_range
+
+    texts = list(args.variation or [])
+    if texts == ["range"]:
+        return variation_range(len(args.seeds), expensive=args.expensive)
+    if "range" in texts:
+        raise ValueError("--variation range takes no other points (it chooses them)")
+    fixed = parse_variation(texts)
+    return [dict(fixed) for _ in args.seeds]
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from latticecad.detection import save_detector, train_detector
     from latticecad.pipeline.training import phantom_study
@@ -229,13 +243,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.out}: its folder {out_dir} does not exist; create it first")
     if not os.access(out_dir, os.W_OK):
         raise ValueError(f"{args.out}: its folder {out_dir} is not writable")
-    studies = []
-    for seed in args.seeds:
-        study, timings = phantom_study(seed, args.preset)
+    studies, points = [], _variation_points(args)
+    for seed, point in zip(args.seeds, points, strict=True):
+        study, timings = phantom_study(seed, args.preset, variation=point)
         studies.append(study)
-        print(f"phantom seed {seed} ({args.preset}): {sum(timings.values()):.1f} s")
+        where = ", ".join(f"{axis}={value}" for axis, value in point.items()) or "default"
+        print(f"phantom seed {seed} ({args.preset}, {where}): {sum(timings.values()):.1f} s")
     record = {"command": "latticecad " + " ".join(args.argv), "seeds": args.seeds,
-              "preset": args.preset, "version": _version()}
+              "preset": args.preset, "variation": points, "version": _version()}
     detector = train_detector(studies, threshold_scale=args.threshold_scale, training=record)
     path = save_detector(detector, args.out)
     t = detector.training
@@ -259,8 +274,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, seconds = [], []
-    for seed in args.seeds:
-        study, timings = phantom_study(seed, args.preset)
+    for seed, point in zip(args.seeds, _variation_points(args), strict=True):
+        study, timings = phantom_study(seed, args.preset, variation=point)
         start = time.perf_counter()
         found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0,
                               measure_size=False)  # all: the FROC (sizes do not change it)
@@ -397,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     from latticecad.synthetic_phantoms.presets import PRESETS
+    from latticecad.synthetic_phantoms.variation import VARIATION_AXES
 
     p = sub.add_parser("phantom", help="write a synthetic CT colonography study with ground truth")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
@@ -434,6 +450,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--threshold-scale", type=_number(0.01, 100.0), default=1.5,
                    help="cluster threshold T in RMS distances")
+    p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
+                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
+                        "axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
+                        + ", ".join(VARIATION_AXES) + ")")
+    p.add_argument("--expensive", action="store_true",
+                   help="with --variation range, include the points with several times the voxels (0.55 mm "
+                        "pixels, 0.625 mm slices)")
     p.add_argument("--out", required=True, help="detector file to write (JSON)")
     p.set_defaults(func=_cmd_train)
 
@@ -441,6 +464,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="detector file from 'latticecad train' (default: the shipped one)")
     p.add_argument("--seeds", type=int, nargs="+", default=[8, 9], help="phantom seeds not used for training")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
+    p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
+                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
+                        "axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
+                        + ", ".join(VARIATION_AXES) + ")")
+    p.add_argument("--expensive", action="store_true",
+                   help="with --variation range, include the points with several times the voxels (0.55 mm "
+                        "pixels, 0.625 mm slices)")
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")
     p.set_defaults(func=_cmd_evaluate)
 

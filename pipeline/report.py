@@ -43,7 +43,7 @@ from latticecad.rendering import (
 from .artefacts import candidate_position, write_text_atomically
 from .logs import one_line
 
-__all__ = ["COLON_REGIONS", "candidate_context", "ct_crops", "endoscopic_views", "size_category",
+__all__ = ["candidate_context", "ct_crops", "endoscopic_views", "size_category",
            "write_study_report"]  # fmt: skip
 
 OBLIQUE_DEG = 30.0  # off the line of sight from the lumen, so that a headlight shows the candidate's outline
@@ -51,13 +51,6 @@ LUMEN_HU = -600.0  # below this the cleansed CT is lumen (gas) for placing the e
 CROP_PX = 160
 # A wide window, as polyps are read on 2D CT colonography slices (gas, wall and tagged fluid at once).
 WINDOW_LEVEL_HU, WINDOW_WIDTH_HU = -250.0, 1500.0
-
-# The colon's regions from the rectal end, as fractions of its length (typical adult lengths:
-# rectum 15 cm, sigmoid 40, descending 25, transverse 50, ascending 15, caecum 6 cm; e.g. Gray's
-# Anatomy). Only an estimate: a redundant sigmoid or a short transverse colon moves the borders.
-COLON_REGIONS = (("rectum", 0.10), ("sigmoid", 0.36), ("descending", 0.53), ("transverse", 0.86),
-                 ("ascending", 0.96), ("caecum", 1.0))  # fmt: skip
-
 
 def _png_base64(rgba: np.ndarray) -> str:
     return base64.b64encode(png_bytes(rgba)).decode("ascii")
@@ -70,34 +63,28 @@ def size_category(diameter_mm: float) -> str:
     return "< 6 mm" if diameter_mm < 6.0 else "6-9 mm" if diameter_mm < 10.0 else ">= 10 mm"
 
 
-def candidate_context(position_lps_mm, raster, height_mm: float) -> dict:
-    """Where a candidate lies on the flattened wall: its pixel, distance from the rectal end and colon region.
+def candidate_context(position_lps_mm, raster) -> dict:
+    """Where a candidate lies on a flattened wall's biopsy image: the covered pixel nearest to it.
 
     Parameters
     ----------
     position_lps_mm : (3,) float
     raster : FlatRaster
-        The biopsy image's raster (columns along the colon from the rectal end).
-    height_mm : float
-        The flattened segment's length.
+        The biopsy image's raster.
 
     Returns
     -------
     dict
-        ``pixel`` (row, col) of the covered pixel whose wall point is nearest, ``pixel_distance_mm``,
-        ``from_rectal_end_mm`` (along the flattened wall) and ``region`` (``COLON_REGIONS``, estimated).
+        ``pixel`` (row, col) of the covered pixel whose wall point is nearest (None when there is none)
+        and ``pixel_distance_mm``.
     """
     p = np.asarray(position_lps_mm, dtype=np.float64)
     positions = raster.position_lps_mm
     if not np.all(np.isfinite(p)) or not raster.covered.any():
-        return {"pixel": None, "pixel_distance_mm": None, "from_rectal_end_mm": None, "region": "unknown"}
+        return {"pixel": None, "pixel_distance_mm": None}
     d2 = np.where(raster.covered, np.sum((positions - p) ** 2, axis=-1), np.inf)
     row, col = np.unravel_index(int(np.nanargmin(d2)), d2.shape)
-    along = (col + 0.5) * raster.column_mm
-    fraction = along / height_mm if height_mm > 0 else np.nan
-    region = next((name for name, end in COLON_REGIONS if fraction <= end), "caecum") if np.isfinite(fraction) else "unknown"
-    return {"pixel": [int(row), int(col)], "pixel_distance_mm": round(float(np.sqrt(d2[row, col])), 2),
-            "from_rectal_end_mm": round(float(along), 1), "region": region}  # fmt: skip
+    return {"pixel": [int(row), int(col)], "pixel_distance_mm": round(float(np.sqrt(d2[row, col])), 2)}
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
@@ -232,10 +219,11 @@ _PAGE = """<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>latticecad: {title}</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 1.5em; color: #222; }}
-#viewport {{ width: 100%; height: {h}px; max-height: 480px; overflow: hidden; border: 1px solid #999;
+.viewport {{ width: 100%; max-height: 480px; overflow: hidden; border: 1px solid #999;
             position: relative; background: #000; cursor: grab; }}
-#layer {{ position: absolute; left: 0; top: 0; transform-origin: 0 0; }}
-#layer img {{ display: block; image-rendering: pixelated; }}
+.layer {{ position: absolute; left: 0; top: 0; transform-origin: 0 0; }}
+.layer img {{ display: block; image-rendering: pixelated; }}
+.segment h2 {{ font-size: 1.05em; margin: 1em 0 0.3em; }}
 .marker {{ position: absolute; border: 2px solid #0f0; box-sizing: border-box; }}
 .marker.nearest {{ border-style: dashed; border-color: #0ff; }}
 .marker span {{ position: absolute; top: -1.3em; left: 0; color: #0f0; font: bold 12px sans-serif; }}
@@ -249,23 +237,23 @@ figure {{ margin: 0; text-align: center; font-size: 0.85em; }}
 </style></head><body>
 <h1>{title}</h1>
 <p>{subtitle}latticecad {version}, preset {preset}; {n} candidate(s). Positions are DICOM patient
-coordinates (LPS), mm. Biopsy image: columns along the colon from the rectal end, rows around it;
-drag to pan, wheel to zoom, double-click to reset. Solid boxes: candidates found on the image; dashed:
-the wall point nearest to a candidate found in 3D.</p>
-<div id="viewport"><div id="layer"><img id="biopsy" alt="biopsy image" width="{w}" height="{h}"
- src="data:image/png;base64,{biopsy}">{markers}</div></div>
+coordinates (LPS), mm. One biopsy image per lumen segment, from the rectal end: columns along the colon,
+rows around it; drag to pan, wheel to zoom, double-click to reset. Solid boxes: candidates found on the
+image; dashed: the wall point nearest to a candidate found in 3D.</p>
+{segments}
 {skipped}<table id="candidates"><tr><th>id</th><th>x</th><th>y</th><th>z</th><th>diameter mm</th><th>size</th>
-<th>score</th><th>segment</th><th>region (estimated)</th><th>from rectal end mm</th><th>found by</th></tr>{rows}</table>
+<th>score</th><th>segment</th><th>region (estimated)</th><th>from anal verge mm</th><th>found by</th></tr>{rows}</table>
 <div class="views">{views}</div>
 <script id="candidates-json" type="application/json">{candidates_json}</script>
 <script>
-(function() {{
-  const vp = document.getElementById("viewport"), layer = document.getElementById("layer");
+document.querySelectorAll(".viewport").forEach(vp => {{
+  const layer = vp.querySelector(".layer"), img = vp.querySelector("img");
+  const w = +img.getAttribute("width"), h = +img.getAttribute("height");
   let s = 1, x = 0, y = 0, drag = null;
   const apply = () => {{ layer.style.transform = `translate(${{x}}px, ${{y}}px) scale(${{s}})`; }};
   const reset = () => {{
-    s = Math.min(4, vp.clientWidth / {w}); x = 0; y = 0;  // fill the width (narrow images up to 4x)
-    vp.style.height = Math.max(40, Math.min(480, Math.ceil({h} * s))) + "px";  // fits the image: no black band
+    s = Math.min(4, vp.clientWidth / w); x = 0; y = 0;  // fill the width (narrow images up to 4x)
+    vp.style.height = Math.max(40, Math.min(480, Math.ceil(h * s))) + "px";  // fits the image: no black band
     apply();
   }};
   vp.addEventListener("wheel", e => {{
@@ -280,7 +268,7 @@ the wall point nearest to a candidate found in 3D.</p>
   vp.addEventListener("dblclick", reset);
   window.addEventListener("resize", reset);
   reset();
-}})();
+}});
 </script></body></html>
 """
 
@@ -302,14 +290,12 @@ def _title(study_title: dict, fallback: str) -> tuple[str, str]:
 def write_study_report(
     path: str | os.PathLike,
     candidates_doc: dict,
-    image,
+    images: dict,
     volume: Volume,
     version: str,
     *,
     ct: Volume | None = None,
     study_title: dict | None = None,
-    segment_label: int | None = None,
-    height_mm: float | None = None,
     on_warning: Callable[[str], None] | None = None,
 ) -> Path:
     """Write the report page (see the module docstring).
@@ -317,27 +303,25 @@ def write_study_report(
     Parameters
     ----------
     candidates_doc : dict
-        ``candidates.json``'s content.
-    image : BiopsyImage
-        The study's biopsy image (its raster places the candidates).
+        ``candidates.json``'s content: each candidate's ``segment`` places it on that segment's image;
+        ``segments.analysed`` orders the images (rectal end first).
+    images : dict of int to BiopsyImage
+        Each analysed segment's biopsy image, by its label.
     volume : Volume
         The cleansed CT, for the endoscopic views.
     ct : Volume, optional
         The CT as acquired, for the slices (default ``volume``): tagged fluid shows as radiologists read it.
     study_title : dict, optional
         Header values for the title (``StudyDescription``, ``StudyDate``, ``AccessionNumber``, ``PatientID``).
-    segment_label, height_mm : optional
-        The analysed segment's label and flattened length (for the region and distance columns).
     on_warning : callable, optional
         Told about each view that could not be made (the page says so too).
     """
     warn = on_warning or (lambda message: None)
     candidates = candidates_doc.get("candidates", [])
-    rgba = image.rgba
-    h, w = rgba.shape[:2]
-    raster = image.raster
-    length = float(height_mm) if height_mm else w * raster.column_mm
-    markers, rows, sections, without_view = [], [], [], []
+    order = [int(label) for label in (candidates_doc.get("segments") or {}).get("analysed", []) if int(label) in images]
+    order += [label for label in images if label not in order]
+    markers: dict[int, list[str]] = {label: [] for label in order}
+    rows, sections, without_view = [], [], []
     try:
         views = endoscopic_views(volume, candidates)
     except Exception as exc:  # noqa: BLE001 - the views are a courtesy; the page stands without them
@@ -347,30 +331,35 @@ def write_study_report(
         cid = html.escape(str(c["id"]))
         position = candidate_position(c)
         finite = position is not None
-        where = candidate_context([np.nan] * 3 if position is None else position, raster, length)
+        label = c.get("segment", order[0] if order else None)
+        image = images.get(label)
         r0, c0, r1, c1 = c.get("biopsy_bbox", (-1, -1, -1, -1))
-        if r0 >= 0:
+        where = (candidate_context([np.nan] * 3 if position is None else position, image.raster)
+                 if image is not None else {"pixel": None})  # fmt: skip
+        if image is not None and r0 >= 0:
+            h = image.rgba.shape[0]
             for shift in (0, -h):  # a patch across the row seam shows at the top and the bottom
                 top, bottom = r0 + shift, r1 + shift
                 if bottom <= 0 or top >= h:
                     continue
-                markers.append(f'<div class="marker" data-id="{cid}" style="left:{c0}px;top:{max(top, 0)}px;'
-                               f'width:{c1 - c0}px;height:{min(bottom, h) - max(top, 0)}px"><span>{cid}</span></div>')  # fmt: skip
+                markers[label].append(f'<div class="marker" data-id="{cid}" style="left:{c0}px;top:{max(top, 0)}px;'
+                                      f'width:{c1 - c0}px;height:{min(bottom, h) - max(top, 0)}px"><span>{cid}</span></div>')  # fmt: skip
         elif where["pixel"] is not None:
             row, col = where["pixel"]
-            half = max(4, int(round(0.5 * float(c.get("diameter_mm") or 6.0) / raster.column_mm)))
-            markers.append(f'<div class="marker nearest" data-id="{cid}" style="left:{max(col - half, 0)}px;'
-                           f'top:{max(row - half, 0)}px;width:{2 * half}px;height:{2 * half}px"><span>{cid}</span></div>')  # fmt: skip
+            half = max(4, int(round(0.5 * float(c.get("diameter_mm") or 6.0) / image.raster.column_mm)))
+            markers[label].append(f'<div class="marker nearest" data-id="{cid}" style="left:{max(col - half, 0)}px;'
+                                  f'top:{max(row - half, 0)}px;width:{2 * half}px;height:{2 * half}px"><span>{cid}</span></div>')  # fmt: skip
         else:
             warn(f"candidate {c['id']}: no position to mark on the biopsy image")
         x, y, z = (f"{v:.1f}" for v in position) if finite else ("", "", "")
         source = html.escape(str((c.get("features") or {}).get("source", "")))
         diameter = float(c.get("diameter_mm") or np.nan)
-        along = "" if where["from_rectal_end_mm"] is None else f"{where['from_rectal_end_mm']:.0f}"
+        region = html.escape(str(c.get("region") or "unknown"))
+        verge = c.get("from_anal_verge_mm")
         rows.append(f"<tr><td>{cid}</td><td>{x}</td><td>{y}</td><td>{z}</td><td>{diameter:.1f}</td>"
                     f"<td>{html.escape(size_category(diameter))}</td><td>{c['score']:.3f}</td>"
-                    f"<td>{'' if segment_label is None else segment_label}</td><td>{where['region']}</td>"
-                    f"<td>{along}</td><td>{source}</td></tr>")  # fmt: skip
+                    f"<td>{'' if label is None else int(label)}</td><td>{region}</td>"
+                    f"<td>{'' if verge is None else f'{float(verge):.0f}'}</td><td>{source}</td></tr>")  # fmt: skip
         figures = []
         if view is not None:
             figures.append(f'<figure><img class="endoscopic" alt="endoscopic view of {cid}" '
@@ -385,8 +374,17 @@ def write_study_report(
                                f'src="data:image/png;base64,{_png_base64(crop)}">'
                                f"<figcaption>{plane}, {field:.0f} mm</figcaption></figure>")  # fmt: skip
         sections.append(f'<section class="candidate" id="candidate-{cid}"><h3>{cid}: {diameter:.1f} mm '
-                        f"({html.escape(size_category(diameter))}), score {c['score']:.3f}, {where['region']}"
+                        f"({html.escape(size_category(diameter))}), score {c['score']:.3f}, {region}"
                         f"</h3>{''.join(figures)}</section>")  # fmt: skip
+    segments = []
+    for label in order:
+        rgba = images[label].rgba
+        h, w = rgba.shape[:2]
+        length = w * images[label].raster.column_mm
+        segments.append(f'<section class="segment" id="segment-{label}"><h2>Segment {label}: {length:.0f} mm along '
+                        f'the colon</h2><div class="viewport"><div class="layer"><img class="biopsy" '
+                        f'alt="biopsy image of segment {label}" width="{w}" height="{h}" '
+                        f'src="data:image/png;base64,{_png_base64(rgba)}">{"".join(markers[label])}</div></div></section>')  # fmt: skip
     if without_view:  # one warning for all of them
         shown = ", ".join(without_view[:5]) + (f" and {len(without_view) - 5} more" if len(without_view) > 5 else "")
         warn(f"no endoscopic view of {len(without_view)} candidate(s) ({shown}): no lumen around them to look from")
@@ -408,10 +406,7 @@ def write_study_report(
         version=html.escape(version),
         preset=html.escape(str(candidates_doc.get("preset", ""))),
         n=len(candidates),
-        w=w,
-        h=h,
-        biopsy=_png_base64(rgba),
-        markers="".join(markers),
+        segments="".join(segments),
         rows="".join(rows),
         views="".join(sections),
         skipped=skipped,

@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import BiopsyImage, Candidate
-from latticecad.flattening import FlattenedColon, cut_flat_mesh
+from latticecad.detection import Candidate
+from latticecad.flattening import cut_flat_mesh
 from latticecad.rendering import LatticeCADError, save_png
 from latticecad.segmentation import NoColonFoundError
 
@@ -70,6 +70,7 @@ from .applicability import (
     check_distension,
     check_volume,
 )
+from .colon_course import chain_segments, segment_centreline
 from .config import PipelineConfig
 from .dicom_io import scan_dicom_folder
 from .logs import one_line
@@ -498,51 +499,96 @@ def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
     check_distension(seg.lumen_ml, body_ml)  # the gas of a bowel that was not insufflated stops here
     artefacts: list[str] = []
     run.export("segmentation", "lumen_mask.nii.gz", lambda: write_nifti(seg.cleansed, run.out / "lumen_mask.nii.gz",
-                                                                        seg.lumen), artefacts)  # fmt: skip
+                                                                        seg.lumen_labels), artefacts)  # fmt: skip
     run.export("segmentation", "cleansed.nii.gz", lambda: write_nifti(seg.cleansed, run.out / "cleansed.nii.gz"),
                artefacts)  # fmt: skip
-    run.export("segmentation", "surface.ply", lambda: write_ply(run.out / "surface.ply", seg.surface.vertices_lps_mm,
-                                                                seg.surface.faces), artefacts)  # fmt: skip
+    run.export("segmentation", "surface.ply", lambda: _write_surfaces(run.out / "surface.ply", seg.surfaces), artefacts)
     if seg.colon_cut_at:
         log.warning("%s: the scan range cuts the colon at its %s end: the colon is incomplete", run.out.name,
                     " and ".join(seg.colon_cut_at))  # fmt: skip
     for skipped in seg.skipped_segments:
         log.warning("%s: segment %d (%.0f ml) skipped: %s", run.out.name, skipped["label"], skipped["volume_ml"],
                     skipped["reason"])  # fmt: skip
-    return seg, artefacts, {"segments": seg.segments, "skipped_segments": list(seg.skipped_segments),
+    return seg, artefacts, {"segments": seg.segments, "analysed_segments": [int(g.label) for g in seg.surfaces],
+                            "skipped_segments": list(seg.skipped_segments),
                             "colon_cut_at": list(seg.colon_cut_at),
                             "tagged_removed_ml": round(seg.tagged_removed_ml, 2),
                             "lumen_ml": round(seg.lumen_ml, 1), "body_ml": round(body_ml, 1)}  # fmt: skip
 
 
+def _write_surfaces(path: Path, surfaces) -> None:
+    """Every analysed wall in one PLY (LPS mm), their vertices one after the other."""
+    offsets = np.cumsum([0] + [len(g.vertices_lps_mm) for g in surfaces])
+    write_ply(path, np.concatenate([g.vertices_lps_mm for g in surfaces]),
+              np.concatenate([np.asarray(g.faces, dtype=np.int64) + o for g, o in zip(surfaces, offsets, strict=False)]),
+              comment="SPACE=LPS; vertices in LPS mm; segments " + ", ".join(str(int(g.label)) for g in surfaces))  # fmt: skip
+
+
+def segment_file(name: str, label: int, main_label: int) -> str:
+    """The file of one segment's export: ``flattened.ply`` for the largest, ``flattened_segment3.ply`` for segment 3."""
+    if label == main_label:
+        return name
+    stem, dot, ext = name.partition(".")
+    return f"{stem}_segment{label}{dot}{ext}"
+
+
 def _run_flattening(run: _StudyRun, seg: stages.Segmented):
-    flat = stages.flatten(seg, run.config)
-
-    def write() -> None:
-        cut = cut_flat_mesh(flat)
-        write_ply(run.out / "flattened.ply", cut.vertices_lps_mm, cut.faces, cut.uv_mm,
-                  comment="SPACE=LPS; vertices in LPS mm; cut open along t = 0: texture_u, texture_v are the flat "
-                          f"(s along, t around) mm in [0, {flat.height_mm:.2f}] x [0, {flat.width_mm:.2f}]")  # fmt: skip
-
+    flattened = stages.flatten(seg, run.config)
     artefacts: list[str] = []
-    run.export("flattening", "flattened.ply", write, artefacts)
-    c = flat.checks
-    return flat, artefacts, {"height_mm": round(flat.height_mm, 2), "width_mm": round(flat.width_mm, 2),
-                             "max_angle_error_rad": c.max_angle_error_rad}  # fmt: skip
+    for flat, label in zip(flattened.segments, flattened.labels, strict=True):
+        name = segment_file("flattened.ply", label, flattened.labels[0])
+
+        def write(flat=flat, name=name) -> None:
+            cut = cut_flat_mesh(flat)
+            write_ply(run.out / name, cut.vertices_lps_mm, cut.faces, cut.uv_mm,
+                      comment="SPACE=LPS; vertices in LPS mm; cut open along t = 0: texture_u, texture_v are the flat "
+                              f"(s along, t around) mm in [0, {flat.height_mm:.2f}] x [0, {flat.width_mm:.2f}]")  # fmt: skip
+
+        run.export("flattening", name, write, artefacts)
+    for skipped in flattened.skipped:
+        log.warning("%s: segment %d skipped: %s", run.out.name, skipped["label"], skipped["reason"])
+    return flattened, artefacts, {
+        "segments": [{"label": label, "height_mm": round(f.height_mm, 2), "width_mm": round(f.width_mm, 2),
+                      "max_angle_error_rad": f.checks.max_angle_error_rad}
+                     for f, label in zip(flattened.segments, flattened.labels, strict=True)],
+        "skipped_segments": list(flattened.skipped)}  # fmt: skip
 
 
-def _run_biopsy(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon):
-    image = stages.render_biopsy(seg, flat, run.config)
+def _run_biopsy(run: _StudyRun, seg: stages.Segmented, flattened: stages.Flattened):
+    images = stages.render_biopsy(seg, flattened, run.config)
     artefacts: list[str] = []
-    run.export("biopsy", "biopsy.png", lambda: save_png(image.rgba, run.out / "biopsy.png"), artefacts)
-    rows, cols = image.raster.shape
-    return image, artefacts, {"image_px": [cols, rows]}
+    for image, label in zip(images, flattened.labels, strict=True):
+        name = segment_file("biopsy.png", label, flattened.labels[0])
+        run.export("biopsy", name, lambda image=image, name=name: save_png(image.rgba, run.out / name), artefacts)
+    return images, artefacts, {"image_px": [list(image.raster.shape[::-1]) for image in images]}
 
 
-def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, image: BiopsyImage):
+def colon_course(seg: stages.Segmented, flattened: stages.Flattened):
+    """The analysed segments chained from the rectum to the caecum (see :mod:`.colon_course`)."""
+    lines = [segment_centreline(f.vertices_lps_mm, f.uv_mm[:, 0], f.height_mm) for f in flattened.segments]
+    return chain_segments(lines, inferior_cut="inferior" in seg.colon_cut_at, midline_x_mm=seg.body_centre_lps_mm[0])
+
+
+def _where(found: stages.Found, flattened: stages.Flattened, course) -> dict:
+    """A candidate's segment, colon region and distance from the anal verge."""
+    flat = flattened.segments[found.segment_index]
+    p = np.asarray(found.candidate.position_lps_mm, dtype=np.float64)
+    if not np.all(np.isfinite(p)):
+        return {"segment": found.segment_label, "region": "unknown", "from_anal_verge_mm": None}
+    nearest = int(np.argmin(np.sum((flat.vertices_lps_mm - p) ** 2, axis=1)))
+    d = course.course_mm(found.segment_index, float(flat.uv_mm[nearest, 0]))
+    verge = course.from_anal_verge_mm(d)
+    return {"segment": found.segment_label, "region": course.region(d),
+            "from_anal_verge_mm": None if verge is None else round(verge, 1)}
+
+
+def _run_detection(run: _StudyRun, seg: stages.Segmented, flattened: stages.Flattened, images):
     # No candidate is reported for a study the CAD was not made for (the other segments count too).
-    check_colon_length([flat.height_mm, *(g["length_mm"] for g in seg.skipped_segments)])
-    found = stages.detect(image, seg, flat, run.config)
+    skipped = [*seg.skipped_segments, *({**g, "length_mm": None} for g in flattened.skipped)]
+    check_colon_length([*(f.height_mm for f in flattened.segments),
+                        *(g["length_mm"] for g in seg.skipped_segments)])  # fmt: skip
+    found = stages.detect(images, seg, flattened, run.config)
+    course = colon_course(seg, flattened)
     uids = run.uids()
     doc = {
         "study": run.out.name,
@@ -554,18 +600,19 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flat: FlattenedColon, 
         "software": {"latticecad": run.version},
         "preset": run.config.preset,
         "coordinates": "DICOM patient (LPS), mm",
-        # Which lumen segment was searched, and which were not (with why): a reader must know what was not seen.
-        "segments": {"analysed": int(seg.surface.label), "skipped": list(seg.skipped_segments)},
+        # Which lumen segments were searched (rectal end first), and which were not, with why: a reader
+        # must know what was not seen.
+        "segments": {"analysed": [flattened.labels[i] for i in course.order], "skipped": skipped},
         # The ends of the scan range that cut through the colon ([] for a complete colon).
         "colon_cut_at": list(seg.colon_cut_at),
-        "candidates": [_candidate_doc(c) for c in found],
+        "candidates": [{**_candidate_doc(f.candidate), **_where(f, flattened, course)} for f in found],
     }
     write_text_atomically(run.out / "candidates.json", json.dumps(doc, indent=1, allow_nan=False))
     return found, ["candidates.json"], {"candidates": len(found)}
 
 
-def _run_report(run: _StudyRun, ingested: stages.Ingested, seg: stages.Segmented, flat: FlattenedColon,
-                image: BiopsyImage):
+def _run_report(run: _StudyRun, ingested: stages.Ingested, seg: stages.Segmented, flattened: stages.Flattened,
+                images):
     from .dicom_sr import sr_available, write_candidates_sr
     from .report import write_study_report
 
@@ -573,9 +620,9 @@ def _run_report(run: _StudyRun, ingested: stages.Ingested, seg: stages.Segmented
     artefacts: list[str] = []
 
     def write_report() -> None:
-        write_study_report(run.out / "report.html", doc, image, seg.cleansed, run.version, ct=ingested.volume,
-                           study_title=_study_title(run), segment_label=int(seg.surface.label),
-                           height_mm=flat.height_mm, on_warning=run.warnings.setdefault("report", []).append)  # fmt: skip
+        write_study_report(run.out / "report.html", doc, dict(zip(flattened.labels, images, strict=True)), seg.cleansed,
+                           run.version, ct=ingested.volume, study_title=_study_title(run),
+                           on_warning=run.warnings.setdefault("report", []).append)  # fmt: skip
 
     def write_sr() -> None:
         _, notes = write_candidates_sr(doc["candidates"], _series_files(run), run.out / "candidates_sr.dcm",
@@ -654,7 +701,7 @@ def _series_files(run: _StudyRun) -> list[Path]:
 _RUN = {"ingest": _run_ingest, "segmentation": _run_segmentation, "flattening": _run_flattening,
         "biopsy": _run_biopsy, "detection": _run_detection, "report": _run_report}  # fmt: skip
 # Stage outputs cached as .npz (the biopsy image is recomputed when needed: ~0.5 s).
-_CACHED = {"ingest": stages.Ingested, "segmentation": stages.Segmented, "flattening": FlattenedColon}
+_CACHED = {"ingest": stages.Ingested, "segmentation": stages.Segmented, "flattening": stages.Flattened}
 
 
 def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: PipelineConfig = PipelineConfig()) -> StudyResult:

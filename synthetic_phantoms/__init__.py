@@ -6,10 +6,11 @@ Depends only on :mod:`latticecad.rendering`.
 from .generator import FluidPool, MimicTruth, Phantom, PhantomMasks, PhantomTruth, PolypTruth, make_phantom
 from .meshes import TubeMesh, tube_mesh
 from .presets import PRESETS, PhantomPreset, get_preset
-from .variation import VARIATION_AXES, variation_options
+from .variation import EXPENSIVE_POINTS, VARIATION_AXES, parse_variation, variation_options, variation_range
 from .study_io import TRUTH_SCHEMA_VERSION, load_truth_masks, truth_to_dict, write_phantom_study
 
 __all__ = [
+    "EXPENSIVE_POINTS",
     "FluidPool",
     "MimicTruth",
     "PRESETS",
@@ -24,8 +25,10 @@ __all__ = [
     "get_preset",
     "load_truth_masks",
     "make_phantom",
+    "parse_variation",
     "truth_to_dict",
     "tube_mesh",
     "variation_options",
+    "variation_range",
     "write_phantom_study",
 ]

@@ -15,7 +15,7 @@ import math
 
 from .presets import PhantomPreset, get_preset
 
-__all__ = ["VARIATION_AXES", "variation_options"]
+__all__ = ["EXPENSIVE_POINTS", "VARIATION_AXES", "parse_variation", "variation_options", "variation_range"]
 
 #: axis -> point -> options (values in mm, HU). Spacing points are absolute pixel or slice sizes
 #: at adult scale, shrunk with the preset's anatomy (a smaller phantom is a smaller patient).
@@ -34,6 +34,40 @@ VARIATION_AXES: dict[str, dict[str, dict]] = {
     "colon_course": {"natural": {}, "redundant": {"colon_length_factor": 1.25}},
     "polyp_mix": {"standard": {}, "mostly_flat": {"flat_share": 0.6}},
 }
+
+
+#: Points with several times the preset's voxels (slow on a laptop): :func:`variation_range` leaves them out
+#: unless asked.
+EXPENSIVE_POINTS = frozenset({("pixel_spacing", "0.55"), ("slice", "0.625")})
+
+
+def variation_range(count: int, *, expensive: bool = False) -> list[dict[str, str]]:
+    """``count`` points that cover the variation range in turn: today's phantom, then every other point of
+    every axis (one axis off its default at a time), and round again.
+
+    The i-th study of a training or test set takes the i-th point, so seeds and points are paired the
+    same way on every machine.
+    """
+    points: list[dict[str, str]] = [{}]
+    for axis, named in VARIATION_AXES.items():
+        default = next(iter(named))
+        points += [{axis: point} for point in named if point != default and (expensive or (axis, point) not in EXPENSIVE_POINTS)]
+    return [dict(points[i % len(points)]) for i in range(max(0, int(count)))]
+
+
+def parse_variation(texts) -> dict[str, str]:
+    """``["noise=low_dose", "position=prone"]`` -> ``{"noise": "low_dose", "position": "prone"}``, checked.
+
+    Raises ValueError naming the text that is not ``axis=point`` or names no axis or point.
+    """
+    points: dict[str, str] = {}
+    for text in texts:
+        axis, sep, point = str(text).partition("=")
+        if not sep or not axis or not point:
+            raise ValueError(f"variation {text!r}: expected axis=point, e.g. noise=low_dose (axes: {', '.join(VARIATION_AXES)})")
+        points[axis.strip()] = point.strip()
+    variation_options("standard", **points)  # names every unknown axis or point
+    return points
 
 
 def variation_options(preset: str | PhantomPreset = "standard", **points: str) -> dict:

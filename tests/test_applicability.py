@@ -49,22 +49,37 @@ def test_the_real_head_ct_is_refused_too(tmp_path):
     assert result.status == NOT_CTC and result.candidates == []
 
 
-def test_a_collapsed_colon_counts_all_its_segments_and_passes(tmp_path):
-    from latticecad.pipeline import write_dicom_series
+def test_a_collapsed_colon_has_every_segment_flattened_imaged_and_searched(tmp_path):
+    from latticecad.pipeline import read_nifti, write_dicom_series
+    from latticecad.pipeline.colon_course import COLON_REGIONS
     from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
 
     phantom = make_phantom(seed=3, preset="tiny", collapsed=True)
     study = write_phantom_study(phantom, tmp_path / "collapsed", write_dicom_series)
-    result = run_study(study / "dicom", tmp_path / "out")
+    out = tmp_path / "out"
+    result = run_study(study / "dicom", out)
     assert result.status == "ok" and result.candidates
-    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["stages"]["segmentation"]["segments"] == 2
-    # The segment that was not searched is named, with why, in candidates.json and the report.
-    doc = json.loads((tmp_path / "out" / "candidates.json").read_text())
-    (skipped,) = doc["segments"]["skipped"]
-    assert skipped["label"] != doc["segments"]["analysed"] and "not analysed" in skipped["reason"]
-    page = (tmp_path / "out" / "report.html").read_text()
-    assert 'id="skipped-segments"' in page and f"segment {skipped['label']} (" in page
+    doc = json.loads((out / "candidates.json").read_text())
+    analysed = doc["segments"]["analysed"]
+    assert len(analysed) == 2 and doc["segments"]["skipped"] == []
+    # Each segment has its own flat map and biopsy image; the lumen mask labels both.
+    main = manifest["stages"]["segmentation"]["analysed_segments"][0]
+    other = next(label for label in analysed if label != main)
+    for name in ("flattened.ply", "biopsy.png", f"flattened_segment{other}.ply", f"biopsy_segment{other}.png"):
+        assert (out / name).stat().st_size > 0, name
+    mask = read_nifti(out / "lumen_mask.nii.gz").data
+    assert set(np.unique(mask)) == {0, *analysed}
+    truth = phantom.truth.masks.lumen | phantom.truth.masks.tagged_fluid
+    dice = 2 * np.sum((mask > 0) & truth) / (np.sum(mask > 0) + np.sum(truth))
+    assert dice > 0.95, dice  # both segments, not the largest alone (0.80 before)
+    # Every candidate names its segment and region; the rectal segment's candidates their distance.
+    for c in doc["candidates"]:
+        assert c["segment"] in analysed and c["region"] in COLON_REGIONS
+        assert c["from_anal_verge_mm"] is None or c["from_anal_verge_mm"] >= 0
+    page = (out / "report.html").read_text()
+    assert all(f'id="segment-{label}"' in page for label in analysed) and 'id="skipped-segments"' not in page
 
 
 def test_the_checks_at_their_edges():

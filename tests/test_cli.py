@@ -143,13 +143,16 @@ def test_train_and_evaluate_on_standard_phantoms(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_the_shipped_detector_is_reproduced_by_its_training_command(tmp_path):
-    """A few minutes: retrain with the recorded seeds; the cluster model and classifier come out the same."""
+    """Several minutes: rerun the recorded command; the cluster model and classifier come out the same."""
     import json
+    import shlex
 
     from latticecad.detection import DEFAULT_DETECTOR
 
     shipped = json.loads(DEFAULT_DETECTOR.read_text())
-    assert main(["train", "--seeds", *map(str, shipped["training"]["seeds"]), "--out", str(tmp_path / "d.json")]) == 0
+    argv = shlex.split(shipped["training"]["command"])[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "d.json")
+    assert main(argv) == 0
     fresh = json.loads((tmp_path / "d.json").read_text())
     # Same bytes on the machine that made it; elsewhere LAPACK may differ in the last digits.
     for key in ("mean", "components", "representative"):

@@ -543,11 +543,17 @@ def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_sca
 def test_the_shipped_detector_loads_and_records_how_it_was_made():
     from latticecad.detection import load_default_detector
 
+    from latticecad.synthetic_phantoms import VARIATION_AXES, variation_range
+
     detector = load_default_detector()
-    seeds = list(range(8))
-    command = "latticecad train --seeds " + " ".join(map(str, seeds)) + " --out detection/models/default_detector.json"
+    seeds = list(range(20))
+    command = ("latticecad train --seeds " + " ".join(map(str, seeds)) + " --variation range "
+               "--out detection/models/default_detector.json")  # fmt: skip
     assert detector.training["command"] == command
     assert detector.training["seeds"] == seeds and detector.training["preset"] == "standard"
+    # Trained over the whole variation range (every point of every axis but the expensive ones), not one preset.
+    assert detector.training["variation"] == variation_range(20)
+    assert {axis for point in detector.training["variation"] for axis in point} == set(VARIATION_AXES)
     assert detector.cluster.components.shape[1] == 39 and 0 < detector.threshold < 1
     op = detector.training["operating_point"]
     assert op["fp_per_study"] <= 1.0 and op["polyps_found_6mm_plus"] >= 0.9 * op["polyps_6mm_plus"]

@@ -264,7 +264,7 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     # The exports line up: the lumen mask is on the CT's grid, in its patient frame.
     mask = read_nifti(out / "lumen_mask.nii.gz")
     ct = read_nifti(out / "cleansed.nii.gz")
-    assert mask.shape == ct.shape and set(np.unique(mask.data)) == {0, 1}
+    assert mask.shape == ct.shape and set(np.unique(mask.data)) == {0, *doc["segments"]["analysed"]}
     np.testing.assert_allclose(mask.origin_lps_mm, result_origin(dicom), atol=1e-3)
     props, v, _ = _read_ply(out / "flattened.ply")
     assert props[-2:] == ["texture_u", "texture_v"] and v[:, 3].min() >= -1e-3
@@ -328,21 +328,21 @@ def test_the_report_loads_in_a_headless_browser_and_shows_the_candidates(tiny_st
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.goto((out / "report.html").as_uri())
         assert page.locator("#candidates tr").count() == len(result.candidates) + 1
-        assert page.evaluate("document.getElementById('biopsy').naturalWidth") > 0
+        assert page.evaluate("document.querySelector('img.biopsy').naturalWidth") > 0
         assert {m.get_attribute("data-id") for m in page.locator(".marker").all()} == {c["id"] for c in result.candidates}
         for view in page.locator(".views img").all():  # every endoscopic view and CT slice decoded
             assert view.evaluate("img => img.naturalWidth") > 0
         assert page.locator(".views img.slice").count() == 3 * len(result.candidates)
         # The biopsy image fills the viewport's width and the viewport fits the image: no black band.
-        vp = page.locator("#viewport").bounding_box()
-        img = page.locator("#biopsy").bounding_box()
+        vp = page.locator(".viewport").first.bounding_box()
+        img = page.locator("img.biopsy").first.bounding_box()
         assert img["width"] == pytest.approx(vp["width"] - 2, abs=2) and img["height"] >= vp["height"] - 3
         # Zooming with the wheel scales the layer.
-        box = page.locator("#viewport").bounding_box()
+        box = page.locator(".viewport").first.bounding_box()
         page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-        before = page.evaluate("getComputedStyle(document.getElementById('layer')).transform")
+        before = page.evaluate("getComputedStyle(document.querySelector('.layer')).transform")
         page.mouse.wheel(0, -200)
-        assert page.evaluate("getComputedStyle(document.getElementById('layer')).transform") != before
+        assert page.evaluate("getComputedStyle(document.querySelector('.layer')).transform") != before
         browser.close()
     assert errors == []
 

@@ -286,7 +286,8 @@ def test_flattened_ply_is_one_disk_inside_the_rectangle(anonymised_run):
     trimesh = pytest.importorskip("trimesh", reason="trimesh is not installed")
     _, out, _ = anonymised_run
     manifest = json.loads((out / "manifest.json").read_text())
-    height, width = manifest["stages"]["flattening"]["height_mm"], manifest["stages"]["flattening"]["width_mm"]
+    main = manifest["stages"]["flattening"]["segments"][0]  # flattened.ply: the largest segment
+    height, width = main["height_mm"], main["width_mm"]
     props, v, faces, header = _read_ply(out / "flattened.ply")
     assert props == ["x", "y", "z", "texture_u", "texture_v"] and any("SPACE=LPS" in l for l in header)
     mesh = trimesh.load(out / "flattened.ply", process=False)
