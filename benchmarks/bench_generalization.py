@@ -2,8 +2,8 @@
 
 For each point of each variation axis (``synthetic_phantoms.VARIATION_AXES``;
 the other axes at their default) a ``standard`` phantom from seeds the
-shipped detector was neither trained (0-7) nor tuned (8-10) on is written as
-a DICOM series and run through ``run_study`` (ingest, applicability,
+shipped detector was not trained on (0-19, over this variation range) is
+written as a DICOM series and run through ``run_study`` (ingest, applicability,
 segmentation, flattening, biopsy image, detection, report). Per point:
 status, lumen Dice (exported mask against the truth lumen and fluid),
 sensitivity for polyps of 6 mm or more (flat ones counted apart), false
@@ -32,14 +32,14 @@ from latticecad.detection import Candidate, match_candidates
 from latticecad.pipeline import NOT_CTC, StudyFailed, run_study
 from latticecad.pipeline.dicom_io import write_dicom_series
 from latticecad.rendering.files import write_json_atomically
-from latticecad.synthetic_phantoms import VARIATION_AXES, make_phantom, variation_options
+from latticecad.synthetic_phantoms import EXPENSIVE_POINTS, VARIATION_AXES, make_phantom, variation_options
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
 REAL_NEGATIVES = ["totalsegmentator_example/example_ct.nii.gz", "totalsegmentator_example/example_ct_dicom",
                   "headsq/headsq.mhd", "engine.nii.gz", "dcm_qa_ct_GE"]
 #: Skipped by default on 2 cores (8x and 3x the voxels of the preset): pass --points to include them.
-EXPENSIVE = {("pixel_spacing", "0.55"), ("slice", "0.625")}
+EXPENSIVE = EXPENSIVE_POINTS
 
 
 def category(d: float) -> str:
@@ -71,9 +71,10 @@ def run_point(axis, point, seed, tmp: Path) -> dict:
     matches = match_candidates(found, t.polyps)
     by_id = {p.id: p for p in t.polyps}
     hits: dict[int, Candidate] = {}
-    for c, m in zip(found, matches, strict=True):
+    where: dict[int, dict] = {}  # the matched candidate's segment, region and distance from the anal verge
+    for c, doc_c, m in zip(found, result.candidates, matches, strict=True):
         if m is not None and m not in hits:
-            hits[m] = c
+            hits[m], where[m] = c, doc_c
     big = [p for p in t.polyps if p.diameter_mm >= 6]
     errors = [abs(c.diameter_mm - by_id[m].diameter_mm) for m, c in hits.items()]
     cats = [category(c.diameter_mm) == category(by_id[m].diameter_mm) for m, c in hits.items()]
@@ -86,6 +87,10 @@ def run_point(axis, point, seed, tmp: Path) -> dict:
                             f"{' on fold' if p.on_fold else ''}" for p in big if p.id not in hits],  # fmt: skip
         "false_positives": sum(m is None for m in matches),
         "size_errors_mm": errors, "size_category_right": cats,
+        # The phantom names its regions "cecum" (US spelling); the report "caecum".
+        "region_right": [where[m].get("region") == by_id[m].segment.replace("cecum", "caecum") for m in hits],
+        "anal_verge_errors_mm": [abs(where[m]["from_anal_verge_mm"] - by_id[m].arc_length_mm) for m in hits
+                                 if where[m].get("from_anal_verge_mm") is not None],  # fmt: skip
         "colon_cut_truth": list(t.colon_cut_at), "colon_cut_reported": doc.get("colon_cut_at", []),
     })
     return row
@@ -145,8 +150,12 @@ def main(argv=None) -> int:
         "size_error_median_mm": float(np.median(errs)) if errs else None,
         "size_error_p90_mm": float(np.percentile(errs, 90)) if errs else None,
         "size_category_right": float(np.mean(cats)) if cats else None,
+        "region_right": float(np.mean([x for r in done for x in r["region_right"]])) if done else None,
+        "anal_verge_error_median_mm": (float(np.median(v)) if (v := [x for r in done for x in r["anal_verge_errors_mm"]])
+                                       else None),  # fmt: skip
         "cut_reported": all(set(r["colon_cut_truth"]) <= set(r["colon_cut_reported"]) for r in done),
         "real_refused": all(r["status"] == NOT_CTC and r["candidates"] == 0 for r in real),
+        "real_without_candidates": all(r["candidates"] == 0 for r in real),
         "seconds_per_study": float(np.mean([r["seconds"] for r in done])) if done else None,
     }
     print("summary: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items()))

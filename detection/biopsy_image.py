@@ -17,14 +17,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from latticecad.rendering import (
+from ..rendering import (
     BiopsyRenderer,
     BiopsySettings,
     TransferFunction,
     Volume,
     transfer_function_preset,
 )
-from latticecad.rendering.biopsy import field_gradient_directions as wall_gradient_directions
+from ..rendering.biopsy import field_gradient_directions as wall_gradient_directions
 
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 
@@ -149,7 +149,7 @@ def biopsy_image(
     timings["directions"] = time.perf_counter() - clock
     clock = time.perf_counter()
     if renderer is None:
-        from latticecad.rendering.backend import opencl_backend
+        from ..rendering.backend import opencl_backend
 
         if opencl_backend().host_memory:  # a CPU device reads the arrays in place: nothing to upload
             renderer = BiopsyRenderer(volume, lumen, gradient_field)

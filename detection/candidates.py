@@ -40,7 +40,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 from .biopsy_image import BiopsyImage
 from .clustering import ClusterModel, image_cluster_distance, suspicious_patches

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError
-from latticecad.rendering.files import write_json_atomically
+from ..rendering import LatticeCADError
+from ..rendering.files import write_json_atomically
 
 __all__ = [
     "ClusterModel",

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 from .biopsy_image import BiopsyImage
 from .candidates import Candidate, wall_candidates
@@ -189,8 +189,14 @@ def train_detector(
     fp_budget: float = 1.0,
     classifier: str = "trees",
     l2: float = 1.0,
+    threshold_folds: int = 4,
 ) -> Detector:
     """Fit the cluster model, the false-positive classifier and its operating threshold.
+
+    The threshold is chosen on out-of-fold scores: the studies are split into ``threshold_folds``
+    folds (study i in fold i mod k); each fold's candidates are scored by a classifier fitted on
+    the others. A classifier scores its own training candidates far too well (boosted trees all but
+    memorise them), so an in-sample threshold keeps several times the false positives on new studies.
 
     Parameters
     ----------
@@ -207,6 +213,8 @@ def train_detector(
         Boosted trees (:func:`~.classifier.fit_boosted_trees`, defaults) or a logistic regression.
     l2 : float
         The classifier's ridge penalty.
+    threshold_folds : int
+        Folds for the out-of-fold scores (at most one per study; 1 or a single study: in-sample).
     """
     if not studies:
         raise ClusterModelError("training needs at least one study")
@@ -218,14 +226,23 @@ def train_detector(
     labels = [m is not None for f, s in zip(found, studies, strict=True) for m in match_candidates(f, s.polyps)]
     if not any(labels):
         raise ClusterModelError("no training candidate matched a polyp: the cluster model finds none")
-    x, y = candidate_feature_matrix([c for f in found for c in f]), np.array(labels)
-    if classifier == "trees":
-        model = fit_boosted_trees(x, y, l2=l2)
-    elif classifier == "logistic":
-        model = fit_logistic(x, y, l2=l2)
-    else:
+    if classifier not in ("trees", "logistic"):
         raise ClusterModelError(f"classifier must be 'trees' or 'logistic', got {classifier!r}")
-    scored = [(_scored(f, model), s.polyps) for f, s in zip(found, studies, strict=True)]
+    fit = (lambda x, y: fit_boosted_trees(x, y, l2=l2)) if classifier == "trees" else (lambda x, y: fit_logistic(x, y, l2=l2))
+    x, y = candidate_feature_matrix([c for f in found for c in f]), np.array(labels)
+    model = fit(x, y)
+    study_of = np.concatenate([np.full(len(f), k) for k, f in enumerate(found)]) if x.shape[0] else np.zeros(0, int)
+    folds = max(1, min(int(threshold_folds), len(studies)))
+    scored: list = [None] * len(studies)
+    for fold in range(folds):
+        held = [k for k in range(len(studies)) if k % folds == fold]
+        train = ~np.isin(study_of, held)
+        if folds == 1 or not y[train].any() or y[train].all():  # nothing to hold out, or one class left
+            fold_model = model
+        else:
+            fold_model = fit(x[train], y[train])
+        for k in held:
+            scored[k] = (_scored(found[k], fold_model), studies[k].polyps)
     threshold, figures = _choose_threshold(scored, fp_budget)
     record = dict(training or {})
     record.update(
@@ -234,6 +251,7 @@ def train_detector(
         candidates_on_polyps=int(sum(labels)),
         polyps=sum(len(s.polyps) for s in studies),
         fp_budget_per_study=fp_budget,
+        threshold_from=f"out-of-fold scores, {folds} folds" if folds > 1 else "in-sample scores",
         operating_point=figures,
     )
     return Detector(cluster, model, threshold, min_diameter_mm, record)

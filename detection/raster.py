@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError
+from ..rendering import LatticeCADError
 
 __all__ = ["FlatRaster", "RasterError", "rasterize_flat_mesh"]
 

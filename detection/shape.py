@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError, Volume
-from latticecad.rendering.derivatives import DERIVATIVE_ORDERS, gaussian_derivatives_at_points
-from latticecad.rendering.scene import index_frame
+from ..rendering import LatticeCADError, Volume
+from ..rendering.derivatives import DERIVATIVE_ORDERS, gaussian_derivatives_at_points
+from ..rendering.scene import index_frame
 
 __all__ = ["ShapeError", "WallShape", "shape_index_curvedness", "wall_shape"]
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 __all__ = ["head_diameter_mm"]
 

@@ -11,7 +11,7 @@
 
 from ._mesh import FlatteningError, lobachevsky
 from .cameras import CameraRegistration, register_cameras, sight_line_clear
-from .centreline import CentreLine, CentreLineError, extract_centreline
+from .centreline import CentreLine, CentreLineError, LumenEnds, extract_centreline
 from .cut import CutMesh, cut_flat_mesh
 from .flatten import (
     Distortion,
@@ -34,6 +34,7 @@ __all__ = [
     "FlattenedColon",
     "FlatteningChecks",
     "FlatteningError",
+    "LumenEnds",
     "HarmonicCheck",
     "IntrinsicTriangulation",
     "RicciFlowResult",

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from latticecad.rendering import LatticeCADError
+from ..rendering import LatticeCADError
 
 __all__ = ["FlatteningError"]
 

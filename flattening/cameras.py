@@ -16,8 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from latticecad.rendering import Volume
 from scipy.spatial import cKDTree
+
+from ..rendering import Volume
 
 from ._mesh import FlatteningError
 from .centreline import CentreLine

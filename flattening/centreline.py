@@ -1,8 +1,9 @@
 """The colon centre line of a lumen segment: a centred path between its two ends, as a smooth spline.
 
-The ends are the two geodesically farthest points of the segment
-(:func:`latticecad.segmentation.find_segment_ends`, shared with the wall
-surface's opening). Between them, the cheapest path under the
+The ends are the two geodesically farthest points of the segment, found by
+the segmentation stage (:func:`latticecad.segmentation.find_segment_ends`,
+shared with the wall surface's opening) and taken here as anything with the
+:class:`LumenEnds` shape: flattening does not import segmentation. Between them, the cheapest path under the
 cost ``1 / (depth + 1 mm)^2`` keeps to the middle of the lumen (``depth`` is
 the distance to the wall). The path is approximated by a smoothing cubic
 B-spline and resampled uniformly in arc length (about 1 mm): each sample is
@@ -14,14 +15,31 @@ inferior end (the rectal side for a whole colon), as for
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
-from latticecad.rendering import LatticeCADError, Volume
-from latticecad.segmentation import SegmentationError, find_segment_ends
 from scipy.interpolate import splev, splprep
 from skimage.graph import MCP_Geometric
 
-__all__ = ["CentreLine", "CentreLineError", "extract_centreline"]
+from ..rendering import LatticeCADError, Volume
+
+__all__ = ["CentreLine", "CentreLineError", "LumenEnds", "extract_centreline"]
+
+
+class LumenEnds(Protocol):
+    """What the centre line needs from the segmentation: a segment's lumen on a (coarse) grid and its ends.
+
+    :class:`latticecad.segmentation.SegmentEnds` is one.
+    """
+
+    mask: np.ndarray  # (z, y, x) bool: the lumen on the grid
+    depth_mm: np.ndarray  # (z, y, x) float: distance to the wall
+    spacing_mm: np.ndarray  # (3,) the grid's spacing
+    ends: tuple  # two grid indices (z, y, x)
+
+    def to_full_index(self, coarse_index) -> np.ndarray:
+        """The full volume's voxel index (z, y, x) of grid indices."""
+        ...
 
 
 class CentreLineError(LatticeCADError, ValueError):
@@ -57,33 +75,28 @@ class CentreLine:
         return float(self.arc_mm[-1])
 
 
-def extract_centreline(
-    volume: Volume, labels: np.ndarray, label: int = 1, step_mm: float = 1.0
-) -> CentreLine:
-    """Trace, smooth and resample the centre line of lumen segment ``label``.
+def extract_centreline(volume: Volume, found: LumenEnds, *, step_mm: float = 1.0) -> CentreLine:
+    """Trace, smooth and resample the centre line of a lumen segment between its two ends.
 
     Parameters
     ----------
     volume : Volume
-        Gives the geometry of ``labels``.
-    labels : (Z, Y, X) int
-        Lumen segment labels (e.g. from :func:`latticecad.segmentation.segment_colon`).
+        Gives the geometry (the grid's full indices become LPS mm).
+    found : LumenEnds
+        The segment's lumen and ends, e.g. ``find_segment_ends(volume, labels, label)``
+        (:mod:`latticecad.segmentation`).
     step_mm : float
         Spacing of the resampled points along the curve.
     """
-    mask = np.asarray(labels) == label
-    if mask.shape != volume.shape:
-        raise CentreLineError(
-            f"labels {mask.shape} do not match the volume {volume.shape}"
-        )
-    if not mask.any():
-        raise CentreLineError(f"segment {label} is empty")
     if not (np.isfinite(step_mm) and step_mm > 0):
         raise CentreLineError(f"step_mm must be positive, got {step_mm!r}")
-    try:
-        found = find_segment_ends(volume, labels, label)
-    except SegmentationError as exc:
-        raise CentreLineError(str(exc)) from exc
+    mask = np.asarray(found.mask, dtype=bool)
+    if not mask.any():
+        raise CentreLineError("the segment's lumen is empty")
+    far_corner = found.to_full_index(np.array(mask.shape) - 1)
+    if np.any(far_corner > np.array(volume.shape) - 1 + 1e-6):
+        raise CentreLineError(f"the lumen's grid reaches voxel {np.round(far_corner).astype(int).tolist()}, outside "
+                              f"the volume {volume.shape}: ends and volume do not match")  # fmt: skip
     a, b = found.ends
     # The centred path from a to b: cheap far from the wall.
     centred = np.where(found.mask, 1.0 / (found.depth_mm + 1.0) ** 2, np.inf)
@@ -91,9 +104,7 @@ def extract_centreline(
     mcp.find_costs([a], [b])
     path = np.array(mcp.traceback(b), dtype=float)
     if len(path) < 4:
-        raise CentreLineError(
-            f"segment {label} is too short for a centre line ({len(path)} grid points)"
-        )
+        raise CentreLineError(f"the segment is too short for a centre line ({len(path)} grid points)")
     pts = volume.index_to_lps(found.to_full_index(path))
     if pts[0, 2] > pts[-1, 2]:
         pts = pts[::-1]

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError, Volume
+from ..rendering import LatticeCADError, Volume
 
 __all__ = ["MIN_COLON_LENGTH_MM", "MIN_COVERAGE_MM", "MIN_DISTENSION_FRACTION", "NOT_CTC", "NotColonographyError",
            "body_volume_ml", "check_colon_length", "check_distension", "check_volume"]  # fmt: skip

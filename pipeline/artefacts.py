@@ -22,8 +22,8 @@ from typing import Callable
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError, Volume
-from latticecad.rendering.files import write_atomically as _write_atomically
+from ..rendering import LatticeCADError, Volume
+from ..rendering.files import write_atomically as _write_atomically
 
 __all__ = [
     "ArtefactError",

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-from latticecad.rendering import LatticeCADError
+from ..rendering import LatticeCADError
 
 from .config import PipelineConfig
 from .logs import one_line
@@ -416,7 +416,7 @@ def run_batch(
     from .cohort import cohort_outcomes, is_our_index, write_cohort_summary
 
     if config.detector:  # a detector that cannot be read fails now, not after every study's segmentation
-        from latticecad.detection import load_detector
+        from ..detection import load_detector
 
         try:
             load_detector(config.detector)

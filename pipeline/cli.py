@@ -19,9 +19,9 @@ from typing import Sequence
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError
+from ..rendering import LatticeCADError
 
-from latticecad.pipeline.logs import printable
+from .logs import printable
 
 log = logging.getLogger("latticecad")
 
@@ -67,7 +67,7 @@ def _integer(lo: int, hi: int):
 
 
 def _configure_logging(verbosity: int) -> None:
-    from latticecad.pipeline.logs import SafeFormatter
+    from .logs import SafeFormatter
 
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
     handler = logging.StreamHandler(sys.stderr)
@@ -81,8 +81,8 @@ def _configure_logging(verbosity: int) -> None:
 # phantom
 # --------------------------------------------------------------------------
 def _cmd_phantom(args: argparse.Namespace) -> int:
-    from latticecad.pipeline.dicom_io import write_dicom_series
-    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
+    from .dicom_io import write_dicom_series
+    from ..synthetic_phantoms import make_phantom, write_phantom_study
 
     options = {}
     if args.handles is not None:
@@ -115,7 +115,7 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
 # info
 # --------------------------------------------------------------------------
 def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = None) -> dict:
-    from latticecad.pipeline.dicom_io import load_dicom_study
+    from .dicom_io import load_dicom_study
 
     study = load_dicom_study(folder, series_uid, max_voxels=max_voxels)
     v = study.volume
@@ -128,7 +128,7 @@ def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = Non
         "hu_max": float(v.data.max()),
     }
     out["gantry_tilt_corrected_deg"] = round(study.gantry_tilt_deg, 4)
-    from latticecad.pipeline.volume_io import hounsfield_warning
+    from .volume_io import hounsfield_warning
 
     out["hu_warning"] = hounsfield_warning(v, study.raw_dtype)
     return out
@@ -166,11 +166,11 @@ def _cmd_info(args: argparse.Namespace) -> int:
 # demo
 # --------------------------------------------------------------------------
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from latticecad.detection import Candidate, match_candidates
-    from latticecad.pipeline.config import preset_config
-    from latticecad.pipeline.dicom_io import load_dicom_study, write_dicom_series
-    from latticecad.pipeline.run import run_study
-    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
+    from ..detection import Candidate, match_candidates
+    from .config import preset_config
+    from .dicom_io import load_dicom_study, write_dicom_series
+    from .run import run_study
+    from ..synthetic_phantoms import make_phantom, write_phantom_study
 
     if args.out is None:
         workdir = Path(tempfile.mkdtemp(prefix="latticecad-demo-"))
@@ -223,7 +223,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
     """Each seed's point on the variation axes: ``--variation range`` covers the range in turn (see
     :func:`~latticecad.synthetic_phantoms.variation_range`); ``axis=point`` pairs hold for every seed."""
-    from latticecad.synthetic_phantoms import parse_variation, variation_range
+    from ..synthetic_phantoms import parse_variation, variation_range
 
     texts = list(args.variation or [])
     if texts == ["range"]:
@@ -235,8 +235,8 @@ def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from latticecad.detection import save_detector, train_detector
-    from latticecad.pipeline.training import phantom_study
+    from ..detection import save_detector, train_detector
+    from .training import phantom_study
 
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():  # validated before hours of training, not after
@@ -263,11 +263,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from latticecad.detection import detect_polyps, evaluate_detections, froc_image, load_detector
-    from latticecad.pipeline.training import phantom_study
-    from latticecad.rendering import save_png
+    from ..detection import detect_polyps, evaluate_detections, froc_image, load_detector
+    from .training import phantom_study
+    from ..rendering import save_png
 
-    from latticecad.detection import DEFAULT_DETECTOR
+    from ..detection import DEFAULT_DETECTOR
 
     model = args.model or DEFAULT_DETECTOR
     detector = load_detector(model)
@@ -284,7 +284,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     evaluation = evaluate_detections(results, threshold=detector.threshold)
     doc = {**evaluation.to_dict(), "model": str(model), "seeds": args.seeds, "preset": args.preset,
            "detection_seconds_per_study": float(np.mean(seconds))}
-    from latticecad.rendering.files import write_json_atomically
+    from ..rendering.files import write_json_atomically
 
     write_json_atomically(doc, out / "evaluation.json")
     png = save_png(froc_image(evaluation), out / "froc.png")
@@ -296,8 +296,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from latticecad.pipeline.batch import find_study_folders, run_batch
-    from latticecad.pipeline.config import load_config, preset_config
+    from .batch import find_study_folders, run_batch
+    from .config import load_config, preset_config
 
     if args.config:  # the command line's preset wins over the file's; the file's settings over both
         config = load_config(args.config, preset=args.preset)
@@ -335,10 +335,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _render_candidate(args: argparse.Namespace) -> int:
     """The endoscopic view of one candidate of a finished study (its output folder)."""
-    from latticecad.pipeline.artefacts import candidate_position
-    from latticecad.pipeline.report import endoscopic_views
-    from latticecad.pipeline.volume_io import read_nifti
-    from latticecad.rendering import save_png
+    from .artefacts import candidate_position
+    from .report import endoscopic_views
+    from .volume_io import read_nifti
+    from ..rendering import save_png
 
     folder = Path(args.volume)
     try:
@@ -370,8 +370,8 @@ def _render_candidate(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
-    from latticecad.pipeline.volume_io import load_volume
-    from latticecad.rendering import (
+    from .volume_io import load_volume
+    from ..rendering import (
         RenderSettings,
         ShadingModel,
         orbit_camera,
@@ -411,8 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    from latticecad.synthetic_phantoms.presets import PRESETS
-    from latticecad.synthetic_phantoms.variation import VARIATION_AXES
+    from ..synthetic_phantoms.presets import PRESETS
+    from ..synthetic_phantoms.variation import VARIATION_AXES
 
     p = sub.add_parser("phantom", help="write a synthetic CT colonography study with ground truth")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
@@ -462,7 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="per-polyp sensitivity, false positives and FROC on held-out phantoms")
     p.add_argument("--model", default=None, help="detector file from 'latticecad train' (default: the shipped one)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[8, 9], help="phantom seeds not used for training")
+    p.add_argument("--seeds", type=int, nargs="+", default=[20, 21],
+                   help="phantom seeds not used for training (the shipped detector's: 0-19)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
                    help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
@@ -498,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="when an output folder holds another input's results, use NAME-2 (...) instead of refusing")
     p.set_defaults(func=_cmd_run)
 
-    from latticecad.rendering import TRANSFER_FUNCTION_PRESETS
+    from ..rendering import TRANSFER_FUNCTION_PRESETS
 
     p = sub.add_parser("render", help="ray cast a DICOM folder, NIfTI or MetaImage volume to a PNG image")
     p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header (with --candidate: a study's "

@@ -18,8 +18,8 @@ from pathlib import Path
 from types import SimpleNamespace
 from urllib.parse import quote
 
-from latticecad.detection import Candidate, evaluate_detections, froc_image
-from latticecad.rendering import png_bytes
+from ..detection import Candidate, evaluate_detections, froc_image
+from ..rendering import png_bytes
 
 from .artefacts import write_text_atomically
 from .run import NOT_CTC, OK, OK_WITH_WARNINGS

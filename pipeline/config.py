@@ -26,7 +26,7 @@ import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from latticecad.rendering import LatticeCADError
+from ..rendering import LatticeCADError
 
 from .logs import one_line
 

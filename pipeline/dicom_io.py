@@ -23,7 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError, Volume
+from ..rendering import LatticeCADError, Volume
 
 from .logs import one_line
 

@@ -3,8 +3,9 @@
 Each candidate is one measurement group (TID 1410 planar ROI measurements)
 whose region is a 3D POINT at its position in the CT's frame of reference
 (LPS mm, so PACS and 3D Slicer place it on the series), with finding type
-"Polyp of colon", finding site "Colon", its diameter (mm) and its CAD score
-(a code of latticecad's private coding scheme ``99LATTICECAD``). The report
+"Polyp of colon", finding site its colon region (rectum ... cecum; "Colon"
+where unknown), its diameter (mm) and its CAD score (a code of latticecad's
+private coding scheme ``99LATTICECAD``). The report
 references every image of the source series as evidence and carries that
 series' patient and study, so a PACS files it with the study.
 
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pydicom
 
-from latticecad.rendering import LatticeCADError
+from ..rendering import LatticeCADError
 
 from .artefacts import candidate_position
 from .dicom_io import CT_IMAGE_STORAGE
@@ -33,6 +34,17 @@ __all__ = ["SRUnavailableError", "sr_available", "write_candidates_sr"]
 
 class SRUnavailableError(LatticeCADError, ImportError):
     """highdicom is not installed."""
+
+
+# The finding site of each colon region (SNOMED CT body structures, as DICOM CID 4 uses them).
+_REGION_SITES = {
+    "rectum": ("34402009", "Rectum"),
+    "sigmoid": ("60184004", "Sigmoid colon"),
+    "descending": ("32622004", "Descending colon"),
+    "transverse": ("485005", "Transverse colon"),
+    "ascending": ("9040008", "Ascending colon"),
+    "caecum": ("32713005", "Cecum"),
+}
 
 
 def sr_available() -> bool:
@@ -103,6 +115,8 @@ def write_candidates_sr(
     score = CodedConcept(value="CADSCORE", scheme_designator="99LATTICECAD", meaning="CAD candidate score")
     polyp = CodedConcept(value="68496003", scheme_designator="SCT", meaning="Polyp of colon")
     colon = CodedConcept(value="71854001", scheme_designator="SCT", meaning="Colon structure")
+    sites = {region: CodedConcept(value=code, scheme_designator="SCT", meaning=meaning)
+             for region, (code, meaning) in _REGION_SITES.items()}  # fmt: skip
     groups = []
     for c in candidates:
         position = candidate_position(c)
@@ -123,7 +137,7 @@ def write_candidates_sr(
                 tracking_identifier=hd.sr.TrackingIdentifier(uid=uid(f"tracking {c['id']}"), identifier=str(c["id"])),
                 referenced_region=region,
                 finding_type=polyp,
-                finding_sites=[hd.sr.FindingSite(colon)],
+                finding_sites=[hd.sr.FindingSite(sites.get(c.get("region"), colon))],
                 measurements=measurements,
             )
         )

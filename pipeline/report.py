@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from latticecad.rendering import (
+from ..rendering import (
     Camera,
     OpenCLRayCaster,
     RenderSettings,

@@ -47,10 +47,10 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import Candidate
-from latticecad.flattening import cut_flat_mesh
-from latticecad.rendering import LatticeCADError, save_png
-from latticecad.segmentation import NoColonFoundError
+from ..detection import Candidate
+from ..flattening import cut_flat_mesh
+from ..rendering import LatticeCADError, save_png
+from ..segmentation import NoColonFoundError
 
 from . import stages
 from .artefacts import (
@@ -254,7 +254,7 @@ def _peak_rss_mb() -> float:
 def _device(stage: str) -> str:
     """Where a stage computed: the OpenCL device for the ray-casting stages, else the CPU (numpy)."""
     if stage in ("biopsy", "report"):
-        from latticecad.rendering.backend import opencl_backend
+        from ..rendering.backend import opencl_backend
 
         return f"OpenCL: {opencl_backend().description}"
     return f"CPU ({platform.machine()}, numpy)"
@@ -584,7 +584,10 @@ def _where(found: stages.Found, flattened: stages.Flattened, course) -> dict:
 
 def _run_detection(run: _StudyRun, seg: stages.Segmented, flattened: stages.Flattened, images):
     # No candidate is reported for a study the CAD was not made for (the other segments count too).
-    skipped = [*seg.skipped_segments, *({**g, "length_mm": None} for g in flattened.skipped)]
+    voxel_ml = float(np.prod(seg.cleansed.spacing_mm)) / 1000.0
+    skipped = [*seg.skipped_segments, *({"label": g["label"], "length_mm": None, "reason": g["reason"],
+                                         "volume_ml": round(float(np.count_nonzero(seg.lumen_labels == g["label"])) * voxel_ml, 1)}
+                                        for g in flattened.skipped)]  # fmt: skip
     check_colon_length([*(f.height_mm for f in flattened.segments),
                         *(g["length_mm"] for g in seg.skipped_segments)])  # fmt: skip
     found = stages.detect(images, seg, flattened, run.config)
@@ -721,7 +724,7 @@ def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: 
     start = time.perf_counter()
     _check_out_dir(out_dir)
     if config.detector:  # a detector that cannot be read fails now, not after the segmentation
-        from latticecad.detection import load_detector
+        from ..detection import load_detector
 
         try:
             load_detector(config.detector)

@@ -17,10 +17,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from latticecad.detection import BiopsyImage, Candidate, biopsy_image, detect_polyps, load_default_detector, load_detector
-from latticecad.flattening import FlattenedColon, flatten_colon
-from latticecad.rendering import BiopsySettings, LatticeCADError, Volume
-from latticecad.segmentation import ColonSurface, NoColonFoundError, segment_colon
+from ..detection import BiopsyImage, Candidate, biopsy_image, detect_polyps, load_default_detector, load_detector
+from ..flattening import FlattenedColon, flatten_colon
+from ..rendering import BiopsySettings, LatticeCADError, Volume
+from ..segmentation import ColonSurface, NoColonFoundError, segment_colon
 
 from .config import PipelineConfig
 from .dicom_io import load_dicom_study

@@ -13,10 +13,10 @@ import time
 
 import numpy as np
 
-from latticecad.detection import TrainingStudy, biopsy_image
-from latticecad.flattening import flatten_colon
-from latticecad.segmentation import segment_colon
-from latticecad.synthetic_phantoms import make_phantom, variation_options
+from ..detection import TrainingStudy, biopsy_image
+from ..flattening import flatten_colon
+from ..segmentation import segment_colon
+from ..synthetic_phantoms import make_phantom, variation_options
 
 __all__ = ["phantom_study"]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.rendering import LatticeCADError, Volume
+from ..rendering import LatticeCADError, Volume
 
 from .logs import one_line
 

@@ -23,9 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from latticecad.rendering import Volume
-
 from scipy import ndimage
+
+from ..rendering import Volume
 
 from ._morphology import dilate_box
 from .intensity import check_ct_volume

@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 from .intensity import SegmentationError
 

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import threshold_otsu
 
-from latticecad.rendering import LatticeCADError, Volume
+from ..rendering import LatticeCADError, Volume
 
 from ._morphology import dilate_box, select_labels
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 from ._morphology import dilate_box, select_labels, within_steps
 from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging, pure_material_hu

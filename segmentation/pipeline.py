@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 from .cleansing import CleansingResult, cleanse
 from .lumen import LumenResult, find_colon_lumen

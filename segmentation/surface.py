@@ -23,9 +23,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from latticecad.rendering import Volume
 from scipy import ndimage
 from skimage.measure import marching_cubes
+
+from ..rendering import Volume
 
 from .ends import find_segment_ends
 from .intensity import SegmentationError

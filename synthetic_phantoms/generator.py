@@ -28,7 +28,7 @@ from scipy import ndimage
 from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
-from latticecad.rendering import Volume
+from ..rendering import Volume
 
 from ._centreline import CentreLine, build_centreline, fold_free, lumen_radius_mm
 from .presets import PhantomPreset, get_preset

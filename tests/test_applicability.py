@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_data
-from latticecad.pipeline import NOT_CTC, run_study
+from latticecad.pipeline import NOT_CTC, StudyFailed, run_study
 from latticecad.pipeline.applicability import (
     MIN_COLON_LENGTH_MM,
     NotColonographyError,
@@ -110,3 +110,38 @@ def test_the_body_volume_counts_the_gas_inside_it():
     data[:, 10:50, 10:50] = 40  # a 40 x 40 mm body, 20 mm tall: 32 ml
     data[:, 20:30, 20:30] = -1000  # with 2 ml of gas inside
     assert body_volume_ml(Volume(data, (1.0, 1.0, 1.0))) == pytest.approx(32.0, rel=0.02)
+
+
+def test_a_segment_whose_flattening_fails_is_skipped_with_why_and_the_others_are_searched(tmp_path, monkeypatch):
+    from latticecad.flattening import FlatteningError
+    from latticecad.pipeline import stages, write_dicom_series
+    from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
+
+    phantom = make_phantom(seed=3, preset="tiny", collapsed=True)
+    study = write_phantom_study(phantom, tmp_path / "collapsed", write_dicom_series)
+    real = stages.flatten_segment
+    failing = []
+
+    def smaller_fails(surface, config):
+        if failing and surface.label != failing[0]:
+            raise FlatteningError("the flow did not converge (a test)")
+        failing.append(surface.label)  # the first one asked for (the largest) flattens
+        return real(surface, config)
+
+    monkeypatch.setattr(stages, "flatten_segment", smaller_fails)
+    out = tmp_path / "out"
+    result = run_study(study / "dicom", out)
+    assert result.status == "ok"
+    doc = json.loads((out / "candidates.json").read_text())
+    assert doc["segments"]["analysed"] == failing
+    (skipped,) = doc["segments"]["skipped"]
+    assert skipped["label"] != failing[0] and "flattening failed: the flow did not converge" in skipped["reason"]
+    assert all(c["segment"] == failing[0] for c in doc["candidates"])
+    page = (out / "report.html").read_text()
+    assert 'id="skipped-segments"' in page and f"segment {skipped['label']} (" in page
+
+    # When every segment fails, the study fails with the first reason.
+    monkeypatch.setattr(stages, "flatten_segment", lambda surface, config: (_ for _ in ()).throw(
+        FlatteningError("no flow at all (a test)")))
+    with pytest.raises(StudyFailed, match="flattening failed: no flow at all"):
+        run_study(study / "dicom", tmp_path / "out2")

@@ -102,14 +102,14 @@ def phantom_flat():
         flatten_colon,
         register_cameras,
     )
-    from latticecad.segmentation import segment_colon
+    from latticecad.segmentation import find_segment_ends, segment_colon
     from latticecad.synthetic_phantoms import make_phantom
 
     phantom = make_phantom(seed=3, preset="tiny")
     seg = segment_colon(phantom.volume)
     (surface,) = seg.surfaces
     flat = flatten_colon(surface, harmonic_check=False)
-    line = extract_centreline(phantom.volume, seg.labels, surface.label)
+    line = extract_centreline(phantom.volume, find_segment_ends(phantom.volume, seg.labels, surface.label))
     cams = register_cameras(flat, line)
     return phantom, seg, surface, flat, line, cams
 
@@ -448,6 +448,7 @@ def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_pat
         train_detector([study], classifier="svm")
     t = detector.training
     assert t["note"] == "painted test" and t["candidates_on_polyps"] >= len(polyps)
+    assert t["threshold_from"] == "in-sample scores"  # one study: nothing to hold out
     assert t["candidates"] > t["candidates_on_polyps"] and t["operating_point"]["fp_per_study"] == 0
     found = detect_polyps(painted, detector, seg.cleansing.volume)
     assert sorted(m for m in match_candidates(found, phantom.truth.polyps)) == sorted(p.id for p in polyps)
@@ -554,6 +555,8 @@ def test_the_shipped_detector_loads_and_records_how_it_was_made():
     # Trained over the whole variation range (every point of every axis but the expensive ones), not one preset.
     assert detector.training["variation"] == variation_range(20)
     assert {axis for point in detector.training["variation"] for axis in point} == set(VARIATION_AXES)
+    # Its threshold comes from scores of studies the scoring classifier was not fitted on.
+    assert detector.training["threshold_from"] == "out-of-fold scores, 4 folds"
     assert detector.cluster.components.shape[1] == 39 and 0 < detector.threshold < 1
     op = detector.training["operating_point"]
     assert op["fp_per_study"] <= 1.0 and op["polyps_found_6mm_plus"] >= 0.9 * op["polyps_6mm_plus"]

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from latticecad.flattening import CentreLineError, extract_centreline
 from latticecad.rendering import Volume
-from latticecad.segmentation import segment_colon
+from latticecad.segmentation import SegmentationError, find_segment_ends, segment_colon
 from latticecad.synthetic_phantoms import make_phantom
 from scipy.spatial import cKDTree
 
@@ -19,7 +21,7 @@ def segmented():
 
 def test_centreline_follows_the_true_centre_line(segmented):
     phantom, result = segmented
-    line = extract_centreline(phantom.volume, result.labels, 1, step_mm=1.0)
+    line = extract_centreline(phantom.volume, find_segment_ends(phantom.volume, result.labels, 1), step_mm=1.0)
     np.testing.assert_allclose(np.diff(line.arc_mm), 1.0, rtol=1e-3)
     np.testing.assert_allclose(np.linalg.norm(line.tangents, axis=1), 1.0)
     # Consecutive samples are about one step apart in space too (the spline is resampled by arc).
@@ -44,7 +46,7 @@ def test_each_segment_of_a_collapsed_colon_has_its_centre_line():
     phantom = make_phantom(seed=2, preset="tiny", collapsed=True)
     result = segment_colon(phantom.volume, surfaces=False)
     lengths = [
-        extract_centreline(phantom.volume, result.labels, s.label).length_mm
+        extract_centreline(phantom.volume, find_segment_ends(phantom.volume, result.labels, s.label)).length_mm
         for s in result.lumen.segments
     ]
     assert len(lengths) == 2 and min(lengths) > 30
@@ -53,14 +55,15 @@ def test_each_segment_of_a_collapsed_colon_has_its_centre_line():
 
 def test_centreline_errors_name_the_problem(segmented):
     phantom, result = segmented
-    with pytest.raises(CentreLineError, match="empty"):
-        extract_centreline(phantom.volume, result.labels, 7)
+    ends = find_segment_ends(phantom.volume, result.labels, 1)
+    with pytest.raises(SegmentationError, match="7"):  # the segmentation finds no segment 7 to give ends of
+        find_segment_ends(phantom.volume, result.labels, 7)
     with pytest.raises(CentreLineError, match="do not match"):
-        extract_centreline(
-            Volume(np.zeros((4, 4, 4), np.int16), (1, 1, 1)), result.labels, 1
-        )
+        extract_centreline(Volume(np.zeros((4, 4, 4), np.int16), (1, 1, 1)), ends)
+    with pytest.raises(CentreLineError, match="empty"):
+        extract_centreline(phantom.volume, dataclasses.replace(ends, mask=np.zeros_like(ends.mask)))
     with pytest.raises(CentreLineError, match="step_mm"):
-        extract_centreline(phantom.volume, result.labels, 1, step_mm=0)
+        extract_centreline(phantom.volume, ends, step_mm=0)
 
 
 # --- Conformal flattening (Ricci flow) -------------------------------------------------------
@@ -387,7 +390,7 @@ def test_phantom_colon_flattens_and_every_vertex_has_a_camera_that_sees_it():
         < 0.15 * phantom.truth.colon_length_mm
     )
     assert flat.height_mm > 4 * flat.width_mm
-    line = extract_centreline(phantom.volume, result.labels, surface.label)
+    line = extract_centreline(phantom.volume, find_segment_ends(phantom.volume, result.labels, surface.label))
     reg = register_cameras(
         flat, line, volume=phantom.volume, lumen=result.labels == surface.label
     )

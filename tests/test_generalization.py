@@ -206,3 +206,23 @@ def test_head_diameter_at_the_extremes():
     assert np.isnan(head_diameter_mm(volume, (1e4, 0.0, 0.0)))  # outside the volume
     gas = Volume(np.full((20, 20, 20), -1000.0, dtype=np.float32), (1.0, 1.0, 1.0))
     assert np.isnan(head_diameter_mm(gas, (10.0, 10.0, 10.0)))  # all gas: nothing protrudes
+
+
+def test_the_variation_range_covers_every_point_in_turn_and_bad_points_are_named(tmp_path, capsys):
+    from latticecad.pipeline.cli import main
+    from latticecad.synthetic_phantoms import EXPENSIVE_POINTS, VARIATION_AXES, parse_variation, variation_range
+
+    points = variation_range(40)
+    assert points[0] == {} and points[20] == {} and points[:20] == points[20:]  # round again after every point
+    covered = {(axis, value) for point in points for axis, value in point.items()}
+    every = {(axis, value) for axis, named in VARIATION_AXES.items() for value in list(named)[1:]}
+    assert covered == every - EXPENSIVE_POINTS and all(len(p) <= 1 for p in points)
+    assert EXPENSIVE_POINTS <= {(a, v) for p in variation_range(40, expensive=True) for a, v in p.items()}
+    assert parse_variation(["noise=low_dose", "position = prone"]) == {"noise": "low_dose", "position": "prone"}
+    # Checked before any phantom is made; the message names what is wrong.
+    for argv, words in ((["noise=loud"], ("loud", "noise")), (["noise"], ("axis=point",)),
+                        (["range", "noise=10"], ("range takes no other",)), (["gantry=tilted"], ("gantry",))):
+        assert main(["train", "--seeds", "0", "--variation", *argv, "--out", str(tmp_path / "d.json")]) == 1
+        err = capsys.readouterr().err
+        assert all(w in err for w in words), err
+    assert not (tmp_path / "d.json").exists()

@@ -352,6 +352,8 @@ def test_candidates_export_as_a_dicom_sr_on_the_source_series(tiny_studies, tmp_
     import highdicom as hd
     import pydicom
 
+    from latticecad.pipeline.dicom_sr import _REGION_SITES
+
     out = tmp_path / "study"
     result = run_study(tiny_studies["good"][2], out)
     sr = hd.sr.srread(out / "candidates_sr.dcm")
@@ -365,6 +367,8 @@ def test_candidates_export_as_a_dicom_sr_on_the_source_series(tiny_studies, tmp_
         assert g.roi.frame_of_reference_uid == source.FrameOfReferenceUID
         (diameter,) = [m for m in g.get_measurements() if m.name.meaning == "Diameter"]
         assert diameter.value == pytest.approx(c["diameter_mm"], abs=1e-6) and diameter.unit.value == "mm"
+        (site,) = g.finding_sites  # the candidate's colon region, as a SNOMED CT body structure
+        assert (site.value.value, site.value.meaning) == _REGION_SITES[c["region"]]
     referenced = {r.ReferencedSOPInstanceUID for s in sr.CurrentRequestedProcedureEvidenceSequence
                   for ser in s.ReferencedSeriesSequence for r in ser.ReferencedSOPSequence}  # fmt: skip
     assert source.SOPInstanceUID in referenced and len(referenced) == len(list((tiny_studies["good"][2] / "dicom").iterdir()))
