@@ -17,6 +17,8 @@ Builds on :mod:`latticecad.rendering`. In pipeline order:
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
+from .errors import DetectionError
+from .flat_wall import FlatWall
 from .candidates import Candidate, find_candidates, protrusion_candidates, wall_candidates
 from .classifier import (
     CANDIDATE_FEATURES,
@@ -55,6 +57,8 @@ from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 from .shape import ShapeError, WallShape, shape_index_curvedness, wall_shape
 
 __all__ = [
+    "DetectionError",
+    "FlatWall",
     "CANDIDATE_FEATURES",
     "DEFAULT_DETECTOR",
     "NEIGHBOUR_OFFSETS",

@@ -27,6 +27,7 @@ from ..rendering import (
 from ..rendering.biopsy import field_gradient_directions as wall_gradient_directions
 
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
+from .flat_wall import FlatWall
 
 __all__ = ["BiopsyImage", "biopsy_image", "wall_gradient_directions"]
 
@@ -78,7 +79,7 @@ def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
 
 
 def biopsy_image(
-    flat,
+    flat: FlatWall,
     volume: Volume,
     lumen: np.ndarray | None = None,
     tissue_fraction: np.ndarray | None = None,
@@ -95,7 +96,8 @@ def biopsy_image(
 
     Parameters
     ----------
-    flat : latticecad.flattening.FlattenedColon
+    flat : FlatWall
+        The flattened wall (e.g. :class:`latticecad.flattening.FlattenedColon`).
     volume : Volume
         The cleansed CT (HU) the rays sample.
     lumen : (Z, Y, X) bool, optional

@@ -45,6 +45,7 @@ from ..rendering import Volume
 from .biopsy_image import BiopsyImage
 from .clustering import ClusterModel, image_cluster_distance, suspicious_patches
 from .shape import wall_shape
+from .flat_wall import FlatWall
 
 __all__ = ["Candidate", "find_candidates", "protrusion_candidates", "wall_candidates"]
 
@@ -301,7 +302,7 @@ def _image_regions(image: BiopsyImage, model: ClusterModel, min_diameter_mm: flo
 
 
 def protrusion_candidates(
-    flat,
+    flat: FlatWall,
     volume: Volume,
     factor: float = 2.0,
     min_diameter_mm: float = 5.0,
@@ -332,7 +333,7 @@ def _protrusion_candidates(found: list[dict]) -> list[Candidate]:
     return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]
 
 
-def _protrusion_regions(flat, factor: float, min_diameter_mm: float) -> list[_Region]:
+def _protrusion_regions(flat: FlatWall, factor: float, min_diameter_mm: float) -> list[_Region]:
     """Connected groups of wall vertices the flattening shrank (see :func:`protrusion_candidates`)."""
     v = flat.vertices_lps_mm
     f = np.asarray(flat.faces, dtype=np.int64)
@@ -367,7 +368,7 @@ def wall_candidates(
     image: BiopsyImage,
     model: ClusterModel,
     volume: Volume,
-    flat=None,
+    flat: FlatWall | None = None,
     min_diameter_mm: float = 5.0,
     factor: float = 2.0,
     sigma_mm: float = 1.5,

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..rendering import LatticeCADError
 from ..rendering.files import write_json_atomically
+from .errors import DetectionError
 
 __all__ = [
     "ClusterModel",
@@ -52,7 +52,7 @@ NEIGHBOUR_OFFSETS = (
 )  # fmt: skip
 
 
-class ClusterModelError(LatticeCADError, ValueError):
+class ClusterModelError(DetectionError):
     """A cluster model that cannot be trained, read or applied."""
 
 

@@ -49,6 +49,7 @@ from .clustering import (
     read_json,
     write_json_atomically,
 )
+from .flat_wall import FlatWall
 
 __all__ = [
     "Detector",
@@ -113,7 +114,7 @@ class TrainingStudy:
     polyp_pixels: np.ndarray
     volume: Volume
     polyps: tuple
-    flat: object = None
+    flat: FlatWall | None = None
 
 
 def match_candidates(candidates: list[Candidate], polyps) -> list[int | None]:
@@ -261,7 +262,7 @@ def detect_polyps(
     image: BiopsyImage,
     detector: Detector,
     volume: Volume,
-    flat=None,
+    flat: FlatWall | None = None,
     seed: int = 0,
     threshold: float | None = None,
     measure_size: bool = True,

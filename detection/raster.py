@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..rendering import LatticeCADError
+from .errors import DetectionError
 
 __all__ = ["FlatRaster", "RasterError", "rasterize_flat_mesh"]
 
 
-class RasterError(LatticeCADError, ValueError):
+class RasterError(DetectionError):
     """Bad input to the rasteriser."""
 
 

@@ -26,14 +26,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..rendering import LatticeCADError, Volume
+from ..rendering import Volume
 from ..rendering.derivatives import DERIVATIVE_ORDERS, gaussian_derivatives_at_points
 from ..rendering.scene import index_frame
+from .errors import DetectionError
 
 __all__ = ["ShapeError", "WallShape", "shape_index_curvedness", "wall_shape"]
 
 
-class ShapeError(LatticeCADError, ValueError):
+class ShapeError(DetectionError):
     """Bad input to the shape analysis."""
 
 

@@ -21,7 +21,9 @@ import numpy as np
 from scipy.interpolate import splev, splprep
 from skimage.graph import MCP_Geometric
 
-from ..rendering import LatticeCADError, Volume
+from ..rendering import Volume
+
+from ._mesh import FlatteningError
 
 __all__ = ["CentreLine", "CentreLineError", "LumenEnds", "extract_centreline"]
 
@@ -42,7 +44,7 @@ class LumenEnds(Protocol):
         ...
 
 
-class CentreLineError(LatticeCADError, ValueError):
+class CentreLineError(FlatteningError):
     """A segment whose centre line cannot be traced."""
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -385,10 +386,21 @@ def flatten_surface(
     )
 
 
+class WallSurface(Protocol):
+    """What flattening needs from the segmentation: a segment's wall as an open cylinder.
+
+    :class:`latticecad.segmentation.ColonSurface` is one.
+    """
+
+    vertices_lps_mm: np.ndarray  # (n, 3)
+    faces: np.ndarray  # (m, 3)
+    boundary_loops: tuple  # the two rims, the rectal one first
+
+
 def flatten_colon(
-    surface, tol_rad: float = 1e-10, harmonic_check: bool = True
+    surface: WallSurface, tol_rad: float = 1e-10, harmonic_check: bool = True
 ) -> FlattenedColon:
-    """Flatten a :class:`latticecad.segmentation.ColonSurface` (rectal end at ``s = 0``)."""
+    """Flatten a colon wall (a :class:`WallSurface`, e.g. a segmentation ``ColonSurface``; rectal end at ``s = 0``)."""
     return flatten_surface(
         surface.vertices_lps_mm,
         surface.faces,

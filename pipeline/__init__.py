@@ -4,32 +4,66 @@
 - :func:`run_study`: one study through all stages, resumable, with a manifest and exports;
 - :func:`run_batch`: many studies on Dask, into a cohort database (:mod:`~.results_db`);
 - :class:`PipelineConfig`, :func:`load_config`, :data:`PRESETS`: the one validated configuration.
+
+The names load on first use (``latticecad --help`` imports no stage).
 """
 
-from . import stages
-from .batch import BatchError, BatchSummary, StudyOutcome, find_study_folders, output_name, output_names, run_batch
-from .config import PRESETS, ConfigError, PipelineConfig, config_from_dict, load_config, preset_config
+from __future__ import annotations
 
-from .dicom_io import (
-    AmbiguousSeriesError,
-    DicomError,
-    DicomFileError,
-    DicomFolderError,
-    DicomFolderScan,
-    DicomStudy,
-    MissingDecoderError,
-    SeriesGeometryError,
-    SeriesInfo,
-    load_dicom_study,
-    read_dicom_series,
-    scan_dicom_folder,
-    write_dicom_series,
-)
-from .results_db import RESULTS_DB, connect_results, record_study
-from .run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, StudyFailed, StudyNotApplicable, StudyResult, run_study
-from .volume_io import VolumeFileError, load_volume, read_metaimage, read_nifti, read_nrrd
+import importlib
+
+# name -> the module that defines it (a submodule's own name for the submodule)
+_FACE = {
+    "UsageError": "errors",
+    "PipelineError": "errors",
+    "stages": "stages",
+    "BatchError": "batch",
+    "BatchSummary": "batch",
+    "StudyOutcome": "batch",
+    "find_study_folders": "batch",
+    "output_name": "batch",
+    "output_names": "batch",
+    "run_batch": "batch",
+    "PRESETS": "config",
+    "ConfigError": "config",
+    "PipelineConfig": "config",
+    "config_from_dict": "config",
+    "load_config": "config",
+    "preset_config": "config",
+    "AmbiguousSeriesError": "dicom_io",
+    "DicomError": "dicom_io",
+    "DicomFileError": "dicom_io",
+    "DicomFolderError": "dicom_io",
+    "DicomFolderScan": "dicom_io",
+    "DicomStudy": "dicom_io",
+    "MissingDecoderError": "dicom_io",
+    "SeriesGeometryError": "dicom_io",
+    "SeriesInfo": "dicom_io",
+    "load_dicom_study": "dicom_io",
+    "read_dicom_series": "dicom_io",
+    "scan_dicom_folder": "dicom_io",
+    "write_dicom_series": "dicom_io",
+    "RESULTS_DB": "results_db",
+    "connect_results": "results_db",
+    "record_study": "results_db",
+    "NOT_CTC": "run",
+    "OK": "run",
+    "OK_WITH_WARNINGS": "run",
+    "STAGES": "run",
+    "StudyFailed": "run",
+    "StudyNotApplicable": "run",
+    "StudyResult": "run",
+    "run_study": "run",
+    "VolumeFileError": "volume_io",
+    "load_volume": "volume_io",
+    "read_metaimage": "volume_io",
+    "read_nifti": "volume_io",
+    "read_nrrd": "volume_io",
+}
 
 __all__ = [
+    "UsageError",
+    "PipelineError",
     "NOT_CTC",
     "OK",
     "OK_WITH_WARNINGS",
@@ -74,3 +108,17 @@ __all__ = [
     "scan_dicom_folder",
     "write_dicom_series",
 ]
+
+
+def __getattr__(name: str):
+    module = _FACE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    loaded = importlib.import_module(f".{module}", __name__)
+    value = loaded if module == name else getattr(loaded, name)
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

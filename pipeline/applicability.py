@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..rendering import LatticeCADError, Volume
+from ..rendering import Volume
+from .errors import PipelineError
 
 __all__ = ["MIN_COLON_LENGTH_MM", "MIN_COVERAGE_MM", "MIN_DISTENSION_FRACTION", "NOT_CTC", "NotColonographyError",
            "body_volume_ml", "check_colon_length", "check_distension", "check_volume"]  # fmt: skip
@@ -45,7 +46,7 @@ MIN_COLON_LENGTH_MM = 250.0
 MIN_DISTENSION_FRACTION = 0.015
 
 
-class NotColonographyError(LatticeCADError):
+class NotColonographyError(PipelineError):
     """The study is not one the CAD was made for; the message says why."""
 
 

@@ -22,8 +22,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..rendering import LatticeCADError, Volume
+from ..rendering import Volume
 from ..rendering.files import write_atomically as _write_atomically
+from .errors import PipelineError
 
 __all__ = [
     "ArtefactError",
@@ -38,7 +39,7 @@ __all__ = [
 ]
 
 
-class ArtefactError(LatticeCADError, ValueError):
+class ArtefactError(PipelineError, ValueError):
     """An artefact that cannot be written or read back."""
 
 

@@ -32,6 +32,7 @@ from .config import PipelineConfig
 from .logs import one_line
 from .results_db import RESULTS_DB, record_study
 from .run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
+from .errors import PipelineError
 
 __all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names",
            "run_batch"]
@@ -42,7 +43,7 @@ log = logging.getLogger("latticecad.pipeline")
 MIN_MEMORY_LIMIT = 128 * 2**20
 
 
-class BatchError(LatticeCADError, ValueError):
+class BatchError(PipelineError, ValueError):
     """A batch that cannot start: bad inputs or no scheduler."""
 
 
@@ -354,7 +355,7 @@ def run_batch(
     workers: int = 2,
     scheduler: str | None = None,
     memory_limit: str = "6GiB",
-    progress: Callable[[str], None] | None = print,
+    progress: Callable[[str], None] | None = None,
     allowed_failures: int = 2,
     rename_on_conflict: bool = False,
 ) -> BatchSummary:
@@ -374,7 +375,8 @@ def run_batch(
         Per study (and per local worker): a study's process cannot allocate more (it fails with a
         MemoryError, recorded); a local worker past it is restarted and its study retried.
     progress : callable, optional
-        Receives one line per study event (stage finished, study done or failed).
+        Receives one line per study event (stage finished, study done or failed); the library prints
+        nothing itself (the CLI passes ``print``).
     allowed_failures : int
         How many times a study may take its worker down before it is marked failed.
     rename_on_conflict : bool

@@ -22,6 +22,7 @@ import numpy as np
 from ..rendering import LatticeCADError
 
 from .logs import printable
+from .errors import UsageError
 
 log = logging.getLogger("latticecad")
 
@@ -229,7 +230,7 @@ def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
     if texts == ["range"]:
         return variation_range(len(args.seeds), expensive=args.expensive)
     if "range" in texts:
-        raise ValueError("--variation range takes no other points (it chooses them)")
+        raise UsageError("--variation range takes no other points (it chooses them)")
     fixed = parse_variation(texts)
     return [dict(fixed) for _ in args.seeds]
 
@@ -240,9 +241,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():  # validated before hours of training, not after
-        raise ValueError(f"{args.out}: its folder {out_dir} does not exist; create it first")
+        raise UsageError(f"{args.out}: its folder {out_dir} does not exist; create it first")
     if not os.access(out_dir, os.W_OK):
-        raise ValueError(f"{args.out}: its folder {out_dir} is not writable")
+        raise UsageError(f"{args.out}: its folder {out_dir} is not writable")
     studies, points = [], _variation_points(args)
     for seed, point in zip(args.seeds, points, strict=True):
         study, timings = phantom_study(seed, args.preset, variation=point)
@@ -344,20 +345,20 @@ def _render_candidate(args: argparse.Namespace) -> int:
     try:
         doc = json.loads((folder / "candidates.json").read_text())
     except (OSError, ValueError) as exc:
-        raise ValueError(f"{folder}: not a finished study folder of 'latticecad run' (candidates.json: {exc})") from exc
+        raise UsageError(f"{folder}: not a finished study folder of 'latticecad run' (candidates.json: {exc})") from exc
     chosen = [c for c in doc.get("candidates", []) if isinstance(c, dict) and c.get("id") == args.candidate]
     if not chosen:
         ids = [c.get("id") for c in doc.get("candidates", [])]
-        raise ValueError(f"{folder / 'candidates.json'}: no candidate {args.candidate!r}; it has {ids or 'none'}")
+        raise UsageError(f"{folder / 'candidates.json'}: no candidate {args.candidate!r}; it has {ids or 'none'}")
     if candidate_position(chosen[0]) is None:
-        raise ValueError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no finite position "
+        raise UsageError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no finite position "
                          f"(position_lps_mm is {str(chosen[0].get('position_lps_mm'))[:40]}), so there is nothing "
                          "to look at")  # fmt: skip
     volume = read_nifti(folder / "cleansed.nii.gz")
     width, height = args.size
     (view,) = endoscopic_views(volume, chosen, size=max(width, height))
     if view is None:
-        raise ValueError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no position with lumen "
+        raise UsageError(f"{folder / 'candidates.json'}: candidate {args.candidate} has no position with lumen "
                          "around it to look from")  # fmt: skip
     out = save_png(view, args.out)
     c = chosen[0]
@@ -538,7 +539,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     _configure_logging(args.verbose)
     try:
         return int(args.func(args))
-    except (LatticeCADError, FileExistsError, FileNotFoundError, ValueError) as exc:
+    except (LatticeCADError, FileExistsError, FileNotFoundError) as exc:
         print(printable(f"latticecad {args.command}: error: {exc}"), file=sys.stderr)
         return 1
 

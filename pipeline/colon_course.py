@@ -31,6 +31,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
+from .errors import PipelineError
 
 __all__ = ["COLON_REGIONS", "ColonCourse", "chain_segments", "segment_centreline"]
 
@@ -137,7 +138,7 @@ def chain_segments(centrelines: list[tuple[np.ndarray, np.ndarray]], *, inferior
     """
     n = len(centrelines)
     if n == 0:
-        raise ValueError("chain_segments needs at least one segment")
+        raise PipelineError("chain_segments needs at least one segment")
     ends = [(pts[0], pts[-1]) for _, pts in centrelines]
     # The chain with the shortest gaps: every order and direction for a few segments, greedy beyond.
     best: tuple[float, tuple[int, ...], tuple[bool, ...]] | None = None

@@ -26,14 +26,13 @@ import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from ..rendering import LatticeCADError
-
 from .logs import one_line
+from .errors import PipelineError
 
 __all__ = ["PRESETS", "ConfigError", "PipelineConfig", "config_from_dict", "load_config", "preset_config"]
 
 
-class ConfigError(LatticeCADError, ValueError):
+class ConfigError(PipelineError, ValueError):
     """A configuration that cannot be used: names the source, the key and what was expected."""
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from ..rendering import LatticeCADError, Volume
 
 from .logs import one_line
+from .errors import PipelineError
 
 __all__ = [
     "AmbiguousSeriesError",
@@ -80,7 +81,7 @@ _DECODER_PACKAGES = {
 # --------------------------------------------------------------------------
 # Errors
 # --------------------------------------------------------------------------
-class DicomError(LatticeCADError):
+class DicomError(PipelineError):
     """Base class of the DICOM reader's and writer's errors."""
 
 

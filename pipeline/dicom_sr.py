@@ -28,11 +28,12 @@ from ..rendering import LatticeCADError
 from .artefacts import candidate_position
 from .dicom_io import CT_IMAGE_STORAGE
 from .uids import StudyUIDs, derived_uid, is_valid_uid
+from .errors import PipelineError
 
 __all__ = ["SRUnavailableError", "sr_available", "write_candidates_sr"]
 
 
-class SRUnavailableError(LatticeCADError, ImportError):
+class SRUnavailableError(PipelineError, ImportError):
     """highdicom is not installed."""
 
 

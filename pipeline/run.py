@@ -76,6 +76,7 @@ from .dicom_io import scan_dicom_folder
 from .logs import one_line
 from .uids import StudyUIDs
 from .volume_io import is_volume_file, volume_files
+from .errors import PipelineError
 
 __all__ = ["NOT_CTC", "OK", "OK_WITH_WARNINGS", "STAGES", "StudyConflict", "StudyFailed", "StudyNotApplicable",
            "StudyResult", "run_study", "software_version"]
@@ -110,7 +111,7 @@ _STAGE_INPUTS = {
 _STAGE_KEY_INPUTS = {**_STAGE_INPUTS, "report": ("ingest", "segmentation", "flattening", "biopsy", "detection")}
 
 
-class StudyFailed(LatticeCADError):
+class StudyFailed(PipelineError):
     """A study that could not be run to the end: says which stage and why."""
 
     def __init__(self, study: str, stage: str, reason: str, traceback_text: str | None = None):

@@ -17,6 +17,7 @@ from ..detection import TrainingStudy, biopsy_image
 from ..flattening import flatten_colon
 from ..segmentation import segment_colon
 from ..synthetic_phantoms import make_phantom, variation_options
+from .errors import PipelineError
 
 __all__ = ["phantom_study"]
 
@@ -50,7 +51,7 @@ def phantom_study(seed: int, preset: str = "standard", pixel_mm: float = 0.5, *,
     seg = segment_colon(phantom.volume)
     timings["segmentation"] = time.perf_counter() - clock
     if not seg.surfaces:
-        raise ValueError(f"phantom seed {seed} ({preset}): no colon wall surface ({seg.surface_errors})")
+        raise PipelineError(f"phantom seed {seed} ({preset}): no colon wall surface ({seg.surface_errors})")
     surface = max(seg.surfaces, key=lambda s: len(s.faces))
     clock = time.perf_counter()
     flat = flatten_colon(surface, harmonic_check=False)

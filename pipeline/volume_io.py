@@ -16,6 +16,7 @@ import numpy as np
 from ..rendering import LatticeCADError, Volume
 
 from .logs import one_line
+from .errors import PipelineError
 
 __all__ = ["VOLUME_SUFFIXES", "VolumeFileError", "hounsfield_warning", "is_volume_file", "load_volume",
            "read_metaimage", "read_nifti", "read_nrrd", "volume_files"]
@@ -29,7 +30,7 @@ _MET_TYPES = {
 }
 
 
-class VolumeFileError(LatticeCADError, ValueError):
+class VolumeFileError(PipelineError, ValueError):
     """A volume file that cannot be read as asked."""
 
 

@@ -3,6 +3,12 @@
 It depends on no other latticecad package.
 """
 
+import logging
+
+# The library logs under "latticecad.*" and configures nothing: an application that sets up no
+# logging sees no "no handlers" noise (every package imports this core first).
+logging.getLogger("latticecad").addHandler(logging.NullHandler())
+
 from .errors import LatticeCADError, VolumeError
 from .lattice import (
     BCC,

@@ -28,7 +28,7 @@ from scipy import ndimage
 from ..rendering import Volume
 
 from ._morphology import dilate_box
-from .intensity import check_ct_volume
+from .intensity import SegmentationError, check_ct_volume
 from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
 
 __all__ = [
@@ -92,7 +92,7 @@ def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> Cleans
     check_ct_volume(volume)
     data = volume.data
     if data.shape != lumen.labels.shape:
-        raise ValueError(f"lumen labels {lumen.labels.shape} do not match the volume {data.shape}")
+        raise SegmentationError(f"lumen labels {lumen.labels.shape} do not match the volume {data.shape}")
     m = lumen.model
     gas_hu, tissue_hu = m.gas_hu, m.tissue_hu
     # Gas/tissue reading everywhere, slab by slab to keep temporaries small.

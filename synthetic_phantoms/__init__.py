@@ -1,15 +1,42 @@
 """Synthetic CT colonography phantoms with exact ground truth: the project's regression base.
 
 Depends only on :mod:`latticecad.rendering`.
+
+The names load on first use (a command line that needs none of them imports none).
 """
 
-from .generator import FluidPool, MimicTruth, Phantom, PhantomMasks, PhantomTruth, PolypTruth, make_phantom
-from .meshes import TubeMesh, tube_mesh
-from .presets import PRESETS, PhantomPreset, get_preset
-from .variation import EXPENSIVE_POINTS, VARIATION_AXES, parse_variation, variation_options, variation_range
-from .study_io import TRUTH_SCHEMA_VERSION, load_truth_masks, truth_to_dict, write_phantom_study
+from __future__ import annotations
+
+import importlib
+
+# name -> the module that defines it (a submodule's own name for the submodule)
+_FACE = {
+    "PhantomError": "errors",
+    "FluidPool": "generator",
+    "MimicTruth": "generator",
+    "Phantom": "generator",
+    "PhantomMasks": "generator",
+    "PhantomTruth": "generator",
+    "PolypTruth": "generator",
+    "make_phantom": "generator",
+    "TubeMesh": "meshes",
+    "tube_mesh": "meshes",
+    "PRESETS": "presets",
+    "PhantomPreset": "presets",
+    "get_preset": "presets",
+    "EXPENSIVE_POINTS": "variation",
+    "VARIATION_AXES": "variation",
+    "parse_variation": "variation",
+    "variation_options": "variation",
+    "variation_range": "variation",
+    "TRUTH_SCHEMA_VERSION": "study_io",
+    "load_truth_masks": "study_io",
+    "truth_to_dict": "study_io",
+    "write_phantom_study": "study_io",
+}
 
 __all__ = [
+    "PhantomError",
     "EXPENSIVE_POINTS",
     "FluidPool",
     "MimicTruth",
@@ -32,3 +59,17 @@ __all__ = [
     "variation_range",
     "write_phantom_study",
 ]
+
+
+def __getattr__(name: str):
+    module = _FACE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    loaded = importlib.import_module(f".{module}", __name__)
+    value = loaded if module == name else getattr(loaded, name)
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -32,6 +32,7 @@ from ..rendering import Volume
 
 from ._centreline import CentreLine, build_centreline, fold_free, lumen_radius_mm
 from .presets import PhantomPreset, get_preset
+from .errors import PhantomError
 
 __all__ = [
     "FluidPool",
@@ -369,7 +370,7 @@ def _build_tube(
 def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: CentreLine, clearance) -> CentreLine:
     """Shrink the path (shorter colon) or add meanders (longer) to reach ``target`` mm."""
     if target <= 0:
-        raise ValueError(f"colon_length_mm must be positive, got {target}")
+        raise PhantomError(f"colon_length_mm must be positive, got {target}")
     if abs(target - natural.length_mm) / natural.length_mm < 0.005:
         return natural
     if target < natural.length_mm:
@@ -386,11 +387,11 @@ def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: C
     grid = np.linspace(lo, hi, 17)
     lengths = np.array([length_at(g) for g in grid])
     if key == "shrink" and lengths[0] > target:
-        raise ValueError(
+        raise PhantomError(
             f"colon_length_mm={target:g} is too short for this body; the shortest is about {lengths[0]:.0f} mm"
         )
     if key == "meander_mm" and lengths[-1] < target:
-        raise ValueError(
+        raise PhantomError(
             f"colon_length_mm={target:g} is too long for this body; the longest is about {lengths[-1]:.0f} mm"
         )
     first = int(np.argmax(lengths >= target))
@@ -407,7 +408,7 @@ def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: C
     best = 0.5 * (a + b)
     line = build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance, **{key: best})
     if abs(line.length_mm - target) > 0.01 * target:
-        raise ValueError(f"colon_length_mm={target:g} cannot be reached in this body (got {line.length_mm:.0f} mm)")
+        raise PhantomError(f"colon_length_mm={target:g} cannot be reached in this body (got {line.length_mm:.0f} mm)")
     return line
 
 
@@ -625,7 +626,7 @@ def _polyp_solid(kind: str, base: np.ndarray, normal: np.ndarray, diameter: floa
         stalk_r = max(0.22 * diameter, 1.0 * spacing_max)
         solid = _Solid(spheres=[(head, r)], capsules=[(base - normal * 1.0, head, stalk_r)])
         return solid, head + normal * r, stalk + 1.8 * r
-    raise ValueError(f"unknown polyp type {kind!r}")
+    raise PhantomError(f"unknown polyp type {kind!r}")
 
 
 def _find_pools(tube: _Tube, rng, preset: PhantomPreset, down: np.ndarray) -> list[dict]:
@@ -684,12 +685,12 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         p = p.with_options(shape_zyx=(nz0, max(ny0, int(np.ceil(need_y / p.spacing_mm[1]))),
                                       max(nx0, int(np.ceil(need_x / p.spacing_mm[2])))))  # fmt: skip
     if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise PhantomError(f"seed must be a non-negative integer, got {seed!r}")
     if p.n_polyps < 0 or p.n_mimics < 0 or p.handles < 0:
-        raise ValueError("n_polyps, n_mimics and handles must be >= 0")
+        raise PhantomError("n_polyps, n_mimics and handles must be >= 0")
     lo_d, hi_d = p.polyp_diameter_mm
     if not 0 < lo_d <= hi_d:
-        raise ValueError(f"polyp_diameter_mm must be a (min, max) range of positive sizes, got {p.polyp_diameter_mm}")
+        raise PhantomError(f"polyp_diameter_mm must be a (min, max) range of positive sizes, got {p.polyp_diameter_mm}")
     rng = np.random.default_rng(seed)
     sz, sy, sx = p.spacing_mm
     nz, ny, nx = p.shape_zyx
@@ -703,7 +704,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     margin = 0.03 * (zs[-1] - zs[0])
     z_range = (zs[0] + margin, zs[-1] - margin)
     if 2.05 * semi_axes[0] > xs[-1] - xs[0] or 2.05 * semi_axes[1] > ys[-1] - ys[0]:
-        raise ValueError(f"preset {p.name}: the body ({semi_axes} mm semi-axes) does not fit the field of view")
+        raise PhantomError(f"preset {p.name}: the body ({semi_axes} mm semi-axes) does not fit the field of view")
     max_sp = max(p.spacing_mm)
 
     tube = _build_tube(p, rng, semi_axes, body_centre, z_range)
@@ -719,7 +720,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     folds = tube.folds
     usable = [j for j in range(folds.arc_mm.size) if not any(z0 - 20 < folds.arc_mm[j] < z1 + 20 for z0, z1 in tube.collapse_zones)]
     if p.handles > len(usable):
-        raise ValueError(f"handles={p.handles} but the colon has only {len(usable)} folds")
+        raise PhantomError(f"handles={p.handles} but the colon has only {len(usable)} folds")
     handle_folds = sorted(rng.choice(usable, size=p.handles, replace=False).tolist()) if p.handles else []
     for j in handle_folds:
         s_f = float(folds.arc_mm[j])
@@ -848,7 +849,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
             placed = (kind, s_p, theta, base, normal, solid, tip, height, role)
             break
         if placed is None:
-            raise ValueError(
+            raise PhantomError(
                 f"could not place polyp {idx + 1} ({kind}, {diameter:.1f} mm, {role}) in this colon; "
                 "use fewer or smaller polyps"
             )
@@ -909,7 +910,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
                 continue
             break
         else:
-            raise ValueError(f"could not place stool mimic {m + 1}; use fewer mimics")
+            raise PhantomError(f"could not place stool mimic {m + 1}; use fewer mimics")
         used_arcs.append(s_m)
         solid = _Solid(spheres=[(centre, diameter / 2)])
         voxels = _solid_voxels(solid, grid_info, shape)
@@ -998,23 +999,23 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
 def _check_variation(p: PhantomPreset) -> None:
     """Clear errors for variation options out of their range."""
     if p.position not in GRAVITY_LPS:
-        raise ValueError(f"position must be one of {sorted(GRAVITY_LPS)}, got {p.position!r}")
+        raise PhantomError(f"position must be one of {sorted(GRAVITY_LPS)}, got {p.position!r}")
     if p.scan_range not in SCAN_RANGES:
-        raise ValueError(f"scan_range must be one of {list(SCAN_RANGES)}, got {p.scan_range!r}")
+        raise PhantomError(f"scan_range must be one of {list(SCAN_RANGES)}, got {p.scan_range!r}")
     if not 0.4 <= p.distension <= 1.2:
-        raise ValueError(f"distension must be in [0.4, 1.2] (1 = well distended), got {p.distension}")
+        raise PhantomError(f"distension must be in [0.4, 1.2] (1 = well distended), got {p.distension}")
     if not 0 <= p.fat_mm <= 120:
-        raise ValueError(f"fat_mm must be in [0, 120] mm, got {p.fat_mm}")
+        raise PhantomError(f"fat_mm must be in [0, 120] mm, got {p.fat_mm}")
     if p.flat_share is not None and not 0 <= p.flat_share <= 1:
-        raise ValueError(f"flat_share must be in [0, 1] or None, got {p.flat_share}")
+        raise PhantomError(f"flat_share must be in [0, 1] or None, got {p.flat_share}")
     lo, hi = p.tagged_hu_range
     if not (0 <= lo <= hi <= 3000):
-        raise ValueError(f"tagged_hu_range must be 0 <= min <= max <= 3000 HU, got {p.tagged_hu_range}")
+        raise PhantomError(f"tagged_hu_range must be 0 <= min <= max <= 3000 HU, got {p.tagged_hu_range}")
     if p.fluid and hi < 150:
-        raise ValueError("tagged fluid needs tagged_hu_range above soft tissue (max >= 150 HU); "
+        raise PhantomError("tagged fluid needs tagged_hu_range above soft tissue (max >= 150 HU); "
                          "for a study without tagging set fluid=False and tagged_hu_range=(0, 0)")
     if not 0 <= p.tagging_unevenness <= 0.5:
-        raise ValueError(f"tagging_unevenness must be in [0, 0.5], got {p.tagging_unevenness}")
+        raise PhantomError(f"tagging_unevenness must be in [0, 0.5], got {p.tagging_unevenness}")
 
 
 def _cut_scan_range(phantom: Phantom, end: str) -> Phantom:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from .errors import PhantomError
 
 __all__ = ["TubeMesh", "tube_mesh"]
 
@@ -74,7 +75,7 @@ def tube_mesh(
         For the bumps' placement and the jitter.
     """
     if n_around < 3:
-        raise ValueError(f"n_around must be at least 3, got {n_around}")
+        raise PhantomError(f"n_around must be at least 3, got {n_around}")
     rng = np.random.default_rng(seed)
     if n_along is None:
         n_along = max(2, round(length_mm / (2 * np.pi * radius_mm / n_around)) + 1)

@@ -8,6 +8,7 @@ pipeline tests, and ``full`` is the size of a real colonography study
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from .errors import PhantomError
 
 __all__ = ["PRESETS", "PhantomPreset", "get_preset"]
 
@@ -131,4 +132,4 @@ def get_preset(name: str | PhantomPreset) -> PhantomPreset:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown phantom preset {name!r}; expected one of {sorted(PRESETS)}") from None
+        raise PhantomError(f"unknown phantom preset {name!r}; expected one of {sorted(PRESETS)}") from None

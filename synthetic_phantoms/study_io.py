@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from .generator import Phantom, PhantomMasks
+from .errors import PhantomError
 
 __all__ = ["TRUTH_SCHEMA_VERSION", "load_truth_masks", "truth_to_dict", "write_phantom_study"]
 
@@ -147,5 +148,5 @@ def load_truth_masks(study_dir: str | os.PathLike) -> PhantomMasks:
     with np.load(path, allow_pickle=False) as z:
         missing = {"lumen", "tagged_fluid", "polyp_labels", "mimic_labels"} - set(z.files)
         if missing:
-            raise ValueError(f"{path}: missing arrays {sorted(missing)}")
+            raise PhantomError(f"{path}: missing arrays {sorted(missing)}")
         return PhantomMasks(z["lumen"], z["tagged_fluid"], z["polyp_labels"], z["mimic_labels"])

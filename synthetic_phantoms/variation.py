@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 from .presets import PhantomPreset, get_preset
+from .errors import PhantomError
 
 __all__ = ["EXPENSIVE_POINTS", "VARIATION_AXES", "parse_variation", "variation_options", "variation_range"]
 
@@ -64,7 +65,7 @@ def parse_variation(texts) -> dict[str, str]:
     for text in texts:
         axis, sep, point = str(text).partition("=")
         if not sep or not axis or not point:
-            raise ValueError(f"variation {text!r}: expected axis=point, e.g. noise=low_dose (axes: {', '.join(VARIATION_AXES)})")
+            raise PhantomError(f"variation {text!r}: expected axis=point, e.g. noise=low_dose (axes: {', '.join(VARIATION_AXES)})")
         points[axis.strip()] = point.strip()
     variation_options("standard", **points)  # names every unknown axis or point
     return points
@@ -79,9 +80,9 @@ def variation_options(preset: str | PhantomPreset = "standard", **points: str) -
     options: dict = {}
     for axis, point in points.items():
         if axis not in VARIATION_AXES:
-            raise ValueError(f"unknown variation axis {axis!r}; expected one of {sorted(VARIATION_AXES)}")
+            raise PhantomError(f"unknown variation axis {axis!r}; expected one of {sorted(VARIATION_AXES)}")
         if point not in VARIATION_AXES[axis]:
-            raise ValueError(f"unknown point {point!r} of axis {axis}; expected one of {sorted(VARIATION_AXES[axis])}")
+            raise PhantomError(f"unknown point {point!r} of axis {axis}; expected one of {sorted(VARIATION_AXES[axis])}")
         options.update(VARIATION_AXES[axis][point])
     sz, sy, sx = p.spacing_mm
     nz, ny, nx = p.shape_zyx
