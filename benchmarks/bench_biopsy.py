@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import biopsy_image
+from latticecad.detection import biopsy_image, colon_transfer_function
 from latticecad.flattening import flatten_colon
-from latticecad.rendering import BiopsyRenderer, BiopsySettings, render_biopsy_reference, transfer_function_preset
+from latticecad.rendering import BiopsyRenderer, BiopsySettings, render_biopsy_reference
 from latticecad.rendering.files import write_json_atomically
 from latticecad.rendering.scene import index_frame
 from latticecad.segmentation import segment_colon
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     lumen = seg.labels == surface.label
     pixel = (flat.height_mm / args.columns, flat.width_mm / args.rows)
     volume = seg.cleansing.volume
-    tf = transfer_function_preset("colon-biopsy")
+    tf = colon_transfer_function("colon-biopsy")
     settings = BiopsySettings(step_mm=0.5, max_steps=40)
     renderer = BiopsyRenderer(volume, lumen, seg.cleansing.tissue_fraction)
     # The whole stage, as the detector calls it (rays along the tissue-fraction gradient, which the

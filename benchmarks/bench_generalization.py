@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.detection import Candidate, match_candidates
+from latticecad.pipeline.artefacts import candidate_from_doc
 from latticecad.pipeline import NOT_CTC, StudyFailed, run_study
 from latticecad.pipeline.dicom_io import write_dicom_series
 from latticecad.rendering.files import write_json_atomically
@@ -66,8 +67,7 @@ def run_point(axis, point, seed, tmp: Path) -> dict:
     truth = t.masks.lumen | t.masks.tagged_fluid
     if mask.shape == truth.shape:
         row["lumen_dice"] = float(2 * np.count_nonzero(mask & truth) / (mask.sum() + truth.sum()))
-    found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"], tuple(c["biopsy_bbox"]), {})
-             for c in result.candidates]  # fmt: skip
+    found = [candidate_from_doc(c) for c in result.candidates]
     matches = match_candidates(found, t.polyps)
     by_id = {p.id: p for p in t.polyps}
     hits: dict[int, Candidate] = {}

@@ -27,8 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from latticecad.detection import Candidate, evaluate_detections
+from latticecad.detection import evaluate_detections
 from latticecad.rendering.files import write_json_atomically
+from latticecad.pipeline.artefacts import candidate_from_doc
 from latticecad.pipeline import StudyFailed, preset_config, run_study
 from latticecad.pipeline.dicom_io import write_dicom_series
 from latticecad.synthetic_phantoms import make_phantom
@@ -66,8 +67,7 @@ def main(argv=None) -> int:
                 manifest = (tmp / name / f"seed{seed}" / "manifest.json").read_text()
                 for stage, info in json.loads(manifest)["stages"].items():
                     stage_seconds.setdefault(stage, []).append(info["seconds"])
-                found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"],
-                                   tuple(c["biopsy_bbox"]), {}) for c in result.candidates]  # fmt: skip
+                found = [candidate_from_doc(c) for c in result.candidates]
                 results.append((f"seed {seed}", found, truths[seed]))
             ev = evaluate_detections(results)
             big = [p for p in ev.polyps if p["diameter_mm"] >= 6]

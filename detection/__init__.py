@@ -17,6 +17,7 @@ Builds on :mod:`latticecad.rendering`. In pipeline order:
 """
 
 from .biopsy_image import BiopsyImage, biopsy_image, wall_gradient_directions
+from .colours import COLON_TRANSFER_FUNCTIONS, colon_transfer_function, transfer_function_record
 from .errors import DetectionError
 from .flat_wall import FlatWall
 from .candidates import Candidate, find_candidates, protrusion_candidates, wall_candidates
@@ -46,6 +47,7 @@ from .detector import (
     DEFAULT_DETECTOR,
     Detector,
     TrainingStudy,
+    check_transfer_function,
     detect_polyps,
     load_default_detector,
     load_detector,
@@ -57,6 +59,7 @@ from .raster import FlatRaster, RasterError, rasterize_flat_mesh
 from .shape import ShapeError, WallShape, shape_index_curvedness, wall_shape
 
 __all__ = [
+    "COLON_TRANSFER_FUNCTIONS",
     "DetectionError",
     "FlatWall",
     "CANDIDATE_FEATURES",
@@ -78,6 +81,8 @@ __all__ = [
     "TrainingStudy",
     "WallShape",
     "biopsy_image",
+    "check_transfer_function",
+    "colon_transfer_function",
     "candidate_feature_matrix",
     "classifier_from_dict",
     "cluster_mask",
@@ -100,6 +105,7 @@ __all__ = [
     "shape_index_curvedness",
     "suspicious_patches",
     "train_detector",
+    "transfer_function_record",
     "wall_gradient_directions",
     "wall_candidates",
     "wall_shape",

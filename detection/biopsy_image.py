@@ -22,11 +22,11 @@ from ..rendering import (
     BiopsySettings,
     TransferFunction,
     Volume,
-    transfer_function_preset,
 )
 from ..rendering.biopsy import field_gradient_directions as wall_gradient_directions
 
 from .raster import FlatRaster, RasterError, rasterize_flat_mesh
+from .colours import colon_transfer_function, transfer_function_record
 from .flat_wall import FlatWall
 
 __all__ = ["BiopsyImage", "biopsy_image", "wall_gradient_directions"]
@@ -47,6 +47,8 @@ class BiopsyImage:
     wall_mm2_per_pixel : (rows, cols) float64
         The colon-wall area each pixel covers (for sizes in millimetres).
     timings_s : dict
+    transfer_function : dict or None
+        The transfer function it was rendered with (:func:`~.colours.transfer_function_record`).
     """
 
     rgba: np.ndarray
@@ -54,6 +56,7 @@ class BiopsyImage:
     directions_lps: np.ndarray
     wall_mm2_per_pixel: np.ndarray
     timings_s: dict = field(default_factory=dict)
+    transfer_function: dict | None = None  # the one it was rendered with (transfer_function_record)
 
 
 def _ray_box(volume: Volume, points_lps_mm: np.ndarray, reach_mm: float) -> tuple[slice, slice, slice]:
@@ -106,8 +109,9 @@ def biopsy_image(
         Its gradient gives the ray directions (default: the cleansed CT's gradient).
     pixel_mm : float or (along, around)
         Pixel size in flat millimetres.
-    transfer_function : TransferFunction or preset name
-        ``"colon-biopsy"`` (translucent, density in colour) or ``"colon-endoscopic"``.
+    transfer_function : TransferFunction or name
+        ``"colon-biopsy"`` (translucent, density in colour) or ``"colon-endoscopic"``
+        (:data:`~.colours.COLON_TRANSFER_FUNCTIONS`), or any transfer function.
     direction : {"gradient", "camera"}
         Rays along the field's gradient at the wall, or away from each pixel's camera
         (then ``cameras`` (a CameraRegistration) and ``centreline`` are required).
@@ -124,7 +128,7 @@ def biopsy_image(
         raise RasterError(f"direction must be 'gradient' or 'camera', got {direction!r}")
     if direction == "camera" and (cameras is None or centreline is None):
         raise RasterError("direction='camera' needs the camera registration and the centre line")
-    tf = transfer_function_preset(transfer_function) if isinstance(transfer_function, str) else transfer_function
+    tf = colon_transfer_function(transfer_function) if isinstance(transfer_function, str) else transfer_function
     clock = time.perf_counter()
     attributes = {"wall_area": flat.wall_area_per_flat_area}
     if cameras is not None:
@@ -168,4 +172,4 @@ def biopsy_image(
         directions = result.directions_lps.astype(np.float64)
     timings["render"] = time.perf_counter() - clock
     wall = raster.column_mm * raster.row_mm * raster.attributes["wall_area"]
-    return BiopsyImage(result.image, raster, directions, wall, timings)
+    return BiopsyImage(result.image, raster, directions, wall, timings, transfer_function_record(tf))

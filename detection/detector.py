@@ -20,6 +20,7 @@ A candidate's score is that probability; thresholding it traces the FROC curve.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -49,12 +50,14 @@ from .clustering import (
     read_json,
     write_json_atomically,
 )
+from .errors import DetectionError
 from .flat_wall import FlatWall
 
 __all__ = [
     "Detector",
     "TrainingStudy",
     "DEFAULT_DETECTOR",
+    "check_transfer_function",
     "detect_polyps",
     "load_default_detector",
     "load_detector",
@@ -84,6 +87,9 @@ class Detector:
         The size filter on patches.
     training : dict
         How it was trained (studies, seeds, figures), for the record.
+    transfer_function : dict or None
+        The transfer function its training images were rendered with
+        (:func:`~.colours.transfer_function_record`): images rendered otherwise are refused.
     """
 
     cluster: ClusterModel
@@ -91,6 +97,7 @@ class Detector:
     threshold: float
     min_diameter_mm: float = 5.0
     training: dict | None = None
+    transfer_function: dict | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,6 +226,11 @@ def train_detector(
     """
     if not studies:
         raise ClusterModelError("training needs at least one study")
+    rendered_with = {json.dumps(s.image.transfer_function, sort_keys=True) for s in studies}
+    if len(rendered_with) > 1:
+        raise ClusterModelError("the training images were rendered with different transfer functions "
+                                f"({sorted(json.loads(r)['name'] if r != 'null' else None for r in rendered_with)}); "
+                                "a detector reads one colour code")  # fmt: skip
     features = np.concatenate([pixel_features(s.image.rgba[..., :3]).reshape(-1, 39) for s in studies])
     polyp = np.concatenate([np.asarray(s.polyp_pixels, dtype=bool).ravel() for s in studies])
     cluster = fit_cluster_model(features, polyp, threshold_scale=threshold_scale)
@@ -255,7 +267,7 @@ def train_detector(
         threshold_from=f"out-of-fold scores, {folds} folds" if folds > 1 else "in-sample scores",
         operating_point=figures,
     )
-    return Detector(cluster, model, threshold, min_diameter_mm, record)
+    return Detector(cluster, model, threshold, min_diameter_mm, record, studies[0].image.transfer_function)
 
 
 def detect_polyps(
@@ -287,6 +299,7 @@ def detect_polyps(
         ``diameter_mm`` then holds it and ``features["cap_diameter_mm"]`` the cap's extent the
         classifier used) and keep one candidate per head. Off, sizes are the caps' extents.
     """
+    check_transfer_function(image, detector)
     found = _all_candidates(image, detector.cluster, volume, detector.min_diameter_mm, flat, seed)
     t = detector.threshold if threshold is None else float(threshold)
     kept = [c for c in _scored(found, detector.classifier) if c.score >= t]
@@ -326,6 +339,23 @@ def load_default_detector() -> Detector:
     return load_detector(DEFAULT_DETECTOR)
 
 
+def check_transfer_function(image: BiopsyImage, detector: Detector) -> None:
+    """Refuse an image rendered with another transfer function than the detector's training images.
+
+    Raises
+    ------
+    DetectionError
+        Naming both (a detector or image that records none is not checked).
+    """
+    mine, theirs = detector.transfer_function, image.transfer_function
+    if mine is not None and theirs is not None and mine != theirs:
+        raise DetectionError(f"the biopsy image was rendered with the transfer function {theirs.get('name')!r} "
+                             f"({len(theirs.get('points', []))} points), but the detector was trained on images "
+                             f"rendered with {mine.get('name')!r} ({len(mine.get('points', []))} points): its "
+                             "colour features would mean something else; render with the detector's, or train "
+                             "a detector on these images")  # fmt: skip
+
+
 def save_detector(detector: Detector, path: str | os.PathLike) -> Path:
     """A small versioned JSON file (written atomically)."""
     doc = {
@@ -336,6 +366,7 @@ def save_detector(detector: Detector, path: str | os.PathLike) -> Path:
         "threshold": detector.threshold,
         "min_diameter_mm": detector.min_diameter_mm,
         "training": detector.training or {},
+        "transfer_function": detector.transfer_function,
     }
     return write_json_atomically(doc, path)
 
@@ -359,4 +390,5 @@ def load_detector(path: str | os.PathLike) -> Detector:
         threshold,
         size,
         doc.get("training"),
+        doc.get("transfer_function"),
     )

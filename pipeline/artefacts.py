@@ -209,6 +209,39 @@ def write_ply(
     return write_atomically(path, write)
 
 
+def candidate_doc(candidate) -> dict:
+    """A :class:`~latticecad.detection.Candidate` as ``candidates.json`` writes it (strict JSON: NaN as null)."""
+    return {
+        "id": candidate.id,
+        "position_lps_mm": [round(float(x), 3) for x in candidate.position_lps_mm],
+        "diameter_mm": round(float(candidate.diameter_mm), 2),
+        "score": round(float(candidate.score), 4),
+        "biopsy_bbox": list(candidate.bbox),
+        "features": json_safe(candidate.features),
+    }
+
+
+def candidate_from_doc(doc: dict):
+    """A ``candidates.json`` candidate back as a :class:`~latticecad.detection.Candidate` (features left out)."""
+    from ..detection import Candidate
+
+    position = candidate_position(doc)
+    return Candidate(str(doc["id"]), tuple(position) if position is not None else (np.nan,) * 3,
+                     float(doc["diameter_mm"]), float(doc["score"]),
+                     tuple(doc.get("biopsy_bbox") or (-1, -1, -1, -1)), {})  # fmt: skip
+
+
+def json_safe(value):
+    """NaN and infinities as null, at any depth: a document stays strict JSON."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def candidate_position(candidate) -> np.ndarray | None:
     """A ``candidates.json`` candidate's ``position_lps_mm`` as three finite floats, or None (missing, null,
     NaN, the wrong length, not numbers): every reader of the file asks this the same way."""

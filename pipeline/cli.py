@@ -167,7 +167,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
 # demo
 # --------------------------------------------------------------------------
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from ..detection import Candidate, match_candidates
+    from ..detection import match_candidates
+    from .artefacts import candidate_from_doc
     from .config import preset_config
     from .dicom_io import load_dicom_study, write_dicom_series
     from .run import run_study
@@ -206,9 +207,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         facts = ", ".join(f"{k} {v}" for k, v in extra.items())
         print(f"  {stage:<13} {result.stages[stage]:<7} {info['seconds']:6.2f} s  peak {info['peak_rss_mb']:.0f} MB"
               + (f"  ({facts})" if facts else ""))
-    found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"], tuple(c["biopsy_bbox"]), {})
-             for c in result.candidates]  # fmt: skip
-    print(f"{len(found)} candidate(s) (shipped detector; it is trained for the standard phantom preset):")
+    found = [candidate_from_doc(c) for c in result.candidates]
+    print(f"{len(found)} candidate(s) (shipped detector, trained on standard phantoms over the variation range):")
     for c, m in zip(found, match_candidates(found, truth.polyps), strict=True):
         x, y, z = c.position_lps_mm
         print(f"  {c.id}: {c.diameter_mm:.1f} mm, score {c.score:.2f}, LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm: "
@@ -233,6 +233,30 @@ def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
         raise UsageError("--variation range takes no other points (it chooses them)")
     fixed = parse_variation(texts)
     return [dict(fixed) for _ in args.seeds]
+
+
+def _add_variation_options(p: argparse.ArgumentParser) -> None:
+    from ..synthetic_phantoms.variation import VARIATION_AXES
+
+    p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
+                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
+                        "axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
+                        + ", ".join(VARIATION_AXES) + ")")
+    p.add_argument("--expensive", action="store_true",
+                   help="with --variation range, include the points with several times the voxels (0.55 mm "
+                        "pixels, 0.625 mm slices)")
+
+
+def _transfer_function_name(text: str) -> str:
+    """An argparse type: a rendering preset or one of the CAD's colon transfer functions (checked when used,
+    so that building the parser imports no stage)."""
+    from ..detection.colours import COLON_TRANSFER_FUNCTIONS
+    from ..rendering import TRANSFER_FUNCTION_PRESETS
+
+    names = sorted({*TRANSFER_FUNCTION_PRESETS, *COLON_TRANSFER_FUNCTIONS})
+    if text not in names:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r}: expected one of {', '.join(names)}")
+    return text
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -380,8 +404,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         save_png,
         transfer_function_preset,
     )
+    from ..detection.colours import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
 
-    tf = transfer_function_preset(args.preset)
+    tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
     volume = load_volume(args.volume, args.series_uid)
     width, height = args.size
     camera = orbit_camera(volume, args.azimuth, args.elevation, args.zoom, (width, height), args.projection)
@@ -413,7 +438,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     from ..synthetic_phantoms.presets import PRESETS
-    from ..synthetic_phantoms.variation import VARIATION_AXES
 
     p = sub.add_parser("phantom", help="write a synthetic CT colonography study with ground truth")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
@@ -451,13 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     p.add_argument("--threshold-scale", type=_number(0.01, 100.0), default=1.5,
                    help="cluster threshold T in RMS distances")
-    p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
-                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
-                        "axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
-                        + ", ".join(VARIATION_AXES) + ")")
-    p.add_argument("--expensive", action="store_true",
-                   help="with --variation range, include the points with several times the voxels (0.55 mm "
-                        "pixels, 0.625 mm slices)")
+    _add_variation_options(p)
     p.add_argument("--out", required=True, help="detector file to write (JSON)")
     p.set_defaults(func=_cmd_train)
 
@@ -466,13 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[20, 21],
                    help="phantom seeds not used for training (the shipped detector's: 0-19)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
-    p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
-                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
-                        "axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
-                        + ", ".join(VARIATION_AXES) + ")")
-    p.add_argument("--expensive", action="store_true",
-                   help="with --variation range, include the points with several times the voxels (0.55 mm "
-                        "pixels, 0.625 mm slices)")
+    _add_variation_options(p)
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")
     p.set_defaults(func=_cmd_evaluate)
 
@@ -506,7 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header (with --candidate: a study's "
                                   "output folder from 'latticecad run')")  # fmt: skip
     p.add_argument("--candidate", default=None, metavar="ID", help="endoscopic view of this candidate (e.g. C1)")
-    p.add_argument("--preset", choices=sorted(TRANSFER_FUNCTION_PRESETS), default="ct-bone", help="transfer function")
+    p.add_argument("--preset", type=_transfer_function_name, default="ct-bone",
+                   help=f"transfer function: {', '.join(sorted(TRANSFER_FUNCTION_PRESETS))} (the rendering core's), or "
+                        "the CAD's colon-biopsy, colon-endoscopic")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--size", type=_integer(1, 8192), nargs=2, default=(512, 512), metavar=("W", "H"),
                    help="image size in pixels (1 to 8192 each)")

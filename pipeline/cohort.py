@@ -18,10 +18,10 @@ from pathlib import Path
 from types import SimpleNamespace
 from urllib.parse import quote
 
-from ..detection import Candidate, evaluate_detections, froc_image
+from ..detection import evaluate_detections, froc_image
 from ..rendering import png_bytes
 
-from .artefacts import write_text_atomically
+from .artefacts import candidate_from_doc, write_text_atomically
 from .run import NOT_CTC, OK, OK_WITH_WARNINGS
 
 __all__ = ["GENERATOR", "cohort_outcomes", "find_truth", "is_our_index", "write_cohort_summary"]
@@ -101,8 +101,7 @@ def write_cohort_summary(out_root: str | os.PathLike, outcomes) -> Path:
             if polyps is None:
                 truth_everywhere = False
             else:
-                found = [Candidate(c["id"], tuple(c["position_lps_mm"]), c["diameter_mm"], c["score"],
-                                   tuple(c.get("biopsy_bbox", (-1, -1, -1, -1))), {}) for c in cands]  # fmt: skip
+                found = [candidate_from_doc(c) for c in cands]
                 evaluated.append((o.study, found, polyps))
         elif o.status == NOT_CTC:
             rows.append(f'<tr><td>{name}</td><td class="input">{given}</td><td>{NOT_CTC}</td>'

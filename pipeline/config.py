@@ -23,13 +23,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from .logs import one_line
 from .errors import PipelineError
 
-__all__ = ["PRESETS", "ConfigError", "PipelineConfig", "config_from_dict", "load_config", "preset_config"]
+__all__ = ["PRESETS", "ConfigError", "PipelineConfig", "config_from_dict", "load_config", "preset_config", "stage_fields"]
 
 
 class ConfigError(PipelineError, ValueError):
@@ -69,21 +69,28 @@ class PipelineConfig:
         memory can hold through the pipeline).
     """
 
-    preset: str = "balanced"
-    min_segment_ml: float = 5.0
-    mesh_edge_mm: float | None = None
-    flatten_tol_rad: float = 1e-10
-    harmonic_check: bool = False
-    biopsy_pixel_mm: float = 0.5
-    biopsy_step_mm: float = 0.5
-    biopsy_max_steps: int = 40
-    min_patch_diameter_mm: float = 5.0
-    detector: str | None = None
-    score_threshold: float | None = None
-    max_voxels: int | None = None
+    # Each field names the stage whose result it changes ("run": none, it only steers the run):
+    # the stage's cache key hashes exactly these, so a new field cannot leave a cache silently stale.
+    preset: str = field(default="balanced", metadata={"stage": "run"})
+    min_segment_ml: float = field(default=5.0, metadata={"stage": "segmentation"})
+    mesh_edge_mm: float | None = field(default=None, metadata={"stage": "segmentation"})
+    flatten_tol_rad: float = field(default=1e-10, metadata={"stage": "flattening"})
+    harmonic_check: bool = field(default=False, metadata={"stage": "flattening"})
+    biopsy_pixel_mm: float = field(default=0.5, metadata={"stage": "biopsy"})
+    biopsy_step_mm: float = field(default=0.5, metadata={"stage": "biopsy"})
+    biopsy_max_steps: int = field(default=40, metadata={"stage": "biopsy"})
+    min_patch_diameter_mm: float = field(default=5.0, metadata={"stage": "detection"})
+    detector: str | None = field(default=None, metadata={"stage": "detection"})
+    score_threshold: float | None = field(default=None, metadata={"stage": "detection"})
+    max_voxels: int | None = field(default=None, metadata={"stage": "run"})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def stage_fields(stage: str) -> tuple[str, ...]:
+    """The configuration fields whose values change ``stage``'s result (in declaration order)."""
+    return tuple(f.name for f in fields(PipelineConfig) if f.metadata["stage"] == stage)
 
 
 PRESETS: dict[str, PipelineConfig] = {

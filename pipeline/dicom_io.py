@@ -14,8 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from ..rendering import LatticeCADError, Volume
+from ..rendering.files import write_folder_atomically
 
 from .logs import one_line
 from .errors import PipelineError
@@ -1057,9 +1056,9 @@ def write_dicom_series(
     origin = np.asarray(volume.origin_lps_mm)
     pixels16 = data.astype(np.int16, copy=False)
 
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
-    try:
-        paths = []
+    paths: list[Path] = []
+
+    def build(staging: Path) -> None:
         for k in range(volume.shape[0]):
             position = origin + d[:, 2] * (k * sz)
             sop_uid = _uid(uid_seed, f"instance-{k}") if uid_seed is not None else _uid(None, "")
@@ -1123,10 +1122,6 @@ def write_dicom_series(
             path = staging / f"IM{k + 1:05d}.dcm"
             ds.save_as(path, enforce_file_format=True)
             paths.append(target / path.name)
-        if target.exists():
-            target.rmdir()
-        os.replace(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+
+    write_folder_atomically(target, build)
     return paths

@@ -37,8 +37,9 @@ from ..rendering import (
     ShadingModel,
     Volume,
     png_bytes,
-    transfer_function_preset,
 )
+
+from ..detection import colon_transfer_function
 
 from .artefacts import candidate_position, write_text_atomically
 from .logs import one_line
@@ -165,7 +166,7 @@ def endoscopic_views(volume: Volume, candidates: list[dict], size: int = 192) ->
     if not candidates:
         return []
     caster = OpenCLRayCaster(volume)
-    tf = transfer_function_preset("colon-endoscopic")
+    tf = colon_transfer_function("colon-endoscopic")
     settings = RenderSettings(step_voxels=0.5, shading=ShadingModel())
     views: list[np.ndarray | None] = []
     for c in candidates:

@@ -44,16 +44,17 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from ..detection import Candidate
 from ..flattening import cut_flat_mesh
 from ..rendering import LatticeCADError, save_png
 from ..segmentation import NoColonFoundError
 
 from . import stages
 from .artefacts import (
+    candidate_doc,
     ArtefactError,
     file_sha256,
     load_dataclass,
@@ -71,44 +72,22 @@ from .applicability import (
     check_volume,
 )
 from .colon_course import chain_segments, segment_centreline
-from .config import PipelineConfig
+from .config import PipelineConfig, stage_fields
 from .dicom_io import scan_dicom_folder
 from .logs import one_line
 from .uids import StudyUIDs
 from .volume_io import is_volume_file, volume_files
 from .errors import PipelineError
 
-__all__ = ["NOT_CTC", "OK", "OK_WITH_WARNINGS", "STAGES", "StudyConflict", "StudyFailed", "StudyNotApplicable",
-           "StudyResult", "run_study", "software_version"]
+__all__ = ["NOT_CTC", "OK", "OK_WITH_WARNINGS", "STAGES", "STAGE_TABLE", "Stage", "StudyConflict", "StudyFailed",
+           "StudyNotApplicable", "StudyResult", "run_study", "software_version"]
 
 log = logging.getLogger("latticecad.pipeline")
 
-STAGES = ("ingest", "segmentation", "flattening", "biopsy", "detection", "report")
 MANIFEST_FORMAT = "latticecad-study-manifest"
 # A study's outcomes. "ok with warnings": the CAD result stands, but an export (the SR, a report
 # view, a NIfTI file, ...) could not be written; each warning names the export and why.
 OK, OK_WITH_WARNINGS = "ok", "ok with warnings"
-
-# Which configuration fields each stage reads (a change redoes it and everything after it).
-_STAGE_PARAMS = {
-    "ingest": (),
-    "segmentation": ("min_segment_ml", "mesh_edge_mm"),
-    "flattening": ("flatten_tol_rad", "harmonic_check"),
-    "biopsy": ("biopsy_pixel_mm", "biopsy_step_mm", "biopsy_max_steps"),
-    "detection": ("detector", "score_threshold", "min_patch_diameter_mm"),
-    "report": (),
-}
-# The stage outputs each stage reads ...
-_STAGE_INPUTS = {
-    "ingest": (),
-    "segmentation": ("ingest",),
-    "flattening": ("segmentation",),
-    "biopsy": ("segmentation", "flattening"),
-    "detection": ("segmentation", "flattening", "biopsy"),
-    "report": ("ingest", "segmentation", "flattening", "biopsy"),
-}
-# ... and the stages whose results it depends on (the report reads candidates.json, not the candidates).
-_STAGE_KEY_INPUTS = {**_STAGE_INPUTS, "report": ("ingest", "segmentation", "flattening", "biopsy", "detection")}
 
 
 class StudyFailed(PipelineError):
@@ -278,29 +257,6 @@ def _key(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _json_safe(value):
-    """NaN and infinities as null, at any depth: candidates.json stays strict JSON."""
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
-
-
-def _candidate_doc(c: Candidate) -> dict:
-    features = _json_safe(c.features)
-    return {
-        "id": c.id,
-        "position_lps_mm": [round(float(x), 3) for x in c.position_lps_mm],
-        "diameter_mm": round(float(c.diameter_mm), 2),
-        "score": round(float(c.score), 4),
-        "biopsy_bbox": list(c.bbox),
-        "features": features,
-    }
-
-
 class _StudyRun:
     """One study's stages, computed on demand from the last one back, cached when their key is unchanged."""
 
@@ -385,8 +341,8 @@ class _StudyRun:
 
     def key(self, stage: str) -> str:
         if stage not in self.keys:
-            params = {p: getattr(self.config, p) for p in _STAGE_PARAMS[stage]}
-            upstream = [self.key(s) for s in _STAGE_KEY_INPUTS[stage]] or [self.input_sha]
+            params = {p: getattr(self.config, p) for p in _STAGE[stage].parameters}
+            upstream = [self.key(s) for s in _STAGE[stage].depends_on] or [self.input_sha]
             self.keys[stage] = _key(stage, self.version, params, upstream)
         return self.keys[stage]
 
@@ -423,21 +379,22 @@ class _StudyRun:
         if stage in self.outputs:
             return self.outputs[stage]
         cache = self.cache / f"{stage}.npz"
-        if self._still_valid(stage) and stage in _CACHED and cache.exists():
+        cached = _STAGE[stage].cached
+        if self._still_valid(stage) and cached is not None and cache.exists():
             try:
-                self.outputs[stage] = load_dataclass(_CACHED[stage], cache)
+                self.outputs[stage] = load_dataclass(cached, cache)
                 self.status.setdefault(stage, "skipped")
                 self.stages[stage] = self.old["stages"][stage]
                 return self.outputs[stage]
             except ArtefactError as exc:
                 log.warning("%s: %s; redoing %s", self.out.name, exc, stage)
-        inputs = [self.get(s) for s in _STAGE_INPUTS[stage]]
+        inputs = [self.get(s) for s in _STAGE[stage].inputs]
         _remove_artefacts(self.out, self.old.get("stages", {}).get(stage))  # stale from now on
         start = time.perf_counter()
         self.current_stage = stage
         self.warnings.pop(stage, None)
         try:
-            value, artefacts, extra = _RUN[stage](self, *inputs)
+            value, artefacts, extra = _STAGE[stage].run(self, *inputs)
         except (NotColonographyError, NoColonFoundError) as exc:
             raise StudyNotApplicable(self.out.name, stage, str(exc)) from exc
         except LatticeCADError as exc:
@@ -451,15 +408,15 @@ class _StudyRun:
             raise StudyFailed(self.out.name, stage, f"internal error, {_short_reason(exc)}",
                               traceback.format_exc()) from exc  # fmt: skip
         seconds = time.perf_counter() - start
-        if stage in _CACHED:
+        if cached is not None:
             save_dataclass(value, cache)
             artefacts.append(cache.relative_to(self.out).as_posix())
         self.outputs[stage] = value
         self.status[stage] = "ran"
         self.stages[stage] = {
             "key": self.key(stage),
-            "parameters": {p: getattr(self.config, p) for p in _STAGE_PARAMS[stage]},
-            "inputs": {s: self.key(s) for s in _STAGE_KEY_INPUTS[stage]} or {"dicom_sha256": self.input_sha},
+            "parameters": {p: getattr(self.config, p) for p in _STAGE[stage].parameters},
+            "inputs": {s: self.key(s) for s in _STAGE[stage].depends_on} or {"dicom_sha256": self.input_sha},
             "seconds": round(seconds, 3),
             "peak_rss_mb": round(_peak_rss_mb(), 1),
             "artefacts": {name: file_sha256(self.out / name) for name in artefacts},
@@ -475,7 +432,8 @@ class _StudyRun:
     def finish(self) -> None:
         """Run (or skip) every stage whose artefacts are missing or stale, from the last one back."""
         for stage in STAGES:
-            if not self._still_valid(stage) or stage in _CACHED and not (self.cache / f"{stage}.npz").exists():
+            cached = _STAGE[stage].cached is not None
+            if not self._still_valid(stage) or cached and not (self.cache / f"{stage}.npz").exists():
                 self.get(stage)
             else:
                 self.status.setdefault(stage, "skipped")
@@ -609,7 +567,7 @@ def _run_detection(run: _StudyRun, seg: stages.Segmented, flattened: stages.Flat
         "segments": {"analysed": [flattened.labels[i] for i in course.order], "skipped": skipped},
         # The ends of the scan range that cut through the colon ([] for a complete colon).
         "colon_cut_at": list(seg.colon_cut_at),
-        "candidates": [{**_candidate_doc(f.candidate), **_where(f, flattened, course)} for f in found],
+        "candidates": [{**candidate_doc(f.candidate), **_where(f, flattened, course)} for f in found],
     }
     write_text_atomically(run.out / "candidates.json", json.dumps(doc, indent=1, allow_nan=False))
     return found, ["candidates.json"], {"candidates": len(found)}
@@ -702,10 +660,52 @@ def _series_files(run: _StudyRun) -> list[Path]:
     return list(run.scan.choose().files)
 
 
-_RUN = {"ingest": _run_ingest, "segmentation": _run_segmentation, "flattening": _run_flattening,
-        "biopsy": _run_biopsy, "detection": _run_detection, "report": _run_report}  # fmt: skip
-# Stage outputs cached as .npz (the biopsy image is recomputed when needed: ~0.5 s).
-_CACHED = {"ingest": stages.Ingested, "segmentation": stages.Segmented, "flattening": stages.Flattened}
+@dataclass(frozen=True)
+class Stage:
+    """One row of the stage table: everything the run, its cache keys and its manifest know of a stage.
+
+    Attributes
+    ----------
+    name : str
+    run : callable
+        ``run(study_run, *outputs of inputs) -> (value, artefact names, manifest extras)``.
+    inputs : tuple of str
+        The stages whose outputs it reads.
+    depends_on : tuple of str
+        The stages whose results its own depends on (its key hashes theirs): its inputs, and what
+        it reads from their files.
+    cached : type or None
+        The dataclass its output is cached as (``.cache/<name>.npz``); None: recomputed when needed.
+
+    The configuration fields a stage reads are those of :class:`PipelineConfig` that name it
+    (:func:`~.config.stage_fields`).
+    """
+
+    name: str
+    run: Callable
+    inputs: tuple[str, ...] = ()
+    depends_on: tuple[str, ...] = ()
+    cached: type | None = None
+
+    @property
+    def parameters(self) -> tuple[str, ...]:
+        return stage_fields(self.name)
+
+
+# The pipeline, in order. The biopsy image is not cached: it is recomputed when needed (~0.5 s).
+STAGE_TABLE = (
+    Stage("ingest", _run_ingest, cached=stages.Ingested),
+    Stage("segmentation", _run_segmentation, ("ingest",), ("ingest",), stages.Segmented),
+    Stage("flattening", _run_flattening, ("segmentation",), ("segmentation",), stages.Flattened),
+    Stage("biopsy", _run_biopsy, ("segmentation", "flattening"), ("segmentation", "flattening")),
+    Stage("detection", _run_detection, ("segmentation", "flattening", "biopsy"),
+          ("segmentation", "flattening", "biopsy")),
+    # The report reads candidates.json, not the candidates: its key depends on the detection all the same.
+    Stage("report", _run_report, ("ingest", "segmentation", "flattening", "biopsy"),
+          ("ingest", "segmentation", "flattening", "biopsy", "detection")),
+)
+STAGES = tuple(stage.name for stage in STAGE_TABLE)
+_STAGE = {stage.name: stage for stage in STAGE_TABLE}
 
 
 def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: PipelineConfig = PipelineConfig()) -> StudyResult:

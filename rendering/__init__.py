@@ -36,7 +36,7 @@ from .lattice_volume import (
 )
 from .camera import Camera, CameraError, orbit_camera
 from .image_io import png_bytes, save_png, to_rgb8
-from .backend import OpenCLBackend, OpenCLUnavailableError, opencl_backend
+from .backend import BACKENDS, DeviceVolume, OpenCLBackend, OpenCLUnavailableError, opencl_backend, resolve_backend, upload_volume
 from .raycaster import (
     BRICK_EMPTY,
     BRICK_OPAQUE,
@@ -52,10 +52,18 @@ from .biopsy import BiopsyRenderer, BiopsyResult, BiopsySettings, render_biopsy,
 from .derivatives import gaussian_derivative_kernels, gaussian_derivatives_at_points
 from .sampling import trilinear
 from .scene import RenderError, RenderResult, RenderSettings, ShadingModel
-from .transfer import TRANSFER_FUNCTION_PRESETS, TransferFunction, TransferFunctionError, transfer_function_preset
+from .transfer import (
+    TRANSFER_FUNCTION_PRESETS,
+    TransferFunction,
+    TransferFunctionError,
+    transfer_function_from_points,
+    transfer_function_preset,
+)
 from .volume import ORTHONORMAL_TOLERANCE, Volume
 
 __all__ = [
+    "BACKENDS",
+    "DeviceVolume",
     "BiopsyRenderer",
     "BiopsyResult",
     "BiopsySettings",
@@ -80,6 +88,8 @@ __all__ = [
     "gaussian_derivative_kernels",
     "gaussian_derivatives_at_points",
     "opencl_backend",
+    "resolve_backend",
+    "upload_volume",
     "orbit_camera",
     "render",
     "render_biopsy",
@@ -89,6 +99,7 @@ __all__ = [
     "png_bytes",
     "save_png",
     "to_rgb8",
+    "transfer_function_from_points",
     "transfer_function_preset",
     "trilinear",
     "BCC",

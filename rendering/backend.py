@@ -112,6 +112,78 @@ def opencl_backend(preference: str | None = None) -> OpenCLBackend:
     return backend
 
 
+# Voxel types the kernels read as they are (VOXEL_T); any other is converted to float32.
+VOXEL_TYPES = {
+    np.dtype(np.uint8): "uchar",
+    np.dtype(np.int8): "char",
+    np.dtype(np.uint16): "ushort",
+    np.dtype(np.int16): "short",
+    np.dtype(np.float32): "float",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class DeviceVolume:
+    """A voxel array on an OpenCL device, shared by the renderers that sample it.
+
+    Attributes
+    ----------
+    host : (z, y, x) ndarray
+        C-contiguous, of a :data:`VOXEL_TYPES` dtype; on a CPU device the buffer reads it in
+        place, so it lives as long as this object.
+    voxel_type : str
+        The OpenCL C type the kernels read (``VOXEL_T``).
+    buffer : pyopencl.Buffer
+    backend : OpenCLBackend
+    """
+
+    host: np.ndarray
+    voxel_type: str
+    buffer: object
+    backend: OpenCLBackend
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.host.shape)
+
+
+def upload_volume(data: np.ndarray, backend: OpenCLBackend) -> DeviceVolume:
+    """Hand ``data`` to the device (a finite, size-checked array: the caller's checks) as its kernels read it."""
+    device_dtype = data.dtype if data.dtype in VOXEL_TYPES else np.dtype(np.float32)
+    host = np.ascontiguousarray(data, dtype=device_dtype)
+    return DeviceVolume(host, VOXEL_TYPES[host.dtype], backend.read_only_buffer(host), backend)
+
+
+BACKENDS = ("auto", "opencl", "reference")
+
+
+def resolve_backend(backend: str) -> str:
+    """The one place a renderer's backend is chosen: ``"opencl"``, ``"reference"`` (float64 numpy), or
+    ``"auto"`` (OpenCL where a device exists, else the reference, said once in the log).
+
+    Raises
+    ------
+    RenderError
+        For a name that is none of :data:`BACKENDS`; ``OpenCLUnavailableError`` for ``"opencl"``
+        without a device (when the renderer first asks for it).
+    """
+    if backend not in BACKENDS:
+        raise RenderError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    if backend != "auto":
+        return backend
+    try:
+        opencl_backend()
+    except OpenCLUnavailableError as exc:
+        _say_fallback_once(str(exc))
+        return "reference"
+    return "opencl"
+
+
+@lru_cache(maxsize=1)
+def _say_fallback_once(reason: str) -> None:
+    log.warning("no OpenCL device (%s): rendering with the float64 reference (slow)", reason)
+
+
 def _with_includes(source_name: str) -> str:
     """The kernel source with each ``#include "name.cl"`` line replaced by that file (once)."""
     import re

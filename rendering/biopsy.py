@@ -20,9 +20,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .backend import build_program
-from .errors import LatticeCADError
-from .raycaster import TABLE_SIZE, VOXEL_TYPES, OpenCLRayCaster
+from .backend import VOXEL_TYPES, build_program, resolve_backend
+from .raycaster import TABLE_SIZE, OpenCLRayCaster
 from .sampling import trilinear
 from .reference import shade_blinn_phong
 from .scene import RenderError, ShadingModel, index_frame
@@ -300,7 +299,7 @@ class BiopsyRenderer:
         if not np.isfinite(start_offset_mm):
             raise RenderError(f"start_offset_mm must be finite, got {start_offset_mm!r}")
         ctx, queue = self.backend.context, self.backend.queue
-        defines = {"VOXEL_T": self.caster._voxel_type}
+        defines = {"VOXEL_T": self.caster.device_volume.voxel_type}
         if self._has_lumen:
             defines["LUMEN"] = None
         shading = settings.shading
@@ -345,7 +344,7 @@ class BiopsyRenderer:
 
         def launch(rays: int):
             kernel.set_args(
-                self.caster._volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz),
+                self.caster.device_volume.buffer, np.int32(nx), np.int32(ny), np.int32(nz),
                 table_buf, np.int32(TABLE_SIZE), np.float32(lo), np.float32(scale), self._lumen_buffer,
                 o_buf, d_buf, np.int32(rays), frame_buf, np.float32(settings.step_mm), np.int32(settings.max_steps),
                 np.float32(settings.ert_threshold),
@@ -398,14 +397,12 @@ def render_biopsy(
     gradient_field: np.ndarray | None = None,
     start_offset_mm: float = 0.0,
 ) -> BiopsyResult:
-    """Render a biopsy image once with the ``"opencl"`` or the float64 ``"reference"`` backend.
+    """Render a biopsy image once with the ``"opencl"``, the float64 ``"reference"`` or the ``"auto"`` backend.
 
     ``directions_lps=None``: the rays run along ``gradient_field``'s unit gradient at their origins.
     """
-    if backend == "reference":
+    if resolve_backend(backend) == "reference":
         return render_biopsy_reference(volume, origins_lps_mm, directions_lps, transfer_function, settings, lumen,
                                        gradient_field, start_offset_mm)  # fmt: skip
-    if backend != "opencl":
-        raise LatticeCADError(f"backend must be 'opencl' or 'reference', got {backend!r}")
     renderer = BiopsyRenderer(volume, lumen, gradient_field)
     return renderer.render(origins_lps_mm, directions_lps, transfer_function, settings, start_offset_mm)

@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .backend import build_program, opencl_backend
+from .backend import VOXEL_TYPES, build_program, opencl_backend, resolve_backend
 from .errors import LatticeCADError
-from .raycaster import VOXEL_TYPES
 
 __all__ = [
     "DERIVATIVE_ORDERS",
@@ -162,10 +161,8 @@ def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sig
     -------
     (n, 9) float64, columns in :data:`DERIVATIVE_ORDERS` order.
     """
-    if backend == "reference":
+    if resolve_backend(backend) == "reference":
         return gaussian_derivatives_at_points_reference(data, points_zyx, sigma_vox)
-    if backend != "opencl":
-        raise LatticeCADError(f"backend must be 'opencl' or 'reference', got {backend!r}")
     import pyopencl as cl
 
     data, points, sigma = _check(data, points_zyx, sigma_vox)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import tempfile
 import threading
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["write_atomically", "write_json_atomically", "write_text_atomically"]
+__all__ = ["write_atomically", "write_folder_atomically", "write_json_atomically", "write_text_atomically"]
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
@@ -37,3 +39,27 @@ def write_text_atomically(path: str | os.PathLike, text: str) -> Path:
 def write_json_atomically(doc, path: str | os.PathLike, indent: int = 1) -> Path:
     """``doc`` as JSON, atomically."""
     return write_text_atomically(path, json.dumps(doc, indent=indent))
+
+
+def write_folder_atomically(folder: str | os.PathLike, build: Callable[[Path], None]) -> Path:
+    """Call ``build(staging)`` on a new folder beside ``folder``, then rename it into place.
+
+    An existing ``folder`` is replaced only once the new one is complete (the caller decides
+    whether one may be); a failed build leaves nothing behind and the old folder as it was.
+    """
+    target = Path(folder)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    try:
+        build(staging)
+        if target.exists():
+            old = target.with_name(f".{target.name}.old-{os.getpid()}-{threading.get_ident()}")
+            os.replace(target, old)
+            os.replace(staging, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target

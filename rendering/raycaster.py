@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera
-from .backend import OpenCLBackend, build_program, opencl_backend
+from .backend import VOXEL_TYPES, OpenCLBackend, build_program, opencl_backend, resolve_backend, upload_volume
 from .reference import render_reference
 from .scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from .transfer import TransferFunction
@@ -51,14 +51,6 @@ _LOCAL_SIZE = (8, 8)
 _P = {"eye": 0, "f_idx": 3, "r_idx": 6, "u_idx": 9, "f_w": 12, "r_w": 15, "u_w": 18, "ainv": 21, "lo": 30,
       "hi": 33, "step": 36, "ert": 37, "ortho": 38, "tf_lo": 39, "tf_scale": 40, "ka": 41, "kd": 42, "ks": 43,
       "shine": 44, "w2": 45, "cam_up": 46, "count": 49}
-# Voxel types the kernels read as they are (VOXEL_T); any other is converted to float32.
-VOXEL_TYPES = {
-    np.dtype(np.uint8): "uchar",
-    np.dtype(np.int8): "char",
-    np.dtype(np.uint16): "ushort",
-    np.dtype(np.int16): "short",
-    np.dtype(np.float32): "float",
-}
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,10 +151,8 @@ class OpenCLRayCaster:
                 f"{self.backend.description}); crop or downsample it, or store it as a narrower type"
             )
         check_finite_volume(volume)
-        data = np.ascontiguousarray(data, dtype=device_dtype)
-        self._data = data
-        self._voxel_type = VOXEL_TYPES[data.dtype]
-        self._volume_buffer = self.backend.read_only_buffer(data)  # in place on a CPU: no copy of a big volume
+        # In place on a CPU: no copy of a big volume. The biopsy renderer samples the same one.
+        self.device_volume = upload_volume(data, self.backend)
         self._bricks: dict[int, MinMaxBricks] = {}
         self._classes: dict[tuple, tuple[np.ndarray, object]] = {}
         self._warm: set[tuple] = set()
@@ -170,7 +160,7 @@ class OpenCLRayCaster:
     def bricks(self, block: int) -> MinMaxBricks:
         """Min-max bricks of this volume (computed once per block size)."""
         if block not in self._bricks:
-            self._bricks[block] = build_minmax_bricks(self._data, block)
+            self._bricks[block] = build_minmax_bricks(self.device_volume.host, block)
         return self._bricks[block]
 
     def _brick_classes(self, tf: TransferFunction, lo: float, scale: float, table: np.ndarray, settings, step_mm):
@@ -193,7 +183,7 @@ class OpenCLRayCaster:
 
         ctx, queue = self.backend.context, self.backend.queue
         volume = self.volume
-        defines = {"VOXEL_T": self._voxel_type}
+        defines = {"VOXEL_T": self.device_volume.voxel_type}
         if settings.shading is not None:
             defines["SHADING"] = None
         if settings.ess_block > 0:
@@ -224,7 +214,7 @@ class OpenCLRayCaster:
 
         def launch(width: int, height: int):
             kernel.set_args(
-                self._volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz), table_buf, np.int32(TABLE_SIZE),
+                self.device_volume.buffer, np.int32(nx), np.int32(ny), np.int32(nz), table_buf, np.int32(TABLE_SIZE),
                 classes_buf, np.int32(bnx), np.int32(bny), np.int32(bnz), np.int32(block), params_buf,
                 np.int32(width), np.int32(height), image_buf, count_buf,
             )
@@ -295,12 +285,11 @@ def render(
     settings: RenderSettings = RenderSettings(),
     backend: str = "opencl",
 ) -> RenderResult:
-    """Ray cast ``volume`` once with the ``"opencl"`` or the float64 ``"reference"`` backend.
+    """Ray cast ``volume`` once with the ``"opencl"``, the float64 ``"reference"`` or the ``"auto"`` backend
+    (:func:`~.backend.resolve_backend`).
 
     For repeated renders of one volume keep an :class:`OpenCLRayCaster`.
     """
-    if backend == "reference":
+    if resolve_backend(backend) == "reference":
         return render_reference(volume, transfer_function, camera, settings)
-    if backend == "opencl":
-        return OpenCLRayCaster(volume).render(transfer_function, camera, settings)
-    raise RenderError(f"backend must be 'opencl' or 'reference', got {backend!r}")
+    return OpenCLRayCaster(volume).render(transfer_function, camera, settings)

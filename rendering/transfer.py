@@ -20,7 +20,8 @@ import numpy as np
 
 from .errors import LatticeCADError
 
-__all__ = ["TransferFunction", "TransferFunctionError", "TRANSFER_FUNCTION_PRESETS", "transfer_function_preset"]
+__all__ = ["TransferFunction", "TransferFunctionError", "TRANSFER_FUNCTION_PRESETS", "transfer_function_from_points",
+           "transfer_function_preset"]
 
 
 class TransferFunctionError(LatticeCADError, ValueError):
@@ -112,9 +113,13 @@ class TransferFunction:
         return amin, amax
 
 
-def _tf(name: str, points: list[tuple[float, float, float, float, float]]) -> TransferFunction:
+def transfer_function_from_points(name: str, points) -> TransferFunction:
+    """A transfer function from rows ``(scalar, r, g, b, opacity per mm)``."""
     arr = np.array(points, dtype=np.float64)
     return TransferFunction(arr[:, 0], arr[:, 1:], 1.0, name)
+
+
+_tf = transfer_function_from_points
 
 
 # Presets. CT ones are in HU; "engine" and "bonsai" are for the 8-bit reference data
@@ -128,21 +133,6 @@ TRANSFER_FUNCTION_PRESETS = {
         "ct-soft-tissue",
         [(-1024, 0, 0, 0, 0), (-150, 0.8, 0.45, 0.35, 0), (20, 0.85, 0.5, 0.4, 0.03), (80, 0.95, 0.7, 0.6, 0.08),
          (300, 1, 0.95, 0.9, 0.4), (3071, 1, 1, 1, 0.6)],
-    ),
-    # The colon wall seen from the gas-filled lumen: opaque pink-red at the air/tissue edge.
-    "colon-endoscopic": lambda: _tf(
-        "colon-endoscopic",
-        [(-1024, 0, 0, 0, 0), (-750, 0.85, 0.35, 0.3, 0), (-450, 0.9, 0.45, 0.4, 1), (3071, 1, 0.7, 0.6, 1)],
-    ),
-    # Electronic biopsy: translucent, colour coding density behind the wall (ch. 5.2). What
-    # tells a polyp from the wall is how much soft tissue lies under the surface before fat
-    # (or the lumen again): soft tissue is red and dense (0.25 per mm), fat yellow and light
-    # (0.1 per mm), gas clear, contrast and bone blue-white. Measured on standard phantoms,
-    # it marks 7 % of the plain wall as polyp-like where the earlier green-orange ramp marked 70 %.
-    "colon-biopsy": lambda: _tf(
-        "colon-biopsy",
-        [(-1024, 0, 0, 0, 0), (-500, 1, 0.9, 0.4, 0), (-150, 1, 0.85, 0.3, 0.1), (-30, 1, 0.85, 0.3, 0.1),
-         (20, 0.9, 0.1, 0.1, 0.25), (120, 0.9, 0.1, 0.1, 0.25), (300, 0.6, 0.6, 1, 0.3), (3071, 1, 1, 1, 0.5)],
     ),
     "engine": lambda: _tf(
         "engine",

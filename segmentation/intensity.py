@@ -111,9 +111,11 @@ def body_mask(hu: np.ndarray, gas_threshold_hu: float, *, spacing_mm=(1.0, 1.0, 
     faces: tissue (above the gas threshold) opened in-plane by a disk of about
     3 mm, so that blankets, clothing, the table's shell and thin catheters
     fall away, and the largest connected piece of what is left, with the
-    holes of each axial slice filled (gas in the colon, the lungs). Air
-    between the skin and a blanket, and the table, stay outside; so does an
-    axial end face that cuts through the body, which is no boundary at all.
+    holes of each axial slice filled (gas in the colon, the lungs), a field
+    edge that cuts through the body closed first (colon gas against the flank
+    of a patient wider than the field is inside). Air between the skin and a
+    blanket, and the table, stay outside; an axial end face that cuts
+    through the body is no boundary at all.
     The work is done on every second voxel (the body is no thin structure).
     """
     spacing = np.asarray(spacing_mm, dtype=float)
@@ -133,13 +135,29 @@ def body_mask(hu: np.ndarray, gas_threshold_hu: float, *, spacing_mm=(1.0, 1.0, 
     trunk = labels == int(np.argmax(sizes))
     for k in range(trunk.shape[0]):
         if trunk[k].any():
-            trunk[k] = ndimage.binary_fill_holes(trunk[k])
+            trunk[k] = _fill_holes_across_cut_faces(trunk[k])
     # One coarse voxel in from the skin: the blocks carried back to the full grid would
     # otherwise reach a voxel into the air around the patient.
     body = ndimage.binary_erosion(trunk, structure=np.ones((1, 3, 3), dtype=bool))
     for axis in range(3):
         body = np.repeat(body, 2, axis=axis)
     return np.ascontiguousarray(body[: hu.shape[0], : hu.shape[1], : hu.shape[2]])
+
+
+def _fill_holes_across_cut_faces(body: np.ndarray) -> np.ndarray:
+    """Fill an axial slice's holes, closing each field edge that cuts through the body.
+
+    A field of view narrower than the patient cuts the body at its edge; gas there (a colon
+    against the flank) touches the edge and would not be a hole. The edge is closed between
+    the first and last body pixel on it, so what the body surrounds there counts as inside.
+    """
+    padded = np.pad(body, 1)
+    for edge, target in ((body[0, :], padded[0, 1:-1]), (body[-1, :], padded[-1, 1:-1]),
+                         (body[:, 0], padded[1:-1, 0]), (body[:, -1], padded[1:-1, -1])):  # fmt: skip
+        on = np.flatnonzero(edge)
+        if on.size:
+            target[on[0] : on[-1] + 1] = True
+    return ndimage.binary_fill_holes(padded)[1:-1, 1:-1]
 
 
 @dataclass(frozen=True)

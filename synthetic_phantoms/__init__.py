@@ -7,7 +7,7 @@ The names load on first use (a command line that needs none of them imports none
 
 from __future__ import annotations
 
-import importlib
+from ..rendering.lazy import lazy_face
 
 # name -> the module that defines it (a submodule's own name for the submodule)
 _FACE = {
@@ -61,15 +61,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    module = _FACE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    loaded = importlib.import_module(f".{module}", __name__)
-    value = loaded if module == name else getattr(loaded, name)
-    globals()[name] = value  # once loaded, a plain attribute
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)

@@ -128,7 +128,7 @@ def build_centreline(
 
     ``shrink`` (< 1) pulls the path towards the abdomen's centre and
     ``meander_mm`` adds a sinusoidal redundancy, which is how the colon length
-    is made configurable. ``clearance_mm(param)`` is the tube's outer radius:
+    is made configurable (kept inside the abdominal wall). ``clearance_mm(param)`` is the tube's outer radius:
     bends tighter than 1.3 times it are smoothed open, because the tube would
     overlap itself on the inside of such a bend.
     """
@@ -158,6 +158,15 @@ def build_centreline(
         # Taper to zero at both ends so that the rectum and cecum stay in place.
         taper = np.sin(np.pi * np.clip(s / s[-1], 0, 1)) ** 2
         dense = dense + side * (meander_mm * taper * np.sin(2 * np.pi * s / meander_wavelength_mm))[:, None]
+        # A meander must not push the colon into the abdominal wall: keep the tube's outer
+        # radius and a wall of 8 % of the body's half-width (13 mm in an adult) inside the skin.
+        margin = (clearance_mm(dense_u) if clearance_mm is not None else 0.0) + 0.08 * a
+        dx = dense[:, 0] - body_centre_xy_mm[0]
+        dy = dense[:, 1] - body_centre_xy_mm[1]
+        reach = np.sqrt((dx / np.maximum(a - margin, 1.0)) ** 2 + (dy / np.maximum(b - margin, 1.0)) ** 2)
+        pull = np.where(reach > 1.0, 1.0 / np.maximum(reach, 1e-12), 1.0)
+        dense[:, 0] = body_centre_xy_mm[0] + dx * pull
+        dense[:, 1] = body_centre_xy_mm[1] + dy * pull
     if clearance_mm is not None:
         dense, dense_u = _open_tight_bends(dense, dense_u, clearance_mm)
     seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)

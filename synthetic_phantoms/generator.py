@@ -376,7 +376,7 @@ def _fit_length(semi_axes, body_centre, z_range, step, target: float, natural: C
     if target < natural.length_mm:
         key, lo, hi = "shrink", 0.2, 1.0
     else:
-        key, lo, hi = "meander_mm", 0.0, 48.0  # meander amplitude (mm) at a 160 mm wavelength
+        key, lo, hi = "meander_mm", 0.0, 80.0  # meander amplitude (mm) at a 160 mm wavelength
 
     def length_at(value: float) -> float:
         return build_centreline(semi_axes, body_centre, z_range, step, clearance_mm=clearance, **{key: value}).length_mm

@@ -20,12 +20,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from ..rendering.files import write_folder_atomically
 
 from .generator import Phantom, PhantomMasks
 from .errors import PhantomError
@@ -92,9 +92,8 @@ def write_phantom_study(
     target = Path(out_dir)
     if target.exists() and not overwrite and (not target.is_dir() or any(target.iterdir())):
         raise FileExistsError(f"{target}: exists and is not empty; pass overwrite=True (--force) to replace it")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
-    try:
+
+    def build(staging: Path) -> None:
         t = phantom.truth
         write_series(
             phantom.volume,
@@ -114,16 +113,8 @@ def write_phantom_study(
             mimic_labels=m.mimic_labels,
         )
         (staging / "truth.json").write_text(json.dumps(truth_to_dict(phantom), indent=1) + "\n")
-        if target.exists():
-            old = target.with_name(f".{target.name}.old-{os.getpid()}")
-            os.replace(target, old)
-            os.replace(staging, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+
+    write_folder_atomically(target, build)
     return target
 
 

@@ -73,8 +73,26 @@ def test_the_command_line_starts_without_the_stages():
     """``latticecad --help`` builds its parser without importing a stage, scipy or OpenCL."""
     code = ("import sys\nfrom latticecad.pipeline.cli import main\n"
             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-            "heavy = [m for m in ('latticecad.segmentation', 'latticecad.flattening', 'latticecad.detection', "
-            "'latticecad.synthetic_phantoms.generator', 'scipy', 'skimage', 'pyopencl') if m in sys.modules]\n"
+            "heavy = [m for m in ('latticecad.segmentation', 'latticecad.flattening', 'latticecad.detection.detector', "
+            "'latticecad.pipeline.stages', 'latticecad.synthetic_phantoms.generator', 'scipy', 'skimage', "
+            "'pyopencl') if m in sys.modules]\n"
             "print('HEAVY', heavy)\n")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "HEAVY []" in out, out[-400:]
+
+
+def test_one_stage_table_from_which_keys_and_parameters_derive():
+    from dataclasses import fields
+
+    from latticecad.pipeline import PipelineConfig
+    from latticecad.pipeline.config import stage_fields
+    from latticecad.pipeline.run import STAGE_TABLE, STAGES
+
+    # Every configuration field names the stage whose result it changes (or "run"): none can be forgotten.
+    for f in fields(PipelineConfig):
+        assert f.metadata.get("stage") in (*STAGES, "run"), f.name
+    assert stage_fields("segmentation") == ("min_segment_ml", "mesh_edge_mm")
+    assert set(stage_fields("detection")) == {"detector", "score_threshold", "min_patch_diameter_mm"}
+    # Each stage reads only stages before it, and depends on at least what it reads.
+    for i, stage in enumerate(STAGE_TABLE):
+        assert set(stage.inputs) <= set(stage.depends_on) <= set(STAGES[:i]), stage.name

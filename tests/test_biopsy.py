@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from latticecad.detection import colon_transfer_function
 from latticecad.rendering import (
     BiopsyRenderer,
     BiopsySettings,
@@ -54,7 +55,7 @@ def _opencl(vol, origins, directions, tf, settings=BiopsySettings(), lumen=None,
 )
 def test_kernel_matches_the_reference_on_a_phantom_wall(phantom_rays, with_lumen, shaded, lanes):
     vol, lumen, origins, directions = phantom_rays
-    tf = transfer_function_preset("colon-endoscopic" if shaded else "colon-biopsy")
+    tf = colon_transfer_function("colon-endoscopic" if shaded else "colon-biopsy")
     settings = BiopsySettings(shading=ShadingModel() if shaded else None)
     mask = lumen if with_lumen else None
     if shaded:  # the endoscopic view: from 3 mm inside the lumen, obliquely onto the wall
@@ -117,7 +118,7 @@ def test_rays_stop_where_they_reenter_the_lumen():
 
 def test_extremes_empty_rays_steps_and_errors(phantom_rays):
     vol, lumen, origins, directions = phantom_rays
-    tf = transfer_function_preset("colon-biopsy")
+    tf = colon_transfer_function("colon-biopsy")
     o = origins[:4].copy()
     d = directions[:4].copy()
     o[0] = np.nan  # an uncovered pixel
@@ -160,11 +161,11 @@ def test_extremes_empty_rays_steps_and_errors(phantom_rays):
 def test_renderer_reuses_the_device_volume(phantom_rays):
     vol, lumen, origins, directions = phantom_rays
     renderer = BiopsyRenderer(vol, lumen)
-    tf = transfer_function_preset("colon-biopsy")
+    tf = colon_transfer_function("colon-biopsy")
     a = renderer.render(origins, directions, tf)
     b = renderer.render(origins, directions, tf)
     assert a.image.tobytes() == b.image.tobytes()  # deterministic
-    endoscopic = renderer.render(origins, directions, transfer_function_preset("colon-endoscopic"))
+    endoscopic = renderer.render(origins, directions, colon_transfer_function("colon-endoscopic"))
     assert endoscopic.image[:, 3].mean() > a.image[:, 3].mean()  # opaque wall
 
 
@@ -178,7 +179,7 @@ def test_rays_along_a_gradient_field_match_the_reference(phantom_rays):
     o = origins.copy()
     o[0] = np.nan  # an uncovered pixel
     o[1] = vol.index_to_lps(np.array([[-3.0, 5.0, 5.0]]))[0]  # outside the grid: no gradient
-    tf = transfer_function_preset("colon-biopsy")
+    tf = colon_transfer_function("colon-biopsy")
     settings = BiopsySettings()
     for offset, lanes in ((0.0, 1), (0.0, 16), (2.0, 16)):  # and started 2 mm back along each ray
         ref = render_biopsy_reference(vol, o, None, tf, settings, lumen, gradient_field=field, start_offset_mm=offset)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from latticecad.pipeline import PipelineError
 from latticecad.pipeline.colon_course import CAECUM_MM, RECTUM_MM, chain_segments, segment_centreline
 
 # A colon frame in LPS mm (+x patient left, +z superior): rectum in the midline pelvis, sigmoid, descending
@@ -75,7 +76,7 @@ def test_a_segment_on_one_side_only_and_a_single_sample():
     assert {course.region(d) for d in np.linspace(RECTUM_MM + 1, course.length_mm - 1, 20)} == {"descending"}
     one = chain_segments([(np.array([0.0]), np.array([[0.0, 0.0, 0.0]]))])
     assert one.length_mm == 0.0 and one.region(0.0) in ("rectum", "transverse", "sigmoid")
-    with pytest.raises(ValueError, match="at least one segment"):
+    with pytest.raises(PipelineError, match="at least one segment"):
         chain_segments([])
 
 

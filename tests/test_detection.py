@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from latticecad.detection import colon_transfer_function
 from latticecad.detection import RasterError, rasterize_flat_mesh
 from latticecad.flattening import flatten_surface
 from latticecad.synthetic_phantoms import tube_mesh
@@ -157,7 +158,7 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
     strip = np.s_[:, :40]
     ref = render_biopsy_reference(
         seg.cleansing.volume, image.raster.position_lps_mm[strip], image.directions_lps[strip],
-        transfer_function_preset("colon-biopsy"), lumen=lumen,
+        colon_transfer_function("colon-biopsy"), lumen=lumen,
     )  # fmt: skip
     assert np.percentile(np.abs(ref.image - image.rgba[strip]), 99) < 2e-3
     # On a GPU only the reachable part of the volume is uploaded (a CPU reads it in place): the
@@ -819,3 +820,27 @@ def test_wall_candidates_equal_the_two_separate_searches(phantom_flat):
     assert [c.id for c in together] == [c.id for c in apart] and text(together) == text(apart)
     assert text(wall_candidates(image, cluster, seg.cleansing.volume)) == text(find_candidates(image, cluster,
                                                                                              seg.cleansing.volume))
+
+
+def test_the_detector_refuses_an_image_rendered_with_another_transfer_function(phantom_flat):
+    import dataclasses
+
+    from latticecad.detection import (
+        DetectionError,
+        biopsy_image,
+        colon_transfer_function,
+        detect_polyps,
+        load_default_detector,
+        transfer_function_record,
+    )
+
+    phantom, seg, surface, flat, line, cams = phantom_flat
+    detector = load_default_detector()
+    # The shipped detector records the colour code its training images were rendered with.
+    assert detector.transfer_function == transfer_function_record(colon_transfer_function("colon-biopsy"))
+    image = biopsy_image(flat, seg.cleansing.volume, seg.labels == surface.label, seg.cleansing.tissue_fraction,
+                         pixel_mm=0.5)  # fmt: skip
+    assert image.transfer_function == detector.transfer_function
+    endoscopic = dataclasses.replace(image, transfer_function=transfer_function_record(colon_transfer_function("colon-endoscopic")))
+    with pytest.raises(DetectionError, match="rendered with the transfer function 'colon-endoscopic'.*'colon-biopsy'"):
+        detect_polyps(endoscopic, detector, seg.cleansing.volume, flat)

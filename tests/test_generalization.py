@@ -226,3 +226,16 @@ def test_the_variation_range_covers_every_point_in_turn_and_bad_points_are_named
         err = capsys.readouterr().err
         assert all(w in err for w in words), err
     assert not (tmp_path / "d.json").exists()
+
+
+def test_gas_where_the_field_of_view_cuts_the_flank_is_inside_the_body():
+    """A patient wider than the field: the colon against the flank touches the field's edge, yet is inside."""
+    hu = np.full((8, 60, 60), -1000.0, dtype=np.float32)
+    yy, xx = np.mgrid[0:60, 0:60]
+    hu[:, ((yy - 30) / 25.0) ** 2 + ((xx - 40) / 30.0) ** 2 <= 1.0] = 40.0  # the body runs off the right edge
+    hu[:, 24:36, 50:60] = -1000.0  # colon gas against the flank, reaching the edge
+    body = body_mask(hu, -500.0, spacing_mm=(1.0, 1.0, 1.0))
+    assert body[4, 30, 57] and body[4, 30, 52]  # the gas at the edge is inside
+    assert not body[4, 2, 2] and not body[4, 30, 5]  # the air around the patient is not
+    # A body that only touches the edge at one point encloses nothing beyond it.
+    assert not body[4, 5, 59]

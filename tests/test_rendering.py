@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_data
+from latticecad.detection import colon_transfer_function
 from latticecad.pipeline import load_volume
 from latticecad.rendering import (
     BRICK_EMPTY,
@@ -326,7 +327,7 @@ def test_transfer_function_opacity_correction_and_validation():
 
 
 def test_transfer_function_opacity_range_is_exact():
-    tf = transfer_function_preset("colon-biopsy")
+    tf = colon_transfer_function("colon-biopsy")
     rng = np.random.default_rng(4)
     lo = rng.uniform(-1100, 3100, 200)
     hi = lo + rng.uniform(0, 800, 200)
@@ -418,3 +419,26 @@ def test_single_pixel_image_and_png_edge_cases(tmp_path):
     with pytest.raises(ValueError, match=r"\(H, W, 4\)"):
         save_png(np.zeros((4, 4), np.float32), tmp_path / "flat.png")
     assert not (tmp_path / "empty.png").exists()
+
+
+def test_one_backend_switch_with_auto_falling_back_to_the_reference(monkeypatch, caplog):
+    from latticecad.rendering import backend as backend_module
+    from latticecad.rendering.backend import OpenCLUnavailableError, resolve_backend
+
+    assert resolve_backend("opencl") == "opencl" and resolve_backend("reference") == "reference"
+    assert resolve_backend("auto") == "opencl"  # PoCL here and in CI
+    with pytest.raises(RenderError, match="'auto', 'opencl', 'reference'.*got 'vulkan'"):
+        resolve_backend("vulkan")
+    # No device: "auto" renders with the float64 reference (said in the log), "opencl" says why it cannot.
+    def no_device(preference=None):
+        raise OpenCLUnavailableError("no OpenCL device found (a test)")
+
+    monkeypatch.setattr(backend_module, "opencl_backend", no_device)
+    backend_module._say_fallback_once.cache_clear()
+    vol = Volume(np.linspace(-10, 10, 6**3, dtype=np.float32).reshape(6, 6, 6), (1, 1, 1))
+    tf, cam = flat_tf(0.3), orbit_camera(vol, size=(8, 8))
+    with caplog.at_level("WARNING", logger="latticecad.rendering"):
+        auto = render(vol, tf, cam, backend="auto")
+    assert "float64 reference" in caplog.text
+    np.testing.assert_array_equal(auto.image, render(vol, tf, cam, backend="reference").image)
+    backend_module._say_fallback_once.cache_clear()
