@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra
 
 from ._mesh import FlatteningError, corner_angles
@@ -242,25 +243,10 @@ def layout_disk(
 def _jacobi_cg(
     matrix: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray, diag: np.ndarray, tol: float, max_iterations: int
 ) -> np.ndarray:
-    """Conjugate gradients with a diagonal preconditioner, stopping at ``tol`` relative residual."""
-    x = x0.copy()
-    r = rhs - matrix @ x
-    scale = max(np.linalg.norm(rhs), 1e-300)
-    z = r / diag
-    p = z.copy()
-    rz = r @ z
-    for _ in range(max_iterations):
-        if np.linalg.norm(r) <= tol * scale:
-            break
-        q = matrix @ p
-        alpha = rz / (p @ q)
-        x += alpha * p
-        r -= alpha * q
-        z = r / diag
-        rz_new = r @ z
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    return x
+    """Conjugate gradients (scipy's ``cg``) with a diagonal preconditioner, stopping at ``tol`` relative residual."""
+    jacobi = spla.LinearOperator(matrix.shape, matvec=lambda r: r / diag, dtype=np.float64)
+    x, _ = spla.cg(matrix, rhs, x0=x0, rtol=tol, maxiter=max_iterations, M=jacobi)
+    return x  # the polish: where it stops short, the result is still the better for it
 
 
 def seam_copies(cut_to_vertex: np.ndarray, seam: np.ndarray) -> np.ndarray:

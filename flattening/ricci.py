@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.sparse.linalg import splu
 
 from ._mesh import (
@@ -191,30 +192,17 @@ class LaplacianSolver:
         return out
 
     def _pcg(self, h: sp.csc_matrix, b: np.ndarray, rtol: float) -> np.ndarray | None:
-        x = self.lu.solve(b)
-        r = b - h @ x
-        b_norm = np.linalg.norm(b)
-        if b_norm == 0:
-            return x
-        z = self.lu.solve(r)
-        p = z.copy()
-        rz = r @ z
-        for _ in range(self.max_pcg):
-            if np.linalg.norm(r) <= rtol * b_norm:
-                return x
+        """Conjugate gradients preconditioned by the last factorisation (scipy's ``cg``); None if it does not
+        reach ``rtol`` within ``max_pcg`` iterations (then the caller factors afresh)."""
+        if np.linalg.norm(b) == 0:
+            return self.lu.solve(b)
+        preconditioner = spla.LinearOperator(h.shape, matvec=self.lu.solve, dtype=np.float64)
+
+        def count(_x) -> None:
             self.pcg_iterations += 1
-            hp = h @ p
-            denom = p @ hp
-            if not denom > 0:
-                return None
-            alpha = rz / denom
-            x += alpha * p
-            r -= alpha * hp
-            z = self.lu.solve(r)
-            rz_new = r @ z
-            p = z + (rz_new / rz) * p
-            rz = rz_new
-        return x if np.linalg.norm(r) <= rtol * b_norm else None
+
+        x, info = spla.cg(h, b, x0=self.lu.solve(b), rtol=rtol, maxiter=self.max_pcg, M=preconditioner, callback=count)
+        return x if info == 0 else None
 
 
 def ricci_flow(

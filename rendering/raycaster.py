@@ -47,10 +47,42 @@ log = logging.getLogger("latticecad.rendering")
 BRICK_EMPTY, BRICK_TRANSLUCENT, BRICK_OPAQUE = 0, 1, 2
 TABLE_SIZE = 4096
 _LOCAL_SIZE = (8, 8)
-# Parameter block layout: see the P_* defines in kernels/raycast.cl.
-_P = {"eye": 0, "f_idx": 3, "r_idx": 6, "u_idx": 9, "f_w": 12, "r_w": 15, "u_w": 18, "ainv": 21, "lo": 30,
-      "hi": 33, "step": 36, "ert": 37, "ortho": 38, "tf_lo": 39, "tf_scale": 40, "ka": 41, "kd": 42, "ks": 43,
-      "shine": 44, "w2": 45, "cam_up": 46, "count": 49}
+# The kernel's __constant float parameter block, declared once: (name, floats, meaning). The
+# offsets reach the kernel as -D P_<NAME>=<offset> (and P_COUNT); the host fills it by name.
+_PARAMETER_BLOCK = (
+    ("eye", 3, "eye (perspective) or view centre (orthographic), voxel index space"),
+    ("f_idx", 3, "forward, index space (per mm)"),
+    ("r_idx", 3, "half-width vector of the image plane, index space"),
+    ("u_idx", 3, "half-height vector, index space"),
+    ("f_w", 3, "forward, LPS"),
+    ("r_w", 3, "half-width vector, LPS"),
+    ("u_w", 3, "half-height vector, LPS"),
+    ("ainv", 9, "inverse of the index-to-LPS matrix, row major"),
+    ("lo", 3, "box low corner, index space"),
+    ("hi", 3, "box high corner"),
+    ("step", 1, "step in mm"),
+    ("ert", 1, "early ray termination threshold"),
+    ("ortho", 1, "1: orthographic"),
+    ("tf_lo", 1, "scalar at table entry 0"),
+    ("tf_scale", 1, "(n - 1) / (hi - lo)"),
+    ("ka", 1, "ambient"),
+    ("kd", 1, "diffuse"),
+    ("ks", 1, "specular"),
+    ("shine", 1, "shininess"),
+    ("w2", 1, "intensity of the second light"),
+    ("cam_up", 3, "unit view-up, LPS"),
+)
+_P = {}
+_SIZE = {}
+for _name, _size, _ in _PARAMETER_BLOCK:
+    _P[_name], _SIZE[_name] = sum(_SIZE.values()), _size
+_P["count"] = sum(_SIZE.values())
+PARAMETER_DEFINES = {f"P_{name.upper()}": str(offset) for name, offset in _P.items()}
+
+
+def _fill(block: np.ndarray, name: str, value) -> None:
+    """Set one entry of the parameter block by name (its size is checked)."""
+    block[_P[name] : _P[name] + _SIZE[name]] = value
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +215,7 @@ class OpenCLRayCaster:
 
         ctx, queue = self.backend.context, self.backend.queue
         volume = self.volume
-        defines = {"VOXEL_T": self.device_volume.voxel_type}
+        defines = {"VOXEL_T": self.device_volume.voxel_type, **PARAMETER_DEFINES}
         if settings.shading is not None:
             defines["SHADING"] = None
         if settings.ess_block > 0:
@@ -259,22 +291,17 @@ class OpenCLRayCaster:
         eye_idx = a_inv @ (np.array(camera.position_lps_mm) - origin)
         lo, hi = index_box(self.volume)
         p = np.zeros(_P["count"], np.float64)
-        p[0:3] = eye_idx
-        p[3:6] = a_inv @ forward
-        p[6:9] = a_inv @ right_half
-        p[9:12] = a_inv @ up_half
-        p[12:15], p[15:18], p[18:21] = forward, right_half, up_half
-        p[21:30] = a_inv.reshape(-1)
-        p[30:33], p[33:36] = lo, hi
-        p[_P["step"]] = step
-        p[_P["ert"]] = settings.ert_threshold
-        p[_P["ortho"]] = camera.projection == "orthographic"
-        p[_P["tf_lo"]] = tf_lo
-        p[_P["tf_scale"]] = tf_scale
+        for name, value in (("eye", eye_idx), ("f_idx", a_inv @ forward), ("r_idx", a_inv @ right_half),
+                            ("u_idx", a_inv @ up_half), ("f_w", forward), ("r_w", right_half), ("u_w", up_half),
+                            ("ainv", a_inv.reshape(-1)), ("lo", lo), ("hi", hi), ("step", step),
+                            ("ert", settings.ert_threshold), ("ortho", camera.projection == "orthographic"),
+                            ("tf_lo", tf_lo), ("tf_scale", tf_scale), ("cam_up", camera.basis()[2])):  # fmt: skip
+            _fill(p, name, value)
         if settings.shading is not None:
             s = settings.shading
-            p[41:46] = (s.ambient, s.diffuse, s.specular, s.shininess, s.second_light)
-        p[46:49] = camera.basis()[2]
+            for name, value in (("ka", s.ambient), ("kd", s.diffuse), ("ks", s.specular), ("shine", s.shininess),
+                                ("w2", s.second_light)):  # fmt: skip
+                _fill(p, name, value)
         return p.astype(np.float32)
 
 

@@ -14,29 +14,11 @@
 
 #include "common.cl"
 
-/* Layout of the __constant float parameter block; keep in step with raycaster.py. */
-#define P_EYE 0       /* 3: eye (perspective) or view centre (orthographic), voxel index space */
-#define P_F_IDX 3     /* 3: forward, index space (per mm) */
-#define P_R_IDX 6     /* 3: half-width vector of the image plane, index space */
-#define P_U_IDX 9     /* 3: half-height vector, index space */
-#define P_F_W 12      /* 3: forward, LPS */
-#define P_R_W 15      /* 3: half-width vector, LPS */
-#define P_U_W 18      /* 3: half-height vector, LPS */
-#define P_AINV 21     /* 9: inverse of the index-to-LPS matrix, row major */
-#define P_LO 30       /* 3: box low corner, index space */
-#define P_HI 33       /* 3: box high corner */
-#define P_STEP 36     /* step in mm */
-#define P_ERT 37      /* early ray termination threshold */
-#define P_ORTHO 38    /* 1: orthographic */
-#define P_TF_LO 39    /* scalar at table entry 0 */
-#define P_TF_SCALE 40 /* (n - 1) / (hi - lo) */
-#define P_KA 41
-#define P_KD 42
-#define P_KS 43
-#define P_SHINE 44
-#define P_W2 45       /* intensity of the second light */
-#define P_CAM_UP 46   /* 3: unit view-up, LPS */
-#define P_COUNT 49
+/* The __constant float parameter block's offsets P_EYE, P_F_IDX, ... P_COUNT come as -D options from
+ * its one declaration, _PARAMETER_BLOCK in raycaster.py (names, sizes and meanings). */
+#ifndef P_COUNT
+#error "build raycast.cl through OpenCLRayCaster: the parameter offsets (-D P_*) are missing"
+#endif
 
 
 /* Entry and exit of the box [lo, hi], t >= 0; axis-parallel rays without NaN.
