@@ -227,29 +227,58 @@ def estimate_tagging(
     4 mm of the colon gas. Bone near the colon can pass here; the lumen step
     keeps only bright regions under a gas level and refines the value on them.
     """
-    margin = max(100.0, 5.0 * base.noise_sd)
     if near is None:
         near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing_mm, dtype=float)).astype(int)))
     near = near & ~colon_gas & body
-    seeds = near & (hu > base.tissue_hu + margin)
     empty = np.zeros(hu.shape, dtype=bool)
+    # Read noisy scans (low dose) through a 3x3x3 median: the seeds' threshold and their upper
+    # quarter would otherwise sit on the noise's tail (60 HU of noise put a 370 HU pool at 600).
+    noise = base.noise_sd
+    bright = near & (hu > base.tissue_hu + max(100.0, 2.0 * noise))
+    values = hu[bright]
+    if noise > NOISY_SD_HU and bright.any():
+        values = local_median(hu, bright)
+        noise *= 0.3  # what is left of it after the median
+    margin = max(100.0, 5.0 * noise)
+    keep = values > base.tissue_hu + margin
+    seeds = empty.copy()
+    seeds[bright] = keep
     if seeds.sum() < 50:
         return None, None, empty
     # Within 4 mm of the level the fluid is already pure below its blurred top layer:
     # the seeds' upper quarter gives its intensity (refined later on the whole fluid).
-    values = hu[seeds]
+    values = values[keep]
     peak = float(np.median(values[values >= np.percentile(values, 75)]))
     if peak < base.tissue_hu + 1.5 * margin:
         return None, None, empty
     return peak, 0.5 * (base.tissue_hu + peak), seeds
 
 
-def pure_material_hu(hu: np.ndarray, region: np.ndarray) -> float:
+def pure_material_hu(hu: np.ndarray, region: np.ndarray, noise_sd: float = 0.0) -> float:
     """The pure intensity of a bright material from its voxels: the median of their upper quarter.
 
     Shallow pools are blurred all through, so their mode underestimates the
-    contrast; the upper quarter is the least mixed part.
+    contrast; the upper quarter is the least mixed part. Where the noise is
+    high (``noise_sd`` above :data:`NOISY_SD_HU`) the values are 3x3x3 medians,
+    or the upper quarter would be the noise's tail.
     """
     core = ndimage.binary_erosion(region, iterations=1)
-    values = hu[core] if core.sum() > 100 else hu[region]
+    where = core if core.sum() > 100 else region
+    values = local_median(hu, where) if noise_sd > NOISY_SD_HU else hu[where]
     return float(np.median(values[values >= np.percentile(values, 75)]))
+
+
+#: Above this noise (HU, one standard deviation) intensities are estimated on local medians.
+NOISY_SD_HU = 30.0
+
+
+def local_median(hu: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The 3x3x3 median of ``hu`` around each voxel of ``mask`` (edges clamped), in ``mask`` order."""
+    zyx = np.argwhere(mask)
+    shape = np.array(hu.shape)
+    offsets = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
+    out = np.empty(len(zyx), dtype=np.float32)
+    for start in range(0, len(zyx), 200_000):  # bounded memory: 27 values per voxel
+        at = np.clip(zyx[start : start + 200_000, None, :] + offsets[None], 0, shape - 1)
+        out[start : start + len(at)] = np.median(hu[at[..., 0], at[..., 1], at[..., 2]], axis=1)
+    return out

@@ -126,7 +126,7 @@ def _gravity(gas: np.ndarray, tagged: np.ndarray, reach: int) -> tuple[int, int]
     return best
 
 
-def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, materials):
+def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, materials, noise_sd=0.0):
     """Keep the bright regions that lie under a gas level, refine their intensity, find the layer."""
     gravity = _gravity(colon_gas, candidates, reach)
     axis, sign = gravity
@@ -134,7 +134,10 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, m
     above = within_steps(colon_gas, axis, -sign, reach)
     # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
     # its level, under gas. Bone next to the colon has wall and fat above it instead.
-    top = candidates & ~within_steps(candidates, axis, -sign, 1)
+    # Noise (a low-dose scan) pits a pool with voxels below the threshold; their upper
+    # faces are no surface of the pool, so the pool's enclosed holes are filled first.
+    filled = ndimage.binary_fill_holes(candidates)
+    top = candidates & ~within_steps(filled, axis, -sign, 1)
     top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
     under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
     keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
@@ -145,10 +148,12 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, m
         # Refine the tagged intensity on the fluid itself (bone is out now), then the
         # fluid with the refined threshold: the first estimate can sit low enough to
         # take in the blurred edge of a submerged polyp.
-        refined = pure_material_hu(hu, tagged)
+        refined = pure_material_hu(hu, tagged, noise_sd)
         model = IntensityModel(model.gas_hu, model.tissue_hu, refined, model.gas_threshold_hu,
                                0.5 * (model.tissue_hu + refined))
         tagged &= hu > model.tagged_threshold_hu
+    # A pool's noise pits are fluid too (else they stay behind as specks of "tissue" in the lumen).
+    tagged = ndimage.binary_fill_holes(tagged)
     if not tagged.any():
         # Bright material next to the gas, but none of it under a fluid level (bone):
         # the study has no tagging as far as the colon is concerned.
@@ -194,7 +199,7 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
             cb = ndimage.find_objects(candidates.astype(np.uint8))[0]
             cb = tuple(slice(max(x.start - reach, 0), min(x.stop + reach, n)) for x, n in zip(cb, candidates.shape))
             model, gravity = _fluid_in_box(hu[cb], body[cb], colon_gas[cb], candidates[cb], blabels[cb], ids, model,
-                                           reach, materials[cb])
+                                           reach, materials[cb], base.noise_sd)
         else:
             model = IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None)
 

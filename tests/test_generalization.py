@@ -239,3 +239,25 @@ def test_gas_where_the_field_of_view_cuts_the_flank_is_inside_the_body():
     assert not body[4, 2, 2] and not body[4, 30, 5]  # the air around the patient is not
     # A body that only touches the edge at one point encloses nothing beyond it.
     assert not body[4, 5, 59]
+
+
+def test_tagged_fluid_is_measured_through_the_noise_of_a_low_dose_scan(monkeypatch):
+    """60 HU of noise: the seeds' threshold and upper quarter sat on the noise's tail (a 370 HU pool read as
+    600 in a phantom, or not at all)."""
+    from latticecad.segmentation import intensity
+    from latticecad.segmentation.intensity import _GasTissue, estimate_tagging
+
+    rng = np.random.default_rng(7)
+    hu = np.full((40, 48, 48), 30.0, dtype=np.float32)
+    gas = np.zeros(hu.shape, dtype=bool)
+    gas[5:35, 8:24, 8:40] = True  # gas above ...
+    hu[gas] = -1000.0
+    hu[5:35, 24:34, 8:40] = 370.0  # ... a tagged pool (y is down)
+    hu += rng.normal(0.0, 60.0, hu.shape).astype(np.float32)
+    base = _GasTissue(-1000.0, 30.0, -485.0, 60.0)
+    body = np.ones(hu.shape, dtype=bool)
+    peak, threshold, seeds = estimate_tagging(hu, gas, body, base, (1.0, 1.0, 1.0))
+    assert 330.0 < peak < 420.0 and 150.0 < threshold < 230.0 and seeds.any()
+    # Without the median the seeds need 5 noise SDs above tissue and the pool is not taken for tagging at all.
+    monkeypatch.setattr(intensity, "NOISY_SD_HU", 1e9)
+    assert estimate_tagging(hu, gas, body, base, (1.0, 1.0, 1.0))[0] is None
