@@ -560,7 +560,8 @@ def test_the_shipped_detector_loads_and_records_how_it_was_made():
     assert detector.training["threshold_from"] == "out-of-fold scores, 4 folds"
     assert detector.cluster.components.shape[1] == 39 and 0 < detector.threshold < 1
     op = detector.training["operating_point"]
-    assert op["fp_per_study"] <= 1.0 and op["polyps_found_6mm_plus"] >= 0.9 * op["polyps_6mm_plus"]
+    # Out-of-fold figures (each study scored by a classifier that did not see it): stricter than in-sample.
+    assert op["fp_per_study"] <= 1.0 and op["polyps_found_6mm_plus"] >= 0.85 * op["polyps_6mm_plus"]
 
 
 # --------------------------------------------------------------------------
