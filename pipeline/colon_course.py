@@ -31,6 +31,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
+
 from .errors import PipelineError
 
 __all__ = ["COLON_REGIONS", "ColonCourse", "chain_segments", "segment_centreline"]
@@ -122,6 +123,26 @@ class ColonCourse:
         return float(course_mm) if self.rectal_end_in_field else None
 
 
+def _greedy_chain(ends: list[tuple[np.ndarray, np.ndarray]]) -> tuple[list[int], list[bool]]:
+    """Chain segments by attaching, again and again, the free end nearest to either end of the chain."""
+    order, flips = [0], {0: False}
+    left = set(range(1, len(ends)))
+    while left:
+        head = ends[order[0]][1 if flips[order[0]] else 0]
+        tail = ends[order[-1]][0 if flips[order[-1]] else 1]
+        # (gap, segment, which of its ends, at the tail?)
+        _, k, e, at_tail = min((float(np.linalg.norm(ends[k][e] - point)), k, e, at_tail)
+                               for k in left for e in (0, 1) for at_tail, point in ((True, tail), (False, head)))
+        # At the tail the segment must start there (flipped if it is its end); at the head, end there.
+        flips[k] = (e == 1) if at_tail else (e == 0)
+        if at_tail:
+            order.append(k)
+        else:
+            order.insert(0, k)
+        left.remove(k)
+    return order, [flips[k] for k in range(len(ends))]
+
+
 def chain_segments(centrelines: list[tuple[np.ndarray, np.ndarray]], *, inferior_cut: bool = False,
                    midline_x_mm: float | None = None) -> ColonCourse:
     """Order segments into one course and find its landmarks (see the module docstring).
@@ -140,19 +161,19 @@ def chain_segments(centrelines: list[tuple[np.ndarray, np.ndarray]], *, inferior
     if n == 0:
         raise PipelineError("chain_segments needs at least one segment")
     ends = [(pts[0], pts[-1]) for _, pts in centrelines]
-    # The chain with the shortest gaps: every order and direction for a few segments, greedy beyond.
-    best: tuple[float, tuple[int, ...], tuple[bool, ...]] | None = None
-    candidates = (itertools.permutations(range(n)) if n <= 6 else [tuple(range(n))])
-    for order in candidates:
-        for flips in itertools.product((False, True), repeat=n) if n <= 6 else [tuple([False] * n)]:
-            gaps = 0.0
-            for a, b in zip(order[:-1], order[1:], strict=True):
-                tail = ends[a][0 if flips[a] else 1]
-                head = ends[b][1 if flips[b] else 0]
-                gaps += float(np.linalg.norm(tail - head))
-            if best is None or gaps < best[0] - 1e-9:
-                best = (gaps, order, flips)
-    _, order, flips = best
+    # The chain with the shortest gaps: every order and direction for up to 6 segments (46 080
+    # chains), nearest free end first beyond.
+    if n <= 6:
+        best: tuple[float, tuple[int, ...], tuple[bool, ...]] | None = None
+        for order in itertools.permutations(range(n)):
+            for flips in itertools.product((False, True), repeat=n):
+                gaps = sum(float(np.linalg.norm(ends[a][0 if flips[a] else 1] - ends[b][1 if flips[b] else 0]))
+                           for a, b in zip(order[:-1], order[1:], strict=True))  # fmt: skip
+                if best is None or gaps < best[0] - 1e-9:
+                    best = (gaps, order, flips)
+        _, order, flips = best
+    else:
+        order, flips = _greedy_chain(ends)
     order, flips = list(order), list(flips)
     first = ends[order[0]][1 if flips[order[0]] else 0]
     last = ends[order[-1]][0 if flips[order[-1]] else 1]

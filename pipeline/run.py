@@ -4,13 +4,15 @@ The study's output folder holds what a user opens elsewhere and what a rerun tru
 
 =====================  =====================================================
 ``candidates.json``    the polyp candidates (LPS mm) and the study's UIDs
-``lumen_mask.nii.gz``  the chosen segment's lumen (NIfTI, RAS affine)
+``lumen_mask.nii.gz``  the analysed segments' lumens, labelled (NIfTI, RAS affine)
 ``cleansed.nii.gz``    the CT after electronic cleansing (NIfTI, RAS affine)
-``surface.ply``        the colon wall, vertices in LPS mm
-``flattened.ply``      the wall with its flattened (s, t) mm as texture_u, texture_v
-``biopsy.png``         the electronic biopsy image
-``report.html``        a self-contained page: the biopsy image (pan, zoom) with the
-                       candidates marked, their table and an endoscopic view of each
+``surface.ply``        every analysed segment's wall, vertices in LPS mm
+``flattened.ply``      the largest wall with its flattened (s, t) mm as texture_u, texture_v
+                       (``flattened_segment<label>.ply`` for each other segment)
+``biopsy.png``         the largest segment's biopsy image (``biopsy_segment<label>.png``)
+``report.html``        a self-contained page: one biopsy image per segment (pan, zoom)
+                       with the candidates marked, their table (segment, region,
+                       distance from the anal verge) and an endoscopic view of each
 ``candidates_sr.dcm``  the candidates as a DICOM SR (TID 1500) on the source series
                        (with the optional highdicom: ``pip install "latticecad[sr]"``)
 ``manifest.json``      software version, configuration, and per stage its key,

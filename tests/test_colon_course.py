@@ -87,3 +87,18 @@ def test_ring_centroids_follow_the_tube():
     s, pts = segment_centreline(v, z.ravel(), 100.0)
     np.testing.assert_allclose(pts[:, :2], 0.0, atol=1e-9)
     assert np.all(np.diff(s) > 0) and s[0] < 5 and s[-1] > 95
+
+
+def test_many_segments_chain_nearest_end_first():
+    """Beyond six segments the exhaustive search gives way to chaining the nearest free end."""
+    s, pts = _polyline(_FRAME)
+    cuts = np.linspace(0, len(s), 9).astype(int)  # eight pieces with 6 mm collapsed gaps between them
+    pieces = [(s[a + 3 : b - 3] - s[a + 3], pts[a + 3 : b - 3]) for a, b in zip(cuts[:-1], cuts[1:])]
+    rng = np.random.default_rng(5)
+    shuffled = [pieces[i] if i % 2 else (pieces[i][0], pieces[i][1][::-1]) for i in range(8)]
+    perm = rng.permutation(8)
+    course = chain_segments([shuffled[i] for i in perm])
+    # The chain runs through the pieces in anatomical order, rectum first.
+    assert [int(perm[k]) for k in course.order] == list(range(8))
+    assert course.length_mm == pytest.approx(s[-1], rel=0.02)
+    assert course.region(5.0) == "rectum" and course.region(course.length_mm - 5.0) == "caecum"
