@@ -382,8 +382,8 @@ def write_study_report(
         rgba = images[label].rgba
         h, w = rgba.shape[:2]
         length = w * images[label].raster.column_mm
-        segments.append(f'<section class="segment" id="segment-{label}"><h2>Segment {label}: {length:.0f} mm along '
-                        f'the colon</h2><div class="viewport"><div class="layer"><img class="biopsy" '
+        segments.append(f'<section class="segment" id="segment-{label}"><h2>Segment {label} (its flat map '
+                        f'{length:.0f} mm long)</h2><div class="viewport"><div class="layer"><img class="biopsy" '
                         f'alt="biopsy image of segment {label}" width="{w}" height="{h}" '
                         f'src="data:image/png;base64,{_png_base64(rgba)}">{"".join(markers[label])}</div></div></section>')  # fmt: skip
     if without_view:  # one warning for all of them
