@@ -20,7 +20,6 @@ A candidate's score is that probability; thresholding it traces the FROC curve.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -226,10 +225,10 @@ def train_detector(
     """
     if not studies:
         raise ClusterModelError("training needs at least one study")
-    rendered_with = {json.dumps(s.image.transfer_function, sort_keys=True) for s in studies}
-    if len(rendered_with) > 1:
-        raise ClusterModelError("the training images were rendered with different transfer functions "
-                                f"({sorted(json.loads(r)['name'] if r != 'null' else None for r in rendered_with)}); "
+    rendered_with = [s.image.transfer_function for s in studies]
+    if any(r != rendered_with[0] for r in rendered_with):
+        names = sorted({str((r or {}).get("name")) for r in rendered_with})
+        raise ClusterModelError(f"the training images were rendered with different transfer functions ({names}); "
                                 "a detector reads one colour code")  # fmt: skip
     features = np.concatenate([pixel_features(s.image.rgba[..., :3]).reshape(-1, 39) for s in studies])
     polyp = np.concatenate([np.asarray(s.polyp_pixels, dtype=bool).ravel() for s in studies])

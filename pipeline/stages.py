@@ -176,8 +176,7 @@ def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Se
 def _centroid_lps_mm(volume: Volume, mask: np.ndarray) -> tuple[float, float, float]:
     """The centroid of a mask in LPS mm (every second voxel is plenty)."""
     zyx = np.argwhere(mask[::2, ::2, ::2]).mean(axis=0) * 2.0 if mask.any() else np.array(mask.shape) / 2.0
-    lps = volume.index_to_lps_matrix() @ np.array([*zyx, 1.0])
-    return tuple(float(v) for v in lps[:3])
+    return tuple(float(v) for v in volume.index_to_lps(zyx))
 
 
 def flatten(segmented: Segmented, config: PipelineConfig = PipelineConfig()) -> Flattened:

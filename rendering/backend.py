@@ -147,10 +147,15 @@ class DeviceVolume:
         return tuple(self.host.shape)
 
 
+def device_dtype(dtype) -> np.dtype:
+    """The type a voxel array has on the device: its own where the kernels read it (:data:`VOXEL_TYPES`), else float32."""
+    dtype = np.dtype(dtype)
+    return dtype if dtype in VOXEL_TYPES else np.dtype(np.float32)
+
+
 def upload_volume(data: np.ndarray, backend: OpenCLBackend) -> DeviceVolume:
     """Hand ``data`` to the device (a finite, size-checked array: the caller's checks) as its kernels read it."""
-    device_dtype = data.dtype if data.dtype in VOXEL_TYPES else np.dtype(np.float32)
-    host = np.ascontiguousarray(data, dtype=device_dtype)
+    host = np.ascontiguousarray(data, dtype=device_dtype(data.dtype))
     return DeviceVolume(host, VOXEL_TYPES[host.dtype], backend.read_only_buffer(host), backend)
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .backend import VOXEL_TYPES, build_program, resolve_backend
+from .backend import VOXEL_TYPES, build_program, device_dtype, resolve_backend
 from .raycaster import TABLE_SIZE, OpenCLRayCaster
 from .sampling import trilinear
 from .reference import shade_blinn_phong
@@ -139,8 +139,7 @@ def _check_field(volume: Volume, field) -> np.ndarray:
     data = np.asarray(field)
     if data.shape != volume.shape:
         raise RenderError(f"gradient field {data.shape} does not match the volume {volume.shape}")
-    if data.dtype not in VOXEL_TYPES:
-        data = data.astype(np.float32)
+    data = data.astype(device_dtype(data.dtype), copy=False)
     # NaN or infinite values are not refused: where they touch a ray's cell its direction is
     # NaN and the ray is empty, in the kernel as in the reference.
     return np.ascontiguousarray(data)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .backend import VOXEL_TYPES, build_program, opencl_backend, resolve_backend
+from .backend import VOXEL_TYPES, build_program, device_dtype, opencl_backend, resolve_backend
 from .errors import LatticeCADError
 
 __all__ = [
@@ -178,8 +178,7 @@ def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sig
         hi = np.minimum(np.ceil(points.max(axis=0)).astype(int) + np.array(radii) + 3, data.shape)
         data = data[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
         points = points - lo
-    if data.dtype not in VOXEL_TYPES:
-        data = data.astype(np.float32)
+    data = data.astype(device_dtype(data.dtype), copy=False)
     data = np.ascontiguousarray(data)
     defines = {"VOXEL_T": VOXEL_TYPES[data.dtype], "RZ": str(radii[0]), "RY": str(radii[1]), "RX": str(radii[2])}
     program = build_program(cl_backend, "gaussian_derivatives.cl", defines)

@@ -17,6 +17,7 @@ opacity, so skipping it never changes the image.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera
-from .backend import VOXEL_TYPES, OpenCLBackend, build_program, opencl_backend, resolve_backend, upload_volume
+from .backend import OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend, upload_volume
 from .reference import render_reference
 from .scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from .transfer import TransferFunction
@@ -72,11 +73,8 @@ _PARAMETER_BLOCK = (
     ("w2", 1, "intensity of the second light"),
     ("cam_up", 3, "unit view-up, LPS"),
 )
-_P = {}
-_SIZE = {}
-for _name, _size, _ in _PARAMETER_BLOCK:
-    _P[_name], _SIZE[_name] = sum(_SIZE.values()), _size
-_P["count"] = sum(_SIZE.values())
+_SIZE = {name: size for name, size, _ in _PARAMETER_BLOCK}
+_P = dict(zip([*_SIZE, "count"], itertools.accumulate(_SIZE.values(), initial=0)))  # offsets, and the total
 PARAMETER_DEFINES = {f"P_{name.upper()}": str(offset) for name, offset in _P.items()}
 
 
@@ -173,12 +171,12 @@ class OpenCLRayCaster:
         self.volume = volume
         self.backend = backend or opencl_backend()
         data = volume.data
-        device_dtype = data.dtype if data.dtype in VOXEL_TYPES else np.dtype(np.float32)
-        nbytes = data.size * device_dtype.itemsize
+        on_device = device_dtype(data.dtype)
+        nbytes = data.size * on_device.itemsize
         # Check the size first: it is free, while checking values or copying a huge array is not.
         if nbytes > self.backend.max_alloc_bytes:
             raise RenderError(
-                f"volume of {data.size} voxels ({nbytes / 2**30:.2f} GiB as {device_dtype}) exceeds the largest "
+                f"volume of {data.size} voxels ({nbytes / 2**30:.2f} GiB as {on_device}) exceeds the largest "
                 f"buffer this OpenCL device allows ({self.backend.max_alloc_bytes / 2**30:.2f} GiB on "
                 f"{self.backend.description}); crop or downsample it, or store it as a narrower type"
             )
