@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..rendering.files import write_json_atomically
-from .errors import DetectionError
+from .errors import ClusterModelError
 
 __all__ = [
     "ClusterModel",
@@ -50,10 +50,6 @@ NEIGHBOUR_OFFSETS = (
     (-1, -1), (-1, 1), (1, -1), (1, 1),
     (-2, 0), (2, 0), (0, -2), (0, 2),
 )  # fmt: skip
-
-
-class ClusterModelError(DetectionError):
-    """A cluster model that cannot be trained, read or applied."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,13 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import DetectionError
+from .errors import RasterError
 
 __all__ = ["FlatRaster", "RasterError", "rasterize_flat_mesh"]
-
-
-class RasterError(DetectionError):
-    """Bad input to the rasteriser."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,14 +28,9 @@ import numpy as np
 
 from ..rendering import Volume
 from ..rendering.derivatives import DERIVATIVE_ORDERS, gaussian_derivatives_at_points
-from ..rendering.scene import index_frame
-from .errors import DetectionError
+from .errors import ShapeError
 
 __all__ = ["ShapeError", "WallShape", "shape_index_curvedness", "wall_shape"]
-
-
-class ShapeError(DetectionError):
-    """Bad input to the shape analysis."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,13 +110,10 @@ def wall_shape(
             first[:, axes[0]] = derivs[:, column]
         else:
             second[:, axes[0], axes[1]] = second[:, axes[1], axes[0]] = derivs[:, column]
-    # To LPS: index (z, y, x) -> (x, y, z) ordering, then d/dp = A^-T d/di, H_p = A^-T H_i A^-1.
-    _, a_inv, _ = index_frame(volume)
-    perm = [2, 1, 0]
-    g_idx = first[:, perm]
-    h_idx = second[:, perm][:, :, perm]
-    g = g_idx @ a_inv
-    h = np.einsum("ki,nkl,lj->nij", a_inv, h_idx, a_inv)
+    # To LPS, with A the (z, y, x) index -> LPS matrix: d/dp = A^-T d/di, H_p = A^-T H_i A^-1.
+    a_inv = np.linalg.inv(volume.index_to_lps_matrix()[:3, :3])
+    g = first @ a_inv
+    h = np.einsum("ki,nkl,lj->nij", a_inv, second, a_inv)
     gnorm = np.linalg.norm(g, axis=1)
     valid = gnorm > 1e-9
     normal = np.where(valid[:, None], g / np.where(valid, gnorm, 1.0)[:, None], 0.0)

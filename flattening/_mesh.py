@@ -11,13 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from ..rendering import LatticeCADError
+
+from .errors import FlatteningError
 
 __all__ = ["FlatteningError"]
-
-
-class FlatteningError(LatticeCADError, ValueError):
-    """A mesh that cannot be flattened, or a flattening that did not converge (with the reason)."""
 
 
 def side_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

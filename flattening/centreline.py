@@ -23,7 +23,7 @@ from skimage.graph import MCP_Geometric
 
 from ..rendering import Volume
 
-from ._mesh import FlatteningError
+from .errors import CentreLineError
 
 __all__ = ["CentreLine", "CentreLineError", "LumenEnds", "extract_centreline"]
 
@@ -42,10 +42,6 @@ class LumenEnds(Protocol):
     def to_full_index(self, coarse_index) -> np.ndarray:
         """The full volume's voxel index (z, y, x) of grid indices."""
         ...
-
-
-class CentreLineError(FlatteningError):
-    """A segment whose centre line cannot be traced."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..rendering import Volume
-from .errors import PipelineError
+from .errors import NotColonographyError
 
 __all__ = ["MIN_COLON_LENGTH_MM", "MIN_COVERAGE_MM", "MIN_DISTENSION_FRACTION", "NOT_CTC", "NotColonographyError",
            "body_volume_ml", "check_colon_length", "check_distension", "check_volume"]  # fmt: skip
@@ -44,10 +44,6 @@ NOT_CTC = "not a CT colonography study"
 MIN_COVERAGE_MM = 150.0
 MIN_COLON_LENGTH_MM = 250.0
 MIN_DISTENSION_FRACTION = 0.015
-
-
-class NotColonographyError(PipelineError):
-    """The study is not one the CAD was made for; the message says why."""
 
 
 def check_volume(volume: Volume) -> None:

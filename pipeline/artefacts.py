@@ -24,7 +24,7 @@ import numpy as np
 
 from ..rendering import Volume
 from ..rendering.files import write_atomically as _write_atomically
-from .errors import PipelineError
+from .errors import ArtefactError
 
 __all__ = [
     "ArtefactError",
@@ -37,10 +37,6 @@ __all__ = [
     "write_ply",
     "write_text_atomically",
 ]
-
-
-class ArtefactError(PipelineError, ValueError):
-    """An artefact that cannot be written or read back."""
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:

@@ -32,7 +32,7 @@ from .config import PipelineConfig
 from .logs import one_line
 from .results_db import RESULTS_DB, record_study
 from .run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
-from .errors import PipelineError
+from .errors import BatchError
 
 __all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names",
            "run_batch"]
@@ -41,10 +41,6 @@ log = logging.getLogger("latticecad.pipeline")
 
 
 MIN_MEMORY_LIMIT = 128 * 2**20
-
-
-class BatchError(PipelineError, ValueError):
-    """A batch that cannot start: bad inputs or no scheduler."""
 
 
 @dataclass(frozen=True)

@@ -27,13 +27,9 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from .logs import one_line
-from .errors import PipelineError
+from .errors import ConfigError
 
 __all__ = ["PRESETS", "ConfigError", "PipelineConfig", "config_from_dict", "load_config", "preset_config", "stage_fields"]
-
-
-class ConfigError(PipelineError, ValueError):
-    """A configuration that cannot be used: names the source, the key and what was expected."""
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from ..rendering import LatticeCADError, Volume
 from ..rendering.files import write_folder_atomically
 
 from .logs import one_line
-from .errors import PipelineError
+from .errors import AmbiguousSeriesError, DicomError, DicomFileError, DicomFolderError, MissingDecoderError, SeriesGeometryError
 
 __all__ = [
     "AmbiguousSeriesError",
@@ -80,58 +80,6 @@ _DECODER_PACKAGES = {
 # --------------------------------------------------------------------------
 # Errors
 # --------------------------------------------------------------------------
-class DicomError(PipelineError):
-    """Base class of the DICOM reader's and writer's errors."""
-
-
-class DicomFolderError(DicomError, FileNotFoundError):
-    """The folder is missing, empty, or holds no usable CT series."""
-
-
-class AmbiguousSeriesError(DicomError):
-    """Several candidate series have the same number of slices; the caller must choose.
-
-    Attributes
-    ----------
-    candidates : tuple of SeriesInfo
-        The tied series; pass one's ``series_uid`` to choose it.
-    """
-
-    def __init__(self, message: str, candidates: Sequence["SeriesInfo"]):
-        super().__init__(message)
-        self.candidates = tuple(candidates)
-
-
-class SeriesGeometryError(DicomError):
-    """The chosen series' slices do not form one regular volume.
-
-    Attributes
-    ----------
-    problems : tuple of str
-        One line per problem found (all are reported, not just the first).
-    """
-
-    def __init__(self, message: str, problems: Sequence[str]):
-        super().__init__(message)
-        self.problems = tuple(problems)
-
-
-class DicomFileError(DicomError):
-    """A file of the chosen series (or a file that looks like DICOM) cannot be read.
-
-    Attributes
-    ----------
-    path : Path
-        The offending file.
-    """
-
-    def __init__(self, message: str, path: Path):
-        super().__init__(message)
-        self.path = path
-
-
-class MissingDecoderError(DicomError):
-    """The series is compressed with a transfer syntax no installed plugin decodes."""
 
 
 # --------------------------------------------------------------------------

@@ -28,13 +28,9 @@ from ..rendering import LatticeCADError
 from .artefacts import candidate_position
 from .dicom_io import CT_IMAGE_STORAGE
 from .uids import StudyUIDs, derived_uid, is_valid_uid
-from .errors import PipelineError
+from .errors import SRUnavailableError
 
 __all__ = ["SRUnavailableError", "sr_available", "write_candidates_sr"]
-
-
-class SRUnavailableError(PipelineError, ImportError):
-    """highdicom is not installed."""
 
 
 # The finding site of each colon region (SNOMED CT body structures, as DICOM CID 4 uses them).

@@ -79,7 +79,7 @@ from .dicom_io import scan_dicom_folder
 from .logs import one_line
 from .uids import StudyUIDs
 from .volume_io import is_volume_file, volume_files
-from .errors import PipelineError
+from .errors import StudyFailed
 
 __all__ = ["NOT_CTC", "OK", "OK_WITH_WARNINGS", "STAGES", "STAGE_TABLE", "Stage", "StudyConflict", "StudyFailed",
            "StudyNotApplicable", "StudyResult", "run_study", "software_version"]
@@ -90,15 +90,6 @@ MANIFEST_FORMAT = "latticecad-study-manifest"
 # A study's outcomes. "ok with warnings": the CAD result stands, but an export (the SR, a report
 # view, a NIfTI file, ...) could not be written; each warning names the export and why.
 OK, OK_WITH_WARNINGS = "ok", "ok with warnings"
-
-
-class StudyFailed(PipelineError):
-    """A study that could not be run to the end: says which stage and why."""
-
-    def __init__(self, study: str, stage: str, reason: str, traceback_text: str | None = None):
-        super().__init__(f"{study}: {stage} failed: {reason}")
-        self.study, self.stage, self.reason = study, stage, reason
-        self.traceback = traceback_text
 
 
 _ALLOCATION_FAILURES = ("cannot allocate memory", "bad_alloc", "out of memory", "pthread_create",

@@ -16,7 +16,7 @@ import numpy as np
 from ..rendering import LatticeCADError, Volume
 
 from .logs import one_line
-from .errors import PipelineError
+from .errors import VolumeFileError
 
 __all__ = ["VOLUME_SUFFIXES", "VolumeFileError", "hounsfield_warning", "is_volume_file", "load_volume",
            "read_metaimage", "read_nifti", "read_nrrd", "volume_files"]
@@ -28,10 +28,6 @@ _MET_TYPES = {
     "MET_UCHAR": np.uint8, "MET_CHAR": np.int8, "MET_USHORT": np.uint16, "MET_SHORT": np.int16,
     "MET_UINT": np.uint32, "MET_INT": np.int32, "MET_FLOAT": np.float32, "MET_DOUBLE": np.float64,
 }
-
-
-class VolumeFileError(PipelineError, ValueError):
-    """A volume file that cannot be read as asked."""
 
 
 def _volume_from_xyz(data_xyz: np.ndarray, linear_lps: np.ndarray, origin_lps: np.ndarray, path: Path) -> Volume:

@@ -20,15 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from .scene import RenderError
+from .errors import OpenCLUnavailableError
 
 __all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "KERNEL_DIR"]
 
 log = logging.getLogger("latticecad.rendering")
 KERNEL_DIR = Path(__file__).resolve().parent / "kernels"
-
-
-class OpenCLUnavailableError(RenderError):
-    """No usable OpenCL platform or device."""
 
 
 @dataclass(frozen=True, eq=False)

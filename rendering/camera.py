@@ -12,14 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import LatticeCADError
 from .volume import Volume
+from .errors import CameraError
 
 __all__ = ["Camera", "CameraError", "orbit_camera"]
-
-
-class CameraError(LatticeCADError, ValueError):
-    """A camera that cannot form an image."""
 
 
 def _vec(v, name: str) -> np.ndarray:

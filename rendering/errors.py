@@ -8,7 +8,7 @@ from a bug (anything else).
 
 from __future__ import annotations
 
-__all__ = ["LatticeCADError", "VolumeError"]
+__all__ = ["LatticeCADError", "VolumeError", "CameraError", "RenderError", "OpenCLUnavailableError", "TransferFunctionError"]
 
 
 class LatticeCADError(Exception):
@@ -17,3 +17,19 @@ class LatticeCADError(Exception):
 
 class VolumeError(LatticeCADError, ValueError):
     """A volume's array or geometry is not what was expected."""
+
+
+class CameraError(LatticeCADError, ValueError):
+    """A camera that cannot form an image."""
+
+
+class RenderError(LatticeCADError):
+    """A render that cannot be done as asked (bad settings, no OpenCL, too large)."""
+
+
+class OpenCLUnavailableError(RenderError):
+    """No usable OpenCL platform or device."""
+
+
+class TransferFunctionError(LatticeCADError, ValueError):
+    """A transfer function that cannot be built as given."""

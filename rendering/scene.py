@@ -24,14 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import LatticeCADError, VolumeError
 from .volume import Volume
+from .errors import RenderError, VolumeError
 
 __all__ = ["RenderError", "RenderSettings", "RenderResult", "ShadingModel", "check_finite_volume"]
-
-
-class RenderError(LatticeCADError):
-    """A render that cannot be done as asked (bad settings, no OpenCL, too large)."""
 
 
 @dataclass(frozen=True)

@@ -18,14 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import LatticeCADError
+from .errors import TransferFunctionError
 
 __all__ = ["TransferFunction", "TransferFunctionError", "TRANSFER_FUNCTION_PRESETS", "transfer_function_from_points",
            "transfer_function_preset"]
-
-
-class TransferFunctionError(LatticeCADError, ValueError):
-    """A transfer function that cannot be built as given."""
 
 
 @dataclass(frozen=True, eq=False)

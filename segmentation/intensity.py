@@ -14,9 +14,11 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import threshold_otsu
 
-from ..rendering import LatticeCADError, Volume
+from ..rendering import Volume
 
-from ._morphology import dilate_box, select_labels
+from ._fluid_level import gravity_direction, regions_under_gas
+from ._morphology import dilate_box
+from .errors import NoColonFoundError, SegmentationError
 
 __all__ = [
     "SegmentationError",
@@ -29,14 +31,6 @@ __all__ = [
 
 #: The lowest value of a CT number scale (air is about -1000 HU); anything below is padding.
 HU_FLOOR = -1024
-
-
-class SegmentationError(LatticeCADError, ValueError):
-    """A volume the segmentation cannot work on as given."""
-
-
-class NoColonFoundError(SegmentationError):
-    """No distended (gas-filled) colon was found in the volume."""
 
 
 @dataclass(frozen=True)
@@ -224,8 +218,8 @@ def estimate_tagging(
 
     Returns ``(tagged_hu, tagged_threshold_hu, seeds)``; the first two are
     None and the mask empty when nothing bright enough lies within about
-    4 mm of the colon gas. Bone near the colon can pass here; the lumen step
-    keeps only bright regions under a gas level and refines the value on them.
+    4 mm of the colon gas under a fluid level (bone beside the colon is left
+    out); the lumen step refines the value on the whole fluid.
     """
     if near is None:
         near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing_mm, dtype=float)).astype(int)))
@@ -243,11 +237,25 @@ def estimate_tagging(
     keep = values > base.tissue_hu + margin
     seeds = empty.copy()
     seeds[bright] = keep
+    values = values[keep]
     if seeds.sum() < 50:
         return None, None, empty
+    # Only what the colon gas rests on: bone within 4 mm of the gas (sacrum, iliac wings) is as
+    # bright as dense tagging and brighter than faint tagging (a 230 HU pool read as 790 HU bone,
+    # its threshold then above the whole pool).
+    reach = max(2, int(np.ceil(3.0 / float(np.min(spacing_mm)))))
+    box = tuple(slice(max(s.start - reach, 0), s.stop + reach) for s in ndimage.find_objects(seeds.astype(np.uint8))[0])
+    labels = np.zeros(hu.shape, dtype=np.int32)
+    labels[box], _ = ndimage.label(seeds[box])
+    gas_box = colon_gas[box]
+    level = regions_under_gas(seeds[box], labels[box], gas_box, gravity_direction(gas_box, seeds[box], reach), reach)
+    fluid = np.isin(labels[seeds], level)  # in `seeds` order, like `values`
+    if fluid.sum() < 50:
+        return None, None, empty
+    seeds &= np.isin(labels, level)
+    values = values[fluid]
     # Within 4 mm of the level the fluid is already pure below its blurred top layer:
     # the seeds' upper quarter gives its intensity (refined later on the whole fluid).
-    values = values[keep]
     peak = float(np.median(values[values >= np.percentile(values, 75)]))
     if peak < base.tissue_hu + 1.5 * margin:
         return None, None, empty

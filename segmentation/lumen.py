@@ -21,6 +21,7 @@ from scipy import ndimage
 
 from ..rendering import Volume
 
+from ._fluid_level import gravity_direction, regions_under_gas
 from ._morphology import dilate_box, select_labels, within_steps
 from .intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
 
@@ -28,9 +29,6 @@ __all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "L
 
 #: Material codes of :attr:`LumenResult.materials`.
 GAS, TAGGED, AIR_TAGGED_LAYER = 1, 2, 3
-#: A bright region counts as tagged fluid when at least this share of its upper surface
-#: lies under colon gas (its level); bone beside the colon does not come close.
-TAGGED_LEVEL_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -114,33 +112,14 @@ def _elongation(local: np.ndarray, spacing_mm: np.ndarray) -> float:
     return float(length / (2 * radius))
 
 
-def _gravity(gas: np.ndarray, tagged: np.ndarray, reach: int) -> tuple[int, int]:
-    """The array axis and sign pointing from the gas into the fluid at air-fluid levels."""
-    best, best_count = (1, 1), -1
-    for axis in range(3):
-        for sign in (1, -1):
-            # Tagged voxels with gas within `reach` steps against the direction.
-            count = int(np.count_nonzero(within_steps(gas, axis, -sign, reach) & tagged))
-            if count > best_count:
-                best, best_count = (axis, sign), count
-    return best
-
-
-def _fluid_in_box(hu, body, colon_gas, candidates, blabels, ids, model, reach, materials, noise_sd=0.0):
+def _fluid_in_box(hu, body, colon_gas, candidates, blabels, model, reach, materials, noise_sd=0.0):
     """Keep the bright regions that lie under a gas level, refine their intensity, find the layer."""
-    gravity = _gravity(colon_gas, candidates, reach)
+    gravity = gravity_direction(colon_gas, candidates, reach)
     axis, sign = gravity
     # Gas within `reach` voxels above each voxel (against gravity).
     above = within_steps(colon_gas, axis, -sign, reach)
-    # Fluid is what the gas rests on: a good share of a tagged pool's upper surface is
-    # its level, under gas. Bone next to the colon has wall and fat above it instead.
-    # Noise (a low-dose scan) pits a pool with voxels below the threshold; their upper
-    # faces are no surface of the pool, so the pool's enclosed holes are filled first.
-    filled = ndimage.binary_fill_holes(candidates)
-    top = candidates & ~within_steps(filled, axis, -sign, 1)
-    top_count = np.bincount(blabels[top], minlength=blabels.max() + 1)
-    under_gas = np.bincount(blabels[top & above], minlength=blabels.max() + 1)
-    keep = [int(i) for i in ids if i > 0 and top_count[i] > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
+    # Fluid is what the gas rests on; bone next to the colon has wall and fat above it instead.
+    keep = regions_under_gas(candidates, blabels, colon_gas, gravity, reach)
     tagged = select_labels(blabels, keep) & candidates
     for _ in range(2):
         if not tagged.any():
@@ -198,7 +177,7 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
             # their box (views, so the results land in `materials`).
             cb = ndimage.find_objects(candidates.astype(np.uint8))[0]
             cb = tuple(slice(max(x.start - reach, 0), min(x.stop + reach, n)) for x, n in zip(cb, candidates.shape))
-            model, gravity = _fluid_in_box(hu[cb], body[cb], colon_gas[cb], candidates[cb], blabels[cb], ids, model,
+            model, gravity = _fluid_in_box(hu[cb], body[cb], colon_gas[cb], candidates[cb], blabels[cb], model,
                                            reach, materials[cb], base.noise_sd)
         else:
             model = IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None)

@@ -30,12 +30,9 @@ from ..rendering import Volume
 
 from .ends import find_segment_ends
 from .intensity import SegmentationError
+from .errors import SurfaceError
 
 __all__ = ["ColonSurface", "SurfaceError", "boundary_loops", "extract_wall_surface", "mesh_topology", "open_segment_ends"]
-
-
-class SurfaceError(SegmentationError):
-    """A wall surface that cannot be built with the required topology."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..rendering import LatticeCADError
+from ..rendering.errors import LatticeCADError
 
 __all__ = ["PhantomError"]
 

@@ -261,3 +261,25 @@ def test_tagged_fluid_is_measured_through_the_noise_of_a_low_dose_scan(monkeypat
     # Without the median the seeds need 5 noise SDs above tissue and the pool is not taken for tagging at all.
     monkeypatch.setattr(intensity, "NOISY_SD_HU", 1e9)
     assert estimate_tagging(hu, gas, body, base, (1.0, 1.0, 1.0))[0] is None
+
+
+def test_faint_tagging_is_measured_on_the_fluid_not_on_bone_beside_the_colon():
+    """A 230 HU pool and 800 HU bone both within 4 mm of the gas: the estimate read the bone (790 HU), put
+    its threshold above the whole pool and the lumen lost its fluid (Dice 0.972 on the faint-tagging point)."""
+    from latticecad.segmentation.intensity import _GasTissue, estimate_tagging
+
+    hu = np.full((40, 60, 48), 30.0, dtype=np.float32)
+    gas = np.zeros(hu.shape, dtype=bool)
+    gas[5:35, 8:24, 8:40] = True  # gas above ...
+    hu[gas] = -1000.0
+    hu[5:35, 24:30, 8:40] = 230.0  # ... a faint pool (y is down) ...
+    hu[5:35, 8:24, 42:47] = 800.0  # ... and bone beyond 2 mm of wall, larger than the pool
+    base = _GasTissue(-1000.0, 30.0, -485.0, 5.0)
+    body = np.ones(hu.shape, dtype=bool)
+    peak, threshold, seeds = estimate_tagging(hu, gas, body, base, (1.0, 1.0, 1.0))
+    assert peak == pytest.approx(230.0) and threshold == pytest.approx(130.0)
+    assert seeds[20, 26, 20] and not seeds[:, :, 41:].any()
+    # Bone alone, behind 3 mm of wall, with no fluid level anywhere: no tagging.
+    hu[5:35, 24:30, 8:40] = 30.0
+    hu[:, :, 42] = 30.0
+    assert estimate_tagging(hu, gas, body, base, (1.0, 1.0, 1.0))[0] is None
