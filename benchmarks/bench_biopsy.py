@@ -25,9 +25,10 @@ import numpy as np
 
 from latticecad.detection import biopsy_image, colon_transfer_function
 from latticecad.flattening import flatten_colon
-from latticecad.rendering import BiopsyRenderer, BiopsySettings, render_biopsy_reference
+from latticecad.rendering import BiopsyRenderer, BiopsySettings
+from latticecad.rendering._constrained_rays import render_biopsy_reference
 from latticecad.rendering.files import write_json_atomically
-from latticecad.rendering.scene import index_frame
+from latticecad.rendering._scene import index_frame
 from latticecad.segmentation import segment_colon
 from latticecad.synthetic_phantoms import make_phantom
 

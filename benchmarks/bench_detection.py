@@ -31,7 +31,7 @@ import numpy as np
 
 from latticecad.detection import detect_polyps, evaluate_detections, froc_image, train_detector
 from latticecad.rendering.files import write_json_atomically
-from latticecad.pipeline.training import phantom_study
+from latticecad.pipeline._training import phantom_study
 
 HERE = Path(__file__).resolve().parent
 

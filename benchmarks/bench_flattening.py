@@ -35,7 +35,7 @@ import numpy as np
 
 from latticecad.flattening import flatten_surface, mesh_distortion
 from latticecad.flattening._mesh import halfedge_twins, side_lengths
-from latticecad.flattening.layout import cut_along, shortest_seam
+from latticecad.flattening._layout import cut_along, shortest_seam
 from latticecad.rendering.files import write_json_atomically
 from latticecad.synthetic_phantoms import tube_mesh
 

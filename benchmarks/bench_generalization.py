@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.detection import Candidate, match_candidates
-from latticecad.pipeline.artefacts import candidate_from_doc
+from latticecad.pipeline._artefacts import candidate_from_doc
 from latticecad.pipeline import NOT_CTC, StudyFailed, run_study
-from latticecad.pipeline.dicom_io import write_dicom_series
+from latticecad.pipeline._dicom_io import write_dicom_series
 from latticecad.rendering.files import write_json_atomically
 from latticecad.synthetic_phantoms import EXPENSIVE_POINTS, VARIATION_AXES, make_phantom, variation_options
 

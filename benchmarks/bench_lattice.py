@@ -31,14 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from latticecad.pipeline import load_volume
-from latticecad.rendering import (
-    Volume,
-    equal_count_unit_mm,
-    marschner_lobb,
-    reconstruct,
-    resample_volume,
-    sample_function,
-)
+from latticecad.rendering import Volume, reconstruct, resample_volume
+from latticecad.rendering._lattice_volume import equal_count_unit_mm, marschner_lobb, sample_function
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"

@@ -29,9 +29,9 @@ import numpy as np
 
 from latticecad.detection import evaluate_detections
 from latticecad.rendering.files import write_json_atomically
-from latticecad.pipeline.artefacts import candidate_from_doc
+from latticecad.pipeline._artefacts import candidate_from_doc
 from latticecad.pipeline import StudyFailed, preset_config, run_study
-from latticecad.pipeline.dicom_io import write_dicom_series
+from latticecad.pipeline._dicom_io import write_dicom_series
 from latticecad.synthetic_phantoms import make_phantom
 
 HERE = Path(__file__).resolve().parent

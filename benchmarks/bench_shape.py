@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import correlate1d, map_coordinates
 
-from latticecad.rendering.derivatives import (
+from latticecad.rendering._derivatives import (
     DERIVATIVE_ORDERS,
     TRUNCATE_SIGMAS,
     gaussian_derivative_kernels,

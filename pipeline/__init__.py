@@ -1,11 +1,18 @@
 """The batch CAD pipeline: DICOM study I/O, stage orchestration and the ``latticecad`` CLI.
 
 - :mod:`~.stages`: the stages as plain functions (ingest, segment, flatten, render_biopsy, detect);
-- :func:`run_study`: one study through all stages, resumable, with a manifest and exports;
-- :func:`run_batch`: many studies on Dask, into a cohort database (:mod:`~.results_db`);
-- :class:`PipelineConfig`, :func:`load_config`, :data:`PRESETS`: the one validated configuration.
+- :func:`run_study`: one study through all stages (:data:`STAGES`), resumable, with a manifest and
+  exports -> :class:`StudyResult` with status :data:`OK`, :data:`OK_WITH_WARNINGS` or
+  :data:`NOT_CTC` (not a CT colonography study: no candidates), or :class:`StudyFailed`;
+- :func:`run_batch`: many studies on Dask, into a cohort database (:func:`connect_results`)
+  -> :class:`BatchSummary`;
+- :class:`PipelineConfig`, :func:`load_config`, :func:`preset_config`, :func:`config_from_dict`,
+  :data:`PRESETS`: the one validated configuration;
+- :func:`load_dicom_study`, :func:`read_dicom_series`, :func:`scan_dicom_folder`,
+  :func:`write_dicom_series`, :func:`load_volume` (NIfTI, MetaImage, NRRD): study I/O.
 
-The names load on first use (``latticecad --help`` imports no stage).
+Errors: :class:`PipelineError` (base); the rest in :mod:`.errors`. The command line is
+:mod:`.cli`. The names load on first use (``latticecad --help`` imports no stage).
 """
 
 from __future__ import annotations
@@ -14,100 +21,28 @@ from ..rendering.lazy import lazy_face
 
 # name -> the module that defines it (a submodule's own name for the submodule)
 _FACE = {
-    "UsageError": "errors",
-    "PipelineError": "errors",
     "stages": "stages",
-    "BatchError": "batch",
-    "BatchSummary": "batch",
-    "StudyOutcome": "batch",
-    "find_study_folders": "batch",
-    "output_name": "batch",
-    "output_names": "batch",
-    "run_batch": "batch",
-    "PRESETS": "config",
-    "ConfigError": "config",
-    "PipelineConfig": "config",
-    "config_from_dict": "config",
-    "load_config": "config",
-    "preset_config": "config",
-    "AmbiguousSeriesError": "dicom_io",
-    "DicomError": "dicom_io",
-    "DicomFileError": "dicom_io",
-    "DicomFolderError": "dicom_io",
-    "DicomFolderScan": "dicom_io",
-    "DicomStudy": "dicom_io",
-    "MissingDecoderError": "dicom_io",
-    "SeriesGeometryError": "dicom_io",
-    "SeriesInfo": "dicom_io",
-    "load_dicom_study": "dicom_io",
-    "read_dicom_series": "dicom_io",
-    "scan_dicom_folder": "dicom_io",
-    "write_dicom_series": "dicom_io",
-    "RESULTS_DB": "results_db",
-    "connect_results": "results_db",
-    "record_study": "results_db",
-    "NOT_CTC": "run",
-    "OK": "run",
-    "OK_WITH_WARNINGS": "run",
-    "STAGES": "run",
-    "StudyFailed": "run",
-    "StudyNotApplicable": "run",
-    "StudyResult": "run",
-    "run_study": "run",
-    "VolumeFileError": "volume_io",
-    "load_volume": "volume_io",
-    "read_metaimage": "volume_io",
-    "read_nifti": "volume_io",
-    "read_nrrd": "volume_io",
+    "run_study": "_run",
+    "StudyResult": "_run",
+    "STAGES": "_run",
+    "OK": "_run",
+    "OK_WITH_WARNINGS": "_run",
+    "NOT_CTC": "_run",
+    "StudyFailed": "errors",
+    "run_batch": "_batch",
+    "BatchSummary": "_batch",
+    "connect_results": "_results_db",
+    "PipelineConfig": "_config",
+    "load_config": "_config",
+    "preset_config": "_config",
+    "config_from_dict": "_config",
+    "PRESETS": "_config",
+    "load_dicom_study": "_dicom_io",
+    "read_dicom_series": "_dicom_io",
+    "scan_dicom_folder": "_dicom_io",
+    "write_dicom_series": "_dicom_io",
+    "load_volume": "_volume_io",
+    "PipelineError": "errors",
 }
-
-__all__ = [
-    "UsageError",
-    "PipelineError",
-    "NOT_CTC",
-    "OK",
-    "OK_WITH_WARNINGS",
-    "PRESETS",
-    "RESULTS_DB",
-    "STAGES",
-    "AmbiguousSeriesError",
-    "BatchError",
-    "BatchSummary",
-    "ConfigError",
-    "PipelineConfig",
-    "StudyFailed",
-    "StudyNotApplicable",
-    "StudyOutcome",
-    "StudyResult",
-    "config_from_dict",
-    "connect_results",
-    "find_study_folders",
-    "load_config",
-    "output_name",
-    "output_names",
-    "preset_config",
-    "record_study",
-    "run_batch",
-    "run_study",
-    "stages",
-    "DicomError",
-    "DicomFileError",
-    "DicomFolderError",
-    "DicomFolderScan",
-    "DicomStudy",
-    "MissingDecoderError",
-    "SeriesGeometryError",
-    "SeriesInfo",
-    "VolumeFileError",
-    "load_volume",
-    "read_metaimage",
-    "read_nifti",
-    "read_nrrd",
-    "load_dicom_study",
-    "read_dicom_series",
-    "scan_dicom_folder",
-    "write_dicom_series",
-]
-
-
+__all__ = list(_FACE)
 __getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..rendering import LatticeCADError
 
-from .logs import printable
+from ._logs import printable
 from .errors import UsageError
 
 log = logging.getLogger("latticecad")
@@ -68,7 +68,7 @@ def _integer(lo: int, hi: int):
 
 
 def _configure_logging(verbosity: int) -> None:
-    from .logs import SafeFormatter
+    from ._logs import SafeFormatter
 
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
     handler = logging.StreamHandler(sys.stderr)
@@ -82,7 +82,7 @@ def _configure_logging(verbosity: int) -> None:
 # phantom
 # --------------------------------------------------------------------------
 def _cmd_phantom(args: argparse.Namespace) -> int:
-    from .dicom_io import write_dicom_series
+    from ._dicom_io import write_dicom_series
     from ..synthetic_phantoms import make_phantom, write_phantom_study
 
     options = {}
@@ -116,7 +116,7 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
 # info
 # --------------------------------------------------------------------------
 def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = None) -> dict:
-    from .dicom_io import load_dicom_study
+    from ._dicom_io import load_dicom_study
 
     study = load_dicom_study(folder, series_uid, max_voxels=max_voxels)
     v = study.volume
@@ -129,7 +129,7 @@ def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = Non
         "hu_max": float(v.data.max()),
     }
     out["gantry_tilt_corrected_deg"] = round(study.gantry_tilt_deg, 4)
-    from .volume_io import hounsfield_warning
+    from ._volume_io import hounsfield_warning
 
     out["hu_warning"] = hounsfield_warning(v, study.raw_dtype)
     return out
@@ -168,10 +168,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ..detection import match_candidates
-    from .artefacts import candidate_from_doc
-    from .config import preset_config
-    from .dicom_io import load_dicom_study, write_dicom_series
-    from .run import run_study
+    from ._artefacts import candidate_from_doc
+    from ._config import preset_config
+    from ._dicom_io import load_dicom_study, write_dicom_series
+    from ._run import run_study
     from ..synthetic_phantoms import make_phantom, write_phantom_study
 
     if args.out is None:
@@ -236,7 +236,7 @@ def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
 
 
 def _add_variation_options(p: argparse.ArgumentParser) -> None:
-    from ..synthetic_phantoms.variation import VARIATION_AXES
+    from ..synthetic_phantoms import VARIATION_AXES
 
     p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
                    help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
@@ -250,7 +250,7 @@ def _add_variation_options(p: argparse.ArgumentParser) -> None:
 def _transfer_function_name(text: str) -> str:
     """An argparse type: a rendering preset or one of the CAD's colon transfer functions (checked when used,
     so that building the parser imports no stage)."""
-    from ..detection.colours import COLON_TRANSFER_FUNCTIONS
+    from ..detection import COLON_TRANSFER_FUNCTIONS
     from ..rendering import TRANSFER_FUNCTION_PRESETS
 
     names = sorted({*TRANSFER_FUNCTION_PRESETS, *COLON_TRANSFER_FUNCTIONS})
@@ -261,7 +261,7 @@ def _transfer_function_name(text: str) -> str:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from ..detection import save_detector, train_detector
-    from .training import phantom_study
+    from ._training import phantom_study
 
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():  # validated before hours of training, not after
@@ -289,7 +289,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from ..detection import detect_polyps, evaluate_detections, froc_image, load_detector
-    from .training import phantom_study
+    from ._training import phantom_study
     from ..rendering import save_png
 
     from ..detection import DEFAULT_DETECTOR
@@ -321,8 +321,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .batch import find_study_folders, run_batch
-    from .config import load_config, preset_config
+    from ._batch import find_study_folders, run_batch
+    from ._config import load_config, preset_config
 
     if args.config:  # the command line's preset wins over the file's; the file's settings over both
         config = load_config(args.config, preset=args.preset)
@@ -360,9 +360,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _render_candidate(args: argparse.Namespace) -> int:
     """The endoscopic view of one candidate of a finished study (its output folder)."""
-    from .artefacts import candidate_position
-    from .report import endoscopic_views
-    from .volume_io import read_nifti
+    from ._artefacts import candidate_position
+    from ._report import endoscopic_views
+    from ._volume_io import read_nifti
     from ..rendering import save_png
 
     folder = Path(args.volume)
@@ -395,7 +395,7 @@ def _render_candidate(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
-    from .volume_io import load_volume
+    from ._volume_io import load_volume
     from ..rendering import (
         RenderSettings,
         ShadingModel,
@@ -404,7 +404,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         save_png,
         transfer_function_preset,
     )
-    from ..detection.colours import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
+    from ..detection import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
 
     tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
     volume = load_volume(args.volume, args.series_uid)
@@ -437,7 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    from ..synthetic_phantoms.presets import PRESETS
+    from ..synthetic_phantoms import PRESETS
 
     p = sub.add_parser("phantom", help="write a synthetic CT colonography study with ground truth")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")

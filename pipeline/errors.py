@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 from ..rendering.errors import LatticeCADError
 
 if TYPE_CHECKING:
-    from .dicom_io import SeriesInfo
+    from ._dicom_io import SeriesInfo
 
 __all__ = [
     "PipelineError",

@@ -22,8 +22,8 @@ from ..flattening import FlattenedColon, flatten_colon
 from ..rendering import BiopsySettings, LatticeCADError, Volume
 from ..segmentation import ColonSurface, NoColonFoundError, segment_colon
 
-from .config import PipelineConfig
-from .dicom_io import load_dicom_study
+from ._config import PipelineConfig
+from ._dicom_io import load_dicom_study
 
 __all__ = ["Flattened", "Found", "Ingested", "Segmented", "detect", "flatten", "flatten_segment", "ingest",
            "render_biopsy", "segment"]
@@ -126,7 +126,7 @@ def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=Non
     the folder's scan, when already made), or a NIfTI, NRRD or MetaImage volume in HU (no UIDs)."""
     from pathlib import Path
 
-    from .volume_io import is_volume_file, load_volume
+    from ._volume_io import is_volume_file, load_volume
 
     if Path(dicom_dir).is_file() and is_volume_file(dicom_dir):
         return Ingested(load_volume(dicom_dir), "", "", 1, "")

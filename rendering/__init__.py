@@ -1,128 +1,63 @@
 """The lattice rendering core: volumes, lattices, cameras, transfer functions, renderers.
 
-It depends on no other latticecad package.
+It depends on no other latticecad package; every stage builds on it. The face:
+
+- :class:`Volume`: a CT (or any scalar field) on a Cartesian grid, in mm and LPS;
+- :data:`CC`, :data:`BCC`, :data:`FCC`: the lattices; :func:`resample_volume` puts a volume on one,
+  :func:`reconstruct` samples it back;
+- :class:`Camera`, :func:`orbit_camera`; :class:`TransferFunction`, :func:`transfer_function_preset`,
+  :func:`transfer_function_from_points`, :data:`TRANSFER_FUNCTION_PRESETS`;
+- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`,
+  :class:`RenderSettings`, :class:`ShadingModel`;
+- :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
+  directions (the electronic biopsy, §5.3); :func:`field_gradient_directions`;
+- :func:`gaussian_derivatives_at_points` (:data:`DERIVATIVE_ORDERS`): derivatives of the
+  Gaussian-smoothed field at points, never a smoothed copy;
+- :func:`resolve_backend` (``auto|opencl|reference``), :func:`opencl_backend`: the one device choice;
+- :func:`save_png`, :func:`png_bytes`.
+
+Plumbing every package may import without the renderers: :mod:`.errors` (:class:`LatticeCADError`,
+the base of every error latticecad raises on purpose), :mod:`.files` (atomic writes),
+:mod:`.lazy`. The names load on first use.
 """
 
 import logging
+
+from .lazy import lazy_face
 
 # The library logs under "latticecad.*" and configures nothing: an application that sets up no
 # logging sees no "no handlers" noise (every package imports this core first).
 logging.getLogger("latticecad").addHandler(logging.NullHandler())
 
-from .errors import LatticeCADError, VolumeError
-from .lattice import (
-    BCC,
-    CC,
-    FCC,
-    FCC_LINK_VECTORS,
-    FCC_ROTATION,
-    FCC_VZ,
-    LATTICES,
-    Lattice,
-    fcc_closest_link,
-    fcc_inverse_link,
-    fcc_nearest_site,
-    fcc_neighbour,
-    fcc_site_position,
-)
-from .lattice_volume import (
-    LatticeVolume,
-    equal_count_unit_mm,
-    marschner_lobb,
-    nearest_neighbour_distance_mm,
-    reconstruct,
-    resample_volume,
-    sample_function,
-)
-from .camera import Camera, CameraError, orbit_camera
-from .image_io import png_bytes, save_png, to_rgb8
-from .backend import BACKENDS, DeviceVolume, OpenCLBackend, OpenCLUnavailableError, opencl_backend, resolve_backend, upload_volume
-from .raycaster import (
-    BRICK_EMPTY,
-    BRICK_OPAQUE,
-    BRICK_TRANSLUCENT,
-    MinMaxBricks,
-    OpenCLRayCaster,
-    build_minmax_bricks,
-    classify_bricks,
-    render,
-)
-from .reference import render_reference
-from .biopsy import BiopsyRenderer, BiopsyResult, BiopsySettings, render_biopsy, render_biopsy_reference
-from .derivatives import gaussian_derivative_kernels, gaussian_derivatives_at_points
-from .sampling import trilinear
-from .scene import RenderError, RenderResult, RenderSettings, ShadingModel
-from .transfer import (
-    TRANSFER_FUNCTION_PRESETS,
-    TransferFunction,
-    TransferFunctionError,
-    transfer_function_from_points,
-    transfer_function_preset,
-)
-from .volume import ORTHONORMAL_TOLERANCE, Volume
-
-__all__ = [
-    "BACKENDS",
-    "DeviceVolume",
-    "BiopsyRenderer",
-    "BiopsyResult",
-    "BiopsySettings",
-    "BRICK_EMPTY",
-    "BRICK_OPAQUE",
-    "BRICK_TRANSLUCENT",
-    "Camera",
-    "CameraError",
-    "MinMaxBricks",
-    "OpenCLBackend",
-    "OpenCLRayCaster",
-    "OpenCLUnavailableError",
-    "RenderError",
-    "RenderResult",
-    "RenderSettings",
-    "ShadingModel",
-    "TRANSFER_FUNCTION_PRESETS",
-    "TransferFunction",
-    "TransferFunctionError",
-    "build_minmax_bricks",
-    "classify_bricks",
-    "gaussian_derivative_kernels",
-    "gaussian_derivatives_at_points",
-    "opencl_backend",
-    "resolve_backend",
-    "upload_volume",
-    "orbit_camera",
-    "render",
-    "render_biopsy",
-    "render_biopsy_reference",
-    "render_reference",
-    "sample_function",
-    "png_bytes",
-    "save_png",
-    "to_rgb8",
-    "transfer_function_from_points",
-    "transfer_function_preset",
-    "trilinear",
-    "BCC",
-    "CC",
-    "FCC",
-    "FCC_LINK_VECTORS",
-    "FCC_ROTATION",
-    "FCC_VZ",
-    "LATTICES",
-    "Lattice",
-    "LatticeCADError",
-    "LatticeVolume",
-    "ORTHONORMAL_TOLERANCE",
-    "Volume",
-    "VolumeError",
-    "equal_count_unit_mm",
-    "fcc_closest_link",
-    "fcc_inverse_link",
-    "fcc_nearest_site",
-    "fcc_neighbour",
-    "fcc_site_position",
-    "marschner_lobb",
-    "nearest_neighbour_distance_mm",
-    "reconstruct",
-    "resample_volume",
-]
+# name -> the module that defines it
+_FACE = {
+    "LatticeCADError": "errors",
+    "Volume": "_volume",
+    "CC": "_lattice",
+    "BCC": "_lattice",
+    "FCC": "_lattice",
+    "resample_volume": "_lattice_volume",
+    "reconstruct": "_lattice_volume",
+    "Camera": "_camera",
+    "orbit_camera": "_camera",
+    "TRANSFER_FUNCTION_PRESETS": "_transfer",
+    "TransferFunction": "_transfer",
+    "transfer_function_from_points": "_transfer",
+    "transfer_function_preset": "_transfer",
+    "RenderSettings": "_scene",
+    "ShadingModel": "_scene",
+    "OpenCLRayCaster": "_raycaster",
+    "render": "_raycaster",
+    "render_reference": "_reference",
+    "BiopsyRenderer": "_constrained_rays",
+    "BiopsySettings": "_constrained_rays",
+    "field_gradient_directions": "_constrained_rays",
+    "DERIVATIVE_ORDERS": "_derivatives",
+    "gaussian_derivatives_at_points": "_derivatives",
+    "opencl_backend": "_backend",
+    "resolve_backend": "_backend",
+    "png_bytes": "_image_io",
+    "save_png": "_image_io",
+}
+__all__ = list(_FACE)
+__getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)

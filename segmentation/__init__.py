@@ -1,56 +1,41 @@
 """Segmentation: colon lumen, electronic cleansing, topology cleanup and the wall surface (ch. 5.1).
 
-Each step is a plain function usable on its own; :func:`segment_colon` runs them in order.
+Each step is a plain function usable on its own; :func:`segment_colon` runs them in order:
+
+- :func:`find_colon_lumen`: the gas and tagged fluid of every colon segment (lungs, stomach and
+  specks set aside, and said why) -> :class:`LumenResult` of :class:`LumenSegment`;
+- :func:`cleanse`: partial-volume classes and the cleansed CT (tagged fluid made gas) ->
+  :class:`CleansingResult`;
+- :func:`clean_topology`: each segment a genus-0 tube -> :class:`TopologyReport`;
+- :func:`find_segment_ends`, :func:`extract_wall_surface`, :func:`open_segment_ends`: the wall as
+  a mesh opened at its ends -> :class:`SegmentEnds`, :class:`ColonSurface`.
+
+Errors: :class:`SegmentationError` (base), :class:`NoColonFoundError`; the rest in :mod:`.errors`.
 """
 
-from .cleansing import (
-    CLASS_AIR,
-    CLASS_AIR_TAGGED,
-    CLASS_AIR_TISSUE,
-    CLASS_TAGGED,
-    CLASS_TISSUE,
-    CLASS_TISSUE_TAGGED,
-    CleansingResult,
-    cleanse,
-)
-from .ends import SegmentEnds, find_segment_ends
-from .intensity import IntensityModel, NoColonFoundError, SegmentationError
-from .lumen import AIR_TAGGED_LAYER, GAS, TAGGED, DroppedGas, LumenResult, LumenSegment, find_colon_lumen
-from .pipeline import SegmentationResult, segment_colon
-from .surface import ColonSurface, SurfaceError, boundary_loops, extract_wall_surface, mesh_topology, open_segment_ends
-from .topology import TopologyReport, clean_topology, euler_characteristic, is_simple_configuration
+from ._cleansing import CleansingResult, cleanse
+from ._ends import SegmentEnds, find_segment_ends
+from ._lumen import LumenResult, LumenSegment, find_colon_lumen
+from ._segment_colon import SegmentationResult, segment_colon
+from ._surface import ColonSurface, extract_wall_surface, open_segment_ends
+from ._topology import TopologyReport, clean_topology
+from .errors import NoColonFoundError, SegmentationError
 
 __all__ = [
-    "CLASS_AIR",
-    "CLASS_AIR_TAGGED",
-    "CLASS_AIR_TISSUE",
-    "CLASS_TAGGED",
-    "CLASS_TISSUE",
-    "CLASS_TISSUE_TAGGED",
-    "AIR_TAGGED_LAYER",
-    "CleansingResult",
-    "ColonSurface",
-    "DroppedGas",
-    "GAS",
-    "IntensityModel",
+    "segment_colon",
+    "SegmentationResult",
+    "find_colon_lumen",
     "LumenResult",
     "LumenSegment",
-    "NoColonFoundError",
-    "SegmentationError",
-    "SegmentEnds",
-    "SegmentationResult",
-    "SurfaceError",
-    "TAGGED",
-    "TopologyReport",
-    "boundary_loops",
-    "clean_topology",
     "cleanse",
-    "euler_characteristic",
-    "extract_wall_surface",
+    "CleansingResult",
+    "clean_topology",
+    "TopologyReport",
     "find_segment_ends",
-    "find_colon_lumen",
-    "is_simple_configuration",
-    "mesh_topology",
+    "SegmentEnds",
+    "extract_wall_surface",
     "open_segment_ends",
-    "segment_colon",
+    "ColonSurface",
+    "SegmentationError",
+    "NoColonFoundError",
 ]

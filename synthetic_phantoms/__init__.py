@@ -2,63 +2,39 @@
 
 Depends only on :mod:`latticecad.rendering`.
 
-The names load on first use (a command line that needs none of them imports none).
+- :func:`make_phantom` (a seed, a preset of :data:`PRESETS` or a :class:`PhantomPreset`, options)
+  -> :class:`Phantom`: the CT :class:`~latticecad.rendering.Volume` and its :class:`PhantomTruth`
+  (masks, :class:`PolypTruth` of every polyp, stool mimics);
+- :data:`VARIATION_AXES`, :func:`variation_options`, :func:`variation_range`,
+  :func:`parse_variation`, :data:`EXPENSIVE_POINTS`: the ways real studies differ, as seeded axes;
+- :func:`write_phantom_study`, :func:`load_truth_masks`: a phantom as a DICOM study with its truth;
+- :func:`tube_mesh`: the analytic wall mesh of a tube (flattening's test surface).
+
+Errors: :class:`PhantomError`. The names load on first use (a command line that needs none of
+them imports none).
 """
 
 from __future__ import annotations
 
 from ..rendering.lazy import lazy_face
 
-# name -> the module that defines it (a submodule's own name for the submodule)
+# name -> the module that defines it
 _FACE = {
+    "make_phantom": "_generator",
+    "Phantom": "_generator",
+    "PhantomTruth": "_generator",
+    "PolypTruth": "_generator",
+    "PRESETS": "_presets",
+    "PhantomPreset": "_presets",
+    "VARIATION_AXES": "_variation",
+    "variation_options": "_variation",
+    "variation_range": "_variation",
+    "parse_variation": "_variation",
+    "EXPENSIVE_POINTS": "_variation",
+    "write_phantom_study": "_study_io",
+    "load_truth_masks": "_study_io",
+    "tube_mesh": "_meshes",
     "PhantomError": "errors",
-    "FluidPool": "generator",
-    "MimicTruth": "generator",
-    "Phantom": "generator",
-    "PhantomMasks": "generator",
-    "PhantomTruth": "generator",
-    "PolypTruth": "generator",
-    "make_phantom": "generator",
-    "TubeMesh": "meshes",
-    "tube_mesh": "meshes",
-    "PRESETS": "presets",
-    "PhantomPreset": "presets",
-    "get_preset": "presets",
-    "EXPENSIVE_POINTS": "variation",
-    "VARIATION_AXES": "variation",
-    "parse_variation": "variation",
-    "variation_options": "variation",
-    "variation_range": "variation",
-    "TRUTH_SCHEMA_VERSION": "study_io",
-    "load_truth_masks": "study_io",
-    "truth_to_dict": "study_io",
-    "write_phantom_study": "study_io",
 }
-
-__all__ = [
-    "PhantomError",
-    "EXPENSIVE_POINTS",
-    "FluidPool",
-    "MimicTruth",
-    "PRESETS",
-    "Phantom",
-    "PhantomMasks",
-    "PhantomPreset",
-    "PhantomTruth",
-    "PolypTruth",
-    "TRUTH_SCHEMA_VERSION",
-    "TubeMesh",
-    "VARIATION_AXES",
-    "get_preset",
-    "load_truth_masks",
-    "make_phantom",
-    "parse_variation",
-    "truth_to_dict",
-    "tube_mesh",
-    "variation_options",
-    "variation_range",
-    "write_phantom_study",
-]
-
-
+__all__ = list(_FACE)
 __getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)

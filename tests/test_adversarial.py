@@ -9,9 +9,7 @@ meant to grow.
 from __future__ import annotations
 
 import fcntl
-import gzip
 import json
-import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -256,7 +254,8 @@ def test_adversarial_case(case: Case, tmp_path, capsys):
 def test_an_unreadable_slice_is_an_error_for_its_series_not_a_skip(tmp_path, monkeypatch):
     import pydicom
 
-    from latticecad.pipeline import DicomFileError, scan_dicom_folder
+    from latticecad.pipeline import scan_dicom_folder
+    from latticecad.pipeline.errors import DicomFileError
 
     folder = _series(tmp_path)
     victim = sorted(folder.iterdir())[-1]  # the last slice: no gap would reveal it
@@ -275,7 +274,8 @@ def test_an_unreadable_slice_is_an_error_for_its_series_not_a_skip(tmp_path, mon
 def test_a_decoder_panic_is_caught_per_file(tmp_path, monkeypatch):
     import pydicom
 
-    from latticecad.pipeline import DicomFileError, load_dicom_study
+    from latticecad.pipeline import load_dicom_study
+    from latticecad.pipeline.errors import DicomFileError
 
     class PanicException(BaseException):  # what pylibjpeg-rle's Rust decoder raises
         pass
@@ -288,7 +288,8 @@ def test_a_decoder_panic_is_caught_per_file(tmp_path, monkeypatch):
 
 
 def test_a_folder_of_too_many_files_is_refused_before_reading_them(tmp_path):
-    from latticecad.pipeline import DicomFolderError, scan_dicom_folder
+    from latticecad.pipeline import scan_dicom_folder
+    from latticecad.pipeline.errors import DicomFolderError
 
     for i in range(30):
         (tmp_path / f"f{i}").write_bytes(b"x")

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import shared_data
 from latticecad.pipeline import NOT_CTC, StudyFailed, run_study
-from latticecad.pipeline.applicability import (
+from latticecad.pipeline._applicability import (
     MIN_COLON_LENGTH_MM,
     NotColonographyError,
     check_colon_length,
@@ -50,8 +50,9 @@ def test_the_real_head_ct_is_refused_too(tmp_path):
 
 
 def test_a_collapsed_colon_has_every_segment_flattened_imaged_and_searched(tmp_path):
-    from latticecad.pipeline import read_nifti, write_dicom_series
-    from latticecad.pipeline.colon_course import COLON_REGIONS
+    from latticecad.pipeline import write_dicom_series
+    from latticecad.pipeline._volume_io import read_nifti
+    from latticecad.pipeline._colon_course import COLON_REGIONS
     from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
 
     phantom = make_phantom(seed=3, preset="tiny", collapsed=True)
@@ -104,7 +105,7 @@ def test_the_checks_at_their_edges():
 
 
 def test_the_body_volume_counts_the_gas_inside_it():
-    from latticecad.pipeline.applicability import body_volume_ml
+    from latticecad.pipeline._applicability import body_volume_ml
 
     data = np.full((20, 60, 60), -1000, dtype=np.int16)
     data[:, 10:50, 10:50] = 40  # a 40 x 40 mm body, 20 mm tall: 32 ml

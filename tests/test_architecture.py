@@ -52,9 +52,12 @@ def test_dependencies_flow_one_way_through_relative_imports(package):
 
 
 def test_every_error_is_a_latticecad_error_under_its_package_base():
-    from latticecad.detection import ClusterModelError, DetectionError, RasterError, ShapeError
-    from latticecad.flattening import CentreLineError, FlatteningError
-    from latticecad.pipeline import ConfigError, DicomError, PipelineError, StudyFailed, UsageError, VolumeFileError
+    from latticecad.detection import DetectionError
+    from latticecad.detection.errors import ClusterModelError, RasterError, ShapeError
+    from latticecad.flattening import FlatteningError
+    from latticecad.flattening.errors import CentreLineError
+    from latticecad.pipeline import PipelineError, StudyFailed
+    from latticecad.pipeline.errors import ConfigError, DicomError, UsageError, VolumeFileError
     from latticecad.rendering import LatticeCADError
     from latticecad.segmentation import NoColonFoundError, SegmentationError
     from latticecad.synthetic_phantoms import PhantomError, make_phantom
@@ -73,8 +76,8 @@ def test_the_command_line_starts_without_the_stages():
     """``latticecad --help`` builds its parser without importing a stage, scipy or OpenCL."""
     code = ("import sys\nfrom latticecad.pipeline.cli import main\n"
             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-            "heavy = [m for m in ('latticecad.segmentation', 'latticecad.flattening', 'latticecad.detection.detector', "
-            "'latticecad.pipeline.stages', 'latticecad.synthetic_phantoms.generator', 'scipy', 'skimage', "
+            "heavy = [m for m in ('latticecad.segmentation', 'latticecad.flattening', 'latticecad.detection._detector', "
+            "'latticecad.pipeline.stages', 'latticecad.synthetic_phantoms._generator', 'scipy', 'skimage', "
             "'pyopencl') if m in sys.modules]\n"
             "print('HEAVY', heavy)\n")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
@@ -85,8 +88,8 @@ def test_one_stage_table_from_which_keys_and_parameters_derive():
     from dataclasses import fields
 
     from latticecad.pipeline import PipelineConfig
-    from latticecad.pipeline.config import stage_fields
-    from latticecad.pipeline.run import STAGE_TABLE, STAGES
+    from latticecad.pipeline._config import stage_fields
+    from latticecad.pipeline._run import STAGE_TABLE, STAGES
 
     # Every configuration field names the stage whose result it changes (or "run"): none can be forgotten.
     for f in fields(PipelineConfig):
@@ -96,3 +99,62 @@ def test_one_stage_table_from_which_keys_and_parameters_derive():
     # Each stage reads only stages before it, and depends on at least what it reads.
     for i, stage in enumerate(STAGE_TABLE):
         assert set(stage.inputs) <= set(stage.depends_on) <= set(STAGES[:i]), stage.name
+
+
+#: Modules of a package that other packages and users may import beyond its face.
+PUBLIC_MODULES = {"rendering": {"errors", "files", "lazy"}, "pipeline": {"errors", "stages", "cli"}}
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_packages_reach_each_other_only_through_their_faces(package):
+    """Another package's implementation is private: ``from ..detection._colours import`` hides an edge
+    behind the face and breaks when the module moves."""
+    reaching = []
+    for path in sorted((ROOT / package).glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom) and node.level == 2 and node.module and "." in node.module:
+                target, module = node.module.split(".", 1)
+                if module not in PUBLIC_MODULES.get(target, set()) | {"errors"}:
+                    reaching.append(f"{package}/{path.name}:{node.lineno} from ..{node.module}")
+    assert not reaching, f"import these through the package's face: {reaching}"
+
+
+def _readme_faces() -> dict[str, list[str]]:
+    """Package -> the names listed under its heading in the README's "Public faces"."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("### Public faces") :]
+    section = section[: section.index("\n## ")]
+    faces: dict[str, list[str]] = {}
+    current = None
+    for line in section.splitlines():
+        heading = re.match(r"\*\*`latticecad\.(\w+)`\*\*", line)
+        if heading:
+            current = faces.setdefault(heading[1], [])
+        elif line.startswith("- ") and current is not None:
+            current += re.findall(r"`(\w+)(?:\(\))?`", line.split(":", 1)[0])
+    return faces
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_each_face_is_short_resolves_and_is_listed_in_the_readme(package):
+    import importlib
+
+    face = importlib.import_module(f"latticecad.{package}")
+    names = list(face.__all__)
+    assert len(names) == len(set(names)) and len(names) <= 27, f"{package}: {len(names)} names"
+    for name in names:
+        assert getattr(face, name) is not None, name
+    assert sorted(_readme_faces()[package]) == sorted(names), "README's public faces and the package differ"
+    # Implementation modules are private: only the plumbing and entry modules have public names.
+    public = {p.stem for p in (ROOT / package).glob("*.py") if not p.stem.startswith("_")}
+    assert public <= PUBLIC_MODULES.get(package, set()) | {"errors"}, sorted(public)
+
+
+def test_the_plumbing_loads_no_renderer():
+    """Every package imports the errors base and the atomic writers; that must not start OpenCL or scipy."""
+    code = ("import sys\nimport latticecad.rendering.files, latticecad.rendering.errors\n"
+            "print('HEAVY', [m for m in ('pyopencl', 'scipy', 'latticecad.rendering._raycaster') if m in sys.modules])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "HEAVY []" in out, out[-400:]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from latticecad.pipeline import PipelineError
-from latticecad.pipeline.colon_course import CAECUM_MM, RECTUM_MM, chain_segments, segment_centreline
+from latticecad.pipeline._colon_course import CAECUM_MM, RECTUM_MM, chain_segments, segment_centreline
 
 # A colon frame in LPS mm (+x patient left, +z superior): rectum in the midline pelvis, sigmoid, descending
 # on the left, splenic flexure high on the left, transverse, hepatic flexure on the right, ascending, caecum.

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from latticecad.rendering import LatticeCADError
-from latticecad.rendering.derivatives import (
+from latticecad.rendering._derivatives import (
     DERIVATIVE_ORDERS,
     gaussian_derivative_kernels,
     gaussian_derivatives_at_points,

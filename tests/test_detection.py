@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from latticecad.detection import colon_transfer_function
-from latticecad.detection import RasterError, rasterize_flat_mesh
+from latticecad.detection import rasterize_flat_mesh
+from latticecad.detection.errors import RasterError
 from latticecad.flattening import flatten_surface
 from latticecad.synthetic_phantoms import tube_mesh
 
@@ -116,7 +117,7 @@ def phantom_flat():
 
 
 def test_gradient_directions_point_into_the_wall(phantom_flat):
-    from latticecad.detection import wall_gradient_directions
+    from latticecad.rendering import field_gradient_directions as wall_gradient_directions
 
     phantom, seg, surface, *_ = phantom_flat
     d = wall_gradient_directions(phantom.volume.with_data(seg.cleansing.tissue_fraction), surface.vertices_lps_mm)
@@ -135,8 +136,9 @@ def test_gradient_directions_point_into_the_wall(phantom_flat):
 
 @pytest.mark.parametrize("direction", ["gradient", "camera"])
 def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
-    from latticecad.detection import biopsy_image, wall_gradient_directions
-    from latticecad.rendering import render_biopsy_reference, transfer_function_preset
+    from latticecad.detection import biopsy_image
+    from latticecad.rendering import field_gradient_directions as wall_gradient_directions
+    from latticecad.rendering._constrained_rays import render_biopsy_reference
 
     phantom, seg, surface, flat, line, cams = phantom_flat
     lumen = seg.labels == surface.label
@@ -163,7 +165,7 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
     assert np.percentile(np.abs(ref.image - image.rgba[strip]), 99) < 2e-3
     # On a GPU only the reachable part of the volume is uploaded (a CPU reads it in place): the
     # cropped volume gives the same image as the whole one.
-    from latticecad.detection.biopsy_image import _cropped, _ray_box
+    from latticecad.detection._biopsy_image import _cropped, _ray_box
     from latticecad.rendering import BiopsyRenderer
 
     box = _ray_box(seg.cleansing.volume, image.raster.position_lps_mm, 20.0)
@@ -210,16 +212,9 @@ def test_biopsy_image_options_are_checked(phantom_flat):
 
 # --- Features, the K-L transform, clustering and the size filter ----------------------------
 
-from latticecad.detection import (
-    NEIGHBOUR_OFFSETS,
-    ClusterModelError,
-    cluster_mask,
-    fit_cluster_model,
-    load_cluster_model,
-    pixel_features,
-    save_cluster_model,
-    suspicious_patches,
-)
+from latticecad.detection import suspicious_patches
+from latticecad.detection._clustering import NEIGHBOUR_OFFSETS, cluster_mask, fit_cluster_model, load_cluster_model, pixel_features, save_cluster_model
+from latticecad.detection.errors import ClusterModelError
 
 
 def test_features_are_the_pixel_and_its_twelve_nearest_neighbours():
@@ -309,7 +304,9 @@ def test_clustering_finds_large_polyps_and_the_size_filter_works_in_millimetres(
 
 # --- Shape index and curvedness ------------------------------------------------------------
 
-from latticecad.detection import ShapeError, shape_index_curvedness, wall_shape
+from latticecad.detection import wall_shape
+from latticecad.detection.errors import ShapeError
+from latticecad.detection._shape import shape_index_curvedness
 from latticecad.rendering import Volume
 
 
@@ -521,7 +518,8 @@ def test_evaluation_counts_per_polyp_by_size_and_traces_the_froc():
 
 
 def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_scale(phantom_flat):
-    from latticecad.detection import match_candidates, protrusion_candidates
+    from latticecad.detection import match_candidates
+    from latticecad.detection._candidates import protrusion_candidates
 
     phantom, seg, _, flat, _, _ = phantom_flat
     (head,) = [p for p in phantom.truth.polyps if p.type == "pedunculated"]
@@ -596,7 +594,7 @@ def _wall_points(bumps, spacing=0.25, half=12.0):
 
 
 def test_a_region_holding_two_bumps_gives_a_candidate_on_each():
-    from latticecad.detection.candidates import _describe_region, _Region
+    from latticecad.detection._candidates import _describe_region, _Region
 
     bumps = [(-6.0, 0.0, 3.5), (6.0, 2.0, 3.0)]
     vol = _bumpy_wall(bumps)
@@ -632,7 +630,7 @@ def test_logistic_fit_is_the_minimum_of_its_objective():
     """Against a general-purpose minimiser of the same objective (float64 reference)."""
     from scipy.optimize import minimize
 
-    from latticecad.detection import fit_logistic
+    from latticecad.detection._classifier import fit_logistic
 
     rng = np.random.default_rng(3)
     x = rng.normal(size=(300, 4)) * [1.0, 10.0, 0.1, 3.0] + [0, 5, 0, -2]
@@ -650,7 +648,8 @@ def test_logistic_fit_is_the_minimum_of_its_objective():
 
 
 def test_logistic_extremes_separable_nan_constant_and_huge_log_odds():
-    from latticecad.detection import ClusterModelError, LogisticModel, fit_logistic
+    from latticecad.detection.errors import ClusterModelError
+    from latticecad.detection._classifier import LogisticModel, fit_logistic
 
     x = np.array([[0.0, 1.0], [1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])  # separable; a constant column
     y = np.array([False, False, True, True])
@@ -675,7 +674,7 @@ def test_logistic_extremes_separable_nan_constant_and_huge_log_odds():
 
 
 def test_image_cluster_distance_equals_the_39_feature_path():
-    from latticecad.detection.clustering import cluster_distance, image_cluster_distance
+    from latticecad.detection._clustering import cluster_distance, image_cluster_distance
 
     rng = np.random.default_rng(4)
     rgb = rng.random((23, 31, 3)).astype(np.float32)
@@ -701,7 +700,7 @@ def test_gradient_directions_are_the_trilinear_interpolants_gradient():
     """Against central differences (h = 1e-4 voxel) of scipy's trilinear interpolation, in float64."""
     from scipy.ndimage import map_coordinates
 
-    from latticecad.detection import wall_gradient_directions
+    from latticecad.rendering import field_gradient_directions as wall_gradient_directions
     from latticecad.rendering import Volume
 
     rng = np.random.default_rng(7)
@@ -731,7 +730,7 @@ def test_gradient_directions_are_the_trilinear_interpolants_gradient():
 
 
 def test_boosted_trees_learn_an_interaction_a_line_cannot_and_round_trip():
-    from latticecad.detection import BoostedTrees, classifier_from_dict, fit_boosted_trees, fit_logistic
+    from latticecad.detection._classifier import BoostedTrees, classifier_from_dict, fit_boosted_trees, fit_logistic
 
     rng = np.random.default_rng(5)
     x = rng.normal(size=(600, 3))
@@ -754,7 +753,7 @@ def test_boosted_trees_learn_an_interaction_a_line_cannot_and_round_trip():
     assert doc["kind"] == "boosted trees"
     with pytest.raises(ClusterModelError, match="here: classifier reads features"):
         classifier_from_dict(doc, "here")  # named x0, x1, x2: not what candidates give
-    from latticecad.detection import CANDIDATE_FEATURES
+    from latticecad.detection._classifier import CANDIDATE_FEATURES
 
     wide = np.column_stack([x, np.zeros((len(x), len(CANDIDATE_FEATURES) - 3))])
     model = fit_boosted_trees(wide, y, n_trees=5)
@@ -773,8 +772,8 @@ def test_boosted_trees_learn_an_interaction_a_line_cannot_and_round_trip():
 
 def test_a_boosted_tree_stump_takes_the_best_split_a_brute_force_search_finds():
     """One tree of depth 1: its split has the largest Newton gain over every (feature, quantile threshold)."""
-    from latticecad.detection import fit_boosted_trees
-    from latticecad.detection.classifier import _split_candidates
+    from latticecad.detection._classifier import fit_boosted_trees
+    from latticecad.detection._classifier import _split_candidates
 
     rng = np.random.default_rng(9)
     x = rng.normal(size=(300, 4))
@@ -798,13 +797,8 @@ def test_a_boosted_tree_stump_takes_the_best_split_a_brute_force_search_finds():
 
 
 def test_wall_candidates_equal_the_two_separate_searches(phantom_flat):
-    from latticecad.detection import (
-        biopsy_image,
-        find_candidates,
-        load_default_detector,
-        protrusion_candidates,
-        wall_candidates,
-    )
+    from latticecad.detection import biopsy_image, find_candidates, load_default_detector
+    from latticecad.detection._candidates import protrusion_candidates, wall_candidates
 
     phantom, seg, surface, flat, _, _ = phantom_flat
     image = biopsy_image(flat, seg.cleansing.volume, seg.labels == surface.label, seg.cleansing.tissue_fraction,
@@ -826,14 +820,8 @@ def test_wall_candidates_equal_the_two_separate_searches(phantom_flat):
 def test_the_detector_refuses_an_image_rendered_with_another_transfer_function(phantom_flat):
     import dataclasses
 
-    from latticecad.detection import (
-        DetectionError,
-        biopsy_image,
-        colon_transfer_function,
-        detect_polyps,
-        load_default_detector,
-        transfer_function_record,
-    )
+    from latticecad.detection import DetectionError, biopsy_image, colon_transfer_function, detect_polyps, load_default_detector
+    from latticecad.detection._colours import transfer_function_record
 
     phantom, seg, surface, flat, line, cams = phantom_flat
     detector = load_default_detector()

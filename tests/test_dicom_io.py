@@ -12,18 +12,8 @@ import pytest
 from pydicom.uid import JPEG2000Lossless, RLELossless, generate_uid
 
 from conftest import shared_data
-from latticecad.pipeline import (
-    AmbiguousSeriesError,
-    DicomError,
-    DicomFileError,
-    DicomFolderError,
-    MissingDecoderError,
-    SeriesGeometryError,
-    load_dicom_study,
-    read_dicom_series,
-    scan_dicom_folder,
-    write_dicom_series,
-)
+from latticecad.pipeline import load_dicom_study, read_dicom_series, scan_dicom_folder, write_dicom_series
+from latticecad.pipeline.errors import AmbiguousSeriesError, DicomError, DicomFileError, DicomFolderError, MissingDecoderError, SeriesGeometryError
 from latticecad.rendering import Volume
 
 PYDICOM_TEST_FILES = Path(pydicom.__file__).parent / "data" / "test_files"

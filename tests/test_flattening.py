@@ -6,7 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-from latticecad.flattening import CentreLineError, extract_centreline
+from latticecad.flattening import extract_centreline
+from latticecad.flattening.errors import CentreLineError
 from latticecad.rendering import Volume
 from latticecad.segmentation import SegmentationError, find_segment_ends, segment_colon
 from latticecad.synthetic_phantoms import make_phantom
@@ -68,18 +69,11 @@ def test_centreline_errors_name_the_problem(segmented):
 
 # --- Conformal flattening (Ricci flow) -------------------------------------------------------
 
-from latticecad.flattening import (
-    FlatteningError,
-    cylinder_targets,
-    flatten_colon,
-    flatten_surface,
-    harmonic_cylinder_map,
-    intrinsic_delaunay,
-    is_delaunay,
-    lobachevsky,
-    register_cameras,
-    ricci_flow,
-)
+from latticecad.flattening import FlatteningError, flatten_colon, flatten_surface, register_cameras, ricci_flow
+from latticecad.flattening._ricci import cylinder_targets
+from latticecad.flattening._harmonic import harmonic_cylinder_map
+from latticecad.flattening._intrinsic import intrinsic_delaunay, is_delaunay
+from latticecad.flattening._mesh import lobachevsky
 from latticecad.flattening._mesh import (
     corner_angles,
     cotan_laplacian,
@@ -88,7 +82,7 @@ from latticecad.flattening._mesh import (
     triangle_areas,
     vertex_angle_sums,
 )
-from latticecad.flattening.ricci import _energy, _gradient, scaled_lengths
+from latticecad.flattening._ricci import _energy, _gradient, scaled_lengths
 from latticecad.synthetic_phantoms import tube_mesh
 from scipy.integrate import quad
 

@@ -9,7 +9,7 @@ from scipy import ndimage
 from conftest import shared_data
 from latticecad.rendering import Volume
 from latticecad.segmentation import find_colon_lumen
-from latticecad.segmentation.intensity import body_mask, estimate_gas_and_tissue
+from latticecad.segmentation._intensity import body_mask, estimate_gas_and_tissue
 
 
 # --------------------------------------------------------------------------
@@ -17,7 +17,7 @@ from latticecad.segmentation.intensity import body_mask, estimate_gas_and_tissue
 # --------------------------------------------------------------------------
 def _real_abdomen():
     nib = pytest.importorskip("nibabel")
-    from latticecad.pipeline.volume_io import load_volume
+    from latticecad.pipeline._volume_io import load_volume
 
     volume = load_volume(shared_data("totalsegmentator_example/example_ct.nii.gz"))
     # TotalSegmentator's labels cover the top 30 slices (example_ct_sm is that slab; its affine is not).
@@ -188,7 +188,7 @@ def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, spacing=(0.7, 0.7, 0.7)
 
 @pytest.mark.parametrize("head_mm, stalk_mm", [(6.0, 0.0), (10.0, 0.0), (16.0, 0.0), (8.0, 7.0), (14.0, 10.0)])
 def test_the_head_diameter_of_a_polyp_on_a_wall_is_its_largest_3d_diameter(head_mm, stalk_mm):
-    from latticecad.detection.size import head_diameter_mm
+    from latticecad.detection._size import head_diameter_mm
 
     volume, tip = _wall_with(head_mm, stalk_mm=stalk_mm)
     measured = head_diameter_mm(volume, tip)
@@ -197,7 +197,7 @@ def test_the_head_diameter_of_a_polyp_on_a_wall_is_its_largest_3d_diameter(head_
 
 
 def test_head_diameter_at_the_extremes():
-    from latticecad.detection.size import head_diameter_mm
+    from latticecad.detection._size import head_diameter_mm
 
     flat = Volume(np.full((20, 20, 20), 40.0, dtype=np.float32), (1.0, 1.0, 1.0))
     assert np.isnan(head_diameter_mm(flat, (10.0, 10.0, 10.0)))  # constant: no lumen, no head
@@ -244,8 +244,8 @@ def test_gas_where_the_field_of_view_cuts_the_flank_is_inside_the_body():
 def test_tagged_fluid_is_measured_through_the_noise_of_a_low_dose_scan(monkeypatch):
     """60 HU of noise: the seeds' threshold and upper quarter sat on the noise's tail (a 370 HU pool read as
     600 in a phantom, or not at all)."""
-    from latticecad.segmentation import intensity
-    from latticecad.segmentation.intensity import _GasTissue, estimate_tagging
+    from latticecad.segmentation import _intensity as intensity
+    from latticecad.segmentation._intensity import _GasTissue, estimate_tagging
 
     rng = np.random.default_rng(7)
     hu = np.full((40, 48, 48), 30.0, dtype=np.float32)
@@ -266,7 +266,7 @@ def test_tagged_fluid_is_measured_through_the_noise_of_a_low_dose_scan(monkeypat
 def test_faint_tagging_is_measured_on_the_fluid_not_on_bone_beside_the_colon():
     """A 230 HU pool and 800 HU bone both within 4 mm of the gas: the estimate read the bone (790 HU), put
     its threshold above the whole pool and the lumen lost its fluid (Dice 0.972 on the faint-tagging point)."""
-    from latticecad.segmentation.intensity import _GasTissue, estimate_tagging
+    from latticecad.segmentation._intensity import _GasTissue, estimate_tagging
 
     hu = np.full((40, 60, 48), 30.0, dtype=np.float32)
     gas = np.zeros(hu.shape, dtype=bool)

@@ -7,23 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from latticecad.rendering import (
-    BCC,
-    CC,
-    FCC,
-    FCC_LINK_VECTORS,
-    Volume,
-    VolumeError,
-    fcc_closest_link,
-    fcc_inverse_link,
-    fcc_nearest_site,
-    fcc_neighbour,
-    fcc_site_position,
-    marschner_lobb,
-    reconstruct,
-    resample_volume,
-    sample_function,
-)
+from latticecad.rendering import BCC, CC, FCC, Volume, reconstruct, resample_volume
+from latticecad.rendering._lattice import FCC_LINK_VECTORS, fcc_closest_link, fcc_inverse_link, fcc_nearest_site, fcc_neighbour, fcc_site_position
+from latticecad.rendering.errors import VolumeError
+from latticecad.rendering._lattice_volume import marschner_lobb, sample_function
 
 coord = st.floats(-20, 20, allow_nan=False)
 point = st.tuples(coord, coord, coord)

@@ -16,17 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from latticecad.pipeline import (
-    PRESETS,
-    ConfigError,
-    PipelineConfig,
-    StudyFailed,
-    config_from_dict,
-    load_config,
-    run_batch,
-    run_study,
-)
-from latticecad.pipeline.artefacts import (
+from latticecad.pipeline import PRESETS, PipelineConfig, StudyFailed, config_from_dict, load_config, run_batch, run_study
+from latticecad.pipeline.errors import ConfigError
+from latticecad.pipeline._artefacts import (
     ArtefactError,
     load_dataclass,
     save_dataclass,
@@ -145,7 +137,7 @@ def test_a_failed_write_leaves_neither_a_file_nor_a_temporary(tmp_path):
 def test_nifti_exports_carry_the_ras_affine_of_the_lps_geometry(tmp_path):
     import nibabel as nib
 
-    from latticecad.pipeline import read_nifti
+    from latticecad.pipeline._volume_io import read_nifti
 
     c, s = np.cos(0.3), np.sin(0.3)
     direction = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # an oblique series
@@ -209,7 +201,7 @@ def test_ply_meshes_with_texture_coordinates(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_studies(tmp_path_factory):
     """Three tiny phantom study folders (dicom/ and truth.json), plus a truncated and a gapped copy."""
-    from latticecad.pipeline.dicom_io import write_dicom_series
+    from latticecad.pipeline._dicom_io import write_dicom_series
     from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
 
     root = tmp_path_factory.mktemp("studies")
@@ -230,7 +222,7 @@ def tiny_studies(tmp_path_factory):
 
 
 def _hashes(folder: Path) -> dict:
-    from latticecad.pipeline.artefacts import file_sha256
+    from latticecad.pipeline._artefacts import file_sha256
 
     return {p.name: file_sha256(p) for p in folder.iterdir() if p.is_file() and p.name != "manifest.json"}
 
@@ -238,7 +230,7 @@ def _hashes(folder: Path) -> dict:
 def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies, tmp_path):
     import pydicom
 
-    from latticecad.pipeline import read_nifti
+    from latticecad.pipeline._volume_io import read_nifti
 
     dicom = tiny_studies["good"][0]
     out = tmp_path / "patient_0"
@@ -352,7 +344,7 @@ def test_candidates_export_as_a_dicom_sr_on_the_source_series(tiny_studies, tmp_
     import highdicom as hd
     import pydicom
 
-    from latticecad.pipeline.dicom_sr import _REGION_SITES
+    from latticecad.pipeline._dicom_sr import _REGION_SITES
 
     out = tmp_path / "study"
     result = run_study(tiny_studies["good"][2], out)
@@ -381,7 +373,7 @@ def result_origin(dicom: Path):
 
 
 def test_failures_name_the_stage_and_the_reason(tiny_studies, tmp_path):
-    from latticecad.pipeline.dicom_io import write_dicom_series
+    from latticecad.pipeline._dicom_io import write_dicom_series
 
     with pytest.raises(StudyFailed, match="truncated: ingest failed: .*may be truncated or corrupt"):
         run_study(tiny_studies["truncated"], tmp_path / "truncated")
@@ -523,7 +515,7 @@ def test_kill_9_of_the_whole_run_and_a_rerun_gives_every_result_exactly_once(tin
 @pytest.mark.slow
 def test_a_cohort_of_20_with_2_broken_survives_kill_9_and_gives_18_results_exactly_once(tmp_path):
     """A few minutes: 18 tiny phantoms, a truncated file and missing slices; kill -9 mid-way; rerun."""
-    from latticecad.pipeline.dicom_io import write_dicom_series
+    from latticecad.pipeline._dicom_io import write_dicom_series
     from latticecad.synthetic_phantoms import make_phantom
 
     cohort = tmp_path / "cohort"

@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from latticecad.pipeline import BatchError, StudyFailed, run_study
-from latticecad.pipeline.batch import output_names
-from latticecad.pipeline.uids import StudyUIDs, is_valid_uid
+from latticecad.pipeline import StudyFailed, run_study
+from latticecad.pipeline.errors import BatchError
+from latticecad.pipeline._batch import output_names
+from latticecad.pipeline._uids import StudyUIDs, is_valid_uid
 
 from conftest import shared_data
 
@@ -120,7 +121,7 @@ def test_malformed_patient_values_never_stop_the_sr_nor_leak(tiny_study, tmp_pat
     pytest.importorskip("highdicom", reason="highdicom (the [sr] extra) is not installed")
     import highdicom as hd
 
-    from latticecad.pipeline.dicom_sr import write_candidates_sr
+    from latticecad.pipeline._dicom_sr import write_candidates_sr
 
     def edit(ds, i):
         if value is None:
@@ -146,7 +147,7 @@ def test_the_real_siemens_series_with_empty_uids_gets_a_valid_sr(tmp_path):
     import pydicom
 
     from latticecad.pipeline import load_dicom_study
-    from latticecad.pipeline.dicom_sr import write_candidates_sr
+    from latticecad.pipeline._dicom_sr import write_candidates_sr
 
     folder = shared_data("totalsegmentator_example/example_ct_dicom")
     study = load_dicom_study(folder)
@@ -179,7 +180,7 @@ def test_study_uids_keep_valid_header_values_and_substitute_the_rest():
 # 2. exports never lose a CAD result; errors name their stage
 # --------------------------------------------------------------------------
 def test_a_failed_export_leaves_the_result_standing_and_is_retried(tiny_study, tmp_path, monkeypatch):
-    from latticecad.pipeline import dicom_sr
+    from latticecad.pipeline import _dicom_sr as dicom_sr
 
     def broken(*args, **kwargs):
         raise ValueError("the PACS library fell over")
@@ -385,7 +386,7 @@ def test_a_vertex_a_hair_from_the_cut_leaves_no_zero_area_face():
 # 5. the report
 # --------------------------------------------------------------------------
 def test_the_report_title_comes_from_the_study_escaped_and_identifiers_stay_out_of_logs(tiny_study, tmp_path):
-    from latticecad.pipeline.batch import run_batch
+    from latticecad.pipeline._batch import run_batch
 
     def edit(ds, i):
         ds.StudyDescription = "<b>CTC</b> & screening"
@@ -406,7 +407,7 @@ def test_the_report_title_comes_from_the_study_escaped_and_identifiers_stay_out_
 
 
 def test_ct_crops_follow_the_radiological_convention():
-    from latticecad.pipeline.report import ct_crops, size_category
+    from latticecad.pipeline._report import ct_crops, size_category
     from latticecad.rendering import Volume
 
     data = np.full((40, 40, 40), -1000, dtype=np.int16)
@@ -455,9 +456,10 @@ def test_skipped_files_are_one_line(tiny_study, tmp_path, caplog):
 
 
 def test_info_warns_when_values_are_not_hounsfield_units(tmp_path, capsys):
-    from latticecad.pipeline import read_nifti, write_dicom_series
+    from latticecad.pipeline import write_dicom_series
+    from latticecad.pipeline._volume_io import read_nifti
     from latticecad.pipeline.cli import main
-    from latticecad.pipeline.volume_io import hounsfield_warning
+    from latticecad.pipeline._volume_io import hounsfield_warning
     from latticecad.rendering import Volume
 
     write_dicom_series(Volume(np.arange(16 * 16 * 8, dtype=np.int16).reshape(8, 16, 16) % 256, (1, 1, 1)),
@@ -474,7 +476,8 @@ def test_info_warns_when_values_are_not_hounsfield_units(tmp_path, capsys):
 def test_gantry_tilt_is_corrected_as_a_shear_of_the_raw_slices(tmp_path):
     import pydicom
 
-    from latticecad.pipeline import SeriesGeometryError, load_dicom_study
+    from latticecad.pipeline import load_dicom_study
+    from latticecad.pipeline.errors import SeriesGeometryError
 
     ge = shared_data("dcm_qa_ct_GE")
     folder = tmp_path / "ge_4mm"  # the series' first range: 14 slices 4 mm apart, tilted 18.5 degrees
@@ -525,7 +528,7 @@ def _write_nrrd(path: Path, volume, space: str = "left-posterior-superior", gzip
 
 def test_nrrd_volumes_read_in_lps_whatever_their_space(tiny_phantom, tmp_path):
     from latticecad.pipeline import load_volume
-    from latticecad.pipeline.volume_io import VolumeFileError
+    from latticecad.pipeline._volume_io import VolumeFileError
 
     vol = tiny_phantom.volume
     for space, gz in (("left-posterior-superior", False), ("right-anterior-superior", True)):
@@ -551,7 +554,7 @@ def test_nrrd_volumes_read_in_lps_whatever_their_space(tiny_phantom, tmp_path):
 
 
 def test_run_takes_a_nifti_volume_as_a_study(tiny_phantom, tmp_path):
-    from latticecad.pipeline.artefacts import write_nifti
+    from latticecad.pipeline._artefacts import write_nifti
 
     (tmp_path / "scans").mkdir()
     path = write_nifti(tiny_phantom.volume, tmp_path / "scans" / "ct7.nii.gz")
@@ -564,7 +567,7 @@ def test_run_takes_a_nifti_volume_as_a_study(tiny_phantom, tmp_path):
 
 
 def test_endoscopic_views_look_at_every_polyp_type_from_the_lumen():
-    from latticecad.pipeline.report import LUMEN_HU, _view_line, endoscopic_views
+    from latticecad.pipeline._report import LUMEN_HU, _view_line, endoscopic_views
     from latticecad.synthetic_phantoms import make_phantom
 
     phantom = make_phantom(seed=3, preset="tiny", fluid=False)

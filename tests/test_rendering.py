@@ -8,27 +8,9 @@ import pytest
 from conftest import shared_data
 from latticecad.detection import colon_transfer_function
 from latticecad.pipeline import load_volume
-from latticecad.rendering import (
-    BRICK_EMPTY,
-    BRICK_OPAQUE,
-    BRICK_TRANSLUCENT,
-    Camera,
-    CameraError,
-    OpenCLRayCaster,
-    OpenCLUnavailableError,
-    RenderError,
-    RenderSettings,
-    ShadingModel,
-    TransferFunction,
-    TransferFunctionError,
-    Volume,
-    VolumeError,
-    build_minmax_bricks,
-    opencl_backend,
-    orbit_camera,
-    render,
-    transfer_function_preset,
-)
+from latticecad.rendering import Camera, OpenCLRayCaster, RenderSettings, ShadingModel, TransferFunction, Volume, opencl_backend, orbit_camera, render, transfer_function_preset
+from latticecad.rendering._raycaster import BRICK_EMPTY, BRICK_OPAQUE, BRICK_TRANSLUCENT, build_minmax_bricks
+from latticecad.rendering.errors import CameraError, OpenCLUnavailableError, RenderError, TransferFunctionError, VolumeError
 
 BACKENDS = ["reference", "opencl"]
 NO_ERT = RenderSettings(step_voxels=0.5, ert_threshold=1.0)
@@ -422,8 +404,8 @@ def test_single_pixel_image_and_png_edge_cases(tmp_path):
 
 
 def test_one_backend_switch_with_auto_falling_back_to_the_reference(monkeypatch, caplog):
-    from latticecad.rendering import backend as backend_module
-    from latticecad.rendering.backend import OpenCLUnavailableError, resolve_backend
+    from latticecad.rendering import _backend as backend_module
+    from latticecad.rendering._backend import OpenCLUnavailableError, resolve_backend
 
     assert resolve_backend("opencl") == "opencl" and resolve_backend("reference") == "reference"
     assert resolve_backend("auto") == "opencl"  # PoCL here and in CI

@@ -11,23 +11,11 @@ from skimage.measure import marching_cubes
 from conftest import shared_data
 from latticecad.pipeline import load_volume
 from latticecad.rendering import Volume
-from latticecad.segmentation import (
-    CLASS_AIR,
-    CLASS_AIR_TAGGED,
-    CLASS_AIR_TISSUE,
-    CLASS_TAGGED,
-    CLASS_TISSUE_TAGGED,
-    GAS,
-    TAGGED,
-    NoColonFoundError,
-    SegmentationError,
-    clean_topology,
-    euler_characteristic,
-    find_colon_lumen,
-    is_simple_configuration,
-    mesh_topology,
-    segment_colon,
-)
+from latticecad.segmentation import NoColonFoundError, SegmentationError, clean_topology, find_colon_lumen, segment_colon
+from latticecad.segmentation._cleansing import CLASS_AIR, CLASS_AIR_TAGGED, CLASS_AIR_TISSUE, CLASS_TAGGED, CLASS_TISSUE_TAGGED
+from latticecad.segmentation._lumen import GAS, TAGGED
+from latticecad.segmentation._topology import euler_characteristic, is_simple_configuration
+from latticecad.segmentation._surface import mesh_topology
 from latticecad.synthetic_phantoms import make_phantom
 
 
@@ -265,7 +253,7 @@ def test_constant_nan_and_tiny_volumes_are_refused():
 
 def test_head_ct_in_hu_gets_no_candidates(tmp_path):
     from latticecad.pipeline import NOT_CTC, run_study
-    from latticecad.pipeline.artefacts import write_nifti
+    from latticecad.pipeline._artefacts import write_nifti
 
     head = load_volume(shared_data("headsq/headsq.mhd"))
     # headsq is unsigned (0 = air, ~1000 = soft tissue): shift it to HU. Its airways are gas tubes

@@ -3,7 +3,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from latticecad.rendering import Volume, VolumeError
+from latticecad.rendering import Volume
+from latticecad.rendering.errors import VolumeError
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from conftest import shared_data
-from latticecad.pipeline import VolumeFileError, load_volume, read_metaimage, read_nifti
+from latticecad.pipeline import load_volume
+from latticecad.pipeline.errors import VolumeFileError
+from latticecad.pipeline._volume_io import read_metaimage, read_nifti
 
 
 def _rotation(angle_deg: float) -> np.ndarray:

@@ -1,0 +1,48 @@
+"""One study in its own process: ``python -m latticecad.pipeline._study_process DICOM_DIR OUT_DIR CONFIG_JSON``.
+
+Used by the batch runner (:mod:`~._batch`). Logs to ``OUT_DIR/log.txt``;
+writes the outcome (status, failed stage and reason, warnings, candidates) to
+``OUT_DIR/.outcome.json`` atomically; exits 0 when the study succeeded and
+1 when it failed with a recorded reason.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str]) -> int:
+    from ._artefacts import write_text_atomically
+    from ._config import config_from_dict
+    from ._logs import SafeFormatter
+    from ._run import StudyConflict, StudyFailed, run_study
+
+    dicom_dir, out_dir, config_json = argv
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "log.txt")
+    handler.setFormatter(SafeFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("latticecad")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO)
+    config = config_from_dict(json.loads(config_json), "batch configuration")
+    try:
+        result = run_study(dicom_dir, out, config)
+        doc = {"status": result.status, "study_instance_uid": result.study_instance_uid,
+               "candidates": result.candidates, "stages": result.stages, "warnings": list(result.warnings),
+               "reason": result.reason}  # fmt: skip
+        for warning in result.warnings:
+            root.warning("%s", warning)
+    except StudyFailed as exc:
+        root.error("%s", exc)
+        doc = {"status": "failed", "stage": exc.stage, "reason": exc.reason, "candidates": [],
+               "conflict": isinstance(exc, StudyConflict)}  # fmt: skip
+    write_text_atomically(out / ".outcome.json", json.dumps(doc))
+    return 0 if doc["status"] != "failed" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

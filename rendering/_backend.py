@@ -1,0 +1,224 @@
+"""The one place where OpenCL is set up: device choice, context, queue, program builds.
+
+pyopencl finds the platforms installed on the machine: PoCL on the CPU here
+and in CI (the ``pocl-binary-distribution`` wheel), a GPU vendor's driver
+where one exists. ``LATTICECAD_OPENCL_DEVICE`` picks a device: ``gpu``,
+``cpu``, or a substring of the device name; by default a GPU is preferred.
+Kernels are the ``.cl`` files in ``rendering/kernels/``; builds are cached
+per source and compile options.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from ._scene import RenderError
+from .errors import OpenCLUnavailableError
+
+__all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "KERNEL_DIR"]
+
+log = logging.getLogger("latticecad.rendering")
+KERNEL_DIR = Path(__file__).resolve().parent / "kernels"
+
+
+@dataclass(frozen=True, eq=False)
+class OpenCLBackend:
+    context: object
+    queue: object
+    device: object
+
+    @property
+    def description(self) -> str:
+        d = self.device
+        return f"{d.name.strip()} ({d.platform.name.strip()}, OpenCL {d.version.strip()})"
+
+    @property
+    def max_alloc_bytes(self) -> int:
+        return int(self.device.max_mem_alloc_size)
+
+    @property
+    def host_memory(self) -> bool:
+        """True for a CPU device: buffers can use host arrays in place (no copy), and should."""
+        return bool(self.device.type & _cl().device_type.CPU)
+
+    def read_only_buffer(self, host: np.ndarray):
+        """A read-only device buffer of ``host`` (C-contiguous): in place on a CPU device, copied to a GPU.
+
+        In place, the buffer reads ``host`` for as long as it lives: keep ``host`` alive and unchanged.
+        """
+        cl = _cl()
+        flags = cl.mem_flags.READ_ONLY | (cl.mem_flags.USE_HOST_PTR if self.host_memory else cl.mem_flags.COPY_HOST_PTR)
+        return cl.Buffer(self.context, flags, hostbuf=host)
+
+
+def _cl():
+    try:
+        import pyopencl as cl
+    except ImportError as exc:  # pragma: no cover - pyopencl is a dependency
+        raise OpenCLUnavailableError(
+            "pyopencl is not installed; install it with `pip install pyopencl pocl-binary-distribution` "
+            "(PoCL gives a CPU OpenCL device), or use backend='reference'"
+        ) from exc
+    return cl
+
+
+@lru_cache(maxsize=None)
+def opencl_backend(preference: str | None = None) -> OpenCLBackend:
+    """The shared OpenCL context and queue (created once per device preference)."""
+    cl = _cl()
+    preference = (preference or os.environ.get("LATTICECAD_OPENCL_DEVICE") or "").strip().lower()
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:
+        platforms = []
+        reason = str(exc)
+    else:
+        reason = "no platform reported any device"
+    devices = []
+    for platform in platforms:
+        try:
+            devices.extend(platform.get_devices())
+        except cl.Error:
+            continue
+    if not devices:
+        raise OpenCLUnavailableError(
+            f"no OpenCL device found ({reason}); install an OpenCL driver (on a CPU: "
+            "`pip install pocl-binary-distribution`) or use backend='reference'"
+        )
+    if preference in ("gpu", "cpu"):
+        kind = cl.device_type.GPU if preference == "gpu" else cl.device_type.CPU
+        chosen = [d for d in devices if d.type & kind]
+    elif preference:
+        chosen = [d for d in devices if preference in d.name.lower()]
+    else:
+        chosen = [d for d in devices if d.type & cl.device_type.GPU] or devices
+    if not chosen:
+        names = ", ".join(d.name.strip() for d in devices)
+        raise OpenCLUnavailableError(f"LATTICECAD_OPENCL_DEVICE={preference!r} matches no device; found: {names}")
+    device = chosen[0]
+    context = cl.Context([device])
+    backend = OpenCLBackend(context, cl.CommandQueue(context), device)
+    log.info("OpenCL device: %s", backend.description)
+    return backend
+
+
+# Voxel types the kernels read as they are (VOXEL_T); any other is converted to float32.
+VOXEL_TYPES = {
+    np.dtype(np.uint8): "uchar",
+    np.dtype(np.int8): "char",
+    np.dtype(np.uint16): "ushort",
+    np.dtype(np.int16): "short",
+    np.dtype(np.float32): "float",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class DeviceVolume:
+    """A voxel array on an OpenCL device, shared by the renderers that sample it.
+
+    Attributes
+    ----------
+    host : (z, y, x) ndarray
+        C-contiguous, of a :data:`VOXEL_TYPES` dtype; on a CPU device the buffer reads it in
+        place, so it lives as long as this object.
+    voxel_type : str
+        The OpenCL C type the kernels read (``VOXEL_T``).
+    buffer : pyopencl.Buffer
+    backend : OpenCLBackend
+    """
+
+    host: np.ndarray
+    voxel_type: str
+    buffer: object
+    backend: OpenCLBackend
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.host.shape)
+
+
+def device_dtype(dtype) -> np.dtype:
+    """The type a voxel array has on the device: its own where the kernels read it (:data:`VOXEL_TYPES`), else float32."""
+    dtype = np.dtype(dtype)
+    return dtype if dtype in VOXEL_TYPES else np.dtype(np.float32)
+
+
+def upload_volume(data: np.ndarray, backend: OpenCLBackend) -> DeviceVolume:
+    """Hand ``data`` to the device (a finite, size-checked array: the caller's checks) as its kernels read it."""
+    host = np.ascontiguousarray(data, dtype=device_dtype(data.dtype))
+    return DeviceVolume(host, VOXEL_TYPES[host.dtype], backend.read_only_buffer(host), backend)
+
+
+BACKENDS = ("auto", "opencl", "reference")
+
+
+def resolve_backend(backend: str) -> str:
+    """The one place a renderer's backend is chosen: ``"opencl"``, ``"reference"`` (float64 numpy), or
+    ``"auto"`` (OpenCL where a device exists, else the reference, said once in the log).
+
+    Raises
+    ------
+    RenderError
+        For a name that is none of :data:`BACKENDS`; ``OpenCLUnavailableError`` for ``"opencl"``
+        without a device (when the renderer first asks for it).
+    """
+    if backend not in BACKENDS:
+        raise RenderError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    if backend != "auto":
+        return backend
+    try:
+        opencl_backend()
+    except OpenCLUnavailableError as exc:
+        _say_fallback_once(str(exc))
+        return "reference"
+    return "opencl"
+
+
+@lru_cache(maxsize=1)
+def _say_fallback_once(reason: str) -> None:
+    log.warning("no OpenCL device (%s): rendering with the float64 reference (slow)", reason)
+
+
+def _with_includes(source_name: str) -> str:
+    """The kernel source with each ``#include "name.cl"`` line replaced by that file (once)."""
+    import re
+
+    seen: set[str] = set()
+
+    def expand(name: str) -> str:
+        if name in seen:
+            return ""
+        seen.add(name)
+        text = (KERNEL_DIR / name).read_text()
+        return re.sub(r'^#include "([\w.]+\.cl)"\s*$', lambda m: expand(m[1]), text, flags=re.MULTILINE)
+
+    return expand(source_name)
+
+
+@lru_cache(maxsize=64)
+def _build(context, source_name: str, options: tuple[str, ...]):
+    cl = _cl()
+    source = _with_includes(source_name)
+    with warnings.catch_warnings():
+        # Compiler chatter is not an error; keep it in the debug log.
+        warnings.simplefilter("ignore", cl.CompilerWarning)
+        try:
+            program = cl.Program(context, source).build(options=list(options))
+        except cl.RuntimeError as exc:
+            raise RenderError(f"OpenCL build of {source_name} with {list(options)} failed:\n{exc}") from exc
+    return program
+
+
+def build_program(backend: OpenCLBackend, source_name: str, defines: dict[str, str | None]):
+    """Build ``kernels/<source_name>`` with ``-D`` defines (None: a bare ``-D NAME``)."""
+    options = ["-cl-mad-enable"]
+    for key, value in sorted(defines.items()):
+        options.append(f"-D{key}" if value is None else f"-D{key}={value}")
+    return _build(backend.context, source_name, tuple(options))

@@ -1,0 +1,272 @@
+"""Scalar volumes sampled on CC, BCC and FCC lattices: resampling and reconstruction.
+
+A :class:`LatticeVolume` stores samples the way each lattice is naturally
+indexed, and every one of them is a union of shifted rectangular grids, which
+is what makes resampling separable and reconstruction simple:
+
+* CC: one grid, ``data[z, y, x]`` with edge ``unit_mm``;
+* BCC: two cubic grids of edge ``unit_mm``, the second shifted by half a cell
+  on every axis, ``data[s, z, y, x]`` with ``s`` in {0, 1};
+* FCC: the layered storage of ch. 4.2.1, ``data[k, j, i]`` with the site at
+  eq. 4.1 times ``unit_mm`` (the nearest-neighbour distance). Even layers form
+  one rectangular grid, odd layers a second one shifted by ``vz``.
+
+Positions are millimetres in the source volume's *grid frame*: along its index
+axes x, y, z from the centre of voxel ``[0, 0, 0]``. ``origin_lps_mm`` and
+``direction`` carry them to patient space as in :class:`~.volume.Volume`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import VolumeError
+from ._lattice import FCC_VZ
+from ._sampling import trilinear
+from ._volume import Volume
+
+__all__ = [
+    "LatticeVolume",
+    "resample_volume",
+    "reconstruct",
+    "sample_function",
+    "equal_count_unit_mm",
+    "nearest_neighbour_distance_mm",
+    "marschner_lobb",
+]
+
+_KINDS = ("cc", "bcc", "fcc")
+#: Gaussian reconstruction ``exp(-2 r^2)`` (ch. 4.3), r in nearest-neighbour distances,
+#: cut off at 2 (weight e^-8 = 3e-4).
+GAUSSIAN_CUTOFF = 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class LatticeVolume:
+    """Samples on a CC, BCC or FCC lattice with patient geometry.
+
+    Parameters
+    ----------
+    kind : {"cc", "bcc", "fcc"}
+    data : ndarray
+        CC ``(z, y, x)``; BCC ``(2, z, y, x)``; FCC layered ``(k, j, i)``.
+    unit_mm : float
+        CC and BCC: edge of the cubic cell. FCC: nearest-neighbour distance
+        (the unit of the layered construction).
+    origin_lps_mm, direction
+        As in :class:`~.volume.Volume`; site ``(0, 0, 0)`` sits at the origin.
+    """
+
+    kind: str
+    data: np.ndarray
+    unit_mm: float
+    origin_lps_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise VolumeError(f"lattice kind must be one of {_KINDS}, got {self.kind!r}")
+        want = 4 if self.kind == "bcc" else 3
+        if self.data.ndim != want or (self.kind == "bcc" and self.data.shape[0] != 2):
+            raise VolumeError(f"{self.kind} data must be {'(2, z, y, x)' if want == 4 else '3-D'}, got {self.data.shape}")
+        if not (np.isfinite(self.unit_mm) and self.unit_mm > 0):
+            raise VolumeError(f"unit_mm must be finite and positive, got {self.unit_mm!r}")
+
+    @property
+    def n_sites(self) -> int:
+        return int(self.data.size)
+
+    def sub_grids(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """``(offset_mm (x, y, z), step_mm (x, y, z), values (z, y, x))`` for each rectangular sub-grid."""
+        u = self.unit_mm
+        if self.kind == "cc":
+            return [(np.zeros(3), np.full(3, u), self.data)]
+        if self.kind == "bcc":
+            return [(np.zeros(3), np.full(3, u), self.data[0]), (np.full(3, u / 2), np.full(3, u), self.data[1])]
+        step = np.array([1.0, 1.0, 2 * FCC_VZ[2]]) * u
+        return [(np.zeros(3), step, self.data[0::2]), (FCC_VZ * u, step, self.data[1::2])]
+
+    def site_positions_mm(self) -> np.ndarray:
+        """Grid-frame positions ``(n_sites, 3)`` of all sites, sub-grid by sub-grid."""
+        out = []
+        for offset, step, values in self.sub_grids():
+            nz, ny, nx = values.shape
+            z, y, x = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+            out.append(offset + np.stack([x, y, z], -1).reshape(-1, 3) * step)
+        return np.concatenate(out)
+
+    def sample_values(self) -> np.ndarray:
+        """Values in the order of :meth:`site_positions_mm`."""
+        return np.concatenate([v.reshape(-1) for _, _, v in self.sub_grids()])
+
+
+def nearest_neighbour_distance_mm(kind: str, unit_mm: float) -> float:
+    """Distance between nearest sites: CC ``a``, BCC ``a sqrt(3)/2``, FCC ``unit`` (layered)."""
+    return {"cc": 1.0, "bcc": np.sqrt(3) / 2, "fcc": 1.0}[kind] * unit_mm
+
+
+def equal_count_unit_mm(kind: str, spacing_mm: float) -> float:
+    """Lattice unit giving as many sites per mm^3 as a CC grid of ``spacing_mm``.
+
+    CC ``1/a^3``, BCC ``2/a^3``, FCC (layered, unit = neighbour distance) ``sqrt(2)/d^3``.
+    """
+    return spacing_mm * {"cc": 1.0, "bcc": 2 ** (1 / 3), "fcc": 2 ** (1 / 6)}[kind]
+
+
+def _axis_weights(targets_vox: np.ndarray, n: int, filter: str, lobes: int) -> np.ndarray:
+    """Dense 1-D resampling matrix ``(len(targets), n)``; borders replicate the edge sample."""
+    w = np.zeros((targets_vox.size, n))
+    rows = np.arange(targets_vox.size)
+    base = np.floor(targets_vox).astype(np.int64)
+    reach = 1 if filter == "trilinear" else lobes
+    for o in range(-reach + 1, reach + 1):
+        src = base + o
+        x = targets_vox - src
+        if filter == "trilinear":
+            k = np.clip(1 - np.abs(x), 0, None)
+        else:  # Lanczos-windowed sinc
+            k = np.where(np.abs(x) < lobes, np.sinc(x) * np.sinc(x / lobes), 0.0)
+        np.add.at(w, (rows, np.clip(src, 0, n - 1)), k)
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def resample_volume(
+    volume: Volume,
+    kind: str,
+    unit_mm: float | None = None,
+    filter: str = "sinc",
+    sinc_lobes: int = 3,
+) -> LatticeVolume:
+    """Resample a CC :class:`~.volume.Volume` onto a CC, BCC or FCC lattice (ch. 4.6).
+
+    Parameters
+    ----------
+    volume : Volume
+        The source; its box (first to last voxel centre) is covered.
+    kind : {"cc", "bcc", "fcc"}
+    unit_mm : float, optional
+        Lattice unit (see :class:`LatticeVolume`). Defaults to the unit that
+        keeps the sample count of the source (:func:`equal_count_unit_mm` of
+        the geometric-mean spacing).
+    filter : {"sinc", "trilinear"}
+        Separable Lanczos-windowed sinc with ``sinc_lobes`` lobes (the
+        dissertation's windowed sinc), or trilinear. Rows are normalised so a
+        constant volume stays constant. The filter interpolates at the source
+        resolution; it does not low-pass for coarser targets.
+    """
+    if kind not in _KINDS:
+        raise VolumeError(f"lattice kind must be one of {_KINDS}, got {kind!r}")
+    if filter not in ("sinc", "trilinear"):
+        raise VolumeError(f"filter must be 'sinc' or 'trilinear', got {filter!r}")
+    data = np.asarray(volume.data, dtype=np.float64)
+    if not np.all(np.isfinite(data)):
+        raise VolumeError("cannot resample a volume holding NaN or Inf values")
+    spacing_xyz = np.array(volume.spacing_mm[::-1])
+    if unit_mm is None:
+        unit_mm = equal_count_unit_mm(kind, float(np.prod(spacing_xyz) ** (1 / 3)))
+    extent_xyz = (np.array(volume.shape[::-1]) - 1) * spacing_xyz
+    grids = []
+    for axes in _sub_grid_axes(kind, float(unit_mm), extent_xyz):
+        sampled = data
+        # Apply the 1-D matrices along z, y, x in turn (arrays are (z, y, x)).
+        for axis_zyx, axis_xyz in ((0, 2), (1, 1), (2, 0)):
+            w = _axis_weights(axes[axis_xyz] / spacing_xyz[axis_xyz], data.shape[axis_zyx], filter, sinc_lobes)
+            sampled = np.moveaxis(np.tensordot(w, sampled, axes=([1], [axis_zyx])), 0, axis_zyx)
+        grids.append(sampled)
+    return _assemble(kind, grids, float(unit_mm), volume.origin_lps_mm, volume.direction)
+
+
+def _sub_grid_axes(kind: str, unit_mm: float, extent_xyz: np.ndarray) -> list[list[np.ndarray]]:
+    """Per sub-grid, the site coordinates (mm) along x, y and z inside ``[0, extent]``."""
+    template = LatticeVolume(kind, np.zeros((2, 1, 1, 1) if kind == "bcc" else (1, 1, 1)), unit_mm)
+    out = []
+    for offset, step, _ in template.sub_grids():
+        counts = np.maximum(np.floor((extent_xyz - offset) / step + 1e-9).astype(int) + 1, 1)
+        out.append([offset[a] + np.arange(counts[a]) * step[a] for a in range(3)])
+    return out
+
+
+def _assemble(kind: str, grids: list[np.ndarray], unit_mm: float, origin, direction) -> LatticeVolume:
+    """Pack per-sub-grid arrays into the lattice's storage (trimming to a common size)."""
+    if kind == "cc":
+        out = grids[0]
+    elif kind == "bcc":
+        shape = np.minimum(grids[0].shape, grids[1].shape)
+        out = np.stack([g[: shape[0], : shape[1], : shape[2]] for g in grids])
+    else:
+        even, odd = grids
+        nk = even.shape[0] + odd.shape[0]
+        ny, nx = min(even.shape[1], odd.shape[1]), min(even.shape[2], odd.shape[2])
+        out = np.empty((nk, ny, nx))
+        out[0::2] = even[:, :ny, :nx]
+        out[1::2] = odd[: nk // 2, :ny, :nx]
+    return LatticeVolume(kind, out, unit_mm, origin, direction)
+
+
+def sample_function(kind: str, extent_mm: tuple[float, float, float], unit_mm: float, function) -> LatticeVolume:
+    """Sample ``function(points (..., 3) x y z mm) -> values`` exactly at the sites of a lattice.
+
+    The lattice covers the box ``[0, extent_mm]`` (x, y, z) of its grid frame;
+    use it to compare lattices and filters on analytic signals.
+    """
+    if kind not in _KINDS:
+        raise VolumeError(f"lattice kind must be one of {_KINDS}, got {kind!r}")
+    grids = []
+    for ax, ay, az in _sub_grid_axes(kind, float(unit_mm), np.asarray(extent_mm, dtype=np.float64)):
+        z, y, x = np.meshgrid(az, ay, ax, indexing="ij")
+        grids.append(np.asarray(function(np.stack([x, y, z], -1)), dtype=np.float64))
+    return _assemble(kind, grids, float(unit_mm), (0.0, 0.0, 0.0), np.eye(3))
+
+
+def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, filter: str = "gaussian") -> np.ndarray:
+    """Reconstruct the continuous field at grid-frame points ``(..., 3)`` (mm, x y z).
+
+    Parameters
+    ----------
+    filter : {"gaussian", "trilinear"}
+        ``"gaussian"``: ``exp(-2 r^2)`` with ``r`` in nearest-neighbour
+        distances (ch. 4.3), over all sites within 2 of them, normalised by
+        the sum of weights (so constants are reproduced exactly; the filter
+        is not interpolating). ``"trilinear"``: CC only, clamped to the grid.
+    """
+    pts = np.asarray(points_mm, dtype=np.float64)
+    flat = pts.reshape(-1, 3)
+    lv = lattice_volume
+    if filter == "trilinear":
+        if lv.kind != "cc":
+            raise VolumeError(f"trilinear reconstruction is defined on the CC lattice, not {lv.kind!r}")
+        return trilinear(np.asarray(lv.data, np.float64), flat / lv.unit_mm).reshape(pts.shape[:-1])
+    if filter != "gaussian":
+        raise VolumeError(f"filter must be 'gaussian' or 'trilinear', got {filter!r}")
+    nn = nearest_neighbour_distance_mm(lv.kind, lv.unit_mm)
+    acc = np.zeros(len(flat))
+    wsum = np.zeros(len(flat))
+    for offset, step, values in lv.sub_grids():
+        values = np.asarray(values, np.float64)
+        shape_xyz = np.array(values.shape[::-1])
+        u = (flat - offset) / step
+        base = np.floor(u).astype(np.int64)
+        reach = np.ceil(GAUSSIAN_CUTOFF * nn / step).astype(int)
+        for oz in range(-reach[2] + 1, reach[2] + 1):
+            for oy in range(-reach[1] + 1, reach[1] + 1):
+                for ox in range(-reach[0] + 1, reach[0] + 1):
+                    idx = base + (ox, oy, oz)
+                    inside = np.all((idx >= 0) & (idx < shape_xyz), axis=1)
+                    r2 = (((offset + idx * step) - flat) ** 2).sum(1) / nn**2
+                    w = np.where(inside & (r2 <= GAUSSIAN_CUTOFF**2), np.exp(-2 * r2), 0.0)
+                    cl = np.clip(idx, 0, shape_xyz - 1)
+                    acc += w * values[cl[:, 2], cl[:, 1], cl[:, 0]]
+                    wsum += w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(wsum > 0, acc / wsum, np.nan)
+    return out.reshape(pts.shape[:-1])
+
+
+def marschner_lobb(points: np.ndarray, f_m: float = 6.0, alpha: float = 0.25) -> np.ndarray:
+    """The Marschner-Lobb test signal on ``[-1, 1]^3`` (values in [0, 1]), points ``(..., 3)`` x y z."""
+    p = np.asarray(points, dtype=np.float64)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    rho_r = np.cos(2 * np.pi * f_m * np.cos(np.pi * np.hypot(x, y) / 2))
+    return (1 - np.sin(np.pi * z / 2) + alpha * (1 + rho_r)) / (2 * (1 + alpha))

@@ -1,0 +1,320 @@
+"""The fast ray caster: OpenCL kernels with early ray termination and empty-space skipping.
+
+:class:`OpenCLRayCaster` uploads a volume once and renders it many times.
+Empty-space skipping uses a grid of min-max bricks (the leaf level of the
+min-max octree of section 2.2.1): each brick stores the smallest and largest
+voxel over its cells, and a transfer function classifies it as empty,
+translucent or opaque. Instead of the octree's upper levels, each empty brick
+stores its chessboard distance to the nearest non-empty one, so a ray leaves
+a whole cube of empty bricks in one jump. Voxel ranges are computed once per volume and brick
+size; the classification is redone only when the transfer function (or the
+step, which sets the opacity of a sample) changes. A brick is empty when no
+entry of the kernel's own lookup table within its value range has non-zero
+opacity, so skipping it never changes the image.
+
+:func:`render` is the one-call entry point for either backend.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._camera import Camera
+from ._backend import OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend, upload_volume
+from ._reference import render_reference
+from ._scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
+from ._transfer import TransferFunction
+from ._volume import Volume
+
+__all__ = [
+    "BRICK_EMPTY",
+    "BRICK_TRANSLUCENT",
+    "BRICK_OPAQUE",
+    "MinMaxBricks",
+    "OpenCLRayCaster",
+    "build_minmax_bricks",
+    "classify_bricks",
+    "empty_skip_distance",
+    "render",
+]
+
+log = logging.getLogger("latticecad.rendering")
+
+BRICK_EMPTY, BRICK_TRANSLUCENT, BRICK_OPAQUE = 0, 1, 2
+TABLE_SIZE = 4096
+_LOCAL_SIZE = (8, 8)
+# The kernel's __constant float parameter block, declared once: (name, floats, meaning). The
+# offsets reach the kernel as -D P_<NAME>=<offset> (and P_COUNT); the host fills it by name.
+_PARAMETER_BLOCK = (
+    ("eye", 3, "eye (perspective) or view centre (orthographic), voxel index space"),
+    ("f_idx", 3, "forward, index space (per mm)"),
+    ("r_idx", 3, "half-width vector of the image plane, index space"),
+    ("u_idx", 3, "half-height vector, index space"),
+    ("f_w", 3, "forward, LPS"),
+    ("r_w", 3, "half-width vector, LPS"),
+    ("u_w", 3, "half-height vector, LPS"),
+    ("ainv", 9, "inverse of the index-to-LPS matrix, row major"),
+    ("lo", 3, "box low corner, index space"),
+    ("hi", 3, "box high corner"),
+    ("step", 1, "step in mm"),
+    ("ert", 1, "early ray termination threshold"),
+    ("ortho", 1, "1: orthographic"),
+    ("tf_lo", 1, "scalar at table entry 0"),
+    ("tf_scale", 1, "(n - 1) / (hi - lo)"),
+    ("ka", 1, "ambient"),
+    ("kd", 1, "diffuse"),
+    ("ks", 1, "specular"),
+    ("shine", 1, "shininess"),
+    ("w2", 1, "intensity of the second light"),
+    ("cam_up", 3, "unit view-up, LPS"),
+)
+_SIZE = {name: size for name, size, _ in _PARAMETER_BLOCK}
+_P = dict(zip([*_SIZE, "count"], itertools.accumulate(_SIZE.values(), initial=0)))  # offsets, and the total
+PARAMETER_DEFINES = {f"P_{name.upper()}": str(offset) for name, offset in _P.items()}
+
+
+def _fill(block: np.ndarray, name: str, value) -> None:
+    """Set one entry of the parameter block by name (its size is checked)."""
+    block[_P[name] : _P[name] + _SIZE[name]] = value
+
+
+@dataclass(frozen=True, eq=False)
+class MinMaxBricks:
+    """Per-brick voxel range: brick ``b`` covers voxel indices ``b*block .. (b+1)*block`` (inclusive) per axis."""
+
+    block: int
+    minimum: np.ndarray  # (bz, by, bx)
+    maximum: np.ndarray
+
+
+def _block_reduce(a: np.ndarray, axis: int, block: int, reduce) -> np.ndarray:
+    n = a.shape[axis]
+    nb = max(1, -(-(n - 1) // block))
+    pad = nb * block + 1 - n
+    if pad > 0:
+        widths = [(0, 0)] * a.ndim
+        widths[axis] = (0, pad)
+        a = np.pad(a, widths, mode="edge")
+    body = np.take(a, np.arange(nb * block), axis=axis)
+    shape = body.shape[:axis] + (nb, block) + body.shape[axis + 1 :]
+    inner = reduce(body.reshape(shape), axis=axis + 1)
+    # Each brick also needs the first voxel of the next one: trilinear cells span it.
+    boundary = np.take(a, np.arange(1, nb + 1) * block, axis=axis)
+    return reduce(np.stack([inner, boundary]), axis=0)
+
+
+def build_minmax_bricks(data: np.ndarray, block: int) -> MinMaxBricks:
+    """Min and max voxel value of every brick of ``block`` cells per axis."""
+    if block < 1:
+        raise RenderError(f"brick size must be at least 1 voxel, got {block}")
+    mins = maxs = data
+    for axis in range(3):
+        mins = _block_reduce(mins, axis, block, np.min)
+        maxs = _block_reduce(maxs, axis, block, np.max)
+    return MinMaxBricks(block, mins.astype(np.float64), maxs.astype(np.float64))
+
+
+def classify_bricks(
+    bricks: MinMaxBricks, table_lo: float, table_scale: float, table_alpha: np.ndarray, opaque_threshold: float
+) -> np.ndarray:
+    """Brick classes (uint8): empty (no table entry in range has opacity), opaque (all exceed the threshold), translucent."""
+    n = len(table_alpha)
+    i_lo = np.clip(np.floor((bricks.minimum - table_lo) * table_scale), 0, n - 1).astype(np.int64)
+    i_hi = np.clip(np.ceil((bricks.maximum - table_lo) * table_scale), 0, n - 1).astype(np.int64)
+    nonzero = np.concatenate([[0], np.cumsum(table_alpha > 0)])
+    below = np.concatenate([[0], np.cumsum(table_alpha < opaque_threshold)])
+    empty = nonzero[i_hi + 1] - nonzero[i_lo] == 0
+    opaque = below[i_hi + 1] - below[i_lo] == 0
+    classes = np.full(bricks.minimum.shape, BRICK_TRANSLUCENT, dtype=np.uint8)
+    classes[opaque] = BRICK_OPAQUE
+    classes[empty] = BRICK_EMPTY
+    return classes
+
+
+def empty_skip_distance(classes: np.ndarray) -> np.ndarray:
+    """Per brick, the chessboard distance (in bricks, uint8, capped at 255) to the nearest non-empty brick.
+
+    0 marks a brick that must be sampled. A ray in an empty brick at distance
+    ``k`` may jump out of the cube of bricks within ``k - 1`` of it, all empty
+    (a proximity cloud over the brick grid), instead of stepping brick by brick.
+    """
+    from scipy.ndimage import distance_transform_cdt
+
+    empty = classes == BRICK_EMPTY
+    if empty.all():
+        return np.full(classes.shape, 255, np.uint8)
+    if not empty.any():
+        return np.zeros(classes.shape, np.uint8)
+    distance = distance_transform_cdt(empty, metric="chessboard")
+    return np.minimum(distance, 255).astype(np.uint8)
+
+
+class OpenCLRayCaster:
+    """A volume resident on an OpenCL device, ready to be ray cast.
+
+    Parameters
+    ----------
+    volume : Volume
+        Finite values; uint8, int8, uint16, int16 and float32 are kept as
+        they are on the device, other types are converted to float32.
+    backend : OpenCLBackend, optional
+        Defaults to :func:`~.backend.opencl_backend`.
+    """
+
+    def __init__(self, volume: Volume, backend: OpenCLBackend | None = None):
+
+        self.volume = volume
+        self.backend = backend or opencl_backend()
+        data = volume.data
+        on_device = device_dtype(data.dtype)
+        nbytes = data.size * on_device.itemsize
+        # Check the size first: it is free, while checking values or copying a huge array is not.
+        if nbytes > self.backend.max_alloc_bytes:
+            raise RenderError(
+                f"volume of {data.size} voxels ({nbytes / 2**30:.2f} GiB as {on_device}) exceeds the largest "
+                f"buffer this OpenCL device allows ({self.backend.max_alloc_bytes / 2**30:.2f} GiB on "
+                f"{self.backend.description}); crop or downsample it, or store it as a narrower type"
+            )
+        check_finite_volume(volume)
+        # In place on a CPU: no copy of a big volume. The biopsy renderer samples the same one.
+        self.device_volume = upload_volume(data, self.backend)
+        self._bricks: dict[int, MinMaxBricks] = {}
+        self._classes: dict[tuple, tuple[np.ndarray, object]] = {}
+        self._warm: set[tuple] = set()
+
+    def bricks(self, block: int) -> MinMaxBricks:
+        """Min-max bricks of this volume (computed once per block size)."""
+        if block not in self._bricks:
+            self._bricks[block] = build_minmax_bricks(self.device_volume.host, block)
+        return self._bricks[block]
+
+    def _brick_classes(self, tf: TransferFunction, lo: float, scale: float, table: np.ndarray, settings, step_mm):
+        import pyopencl as cl
+
+        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm, settings.ess_block, settings.ert_threshold)
+        if key not in self._classes:
+            classes = classify_bricks(self.bricks(settings.ess_block), lo, scale, table[:, 3], settings.ert_threshold)
+            skip = empty_skip_distance(classes)
+            mf = cl.mem_flags
+            buf = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=skip)
+            self._classes = {key: (classes, buf)}  # keep only the current transfer function
+        return self._classes[key]
+
+    def render(
+        self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings()
+    ) -> RenderResult:
+        """Ray cast the resident volume; see :mod:`._scene` for what the image means."""
+        import pyopencl as cl
+
+        ctx, queue = self.backend.context, self.backend.queue
+        volume = self.volume
+        defines = {"VOXEL_T": self.device_volume.voxel_type, **PARAMETER_DEFINES}
+        if settings.shading is not None:
+            defines["SHADING"] = None
+        if settings.ess_block > 0:
+            defines["ESS"] = None
+        program = build_program(self.backend, "raycast.cl", defines)
+        kernel = cl.Kernel(program, "raycast")
+
+        start = time.perf_counter()
+        step = settings.step_mm(volume)
+        lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
+        scale = (TABLE_SIZE - 1) / (hi - lo)
+        mf = cl.mem_flags
+        table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+        if settings.ess_block > 0:
+            classes, classes_buf = self._brick_classes(transfer_function, lo, scale, table, settings, step)
+            bnz, bny, bnx = classes.shape
+            block = settings.ess_block
+        else:
+            classes = None
+            classes_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.zeros(1, np.uint8))
+            bnz = bny = bnx = block = 1
+        params = self._parameters(camera, settings, step, lo, scale)
+        params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
+        w, h = camera.width, camera.height
+        image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
+        count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 4)
+        nz, ny, nx = volume.shape
+
+        def launch(width: int, height: int):
+            kernel.set_args(
+                self.device_volume.buffer, np.int32(nx), np.int32(ny), np.int32(nz), table_buf, np.int32(TABLE_SIZE),
+                classes_buf, np.int32(bnx), np.int32(bny), np.int32(bnz), np.int32(block), params_buf,
+                np.int32(width), np.int32(height), image_buf, count_buf,
+            )
+            gsize = tuple(-(-n // l) * l for n, l in zip((width, height), _LOCAL_SIZE))
+            return cl.enqueue_nd_range_kernel(queue, kernel, gsize, _LOCAL_SIZE)
+
+        key = tuple(sorted(defines.items(), key=lambda kv: kv[0]))
+        if key not in self._warm:
+            # PoCL finishes compiling a kernel for its work-group size at the first launch:
+            # do that on one tile, outside the timed render.
+            warm_start = time.perf_counter()
+            launch(1, 1).wait()
+            self._warm.add(key)
+            start += time.perf_counter() - warm_start
+        kernel_start = time.perf_counter()
+        launch(w, h).wait()
+        kernel_seconds = time.perf_counter() - kernel_start
+        image = np.empty((h, w, 4), np.float32)
+        counts = np.empty(w * h, np.int32)
+        cl.enqueue_copy(queue, image, image_buf)
+        cl.enqueue_copy(queue, counts, count_buf)
+        elapsed = time.perf_counter() - start
+        stats = {
+            "samples": int(counts.sum(dtype=np.int64)),
+            "rays": w * h,
+            "kernel_seconds": kernel_seconds,
+            "step_mm": step,
+            "device": self.backend.description,
+        }
+        if classes is not None:
+            stats["bricks"] = {
+                "block": block,
+                "empty": int((classes == BRICK_EMPTY).sum()),
+                "translucent": int((classes == BRICK_TRANSLUCENT).sum()),
+                "opaque": int((classes == BRICK_OPAQUE).sum()),
+            }
+        return RenderResult(image, elapsed, "opencl", stats)
+
+    def _parameters(self, camera: Camera, settings: RenderSettings, step: float, tf_lo: float, tf_scale: float):
+        a, a_inv, origin = index_frame(self.volume)
+        forward, right_half, up_half = camera.image_plane()
+        eye_idx = a_inv @ (np.array(camera.position_lps_mm) - origin)
+        lo, hi = index_box(self.volume)
+        p = np.zeros(_P["count"], np.float64)
+        for name, value in (("eye", eye_idx), ("f_idx", a_inv @ forward), ("r_idx", a_inv @ right_half),
+                            ("u_idx", a_inv @ up_half), ("f_w", forward), ("r_w", right_half), ("u_w", up_half),
+                            ("ainv", a_inv.reshape(-1)), ("lo", lo), ("hi", hi), ("step", step),
+                            ("ert", settings.ert_threshold), ("ortho", camera.projection == "orthographic"),
+                            ("tf_lo", tf_lo), ("tf_scale", tf_scale), ("cam_up", camera.basis()[2])):  # fmt: skip
+            _fill(p, name, value)
+        if settings.shading is not None:
+            s = settings.shading
+            for name, value in (("ka", s.ambient), ("kd", s.diffuse), ("ks", s.specular), ("shine", s.shininess),
+                                ("w2", s.second_light)):  # fmt: skip
+                _fill(p, name, value)
+        return p.astype(np.float32)
+
+
+def render(
+    volume: Volume,
+    transfer_function: TransferFunction,
+    camera: Camera,
+    settings: RenderSettings = RenderSettings(),
+    backend: str = "opencl",
+) -> RenderResult:
+    """Ray cast ``volume`` once with the ``"opencl"``, the float64 ``"reference"`` or the ``"auto"`` backend
+    (:func:`~.backend.resolve_backend`).
+
+    For repeated renders of one volume keep an :class:`OpenCLRayCaster`.
+    """
+    if resolve_backend(backend) == "reference":
+        return render_reference(volume, transfer_function, camera, settings)
+    return OpenCLRayCaster(volume).render(transfer_function, camera, settings)

@@ -1,0 +1,150 @@
+"""What a ray-cast image is made of: settings, the optical model, results, shared geometry.
+
+Both ray casters (the float64 numpy reference and the OpenCL one) follow the
+same definition, written once here:
+
+* Rays travel in patient millimetres; sampling happens in continuous voxel
+  index space ``(x, y, z)``, where the volume's box runs from the first to
+  the last voxel centre (as in VTK). An axis with a single voxel is given the
+  thickness of one voxel, ``[-0.5, 0.5]``, so slices and single voxels render.
+* From the entry point, the ray is cut into segments of ``step_mm``; each is
+  sampled at its midpoint and the last, shorter one gets the opacity of its
+  own length. A homogeneous slab therefore composites to exactly
+  ``1 - exp(-sigma L)`` at any step.
+* Compositing is front to back with premultiplied colour; a ray stops once
+  its opacity reaches ``ert_threshold`` (1 disables early ray termination).
+* Shading is computed only when ``shading`` is set: Blinn-Phong with a
+  headlight and a second light opposite the view-up direction (section 2.2.5),
+  two-sided, on gradients by central differences of the trilinear field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._volume import Volume
+from .errors import RenderError, VolumeError
+
+__all__ = ["RenderError", "RenderSettings", "RenderResult", "ShadingModel", "check_finite_volume"]
+
+
+@dataclass(frozen=True)
+class ShadingModel:
+    """Blinn-Phong coefficients; the second light has ``second_light`` times the headlight's intensity."""
+
+    ambient: float = 0.25
+    diffuse: float = 0.7
+    specular: float = 0.25
+    shininess: float = 24.0
+    second_light: float = 0.4
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Sampling and optical model of a render.
+
+    Parameters
+    ----------
+    step_voxels : float
+        Step along the ray, in units of the smallest voxel spacing.
+    ert_threshold : float
+        Early ray termination at this accumulated opacity; 1 disables it.
+    shading : ShadingModel or None
+        None: pure emission-absorption, no gradients are computed.
+    ess_block : int
+        Edge in voxels of the min-max bricks used for empty-space skipping
+        by the OpenCL caster; 0 disables skipping.
+    """
+
+    step_voxels: float = 0.5
+    ert_threshold: float = 0.99
+    shading: ShadingModel | None = None
+    ess_block: int = 4
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.step_voxels) and self.step_voxels > 0):
+            raise RenderError(f"step_voxels must be positive and finite, got {self.step_voxels!r}")
+        if not (0 < self.ert_threshold <= 1):
+            raise RenderError(f"ert_threshold must lie in (0, 1], got {self.ert_threshold!r}")
+        if int(self.ess_block) != self.ess_block or self.ess_block < 0:
+            raise RenderError(f"ess_block must be a non-negative integer, got {self.ess_block!r}")
+
+    def step_mm(self, volume: Volume) -> float:
+        return float(self.step_voxels * min(volume.spacing_mm))
+
+
+@dataclass(frozen=True, eq=False)
+class RenderResult:
+    """An image and how it was made.
+
+    Attributes
+    ----------
+    image : (H, W, 4) float32 (OpenCL) or float64 (reference)
+        Premultiplied RGBA; alpha is the accumulated opacity.
+    render_seconds : float
+        Time of the render itself: no loading, no kernel compilation or
+        first launch; a changed transfer function's brick classification
+        counts.
+    backend : str
+    stats : dict
+        Samples taken, rays, empty-space-skipping counts and the like.
+    """
+
+    image: np.ndarray
+    render_seconds: float
+    backend: str
+    stats: dict = field(default_factory=dict)
+
+
+def check_finite_volume(volume: Volume) -> None:
+    """Refuse volumes with NaN or Inf voxels, naming how many and the first one."""
+    data = volume.data
+    if data.dtype.kind != "f":
+        return
+    bad = ~np.isfinite(data)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise VolumeError(
+            f"the volume holds {int(bad.sum())} NaN or Inf voxel(s), the first at (z, y, x) = {first}; "
+            "ray casting needs finite values (replace them, e.g. with numpy.nan_to_num)"
+        )
+
+
+def index_frame(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, A_inv, origin)``: LPS ``p = origin + A @ (x, y, z)`` for continuous voxel indices."""
+    sz, sy, sx = volume.spacing_mm
+    a = volume.direction @ np.diag([sx, sy, sz])
+    return a, np.linalg.inv(a), np.array(volume.origin_lps_mm)
+
+
+def index_box(volume: Volume) -> tuple[np.ndarray, np.ndarray]:
+    """Box ``(lo, hi)`` in voxel index space ``(x, y, z)`` that rays are clipped to."""
+    n = np.array(volume.shape[::-1], dtype=np.float64)
+    lo = np.where(n > 1, 0.0, -0.5)
+    hi = np.where(n > 1, n - 1, 0.5)
+    return lo, hi
+
+
+def intersect_box(origins: np.ndarray, directions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray parameters ``(t_enter, t_exit)`` of the box, clipped to ``t >= 0``; ``t_exit <= t_enter`` on a miss.
+
+    Axis-parallel rays are handled without NaN: a zero direction component
+    keeps the ray inside that slab for all t or never.
+    """
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    t_enter = np.zeros(o.shape[:-1])
+    t_exit = np.full(o.shape[:-1], np.inf)
+    for a in range(3):
+        da, oa = d[..., a], o[..., a]
+        parallel = np.abs(da) < 1e-300
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (lo[a] - oa) / da
+            t2 = (hi[a] - oa) / da
+        near = np.where(parallel, np.where((oa >= lo[a]) & (oa <= hi[a]), -np.inf, np.inf), np.minimum(t1, t2))
+        far = np.where(parallel, np.where((oa >= lo[a]) & (oa <= hi[a]), np.inf, -np.inf), np.maximum(t1, t2))
+        t_enter = np.maximum(t_enter, near)
+        t_exit = np.minimum(t_exit, far)
+    return t_enter, t_exit
