@@ -9,7 +9,8 @@ In pipeline order:
 - :func:`suspicious_patches` clusters polyp-coloured pixels (PCA) and keeps patches of at least
   5 mm on the wall;
 - :func:`find_candidates` splits the suspicious regions at their caps and describes each on the
-  wall (:func:`wall_shape`: shape index, curvedness; the CT beneath) -> :class:`Candidate`;
+  wall (:func:`wall_shape`: shape index, curvedness; the CT beneath) -> :class:`Candidate` with its
+  :class:`CandidateFeatures`;
 - :func:`train_detector` fits the cluster model and the false-positive classifier on phantoms with
   known polyps (:class:`TrainingStudy`); :func:`detect_polyps` runs a :class:`Detector`
   (:func:`load_default_detector`: the shipped one, :data:`DEFAULT_DETECTOR`; :func:`load_detector`,
@@ -21,7 +22,7 @@ Errors: :class:`DetectionError` (base); the rest in :mod:`.errors`.
 """
 
 from ._biopsy_image import BiopsyImage, biopsy_image
-from ._candidates import Candidate, find_candidates
+from ._candidates import Candidate, CandidateFeatures, find_candidates
 from ._clustering import suspicious_patches
 from ._colours import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
 from ._detector import (
@@ -51,6 +52,7 @@ __all__ = [
     "suspicious_patches",
     "find_candidates",
     "Candidate",
+    "CandidateFeatures",
     "wall_shape",
     "train_detector",
     "TrainingStudy",

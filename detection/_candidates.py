@@ -33,7 +33,7 @@ closeness of the biopsy pixels there, 0 for area-scale candidates),
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -47,7 +47,7 @@ from ._clustering import ClusterModel, image_cluster_distance, suspicious_patche
 from ._shape import wall_shape
 from ._flat_wall import FlatWall
 
-__all__ = ["Candidate", "find_candidates", "protrusion_candidates", "wall_candidates"]
+__all__ = ["Candidate", "CandidateFeatures", "find_candidates", "protrusion_candidates", "wall_candidates"]
 
 CAP_SHAPE_INDEX = 0.875  # Koenderink's cap: SI in (7/8, 1]
 RIDGE_SHAPE_INDEX = 0.625  # ridge: SI in (5/8, 7/8]
@@ -58,6 +58,47 @@ SAMPLE_MM2 = 1.0  # one shape sample per mm² of wall ...
 MIN_SAMPLES, MAX_SAMPLES = 200, 3000  # ... within these bounds per region
 BENEATH_MM = (1.5, 2.5, 3.5)  # past the partial-volume blur of the surface, inside a 6 mm polyp
 GAS_HU = -400.0  # gas inside stool
+
+
+@dataclass(frozen=True)
+class CandidateFeatures:
+    """What is measured around a candidate (within 5 mm or its cap's radius); NaN where nothing could be.
+
+    Typed fields, not a dict: a misspelt feature is an error where it is read, never a silent NaN.
+    See the module docstring for what each measures.
+    """
+
+    #: ``"biopsy image"`` or ``"area scale"``.
+    source: str
+    region_area_mm2: float
+    region_diameter_mm: float
+    #: The region's size: pixels of the biopsy image, or vertices of the wall mesh (area scale).
+    region_size: int
+    samples: int
+    cap_area_mm2: float
+    cap_fraction: float
+    ridge_fraction: float
+    mean_shape_index: float
+    mean_curvedness_per_mm: float
+    ct_mean_hu: float
+    ct_median_hu: float
+    ct_gas_fraction: float
+    ct_peak_hu: float
+    #: At 1.5, 2.5 and 3.5 mm beneath the surface.
+    ct_median_by_depth_hu: tuple[float, ...]
+    ct_std_hu: float
+    log_area_scale: float
+    closeness: float
+    #: Set where the size is measured in 3D: the cap's extent the size replaced, and which size it is.
+    cap_diameter_mm: float | None = None
+    size_source: str | None = None
+
+    def as_dict(self) -> dict:
+        """The features as ``candidates.json`` writes them (``pixels`` or ``vertices`` for the region's size)."""
+        doc = {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+        doc["pixels" if self.source == "biopsy image" else "vertices"] = doc.pop("region_size")
+        doc["ct_median_by_depth_hu"] = list(self.ct_median_by_depth_hu)
+        return doc
 
 
 @dataclass(frozen=True)
@@ -78,9 +119,9 @@ class Candidate:
     bbox : tuple of int
         ``(row0, col0, row1, col1)`` of the region in the biopsy image (rows may run past the seam);
         ``(-1, -1, -1, -1)`` for area-scale candidates.
-    features : dict
-        See the module docstring; also ``source`` ("biopsy image" or "area scale"), ``region_area_mm2``,
-        ``region_diameter_mm`` and ``pixels``.
+    features : CandidateFeatures
+        What was measured around it (shape, the CT beneath, the region); None for a candidate read
+        back from ``candidates.json``.
     """
 
     id: str
@@ -88,7 +129,7 @@ class Candidate:
     diameter_mm: float
     score: float
     bbox: tuple[int, int, int, int]
-    features: dict
+    features: CandidateFeatures | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -217,28 +258,28 @@ def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume)
                 diameter_mm=float(diameter),
                 score=near_closeness,
                 bbox=region.bbox,
-                features={
-                    "source": region.source,
-                    "region_area_mm2": total_area,
-                    "region_diameter_mm": float(region_diameter),
-                    "pixels": region.pixels,
-                    "samples": int(near.size),
-                    "cap_area_mm2": float(cap_area),
-                    "cap_fraction": float(np.mean(s_near > CAP_SHAPE_INDEX)) if s_near.size else 0.0,
-                    "ridge_fraction": float(np.mean((s_near > RIDGE_SHAPE_INDEX) & (s_near <= CAP_SHAPE_INDEX)))
+                features=CandidateFeatures(
+                    source=region.source,
+                    region_area_mm2=total_area,
+                    region_diameter_mm=float(region_diameter),
+                    region_size=region.pixels,
+                    samples=int(near.size),
+                    cap_area_mm2=float(cap_area),
+                    cap_fraction=float(np.mean(s_near > CAP_SHAPE_INDEX)) if s_near.size else 0.0,
+                    ridge_fraction=float(np.mean((s_near > RIDGE_SHAPE_INDEX) & (s_near <= CAP_SHAPE_INDEX)))
                     if s_near.size else 0.0,  # fmt: skip
-                    "mean_shape_index": float(s_near.mean()) if s_near.size else float("nan"),
-                    "mean_curvedness_per_mm": _nan_mean(cv[core]),
-                    "ct_mean_hu": _nan_mean(ct),
-                    "ct_median_hu": float(np.median(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
-                    "ct_gas_fraction": float(np.mean(ct[np.isfinite(ct)] < GAS_HU)) if np.isfinite(ct).any() else float("nan"),
-                    "ct_peak_hu": float(np.median(peak)) if peak.size else float("nan"),
-                    "ct_median_by_depth_hu": [float(np.median(c[np.isfinite(c)])) if np.isfinite(c).any() else float("nan")
-                                              for c in depth_ct.T],  # fmt: skip
-                    "ct_std_hu": float(np.std(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
-                    "log_area_scale": _nan_mean(log_scale[near]),
-                    "closeness": near_closeness,
-                },
+                    mean_shape_index=float(s_near.mean()) if s_near.size else float("nan"),
+                    mean_curvedness_per_mm=_nan_mean(cv[core]),
+                    ct_mean_hu=_nan_mean(ct),
+                    ct_median_hu=float(np.median(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
+                    ct_gas_fraction=float(np.mean(ct[np.isfinite(ct)] < GAS_HU)) if np.isfinite(ct).any() else float("nan"),
+                    ct_peak_hu=float(np.median(peak)) if peak.size else float("nan"),
+                    ct_median_by_depth_hu=tuple(float(np.median(c[np.isfinite(c)])) if np.isfinite(c).any()
+                                                else float("nan") for c in depth_ct.T),  # fmt: skip
+                    ct_std_hu=float(np.std(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
+                    log_area_scale=_nan_mean(log_scale[near]),
+                    closeness=near_closeness,
+                ),
             )
         )
     return found
@@ -327,9 +368,7 @@ def protrusion_candidates(
 
 
 def _protrusion_candidates(found: list[dict]) -> list[Candidate]:
-    for d in found:
-        d["features"]["vertices"] = d["features"].pop("pixels")  # for area-scale regions: their vertices
-    found.sort(key=lambda c: -c["features"]["cap_fraction"])
+    found.sort(key=lambda c: -c["features"].cap_fraction)
     return [Candidate(id=f"P{i}", **c) for i, c in enumerate(found, start=1)]
 
 

@@ -66,35 +66,36 @@ CANDIDATE_FEATURES = (
 
 
 def candidate_feature_matrix(candidates) -> np.ndarray:
-    """(n, len(CANDIDATE_FEATURES)) float64 from candidates' ``features`` (NaN where missing)."""
+    """(n, len(CANDIDATE_FEATURES)) float64 from candidates' :class:`CandidateFeatures` (NaN where not measured)."""
     rows = []
     for c in candidates:
         f = c.features
-        cap = np.log1p(f.get("cap_area_mm2", 0.0))
+        cap = np.log1p(f.cap_area_mm2)
         # How much the candidate stands out of the wall, by shape or by the flattening's shrinking.
-        raised = cap + max(0.0, f.get("log_area_scale", 0.0))
+        raised = cap + max(0.0, f.log_area_scale) if np.isfinite(f.log_area_scale) else cap
         # How far the tissue beneath falls short of soft tissue (polyps are 20-60 HU; stool is darker).
-        darkness = max(0.0, SOFT_TISSUE_HU - f.get("ct_peak_hu", SOFT_TISSUE_HU)) / 100.0
-        shallow = (f.get("ct_median_by_depth_hu") or [np.nan])[0]
+        peak = f.ct_peak_hu if np.isfinite(f.ct_peak_hu) else SOFT_TISSUE_HU
+        darkness = max(0.0, SOFT_TISSUE_HU - peak) / 100.0
+        shallow = f.ct_median_by_depth_hu[0] if f.ct_median_by_depth_hu else np.nan
         shallow_dark = max(0.0, SOFT_TISSUE_HU - shallow) / 100.0 if np.isfinite(shallow) else 0.0
         rows.append(
             [
                 np.log(max(c.diameter_mm, 1e-3)),
                 cap,
-                f.get("cap_fraction", np.nan),
-                f.get("ridge_fraction", np.nan),
-                f.get("mean_shape_index", np.nan),
-                f.get("mean_curvedness_per_mm", np.nan),
-                f.get("ct_median_hu", np.nan) / 100.0,
-                f.get("ct_std_hu", np.nan) / 100.0,
-                f.get("ct_gas_fraction", np.nan),
-                f.get("log_area_scale", np.nan),
-                f.get("closeness", np.nan),
-                1.0 if f.get("source") == "biopsy image" else 0.0,
-                f.get("ct_peak_hu", np.nan) / 100.0,
+                f.cap_fraction,
+                f.ridge_fraction,
+                f.mean_shape_index,
+                f.mean_curvedness_per_mm,
+                f.ct_median_hu / 100.0,
+                f.ct_std_hu / 100.0,
+                f.ct_gas_fraction,
+                f.log_area_scale,
+                f.closeness,
+                1.0 if f.source == "biopsy image" else 0.0,
+                f.ct_peak_hu / 100.0,
                 # Texture matters where the shape says polyp: a ball of stool is dark and has gas in it.
                 raised * darkness,
-                raised * f.get("ct_gas_fraction", np.nan),
+                raised * f.ct_gas_fraction,
                 # The same at the shallowest depth (1.5 mm), where most of a small ball's interior is.
                 shallow / 100.0,
                 shallow_dark,

@@ -295,7 +295,7 @@ def detect_polyps(
         (0 keeps all, for an FROC curve).
     measure_size : bool
         Measure each kept candidate's size in 3D (:func:`~latticecad.detection._size.head_diameter_mm`;
-        ``diameter_mm`` then holds it and ``features["cap_diameter_mm"]`` the cap's extent the
+        ``diameter_mm`` then holds it and ``features.cap_diameter_mm`` the cap's extent the
         classifier used) and keep one candidate per head. Off, sizes are the caps' extents.
     """
     check_transfer_function(image, detector)
@@ -309,8 +309,8 @@ def _sized(candidate: Candidate, volume: Volume) -> Candidate:
     """The candidate with its size measured as the head's largest 3D diameter (the cap's extent where
     the CT shows no closed head, as for a flat lesion)."""
     head = head_diameter_mm(volume, candidate.position_lps_mm)
-    features = dict(candidate.features, cap_diameter_mm=candidate.diameter_mm,
-                    size_source="3d head" if np.isfinite(head) else "cap extent")  # fmt: skip
+    features = replace(candidate.features, cap_diameter_mm=candidate.diameter_mm,
+                       size_source="3d head" if np.isfinite(head) else "cap extent")  # fmt: skip
     return replace(candidate, diameter_mm=float(head) if np.isfinite(head) else candidate.diameter_mm,
                    features=features)  # fmt: skip
 

@@ -82,14 +82,23 @@ def _flatten(prefix: str, value, out: dict) -> None:
         raise ArtefactError(f"cannot store {prefix[:-1]!r} of type {type(value).__name__} in a stage cache")
 
 
+def _optional_dataclass(hint):
+    """``X`` for a hint ``X | None`` with ``X`` a dataclass, else None."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if len(args) == 1 and type(None) in typing.get_args(hint) and dataclasses.is_dataclass(args[0]) else None
+
+
 def _unflatten(cls, prefix: str, data) -> object:
     hints = typing.get_type_hints(cls)
     values = {}
     for f in dataclasses.fields(cls):
         key = prefix + f.name
         hint = hints[f.name]
+        optional = _optional_dataclass(hint)
         if dataclasses.is_dataclass(hint):
             values[f.name] = _unflatten(hint, key + ".", data)
+        elif optional is not None and key + ".__json__" not in data and any(k.startswith(key + ".") for k in data):
+            values[f.name] = _unflatten(optional, key + ".", data)  # ``X | None`` holding an X
         elif key in data:
             arr = data[key]
             if arr.ndim == 0 and hint is not np.ndarray:
@@ -213,7 +222,7 @@ def candidate_doc(candidate) -> dict:
         "diameter_mm": round(float(candidate.diameter_mm), 2),
         "score": round(float(candidate.score), 4),
         "biopsy_bbox": list(candidate.bbox),
-        "features": json_safe(candidate.features),
+        "features": json_safe(candidate.features.as_dict()) if candidate.features is not None else None,
     }
 
 
@@ -224,7 +233,7 @@ def candidate_from_doc(doc: dict):
     position = candidate_position(doc)
     return Candidate(str(doc["id"]), tuple(position) if position is not None else (np.nan,) * 3,
                      float(doc["diameter_mm"]), float(doc["score"]),
-                     tuple(doc.get("biopsy_bbox") or (-1, -1, -1, -1)), {})  # fmt: skip
+                     tuple(doc.get("biopsy_bbox") or (-1, -1, -1, -1)), None)  # fmt: skip
 
 
 def json_safe(value):

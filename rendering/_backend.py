@@ -22,7 +22,7 @@ import numpy as np
 from ._scene import RenderError
 from .errors import OpenCLUnavailableError
 
-__all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "KERNEL_DIR"]
+__all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "set_kernel_arguments", "KERNEL_DIR"]
 
 log = logging.getLogger("latticecad.rendering")
 KERNEL_DIR = Path(__file__).resolve().parent / "kernels"
@@ -217,8 +217,53 @@ def _build(context, source_name: str, options: tuple[str, ...]):
 
 
 def build_program(backend: OpenCLBackend, source_name: str, defines: dict[str, str | None]):
-    """Build ``kernels/<source_name>`` with ``-D`` defines (None: a bare ``-D NAME``)."""
-    options = ["-cl-mad-enable"]
+    """Build ``kernels/<source_name>`` with ``-D`` defines (None: a bare ``-D NAME``).
+
+    Built with the kernels' argument names and types kept, so that :func:`set_kernel_arguments`
+    fills them by name from the one declaration, the kernel's OpenCL C signature.
+    """
+    options = ["-cl-mad-enable", "-cl-kernel-arg-info"]
     for key, value in sorted(defines.items()):
         options.append(f"-D{key}" if value is None else f"-D{key}={value}")
     return _build(backend.context, source_name, tuple(options))
+
+
+#: The scalar argument types the kernels use, as the host must pass them.
+_SCALAR_TYPES = {"int": np.int32, "uint": np.uint32, "float": np.float32, "long": np.int64}
+
+
+@lru_cache(maxsize=64)
+def _kernel_signature(kernel) -> tuple[tuple[str, object | None], ...]:
+    """``(name, numpy scalar type or None for a buffer)`` of each argument, in order."""
+    cl = _cl()
+    private = cl.kernel_arg_address_qualifier.PRIVATE
+    signature = []
+    for i in range(kernel.num_args):
+        name = kernel.get_arg_info(i, cl.kernel_arg_info.NAME)
+        type_name = kernel.get_arg_info(i, cl.kernel_arg_info.TYPE_NAME).strip()
+        if kernel.get_arg_info(i, cl.kernel_arg_info.ADDRESS_QUALIFIER) != private:
+            signature.append((name, None))
+        elif type_name in _SCALAR_TYPES:
+            signature.append((name, _SCALAR_TYPES[type_name]))
+        else:
+            raise RenderError(f"kernel {kernel.function_name}: argument {name!r} of type {type_name!r} has no host type")
+    return tuple(signature)
+
+
+def set_kernel_arguments(kernel, **values) -> None:
+    """Set ``kernel``'s arguments by name, in the order and with the scalar types of its OpenCL C signature.
+
+    The signature is the one declaration of an argument block: the host names each argument
+    (buffers as buffers, scalars as Python numbers) and never repeats the list or its order.
+
+    Raises
+    ------
+    RenderError
+        Naming the arguments missing or not in the signature (a misspelt name).
+    """
+    signature = _kernel_signature(kernel)
+    names = [name for name, _ in signature]
+    missing, unknown = [n for n in names if n not in values], sorted(set(values) - set(names))
+    if missing or unknown:
+        raise RenderError(f"kernel {kernel.function_name}: arguments missing {missing}, not in its signature {unknown}")
+    kernel.set_args(*(values[name] if kind is None else kind(values[name]) for name, kind in signature))

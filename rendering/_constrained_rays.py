@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ._backend import VOXEL_TYPES, build_program, device_dtype, resolve_backend
+from ._backend import VOXEL_TYPES, build_program, device_dtype, resolve_backend, set_kernel_arguments
 from ._raycaster import TABLE_SIZE, OpenCLRayCaster
 from ._sampling import trilinear
 from ._reference import shade_blinn_phong
@@ -342,14 +342,15 @@ class BiopsyRenderer:
         directions_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=n * 12 if from_field else 12)
 
         def launch(rays: int):
-            kernel.set_args(
-                self.caster.device_volume.buffer, np.int32(nx), np.int32(ny), np.int32(nz),
-                table_buf, np.int32(TABLE_SIZE), np.float32(lo), np.float32(scale), self._lumen_buffer,
-                o_buf, d_buf, np.int32(rays), frame_buf, np.float32(settings.step_mm), np.int32(settings.max_steps),
-                np.float32(settings.ert_threshold),
-                *(np.float32(x) for x in ((shading.ambient, shading.diffuse, shading.specular, shading.shininess)
-                                          if shading is not None else (0, 0, 0, 1))),
-                np.float32(start_offset_mm), field_buf, directions_buf, image_buf, count_buf,
+            ka, kd, ks, shine = ((shading.ambient, shading.diffuse, shading.specular, shading.shininess)
+                                 if shading is not None else (0.0, 0.0, 0.0, 1.0))
+            set_kernel_arguments(
+                kernel, vol=self.caster.device_volume.buffer, nx=nx, ny=ny, nz=nz,
+                tf=table_buf, tf_n=TABLE_SIZE, tf_lo=lo, tf_scale=scale, lumen=self._lumen_buffer,
+                origin=o_buf, direction=d_buf, n_rays=rays, frame=frame_buf,
+                step_mm=settings.step_mm, max_steps=settings.max_steps, ert=settings.ert_threshold,
+                ka=ka, kd=kd, ks=ks, shine=shine, start_offset_mm=start_offset_mm,
+                field=field_buf, direction_out=directions_buf, image=image_buf, sample_count=count_buf,
             )  # fmt: skip
             items = -(-rays // lanes)
             local = _LOCAL_SIZE // lanes

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._backend import VOXEL_TYPES, build_program, device_dtype, opencl_backend, resolve_backend
+from ._backend import VOXEL_TYPES, build_program, device_dtype, opencl_backend, resolve_backend, set_kernel_arguments
 from .errors import LatticeCADError
 
 __all__ = [
@@ -192,8 +192,9 @@ def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sig
     out = np.empty((len(points), len(DERIVATIVE_ORDERS)), np.float32)
     out_buffer = cl.Buffer(ctx, mf.WRITE_ONLY, size=out.nbytes)
     nz, ny, nx = data.shape
-    kernel.set_args(volume_buffer, np.int32(nx), np.int32(ny), np.int32(nz), points_buffer, np.int32(len(points)),
-                    *kernel_buffers, out_buffer)  # fmt: skip
+    kz, ky, kx = kernel_buffers
+    set_kernel_arguments(kernel, vol=volume_buffer, nx=nx, ny=ny, nz=nz, points=points_buffer, n_points=len(points),
+                         kz=kz, ky=ky, kx=kx, out=out_buffer)  # fmt: skip
     size = -(-len(points) // _LOCAL_SIZE) * _LOCAL_SIZE
     cl.enqueue_nd_range_kernel(queue, kernel, (size,), (_LOCAL_SIZE,))
     cl.enqueue_copy(queue, out, out_buffer)  # blocking

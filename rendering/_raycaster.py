@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._camera import Camera
-from ._backend import OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend, upload_volume
+from ._backend import (OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend,
+                       set_kernel_arguments, upload_volume)
 from ._reference import render_reference
 from ._scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from ._transfer import TransferFunction
@@ -243,10 +244,10 @@ class OpenCLRayCaster:
         nz, ny, nx = volume.shape
 
         def launch(width: int, height: int):
-            kernel.set_args(
-                self.device_volume.buffer, np.int32(nx), np.int32(ny), np.int32(nz), table_buf, np.int32(TABLE_SIZE),
-                classes_buf, np.int32(bnx), np.int32(bny), np.int32(bnz), np.int32(block), params_buf,
-                np.int32(width), np.int32(height), image_buf, count_buf,
+            set_kernel_arguments(
+                kernel, vol=self.device_volume.buffer, nx=nx, ny=ny, nz=nz, tf=table_buf, tf_n=TABLE_SIZE,
+                brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
+                width=width, height=height, image=image_buf, sample_count=count_buf,
             )
             gsize = tuple(-(-n // l) * l for n, l in zip((width, height), _LOCAL_SIZE))
             return cl.enqueue_nd_range_kernel(queue, kernel, gsize, _LOCAL_SIZE)

@@ -391,8 +391,9 @@ def test_candidates_map_patches_back_to_the_wall(phantom_flat):
     assert np.linalg.norm(np.array(cand.position_lps_mm) - expected) < 1.0
     assert np.linalg.norm(np.array(cand.position_lps_mm) - polyp.tip_lps_mm) < polyp.diameter_mm / 2 + 5
     assert 0.6 * 2 * np.sqrt(w.sum() / np.pi) < cand.diameter_mm <= 2 * np.sqrt(w.sum() / np.pi)
-    assert set(cand.features) >= {"cap_fraction", "mean_curvedness_per_mm", "ct_peak_hu", "ct_gas_fraction"}
-    assert cand.features["mean_shape_index"] > 0.5  # on a polyp: convex, not the wall's rut
+    assert np.isfinite([cand.features.cap_fraction, cand.features.mean_curvedness_per_mm, cand.features.ct_peak_hu,
+                        cand.features.ct_gas_fraction]).all()
+    assert cand.features.mean_shape_index > 0.5  # on a polyp: convex, not the wall's rut
     again = find_candidates(painted, model, seg.cleansing.volume)
     assert again == found  # seeded subsample: the same features
 
@@ -528,14 +529,14 @@ def test_a_pedunculated_head_hidden_from_the_flat_image_is_found_by_its_area_sca
     found = protrusion_candidates(flat, seg.cleansing.volume, factor=8.0)
     assert set(match_candidates(found, phantom.truth.polyps)) == {head.id}  # one candidate per cap of it
     cand = found[0]
-    assert cand.features["log_area_scale"] > np.log(100) and cand.features["cap_fraction"] > 0.5
-    assert cand.features["source"] == "area scale" and cand.features["closeness"] == 0
+    assert cand.features.log_area_scale > np.log(100) and cand.features.cap_fraction > 0.5
+    assert cand.features.source == "area scale" and cand.features.closeness == 0
     assert cand.bbox == (-1, -1, -1, -1) and cand.id == "P1"
     # At the default (2x, which also catches sessile polyps) the wall adds groups, but the
     # head has the largest cap share, and the wall's are small.
     wide = protrusion_candidates(flat, seg.cleansing.volume)
     assert match_candidates(wide[:1], phantom.truth.polyps) == [head.id]
-    assert all(c.features["cap_fraction"] < 0.3 for c, m in zip(wide, match_candidates(wide, phantom.truth.polyps)) if m is None)
+    assert all(c.features.cap_fraction < 0.3 for c, m in zip(wide, match_candidates(wide, phantom.truth.polyps)) if m is None)
     # With a factor no vertex reaches, there is nothing.
     assert protrusion_candidates(flat, seg.cleansing.volume, factor=1e12) == []
 
@@ -606,15 +607,15 @@ def test_a_region_holding_two_bumps_gives_a_candidate_on_each():
         near = [c for c in found if np.hypot(c["position_lps_mm"][0] - cx, c["position_lps_mm"][1] - cy) < 1.5]
         assert len(near) == 1
         f = near[0]["features"]
-        assert f["cap_area_mm2"] > 5 and f["cap_fraction"] > 0.3
+        assert f.cap_area_mm2 > 5 and f.cap_fraction > 0.3
         assert 1.0 * r < near[0]["diameter_mm"] < 2.6 * r
-        assert f["ct_peak_hu"] > 20  # tissue beneath the cap
+        assert f.ct_peak_hu > 20  # tissue beneath the cap
     # The same region without bumps: one candidate at its area centroid, no cap.
     flat_vol = _bumpy_wall([])
     pts, area = _wall_points([])
     plain = _Region(pts, area, None, np.zeros(len(pts)), (0, 0, 1, 1), "area scale", 0)
     (only,) = _describe_region(plain, flat_vol, np.random.default_rng(0), sigma_mm=1.0)
-    assert only["features"]["cap_area_mm2"] == 0 and only["features"]["closeness"] == 0
+    assert only["features"].cap_area_mm2 == 0 and only["features"].closeness == 0
     np.testing.assert_allclose(only["position_lps_mm"], (0, 0, 0), atol=1e-9)
     # Nothing usable (NaN points) gives nothing.
     nan = _Region(np.full((5, 3), np.nan), np.ones(5), None, np.zeros(5), (0, 0, 1, 1), "area scale", 0)

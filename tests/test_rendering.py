@@ -424,3 +424,22 @@ def test_one_backend_switch_with_auto_falling_back_to_the_reference(monkeypatch,
     assert "float64 reference" in caplog.text
     np.testing.assert_array_equal(auto.image, render(vol, tf, cam, backend="reference").image)
     backend_module._say_fallback_once.cache_clear()
+
+
+def test_kernel_arguments_are_filled_by_name_from_the_kernel_signature():
+    """The OpenCL C signature is the one declaration of an argument block: the host names each argument
+    and a missing or misspelt name is an error that names it (positional lists drifted out of step)."""
+    import pyopencl as cl
+
+    from latticecad.rendering._backend import build_program, set_kernel_arguments
+    from latticecad.rendering._raycaster import PARAMETER_DEFINES
+
+    backend = opencl_backend()
+    program = build_program(backend, "raycast.cl", {"VOXEL_T": "float", **PARAMETER_DEFINES})
+    kernel = cl.Kernel(program, "raycast")
+    buffer = cl.Buffer(backend.context, cl.mem_flags.READ_WRITE, size=64)
+    values = dict(vol=buffer, nx=2, ny=2, nz=2, tf=buffer, tf_n=2, brick_skip=buffer, bnx=1, bny=1, bnz=1, brick=8,
+                  P=buffer, width=1, height=1, image=buffer, sample_count=buffer)  # fmt: skip
+    set_kernel_arguments(kernel, **values)  # every name, in any order
+    with pytest.raises(RenderError, match=r"missing \['width'\], not in its signature \['widht'\]"):
+        set_kernel_arguments(kernel, **{("widht" if k == "width" else k): v for k, v in values.items()})

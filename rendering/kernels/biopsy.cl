@@ -108,7 +108,7 @@ ALWAYS_INLINE bool ray_start(int r, __global const float *origin, __global const
     return valid;
 }
 
-/* The arguments of both kernels (the host sets the same list for either). */
+/* The arguments of both kernels, declared once; the host fills them by name (set_kernel_arguments). */
 #define BIOPSY_ARGS \
     __global const VOXEL_T *vol, int nx, int ny, int nz, \
     __global const float4 *tf, int tf_n, float tf_lo, float tf_scale, \

@@ -1,7 +1,7 @@
-/* Front-to-back ray casting of a CC volume (see latticecad/rendering/scene.py for the
- * image definition; reference.py is the float64 version this kernel is tested against).
+/* Front-to-back ray casting of a CC volume (see rendering/_scene.py for the image
+ * definition; _reference.py is the float64 version this kernel is tested against).
  *
- * Compile-time options (set by raycaster.py):
+ * Compile-time options (set by _raycaster.py):
  *   VOXEL_T   voxel type in the buffer: uchar, char, ushort, short or float
  *   SHADING   defined: Blinn-Phong with gradients by central differences
  *   ESS       defined: skip min-max bricks classified empty for this transfer function;
@@ -15,7 +15,7 @@
 #include "common.cl"
 
 /* The __constant float parameter block's offsets P_EYE, P_F_IDX, ... P_COUNT come as -D options from
- * its one declaration, _PARAMETER_BLOCK in raycaster.py (names, sizes and meanings). */
+ * its one declaration, _PARAMETER_BLOCK in _raycaster.py (names, sizes and meanings). */
 #ifndef P_COUNT
 #error "build raycast.cl through OpenCLRayCaster: the parameter offsets (-D P_*) are missing"
 #endif
@@ -39,6 +39,142 @@ ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant flo
     return (float2)(t0, t1);
 }
 
+/* What a ray has gathered so far: premultiplied colour, opacity, samples taken. */
+typedef struct {
+    float r, g, b, a;
+    int taken;
+} Accumulated;
+
+/* The ray's constants: origin and direction in index space, segments of length `step` from
+ * t_enter to t_exit, the transfer function's table, and (with SHADING) the lights in LPS. */
+typedef struct {
+    float o[3], d[3];
+    float t_enter, t_exit, step, inv_step, ert;
+    float tf_lo, tf_scale, tf_top;
+#ifdef SHADING
+    float3 to_eye, second, h2, a0, a1, a2;
+#endif
+} Ray;
+
+/* Composite segments i .. i_end - 1 front to back (each sampled at its midpoint, the last one
+ * shortened to t_exit with its opacity corrected). Returns the segment to go on from: i_end,
+ * or n_seg when the ray became opaque (early ray termination). */
+ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg, Accumulated *acc,
+                                     __global const VOXEL_T *vol, int nx, int ny, int nz,
+                                     __global const float4 *tf, int tf_n, __constant float *P)
+{
+    for (; i < i_end; ++i) {
+        float ta = ray->t_enter + (float)i * ray->step;
+        float tb = MINF(ta + ray->step, ray->t_exit);
+        float tm = 0.5f * (ta + tb);
+        float px_ = ray->o[0] + tm * ray->d[0], py_ = ray->o[1] + tm * ray->d[1], pz_ = ray->o[2] + tm * ray->d[2];
+        float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
+        ++acc->taken;
+        /* Opacity first; the colour is fetched only for samples that show. */
+        float fr;
+        int k = tf_entry(value, ray->tf_lo, ray->tf_scale, ray->tf_top, tf_n, &fr);
+        float4 e0 = tf[k], e1 = tf[k + 1];
+        float a = e0.w + fr * (e1.w - e0.w);
+        if (!(a > 0.0f)) continue; /* (NaN opacity shows nothing) */
+        if (tb - ta < ray->step) a = 1.0f - pow(1.0f - a, (tb - ta) * ray->inv_step);
+        float cr = e0.x + fr * (e1.x - e0.x);
+        float cg = e0.y + fr * (e1.y - e0.y);
+        float cb = e0.z + fr * (e1.z - e0.z);
+#ifdef SHADING
+        float3 gi = index_gradient_x2(vol, nx, ny, nz, px_, py_, pz_);
+        /* LPS gradient = A^-T g_index: rows a0..a2 of A^-1 weighted by g. */
+        float3 g = 0.5f * (gi.x * ray->a0 + gi.y * ray->a1 + gi.z * ray->a2);
+        float gl2 = g.x * g.x + g.y * g.y + g.z * g.z;
+        float3 n = (gl2 > 1e-24f) ? g * rsqrt(gl2) : ray->to_eye;
+        float ndl1 = ABSF(n.x * ray->to_eye.x + n.y * ray->to_eye.y + n.z * ray->to_eye.z);
+        float ndl2 = ABSF(n.x * ray->second.x + n.y * ray->second.y + n.z * ray->second.z);
+        float ndh2 = ABSF(n.x * ray->h2.x + n.y * ray->h2.y + n.z * ray->h2.z);
+        float w2 = P[P_W2], shine = P[P_SHINE];
+        float lit = P[P_KA] + P[P_KD] * (ndl1 + w2 * ndl2);
+        float spec = P[P_KS] * (pow(ndl1, shine) + w2 * pow(ndh2, shine));
+        cr = cr * lit + spec;
+        cg = cg * lit + spec;
+        cb = cb * lit + spec;
+#endif
+        float w = (1.0f - acc->a) * a;
+        acc->r += w * cr;
+        acc->g += w * cg;
+        acc->b += w * cb;
+        acc->a += w;
+        if (acc->a >= ray->ert) return n_seg;
+    }
+    return i_end;
+}
+
+#ifdef ESS
+/* Composite the ray's segments brick by brick: walk the brick grid with a 3-D DDA
+ * (Amanatides-Woo); per brick, sample every segment whose midpoint lies inside it, or pass it
+ * when it is empty; from an empty brick at skip distance k > 1, jump out of the whole empty
+ * cube of bricks within k - 1 and re-enter the grid there. */
+ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Accumulated *acc,
+                                                   __global const VOXEL_T *vol, int nx, int ny, int nz,
+                                                   __global const float4 *tf, int tf_n, __constant float *P,
+                                                   __global const uchar *brick_skip, int bnx, int bny, int bnz,
+                                                   int brick)
+{
+    const float *o = ray->o, *d = ray->d;
+    float fb = (float)brick;
+    float inv_brick = 1.0f / fb;
+    int bn[3] = {bnx, bny, bnz};
+    float inv_d[3], t_delta[3], t_max[3];
+    int b[3], sgn[3];
+    for (int a = 0; a < 3; ++a) {
+        inv_d[a] = (ABSF(d[a]) > 1e-30f) ? 1.0f / d[a] : 0.0f;
+        sgn[a] = (inv_d[a] > 0.0f) ? 1 : ((inv_d[a] < 0.0f) ? -1 : 0);
+        t_delta[a] = (sgn[a] != 0) ? fb * ABSF(inv_d[a]) : FAR_T;
+    }
+    float last = (float)(n_seg - 1);
+    bool seed = true;
+    int i = 0;
+    while (i < n_seg) {
+        if (seed) {
+            /* Find the brick of segment i's midpoint and its faces along the ray. */
+            float ta0 = ray->t_enter + (float)i * ray->step;
+            float tm = 0.5f * (ta0 + MINF(ta0 + ray->step, ray->t_exit));
+            for (int a = 0; a < 3; ++a) {
+                int bi = ifloor((o[a] + tm * d[a]) * inv_brick);
+                b[a] = (bi < 0) ? 0 : ((bi > bn[a] - 1) ? bn[a] - 1 : bi);
+                t_max[a] = (sgn[a] != 0) ? ((float)(b[a] + (sgn[a] > 0)) * fb - o[a]) * inv_d[a] : FAR_T;
+            }
+            seed = false;
+        }
+        int skip = brick_skip[(b[2] * bny + b[1]) * bnx + b[0]];
+        if (skip > 1) {
+            int r = skip - 1;
+            float t_out = FAR_T;
+            for (int a = 0; a < 3; ++a)
+                if (sgn[a] != 0) t_out = MINF(t_out, ((float)(b[a] + ((sgn[a] > 0) ? r + 1 : -r)) * fb - o[a]) * inv_d[a]);
+            float next = (t_out - ray->t_enter) * ray->inv_step - 0.5f; /* first midpoint past it: ceil(next) */
+            if (next > (float)i) {
+                i = (next > last) ? n_seg : iceil(next);
+                seed = true;
+                continue;
+            }
+            /* No segment midpoint got past: treat it as one plain empty brick. */
+        }
+        float t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
+        float next = (t_leave - ray->t_enter) * ray->inv_step - 0.5f;
+        int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
+        i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, tf, tf_n, P) : i_end;
+        /* Step to the neighbouring brick through the nearest face; beyond the grid the
+         * edge brick stands for the outside (sampling clamps there too). */
+        int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
+        int nb = b[ax] + sgn[ax];
+        if (nb >= 0 && nb < bn[ax]) {
+            b[ax] = nb;
+            t_max[ax] += t_delta[ax];
+        } else {
+            t_max[ax] = FAR_T;
+        }
+    }
+}
+#endif
+
 __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
                       __global const float4 *tf, int tf_n,
                       __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick,
@@ -51,7 +187,9 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
     float v = 1.0f - ((float)py + 0.5f) / (float)height * 2.0f;
 
     /* Ray in voxel index space: o + t d, t in mm; dw is its unit direction in LPS. */
-    float o[3], d[3], dw[3];
+    Ray ray;
+    float *o = ray.o, *d = ray.d;
+    float dw[3];
     if (P[P_ORTHO] > 0.5f) {
         for (int a = 0; a < 3; ++a) {
             o[a] = P[P_EYE + a] + u * P[P_R_IDX + a] + v * P[P_U_IDX + a];
@@ -68,139 +206,31 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
         }
     }
     float2 span = box_interval(o, d, P);
-    float t_enter = span.x, t_exit = span.y;
-    float step = P[P_STEP], ert = P[P_ERT];
-    float tf_lo = P[P_TF_LO], tf_scale = P[P_TF_SCALE], tf_top = (float)(tf_n - 1);
-    float r_acc = 0.0f, g_acc = 0.0f, b_acc = 0.0f, acc = 0.0f;
-    int taken = 0;
-    if (t_exit > t_enter) {
-        int n_seg = iceil((t_exit - t_enter) / step);
-        float inv_step = 1.0f / step;
+    ray.t_enter = span.x;
+    ray.t_exit = span.y;
+    ray.step = P[P_STEP];
+    ray.inv_step = 1.0f / ray.step;
+    ray.ert = P[P_ERT];
+    ray.tf_lo = P[P_TF_LO];
+    ray.tf_scale = P[P_TF_SCALE];
+    ray.tf_top = (float)(tf_n - 1);
 #ifdef SHADING
-        float3 to_eye = -(float3)(dw[0], dw[1], dw[2]);
-        float3 second = -(float3)(P[P_CAM_UP], P[P_CAM_UP + 1], P[P_CAM_UP + 2]);
-        float3 h2 = normalize(to_eye + second);
-        float3 a0 = (float3)(P[P_AINV], P[P_AINV + 1], P[P_AINV + 2]);
-        float3 a1 = (float3)(P[P_AINV + 3], P[P_AINV + 4], P[P_AINV + 5]);
-        float3 a2 = (float3)(P[P_AINV + 6], P[P_AINV + 7], P[P_AINV + 8]);
+    ray.to_eye = -(float3)(dw[0], dw[1], dw[2]);
+    ray.second = -(float3)(P[P_CAM_UP], P[P_CAM_UP + 1], P[P_CAM_UP + 2]);
+    ray.h2 = normalize(ray.to_eye + ray.second);
+    ray.a0 = (float3)(P[P_AINV], P[P_AINV + 1], P[P_AINV + 2]);
+    ray.a1 = (float3)(P[P_AINV + 3], P[P_AINV + 4], P[P_AINV + 5]);
+    ray.a2 = (float3)(P[P_AINV + 6], P[P_AINV + 7], P[P_AINV + 8]);
 #endif
-        int i = 0;
+    Accumulated acc = {0.0f, 0.0f, 0.0f, 0.0f, 0};
+    if (ray.t_exit > ray.t_enter) {
+        int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
 #ifdef ESS
-        /* Walk the brick grid with a 3-D DDA (Amanatides-Woo): per brick, sample every
-         * segment whose midpoint lies inside it, or pass it when it is empty; from an
-         * empty brick at skip distance k > 1, jump out of the whole empty cube of
-         * bricks within k - 1 and re-enter the grid there. */
-        float fb = (float)brick;
-        float inv_brick = 1.0f / fb;
-        int bn[3] = {bnx, bny, bnz};
-        float inv_d[3], t_delta[3], t_max[3];
-        int b[3], sgn[3];
-        for (int a = 0; a < 3; ++a) {
-            inv_d[a] = (ABSF(d[a]) > 1e-30f) ? 1.0f / d[a] : 0.0f;
-            sgn[a] = (inv_d[a] > 0.0f) ? 1 : ((inv_d[a] < 0.0f) ? -1 : 0);
-            t_delta[a] = (sgn[a] != 0) ? fb * ABSF(inv_d[a]) : FAR_T;
-        }
-        float last = (float)(n_seg - 1);
-        bool seed = true;
-        while (i < n_seg) {
-            if (seed) {
-                /* Find the brick of segment i's midpoint and its faces along the ray. */
-                float ta0 = t_enter + (float)i * step;
-                float tm = 0.5f * (ta0 + MINF(ta0 + step, t_exit));
-                for (int a = 0; a < 3; ++a) {
-                    int bi = ifloor((o[a] + tm * d[a]) * inv_brick);
-                    b[a] = (bi < 0) ? 0 : ((bi > bn[a] - 1) ? bn[a] - 1 : bi);
-                    t_max[a] = (sgn[a] != 0) ? ((float)(b[a] + (sgn[a] > 0)) * fb - o[a]) * inv_d[a] : FAR_T;
-                }
-                seed = false;
-            }
-            int skip = brick_skip[(b[2] * bny + b[1]) * bnx + b[0]];
-            if (skip > 1) {
-                int r = skip - 1;
-                float t_out = FAR_T;
-                for (int a = 0; a < 3; ++a)
-                    if (sgn[a] != 0) t_out = MINF(t_out, ((float)(b[a] + ((sgn[a] > 0) ? r + 1 : -r)) * fb - o[a]) * inv_d[a]);
-                float next = (t_out - t_enter) * inv_step - 0.5f; /* first midpoint past it: ceil(next) */
-                if (next > (float)i) {
-                    i = (next > last) ? n_seg : iceil(next);
-                    seed = true;
-                    continue;
-                }
-                /* No segment midpoint got past: treat it as one plain empty brick. */
-            }
-            float t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
-            float next = (t_leave - t_enter) * inv_step - 0.5f;
-            int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
-            if (skip == 0) {
+        composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, tf, tf_n, P, brick_skip, bnx, bny, bnz, brick);
 #else
-        {
-            int i_end = n_seg;
-            {
+        composite_segments(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, tf, tf_n, P);
 #endif
-            for (; i < i_end; ++i) {
-                float ta = t_enter + (float)i * step;
-                float tb = MINF(ta + step, t_exit);
-                float tm = 0.5f * (ta + tb);
-                float px_ = o[0] + tm * d[0], py_ = o[1] + tm * d[1], pz_ = o[2] + tm * d[2];
-                float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
-                ++taken;
-                /* Opacity first; the colour is fetched only for samples that show. */
-                float fr;
-                int k = tf_entry(value, tf_lo, tf_scale, tf_top, tf_n, &fr);
-                float4 e0 = tf[k], e1 = tf[k + 1];
-                float a = e0.w + fr * (e1.w - e0.w);
-                if (a > 0.0f) {
-                    if (tb - ta < step) a = 1.0f - pow(1.0f - a, (tb - ta) * inv_step);
-                    float cr = e0.x + fr * (e1.x - e0.x);
-                    float cg = e0.y + fr * (e1.y - e0.y);
-                    float cb = e0.z + fr * (e1.z - e0.z);
-#ifdef SHADING
-                    float3 gi = index_gradient_x2(vol, nx, ny, nz, px_, py_, pz_);
-                    float gx = gi.x, gy = gi.y, gz = gi.z;
-                    /* LPS gradient = A^-T g_index: rows a0..a2 of A^-1 weighted by g. */
-                    float3 g = 0.5f * (gx * a0 + gy * a1 + gz * a2);
-                    float gl2 = g.x * g.x + g.y * g.y + g.z * g.z;
-                    float3 n = (gl2 > 1e-24f) ? g * rsqrt(gl2) : to_eye;
-                    float ndl1 = n.x * to_eye.x + n.y * to_eye.y + n.z * to_eye.z;
-                    float ndl2 = n.x * second.x + n.y * second.y + n.z * second.z;
-                    float ndh2 = n.x * h2.x + n.y * h2.y + n.z * h2.z;
-                    ndl1 = ABSF(ndl1);
-                    ndl2 = ABSF(ndl2);
-                    ndh2 = ABSF(ndh2);
-                    float w2 = P[P_W2], shine = P[P_SHINE];
-                    float lit = P[P_KA] + P[P_KD] * (ndl1 + w2 * ndl2);
-                    float spec = P[P_KS] * (pow(ndl1, shine) + w2 * pow(ndh2, shine));
-                    cr = cr * lit + spec;
-                    cg = cg * lit + spec;
-                    cb = cb * lit + spec;
-#endif
-                    float w = (1.0f - acc) * a;
-                    r_acc += w * cr;
-                    g_acc += w * cg;
-                    b_acc += w * cb;
-                    acc += w;
-                    if (acc >= ert) {
-                        i = n_seg;
-                        break;
-                    }
-                }
-            }
-            }
-            i = MAXF(i, i_end);
-#ifdef ESS
-            /* Step to the neighbouring brick through the nearest face; beyond the grid the
-             * edge brick stands for the outside (sampling clamps there too). */
-            int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
-            int nb = b[ax] + sgn[ax];
-            if (nb >= 0 && nb < bn[ax]) {
-                b[ax] = nb;
-                t_max[ax] += t_delta[ax];
-            } else {
-                t_max[ax] = FAR_T;
-            }
-#endif
-        }
     }
-    image[(long)py * width + px] = (float4)(r_acc, g_acc, b_acc, acc);
-    sample_count[(long)py * width + px] = taken;
+    image[(long)py * width + px] = (float4)(acc.r, acc.g, acc.b, acc.a);
+    sample_count[(long)py * width + px] = acc.taken;
 }
