@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     # The whole stage, as the detector calls it (rays along the tissue-fraction gradient, which the
     # kernel takes at each ray's start).
     stage = [
-        biopsy_image(flat, volume, lumen, seg.cleansing.tissue_fraction, pixel, tf, settings, renderer=renderer)
+        biopsy_image(flat, volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=pixel, transfer_function=tf, settings=settings, renderer=renderer)
         for _ in range(args.repeats + 1)
     ][1:]
     steps = {k: float(np.median([b.timings_s[k] for b in stage])) for k in stage[0].timings_s}

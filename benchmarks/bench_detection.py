@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     for seed in args.test:
         study, timings = phantom_study(seed, args.preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0,
+        found = detect_polyps(study.image, detector, study.volume, flat=study.flat, threshold=0.0,
                               measure_size=False)  # all: the FROC (sizes do not change it)
         detect_s = time.perf_counter() - start
         times.append(timings["biopsy_image"] + detect_s)
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     if args.speed_preset:
         study, timings = phantom_study(args.test[0], args.speed_preset)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat)
+        found = detect_polyps(study.image, detector, study.volume, flat=study.flat)
         detect_s = time.perf_counter() - start
         rows, cols = study.image.raster.shape
         speed = {"preset": args.speed_preset, "seed": args.test[0], "image_px": [cols, rows],
@@ -125,7 +125,7 @@ def cross_validate(args) -> int:
     pooled, per_fold = [], []
     for fold in folds:
         detector = train_detector([studies[s] for s in seeds if s not in fold])
-        results = [(f"seed {s}", detect_polyps(studies[s].image, detector, studies[s].volume, studies[s].flat),
+        results = [(f"seed {s}", detect_polyps(studies[s].image, detector, studies[s].volume, flat=studies[s].flat),
                     studies[s].polyps) for s in fold]  # fmt: skip
         ev = evaluate_detections(results)
         big = [p for p in ev.polyps if p["diameter_mm"] >= 6]

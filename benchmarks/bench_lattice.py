@@ -54,24 +54,24 @@ def bench_size(n: int, points: np.ndarray) -> dict:
     cc = sample_function("cc", (2.0, 2.0, 2.0), spacing, signal)
     rows = [
         {"lattice": "cc", "sites": cc.n_sites, "filter": "trilinear", "source": "exact",
-         **errors(reconstruct(cc, points, "trilinear"), truth)},
+         **errors(reconstruct(cc, points, filter="trilinear"), truth)},
         {"lattice": "cc", "sites": cc.n_sites, "filter": "gaussian", "source": "exact",
-         **errors(reconstruct(cc, points, "gaussian"), truth)},
+         **errors(reconstruct(cc, points, filter="gaussian"), truth)},
     ]
     cc_volume = Volume(cc.data, (spacing,) * 3)
     for kind in ("bcc", "fcc"):
         unit = equal_count_unit_mm(kind, spacing)
         exact = sample_function(kind, (2.0, 2.0, 2.0), unit, signal)
         rows.append({"lattice": kind, "sites": exact.n_sites, "filter": "gaussian", "source": "exact",
-                     **errors(reconstruct(exact, points, "gaussian"), truth)})
+                     **errors(reconstruct(exact, points, filter="gaussian"), truth)})
         for flt in ("sinc", "trilinear"):
             start = time.perf_counter()
-            resampled = resample_volume(cc_volume, kind, unit, filter=flt)
+            resampled = resample_volume(cc_volume, kind, unit_mm=unit, filter=flt)
             seconds = time.perf_counter() - start
             site_err = errors(resampled.sample_values(), signal(resampled.site_positions_mm()))
             rows.append({"lattice": kind, "sites": resampled.n_sites, "filter": "gaussian",
                          "source": f"resampled from CC ({flt})", "resample_seconds": seconds,
-                         "site_rmse": site_err["rmse"], **errors(reconstruct(resampled, points, "gaussian"), truth)})
+                         "site_rmse": site_err["rmse"], **errors(reconstruct(resampled, points, filter="gaussian"), truth)})
     for r in rows:
         extra = f"  (sites off the signal by rmse {r['site_rmse']:.4f})" if "site_rmse" in r else ""
         print(f"n={n:<3} {r['lattice']:<4} {r['sites']:>8} sites  {r['filter']:<9} {r['source']:<28} "

@@ -58,7 +58,7 @@ def main(argv=None) -> int:
             for seed in args.seeds:
                 start = time.perf_counter()
                 try:
-                    result = run_study(tmp / "dicom" / f"seed{seed}", tmp / name / f"seed{seed}", config)
+                    result = run_study(tmp / "dicom" / f"seed{seed}", tmp / name / f"seed{seed}", config=config)
                 except StudyFailed as exc:  # part of the trade: a preset that fails a study
                     failures.append({"seed": seed, "stage": exc.stage, "reason": exc.reason})
                     print(f"{name}: seed {seed} failed at {exc.stage}: {exc.reason}")

@@ -179,7 +179,7 @@ def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: 
     cam = orbit_camera(volume, *VIEWS[name], 1.0, (size, size))
     print(f"\n== {name} {volume.shape[::-1]} (x, y, z), transfer function {tf.name}, {size}x{size}")
     start = time.perf_counter()
-    truth = render_reference(volume, tf, cam, RenderSettings(truth_step, 1.0))
+    truth = render_reference(volume, tf, cam, settings=RenderSettings(truth_step, 1.0))
     truth_rgb = to_rgb8(truth.image).astype(np.float64) / 255.0
     truth_float = truth.image[..., :3]
     print(f"reference (float64, step {truth_step}, no ERT): {time.perf_counter() - start:.1f} s, "

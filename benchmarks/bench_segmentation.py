@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     steps: dict = {}
     lumen = measured("lumen", lambda: find_colon_lumen(volume), steps)
     cleansed = measured("cleansing", lambda: cleanse(volume, lumen), steps)
-    labels, reports = measured("topology", lambda: clean_topology(lumen.labels, volume.spacing_mm), steps)
+    labels, reports = measured("topology", lambda: clean_topology(lumen.labels, spacing_mm=volume.spacing_mm), steps)
     closed = measured("surface", lambda: [extract_wall_surface(volume, labels, cleansed.tissue_fraction, s.label)
                                           for s in lumen.segments], steps)
     surfaces = measured("open_ends", lambda: [open_segment_ends(volume, labels, s.label, v, f)

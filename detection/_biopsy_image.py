@@ -84,7 +84,7 @@ def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
 def biopsy_image(
     flat: FlatWall,
     volume: Volume,
-    lumen: np.ndarray | None = None,
+    *, lumen: np.ndarray | None = None,
     tissue_fraction: np.ndarray | None = None,
     pixel_mm: float | tuple[float, float] = 0.4,
     transfer_function: TransferFunction | str = "colon-biopsy",
@@ -134,8 +134,8 @@ def biopsy_image(
     if cameras is not None:
         attributes["camera"] = cameras.camera_index.astype(np.float64)
     raster = rasterize_flat_mesh(
-        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm,
-        attributes,
+        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm=pixel_mm,
+        attributes=attributes,
     )  # fmt: skip
     timings["raster"] = time.perf_counter() - clock
     clock = time.perf_counter()

@@ -289,7 +289,7 @@ def find_candidates(
     image: BiopsyImage,
     model: ClusterModel,
     volume: Volume,
-    min_diameter_mm: float = 5.0,
+    *, min_diameter_mm: float = 5.0,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:
@@ -327,7 +327,7 @@ def _image_regions(image: BiopsyImage, model: ClusterModel, min_diameter_mm: flo
     """The clustered patches of the biopsy image that pass the size filter, as wall regions."""
     distance = image_cluster_distance(image.rgba[..., :3], model)
     mask = distance <= model.threshold
-    labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm)
+    labels, patches = suspicious_patches(mask, image.wall_mm2_per_pixel, min_diameter_mm=min_diameter_mm)
     closeness = np.clip(1.0 - distance / max(model.threshold, 1e-300), 0.0, 1.0)
     area = np.nan_to_num(image.wall_mm2_per_pixel)
     covered = area > 0

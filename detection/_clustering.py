@@ -210,7 +210,7 @@ def cluster_mask(features: np.ndarray, model: ClusterModel) -> np.ndarray:
 
 
 def suspicious_patches(
-    mask: np.ndarray, wall_mm2_per_pixel: np.ndarray, min_diameter_mm: float = 5.0
+    mask: np.ndarray, wall_mm2_per_pixel: np.ndarray, *, min_diameter_mm: float = 5.0
 ) -> tuple[np.ndarray, list[Patch]]:
     """Connected components of marked pixels, joined across the row seam, at least ``min_diameter_mm`` across.
 

@@ -190,7 +190,7 @@ def _choose_threshold(studies: list[tuple[list[Candidate], tuple]], fp_budget: f
 
 def train_detector(
     studies: list[TrainingStudy],
-    threshold_scale: float = 1.5,
+    *, threshold_scale: float = 1.5,
     min_diameter_mm: float = 5.0,
     training: dict | None = None,
     fp_budget: float = 1.0,
@@ -273,7 +273,7 @@ def detect_polyps(
     image: BiopsyImage,
     detector: Detector,
     volume: Volume,
-    flat: FlatWall | None = None,
+    *, flat: FlatWall | None = None,
     seed: int = 0,
     threshold: float | None = None,
     measure_size: bool = True,

@@ -59,7 +59,7 @@ class Evaluation:
         }
 
 
-def evaluate_detections(results, threshold: float = 0.0) -> Evaluation:
+def evaluate_detections(results, *, threshold: float = 0.0) -> Evaluation:
     """Score detections: ``results`` is a sequence of ``(study_name, candidates, polyps)``.
 
     Sensitivity and false positives count the candidates scoring at least ``threshold``;
@@ -92,7 +92,7 @@ def evaluate_detections(results, threshold: float = 0.0) -> Evaluation:
     return Evaluation(sensitivity, n_fp / n, froc, per_polyp, len(results), float(threshold))
 
 
-def froc_image(evaluation: Evaluation, size: tuple[int, int] = (480, 360), fp_max: float | None = 5.0) -> np.ndarray:
+def froc_image(evaluation: Evaluation, *, size: tuple[int, int] = (480, 360), fp_max: float | None = 5.0) -> np.ndarray:
     """The FROC curve drawn as an RGB image (uint8): sensitivity (0-1) up, FP per study right.
 
     Axes with ticks every 1 FP and 0.1 sensitivity, labelled; the curve as a

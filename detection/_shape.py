@@ -54,14 +54,14 @@ def shape_index_curvedness(
     volume: Volume, points_lps_mm: np.ndarray, sigma_mm: float = 1.5, flat_curvedness: float = 1e-3
 ) -> tuple[np.ndarray, np.ndarray]:
     """Shape index and curvedness (1/mm) at each point: :func:`wall_shape` without the normals."""
-    shape = wall_shape(volume, points_lps_mm, sigma_mm, flat_curvedness)
+    shape = wall_shape(volume, points_lps_mm, sigma_mm=sigma_mm, flat_curvedness=flat_curvedness)
     return shape.shape_index, shape.curvedness_per_mm
 
 
 def wall_shape(
     volume: Volume,
     points_lps_mm: np.ndarray,
-    sigma_mm: float = 1.5,
+    *, sigma_mm: float = 1.5,
     flat_curvedness: float = 1e-3,
     backend: str = "opencl",
 ) -> WallShape:

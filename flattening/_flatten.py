@@ -255,7 +255,7 @@ def flatten_surface(
     vertices_lps_mm: np.ndarray,
     faces: np.ndarray,
     boundary_loops,
-    tol_rad: float = 1e-10,
+    *, tol_rad: float = 1e-10,
     harmonic_check: bool = True,
     max_iterations: int = 100,
 ) -> FlattenedColon:
@@ -398,7 +398,7 @@ class WallSurface(Protocol):
 
 
 def flatten_colon(
-    surface: WallSurface, tol_rad: float = 1e-10, harmonic_check: bool = True
+    surface: WallSurface, *, tol_rad: float = 1e-10, harmonic_check: bool = True
 ) -> FlattenedColon:
     """Flatten a colon wall (a :class:`WallSurface`, e.g. a segmentation ``ColonSurface``; rectal end at ``s = 0``)."""
     return flatten_surface(

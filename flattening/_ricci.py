@@ -208,7 +208,7 @@ class LaplacianSolver:
 def ricci_flow(
     tri: IntrinsicTriangulation,
     target_angle_sums: np.ndarray,
-    pinned_vertex: int = 0,
+    *, pinned_vertex: int = 0,
     tol_rad: float = 1e-8,
     max_iterations: int = 100,
     solver: LaplacianSolver | None = None,

@@ -347,7 +347,7 @@ def _stage_progress(out: Path) -> str | None:
 def run_batch(
     inputs: Sequence[str | os.PathLike],
     out_root: str | os.PathLike,
-    config: PipelineConfig = PipelineConfig(),
+    *, config: PipelineConfig = PipelineConfig(),
     workers: int = 2,
     scheduler: str | None = None,
     memory_limit: str = "6GiB",

@@ -183,7 +183,7 @@ def _check_value(source: str, name: str, value, default):
     return int(value) if integer else float(value)
 
 
-def config_from_dict(doc: dict, source: str = "configuration", base: PipelineConfig | None = None) -> PipelineConfig:
+def config_from_dict(doc: dict, *, source: str = "configuration", base: PipelineConfig | None = None) -> PipelineConfig:
     """Validate a mapping (from a file or the command line) into a :class:`PipelineConfig`.
 
     ``preset`` (if present) picks the starting values, else ``base`` (default: ``balanced``).
@@ -201,7 +201,7 @@ def config_from_dict(doc: dict, source: str = "configuration", base: PipelineCon
     return replace(start, **values)
 
 
-def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, preset: str | None = None) -> PipelineConfig:
+def load_config(path: str | os.PathLike, *, base: PipelineConfig | None = None, preset: str | None = None) -> PipelineConfig:
     """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) configuration file (data only, never code).
 
     ``preset`` (e.g. from the command line) replaces the file's ``preset``; the file's other
@@ -243,4 +243,4 @@ def load_config(path: str | os.PathLike, base: PipelineConfig | None = None, pre
         raise ConfigError(f"{path}: unknown configuration format {suffix!r}; expected .toml, .yaml or .yml")
     if preset is not None and isinstance(doc, dict):
         doc = {**doc, "preset": preset}
-    return config_from_dict(doc, str(path), base)
+    return config_from_dict(doc, source=str(path), base=base)

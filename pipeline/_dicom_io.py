@@ -791,9 +791,9 @@ def default_max_voxels() -> int:
 
 def load_dicom_study(
     folder: str | os.PathLike,
+    *,
     series_uid: str | None = None,
     scan: DicomFolderScan | None = None,
-    *,
     max_voxels: int | None = None,
 ) -> DicomStudy:
     """Read one CT series of a folder into a volume in Hounsfield units.
@@ -904,13 +904,13 @@ def shift_slices(data: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
     return out
 
 
-def read_dicom_series(folder: str | os.PathLike, series_uid: str | None = None) -> Volume:
+def read_dicom_series(folder: str | os.PathLike, *, series_uid: str | None = None) -> Volume:
     """Read a folder's CT series into a :class:`Volume` in Hounsfield units.
 
     See :func:`load_dicom_study` for the choice of series and the errors; this
     returns only the volume.
     """
-    return load_dicom_study(folder, series_uid).volume
+    return load_dicom_study(folder, series_uid=series_uid).volume
 
 
 # --------------------------------------------------------------------------

@@ -56,7 +56,7 @@ CREATE TABLE IF NOT EXISTS candidates (
 """
 
 
-def connect_results(path: str | os.PathLike, timeout_s: float = 60.0) -> sqlite3.Connection:
+def connect_results(path: str | os.PathLike, *, timeout_s: float = 60.0) -> sqlite3.Connection:
     """Open (creating if needed) the results database, in WAL mode, waiting up to ``timeout_s`` for writers."""
     conn = sqlite3.connect(str(path), timeout=timeout_s)
     conn.execute("PRAGMA journal_mode=WAL")

@@ -701,7 +701,7 @@ STAGES = tuple(stage.name for stage in STAGE_TABLE)
 _STAGE = {stage.name: stage for stage in STAGE_TABLE}
 
 
-def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, config: PipelineConfig = PipelineConfig()) -> StudyResult:
+def run_study(dicom_dir: str | os.PathLike, out_dir: str | os.PathLike, *, config: PipelineConfig = PipelineConfig()) -> StudyResult:
     """Run every stage on one DICOM folder into ``out_dir`` (created), skipping what is still valid.
 
     Returns

@@ -28,9 +28,9 @@ def main(argv: list[str]) -> int:
     root = logging.getLogger("latticecad")
     root.handlers[:] = [handler]
     root.setLevel(logging.INFO)
-    config = config_from_dict(json.loads(config_json), "batch configuration")
+    config = config_from_dict(json.loads(config_json), source="batch configuration")
     try:
-        result = run_study(dicom_dir, out, config)
+        result = run_study(dicom_dir, out, config=config)
         doc = {"status": result.status, "study_instance_uid": result.study_instance_uid,
                "candidates": result.candidates, "stages": result.stages, "warnings": list(result.warnings),
                "reason": result.reason}  # fmt: skip

@@ -58,7 +58,7 @@ def phantom_study(seed: int, preset: str = "standard", pixel_mm: float = 0.5, *,
     timings["flattening"] = time.perf_counter() - clock
     clock = time.perf_counter()
     lumen = seg.labels == surface.label
-    image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=pixel_mm)
+    image = biopsy_image(flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=pixel_mm)
     timings["biopsy_image"] = time.perf_counter() - clock
     labels = phantom.truth.masks.polyp_labels
     below = np.nan_to_num(image.raster.position_lps_mm + 1.0 * image.directions_lps).reshape(-1, 3)

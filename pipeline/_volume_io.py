@@ -321,7 +321,7 @@ def hounsfield_warning(volume: Volume, stored_dtype: str | None = None) -> str |
     return None
 
 
-def load_volume(path: str | Path, series_uid: str | None = None) -> Volume:
+def load_volume(path: str | Path, *, series_uid: str | None = None) -> Volume:
     """A volume from a DICOM folder, a NIfTI file or a MetaImage header, by what ``path`` is."""
     path = Path(path)
     if not path.exists():
@@ -329,7 +329,7 @@ def load_volume(path: str | Path, series_uid: str | None = None) -> Volume:
     if path.is_dir():
         from ._dicom_io import load_dicom_study
 
-        return load_dicom_study(path, series_uid).volume
+        return load_dicom_study(path, series_uid=series_uid).volume
     if not path.is_file():  # a device or a FIFO behind a volume's name would be read forever
         raise VolumeFileError(f"{path}: not a regular file")
     name = path.name.lower()

@@ -118,7 +118,7 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
 def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = None) -> dict:
     from ._dicom_io import load_dicom_study
 
-    study = load_dicom_study(folder, series_uid, max_voxels=max_voxels)
+    study = load_dicom_study(folder, series_uid=series_uid, max_voxels=max_voxels)
     v = study.volume
     out = study.scan.summary()
     out["chosen_series_uid"] = study.series.series_uid
@@ -199,7 +199,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
               f"centre LPS ({x:.1f}, {y:.1f}, {z:.1f}) mm")
     results = out / "results"
     print(f"running the pipeline (preset {args.pipeline_preset}) into {results}:")
-    result = run_study(out / "dicom", results, preset_config(args.pipeline_preset))
+    result = run_study(out / "dicom", results, config=preset_config(args.pipeline_preset))
     manifest = json.loads((results / "manifest.json").read_text())
     for stage, info in manifest["stages"].items():
         extra = {k: info[k] for k in ("segments", "tagged_removed_ml", "height_mm", "width_mm", "max_angle_error_rad",
@@ -302,7 +302,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for seed, point in zip(args.seeds, _variation_points(args), strict=True):
         study, timings = phantom_study(seed, args.preset, variation=point)
         start = time.perf_counter()
-        found = detect_polyps(study.image, detector, study.volume, study.flat, threshold=0.0,
+        found = detect_polyps(study.image, detector, study.volume, flat=study.flat, threshold=0.0,
                               measure_size=False)  # all: the FROC (sizes do not change it)
         seconds.append(timings["biopsy_image"] + time.perf_counter() - start)
         results.append((f"{args.preset}-seed{seed}", found, study.polyps))
@@ -337,7 +337,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         config = replace(config, max_voxels=args.max_voxels)
-    summary = run_batch(inputs, args.out, config, workers=args.workers, scheduler=args.scheduler,
+    summary = run_batch(inputs, args.out, config=config, workers=args.workers, scheduler=args.scheduler,
                         memory_limit=args.memory_limit, rename_on_conflict=args.rename_on_conflict,
                         progress=lambda line: print(printable(line)))  # fmt: skip
     refused = len(summary.not_applicable)
@@ -407,16 +407,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from ..detection import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
 
     tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
-    volume = load_volume(args.volume, args.series_uid)
+    volume = load_volume(args.volume, series_uid=args.series_uid)
     width, height = args.size
-    camera = orbit_camera(volume, args.azimuth, args.elevation, args.zoom, (width, height), args.projection)
+    camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom, size=(width, height), projection=args.projection)
     settings = RenderSettings(
         step_voxels=args.step,
         ert_threshold=args.ert,
         shading=ShadingModel() if args.shade else None,
         ess_block=args.ess_block,
     )
-    result = render(volume, tf, camera, settings, backend=args.backend)
+    result = render(volume, tf, camera, settings=settings, backend=args.backend)
     out = save_png(result.image, args.out)
     where = result.stats.get("device", "numpy float64")
     print(f"volume (z, y, x): {volume.shape} at {volume.spacing_mm} mm; preset {tf.name}; {width}x{height} on {where}")

@@ -130,7 +130,7 @@ def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=Non
 
     if Path(dicom_dir).is_file() and is_volume_file(dicom_dir):
         return Ingested(load_volume(dicom_dir), "", "", 1, "")
-    study = load_dicom_study(dicom_dir, series_uid, scan, max_voxels=max_voxels)
+    study = load_dicom_study(dicom_dir, series_uid=series_uid, scan=scan, max_voxels=max_voxels)
     series = study.series
     return Ingested(study.volume, series.study_uid, series.series_uid if series.has_series_uid else "",
                     len(study.slice_files), series.frame_of_reference_uid)  # fmt: skip
@@ -209,7 +209,7 @@ def render_biopsy(segmented: Segmented, flattened: Flattened,
     """The electronic biopsy image of each flattened wall (rays stop where they re-enter its own lumen)."""
     settings = BiopsySettings(step_mm=config.biopsy_step_mm, max_steps=config.biopsy_max_steps)
     return tuple(
-        biopsy_image(flat, segmented.cleansed, segmented.lumen_labels == label, segmented.tissue_fraction,
+        biopsy_image(flat, segmented.cleansed, lumen=segmented.lumen_labels == label, tissue_fraction=segmented.tissue_fraction,
                      pixel_mm=config.biopsy_pixel_mm, settings=settings)  # fmt: skip
         for flat, label in zip(flattened.segments, flattened.labels, strict=True)
     )
@@ -232,7 +232,7 @@ def detect(images: tuple[BiopsyImage, ...], segmented: Segmented, flattened: Fla
         detector = replace(detector, min_diameter_mm=config.min_patch_diameter_mm)
     found = []
     for index, (image, flat, label) in enumerate(zip(images, flattened.segments, flattened.labels, strict=True)):
-        for c in detect_polyps(image, detector, segmented.cleansed, flat, threshold=config.score_threshold):
+        for c in detect_polyps(image, detector, segmented.cleansed, flat=flat, threshold=config.score_threshold):
             found.append(Found(c, label, index))
     found.sort(key=lambda f: -f.candidate.score)
     return [replace(f, candidate=replace(f.candidate, id=f"C{i}")) for i, f in enumerate(found, start=1)]

@@ -141,7 +141,7 @@ def gaussian_derivatives_at_points_reference(data: np.ndarray, points_zyx: np.nd
 
 
 def gaussian_derivatives_at_points(data: np.ndarray, points_zyx: np.ndarray, sigma_vox,
-                                   backend: str = "opencl", crop: bool | None = None) -> np.ndarray:  # fmt: skip
+                                   *, backend: str = "opencl", crop: bool | None = None) -> np.ndarray:  # fmt: skip
     """The nine Gaussian derivatives at each point, by the OpenCL kernel (float32 sums) or the reference.
 
     Parameters

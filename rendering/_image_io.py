@@ -27,7 +27,7 @@ def _chunk(tag: bytes, payload: bytes) -> bytes:
     return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload) & 0xFFFFFFFF)
 
 
-def png_bytes(image: np.ndarray, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
+def png_bytes(image: np.ndarray, *, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
     """An RGBA float image (premultiplied) or a uint8 RGB image encoded as an 8-bit RGB PNG."""
     arr = np.asarray(image)
     rgb = arr if (arr.dtype == np.uint8 and arr.ndim == 3 and arr.shape[2] == 3) else to_rgb8(arr, background)
@@ -39,7 +39,7 @@ def png_bytes(image: np.ndarray, background: tuple[float, float, float] = (0.0, 
     return data + _chunk(b"IDAT", zlib.compress(raw, 6)) + _chunk(b"IEND", b"")
 
 
-def save_png(image: np.ndarray, path: str | os.PathLike, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
+def save_png(image: np.ndarray, path: str | os.PathLike, *, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
     """Write an RGBA float image (premultiplied) or a uint8 RGB image as an 8-bit RGB PNG, atomically."""
-    data = png_bytes(image, background)
+    data = png_bytes(image, background=background)
     return write_atomically(path, lambda tmp: tmp.write_bytes(data))

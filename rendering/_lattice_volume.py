@@ -135,7 +135,7 @@ def _axis_weights(targets_vox: np.ndarray, n: int, filter: str, lobes: int) -> n
 def resample_volume(
     volume: Volume,
     kind: str,
-    unit_mm: float | None = None,
+    *, unit_mm: float | None = None,
     filter: str = "sinc",
     sinc_lobes: int = 3,
 ) -> LatticeVolume:
@@ -220,7 +220,7 @@ def sample_function(kind: str, extent_mm: tuple[float, float, float], unit_mm: f
     return _assemble(kind, grids, float(unit_mm), (0.0, 0.0, 0.0), np.eye(3))
 
 
-def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, filter: str = "gaussian") -> np.ndarray:
+def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter: str = "gaussian") -> np.ndarray:
     """Reconstruct the continuous field at grid-frame points ``(..., 3)`` (mm, x y z).
 
     Parameters

@@ -308,7 +308,7 @@ def render(
     volume: Volume,
     transfer_function: TransferFunction,
     camera: Camera,
-    settings: RenderSettings = RenderSettings(),
+    *, settings: RenderSettings = RenderSettings(),
     backend: str = "opencl",
 ) -> RenderResult:
     """Ray cast ``volume`` once with the ``"opencl"``, the float64 ``"reference"`` or the ``"auto"`` backend
@@ -317,5 +317,5 @@ def render(
     For repeated renders of one volume keep an :class:`OpenCLRayCaster`.
     """
     if resolve_backend(backend) == "reference":
-        return render_reference(volume, transfer_function, camera, settings)
+        return render_reference(volume, transfer_function, camera, settings=settings)
     return OpenCLRayCaster(volume).render(transfer_function, camera, settings)

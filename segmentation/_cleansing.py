@@ -76,7 +76,7 @@ class CleansingResult:
     classes: np.ndarray
 
 
-def cleanse(volume: Volume, lumen: LumenResult, reach_mm: float = 3.0) -> CleansingResult:
+def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> CleansingResult:
     """Remove tagged material from ``volume`` and compute the tissue fraction.
 
     Parameters

@@ -66,7 +66,7 @@ def _farthest(cost: np.ndarray) -> tuple[int, int, int]:
     return tuple(int(i) for i in np.unravel_index(int(np.argmax(np.where(np.isfinite(cost), cost, -1))), cost.shape))
 
 
-def find_segment_ends(volume: Volume, labels: np.ndarray, label: int, grid_mm: float = 2.0) -> SegmentEnds:
+def find_segment_ends(volume: Volume, labels: np.ndarray, label: int, *, grid_mm: float = 2.0) -> SegmentEnds:
     """The coarse lumen of segment ``label`` and its two geodesically farthest points (double sweep)."""
     mask = np.asarray(labels) == label
     if not mask.any():

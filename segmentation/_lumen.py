@@ -185,7 +185,7 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
     return model, gravity, materials
 
 
-def find_colon_lumen(volume: Volume, min_segment_ml: float = 5.0, min_elongation: float = 2.5) -> LumenResult:
+def find_colon_lumen(volume: Volume, *, min_segment_ml: float = 5.0, min_elongation: float = 2.5) -> LumenResult:
     """Segment the colon lumen (gas and tagged fluid) of a CT colonography volume in HU.
 
     Parameters

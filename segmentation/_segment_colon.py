@@ -52,7 +52,7 @@ class SegmentationResult:
 
 def segment_colon(
     volume: Volume,
-    min_segment_ml: float = 5.0,
+    *, min_segment_ml: float = 5.0,
     edge_mm: float | None = None,
     surfaces: bool = True,
 ) -> SegmentationResult:
@@ -77,7 +77,7 @@ def segment_colon(
     """
     seconds = {}
     start = time.perf_counter()
-    lumen = find_colon_lumen(volume, min_segment_ml)
+    lumen = find_colon_lumen(volume, min_segment_ml=min_segment_ml)
     seconds["lumen"] = time.perf_counter() - start
     log.info("lumen: %d segment(s), %d gas component(s) dropped (%.1f s)", len(lumen.segments), len(lumen.dropped),
              seconds["lumen"])
@@ -87,7 +87,7 @@ def segment_colon(
     seconds["cleansing"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    labels, reports = clean_topology(lumen.labels, volume.spacing_mm)
+    labels, reports = clean_topology(lumen.labels, spacing_mm=volume.spacing_mm)
     seconds["topology"] = time.perf_counter() - start
 
     meshes, errors = [], []
@@ -98,7 +98,7 @@ def segment_colon(
             # other segments of the study still go on to flattening.
             try:
                 start = time.perf_counter()
-                v, f = extract_wall_surface(volume, labels, cleansed.tissue_fraction, segment.label, edge_mm)
+                v, f = extract_wall_surface(volume, labels, cleansed.tissue_fraction, segment.label, edge_mm=edge_mm)
                 seconds["surface"] += time.perf_counter() - start
                 start = time.perf_counter()
                 meshes.append(open_segment_ends(volume, labels, segment.label, v, f))

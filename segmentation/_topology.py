@@ -250,7 +250,7 @@ def _depth(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
 
 
 def clean_topology(
-    labels: np.ndarray, spacing_mm=(1.0, 1.0, 1.0), connectivity: int = 6
+    labels: np.ndarray, *, spacing_mm=(1.0, 1.0, 1.0), connectivity: int = 6
 ) -> tuple[np.ndarray, tuple[TopologyReport, ...]]:
     """Make every lumen segment of ``labels`` a topological ball.
 

@@ -158,3 +158,27 @@ def test_the_plumbing_loads_no_renderer():
             "print('HEAVY', [m for m in ('pyopencl', 'scipy', 'latticecad.rendering._raycaster') if m in sys.modules])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "HEAVY []" in out, out[-400:]
+
+
+#: Face functions whose defaulted parameters are inputs, not options (a phantom's seed and preset).
+POSITIONAL_DEFAULTS = {"make_phantom", "variation_options", "opencl_backend"}
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_face_functions_take_their_options_by_keyword(package):
+    """``render(volume, tf, camera, settings=...)``: an option passed by position reads wrong and breaks when
+    another option is inserted before it."""
+    import importlib
+    import inspect
+
+    face = importlib.import_module(f"latticecad.{package}")
+    positional = []
+    for name in face.__all__:
+        function = getattr(face, name)
+        function = getattr(function, "__wrapped__", function)
+        if not inspect.isfunction(function) or name in POSITIONAL_DEFAULTS:
+            continue
+        for p in inspect.signature(function).parameters.values():
+            if p.kind is p.POSITIONAL_OR_KEYWORD and p.default is not p.empty:
+                positional.append(f"{name}({p.name}=...)")
+    assert not positional, f"make these options keyword-only: {positional}"

@@ -13,13 +13,13 @@ from latticecad.synthetic_phantoms import tube_mesh
 
 @pytest.fixture(scope="module")
 def flat_tube():
-    m = tube_mesh(40, 6, 20, bend=1.0, fold_depth=0.2, bumps=1, jitter=0.3, seed=5)
+    m = tube_mesh(length_mm=40, radius_mm=6, n_around=20, bend=1.0, fold_depth=0.2, bumps=1, jitter=0.3, seed=5)
     return m, flatten_surface(m.vertices_lps_mm, m.faces, m.boundary_loops, harmonic_check=False)
 
 
 def _raster(flat, pixel_mm, attributes=None):
     return rasterize_flat_mesh(
-        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm, attributes
+        flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm=pixel_mm, attributes=attributes
     )
 
 
@@ -143,7 +143,7 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
     phantom, seg, surface, flat, line, cams = phantom_flat
     lumen = seg.labels == surface.label
     image = biopsy_image(
-        flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
+        flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=1.0,
         direction=direction, cameras=cams, centreline=line,
     )  # fmt: skip
     rows, cols = image.raster.shape
@@ -173,7 +173,7 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
     field = seg.cleansing.tissue_fraction[box] if direction == "gradient" else None
     cropped = BiopsyRenderer(_cropped(seg.cleansing.volume, box), lumen[box], field)
     whole = biopsy_image(
-        flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
+        flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=1.0,
         direction=direction, cameras=cams, centreline=line, renderer=cropped,
     )  # fmt: skip
     # Float32 index arithmetic differs by the crop offset: rounding apart, nothing more; a sample
@@ -191,7 +191,7 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
         zyx = seg.cleansing.volume.lps_to_index(image.raster.position_lps_mm[off])
         assert np.all(np.abs(zyx - np.rint(zyx)).min(axis=-1) < 1e-4)
         on_host = biopsy_image(
-            flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=1.0,
+            flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=1.0,
             renderer=BiopsyRenderer(seg.cleansing.volume, lumen),
         )  # fmt: skip
         np.testing.assert_array_equal(on_host.directions_lps, host)
@@ -368,7 +368,7 @@ def test_candidates_map_patches_back_to_the_wall(phantom_flat):
 
     phantom, seg, surface, flat, _, _ = phantom_flat
     lumen = seg.labels == surface.label
-    image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5)
+    image = biopsy_image(flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=0.5)
     polyp = max(phantom.truth.polyps, key=lambda p: p.diameter_mm)
     pos = image.raster.position_lps_mm
     dist = np.linalg.norm(pos - polyp.tip_lps_mm, axis=-1)
@@ -414,7 +414,7 @@ def test_detector_learns_to_drop_patches_that_are_not_caps(phantom_flat, tmp_pat
 
     phantom, seg, surface, flat, _, _ = phantom_flat
     lumen = seg.labels == surface.label
-    image = biopsy_image(flat, seg.cleansing.volume, lumen, seg.cleansing.tissue_fraction, pixel_mm=0.5)
+    image = biopsy_image(flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=0.5)
     pos = image.raster.position_lps_mm
     rows, cols = pos.shape[:2]
     rr, cc = np.indices((rows, cols))
@@ -802,7 +802,7 @@ def test_wall_candidates_equal_the_two_separate_searches(phantom_flat):
     from latticecad.detection._candidates import protrusion_candidates, wall_candidates
 
     phantom, seg, surface, flat, _, _ = phantom_flat
-    image = biopsy_image(flat, seg.cleansing.volume, seg.labels == surface.label, seg.cleansing.tissue_fraction,
+    image = biopsy_image(flat, seg.cleansing.volume, lumen=seg.labels == surface.label, tissue_fraction=seg.cleansing.tissue_fraction,
                          pixel_mm=0.5)  # fmt: skip
     cluster = load_default_detector().cluster
     apart = find_candidates(image, cluster, seg.cleansing.volume) + protrusion_candidates(flat, seg.cleansing.volume)
@@ -828,9 +828,9 @@ def test_the_detector_refuses_an_image_rendered_with_another_transfer_function(p
     detector = load_default_detector()
     # The shipped detector records the colour code its training images were rendered with.
     assert detector.transfer_function == transfer_function_record(colon_transfer_function("colon-biopsy"))
-    image = biopsy_image(flat, seg.cleansing.volume, seg.labels == surface.label, seg.cleansing.tissue_fraction,
+    image = biopsy_image(flat, seg.cleansing.volume, lumen=seg.labels == surface.label, tissue_fraction=seg.cleansing.tissue_fraction,
                          pixel_mm=0.5)  # fmt: skip
     assert image.transfer_function == detector.transfer_function
     endoscopic = dataclasses.replace(image, transfer_function=transfer_function_record(colon_transfer_function("colon-endoscopic")))
     with pytest.raises(DetectionError, match="rendered with the transfer function 'colon-endoscopic'.*'colon-biopsy'"):
-        detect_polyps(endoscopic, detector, seg.cleansing.volume, flat)
+        detect_polyps(endoscopic, detector, seg.cleansing.volume, flat=flat)

@@ -151,7 +151,7 @@ def test_corner_angles_of_slivers_and_degenerate_triangles():
 
 @pytest.fixture(scope="module")
 def bumpy_tube():
-    return tube_mesh(80, 10, 32, bend=1.5, fold_depth=0.3, bumps=3, jitter=0.6, seed=4)
+    return tube_mesh(length_mm=80, radius_mm=10, n_around=32, bend=1.5, fold_depth=0.3, bumps=3, jitter=0.6, seed=4)
 
 
 def test_intrinsic_delaunay_keeps_the_surface_and_makes_weights_non_negative(
@@ -206,7 +206,7 @@ def test_energy_gradient_and_hessian_match_finite_differences(bumpy_tube):
 
 
 def test_straight_tube_flattens_exactly():
-    m = tube_mesh(100, 10, 32)
+    m = tube_mesh(length_mm=100, radius_mm=10, n_around=32)
     flat = flatten_surface(m.vertices_lps_mm, m.faces, m.boundary_loops)
     assert flat.flow.iterations == 0  # already flat: nothing to do
     assert flat.checks.modulus == pytest.approx(
@@ -268,7 +268,7 @@ def test_flattening_is_deterministic(bumpy_tube):
 
 
 def test_slivers_under_one_degree_flatten():
-    m = tube_mesh(60, 8, 24, slivers=6, jitter=0.2, seed=2)
+    m = tube_mesh(length_mm=60, radius_mm=8, n_around=24, slivers=6, jitter=0.2, seed=2)
     angles, _ = corner_angles(side_lengths(m.vertices_lps_mm, m.faces))
     assert np.degrees(angles.min()) < 1.0
     flat = flatten_surface(m.vertices_lps_mm, m.faces, m.boundary_loops)
@@ -287,7 +287,7 @@ def test_slivers_under_one_degree_flatten():
     ids=["long-thin", "short", "1k-faces"],
 )
 def test_extreme_proportions(length, radius, n_around):
-    m = tube_mesh(length, radius, n_around, bend=0.5, fold_depth=0.1, seed=1)
+    m = tube_mesh(length_mm=length, radius_mm=radius, n_around=n_around, bend=0.5, fold_depth=0.1, seed=1)
     flat = flatten_surface(m.vertices_lps_mm, m.faces, m.boundary_loops)
     assert flat.checks.boundary_straightness < 1e-9
     assert flat.checks.modulus_relative_difference < 2e-2
@@ -297,7 +297,7 @@ def test_extreme_proportions(length, radius, n_around):
 
 
 def test_without_flips_a_metric_that_needs_them_is_refused_not_returned():
-    m = tube_mesh(60, 10, 48, bend=1.5, fold_depth=0.3, bumps=2, jitter=0.6, seed=1)
+    m = tube_mesh(length_mm=60, radius_mm=10, n_around=48, bend=1.5, fold_depth=0.3, bumps=2, jitter=0.6, seed=1)
     tri = intrinsic_delaunay(m.vertices_lps_mm, m.faces)
     theta = cylinder_targets(tri.n_vertices, np.r_[m.boundary_loops])
     with pytest.raises(FlatteningError, match="degenerate"):

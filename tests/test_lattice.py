@@ -185,9 +185,9 @@ def test_trilinear_reconstruction_is_exact_for_linear_fields():
     vol = Volume(np.fromfunction(lambda z, y, x: 2 * x - y + 0.5 * z, (6, 7, 8)), (1.0, 1.0, 1.0))
     lv = resample_volume(vol, "cc", unit_mm=1.0, filter="trilinear")
     pts = np.random.default_rng(2).uniform(0, 5, (100, 3))
-    np.testing.assert_allclose(reconstruct(lv, pts, "trilinear"), 2 * pts[:, 0] - pts[:, 1] + 0.5 * pts[:, 2])
+    np.testing.assert_allclose(reconstruct(lv, pts, filter="trilinear"), 2 * pts[:, 0] - pts[:, 1] + 0.5 * pts[:, 2])
     with pytest.raises(VolumeError, match="CC lattice"):
-        reconstruct(resample_volume(vol, "fcc"), pts, "trilinear")
+        reconstruct(resample_volume(vol, "fcc"), pts, filter="trilinear")
 
 
 def test_marschner_lobb_reconstruction_improves_with_resolution():

@@ -234,7 +234,7 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
 
     dicom = tiny_studies["good"][0]
     out = tmp_path / "patient_0"
-    result = run_study(dicom, out, PipelineConfig())
+    result = run_study(dicom, out, config=PipelineConfig())
     assert result.stages == dict.fromkeys(("ingest", "segmentation", "flattening", "biopsy", "detection", "report"),
                                           "ran")  # fmt: skip
     for name in ("candidates.json", "lumen_mask.nii.gz", "cleansed.nii.gz", "surface.ply", "flattened.ply",
@@ -262,23 +262,23 @@ def test_a_study_runs_to_candidates_with_its_artefacts_and_resumes(tiny_studies,
     assert props[-2:] == ["texture_u", "texture_v"] and v[:, 3].min() >= -1e-3
     # A rerun trusts everything: nothing runs, nothing changes.
     before = _hashes(out)
-    again = run_study(dicom, out, PipelineConfig())
+    again = run_study(dicom, out, config=PipelineConfig())
     assert set(again.stages.values()) == {"skipped"} and _hashes(out) == before
     assert again.candidates == result.candidates
     # A detection parameter changes: the image is rendered again (not cached) and detection reruns.
-    stricter = run_study(dicom, out, config_from_dict({"score_threshold": 0.99}))
+    stricter = run_study(dicom, out, config=config_from_dict({"score_threshold": 0.99}))
     assert stricter.stages == {"ingest": "skipped", "segmentation": "skipped", "flattening": "skipped",
                                "biopsy": "ran", "detection": "ran", "report": "ran"}  # fmt: skip
     assert all(c["score"] >= 0.99 for c in stricter.candidates)
     # A damaged cache is not trusted: its hash no longer matches the manifest.
     cache = out / ".cache" / "flattening.npz"
     cache.write_bytes(cache.read_bytes()[:1000])
-    redo = run_study(dicom, out, config_from_dict({"score_threshold": 0.99}))
+    redo = run_study(dicom, out, config=config_from_dict({"score_threshold": 0.99}))
     assert redo.stages["flattening"] == "ran" and redo.stages["segmentation"] == "skipped"
     # A deleted artefact is made again; a leftover temporary file from a killed write is ignored.
     (out / "candidates.json").unlink()
     (out / ".candidates.json.12345.tmp").write_text("{half")
-    last = run_study(dicom, out, config_from_dict({"score_threshold": 0.99}))
+    last = run_study(dicom, out, config=config_from_dict({"score_threshold": 0.99}))
     assert last.stages["detection"] == "ran" and json.loads((out / "candidates.json").read_text())["candidates"] == [
         c for c in last.candidates
     ]

@@ -40,7 +40,7 @@ def test_homogeneous_slab_transmittance(backend, step_voxels):
     """Opacity exp(-sigma L) for any step: the last short segment gets its own length."""
     vol = Volume(np.zeros((11, 12, 13), np.float32), (0.7, 1.0, 1.0))
     alpha = 0.3
-    image = render(vol, flat_tf(alpha), looking_down_z(vol, (4, 4)), RenderSettings(step_voxels, 1.0), backend).image
+    image = render(vol, flat_tf(alpha), looking_down_z(vol, (4, 4)), settings=RenderSettings(step_voxels, 1.0), backend=backend).image
     thickness = 10 * 0.7
     expect = 1 - (1 - alpha) ** thickness
     np.testing.assert_allclose(image[..., 3], expect, rtol=2e-4 if backend == "opencl" else 1e-10)
@@ -55,7 +55,7 @@ def test_two_media_composite_front_to_back(backend):
     vol = Volume(data, (1.0, 1.0, 1.0))
     tf = TransferFunction([0, 1], [[1, 0, 0, 0.1], [0, 0, 1, 0.5]])
     # Step 0.5 puts no sample midpoint on the interface cell [10, 11]: every sample is pure.
-    image = render(vol, tf, looking_down_z(vol, (2, 2), 2.0), RenderSettings(0.5, 1.0), backend).image
+    image = render(vol, tf, looking_down_z(vol, (2, 2), 2.0), settings=RenderSettings(0.5, 1.0), backend=backend).image
     # The cell z in [10, 11] mixes linearly; integrate it with the same midpoint rule by hand.
     t = np.arange(0.25, 20, 0.5)
     v = np.clip(t - 10, 0, 1)
@@ -78,7 +78,7 @@ def test_sphere_silhouette(backend):
     vol = Volume((np.sqrt(x**2 + y**2 + z**2) <= radius).astype(np.float32), (1.0, 1.0, 1.0))
     tf = TransferFunction([0, 0.5, 1], [[1, 1, 1, 0], [1, 1, 1, 1], [1, 1, 1, 1]])
     cam = looking_down_z(vol, (64, 64), height_mm=40.0)
-    alpha = render(vol, tf, cam, RenderSettings(0.25), backend).image[..., 3]
+    alpha = render(vol, tf, cam, settings=RenderSettings(0.25), backend=backend).image[..., 3]
     pixel_mm = 40.0 / 64
     area_mm2 = (alpha > 0.5).sum() * pixel_mm**2
     # The trilinear 0.5 isosurface of a voxelised ball sits within half a voxel of its radius.
@@ -90,8 +90,8 @@ def test_sphere_silhouette(backend):
 def test_halving_the_step_changes_the_image_only_by_discretisation_error():
     vol = _engine_crop()
     tf = transfer_function_preset("engine")
-    cam = orbit_camera(vol, 30, 20, 1.2, (48, 48))
-    images = {s: render(vol, tf, cam, RenderSettings(s, 1.0), "reference").image for s in (1.0, 0.5, 0.25)}
+    cam = orbit_camera(vol, azimuth_deg=30, elevation_deg=20, zoom=1.2, size=(48, 48))
+    images = {s: render(vol, tf, cam, settings=RenderSettings(s, 1.0), backend="reference").image for s in (1.0, 0.5, 0.25)}
     coarse = np.abs(images[1.0] - images[0.25]).max()
     fine = np.abs(images[0.5] - images[0.25]).max()
     assert fine < 0.1  # same picture
@@ -111,10 +111,10 @@ def _engine_crop() -> Volume:
 def test_opencl_matches_reference_on_engine(shading, projection):
     vol = _engine_crop()
     tf = transfer_function_preset("engine")
-    cam = orbit_camera(vol, 35, 25, 1.1, (64, 48), projection)
+    cam = orbit_camera(vol, azimuth_deg=35, elevation_deg=25, zoom=1.1, size=(64, 48), projection=projection)
     settings = RenderSettings(0.5, 0.99, shading)
-    ref = render(vol, tf, cam, settings, "reference").image
-    fast = render(vol, tf, cam, settings, "opencl").image
+    ref = render(vol, tf, cam, settings=settings, backend="reference").image
+    fast = render(vol, tf, cam, settings=settings, backend="opencl").image
     assert ref[..., 3].max() > 0.9  # the engine is in view
     # float32 against float64: a few 1e-4; a ray that crosses ERT a sample earlier or later
     # on float32 rounding changes by at most 1 - 0.99.
@@ -126,10 +126,10 @@ def test_opencl_matches_reference_on_engine(shading, projection):
 def test_opencl_matches_reference_on_headsq():
     vol = load_volume(shared_data("headsq/headsq.mhd"))
     tf = TransferFunction([0, 500, 1100, 4000], [[0, 0, 0, 0], [0.9, 0.6, 0.5, 0.02], [1, 1, 0.9, 0.6], [1, 1, 1, 0.9]])
-    cam = orbit_camera(vol, 90, 10, 1.0, (48, 48))
+    cam = orbit_camera(vol, azimuth_deg=90, elevation_deg=10, zoom=1.0, size=(48, 48))
     for settings in (RenderSettings(0.5, 1.0), RenderSettings(0.5, 0.99, ShadingModel())):
-        ref = render(vol, tf, cam, settings, "reference").image
-        fast = render(vol, tf, cam, settings, "opencl").image
+        ref = render(vol, tf, cam, settings=settings, backend="reference").image
+        fast = render(vol, tf, cam, settings=settings, backend="opencl").image
         assert ref[..., 3].max() > 0.5
         assert np.quantile(np.abs(fast - ref), 0.999) < 2e-3
 
@@ -137,7 +137,7 @@ def test_opencl_matches_reference_on_headsq():
 def test_empty_space_skipping_does_not_change_the_image():
     vol = _engine_crop()
     tf = transfer_function_preset("engine")
-    cam = orbit_camera(vol, -20, 40, 1.0, (64, 64))
+    cam = orbit_camera(vol, azimuth_deg=-20, elevation_deg=40, zoom=1.0, size=(64, 64))
     caster = OpenCLRayCaster(vol)
     images, samples = {}, {}
     for block in (0, 4, 8, 16):
@@ -151,12 +151,12 @@ def test_empty_space_skipping_does_not_change_the_image():
 def test_brick_classification_is_rebuilt_only_when_the_transfer_function_changes():
     vol = _engine_crop()
     caster = OpenCLRayCaster(vol)
-    cam = orbit_camera(vol, 0, 0, 1.0, (16, 16))
+    cam = orbit_camera(vol, azimuth_deg=0, elevation_deg=0, zoom=1.0, size=(16, 16))
     engine = transfer_function_preset("engine")
     settings = RenderSettings(0.5, ess_block=8)
     caster.render(engine, cam, settings)
     first = next(iter(caster._classes.values()))[0]
-    caster.render(engine, orbit_camera(vol, 90, 0, 1.0, (16, 16)), settings)  # new camera, same TF
+    caster.render(engine, orbit_camera(vol, azimuth_deg=90, elevation_deg=0, zoom=1.0, size=(16, 16)), settings)  # new camera, same TF
     assert next(iter(caster._classes.values()))[0] is first
     stats = caster.render(transfer_function_preset("bonsai"), cam, settings).stats
     assert next(iter(caster._classes.values()))[0] is not first
@@ -194,14 +194,14 @@ def test_brick_classes_empty_translucent_opaque():
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_opacity_zero_everywhere_gives_an_empty_image(backend):
     vol = Volume(np.random.default_rng(0).uniform(-5, 5, (9, 10, 11)).astype(np.float32), (1, 1, 1))
-    image = render(vol, flat_tf(0.0), orbit_camera(vol, 10, 10, 1.0, (12, 12)), NO_ERT, backend).image
+    image = render(vol, flat_tf(0.0), orbit_camera(vol, azimuth_deg=10, elevation_deg=10, zoom=1.0, size=(12, 12)), settings=NO_ERT, backend=backend).image
     assert np.all(image == 0)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_opacity_one_everywhere_is_opaque_at_the_first_sample(backend):
     vol = Volume(np.zeros((9, 10, 11), np.float32), (1, 1, 1))
-    result = render(vol, flat_tf(1.0, (0.5, 0.25, 1.0)), looking_down_z(vol, (6, 6)), NO_ERT, backend)
+    result = render(vol, flat_tf(1.0, (0.5, 0.25, 1.0)), looking_down_z(vol, (6, 6)), settings=NO_ERT, backend=backend)
     np.testing.assert_array_equal(result.image[..., 3], 1.0)
     np.testing.assert_allclose(result.image[..., :3], np.broadcast_to([0.5, 0.25, 1.0], (6, 6, 3)), rtol=1e-6)
     assert result.stats["samples"] == 36  # one sample a ray: nothing behind an opaque sample is computed
@@ -214,11 +214,11 @@ def test_single_voxel_slices_and_constant_volumes(backend, shape):
     vol = Volume(np.full(shape, 3.0, np.float32), (2.0, 1.0, 1.0))
     cx, cy = (shape[2] - 1) / 2, (shape[1] - 1) / 2
     cam = Camera((cx, cy, -40.0), (cx, cy, 0.0), (0, -1, 0), 3, 3, "orthographic", ortho_height_mm=0.4)
-    image = render(vol, flat_tf(0.2), cam, NO_ERT, backend).image
+    image = render(vol, flat_tf(0.2), cam, settings=NO_ERT, backend=backend).image
     thickness = 2.0 * (shape[0] - 1) if shape[0] > 1 else 2.0
     np.testing.assert_allclose(image[..., 3], 1 - 0.8**thickness, rtol=3e-4)
     for model in (ShadingModel(),):  # zero gradient: lit as facing the viewer, never NaN
-        shaded = render(vol, flat_tf(0.2), cam, RenderSettings(0.5, 1.0, model), backend).image
+        shaded = render(vol, flat_tf(0.2), cam, settings=RenderSettings(0.5, 1.0, model), backend=backend).image
         assert np.all(np.isfinite(shaded))
 
 
@@ -228,7 +228,7 @@ def test_axis_parallel_and_grazing_rays(backend):
     # Looking exactly along +x: the direction has two exact zeros. The 3x3 image's middle
     # column and row sit exactly on the box faces y = 0 and z = 0 (grazing).
     cam = Camera((-20.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0, 0, 1), 3, 3, "orthographic", ortho_height_mm=3.0)
-    result = render(vol, flat_tf(0.1), cam, NO_ERT, backend)
+    result = render(vol, flat_tf(0.1), cam, settings=NO_ERT, backend=backend)
     image = result.image
     assert np.all(np.isfinite(image))
     inside = 1 - 0.9**7
@@ -247,7 +247,7 @@ def test_camera_inside_the_volume(backend):
     vol = Volume(np.zeros((n, n, n), np.float32), (1, 1, 1))
     eye = np.array([10.0, 10.0, 10.0])
     cam = Camera(tuple(eye), (10.0, 10.0, 20.0), (0, -1, 0), 9, 9, "perspective", fov_y_deg=90)
-    image = render(vol, flat_tf(0.05), cam, RenderSettings(0.25, 1.0), backend).image
+    image = render(vol, flat_tf(0.05), cam, settings=RenderSettings(0.25, 1.0), backend=backend).image
     _, d = cam.rays()
     # Distance from the centre of the cube to its boundary along d: 10 / max|d_i|.
     dist = 10.0 / np.abs(d).max(-1)
@@ -260,7 +260,7 @@ def test_nan_or_inf_in_the_volume_is_refused(backend, bad):
     data = np.zeros((5, 5, 5), np.float32)
     data[2, 3, 4] = bad
     with pytest.raises(VolumeError, match=r"NaN or Inf.*\(2, 3, 4\)"):
-        render(Volume(data, (1, 1, 1)), flat_tf(0.5), orbit_camera(Volume(data, (1, 1, 1))), NO_ERT, backend)
+        render(Volume(data, (1, 1, 1)), flat_tf(0.5), orbit_camera(Volume(data, (1, 1, 1))), settings=NO_ERT, backend=backend)
 
 
 def test_volume_larger_than_the_device_allows_is_refused_before_copying():
@@ -283,7 +283,7 @@ def test_more_than_2_31_voxels_are_addressed_with_64_bit_indices():
     vol = Volume(data, (1, 1, 1))
     tf = TransferFunction([0, 100, 255], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0, 0, 1]])
     cam = Camera((649.5, 649.5, -10.0), (649.5, 649.5, 0.0), (0, -1, 0), 8, 8, "orthographic", ortho_height_mm=1200.0)
-    image = render(vol, tf, cam, RenderSettings(1.0)).image
+    image = render(vol, tf, cam, settings=RenderSettings(1.0)).image
     assert image[..., 3].min() > 0.99  # every ray reached the far slices
     np.testing.assert_allclose(image[..., 0], image[..., 3], rtol=1e-6)
 
@@ -342,11 +342,11 @@ def test_camera_rays_and_errors():
 def test_orbit_camera_centres_the_volume():
     vol = Volume(np.zeros((10, 20, 30), np.float32), (2.0, 1.0, 0.5), (100.0, -50.0, 20.0))
     for az, el in ((0, 0), (90, 0), (45, 89.9), (0, -90)):
-        cam = orbit_camera(vol, az, el, 1.0, (32, 32))
+        cam = orbit_camera(vol, azimuth_deg=az, elevation_deg=el, zoom=1.0, size=(32, 32))
         forward, right, up = cam.basis()
         np.testing.assert_allclose(cam.look_at_lps_mm, vol.index_to_lps(np.array([4.5, 9.5, 14.5])), atol=1e-9)
         assert abs(forward @ up) < 1e-9
-    front = orbit_camera(vol, 0, 0)
+    front = orbit_camera(vol, azimuth_deg=0, elevation_deg=0)
     assert front.position_lps_mm[1] < front.look_at_lps_mm[1]  # anterior (-y in LPS) of the volume
 
 
@@ -373,10 +373,10 @@ def test_opencl_device_choice_errors(monkeypatch):
 def test_reference_and_opencl_count_the_same_samples_without_ess():
     vol = _engine_crop()
     tf = TransferFunction([0, 100, 255], [[1, 1, 1, 0], [1, 1, 1, 0.05], [1, 1, 1, 0.3]])
-    cam = orbit_camera(vol, 10, 10, 1.0, (24, 24))
+    cam = orbit_camera(vol, azimuth_deg=10, elevation_deg=10, zoom=1.0, size=(24, 24))
     settings = RenderSettings(1.0, 1.0, ess_block=0)
-    assert render(vol, tf, cam, settings, "opencl").stats["samples"] == pytest.approx(
-        render(vol, tf, cam, settings, "reference").stats["samples"], rel=1e-3
+    assert render(vol, tf, cam, settings=settings, backend="opencl").stats["samples"] == pytest.approx(
+        render(vol, tf, cam, settings=settings, backend="reference").stats["samples"], rel=1e-3
     )
 
 
@@ -384,7 +384,7 @@ def test_reference_and_opencl_count_the_same_samples_without_ess():
 def test_camera_looking_away_gives_an_empty_image(backend):
     vol = Volume(np.ones((6, 6, 6), np.float32), (1, 1, 1))
     cam = Camera((2.5, 2.5, -10.0), (2.5, 2.5, -20.0), (0, 1, 0), 8, 8)  # volume behind the eye
-    result = render(vol, flat_tf(1.0), cam, NO_ERT, backend)
+    result = render(vol, flat_tf(1.0), cam, settings=NO_ERT, backend=backend)
     assert np.all(result.image == 0) and result.stats["samples"] == 0
 
 
@@ -393,7 +393,7 @@ def test_single_pixel_image_and_png_edge_cases(tmp_path):
 
     vol = Volume(np.ones((6, 6, 6), np.float32), (1, 1, 1))
     cam = Camera((2.5, 2.5, -10.0), (2.5, 2.5, 2.5), (0, 1, 0), 1, 1, "orthographic", ortho_height_mm=1.0)
-    image = render(vol, flat_tf(0.5), cam, NO_ERT).image
+    image = render(vol, flat_tf(0.5), cam, settings=NO_ERT).image
     assert image.shape == (1, 1, 4) and image[0, 0, 3] == pytest.approx(1 - 0.5**5, rel=3e-4)
     assert save_png(image, tmp_path / "one.png").stat().st_size > 0
     with pytest.raises(ValueError, match="empty image"):
