@@ -2,7 +2,7 @@
 
 For each point of each variation axis (``synthetic_phantoms.VARIATION_AXES``;
 the other axes at their default) a ``standard`` phantom from seeds the
-shipped detector was not trained on (0-19, over this variation range) is
+shipped detector was not trained on (0-39, over this variation range) is
 written as a DICOM series and run through ``run_study`` (ingest, applicability,
 segmentation, flattening, biopsy image, detection, report). Per point:
 status, lumen Dice (exported mask against the truth lumen and fluid),
@@ -14,7 +14,7 @@ of the colon was reported, and seconds. Then every real scan in
 
 Usage::
 
-    python benchmarks/bench_generalization.py [--seeds 20] [--axes scan_range position ...] [--points ...]
+    python benchmarks/bench_generalization.py [--seeds 40] [--axes scan_range position ...] [--points ...]
 """
 
 from __future__ import annotations
@@ -86,6 +86,8 @@ def run_point(axis, point, seed, tmp: Path) -> dict:
         "missed_6mm_plus": [f"{p.type} {p.diameter_mm:.1f} mm{' submerged' if p.submerged else ''}"
                             f"{' on fold' if p.on_fold else ''}" for p in big if p.id not in hits],  # fmt: skip
         "false_positives": sum(m is None for m in matches),
+        # Candidates on a polyp another candidate already stands for (one polyp, one candidate).
+        "duplicates": sum(m is not None for m in matches) - len(set(m for m in matches if m is not None)),
         "size_errors_mm": errors, "size_category_right": cats,
         # The phantom names its regions "cecum" (US spelling); the report "caecum".
         "region_right": [where[m].get("region") == by_id[m].segment.replace("cecum", "caecum") for m in hits],
@@ -98,7 +100,7 @@ def run_point(axis, point, seed, tmp: Path) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[20])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[40])
     parser.add_argument("--axes", nargs="+", default=list(VARIATION_AXES))
     parser.add_argument("--points", nargs="*", default=None, help="only these points (axis:point)")
     parser.add_argument("--no-real", action="store_true", help="skip the real non-colonography scans")
@@ -123,7 +125,7 @@ def main(argv=None) -> int:
                     print(f"{axis:>13} {point:>17} seed {seed}: {row['status']}"
                           + (f", Dice {row['lumen_dice']:.3f}" if "lumen_dice" in row else "")
                           + (f", >=6 mm {row['found_6mm_plus']}/{row['polyps_6mm_plus']}, FP {row['false_positives']}, "
-                             f"size err median {np.median(errs) if errs else float('nan'):.1f} mm, "
+                             f"duplicates {row['duplicates']}, size err median {np.median(errs) if errs else float('nan'):.1f} mm, "
                              f"{row['seconds']:.0f} s" if "false_positives" in row else f" ({row.get('reason', '')})")
                           + (f", missed {row['missed_6mm_plus']}" if row.get("missed_6mm_plus") else ""), flush=True)
         if not args.no_real:
@@ -147,6 +149,7 @@ def main(argv=None) -> int:
         "sensitivity_6mm_plus": sum(r["found_6mm_plus"] for r in done) / max(sum(r["polyps_6mm_plus"] for r in done), 1),
         "flat_sensitivity_6mm_plus": sum(r["flat_found_6mm_plus"] for r in done) / max(sum(r["flat_6mm_plus"] for r in done), 1),
         "fp_per_study": sum(r["false_positives"] for r in done) / max(len(done), 1),
+        "duplicates_per_study": sum(r["duplicates"] for r in done) / max(len(done), 1),
         "size_error_median_mm": float(np.median(errs)) if errs else None,
         "size_error_p90_mm": float(np.percentile(errs, 90)) if errs else None,
         "size_category_right": float(np.mean(cats)) if cats else None,

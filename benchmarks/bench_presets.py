@@ -13,7 +13,7 @@ how far its colour features carry.
 
 Usage::
 
-    python benchmarks/bench_presets.py [--seeds 20 21 22] [--presets fast balanced accurate]
+    python benchmarks/bench_presets.py [--seeds 40 41 42] [--presets fast balanced accurate]
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ HERE = Path(__file__).resolve().parent
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[20, 21, 22])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[40, 41, 42])
     parser.add_argument("--presets", nargs="+", default=["fast", "balanced", "accurate"])
     parser.add_argument("--phantom-preset", default="standard")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "presets.json")

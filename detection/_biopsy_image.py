@@ -84,7 +84,8 @@ def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
 def biopsy_image(
     flat: FlatWall,
     volume: Volume,
-    *, lumen: np.ndarray | None = None,
+    *,
+    lumen: np.ndarray | None = None,
     tissue_fraction: np.ndarray | None = None,
     pixel_mm: float | tuple[float, float] = 0.4,
     transfer_function: TransferFunction | str = "colon-biopsy",

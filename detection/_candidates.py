@@ -289,7 +289,8 @@ def find_candidates(
     image: BiopsyImage,
     model: ClusterModel,
     volume: Volume,
-    *, min_diameter_mm: float = 5.0,
+    *,
+    min_diameter_mm: float = 5.0,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:

@@ -117,8 +117,19 @@ def _check_features(names: tuple[str, ...], source: str) -> None:
                                 f"{list(CANDIDATE_FEATURES)}")  # fmt: skip
 
 
+class _Classifier:
+    """What the detector asks of a false-positive classifier: log-odds, and the probability from them."""
+
+    def decision(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - every classifier defines it
+        raise NotImplementedError
+
+    def probability(self, x: np.ndarray) -> np.ndarray:
+        """``P(polyp)`` of each row, computed without overflow for any log-odds."""
+        return _sigmoid(self.decision(x))
+
+
 @dataclass(frozen=True, eq=False)
-class LogisticModel:
+class LogisticModel(_Classifier):
     """``P(polyp | x) = 1 / (1 + exp(-(bias + weights . (x - mean) / scale)))``.
 
     Attributes
@@ -144,10 +155,6 @@ class LogisticModel:
         z = (np.asarray(x, dtype=np.float64) - self.mean) / self.scale
         z = np.where(np.isfinite(z), z, 0.0)
         return self.bias + z @ self.weights
-
-    def probability(self, x: np.ndarray) -> np.ndarray:
-        """``P(polyp)`` of each row, computed without overflow for any log-odds."""
-        return _sigmoid(self.decision(x))
 
     def to_dict(self) -> dict:
         return {
@@ -233,7 +240,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, max_iter: int = 
 # Boosted trees: when the evidence is "a cap, and dark beneath": an interaction a line cannot draw
 # --------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
-class BoostedTrees:
+class BoostedTrees(_Classifier):
     """Gradient-boosted regression trees on the log-odds: ``P(polyp | x) = sigma(prior + lr * sum_t tree_t(x))``.
 
     Trees are stored flat: node ``k`` of a tree sends ``x`` to ``left[k]`` when
@@ -273,10 +280,6 @@ class BoostedTrees:
                 node[inner] = np.where(go_left, t["left"][k], t["right"][k])
             f += self.learning_rate * t["value"][node]
         return f
-
-    def probability(self, x: np.ndarray) -> np.ndarray:
-        """``P(polyp)`` of each row, computed without overflow for any log-odds."""
-        return _sigmoid(self.decision(x))
 
     def to_dict(self) -> dict:
         return {

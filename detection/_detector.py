@@ -190,7 +190,8 @@ def _choose_threshold(studies: list[tuple[list[Candidate], tuple]], fp_budget: f
 
 def train_detector(
     studies: list[TrainingStudy],
-    *, threshold_scale: float = 1.5,
+    *,
+    threshold_scale: float = 1.5,
     min_diameter_mm: float = 5.0,
     training: dict | None = None,
     fp_budget: float = 1.0,
@@ -273,7 +274,8 @@ def detect_polyps(
     image: BiopsyImage,
     detector: Detector,
     volume: Volume,
-    *, flat: FlatWall | None = None,
+    *,
+    flat: FlatWall | None = None,
     seed: int = 0,
     threshold: float | None = None,
     measure_size: bool = True,
@@ -330,9 +332,9 @@ DEFAULT_DETECTOR = Path(__file__).with_name("models") / "default_detector.json"
 
 
 def load_default_detector() -> Detector:
-    """The detector shipped with latticecad, trained on standard phantoms seeds 0-19 over the variation range.
+    """The detector shipped with latticecad, trained on standard phantoms seeds 0-39 over the variation range.
 
-    Made by ``latticecad train --seeds 0 1 ... 19 --variation range --out
+    Made by ``latticecad train --seeds 0 1 ... 39 --variation range --out
     detection/models/default_detector.json`` (the command is recorded in the file, with the
     transfer function it was trained with); retraining with the same command gives the same model.
     """

@@ -60,7 +60,8 @@ def rasterize_flat_mesh(
     face_uv_mm: np.ndarray,
     height_mm: float,
     width_mm: float,
-    *, pixel_mm: float | tuple[float, float] = 0.4,
+    *,
+    pixel_mm: float | tuple[float, float] = 0.4,
     attributes: dict[str, np.ndarray] | None = None,
 ) -> FlatRaster:
     """Locate every pixel centre of the flat image in the flat triangulation.

@@ -61,7 +61,8 @@ def shape_index_curvedness(
 def wall_shape(
     volume: Volume,
     points_lps_mm: np.ndarray,
-    *, sigma_mm: float = 1.5,
+    *,
+    sigma_mm: float = 1.5,
     flat_curvedness: float = 1e-3,
     backend: str = "opencl",
 ) -> WallShape:

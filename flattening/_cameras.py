@@ -114,7 +114,8 @@ def sight_line_clear(
 def register_cameras(
     flat: FlattenedColon,
     centreline: CentreLine,
-    *, n_bands: int | None = None,
+    *,
+    n_bands: int | None = None,
     volume: Volume | None = None,
     lumen: np.ndarray | None = None,
     candidates: int = 8,

@@ -255,7 +255,8 @@ def flatten_surface(
     vertices_lps_mm: np.ndarray,
     faces: np.ndarray,
     boundary_loops,
-    *, tol_rad: float = 1e-10,
+    *,
+    tol_rad: float = 1e-10,
     harmonic_check: bool = True,
     max_iterations: int = 100,
 ) -> FlattenedColon:

@@ -205,10 +205,54 @@ class LaplacianSolver:
         return x if info == 0 else None
 
 
+def _checked_targets(tri: IntrinsicTriangulation, target_angle_sums, pinned_vertex: int) -> np.ndarray:
+    """The target angle sums as float64, after the checks a flat metric needs (Gauss-Bonnet, every vertex used)."""
+    theta = np.asarray(target_angle_sums, dtype=np.float64)
+    n = tri.n_vertices
+    if theta.shape != (n,):
+        raise FlatteningError(f"target_angle_sums must have one value per vertex ({n}), got shape {theta.shape}")
+    gauss_bonnet = theta.sum() - np.pi * len(tri.faces)
+    if abs(gauss_bonnet) > 1e-6 * max(1.0, np.pi * len(tri.faces)):
+        raise FlatteningError(
+            f"the target angle sums miss the Gauss-Bonnet total by {gauss_bonnet:.3g} rad; "
+            "a flat metric with these targets does not exist (wrong boundary or topology)"
+        )
+    if not 0 <= pinned_vertex < n:
+        raise FlatteningError(f"pinned_vertex must be in [0, {n}), got {pinned_vertex}")
+    used = np.zeros(n, dtype=bool)
+    used[tri.faces.ravel()] = True
+    if not used.all():
+        raise FlatteningError(f"{int((~used).sum())} vertices belong to no face")
+    return theta
+
+
+def _delaunay_for(faces, base, twin, log_scale):
+    """``(faces, base, twin, flips, valid)``: the triangulation Delaunay in the metric ``log_scale`` gives.
+
+    The energy of the Delaunay triangulation of the trial metric (GSC 2021): Ptolemy flips keep
+    the conformal class, make every interior triangle valid, and keep the Hessian's weights
+    non-negative. Boundary sides cannot be flipped, so a metric that breaks a triangle along the
+    boundary is not valid (the caller shortens its step). The inputs are copied only when a flip
+    is needed.
+    """
+    if non_delaunay_edges(faces, base, twin, log_scale=log_scale)[0].size == 0:
+        t_faces, t_base, t_twin = faces, base, twin  # nothing to flip: no copies
+    else:
+        t_faces, t_base, t_twin = faces.copy(), base.copy(), twin.copy()
+    try:
+        t_flips = flip_to_delaunay(t_faces, t_base, t_twin, log_scale=log_scale, max_rounds=200)
+    except FlatteningError:
+        return t_faces, t_base, t_twin, 0, False  # rounding-level cycling in an extreme trial metric
+    _, t_deg = corner_angles(scaled_lengths(t_faces, t_base, log_scale))
+    valid = not np.any(t_deg & np.any(t_twin.reshape(-1, 3) < 0, axis=1))
+    return t_faces, t_base, t_twin, t_flips, valid
+
+
 def ricci_flow(
     tri: IntrinsicTriangulation,
     target_angle_sums: np.ndarray,
-    *, pinned_vertex: int = 0,
+    *,
+    pinned_vertex: int = 0,
     tol_rad: float = 1e-8,
     max_iterations: int = 100,
     solver: LaplacianSolver | None = None,
@@ -242,24 +286,8 @@ def ricci_flow(
         solution with degenerate triangles (the metric needs different
         combinatorics); the message says which and by how much.
     """
-    theta = np.asarray(target_angle_sums, dtype=np.float64)
+    theta = _checked_targets(tri, target_angle_sums, pinned_vertex)
     n = tri.n_vertices
-    if theta.shape != (n,):
-        raise FlatteningError(
-            f"target_angle_sums must have one value per vertex ({n}), got shape {theta.shape}"
-        )
-    gauss_bonnet = theta.sum() - np.pi * len(tri.faces)
-    if abs(gauss_bonnet) > 1e-6 * max(1.0, np.pi * len(tri.faces)):
-        raise FlatteningError(
-            f"the target angle sums miss the Gauss-Bonnet total by {gauss_bonnet:.3g} rad; "
-            "a flat metric with these targets does not exist (wrong boundary or topology)"
-        )
-    if not 0 <= pinned_vertex < n:
-        raise FlatteningError(f"pinned_vertex must be in [0, {n}), got {pinned_vertex}")
-    used = np.zeros(n, dtype=bool)
-    used[tri.faces.ravel()] = True
-    if not used.all():
-        raise FlatteningError(f"{int((~used).sum())} vertices belong to no face")
     # The triangulation evolves by Ptolemy flips; start from the (Delaunay) input.
     faces, base, twin = tri.faces.copy(), tri.lengths.copy(), tri.twin.copy()
     log_len0 = np.log(base)
@@ -297,25 +325,7 @@ def ricci_flow(
         while True:
             trial = u + t * step
             if flip:
-                # The energy of the Delaunay triangulation of the trial metric (GSC 2021): Ptolemy
-                # flips keep the conformal class, make every interior triangle valid, and keep the
-                # Hessian's weights non-negative. Boundary sides cannot be flipped, so a step that
-                # breaks a triangle along the boundary is shortened instead.
-                if non_delaunay_edges(faces, base, twin, log_scale=trial)[0].size == 0:
-                    t_faces, t_base, t_twin = faces, base, twin  # nothing to flip: no copies
-                else:
-                    t_faces, t_base, t_twin = faces.copy(), base.copy(), twin.copy()
-                try:
-                    t_flips = flip_to_delaunay(
-                        t_faces, t_base, t_twin, log_scale=trial, max_rounds=200
-                    )
-                except FlatteningError:
-                    valid = False  # rounding-level cycling in an extreme trial metric
-                else:
-                    _, t_deg = corner_angles(scaled_lengths(t_faces, t_base, trial))
-                    valid = not np.any(
-                        t_deg & np.any(t_twin.reshape(-1, 3) < 0, axis=1)
-                    )
+                t_faces, t_base, t_twin, t_flips, valid = _delaunay_for(faces, base, twin, trial)
             else:
                 t_faces, t_base, t_twin, t_flips, valid = faces, base, twin, 0, True
             if valid:

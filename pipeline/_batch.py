@@ -30,7 +30,7 @@ from ..rendering import LatticeCADError
 
 from ._config import PipelineConfig
 from ._logs import one_line
-from ._results_db import RESULTS_DB, record_study
+from ._results_db import RESULTS_DB, StudyRecord, record_study
 from ._run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
 from .errors import BatchError
 
@@ -209,11 +209,11 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
                            warnings=tuple(doc.get("warnings", ())))  # fmt: skip
     if doc.get("conflict"):  # the folder is another study's, or another run's: its database row is not ours
         return outcome.__dict__
-    record_study(database, outcome.study, dicom_dir, outcome.status, study_instance_uid=doc.get("study_instance_uid"),
-                 failed_stage=outcome.stage, reason=outcome.reason, seconds=seconds, attempts=attempts,
-                 warnings=list(outcome.warnings),
-                 stages=_stage_rows(out, doc.get("stages", {})), candidates=doc.get("candidates", []), software_version=software_version(),
-                 preset=config.get("preset", ""))  # fmt: skip
+    record_study(database, StudyRecord(
+        outcome.study, dicom_dir, outcome.status, study_instance_uid=doc.get("study_instance_uid"),
+        failed_stage=outcome.stage, reason=outcome.reason, seconds=seconds, attempts=attempts,
+        stages=_stage_rows(out, doc.get("stages", {})), candidates=doc.get("candidates", []),
+        software_version=software_version(), preset=config.get("preset", ""), warnings=outcome.warnings))
     return outcome.__dict__
 
 
@@ -347,7 +347,8 @@ def _stage_progress(out: Path) -> str | None:
 def run_batch(
     inputs: Sequence[str | os.PathLike],
     out_root: str | os.PathLike,
-    *, config: PipelineConfig = PipelineConfig(),
+    *,
+    config: PipelineConfig = PipelineConfig(),
     workers: int = 2,
     scheduler: str | None = None,
     memory_limit: str = "6GiB",
@@ -468,8 +469,9 @@ def run_batch(
                     except (FutureCancelledError, Exception) as exc:  # the task itself died (KilledWorker, ...)
                         why = one_line(f"its worker died ({type(exc).__name__}: {exc})", 400)
                         o = StudyOutcome(name, str(folder), "failed", _stage_reached(out_root / name), why)
-                        record_study(database, name, str(folder), "failed", failed_stage=o.stage, reason=o.reason,
-                                     software_version=software_version(), preset=config.preset)  # fmt: skip
+                        record_study(database, StudyRecord(name, str(folder), "failed", failed_stage=o.stage,
+                                                           reason=o.reason, software_version=software_version(),
+                                                           preset=config.preset))  # fmt: skip
                     outcomes[name] = o
                     n = len(outcomes)
                     if o.status == OK:

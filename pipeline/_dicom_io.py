@@ -11,6 +11,7 @@ built.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import os
@@ -971,7 +972,6 @@ def write_dicom_series(
     column cosines). A left-handed ``direction`` is written faithfully and
     reads back as the same image with its slice axis reversed.
     """
-    import pydicom
     from pydicom.dataset import FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID
 
@@ -994,78 +994,34 @@ def write_dicom_series(
         raise DicomError(f"{target}: exists and is not an empty folder; refusing to overwrite")
     target.parent.mkdir(parents=True, exist_ok=True)
 
-    study_uid = _uid(uid_seed, "study")
-    series_uid = _uid(uid_seed, "series")
-    frame_uid = _uid(uid_seed, "frame-of-reference")
-    sz, sy, sx = volume.spacing_mm
+    # Every slice shares one header; each file adds its own UID, position and pixels.
+    template = _series_header(
+        volume, study_uid=_uid(uid_seed, "study"), series_uid=_uid(uid_seed, "series"),
+        frame_uid=_uid(uid_seed, "frame-of-reference"), patient_id=patient_id, patient_name=patient_name,
+        study_description=study_description, series_description=series_description, study_date=study_date,
+        series_number=series_number, manufacturer=manufacturer,
+    )  # fmt: skip
     d = volume.direction
-    orientation = [_ds(v) for v in (*d[:, 0], *d[:, 1])]
     normal = np.cross(d[:, 0], d[:, 1])
     origin = np.asarray(volume.origin_lps_mm)
     pixels16 = data.astype(np.int16, copy=False)
-
     paths: list[Path] = []
 
     def build(staging: Path) -> None:
         for k in range(volume.shape[0]):
-            position = origin + d[:, 2] * (k * sz)
+            position = origin + d[:, 2] * (k * volume.spacing_mm[0])
             sop_uid = _uid(uid_seed, f"instance-{k}") if uid_seed is not None else _uid(None, "")
             meta = FileMetaDataset()
             meta.MediaStorageSOPClassUID = CT_IMAGE_STORAGE
             meta.MediaStorageSOPInstanceUID = sop_uid
             meta.TransferSyntaxUID = ExplicitVRLittleEndian
             meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
-            ds = pydicom.Dataset()
+            ds = copy.deepcopy(template)
             ds.file_meta = meta
-            ds.SpecificCharacterSet = "ISO_IR 100"
-            ds.SOPClassUID = CT_IMAGE_STORAGE
             ds.SOPInstanceUID = sop_uid
-            # Patient and study
-            ds.PatientName = patient_name
-            ds.PatientID = patient_id
-            ds.PatientBirthDate = ""
-            ds.PatientSex = ""
-            ds.StudyInstanceUID = study_uid
-            ds.StudyDate = study_date
-            ds.StudyTime = "120000"
-            ds.ContentDate = study_date
-            ds.ContentTime = "120000"
-            ds.ReferringPhysicianName = ""
-            ds.StudyID = "1"
-            ds.AccessionNumber = ""
-            ds.StudyDescription = study_description
-            # Series, equipment, frame of reference
-            ds.Modality = "CT"
-            ds.SeriesInstanceUID = series_uid
-            ds.SeriesNumber = series_number
-            ds.SeriesDescription = series_description
-            ds.Manufacturer = manufacturer
-            ds.FrameOfReferenceUID = frame_uid
-            ds.PositionReferenceIndicator = ""
-            ds.PatientPosition = "FFS"
-            # Image
-            ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
             ds.InstanceNumber = k + 1
-            ds.AcquisitionNumber = 1
             ds.ImagePositionPatient = [_ds(v) for v in position]
-            ds.ImageOrientationPatient = orientation
-            ds.SliceThickness = _ds(sz)
-            ds.SpacingBetweenSlices = _ds(sz)
             ds.SliceLocation = _ds(float(position @ normal))
-            ds.PixelSpacing = [_ds(sy), _ds(sx)]
-            ds.KVP = "120"
-            ds.RescaleIntercept = "0"
-            ds.RescaleSlope = "1"
-            ds.RescaleType = "HU"
-            ds.SamplesPerPixel = 1
-            ds.PhotometricInterpretation = "MONOCHROME2"
-            ds.Rows, ds.Columns = volume.shape[1], volume.shape[2]
-            ds.BitsAllocated = 16
-            ds.BitsStored = 16
-            ds.HighBit = 15
-            ds.PixelRepresentation = 1
-            ds.WindowCenter = "40"
-            ds.WindowWidth = "400"
             ds.PixelData = np.ascontiguousarray(pixels16[k]).tobytes()
             path = staging / f"IM{k + 1:05d}.dcm"
             ds.save_as(path, enforce_file_format=True)
@@ -1073,3 +1029,61 @@ def write_dicom_series(
 
     write_folder_atomically(target, build)
     return paths
+
+
+def _series_header(volume: Volume, *, study_uid: str, series_uid: str, frame_uid: str, patient_id: str,
+                   patient_name: str, study_description: str, series_description: str, study_date: str,
+                   series_number: int, manufacturer: str):
+    """The attributes every slice of a written CT series shares (type 2 ones present, empty where unknown)."""
+    import pydicom
+
+    sz, sy, sx = volume.spacing_mm
+    d = volume.direction
+    orientation = [_ds(v) for v in (*d[:, 0], *d[:, 1])]
+    ds = pydicom.Dataset()
+    ds.SpecificCharacterSet = "ISO_IR 100"
+    ds.SOPClassUID = CT_IMAGE_STORAGE
+    # Patient and study
+    ds.PatientName = patient_name
+    ds.PatientID = patient_id
+    ds.PatientBirthDate = ""
+    ds.PatientSex = ""
+    ds.StudyInstanceUID = study_uid
+    ds.StudyDate = study_date
+    ds.StudyTime = "120000"
+    ds.ContentDate = study_date
+    ds.ContentTime = "120000"
+    ds.ReferringPhysicianName = ""
+    ds.StudyID = "1"
+    ds.AccessionNumber = ""
+    ds.StudyDescription = study_description
+    # Series, equipment, frame of reference
+    ds.Modality = "CT"
+    ds.SeriesInstanceUID = series_uid
+    ds.SeriesNumber = series_number
+    ds.SeriesDescription = series_description
+    ds.Manufacturer = manufacturer
+    ds.FrameOfReferenceUID = frame_uid
+    ds.PositionReferenceIndicator = ""
+    ds.PatientPosition = "FFS"
+    # Image
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
+    ds.AcquisitionNumber = 1
+    ds.ImageOrientationPatient = orientation
+    ds.SliceThickness = _ds(sz)
+    ds.SpacingBetweenSlices = _ds(sz)
+    ds.PixelSpacing = [_ds(sy), _ds(sx)]
+    ds.KVP = "120"
+    ds.RescaleIntercept = "0"
+    ds.RescaleSlope = "1"
+    ds.RescaleType = "HU"
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.Rows, ds.Columns = volume.shape[1], volume.shape[2]
+    ds.BitsAllocated = 16
+    ds.BitsStored = 16
+    ds.HighBit = 15
+    ds.PixelRepresentation = 1
+    ds.WindowCenter = "40"
+    ds.WindowWidth = "400"
+    return ds

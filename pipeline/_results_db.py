@@ -36,9 +36,10 @@ import datetime as _dt
 import json
 import os
 import sqlite3
+from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["RESULTS_DB", "connect_results", "record_study"]
+__all__ = ["RESULTS_DB", "StudyRecord", "connect_results", "record_study"]
 
 RESULTS_DB = "results.sqlite"
 
@@ -68,41 +69,47 @@ def connect_results(path: str | os.PathLike, *, timeout_s: float = 60.0) -> sqli
     return conn
 
 
-def record_study(
-    path: str | os.PathLike,
-    study: str,
-    input_dir: str,
-    status: str,
-    *,
-    study_instance_uid: str | None = None,
-    failed_stage: str | None = None,
-    reason: str | None = None,
-    seconds: float | None = None,
-    attempts: int = 1,
-    stages: dict | None = None,
-    candidates: list | None = None,
-    software_version: str = "",
-    preset: str = "",
-    warnings: list | None = None,
-) -> None:
+@dataclass(frozen=True)
+class StudyRecord:
+    """One study's row of the ``studies`` table, with its stage and candidate rows."""
+
+    study: str
+    input_dir: str
+    status: str
+    study_instance_uid: str | None = None
+    failed_stage: str | None = None
+    reason: str | None = None
+    seconds: float | None = None
+    attempts: int = 1
+    #: stage name -> {"status", "seconds", "peak_rss_mb"}
+    stages: dict = field(default_factory=dict)
+    #: as in ``candidates.json``
+    candidates: list = field(default_factory=list)
+    software_version: str = ""
+    preset: str = ""
+    warnings: tuple[str, ...] = ()
+
+
+def record_study(path: str | os.PathLike, record: StudyRecord) -> None:
     """Replace one study's rows (study, stages, candidates) in a single transaction."""
     conn = connect_results(Path(path))
     try:
         with conn:  # one transaction: all of the study's rows or none
             conn.execute("BEGIN IMMEDIATE")
+            r, study = record, record.study
             for table in ("studies", "stages", "candidates"):
                 conn.execute(f"DELETE FROM {table} WHERE study = ?", (study,))
             conn.execute(
                 "INSERT INTO studies (study, input_dir, study_instance_uid, status, failed_stage, reason, seconds, "
                 "attempts, finished_utc, software_version, preset, warnings) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (study, input_dir, study_instance_uid, status, failed_stage, reason, seconds, attempts,
-                 _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), software_version, preset,
-                 json.dumps(list(warnings or []))),
+                (study, r.input_dir, r.study_instance_uid, r.status, r.failed_stage, r.reason, r.seconds, r.attempts,
+                 _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), r.software_version, r.preset,
+                 json.dumps(list(r.warnings))),
             )  # fmt: skip
-            for stage, info in (stages or {}).items():
+            for stage, info in r.stages.items():
                 conn.execute("INSERT INTO stages VALUES (?, ?, ?, ?, ?)",
                              (study, stage, info.get("status"), info.get("seconds"), info.get("peak_rss_mb")))  # fmt: skip
-            for c in candidates or []:
+            for c in r.candidates:
                 x, y, z = c["position_lps_mm"]
                 conn.execute("INSERT INTO candidates VALUES (?, ?, ?, ?, ?, ?, ?)",
                              (study, c["id"], x, y, z, c["diameter_mm"], c["score"]))  # fmt: skip

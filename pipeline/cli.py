@@ -481,8 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="per-polyp sensitivity, false positives and FROC on held-out phantoms")
     p.add_argument("--model", default=None, help="detector file from 'latticecad train' (default: the shipped one)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[20, 21],
-                   help="phantom seeds not used for training (the shipped detector's: 0-19)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[40, 41],
+                   help="phantom seeds not used for training (the shipped detector's: 0-39)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     _add_variation_options(p)
     p.add_argument("--out", required=True, help="folder for evaluation.json and froc.png")

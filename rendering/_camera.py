@@ -115,7 +115,8 @@ class Camera:
 
 def orbit_camera(
     volume: Volume,
-    *, azimuth_deg: float = 0.0,
+    *,
+    azimuth_deg: float = 0.0,
     elevation_deg: float = 0.0,
     zoom: float = 1.0,
     size: tuple[int, int] = (512, 512),

@@ -135,7 +135,8 @@ def _axis_weights(targets_vox: np.ndarray, n: int, filter: str, lobes: int) -> n
 def resample_volume(
     volume: Volume,
     kind: str,
-    *, unit_mm: float | None = None,
+    *,
+    unit_mm: float | None = None,
     filter: str = "sinc",
     sinc_lobes: int = 3,
 ) -> LatticeVolume:

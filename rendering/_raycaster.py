@@ -308,7 +308,8 @@ def render(
     volume: Volume,
     transfer_function: TransferFunction,
     camera: Camera,
-    *, settings: RenderSettings = RenderSettings(),
+    *,
+    settings: RenderSettings = RenderSettings(),
     backend: str = "opencl",
 ) -> RenderResult:
     """Ray cast ``volume`` once with the ``"opencl"``, the float64 ``"reference"`` or the ``"auto"`` backend

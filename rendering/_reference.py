@@ -54,7 +54,8 @@ def render_reference(
     volume: Volume,
     transfer_function: TransferFunction,
     camera: Camera,
-    *, settings: RenderSettings = RenderSettings(),
+    *,
+    settings: RenderSettings = RenderSettings(),
 ) -> RenderResult:
     """Ray cast ``volume`` in float64 with numpy (see :mod:`._scene` for the definition).
 

@@ -52,7 +52,8 @@ class SegmentationResult:
 
 def segment_colon(
     volume: Volume,
-    *, min_segment_ml: float = 5.0,
+    *,
+    min_segment_ml: float = 5.0,
     edge_mm: float | None = None,
     surfaces: bool = True,
 ) -> SegmentationResult:

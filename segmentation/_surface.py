@@ -138,7 +138,8 @@ def extract_wall_surface(
     labels: np.ndarray,
     tissue_fraction: np.ndarray,
     label: int,
-    *, edge_mm: float | None = None,
+    *,
+    edge_mm: float | None = None,
     smoothing_steps: int = 6,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The closed wall surface of one segment: ``(vertices (n, 3) LPS mm, faces (m, 3) int32)``.
@@ -344,7 +345,8 @@ def open_segment_ends(
     label: int,
     vertices_lps_mm: np.ndarray,
     faces: np.ndarray,
-    *, cut_mm: float | None = None,
+    *,
+    cut_mm: float | None = None,
 ) -> ColonSurface:
     """Cut the two ends off a closed segment surface, leaving a cylinder with two boundary loops.
 

@@ -674,9 +674,75 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     Phantom
         ``volume`` (int16 HU, identity direction, LPS) and ``truth``.
     """
+    p = _checked_preset(seed, preset, options)
+    down = np.array(GRAVITY_LPS[p.position], dtype=float)
+    # One generator draws every random choice, in this order: the same seed, the same bytes.
+    rng = np.random.default_rng(seed)
+    grid = _Grid.of(p)
+    xs, ys, zs = grid.axes
+    scale = p.anatomy_scale
+    semi_axes = (165.0 * scale, 115.0 * scale)
+    body_centre = (0.0, 0.0)
+    margin = 0.03 * (zs[-1] - zs[0])
+    z_range = (zs[0] + margin, zs[-1] - margin)
+    if 2.05 * semi_axes[0] > xs[-1] - xs[0] or 2.05 * semi_axes[1] > ys[-1] - ys[0]:
+        raise PhantomError(f"preset {p.name}: the body ({semi_axes} mm semi-axes) does not fit the field of view")
+
+    tube = _build_tube(p, rng, semi_axes, body_centre, z_range)
+    ln = tube.line
+    log.info("phantom seed %d preset %s: colon %.0f mm, %d folds", seed, p.name, ln.length_mm, ln.arc_mm.size)
+    hu = np.empty(grid.shape, dtype=np.float32)
+    _paint_body(hu, xs, ys, zs, semi_axes, body_centre, z_range, scale, rng, p.fat_mm, down)
+    handle_folds, fenestrations = _fenestrate_folds(p, tube, rng)
+    lumen, wall, tube_voxels, arc_of_voxel = _tube_voxels(tube, grid, fenestrations)
+    # Wall tissue, then lumen air (the wall encloses the lumen everywhere).
+    hu[wall] = HU_WALL + rng.uniform(-5, 5)
+    hu[lumen] = HU_AIR
+    pools = _find_pools(tube, rng, p, down) if p.fluid else []
+    tagged_hu = float(rng.uniform(*p.tagged_hu_range))
+    # Where along the colon things stand: polyps and stool keep apart, and off the collapsed
+    # stretches, the fenestrated folds and the cut ends.
+    arcs = _ArcBook(ln.length_mm, [(z0 - 25, z1 + 25) for z0, z1 in tube.collapse_zones]
+                    + [(f.arc - 15, f.arc + 15) for f in fenestrations])  # fmt: skip
+    polyps, polyp_labels = _place_polyps(p, tube, rng, pools, handle_folds, down, arcs, grid, lumen)
+    lumen &= polyp_labels == 0
+    hu_polyp = [HU_WALL + float(rng.uniform(-10, 20)) for _ in polyps]
+    for polyp, value in zip(polyps, hu_polyp):
+        hu.ravel()[polyp.voxels] = value
+    tagged, pool_records = _fill_pools(p, pools, ln, grid, lumen, tube_voxels, arc_of_voxel, down, tagged_hu, hu)
+    mimic_labels, mimics = _place_mimics(p, tube, rng, arcs, grid, lumen, tagged, pool_records, down, hu)
+    volume = _scan(hu, p, rng, grid.origin_lps_mm)
+
+    every = max(1, int(round(1.0 / ln.step_mm)))
+    truth = PhantomTruth(
+        seed=int(seed),
+        preset=p,
+        polyps=_polyp_truth(polyps, grid, pool_records, ln, down),
+        mimics=tuple(mimics),
+        fluid_pools=tuple(pool_records),
+        centreline_lps_mm=ln.points[::every].copy(),
+        centreline_radius_mm=tube.radius_mm[::every].copy(),
+        colon_length_mm=round(ln.length_mm, 3),
+        handles=tuple({"arc_length_mm": round(f.arc, 3),
+                       "position_lps_mm": [float(v) for v in tube.frame_at(f.arc)[0] + tube.direction(f.arc, f.theta) * f.rho_in]}
+                      for f in fenestrations),  # fmt: skip
+        collapsed_segments=tuple((round(a, 3), round(b, 3)) for a, b in tube.collapse_zones),
+        expected_lumen_components=1 + len(tube.collapse_zones),
+        masks=PhantomMasks(lumen, tagged, polyp_labels, mimic_labels),
+        gravity_lps=tuple(float(v) for v in down),
+    )
+    phantom = Phantom(volume, truth)
+    if p.scan_range != "full":
+        phantom = _cut_scan_range(phantom, "superior" if p.scan_range == "cut_top" else "inferior")
+    if p.position == "prone":
+        phantom = _prone_orientation(phantom)
+    return phantom
+
+
+def _checked_preset(seed, preset: str | PhantomPreset, options: dict) -> PhantomPreset:
+    """The preset with the options applied, its field of view grown for the fat, every value checked."""
     p = get_preset(preset).with_options(**options) if options else get_preset(preset)
     _check_variation(p)
-    down = np.array(GRAVITY_LPS[p.position], dtype=float)
     if p.fat_mm > 0:
         # A larger patient needs a larger field of view (the colon stays where it is).
         need_x = 2.1 * (165.0 * p.anatomy_scale + p.fat_mm)
@@ -691,37 +757,64 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
     lo_d, hi_d = p.polyp_diameter_mm
     if not 0 < lo_d <= hi_d:
         raise PhantomError(f"polyp_diameter_mm must be a (min, max) range of positive sizes, got {p.polyp_diameter_mm}")
-    rng = np.random.default_rng(seed)
-    sz, sy, sx = p.spacing_mm
-    nz, ny, nx = p.shape_zyx
-    origin = (-(nx - 1) / 2 * sx, -(ny - 1) / 2 * sy, -100.0 - (nz - 1) * sz)
-    xs = origin[0] + sx * np.arange(nx)
-    ys = origin[1] + sy * np.arange(ny)
-    zs = origin[2] + sz * np.arange(nz)
-    scale = p.anatomy_scale
-    semi_axes = (165.0 * scale, 115.0 * scale)
-    body_centre = (0.0, 0.0)
-    margin = 0.03 * (zs[-1] - zs[0])
-    z_range = (zs[0] + margin, zs[-1] - margin)
-    if 2.05 * semi_axes[0] > xs[-1] - xs[0] or 2.05 * semi_axes[1] > ys[-1] - ys[0]:
-        raise PhantomError(f"preset {p.name}: the body ({semi_axes} mm semi-axes) does not fit the field of view")
+    return p
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """The voxel centres' LPS coordinates (mm) along x, y and z; the body's axis is z."""
+
+    xs: np.ndarray
+    ys: np.ndarray
+    zs: np.ndarray
+    spacing_mm: tuple[float, float, float]  # (z, y, x)
+
+    @classmethod
+    def of(cls, p: PhantomPreset) -> "_Grid":
+        sz, sy, sx = p.spacing_mm
+        nz, ny, nx = p.shape_zyx
+        x0, y0, z0 = -(nx - 1) / 2 * sx, -(ny - 1) / 2 * sy, -100.0 - (nz - 1) * sz
+        return cls(x0 + sx * np.arange(nx), y0 + sy * np.arange(ny), z0 + sz * np.arange(nz), p.spacing_mm)
+
+    @property
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.xs, self.ys, self.zs
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.zs.size, self.ys.size, self.xs.size
+
+    @property
+    def origin_lps_mm(self) -> tuple[float, float, float]:
+        return float(self.xs[0]), float(self.ys[0]), float(self.zs[0])
+
+    def points(self, flat_index: np.ndarray) -> np.ndarray:
+        """(n, 3) LPS mm of voxels given by flat (z, y, x) index."""
+        k, j, i = np.unravel_index(flat_index, self.shape)
+        return np.column_stack([self.xs[i], self.ys[j], self.zs[k]])
+
+
+@dataclass(frozen=True)
+class _Fenestration:
+    """A hole through a fold near its crest, with a bridge of fold above it (a handle of the lumen)."""
+
+    arc: float
+    theta: float
+    rho_in: float
+    rho_out: float
+    half_angle: float
+    half_thickness: float
+
+
+def _fenestrate_folds(p: PhantomPreset, tube: _Tube, rng) -> tuple[list[int], list[_Fenestration]]:
+    """Choose ``p.handles`` folds away from collapsed stretches and hole each (made taller and thicker)."""
     max_sp = max(p.spacing_mm)
-
-    tube = _build_tube(p, rng, semi_axes, body_centre, z_range)
-    ln = tube.line
-    log.info("phantom seed %d preset %s: colon %.0f mm, %d folds", seed, p.name, ln.length_mm, ln.arc_mm.size)
-
-    # ---- body ----------------------------------------------------------
-    hu = np.empty((nz, ny, nx), dtype=np.float32)
-    _paint_body(hu, xs, ys, zs, semi_axes, body_centre, z_range, scale, rng, p.fat_mm, down)
-
-    # ---- fenestrated folds (handles) ------------------------------------
-    fenestrations = []
     folds = tube.folds
     usable = [j for j in range(folds.arc_mm.size) if not any(z0 - 20 < folds.arc_mm[j] < z1 + 20 for z0, z1 in tube.collapse_zones)]
     if p.handles > len(usable):
         raise PhantomError(f"handles={p.handles} but the colon has only {len(usable)} folds")
     handle_folds = sorted(rng.choice(usable, size=p.handles, replace=False).tolist()) if p.handles else []
+    fenestrations = []
     for j in handle_folds:
         s_f = float(folds.arc_mm[j])
         r_f = float(tube.radius_at(np.array([s_f]))[0])
@@ -732,52 +825,82 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         height = frac * r_f
         crest_theta = float(tube.tenia_phase_at(np.array([s_f]))[0]) + np.pi / 3 + 2 * np.pi / 3 * int(rng.integers(3))
         hole = max(0.3 * height, 2.2 * max_sp)
-        fenestrations.append(
-            {"arc": s_f, "theta": crest_theta, "rho_in": r_f - height + max(0.3 * height, 2.2 * max_sp),
-             "rho_out": r_f - height + max(0.3 * height, 2.2 * max_sp) + hole,
-             "half_angle": max(2.5 * max_sp, 0.25 * height) / max(r_f - 0.5 * height, 1.0),
-             "half_thickness": float(folds.half_thickness_mm[j])}
-        )
+        rho_in = r_f - height + max(0.3 * height, 2.2 * max_sp)
+        fenestrations.append(_Fenestration(s_f, crest_theta, rho_in, rho_in + hole,
+                                           max(2.5 * max_sp, 0.25 * height) / max(r_f - 0.5 * height, 1.0),
+                                           float(folds.half_thickness_mm[j])))  # fmt: skip
+    return handle_folds, fenestrations
 
-    # ---- tube voxels ---------------------------------------------------
+
+def _tube_voxels(tube: _Tube, grid: _Grid, fenestrations: list[_Fenestration]):
+    """``(lumen, wall, voxels, arc_of_voxel)``: the lumen and wall masks, the flat indices of the voxels
+    near the tube and each one's arc length along the colon."""
     reach = float(tube.radius_mm.max() + tube.wall_mm + 1.0)
-    flat, nearest = _tube_candidates(tube, xs, ys, zs, reach)
-    shape = (nz, ny, nx)
-    lumen = np.zeros(shape, dtype=bool)
-    wall = np.zeros(shape, dtype=bool)
+    flat, nearest = _tube_candidates(tube, *grid.axes, reach)
+    lumen = np.zeros(grid.shape, dtype=bool)
+    wall = np.zeros(grid.shape, dtype=bool)
     arc_of_voxel = np.zeros(flat.size, dtype=np.float32)
     batch = 1 << 21
     for b0 in range(0, flat.size, batch):
         fi = flat[b0 : b0 + batch]
-        k, j, i = np.unravel_index(fi, shape)
-        pts = np.column_stack([xs[i], ys[j], zs[k]])
-        s, rho, theta = _local_coordinates(tube, pts, nearest[b0 : b0 + batch])
+        s, rho, theta = _local_coordinates(tube, grid.points(fi), nearest[b0 : b0 + batch])
         r = tube.radius_at(s)
         inner = r - tube.fold_depth(s, theta, r)
         outer = np.maximum(r + tube.wall_mm, 1.5 * tube.wall_mm)
         in_lumen = (rho < inner) & (r > 0)
         for fen in fenestrations:
-            dtheta = np.angle(np.exp(1j * (theta - fen["theta"])))
-            hole = (np.abs(s - fen["arc"]) < 2 * fen["half_thickness"]) & (np.abs(dtheta) < fen["half_angle"])
-            hole &= (rho > fen["rho_in"]) & (rho < fen["rho_out"])
+            dtheta = np.angle(np.exp(1j * (theta - fen.theta)))
+            hole = (np.abs(s - fen.arc) < 2 * fen.half_thickness) & (np.abs(dtheta) < fen.half_angle)
+            hole &= (rho > fen.rho_in) & (rho < fen.rho_out)
             in_lumen |= hole
         wall.ravel()[fi[rho < outer]] = True
         lumen.ravel()[fi[in_lumen]] = True
         arc_of_voxel[b0 : b0 + batch] = s
     _remove_voxel_crumbs(lumen)
-    # Wall tissue, then lumen air (the wall encloses the lumen everywhere).
-    hu_wall = HU_WALL + rng.uniform(-5, 5)
-    hu[wall] = hu_wall
-    hu[lumen] = HU_AIR
+    return lumen, wall, flat, arc_of_voxel
 
-    # ---- fluid pools ---------------------------------------------------
-    pools = _find_pools(tube, rng, p, down) if p.fluid else []
-    tagged_hu = float(rng.uniform(*p.tagged_hu_range))
 
-    # ---- polyps --------------------------------------------------------
-    polyp_labels = np.zeros(shape, dtype=np.uint8)
-    polyps: list[PolypTruth] = []
-    grid_info = (xs, ys, zs)
+class _ArcBook:
+    """Arc lengths along the colon already taken, and stretches where nothing may go."""
+
+    def __init__(self, length_mm: float, forbidden: list[tuple[float, float]]):
+        self.length_mm = length_mm
+        self.forbidden = forbidden
+        self.end_margin = 0.08 * length_mm
+        self.used: list[float] = []
+
+    def free(self, s: float, gap: float) -> bool:
+        """Away from the ends and the forbidden stretches, and more than ``gap`` from everything placed."""
+        if s < self.end_margin or s > self.length_mm - self.end_margin:
+            return False
+        if any(a0 < s < a1 for a0, a1 in self.forbidden):
+            return False
+        return all(abs(s - u) > gap for u in self.used)
+
+
+@dataclass
+class _Polyp:
+    """A placed polyp: where it sits on the wall, its shape and the lumen voxels it fills."""
+
+    kind: str
+    s: float
+    base: np.ndarray
+    normal: np.ndarray
+    tip: np.ndarray
+    height: float
+    diameter: float
+    on_fold: bool
+    voxels: np.ndarray
+
+
+def _place_polyps(p, tube: _Tube, rng, pools, handle_folds, down, arcs: _ArcBook, grid: _Grid, lumen):
+    """``(polyps, polyp_labels)``: ``p.n_polyps`` polyps of the preset's mix on the wall, on folds and
+    under fluid (about 30 % each where there are folds and pools), labelled 1.. in the lumen."""
+    ln, folds = tube.line, tube.folds
+    max_sp = max(p.spacing_mm)
+    lo_d, hi_d = p.polyp_diameter_mm
+    polyp_labels = np.zeros(grid.shape, dtype=np.uint8)
+    polyps: list[_Polyp] = []
     n_sub = int(round(0.3 * p.n_polyps)) if pools else 0
     n_fold = int(round(0.3 * p.n_polyps)) if folds.arc_mm.size else 0
     types = [POLYP_TYPES[(i + int(rng.integers(3))) % 3] if i >= 3 else POLYP_TYPES[i] for i in range(p.n_polyps)]
@@ -785,19 +908,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
         types = ["flat" if rng.random() < p.flat_share else ("sessile", "pedunculated")[int(rng.integers(2))]
                  for _ in range(p.n_polyps)]  # fmt: skip
     roles = ["submerged"] * n_sub + ["fold"] * n_fold + ["wall"] * (p.n_polyps - n_sub - n_fold)
-    used_arcs: list[float] = []
-    forbidden = [(z0 - 25, z1 + 25) for z0, z1 in tube.collapse_zones]
-    forbidden += [(fen["arc"] - 15, fen["arc"] + 15) for fen in fenestrations]
-    end_margin = 0.08 * ln.length_mm
     sub_pools = sorted(pools, key=lambda q: -(ln.points[q["deepest"]] @ down + tube.radius_mm[q["deepest"]] - q["spill"]))
-
-    def free(s: float, gap: float) -> bool:
-        if s < end_margin or s > ln.length_mm - end_margin:
-            return False
-        if any(a0 < s < a1 for a0, a1 in forbidden):
-            return False
-        return all(abs(s - u) > gap for u in used_arcs)
-
     for idx in range(p.n_polyps):
         kind, role = types[idx], roles[idx]
         diameter = float(rng.uniform(lo_d, hi_d))
@@ -825,15 +936,14 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
             else:
                 s_p = float(rng.uniform(0, ln.length_mm))
                 theta = float(rng.uniform(-np.pi, np.pi))
-            if not free(s_p, diameter + 12.0):
+            if not arcs.free(s_p, diameter + 12.0):
                 continue
             r_l = float(tube.radius_at(np.array([s_p]))[0])
             r_w = tube.wall_radius(s_p, theta)
             if r_l <= 0:
                 continue
             u = tube.direction(s_p, theta)
-            centre_line_point = tube.frame_at(s_p)[0]
-            base = centre_line_point + u * r_w
+            base = tube.frame_at(s_p)[0] + u * r_w
             normal = -u
             # A pedunculated head may reach across the lumen, but not touch the far wall.
             max_height = (1.25 if kind == "pedunculated" else 0.75) * r_w
@@ -846,47 +956,52 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
                 if needed < pool["spill"] + 0.5:
                     continue
                 pool["level"] = min(pool["level"], needed)
-            placed = (kind, s_p, theta, base, normal, solid, tip, height, role)
+            placed = (s_p, base, normal, solid, tip, height)
             break
         if placed is None:
             raise PhantomError(
                 f"could not place polyp {idx + 1} ({kind}, {diameter:.1f} mm, {role}) in this colon; "
                 "use fewer or smaller polyps"
             )
-        kind, s_p, theta, base, normal, solid, tip, height, role = placed
-        used_arcs.append(s_p)
-        voxels = _solid_voxels(solid, grid_info, shape)
+        s_p, base, normal, solid, tip, height = placed
+        arcs.used.append(s_p)
+        voxels = _solid_voxels(solid, grid.axes, grid.shape)
         mask_idx = voxels[lumen.ravel()[voxels]]
         polyp_labels.ravel()[mask_idx] = idx + 1
-        polyps.append(
-            dict(kind=kind, s=s_p, base=base, normal=normal, tip=tip, height=height, diameter=diameter,
-                 on_fold=role == "fold", voxels=mask_idx)
-        )
-    polyp_mask = polyp_labels > 0
-    lumen &= ~polyp_mask
-    hu_polyp = [HU_WALL + float(rng.uniform(-10, 20)) for _ in polyps]
-    for pid, info in enumerate(polyps, start=1):
-        hu.ravel()[info["voxels"]] = hu_polyp[pid - 1]
+        polyps.append(_Polyp(kind, s_p, base, normal, tip, height, diameter, role == "fold", mask_idx))
+    return polyps, polyp_labels
 
-    # ---- fluid ---------------------------------------------------------
-    tagged = np.zeros(shape, dtype=bool)
+
+def _fill_pools(p, pools, ln, grid: _Grid, lumen, tube_voxels, arc_of_voxel, down, tagged_hu: float, hu):
+    """``(tagged, pool_records)``: each pool's lumen below its level, painted with tagged contrast."""
+    tagged = np.zeros(grid.shape, dtype=bool)
     pool_records = []
-    if pools:
-        in_lumen = lumen.ravel()[flat]
-        fl, arcs = flat[in_lumen], arc_of_voxel[in_lumen]
-        kk, jj, ii = np.unravel_index(fl, shape)
-        depth = xs[ii] * down[0] + ys[jj] * down[1] + zs[kk] * down[2]
-        for pid, pool in enumerate(pools, start=1):
-            a_mm, b_mm = float(ln.arc_mm[pool["a"]]), float(ln.arc_mm[pool["b"]])
-            sel = (arcs >= a_mm) & (arcs <= b_mm) & (depth > pool["level"])
-            tagged.ravel()[fl[sel]] = True
-            pool_records.append(FluidPool(pid, (a_mm, b_mm), float(pool["level"]), tagged_hu, int(sel.sum())))
-        # Tagging is not perfectly uniform: a slowly varying +-5 % (more where it is poorly mixed).
-        uneven = p.tagging_unevenness
-        hu[tagged] = tagged_hu * (1.0 + uneven * np.sin(ys[np.nonzero(tagged)[1]] / 7.0)).astype(np.float32)
+    if not pools:
+        return tagged, pool_records
+    in_lumen = lumen.ravel()[tube_voxels]
+    fl, arcs = tube_voxels[in_lumen], arc_of_voxel[in_lumen]
+    kk, jj, ii = np.unravel_index(fl, grid.shape)
+    depth = grid.xs[ii] * down[0] + grid.ys[jj] * down[1] + grid.zs[kk] * down[2]
+    for pid, pool in enumerate(pools, start=1):
+        a_mm, b_mm = float(ln.arc_mm[pool["a"]]), float(ln.arc_mm[pool["b"]])
+        sel = (arcs >= a_mm) & (arcs <= b_mm) & (depth > pool["level"])
+        tagged.ravel()[fl[sel]] = True
+        pool_records.append(FluidPool(pid, (a_mm, b_mm), float(pool["level"]), tagged_hu, int(sel.sum())))
+    # Tagging is not perfectly uniform: a slowly varying +-5 % (more where it is poorly mixed).
+    uneven = p.tagging_unevenness
+    hu[tagged] = tagged_hu * (1.0 + uneven * np.sin(grid.ys[np.nonzero(tagged)[1]] / 7.0)).astype(np.float32)
+    return tagged, pool_records
 
-    # ---- stool mimics ----------------------------------------------------
-    mimic_labels = np.zeros(shape, dtype=np.uint8)
+
+def _place_mimics(p, tube: _Tube, rng, arcs: _ArcBook, grid: _Grid, lumen, tagged, pool_records, down, hu):
+    """``(mimic_labels, mimics)``: balls of stool on the dependent wall, tagged (mottled contrast) and
+    untagged (soft tissue with gas bubbles) in turn; tagged stool only where the study is tagged."""
+    ln = tube.line
+    lo_d, hi_d = p.polyp_diameter_mm
+    sz, sy, sx = p.spacing_mm
+    nz, ny, nx = grid.shape
+    xs, ys, zs = grid.axes
+    mimic_labels = np.zeros(grid.shape, dtype=np.uint8)
     mimics: list[MimicTruth] = []
     for m in range(p.n_mimics):
         # Without a tagging agent (tagged_hu_range (0, 0)) no stool is tagged either.
@@ -896,7 +1011,7 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
             s_m = float(rng.uniform(0, ln.length_mm))
             r_l = float(tube.radius_at(np.array([s_m]))[0])
             diameter = min(drawn, 0.7 * r_l)
-            if diameter < 4.0 or not free(s_m, diameter + 8.0):
+            if diameter < 4.0 or not arcs.free(s_m, diameter + 8.0):
                 continue
             theta = tube.dependent_theta(s_m, down) + rng.uniform(-0.4, 0.4)
             u = tube.direction(s_m, theta)
@@ -911,13 +1026,12 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
             break
         else:
             raise PhantomError(f"could not place stool mimic {m + 1}; use fewer mimics")
-        used_arcs.append(s_m)
+        arcs.used.append(s_m)
         solid = _Solid(spheres=[(centre, diameter / 2)])
-        voxels = _solid_voxels(solid, grid_info, shape)
+        voxels = _solid_voxels(solid, grid.axes, grid.shape)
         voxels = voxels[lumen.ravel()[voxels]]
         mimic_labels.ravel()[voxels] = m + 1
-        kk, jj, ii = np.unravel_index(voxels, shape)
-        pts = np.column_stack([xs[ii], ys[jj], zs[kk]])
+        pts = grid.points(voxels)
         if kind == "tagged_stool":
             mottle = rng.uniform(0.7, 1.15, size=voxels.size)
             values = np.clip(rng.uniform(500.0, 1000.0) * mottle, 300, 1400)
@@ -933,67 +1047,45 @@ def make_phantom(seed: int = 0, preset: str | PhantomPreset = "tiny", **options)
                         if q.arc_range_mm[0] <= s_m <= q.arc_range_mm[1])
         mimics.append(MimicTruth(m + 1, kind, round(diameter, 3), tuple(float(v) for v in centre), round(s_m, 3),
                                  bool(submerged), int(voxels.size)))
+    return mimic_labels, mimics
 
-    # ---- scanner ---------------------------------------------------------
+
+def _scan(hu: np.ndarray, p: PhantomPreset, rng, origin_lps_mm) -> Volume:
+    """The scanner: blur by the point spread function, add noise, round to int16 HU."""
     sigma_vox = [f / 2.3548 / s for f, s in zip(p.psf_fwhm_mm, p.spacing_mm)]
     image = ndimage.gaussian_filter(hu, sigma_vox, mode="nearest")
-    image += rng.standard_normal(shape, dtype=np.float32) * np.float32(p.noise_hu)
+    image += rng.standard_normal(hu.shape, dtype=np.float32) * np.float32(p.noise_hu)
     np.clip(image, HU_MIN, HU_MAX, out=image)
-    data = np.rint(image).astype(np.int16)
-    volume = Volume(data, p.spacing_mm, origin, np.eye(3))
+    return Volume(np.rint(image).astype(np.int16), p.spacing_mm, origin_lps_mm, np.eye(3))
 
-    # ---- truth -----------------------------------------------------------
-    polyp_truth = []
-    for pid, info in enumerate(polyps, start=1):
-        kk, jj, ii = np.unravel_index(info["voxels"], shape)
-        centroid = (float(xs[ii].mean()), float(ys[jj].mean()), float(zs[kk].mean())) if info["voxels"].size else tuple(float(v) for v in info["base"])
-        pool = next((q for q in pool_records if q.arc_range_mm[0] <= info["s"] <= q.arc_range_mm[1]), None)
-        submerged = bool(pool is not None and float(info["tip"] @ down) > pool.level_depth_mm)
-        i_s = int(np.clip(round(info["s"] / ln.step_mm), 0, len(ln.param) - 1))
-        polyp_truth.append(
+
+def _polyp_truth(polyps: list[_Polyp], grid: _Grid, pool_records, ln, down) -> tuple[PolypTruth, ...]:
+    truth = []
+    for pid, polyp in enumerate(polyps, start=1):
+        kk, jj, ii = np.unravel_index(polyp.voxels, grid.shape)
+        centroid = ((float(grid.xs[ii].mean()), float(grid.ys[jj].mean()), float(grid.zs[kk].mean()))
+                    if polyp.voxels.size else tuple(float(v) for v in polyp.base))  # fmt: skip
+        pool = next((q for q in pool_records if q.arc_range_mm[0] <= polyp.s <= q.arc_range_mm[1]), None)
+        submerged = bool(pool is not None and float(polyp.tip @ down) > pool.level_depth_mm)
+        i_s = int(np.clip(round(polyp.s / ln.step_mm), 0, len(ln.param) - 1))
+        truth.append(
             PolypTruth(
                 id=pid,
-                type=info["kind"],
-                diameter_mm=round(info["diameter"], 3),
-                height_mm=round(float(info["height"]), 3),
+                type=polyp.kind,
+                diameter_mm=round(polyp.diameter, 3),
+                height_mm=round(float(polyp.height), 3),
                 centre_lps_mm=centroid,
-                tip_lps_mm=tuple(float(v) for v in info["tip"]),
-                base_lps_mm=tuple(float(v) for v in info["base"]),
-                normal_lps=tuple(float(v) for v in info["normal"]),
-                arc_length_mm=round(info["s"], 3),
+                tip_lps_mm=tuple(float(v) for v in polyp.tip),
+                base_lps_mm=tuple(float(v) for v in polyp.base),
+                normal_lps=tuple(float(v) for v in polyp.normal),
+                arc_length_mm=round(polyp.s, 3),
                 segment=ln.segment_at(float(ln.param[i_s])),
-                on_fold=info["on_fold"],
+                on_fold=polyp.on_fold,
                 submerged=submerged,
-                n_voxels=int(info["voxels"].size),
+                n_voxels=int(polyp.voxels.size),
             )
         )
-    every = max(1, int(round(1.0 / ln.step_mm)))
-    handles = tuple(
-        {"arc_length_mm": round(f["arc"], 3),
-         "position_lps_mm": [float(v) for v in tube.frame_at(f["arc"])[0] + tube.direction(f["arc"], f["theta"]) * f["rho_in"]]}
-        for f in fenestrations
-    )
-    truth = PhantomTruth(
-        seed=int(seed),
-        preset=p,
-        polyps=tuple(polyp_truth),
-        mimics=tuple(mimics),
-        fluid_pools=tuple(pool_records),
-        centreline_lps_mm=ln.points[::every].copy(),
-        centreline_radius_mm=tube.radius_mm[::every].copy(),
-        colon_length_mm=round(ln.length_mm, 3),
-        handles=handles,
-        collapsed_segments=tuple((round(a, 3), round(b, 3)) for a, b in tube.collapse_zones),
-        expected_lumen_components=1 + len(tube.collapse_zones),
-        masks=PhantomMasks(lumen, tagged, polyp_labels, mimic_labels),
-        gravity_lps=tuple(float(v) for v in down),
-    )
-    phantom = Phantom(volume, truth)
-    if p.scan_range != "full":
-        phantom = _cut_scan_range(phantom, "superior" if p.scan_range == "cut_top" else "inferior")
-    if p.position == "prone":
-        phantom = _prone_orientation(phantom)
-    return phantom
+    return tuple(truth)
 
 
 def _check_variation(p: PhantomPreset) -> None:

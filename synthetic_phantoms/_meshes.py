@@ -38,7 +38,8 @@ class TubeMesh:
 
 
 def tube_mesh(
-    *, length_mm: float = 100.0,
+    *,
+    length_mm: float = 100.0,
     radius_mm: float = 10.0,
     n_around: int = 32,
     n_along: int | None = None,

@@ -547,13 +547,13 @@ def test_the_shipped_detector_loads_and_records_how_it_was_made():
     from latticecad.synthetic_phantoms import VARIATION_AXES, variation_range
 
     detector = load_default_detector()
-    seeds = list(range(20))
+    seeds = list(range(40))
     command = ("latticecad train --seeds " + " ".join(map(str, seeds)) + " --variation range "
                "--out detection/models/default_detector.json")  # fmt: skip
     assert detector.training["command"] == command
     assert detector.training["seeds"] == seeds and detector.training["preset"] == "standard"
     # Trained over the whole variation range (every point of every axis but the expensive ones), not one preset.
-    assert detector.training["variation"] == variation_range(20)
+    assert detector.training["variation"] == variation_range(40)
     assert {axis for point in detector.training["variation"] for axis in point} == set(VARIATION_AXES)
     # Its threshold comes from scores of studies the scoring classifier was not fitted on.
     assert detector.training["threshold_from"] == "out-of-fold scores, 4 folds"
