@@ -26,7 +26,7 @@ import numpy as np
 from latticecad.detection import biopsy_image, colon_transfer_function
 from latticecad.flattening import flatten_colon
 from latticecad.rendering import BiopsyRenderer, BiopsySettings
-from latticecad.rendering._constrained_rays import render_biopsy_reference
+from latticecad.rendering.renderers._constrained_rays import render_biopsy_reference
 from latticecad.rendering.files import write_json_atomically
 from latticecad.rendering._scene import index_frame
 from latticecad.segmentation import segment_colon

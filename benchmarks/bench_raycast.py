@@ -46,7 +46,7 @@ import numpy as np
 from latticecad.pipeline import load_volume
 from latticecad.rendering import OpenCLRayCaster, RenderSettings, ShadingModel, Volume, orbit_camera, render_reference, transfer_function_preset
 from latticecad.rendering._image_io import to_rgb8
-from latticecad.rendering._raycaster import TABLE_SIZE
+from latticecad.rendering.renderers._raycaster import TABLE_SIZE
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"

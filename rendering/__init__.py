@@ -7,7 +7,8 @@ It depends on no other latticecad package; every stage builds on it. The face:
   :func:`reconstruct` samples it back;
 - :class:`Camera`, :func:`orbit_camera`; :class:`TransferFunction`, :func:`transfer_function_preset`,
   :func:`transfer_function_from_points`, :data:`TRANSFER_FUNCTION_PRESETS`;
-- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`,
+- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`
+  (the renderers live in :mod:`.renderers`),
   :class:`RenderSettings`, :class:`ShadingModel`;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
   directions (the electronic biopsy, §5.3); :func:`field_gradient_directions`;
@@ -46,12 +47,12 @@ _FACE = {
     "transfer_function_preset": "_transfer",
     "RenderSettings": "_scene",
     "ShadingModel": "_scene",
-    "OpenCLRayCaster": "_raycaster",
-    "render": "_raycaster",
-    "render_reference": "_reference",
-    "BiopsyRenderer": "_constrained_rays",
-    "BiopsySettings": "_constrained_rays",
-    "field_gradient_directions": "_constrained_rays",
+    "OpenCLRayCaster": "renderers._raycaster",
+    "render": "renderers._raycaster",
+    "render_reference": "renderers._reference",
+    "BiopsyRenderer": "renderers._constrained_rays",
+    "BiopsySettings": "renderers._constrained_rays",
+    "field_gradient_directions": "renderers._constrained_rays",
     "DERIVATIVE_ORDERS": "_derivatives",
     "gaussian_derivatives_at_points": "_derivatives",
     "opencl_backend": "_backend",

@@ -22,20 +22,29 @@ ALLOWED = {
 }
 
 
+def _relative_target(path: Path, node: ast.ImportFrom) -> list[str]:
+    """The absolute module path (below latticecad) a relative import in ``path`` names, as parts."""
+    here = list(path.relative_to(ROOT).parent.parts)  # e.g. ["rendering", "renderers"]
+    base = here[: len(here) - node.level + 1]
+    return base + (node.module.split(".") if node.module else [])
+
+
 def _imports(package: str):
     """(file, line, imported package, absolute?) for every import of a latticecad package in ``package``."""
-    for path in sorted((ROOT / package).glob("*.py")):
+    for path in sorted((ROOT / package).rglob("*.py")):
+        name = str(path.relative_to(ROOT / package))
         for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
             if isinstance(node, ast.ImportFrom):
                 if node.level == 0 and (node.module or "").startswith("latticecad"):
                     parts = node.module.split(".")
-                    yield path.name, node.lineno, parts[1] if len(parts) > 1 else "latticecad", True
-                elif node.level == 2 and node.module:
-                    yield path.name, node.lineno, node.module.split(".")[0], False
+                    yield name, node.lineno, parts[1] if len(parts) > 1 else "latticecad", True
+                elif node.level >= 1:
+                    target = _relative_target(path, node)
+                    yield name, node.lineno, target[0] if target else "latticecad", False
             elif isinstance(node, ast.Import):
                 for alias in node.names:
                     if alias.name.startswith("latticecad"):
-                        yield path.name, node.lineno, alias.name.split(".")[1], True
+                        yield name, node.lineno, alias.name.split(".")[1], True
 
 
 @pytest.mark.parametrize("package", PACKAGES)
@@ -110,12 +119,13 @@ def test_packages_reach_each_other_only_through_their_faces(package):
     """Another package's implementation is private: ``from ..detection._colours import`` hides an edge
     behind the face and breaks when the module moves."""
     reaching = []
-    for path in sorted((ROOT / package).glob("*.py")):
+    for path in sorted((ROOT / package).rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-            if isinstance(node, ast.ImportFrom) and node.level == 2 and node.module and "." in node.module:
-                target, module = node.module.split(".", 1)
-                if module not in PUBLIC_MODULES.get(target, set()) | {"errors"}:
-                    reaching.append(f"{package}/{path.name}:{node.lineno} from ..{node.module}")
+            if isinstance(node, ast.ImportFrom) and node.level >= 1:
+                target = _relative_target(path, node)
+                if target and target[0] != package and len(target) > 1:
+                    if target[1] not in PUBLIC_MODULES.get(target[0], set()) | {"errors"}:
+                        reaching.append(f"{path.relative_to(ROOT)}:{node.lineno} from {'.' * node.level}{node.module}")
     assert not reaching, f"import these through the package's face: {reaching}"
 
 
@@ -155,7 +165,7 @@ def test_each_face_is_short_resolves_and_is_listed_in_the_readme(package):
 def test_the_plumbing_loads_no_renderer():
     """Every package imports the errors base and the atomic writers; that must not start OpenCL or scipy."""
     code = ("import sys\nimport latticecad.rendering.files, latticecad.rendering.errors\n"
-            "print('HEAVY', [m for m in ('pyopencl', 'scipy', 'latticecad.rendering._raycaster') if m in sys.modules])\n")
+            "print('HEAVY', [m for m in ('pyopencl', 'scipy', 'latticecad.rendering.renderers._raycaster') if m in sys.modules])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "HEAVY []" in out, out[-400:]
 

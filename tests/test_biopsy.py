@@ -8,7 +8,7 @@ import pytest
 from latticecad.detection import colon_transfer_function
 from latticecad.rendering import BiopsyRenderer, BiopsySettings, ShadingModel, TransferFunction, Volume
 from latticecad.rendering.errors import RenderError
-from latticecad.rendering._constrained_rays import render_biopsy, render_biopsy_reference
+from latticecad.rendering.renderers._constrained_rays import render_biopsy, render_biopsy_reference
 from latticecad.synthetic_phantoms import make_phantom
 
 

@@ -138,7 +138,7 @@ def test_gradient_directions_point_into_the_wall(phantom_flat):
 def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
     from latticecad.detection import biopsy_image
     from latticecad.rendering import field_gradient_directions as wall_gradient_directions
-    from latticecad.rendering._constrained_rays import render_biopsy_reference
+    from latticecad.rendering.renderers._constrained_rays import render_biopsy_reference
 
     phantom, seg, surface, flat, line, cams = phantom_flat
     lumen = seg.labels == surface.label

@@ -9,7 +9,7 @@ from conftest import shared_data
 from latticecad.detection import colon_transfer_function
 from latticecad.pipeline import load_volume
 from latticecad.rendering import Camera, OpenCLRayCaster, RenderSettings, ShadingModel, TransferFunction, Volume, opencl_backend, orbit_camera, render, transfer_function_preset
-from latticecad.rendering._raycaster import BRICK_EMPTY, BRICK_OPAQUE, BRICK_TRANSLUCENT, build_minmax_bricks
+from latticecad.rendering.renderers._raycaster import BRICK_EMPTY, BRICK_OPAQUE, BRICK_TRANSLUCENT, build_minmax_bricks
 from latticecad.rendering.errors import CameraError, OpenCLUnavailableError, RenderError, TransferFunctionError, VolumeError
 
 BACKENDS = ["reference", "opencl"]
@@ -432,7 +432,7 @@ def test_kernel_arguments_are_filled_by_name_from_the_kernel_signature():
     import pyopencl as cl
 
     from latticecad.rendering._backend import build_program, set_kernel_arguments
-    from latticecad.rendering._raycaster import PARAMETER_DEFINES
+    from latticecad.rendering.renderers._raycaster import PARAMETER_DEFINES
 
     backend = opencl_backend()
     program = build_program(backend, "raycast.cl", {"VOXEL_T": "float", **PARAMETER_DEFINES})

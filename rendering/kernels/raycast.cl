@@ -1,7 +1,7 @@
 /* Front-to-back ray casting of a CC volume (see rendering/_scene.py for the image
- * definition; _reference.py is the float64 version this kernel is tested against).
+ * definition; renderers/_reference.py is the float64 version this kernel is tested against).
  *
- * Compile-time options (set by _raycaster.py):
+ * Compile-time options (set by renderers/_raycaster.py):
  *   VOXEL_T   voxel type in the buffer: uchar, char, ushort, short or float
  *   SHADING   defined: Blinn-Phong with gradients by central differences
  *   ESS       defined: skip min-max bricks classified empty for this transfer function;
@@ -15,7 +15,7 @@
 #include "common.cl"
 
 /* The __constant float parameter block's offsets P_EYE, P_F_IDX, ... P_COUNT come as -D options from
- * its one declaration, _PARAMETER_BLOCK in _raycaster.py (names, sizes and meanings). */
+ * its one declaration, _PARAMETER_BLOCK in renderers/_raycaster.py (names, sizes and meanings). */
 #ifndef P_COUNT
 #error "build raycast.cl through OpenCLRayCaster: the parameter offsets (-D P_*) are missing"
 #endif

@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 
-from ._camera import Camera
-from ._sampling import trilinear
-from ._scene import RenderResult, RenderSettings, ShadingModel, check_finite_volume, index_box, index_frame, intersect_box
-from ._transfer import TransferFunction
-from ._volume import Volume
+from .._camera import Camera
+from .._sampling import trilinear
+from .._scene import RenderResult, RenderSettings, ShadingModel, check_finite_volume, index_box, index_frame, intersect_box
+from .._transfer import TransferFunction
+from .._volume import Volume
 
 __all__ = ["render_reference", "shade_blinn_phong"]
 

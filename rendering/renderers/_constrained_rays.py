@@ -20,13 +20,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ._backend import VOXEL_TYPES, build_program, device_dtype, resolve_backend, set_kernel_arguments
+from .._backend import VOXEL_TYPES, build_program, device_dtype, resolve_backend, set_kernel_arguments
 from ._raycaster import TABLE_SIZE, OpenCLRayCaster
-from ._sampling import trilinear
+from .._sampling import trilinear
 from ._reference import shade_blinn_phong
-from ._scene import RenderError, ShadingModel, index_frame
-from ._transfer import TransferFunction
-from ._volume import Volume
+from .._scene import RenderError, ShadingModel, index_frame
+from .._transfer import TransferFunction
+from .._volume import Volume
 
 # Work-items per group: PoCL vectorises across a group.
 _LOCAL_SIZE = 64

@@ -1,0 +1,19 @@
+"""The renderers of the lattice core, each an OpenCL kernel with a float64 numpy reference it is tested against.
+
+- :func:`render`, :class:`OpenCLRayCaster`: front-to-back ray casting of a CC volume
+  (trilinear, optional Blinn-Phong shading, empty-space skipping by min-max bricks);
+- :func:`render_reference`: the same image in float64 numpy, the definition (``rendering/_scene.py``);
+- :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
+  directions, stopping where they re-enter a mask (the electronic biopsy, §5.3);
+  :func:`field_gradient_directions` gives rays along a field's gradient.
+
+They share the core's device volume (:func:`~latticecad.rendering._backend.upload_volume`), the
+camera, settings and transfer functions. The rendering face re-exports these names.
+"""
+
+from ._constrained_rays import BiopsyRenderer, BiopsySettings, field_gradient_directions
+from ._raycaster import OpenCLRayCaster, render
+from ._reference import render_reference
+
+__all__ = ["render", "OpenCLRayCaster", "render_reference", "BiopsyRenderer", "BiopsySettings",
+           "field_gradient_directions"]
