@@ -30,7 +30,7 @@ from ..rendering import Volume
 
 from ._biopsy_image import BiopsyImage
 from ._candidates import Candidate, wall_candidates
-from ._size import head_diameter_mm
+from ._size import head_diameter_mm, protrusion_apex
 from ._classifier import (
     BoostedTrees,
     LogisticModel,
@@ -304,7 +304,7 @@ def detect_polyps(
     found = _all_candidates(image, detector.cluster, volume, detector.min_diameter_mm, flat, seed)
     t = detector.threshold if threshold is None else float(threshold)
     kept = [c for c in _scored(found, detector.classifier) if c.score >= t]
-    return _renumbered(_one_per_polyp([_sized(c, volume) for c in kept]) if measure_size else kept)
+    return _renumbered(_one_per_polyp([_sized(c, volume) for c in kept], volume) if measure_size else kept)
 
 
 def _sized(candidate: Candidate, volume: Volume) -> Candidate:
@@ -317,15 +317,22 @@ def _sized(candidate: Candidate, volume: Volume) -> Candidate:
                    features=features)  # fmt: skip
 
 
-def _one_per_polyp(candidates: list[Candidate]) -> list[Candidate]:
-    """Best first, drop a candidate that lies on the head of a better one (one polyp, one candidate)."""
-    kept: list[Candidate] = []
+#: Candidates whose protrusions' apexes lie this close stand on one polyp.
+SAME_APEX_MM = 3.0
+
+
+def _one_per_polyp(candidates: list[Candidate], volume: Volume) -> list[Candidate]:
+    """Best first, drop a candidate on the same protrusion as a better one (their apexes coincide: a
+    stalk and its head, two sides of one head) or on the better one's head."""
+    kept: list[tuple[Candidate, np.ndarray]] = []
     for c in candidates:
         q = np.asarray(c.position_lps_mm)
-        if all(np.linalg.norm(q - np.asarray(k.position_lps_mm)) >= max(MATCH_MARGIN_MM, 0.5 * k.diameter_mm + 2.0)
-               for k in kept):  # fmt: skip
-            kept.append(c)
-    return kept
+        apex = protrusion_apex(volume, q)
+        if all(np.linalg.norm(apex - k_apex) >= SAME_APEX_MM
+               and np.linalg.norm(q - np.asarray(k.position_lps_mm)) >= max(MATCH_MARGIN_MM, 0.5 * k.diameter_mm + 2.0)
+               for k, k_apex in kept):  # fmt: skip
+            kept.append((c, apex))
+    return [c for c, _ in kept]
 
 
 DEFAULT_DETECTOR = Path(__file__).with_name("models") / "default_detector.json"

@@ -19,7 +19,7 @@ from scipy import ndimage
 
 from ..rendering import Volume
 
-__all__ = ["head_diameter_mm"]
+__all__ = ["head_diameter_mm", "protrusion_apex"]
 
 #: Directions of the chords in each cross-section (half as many pairs).
 N_DIRECTIONS = 32
@@ -33,6 +33,10 @@ STEP_MM = 0.25
 CLOSED_SHARE = 0.95
 #: How much the half-closed sections below the closed ones may widen the head.
 GROWTH_LIMIT = 1.2
+#: The ball rolled inside the tissue to take the protrusions off the wall (heads up to twice as wide).
+OPENING_MM = 10.0
+#: How far from a candidate's point its protrusion's apex is looked for (a stalk's base to its head).
+APEX_SEARCH_MM = 18.0
 
 
 def _neighbourhood(volume: Volume, centre_index: np.ndarray, radius_vox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,3 +143,44 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
             diameter = max(diameter, float(row.max()))
         k += 1
     return diameter
+
+
+def protrusion_apex(volume: Volume, position_lps_mm, *, attach_mm: float = 2.5) -> np.ndarray:
+    """The apex (LPS mm) of the protrusion a wall point lies on, or the point itself where none is.
+
+    The protrusions are the tissue a ball of :data:`OPENING_MM` rolling inside the tissue does not
+    reach (a morphological top-hat, by distance transforms): polyps, folds, a stalk with its head.
+    The apex is the protrusion's voxel farthest from the wall so opened, within
+    :data:`APEX_SEARCH_MM` of the point. Candidates on one polyp (its stalk, its side, its head)
+    share one apex, so the detector keeps one candidate per polyp.
+    """
+    p = np.asarray(position_lps_mm, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return p
+    spacing = np.asarray(volume.spacing_mm, dtype=np.float64)
+    centre = volume.lps_to_index(p[None])[0]
+    if np.any(centre < 0) or np.any(centre > np.array(volume.shape) - 1):
+        return p
+    box, lo = _neighbourhood(volume, centre, (APEX_SEARCH_MM + OPENING_MM + 2.0) / spacing)
+    threshold = _local_threshold(box)
+    if not np.isfinite(threshold):
+        return p
+    tissue = box >= threshold
+    core = ndimage.distance_transform_edt(tissue, sampling=spacing) > OPENING_MM
+    if not core.any() or tissue.all():
+        return p
+    wall = ndimage.distance_transform_edt(~core, sampling=spacing) <= OPENING_MM  # the opened tissue
+    protrusion = tissue & ~wall
+    if not protrusion.any():
+        return p
+    voxels = np.argwhere(protrusion)
+    offsets_mm = np.linalg.norm((voxels - (centre - lo)) * spacing, axis=1)
+    if offsets_mm.min() > attach_mm:
+        return p  # the point lies on no protrusion (a flat stretch of wall)
+    labels, _ = ndimage.label(protrusion)
+    own = labels[tuple(voxels[np.argmin(offsets_mm)])]
+    mine = (labels[tuple(voxels.T)] == own) & (offsets_mm <= APEX_SEARCH_MM)
+    height = ndimage.distance_transform_edt(~wall, sampling=spacing)[tuple(voxels[mine].T)]
+    # The top voxels tie within a voxel: their centre is the apex.
+    top = voxels[mine][height >= height.max() - 0.5 * float(spacing.min())].mean(axis=0)
+    return volume.index_to_lps((top + lo)[None].astype(np.float64))[0]

@@ -834,3 +834,40 @@ def test_the_detector_refuses_an_image_rendered_with_another_transfer_function(p
     endoscopic = dataclasses.replace(image, transfer_function=transfer_function_record(colon_transfer_function("colon-endoscopic")))
     with pytest.raises(DetectionError, match="rendered with the transfer function 'colon-endoscopic'.*'colon-biopsy'"):
         detect_polyps(endoscopic, detector, seg.cleansing.volume, flat=flat)
+
+
+def _pedunculated_wall(h=0.5, n=80):
+    """Tissue (40 HU) below z = 0 and a pedunculated polyp on it: an 8 mm head on a 10 mm stalk; gas above."""
+    from latticecad.rendering import Volume
+
+    z, y, x = (np.indices((n, n, n)) - n // 2) * h
+    tissue = z < 0
+    tissue |= (x**2 + y**2 < 1.5**2) & (z >= 0) & (z <= 10)  # the stalk
+    tissue |= x**2 + y**2 + (z - 11) ** 2 < 4.0**2  # the head, its top at z = 15
+    data = np.where(tissue, 40.0, -1000.0).astype(np.float32)
+    origin = (-(n // 2) * h,) * 3
+    return Volume(data, (h, h, h), origin)  # x, y, z in LPS equal the grid's (identity direction)
+
+
+def test_candidates_on_one_polyp_share_its_apex_and_one_survives():
+    """A stalk's base and its head gave two candidates 10-15 mm apart, both kept (10 duplicates in 12 held-out
+    studies); they share the protrusion's apex, and the detector keeps the better one."""
+    from latticecad.detection import Candidate
+    from latticecad.detection._detector import _one_per_polyp
+    from latticecad.detection._size import protrusion_apex
+
+    vol = _pedunculated_wall()
+    top = np.array([0.0, 0.0, 15.0])
+    for point in ([0.0, 0.0, 15.0], [4.0, 0.0, 11.0], [1.5, 0.0, 2.0]):  # the head's top, its side, the stalk's base
+        assert np.linalg.norm(protrusion_apex(vol, np.array(point)) - top) < 1.5, point
+    flat_wall = np.array([15.0, 15.0, -0.25])
+    np.testing.assert_array_equal(protrusion_apex(vol, flat_wall), flat_wall)  # no protrusion: the point itself
+    assert np.isnan(protrusion_apex(vol, np.full(3, np.nan))).all()
+    constant = vol.with_data(np.zeros_like(vol.data))
+    np.testing.assert_array_equal(protrusion_apex(constant, top), top)
+
+    def cand(i, position, diameter):
+        return Candidate(f"C{i}", tuple(position), diameter, 1.0 - 0.1 * i, (-1, -1, -1, -1), None)
+
+    head, stalk, elsewhere = cand(1, [0.0, 0.0, 15.0], 6.0), cand(2, [1.5, 0.0, 2.0], 4.0), cand(3, [15.0, 15.0, -0.25], 6.0)
+    assert [c.id for c in _one_per_polyp([head, stalk, elsewhere], vol)] == ["C1", "C3"]
