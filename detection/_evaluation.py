@@ -112,14 +112,17 @@ def froc_image(evaluation: Evaluation, *, size: tuple[int, int] = (480, 360), fp
         return left + (right - left) * fp / fp_max, bottom - (bottom - top) * sens
 
     grey, black, red = (200, 200, 200), (0, 0, 0), (200, 30, 30)
+
+    def px(fp, sens):
+        x, y = xy(fp, sens)
+        return int(round(x)), int(round(y))
+
     for k in range(int(fp_max) + 1):
-        x, _ = xy(k, 0)
-        img[top:bottom, int(round(x))] = grey
+        cv2.line(img, px(k, 0), px(k, 1), grey, 1)
     for k in range(11):
-        _, y = xy(0, k / 10)
-        img[int(round(y)), left:right] = grey
-    img[top:bottom + 1, left] = black
-    img[bottom, left:right + 1] = black
+        cv2.line(img, px(0, k / 10), px(fp_max, k / 10), grey, 1)
+    cv2.line(img, px(0, 0), px(0, 1), black, 1)
+    cv2.line(img, px(0, 0), px(fp_max, 0), black, 1)
     font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.38
     step = max(1, int(fp_max) // 10)
     for k in range(0, int(fp_max) + 1, step):
@@ -133,22 +136,15 @@ def froc_image(evaluation: Evaluation, *, size: tuple[int, int] = (480, 360), fp
     cv2.putText(img, "sensitivity, polyps >= 6 mm", (8, 16), font, 0.42, black, 1, cv2.LINE_AA)
     # Operating points from high to low threshold: sensitivity and FPs both grow.
     points = sorted((p["fp_per_study"], p["sensitivity_6mm_plus"]) for p in evaluation.froc if p["fp_per_study"] <= fp_max)
+    # A step line: FP first, then sensitivity.
     path = [(0.0, 0.0)] + points
-    for (f0, s0), (f1, s1) in zip(path[:-1], path[1:], strict=True):
-        segs = [((f0, s0), (f1, s0)), ((f1, s0), (f1, s1))]  # step: FP first, then sensitivity
-        for (a, b), (c, d) in segs:
-            x0, y0 = xy(a, b)
-            x1, y1 = xy(c, d)
-            n = int(max(abs(x1 - x0), abs(y1 - y0))) + 1
-            xs = np.clip(np.rint(np.linspace(x0, x1, n)).astype(int), 0, width - 1)
-            ys = np.clip(np.rint(np.linspace(y0, y1, n)).astype(int), 0, height - 1)
-            for dy in (-1, 0, 1):
-                img[np.clip(ys + dy, 0, height - 1), xs] = red
+    steps = [path[0]] + [q for (f0, s0), (f1, s1) in zip(path[:-1], path[1:], strict=True) for q in ((f1, s0), (f1, s1))]
+    cv2.polylines(img, [np.array([px(f, s_) for f, s_ in steps], np.int32)], False, red, 3)
     for fp, sens in points:  # the operating points themselves, as small squares
-        x, y = (int(round(v)) for v in xy(fp, sens))
-        img[max(y - 3, 0) : y + 4, max(x - 3, 0) : x + 4] = red
+        x, y = px(fp, sens)
+        cv2.rectangle(img, (x - 3, y - 3), (x + 3, y + 3), red, -1)
     at = [p for p in evaluation.froc if p["threshold"] >= evaluation.threshold]
     if at:
-        x, y = (int(round(v)) for v in xy(at[0]["fp_per_study"], at[0]["sensitivity_6mm_plus"]))
-        img[max(y - 5, 0) : y + 6, max(x - 5, 0) : x + 6] = (30, 60, 200)
+        x, y = px(at[0]["fp_per_study"], at[0]["sensitivity_6mm_plus"])
+        cv2.rectangle(img, (x - 5, y - 5), (x + 5, y + 5), (30, 60, 200), -1)
     return img
