@@ -4,7 +4,8 @@ Builds on :mod:`latticecad.rendering`; what it needs from the flattening is a :c
 In pipeline order:
 
 - :func:`rasterize_flat_mesh` maps every pixel of the flattened image to the wall point it shows;
-- :func:`biopsy_image` casts one constrained ray per pixel into the wall (:class:`BiopsyImage`), in
+- :func:`biopsy_image` casts one constrained ray per pixel into the wall (:class:`BiopsyImage`), along
+  the gradient or from the pixel's camera (:class:`CameraRays`), in
   the colours of :func:`colon_transfer_function` (:data:`COLON_TRANSFER_FUNCTIONS`);
 - :func:`suspicious_patches` clusters polyp-coloured pixels (PCA) and keeps patches of at least
   5 mm on the wall;
@@ -21,7 +22,7 @@ In pipeline order:
 Errors: :class:`DetectionError` (base); the rest in :mod:`.errors`.
 """
 
-from ._biopsy_image import BiopsyImage, biopsy_image
+from ._biopsy_image import BiopsyImage, CameraRays, biopsy_image
 from ._candidates import Candidate, CandidateFeatures, find_candidates
 from ._clustering import suspicious_patches
 from ._colours import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
@@ -47,6 +48,7 @@ __all__ = [
     "FlatWall",
     "biopsy_image",
     "BiopsyImage",
+    "CameraRays",
     "colon_transfer_function",
     "COLON_TRANSFER_FUNCTIONS",
     "suspicious_patches",

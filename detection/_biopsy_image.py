@@ -29,7 +29,7 @@ from ._raster import FlatRaster, RasterError, rasterize_flat_mesh
 from ._colours import colon_transfer_function, transfer_function_record
 from ._flat_wall import FlatWall
 
-__all__ = ["BiopsyImage", "biopsy_image", "wall_gradient_directions"]
+__all__ = ["BiopsyImage", "CameraRays", "biopsy_image", "wall_gradient_directions"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +81,19 @@ def _cropped(volume: Volume, box: tuple[slice, slice, slice]) -> Volume:
                   volume.direction)  # fmt: skip
 
 
+@dataclass(frozen=True, eq=False)
+class CameraRays:
+    """Biopsy rays cast away from each pixel's camera on the centre line, instead of along the gradient.
+
+    ``cameras`` is a registration of the wall's vertices to cameras (``camera_index`` per vertex,
+    e.g. :class:`latticecad.flattening.CameraRegistration`); ``centreline`` has the cameras'
+    ``points_lps_mm`` (e.g. :class:`latticecad.flattening.CentreLine`).
+    """
+
+    cameras: object
+    centreline: object
+
+
 def biopsy_image(
     flat: FlatWall,
     volume: Volume,
@@ -90,9 +103,7 @@ def biopsy_image(
     pixel_mm: float | tuple[float, float] = 0.4,
     transfer_function: TransferFunction | str = "colon-biopsy",
     settings: BiopsySettings = BiopsySettings(),
-    direction: str = "gradient",
-    cameras=None,
-    centreline=None,
+    rays: "str | CameraRays" = "gradient",
     renderer: BiopsyRenderer | None = None,
     start_offset_mm: float = 0.0,
 ) -> BiopsyImage:
@@ -113,27 +124,25 @@ def biopsy_image(
     transfer_function : TransferFunction or name
         ``"colon-biopsy"`` (translucent, density in colour) or ``"colon-endoscopic"``
         (:data:`~.colours.COLON_TRANSFER_FUNCTIONS`), or any transfer function.
-    direction : {"gradient", "camera"}
-        Rays along the field's gradient at the wall, or away from each pixel's camera
-        (then ``cameras`` (a CameraRegistration) and ``centreline`` are required).
+    rays : "gradient" or CameraRays
+        Rays along the field's gradient at the wall, or (a :class:`CameraRays`) away from
+        each pixel's camera on the centre line (§5.2).
     renderer : BiopsyRenderer, optional
         Reuse a renderer that holds this volume and lumen on the device (and, for
         gradient rays, the field: without one, the directions are computed on the host).
     start_offset_mm : float
         Start each ray this far before its wall point (back along the ray, into the
-        lumen): the endoscopic view (``direction="camera"``, an opaque transfer
+        lumen): the endoscopic view (camera rays, an opaque transfer
         function, ``settings.shading`` set) then meets the wall surface itself.
     """
     timings: dict[str, float] = {}
-    if direction not in ("gradient", "camera"):
-        raise RasterError(f"direction must be 'gradient' or 'camera', got {direction!r}")
-    if direction == "camera" and (cameras is None or centreline is None):
-        raise RasterError("direction='camera' needs the camera registration and the centre line")
+    if not (isinstance(rays, CameraRays) or rays == "gradient"):
+        raise RasterError(f"rays must be 'gradient' or CameraRays(cameras, centreline), got {rays!r}")
     tf = colon_transfer_function(transfer_function) if isinstance(transfer_function, str) else transfer_function
     clock = time.perf_counter()
     attributes = {"wall_area": flat.wall_area_per_flat_area}
-    if cameras is not None:
-        attributes["camera"] = cameras.camera_index.astype(np.float64)
+    if isinstance(rays, CameraRays):
+        attributes["camera"] = rays.cameras.camera_index.astype(np.float64)
     raster = rasterize_flat_mesh(
         flat.vertices_lps_mm, flat.flat_faces, flat.flat_face_uv_mm, flat.height_mm, flat.width_mm, pixel_mm=pixel_mm,
         attributes=attributes,
@@ -143,12 +152,12 @@ def biopsy_image(
     points = raster.position_lps_mm
     gradient_field = None
     directions = None
-    if direction == "gradient":
+    if rays == "gradient":
         gradient_field = np.asarray(volume.data if tissue_fraction is None else tissue_fraction)
         if renderer is not None and renderer.gradient_field is None:
             directions = wall_gradient_directions(volume.with_data(gradient_field), points)  # on the host
     else:
-        cams = centreline.points_lps_mm
+        cams = rays.centreline.points_lps_mm
         index = np.clip(np.rint(np.nan_to_num(raster.attributes["camera"])), 0, len(cams) - 1).astype(np.int64)
         away = points - cams[index]
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -136,15 +136,16 @@ def test_gradient_directions_point_into_the_wall(phantom_flat):
 
 @pytest.mark.parametrize("direction", ["gradient", "camera"])
 def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
-    from latticecad.detection import biopsy_image
+    from latticecad.detection import CameraRays, biopsy_image
     from latticecad.rendering import field_gradient_directions as wall_gradient_directions
     from latticecad.rendering.renderers._constrained_rays import render_biopsy_reference
 
     phantom, seg, surface, flat, line, cams = phantom_flat
     lumen = seg.labels == surface.label
+    rays = CameraRays(cams, line) if direction == "camera" else "gradient"
     image = biopsy_image(
         flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=1.0,
-        direction=direction, cameras=cams, centreline=line,
+        rays=rays,
     )  # fmt: skip
     rows, cols = image.raster.shape
     assert image.rgba.shape == (rows, cols, 4) and cols > 4 * rows
@@ -174,7 +175,7 @@ def test_biopsy_image_of_a_phantom_colon(phantom_flat, direction):
     cropped = BiopsyRenderer(_cropped(seg.cleansing.volume, box), lumen[box], field)
     whole = biopsy_image(
         flat, seg.cleansing.volume, lumen=lumen, tissue_fraction=seg.cleansing.tissue_fraction, pixel_mm=1.0,
-        direction=direction, cameras=cams, centreline=line, renderer=cropped,
+        rays=rays, renderer=cropped,
     )  # fmt: skip
     # Float32 index arithmetic differs by the crop offset: rounding apart, nothing more; a sample
     # within rounding of a lumen voxel's edge can fall either way (a pixel in 10,000 here).
@@ -204,10 +205,10 @@ def test_biopsy_image_options_are_checked(phantom_flat):
     from latticecad.detection import biopsy_image
 
     phantom, seg, surface, flat, line, cams = phantom_flat
-    with pytest.raises(RasterError, match="direction"):
-        biopsy_image(flat, seg.cleansing.volume, direction="sideways")
-    with pytest.raises(RasterError, match="camera registration"):
-        biopsy_image(flat, seg.cleansing.volume, direction="camera")
+    with pytest.raises(RasterError, match="rays must be 'gradient' or CameraRays"):
+        biopsy_image(flat, seg.cleansing.volume, rays="sideways")
+    with pytest.raises(RasterError, match="rays must be"):
+        biopsy_image(flat, seg.cleansing.volume, rays="camera")  # cameras are given with their centre line
 
 
 # --- Features, the K-L transform, clustering and the size filter ----------------------------
