@@ -111,6 +111,22 @@ def sight_line_clear(
     return clear
 
 
+def _first_in_sight(cams: np.ndarray, near: np.ndarray, points: np.ndarray, volume, lumen) -> tuple[np.ndarray, np.ndarray]:
+    """``(camera, seen)`` per point: the first of its ``near`` cameras (nearest first) whose sight line to it
+    stays in the lumen, and whether one did (else its nearest)."""
+    chosen = near[:, 0].copy()
+    seen = np.zeros(len(points), dtype=bool)
+    for j in range(near.shape[1]):
+        todo = ~seen
+        if not todo.any():
+            break
+        ok = sight_line_clear(cams[near[todo, j]], points[todo], volume, lumen)
+        hit = np.flatnonzero(todo)[ok]
+        chosen[hit] = near[hit, j]
+        seen[hit] = True
+    return chosen, seen
+
+
 def register_cameras(
     flat: FlattenedColon,
     centreline: CentreLine,
@@ -199,39 +215,16 @@ def register_cameras(
         if lumen_bool is None:
             camera[members] = near[:, 0]
             continue
-        chosen = near[:, 0].copy()
-        seen = np.zeros(members.size, dtype=bool)
-        for j in range(k):
-            todo = ~seen
-            if not todo.any():
-                break
-            ok = sight_line_clear(
-                cams[near[todo, j]],
-                flat.vertices_lps_mm[members[todo]],
-                volume,
-                lumen_bool,
-            )
-            hit = np.flatnonzero(todo)[ok]
-            chosen[hit] = near[hit, j]
-            seen[hit] = True
-        camera[members] = chosen
-        visible[members] = seen
+        camera[members], visible[members] = _first_in_sight(cams, near, flat.vertices_lps_mm[members], volume, lumen_bool)
     if visible is not None and not visible.all():
         # Hidden from the whole window (behind a fold, at a sharp flexure; a few vertices in
         # ten thousand): every camera of the centre line, nearest first.
         todo = np.flatnonzero(~visible)
-        k = len(cams)
-        _, near = tree.query(flat.vertices_lps_mm[todo], k=k)
-        near = near.reshape(todo.size, k)
-        for j in range(k):
-            if todo.size == 0:
-                break
-            ok = sight_line_clear(
-                cams[near[:, j]], flat.vertices_lps_mm[todo], volume, lumen_bool
-            )
-            camera[todo[ok]] = near[ok, j]
-            visible[todo[ok]] = True
-            todo, near = todo[~ok], near[~ok]
+        _, near = tree.query(flat.vertices_lps_mm[todo], k=len(cams))
+        chosen, seen = _first_in_sight(cams, near.reshape(todo.size, len(cams)), flat.vertices_lps_mm[todo], volume,
+                                       lumen_bool)  # fmt: skip
+        camera[todo[seen]] = chosen[seen]
+        visible[todo[seen]] = True
     return CameraRegistration(
         camera, centreline.spline_parameter[camera], band, band_cams, visible
     )

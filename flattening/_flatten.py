@@ -251,6 +251,61 @@ def mesh_distortion(
     return Distortion(ang2 - ang3, qc, log_area, signed2 <= 0)
 
 
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """The flat metric laid out on a rectangle: ``s`` along the colon (0 at the first rim), ``t`` around."""
+
+    uv_mm: np.ndarray  # (n, 2) per input vertex, t wrapped into [0, W)
+    width_mm: float
+    height_mm: float
+    scale: float  # flat metric -> mm, so that the flat area is the wall's
+    straightness: float  # the rims' spread in s over the height
+    seam_mismatch: float  # how far the seam's copies miss one translation, over the height
+    seam: np.ndarray
+
+
+def _rectangle_layout(flow: RicciFlowResult, vertices, faces, first, second) -> _Layout:
+    """Cut the flat cylinder along its shortest seam, lay it out, and turn and scale it onto the rectangle."""
+    n = len(vertices)
+    seam, seam_halfedges = shortest_seam(flow.faces, flow.lengths, n, first, second)
+    _, cut_to_vertex, pos = layout_disk(
+        flow.faces, flow.lengths, flow.twin, seam_halfedges
+    )
+    copies = seam_copies(cut_to_vertex, seam)
+    # The circumference translation: the same for every seam vertex, up to which copy is which.
+    jumps = pos[copies[:, 1]] - pos[copies[:, 0]]
+    jumps[jumps @ jumps[0] < 0] *= -1.0
+    translation = jumps.mean(axis=0)
+    width = float(np.linalg.norm(translation))
+    # Rotate so that the first boundary is at s = 0 and the second at s = H > 0.
+    t_axis = translation / width
+    s_axis = np.array([t_axis[1], -t_axis[0]])
+    loop_a = np.flatnonzero(np.isin(cut_to_vertex, first))
+    loop_b = np.flatnonzero(np.isin(cut_to_vertex, second))
+    if (pos[loop_b] @ s_axis).mean() < (pos[loop_a] @ s_axis).mean():
+        s_axis, t_axis = -s_axis, -t_axis  # a rotation by pi: orientation is kept
+    # (s, t) must be a rotation of (x, y): det [s_axis; t_axis] = +1.
+    s_c, t_c = pos @ s_axis, pos @ t_axis
+    s_a, s_b = s_c[loop_a], s_c[loop_b]
+    height = float(s_b.mean() - s_a.mean())
+    straightness = float(max(np.ptp(s_a), np.ptp(s_b)) / height)
+    mismatch = float(np.linalg.norm(jumps - translation, axis=1).max() / height)
+    # Scale so that the flat area equals the wall area.
+    area3d = triangle_areas(side_lengths(vertices, faces)).sum()
+    area_flat = triangle_areas(flow.lengths).sum()
+    scale = float(np.sqrt(area3d / area_flat))
+    s_c = (s_c - s_a.mean()) * scale
+    t_c = t_c * scale
+    height *= scale
+    width *= scale
+    # Per input vertex: any copy, t wrapped into [0, W).
+    uv = np.zeros((n, 2))
+    uv[cut_to_vertex, 0] = s_c
+    t_wrapped = np.mod(t_c, width)
+    uv[cut_to_vertex, 1] = np.where(t_wrapped >= width, 0.0, t_wrapped)  # mod can round up to width
+    return _Layout(uv, width, height, scale, straightness, mismatch, seam)
+
+
 def flatten_surface(
     vertices_lps_mm: np.ndarray,
     faces: np.ndarray,
@@ -302,44 +357,10 @@ def flatten_surface(
     )
     timings["ricci_flow"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    seam, seam_halfedges = shortest_seam(flow.faces, flow.lengths, n, first, second)
-    _, cut_to_vertex, pos = layout_disk(
-        flow.faces, flow.lengths, flow.twin, seam_halfedges
-    )
-    copies = seam_copies(cut_to_vertex, seam)
-    # The circumference translation: the same for every seam vertex, up to which copy is which.
-    jumps = pos[copies[:, 1]] - pos[copies[:, 0]]
-    jumps[jumps @ jumps[0] < 0] *= -1.0
-    translation = jumps.mean(axis=0)
-    width = float(np.linalg.norm(translation))
-    # Rotate so that the first boundary is at s = 0 and the second at s = H > 0.
-    t_axis = translation / width
-    s_axis = np.array([t_axis[1], -t_axis[0]])
-    loop_a = np.flatnonzero(np.isin(cut_to_vertex, first))
-    loop_b = np.flatnonzero(np.isin(cut_to_vertex, second))
-    if (pos[loop_b] @ s_axis).mean() < (pos[loop_a] @ s_axis).mean():
-        s_axis, t_axis = -s_axis, -t_axis  # a rotation by pi: orientation is kept
-    # (s, t) must be a rotation of (x, y): det [s_axis; t_axis] = +1.
-    s_c, t_c = pos @ s_axis, pos @ t_axis
-    s_a, s_b = s_c[loop_a], s_c[loop_b]
-    height = float(s_b.mean() - s_a.mean())
-    straightness = float(max(np.ptp(s_a), np.ptp(s_b)) / height)
-    mismatch = float(np.linalg.norm(jumps - translation, axis=1).max() / height)
-    # Scale so that the flat area equals the wall area.
-    area3d = triangle_areas(side_lengths(vertices, faces)).sum()
-    area_flat = triangle_areas(flow.lengths).sum()
-    scale = float(np.sqrt(area3d / area_flat))
-    s_c = (s_c - s_a.mean()) * scale
-    t_c = t_c * scale
-    height *= scale
-    width *= scale
-    # Per input vertex: any copy, t wrapped into [0, W).
-    uv = np.zeros((n, 2))
-    uv[cut_to_vertex, 0] = s_c
-    t_wrapped = np.mod(t_c, width)
-    uv[cut_to_vertex, 1] = np.where(t_wrapped >= width, 0.0, t_wrapped)  # mod can round up to width
+    layout = _rectangle_layout(flow, vertices, faces, first, second)
+    uv, width, height = layout.uv_mm, layout.width_mm, layout.height_mm
     face_uv = _unwrapped(uv, faces, width)
-    log_scale = flow.log_scale + np.log(scale)
+    log_scale = flow.log_scale + np.log(layout.scale)
     timings["layout"] = time.perf_counter() - clock
     clock = time.perf_counter()
     distortion = mesh_distortion(vertices, faces, face_uv)
@@ -357,8 +378,8 @@ def flatten_surface(
         )
     timings["checks"] = time.perf_counter() - clock
     checks = FlatteningChecks(
-        boundary_straightness=straightness,
-        seam_mismatch=mismatch,
+        boundary_straightness=layout.straightness,
+        seam_mismatch=layout.seam_mismatch,
         modulus=modulus,
         modulus_harmonic=None if harmonic is None else harmonic.modulus_conjugate,
         modulus_relative_difference=None
@@ -377,7 +398,7 @@ def flatten_surface(
         width_mm=width,
         log_scale=log_scale,
         boundary_loops=(first, second),
-        seam=seam,
+        seam=layout.seam,
         flat_faces=flow.faces,
         flat_face_uv_mm=flat_face_uv,
         checks=checks,
