@@ -388,69 +388,18 @@ def run_batch(
         another input's results, a results database that is not SQLite, an unreachable scheduler.
     """
     import dask
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
     from distributed.client import FutureCancelledError
 
     start = time.perf_counter()
-    folders = [Path(p) for p in inputs]
-    from ._volume_io import is_volume_file
+    folders, out_root, names, database, memory_bytes = _prepared_batch(inputs, out_root, config, memory_limit,
+                                                                       rename_on_conflict)  # fmt: skip
+    from ._cohort import cohort_outcomes, write_cohort_summary
 
-    missing = [str(p) for p in folders if not (p.is_dir() or p.is_file() and is_volume_file(p))]
-    if missing:
-        raise BatchError(f"neither DICOM folders nor volume files (.nii, .nii.gz, .nrrd, .nhdr, .mhd): {missing}")
-    out_root = Path(out_root)
-    _check_outside_inputs(out_root, folders)
-    try:
-        out_root.mkdir(parents=True, exist_ok=True)
-        probe = out_root / f".latticecad-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise BatchError(f"{out_root}: cannot write there ({exc.strerror or exc}); no study was started") from None
-    names = output_names(folders)
-    names = _resolve_conflicts(out_root, folders, names, rename_on_conflict)
-    _check_outside_inputs(out_root, folders, names)
-    database = out_root / RESULTS_DB
-    _check_database(database)
-    from ._cohort import cohort_outcomes, is_our_index, write_cohort_summary
-
-    if config.detector:  # a detector that cannot be read fails now, not after every study's segmentation
-        from ..detection import load_detector
-
-        try:
-            load_detector(config.detector)
-        except (LatticeCADError, OSError, ValueError) as exc:
-            raise BatchError(f"detector {config.detector}: {one_line(exc)}") from None
-
-    if not is_our_index(out_root / "index.html"):
-        raise BatchError(f"{out_root / 'index.html'} exists and was not written by latticecad; it would be "
-                         "replaced by the cohort page. Move it, or choose another --out")  # fmt: skip
-    from dask.utils import parse_bytes
-
-    try:
-        memory_bytes = parse_bytes(memory_limit) if memory_limit else None
-    except ValueError as exc:
-        raise BatchError(f"memory limit {memory_limit!r}: expected a size such as '6GiB' ({exc})") from exc
-    if memory_bytes is not None and memory_bytes < MIN_MEMORY_LIMIT:
-        raise BatchError(f"memory limit {memory_limit!r}: at least {MIN_MEMORY_LIMIT // 2**20} MiB (a Python "
-                         "process with numpy needs that much before any study)")  # fmt: skip
     say = progress or (lambda line: None)
     outcomes: dict[str, StudyOutcome] = {}
     with dask.config.set({"distributed.scheduler.allowed-failures": allowed_failures}):
-        if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise BatchError(f"scheduler {scheduler}: cannot connect ({type(exc).__name__}: "
-                                 f"{one_line(exc, 200)}); no study was started") from None  # fmt: skip
-            cluster = None
-        else:
-            # No dashboard; the scheduler's own HTTP endpoint (health, metrics) on a free port, so that
-            # a second run or another Dask on 8787 gives no "port in use" warning.
-            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                                   memory_limit=memory_limit, dashboard_address=None,
-                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # fmt: skip
-            client = Client(cluster)
+        client, cluster = _dask_client(scheduler, workers, memory_limit)
         try:
             futures = {}
             for folder, name in zip(folders, names, strict=True):
@@ -473,16 +422,7 @@ def run_batch(
                                                            reason=o.reason, software_version=software_version(),
                                                            preset=config.preset))  # fmt: skip
                     outcomes[name] = o
-                    n = len(outcomes)
-                    if o.status == OK:
-                        say(f"[{n}/{len(folders)}] {name}: ok, {o.candidates} candidate(s), {o.seconds:.1f} s")
-                    elif o.status == NOT_CTC:
-                        say(f"[{n}/{len(folders)}] {name}: {NOT_CTC}: {o.reason}")
-                    elif o.status == OK_WITH_WARNINGS:
-                        say(f"[{n}/{len(folders)}] {name}: ok with warnings, {o.candidates} candidate(s), "
-                            f"{o.seconds:.1f} s; " + "; ".join(o.warnings))
-                    else:
-                        say(f"[{n}/{len(folders)}] {name}: FAILED at {o.stage}: {o.reason}")
+                    say(f"[{len(outcomes)}/{len(folders)}] {name}: {_outcome_line(o)}")
                 for fut in pending:  # stage progress of the running ones, from their manifests
                     _, name = futures[fut]
                     stage = _stage_progress(out_root / name)
@@ -499,3 +439,79 @@ def run_batch(
     # The page sums up every study the database holds, this batch's and earlier ones'.
     write_cohort_summary(out_root, cohort_outcomes(database))
     return BatchSummary(ordered, out_root, database, time.perf_counter() - start)
+
+
+def _prepared_batch(inputs, out_root, config: PipelineConfig, memory_limit: str, rename_on_conflict: bool):
+    """Every check a batch makes before it starts a study: ``(folders, out_root, names, database, memory_bytes)``."""
+    folders = [Path(p) for p in inputs]
+    from ._volume_io import is_volume_file
+
+    missing = [str(p) for p in folders if not (p.is_dir() or p.is_file() and is_volume_file(p))]
+    if missing:
+        raise BatchError(f"neither DICOM folders nor volume files (.nii, .nii.gz, .nrrd, .nhdr, .mhd): {missing}")
+    out_root = Path(out_root)
+    _check_outside_inputs(out_root, folders)
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+        probe = out_root / f".latticecad-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BatchError(f"{out_root}: cannot write there ({exc.strerror or exc}); no study was started") from None
+    names = output_names(folders)
+    names = _resolve_conflicts(out_root, folders, names, rename_on_conflict)
+    _check_outside_inputs(out_root, folders, names)
+    database = out_root / RESULTS_DB
+    _check_database(database)
+    from ._cohort import is_our_index
+
+    if config.detector:  # a detector that cannot be read fails now, not after every study's segmentation
+        from ..detection import load_detector
+
+        try:
+            load_detector(config.detector)
+        except (LatticeCADError, OSError, ValueError) as exc:
+            raise BatchError(f"detector {config.detector}: {one_line(exc)}") from None
+
+    if not is_our_index(out_root / "index.html"):
+        raise BatchError(f"{out_root / 'index.html'} exists and was not written by latticecad; it would be "
+                         "replaced by the cohort page. Move it, or choose another --out")  # fmt: skip
+    from dask.utils import parse_bytes
+
+    try:
+        memory_bytes = parse_bytes(memory_limit) if memory_limit else None
+    except ValueError as exc:
+        raise BatchError(f"memory limit {memory_limit!r}: expected a size such as '6GiB' ({exc})") from exc
+    if memory_bytes is not None and memory_bytes < MIN_MEMORY_LIMIT:
+        raise BatchError(f"memory limit {memory_limit!r}: at least {MIN_MEMORY_LIMIT // 2**20} MiB (a Python "
+                         "process with numpy needs that much before any study)")  # fmt: skip
+    return folders, out_root, names, database, memory_bytes
+
+
+def _dask_client(scheduler: str | None, workers: int, memory_limit: str):
+    """``(client, cluster)``: the given scheduler's client (cluster None), or a local cluster's."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise BatchError(f"scheduler {scheduler}: cannot connect ({type(exc).__name__}: "
+                             f"{one_line(exc, 200)}); no study was started") from None  # fmt: skip
+    # No dashboard; the scheduler's own HTTP endpoint (health, metrics) on a free port, so that
+    # a second run or another Dask on 8787 gives no "port in use" warning.
+    cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                           memory_limit=memory_limit, dashboard_address=None,
+                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # fmt: skip
+    return Client(cluster), cluster
+
+
+def _outcome_line(o: StudyOutcome) -> str:
+    """A finished study's progress line (after its ``[n/N] name:``)."""
+    if o.status == OK:
+        return f"ok, {o.candidates} candidate(s), {o.seconds:.1f} s"
+    if o.status == NOT_CTC:
+        return f"{NOT_CTC}: {o.reason}"
+    if o.status == OK_WITH_WARNINGS:
+        return f"ok with warnings, {o.candidates} candidate(s), {o.seconds:.1f} s; " + "; ".join(o.warnings)
+    return f"FAILED at {o.stage}: {o.reason}"
