@@ -188,6 +188,18 @@ class LogisticModel(_Classifier):
         return model
 
 
+def _training_data(x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Features as float64 and labels as bool, checked: one label per row, both classes present."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=bool)
+    if x.ndim != 2 or len(x) != len(y):
+        raise ClusterModelError(f"classifier training: features {x.shape} and labels {y.shape} do not match")
+    if y.all() or not y.any():
+        raise ClusterModelError(f"classifier training needs both polyp and other candidates; got {int(y.sum())} "
+                                f"polyp of {len(y)}")  # fmt: skip
+    return x, y
+
+
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, max_iter: int = 100, tol: float = 1e-10) -> LogisticModel:
     """Fit :class:`LogisticModel` on rows ``x`` with labels ``y`` (True: polyp).
 
@@ -200,13 +212,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, max_iter: int = 
     l2 : float
         Ridge penalty on the weights (not the bias), > 0: keeps the fit finite on separable data.
     """
-    x = np.asarray(x, dtype=np.float64)
-    y = np.asarray(y, dtype=bool)
-    if x.ndim != 2 or len(x) != len(y):
-        raise ClusterModelError(f"classifier training: features {x.shape} and labels {y.shape} do not match")
-    if y.all() or not y.any():
-        raise ClusterModelError(f"classifier training needs both polyp and other candidates; got {int(y.sum())} "
-                                f"polyp of {len(y)}")  # fmt: skip
+    x, y = _training_data(x, y)
     if not (np.isfinite(l2) and l2 > 0):
         raise ClusterModelError(f"l2 must be positive, got {l2!r}")
     mean = np.array([np.nanmean(c) if np.isfinite(c).any() else 0.0 for c in x.T])
@@ -384,13 +390,7 @@ def fit_boosted_trees(
     quantile thresholds per feature and keeping leaves of at least
     ``min_leaf`` candidates, and adds ``learning_rate`` times it.
     """
-    x = np.asarray(x, dtype=np.float64)
-    y = np.asarray(y, dtype=bool)
-    if x.ndim != 2 or len(x) != len(y):
-        raise ClusterModelError(f"classifier training: features {x.shape} and labels {y.shape} do not match")
-    if y.all() or not y.any():
-        raise ClusterModelError(f"classifier training needs both polyp and other candidates; got {int(y.sum())} "
-                                f"polyp of {len(y)}")  # fmt: skip
+    x, y = _training_data(x, y)
     if not (n_trees >= 1 and depth >= 1 and 0 < learning_rate <= 1 and l2 >= 0 and min_leaf >= 1):
         raise ClusterModelError(f"bad boosting parameters: {n_trees} trees, depth {depth}, rate {learning_rate}, "
                                 f"l2 {l2}, min_leaf {min_leaf}")  # fmt: skip
