@@ -150,8 +150,9 @@ def protrusion_apex(volume: Volume, position_lps_mm, *, attach_mm: float = 2.5) 
 
     The protrusions are the tissue a ball of :data:`OPENING_MM` rolling inside the tissue does not
     reach (a morphological top-hat, by distance transforms): polyps, folds, a stalk with its head.
-    The apex is the protrusion's voxel farthest from the wall so opened, within
-    :data:`APEX_SEARCH_MM` of the point. Candidates on one polyp (its stalk, its side, its head)
+    The apex is the centre of the protrusion's voxels farthest from the wall so opened, within
+    :data:`APEX_SEARCH_MM` of the point. A dome about as wide as the ball (18 mm and more) is
+    partly taken for wall; its apex can then land beside it. Candidates on one polyp (its stalk, its side, its head)
     share one apex, so the detector keeps one candidate per polyp.
     """
     p = np.asarray(position_lps_mm, dtype=np.float64)
