@@ -176,7 +176,8 @@ def c_openmp_peer(caster: OpenCLRayCaster, tf, cam, settings: RenderSettings, re
 def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: bool) -> dict:
     volume = load(name)
     tf = transfer_function_preset(name)
-    cam = orbit_camera(volume, *VIEWS[name], 1.0, (size, size))
+    azimuth, elevation = VIEWS[name]
+    cam = orbit_camera(volume, azimuth_deg=azimuth, elevation_deg=elevation, zoom=1.0, size=(size, size))
     print(f"\n== {name} {volume.shape[::-1]} (x, y, z), transfer function {tf.name}, {size}x{size}")
     start = time.perf_counter()
     truth = render_reference(volume, tf, cam, settings=RenderSettings(truth_step, 1.0))
