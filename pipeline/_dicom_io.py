@@ -276,6 +276,10 @@ class DicomStudy:
     gantry_tilt_deg : float
         The gantry tilt that was corrected (0 when the slices were stacked along their normal): each
         slice was shifted in its own plane onto an orthogonal grid (the dcm2niix method).
+    equalized_from_spacings_mm : tuple of float
+        The slice spacings of a series that came at several (a head protocol's 4 mm, then 7 mm),
+        resampled linearly onto the finest (dcm2niix's "equalized" series); empty for one spacing.
+        The volume then has more slices than ``slice_files``.
     """
 
     volume: Volume
@@ -284,6 +288,7 @@ class DicomStudy:
     slice_files: tuple[Path, ...]
     gantry_tilt_deg: float = 0.0
     raw_dtype: str = "int16"
+    equalized_from_spacings_mm: tuple[float, ...] = ()
 
 
 # --------------------------------------------------------------------------
@@ -550,6 +555,11 @@ class _SeriesGeometry:
     # pixels sample the orthogonal grid; None when the slices are stacked along their normal.
     tilt_shift_px: np.ndarray | None = None
     tilt_deg: float = 0.0
+    # Several slice spacings (a head protocol: 4 mm through the skull base, then 7 mm): each slice's
+    # distance (mm) from the first along the normal; the volume is resampled onto the finest spacing
+    # (the dcm2niix "equalized" series). None for one regular spacing.
+    slice_offsets_mm: np.ndarray | None = None
+    spacings_mm: tuple[float, ...] = ()
 
 
 def _few(items: Sequence, n: int = 4) -> str:
@@ -618,6 +628,7 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
     positions = positions[order]
     names = [headers[i].path.name for i in order]
     n = len(order)
+    equalized = None  # (offsets along the normal, the spacings) when the slices come at several spacings
 
     if n >= 2:
         steps = np.diff(along)
@@ -655,10 +666,8 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
         ranges = _spacing_ranges(good_steps) if good_steps.size == steps.size else []
         if len(ranges) > 1:  # e.g. a head protocol: 4 mm slices through the skull base, then 7 mm
             listing = ", then ".join(f"{count + 1} slices {step:.2f} mm apart" for step, count in ranges)
-            problems.append(
-                f"slices at {len(ranges)} different spacings ({listing}); read each range as a series "
-                "of its own or resample the series to one spacing"
-            )
+            log.warning("series %s: slices at %d different spacings (%s); resampled onto the finest, %.2f mm",
+                        info.series_uid, len(ranges), listing, min(step for step, _ in ranges))  # fmt: skip
         elif good_steps.size:
             median = float(np.median(good_steps))
             gap_idx = np.nonzero(steps > _GAP_FACTOR * median)[0]
@@ -683,6 +692,10 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
                 problems,
             )
         dz = span / (n - 1)
+        if len(ranges) > 1:
+            fine = min(step for step, _ in ranges)
+            dz = span / max(1, round(span / fine))  # whole steps from the first slice to the last
+            equalized = (along - along[0], tuple(round(step, 6) for step, _ in ranges))
     else:
         dz_source = first.spacing_between_slices_mm or first.slice_thickness_mm
         if not dz_source or dz_source <= 0:
@@ -700,12 +713,14 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
     direction = np.column_stack([row, col, normal])
     spacing = (dz, float(ps0[0]), float(ps0[1]))
     origin = tuple(float(v) for v in positions[0])
+    offsets, spacings = equalized if n >= 2 and equalized is not None else (None, ())
     if n >= 2 and tilt_shift is not None:
         log.info("series %s: gantry tilt %.2f deg corrected by shifting each slice in its plane",
                  info.series_uid, tilt_deg)  # fmt: skip
-        return _SeriesGeometry(tuple(int(i) for i in order), spacing, origin, direction,  # type: ignore[arg-type]
-                               tilt_shift, tilt_deg)  # fmt: skip
-    return _SeriesGeometry(tuple(int(i) for i in order), spacing, origin, direction)  # type: ignore[arg-type]
+    else:
+        tilt_shift = None
+    return _SeriesGeometry(tuple(int(i) for i in order), spacing, origin, direction,  # type: ignore[arg-type]
+                           tilt_shift, tilt_deg if tilt_shift is not None else 0.0, offsets, spacings)  # fmt: skip
 
 
 # --------------------------------------------------------------------------
@@ -879,13 +894,30 @@ def load_dicom_study(
         del pixels, hu
     if geometry.tilt_shift_px is not None:
         data = shift_slices(data, geometry.tilt_shift_px)
+    if geometry.slice_offsets_mm is not None:
+        data = equalize_slices(data, geometry.slice_offsets_mm, geometry.spacing_mm[0])
     try:
         volume = Volume(data, geometry.spacing_mm, geometry.origin_lps_mm, geometry.direction)
     except (LatticeCADError, ValueError) as exc:  # e.g. a PixelSpacing of 0
         raise SeriesGeometryError(f"{scan.folder}: series {info.series_uid}: {exc}", [str(exc)]) from None
     log.info("volume %s, spacing %s mm", volume.shape, volume.spacing_mm)
     return DicomStudy(volume, info, scan, tuple(headers[i].path for i in geometry.order), geometry.tilt_deg,
-                      raw_dtype)  # fmt: skip
+                      raw_dtype, geometry.spacings_mm)  # fmt: skip
+
+
+def equalize_slices(data: np.ndarray, offsets_mm: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """Slices at ``offsets_mm`` (increasing, the first at 0) resampled every ``spacing_mm`` from the first to the
+    last, linearly between the two slices around each new one. Integer data stay integers (rounded)."""
+    offsets = np.asarray(offsets_mm, dtype=np.float64)
+    count = int(round(float(offsets[-1]) / spacing_mm)) + 1
+    wanted = np.minimum(np.arange(count) * spacing_mm, offsets[-1])
+    upper = np.clip(np.searchsorted(offsets, wanted, side="right"), 1, len(offsets) - 1)
+    weight = (wanted - offsets[upper - 1]) / (offsets[upper] - offsets[upper - 1])
+    out = np.empty((count, *data.shape[1:]), dtype=data.dtype)
+    for k in range(count):
+        value = (1.0 - weight[k]) * data[upper[k] - 1].astype(np.float64) + weight[k] * data[upper[k]]
+        out[k] = np.rint(value) if data.dtype.kind in "iu" else value
+    return out
 
 
 def shift_slices(data: np.ndarray, shift_px: np.ndarray) -> np.ndarray:

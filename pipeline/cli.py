@@ -129,6 +129,7 @@ def _info_dict(folder: str, series_uid: str | None, max_voxels: int | None = Non
         "hu_max": float(v.data.max()),
     }
     out["gantry_tilt_corrected_deg"] = round(study.gantry_tilt_deg, 4)
+    out["equalized_from_spacings_mm"] = list(study.equalized_from_spacings_mm)
     from ._volume_io import hounsfield_warning
 
     out["hu_warning"] = hounsfield_warning(v, study.raw_dtype)
@@ -158,6 +159,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"HU range: {v['hu_min']:g} .. {v['hu_max']:g} ({v['dtype']})")
     if info.get("gantry_tilt_corrected_deg"):
         print(f"gantry tilt: {info['gantry_tilt_corrected_deg']:.2f} deg, corrected (each slice shifted in its plane)")
+    if info.get("equalized_from_spacings_mm"):
+        spacings = ", ".join(f"{s:g}" for s in info["equalized_from_spacings_mm"])
+        print(f"slice spacings {spacings} mm: resampled onto the finest (linear between slices)")
     if info.get("hu_warning"):
         print(f"warning: {info['hu_warning']}")
     return 0

@@ -43,10 +43,13 @@ def test_the_real_head_ct_is_refused_too(tmp_path):
     ge = shared_data("dcm_qa_ct_GE")
     folder = tmp_path / "head"
     folder.mkdir()
-    for i in range(1, 15):  # the range the reader can read (4 mm slices, tilt corrected)
+    for i in range(1, 15):  # one range (4 mm slices, tilt corrected)
         shutil.copy(ge / f"{i:02d}.dcm", folder)
     result = run_study(folder, tmp_path / "out")
     assert result.status == NOT_CTC and result.candidates == []
+    # The whole series (4 mm, then 7 mm slices, resampled onto 4 mm): refused as well, not failed at ingest.
+    whole = run_study(ge, tmp_path / "whole")
+    assert whole.status == NOT_CTC and whole.candidates == []
 
 
 def test_a_collapsed_colon_has_every_segment_flattened_imaged_and_searched(tmp_path):

@@ -361,12 +361,36 @@ def test_real_siemens_jpeg2000_abdomen_series():
         assert np.all(np.rint(index) >= 0) and np.all(np.rint(index) < np.array(v.shape))
 
 
-def test_real_ge_series_with_gantry_tilt_and_two_slice_spacings_is_refused_for_the_spacings():
+def test_real_ge_series_with_gantry_tilt_and_two_slice_spacings_is_read_on_the_finest_spacing():
+    """A head protocol (14 slices 4 mm apart, then 14 slices 7 mm apart) was refused; like dcm2niix's equalized
+    series it is now resampled onto the finest spacing, and the study says so."""
+    from latticecad.pipeline import load_dicom_study
+
     folder = shared_data("dcm_qa_ct_GE")
-    with pytest.raises(SeriesGeometryError) as err:
-        read_dicom_series(folder)
-    message = str(err.value)
-    assert "tilt" not in message  # corrected, not a problem (test_real_world checks the correction)
-    assert "slices at 2 different spacings (14 slices 4.00 mm apart, then 14 slices 7.00 mm apart)" in message
+    study = load_dicom_study(folder)
+    assert study.equalized_from_spacings_mm == pytest.approx((4.0, 7.0), abs=0.01)
+    v = study.volume
+    first, last = (pydicom.dcmread(study.slice_files[k]) for k in (0, -1))
+    normal = v.direction[:, 2]
+    span = (np.array([float(x) for x in last.ImagePositionPatient]) - np.array([float(x) for x in first.ImagePositionPatient])) @ normal
+    assert v.spacing_mm[0] * (v.shape[0] - 1) == pytest.approx(span, abs=1e-3)  # first slice to last, whole steps
+    assert v.spacing_mm[0] == pytest.approx(4.0, abs=0.05)
     scan = scan_dicom_folder(folder)
     assert [s.n_files for s in scan.candidates] == [28]
+
+
+def test_a_series_at_two_slice_spacings_is_resampled_onto_the_finest(tmp_path):
+    """Slices 2 mm apart, then 4 mm apart: read every 2 mm, each missing slice between its two neighbours
+    (exact for a volume linear along the slices), with the spacings reported; nothing else changes."""
+    from latticecad.pipeline import load_dicom_study
+
+    data = (np.arange(16)[:, None, None] * 10 + np.zeros((1, 6, 5))).astype(np.int16)
+    vol = Volume(data, (2.0, 0.8, 0.7), (3.0, -4.0, 10.0))
+    paths = write_dicom_series(vol, tmp_path / "s", uid_seed="two-spacings")
+    for k in (8, 10, 12, 14):  # slices 0-7 stay 2 mm apart; 7, 9, 11, 13, 15 are 4 mm apart
+        paths[k].unlink()
+    study = load_dicom_study(tmp_path / "s")
+    assert study.equalized_from_spacings_mm == pytest.approx((2.0, 4.0))
+    assert study.volume.shape == (16, 6, 5) and study.volume.spacing_mm == pytest.approx((2.0, 0.8, 0.7))
+    np.testing.assert_array_equal(study.volume.data[:, 3, 2], np.arange(16) * 10)
+    assert study.volume.origin_lps_mm == pytest.approx((3.0, -4.0, 10.0)) and len(study.slice_files) == 12

@@ -477,7 +477,6 @@ def test_gantry_tilt_is_corrected_as_a_shear_of_the_raw_slices(tmp_path):
     import pydicom
 
     from latticecad.pipeline import load_dicom_study
-    from latticecad.pipeline.errors import SeriesGeometryError
 
     ge = shared_data("dcm_qa_ct_GE")
     folder = tmp_path / "ge_4mm"  # the series' first range: 14 slices 4 mm apart, tilted 18.5 degrees
@@ -505,10 +504,12 @@ def test_gantry_tilt_is_corrected_as_a_shear_of_the_raw_slices(tmp_path):
             expected = np.interp(rows - shift_rows, rows, raw[:, c], left=np.nan, right=np.nan)
             ok = np.isfinite(expected)
             assert np.abs(v.data[k, ok, c] - expected[ok]).max() <= 0.5 + 1e-6  # rounded to whole HU
-    # The whole series has two slice spacings: refused for that, and not for its tilt.
-    with pytest.raises(SeriesGeometryError, match=r"2 different spacings \(14 slices 4.00 mm apart, then 14") as info:
-        load_dicom_study(ge)
-    assert "tilt" not in str(info.value)
+    # The whole series has two slice spacings (4 mm, then 7 mm): tilt corrected, then resampled onto 4 mm.
+    whole = load_dicom_study(ge)
+    assert whole.gantry_tilt_deg == pytest.approx(18.5, abs=0.01)
+    assert whole.equalized_from_spacings_mm == pytest.approx((4.0, 7.0), abs=0.01)
+    np.testing.assert_array_equal(whole.volume.data[0], v.data[0])  # the first slice is the first file's
+    assert whole.volume.spacing_mm[0] == pytest.approx(4.0, abs=0.05) and len(whole.slice_files) == 28
 
 
 def _write_nrrd(path: Path, volume, space: str = "left-posterior-superior", gzip_data: bool = False) -> None:
