@@ -25,9 +25,10 @@ from ..rendering import (
 )
 from ..rendering import field_gradient_directions as wall_gradient_directions
 
-from ._raster import FlatRaster, RasterError, rasterize_flat_mesh
+from ._raster import FlatRaster, rasterize_flat_mesh
 from ._colours import colon_transfer_function, transfer_function_record
 from ._flat_wall import FlatWall
+from .errors import RasterError
 
 __all__ = ["BiopsyImage", "CameraRays", "biopsy_image", "wall_gradient_directions"]
 

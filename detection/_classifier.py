@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._clustering import ClusterModelError
+from .errors import ClusterModelError
 
 __all__ = [
     "CANDIDATE_FEATURES",

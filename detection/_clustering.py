@@ -28,7 +28,6 @@ from .errors import ClusterModelError
 
 __all__ = [
     "ClusterModel",
-    "ClusterModelError",
     "NEIGHBOUR_OFFSETS",
     "Patch",
     "cluster_mask",

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..rendering import Volume
+from ..rendering.files import write_json_atomically
 
 from ._biopsy_image import BiopsyImage
 from ._candidates import Candidate, wall_candidates
@@ -41,15 +42,13 @@ from ._classifier import (
 )
 from ._clustering import (
     ClusterModel,
-    ClusterModelError,
     cluster_model_from_dict,
     cluster_model_to_dict,
     fit_cluster_model,
     pixel_features,
     read_json,
-    write_json_atomically,
 )
-from .errors import DetectionError
+from .errors import ClusterModelError, DetectionError
 from ._flat_wall import FlatWall
 
 __all__ = [

@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import RasterError
 
-__all__ = ["FlatRaster", "RasterError", "rasterize_flat_mesh"]
+__all__ = ["FlatRaster", "rasterize_flat_mesh"]
 
 
 @dataclass(frozen=True, eq=False)

@@ -30,7 +30,7 @@ from ..rendering import Volume
 from ..rendering import DERIVATIVE_ORDERS, gaussian_derivatives_at_points
 from .errors import ShapeError
 
-__all__ = ["ShapeError", "WallShape", "shape_index_curvedness", "wall_shape"]
+__all__ = ["WallShape", "shape_index_curvedness", "wall_shape"]
 
 
 @dataclass(frozen=True, eq=False)

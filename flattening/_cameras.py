@@ -20,9 +20,9 @@ from scipy.spatial import cKDTree
 
 from ..rendering import Volume
 
-from ._mesh import FlatteningError
 from ._centreline import CentreLine
 from ._flatten import FlattenedColon
+from .errors import FlatteningError
 
 __all__ = ["CameraRegistration", "register_cameras", "sight_line_clear"]
 

@@ -25,7 +25,7 @@ from ..rendering import Volume
 
 from .errors import CentreLineError
 
-__all__ = ["CentreLine", "CentreLineError", "LumenEnds", "extract_centreline"]
+__all__ = ["CentreLine", "LumenEnds", "extract_centreline"]
 
 
 class LumenEnds(Protocol):

@@ -20,11 +20,12 @@ from typing import Protocol
 
 import numpy as np
 
-from ._mesh import FlatteningError, corner_angles, side_lengths, triangle_areas
+from ._mesh import corner_angles, side_lengths, triangle_areas
 from ._harmonic import HarmonicCheck, harmonic_cylinder_map
 from ._intrinsic import IntrinsicTriangulation, intrinsic_delaunay
 from ._layout import _local_corners, layout_disk, seam_copies, shortest_seam
 from ._ricci import LaplacianSolver, RicciFlowResult, cylinder_targets, ricci_flow
+from .errors import FlatteningError
 
 __all__ = [
     "Distortion",

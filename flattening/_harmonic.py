@@ -20,9 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._mesh import FlatteningError, cotan_laplacian, cotangents, triangle_areas
+from ._mesh import cotan_laplacian, cotangents, triangle_areas
 from ._layout import _local_corners
 from ._ricci import LaplacianSolver
+from .errors import FlatteningError
 
 __all__ = ["HarmonicCheck", "harmonic_cylinder_map"]
 

@@ -20,13 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._mesh import (
-    FlatteningError,
-    corner_angles,
-    cotangents,
-    halfedge_twins,
-    side_lengths,
-)
+from ._mesh import corner_angles, cotangents, halfedge_twins, side_lengths
+from .errors import FlatteningError
 
 __all__ = ["IntrinsicTriangulation", "intrinsic_delaunay"]
 

@@ -19,7 +19,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import breadth_first_order, connected_components, dijkstra
 
-from ._mesh import FlatteningError, corner_angles
+from ._mesh import corner_angles
+from .errors import FlatteningError
 
 __all__ = ["CutLayout", "cut_along", "layout_disk", "shortest_seam"]
 

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 
 from .errors import FlatteningError
 
-__all__ = ["FlatteningError"]
+__all__ = []
 
 
 def side_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

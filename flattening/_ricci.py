@@ -37,15 +37,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.linalg import splu
 
-from ._mesh import (
-    FlatteningError,
-    corner_angles,
-    cotan_laplacian,
-    cotangents,
-    lobachevsky,
-    vertex_angle_sums,
-)
+from ._mesh import corner_angles, cotan_laplacian, cotangents, lobachevsky, vertex_angle_sums
 from ._intrinsic import IntrinsicTriangulation, flip_to_delaunay, non_delaunay_edges
+from .errors import FlatteningError
 
 # Largest change of a conformal factor per Newton step (lengths change by at most e^2): the
 # first steps on a mesh with near-cusps would otherwise overshoot into metrics that take

@@ -37,8 +37,16 @@ import numpy as np
 from ..rendering import Volume
 from .errors import NotColonographyError
 
-__all__ = ["MIN_COLON_LENGTH_MM", "MIN_COVERAGE_MM", "MIN_DISTENSION_FRACTION", "NOT_CTC", "NotColonographyError",
-           "body_volume_ml", "check_colon_length", "check_distension", "check_volume"]  # fmt: skip
+__all__ = [
+    "MIN_COLON_LENGTH_MM",
+    "MIN_COVERAGE_MM",
+    "MIN_DISTENSION_FRACTION",
+    "NOT_CTC",
+    "body_volume_ml",
+    "check_colon_length",
+    "check_distension",
+    "check_volume",
+]
 
 NOT_CTC = "not a CT colonography study"
 MIN_COVERAGE_MM = 150.0

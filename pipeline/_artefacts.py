@@ -27,7 +27,6 @@ from ..rendering.files import write_atomically as _write_atomically
 from .errors import ArtefactError
 
 __all__ = [
-    "ArtefactError",
     "candidate_position",
     "file_sha256",
     "load_dataclass",

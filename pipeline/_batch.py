@@ -34,8 +34,7 @@ from ._results_db import RESULTS_DB, StudyRecord, record_study
 from ._run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
 from .errors import BatchError
 
-__all__ = ["BatchError", "BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names",
-           "run_batch"]
+__all__ = ["BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names", "run_batch"]
 
 log = logging.getLogger("latticecad.pipeline")
 

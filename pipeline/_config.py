@@ -29,7 +29,7 @@ from pathlib import Path
 from ._logs import one_line
 from .errors import ConfigError
 
-__all__ = ["PRESETS", "ConfigError", "PipelineConfig", "config_from_dict", "load_config", "preset_config", "stage_fields"]
+__all__ = ["PRESETS", "PipelineConfig", "config_from_dict", "load_config", "preset_config", "stage_fields"]
 
 
 @dataclass(frozen=True)

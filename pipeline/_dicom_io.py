@@ -29,14 +29,8 @@ from ._logs import one_line
 from .errors import AmbiguousSeriesError, DicomError, DicomFileError, DicomFolderError, MissingDecoderError, SeriesGeometryError
 
 __all__ = [
-    "AmbiguousSeriesError",
-    "DicomError",
-    "DicomFileError",
-    "DicomFolderError",
     "DicomFolderScan",
     "DicomStudy",
-    "MissingDecoderError",
-    "SeriesGeometryError",
     "SeriesInfo",
     "load_dicom_study",
     "read_dicom_series",

@@ -30,7 +30,7 @@ from ._dicom_io import CT_IMAGE_STORAGE
 from ._uids import StudyUIDs, derived_uid, is_valid_uid
 from .errors import SRUnavailableError
 
-__all__ = ["SRUnavailableError", "sr_available", "write_candidates_sr"]
+__all__ = ["sr_available", "write_candidates_sr"]
 
 
 # The finding site of each colon region (SNOMED CT body structures, as DICOM CID 4 uses them).

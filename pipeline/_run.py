@@ -57,7 +57,6 @@ from ..segmentation import NoColonFoundError
 from . import stages
 from ._artefacts import (
     candidate_doc,
-    ArtefactError,
     file_sha256,
     load_dataclass,
     save_dataclass,
@@ -65,24 +64,28 @@ from ._artefacts import (
     write_ply,
     write_text_atomically,
 )
-from ._applicability import (
-    NOT_CTC,
-    NotColonographyError,
-    body_volume_ml,
-    check_colon_length,
-    check_distension,
-    check_volume,
-)
+from ._applicability import NOT_CTC, body_volume_ml, check_colon_length, check_distension, check_volume
 from ._colon_course import chain_segments, segment_centreline
 from ._config import PipelineConfig, stage_fields
 from ._dicom_io import scan_dicom_folder
 from ._logs import one_line
 from ._uids import StudyUIDs
 from ._volume_io import is_volume_file, volume_files
-from .errors import StudyFailed
+from .errors import ArtefactError, NotColonographyError, StudyFailed
 
-__all__ = ["NOT_CTC", "OK", "OK_WITH_WARNINGS", "STAGES", "STAGE_TABLE", "Stage", "StudyConflict", "StudyFailed",
-           "StudyNotApplicable", "StudyResult", "run_study", "software_version"]
+__all__ = [
+    "NOT_CTC",
+    "OK",
+    "OK_WITH_WARNINGS",
+    "STAGES",
+    "STAGE_TABLE",
+    "Stage",
+    "StudyConflict",
+    "StudyNotApplicable",
+    "StudyResult",
+    "run_study",
+    "software_version",
+]
 
 log = logging.getLogger("latticecad.pipeline")
 

@@ -18,8 +18,16 @@ from ..rendering import LatticeCADError, Volume
 from ._logs import one_line
 from .errors import VolumeFileError
 
-__all__ = ["VOLUME_SUFFIXES", "VolumeFileError", "hounsfield_warning", "is_volume_file", "load_volume",
-           "read_metaimage", "read_nifti", "read_nrrd", "volume_files"]
+__all__ = [
+    "VOLUME_SUFFIXES",
+    "hounsfield_warning",
+    "is_volume_file",
+    "load_volume",
+    "read_metaimage",
+    "read_nifti",
+    "read_nrrd",
+    "volume_files",
+]
 
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mhd")
 

@@ -19,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._scene import RenderError
-from .errors import OpenCLUnavailableError
+from .errors import OpenCLUnavailableError, RenderError
 
-__all__ = ["OpenCLBackend", "OpenCLUnavailableError", "opencl_backend", "build_program", "set_kernel_arguments", "KERNEL_DIR"]
+__all__ = ["OpenCLBackend", "opencl_backend", "build_program", "set_kernel_arguments", "KERNEL_DIR"]
 
 log = logging.getLogger("latticecad.rendering")
 KERNEL_DIR = Path(__file__).resolve().parent / "kernels"

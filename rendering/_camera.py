@@ -15,7 +15,7 @@ import numpy as np
 from ._volume import Volume
 from .errors import CameraError
 
-__all__ = ["Camera", "CameraError", "orbit_camera"]
+__all__ = ["Camera", "orbit_camera"]
 
 
 def _vec(v, name: str) -> np.ndarray:

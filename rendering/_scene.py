@@ -27,7 +27,7 @@ import numpy as np
 from ._volume import Volume
 from .errors import RenderError, VolumeError
 
-__all__ = ["RenderError", "RenderSettings", "RenderResult", "ShadingModel", "check_finite_volume"]
+__all__ = ["RenderSettings", "RenderResult", "ShadingModel", "check_finite_volume"]
 
 
 @dataclass(frozen=True)

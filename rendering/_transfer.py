@@ -20,8 +20,7 @@ import numpy as np
 
 from .errors import TransferFunctionError
 
-__all__ = ["TransferFunction", "TransferFunctionError", "TRANSFER_FUNCTION_PRESETS", "transfer_function_from_points",
-           "transfer_function_preset"]
+__all__ = ["TransferFunction", "TRANSFER_FUNCTION_PRESETS", "transfer_function_from_points", "transfer_function_preset"]
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,8 +28,9 @@ from scipy import ndimage
 from ..rendering import Volume
 
 from ._morphology import dilate_box
-from ._intensity import SegmentationError, check_ct_volume
+from ._intensity import check_ct_volume
 from ._lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
+from .errors import SegmentationError
 
 __all__ = [
     "CleansingResult",

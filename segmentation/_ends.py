@@ -14,8 +14,8 @@ from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
 from ..rendering import Volume
+from .errors import SegmentationError
 
-from ._intensity import SegmentationError
 
 __all__ = ["SegmentEnds", "find_segment_ends"]
 

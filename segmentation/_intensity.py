@@ -20,13 +20,7 @@ from ._fluid_level import gravity_direction, regions_under_gas
 from ._morphology import dilate_box
 from .errors import NoColonFoundError, SegmentationError
 
-__all__ = [
-    "SegmentationError",
-    "NoColonFoundError",
-    "IntensityModel",
-    "check_ct_volume",
-    "body_mask",
-]
+__all__ = ["IntensityModel", "check_ct_volume", "body_mask"]
 
 
 #: The lowest value of a CT number scale (air is about -1000 HU); anything below is padding.

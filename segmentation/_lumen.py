@@ -23,7 +23,8 @@ from ..rendering import Volume
 
 from ._fluid_level import gravity_direction, regions_under_gas
 from ._morphology import dilate_box, select_labels, within_steps
-from ._intensity import IntensityModel, NoColonFoundError, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
+from ._intensity import IntensityModel, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
+from .errors import NoColonFoundError
 
 __all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "LumenResult", "find_colon_lumen"]
 

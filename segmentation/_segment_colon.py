@@ -12,8 +12,9 @@ from ..rendering import Volume
 
 from ._cleansing import CleansingResult, cleanse
 from ._lumen import LumenResult, find_colon_lumen
-from ._surface import ColonSurface, SurfaceError, extract_wall_surface, open_segment_ends
+from ._surface import ColonSurface, extract_wall_surface, open_segment_ends
 from ._topology import TopologyReport, clean_topology
+from .errors import SurfaceError
 
 __all__ = ["SegmentationResult", "segment_colon"]
 

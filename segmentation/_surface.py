@@ -29,10 +29,9 @@ from skimage.measure import marching_cubes
 from ..rendering import Volume
 
 from ._ends import find_segment_ends
-from ._intensity import SegmentationError
-from .errors import SurfaceError
+from .errors import SegmentationError, SurfaceError
 
-__all__ = ["ColonSurface", "SurfaceError", "boundary_loops", "extract_wall_surface", "mesh_topology", "open_segment_ends"]
+__all__ = ["ColonSurface", "boundary_loops", "extract_wall_surface", "mesh_topology", "open_segment_ends"]
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,9 +24,10 @@ from .._backend import VOXEL_TYPES, build_program, device_dtype, resolve_backend
 from ._raycaster import TABLE_SIZE, OpenCLRayCaster
 from .._sampling import trilinear
 from ._reference import shade_blinn_phong
-from .._scene import RenderError, ShadingModel, index_frame
+from .._scene import ShadingModel, index_frame
 from .._transfer import TransferFunction
 from .._volume import Volume
+from ..errors import RenderError
 
 # Work-items per group: PoCL vectorises across a group.
 _LOCAL_SIZE = 64

@@ -28,9 +28,10 @@ from .._camera import Camera
 from .._backend import (OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend,
                        set_kernel_arguments, upload_volume)
 from ._reference import render_reference
-from .._scene import RenderError, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
+from .._scene import RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from .._transfer import TransferFunction
 from .._volume import Volume
+from ..errors import RenderError
 
 __all__ = [
     "BRICK_EMPTY",
