@@ -30,20 +30,24 @@ def gravity_direction(gas: np.ndarray, bright: np.ndarray, reach: int) -> tuple[
     return best
 
 
-def regions_under_gas(bright: np.ndarray, labels: np.ndarray, gas: np.ndarray, gravity: tuple[int, int], reach: int
-                      ) -> list[int]:  # fmt: skip
+def regions_under_gas(bright: np.ndarray, labels: np.ndarray, gas_above: np.ndarray, gravity: tuple[int, int]) -> list[int]:
     """The labels of the bright regions whose upper surface lies under gas for a good share.
 
-    ``labels`` labels the connected pieces of ``bright``; gas within ``reach``
-    voxels above (against ``gravity``) makes a surface voxel part of a level.
-    Noise (a low-dose scan) pits a pool with voxels below the threshold; their
-    upper faces are no surface of the pool, so its enclosed holes are filled
+    ``labels`` labels the connected pieces of ``bright``; ``gas_above`` marks the voxels with
+    colon gas a few voxels above them (against ``gravity``: :func:`gas_above`), which makes a
+    surface voxel part of a level. Noise (a low-dose scan) pits a pool with voxels below the
+    threshold; their upper faces are no surface of the pool, so its enclosed holes are filled
     first.
     """
     axis, sign = gravity
-    above = within_steps(gas, axis, -sign, reach)
     filled = ndimage.binary_fill_holes(bright)
     top = bright & ~within_steps(filled, axis, -sign, 1)
     top_count = np.bincount(labels[top], minlength=labels.max() + 1)
-    under_gas = np.bincount(labels[top & above], minlength=labels.max() + 1)
+    under_gas = np.bincount(labels[top & gas_above], minlength=labels.max() + 1)
     return [int(i) for i in np.flatnonzero(top_count) if i > 0 and under_gas[i] >= TAGGED_LEVEL_SHARE * top_count[i]]
+
+
+def gas_above(gas: np.ndarray, gravity: tuple[int, int], reach: int) -> np.ndarray:
+    """Voxels with gas within ``reach`` voxels above them (against ``gravity``)."""
+    axis, sign = gravity
+    return within_steps(gas, axis, -sign, reach)

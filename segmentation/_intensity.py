@@ -16,7 +16,7 @@ from skimage.filters import threshold_otsu
 
 from ..rendering import Volume
 
-from ._fluid_level import gravity_direction, regions_under_gas
+from ._fluid_level import gas_above, gravity_direction, regions_under_gas
 from ._morphology import dilate_box
 from .errors import NoColonFoundError, SegmentationError
 
@@ -238,15 +238,16 @@ def estimate_tagging(
     # bright as dense tagging and brighter than faint tagging (a 230 HU pool read as 790 HU bone,
     # its threshold then above the whole pool).
     reach = max(2, int(np.ceil(3.0 / float(np.min(spacing_mm)))))
+    # The seeds' box (with room for the gas above them) holds every seed, in the same order.
     box = tuple(slice(max(s.start - reach, 0), s.stop + reach) for s in ndimage.find_objects(seeds.astype(np.uint8))[0])
-    labels = np.zeros(hu.shape, dtype=np.int32)
-    labels[box], _ = ndimage.label(seeds[box])
-    gas_box = colon_gas[box]
-    level = regions_under_gas(seeds[box], labels[box], gas_box, gravity_direction(gas_box, seeds[box], reach), reach)
-    fluid = np.isin(labels[seeds], level)  # in `seeds` order, like `values`
+    local, gas = seeds[box], colon_gas[box]
+    labels, _ = ndimage.label(local)
+    gravity = gravity_direction(gas, local, reach)
+    under_level = np.isin(labels, regions_under_gas(local, labels, gas_above(gas, gravity, reach), gravity))
+    fluid = under_level[local]  # in `seeds` order, like `values`
     if fluid.sum() < 50:
         return None, None, empty
-    seeds &= np.isin(labels, level)
+    seeds[box] &= under_level
     values = values[fluid]
     # Within 4 mm of the level the fluid is already pure below its blurred top layer:
     # the seeds' upper quarter gives its intensity (refined later on the whole fluid).

@@ -21,7 +21,7 @@ from scipy import ndimage
 
 from ..rendering import Volume
 
-from ._fluid_level import gravity_direction, regions_under_gas
+from ._fluid_level import gas_above, gravity_direction, regions_under_gas
 from ._morphology import dilate_box, select_labels, within_steps
 from ._intensity import IntensityModel, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
 from .errors import NoColonFoundError
@@ -117,10 +117,9 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, model, reach, materi
     """Keep the bright regions that lie under a gas level, refine their intensity, find the layer."""
     gravity = gravity_direction(colon_gas, candidates, reach)
     axis, sign = gravity
-    # Gas within `reach` voxels above each voxel (against gravity).
-    above = within_steps(colon_gas, axis, -sign, reach)
+    above = gas_above(colon_gas, gravity, reach)
     # Fluid is what the gas rests on; bone next to the colon has wall and fat above it instead.
-    keep = regions_under_gas(candidates, blabels, colon_gas, gravity, reach)
+    keep = regions_under_gas(candidates, blabels, above, gravity)
     tagged = select_labels(blabels, keep) & candidates
     for _ in range(2):
         if not tagged.any():
