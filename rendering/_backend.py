@@ -232,9 +232,13 @@ _SCALAR_TYPES = {"int": np.int32, "uint": np.uint32, "float": np.float32, "long"
 
 
 @lru_cache(maxsize=64)
-def _kernel_signature(kernel) -> tuple[tuple[str, object | None], ...]:
-    """``(name, numpy scalar type or None for a buffer)`` of each argument, in order."""
+def _kernel_signature(program, function_name: str) -> tuple[tuple[str, object | None], ...]:
+    """``(name, numpy scalar type or None for a buffer)`` of each argument of a built kernel, in order.
+
+    Keyed by program and name: the renderers make a new kernel object per render of one program.
+    """
     cl = _cl()
+    kernel = cl.Kernel(program, function_name)
     private = cl.kernel_arg_address_qualifier.PRIVATE
     signature = []
     for i in range(kernel.num_args):
@@ -260,7 +264,7 @@ def set_kernel_arguments(kernel, **values) -> None:
     RenderError
         Naming the arguments missing or not in the signature (a misspelt name).
     """
-    signature = _kernel_signature(kernel)
+    signature = _kernel_signature(kernel.program, kernel.function_name)
     names = [name for name, _ in signature]
     missing, unknown = [n for n in names if n not in values], sorted(set(values) - set(names))
     if missing or unknown:
