@@ -26,7 +26,14 @@ from ..rendering import LatticeCADError, Volume
 from ..rendering.files import write_folder_atomically
 
 from ._logs import one_line
-from .errors import AmbiguousSeriesError, DicomError, DicomFileError, DicomFolderError, MissingDecoderError, SeriesGeometryError
+from .errors import (
+    AmbiguousSeriesError,
+    DicomError,
+    DicomFileError,
+    DicomFolderError,
+    MissingDecoderError,
+    SeriesGeometryError,
+)
 
 __all__ = [
     "DicomFolderScan",
@@ -707,7 +714,7 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
     direction = np.column_stack([row, col, normal])
     spacing = (dz, float(ps0[0]), float(ps0[1]))
     origin = tuple(float(v) for v in positions[0])
-    offsets, spacings = equalized if n >= 2 and equalized is not None else (None, ())
+    offsets, spacings = equalized or (None, ())
     if n >= 2 and tilt_shift is not None:
         log.info("series %s: gantry tilt %.2f deg corrected by shifting each slice in its plane",
                  info.series_uid, tilt_deg)  # fmt: skip

@@ -667,21 +667,25 @@ class Stage:
         ``run(study_run, *outputs of inputs) -> (value, artefact names, manifest extras)``.
     inputs : tuple of str
         The stages whose outputs it reads.
-    depends_on : tuple of str
-        The stages whose results its own depends on (its key hashes theirs): its inputs, and what
-        it reads from their files.
+    reads_files_of : tuple of str
+        Stages beyond its inputs whose results it reads from their files: its key depends on them too.
     cached : type or None
         The dataclass its output is cached as (``.cache/<name>.npz``); None: recomputed when needed.
 
     The configuration fields a stage reads are those of :class:`PipelineConfig` that name it
-    (:func:`~.config.stage_fields`).
+    (:func:`~._config.stage_fields`).
     """
 
     name: str
     run: Callable
     inputs: tuple[str, ...] = ()
-    depends_on: tuple[str, ...] = ()
+    reads_files_of: tuple[str, ...] = ()
     cached: type | None = None
+
+    @property
+    def depends_on(self) -> tuple[str, ...]:
+        """The stages whose results its own depends on (its key hashes theirs), in pipeline order."""
+        return tuple(s for s in STAGES if s in self.inputs or s in self.reads_files_of)
 
     @property
     def parameters(self) -> tuple[str, ...]:
@@ -691,14 +695,12 @@ class Stage:
 # The pipeline, in order. The biopsy image is not cached: it is recomputed when needed (~0.5 s).
 STAGE_TABLE = (
     Stage("ingest", _run_ingest, cached=stages.Ingested),
-    Stage("segmentation", _run_segmentation, ("ingest",), ("ingest",), stages.Segmented),
-    Stage("flattening", _run_flattening, ("segmentation",), ("segmentation",), stages.Flattened),
-    Stage("biopsy", _run_biopsy, ("segmentation", "flattening"), ("segmentation", "flattening")),
-    Stage("detection", _run_detection, ("segmentation", "flattening", "biopsy"),
-          ("segmentation", "flattening", "biopsy")),
+    Stage("segmentation", _run_segmentation, ("ingest",), cached=stages.Segmented),
+    Stage("flattening", _run_flattening, ("segmentation",), cached=stages.Flattened),
+    Stage("biopsy", _run_biopsy, ("segmentation", "flattening")),
+    Stage("detection", _run_detection, ("segmentation", "flattening", "biopsy")),
     # The report reads candidates.json, not the candidates: its key depends on the detection all the same.
-    Stage("report", _run_report, ("ingest", "segmentation", "flattening", "biopsy"),
-          ("ingest", "segmentation", "flattening", "biopsy", "detection")),
+    Stage("report", _run_report, ("ingest", "segmentation", "flattening", "biopsy"), reads_files_of=("detection",)),
 )
 STAGES = tuple(stage.name for stage in STAGE_TABLE)
 _STAGE = {stage.name: stage for stage in STAGE_TABLE}

@@ -413,7 +413,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
     volume = load_volume(args.volume, series_uid=args.series_uid)
     width, height = args.size
-    camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom, size=(width, height), projection=args.projection)
+    camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
+                          size=(width, height), projection=args.projection)  # fmt: skip
     settings = RenderSettings(
         step_voxels=args.step,
         ert_threshold=args.ert,
