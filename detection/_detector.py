@@ -326,10 +326,11 @@ def _one_per_polyp(candidates: list[Candidate], volume: Volume) -> list[Candidat
     kept: list[tuple[Candidate, np.ndarray]] = []
     for c in candidates:
         q = np.asarray(c.position_lps_mm)
+        if any(np.linalg.norm(q - np.asarray(k.position_lps_mm)) < max(MATCH_MARGIN_MM, 0.5 * k.diameter_mm + 2.0)
+               for k, _ in kept):  # fmt: skip
+            continue  # on a better one's head: no apex needed
         apex = protrusion_apex(volume, q)
-        if all(np.linalg.norm(apex - k_apex) >= SAME_APEX_MM
-               and np.linalg.norm(q - np.asarray(k.position_lps_mm)) >= max(MATCH_MARGIN_MM, 0.5 * k.diameter_mm + 2.0)
-               for k, k_apex in kept):  # fmt: skip
+        if all(np.linalg.norm(apex - k_apex) >= SAME_APEX_MM for _, k_apex in kept):
             kept.append((c, apex))
     return [c for c, _ in kept]
 
