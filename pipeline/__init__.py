@@ -44,5 +44,4 @@ _FACE = {
     "load_volume": "_volume_io",
     "PipelineError": "errors",
 }
-__all__ = list(_FACE)
-__getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)
+__all__, __getattr__, __dir__ = lazy_face(__name__, _FACE)

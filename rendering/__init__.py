@@ -60,5 +60,4 @@ _FACE = {
     "png_bytes": "_image_io",
     "save_png": "_image_io",
 }
-__all__ = list(_FACE)
-__getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)
+__all__, __getattr__, __dir__ = lazy_face(__name__, _FACE)

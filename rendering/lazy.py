@@ -1,7 +1,7 @@
 """Package faces that load on first use: ``latticecad --help`` should not import every stage to print a page.
 
 A package's ``__init__`` lists its public names and where each is defined;
-:func:`lazy_face` gives it the module ``__getattr__`` and ``__dir__`` (PEP 562)
+:func:`lazy_face` gives it ``__all__`` and the module ``__getattr__`` and ``__dir__`` (PEP 562)
 that import the defining module when a name is first asked for.
 """
 
@@ -13,12 +13,12 @@ from typing import Callable
 __all__ = ["lazy_face"]
 
 
-def lazy_face(package: str, face: dict[str, str], names: list[str]) -> tuple[Callable, Callable]:
-    """``(__getattr__, __dir__)`` for ``package`` whose public ``names`` are defined as ``face`` says.
+def lazy_face(package: str, face: dict[str, str]) -> tuple[list[str], Callable, Callable]:
+    """``(__all__, __getattr__, __dir__)`` for ``package`` whose public names are defined as ``face`` says.
 
-    ``face`` maps a name to the submodule that defines it; a name that maps to itself is that
-    submodule. A function must not share its submodule's name (importing the submodule would set
-    the package attribute to the module).
+    ``face`` maps each public name, in the face's order, to the submodule that defines it; a name
+    that maps to itself is that submodule. A function must not share its submodule's name
+    (importing the submodule would set the package attribute to the module).
     """
     import sys
 
@@ -32,6 +32,6 @@ def lazy_face(package: str, face: dict[str, str], names: list[str]) -> tuple[Cal
         return value
 
     def __dir__() -> list[str]:
-        return sorted(set(vars(sys.modules[package])) | set(names))
+        return sorted(set(vars(sys.modules[package])) | set(face))
 
-    return __getattr__, __dir__
+    return list(face), __getattr__, __dir__

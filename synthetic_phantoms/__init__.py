@@ -36,5 +36,4 @@ _FACE = {
     "tube_mesh": "_meshes",
     "PhantomError": "errors",
 }
-__all__ = list(_FACE)
-__getattr__, __dir__ = lazy_face(__name__, _FACE, __all__)
+__all__, __getattr__, __dir__ = lazy_face(__name__, _FACE)
