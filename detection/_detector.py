@@ -308,8 +308,14 @@ def detect_polyps(
 
 def _sized(candidate: Candidate, volume: Volume) -> Candidate:
     """The candidate with its size measured as the head's largest 3D diameter (the cap's extent where
-    the CT shows no closed head, as for a flat lesion)."""
+    the CT shows no closed head, as for a flat lesion).
+
+    A candidate on a stalk or beside a large head may see no closed section from its own point;
+    the head is then measured from its protrusion's apex.
+    """
     head = head_diameter_mm(volume, candidate.position_lps_mm)
+    if not np.isfinite(head):
+        head = head_diameter_mm(volume, protrusion_apex(volume, candidate.position_lps_mm))
     features = replace(candidate.features, cap_diameter_mm=candidate.diameter_mm,
                        size_source="3d head" if np.isfinite(head) else "cap extent")  # fmt: skip
     return replace(candidate, diameter_mm=float(head) if np.isfinite(head) else candidate.diameter_mm,

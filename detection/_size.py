@@ -5,11 +5,13 @@ from the biopsy image. From the candidate's point on the wall a line runs
 into the tissue along the local normal; at every depth along it, rays in
 the plane across the line look for the lumen on both sides. Where both rays
 of a pair leave the tissue within reach, the pair spans a chord of the
-protrusion at that depth; the head's diameter is the longest chord found.
-Below the wall's level the rays run inside the wall and meet no lumen, so
-the wall never counts; a stalk's cross-section is narrower than its head;
-a fold is a ridge, so rays along it find no lumen and only the chords
-across it count.
+protrusion at that depth. A section counts while at least half of its
+chords close; its width is an upper quantile of them (a fold touching the
+head lets a few chords run on through it), and the head's diameter is the
+widest section. Below the wall's level the rays run inside the wall and
+meet no lumen, so the wall never counts; a stalk's cross-section is
+narrower than its head; a fold is a ridge, so rays along it find no lumen
+and only the chords across it count.
 """
 
 from __future__ import annotations
@@ -30,9 +32,9 @@ MAX_DEPTH_MM = 30.0
 STEP_MM = 0.25
 #: A cross-section counts while this share of its chords finds lumen on both sides: a section
 #: through the head is closed all round; at the wall's level the rays run along the wall.
-CLOSED_SHARE = 0.95
-#: How much the half-closed sections below the closed ones may widen the head.
-GROWTH_LIMIT = 1.2
+SECTION_SHARE = 0.5
+#: A section's width: this percentile of its closed chords (the longest is often a stray ray).
+SECTION_QUANTILE = 75.0
 #: The ball rolled inside the tissue to take the protrusions off the wall (heads up to twice as wide).
 OPENING_MM = 10.0
 #: How far from a candidate's point its protrusion's apex is looked for (a stalk's base to its head).
@@ -123,24 +125,21 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     chords[~centre_tissue] = np.nan
     if not np.isfinite(chords).any():
         return float("nan")
-    # Only the protrusion counts: from the top down, as long as its sections stay closed.
-    closed = np.mean(np.isfinite(chords), axis=1) >= CLOSED_SHARE
-    if not closed.any():
+    # Only the protrusion counts: from the top down, as long as at least half of each section is
+    # bounded by lumen. A section through the head is closed all round; a fold or a neighbouring
+    # haustrum leaning against the head blocks some directions, and on a curved wall the section
+    # opens across the tube before it reaches the head's base; at the wall's level most rays run
+    # along the wall and find no lumen. A section's width is an upper quantile of its closed
+    # chords, not the longest one: a single ray grazing a fold or the far side of a stalk's base
+    # runs on well past the head.
+    share = np.mean(np.isfinite(chords), axis=1)
+    counted = share >= SECTION_SHARE
+    if not counted.any():
         return float("nan")
-    first = int(np.argmax(closed))
-    last = first
-    while last + 1 < len(depths) and closed[last + 1]:
-        last += 1
-    diameter = float(np.nanmax(chords[first : last + 1]))
-    # On a curved wall (inside a tube) the section opens across the tube before it reaches the
-    # head's base, while along the tube it is still bounded by lumen: deeper sections that are
-    # at least half closed may still widen the head, by a bounded amount.
-    limit = GROWTH_LIMIT * diameter
-    k = last + 1
-    while k < len(depths) and np.mean(np.isfinite(chords[k])) >= 0.5:
-        row = chords[k][np.isfinite(chords[k]) & (chords[k] <= limit)]
-        if row.size:
-            diameter = max(diameter, float(row.max()))
+    k = int(np.argmax(counted))
+    diameter = 0.0
+    while k < len(depths) and counted[k]:
+        diameter = max(diameter, float(np.percentile(chords[k][np.isfinite(chords[k])], SECTION_QUANTILE)))
         k += 1
     return diameter
 

@@ -83,9 +83,12 @@ def _configure_logging(verbosity: int) -> None:
 # --------------------------------------------------------------------------
 def _cmd_phantom(args: argparse.Namespace) -> int:
     from ._dicom_io import write_dicom_series
-    from ..synthetic_phantoms import make_phantom, write_phantom_study
+    from ..synthetic_phantoms import make_phantom, parse_variation, variation_options, write_phantom_study
 
-    options = {}
+    if "range" in (args.variation or []):
+        raise UsageError("phantom --variation takes axis=point pairs; 'range' spreads several seeds (train, evaluate)")
+    point = parse_variation(args.variation or [])
+    options = variation_options(args.preset, **point)  # the flags below override the point's options
     if args.handles is not None:
         options["handles"] = args.handles
     if args.collapse:
@@ -103,7 +106,9 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
     out = write_phantom_study(phantom, args.out, write_dicom_series, overwrite=args.force)
     t = phantom.truth
     print(
-        f"phantom: preset {t.preset.name}, seed {t.seed}, volume {'x'.join(map(str, phantom.volume.shape))} "
+        f"phantom: preset {t.preset.name}, seed {t.seed}"
+        + "".join(f", {axis}={value}" for axis, value in point.items())
+        + f", volume {'x'.join(map(str, phantom.volume.shape))} "
         f"(z, y, x) at {phantom.volume.spacing_mm} mm, colon {t.colon_length_mm:.0f} mm, "
         f"{len(t.polyps)} polyps, {len(t.mimics)} mimics, {len(t.fluid_pools)} fluid pools "
         f"({time.perf_counter() - start:.1f} s)"
@@ -442,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    from ..synthetic_phantoms import PRESETS
+    from ..synthetic_phantoms import PRESETS, VARIATION_AXES
 
     p = sub.add_parser("phantom", help="write a synthetic CT colonography study with ground truth")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
@@ -455,6 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mimics", type=int, default=None, help="number of stool mimics (default: the preset's)")
     p.add_argument("--colon-length", type=_number(100.0, 5000.0), default=None, metavar="MM",
                    help="centre-line length in mm (100 to 5000)")
+    p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
+                   help="a point on the phantom variation axes, e.g. noise=low_dose position=prone (axes: "
+                        + ", ".join(VARIATION_AXES) + "); the options above override it")
     p.add_argument("--force", action="store_true", help="replace an existing study folder")
     p.set_defaults(func=_cmd_phantom)
 

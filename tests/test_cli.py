@@ -43,6 +43,21 @@ def test_phantom_command_writes_a_study(tmp_path, capsys):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+def test_phantom_command_takes_a_point_of_the_variation_axes(tmp_path, capsys):
+    out = tmp_path / "p"
+    args = ["phantom", "--seed", "4", "--out", str(out), "--variation", "noise=low_dose", "position=prone"]
+    assert main(args + ["--no-fluid"]) == 0
+    assert "noise=low_dose, position=prone" in capsys.readouterr().out
+    preset = json.loads((out / "truth.json").read_text())["preset"]
+    assert preset["noise_hu"] == 60.0 and preset["position"] == "prone"
+    assert preset["fluid"] is False  # an explicit option overrides the point
+    for bad, message in ((["range"], "axis=point pairs"), (["weather=rain"], "unknown variation axis 'weather'"),
+                         (["noise"], "expected axis=point")):  # fmt: skip
+        assert main(["phantom", "--out", str(tmp_path / "q"), "--variation", *bad]) == 1
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "q").exists()
+
+
 def test_demo_runs_the_whole_pipeline_and_says_where_the_report_is(tmp_path, capsys):
     assert main(["demo", "--preset", "tiny", "--out", str(tmp_path / "d")]) == 0
     out = capsys.readouterr().out

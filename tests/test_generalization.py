@@ -168,8 +168,9 @@ def test_habitus_grows_the_field_and_the_fat_not_the_colon():
 # --------------------------------------------------------------------------
 # 4. size as radiologists measure it
 # --------------------------------------------------------------------------
-def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, spacing=(0.7, 0.7, 0.7)):
-    """A flat wall (tissue below z = 0) with a sphere on it, optionally on a stalk; gas above."""
+def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, column_mm: float = 0.0, spacing=(0.7, 0.7, 0.7)):
+    """A flat wall (tissue below z = 0) with a sphere on it, optionally on a stalk or touched on one
+    side by an upright column of tissue ``column_mm`` across (a fold seen end-on); gas above."""
     n = 80
     sp = np.asarray(spacing)
     origin = -0.5 * (n - 1) * sp[::-1]
@@ -180,6 +181,8 @@ def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, spacing=(0.7, 0.7, 0.7)
     tissue |= x**2 + y**2 + (z - centre_z) ** 2 < r**2
     if stalk_mm:
         tissue |= (x**2 + y**2 < (0.2 * head_mm) ** 2) & (z < centre_z)
+    if column_mm:
+        tissue |= (x - (r + 0.5 * column_mm - 0.5)) ** 2 + y**2 < (0.5 * column_mm) ** 2
     from scipy.ndimage import gaussian_filter
 
     hu = gaussian_filter(np.where(tissue, 40.0, -1000.0), 0.5 / sp[0]).astype(np.float32)
@@ -194,6 +197,17 @@ def test_the_head_diameter_of_a_polyp_on_a_wall_is_its_largest_3d_diameter(head_
     measured = head_diameter_mm(volume, tip)
     # A sessile head sits 0.6 r above its centre: its widest closed section is a chord below the equator.
     assert measured == pytest.approx(head_mm, abs=1.0)
+
+
+@pytest.mark.parametrize("head_mm", [10.0, 14.0, 16.0])
+def test_a_fold_touching_the_head_does_not_widen_it(head_mm):
+    """A column of tissue (a fold seen end-on) touching the head's side: the chords through it run on
+    to the column's far side. They are a minority of each section, which an upper quantile of its
+    chords leaves out and the longest chord would not."""
+    from latticecad.detection._size import head_diameter_mm
+
+    volume, tip = _wall_with(head_mm, column_mm=3.0)
+    assert head_diameter_mm(volume, tip) == pytest.approx(head_mm, abs=1.0)
 
 
 def test_head_diameter_at_the_extremes():
