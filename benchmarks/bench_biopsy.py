@@ -22,13 +22,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
+from _results import save_result
 from latticecad.detection import biopsy_image, colon_transfer_function
 from latticecad.flattening import flatten_colon
 from latticecad.rendering import BiopsyRenderer, BiopsySettings
-from latticecad.rendering.renderers._constrained_rays import render_biopsy_reference
-from latticecad.rendering.files import write_json_atomically
 from latticecad.rendering._scene import index_frame
+from latticecad.rendering.renderers._constrained_rays import render_biopsy_reference
 from latticecad.segmentation import segment_colon
 from latticecad.synthetic_phantoms import make_phantom
 
@@ -121,9 +120,7 @@ def main(argv=None) -> int:
         "rays_off_by_more_than_0.01": off,
         "off_rays_max_distance_to_voxel_edge": edge_gap,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomically(result, args.out, indent=2)
-    print(f"wrote {args.out}")
+    save_result(result, args.out)
     return 0
 
 

@@ -28,9 +28,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from latticecad.detection import detect_polyps, evaluate_detections, froc_image, train_detector
-from latticecad.rendering.files import write_json_atomically
+from _results import save_result
+from latticecad.detection import (
+    detect_polyps,
+    evaluate_detections,
+    froc_image,
+    train_detector,
+)
 from latticecad.pipeline._training import phantom_study
 
 HERE = Path(__file__).resolve().parent
@@ -108,12 +112,11 @@ def main(argv=None) -> int:
         "froc": evaluation.froc,
         "speed": speed,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomically(result, args.out)
+    save_result(result, args.out, indent=1)
     from latticecad.rendering import save_png
 
     png = save_png(froc_image(evaluation), args.out.with_suffix(".froc.png"))
-    print(f"wrote {args.out} and {png}")
+    print(f"wrote {png}")
     return 0
 
 
@@ -140,10 +143,9 @@ def cross_validate(args) -> int:
     print(f"{args.cv}-fold cross-validation over seeds {seeds}: {found}/{len(big)} polyps >= 6 mm, "
           f"{ev.fp_per_study:.2f} false positives per study")
     out = args.out.with_name(args.out.stem + f"_cv{args.cv}.json")
-    write_json_atomically({"benchmark": "detection cross-validation", "preset": args.preset, "seeds": seeds,
-                           "folds": per_fold, "found_6mm_plus": found, "polyps_6mm_plus": len(big),
-                           "fp_per_study": ev.fp_per_study, "sensitivity": ev.sensitivity}, out)  # fmt: skip
-    print(f"wrote {out}")
+    save_result({"benchmark": "detection cross-validation", "preset": args.preset, "seeds": seeds,
+                 "folds": per_fold, "found_6mm_plus": found, "polyps_6mm_plus": len(big),
+                 "fp_per_study": ev.fp_per_study, "sensitivity": ev.sensitivity}, out, indent=1)  # fmt: skip
     return 0
 
 

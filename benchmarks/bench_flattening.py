@@ -32,11 +32,10 @@ from pathlib import Path
 
 import igl
 import numpy as np
-
+from _results import save_result
 from latticecad.flattening import flatten_surface, mesh_distortion
-from latticecad.flattening._mesh import halfedge_twins, side_lengths
 from latticecad.flattening._layout import cut_along, shortest_seam
-from latticecad.rendering.files import write_json_atomically
+from latticecad.flattening._mesh import halfedge_twins, side_lengths
 from latticecad.synthetic_phantoms import tube_mesh
 
 HERE = Path(__file__).resolve().parent
@@ -180,9 +179,8 @@ def main(argv=None) -> int:
             bench_mesh("phantom_standard_seed3", surface.vertices_lps_mm, surface.faces, surface.boundary_loops, args.repeats)
         )
     result = {"benchmark": "flattening", "cpus": os.cpu_count(), "python": sys.version.split()[0], "meshes": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomically(result, args.out, indent=2)
-    print(f"\nwrote {args.out}")
+    print()
+    save_result(result, args.out)
     return 0
 
 

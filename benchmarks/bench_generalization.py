@@ -27,13 +27,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-
+from _results import save_result
 from latticecad.detection import Candidate, match_candidates
-from latticecad.pipeline._artefacts import candidate_from_doc
 from latticecad.pipeline import NOT_CTC, StudyFailed, run_study
+from latticecad.pipeline._artefacts import candidate_from_doc
 from latticecad.pipeline._dicom_io import write_dicom_series
-from latticecad.rendering.files import write_json_atomically
-from latticecad.synthetic_phantoms import EXPENSIVE_POINTS, VARIATION_AXES, make_phantom, variation_options
+from latticecad.synthetic_phantoms import (
+    EXPENSIVE_POINTS,
+    VARIATION_AXES,
+    make_phantom,
+    variation_options,
+)
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
@@ -164,9 +168,7 @@ def main(argv=None) -> int:
     print("summary: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items()))
     doc = {"benchmark": "generalization", "cpus": os.cpu_count(), "seeds": args.seeds, "summary": summary,
            "points": rows, "real_scans": real}  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomically(doc, args.out)
-    print(f"wrote {args.out}")
+    save_result(doc, args.out, indent=1)
     return 0
 
 

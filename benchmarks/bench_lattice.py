@@ -21,18 +21,19 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
+from _results import save_result
 from latticecad.pipeline import load_volume
 from latticecad.rendering import Volume, reconstruct, resample_volume
-from latticecad.rendering._lattice_volume import equal_count_unit_mm, marschner_lobb, sample_function
+from latticecad.rendering._lattice_volume import (
+    equal_count_unit_mm,
+    marschner_lobb,
+    sample_function,
+)
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"
@@ -103,13 +104,8 @@ def main(argv=None) -> int:
                   "resample_seconds": timings}
         print(f"engine -> FCC ({lv.n_sites} sites for {vol.data.size} voxels): sinc {timings['sinc']:.2f} s, "
               f"trilinear {timings['trilinear']:.2f} s")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".json", dir=args.out.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump({"benchmark": "lattice", "signal": "Marschner-Lobb f_M=6 alpha=0.25", "points": args.points,
-                   "seed": args.seed, "results": results, "engine_to_fcc": engine}, fh, indent=2)
-    os.replace(tmp, args.out)
-    print(f"wrote {args.out}")
+    save_result({"benchmark": "lattice", "signal": "Marschner-Lobb f_M=6 alpha=0.25", "points": args.points,
+                 "seed": args.seed, "results": results, "engine_to_fcc": engine}, args.out)
     return 0
 
 

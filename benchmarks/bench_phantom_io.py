@@ -11,7 +11,6 @@ checks cost on top of decoding.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pydicom
-
+from _results import save_result
 from latticecad.pipeline import read_dicom_series, write_dicom_series
 from latticecad.synthetic_phantoms import make_phantom, write_phantom_study
 
@@ -67,11 +66,7 @@ def main() -> None:
             f"read {t_read:6.2f} s (plain pydicom {t_plain:6.2f} s, ratio {row['read_over_plain']})"
         )
     out = Path(__file__).parent / "results" / "phantom_io.json"
-    out.parent.mkdir(exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"cpu_count": os.cpu_count(), "results": results}, indent=1))
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    save_result({"cpu_count": os.cpu_count(), "results": results}, out, indent=1)
 
 
 if __name__ == "__main__":

@@ -26,11 +26,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-
+from _results import save_result
 from latticecad.detection import evaluate_detections
-from latticecad.rendering.files import write_json_atomically
-from latticecad.pipeline._artefacts import candidate_from_doc
 from latticecad.pipeline import StudyFailed, preset_config, run_study
+from latticecad.pipeline._artefacts import candidate_from_doc
 from latticecad.pipeline._dicom_io import write_dicom_series
 from latticecad.synthetic_phantoms import make_phantom
 
@@ -93,9 +92,7 @@ def main(argv=None) -> int:
         print("time vs balanced: " + ", ".join(f"{n} {r['time_vs_balanced']:.2f}x" for n, r in rows.items()))
     doc = {"benchmark": "presets", "cpus": os.cpu_count(), "seeds": args.seeds, "phantom_preset": args.phantom_preset,
            "presets": rows}  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomically(doc, args.out)
-    print(f"wrote {args.out}")
+    save_result(doc, args.out, indent=1)
     return 0
 
 

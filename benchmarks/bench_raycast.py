@@ -29,7 +29,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import shutil
@@ -42,9 +41,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-
+from _results import save_result
 from latticecad.pipeline import load_volume
-from latticecad.rendering import OpenCLRayCaster, RenderSettings, ShadingModel, Volume, orbit_camera, render_reference, transfer_function_preset
+from latticecad.rendering import (
+    OpenCLRayCaster,
+    RenderSettings,
+    ShadingModel,
+    Volume,
+    orbit_camera,
+    render_reference,
+    transfer_function_preset,
+)
 from latticecad.rendering._image_io import to_rgb8
 from latticecad.rendering.renderers._raycaster import TABLE_SIZE
 
@@ -79,7 +86,7 @@ def time_ours(caster, tf, cam, settings, repeats):
 class VTKPeer:
     """vtkFixedPointVolumeRayCastMapper offscreen, set up like our render."""
 
-    def __init__(self, volume: Volume, tf, cam):
+    def __init__(self, volume: Volume, tf, cam, shading: ShadingModel | None = None):
         import vtk
         from vtk.util.numpy_support import numpy_to_vtk
 
@@ -102,7 +109,14 @@ class VTKPeer:
         prop.SetScalarOpacity(opacity)
         prop.SetColor(colour)
         prop.SetInterpolationTypeToLinear()
-        prop.ShadeOff()
+        if shading is None:
+            prop.ShadeOff()
+        else:  # VTK's own gradients and headlight, with our coefficients (timing, not the same image)
+            prop.ShadeOn()
+            prop.SetAmbient(shading.ambient)
+            prop.SetDiffuse(shading.diffuse)
+            prop.SetSpecular(shading.specular)
+            prop.SetSpecularPower(shading.shininess)
         prop.SetScalarOpacityUnitDistance(tf.unit_length_mm)
         actor = vtk.vtkVolume()
         actor.SetMapper(self.mapper)
@@ -361,11 +375,7 @@ def main(argv=None) -> int:
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         "results": results,
     }
-    fd, tmp = tempfile.mkstemp(suffix=".json", dir=args.out.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2)
-    os.replace(tmp, args.out)
-    print(f"wrote {args.out}")
+    save_result(payload, args.out)
     plot(results, args.out.with_name("raycast_error_vs_time.png"))
     return 0
 

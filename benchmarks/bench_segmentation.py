@@ -17,22 +17,26 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import sys
-import tempfile
-import time
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
+from _results import save_result
+from latticecad.segmentation import (
+    clean_topology,
+    cleanse,
+    extract_wall_surface,
+    find_colon_lumen,
+    open_segment_ends,
+)
+from latticecad.synthetic_phantoms import make_phantom
 from scipy import ndimage
 from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
-
-from latticecad.segmentation import clean_topology, cleanse, extract_wall_surface, find_colon_lumen, open_segment_ends
-from latticecad.synthetic_phantoms import make_phantom
 
 HERE = Path(__file__).resolve().parent
 
@@ -126,12 +130,7 @@ def main(argv=None) -> int:
     payload = {"benchmark": "segmentation", "preset": args.preset, "seed": args.seed, "shape_zyx": list(volume.shape),
                "spacing_mm": list(volume.spacing_mm), "cpus": os.cpu_count(), "steps": steps, "total_seconds": total,
                "process_peak_rss_gb": rss_peak, "accuracy": accuracy}
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".json", dir=out_path.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2, default=float)
-    os.replace(tmp, out_path)
-    print(f"wrote {out_path}")
+    save_result(payload, out_path)
     return 0
 
 

@@ -23,8 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import correlate1d, map_coordinates
-
+from _results import save_result
 from latticecad.rendering._derivatives import (
     DERIVATIVE_ORDERS,
     TRUNCATE_SIGMAS,
@@ -32,9 +31,9 @@ from latticecad.rendering._derivatives import (
     gaussian_derivatives_at_points,
     gaussian_derivatives_at_points_reference,
 )
-from latticecad.rendering.files import write_json_atomically
 from latticecad.segmentation import segment_colon
 from latticecad.synthetic_phantoms import make_phantom
+from scipy.ndimage import correlate1d, map_coordinates
 
 HERE = Path(__file__).resolve().parent
 
@@ -111,9 +110,7 @@ def main(argv=None) -> int:
         "kernel_relative_error": kernel_error,
         "scipy_tiles_relative_error": peer_error,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomically(result, args.out, indent=2)
-    print(f"wrote {args.out}")
+    save_result(result, args.out)
     return 0
 
 

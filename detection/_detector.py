@@ -20,6 +20,8 @@ A candidate's score is that probability; thresholding it traces the FROC curve.
 
 from __future__ import annotations
 
+import math
+
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -160,12 +162,19 @@ def _renumbered(candidates: list[Candidate]) -> list[Candidate]:
     return [replace(c, id=f"C{i}") for i, c in enumerate(candidates, start=1)]
 
 
+#: One-sided 95 % normal quantile: the false-positive budget holds at this many Poisson sds.
+FP_CONFIDENCE_Z = 1.645
+
+
 def _choose_threshold(studies: list[tuple[list[Candidate], tuple]], fp_budget: float) -> tuple[float, dict]:
     """The operating threshold on the training studies' scored candidates, and its figures.
 
-    Among the thresholds (the candidates' scores) that find the most polyps of
-    6 mm or more with at most ``fp_budget`` false positives per study, the
-    middle one: margin both ways, towards missed polyps and towards extra false positives.
+    The budget is for new studies, not the training ones: a threshold qualifies when the
+    training false positives keep within ``fp_budget`` per study at the upper end of their
+    one-sided 95 % Poisson interval (count + 1.645 sqrt(count) <= budget x studies; 40 studies
+    at a budget of 1 allow about 0.76 per study). Among those that find the most polyps of
+    6 mm or more, the middle one: margin both ways, towards missed polyps and towards extra
+    false positives.
     """
     rows = []  # (score, study, matched polyp id or None)
     clinical = {(k, p.id) for k, (_, polyps) in enumerate(studies) for p in polyps if p.diameter_mm >= CLINICAL_SIZE_MM}
@@ -178,9 +187,10 @@ def _choose_threshold(studies: list[tuple[list[Candidate], tuple]], fp_budget: f
         found = {(k, m) for s, k, m in rows if s >= t and m is not None} & clinical
         fp = sum(1 for s, _, m in rows if s >= t and m is None) / n
         trials.append((t, len(found), fp))
-    within = [x for x in trials if x[2] <= fp_budget]
+    within = [x for x in trials if x[2] * n + FP_CONFIDENCE_Z * math.sqrt(x[2] * n) <= fp_budget * n]
     if not within:
-        raise ClusterModelError(f"no threshold keeps the training false positives within {fp_budget} per study")
+        raise ClusterModelError(f"no threshold keeps the training false positives within {fp_budget} per study "
+                                "(at the upper end of their 95 % interval)")  # fmt: skip
     most = max(x[1] for x in within)
     best = [x for x in within if x[1] == most]
     t, found, fp = best[len(best) // 2]

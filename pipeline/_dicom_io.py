@@ -665,19 +665,24 @@ def _series_geometry(folder: Path, info: SeriesInfo, headers: list[_Header]) -> 
                 )
         good_steps = steps[steps >= _DUPLICATE_TOL_MM]
         ranges = _spacing_ranges(good_steps) if good_steps.size == steps.size else []
-        if len(ranges) > 1:  # e.g. a head protocol: 4 mm slices through the skull base, then 7 mm
-            listing = ", then ".join(f"{count + 1} slices {step:.2f} mm apart" for step, count in ranges)
-            log.warning("series %s: slices at %d different spacings (%s); resampled onto the finest, %.2f mm",
-                        info.series_uid, len(ranges), listing, min(step for step, _ in ranges))  # fmt: skip
-        elif good_steps.size:
-            median = float(np.median(good_steps))
-            gap_idx = np.nonzero(steps > _GAP_FACTOR * median)[0]
+        def gaps_above(limit_mm: float, what: str) -> None:
+            gap_idx = np.nonzero(steps > limit_mm)[0]
             if gap_idx.size:
                 gaps = [f"{steps[i]:.2f} mm between {names[i]} and {names[i + 1]}" for i in gap_idx]
-                problems.append(
-                    f"{gap_idx.size} gaps larger than {_GAP_FACTOR}x the median slice distance "
-                    f"{median:.3f} mm (missing slices?): {_few(gaps, 3)}"
-                )
+                problems.append(f"{gap_idx.size} gaps larger than {_GAP_FACTOR}x {what} (missing slices?): "
+                                f"{_few(gaps, 3)}")  # fmt: skip
+
+        if len(ranges) > 1:  # e.g. a head protocol: 4 mm slices through the skull base, then 7 mm
+            listing = ", then ".join(f"{count + 1} slices {step:.2f} mm apart" for step, count in ranges)
+            coarsest = max(step for step, _ in ranges)
+            # Between the ranges the step may take any value up to the coarser spacing; past it, slices are missing.
+            gaps_above(_GAP_FACTOR * coarsest, f"the coarsest slice distance {coarsest:.3f} mm")
+            if not problems:
+                log.warning("series %s: slices at %d different spacings (%s); resampled onto the finest, %.2f mm",
+                            info.series_uid, len(ranges), listing, min(step for step, _ in ranges))  # fmt: skip
+        elif good_steps.size:
+            median = float(np.median(good_steps))
+            gaps_above(_GAP_FACTOR * median, f"the median slice distance {median:.3f} mm")
             tol = max(_SPACING_TOL_ABS_MM, _SPACING_TOL_REL * median)
             regular = good_steps[good_steps <= _GAP_FACTOR * median]
             if regular.size and float(np.abs(regular - median).max()) > tol:

@@ -443,8 +443,12 @@ def _run_ingest(run: _StudyRun):
     if uids.derived:
         log.info("%s: no valid %s in the headers; exports use content-derived substitutes", run.out.name,
                  ", ".join(uids.derived))  # fmt: skip
+    # What the reader did to the slices to make one regular volume, so a reader of the results knows.
+    geometry = {"gantry_tilt_corrected_deg": round(ingested.gantry_tilt_corrected_deg, 4),
+                "equalized_from_spacings_mm": list(ingested.equalized_from_spacings_mm)}  # fmt: skip
     return ingested, [], {"study_instance_uid": uids.real("StudyInstanceUID"),
-                          "series_instance_uid": uids.real("SeriesInstanceUID"), "uids": uids.to_dict()}  # fmt: skip
+                          "series_instance_uid": uids.real("SeriesInstanceUID"), "uids": uids.to_dict(),
+                          "geometry_corrections": geometry}  # fmt: skip
 
 
 def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):

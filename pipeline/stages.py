@@ -41,6 +41,10 @@ class Ingested:
         As the headers carry them ("" where absent: anonymised series lose them).
     slice_files : int
         How many files the series has.
+    gantry_tilt_corrected_deg : float
+        The gantry tilt the reader corrected (each slice shifted in its plane); 0 for none.
+    equalized_from_spacings_mm : tuple of float
+        The slice spacings of a series that came at several, resampled onto the finest; empty for one.
     """
 
     volume: Volume
@@ -48,6 +52,8 @@ class Ingested:
     series_instance_uid: str
     slice_files: int
     frame_of_reference_uid: str = ""
+    gantry_tilt_corrected_deg: float = 0.0
+    equalized_from_spacings_mm: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +139,8 @@ def ingest(dicom_dir: str | os.PathLike, series_uid: str | None = None, scan=Non
     study = load_dicom_study(dicom_dir, series_uid=series_uid, scan=scan, max_voxels=max_voxels)
     series = study.series
     return Ingested(study.volume, series.study_uid, series.series_uid if series.has_series_uid else "",
-                    len(study.slice_files), series.frame_of_reference_uid)  # fmt: skip
+                    len(study.slice_files), series.frame_of_reference_uid, float(study.gantry_tilt_deg),
+                    tuple(study.equalized_from_spacings_mm))  # fmt: skip
 
 
 def segment(ingested: Ingested, config: PipelineConfig = PipelineConfig()) -> Segmented:

@@ -43,6 +43,10 @@ class OpenCLBackend:
         return int(self.device.max_mem_alloc_size)
 
     @property
+    def global_mem_bytes(self) -> int:
+        return int(self.device.global_mem_size)
+
+    @property
     def host_memory(self) -> bool:
         """True for a CPU device: buffers can use host arrays in place (no copy), and should."""
         return bool(self.device.type & _cl().device_type.CPU)

@@ -41,6 +41,10 @@ class ShadingModel:
     second_light: float = 0.4
 
 
+#: Where a shaded render's gradients come from (:attr:`RenderSettings.gradients`).
+GRADIENT_SOURCES = ("auto", "on_the_fly", "volume")
+
+
 @dataclass(frozen=True)
 class RenderSettings:
     """Sampling and optical model of a render.
@@ -56,12 +60,20 @@ class RenderSettings:
     ess_block : int
         Edge in voxels of the min-max bricks used for empty-space skipping
         by the OpenCL caster; 0 disables skipping.
+    gradients : {"auto", "on_the_fly", "volume"}
+        Where a shaded render's gradients come from in the OpenCL caster:
+        six more samples per sample (``"on_the_fly"``, no memory), or a
+        gradient volume built once per volume (``"volume"``, 4 bytes a
+        voxel, the same gradient to 1.4 %); ``"auto"`` takes the volume
+        where it fits (see :mod:`.renderers._gradients`). Unshaded renders
+        compute no gradients either way.
     """
 
     step_voxels: float = 0.5
     ert_threshold: float = 0.99
     shading: ShadingModel | None = None
     ess_block: int = 4
+    gradients: str = "auto"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step_voxels) and self.step_voxels > 0):
@@ -70,6 +82,8 @@ class RenderSettings:
             raise RenderError(f"ert_threshold must lie in (0, 1], got {self.ert_threshold!r}")
         if int(self.ess_block) != self.ess_block or self.ess_block < 0:
             raise RenderError(f"ess_block must be a non-negative integer, got {self.ess_block!r}")
+        if self.gradients not in GRADIENT_SOURCES:
+            raise RenderError(f"gradients must be one of {GRADIENT_SOURCES}, got {self.gradients!r}")
 
     def step_mm(self, volume: Volume) -> float:
         return float(self.step_voxels * min(volume.spacing_mm))

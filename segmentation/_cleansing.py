@@ -121,8 +121,12 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         near = removed.copy()
         if m.has_tagging and tagged.any():
             band = dilate_box(tagged, reach) & ~removed & (materials != GAS) & lumen.body[box]
-            above_tissue = band & (hu > tissue_hu)
-            tb[above_tissue] = np.clip((m.tagged_hu - hu[above_tissue]) / (m.tagged_hu - tissue_hu), 0.0, 1.0)
+            # Tissue noise is no mixture: a submerged polyp's voxels a little above the tissue mean
+            # stay tissue (read against the mean, a polyp under fluid lost a third of its voxels to
+            # "fat"). The mixture ramp starts past the noise and still ends at the tagged mean.
+            floor = _tissue_ceiling(hu, tagged, m)
+            above_tissue = band & (hu > floor)
+            tb[above_tissue] = np.clip((m.tagged_hu - hu[above_tissue]) / (m.tagged_hu - floor), 0.0, 1.0)
             near |= band
         tb[removed] = 0.0
         gas = materials == GAS
@@ -137,7 +141,7 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         cls[rim & partial & ~gas] = CLASS_AIR_TISSUE
         cls[rim & partial & gas & (tb > 0.25)] = CLASS_AIR_TISSUE
         if m.has_tagging and tagged.any():
-            cls[rim & band & partial & (hu > tissue_hu)] = CLASS_TISSUE_TAGGED
+            cls[rim & band & partial & (hu > floor)] = CLASS_TISSUE_TAGGED
         cls[tagged] = CLASS_TAGGED
         cls[materials == AIR_TAGGED_LAYER] = CLASS_AIR_TAGGED
         # Rewrite the voxels whose reading changed: tagged, layer and the tissue/tagged band.
@@ -154,3 +158,21 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         float(removed_count * voxel_ml),
         classes,
     )
+
+
+def _tissue_ceiling(hu: np.ndarray, tagged: np.ndarray, model) -> float:
+    """The highest value (HU) pure soft tissue takes: its mean plus 2.5 noise sds.
+
+    The noise is measured where the CT is flat and bright, in the fluid pools' interior (two voxels
+    in from their edge): its robust spread holds the scanner's noise as it is, correlated voxels and
+    all (differences of neighbours see less of it). Capped at a quarter of the way to the tagged mean
+    (faint tagging leaves little room).
+    """
+    tissue_hu, tagged_hu = model.tissue_hu, model.tagged_hu
+    cap = tissue_hu + 0.25 * (tagged_hu - tissue_hu)
+    values = hu[tagged & ~dilate_box(~tagged, 2)]
+    if values.size >= 200:
+        sd = 1.4826 * float(np.median(np.abs(values - np.median(values))))
+    else:
+        sd = model.noise_sd_hu
+    return float(min(tissue_hu + 2.5 * sd, cap))

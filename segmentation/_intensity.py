@@ -42,6 +42,8 @@ class IntensityModel:
     tagged_hu: float | None
     gas_threshold_hu: float
     tagged_threshold_hu: float | None
+    #: One standard deviation of the soft tissue's noise (HU).
+    noise_sd_hu: float = 0.0
 
     @property
     def has_tagging(self) -> bool:

@@ -14,7 +14,7 @@ tissue-like HU and would otherwise look like a wall across the lumen.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -128,15 +128,14 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, model, reach, materi
         # fluid with the refined threshold: the first estimate can sit low enough to
         # take in the blurred edge of a submerged polyp.
         refined = pure_material_hu(hu, tagged, noise_sd)
-        model = IntensityModel(model.gas_hu, model.tissue_hu, refined, model.gas_threshold_hu,
-                               0.5 * (model.tissue_hu + refined))
+        model = replace(model, tagged_hu=refined, tagged_threshold_hu=0.5 * (model.tissue_hu + refined))
         tagged &= hu > model.tagged_threshold_hu
     # A pool's noise pits are fluid too (else they stay behind as specks of "tissue" in the lumen).
     tagged = ndimage.binary_fill_holes(tagged)
     if not tagged.any():
         # Bright material next to the gas, but none of it under a fluid level (bone):
         # the study has no tagging as far as the colon is concerned.
-        return IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None), gravity
+        return replace(model, tagged_hu=None, tagged_threshold_hu=None), gravity
     materials[tagged] = TAGGED
     # The air/tagged layer: between gas above and fluid below along gravity, with
     # values between the two (it crosses the tissue range).
@@ -162,7 +161,7 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
     # One neighbourhood of the gas (about 4 mm) serves both the estimate and the fluid search.
     near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing, dtype=float)).astype(int)))
     tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, spacing, near=near)
-    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold)
+    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold, base.noise_sd)
     reach = max(2, int(np.ceil(3.0 / float(np.min(spacing)))))
     materials = np.zeros(hu.shape, dtype=np.uint8)
     materials[colon_gas] = GAS
@@ -180,7 +179,7 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
             model, gravity = _fluid_in_box(hu[cb], body[cb], colon_gas[cb], candidates[cb], blabels[cb], model,
                                            reach, materials[cb], base.noise_sd)
         else:
-            model = IntensityModel(model.gas_hu, model.tissue_hu, None, model.gas_threshold_hu, None)
+            model = replace(model, tagged_hu=None, tagged_threshold_hu=None)
 
     return model, gravity, materials
 

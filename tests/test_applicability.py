@@ -50,6 +50,11 @@ def test_the_real_head_ct_is_refused_too(tmp_path):
     # The whole series (4 mm, then 7 mm slices, resampled onto 4 mm): refused as well, not failed at ingest.
     whole = run_study(ge, tmp_path / "whole")
     assert whole.status == NOT_CTC and whole.candidates == []
+    # The manifest says what the reader did to make one regular volume of the slices.
+    corrections = [json.loads((tmp_path / name / "manifest.json").read_text())["stages"]["ingest"]["geometry_corrections"]
+                   for name in ("out", "whole")]  # fmt: skip
+    assert corrections[0]["gantry_tilt_corrected_deg"] > 1.0 and corrections[0]["equalized_from_spacings_mm"] == []
+    assert corrections[1]["equalized_from_spacings_mm"] == pytest.approx([4.0, 7.0], abs=0.01)
 
 
 def test_a_collapsed_colon_has_every_segment_flattened_imaged_and_searched(tmp_path):

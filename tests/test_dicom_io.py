@@ -394,3 +394,17 @@ def test_a_series_at_two_slice_spacings_is_resampled_onto_the_finest(tmp_path):
     assert study.volume.shape == (16, 6, 5) and study.volume.spacing_mm == pytest.approx((2.0, 0.8, 0.7))
     np.testing.assert_array_equal(study.volume.data[:, 3, 2], np.arange(16) * 10)
     assert study.volume.origin_lps_mm == pytest.approx((3.0, -4.0, 10.0)) and len(study.slice_files) == 12
+
+
+def test_missing_slices_between_two_spacings_are_a_gap_not_a_transition(tmp_path):
+    """Slices 2 mm apart, then 4 mm apart, with 12 mm missing where the two meet: interpolating across the
+    hole would invent anatomy, so the series is refused and the files at the gap are named."""
+    from latticecad.pipeline import load_dicom_study
+
+    data = (np.arange(24)[:, None, None] * 10 + np.zeros((1, 6, 5))).astype(np.int16)
+    paths = write_dicom_series(Volume(data, (2.0, 0.8, 0.7)), tmp_path / "s", uid_seed="gap-at-transition")
+    for k in (8, 9, 10, 11, 12, 13, 15, 17, 19, 21, 23):  # 0-7 at 2 mm, nothing from 8 to 13, then 14, 16, ... at 4 mm
+        paths[k].unlink()
+    with pytest.raises(SeriesGeometryError, match=r"gaps larger than 1.5x the coarsest slice distance 4.000 mm") as err:
+        load_dicom_study(tmp_path / "s")
+    assert paths[7].name in str(err.value) and paths[14].name in str(err.value)

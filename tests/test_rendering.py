@@ -127,11 +127,14 @@ def test_opencl_matches_reference_on_headsq():
     vol = load_volume(shared_data("headsq/headsq.mhd"))
     tf = TransferFunction([0, 500, 1100, 4000], [[0, 0, 0, 0], [0.9, 0.6, 0.5, 0.02], [1, 1, 0.9, 0.6], [1, 1, 1, 0.9]])
     cam = orbit_camera(vol, azimuth_deg=90, elevation_deg=10, zoom=1.0, size=(48, 48))
-    for settings in (RenderSettings(0.5, 1.0), RenderSettings(0.5, 0.99, ShadingModel())):
+    # (settings, tolerance): packed gradients turn normals by up to a degree, a little more error.
+    for settings, tolerance in ((RenderSettings(0.5, 1.0), 2e-3),
+                                (RenderSettings(0.5, 0.99, ShadingModel(), gradients="on_the_fly"), 2e-3),
+                                (RenderSettings(0.5, 0.99, ShadingModel(), gradients="volume"), 4e-3)):  # fmt: skip
         ref = render(vol, tf, cam, settings=settings, backend="reference").image
         fast = render(vol, tf, cam, settings=settings, backend="opencl").image
         assert ref[..., 3].max() > 0.5
-        assert np.quantile(np.abs(fast - ref), 0.999) < 2e-3
+        assert np.quantile(np.abs(fast - ref), 0.999) < tolerance, settings.gradients
 
 
 def test_empty_space_skipping_does_not_change_the_image():
@@ -438,8 +441,122 @@ def test_kernel_arguments_are_filled_by_name_from_the_kernel_signature():
     program = build_program(backend, "raycast.cl", {"VOXEL_T": "float", **PARAMETER_DEFINES})
     kernel = cl.Kernel(program, "raycast")
     buffer = cl.Buffer(backend.context, cl.mem_flags.READ_WRITE, size=64)
-    values = dict(vol=buffer, nx=2, ny=2, nz=2, tf=buffer, tf_n=2, brick_skip=buffer, bnx=1, bny=1, bnz=1, brick=8,
-                  P=buffer, width=1, height=1, image=buffer, sample_count=buffer)  # fmt: skip
+    values = dict(vol=buffer, nx=2, ny=2, nz=2, gradients=buffer, tf=buffer, tf_n=2, brick_skip=buffer, bnx=1, bny=1,
+                  bnz=1, brick=8, P=buffer, width=1, height=1, image=buffer, sample_count=buffer)  # fmt: skip
     set_kernel_arguments(kernel, **values)  # every name, in any order
     with pytest.raises(RenderError, match=r"missing \['width'\], not in its signature \['widht'\]"):
         set_kernel_arguments(kernel, **{("widht" if k == "width" else k): v for k, v in values.items()})
+
+
+# -- the gradient volume (shading from gradients computed once per volume) ------
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.uint8, np.float32])
+@pytest.mark.parametrize("shape", [(7, 9, 11), (1, 1, 1), (1, 5, 6), (4, 1, 3)])
+def test_the_gradient_volume_kernel_packs_exactly_as_the_reference(dtype, shape):
+    import pyopencl as cl
+
+    from latticecad.rendering._backend import upload_volume
+    from latticecad.rendering.renderers._gradients import build_gradient_volume, encode_gradients_reference
+
+    rng = np.random.default_rng(3)
+    data = rng.normal(100, 300, shape).clip(0, 255 if dtype == np.uint8 else None).astype(dtype)
+    backend = opencl_backend()
+    packed = np.empty((*shape, 4), np.int8)
+    cl.enqueue_copy(backend.queue, packed, build_gradient_volume(upload_volume(data, backend), backend))
+    np.testing.assert_array_equal(packed, encode_gradients_reference(data))
+
+
+def test_packed_gradients_keep_the_central_differences_to_1_4_percent_and_zero_exactly():
+    from latticecad.rendering.renderers._gradients import decode_gradients, encode_gradients_reference, voxel_central_differences
+
+    rng = np.random.default_rng(4)
+    for scale in (1e-20, 1.0, 3e3, 1e30):  # tiny and huge values keep their relative precision
+        data = rng.normal(0, scale, (6, 7, 8))
+        exact = voxel_central_differences(data)
+        decoded = decode_gradients(encode_gradients_reference(data))
+        error = np.linalg.norm(decoded - exact, axis=-1) / np.linalg.norm(exact, axis=-1)
+        assert error.max() < 0.014, scale
+    constant = encode_gradients_reference(np.full((3, 4, 5), 7.0))
+    assert (constant[..., :3] == 0).all() and (constant[..., 3] == -128).all()
+    assert (decode_gradients(constant) == 0).all()
+
+
+def test_interpolated_voxel_differences_are_the_on_the_fly_gradient():
+    """Trilinear interpolation is linear in the voxels: interpolating f[i+1] - f[i-1] (clamped) gives the
+    central difference of the trilinear field one voxel either side, everywhere inside the box rays sample
+    (the border voxels included; float64)."""
+    from latticecad.rendering._sampling import trilinear
+    from latticecad.rendering.renderers._gradients import voxel_central_differences
+
+    rng = np.random.default_rng(5)
+    data = rng.normal(0, 1, (5, 6, 7))
+    differences = voxel_central_differences(data)
+    points = rng.uniform(0.0, 1.0, (400, 3)) * (np.array(data.shape[::-1]) - 1)  # (x, y, z): where rays sample
+    points[:40] = np.round(points[:40])  # voxel centres, the border ones included
+    interpolated = np.stack([trilinear(differences[..., a], points) for a in range(3)], axis=-1)
+    on_the_fly = np.stack([trilinear(data, points + e) - trilinear(data, points - e) for e in np.eye(3)], axis=-1)
+    np.testing.assert_allclose(interpolated, on_the_fly, atol=1e-12)
+
+
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_shading_from_the_gradient_volume_matches_the_reference(projection):
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine")
+    cam = orbit_camera(vol, azimuth_deg=35, elevation_deg=25, zoom=1.1, size=(64, 48), projection=projection)
+    caster = OpenCLRayCaster(vol)
+    settings = RenderSettings(0.5, 0.99, ShadingModel(), gradients="volume")
+    ref = render(vol, tf, cam, settings=settings, backend="reference").image
+    fast = caster.render(tf, cam, settings)
+    assert fast.stats["gradients"] == "volume" and fast.stats["gradient_volume_bytes"] == 4 * vol.data.size
+    on_the_fly = caster.render(tf, cam, RenderSettings(0.5, 0.99, ShadingModel(), gradients="on_the_fly"))
+    assert on_the_fly.stats["gradients"] == "on_the_fly" and on_the_fly.stats["gradient_volume_bytes"] == 0
+    # Packing turns normals by under a degree: well under one 8-bit level almost everywhere.
+    diff = np.abs(fast.image - ref)
+    assert np.quantile(diff, 0.999) < 3e-3 and diff.max() < 2e-2
+    assert np.abs(fast.image - on_the_fly.image).max() < 2e-2
+
+
+def test_the_gradient_volume_is_built_only_for_shaded_renders_and_can_be_released():
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine")
+    cam = orbit_camera(vol, azimuth_deg=35, elevation_deg=25, size=(16, 16))
+    caster = OpenCLRayCaster(vol)
+    plain = caster.render(tf, cam, RenderSettings(gradients="volume"))  # unshaded: no gradients at all
+    assert plain.stats["gradients"] is None and caster._gradient_volume is None
+    assert caster.gradient_source(RenderSettings(shading=ShadingModel())) == "volume"  # auto: it fits
+    first = caster.render(tf, cam, RenderSettings(shading=ShadingModel()))
+    assert caster._gradient_volume is not None
+    caster.release_gradients()
+    assert caster._gradient_volume is None
+    again = caster.render(tf, cam, RenderSettings(shading=ShadingModel()))
+    np.testing.assert_array_equal(first.image, again.image)
+    with pytest.raises(RenderError, match="gradients must be one of"):
+        RenderSettings(gradients="precomputed")
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 7, 9), (6, 6, 6)])
+def test_gradient_volume_shading_of_constant_volumes_is_finite_and_as_the_reference(shape):
+    vol = Volume(np.full(shape, 3.0, np.float32), (2.0, 1.0, 1.0))
+    cx, cy = (shape[2] - 1) / 2, (shape[1] - 1) / 2
+    cam = Camera((cx, cy, -40.0), (cx, cy, 0.0), (0, -1, 0), 3, 3, "orthographic", ortho_height_mm=0.4)
+    settings = RenderSettings(0.5, 1.0, ShadingModel(), gradients="volume")
+    fast = OpenCLRayCaster(vol).render(flat_tf(0.2), cam, settings).image
+    ref = render(vol, flat_tf(0.2), cam, settings=settings, backend="reference").image
+    assert np.all(np.isfinite(fast))
+    np.testing.assert_allclose(fast, ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("shininess", [0.0, 1.0, 24.0, 500.0])
+def test_specular_by_look_up_matches_pow_at_every_shininess(shininess):
+    """The kernel reads c ** shininess from a 1024-entry table (pow was half of a shaded sample's cost);
+    against the reference's pow it stays within a fraction of an 8-bit level, 0 ** 0 = 1 included."""
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine")
+    cam = orbit_camera(vol, azimuth_deg=35, elevation_deg=25, zoom=1.1, size=(48, 40))
+    model = ShadingModel(specular=0.6, shininess=shininess)
+    settings = RenderSettings(0.5, 0.99, model, gradients="on_the_fly")
+    ref = render(vol, tf, cam, settings=settings, backend="reference").image
+    fast = render(vol, tf, cam, settings=settings, backend="opencl").image
+    assert np.all(np.isfinite(fast)) and ref[..., 3].max() > 0.9
+    assert np.quantile(np.abs(fast - ref), 0.999) < 2e-3

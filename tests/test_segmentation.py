@@ -78,6 +78,20 @@ def test_no_tagging_means_no_tagged_model():
     assert (result.materials == GAS).sum() > 0
 
 
+def test_a_submerged_polyp_stays_soft_tissue_through_the_noise(standard_run):
+    """Noise lifts half a polyp's voxels above the tissue mean; under fluid they are no tissue/tagged
+    mixture. Read as one, 40-60 % of a submerged polyp's core went to fat-like values and the biopsy
+    image lost the polyp."""
+    phantom, result = standard_run
+    tissue = result.lumen.model.tissue_hu
+    cleansed = result.cleansing.volume.data
+    submerged = [p for p in phantom.truth.polyps if p.submerged]
+    assert submerged
+    for polyp in submerged:
+        core = ndimage.binary_erosion(phantom.truth.masks.polyp_labels == polyp.id, iterations=1)
+        assert np.mean(cleansed[core] < tissue - 40.0) < 0.05, f"polyp {polyp.id}"
+
+
 @pytest.mark.parametrize("run", RUNS)
 def test_cleansing_removes_tagged_material_and_keeps_polyps(run, request):
     phantom, result = request.getfixturevalue(run)

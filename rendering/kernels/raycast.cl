@@ -4,6 +4,8 @@
  * Compile-time options (set by renderers/_raycaster.py):
  *   VOXEL_T   voxel type in the buffer: uchar, char, ushort, short or float
  *   SHADING   defined: Blinn-Phong with gradients by central differences
+ *   GRADIENT_VOLUME  defined (with SHADING): the central differences come from the packed
+ *             gradient volume (gradients.cl, built once per volume) instead of six more samples
  *   ESS       defined: skip min-max bricks classified empty for this transfer function;
  *             brick_skip holds each brick's chessboard distance (in bricks, capped at 255)
  *             to the nearest non-empty brick, 0 for the non-empty ones
@@ -13,6 +15,9 @@
  */
 
 #include "common.cl"
+#ifdef GRADIENT_VOLUME
+#include "gradients.cl"
+#endif
 
 /* The __constant float parameter block's offsets P_EYE, P_F_IDX, ... P_COUNT come as -D options from
  * its one declaration, _PARAMETER_BLOCK in renderers/_raycaster.py (names, sizes and meanings). */
@@ -39,6 +44,25 @@ ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant flo
     return (float2)(t0, t1);
 }
 
+#ifdef SHADING
+/* c^shininess for a cosine c in [0, 1]. pow is a library call on CPU devices and was half of a
+ * shaded sample's cost. With SPECULAR_TABLE (shininess up to 64): linear interpolation in the table
+ * the host filled (P_SPECULAR: P_SPECULAR_N entries at c = k / (P_SPECULAR_N - 1)), within 5e-4 of
+ * pow; above, where the table's error grows with the square of the shininess, exp2 and log2. */
+ALWAYS_INLINE float power_of_cosine(float c, __constant float *P)
+{
+#ifdef SPECULAR_TABLE
+    float s = MINF(MAXF(c, 0.0f), 1.0f) * (float)(P_SPECULAR_N - 1);
+    int k = MINF((int)s, P_SPECULAR_N - 2);
+    float fr = s - (float)k;
+    return P[P_SPECULAR + k] + fr * (P[P_SPECULAR + k + 1] - P[P_SPECULAR + k]);
+#else
+    float shine = P[P_SHINE];
+    return (c > 0.0f) ? exp2(shine * log2(c)) : ((shine > 0.0f) ? 0.0f : 1.0f); /* 0^0 = 1 as pow */
+#endif
+}
+#endif
+
 /* What a ray has gathered so far: premultiplied colour, opacity, samples taken. */
 typedef struct {
     float r, g, b, a;
@@ -61,6 +85,7 @@ typedef struct {
  * or n_seg when the ray became opaque (early ray termination). */
 ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg, Accumulated *acc,
                                      __global const VOXEL_T *vol, int nx, int ny, int nz,
+                                     __global const char4 *gradients,
                                      __global const float4 *tf, int tf_n, __constant float *P)
 {
     for (; i < i_end; ++i) {
@@ -81,7 +106,11 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float cg = e0.y + fr * (e1.y - e0.y);
         float cb = e0.z + fr * (e1.z - e0.z);
 #ifdef SHADING
+#ifdef GRADIENT_VOLUME
+        float3 gi = sample_gradient_volume(gradients, nx, ny, nz, px_, py_, pz_);
+#else
         float3 gi = index_gradient_x2(vol, nx, ny, nz, px_, py_, pz_);
+#endif
         /* LPS gradient = A^-T g_index: rows a0..a2 of A^-1 weighted by g. */
         float3 g = 0.5f * (gi.x * ray->a0 + gi.y * ray->a1 + gi.z * ray->a2);
         float gl2 = g.x * g.x + g.y * g.y + g.z * g.z;
@@ -89,9 +118,9 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float ndl1 = ABSF(n.x * ray->to_eye.x + n.y * ray->to_eye.y + n.z * ray->to_eye.z);
         float ndl2 = ABSF(n.x * ray->second.x + n.y * ray->second.y + n.z * ray->second.z);
         float ndh2 = ABSF(n.x * ray->h2.x + n.y * ray->h2.y + n.z * ray->h2.z);
-        float w2 = P[P_W2], shine = P[P_SHINE];
+        float w2 = P[P_W2];
         float lit = P[P_KA] + P[P_KD] * (ndl1 + w2 * ndl2);
-        float spec = P[P_KS] * (pow(ndl1, shine) + w2 * pow(ndh2, shine));
+        float spec = P[P_KS] * (power_of_cosine(ndl1, P) + w2 * power_of_cosine(ndh2, P));
         cr = cr * lit + spec;
         cg = cg * lit + spec;
         cb = cb * lit + spec;
@@ -113,6 +142,7 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
  * cube of bricks within k - 1 and re-enter the grid there. */
 ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Accumulated *acc,
                                                    __global const VOXEL_T *vol, int nx, int ny, int nz,
+                                                   __global const char4 *gradients,
                                                    __global const float4 *tf, int tf_n, __constant float *P,
                                                    __global const uchar *brick_skip, int bnx, int bny, int bnz,
                                                    int brick)
@@ -160,7 +190,7 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
         float t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
         float next = (t_leave - ray->t_enter) * ray->inv_step - 0.5f;
         int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
-        i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, tf, tf_n, P) : i_end;
+        i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, gradients, tf, tf_n, P) : i_end;
         /* Step to the neighbouring brick through the nearest face; beyond the grid the
          * edge brick stands for the outside (sampling clamps there too). */
         int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
@@ -176,6 +206,7 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
 #endif
 
 __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
+                      __global const char4 *gradients,
                       __global const float4 *tf, int tf_n,
                       __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick,
                       __constant float *P, int width, int height,
@@ -226,9 +257,10 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
     if (ray.t_exit > ray.t_enter) {
         int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
 #ifdef ESS
-        composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, tf, tf_n, P, brick_skip, bnx, bny, bnz, brick);
+        composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, P, brick_skip, bnx, bny, bnz,
+                                        brick);
 #else
-        composite_segments(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, tf, tf_n, P);
+        composite_segments(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, P);
 #endif
     }
     image[(long)py * width + px] = (float4)(acc.r, acc.g, acc.b, acc.a);

@@ -27,6 +27,7 @@ import numpy as np
 from .._camera import Camera
 from .._backend import (OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend,
                        set_kernel_arguments, upload_volume)
+from ._gradients import GRADIENT_BYTES_PER_VOXEL, build_gradient_volume
 from ._reference import render_reference
 from .._scene import RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from .._transfer import TransferFunction
@@ -49,6 +50,10 @@ log = logging.getLogger("latticecad.rendering")
 
 BRICK_EMPTY, BRICK_TRANSLUCENT, BRICK_OPAQUE = 0, 1, 2
 TABLE_SIZE = 4096
+#: Entries of the specular look-up table (c ** shininess, linear between them), and the highest
+#: shininess it serves: its error grows as shininess squared (5e-4 at 64); above, exp2 and log2.
+SPECULAR_TABLE_SIZE = 1024
+SPECULAR_TABLE_MAX_SHININESS = 64.0
 _LOCAL_SIZE = (8, 8)
 # The kernel's __constant float parameter block, declared once: (name, floats, meaning). The
 # offsets reach the kernel as -D P_<NAME>=<offset> (and P_COUNT); the host fills it by name.
@@ -74,10 +79,12 @@ _PARAMETER_BLOCK = (
     ("shine", 1, "shininess"),
     ("w2", 1, "intensity of the second light"),
     ("cam_up", 3, "unit view-up, LPS"),
+    ("specular", SPECULAR_TABLE_SIZE, "c ** shininess at c = k / (SPECULAR_TABLE_SIZE - 1): specular by look-up"),
 )
 _SIZE = {name: size for name, size, _ in _PARAMETER_BLOCK}
 _P = dict(zip([*_SIZE, "count"], itertools.accumulate(_SIZE.values(), initial=0)))  # offsets, and the total
 PARAMETER_DEFINES = {f"P_{name.upper()}": str(offset) for name, offset in _P.items()}
+PARAMETER_DEFINES["P_SPECULAR_N"] = str(SPECULAR_TABLE_SIZE)
 
 
 def _fill(block: np.ndarray, name: str, value) -> None:
@@ -188,6 +195,46 @@ class OpenCLRayCaster:
         self._bricks: dict[int, MinMaxBricks] = {}
         self._classes: dict[tuple, tuple[np.ndarray, object]] = {}
         self._warm: set[tuple] = set()
+        self._gradient_volume = None  # built by the first shaded render that reads it
+        self._placeholder = None
+
+    @property
+    def gradient_volume_bytes(self) -> int:
+        """What the gradient volume takes on the device (4 bytes a voxel), built or not."""
+        return int(self.volume.data.size) * GRADIENT_BYTES_PER_VOXEL
+
+    def gradient_source(self, settings: RenderSettings) -> str | None:
+        """Where a render with ``settings`` takes its gradients: None (unshaded), ``"on_the_fly"`` or ``"volume"``.
+
+        ``"auto"`` takes the gradient volume when it fits in one device buffer and in a quarter of the
+        device's memory (it is never worth more than that), else computes gradients on the fly.
+        """
+        if settings.shading is None:
+            return None
+        if settings.gradients != "auto":
+            return settings.gradients
+        nbytes = self.gradient_volume_bytes
+        fits = nbytes <= self.backend.max_alloc_bytes and nbytes <= 0.25 * self.backend.global_mem_bytes
+        return "volume" if fits else "on_the_fly"
+
+    def gradient_volume(self):
+        """The packed gradient volume on the device (built on first use, then kept)."""
+        if self._gradient_volume is None:
+            nbytes = self.gradient_volume_bytes
+            if nbytes > self.backend.max_alloc_bytes:
+                raise RenderError(
+                    f"the gradient volume of {self.volume.data.size} voxels ({nbytes / 2**30:.2f} GiB) exceeds the "
+                    f"largest buffer of {self.backend.description} ({self.backend.max_alloc_bytes / 2**30:.2f} GiB); "
+                    "render with RenderSettings(gradients='on_the_fly')"
+                )
+            self._gradient_volume = build_gradient_volume(self.device_volume, self.backend)
+        return self._gradient_volume
+
+    def release_gradients(self) -> None:
+        """Free the gradient volume (the next shaded render that wants it builds it again)."""
+        if self._gradient_volume is not None:
+            self._gradient_volume.release()
+            self._gradient_volume = None
 
     def bricks(self, block: int) -> MinMaxBricks:
         """Min-max bricks of this volume (computed once per block size)."""
@@ -216,14 +263,21 @@ class OpenCLRayCaster:
         ctx, queue = self.backend.context, self.backend.queue
         volume = self.volume
         defines = {"VOXEL_T": self.device_volume.voxel_type, **PARAMETER_DEFINES}
-        if settings.shading is not None:
+        gradients = self.gradient_source(settings)
+        if gradients is not None:
             defines["SHADING"] = None
+        if gradients == "volume":
+            defines["GRADIENT_VOLUME"] = None
+        if gradients is not None and settings.shading.shininess <= SPECULAR_TABLE_MAX_SHININESS:
+            defines["SPECULAR_TABLE"] = None
         if settings.ess_block > 0:
             defines["ESS"] = None
         program = build_program(self.backend, "raycast.cl", defines)
         kernel = cl.Kernel(program, "raycast")
 
         start = time.perf_counter()
+        # Building the gradient volume is part of the first shaded render that needs it (timed).
+        gradients_buf = self.gradient_volume() if gradients == "volume" else self._no_buffer()
         step = settings.step_mm(volume)
         lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
         scale = (TABLE_SIZE - 1) / (hi - lo)
@@ -235,7 +289,7 @@ class OpenCLRayCaster:
             block = settings.ess_block
         else:
             classes = None
-            classes_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.zeros(1, np.uint8))
+            classes_buf = self._no_buffer()
             bnz = bny = bnx = block = 1
         params = self._parameters(camera, settings, step, lo, scale)
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
@@ -246,7 +300,8 @@ class OpenCLRayCaster:
 
         def launch(width: int, height: int):
             set_kernel_arguments(
-                kernel, vol=self.device_volume.buffer, nx=nx, ny=ny, nz=nz, tf=table_buf, tf_n=TABLE_SIZE,
+                kernel, vol=self.device_volume.buffer, nx=nx, ny=ny, nz=nz, gradients=gradients_buf,
+                tf=table_buf, tf_n=TABLE_SIZE,
                 brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
                 width=width, height=height, image=image_buf, sample_count=count_buf,
             )
@@ -275,6 +330,8 @@ class OpenCLRayCaster:
             "kernel_seconds": kernel_seconds,
             "step_mm": step,
             "device": self.backend.description,
+            "gradients": gradients,
+            "gradient_volume_bytes": self.gradient_volume_bytes if gradients == "volume" else 0,
         }
         if classes is not None:
             stats["bricks"] = {
@@ -284,6 +341,14 @@ class OpenCLRayCaster:
                 "opaque": int((classes == BRICK_OPAQUE).sum()),
             }
         return RenderResult(image, elapsed, "opencl", stats)
+
+    def _no_buffer(self):
+        """A 4-byte placeholder for a kernel argument the build does not read."""
+        import pyopencl as cl
+
+        if self._placeholder is None:
+            self._placeholder = cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY, size=4)
+        return self._placeholder
 
     def _parameters(self, camera: Camera, settings: RenderSettings, step: float, tf_lo: float, tf_scale: float):
         a, a_inv, origin = index_frame(self.volume)
@@ -299,8 +364,9 @@ class OpenCLRayCaster:
             _fill(p, name, value)
         if settings.shading is not None:
             s = settings.shading
+            cosines = np.linspace(0.0, 1.0, SPECULAR_TABLE_SIZE)
             for name, value in (("ka", s.ambient), ("kd", s.diffuse), ("ks", s.specular), ("shine", s.shininess),
-                                ("w2", s.second_light)):  # fmt: skip
+                                ("w2", s.second_light), ("specular", cosines**s.shininess)):  # fmt: skip
                 _fill(p, name, value)
         return p.astype(np.float32)
 
