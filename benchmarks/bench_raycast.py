@@ -43,15 +43,7 @@ from pathlib import Path
 import numpy as np
 from _results import save_result
 from latticecad.pipeline import load_volume
-from latticecad.rendering import (
-    OpenCLRayCaster,
-    RenderSettings,
-    ShadingModel,
-    Volume,
-    orbit_camera,
-    render_reference,
-    transfer_function_preset,
-)
+from latticecad.rendering import OpenCLRayCaster, RenderSettings, ShadingModel, Volume, orbit_camera, render_reference, transfer_function_preset
 from latticecad.rendering._image_io import to_rgb8
 from latticecad.rendering.renderers._raycaster import TABLE_SIZE
 

@@ -35,15 +35,8 @@ import numpy as np
 from _results import save_result
 from bench_raycast import DATA, RESULTS, VTKPeer, load
 from latticecad.pipeline import load_volume
-from latticecad.rendering import (
-    OpenCLRayCaster,
-    RenderSettings,
-    ShadingModel,
-    Volume,
-    orbit_camera,
-    render_reference,
-    transfer_function_preset,
-)
+from latticecad.rendering import (OpenCLRayCaster, RenderSettings, ShadingModel, Volume, orbit_camera,
+                                  render_reference, transfer_function_preset)
 from scipy import ndimage
 
 BASE = {"step_voxels": 0.5, "ert_threshold": 0.99, "ess_block": 4}

@@ -32,9 +32,15 @@ ALWAYS_INLINE int iceil(float x)
 
 ALWAYS_INLINE float voxel(__global const VOXEL_T *c, long i) { return (float)c[i]; }
 
-/* Trilinear interpolation at voxel coordinates (x, y, z), clamped to the grid; an axis of
- * one voxel is constant. */
-ALWAYS_INLINE float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z)
+/* The grid cell a trilinear sample at voxel coordinates (x, y, z) reads, clamped to the grid: the
+ * flat index of its first corner, the strides to the +1 neighbours (0 on an axis of one voxel,
+ * which is then constant) and the fractions along x, y and z. Shared by every trilinear sampler. */
+typedef struct {
+    long base, dx, dy, dz;
+    float fx, fy, fz;
+} TrilinearCell;
+
+ALWAYS_INLINE TrilinearCell trilinear_cell(int nx, int ny, int nz, float x, float y, float z)
 {
     float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
     x = MINF(MAXF(x, 0.0f), hx);
@@ -42,17 +48,31 @@ ALWAYS_INLINE float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny
     z = MINF(MAXF(z, 0.0f), hz);
     int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
     int x0 = MINF((int)x, lx), y0 = MINF((int)y, ly), z0 = MINF((int)z, lz);
-    float fx = x - (float)x0, fy = y - (float)y0, fz = z - (float)z0;
-    long dx = (nx > 1) ? 1 : 0;
-    long dy = (ny > 1) ? (long)nx : 0;
-    long dz = (nz > 1) ? (long)nx * (long)ny : 0;
-    __global const VOXEL_T *c = vol + ((long)z0 * (long)ny + (long)y0) * (long)nx + (long)x0;
+    TrilinearCell cell;
+    cell.fx = x - (float)x0;
+    cell.fy = y - (float)y0;
+    cell.fz = z - (float)z0;
+    cell.dx = (nx > 1) ? 1 : 0;
+    cell.dy = (ny > 1) ? (long)nx : 0;
+    cell.dz = (nz > 1) ? (long)nx * (long)ny : 0;
+    cell.base = ((long)z0 * (long)ny + (long)y0) * (long)nx + (long)x0;
+    return cell;
+}
+
+/* Trilinear interpolation at voxel coordinates (x, y, z), clamped to the grid; an axis of
+ * one voxel is constant. */
+ALWAYS_INLINE float sample_trilinear(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z)
+{
+    TrilinearCell k = trilinear_cell(nx, ny, nz, x, y, z);
+    __global const VOXEL_T *c = vol + k.base;
+    long dx = k.dx, dy = k.dy, dz = k.dz;
+    float fx = k.fx;
     float c00 = voxel(c, 0) + fx * (voxel(c, dx) - voxel(c, 0));
     float c10 = voxel(c, dy) + fx * (voxel(c, dy + dx) - voxel(c, dy));
     float c01 = voxel(c, dz) + fx * (voxel(c, dz + dx) - voxel(c, dz));
     float c11 = voxel(c, dz + dy) + fx * (voxel(c, dz + dy + dx) - voxel(c, dz + dy));
-    float c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
-    return c0 + fz * (c1 - c0);
+    float c0 = c00 + k.fy * (c10 - c00), c1 = c01 + k.fy * (c11 - c01);
+    return c0 + k.fz * (c1 - c0);
 }
 
 /* Where a value falls in the transfer-function table: its entry k (0 .. tf_n - 2) and the

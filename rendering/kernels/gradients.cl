@@ -57,23 +57,15 @@ ALWAYS_INLINE float3 decode_gradient(char4 c)
  * sample_trilinear clamps: twice the index-space gradient, as index_gradient_x2. */
 ALWAYS_INLINE float3 sample_gradient_volume(__global const char4 *g, int nx, int ny, int nz, float x, float y, float z)
 {
-    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
-    x = MINF(MAXF(x, 0.0f), hx);
-    y = MINF(MAXF(y, 0.0f), hy);
-    z = MINF(MAXF(z, 0.0f), hz);
-    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
-    int x0 = MINF((int)x, lx), y0 = MINF((int)y, ly), z0 = MINF((int)z, lz);
-    float fx = x - (float)x0, fy = y - (float)y0, fz = z - (float)z0;
-    long dx = (nx > 1) ? 1 : 0;
-    long dy = (ny > 1) ? (long)nx : 0;
-    long dz = (nz > 1) ? (long)nx * (long)ny : 0;
-    __global const char4 *c = g + ((long)z0 * (long)ny + (long)y0) * (long)nx + (long)x0;
+    TrilinearCell k = trilinear_cell(nx, ny, nz, x, y, z);
+    __global const char4 *c = g + k.base;
+    long dx = k.dx, dy = k.dy, dz = k.dz;
     float3 c000 = decode_gradient(c[0]), c100 = decode_gradient(c[dx]);
     float3 c010 = decode_gradient(c[dy]), c110 = decode_gradient(c[dy + dx]);
     float3 c001 = decode_gradient(c[dz]), c101 = decode_gradient(c[dz + dx]);
     float3 c011 = decode_gradient(c[dz + dy]), c111 = decode_gradient(c[dz + dy + dx]);
-    float3 c00 = c000 + fx * (c100 - c000), c10 = c010 + fx * (c110 - c010);
-    float3 c01 = c001 + fx * (c101 - c001), c11 = c011 + fx * (c111 - c011);
-    float3 c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
-    return c0 + fz * (c1 - c0);
+    float3 c00 = c000 + k.fx * (c100 - c000), c10 = c010 + k.fx * (c110 - c010);
+    float3 c01 = c001 + k.fx * (c101 - c001), c11 = c011 + k.fx * (c111 - c011);
+    float3 c0 = c00 + k.fy * (c10 - c00), c1 = c01 + k.fy * (c11 - c01);
+    return c0 + k.fz * (c1 - c0);
 }
