@@ -425,6 +425,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         ert_threshold=args.ert,
         shading=ShadingModel() if args.shade else None,
         ess_block=args.ess_block,
+        gradients=args.gradients,
+        classification=args.classification,
     )
     result = render(volume, tf, camera, settings=settings, backend=args.backend)
     out = save_png(result.image, args.out)
@@ -549,6 +551,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ess-block", type=_integer(0, 256), default=4, metavar="VOXELS",
                    help="empty-space-skipping brick (0 disables)")
     p.add_argument("--shade", action="store_true", help="Blinn-Phong shading with gradients")
+    p.add_argument("--gradients", choices=("auto", "on_the_fly", "volume"), default="auto",
+                   help="with --shade: gradients from a gradient volume built once (4 bytes a voxel) or on the fly")
+    p.add_argument("--classification", choices=("post", "pre"), default="post",
+                   help="pre: pre-integrated classification (thin transfer-function features survive a larger step)")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.set_defaults(func=_cmd_render)

@@ -11,6 +11,11 @@ same definition, written once here:
   sampled at its midpoint and the last, shorter one gets the opacity of its
   own length. A homogeneous slab therefore composites to exactly
   ``1 - exp(-sigma L)`` at any step.
+* With pre-integrated classification the segment's colour and opacity come
+  instead from the scalars at its two ends (the transfer function integrated
+  along the linear ramp between them, ``_preintegration.segment_integral``,
+  for a full step); the last, shorter segment keeps that colour and gets its
+  opacity corrected to its length.
 * Compositing is front to back with premultiplied colour; a ray stops once
   its opacity reaches ``ert_threshold`` (1 disables early ray termination).
 * Shading is computed only when ``shading`` is set: Blinn-Phong with a
@@ -43,6 +48,8 @@ class ShadingModel:
 
 #: Where a shaded render's gradients come from (:attr:`RenderSettings.gradients`).
 GRADIENT_SOURCES = ("auto", "on_the_fly", "volume")
+#: How a segment is classified (:attr:`RenderSettings.classification`).
+CLASSIFICATIONS = ("post", "pre")
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,12 @@ class RenderSettings:
         voxel, the same gradient to 1.4 %); ``"auto"`` takes the volume
         where it fits (see :mod:`.renderers._gradients`). Unshaded renders
         compute no gradients either way.
+    classification : {"post", "pre"}
+        ``"post"``: each segment takes the transfer function at its midpoint.
+        ``"pre"``: pre-integrated classification, each segment's colour and
+        opacity integrated along the scalar's linear ramp between the
+        segment's two ends (:mod:`._preintegration`), so a larger step keeps
+        thin features of the transfer function.
     """
 
     step_voxels: float = 0.5
@@ -74,6 +87,7 @@ class RenderSettings:
     shading: ShadingModel | None = None
     ess_block: int = 4
     gradients: str = "auto"
+    classification: str = "post"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step_voxels) and self.step_voxels > 0):
@@ -84,6 +98,8 @@ class RenderSettings:
             raise RenderError(f"ess_block must be a non-negative integer, got {self.ess_block!r}")
         if self.gradients not in GRADIENT_SOURCES:
             raise RenderError(f"gradients must be one of {GRADIENT_SOURCES}, got {self.gradients!r}")
+        if self.classification not in CLASSIFICATIONS:
+            raise RenderError(f"classification must be one of {CLASSIFICATIONS}, got {self.classification!r}")
 
     def step_mm(self, volume: Volume) -> float:
         return float(self.step_voxels * min(volume.spacing_mm))

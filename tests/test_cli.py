@@ -123,6 +123,21 @@ def test_render_dicom_folder_with_both_backends(tiny_study, tmp_path, capsys):
     assert "numpy float64" in capsys.readouterr().out
 
 
+def test_render_takes_the_classification_and_the_gradient_source(tiny_study, tmp_path):
+    images = {}
+    for backend in ("opencl", "reference"):
+        out = tmp_path / f"{backend}.png"
+        assert main(["render", str(tiny_study / "dicom"), "--preset", "ct-soft-tissue", "--out", str(out), "--size",
+                     "24", "24", "--backend", backend, "--zoom", "1.5", "--classification", "pre", "--step", "2",
+                     "--shade", "--gradients", "volume"]) == 0  # fmt: skip
+        images[backend] = _read_png(out).astype(int)
+    assert images["reference"].max() > 50
+    assert np.abs(images["opencl"] - images["reference"]).max() <= 6  # the table's and the packing's rounding
+    with pytest.raises(SystemExit) as exit_:
+        main(["render", str(tiny_study / "dicom"), "--out", str(tmp_path / "x.png"), "--classification", "mid"])
+    assert exit_.value.code == 2
+
+
 def test_render_bad_input_names_the_file(tmp_path, capsys):
     assert main(["render", str(tmp_path / "missing.nii.gz"), "--out", str(tmp_path / "x.png")]) == 1
     assert "missing.nii.gz" in capsys.readouterr().err

@@ -441,8 +441,9 @@ def test_kernel_arguments_are_filled_by_name_from_the_kernel_signature():
     program = build_program(backend, "raycast.cl", {"VOXEL_T": "float", **PARAMETER_DEFINES})
     kernel = cl.Kernel(program, "raycast")
     buffer = cl.Buffer(backend.context, cl.mem_flags.READ_WRITE, size=64)
-    values = dict(vol=buffer, nx=2, ny=2, nz=2, gradients=buffer, tf=buffer, tf_n=2, brick_skip=buffer, bnx=1, bny=1,
-                  bnz=1, brick=8, P=buffer, width=1, height=1, image=buffer, sample_count=buffer)  # fmt: skip
+    values = dict(vol=buffer, nx=2, ny=2, nz=2, gradients=buffer, tf=buffer, tf_n=2, pre=buffer, pre_n=2,
+                  brick_skip=buffer, bnx=1, bny=1, bnz=1, brick=8, P=buffer, width=1, height=1, image=buffer,
+                  sample_count=buffer)  # fmt: skip
     set_kernel_arguments(kernel, **values)  # every name, in any order
     with pytest.raises(RenderError, match=r"missing \['width'\], not in its signature \['widht'\]"):
         set_kernel_arguments(kernel, **{("widht" if k == "width" else k): v for k, v in values.items()})
@@ -560,3 +561,85 @@ def test_specular_by_look_up_matches_pow_at_every_shininess(shininess):
     fast = render(vol, tf, cam, settings=settings, backend="opencl").image
     assert np.all(np.isfinite(fast)) and ref[..., 3].max() > 0.9
     assert np.quantile(np.abs(fast - ref), 0.999) < 2e-3
+
+
+# -- pre-integrated classification ---------------------------------------------
+
+
+def _thin_shell() -> TransferFunction:
+    """Opaque only in a 60-unit band: the transfer-function feature post-classification steps over."""
+    return TransferFunction([0, 120, 150, 180, 255], [[0, 0, 0, 0], [1, 0.8, 0.6, 0], [1, 0.9, 0.8, 0.9],
+                                                      [1, 0.8, 0.6, 0], [1, 1, 1, 0]], name="thin shell")  # fmt: skip
+
+
+def test_a_constant_segment_integrates_to_the_post_classified_sample():
+    from latticecad.rendering._preintegration import preintegration_table, segment_integral
+
+    tf = transfer_function_preset("engine")
+    values = np.linspace(-20.0, 300.0, 57)
+    for length in (1e-4, 0.5, 3.0):
+        seg = segment_integral(tf, values, values, length)
+        rgba = tf(values)
+        alpha = tf.opacity_for_length(rgba[:, 3], length)
+        np.testing.assert_allclose(seg[:, 3], alpha, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(seg[:, :3], rgba[:, :3] * alpha[:, None], rtol=1e-9, atol=1e-15)
+    lo, hi, table = preintegration_table(tf, 0.5, size=16)
+    assert table.shape == (16, 16, 4) and table.dtype == np.float32 and (lo, hi) == (tf.scalars[0], tf.scalars[-1])
+    assert np.all(table[..., :3] <= table[..., 3:] + 1e-6)  # premultiplied: colour never above opacity
+    with pytest.raises(RenderError, match="step_mm must be positive"):
+        preintegration_table(tf, 0.0)
+
+
+def test_pre_integration_keeps_a_thin_transfer_function_feature_at_a_large_step():
+    """A ramp volume seen through a thin opaque band: at 2 voxels a step the midpoint sample jumps over the
+    band on most rays; the pre-integrated segment integrates across it (both against a 0.05-voxel truth)."""
+    x = np.linspace(0.0, 255.0, 24)
+    data = np.broadcast_to(x[None, None, :] + 3.0 * np.arange(9)[:, None, None], (9, 9, 24)).astype(np.float32)
+    vol = Volume(np.ascontiguousarray(data), (1.0, 1.0, 1.0))
+    cam = Camera((-10.0, 4.0, 4.0), (23.0, 4.1, 4.2), (0, 0, 1), 8, 8, "orthographic", ortho_height_mm=7.0)
+    truth = render(vol, _thin_shell(), cam, settings=RenderSettings(0.05, 1.0), backend="reference").image
+    errors = {}
+    for classification in ("post", "pre"):
+        image = render(vol, _thin_shell(), cam, settings=RenderSettings(2.0, 1.0, classification=classification),
+                       backend="reference").image  # fmt: skip
+        errors[classification] = float(np.sqrt(np.mean((image - truth) ** 2)))
+    assert errors["pre"] < 0.2 * errors["post"], errors
+
+
+@pytest.mark.parametrize("shading", [None, ShadingModel()])
+@pytest.mark.parametrize("tf_name", ["engine", "thin shell"])
+def test_the_pre_integrated_kernel_matches_the_reference(shading, tf_name):
+    vol = _engine_crop()
+    tf = transfer_function_preset("engine") if tf_name == "engine" else _thin_shell()
+    cam = orbit_camera(vol, azimuth_deg=35, elevation_deg=25, zoom=1.1, size=(48, 40))
+    settings = RenderSettings(1.0, 0.99, shading, classification="pre", gradients="on_the_fly")
+    ref = render(vol, tf, cam, settings=settings, backend="reference").image
+    caster = OpenCLRayCaster(vol)
+    fast = caster.render(tf, cam, settings)
+    assert fast.stats["classification"] == "pre" and ref[..., 3].max() > 0.5
+    # The kernel interpolates a 512 x 512 table of the reference's integral.
+    diff = np.abs(fast.image - ref)
+    assert np.sqrt(np.mean(diff**2)) < 3e-3 and np.quantile(diff, 0.999) < 5e-2
+    # Empty-space skipping still changes nothing.
+    no_ess = caster.render(tf, cam, RenderSettings(1.0, 0.99, shading, ess_block=0, classification="pre",
+                                                   gradients="on_the_fly"))  # fmt: skip
+    assert np.abs(no_ess.image - fast.image).max() < 1e-5
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_pre_integration_at_the_extremes(backend):
+    vol = Volume(np.full((5, 6, 7), 3.0, np.float32), (2.0, 1.0, 1.0))
+    cam = Camera((3.0, 2.5, -40.0), (3.0, 2.5, 0.0), (0, -1, 0), 3, 3, "orthographic", ortho_height_mm=0.4)
+    for step in (0.01, 0.5, 4.0):  # a constant volume: the same slab as post-classification
+        pre = render(vol, flat_tf(0.2), cam, settings=RenderSettings(step, 1.0, classification="pre"), backend=backend)
+        np.testing.assert_allclose(pre.image[..., 3], 1 - 0.8**8.0, rtol=3e-4)
+    empty = render(vol, flat_tf(0.0), cam, settings=RenderSettings(0.5, 1.0, classification="pre"), backend=backend)
+    assert np.all(empty.image == 0)
+    opaque = render(vol, flat_tf(1.0), cam, settings=RenderSettings(0.5, 0.99, classification="pre"), backend=backend)
+    np.testing.assert_allclose(opaque.image[..., 3], 1.0)
+    single = Volume(np.full((1, 1, 1), 3.0, np.float32), (1.0, 1.0, 1.0))
+    one = Camera((0.0, 0.0, -10.0), (0.0, 0.0, 0.0), (0, -1, 0), 2, 2, "orthographic", ortho_height_mm=0.4)
+    image = render(single, flat_tf(0.2), one, settings=RenderSettings(0.5, 1.0, classification="pre"), backend=backend)
+    assert np.all(np.isfinite(image.image))
+    with pytest.raises(RenderError, match="classification must be one of"):
+        RenderSettings(classification="preintegrated")

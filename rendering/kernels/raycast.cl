@@ -6,6 +6,9 @@
  *   SHADING   defined: Blinn-Phong with gradients by central differences
  *   GRADIENT_VOLUME  defined (with SHADING): the central differences come from the packed
  *             gradient volume (gradients.cl, built once per volume) instead of six more samples
+ *   PREINTEGRATED  defined: each segment's colour and opacity from the scalars at its two ends,
+ *             read bilinearly from the pre-integrated (front, back) table (rendering/_preintegration.py);
+ *             otherwise the transfer function at the segment's midpoint (post-classification)
  *   ESS       defined: skip min-max bricks classified empty for this transfer function;
  *             brick_skip holds each brick's chessboard distance (in bricks, capped at 255)
  *             to the nearest non-empty brick, 0 for the non-empty ones
@@ -63,10 +66,14 @@ ALWAYS_INLINE float power_of_cosine(float c, __constant float *P)
 }
 #endif
 
-/* What a ray has gathered so far: premultiplied colour, opacity, samples taken. */
+/* What a ray has gathered so far: premultiplied colour, opacity, samples taken; with
+ * PREINTEGRATED also the scalar at the front of segment front_i (the last segment's back), so a
+ * run of segments that continues the previous one does not sample its front again. */
 typedef struct {
     float r, g, b, a;
     int taken;
+    int front_i;
+    float front;
 } Accumulated;
 
 /* The ray's constants: origin and direction in index space, segments of length `step` from
@@ -80,19 +87,66 @@ typedef struct {
 #endif
 } Ray;
 
-/* Composite segments i .. i_end - 1 front to back (each sampled at its midpoint, the last one
- * shortened to t_exit with its opacity corrected). Returns the segment to go on from: i_end,
- * or n_seg when the ray became opaque (early ray termination). */
+#ifdef PREINTEGRATED
+/* The pre-integrated segment of a full step from scalar `front` to `back`: premultiplied colour and
+ * opacity, bilinear in the (front, back) table of pre_n x pre_n entries over the transfer function's
+ * range (front along the rows). */
+ALWAYS_INLINE float4 preintegrated_segment(float front, float back, __global const float4 *pre, int pre_n,
+                                           float lo, float scale)
+{
+    float top = (float)(pre_n - 1);
+    float u = MINF(MAXF((front - lo) * scale, 0.0f), top), v = MINF(MAXF((back - lo) * scale, 0.0f), top);
+    int i = MINF((int)u, pre_n - 2), j = MINF((int)v, pre_n - 2);
+    float fu = u - (float)i, fv = v - (float)j;
+    __global const float4 *row = pre + (long)i * pre_n + j;
+    float4 r0 = row[0] + fv * (row[1] - row[0]);
+    float4 r1 = row[pre_n] + fv * (row[pre_n + 1] - row[pre_n]);
+    return r0 + fu * (r1 - r0);
+}
+#endif
+
+/* Composite segments i .. i_end - 1 front to back (each classified at its midpoint, or with
+ * PREINTEGRATED from its two ends; the last one shortened to t_exit with its opacity corrected).
+ * Returns the segment to go on from: i_end, or n_seg when the ray became opaque (early ray
+ * termination). */
 ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg, Accumulated *acc,
                                      __global const VOXEL_T *vol, int nx, int ny, int nz,
                                      __global const char4 *gradients,
-                                     __global const float4 *tf, int tf_n, __constant float *P)
+                                     __global const float4 *tf, int tf_n,
+                                     __global const float4 *pre, int pre_n, __constant float *P)
 {
+#ifdef PREINTEGRATED
+    /* The scalar at the first segment's front (kept from the run before when it ended there);
+     * each segment's back is the next one's front. */
+    if (i >= i_end) return i_end;
+    float front = acc->front;
+    if (acc->front_i != i) {
+        float t0 = ray->t_enter + (float)i * ray->step;
+        front = sample_trilinear(vol, nx, ny, nz, ray->o[0] + t0 * ray->d[0], ray->o[1] + t0 * ray->d[1],
+                                 ray->o[2] + t0 * ray->d[2]);
+        ++acc->taken;
+    }
+#endif
     for (; i < i_end; ++i) {
         float ta = ray->t_enter + (float)i * ray->step;
         float tb = MINF(ta + ray->step, ray->t_exit);
         float tm = 0.5f * (ta + tb);
         float px_ = ray->o[0] + tm * ray->d[0], py_ = ray->o[1] + tm * ray->d[1], pz_ = ray->o[2] + tm * ray->d[2];
+#ifdef PREINTEGRATED
+        float back = sample_trilinear(vol, nx, ny, nz, ray->o[0] + tb * ray->d[0], ray->o[1] + tb * ray->d[1],
+                                      ray->o[2] + tb * ray->d[2]);
+        ++acc->taken;
+        float4 seg = preintegrated_segment(front, back, pre, pre_n, ray->tf_lo, P[P_PRE_SCALE]);
+        front = back;
+        acc->front = back;
+        acc->front_i = i + 1;
+        float a = seg.w;
+        if (!(a > 0.0f)) continue; /* (NaN opacity shows nothing) */
+        /* The colour per unit opacity, so that a shortened last segment and shading treat it as a sample's. */
+        float inv_a = 1.0f / a;
+        float cr = seg.x * inv_a, cg = seg.y * inv_a, cb = seg.z * inv_a;
+        if (tb - ta < ray->step) a = 1.0f - pow(1.0f - a, (tb - ta) * ray->inv_step);
+#else
         float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
         ++acc->taken;
         /* Opacity first; the colour is fetched only for samples that show. */
@@ -105,6 +159,7 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float cr = e0.x + fr * (e1.x - e0.x);
         float cg = e0.y + fr * (e1.y - e0.y);
         float cb = e0.z + fr * (e1.z - e0.z);
+#endif
 #ifdef SHADING
 #ifdef GRADIENT_VOLUME
         float3 gi = sample_gradient_volume(gradients, nx, ny, nz, px_, py_, pz_);
@@ -143,7 +198,8 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
 ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Accumulated *acc,
                                                    __global const VOXEL_T *vol, int nx, int ny, int nz,
                                                    __global const char4 *gradients,
-                                                   __global const float4 *tf, int tf_n, __constant float *P,
+                                                   __global const float4 *tf, int tf_n,
+                                                   __global const float4 *pre, int pre_n, __constant float *P,
                                                    __global const uchar *brick_skip, int bnx, int bny, int bnz,
                                                    int brick)
 {
@@ -190,7 +246,8 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
         float t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
         float next = (t_leave - ray->t_enter) * ray->inv_step - 0.5f;
         int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
-        i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, gradients, tf, tf_n, P) : i_end;
+        i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P)
+                          : i_end;
         /* Step to the neighbouring brick through the nearest face; beyond the grid the
          * edge brick stands for the outside (sampling clamps there too). */
         int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
@@ -208,6 +265,7 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
 __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
                       __global const char4 *gradients,
                       __global const float4 *tf, int tf_n,
+                      __global const float4 *pre, int pre_n,
                       __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick,
                       __constant float *P, int width, int height,
                       __global float4 *image, __global int *sample_count)
@@ -253,14 +311,14 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
     ray.a1 = (float3)(P[P_AINV + 3], P[P_AINV + 4], P[P_AINV + 5]);
     ray.a2 = (float3)(P[P_AINV + 6], P[P_AINV + 7], P[P_AINV + 8]);
 #endif
-    Accumulated acc = {0.0f, 0.0f, 0.0f, 0.0f, 0};
+    Accumulated acc = {0.0f, 0.0f, 0.0f, 0.0f, 0, -1, 0.0f};
     if (ray.t_exit > ray.t_enter) {
         int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
 #ifdef ESS
-        composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, P, brick_skip, bnx, bny, bnz,
-                                        brick);
+        composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P, brick_skip,
+                                        bnx, bny, bnz, brick);
 #else
-        composite_segments(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, P);
+        composite_segments(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P);
 #endif
     }
     image[(long)py * width + px] = (float4)(acc.r, acc.g, acc.b, acc.a);

@@ -27,6 +27,7 @@ import numpy as np
 from .._camera import Camera
 from .._backend import (OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend,
                        set_kernel_arguments, upload_volume)
+from .._preintegration import preintegration_table
 from ._gradients import GRADIENT_BYTES_PER_VOXEL, build_gradient_volume
 from ._reference import render_reference
 from .._scene import RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
@@ -79,6 +80,7 @@ _PARAMETER_BLOCK = (
     ("shine", 1, "shininess"),
     ("w2", 1, "intensity of the second light"),
     ("cam_up", 3, "unit view-up, LPS"),
+    ("pre_scale", 1, "(pre_n - 1) / (hi - lo): the pre-integrated table's entries per scalar unit"),
     ("specular", SPECULAR_TABLE_SIZE, "c ** shininess at c = k / (SPECULAR_TABLE_SIZE - 1): specular by look-up"),
 )
 _SIZE = {name: size for name, size, _ in _PARAMETER_BLOCK}
@@ -197,6 +199,7 @@ class OpenCLRayCaster:
         self._warm: set[tuple] = set()
         self._gradient_volume = None  # built by the first shaded render that reads it
         self._placeholder = None
+        self._preintegrated: dict[tuple, tuple[object, int]] = {}
 
     @property
     def gradient_volume_bytes(self) -> int:
@@ -245,9 +248,19 @@ class OpenCLRayCaster:
     def _brick_classes(self, tf: TransferFunction, lo: float, scale: float, table: np.ndarray, settings, step_mm):
         import pyopencl as cl
 
-        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm, settings.ess_block, settings.ert_threshold)
+        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm, settings.ess_block, settings.ert_threshold,
+               settings.classification)  # fmt: skip
         if key not in self._classes:
             classes = classify_bricks(self.bricks(settings.ess_block), lo, scale, table[:, 3], settings.ert_threshold)
+            if settings.classification == "pre":
+                # A pre-integrated segment reads the scalars at its ends, half a step from its midpoint, and
+                # integrates over every value in between, which the field takes in the bricks the segment
+                # crosses: a brick is passed only when every brick within half a step is empty too.
+                from scipy.ndimage import maximum_filter
+
+                reach = int(np.ceil(0.5 * step_mm / min(self.volume.spacing_mm) / settings.ess_block))
+                near = maximum_filter((classes != BRICK_EMPTY).view(np.uint8), size=2 * reach + 1, mode="constant") > 0
+                classes = np.where(near & (classes == BRICK_EMPTY), BRICK_TRANSLUCENT, classes).astype(classes.dtype)
             skip = empty_skip_distance(classes)
             mf = cl.mem_flags
             buf = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=skip)
@@ -272,6 +285,8 @@ class OpenCLRayCaster:
             defines["SPECULAR_TABLE"] = None
         if settings.ess_block > 0:
             defines["ESS"] = None
+        if settings.classification == "pre":
+            defines["PREINTEGRATED"] = None
         program = build_program(self.backend, "raycast.cl", defines)
         kernel = cl.Kernel(program, "raycast")
 
@@ -291,7 +306,12 @@ class OpenCLRayCaster:
             classes = None
             classes_buf = self._no_buffer()
             bnz = bny = bnx = block = 1
+        if settings.classification == "pre":
+            pre_buf, pre_n = self._preintegration(transfer_function, step)
+        else:
+            pre_buf, pre_n = self._no_buffer(), 2
         params = self._parameters(camera, settings, step, lo, scale)
+        _fill(params, "pre_scale", (pre_n - 1) / (hi - lo))
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
         w, h = camera.width, camera.height
         image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
@@ -301,7 +321,7 @@ class OpenCLRayCaster:
         def launch(width: int, height: int):
             set_kernel_arguments(
                 kernel, vol=self.device_volume.buffer, nx=nx, ny=ny, nz=nz, gradients=gradients_buf,
-                tf=table_buf, tf_n=TABLE_SIZE,
+                tf=table_buf, tf_n=TABLE_SIZE, pre=pre_buf, pre_n=pre_n,
                 brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
                 width=width, height=height, image=image_buf, sample_count=count_buf,
             )
@@ -331,6 +351,7 @@ class OpenCLRayCaster:
             "step_mm": step,
             "device": self.backend.description,
             "gradients": gradients,
+            "classification": settings.classification,
             "gradient_volume_bytes": self.gradient_volume_bytes if gradients == "volume" else 0,
         }
         if classes is not None:
@@ -341,6 +362,19 @@ class OpenCLRayCaster:
                 "opaque": int((classes == BRICK_OPAQUE).sum()),
             }
         return RenderResult(image, elapsed, "opencl", stats)
+
+    def _preintegration(self, tf: TransferFunction, step_mm: float):
+        """The pre-integrated (front, back) table of ``tf`` at ``step_mm`` on the device, and its size
+        (built when the transfer function or the step changes; the last one is kept)."""
+        import pyopencl as cl
+
+        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm)
+        if key not in self._preintegrated:
+            _, _, table = preintegration_table(tf, step_mm)
+            buf = cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                            hostbuf=np.ascontiguousarray(table))  # fmt: skip
+            self._preintegrated = {key: (buf, table.shape[0])}
+        return self._preintegrated[key]
 
     def _no_buffer(self):
         """A 4-byte placeholder for a kernel argument the build does not read."""

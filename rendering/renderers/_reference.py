@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from .._camera import Camera
+from .._preintegration import segment_integral
 from .._sampling import trilinear
 from .._scene import RenderResult, RenderSettings, ShadingModel, check_finite_volume, index_box, index_frame, intersect_box
 from .._transfer import TransferFunction
@@ -90,10 +91,23 @@ def render_reference(
         ta = t_enter[active] + i * step
         tb = np.minimum(ta + step, t_exit[active])
         p = o[active] + (0.5 * (ta + tb))[:, None] * d[active]
-        value = trilinear(data, p)
-        rgba = transfer_function(value)
-        seg_alpha = transfer_function.opacity_for_length(rgba[:, 3], tb - ta)
-        c = rgba[:, :3]
+        if settings.classification == "pre":
+            # The full step's integral along the ramp between the segment's ends; a shortened last
+            # segment keeps its colour per unit opacity, its opacity corrected to its length.
+            front = trilinear(data, o[active] + ta[:, None] * d[active])
+            back = trilinear(data, o[active] + tb[:, None] * d[active])
+            seg = segment_integral(transfer_function, front, back, step)
+            full = seg[:, 3]
+            c = np.where(full[:, None] > 0, seg[:, :3] / np.maximum(full, 1e-300)[:, None], 0.0)
+            ratio = (tb - ta) / step
+            seg_alpha = np.where(full >= 1.0, np.where(ratio > 0, 1.0, 0.0),
+                                 -np.expm1(ratio * np.log1p(-np.minimum(full, 1.0 - 1e-16))))  # fmt: skip
+            samples += active.size if i == 0 else 0  # the first front
+        else:
+            value = trilinear(data, p)
+            rgba = transfer_function(value)
+            seg_alpha = transfer_function.opacity_for_length(rgba[:, 3], tb - ta)
+            c = rgba[:, :3]
         if settings.shading is not None:
             g = np.stack(
                 [(trilinear(data, p + e) - trilinear(data, p - e)) / 2 for e in np.eye(3)], axis=-1
