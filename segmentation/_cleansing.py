@@ -122,8 +122,8 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         if m.has_tagging and tagged.any():
             band = dilate_box(tagged, reach) & ~removed & (materials != GAS) & lumen.body[box]
             # Tissue noise is no mixture: a submerged polyp's voxels a little above the tissue mean
-            # stay tissue (read against the mean, a polyp under fluid lost a third of its voxels to
-            # "fat"). The mixture ramp starts past the noise and still ends at the tagged mean.
+            # stay tissue (read against the mean, 40-60 % of a submerged polyp's core went to
+            # fat-like values). The mixture ramp starts past the noise and still ends at the tagged mean.
             floor = _tissue_ceiling(hu, tagged, m)
             above_tissue = band & (hu > floor)
             tb[above_tissue] = np.clip((m.tagged_hu - hu[above_tissue]) / (m.tagged_hu - floor), 0.0, 1.0)

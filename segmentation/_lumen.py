@@ -161,7 +161,8 @@ def _tag_and_layer(hu: np.ndarray, body: np.ndarray, colon_gas: np.ndarray, base
     # One neighbourhood of the gas (about 4 mm) serves both the estimate and the fluid search.
     near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing, dtype=float)).astype(int)))
     tagged_hu, tagged_threshold, _ = estimate_tagging(hu, colon_gas, body, base, spacing, near=near)
-    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold, base.noise_sd)
+    model = IntensityModel(base.gas_hu, base.tissue_hu, tagged_hu, base.gas_threshold_hu, tagged_threshold,
+                           float(base.noise_sd))  # fmt: skip
     reach = max(2, int(np.ceil(3.0 / float(np.min(spacing)))))
     materials = np.zeros(hu.shape, dtype=np.uint8)
     materials[colon_gas] = GAS
