@@ -21,7 +21,6 @@ A candidate's score is that probability; thresholding it traces the FROC curve.
 from __future__ import annotations
 
 import math
-
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path

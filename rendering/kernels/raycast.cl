@@ -145,7 +145,6 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         /* The colour per unit opacity, so that a shortened last segment and shading treat it as a sample's. */
         float inv_a = 1.0f / a;
         float cr = seg.x * inv_a, cg = seg.y * inv_a, cb = seg.z * inv_a;
-        if (tb - ta < ray->step) a = 1.0f - pow(1.0f - a, (tb - ta) * ray->inv_step);
 #else
         float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
         ++acc->taken;
@@ -155,11 +154,12 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float4 e0 = tf[k], e1 = tf[k + 1];
         float a = e0.w + fr * (e1.w - e0.w);
         if (!(a > 0.0f)) continue; /* (NaN opacity shows nothing) */
-        if (tb - ta < ray->step) a = 1.0f - pow(1.0f - a, (tb - ta) * ray->inv_step);
         float cr = e0.x + fr * (e1.x - e0.x);
         float cg = e0.y + fr * (e1.y - e0.y);
         float cb = e0.z + fr * (e1.z - e0.z);
 #endif
+        /* The last, shorter segment: its opacity corrected to its length (the colour stays). */
+        if (tb - ta < ray->step) a = 1.0f - pow(1.0f - a, (tb - ta) * ray->inv_step);
 #ifdef SHADING
 #ifdef GRADIENT_VOLUME
         float3 gi = sample_gradient_volume(gradients, nx, ny, nz, px_, py_, pz_);

@@ -89,6 +89,11 @@ PARAMETER_DEFINES = {f"P_{name.upper()}": str(offset) for name, offset in _P.ite
 PARAMETER_DEFINES["P_SPECULAR_N"] = str(SPECULAR_TABLE_SIZE)
 
 
+def _transfer_key(tf: TransferFunction, step_mm: float) -> tuple:
+    """What a table derived from ``tf`` at ``step_mm`` depends on (a cache key)."""
+    return (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm)
+
+
 def _fill(block: np.ndarray, name: str, value) -> None:
     """Set one entry of the parameter block by name (its size is checked)."""
     block[_P[name] : _P[name] + _SIZE[name]] = value
@@ -248,8 +253,7 @@ class OpenCLRayCaster:
     def _brick_classes(self, tf: TransferFunction, lo: float, scale: float, table: np.ndarray, settings, step_mm):
         import pyopencl as cl
 
-        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm, settings.ess_block, settings.ert_threshold,
-               settings.classification)  # fmt: skip
+        key = (*_transfer_key(tf, step_mm), settings.ess_block, settings.ert_threshold, settings.classification)
         if key not in self._classes:
             classes = classify_bricks(self.bricks(settings.ess_block), lo, scale, table[:, 3], settings.ert_threshold)
             if settings.classification == "pre":
@@ -368,7 +372,7 @@ class OpenCLRayCaster:
         (built when the transfer function or the step changes; the last one is kept)."""
         import pyopencl as cl
 
-        key = (tf.scalars.tobytes(), tf.rgba.tobytes(), tf.unit_length_mm, step_mm)
+        key = _transfer_key(tf, step_mm)
         if key not in self._preintegrated:
             _, _, table = preintegration_table(tf, step_mm)
             buf = cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,

@@ -99,9 +99,9 @@ def render_reference(
             seg = segment_integral(transfer_function, front, back, step)
             full = seg[:, 3]
             c = np.where(full[:, None] > 0, seg[:, :3] / np.maximum(full, 1e-300)[:, None], 0.0)
-            ratio = (tb - ta) / step
-            seg_alpha = np.where(full >= 1.0, np.where(ratio > 0, 1.0, 0.0),
-                                 -np.expm1(ratio * np.log1p(-np.minimum(full, 1.0 - 1e-16))))  # fmt: skip
+            # The full step's opacity stands for one step: the correction to (tb - ta) is that of a
+            # transfer function whose unit length is the step.
+            seg_alpha = transfer_function.opacity_for_length(full, (tb - ta) / step * transfer_function.unit_length_mm)
             samples += active.size if i == 0 else 0  # the first front
         else:
             value = trilinear(data, p)
