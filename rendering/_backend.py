@@ -4,6 +4,10 @@ pyopencl finds the platforms installed on the machine: PoCL on the CPU here
 and in CI (the ``pocl-binary-distribution`` wheel), a GPU vendor's driver
 where one exists. ``LATTICECAD_OPENCL_DEVICE`` picks a device: ``gpu``,
 ``cpu``, or a substring of the device name; by default a GPU is preferred.
+A device is used only once its compiler has built a one-line kernel: a PoCL
+whose LLVM predates the CPU (it reports ``unknown target CPU 'generic'``,
+as the PoCL inside the PyOpenCL wheel does on AMD Zen 5) is passed over for
+the next device, such as a distribution's PoCL (Debian: ``pocl-opencl-icd``).
 Kernels are the ``.cl`` files in ``rendering/kernels/``; builds are cached
 per source and compile options.
 """
@@ -105,11 +109,35 @@ def opencl_backend(preference: str | None = None) -> OpenCLBackend:
     if not chosen:
         names = ", ".join(d.name.strip() for d in devices)
         raise OpenCLUnavailableError(f"LATTICECAD_OPENCL_DEVICE={preference!r} matches no device; found: {names}")
-    device = chosen[0]
-    context = cl.Context([device])
-    backend = OpenCLBackend(context, cl.CommandQueue(context), device)
-    log.info("OpenCL device: %s", backend.description)
-    return backend
+    failures = []
+    for device in chosen:
+        context = cl.Context([device])
+        problem = _build_problem(cl, context)
+        if problem is None:
+            backend = OpenCLBackend(context, cl.CommandQueue(context), device)
+            log.info("OpenCL device: %s", backend.description)
+            return backend
+        failures.append(f"{device.name.strip()} ({device.platform.version.strip()}): {problem}")
+        log.warning("OpenCL device %s cannot build kernels, passed over: %s", device.name.strip(), problem)
+    raise OpenCLUnavailableError(
+        "no OpenCL device can build a kernel: " + "; ".join(failures) + ". Where the error is \"unknown "
+        "target CPU\", the PoCL's LLVM predates this CPU: install a newer PoCL (Debian and Ubuntu: "
+        "`apt install pocl-opencl-icd`), or use backend='reference'"
+    )
+
+
+_PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] *= 2.0f; }"
+
+
+def _build_problem(cl, context) -> str | None:
+    """None if the context's device builds a one-line kernel, else the first line of its build log."""
+    try:
+        cl.Program(context, _PROBE_SOURCE).build()
+    except cl.Error as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if "error" in ln.lower() and ln.strip()]
+        detail = [ln for ln in lines if not ln.lower().startswith("clbuildprogram")]
+        return (detail or lines or [str(exc).strip()])[0][:300]
+    return None
 
 
 # Voxel types the kernels read as they are (VOXEL_T); any other is converted to float32.

@@ -373,6 +373,35 @@ def test_opencl_device_choice_errors(monkeypatch):
         opencl_backend.__wrapped__(None)
 
 
+def test_a_device_whose_compiler_fails_is_passed_over(monkeypatch):
+    """A PoCL whose LLVM predates the CPU lists a device that cannot build: the next one is used."""
+    import pyopencl as cl
+    from latticecad.rendering import _backend as backend_module
+
+    working = opencl_backend.__wrapped__(None).device
+
+    class BrokenDevice:
+        name, type, platform = "broken-pocl", cl.device_type.CPU, working.platform
+
+    broken = BrokenDevice()
+
+    class Platform:
+        def get_devices(self):
+            return [broken, working]
+
+    real_context = cl.Context
+    monkeypatch.setattr(cl, "get_platforms", lambda: [Platform()])
+    monkeypatch.setattr(cl, "Context", lambda devices: "broken" if devices[0] is broken else real_context(devices))
+    real_problem = backend_module._build_problem
+    monkeypatch.setattr(backend_module, "_build_problem",
+                        lambda cl_, ctx: "error: unknown target CPU 'generic'" if ctx == "broken" else real_problem(cl_, ctx))  # fmt: skip
+    assert opencl_backend.__wrapped__("cpu" if working.type & cl.device_type.CPU else None).device is working
+    # Only the broken one: the error names it, its compiler's complaint and the fix.
+    monkeypatch.setattr(Platform, "get_devices", lambda self: [broken])
+    with pytest.raises(OpenCLUnavailableError, match=r"broken-pocl.*unknown target CPU 'generic'.*pocl-opencl-icd"):
+        opencl_backend.__wrapped__(None)
+
+
 def test_reference_and_opencl_count_the_same_samples_without_ess():
     vol = _engine_crop()
     tf = TransferFunction([0, 100, 255], [[1, 1, 1, 0], [1, 1, 1, 0.05], [1, 1, 1, 0.3]])
