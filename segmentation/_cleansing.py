@@ -28,7 +28,7 @@ from scipy import ndimage
 from ..rendering import Volume
 
 from ._morphology import dilate_box
-from ._intensity import check_ct_volume
+from ._intensity import check_ct_volume, local_median
 from ._lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
 from .errors import SegmentationError
 
@@ -121,13 +121,22 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         near = removed.copy()
         if m.has_tagging and tagged.any():
             band = dilate_box(tagged, reach) & ~removed & (materials != GAS) & lumen.body[box]
-            # Tissue noise is no mixture: a submerged polyp's voxels a little above the tissue mean
-            # stay tissue (read against the mean, 40-60 % of a submerged polyp's core went to
-            # fat-like values). The mixture ramp starts past the noise and still ends at the tagged mean.
-            floor = _tissue_ceiling(hu, tagged, m)
-            above_tissue = band & (hu > floor)
+            # Tissue noise is no mixture. A voxel is read as tissue/tagged mixture only where its
+            # 3x3x3 median lies past the noise above the tissue beside the fluid: read voxel by
+            # voxel against the mean, 40-60 % of a submerged polyp's core went to fat-like values
+            # at standard noise, and a third of it at low dose (60 HU), where the biopsy image lost a
+            # 10 mm polyp. Medians keep the edges a mixture lives on and cut the noise by three.
+            band_median = local_median(hu, band)
+            floor = _tissue_ceiling(hu, tagged, band_median, m)
+            mixed = band_median > floor
+            above_tissue = np.zeros_like(band)
+            above_tissue[band] = mixed
+            # The fraction from the voxel's own value: a median rounds off a convex polyp's edge.
             tb[above_tissue] = np.clip((m.tagged_hu - hu[above_tissue]) / (m.tagged_hu - floor), 0.0, 1.0)
-            near |= band
+            # The rest of the band is tissue, noise and all, as the wall under gas is; only what
+            # would read as tagged is held below the tagged threshold.
+            pure = band & ~above_tissue & (hu > m.tagged_threshold_hu)
+            near |= above_tissue
         tb[removed] = 0.0
         gas = materials == GAS
         tb[gas] = np.minimum(tb[gas], 0.5)  # gas voxels are lumen by construction
@@ -148,6 +157,8 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         values = np.rint(gas_hu + tb[near] * (tissue_hu - gas_hu))
         region = cleansed[box]
         region[near] = np.clip(values, -32768, 32767).astype(np.int16)
+        if m.has_tagging and tagged.any():
+            region[pure] = np.int16(np.floor(m.tagged_threshold_hu))
         removed_count = int(np.count_nonzero(removed))
     out = cleansed
     voxel_ml = float(np.prod(volume.spacing_mm)) / 1000.0
@@ -160,19 +171,37 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
     )
 
 
-def _tissue_ceiling(hu: np.ndarray, tagged: np.ndarray, model) -> float:
-    """The highest value (HU) pure soft tissue takes: its mean plus 2.5 noise sds.
+#: How far soft tissues beside the fluid differ (HU): a polyp reads 20-30 HU above the wall's mode.
+TISSUE_SPREAD_HU = 40.0
+
+
+def _tissue_ceiling(hu: np.ndarray, tagged: np.ndarray, band_median: np.ndarray, model) -> float:
+    """The highest 3x3x3 median (HU) pure soft tissue beside the fluid takes: its level, plus the
+    spread between soft tissues (:data:`TISSUE_SPREAD_HU`), plus 2.5 noise sds.
 
     The noise is measured where the CT is flat and bright, in the fluid pools' interior (two voxels
-    in from their edge): its robust spread holds the scanner's noise as it is, correlated voxels and
-    all (differences of neighbours see less of it). Capped at a quarter of the way to the tagged mean
-    (faint tagging leaves little room).
+    in from their edge), on 3x3x3 medians as the band is read: their robust spread holds the
+    scanner's noise as it is, correlated voxels and all (differences of neighbours see less of it).
+    The tissue level is the mode of the band's medians between the noise below the study's tissue
+    mean and the tagged threshold (the wall beside the fluid, not the fat behind it). Capped at a
+    quarter of the way to the tagged mean (faint tagging leaves little room).
     """
     tissue_hu, tagged_hu = model.tissue_hu, model.tagged_hu
     cap = tissue_hu + 0.25 * (tagged_hu - tissue_hu)
-    values = hu[tagged & ~dilate_box(~tagged, 2)]
-    if values.size >= 200:
+    interior = np.flatnonzero((tagged & ~dilate_box(~tagged, 2)).ravel())
+    if interior.size >= 200:
+        # A fixed sample is plenty for a spread, and keeps the medians cheap.
+        pick = np.random.default_rng(0).choice(interior, min(interior.size, 50_000), replace=False)
+        where = np.zeros(hu.size, dtype=bool)
+        where[pick] = True
+        values = local_median(hu, where.reshape(hu.shape))
         sd = 1.4826 * float(np.median(np.abs(values - np.median(values))))
     else:
-        sd = model.noise_sd_hu
-    return float(min(tissue_hu + 2.5 * sd, cap))
+        sd = 0.3 * model.noise_sd_hu  # what a 3x3x3 median leaves of white noise, about
+    level = tissue_hu
+    tissue_like = band_median[(band_median > tissue_hu - 3.0 * sd) & (band_median < model.tagged_threshold_hu)]
+    if tissue_like.size >= 200:
+        bin_hu = max(2.0, 0.5 * sd)
+        counts, edges = np.histogram(tissue_like, bins=max(1, int(np.ceil(np.ptp(tissue_like) / bin_hu))))
+        level = max(tissue_hu, float(0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])))
+    return float(min(level + TISSUE_SPREAD_HU + 2.5 * sd, cap))

@@ -302,3 +302,40 @@ def test_a_tissue_bridge_across_the_lumen_is_removed_not_cut_around():
     assert rep.euler_after == 1 and euler_characteristic(cleaned > 0) == 1
     assert rep.handle_cut_voxels == 0 and 0 < rep.bridge_removed_voxels <= rod.sum()
     assert np.all(cleaned[tube & ~rod] == 1)  # nothing of the lumen was cut away
+
+
+def test_a_submerged_polyp_keeps_its_tissue_values_at_low_dose():
+    """60 HU of noise: read voxel by voxel, a third of a submerged 10 mm polyp's core became
+    tissue/tagged mixture (fat-like, or gas) and the biopsy image lost it. Read on 3x3x3 medians,
+    the core keeps its values (noise and all, as under gas) and the fluid still goes."""
+    from latticecad.segmentation import cleanse
+    from latticecad.segmentation._intensity import IntensityModel
+    from latticecad.segmentation._lumen import GAS, TAGGED, LumenResult
+
+    rng = np.random.default_rng(3)
+    shape = (40, 56, 48)
+    z, y, x = np.indices(shape)
+    hu = np.full(shape, 30.0, dtype=np.float32)  # the wall
+    lumen = (y >= 8) & (y < 48) & (x >= 6) & (x < 42) & (z >= 4) & (z < 36)
+    fluid = lumen & (y >= 30)  # y is down: the pool below the gas
+    polyp = (z - 20) ** 2 + (y - 44) ** 2 + (x - 24) ** 2 <= 7**2  # on the floor, under the fluid
+    hu[lumen] = -1000.0
+    hu[fluid] = 400.0
+    hu[polyp] = 55.0
+    hu = ndimage.gaussian_filter(hu, 0.7)  # the scanner's blur
+    hu += ndimage.gaussian_filter(rng.normal(0.0, 90.0, shape), 0.5).astype(np.float32)  # ~60 HU, correlated
+    materials = np.zeros(shape, dtype=np.uint8)
+    materials[lumen & ~fluid & (hu < -500)] = GAS
+    materials[(ndimage.binary_dilation(lumen, iterations=1) & (hu > 215)) & ~polyp] = TAGGED
+    labels = ((materials == GAS) | (materials == TAGGED)).astype(np.int32)
+    model = IntensityModel(gas_hu=-1000.0, tissue_hu=15.0, tagged_hu=400.0, gas_threshold_hu=-500.0,
+                           tagged_threshold_hu=215.0, noise_sd_hu=float(np.std(hu[:, 50:, :][:, 2:, :])))  # fmt: skip
+    result = cleanse(Volume(hu.astype(np.int16), (0.7, 0.7, 0.7)), LumenResult(
+        labels, materials, np.ones(shape, dtype=bool), model, (1, 1), ()))  # fmt: skip
+    core = ndimage.binary_erosion(polyp, iterations=2)
+    cleansed = result.volume.data.astype(np.float64)
+    assert abs(cleansed[core].mean() - hu[core].mean()) < 10.0
+    assert np.mean(cleansed[core] < model.tissue_hu - 100.0) < np.mean(hu[core] < model.tissue_hu - 100.0) + 0.03
+    assert np.mean(result.tissue_fraction[polyp] > 0.5) > 0.9
+    pool = ndimage.binary_erosion(materials == TAGGED, iterations=1)
+    assert np.all(cleansed[pool] < -900)
