@@ -421,17 +421,37 @@ def _cmd_render(args: argparse.Namespace) -> int:
     camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
     settings = RenderSettings(
-        step_voxels=args.step,
+        step_voxels=args.step if args.step is not None else 0.5,
         ert_threshold=args.ert,
         shading=ShadingModel() if args.shade else None,
         ess_block=args.ess_block,
         gradients=args.gradients,
         classification=args.classification,
     )
-    result = render(volume, tf, camera, settings=settings, backend=args.backend)
+    caster, choice = None, None
+    if args.backend == "opencl":
+        from ..rendering import OpenCLRayCaster
+
+        caster = OpenCLRayCaster(volume)
+    if args.max_error is not None:
+        from dataclasses import replace
+
+        from ..rendering import step_for_error
+
+        choice = step_for_error(volume, tf, camera, max_error=args.max_error, settings=settings,
+                                backend=args.backend, caster=caster)  # fmt: skip
+        settings = replace(settings, step_voxels=choice.step_voxels)
+    result = caster.render(tf, camera, settings) if caster is not None else render(
+        volume, tf, camera, settings=settings, backend=args.backend)  # fmt: skip
     out = save_png(result.image, args.out)
     where = result.stats.get("device", "numpy float64")
     print(f"volume (z, y, x): {volume.shape} at {volume.spacing_mm} mm; preset {tf.name}; {width}x{height} on {where}")
+    if choice is not None:
+        tried = ", ".join(f"{s:g}: {e:.4f}" for s, e in choice.errors)
+        verdict = "within" if choice.met else "NOT within (no step of the ladder reaches it; the finest is used)"
+        print(f"step {choice.step_voxels:g} voxels: preview error {choice.error:.4f} {verdict} --max-error "
+              f"{choice.max_error:g} (RMS over RGB on {choice.preview_size[0]}x{choice.preview_size[1]} against step "
+              f"{choice.fine_step_voxels:g}; by step {tried})")  # fmt: skip
     print(f"render: {result.render_seconds:.3f} s ({result.stats['samples'] / 1e6:.2f} M samples)")
     print(f"wrote {out}")
     return 0
@@ -545,8 +565,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lift the eye towards superior")
     p.add_argument("--zoom", type=_number(0.01, 100.0), default=1.0, help="1 fits the whole volume")
     p.add_argument("--projection", choices=("perspective", "orthographic"), default="perspective")
-    p.add_argument("--step", type=_number(0.01, 100.0), default=0.5, metavar="VOXELS",
-                   help="ray step in smallest voxel spacings (0.01 to 100)")
+    step = p.add_mutually_exclusive_group()
+    step.add_argument("--step", type=_number(0.01, 100.0), default=None, metavar="VOXELS",
+                      help="ray step in smallest voxel spacings (0.01 to 100; default 0.5)")
+    step.add_argument("--max-error", type=_number(1e-6, 1.0), default=None, metavar="RMS",
+                      help="choose the largest step whose image stays within this RMS error over RGB (full "
+                           "scale 1; 0.004 is one 8-bit level), measured on a preview of the view")
     p.add_argument("--ert", type=_number(0.0, 1.0), default=0.99, help="early ray termination opacity (1 disables)")
     p.add_argument("--ess-block", type=_integer(0, 256), default=4, metavar="VOXELS",
                    help="empty-space-skipping brick (0 disables)")

@@ -9,7 +9,8 @@ It depends on no other latticecad package; every stage builds on it. The face:
   :func:`transfer_function_from_points`, :data:`TRANSFER_FUNCTION_PRESETS`;
 - :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`
   (the renderers live in :mod:`.renderers`),
-  :class:`RenderSettings`, :class:`ShadingModel`;
+  :class:`RenderSettings`, :class:`ShadingModel`; :func:`step_for_error` (:class:`StepChoice`):
+  the ray step from an image-error target;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
   directions (the electronic biopsy, §5.3); :func:`field_gradient_directions`;
 - :func:`gaussian_derivatives_at_points` (:data:`DERIVATIVE_ORDERS`): derivatives of the
@@ -50,6 +51,8 @@ _FACE = {
     "OpenCLRayCaster": "renderers._raycaster",
     "render": "renderers._raycaster",
     "render_reference": "renderers._reference",
+    "step_for_error": "renderers._step_choice",
+    "StepChoice": "renderers._step_choice",
     "BiopsyRenderer": "renderers._constrained_rays",
     "BiopsySettings": "renderers._constrained_rays",
     "field_gradient_directions": "renderers._constrained_rays",

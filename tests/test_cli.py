@@ -194,3 +194,20 @@ def test_the_shipped_detector_is_reproduced_by_its_training_command(tmp_path):
         np.testing.assert_allclose(ta["threshold"], tb["threshold"], rtol=1e-5, atol=1e-8)
         np.testing.assert_allclose(ta["value"], tb["value"], rtol=1e-5, atol=1e-8)
     assert fresh["threshold"] == pytest.approx(shipped["threshold"], rel=1e-5)
+
+
+def test_render_chooses_its_step_from_an_error_target(tiny_study, tmp_path, capsys):
+    out = tmp_path / "auto.png"
+    base = ["render", str(tiny_study / "dicom"), "--preset", "ct-soft-tissue", "--out", str(out), "--size", "48",
+            "48", "--zoom", "1.5"]  # fmt: skip
+    steps = []
+    for target in ("0.03", "0.003"):
+        assert main([*base, "--max-error", target]) == 0
+        line = re.search(r"^step (\S+) voxels: preview error (\S+) within --max-error (\S+)", capsys.readouterr().out,
+                         re.MULTILINE)  # fmt: skip
+        assert line and float(line.group(2)) <= float(line.group(3)) == float(target)
+        steps.append(float(line.group(1)))
+    assert steps[0] >= steps[1] and _read_png(out).max() > 50
+    with pytest.raises(SystemExit) as exit_:  # a step and a target are two answers to one question
+        main([*base, "--max-error", "0.01", "--step", "1"])
+    assert exit_.value.code == 2

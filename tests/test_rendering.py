@@ -672,3 +672,64 @@ def test_pre_integration_at_the_extremes(backend):
     assert np.all(np.isfinite(image.image))
     with pytest.raises(RenderError, match="classification must be one of"):
         RenderSettings(classification="preintegrated")
+
+
+# -- the step from an error target ---------------------------------------------
+
+
+def _blob_scene(size=(64, 64)):
+    """A smooth blob whose thin transfer-function band needs small steps (errors fall with the step)."""
+    z, y, x = np.indices((40, 40, 40), dtype=np.float64)
+    r = np.sqrt((x - 19.5) ** 2 + (y - 19.5) ** 2 + ((z - 19.5) * 1.3) ** 2)
+    vol = Volume((100.0 * np.exp(-((r / 12.0) ** 2))).astype(np.float32), (1.0, 0.8, 0.8))
+    tf = TransferFunction([0, 40, 45, 50, 100], [[0, 0, 0, 0], [1, 0.5, 0.2, 0], [1, 0.8, 0.4, 0.6],
+                                                 [1, 0.5, 0.2, 0], [1, 1, 1, 0.05]])  # fmt: skip
+    return vol, tf, orbit_camera(vol, azimuth_deg=30, elevation_deg=20, size=size)
+
+
+def _rgb_error(image, fine):
+    return float(np.sqrt(np.mean((image[..., :3].astype(np.float64) - fine[..., :3]) ** 2)))
+
+
+@pytest.mark.parametrize("classification", ["post", "pre"])
+def test_the_step_follows_from_the_error_target(classification):
+    from latticecad.rendering import step_for_error
+
+    vol, tf, cam = _blob_scene(size=(160, 120))
+    settings = RenderSettings(classification=classification)
+    caster = OpenCLRayCaster(vol)
+    choices = [step_for_error(vol, tf, cam, max_error=e, settings=settings, caster=caster, preview_pixels=48)
+               for e in (0.05, 0.01, 0.002)]  # fmt: skip
+    steps = [c.step_voxels for c in choices]
+    assert steps == sorted(steps, reverse=True) and steps[0] > steps[-1]  # a tighter target, a smaller step
+    assert choices[0].preview_size == (48, 36)
+    fine = caster.render(tf, cam, RenderSettings(0.03125, classification=classification)).image
+    for c in choices:
+        assert c.met and c.error <= c.max_error
+        # The preview's error is the full image's: the same rays, fewer of them.
+        full = _rgb_error(caster.render(tf, cam, RenderSettings(c.step_voxels, classification=classification)).image, fine)
+        assert full <= 1.3 * c.max_error, (c.step_voxels, full)
+        # The next larger step would not have met it (the choice is the largest that does).
+        larger = [e for s, e in c.errors if s > c.step_voxels]
+        assert not larger or larger[-1] > c.max_error
+
+
+def test_step_choice_at_the_extremes():
+    from latticecad.rendering import step_for_error
+
+    vol, tf, cam = _blob_scene(size=(32, 32))
+    # A target no step reaches: the finest step, and it says so.
+    hard = step_for_error(vol, tf, cam, max_error=1e-9)
+    assert not hard.met and hard.step_voxels == 0.125 and hard.error > 1e-9
+    # Nothing visible (opacity 0 everywhere), or a constant volume inside an opaque band: every step is exact.
+    clear = TransferFunction([0, 100], [[1, 1, 1, 0], [1, 1, 1, 0]])
+    assert step_for_error(vol, clear, cam, max_error=1e-6).step_voxels == 4.0
+    constant = Volume(np.full((8, 8, 8), 50.0, np.float32), (1, 1, 1))
+    opaque = TransferFunction([0, 100], [[1, 0.5, 0.2, 1.0], [1, 0.5, 0.2, 1.0]])
+    choice = step_for_error(constant, opaque, orbit_camera(constant, size=(16, 16)), max_error=1e-4, backend="reference")
+    assert choice.met and choice.step_voxels == 4.0 and choice.error < 1e-6
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(RenderError, match="max_error must be a positive finite"):
+            step_for_error(vol, tf, cam, max_error=bad)
+    with pytest.raises(RenderError, match="steps must be positive"):
+        step_for_error(vol, tf, cam, max_error=0.01, steps=(1.0, 0.0))

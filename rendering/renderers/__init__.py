@@ -3,6 +3,8 @@
 - :func:`render`, :class:`OpenCLRayCaster`: front-to-back ray casting of a CC volume
   (trilinear, optional Blinn-Phong shading, empty-space skipping by min-max bricks);
 - :func:`render_reference`: the same image in float64 numpy, the definition (``rendering/_scene.py``);
+- :func:`step_for_error`: the largest step whose image stays within an error target, measured on
+  a preview of the view;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
   directions, stopping where they re-enter a mask (the electronic biopsy, §5.3);
   :func:`field_gradient_directions` gives rays along a field's gradient.
@@ -14,6 +16,7 @@ camera, settings and transfer functions. The rendering face re-exports these nam
 from ._constrained_rays import BiopsyRenderer, BiopsySettings, field_gradient_directions
 from ._raycaster import OpenCLRayCaster, render
 from ._reference import render_reference
+from ._step_choice import StepChoice, step_for_error
 
-__all__ = ["render", "OpenCLRayCaster", "render_reference", "BiopsyRenderer", "BiopsySettings",
-           "field_gradient_directions"]
+__all__ = ["render", "OpenCLRayCaster", "render_reference", "step_for_error", "StepChoice", "BiopsyRenderer",
+           "BiopsySettings", "field_gradient_directions"]
