@@ -78,6 +78,15 @@ class LatticeVolume:
     def n_sites(self) -> int:
         return int(self.data.size)
 
+    @property
+    def cc_equivalent_spacing_mm(self) -> float:
+        """The spacing of a CC grid with as many sites per mm^3 (see :func:`equal_count_unit_mm`)."""
+        return float(self.unit_mm / {"cc": 1.0, "bcc": 2 ** (1 / 3), "fcc": 2 ** (1 / 6)}[self.kind])
+
+    def extent_mm(self) -> np.ndarray:
+        """Grid-frame ``(x, y, z)`` of the farthest site along each axis (the lattice's box is ``[0, extent]``)."""
+        return np.max([offset + (np.array(v.shape[::-1]) - 1) * step for offset, step, v in self.sub_grids()], axis=0)
+
     def sub_grids(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """``(offset_mm (x, y, z), step_mm (x, y, z), values (z, y, x))`` for each rectangular sub-grid."""
         u = self.unit_mm
@@ -226,11 +235,17 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
 
     Parameters
     ----------
-    filter : {"gaussian", "trilinear"}
+    filter : {"gaussian", "linear", "trilinear"}
         ``"gaussian"``: ``exp(-2 r^2)`` with ``r`` in nearest-neighbour
         distances (ch. 4.3), over all sites within 2 of them, normalised by
         the sum of weights (so constants are reproduced exactly; the filter
-        is not interpolating). ``"trilinear"``: CC only, clamped to the grid.
+        is not interpolating). ``"linear"``: the mean of trilinear
+        interpolation on each of the lattice's rectangular sub-grids (one on
+        CC, two on BCC and FCC), each clamped to its grid: Csebfalvi's
+        interleaved-grid reconstruction with linear B-splines (the DC-spline
+        without its discrete prefilter). It reproduces linear fields exactly,
+        costs 8 samples a sub-grid and, unlike the Gaussian, keeps detail at
+        a sub-grid's resolution. ``"trilinear"``: CC only, clamped to the grid.
     """
     pts = np.asarray(points_mm, dtype=np.float64)
     flat = pts.reshape(-1, 3)
@@ -239,8 +254,12 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
         if lv.kind != "cc":
             raise VolumeError(f"trilinear reconstruction is defined on the CC lattice, not {lv.kind!r}")
         return trilinear(np.asarray(lv.data, np.float64), flat / lv.unit_mm).reshape(pts.shape[:-1])
+    if filter == "linear":
+        grids = lv.sub_grids()
+        out = sum(trilinear(np.asarray(v, np.float64), (flat - offset) / step) for offset, step, v in grids)
+        return (out / len(grids)).reshape(pts.shape[:-1])
     if filter != "gaussian":
-        raise VolumeError(f"filter must be 'gaussian' or 'trilinear', got {filter!r}")
+        raise VolumeError(f"filter must be 'gaussian', 'linear' or 'trilinear', got {filter!r}")
     nn = nearest_neighbour_distance_mm(lv.kind, lv.unit_mm)
     acc = np.zeros(len(flat))
     wsum = np.zeros(len(flat))

@@ -21,6 +21,13 @@ same definition, written once here:
 * Shading is computed only when ``shading`` is set: Blinn-Phong with a
   headlight and a second light opposite the view-up direction (section 2.2.5),
   two-sided, on gradients by central differences of the trilinear field.
+* A :class:`~.lattice_volume.LatticeVolume` (CC, BCC or FCC) renders the same
+  way in its own index space, the grid frame in lattice units: the box runs
+  from the origin to its farthest site, the field is its reconstruction
+  (:attr:`RenderSettings.reconstruction`, :func:`~.lattice_volume.reconstruct`),
+  central differences are one lattice unit either side, and ``step_voxels``
+  counts spacings of the CC grid with as many sites per mm^3, so lattices
+  resampled at equal sample count take equal steps in mm.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._lattice_volume import LatticeVolume, reconstruct
+from ._sampling import trilinear
 from ._volume import Volume
 from .errors import RenderError, VolumeError
 
@@ -50,6 +59,8 @@ class ShadingModel:
 GRADIENT_SOURCES = ("auto", "on_the_fly", "volume")
 #: How a segment is classified (:attr:`RenderSettings.classification`).
 CLASSIFICATIONS = ("post", "pre")
+#: How a lattice volume's field is reconstructed (:attr:`RenderSettings.reconstruction`).
+RECONSTRUCTIONS = ("linear", "gaussian")
 
 
 @dataclass(frozen=True)
@@ -80,6 +91,14 @@ class RenderSettings:
         opacity integrated along the scalar's linear ramp between the
         segment's two ends (:mod:`._preintegration`), so a larger step keeps
         thin features of the transfer function.
+    reconstruction : {"linear", "gaussian"}
+        The field between a :class:`~.lattice_volume.LatticeVolume`'s sites
+        (:func:`~.lattice_volume.reconstruct`): ``"linear"``, the mean of
+        trilinear interpolation on its rectangular sub-grids (trilinear on CC;
+        8 samples a sub-grid), or ``"gaussian"``, the normalised
+        ``exp(-2 r^2)`` of ch. 4.3 over every site within two neighbour
+        distances (64-128 samples). A :class:`~.volume.Volume` is always
+        trilinear (resample it to a CC lattice for the Gaussian).
     """
 
     step_voxels: float = 0.5
@@ -88,6 +107,7 @@ class RenderSettings:
     ess_block: int = 4
     gradients: str = "auto"
     classification: str = "post"
+    reconstruction: str = "linear"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step_voxels) and self.step_voxels > 0):
@@ -100,8 +120,13 @@ class RenderSettings:
             raise RenderError(f"gradients must be one of {GRADIENT_SOURCES}, got {self.gradients!r}")
         if self.classification not in CLASSIFICATIONS:
             raise RenderError(f"classification must be one of {CLASSIFICATIONS}, got {self.classification!r}")
+        if self.reconstruction not in RECONSTRUCTIONS:
+            raise RenderError(f"reconstruction must be one of {RECONSTRUCTIONS}, got {self.reconstruction!r}")
 
-    def step_mm(self, volume: Volume) -> float:
+    def step_mm(self, volume: Volume | LatticeVolume) -> float:
+        """The step in mm: ``step_voxels`` smallest spacings (a lattice: its CC-equivalent spacing)."""
+        if isinstance(volume, LatticeVolume):
+            return float(self.step_voxels * volume.cc_equivalent_spacing_mm)
         return float(self.step_voxels * min(volume.spacing_mm))
 
 
@@ -128,7 +153,7 @@ class RenderResult:
     stats: dict = field(default_factory=dict)
 
 
-def check_finite_volume(volume: Volume) -> None:
+def check_finite_volume(volume: Volume | LatticeVolume) -> None:
     """Refuse volumes with NaN or Inf voxels, naming how many and the first one."""
     data = volume.data
     if data.dtype.kind != "f":
@@ -142,15 +167,23 @@ def check_finite_volume(volume: Volume) -> None:
         )
 
 
-def index_frame(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(A, A_inv, origin)``: LPS ``p = origin + A @ (x, y, z)`` for continuous voxel indices."""
-    sz, sy, sx = volume.spacing_mm
-    a = volume.direction @ np.diag([sx, sy, sz])
+def index_frame(volume: Volume | LatticeVolume) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, A_inv, origin)``: LPS ``p = origin + A @ (x, y, z)`` for continuous voxel indices
+    (a lattice: grid-frame positions in lattice units)."""
+    if isinstance(volume, LatticeVolume):
+        a = np.asarray(volume.direction, dtype=np.float64) * volume.unit_mm
+    else:
+        sz, sy, sx = volume.spacing_mm
+        a = volume.direction @ np.diag([sx, sy, sz])
     return a, np.linalg.inv(a), np.array(volume.origin_lps_mm)
 
 
-def index_box(volume: Volume) -> tuple[np.ndarray, np.ndarray]:
-    """Box ``(lo, hi)`` in voxel index space ``(x, y, z)`` that rays are clipped to."""
+def index_box(volume: Volume | LatticeVolume) -> tuple[np.ndarray, np.ndarray]:
+    """Box ``(lo, hi)`` in voxel index space ``(x, y, z)`` that rays are clipped to (a lattice: from
+    its origin to its farthest site, with the thickness of one unit on an axis of one site)."""
+    if isinstance(volume, LatticeVolume):
+        hi = volume.extent_mm() / volume.unit_mm
+        return np.where(hi > 0, 0.0, -0.5), np.where(hi > 0, hi, 0.5)
     n = np.array(volume.shape[::-1], dtype=np.float64)
     lo = np.where(n > 1, 0.0, -0.5)
     hi = np.where(n > 1, n - 1, 0.5)
@@ -178,3 +211,16 @@ def intersect_box(origins: np.ndarray, directions: np.ndarray, lo: np.ndarray, h
         t_enter = np.maximum(t_enter, near)
         t_exit = np.minimum(t_exit, far)
     return t_enter, t_exit
+
+
+def field_sampler(volume: Volume | LatticeVolume, reconstruction: str = "linear"):
+    """``sample(points (n, 3) in index space) -> (n,) float64``: the field a renderer composites
+    (trilinear on a :class:`Volume`; a lattice's reconstruction, see :class:`RenderSettings`)."""
+    if isinstance(volume, LatticeVolume):
+        unit = volume.unit_mm
+        return lambda p: reconstruct(volume, np.asarray(p, np.float64) * unit, filter=reconstruction)
+    if reconstruction != "linear":
+        raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={reconstruction!r} resample it "
+                          "to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
+    data = np.asarray(volume.data, dtype=np.float64)
+    return lambda p: trilinear(data, p)

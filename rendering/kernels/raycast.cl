@@ -12,6 +12,11 @@
  *   ESS       defined: skip min-max bricks classified empty for this transfer function;
  *             brick_skip holds each brick's chessboard distance (in bricks, capped at 255)
  *             to the nearest non-empty brick, 0 for the non-empty ones
+ *   LATTICE   defined: the buffer holds a CC, BCC or FCC lattice volume as LATTICE_SUBGRIDS (1 or 2)
+ *             rectangular sub-grids back to back (rendering/_lattice_volume.py); index space is the
+ *             grid frame in lattice units. The field is the mean of trilinear interpolation on the
+ *             sub-grids, or with GAUSSIAN the normalised exp(-2 r^2) over the sites within two
+ *             neighbour distances (ch. 4.3)
  *
  * Sampling is trilinear by hand from a plain buffer with 64-bit indices (common.cl), so
  * volumes of more than 2^31 voxels address correctly.
@@ -46,6 +51,74 @@ ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant flo
     }
     return (float2)(t0, t1);
 }
+
+#ifdef LATTICE
+/* The lattice's field at index-space point (x, y, z). Sub-grid 0 is (nz, ny, nx) at the origin;
+ * sub-grid 1 follows it in the buffer, P_LAT_N1 (x, y, z) sites from P_LAT_OFF1; both have the site
+ * spacing P_LAT_STEP (x, y, z), all in lattice units. */
+#ifdef GAUSSIAN
+/* Accumulate exp(-2 r^2) (r in neighbour distances, P_LAT_NN units) over one sub-grid's sites
+ * within 2 neighbour distances, as lattice_volume.reconstruct does. */
+ALWAYS_INLINE void gaussian_subgrid(__global const VOXEL_T *g, int nx, int ny, int nz, float ox, float oy, float oz,
+                                    float x, float y, float z, __constant float *P, float *acc, float *wsum)
+{
+    float sx = P[P_LAT_STEP], sy = P[P_LAT_STEP + 1], sz = P[P_LAT_STEP + 2];
+    float inv_nn2 = 1.0f / (P[P_LAT_NN] * P[P_LAT_NN]);
+    int rx = iceil(2.0f * P[P_LAT_NN] / sx), ry = iceil(2.0f * P[P_LAT_NN] / sy), rz = iceil(2.0f * P[P_LAT_NN] / sz);
+    int bx = ifloor((x - ox) / sx), by = ifloor((y - oy) / sy), bz = ifloor((z - oz) / sz);
+    for (int k = MAXF(bz - rz + 1, 0); k <= MINF(bz + rz, nz - 1); ++k) {
+        float dz = oz + (float)k * sz - z;
+        for (int j = MAXF(by - ry + 1, 0); j <= MINF(by + ry, ny - 1); ++j) {
+            float dy = oy + (float)j * sy - y;
+            __global const VOXEL_T *row = g + ((long)k * ny + j) * nx;
+            for (int i = MAXF(bx - rx + 1, 0); i <= MINF(bx + rx, nx - 1); ++i) {
+                float dx = ox + (float)i * sx - x;
+                float r2 = (dx * dx + dy * dy + dz * dz) * inv_nn2;
+                if (r2 <= 4.0f) {
+                    float w = exp(-2.0f * r2);
+                    *acc += w * (float)row[i];
+                    *wsum += w;
+                }
+            }
+        }
+    }
+}
+#endif
+
+ALWAYS_INLINE float field_sample(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z,
+                                 __constant float *P)
+{
+#ifdef GAUSSIAN
+    float acc = 0.0f, wsum = 0.0f;
+    gaussian_subgrid(vol, nx, ny, nz, 0.0f, 0.0f, 0.0f, x, y, z, P, &acc, &wsum);
+#if LATTICE_SUBGRIDS == 2
+    gaussian_subgrid(vol + (long)nx * ny * nz, (int)P[P_LAT_N1], (int)P[P_LAT_N1 + 1], (int)P[P_LAT_N1 + 2],
+                     P[P_LAT_OFF1], P[P_LAT_OFF1 + 1], P[P_LAT_OFF1 + 2], x, y, z, P, &acc, &wsum);
+#endif
+    return acc / wsum; /* no site within reach: NaN, which shows nothing */
+#else
+    float isx = 1.0f / P[P_LAT_STEP], isy = 1.0f / P[P_LAT_STEP + 1], isz = 1.0f / P[P_LAT_STEP + 2];
+    float v = sample_trilinear(vol, nx, ny, nz, x * isx, y * isy, z * isz);
+#if LATTICE_SUBGRIDS == 2
+    v = 0.5f * (v + sample_trilinear(vol + (long)nx * ny * nz, (int)P[P_LAT_N1], (int)P[P_LAT_N1 + 1], (int)P[P_LAT_N1 + 2],
+                                     (x - P[P_LAT_OFF1]) * isx, (y - P[P_LAT_OFF1 + 1]) * isy, (z - P[P_LAT_OFF1 + 2]) * isz));
+#endif
+    return v;
+#endif
+}
+
+/* Central differences one lattice unit either side: twice the gradient in index space. */
+ALWAYS_INLINE float3 field_gradient_x2(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z,
+                                       __constant float *P)
+{
+    return (float3)(field_sample(vol, nx, ny, nz, x + 1.0f, y, z, P) - field_sample(vol, nx, ny, nz, x - 1.0f, y, z, P),
+                    field_sample(vol, nx, ny, nz, x, y + 1.0f, z, P) - field_sample(vol, nx, ny, nz, x, y - 1.0f, z, P),
+                    field_sample(vol, nx, ny, nz, x, y, z + 1.0f, P) - field_sample(vol, nx, ny, nz, x, y, z - 1.0f, P));
+}
+#else
+#define field_sample(vol, nx, ny, nz, x, y, z, P) sample_trilinear(vol, nx, ny, nz, x, y, z)
+#define field_gradient_x2(vol, nx, ny, nz, x, y, z, P) index_gradient_x2(vol, nx, ny, nz, x, y, z)
+#endif
 
 #ifdef SHADING
 /* c^shininess for a cosine c in [0, 1]. pow is a library call on CPU devices and was half of a
@@ -122,8 +195,8 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
     float front = acc->front;
     if (acc->front_i != i) {
         float t0 = ray->t_enter + (float)i * ray->step;
-        front = sample_trilinear(vol, nx, ny, nz, ray->o[0] + t0 * ray->d[0], ray->o[1] + t0 * ray->d[1],
-                                 ray->o[2] + t0 * ray->d[2]);
+        front = field_sample(vol, nx, ny, nz, ray->o[0] + t0 * ray->d[0], ray->o[1] + t0 * ray->d[1],
+                             ray->o[2] + t0 * ray->d[2], P);
         ++acc->taken;
     }
 #endif
@@ -133,8 +206,8 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float tm = 0.5f * (ta + tb);
         float px_ = ray->o[0] + tm * ray->d[0], py_ = ray->o[1] + tm * ray->d[1], pz_ = ray->o[2] + tm * ray->d[2];
 #ifdef PREINTEGRATED
-        float back = sample_trilinear(vol, nx, ny, nz, ray->o[0] + tb * ray->d[0], ray->o[1] + tb * ray->d[1],
-                                      ray->o[2] + tb * ray->d[2]);
+        float back = field_sample(vol, nx, ny, nz, ray->o[0] + tb * ray->d[0], ray->o[1] + tb * ray->d[1],
+                                  ray->o[2] + tb * ray->d[2], P);
         ++acc->taken;
         float4 seg = preintegrated_segment(front, back, pre, pre_n, ray->tf_lo, P[P_PRE_SCALE]);
         front = back;
@@ -146,7 +219,7 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float inv_a = 1.0f / a;
         float cr = seg.x * inv_a, cg = seg.y * inv_a, cb = seg.z * inv_a;
 #else
-        float value = sample_trilinear(vol, nx, ny, nz, px_, py_, pz_);
+        float value = field_sample(vol, nx, ny, nz, px_, py_, pz_, P);
         ++acc->taken;
         /* Opacity first; the colour is fetched only for samples that show. */
         float fr;
@@ -164,7 +237,7 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
 #ifdef GRADIENT_VOLUME
         float3 gi = sample_gradient_volume(gradients, nx, ny, nz, px_, py_, pz_);
 #else
-        float3 gi = index_gradient_x2(vol, nx, ny, nz, px_, py_, pz_);
+        float3 gi = field_gradient_x2(vol, nx, ny, nz, px_, py_, pz_, P);
 #endif
         /* LPS gradient = A^-T g_index: rows a0..a2 of A^-1 weighted by g. */
         float3 g = 0.5f * (gi.x * ray->a0 + gi.y * ray->a1 + gi.z * ray->a2);

@@ -27,6 +27,7 @@ import numpy as np
 from .._camera import Camera
 from .._backend import (OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend,
                        set_kernel_arguments, upload_volume)
+from .._lattice_volume import GAUSSIAN_CUTOFF, LatticeVolume, nearest_neighbour_distance_mm
 from .._preintegration import preintegration_table
 from ._gradients import GRADIENT_BYTES_PER_VOXEL, build_gradient_volume
 from ._reference import render_reference
@@ -81,6 +82,10 @@ _PARAMETER_BLOCK = (
     ("w2", 1, "intensity of the second light"),
     ("cam_up", 3, "unit view-up, LPS"),
     ("pre_scale", 1, "(pre_n - 1) / (hi - lo): the pre-integrated table's entries per scalar unit"),
+    ("lat_step", 3, "lattice: site spacing of the sub-grids (x, y, z), lattice units"),
+    ("lat_off1", 3, "lattice: origin of sub-grid 1 (x, y, z), lattice units"),
+    ("lat_n1", 3, "lattice: sites of sub-grid 1 along x, y, z"),
+    ("lat_nn", 1, "lattice: nearest-neighbour distance, lattice units (the Gaussian's r unit)"),
     ("specular", SPECULAR_TABLE_SIZE, "c ** shininess at c = k / (SPECULAR_TABLE_SIZE - 1): specular by look-up"),
 )
 _SIZE = {name: size for name, size, _ in _PARAMETER_BLOCK}
@@ -135,6 +140,38 @@ def build_minmax_bricks(data: np.ndarray, block: int) -> MinMaxBricks:
     return MinMaxBricks(block, mins.astype(np.float64), maxs.astype(np.float64))
 
 
+def build_lattice_bricks(lattice: LatticeVolume, block: int, reach_units: float) -> MinMaxBricks:
+    """Min-max bricks of a lattice volume in its index space (lattice units): brick ``b`` covers
+    ``b*block .. (b+1)*block`` per axis and holds the range of every site the reconstruction reads
+    there (the sites in it and within ``reach_units`` of it). Its field is a weighted mean of those
+    sites, so it never leaves their range."""
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    if block < 1:
+        raise RenderError(f"brick size must be at least 1 voxel, got {block}")
+    hi = lattice.extent_mm() / lattice.unit_mm
+    nb = np.maximum(1, np.ceil(hi / block - 1e-9).astype(int))  # (x, y, z)
+    shape = tuple(nb[::-1])
+    lo_v = np.full(shape, np.inf)
+    hi_v = np.full(shape, -np.inf)
+    for offset, step, values in lattice.sub_grids():
+        nz, ny, nx = values.shape
+        axes = [np.clip(np.floor((offset[a] + np.arange(n) * step[a]) / lattice.unit_mm / block).astype(int), 0, nb[a] - 1)
+                for a, n in enumerate((nx, ny, nz))]  # fmt: skip
+        bz, by, bx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+        flat = (bz * nb[1] + by) * nb[0] + bx
+        v = np.asarray(values, np.float64)
+        np.minimum.at(lo_v.reshape(-1), flat.ravel(), v.ravel())
+        np.maximum.at(hi_v.reshape(-1), flat.ravel(), v.ravel())
+    r = int(np.ceil(reach_units / block))
+    lo_v = minimum_filter(lo_v, size=2 * r + 1, mode="nearest")
+    hi_v = maximum_filter(hi_v, size=2 * r + 1, mode="nearest")
+    # A brick no site reaches (none can be sampled there) keeps the whole range: never skipped wrongly.
+    none = ~np.isfinite(lo_v)
+    lo_v[none], hi_v[none] = np.nanmin(lattice.data), np.nanmax(lattice.data)
+    return MinMaxBricks(block, lo_v, hi_v)
+
+
 def classify_bricks(
     bricks: MinMaxBricks, table_lo: float, table_scale: float, table_alpha: np.ndarray, opaque_threshold: float
 ) -> np.ndarray:
@@ -182,11 +219,20 @@ class OpenCLRayCaster:
         Defaults to :func:`~.backend.opencl_backend`.
     """
 
-    def __init__(self, volume: Volume, backend: OpenCLBackend | None = None):
+    def __init__(self, volume: Volume | LatticeVolume, backend: OpenCLBackend | None = None):
 
         self.volume = volume
+        self.lattice = volume if isinstance(volume, LatticeVolume) else None
         self.backend = backend or opencl_backend()
-        data = volume.data
+        if self.lattice is not None:
+            grids = self.lattice.sub_grids()
+            if len(grids) > 2:  # pragma: no cover - every kind has one or two
+                raise RenderError(f"the caster reads lattices of one or two sub-grids, not {len(grids)}")
+            # The sub-grids back to back, as the kernel reads them (float32: resampled values).
+            data = np.concatenate([np.asarray(v, np.float32).ravel() for _, _, v in grids])
+            self._grid_shapes = [v.shape for _, _, v in grids]
+        else:
+            data = volume.data
         on_device = device_dtype(data.dtype)
         nbytes = data.size * on_device.itemsize
         # Check the size first: it is free, while checking values or copying a huge array is not.
@@ -219,6 +265,11 @@ class OpenCLRayCaster:
         """
         if settings.shading is None:
             return None
+        if self.lattice is not None:
+            if settings.gradients == "volume":
+                raise RenderError("a lattice volume's gradients are computed on the fly (the gradient volume is "
+                                  "built on a CC grid); render with RenderSettings(gradients='on_the_fly' or 'auto')")
+            return "on_the_fly"
         if settings.gradients != "auto":
             return settings.gradients
         nbytes = self.gradient_volume_bytes
@@ -247,8 +298,22 @@ class OpenCLRayCaster:
     def bricks(self, block: int) -> MinMaxBricks:
         """Min-max bricks of this volume (computed once per block size)."""
         if block not in self._bricks:
-            self._bricks[block] = build_minmax_bricks(self.device_volume.host, block)
+            if self.lattice is None:
+                self._bricks[block] = build_minmax_bricks(self.device_volume.host, block)
+            else:
+                self._bricks[block] = build_lattice_bricks(self.lattice, block, self._reach_units())
         return self._bricks[block]
+
+    def _reach_units(self) -> float:
+        """How far from a point (lattice units) the reconstruction reads sites: a sub-grid cell for the
+        linear one, two neighbour distances for the Gaussian (bricks serve both: the larger)."""
+        lv = self.lattice
+        cell = max(float(np.max(step)) for _, step, _ in lv.sub_grids()) / lv.unit_mm
+        return max(cell, GAUSSIAN_CUTOFF * nearest_neighbour_distance_mm(lv.kind, lv.unit_mm) / lv.unit_mm)
+
+    def _index_unit_mm(self) -> float:
+        """One index-space unit in mm along the finest axis (a lattice: its unit)."""
+        return self.lattice.unit_mm if self.lattice is not None else min(self.volume.spacing_mm)
 
     def _brick_classes(self, tf: TransferFunction, lo: float, scale: float, table: np.ndarray, settings, step_mm):
         import pyopencl as cl
@@ -262,7 +327,7 @@ class OpenCLRayCaster:
                 # crosses: a brick is passed only when every brick within half a step is empty too.
                 from scipy.ndimage import maximum_filter
 
-                reach = int(np.ceil(0.5 * step_mm / min(self.volume.spacing_mm) / settings.ess_block))
+                reach = int(np.ceil(0.5 * step_mm / self._index_unit_mm() / settings.ess_block))
                 near = maximum_filter((classes != BRICK_EMPTY).view(np.uint8), size=2 * reach + 1, mode="constant") > 0
                 classes = np.where(near & (classes == BRICK_EMPTY), BRICK_TRANSLUCENT, classes).astype(classes.dtype)
             skip = empty_skip_distance(classes)
@@ -291,6 +356,14 @@ class OpenCLRayCaster:
             defines["ESS"] = None
         if settings.classification == "pre":
             defines["PREINTEGRATED"] = None
+        if self.lattice is not None:
+            defines["LATTICE"] = None
+            defines["LATTICE_SUBGRIDS"] = str(len(self._grid_shapes))
+            if settings.reconstruction == "gaussian":
+                defines["GAUSSIAN"] = None
+        elif settings.reconstruction != "linear":
+            raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={settings.reconstruction!r} "
+                              "resample it to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
         program = build_program(self.backend, "raycast.cl", defines)
         kernel = cl.Kernel(program, "raycast")
 
@@ -320,7 +393,7 @@ class OpenCLRayCaster:
         w, h = camera.width, camera.height
         image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
         count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 4)
-        nz, ny, nx = volume.shape
+        nz, ny, nx = volume.shape if self.lattice is None else self._grid_shapes[0]
 
         def launch(width: int, height: int):
             set_kernel_arguments(
@@ -358,6 +431,9 @@ class OpenCLRayCaster:
             "classification": settings.classification,
             "gradient_volume_bytes": self.gradient_volume_bytes if gradients == "volume" else 0,
         }
+        if self.lattice is not None:
+            stats["lattice"] = self.lattice.kind
+            stats["reconstruction"] = settings.reconstruction
         if classes is not None:
             stats["bricks"] = {
                 "block": block,
@@ -400,6 +476,14 @@ class OpenCLRayCaster:
                             ("ert", settings.ert_threshold), ("ortho", camera.projection == "orthographic"),
                             ("tf_lo", tf_lo), ("tf_scale", tf_scale), ("cam_up", camera.basis()[2])):  # fmt: skip
             _fill(p, name, value)
+        if self.lattice is not None:
+            lv = self.lattice
+            grids = lv.sub_grids()
+            _fill(p, "lat_step", grids[0][1] / lv.unit_mm)
+            if len(grids) == 2:
+                _fill(p, "lat_off1", grids[1][0] / lv.unit_mm)
+                _fill(p, "lat_n1", grids[1][2].shape[::-1])
+            _fill(p, "lat_nn", nearest_neighbour_distance_mm(lv.kind, lv.unit_mm) / lv.unit_mm)
         if settings.shading is not None:
             s = settings.shading
             cosines = np.linspace(0.0, 1.0, SPECULAR_TABLE_SIZE)

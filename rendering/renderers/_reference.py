@@ -15,8 +15,9 @@ import numpy as np
 
 from .._camera import Camera
 from .._preintegration import segment_integral
-from .._sampling import trilinear
-from .._scene import RenderResult, RenderSettings, ShadingModel, check_finite_volume, index_box, index_frame, intersect_box
+from .._lattice_volume import LatticeVolume
+from .._scene import (RenderResult, RenderSettings, ShadingModel, check_finite_volume, field_sampler, index_box,
+                      index_frame, intersect_box)
 from .._transfer import TransferFunction
 from .._volume import Volume
 
@@ -52,7 +53,7 @@ def shade_blinn_phong(
 
 
 def render_reference(
-    volume: Volume,
+    volume: Volume | LatticeVolume,
     transfer_function: TransferFunction,
     camera: Camera,
     *,
@@ -60,12 +61,17 @@ def render_reference(
 ) -> RenderResult:
     """Ray cast ``volume`` in float64 with numpy (see :mod:`._scene` for the definition).
 
+    A :class:`~latticecad.rendering.Volume` is sampled trilinearly, a
+    :class:`~latticecad.rendering._lattice_volume.LatticeVolume` by its reconstruction
+    (``settings.reconstruction``).
+
     Returns
     -------
     RenderResult
         ``image`` is ``(H, W, 4)`` float64, premultiplied RGBA.
     """
     check_finite_volume(volume)
+    sample = field_sampler(volume, settings.reconstruction)
     start = time.perf_counter()
     a, a_inv, origin = index_frame(volume)
     o_lps, d_lps = camera.rays()
@@ -79,7 +85,6 @@ def render_reference(
     length = np.maximum(t_exit - t_enter, 0.0)
     n_segments = np.where(length > 0, np.ceil(length / step), 0).astype(np.int64)
 
-    data = np.asarray(volume.data, dtype=np.float64)
     colour = np.zeros((len(o), 3))
     alpha = np.zeros(len(o))
     _, _, cam_up = camera.basis()
@@ -94,8 +99,8 @@ def render_reference(
         if settings.classification == "pre":
             # The full step's integral along the ramp between the segment's ends; a shortened last
             # segment keeps its colour per unit opacity, its opacity corrected to its length.
-            front = trilinear(data, o[active] + ta[:, None] * d[active])
-            back = trilinear(data, o[active] + tb[:, None] * d[active])
+            front = sample(o[active] + ta[:, None] * d[active])
+            back = sample(o[active] + tb[:, None] * d[active])
             seg = segment_integral(transfer_function, front, back, step)
             full = seg[:, 3]
             c = np.where(full[:, None] > 0, seg[:, :3] / np.maximum(full, 1e-300)[:, None], 0.0)
@@ -104,13 +109,13 @@ def render_reference(
             seg_alpha = transfer_function.opacity_for_length(full, (tb - ta) / step * transfer_function.unit_length_mm)
             samples += active.size if i == 0 else 0  # the first front
         else:
-            value = trilinear(data, p)
+            value = sample(p)
             rgba = transfer_function(value)
             seg_alpha = transfer_function.opacity_for_length(rgba[:, 3], tb - ta)
             c = rgba[:, :3]
         if settings.shading is not None:
             g = np.stack(
-                [(trilinear(data, p + e) - trilinear(data, p - e)) / 2 for e in np.eye(3)], axis=-1
+                [(sample(p + e) - sample(p - e)) / 2 for e in np.eye(3)], axis=-1
             )
             c = shade_blinn_phong(c, g @ grad_to_lps.T, d_lps[active], cam_up, settings.shading)
         weight = (1 - alpha[active]) * seg_alpha
