@@ -418,6 +418,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
     volume = load_volume(args.volume, series_uid=args.series_uid)
     width, height = args.size
+    field = volume
+    if args.lattice is not None:
+        from ..rendering import resample_volume
+
+        # As many sites as the CT has voxels, by the dissertation's windowed sinc.
+        field = resample_volume(volume, args.lattice)
+        print(f"lattice {field.kind}: {field.n_sites} sites, unit {field.unit_mm:.3f} mm (resampled by windowed sinc "
+              f"from {volume.data.size} voxels); {args.reconstruction} reconstruction")  # fmt: skip
+    elif args.reconstruction != "linear":
+        raise UsageError("--reconstruction gaussian needs --lattice (a CT is sampled trilinearly)")
     camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
     settings = RenderSettings(
@@ -427,22 +437,23 @@ def _cmd_render(args: argparse.Namespace) -> int:
         ess_block=args.ess_block,
         gradients=args.gradients,
         classification=args.classification,
+        reconstruction=args.reconstruction,
     )
     caster, choice = None, None
     if args.backend == "opencl":
         from ..rendering import OpenCLRayCaster
 
-        caster = OpenCLRayCaster(volume)
+        caster = OpenCLRayCaster(field)
     if args.max_error is not None:
         from dataclasses import replace
 
         from ..rendering import step_for_error
 
-        choice = step_for_error(volume, tf, camera, max_error=args.max_error, settings=settings,
+        choice = step_for_error(field, tf, camera, max_error=args.max_error, settings=settings,
                                 backend=args.backend, caster=caster)  # fmt: skip
         settings = replace(settings, step_voxels=choice.step_voxels)
     result = caster.render(tf, camera, settings) if caster is not None else render(
-        volume, tf, camera, settings=settings, backend=args.backend)  # fmt: skip
+        field, tf, camera, settings=settings, backend=args.backend)  # fmt: skip
     out = save_png(result.image, args.out)
     where = result.stats.get("device", "numpy float64")
     print(f"volume (z, y, x): {volume.shape} at {volume.spacing_mm} mm; preset {tf.name}; {width}x{height} on {where}")
@@ -577,6 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shade", action="store_true", help="Blinn-Phong shading with gradients")
     p.add_argument("--gradients", choices=("auto", "on_the_fly", "volume"), default="auto",
                    help="with --shade: gradients from a gradient volume built once (4 bytes a voxel) or on the fly")
+    p.add_argument("--lattice", choices=("cc", "bcc", "fcc"), default=None,
+                   help="resample the volume onto this lattice at its sample count (windowed sinc) and render that")
+    p.add_argument("--reconstruction", choices=("linear", "gaussian"), default="linear",
+                   help="with --lattice: the mean of trilinear on its sub-grids, or the Gaussian exp(-2r^2) of ch. 4.3")
     p.add_argument("--classification", choices=("post", "pre"), default="post",
                    help="pre: pre-integrated classification (thin transfer-function features survive a larger step)")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")

@@ -9,13 +9,13 @@ It depends on no other latticecad package; every stage builds on it. The face:
   :func:`transfer_function_from_points`, :data:`TRANSFER_FUNCTION_PRESETS`;
 - :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`
   (the renderers live in :mod:`.renderers`),
-  :class:`RenderSettings`, :class:`ShadingModel`; :func:`step_for_error` (:class:`StepChoice`):
-  the ray step from an image-error target;
+  :class:`RenderSettings`, :class:`ShadingModel`; :func:`step_for_error`: the ray step from an
+  image-error target;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
   directions (the electronic biopsy, §5.3); :func:`field_gradient_directions`;
 - :func:`gaussian_derivatives_at_points` (:data:`DERIVATIVE_ORDERS`): derivatives of the
   Gaussian-smoothed field at points, never a smoothed copy;
-- :func:`resolve_backend` (``auto|opencl|reference``), :func:`opencl_backend`: the one device choice;
+- :func:`opencl_backend`: the one device choice (a renderer's ``backend="auto"|"opencl"|"reference"``);
 - :func:`save_png`, :func:`png_bytes`.
 
 Plumbing every package may import without the renderers: :mod:`.errors` (:class:`LatticeCADError`,
@@ -52,14 +52,12 @@ _FACE = {
     "render": "renderers._raycaster",
     "render_reference": "renderers._reference",
     "step_for_error": "renderers._step_choice",
-    "StepChoice": "renderers._step_choice",
     "BiopsyRenderer": "renderers._constrained_rays",
     "BiopsySettings": "renderers._constrained_rays",
     "field_gradient_directions": "renderers._constrained_rays",
     "DERIVATIVE_ORDERS": "_derivatives",
     "gaussian_derivatives_at_points": "_derivatives",
     "opencl_backend": "_backend",
-    "resolve_backend": "_backend",
     "png_bytes": "_image_io",
     "save_png": "_image_io",
 }

@@ -230,3 +230,111 @@ def test_non_finite_points_and_zero_directions_are_refused():
     # Huge but finite coordinates still work (int64 indices).
     site = fcc_nearest_site([1e12, -1e12, 1e12])
     assert np.linalg.norm(fcc_site_position(site) - [1e12, -1e12, 1e12]) < 1.0
+
+
+# -- ray casting lattice volumes -------------------------------------------------
+
+
+def _lattice_scene(kind: str):
+    from latticecad.rendering import TransferFunction, orbit_camera
+
+    z, y, x = np.indices((20, 22, 24), dtype=np.float64)
+    r = np.sqrt((x - 11.5) ** 2 + (y - 10.5) ** 2 + ((z - 9.5) * 1.2) ** 2)
+    vol = Volume((100 * np.exp(-((r / 7) ** 2))).astype(np.float32), (1.0, 0.9, 0.9))
+    tf = TransferFunction([0, 30, 40, 60, 100], [[0, 0, 0, 0], [1, 0.5, 0.2, 0], [1, 0.8, 0.4, 0.5],
+                                                 [0.3, 0.5, 1, 0.1], [1, 1, 1, 0.3]])  # fmt: skip
+    return resample_volume(vol, kind), tf, orbit_camera(vol, azimuth_deg=30, elevation_deg=20, size=(20, 20))
+
+
+@pytest.mark.parametrize("kind", ["cc", "bcc", "fcc"])
+@pytest.mark.parametrize("reconstruction", ["linear", "gaussian"])
+def test_the_caster_renders_lattices_as_the_float64_reference(kind, reconstruction):
+    from latticecad.rendering import OpenCLRayCaster, RenderSettings, ShadingModel, render_reference
+
+    lv, tf, cam = _lattice_scene(kind)
+    caster = OpenCLRayCaster(lv)
+    for settings in (RenderSettings(0.5, 1.0, reconstruction=reconstruction),
+                     RenderSettings(0.7, 0.99, shading=ShadingModel(), classification="pre", reconstruction=reconstruction)):  # fmt: skip
+        fast = caster.render(tf, cam, settings)
+        reference = render_reference(lv, tf, cam, settings=settings).image
+        assert reference[..., 3].max() > 0.5  # the blob is in view
+        np.testing.assert_allclose(fast.image, reference, atol=3e-4)
+        assert fast.stats["lattice"] == kind and fast.stats["reconstruction"] == reconstruction
+        # Empty-space skipping passes only bricks whose sites cannot show.
+        unskipped = caster.render(tf, cam, RenderSettings(**{**settings.__dict__, "ess_block": 0})).image
+        np.testing.assert_allclose(fast.image, unskipped, atol=1e-6)
+
+
+def test_lattice_bricks_skip_empty_space_and_keep_the_image():
+    from latticecad.rendering import OpenCLRayCaster, RenderSettings, TransferFunction, orbit_camera
+
+    data = np.zeros((48, 48, 48), np.float32)
+    data[20:27, 21:28, 22:29] = 100.0  # one block in an empty box
+    vol = Volume(data, (1.0, 1.0, 1.0))
+    tf = TransferFunction([0, 40, 100], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0.5, 0.2, 0.4]])
+    cam = orbit_camera(vol, azimuth_deg=25, elevation_deg=15, size=(24, 24))
+    for kind in ("bcc", "fcc"):
+        for reconstruction in ("linear", "gaussian"):
+            caster = OpenCLRayCaster(resample_volume(vol, kind, filter="trilinear"))
+            settings = RenderSettings(0.5, 1.0, reconstruction=reconstruction)
+            skipping = caster.render(tf, cam, settings)
+            plain = caster.render(tf, cam, RenderSettings(0.5, 1.0, ess_block=0, reconstruction=reconstruction))
+            assert skipping.stats["bricks"]["empty"] > 0 and skipping.stats["samples"] < 0.5 * plain.stats["samples"]
+            np.testing.assert_allclose(skipping.image, plain.image, atol=1e-6)
+            assert plain.image[..., 3].max() > 0.3
+
+
+def test_lattice_rendering_at_the_extremes():
+    from latticecad.rendering import (Camera, OpenCLRayCaster, RenderSettings, ShadingModel, TransferFunction,
+                                      render_reference)
+    from latticecad.rendering.errors import RenderError
+
+    # A constant lattice: the field is the constant (both reconstructions are weighted means), so an
+    # orthographic ray through the box composites 1 - (1 - a)^(L / unit length) at any step.
+    for kind in ("bcc", "fcc"):
+        lv = resample_volume(Volume(np.full((10, 10, 10), 50.0, np.float32), (1.0, 1.0, 1.0)), kind)
+        extent = lv.extent_mm()
+        centre = 0.5 * extent
+        cam = Camera((centre[0], centre[1], -20.0), tuple(centre), (0, 1, 0), 4, 4, "orthographic", ortho_height_mm=2.0)
+        tf = TransferFunction([0, 100], [[1, 0.5, 0.25, 0.2], [1, 0.5, 0.25, 0.2]])
+        for reconstruction in ("linear", "gaussian"):
+            for step in (0.01, 0.37, 4.0):
+                settings = RenderSettings(step, 1.0, reconstruction=reconstruction)
+                fast = OpenCLRayCaster(lv).render(tf, cam, settings).image
+                expected = 1 - 0.8 ** extent[2]
+                np.testing.assert_allclose(fast[..., 3], expected, rtol=2e-3)
+                if step >= 0.37:
+                    np.testing.assert_allclose(render_reference(lv, tf, cam, settings=settings).image[..., 3], expected,
+                                               rtol=1e-9)  # fmt: skip
+    # Opacity 1: the first sample is the picture; opacity 0: nothing.
+    lv, _, cam = _lattice_scene("fcc")
+    caster = OpenCLRayCaster(lv)
+    for alpha in (0.0, 1.0):
+        tf = TransferFunction([0, 100], [[1, 0.5, 0.25, alpha], [1, 0.5, 0.25, alpha]])
+        image = caster.render(tf, cam, RenderSettings(0.5, 1.0)).image
+        assert np.all(image[..., 3] == 0) if alpha == 0 else np.all((image[..., 3] == 0) | (image[..., 3] == 1))
+    # What a lattice cannot do, said where it is asked.
+    with pytest.raises(RenderError, match="computed on the fly"):
+        caster.render(tf, cam, RenderSettings(shading=ShadingModel(), gradients="volume"))
+    from latticecad.rendering import OpenCLRayCaster as Caster
+
+    with pytest.raises(RenderError, match="resample it to a lattice"):
+        Caster(Volume(np.zeros((4, 4, 4), np.float32), (1, 1, 1))).render(tf, cam, RenderSettings(reconstruction="gaussian"))
+    with pytest.raises(RenderError, match="resample it to a lattice"):
+        render_reference(Volume(np.zeros((4, 4, 4), np.float32), (1, 1, 1)), tf, cam, settings=RenderSettings(reconstruction="gaussian"))
+    with pytest.raises(RenderError, match="reconstruction must be one of"):
+        RenderSettings(reconstruction="cubic")
+
+
+def test_linear_reconstruction_is_exact_for_linear_fields_inside_every_sub_grid():
+    z, y, x = np.indices((12, 14, 16)).astype(float)
+    vol = Volume((2 * x - y + 0.5 * z).astype(np.float32), (1.0, 1.0, 1.0))
+    rng = np.random.default_rng(0)
+    for kind in ("cc", "bcc", "fcc"):
+        lv = resample_volume(vol, kind, filter="trilinear")
+        grids = lv.sub_grids()
+        lo = np.max([o for o, _, _ in grids], axis=0)
+        hi = np.min([o + (np.array(v.shape[::-1]) - 1) * s for o, s, v in grids], axis=0)
+        pts = lo + rng.uniform(0, 1, (300, 3)) * (hi - lo)
+        np.testing.assert_allclose(reconstruct(lv, pts, filter="linear"), 2 * pts[:, 0] - pts[:, 1] + 0.5 * pts[:, 2],
+                                   atol=1e-9)  # fmt: skip

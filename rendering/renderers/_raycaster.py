@@ -212,9 +212,12 @@ class OpenCLRayCaster:
 
     Parameters
     ----------
-    volume : Volume
+    volume : Volume or LatticeVolume
         Finite values; uint8, int8, uint16, int16 and float32 are kept as
-        they are on the device, other types are converted to float32.
+        they are on the device, other types are converted to float32. A CC,
+        BCC or FCC :class:`~latticecad.rendering._lattice_volume.LatticeVolume`
+        goes as float32, its sub-grids back to back, and is reconstructed as
+        ``RenderSettings.reconstruction`` says (gradients on the fly).
     backend : OpenCLBackend, optional
         Defaults to :func:`~.backend.opencl_backend`.
     """
@@ -494,7 +497,7 @@ class OpenCLRayCaster:
 
 
 def render(
-    volume: Volume,
+    volume: Volume | LatticeVolume,
     transfer_function: TransferFunction,
     camera: Camera,
     *,
