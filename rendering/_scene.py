@@ -61,6 +61,12 @@ GRADIENT_SOURCES = ("auto", "on_the_fly", "volume")
 CLASSIFICATIONS = ("post", "pre")
 #: How a lattice volume's field is reconstructed (:attr:`RenderSettings.reconstruction`).
 RECONSTRUCTIONS = ("linear", "gaussian")
+#: When empty bricks are skipped (:attr:`RenderSettings.skip_empty`).
+SKIP_EMPTY_MODES = ("auto", "always")
+#: Under ``skip_empty="auto"``, the largest fraction of non-empty bricks at which skipping pays:
+#: measured on PoCL (2 cores) at 11 % (bone: 2.5-6x faster with it), 24-26 % (the engine and the
+#: bonsai: 2-5x) and 70 % (soft tissue: 0.7-1.1x, a loss at steps of 2 voxels and more).
+SKIP_MAX_NONEMPTY = 0.5
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,13 @@ class RenderSettings:
     ess_block : int
         Edge in voxels of the min-max bricks used for empty-space skipping
         by the OpenCL caster; 0 disables skipping.
+    skip_empty : {"auto", "always"}
+        ``"auto"``: the OpenCL caster skips empty bricks only where at most
+        ``SKIP_MAX_NONEMPTY`` (half) of them are not empty for this transfer
+        function; on a translucent scene the brick walk cost more than the
+        empty samples it saved (the abdomen CT's soft tissue, 70 % of bricks
+        non-empty: 86 ms with skipping, 60 ms without on PoCL). ``"always"``:
+        whenever ``ess_block`` > 0. The image is the same either way.
     gradients : {"auto", "on_the_fly", "volume"}
         Where a shaded render's gradients come from in the OpenCL caster:
         six more samples per sample (``"on_the_fly"``, no memory), or a
@@ -105,6 +118,7 @@ class RenderSettings:
     ert_threshold: float = 0.99
     shading: ShadingModel | None = None
     ess_block: int = 4
+    skip_empty: str = "auto"
     gradients: str = "auto"
     classification: str = "post"
     reconstruction: str = "linear"
@@ -116,6 +130,8 @@ class RenderSettings:
             raise RenderError(f"ert_threshold must lie in (0, 1], got {self.ert_threshold!r}")
         if int(self.ess_block) != self.ess_block or self.ess_block < 0:
             raise RenderError(f"ess_block must be a non-negative integer, got {self.ess_block!r}")
+        if self.skip_empty not in SKIP_EMPTY_MODES:
+            raise RenderError(f"skip_empty must be one of {SKIP_EMPTY_MODES}, got {self.skip_empty!r}")
         if self.gradients not in GRADIENT_SOURCES:
             raise RenderError(f"gradients must be one of {GRADIENT_SOURCES}, got {self.gradients!r}")
         if self.classification not in CLASSIFICATIONS:

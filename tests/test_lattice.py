@@ -276,7 +276,7 @@ def test_lattice_bricks_skip_empty_space_and_keep_the_image():
     for kind in ("bcc", "fcc"):
         for reconstruction in ("linear", "gaussian"):
             caster = OpenCLRayCaster(resample_volume(vol, kind, filter="trilinear"))
-            settings = RenderSettings(0.5, 1.0, reconstruction=reconstruction)
+            settings = RenderSettings(0.5, 1.0, reconstruction=reconstruction, skip_empty="always")
             skipping = caster.render(tf, cam, settings)
             plain = caster.render(tf, cam, RenderSettings(0.5, 1.0, ess_block=0, reconstruction=reconstruction))
             assert skipping.stats["bricks"]["empty"] > 0 and skipping.stats["samples"] < 0.5 * plain.stats["samples"]

@@ -144,7 +144,7 @@ def test_empty_space_skipping_does_not_change_the_image():
     caster = OpenCLRayCaster(vol)
     images, samples = {}, {}
     for block in (0, 4, 8, 16):
-        result = caster.render(tf, cam, RenderSettings(0.5, 0.99, ess_block=block))
+        result = caster.render(tf, cam, RenderSettings(0.5, 0.99, ess_block=block, skip_empty="always"))
         images[block], samples[block] = result.image, result.stats["samples"]
     for block in (4, 8, 16):
         np.testing.assert_array_equal(images[block], images[0])
@@ -188,7 +188,29 @@ def test_brick_classes_empty_translucent_opaque():
     assert classes[0].ravel().tolist() == [BRICK_EMPTY] * 4
     assert classes[2].ravel().tolist() == [BRICK_TRANSLUCENT] * 4  # z 8..12 holds 0 and 1
     assert classes[3].ravel().tolist() == [BRICK_OPAQUE] * 4
-    assert stats["bricks"] == {"block": 4, "empty": 8, "translucent": 4, "opaque": 4}
+    # Half the bricks hold something: at the limit of where skipping pays, still skipped.
+    assert stats["bricks"] == {"block": 4, "skipped": True, "empty": 8, "translucent": 4, "opaque": 4}
+
+
+def test_empty_bricks_are_skipped_where_it_pays():
+    # One small block in an empty box: nearly every brick is empty, and "auto" skips them.
+    data = np.zeros((40, 40, 40), np.float32)
+    data[18:22, 18:22, 18:22] = 1.0
+    sparse = OpenCLRayCaster(Volume(data, (1, 1, 1)))
+    tf = TransferFunction([0, 0.5, 1], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0.5, 0.2, 0.5]])
+    cam = orbit_camera(sparse.volume, azimuth_deg=20, elevation_deg=10, size=(24, 24))
+    auto = sparse.render(tf, cam, RenderSettings(0.5, 1.0))
+    plain = sparse.render(tf, cam, RenderSettings(0.5, 1.0, ess_block=0))
+    assert auto.stats["bricks"]["skipped"] and auto.stats["samples"] < 0.2 * plain.stats["samples"]
+    np.testing.assert_allclose(auto.image, plain.image, atol=1e-6)
+    # A volume full of translucent tissue: "auto" walks no bricks, "always" does; the same image.
+    full = OpenCLRayCaster(Volume(np.full((24, 24, 24), 0.8, np.float32), (1, 1, 1)))
+    auto = full.render(tf, cam, RenderSettings(0.5, 0.99))
+    always = full.render(tf, cam, RenderSettings(0.5, 0.99, skip_empty="always"))
+    assert not auto.stats["bricks"]["skipped"] and always.stats["bricks"]["skipped"]
+    np.testing.assert_allclose(auto.image, always.image, atol=1e-6)
+    with pytest.raises(RenderError, match="skip_empty must be one of"):
+        RenderSettings(skip_empty="never")
 
 
 # -- extremes --------------------------------------------------------------------
@@ -652,6 +674,10 @@ def test_the_pre_integrated_kernel_matches_the_reference(shading, tf_name):
     # Empty-space skipping still changes nothing.
     no_ess = caster.render(tf, cam, RenderSettings(1.0, 0.99, shading, ess_block=0, classification="pre",
                                                    gradients="on_the_fly"))  # fmt: skip
+    always = caster.render(tf, cam, RenderSettings(1.0, 0.99, shading, classification="pre", gradients="on_the_fly",
+                                                   skip_empty="always"))  # fmt: skip
+    assert always.stats["bricks"]["skipped"]
+    assert np.abs(always.image - fast.image).max() < 1e-5
     assert np.abs(no_ess.image - fast.image).max() < 1e-5
 
 

@@ -316,21 +316,30 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
             }
             /* No segment midpoint got past: treat it as one plain empty brick. */
         }
-        float t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
+        /* Walk on through the bricks of this kind (a run of bricks to sample, or of empty
+         * ones next to a non-empty one), then composite or pass the run's segments in one go:
+         * a call per brick cost more than the samples when a step spans a brick. Beyond the grid
+         * the edge brick stands for the outside (sampling clamps there too). */
+        float t_leave;
+        bool run_on;
+        do {
+            t_leave = MINF(t_max[0], MINF(t_max[1], t_max[2]));
+            int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
+            int nb = b[ax] + sgn[ax];
+            run_on = false;
+            if (nb >= 0 && nb < bn[ax]) {
+                b[ax] = nb;
+                t_max[ax] += t_delta[ax];
+                int next_skip = brick_skip[(b[2] * bny + b[1]) * bnx + b[0]];
+                run_on = (skip == 0) ? (next_skip == 0) : (next_skip == 1);
+            } else {
+                t_max[ax] = FAR_T;
+            }
+        } while (run_on && t_leave < ray->t_exit);
         float next = (t_leave - ray->t_enter) * ray->inv_step - 0.5f;
         int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
         i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P)
                           : i_end;
-        /* Step to the neighbouring brick through the nearest face; beyond the grid the
-         * edge brick stands for the outside (sampling clamps there too). */
-        int ax = (t_max[0] <= t_max[1]) ? ((t_max[0] <= t_max[2]) ? 0 : 2) : ((t_max[1] <= t_max[2]) ? 1 : 2);
-        int nb = b[ax] + sgn[ax];
-        if (nb >= 0 && nb < bn[ax]) {
-            b[ax] = nb;
-            t_max[ax] += t_delta[ax];
-        } else {
-            t_max[ax] = FAR_T;
-        }
     }
 }
 #endif

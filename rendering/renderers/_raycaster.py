@@ -31,7 +31,7 @@ from .._lattice_volume import GAUSSIAN_CUTOFF, LatticeVolume, nearest_neighbour_
 from .._preintegration import preintegration_table
 from ._gradients import GRADIENT_BYTES_PER_VOXEL, build_gradient_volume
 from ._reference import render_reference
-from .._scene import RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
+from .._scene import SKIP_MAX_NONEMPTY, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
 from .._transfer import TransferFunction
 from .._volume import Volume
 from ..errors import RenderError
@@ -355,8 +355,6 @@ class OpenCLRayCaster:
             defines["GRADIENT_VOLUME"] = None
         if gradients is not None and settings.shading.shininess <= SPECULAR_TABLE_MAX_SHININESS:
             defines["SPECULAR_TABLE"] = None
-        if settings.ess_block > 0:
-            defines["ESS"] = None
         if settings.classification == "pre":
             defines["PREINTEGRATED"] = None
         if self.lattice is not None:
@@ -367,9 +365,6 @@ class OpenCLRayCaster:
         elif settings.reconstruction != "linear":
             raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={settings.reconstruction!r} "
                               "resample it to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
-        program = build_program(self.backend, "raycast.cl", defines)
-        kernel = cl.Kernel(program, "raycast")
-
         start = time.perf_counter()
         # Building the gradient volume is part of the first shaded render that needs it (timed).
         gradients_buf = self.gradient_volume() if gradients == "volume" else self._no_buffer()
@@ -378,14 +373,22 @@ class OpenCLRayCaster:
         scale = (TABLE_SIZE - 1) / (hi - lo)
         mf = cl.mem_flags
         table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+        classes, skipping = None, False
         if settings.ess_block > 0:
             classes, classes_buf = self._brick_classes(transfer_function, lo, scale, table, settings, step)
+            non_empty = float(np.mean(classes != BRICK_EMPTY))
+            skipping = settings.skip_empty == "always" or non_empty <= SKIP_MAX_NONEMPTY
+        if skipping:
+            defines["ESS"] = None
             bnz, bny, bnx = classes.shape
             block = settings.ess_block
         else:
-            classes = None
             classes_buf = self._no_buffer()
             bnz = bny = bnx = block = 1
+        build_start = time.perf_counter()  # a first build is compiling, not rendering: not timed
+        program = build_program(self.backend, "raycast.cl", defines)
+        kernel = cl.Kernel(program, "raycast")
+        start += time.perf_counter() - build_start
         if settings.classification == "pre":
             pre_buf, pre_n = self._preintegration(transfer_function, step)
         else:
@@ -439,7 +442,8 @@ class OpenCLRayCaster:
             stats["reconstruction"] = settings.reconstruction
         if classes is not None:
             stats["bricks"] = {
-                "block": block,
+                "block": settings.ess_block,
+                "skipped": skipping,
                 "empty": int((classes == BRICK_EMPTY).sum()),
                 "translucent": int((classes == BRICK_TRANSLUCENT).sum()),
                 "opaque": int((classes == BRICK_OPAQUE).sum()),

@@ -34,8 +34,8 @@ from .._backend import resolve_backend
 
 __all__ = ["StepChoice", "step_for_error", "STEP_LADDER"]
 
-#: Steps tried, in voxels (of the smallest spacing), largest first.
-STEP_LADDER = (4.0, 2.0, 1.0, 0.5, 0.25, 0.125)
+#: Steps tried, in voxels (of the smallest spacing), largest first: finer where a step buys most time.
+STEP_LADDER = (4.0, 3.0, 2.0, 1.5, 1.0, 0.75, 0.5, 0.25, 0.125)
 #: The fine image's step, against the ladder's finest.
 FINE_FRACTION = 0.25
 
