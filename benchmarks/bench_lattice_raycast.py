@@ -10,7 +10,8 @@ holds for this ray caster on real volumes. For each data set (the engine, the bo
 2. the signal is resampled (windowed sinc, ch. 4.6) onto CC, BCC and FCC lattices with 1/2, 1/4,
    1/8 and 1/16 of the dense grid's samples, and each is rendered with the same camera, transfer
    function and step in mm (a quarter of the dense voxel), with the ``linear`` reconstruction (the
-   mean of trilinear on the lattice's sub-grids) and, at 1/8, the Gaussian of ch. 4.3 as well;
+   mean of trilinear on the lattice's sub-grids), on BCC also its linear box spline (``box``, 4
+   sites a sample), and at 1/8 the Gaussian of ch. 4.3 as well;
 3. the image error is the RMS over premultiplied RGB (full scale 1) against the truth;
 4. from the error against the sample count (log-log, interpolated), the count each lattice needs
    to match CC's error at 1/8 of the samples: the saving;
@@ -41,6 +42,8 @@ from scipy import ndimage
 FRACTIONS = (1 / 2, 1 / 4, 1 / 8, 1 / 16)
 MATCH_FRACTION = 1 / 8
 KINDS = ("cc", "bcc", "fcc")
+#: The interpolating reconstructions measured at every count (CC's box spline is its trilinear "linear").
+SPLINES = {"cc": ("linear",), "bcc": ("linear", "box"), "fcc": ("linear",)}
 SCENES = {"engine": ("engine", (35.0, 25.0)), "bonsai": ("bonsai", (20.0, 15.0)), "ct": ("ct-bone", (30.0, 15.0))}
 
 
@@ -83,7 +86,7 @@ def bench_dataset(name: str, error_size: int, size: int, repeats: int) -> dict:
             caster = OpenCLRayCaster(lattice)
             # The same step in mm for every lattice: step_voxels counts CC-equivalent spacings.
             step = step_mm / lattice.cc_equivalent_spacing_mm
-            reconstructions = ("linear", "gaussian") if fraction == MATCH_FRACTION else ("linear",)
+            reconstructions = SPLINES[kind] + (("gaussian",) if fraction == MATCH_FRACTION else ())
             for reconstruction in reconstructions:
                 settings = RenderSettings(step, 0.99, reconstruction=reconstruction)
                 error = rgb_rmse(caster.render(tf, small, settings).image, truth)
@@ -91,7 +94,8 @@ def bench_dataset(name: str, error_size: int, size: int, repeats: int) -> dict:
                        "sites": lattice.n_sites, "unit_mm": unit, "rmse": error}  # fmt: skip
                 if fraction == MATCH_FRACTION:
                     caster.render(tf, big, settings)  # warm
-                    runs = [caster.render(tf, big, settings) for _ in range(repeats)]
+                    # (the Gaussian reads 64-128 sites a sample: seconds a render, once is enough)
+                    runs = [caster.render(tf, big, settings) for _ in range(1 if reconstruction == "gaussian" else repeats)]
                     row["seconds"] = statistics.median(r.render_seconds for r in runs)
                     row["samples"] = runs[-1].stats["samples"]
                     row["samples_per_second"] = row["samples"] / statistics.median(r.stats["kernel_seconds"] for r in runs)
@@ -100,24 +104,28 @@ def bench_dataset(name: str, error_size: int, size: int, repeats: int) -> dict:
                           "samples/s") if "seconds" in row else ""  # fmt: skip
                 print(f"{fraction:6.4f} of the samples  {kind:<3} {reconstruction:<8}: {lattice.n_sites:>9} sites  "
                       f"rmse {error:.5f}{timing}")  # fmt: skip
-    linear = [r for r in rows if r["reconstruction"] == "linear"]
-    target = next(r["rmse"] for r in linear if r["lattice"] == "cc" and r["fraction"] == MATCH_FRACTION)
-    cc_sites = next(r["sites"] for r in linear if r["lattice"] == "cc" and r["fraction"] == MATCH_FRACTION)
+    def row(kind, reconstruction, fraction=MATCH_FRACTION):
+        return next(r for r in rows if r["lattice"] == kind and r["fraction"] == fraction
+                    and r["reconstruction"] == reconstruction)  # fmt: skip
+
+    cc = row("cc", "linear")
+    target = cc["rmse"]
     summary = {"target_rmse": target}
     for kind in KINDS:
-        mine = [r for r in linear if r["lattice"] == kind]
-        need = samples_for_error(np.array([r["sites"] for r in mine], float), np.array([r["rmse"] for r in mine]), target)
-        at = next(r for r in rows if r["lattice"] == kind and r["fraction"] == MATCH_FRACTION and r["reconstruction"] == "linear")
-        cc = next(r for r in rows if r["lattice"] == "cc" and r["fraction"] == MATCH_FRACTION and r["reconstruction"] == "linear")
-        summary[kind] = {"sites_for_cc_error": need, "saving": 1 - need / cc_sites if np.isfinite(need) else None,
-                         "error_over_cc_at_equal_count": at["rmse"] / cc["rmse"],
-                         "per_sample_cost_over_cc": cc["samples_per_second"] / at["samples_per_second"],
-                         "time_over_cc": at["seconds"] / cc["seconds"]}  # fmt: skip
-        s = summary[kind]
-        saving = f"{100 * s['saving']:.0f} % fewer samples" if s["saving"] is not None else "outside the measured range"
-        print(f"{kind}: CC's error at 1/8 ({target:.5f}) with {need:.0f} sites ({saving}); at equal count error x"
-              f"{s['error_over_cc_at_equal_count']:.2f}, per-sample cost x{s['per_sample_cost_over_cc']:.2f}, "
-              f"time x{s['time_over_cc']:.2f} of CC's")  # fmt: skip
+        for reconstruction in SPLINES[kind]:
+            mine = [r for r in rows if r["lattice"] == kind and r["reconstruction"] == reconstruction]
+            need = samples_for_error(np.array([r["sites"] for r in mine], float), np.array([r["rmse"] for r in mine]),
+                                     target)  # fmt: skip
+            at = row(kind, reconstruction)
+            s = {"sites_for_cc_error": need, "saving": 1 - need / cc["sites"] if np.isfinite(need) else None,
+                 "error_over_cc_at_equal_count": at["rmse"] / cc["rmse"],
+                 "per_sample_cost_over_cc": cc["samples_per_second"] / at["samples_per_second"],
+                 "time_over_cc": at["seconds"] / cc["seconds"]}  # fmt: skip
+            summary[f"{kind} {reconstruction}"] = s
+            saving = f"{100 * s['saving']:.0f} % fewer samples" if s["saving"] is not None else "outside the measured range"
+            print(f"{kind} {reconstruction}: CC's error at 1/8 ({target:.5f}) with {need:.0f} sites ({saving}); at equal "
+                  f"count error x{s['error_over_cc_at_equal_count']:.2f}, per-sample cost x"
+                  f"{s['per_sample_cost_over_cc']:.2f}, time x{s['time_over_cc']:.2f} of CC's")  # fmt: skip
     return {"dataset": name, "transfer_function": preset, "shape_xyz": list(volume.shape[::-1]), "step_mm": step_mm,
             "rows": rows, "summary": summary, "device": dense.backend.description}  # fmt: skip
 

@@ -426,7 +426,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         field = resample_volume(volume, args.lattice)
         print(f"lattice {field.kind}: {field.n_sites} sites, unit {field.unit_mm:.3f} mm (resampled by windowed sinc "
               f"from {volume.data.size} voxels); {args.reconstruction} reconstruction")  # fmt: skip
-    elif args.reconstruction != "linear":
+    elif args.reconstruction == "gaussian":
         raise UsageError("--reconstruction gaussian needs --lattice (a CT is sampled trilinearly)")
     camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
@@ -590,8 +590,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --shade: gradients from a gradient volume built once (4 bytes a voxel) or on the fly")
     p.add_argument("--lattice", choices=("cc", "bcc", "fcc"), default=None,
                    help="resample the volume onto this lattice at its sample count (windowed sinc) and render that")
-    p.add_argument("--reconstruction", choices=("linear", "gaussian"), default="linear",
-                   help="with --lattice: the mean of trilinear on its sub-grids, or the Gaussian exp(-2r^2) of ch. 4.3")
+    p.add_argument("--reconstruction", choices=("linear", "gaussian", "box"), default="linear",
+                   help="with --lattice: the mean of trilinear on its sub-grids, the Gaussian exp(-2r^2) of ch. 4.3, "
+                        "or the linear box spline (trilinear on CC; BCC: 4 sites a sample; not for FCC)")
     p.add_argument("--classification", choices=("post", "pre"), default="post",
                    help="pre: pre-integrated classification (thin transfer-function features survive a larger step)")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")

@@ -245,7 +245,14 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
         interleaved-grid reconstruction with linear B-splines (the DC-spline
         without its discrete prefilter). It reproduces linear fields exactly,
         costs 8 samples a sub-grid and, unlike the Gaussian, keeps detail at
-        a sub-grid's resolution. ``"trilinear"``: CC only, clamped to the grid.
+        a sub-grid's resolution. ``"box"``: the lattice's linear box spline,
+        interpolating: on CC the tensor-product one (trilinear); on BCC the
+        four-direction linear box spline of Entezari et al. (2004), linear on
+        each tetrahedron of the lattice's Delaunay tessellation (an edge of
+        one cubic sub-grid and the perpendicular edge of the other), so 4
+        sites a sample (:func:`_bcc_box`); not built for FCC (its
+        six-direction box spline, Kim et al. 2008). ``"trilinear"``: CC only,
+        clamped to the grid.
     """
     pts = np.asarray(points_mm, dtype=np.float64)
     flat = pts.reshape(-1, 3)
@@ -254,12 +261,19 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
         if lv.kind != "cc":
             raise VolumeError(f"trilinear reconstruction is defined on the CC lattice, not {lv.kind!r}")
         return trilinear(np.asarray(lv.data, np.float64), flat / lv.unit_mm).reshape(pts.shape[:-1])
+    if filter == "box":
+        if lv.kind == "cc":
+            return trilinear(np.asarray(lv.data, np.float64), flat / lv.unit_mm).reshape(pts.shape[:-1])
+        if lv.kind == "bcc":
+            return _bcc_box(lv, flat).reshape(pts.shape[:-1])
+        raise VolumeError("the box-spline reconstruction is built for the CC and BCC lattices; for FCC use "
+                          "'linear' or 'gaussian'")  # fmt: skip
     if filter == "linear":
         grids = lv.sub_grids()
         out = sum(trilinear(np.asarray(v, np.float64), (flat - offset) / step) for offset, step, v in grids)
         return (out / len(grids)).reshape(pts.shape[:-1])
     if filter != "gaussian":
-        raise VolumeError(f"filter must be 'gaussian', 'linear' or 'trilinear', got {filter!r}")
+        raise VolumeError(f"filter must be 'gaussian', 'linear', 'box' or 'trilinear', got {filter!r}")
     nn = nearest_neighbour_distance_mm(lv.kind, lv.unit_mm)
     acc = np.zeros(len(flat))
     wsum = np.zeros(len(flat))
@@ -282,6 +296,53 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(wsum > 0, acc / wsum, np.nan)
     return out.reshape(pts.shape[:-1])
+
+
+def bcc_box_tetrahedron(t: np.ndarray):
+    """The Delaunay tetrahedron of the BCC lattice that holds each point, and its barycentric weights.
+
+    ``t`` (n, 3) is the position relative to the odd site at the centre of the even cube that holds it,
+    in half cells (each component in [-1, 1]). With the axes ordered by ``|t|`` (a, b, c) and ``a``,
+    ``b`` turned to point at ``t``, the tetrahedron is the odd edge from the centre ``O1`` to the next
+    centre across face ``a`` (``O2 = O1 + 2 e_a``) and the even edge ``O1 + e_a + e_b -+ e_c`` of that
+    face; with ``x, y, z = |t_a|, |t_b|, t_c`` its weights are ``1 - (x + y)/2``, ``(x - y)/2``,
+    ``(y - z)/2`` and ``(y + z)/2``. Returns the four vertices' offsets from ``O1`` (n, 4, 3, in half
+    cells) and their weights (n, 4).
+    """
+    n = len(t)
+    order = np.argsort(-np.abs(t), axis=1, kind="stable")
+    rows = np.arange(n)
+    a, b, c = order[:, 0], order[:, 1], order[:, 2]
+    sa = np.where(t[rows, a] >= 0, 1.0, -1.0)
+    sb = np.where(t[rows, b] >= 0, 1.0, -1.0)
+    x, y, z = np.abs(t[rows, a]), np.abs(t[rows, b]), t[rows, c]
+    offsets = np.zeros((n, 4, 3))
+    offsets[rows, 1, a] = 2 * sa
+    for k, sc in ((2, -1.0), (3, 1.0)):
+        offsets[rows, k, a] = sa
+        offsets[rows, k, b] = sb
+        offsets[rows, k, c] = sc
+    weights = np.stack([1 - (x + y) / 2, (x - y) / 2, (y - z) / 2, (y + z) / 2], axis=1)
+    return offsets, weights
+
+
+def _bcc_box(lv: LatticeVolume, flat_mm: np.ndarray) -> np.ndarray:
+    """The BCC linear box spline at grid-frame points (n, 3) in mm (see :func:`reconstruct`), each
+    site index clamped to its sub-grid as trilinear interpolation clamps."""
+    h = flat_mm / (lv.unit_mm / 2)  # half cells: even sites at even coordinates, odd ones at odd
+    centre = 2 * np.floor(h / 2) + 1
+    offsets, weights = bcc_box_tetrahedron(h - centre)
+    sites = centre[:, None, :] + offsets  # (n, 4, 3) half-cell coordinates, x y z
+    out = np.zeros(len(h))
+    for s in (0, 1):  # sub-grid 0 at even coordinates, 1 at odd
+        grid = np.asarray(lv.data[s], np.float64)
+        idx = np.floor((sites - s) / 2 + 0.5).astype(np.int64)
+        for axis, n in enumerate(grid.shape[::-1]):
+            np.clip(idx[..., axis], 0, n - 1, out=idx[..., axis])
+        values = grid[idx[..., 2], idx[..., 1], idx[..., 0]]
+        mine = (np.round(sites[..., 0]) % 2) == s
+        out += np.sum(np.where(mine, weights * values, 0.0), axis=1)
+    return out
 
 
 def marschner_lobb(points: np.ndarray, f_m: float = 6.0, alpha: float = 0.25) -> np.ndarray:

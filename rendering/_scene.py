@@ -60,7 +60,7 @@ GRADIENT_SOURCES = ("auto", "on_the_fly", "volume")
 #: How a segment is classified (:attr:`RenderSettings.classification`).
 CLASSIFICATIONS = ("post", "pre")
 #: How a lattice volume's field is reconstructed (:attr:`RenderSettings.reconstruction`).
-RECONSTRUCTIONS = ("linear", "gaussian")
+RECONSTRUCTIONS = ("linear", "gaussian", "box")
 #: When empty bricks are skipped (:attr:`RenderSettings.skip_empty`).
 SKIP_EMPTY_MODES = ("auto", "always")
 #: Under ``skip_empty="auto"``, the largest fraction of non-empty bricks at which skipping pays:
@@ -104,14 +104,17 @@ class RenderSettings:
         opacity integrated along the scalar's linear ramp between the
         segment's two ends (:mod:`._preintegration`), so a larger step keeps
         thin features of the transfer function.
-    reconstruction : {"linear", "gaussian"}
+    reconstruction : {"linear", "gaussian", "box"}
         The field between a :class:`~.lattice_volume.LatticeVolume`'s sites
         (:func:`~.lattice_volume.reconstruct`): ``"linear"``, the mean of
         trilinear interpolation on its rectangular sub-grids (trilinear on CC;
-        8 samples a sub-grid), or ``"gaussian"``, the normalised
+        8 samples a sub-grid); ``"gaussian"``, the normalised
         ``exp(-2 r^2)`` of ch. 4.3 over every site within two neighbour
-        distances (64-128 samples). A :class:`~.volume.Volume` is always
-        trilinear (resample it to a CC lattice for the Gaussian).
+        distances (64-128 samples); ``"box"``, the lattice's linear box
+        spline (trilinear on CC; on BCC linear on the lattice's Delaunay
+        tetrahedra, 4 samples; not built for FCC). A :class:`~.volume.Volume`
+        is always trilinear ("linear" or "box"; resample it to a CC lattice
+        for the Gaussian).
     """
 
     step_voxels: float = 0.5
@@ -235,7 +238,7 @@ def field_sampler(volume: Volume | LatticeVolume, reconstruction: str = "linear"
     if isinstance(volume, LatticeVolume):
         unit = volume.unit_mm
         return lambda p: reconstruct(volume, np.asarray(p, np.float64) * unit, filter=reconstruction)
-    if reconstruction != "linear":
+    if reconstruction not in ("linear", "box"):
         raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={reconstruction!r} resample it "
                           "to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
     data = np.asarray(volume.data, dtype=np.float64)

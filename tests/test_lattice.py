@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from latticecad.rendering import BCC, CC, FCC, Volume, reconstruct, resample_volume
 from latticecad.rendering._lattice import FCC_LINK_VECTORS, fcc_closest_link, fcc_inverse_link, fcc_nearest_site, fcc_neighbour, fcc_site_position
 from latticecad.rendering.errors import VolumeError
-from latticecad.rendering._lattice_volume import marschner_lobb, sample_function
+from latticecad.rendering._lattice_volume import LatticeVolume, marschner_lobb, sample_function
 
 coord = st.floats(-20, 20, allow_nan=False)
 point = st.tuples(coord, coord, coord)
@@ -246,15 +246,16 @@ def _lattice_scene(kind: str):
     return resample_volume(vol, kind), tf, orbit_camera(vol, azimuth_deg=30, elevation_deg=20, size=(20, 20))
 
 
-@pytest.mark.parametrize("kind", ["cc", "bcc", "fcc"])
-@pytest.mark.parametrize("reconstruction", ["linear", "gaussian"])
+@pytest.mark.parametrize("kind, reconstruction", [(k, r) for k in ("cc", "bcc", "fcc") for r in ("linear", "gaussian")]
+                         + [("cc", "box"), ("bcc", "box")])  # fmt: skip
 def test_the_caster_renders_lattices_as_the_float64_reference(kind, reconstruction):
     from latticecad.rendering import OpenCLRayCaster, RenderSettings, ShadingModel, render_reference
 
     lv, tf, cam = _lattice_scene(kind)
     caster = OpenCLRayCaster(lv)
-    for settings in (RenderSettings(0.5, 1.0, reconstruction=reconstruction),
-                     RenderSettings(0.7, 0.99, shading=ShadingModel(), classification="pre", reconstruction=reconstruction)):  # fmt: skip
+    for settings in (RenderSettings(0.5, 1.0, reconstruction=reconstruction, skip_empty="always"),
+                     RenderSettings(0.7, 0.99, shading=ShadingModel(), classification="pre", reconstruction=reconstruction,
+                                    skip_empty="always")):  # fmt: skip
         fast = caster.render(tf, cam, settings)
         reference = render_reference(lv, tf, cam, settings=settings).image
         assert reference[..., 3].max() > 0.5  # the blob is in view
@@ -273,15 +274,15 @@ def test_lattice_bricks_skip_empty_space_and_keep_the_image():
     vol = Volume(data, (1.0, 1.0, 1.0))
     tf = TransferFunction([0, 40, 100], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0.5, 0.2, 0.4]])
     cam = orbit_camera(vol, azimuth_deg=25, elevation_deg=15, size=(24, 24))
-    for kind in ("bcc", "fcc"):
-        for reconstruction in ("linear", "gaussian"):
-            caster = OpenCLRayCaster(resample_volume(vol, kind, filter="trilinear"))
-            settings = RenderSettings(0.5, 1.0, reconstruction=reconstruction, skip_empty="always")
-            skipping = caster.render(tf, cam, settings)
-            plain = caster.render(tf, cam, RenderSettings(0.5, 1.0, ess_block=0, reconstruction=reconstruction))
-            assert skipping.stats["bricks"]["empty"] > 0 and skipping.stats["samples"] < 0.5 * plain.stats["samples"]
-            np.testing.assert_allclose(skipping.image, plain.image, atol=1e-6)
-            assert plain.image[..., 3].max() > 0.3
+    for kind, reconstruction in (("bcc", "linear"), ("bcc", "gaussian"), ("bcc", "box"), ("fcc", "linear"),
+                                 ("fcc", "gaussian")):  # fmt: skip
+        caster = OpenCLRayCaster(resample_volume(vol, kind, filter="trilinear"))
+        settings = RenderSettings(0.5, 1.0, reconstruction=reconstruction, skip_empty="always")
+        skipping = caster.render(tf, cam, settings)
+        plain = caster.render(tf, cam, RenderSettings(0.5, 1.0, ess_block=0, reconstruction=reconstruction))
+        assert skipping.stats["bricks"]["empty"] > 0 and skipping.stats["samples"] < 0.5 * plain.stats["samples"]
+        np.testing.assert_allclose(skipping.image, plain.image, atol=1e-6)
+        assert plain.image[..., 3].max() > 0.3
 
 
 def test_lattice_rendering_at_the_extremes():
@@ -297,7 +298,7 @@ def test_lattice_rendering_at_the_extremes():
         centre = 0.5 * extent
         cam = Camera((centre[0], centre[1], -20.0), tuple(centre), (0, 1, 0), 4, 4, "orthographic", ortho_height_mm=2.0)
         tf = TransferFunction([0, 100], [[1, 0.5, 0.25, 0.2], [1, 0.5, 0.25, 0.2]])
-        for reconstruction in ("linear", "gaussian"):
+        for reconstruction in ("linear", "gaussian", "box") if kind == "bcc" else ("linear", "gaussian"):
             for step in (0.01, 0.37, 4.0):
                 settings = RenderSettings(step, 1.0, reconstruction=reconstruction)
                 fast = OpenCLRayCaster(lv).render(tf, cam, settings).image
@@ -324,6 +325,33 @@ def test_lattice_rendering_at_the_extremes():
         render_reference(Volume(np.zeros((4, 4, 4), np.float32), (1, 1, 1)), tf, cam, settings=RenderSettings(reconstruction="gaussian"))
     with pytest.raises(RenderError, match="reconstruction must be one of"):
         RenderSettings(reconstruction="cubic")
+    with pytest.raises(RenderError, match="box-spline reconstruction is built for CC and BCC"):
+        caster.render(tf, cam, RenderSettings(reconstruction="box"))  # the FCC lattice
+    with pytest.raises(VolumeError, match="box-spline reconstruction is built for the CC and BCC"):
+        reconstruct(lv, np.zeros((1, 3)), filter="box")
+
+
+def test_the_bcc_box_spline_is_linear_interpolation_on_the_delaunay_tetrahedra():
+    from scipy.interpolate import LinearNDInterpolator
+
+    rng = np.random.default_rng(3)
+    n, unit = 6, 1.7
+    lv = LatticeVolume("bcc", rng.normal(size=(2, n, n, n)), unit)
+    sites = lv.site_positions_mm()
+    inside = rng.uniform(unit, (n - 2) * unit, (3000, 3))
+    # The lattice's Delaunay tessellation is unique (no five sites on a sphere), so scipy's is the same.
+    np.testing.assert_allclose(reconstruct(lv, inside, filter="box"), LinearNDInterpolator(sites, lv.sample_values())(inside),
+                               atol=1e-12)  # fmt: skip
+    # It interpolates (every site's own value) and reproduces linear fields; 4 sites, weights >= 0 summing to 1.
+    np.testing.assert_allclose(reconstruct(lv, sites, filter="box"), lv.sample_values(), atol=1e-12)
+    values = sites @ np.array([0.3, -1.2, 0.7]) + 2.0
+    linear = LatticeVolume("bcc", values.reshape(2, n, n, n), unit)
+    np.testing.assert_allclose(reconstruct(linear, inside, filter="box"), inside @ np.array([0.3, -1.2, 0.7]) + 2.0,
+                               atol=1e-12)  # fmt: skip
+    from latticecad.rendering._lattice_volume import bcc_box_tetrahedron
+
+    _, weights = bcc_box_tetrahedron(rng.uniform(-1, 1, (1000, 3)))
+    assert weights.min() >= -1e-12 and np.allclose(weights.sum(1), 1.0)
 
 
 def test_linear_reconstruction_is_exact_for_linear_fields_inside_every_sub_grid():

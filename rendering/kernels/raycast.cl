@@ -15,8 +15,8 @@
  *   LATTICE   defined: the buffer holds a CC, BCC or FCC lattice volume as LATTICE_SUBGRIDS (1 or 2)
  *             rectangular sub-grids back to back (rendering/_lattice_volume.py); index space is the
  *             grid frame in lattice units. The field is the mean of trilinear interpolation on the
- *             sub-grids, or with GAUSSIAN the normalised exp(-2 r^2) over the sites within two
- *             neighbour distances (ch. 4.3)
+ *             sub-grids, with GAUSSIAN the normalised exp(-2 r^2) over the sites within two
+ *             neighbour distances (ch. 4.3), or with BOX (BCC) the linear box spline, 4 sites a sample
  *
  * Sampling is trilinear by hand from a plain buffer with 64-bit indices (common.cl), so
  * volumes of more than 2^31 voxels address correctly.
@@ -85,10 +85,53 @@ ALWAYS_INLINE void gaussian_subgrid(__global const VOXEL_T *g, int nx, int ny, i
 }
 #endif
 
+#ifdef BOX
+/* One BCC site's value: sub-grid g (nx, ny, nz) at integer index (i, j, k), clamped to the grid. */
+ALWAYS_INLINE float site_clamped(__global const VOXEL_T *g, int nx, int ny, int nz, int i, int j, int k)
+{
+    i = MINF(MAXF(i, 0), nx - 1);
+    j = MINF(MAXF(j, 0), ny - 1);
+    k = MINF(MAXF(k, 0), nz - 1);
+    return (float)g[((long)k * ny + j) * nx + i];
+}
+
+/* The BCC linear box spline (lattice_volume.bcc_box_tetrahedron): in half cells, t is the point
+ * from the odd site c at the centre of its even cube; the tetrahedron is the odd edge c, c + 2 sa e_a
+ * and the even edge c + sa e_a + sb e_b -+ e_c, with a the axis of the largest |t| (ties: the first),
+ * c that of the smallest (ties: the last), b the third. Written per axis without indexing by a, b
+ * or c, so the compiler keeps it in registers and vectorises it across work-items. */
+ALWAYS_INLINE float bcc_box(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z,
+                            __constant float *P)
+{
+    float hx = 2.0f * x, hy = 2.0f * y, hz = 2.0f * z;
+    int cx = 2 * ifloor(0.5f * hx) + 1, cy = 2 * ifloor(0.5f * hy) + 1, cz = 2 * ifloor(0.5f * hz) + 1;
+    float tx = hx - (float)cx, ty = hy - (float)cy, tz = hz - (float)cz;
+    float mx = ABSF(tx), my = ABSF(ty), mz = ABSF(tz);
+    bool ax = (mx >= my) && (mx >= mz), ay = !ax && (my >= mz), az = !ax && !ay;
+    bool kz = (mz <= mx) && (mz <= my), ky = !kz && (my <= mx), kx = !kz && !ky;
+    int sx = (tx >= 0.0f) ? 1 : -1, sy = (ty >= 0.0f) ? 1 : -1, sz = (tz >= 0.0f) ? 1 : -1;
+    float xa = MAXF(mx, MAXF(my, mz));
+    float zc = kx ? tx : (ky ? ty : tz);
+    float yb = mx + my + mz - xa - ABSF(zc);
+    float w1 = 1.0f - 0.5f * (xa + yb), w2 = 0.5f * (xa - yb), w3 = 0.5f * (yb - zc), w4 = 0.5f * (yb + zc);
+    /* Odd sites (sub-grid 1) at index (h - 1) / 2; even sites (sub-grid 0) at h / 2. */
+    int o1x = (cx - 1) / 2, o1y = (cy - 1) / 2, o1z = (cz - 1) / 2;
+    int o2x = o1x + (ax ? sx : 0), o2y = o1y + (ay ? sy : 0), o2z = o1z + (az ? sz : 0);
+    int e1x = (cx + (kx ? -1 : sx)) / 2, e1y = (cy + (ky ? -1 : sy)) / 2, e1z = (cz + (kz ? -1 : sz)) / 2;
+    int e2x = e1x + (kx ? 1 : 0), e2y = e1y + (ky ? 1 : 0), e2z = e1z + (kz ? 1 : 0);
+    __global const VOXEL_T *odd = vol + (long)nx * ny * nz;
+    int ox = (int)P[P_LAT_N1], oy = (int)P[P_LAT_N1 + 1], oz = (int)P[P_LAT_N1 + 2];
+    return w1 * site_clamped(odd, ox, oy, oz, o1x, o1y, o1z) + w2 * site_clamped(odd, ox, oy, oz, o2x, o2y, o2z) +
+           w3 * site_clamped(vol, nx, ny, nz, e1x, e1y, e1z) + w4 * site_clamped(vol, nx, ny, nz, e2x, e2y, e2z);
+}
+#endif
+
 ALWAYS_INLINE float field_sample(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z,
                                  __constant float *P)
 {
-#ifdef GAUSSIAN
+#ifdef BOX
+    return bcc_box(vol, nx, ny, nz, x, y, z, P);
+#elif defined(GAUSSIAN)
     float acc = 0.0f, wsum = 0.0f;
     gaussian_subgrid(vol, nx, ny, nz, 0.0f, 0.0f, 0.0f, x, y, z, P, &acc, &wsum);
 #if LATTICE_SUBGRIDS == 2

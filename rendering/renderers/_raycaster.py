@@ -362,7 +362,12 @@ class OpenCLRayCaster:
             defines["LATTICE_SUBGRIDS"] = str(len(self._grid_shapes))
             if settings.reconstruction == "gaussian":
                 defines["GAUSSIAN"] = None
-        elif settings.reconstruction != "linear":
+            elif settings.reconstruction == "box" and self.lattice.kind == "bcc":
+                defines["BOX"] = None  # (on CC the box spline is the trilinear "linear" path)
+            elif settings.reconstruction == "box" and self.lattice.kind == "fcc":
+                raise RenderError("the box-spline reconstruction is built for CC and BCC lattices; for FCC use "
+                                  "reconstruction='linear' or 'gaussian'")  # fmt: skip
+        elif settings.reconstruction not in ("linear", "box"):
             raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={settings.reconstruction!r} "
                               "resample it to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
         start = time.perf_counter()
