@@ -23,7 +23,7 @@ written to ``benchmarks/results/raycast.json`` with an error-against-time plot
 
 Usage::
 
-    python benchmarks/bench_raycast.py [--size 512] [--repeats 5] [--datasets engine bonsai] [--quick]
+    python benchmarks/bench_raycast.py [--size 512] [--repeats 5] [--datasets engine bonsai ct] [--quick]
 """
 
 from __future__ import annotations
@@ -50,10 +50,16 @@ from latticecad.rendering.renderers._raycaster import TABLE_SIZE
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent.parent / "shared" / "data"
 RESULTS = HERE / "results"
-VIEWS = {"engine": (35.0, 25.0), "bonsai": (20.0, 15.0)}
+VIEWS = {"engine": (35.0, 25.0), "bonsai": (20.0, 15.0), "ct": (30.0, 15.0)}
+#: The transfer function of each data set (the CT's translucent soft tissue: the caster's hardest view).
+PRESETS = {"engine": "engine", "bonsai": "bonsai", "ct": "ct-soft-tissue"}
 
 
 def load(name: str) -> Volume:
+    if name == "ct":  # the real abdomen CT on a 1.5 mm grid (bench_shading imports this module)
+        from bench_shading import abdomen_ct
+
+        return abdomen_ct()
     v = load_volume(DATA / f"{name}.nii.gz")
     # Same voxels on an identity frame at the origin, so VTK (which ignores direction
     # matrices in this mapper) sees exactly the same world coordinates.
@@ -181,7 +187,7 @@ def c_openmp_peer(caster: OpenCLRayCaster, tf, cam, settings: RenderSettings, re
 
 def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: bool) -> dict:
     volume = load(name)
-    tf = transfer_function_preset(name)
+    tf = transfer_function_preset(PRESETS[name])
     azimuth, elevation = VIEWS[name]
     cam = orbit_camera(volume, azimuth_deg=azimuth, elevation_deg=elevation, zoom=1.0, size=(size, size))
     print(f"\n== {name} {volume.shape[::-1]} (x, y, z), transfer function {tf.name}, {size}x{size}")
@@ -352,11 +358,12 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--truth-step", type=float, default=0.1)
-    parser.add_argument("--datasets", nargs="+", default=["engine", "bonsai"], choices=sorted(VIEWS))
+    parser.add_argument("--datasets", nargs="+", default=["engine", "bonsai", "ct"], choices=sorted(VIEWS))
     parser.add_argument("--quick", action="store_true", help="fewer configurations (a smoke run)")
     parser.add_argument("--out", type=Path, default=RESULTS / "raycast.json")
     args = parser.parse_args(argv)
-    missing = [d for d in args.datasets if not (DATA / f"{d}.nii.gz").exists()]
+    files = {d: DATA / ("totalsegmentator_example/example_ct.nii.gz" if d == "ct" else f"{d}.nii.gz") for d in args.datasets}
+    missing = [d for d, f in files.items() if not f.exists()]
     if missing:
         print(f"data sets {missing} not found under {DATA}", file=sys.stderr)
         return 1
