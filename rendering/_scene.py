@@ -232,14 +232,23 @@ def intersect_box(origins: np.ndarray, directions: np.ndarray, lo: np.ndarray, h
     return t_enter, t_exit
 
 
+def check_reconstruction(volume: Volume | LatticeVolume, reconstruction: str) -> None:
+    """Refuse a reconstruction the volume has none of (both ray casters ask this first)."""
+    if isinstance(volume, LatticeVolume):
+        if reconstruction == "box" and volume.kind == "fcc":
+            raise RenderError("the box-spline reconstruction is built for CC and BCC lattices; for FCC use "
+                              "reconstruction='linear' or 'gaussian'")  # fmt: skip
+    elif reconstruction not in ("linear", "box"):
+        raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={reconstruction!r} resample it "
+                          "to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
+
+
 def field_sampler(volume: Volume | LatticeVolume, reconstruction: str = "linear"):
     """``sample(points (n, 3) in index space) -> (n,) float64``: the field a renderer composites
     (trilinear on a :class:`Volume`; a lattice's reconstruction, see :class:`RenderSettings`)."""
+    check_reconstruction(volume, reconstruction)
     if isinstance(volume, LatticeVolume):
         unit = volume.unit_mm
         return lambda p: reconstruct(volume, np.asarray(p, np.float64) * unit, filter=reconstruction)
-    if reconstruction not in ("linear", "box"):
-        raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={reconstruction!r} resample it "
-                          "to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
     data = np.asarray(volume.data, dtype=np.float64)
     return lambda p: trilinear(data, p)

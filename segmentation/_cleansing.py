@@ -28,7 +28,7 @@ from scipy import ndimage
 from ..rendering import Volume
 
 from ._morphology import dilate_box
-from ._intensity import check_ct_volume, local_median
+from ._intensity import _mode, check_ct_volume, local_median
 from ._lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
 from .errors import SegmentationError
 
@@ -119,6 +119,7 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         tagged = materials == TAGGED
         removed = tagged | (materials == AIR_TAGGED_LAYER)
         near = removed.copy()
+        pure = np.zeros_like(removed)  # tissue in the tagged band that would read as tagged
         if m.has_tagging and tagged.any():
             band = dilate_box(tagged, reach) & ~removed & (materials != GAS) & lumen.body[box]
             # Tissue noise is no mixture. A voxel is read as tissue/tagged mixture only where its
@@ -157,7 +158,7 @@ def cleanse(volume: Volume, lumen: LumenResult, *, reach_mm: float = 3.0) -> Cle
         values = np.rint(gas_hu + tb[near] * (tissue_hu - gas_hu))
         region = cleansed[box]
         region[near] = np.clip(values, -32768, 32767).astype(np.int16)
-        if m.has_tagging and tagged.any():
+        if pure.any():  # (no tagging: no threshold, and nothing to hold)
             region[pure] = np.int16(np.floor(m.tagged_threshold_hu))
         removed_count = int(np.count_nonzero(removed))
     out = cleansed
@@ -201,7 +202,6 @@ def _tissue_ceiling(hu: np.ndarray, tagged: np.ndarray, band_median: np.ndarray,
     level = tissue_hu
     tissue_like = band_median[(band_median > tissue_hu - 3.0 * sd) & (band_median < model.tagged_threshold_hu)]
     if tissue_like.size >= 200:
-        bin_hu = max(2.0, 0.5 * sd)
-        counts, edges = np.histogram(tissue_like, bins=max(1, int(np.ceil(np.ptp(tissue_like) / bin_hu))))
-        level = max(tissue_hu, float(0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])))
+        bins = max(1, int(np.ceil(np.ptp(tissue_like) / max(2.0, 0.5 * sd))))
+        level = max(tissue_hu, _mode(tissue_like, bins=bins, smooth_bins=0))
     return float(min(level + TISSUE_SPREAD_HU + 2.5 * sd, cap))

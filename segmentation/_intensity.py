@@ -73,10 +73,12 @@ def _subsample(values: np.ndarray, n: int = 2_000_000, seed: int = 0) -> np.ndar
     return values[rng.integers(0, values.size, n)]
 
 
-def _mode(values: np.ndarray, bins: int = 256) -> float:
-    """Histogram peak (lightly smoothed): the most common value of a class."""
+def _mode(values: np.ndarray, bins: int = 256, smooth_bins: float = 2.0) -> float:
+    """Histogram peak (smoothed over ``smooth_bins`` bins; 0: the raw peak): the most common value of a class."""
     counts, edges = np.histogram(values, bins=bins)
-    peak = int(np.argmax(ndimage.gaussian_filter1d(counts.astype(float), 2)))
+    if smooth_bins > 0:
+        counts = ndimage.gaussian_filter1d(counts.astype(float), smooth_bins)
+    peak = int(np.argmax(counts))
     return float(0.5 * (edges[peak] + edges[peak + 1]))
 
 

@@ -31,7 +31,8 @@ from .._lattice_volume import GAUSSIAN_CUTOFF, LatticeVolume, nearest_neighbour_
 from .._preintegration import preintegration_table
 from ._gradients import GRADIENT_BYTES_PER_VOXEL, build_gradient_volume
 from ._reference import render_reference
-from .._scene import SKIP_MAX_NONEMPTY, RenderResult, RenderSettings, check_finite_volume, index_box, index_frame
+from .._scene import (SKIP_MAX_NONEMPTY, RenderResult, RenderSettings, check_finite_volume, check_reconstruction,
+                      index_box, index_frame)
 from .._transfer import TransferFunction
 from .._volume import Volume
 from ..errors import RenderError
@@ -336,7 +337,8 @@ class OpenCLRayCaster:
             skip = empty_skip_distance(classes)
             mf = cl.mem_flags
             buf = cl.Buffer(self.backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=skip)
-            self._classes = {key: (classes, buf)}  # keep only the current transfer function
+            non_empty = float(np.mean(classes != BRICK_EMPTY))
+            self._classes = {key: (classes, buf, non_empty)}  # keep only the current transfer function
         return self._classes[key]
 
     def render(
@@ -357,6 +359,7 @@ class OpenCLRayCaster:
             defines["SPECULAR_TABLE"] = None
         if settings.classification == "pre":
             defines["PREINTEGRATED"] = None
+        check_reconstruction(volume, settings.reconstruction)
         if self.lattice is not None:
             defines["LATTICE"] = None
             defines["LATTICE_SUBGRIDS"] = str(len(self._grid_shapes))
@@ -364,12 +367,6 @@ class OpenCLRayCaster:
                 defines["GAUSSIAN"] = None
             elif settings.reconstruction == "box" and self.lattice.kind == "bcc":
                 defines["BOX"] = None  # (on CC the box spline is the trilinear "linear" path)
-            elif settings.reconstruction == "box" and self.lattice.kind == "fcc":
-                raise RenderError("the box-spline reconstruction is built for CC and BCC lattices; for FCC use "
-                                  "reconstruction='linear' or 'gaussian'")  # fmt: skip
-        elif settings.reconstruction not in ("linear", "box"):
-            raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={settings.reconstruction!r} "
-                              "resample it to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip
         start = time.perf_counter()
         # Building the gradient volume is part of the first shaded render that needs it (timed).
         gradients_buf = self.gradient_volume() if gradients == "volume" else self._no_buffer()
@@ -380,8 +377,7 @@ class OpenCLRayCaster:
         table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
         classes, skipping = None, False
         if settings.ess_block > 0:
-            classes, classes_buf = self._brick_classes(transfer_function, lo, scale, table, settings, step)
-            non_empty = float(np.mean(classes != BRICK_EMPTY))
+            classes, classes_buf, non_empty = self._brick_classes(transfer_function, lo, scale, table, settings, step)
             skipping = settings.skip_empty == "always" or non_empty <= SKIP_MAX_NONEMPTY
         if skipping:
             defines["ESS"] = None
