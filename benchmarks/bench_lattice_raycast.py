@@ -11,11 +11,13 @@ holds for this ray caster on real volumes. For each data set (the engine, the bo
    1/8 and 1/16 of the dense grid's samples, and each is rendered with the same camera, transfer
    function and step in mm (a quarter of the dense voxel), with the ``linear`` reconstruction (the
    mean of trilinear on the lattice's sub-grids), on BCC also its linear box spline (``box``, 4
-   sites a sample), and at 1/8 the Gaussian of ch. 4.3 as well;
+   sites a sample), on FCC linear interpolation on its Delaunay cells (``delaunay``, 7 sites), and
+   at 1/8 the Gaussian of ch. 4.3 as well;
 3. the image error is the RMS over premultiplied RGB (full scale 1) against the truth;
 4. from the error against the sample count (log-log, interpolated), the count each lattice needs
    to match CC's error at 1/8 of the samples: the saving;
-5. the time of a 512x512 render at 1/8 of the samples and its samples per second, against CC's.
+5. the time of a 512x512 render at 1/8 of the samples and its samples per second, against CC's
+   (the renders taken in turns, the median of ``--repeats`` rounds).
 
 Figures are printed and written to ``benchmarks/results/lattice_raycast.json``.
 
@@ -43,7 +45,7 @@ FRACTIONS = (1 / 2, 1 / 4, 1 / 8, 1 / 16)
 MATCH_FRACTION = 1 / 8
 KINDS = ("cc", "bcc", "fcc")
 #: The interpolating reconstructions measured at every count (CC's box spline is its trilinear "linear").
-SPLINES = {"cc": ("linear",), "bcc": ("linear", "box"), "fcc": ("linear",)}
+SPLINES = {"cc": ("linear",), "bcc": ("linear", "box"), "fcc": ("linear", "delaunay")}
 SCENES = {"engine": ("engine", (35.0, 25.0)), "bonsai": ("bonsai", (20.0, 15.0)), "ct": ("ct-bone", (30.0, 15.0))}
 
 
@@ -78,7 +80,7 @@ def bench_dataset(name: str, error_size: int, size: int, repeats: int) -> dict:
     print(f"\n== {name} {volume.shape[::-1]} (x, y, z), {preset}; errors on {error_size}x{error_size}, step {step_mm:.3f} mm")
     dense = OpenCLRayCaster(volume)
     truth = dense.render(tf, small, RenderSettings(0.1, 1.0)).image.astype(np.float64)
-    rows = []
+    rows, timed = [], []
     for fraction in FRACTIONS:
         for kind in KINDS:
             unit = equal_count_unit_mm(kind, spacing / fraction ** (1 / 3))
@@ -94,16 +96,25 @@ def bench_dataset(name: str, error_size: int, size: int, repeats: int) -> dict:
                        "sites": lattice.n_sites, "unit_mm": unit, "rmse": error}  # fmt: skip
                 if fraction == MATCH_FRACTION:
                     caster.render(tf, big, settings)  # warm
-                    # (the Gaussian reads 64-128 sites a sample: seconds a render, once is enough)
-                    runs = [caster.render(tf, big, settings) for _ in range(1 if reconstruction == "gaussian" else repeats)]
-                    row["seconds"] = statistics.median(r.render_seconds for r in runs)
-                    row["samples"] = runs[-1].stats["samples"]
-                    row["samples_per_second"] = row["samples"] / statistics.median(r.stats["kernel_seconds"] for r in runs)
+                    timed.append((caster, settings, row))
                 rows.append(row)
-                timing = (f"  {row['seconds'] * 1e3:7.1f} ms at {size}x{size}, {row['samples_per_second'] / 1e6:6.1f} M "
-                          "samples/s") if "seconds" in row else ""  # fmt: skip
                 print(f"{fraction:6.4f} of the samples  {kind:<3} {reconstruction:<8}: {lattice.n_sites:>9} sites  "
-                      f"rmse {error:.5f}{timing}")  # fmt: skip
+                      f"rmse {error:.5f}")  # fmt: skip
+    # The timed renders in turns (each lattice once a round), so that a slow spell of a noisy machine
+    # falls on all of them rather than on one; the median of each one's rounds.
+    # (The Gaussian reads 64-128 sites a sample: seconds a render, one round is enough.)
+    runs = {id(row): [] for _, _, row in timed}
+    for turn in range(repeats):
+        for caster, settings, row in timed:
+            if turn == 0 or row["reconstruction"] != "gaussian":
+                runs[id(row)].append(caster.render(tf, big, settings))
+    for _, _, row in timed:
+        mine = runs[id(row)]
+        row["seconds"] = statistics.median(r.render_seconds for r in mine)
+        row["samples"] = mine[-1].stats["samples"]
+        row["samples_per_second"] = row["samples"] / statistics.median(r.stats["kernel_seconds"] for r in mine)
+        print(f"1/8 of the samples  {row['lattice']:<3} {row['reconstruction']:<8}: {row['seconds'] * 1e3:7.1f} ms at "
+              f"{size}x{size}, {row['samples'] / 1e6:6.1f} M samples, {row['samples_per_second'] / 1e6:6.1f} M samples/s")
     def row(kind, reconstruction, fraction=MATCH_FRACTION):
         return next(r for r in rows if r["lattice"] == kind and r["fraction"] == fraction
                     and r["reconstruction"] == reconstruction)  # fmt: skip
@@ -135,7 +146,7 @@ def main(argv=None) -> int:
     parser.add_argument("--datasets", nargs="+", default=list(SCENES), choices=list(SCENES))
     parser.add_argument("--error-size", type=int, default=256)
     parser.add_argument("--size", type=int, default=512)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out", default=RESULTS / "lattice_raycast.json")
     args = parser.parse_args(argv)
     results = [bench_dataset(name, args.error_size, args.size, args.repeats) for name in args.datasets]

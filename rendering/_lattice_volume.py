@@ -235,7 +235,7 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
 
     Parameters
     ----------
-    filter : {"gaussian", "linear", "trilinear"}
+    filter : {"gaussian", "linear", "box", "delaunay", "trilinear"}
         ``"gaussian"``: ``exp(-2 r^2)`` with ``r`` in nearest-neighbour
         distances (ch. 4.3), over all sites within 2 of them, normalised by
         the sum of weights (so constants are reproduced exactly; the filter
@@ -251,8 +251,12 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
         each tetrahedron of the lattice's Delaunay tessellation (an edge of
         one cubic sub-grid and the perpendicular edge of the other), so 4
         sites a sample (:func:`_bcc_box`); not built for FCC (its
-        six-direction box spline, Kim et al. 2008). ``"trilinear"``: CC only,
-        clamped to the grid.
+        six-direction box spline, Kim et al. 2008, is of higher degree).
+        ``"delaunay"`` (FCC): linear on the FCC lattice's Delaunay cells, its
+        regular tetrahedra and octahedra (:func:`fcc_delaunay_cell`: an
+        octahedron's interpolant is linear on each octant, so no diagonal is
+        chosen), interpolating, 4 or 6 sites a sample, each index clamped to its
+        sub-grid. ``"trilinear"``: CC only, clamped to the grid.
     """
     pts = np.asarray(points_mm, dtype=np.float64)
     flat = pts.reshape(-1, 3)
@@ -268,12 +272,17 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
             return _bcc_box(lv, flat).reshape(pts.shape[:-1])
         raise VolumeError("the box-spline reconstruction is built for the CC and BCC lattices; for FCC use "
                           "'linear' or 'gaussian'")  # fmt: skip
+    if filter == "delaunay":
+        if lv.kind != "fcc":
+            raise VolumeError(f"the Delaunay reconstruction is built for the FCC lattice, not {lv.kind!r} (on BCC "
+                              "the 'box' spline is linear on its Delaunay tetrahedra; on CC use 'linear')")  # fmt: skip
+        return _fcc_delaunay(lv, flat).reshape(pts.shape[:-1])
     if filter == "linear":
         grids = lv.sub_grids()
         out = sum(trilinear(np.asarray(v, np.float64), (flat - offset) / step) for offset, step, v in grids)
         return (out / len(grids)).reshape(pts.shape[:-1])
     if filter != "gaussian":
-        raise VolumeError(f"filter must be 'gaussian', 'linear', 'box' or 'trilinear', got {filter!r}")
+        raise VolumeError(f"filter must be 'gaussian', 'linear', 'box', 'delaunay' or 'trilinear', got {filter!r}")
     nn = nearest_neighbour_distance_mm(lv.kind, lv.unit_mm)
     acc = np.zeros(len(flat))
     wsum = np.zeros(len(flat))
@@ -343,6 +352,79 @@ def _bcc_box(lv: LatticeVolume, flat_mm: np.ndarray) -> np.ndarray:
         mine = (np.round(sites[..., 0]) % 2) == s
         out += np.sum(np.where(mine, weights * values, 0.0), axis=1)
     return out
+
+
+def fcc_delaunay_cell(f: np.ndarray, parity: np.ndarray):
+    """The Delaunay cell of the FCC lattice ``{(a, b, c) in Z^3 : a + b + c even}`` that holds each point,
+    its sites and their weights.
+
+    ``f`` (n, 3) is the position in its unit cube (in [0, 1)), ``parity`` (n,) that of the cube's first
+    corner's coordinate sum. The cube's corners of the other parity are not sites: around each lies
+    (within L1 distance 1) the part of the octahedron centred on it, and what is left is the regular
+    tetrahedron of the four sites. In the tetrahedron the weights are barycentric: site ``s`` has
+    ``(|f - s'|_1 - 1) / 2`` with ``s'`` the corner opposite it. In the octahedron centred on ``q``,
+    with ``d = f - q``, vertex ``q + s e_a`` has ``max(s d_a, 0) + (1 - |d|_1) / 6``: linear on each of
+    its eight octants, the barycentric weights on its faces (so continuous with the tetrahedra), and
+    exact for linear fields, without choosing a diagonal to split it along. Returns the six sites'
+    offsets from the cube's first corner (n, 6, 3; the tetrahedron's two spare ones at weight 0) and
+    the weights (n, 6).
+    """
+    n = len(f)
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
+    odd = (corners.sum(axis=1) % 2 == 1)
+    # Per point, the four corners that are not sites, and the L1 distance to each.
+    holes = np.where(parity[:, None, None] == 0, corners[odd][None], corners[~odd][None])  # (n, 4, 3)
+    dist = np.abs(f[:, None, :] - holes).sum(axis=2)
+    near = np.argmin(dist, axis=1)
+    rows = np.arange(n)
+    inside = dist[rows, near] < 1.0
+    offsets = np.zeros((n, 6, 3))
+    weights = np.zeros((n, 6))
+    # The tetrahedron: each site is the corner opposite a hole.
+    t = ~inside
+    offsets[t, :4] = 1.0 - holes[t]
+    weights[t, :4] = (dist[t] - 1.0) / 2.0
+    # The octahedron around the nearest hole.
+    q = holes[rows, near][inside]
+    d = f[inside] - q
+    rest = (1.0 - np.abs(d).sum(axis=1)) / 6.0
+    for a in range(3):
+        for k, sign in ((2 * a, 1.0), (2 * a + 1, -1.0)):
+            offsets[inside, k] = q
+            offsets[inside, k, a] += sign
+            weights[inside, k] = np.maximum(sign * d[:, a], 0.0) + rest
+    return offsets, weights
+
+
+def _fcc_sites(lv: LatticeVolume, abc: np.ndarray) -> np.ndarray:
+    """Values of FCC sites given in the cubic frame ``(a, b, c) = (x + y, x - y, sqrt(2) z)`` of the
+    layered lattice (integers, a + b + c even): layer ``c``, its parity the sub-grid, each index clamped
+    to that sub-grid as the ``"linear"`` reconstruction clamps (a site beyond the lattice reads the
+    nearest one of its own sub-grid)."""
+    grids = lv.sub_grids()
+    a, b, c = (np.rint(abc[..., i]).astype(np.int64) for i in range(3))
+    par = c % 2  # the sub-grid: even layers, odd layers (offset by half a diagonal)
+    out = np.empty(abc.shape[:-1])
+    for p in (0, 1):
+        sel = par == p
+        values = np.asarray(grids[p][2], np.float64)
+        nz, ny, nx = values.shape
+        k = np.clip((c[sel] - p) // 2, 0, nz - 1)
+        i = np.clip((a[sel] + b[sel] - p) // 2, 0, nx - 1)
+        j = np.clip((a[sel] - b[sel] - p) // 2, 0, ny - 1)
+        out[sel] = values[k, j, i]
+    return out
+
+
+def _fcc_delaunay(lv: LatticeVolume, flat_mm: np.ndarray) -> np.ndarray:
+    """The FCC lattice's linear interpolation on its Delaunay cells at grid-frame points (n, 3) in mm (see
+    :func:`fcc_delaunay_cell` and :func:`reconstruct`)."""
+    x, y, z = (flat_mm / lv.unit_mm).T
+    abc = np.stack([x + y, x - y, np.sqrt(2.0) * z], axis=1)
+    corner = np.floor(abc)
+    offsets, weights = fcc_delaunay_cell(abc - corner, corner.sum(axis=1).astype(np.int64) % 2)
+    values = _fcc_sites(lv, corner[:, None, :] + offsets)
+    return np.sum(weights * values, axis=1)
 
 
 def marschner_lobb(points: np.ndarray, f_m: float = 6.0, alpha: float = 0.25) -> np.ndarray:

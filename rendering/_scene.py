@@ -60,7 +60,7 @@ GRADIENT_SOURCES = ("auto", "on_the_fly", "volume")
 #: How a segment is classified (:attr:`RenderSettings.classification`).
 CLASSIFICATIONS = ("post", "pre")
 #: How a lattice volume's field is reconstructed (:attr:`RenderSettings.reconstruction`).
-RECONSTRUCTIONS = ("linear", "gaussian", "box")
+RECONSTRUCTIONS = ("linear", "gaussian", "box", "delaunay")
 #: When empty bricks are skipped (:attr:`RenderSettings.skip_empty`).
 SKIP_EMPTY_MODES = ("auto", "always")
 #: Under ``skip_empty="auto"``, the largest fraction of non-empty bricks at which skipping pays:
@@ -104,7 +104,7 @@ class RenderSettings:
         opacity integrated along the scalar's linear ramp between the
         segment's two ends (:mod:`._preintegration`), so a larger step keeps
         thin features of the transfer function.
-    reconstruction : {"linear", "gaussian", "box"}
+    reconstruction : {"linear", "gaussian", "box", "delaunay"}
         The field between a :class:`~.lattice_volume.LatticeVolume`'s sites
         (:func:`~.lattice_volume.reconstruct`): ``"linear"``, the mean of
         trilinear interpolation on its rectangular sub-grids (trilinear on CC;
@@ -112,9 +112,10 @@ class RenderSettings:
         ``exp(-2 r^2)`` of ch. 4.3 over every site within two neighbour
         distances (64-128 samples); ``"box"``, the lattice's linear box
         spline (trilinear on CC; on BCC linear on the lattice's Delaunay
-        tetrahedra, 4 samples; not built for FCC). A :class:`~.volume.Volume`
-        is always trilinear ("linear" or "box"; resample it to a CC lattice
-        for the Gaussian).
+        tetrahedra, 4 samples; not built for FCC); ``"delaunay"`` (FCC), linear
+        on the FCC lattice's Delaunay tetrahedra and octahedra, 7 samples. A
+        :class:`~.volume.Volume` is always trilinear ("linear" or "box";
+        resample it to a CC lattice for the others).
     """
 
     step_voxels: float = 0.5
@@ -237,7 +238,10 @@ def check_reconstruction(volume: Volume | LatticeVolume, reconstruction: str) ->
     if isinstance(volume, LatticeVolume):
         if reconstruction == "box" and volume.kind == "fcc":
             raise RenderError("the box-spline reconstruction is built for CC and BCC lattices; for FCC use "
-                              "reconstruction='linear' or 'gaussian'")  # fmt: skip
+                              "reconstruction='delaunay', 'linear' or 'gaussian'")  # fmt: skip
+        if reconstruction == "delaunay" and volume.kind != "fcc":
+            raise RenderError(f"the Delaunay reconstruction is built for the FCC lattice, not {volume.kind!r}; on BCC "
+                              "reconstruction='box' is linear on its Delaunay tetrahedra, on CC use 'linear'")  # fmt: skip
     elif reconstruction not in ("linear", "box"):
         raise RenderError(f"a Volume is sampled trilinearly; for reconstruction={reconstruction!r} resample it "
                           "to a lattice first (resample_volume(volume, 'cc'))")  # fmt: skip

@@ -247,7 +247,7 @@ def _lattice_scene(kind: str):
 
 
 @pytest.mark.parametrize("kind, reconstruction", [(k, r) for k in ("cc", "bcc", "fcc") for r in ("linear", "gaussian")]
-                         + [("cc", "box"), ("bcc", "box")])  # fmt: skip
+                         + [("cc", "box"), ("bcc", "box"), ("fcc", "delaunay")])  # fmt: skip
 def test_the_caster_renders_lattices_as_the_float64_reference(kind, reconstruction):
     from latticecad.rendering import OpenCLRayCaster, RenderSettings, ShadingModel, render_reference
 
@@ -275,7 +275,7 @@ def test_lattice_bricks_skip_empty_space_and_keep_the_image():
     tf = TransferFunction([0, 40, 100], [[1, 1, 1, 0], [1, 1, 1, 0], [1, 0.5, 0.2, 0.4]])
     cam = orbit_camera(vol, azimuth_deg=25, elevation_deg=15, size=(24, 24))
     for kind, reconstruction in (("bcc", "linear"), ("bcc", "gaussian"), ("bcc", "box"), ("fcc", "linear"),
-                                 ("fcc", "gaussian")):  # fmt: skip
+                                 ("fcc", "gaussian"), ("fcc", "delaunay")):  # fmt: skip
         caster = OpenCLRayCaster(resample_volume(vol, kind, filter="trilinear"))
         settings = RenderSettings(0.5, 1.0, reconstruction=reconstruction, skip_empty="always")
         skipping = caster.render(tf, cam, settings)
@@ -298,7 +298,7 @@ def test_lattice_rendering_at_the_extremes():
         centre = 0.5 * extent
         cam = Camera((centre[0], centre[1], -20.0), tuple(centre), (0, 1, 0), 4, 4, "orthographic", ortho_height_mm=2.0)
         tf = TransferFunction([0, 100], [[1, 0.5, 0.25, 0.2], [1, 0.5, 0.25, 0.2]])
-        for reconstruction in ("linear", "gaussian", "box") if kind == "bcc" else ("linear", "gaussian"):
+        for reconstruction in ("linear", "gaussian", "box") if kind == "bcc" else ("linear", "gaussian", "delaunay"):
             for step in (0.01, 0.37, 4.0):
                 settings = RenderSettings(step, 1.0, reconstruction=reconstruction)
                 fast = OpenCLRayCaster(lv).render(tf, cam, settings).image
@@ -366,3 +366,66 @@ def test_linear_reconstruction_is_exact_for_linear_fields_inside_every_sub_grid(
         pts = lo + rng.uniform(0, 1, (300, 3)) * (hi - lo)
         np.testing.assert_allclose(reconstruct(lv, pts, filter="linear"), 2 * pts[:, 0] - pts[:, 1] + 0.5 * pts[:, 2],
                                    atol=1e-9)  # fmt: skip
+
+
+@pytest.mark.parametrize("kind, reconstruction", [("bcc", "box"), ("fcc", "delaunay")])
+def test_the_box_spline_at_the_lattice_faces_clamps_every_site_as_the_reference(kind, reconstruction):
+    # A ramp seen across a corner: the samples near the faces read sites beyond the sub-grids, which
+    # the reference clamps one by one and the kernel reads from its padded copies.
+    from latticecad.rendering import (OpenCLRayCaster, RenderSettings, ShadingModel, TransferFunction, orbit_camera,
+                                      render_reference)
+
+    z, y, x = np.indices((9, 10, 11), dtype=np.float64)
+    vol = Volume((8 * x + 3 * y - 2 * z + 20).astype(np.float32), (1.0, 1.0, 1.0))
+    lv = resample_volume(vol, kind, filter="trilinear")
+    tf = TransferFunction([0, 60, 120], [[1, 0.2, 0.1, 0.05], [0.2, 1, 0.4, 0.2], [0.3, 0.4, 1, 0.6]])
+    cam = orbit_camera(vol, azimuth_deg=40, elevation_deg=35, size=(24, 24))
+    caster = OpenCLRayCaster(lv)
+    for settings in (RenderSettings(0.3, 1.0, reconstruction=reconstruction),
+                     RenderSettings(0.6, 0.99, reconstruction=reconstruction, shading=ShadingModel())):  # fmt: skip
+        fast = caster.render(tf, cam, settings)
+        reference = render_reference(lv, tf, cam, settings=settings).image
+        assert reference[..., 3].max() > 0.5 and (reference[..., 3] == 0).any()  # the box's outline is in view
+        np.testing.assert_allclose(fast.image, reference, atol=3e-4)
+
+
+def test_the_fcc_delaunay_interpolation_is_linear_on_its_tetrahedra_and_octahedra():
+    from scipy.interpolate import LinearNDInterpolator
+
+    from latticecad.rendering._lattice_volume import fcc_delaunay_cell
+
+    rng = np.random.default_rng(4)
+    n, unit = 8, 1.3
+    lv = LatticeVolume("fcc", rng.normal(size=(n, n, n)), unit)  # layered: (layers, y, x)
+    sites = lv.site_positions_mm()
+    values = lv.sample_values()
+    inside = rng.uniform(2 * unit, (n - 3) * unit * np.array([1, 1, np.sqrt(0.5)]), (4000, 3))
+    # Which cell each point is in: in the cubic frame (x + y, x - y, sqrt(2) z), a unit cube's non-site
+    # corners are octahedra's centres; a point within L1 distance 1 of one is in that octahedron.
+    x, y, z = (inside / unit).T
+    abc = np.stack([x + y, x - y, np.sqrt(2) * z], 1)
+    corner = np.floor(abc)
+    offsets, weights = fcc_delaunay_cell(abc - corner, corner.sum(1).astype(int) % 2)
+    in_tetrahedron = weights[:, 4:].max(axis=1) == 0  # (the octahedron's vertices beyond the cube weigh > 0)
+    assert 0.2 < in_tetrahedron.mean() < 0.5  # a third of space is tetrahedra
+    # On the tetrahedra, the Delaunay tessellation is unique: scipy's linear interpolation agrees there.
+    # (Its octahedra are split along some diagonal; ours are not, so they differ there.)
+    got = reconstruct(lv, inside, filter="delaunay")
+    np.testing.assert_allclose(got[in_tetrahedron], LinearNDInterpolator(sites, values)(inside[in_tetrahedron]), atol=1e-12)
+    # Weights >= 0 summing to 1, at most 6 sites, those weighed being lattice sites (even coordinate sums).
+    assert weights.min() >= -1e-12 and np.allclose(weights.sum(1), 1.0)
+    assert np.all(((corner[:, None, :] + offsets).sum(axis=2) % 2 == 0) | (weights == 0))
+    # It interpolates, reproduces linear fields, and is continuous (a tiny move, a tiny change).
+    np.testing.assert_allclose(reconstruct(lv, sites[(sites > 2 * unit).all(1)], filter="delaunay"),
+                               values[(sites > 2 * unit).all(1)], atol=1e-12)  # fmt: skip
+    g = np.array([0.3, -1.2, 0.7])
+    layered = np.empty((n, n, n))
+    grids = lv.sub_grids()
+    layered[0::2] = (sites[: grids[0][2].size] @ g + 2).reshape(grids[0][2].shape)
+    layered[1::2] = (sites[grids[0][2].size :] @ g + 2).reshape(grids[1][2].shape)
+    np.testing.assert_allclose(reconstruct(LatticeVolume("fcc", layered, unit), inside, filter="delaunay"),
+                               inside @ g + 2, atol=1e-12)  # fmt: skip
+    moved = reconstruct(lv, inside + 1e-9 * rng.normal(size=inside.shape), filter="delaunay")
+    assert np.abs(moved - got).max() < 1e-7
+    with pytest.raises(VolumeError, match="built for the FCC lattice"):
+        reconstruct(LatticeVolume("bcc", rng.normal(size=(2, 4, 4, 4)), unit), inside[:2], filter="delaunay")

@@ -16,7 +16,8 @@
  *             rectangular sub-grids back to back (rendering/_lattice_volume.py); index space is the
  *             grid frame in lattice units. The field is the mean of trilinear interpolation on the
  *             sub-grids, with GAUSSIAN the normalised exp(-2 r^2) over the sites within two
- *             neighbour distances (ch. 4.3), or with BOX (BCC) the linear box spline, 4 sites a sample
+ *             neighbour distances (ch. 4.3), or with BOX (BCC) the linear box spline, 4 sites a sample,
+ *             or with DELAUNAY (FCC) linear interpolation on its tetrahedra and octahedra, 7 sites
  *
  * Sampling is trilinear by hand from a plain buffer with 64-bit indices (common.cl), so
  * volumes of more than 2^31 voxels address correctly.
@@ -86,43 +87,101 @@ ALWAYS_INLINE void gaussian_subgrid(__global const VOXEL_T *g, int nx, int ny, i
 #endif
 
 #ifdef BOX
-/* One BCC site's value: sub-grid g (nx, ny, nz) at integer index (i, j, k), clamped to the grid. */
-ALWAYS_INLINE float site_clamped(__global const VOXEL_T *g, int nx, int ny, int nz, int i, int j, int k)
-{
-    i = MINF(MAXF(i, 0), nx - 1);
-    j = MINF(MAXF(j, 0), ny - 1);
-    k = MINF(MAXF(k, 0), nz - 1);
-    return (float)g[((long)k * ny + j) * nx + i];
-}
-
 /* The BCC linear box spline (lattice_volume.bcc_box_tetrahedron): in half cells, t is the point
  * from the odd site c at the centre of its even cube; the tetrahedron is the odd edge c, c + 2 sa e_a
  * and the even edge c + sa e_a + sb e_b -+ e_c, with a the axis of the largest |t| (ties: the first),
  * c that of the smallest (ties: the last), b the third. Written per axis without indexing by a, b
- * or c, so the compiler keeps it in registers and vectorises it across work-items. */
+ * or c, so the compiler keeps it in registers and vectorises it across work-items.
+ *
+ * The two sub-grids come padded by BOX_PAD sites of their edge values on every side (the host's
+ * _box_buffer): nx, ny, nz and P_LAT_N1 are the padded sizes. The point is held within one unit of
+ * the box, where every site it reads lies in the padding at worst, so no site is clamped: the edge
+ * copies are what clamping each site to its sub-grid reads. Each sub-grid's two sites share one
+ * index computation; the second is a stride away. BOX_INDEX_T is int where the padded buffer has
+ * fewer than 2^31 sites (the host decides): per-lane 64-bit arithmetic costs twice the lanes. */
 ALWAYS_INLINE float bcc_box(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z,
                             __constant float *P)
 {
-    float hx = 2.0f * x, hy = 2.0f * y, hz = 2.0f * z;
-    int cx = 2 * ifloor(0.5f * hx) + 1, cy = 2 * ifloor(0.5f * hy) + 1, cz = 2 * ifloor(0.5f * hz) + 1;
-    float tx = hx - (float)cx, ty = hy - (float)cy, tz = hz - (float)cz;
+    x = MINF(MAXF(x, P[P_LO] - 1.0f), P[P_HI] + 1.0f);
+    y = MINF(MAXF(y, P[P_LO + 1] - 1.0f), P[P_HI + 1] + 1.0f);
+    z = MINF(MAXF(z, P[P_LO + 2] - 1.0f), P[P_HI + 2] + 1.0f);
+    /* The odd site at the centre of the point's even cube: half-cell coordinate 2 f + 1, index f. */
+    int fx = ifloor(x), fy = ifloor(y), fz = ifloor(z);
+    float tx = 2.0f * (x - (float)fx) - 1.0f, ty = 2.0f * (y - (float)fy) - 1.0f, tz = 2.0f * (z - (float)fz) - 1.0f;
     float mx = ABSF(tx), my = ABSF(ty), mz = ABSF(tz);
     bool ax = (mx >= my) && (mx >= mz), ay = !ax && (my >= mz), az = !ax && !ay;
     bool kz = (mz <= mx) && (mz <= my), ky = !kz && (my <= mx), kx = !kz && !ky;
-    int sx = (tx >= 0.0f) ? 1 : -1, sy = (ty >= 0.0f) ? 1 : -1, sz = (tz >= 0.0f) ? 1 : -1;
+    bool px = tx >= 0.0f, py = ty >= 0.0f, pz = tz >= 0.0f;
     float xa = MAXF(mx, MAXF(my, mz));
     float zc = kx ? tx : (ky ? ty : tz);
     float yb = mx + my + mz - xa - ABSF(zc);
     float w1 = 1.0f - 0.5f * (xa + yb), w2 = 0.5f * (xa - yb), w3 = 0.5f * (yb - zc), w4 = 0.5f * (yb + zc);
-    /* Odd sites (sub-grid 1) at index (h - 1) / 2; even sites (sub-grid 0) at h / 2. */
-    int o1x = (cx - 1) / 2, o1y = (cy - 1) / 2, o1z = (cz - 1) / 2;
-    int o2x = o1x + (ax ? sx : 0), o2y = o1y + (ay ? sy : 0), o2z = o1z + (az ? sz : 0);
-    int e1x = (cx + (kx ? -1 : sx)) / 2, e1y = (cy + (ky ? -1 : sy)) / 2, e1z = (cz + (kz ? -1 : sz)) / 2;
-    int e2x = e1x + (kx ? 1 : 0), e2y = e1y + (ky ? 1 : 0), e2z = e1z + (kz ? 1 : 0);
+    /* Odd sites (sub-grid 1): o1 at f, o2 a step along a towards t. */
+    BOX_INDEX_T ox = (BOX_INDEX_T)P[P_LAT_N1], oxy = ox * (BOX_INDEX_T)P[P_LAT_N1 + 1];
     __global const VOXEL_T *odd = vol + (long)nx * ny * nz;
-    int ox = (int)P[P_LAT_N1], oy = (int)P[P_LAT_N1 + 1], oz = (int)P[P_LAT_N1 + 2];
-    return w1 * site_clamped(odd, ox, oy, oz, o1x, o1y, o1z) + w2 * site_clamped(odd, ox, oy, oz, o2x, o2y, o2z) +
-           w3 * site_clamped(vol, nx, ny, nz, e1x, e1y, e1z) + w4 * site_clamped(vol, nx, ny, nz, e2x, e2y, e2z);
+    BOX_INDEX_T o1 = ((BOX_INDEX_T)(fz + BOX_PAD) * (BOX_INDEX_T)P[P_LAT_N1 + 1] + (fy + BOX_PAD)) * ox + (fx + BOX_PAD);
+    BOX_INDEX_T o2 = o1 + (ax ? (px ? 1 : -1) : 0) + (ay ? (py ? ox : -ox) : 0) + (az ? (pz ? oxy : -oxy) : 0);
+    /* Even sites (sub-grid 0): the corner f + [t >= 0] on the axes other than c, f on c; then f + 1 on c. */
+    BOX_INDEX_T sx = 1, sy = (BOX_INDEX_T)nx, sz = (BOX_INDEX_T)nx * ny;
+    BOX_INDEX_T e1 = ((BOX_INDEX_T)(fz + BOX_PAD + ((!kz && pz) ? 1 : 0)) * ny + (fy + BOX_PAD + ((!ky && py) ? 1 : 0))) * nx +
+              (fx + BOX_PAD + ((!kx && px) ? 1 : 0));
+    BOX_INDEX_T e2 = e1 + (kx ? sx : 0) + (ky ? sy : 0) + (kz ? sz : 0);
+    return w1 * (float)odd[o1] + w2 * (float)odd[o2] + w3 * (float)vol[e1] + w4 * (float)vol[e2];
+}
+#endif
+
+#ifdef DELAUNAY
+/* One FCC site by its cubic-frame coordinates (a, b, c) (a + b + c even; see fcc_delaunay): layer c,
+ * sub-grid c & 1. The sub-grids come padded to one size, nx x ny x nz each, by edge copies
+ * (BOX_PAD on the low side), so no index is clamped: the copies are what clamping each index to its
+ * own sub-grid reads (lattice_volume._fcc_sites). */
+ALWAYS_INLINE float fcc_site(__global const VOXEL_T *vol, int nx, int ny, int nz, int a, int b, int c)
+{
+    int p = c & 1;
+    BOX_INDEX_T k = (BOX_INDEX_T)((c >> 1) + BOX_PAD), j = (BOX_INDEX_T)(((a - b - p) >> 1) + BOX_PAD);
+    BOX_INDEX_T i = (BOX_INDEX_T)(((a + b - p) >> 1) + BOX_PAD);
+    return (float)vol[(p ? (BOX_INDEX_T)nx * ny * nz : 0) + (k * ny + j) * nx + i];
+}
+
+/* The FCC lattice's linear interpolation on its Delaunay cells (lattice_volume.fcc_delaunay_cell), in
+ * the cubic frame (a, b, c) = (x + y, x - y, sqrt(2) z) of the layered lattice, where the sites are the
+ * integer points of even sum. The point's unit cube is mirrored (g = 1 - f where its first corner is
+ * not a site) so that its sites are S1 (0,1,1), S2 (1,0,1), S3 (1,1,0), S4 (0,0,0) and its other
+ * corners, H1 (1,0,0), H2 (0,1,0), H3 (0,0,1), H4 (1,1,1), the centres of octahedra. With d_j the L1
+ * distance to H_j (opposite S_j), m the nearest and D = max(1 - d_m, 0) (0 in the tetrahedron):
+ * S_j weighs (d_j - 1)/2 - D/3, S_m 5D/6 more, and the octahedron's three vertices beyond the cube,
+ * H_m + (2 H_m,a - 1) e_a, D/6 each: the tetrahedron's barycentric weights, or the octahedron's
+ * max(+-d_a, 0) + (1 - |d|_1)/6, in one expression. 7 sites a sample, no branch. */
+ALWAYS_INLINE float fcc_delaunay(__global const VOXEL_T *vol, int nx, int ny, int nz, float x, float y, float z,
+                                 __constant float *P)
+{
+    x = MINF(MAXF(x, P[P_LO] - 1.0f), P[P_HI] + 1.0f);
+    y = MINF(MAXF(y, P[P_LO + 1] - 1.0f), P[P_HI + 1] + 1.0f);
+    z = MINF(MAXF(z, P[P_LO + 2] - 1.0f), P[P_HI + 2] + 1.0f);
+    float a = x + y, b = x - y, c = 1.41421356f * z;
+    int ia = ifloor(a), ib = ifloor(b), ic = ifloor(c);
+    bool flip = ((ia + ib + ic) & 1) != 0;
+    float gx = a - (float)ia, gy = b - (float)ib, gz = c - (float)ic;
+    gx = flip ? 1.0f - gx : gx;
+    gy = flip ? 1.0f - gy : gy;
+    gz = flip ? 1.0f - gz : gz;
+    float s = gx + gy + gz;
+    float d1 = s + 1.0f - 2.0f * gx, d2 = s + 1.0f - 2.0f * gy, d3 = s + 1.0f - 2.0f * gz, d4 = 3.0f - s;
+    float dm = MINF(MINF(d1, d2), MINF(d3, d4));
+    int m = (dm == d1) ? 1 : ((dm == d2) ? 2 : ((dm == d3) ? 3 : 4));
+    float D = MAXF(1.0f - dm, 0.0f);
+    float w1 = 0.5f * (d1 - 1.0f) - D / 3.0f + ((m == 1) ? 5.0f * D / 6.0f : 0.0f);
+    float w2 = 0.5f * (d2 - 1.0f) - D / 3.0f + ((m == 2) ? 5.0f * D / 6.0f : 0.0f);
+    float w3 = 0.5f * (d3 - 1.0f) - D / 3.0f + ((m == 3) ? 5.0f * D / 6.0f : 0.0f);
+    float w4 = 0.5f * (d4 - 1.0f) - D / 3.0f + ((m == 4) ? 5.0f * D / 6.0f : 0.0f);
+    /* Cube offsets back in the unmirrored frame: o -> 1 - o where flipped. */
+    int hx = (m == 1 || m == 4) ? 1 : 0, hy = (m == 2 || m == 4) ? 1 : 0, hz = (m == 3 || m == 4) ? 1 : 0;
+    int fl = flip ? 1 : 0, sg = flip ? -1 : 1;
+#define FCC_AT(ox, oy, oz) fcc_site(vol, nx, ny, nz, ia + fl + sg * (ox), ib + fl + sg * (oy), ic + fl + sg * (oz))
+    float v = w1 * FCC_AT(0, 1, 1) + w2 * FCC_AT(1, 0, 1) + w3 * FCC_AT(1, 1, 0) + w4 * FCC_AT(0, 0, 0);
+    float outer = FCC_AT(3 * hx - 1, hy, hz) + FCC_AT(hx, 3 * hy - 1, hz) + FCC_AT(hx, hy, 3 * hz - 1);
+#undef FCC_AT
+    return v + (D / 6.0f) * outer;
 }
 #endif
 
@@ -131,6 +190,8 @@ ALWAYS_INLINE float field_sample(__global const VOXEL_T *vol, int nx, int ny, in
 {
 #ifdef BOX
     return bcc_box(vol, nx, ny, nz, x, y, z, P);
+#elif defined(DELAUNAY)
+    return fcc_delaunay(vol, nx, ny, nz, x, y, z, P);
 #elif defined(GAUSSIAN)
     float acc = 0.0f, wsum = 0.0f;
     gaussian_subgrid(vol, nx, ny, nz, 0.0f, 0.0f, 0.0f, x, y, z, P, &acc, &wsum);

@@ -53,6 +53,9 @@ log = logging.getLogger("latticecad.rendering")
 
 BRICK_EMPTY, BRICK_TRANSLUCENT, BRICK_OPAQUE = 0, 1, 2
 TABLE_SIZE = 4096
+#: Edge sites the box spline's padded sub-grids carry on every side: a point held within one unit of the
+#: box reads sites at most 3 beyond a sub-grid (an odd sub-grid may end half a unit before the box).
+BOX_PAD = 3
 #: Entries of the specular look-up table (c ** shininess, linear between them), and the highest
 #: shininess it serves: its error grows as shininess squared (5e-4 at 64); above, exp2 and log2.
 SPECULAR_TABLE_SIZE = 1024
@@ -255,6 +258,7 @@ class OpenCLRayCaster:
         self._gradient_volume = None  # built by the first shaded render that reads it
         self._placeholder = None
         self._preintegrated: dict[tuple, tuple[object, int]] = {}
+        self._box_volume = None  # the BCC sub-grids padded for the box spline, built by its first render
 
     @property
     def gradient_volume_bytes(self) -> int:
@@ -365,8 +369,12 @@ class OpenCLRayCaster:
             defines["LATTICE_SUBGRIDS"] = str(len(self._grid_shapes))
             if settings.reconstruction == "gaussian":
                 defines["GAUSSIAN"] = None
-            elif settings.reconstruction == "box" and self.lattice.kind == "bcc":
-                defines["BOX"] = None  # (on CC the box spline is the trilinear "linear" path)
+            elif settings.reconstruction in ("box", "delaunay") and self.lattice.kind != "cc":
+                # (on CC the box spline is the trilinear "linear" path)
+                defines["BOX" if settings.reconstruction == "box" else "DELAUNAY"] = None
+                defines["BOX_PAD"] = str(BOX_PAD)
+                padded = len(self._grid_shapes) * int(np.prod(np.add(np.max(self._grid_shapes, axis=0), 2 * BOX_PAD)))
+                defines["BOX_INDEX_T"] = "int" if padded < 2**31 else "long"
         start = time.perf_counter()
         # Building the gradient volume is part of the first shaded render that needs it (timed).
         gradients_buf = self.gradient_volume() if gradients == "volume" else self._no_buffer()
@@ -401,10 +409,16 @@ class OpenCLRayCaster:
         image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
         count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 4)
         nz, ny, nx = volume.shape if self.lattice is None else self._grid_shapes[0]
+        volume_buf = self.device_volume.buffer
+        if "BOX" in defines or "DELAUNAY" in defines:
+            volume_buf, shapes = self._padded_box_volume()
+            nz, ny, nx = shapes[0]
+            _fill(params, "lat_n1", shapes[1][::-1])
+            params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
 
         def launch(width: int, height: int):
             set_kernel_arguments(
-                kernel, vol=self.device_volume.buffer, nx=nx, ny=ny, nz=nz, gradients=gradients_buf,
+                kernel, vol=volume_buf, nx=nx, ny=ny, nz=nz, gradients=gradients_buf,
                 tf=table_buf, tf_n=TABLE_SIZE, pre=pre_buf, pre_n=pre_n,
                 brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
                 width=width, height=height, image=image_buf, sample_count=count_buf,
@@ -450,6 +464,21 @@ class OpenCLRayCaster:
                 "opaque": int((classes == BRICK_OPAQUE).sum()),
             }
         return RenderResult(image, elapsed, "opencl", stats)
+
+    def _padded_box_volume(self):
+        """The sub-grids, each padded by :data:`BOX_PAD` copies of its edge sites on every side (on FCC
+        then to one size, by more copies on the high sides), on the device, and their padded (z, y, x)
+        shapes: the BCC box spline and the FCC Delaunay interpolation then read without clamping (the
+        copies are what clamping reads). Built on the first such render, kept with the volume."""
+        if self._box_volume is None:
+            grids = [np.pad(np.asarray(v, np.float32), BOX_PAD, mode="edge") for _, _, v in self.lattice.sub_grids()]
+            if self.lattice.kind == "fcc":  # one size: the kernel picks a sub-grid by a site's layer parity
+                top = np.max([g.shape for g in grids], axis=0)
+                grids = [np.pad(g, [(0, int(t - n)) for t, n in zip(top, g.shape)], mode="edge") for g in grids]
+            data = np.concatenate([g.ravel() for g in grids])
+            self._box_volume = (upload_volume(data, self.backend), [g.shape for g in grids])
+        device, shapes = self._box_volume
+        return device.buffer, shapes
 
     def _preintegration(self, tf: TransferFunction, step_mm: float):
         """The pre-integrated (front, back) table of ``tf`` at ``step_mm`` on the device, and its size
