@@ -12,9 +12,12 @@ percentile), size category right (< 6, 6-9, >= 10 mm), whether the cut end
 of the colon was reported, and seconds. Then every real scan in
 ``../shared/data`` that is not colonography: refused, no candidates.
 
+Then ``--mixed`` studies (24 by default, seeds 100 on) varied on every axis at once
+(``mixed_variation``), pooled apart.
+
 Usage::
 
-    python benchmarks/bench_generalization.py [--seeds 40] [--axes scan_range position ...] [--points ...]
+    python benchmarks/bench_generalization.py [--seeds 90] [--mixed 24] [--axes scan_range position ...] [--points ...]
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from latticecad.synthetic_phantoms import (
     EXPENSIVE_POINTS,
     VARIATION_AXES,
     make_phantom,
+    mixed_variation,
     variation_options,
 )
 
@@ -51,11 +55,13 @@ def category(d: float) -> str:
     return "<6" if d < 6 else ("6-9" if d < 10 else ">=10")
 
 
-def run_point(axis, point, seed, tmp: Path) -> dict:
+def run_point(axis, point, seed, tmp: Path, variation: dict | None = None) -> dict:
+    """One study through run_study: at ``axis=point`` (the others at their default), or, for the mixed
+    studies, at ``variation`` (every axis at once; ``axis`` is then "mixed" and ``point`` its text)."""
     nib = __import__("nibabel")
-    phantom = make_phantom(seed, "standard", **variation_options("standard", **{axis: point}))
+    phantom = make_phantom(seed, "standard", **variation_options("standard", **(variation or {axis: point})))
     t = phantom.truth
-    name = f"{axis}-{point}-seed{seed}"
+    name = f"{axis}-seed{seed}" if variation is not None else f"{axis}-{point}-seed{seed}"
     write_dicom_series(phantom.volume, tmp / name / "dicom")
     start = time.perf_counter()
     try:
@@ -102,15 +108,56 @@ def run_point(axis, point, seed, tmp: Path) -> dict:
     return row
 
 
+def show(row: dict) -> None:
+    errs = row.get("size_errors_mm", [])
+    print(f"{row['axis']:>13} {row['point']:>17} seed {row['seed']}: {row['status']}"
+          + (f", Dice {row['lumen_dice']:.3f}" if "lumen_dice" in row else "")
+          + (f", >=6 mm {row['found_6mm_plus']}/{row['polyps_6mm_plus']}, FP {row['false_positives']}, "
+             f"duplicates {row['duplicates']}, size err median {np.median(errs) if errs else float('nan'):.1f} mm, "
+             f"{row['seconds']:.0f} s" if "false_positives" in row else f" ({row.get('reason', '')})")
+          + (f", missed {row['missed_6mm_plus']}" if row.get("missed_6mm_plus") else ""), flush=True)
+
+
+def summarise(rows: list[dict], real: list[dict]) -> dict:
+    """The pooled figures of a set of studies (and the real scans' refusals)."""
+    done = [r for r in rows if "false_positives" in r]
+    errs = [e for r in done for e in r["size_errors_mm"]]
+    cats = [c for r in done for c in r["size_category_right"]]
+    return {
+        "studies": len(rows), "analysed": len(done),
+        "min_lumen_dice": min((r["lumen_dice"] for r in done if "lumen_dice" in r), default=None),
+        "sensitivity_6mm_plus": sum(r["found_6mm_plus"] for r in done) / max(sum(r["polyps_6mm_plus"] for r in done), 1),
+        "flat_sensitivity_6mm_plus": sum(r["flat_found_6mm_plus"] for r in done) / max(sum(r["flat_6mm_plus"] for r in done), 1),
+        "fp_per_study": sum(r["false_positives"] for r in done) / max(len(done), 1),
+        "duplicates_per_study": sum(r["duplicates"] for r in done) / max(len(done), 1),
+        "size_error_median_mm": float(np.median(errs)) if errs else None,
+        "size_error_p90_mm": float(np.percentile(errs, 90)) if errs else None,
+        "size_category_right": float(np.mean(cats)) if cats else None,
+        "region_right": float(np.mean([x for r in done for x in r["region_right"]])) if done else None,
+        "anal_verge_error_median_mm": (float(np.median(v)) if (v := [x for r in done for x in r["anal_verge_errors_mm"]])
+                                       else None),
+        "cut_reported": all(set(r["colon_cut_truth"]) <= set(r["colon_cut_reported"]) for r in done),
+        "real_refused": all(r["status"] == NOT_CTC and r["candidates"] == 0 for r in real),
+        "real_without_candidates": all(r["candidates"] == 0 for r in real),
+        "seconds_per_study": float(np.mean([r["seconds"] for r in done])) if done else None,
+    }
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[40])
+    # Seeds the shipped detector was not trained on (it saw 0-39; the same seed at another variation
+    # point keeps most of its anatomy, so a training seed would not be a new study). 90: a seed no
+    # earlier tuning here looked at (the table's seed was 40 before).
+    parser.add_argument("--seeds", type=int, nargs="+", default=[90])
+    parser.add_argument("--mixed", type=int, default=24,
+                        help="studies varied on every axis at once (mixed_variation), seeds --mixed-from on")
+    parser.add_argument("--mixed-from", type=int, default=100)
     parser.add_argument("--axes", nargs="+", default=list(VARIATION_AXES))
     parser.add_argument("--points", nargs="*", default=None, help="only these points (axis:point)")
     parser.add_argument("--no-real", action="store_true", help="skip the real non-colonography scans")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "generalization.json")
     args = parser.parse_args(argv)
-    rows, real = [], []
+    rows, real, mixed = [], [], []
     with tempfile.TemporaryDirectory(prefix="latticecad-generalization-") as tmp:
         tmp = Path(tmp)
         for axis in args.axes:
@@ -123,15 +170,13 @@ def main(argv=None) -> int:
                 if args.points is None and (axis, point) in EXPENSIVE:
                     continue
                 for seed in args.seeds:
-                    row = run_point(axis, point, seed, tmp)
-                    rows.append(row)
-                    errs = row.get("size_errors_mm", [])
-                    print(f"{axis:>13} {point:>17} seed {seed}: {row['status']}"
-                          + (f", Dice {row['lumen_dice']:.3f}" if "lumen_dice" in row else "")
-                          + (f", >=6 mm {row['found_6mm_plus']}/{row['polyps_6mm_plus']}, FP {row['false_positives']}, "
-                             f"duplicates {row['duplicates']}, size err median {np.median(errs) if errs else float('nan'):.1f} mm, "
-                             f"{row['seconds']:.0f} s" if "false_positives" in row else f" ({row.get('reason', '')})")
-                          + (f", missed {row['missed_6mm_plus']}" if row.get("missed_6mm_plus") else ""), flush=True)
+                    rows.append(run_point(axis, point, seed, tmp))
+                    show(rows[-1])
+        for seed in range(args.mixed_from, args.mixed_from + args.mixed):
+            variation = mixed_variation(seed)
+            text = " ".join(f"{a}={v}" for a, v in variation.items()) or "default"
+            mixed.append(run_point("mixed", text, seed, tmp, variation=variation))
+            show(mixed[-1])
         if not args.no_real:
             for rel in REAL_NEGATIVES:
                 path = SHARED / rel
@@ -144,30 +189,15 @@ def main(argv=None) -> int:
                 except StudyFailed as exc:
                     real.append({"scan": rel, "status": "failed", "candidates": 0, "reason": f"{exc.stage}: {exc.reason}"})
                 print(f"real {rel}: {real[-1]['status']} ({real[-1]['reason']}), {real[-1]['candidates']} candidates")
-    done = [r for r in rows if "false_positives" in r]
-    errs = [e for r in done for e in r["size_errors_mm"]]
-    cats = [c for r in done for c in r["size_category_right"]]
-    summary = {
-        "studies": len(rows), "analysed": len(done),
-        "min_lumen_dice": min((r["lumen_dice"] for r in done if "lumen_dice" in r), default=None),
-        "sensitivity_6mm_plus": sum(r["found_6mm_plus"] for r in done) / max(sum(r["polyps_6mm_plus"] for r in done), 1),
-        "flat_sensitivity_6mm_plus": sum(r["flat_found_6mm_plus"] for r in done) / max(sum(r["flat_6mm_plus"] for r in done), 1),
-        "fp_per_study": sum(r["false_positives"] for r in done) / max(len(done), 1),
-        "duplicates_per_study": sum(r["duplicates"] for r in done) / max(len(done), 1),
-        "size_error_median_mm": float(np.median(errs)) if errs else None,
-        "size_error_p90_mm": float(np.percentile(errs, 90)) if errs else None,
-        "size_category_right": float(np.mean(cats)) if cats else None,
-        "region_right": float(np.mean([x for r in done for x in r["region_right"]])) if done else None,
-        "anal_verge_error_median_mm": (float(np.median(v)) if (v := [x for r in done for x in r["anal_verge_errors_mm"]])
-                                       else None),  # fmt: skip
-        "cut_reported": all(set(r["colon_cut_truth"]) <= set(r["colon_cut_reported"]) for r in done),
-        "real_refused": all(r["status"] == NOT_CTC and r["candidates"] == 0 for r in real),
-        "real_without_candidates": all(r["candidates"] == 0 for r in real),
-        "seconds_per_study": float(np.mean([r["seconds"] for r in done])) if done else None,
-    }
-    print("summary: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items()))
+    summary = summarise(rows, real)
+    print("summary (one axis at a time): " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                                                    for k, v in summary.items()))
+    mixed_summary = summarise(mixed, real)
+    if mixed:
+        print("summary (every axis at once): " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                                                        for k, v in mixed_summary.items()))
     doc = {"benchmark": "generalization", "cpus": os.cpu_count(), "seeds": args.seeds, "summary": summary,
-           "points": rows, "real_scans": real}  # fmt: skip
+           "mixed_summary": mixed_summary, "points": rows, "mixed": mixed, "real_scans": real}  # fmt: skip
     save_result(doc, args.out, indent=1)
     return 0
 

@@ -53,6 +53,10 @@ CAP_SHAPE_INDEX = 0.875  # Koenderink's cap: SI in (7/8, 1]
 RIDGE_SHAPE_INDEX = 0.625  # ridge: SI in (5/8, 7/8]
 MIN_CAP_CURVEDNESS_PER_MM = 0.04  # flatter than a 25 mm sphere: an undulation of the wall, not a cap
 MIN_CAP_AREA_MM2 = 5.0
+# Regions narrower than this (from their wall area) are dropped: the dissertation's filter. A 3 mm
+# filter (a small flat polyp on 2.5 mm slices shows a 3-4.5 mm patch) found 1 more of 229 held-out
+# polyps >= 6 mm but doubled the false positives at the operating point (0.55 to 1.0 a study).
+MIN_REGION_DIAMETER_MM = 5.0
 NEIGHBOURHOOD_MM = 5.0
 SAMPLE_MM2 = 1.0  # one shape sample per mm² of wall ...
 MIN_SAMPLES, MAX_SAMPLES = 200, 3000  # ... within these bounds per region
@@ -290,7 +294,7 @@ def find_candidates(
     model: ClusterModel,
     volume: Volume,
     *,
-    min_diameter_mm: float = 5.0,
+    min_diameter_mm: float = MIN_REGION_DIAMETER_MM,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:
@@ -347,7 +351,7 @@ def protrusion_candidates(
     flat: FlatWall,
     volume: Volume,
     factor: float = 2.0,
-    min_diameter_mm: float = 5.0,
+    min_diameter_mm: float = MIN_REGION_DIAMETER_MM,
     sigma_mm: float = 1.5,
     seed: int = 0,
 ) -> list[Candidate]:
@@ -409,7 +413,7 @@ def wall_candidates(
     model: ClusterModel,
     volume: Volume,
     flat: FlatWall | None = None,
-    min_diameter_mm: float = 5.0,
+    min_diameter_mm: float = MIN_REGION_DIAMETER_MM,
     factor: float = 2.0,
     sigma_mm: float = 1.5,
     seed: int = 0,

@@ -31,7 +31,7 @@ from ..rendering import Volume
 from ..rendering.files import write_json_atomically
 
 from ._biopsy_image import BiopsyImage
-from ._candidates import Candidate, wall_candidates
+from ._candidates import MIN_REGION_DIAMETER_MM, Candidate, wall_candidates
 from ._size import head_diameter_mm, protrusion_apex
 from ._classifier import (
     BoostedTrees,
@@ -94,7 +94,7 @@ class Detector:
     cluster: ClusterModel
     classifier: BoostedTrees | LogisticModel
     threshold: float
-    min_diameter_mm: float = 5.0
+    min_diameter_mm: float = MIN_REGION_DIAMETER_MM
     training: dict | None = None
     transfer_function: dict | None = None
 
@@ -200,7 +200,7 @@ def train_detector(
     studies: list[TrainingStudy],
     *,
     threshold_scale: float = 1.5,
-    min_diameter_mm: float = 5.0,
+    min_diameter_mm: float = MIN_REGION_DIAMETER_MM,
     training: dict | None = None,
     fp_budget: float = 1.0,
     classifier: str = "trees",

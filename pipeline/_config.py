@@ -54,8 +54,8 @@ class PipelineConfig:
         Ray step of the biopsy rays.
     biopsy_max_steps : int
         Steps per ray (depth = steps x step).
-    min_patch_diameter_mm : float
-        The size filter on clustered patches.
+    min_patch_diameter_mm : float or None
+        The size filter on suspicious regions (None: the one the detector was trained with).
     detector : str or None
         A detector file from ``latticecad train`` (None: the shipped one).
     score_threshold : float or None
@@ -75,7 +75,7 @@ class PipelineConfig:
     biopsy_pixel_mm: float = field(default=0.5, metadata={"stage": "biopsy"})
     biopsy_step_mm: float = field(default=0.5, metadata={"stage": "biopsy"})
     biopsy_max_steps: int = field(default=40, metadata={"stage": "biopsy"})
-    min_patch_diameter_mm: float = field(default=5.0, metadata={"stage": "detection"})
+    min_patch_diameter_mm: float | None = field(default=None, metadata={"stage": "detection"})
     detector: str | None = field(default=None, metadata={"stage": "detection"})
     score_threshold: float | None = field(default=None, metadata={"stage": "detection"})
     max_voxels: int | None = field(default=None, metadata={"stage": "run"})

@@ -232,14 +232,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 def _variation_points(args: argparse.Namespace) -> list[dict[str, str]]:
     """Each seed's point on the variation axes: ``--variation range`` covers the range in turn (see
-    :func:`~latticecad.synthetic_phantoms.variation_range`); ``axis=point`` pairs hold for every seed."""
-    from ..synthetic_phantoms import parse_variation, variation_range
+    :func:`~latticecad.synthetic_phantoms.variation_range`), ``--variation mixed`` draws every axis at once
+    from each seed (:func:`~latticecad.synthetic_phantoms.mixed_variation`); ``axis=point`` pairs hold for
+    every seed."""
+    from ..synthetic_phantoms import mixed_variation, parse_variation, variation_range
 
     texts = list(args.variation or [])
     if texts == ["range"]:
         return variation_range(len(args.seeds), expensive=args.expensive)
-    if "range" in texts:
-        raise UsageError("--variation range takes no other points (it chooses them)")
+    if texts == ["mixed"]:
+        return [mixed_variation(seed, expensive=args.expensive) for seed in args.seeds]
+    for word in ("range", "mixed"):
+        if word in texts:
+            raise UsageError(f"--variation {word} takes no other points (it chooses them)")
     fixed = parse_variation(texts)
     return [dict(fixed) for _ in args.seeds]
 
@@ -248,11 +253,11 @@ def _add_variation_options(p: argparse.ArgumentParser) -> None:
     from ..synthetic_phantoms import VARIATION_AXES
 
     p.add_argument("--variation", nargs="+", default=None, metavar="AXIS=POINT",
-                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn) or "
-                        "axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
+                   help="phantom variation: 'range' (the seeds cover every point of every axis in turn), "
+                        "'mixed' (each seed draws a point on every axis at once) or axis=point pairs for every seed, e.g. noise=low_dose position=prone (axes: "
                         + ", ".join(VARIATION_AXES) + ")")
     p.add_argument("--expensive", action="store_true",
-                   help="with --variation range, include the points with several times the voxels (0.55 mm "
+                   help="with --variation range or mixed, include the points with several times the voxels (0.55 mm "
                         "pixels, 0.625 mm slices)")
 
 
@@ -426,8 +431,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         field = resample_volume(volume, args.lattice)
         print(f"lattice {field.kind}: {field.n_sites} sites, unit {field.unit_mm:.3f} mm (resampled by windowed sinc "
               f"from {volume.data.size} voxels); {args.reconstruction} reconstruction")  # fmt: skip
-    elif args.reconstruction == "gaussian":
-        raise UsageError("--reconstruction gaussian needs --lattice (a CT is sampled trilinearly)")
+    elif args.reconstruction in ("gaussian", "delaunay"):
+        raise UsageError(f"--reconstruction {args.reconstruction} needs --lattice (a CT is sampled trilinearly)")
     camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
     settings = RenderSettings(
@@ -590,9 +595,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --shade: gradients from a gradient volume built once (4 bytes a voxel) or on the fly")
     p.add_argument("--lattice", choices=("cc", "bcc", "fcc"), default=None,
                    help="resample the volume onto this lattice at its sample count (windowed sinc) and render that")
-    p.add_argument("--reconstruction", choices=("linear", "gaussian", "box"), default="linear",
+    p.add_argument("--reconstruction", choices=("linear", "gaussian", "box", "delaunay"), default="linear",
                    help="with --lattice: the mean of trilinear on its sub-grids, the Gaussian exp(-2r^2) of ch. 4.3, "
-                        "or the linear box spline (trilinear on CC; BCC: 4 sites a sample; not for FCC)")
+                        "the linear box spline (trilinear on CC; BCC: 4 sites a sample; not for FCC), or (FCC) "
+                        "linear on its Delaunay tetrahedra and octahedra (7 sites a sample)")
     p.add_argument("--classification", choices=("post", "pre"), default="post",
                    help="pre: pre-integrated classification (thin transfer-function features survive a larger step)")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")

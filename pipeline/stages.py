@@ -235,7 +235,7 @@ def detect(images: tuple[BiopsyImage, ...], segmented: Segmented, flattened: Fla
            config: PipelineConfig = PipelineConfig()) -> list[Found]:  # fmt: skip
     """Polyp candidates of every segment after false-positive reduction, best first, numbered ``C1``, ..."""
     detector = load_detector(config.detector) if config.detector else load_default_detector()
-    if config.min_patch_diameter_mm != detector.min_diameter_mm:
+    if config.min_patch_diameter_mm is not None and config.min_patch_diameter_mm != detector.min_diameter_mm:
         detector = replace(detector, min_diameter_mm=config.min_patch_diameter_mm)
     found = []
     for index, (image, flat, label) in enumerate(zip(images, flattened.segments, flattened.labels, strict=True)):

@@ -276,6 +276,9 @@ def reconstruct(lattice_volume: LatticeVolume, points_mm: np.ndarray, *, filter:
         if lv.kind != "fcc":
             raise VolumeError(f"the Delaunay reconstruction is built for the FCC lattice, not {lv.kind!r} (on BCC "
                               "the 'box' spline is linear on its Delaunay tetrahedra; on CC use 'linear')")  # fmt: skip
+        if lv.data.shape[0] < 2:
+            raise VolumeError(f"the Delaunay reconstruction needs at least two FCC layers (one of each parity); "
+                              f"this lattice has {lv.data.shape[0]}")  # fmt: skip
         return _fcc_delaunay(lv, flat).reshape(pts.shape[:-1])
     if filter == "linear":
         grids = lv.sub_grids()

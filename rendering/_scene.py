@@ -239,6 +239,9 @@ def check_reconstruction(volume: Volume | LatticeVolume, reconstruction: str) ->
         if reconstruction == "box" and volume.kind == "fcc":
             raise RenderError("the box-spline reconstruction is built for CC and BCC lattices; for FCC use "
                               "reconstruction='delaunay', 'linear' or 'gaussian'")  # fmt: skip
+        if reconstruction == "delaunay" and volume.kind == "fcc" and volume.data.shape[0] < 2:
+            raise RenderError(f"the Delaunay reconstruction needs at least two FCC layers (one of each parity); this "
+                              f"lattice has {volume.data.shape[0]}")  # fmt: skip
         if reconstruction == "delaunay" and volume.kind != "fcc":
             raise RenderError(f"the Delaunay reconstruction is built for the FCC lattice, not {volume.kind!r}; on BCC "
                               "reconstruction='box' is linear on its Delaunay tetrahedra, on CC use 'linear'")  # fmt: skip

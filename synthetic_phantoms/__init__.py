@@ -5,8 +5,9 @@ Depends only on :mod:`latticecad.rendering`.
 - :func:`make_phantom` (a seed, a preset of :data:`PRESETS` or a :class:`PhantomPreset`, options)
   -> :class:`Phantom`: the CT :class:`~latticecad.rendering.Volume` and its :class:`PhantomTruth`
   (masks, :class:`PolypTruth` of every polyp, stool mimics);
-- :data:`VARIATION_AXES`, :func:`variation_options`, :func:`variation_range`,
-  :func:`parse_variation`, :data:`EXPENSIVE_POINTS`: the ways real studies differ, as seeded axes;
+- :data:`VARIATION_AXES`, :func:`variation_options`, :func:`variation_range`, :func:`mixed_variation`,
+  :func:`parse_variation`, :data:`EXPENSIVE_POINTS`: the ways real studies differ, as seeded axes
+  (one at a time, or all at once);
 - :func:`write_phantom_study`, :func:`load_truth_masks`: a phantom as a DICOM study with its truth;
 - :func:`tube_mesh`: the analytic wall mesh of a tube (flattening's test surface).
 
@@ -29,6 +30,7 @@ _FACE = {
     "VARIATION_AXES": "_variation",
     "variation_options": "_variation",
     "variation_range": "_variation",
+    "mixed_variation": "_variation",
     "parse_variation": "_variation",
     "EXPENSIVE_POINTS": "_variation",
     "write_phantom_study": "_study_io",

@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from ._presets import PhantomPreset, get_preset
 from .errors import PhantomError
 
-__all__ = ["EXPENSIVE_POINTS", "VARIATION_AXES", "parse_variation", "variation_options", "variation_range"]
+__all__ = ["EXPENSIVE_POINTS", "VARIATION_AXES", "mixed_variation", "parse_variation", "variation_options",
+           "variation_range"]
 
 #: axis -> point -> options (values in mm, HU). Spacing points are absolute pixel or slice sizes
 #: at adult scale, shrunk with the preset's anatomy (a smaller phantom is a smaller patient).
@@ -54,6 +57,30 @@ def variation_range(count: int, *, expensive: bool = False) -> list[dict[str, st
         default = next(iter(named))
         points += [{axis: point} for point in named if point != default and (expensive or (axis, point) not in EXPENSIVE_POINTS)]
     return [dict(points[i % len(points)]) for i in range(max(0, int(count)))]
+
+
+#: Chance that a mixed study keeps an axis at its default point (so a study leaves about half the axes).
+MIXED_DEFAULT_CHANCE = 0.5
+
+
+def mixed_variation(seed: int, *, expensive: bool = False) -> dict[str, str]:
+    """A point on every axis at once, drawn from ``seed``: real studies differ in many ways together.
+
+    Each axis keeps its default with chance :data:`MIXED_DEFAULT_CHANCE`, else takes one of its other points
+    (equally likely; the :data:`EXPENSIVE_POINTS` only with ``expensive``), independently of the others, so
+    a study can be prone, low dose, unevenly tagged and cut at the top. The same seed gives the same point
+    on every machine (the draw is salted so it does not repeat the phantom's own random stream).
+    """
+    rng = np.random.default_rng([int(seed), 0x6D1C5])
+    point: dict[str, str] = {}
+    for axis, named in VARIATION_AXES.items():
+        default = next(iter(named))
+        others = [q for q in named if q != default and (expensive or (axis, q) not in EXPENSIVE_POINTS)]
+        keep = rng.random() < MIXED_DEFAULT_CHANCE  # drawn for every axis, so the stream does not shift
+        pick = int(rng.integers(len(others))) if others else 0
+        if not keep and others:
+            point[axis] = others[pick]
+    return point
 
 
 def parse_variation(texts) -> dict[str, str]:

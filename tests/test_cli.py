@@ -215,14 +215,18 @@ def test_render_chooses_its_step_from_an_error_target(tiny_study, tmp_path, caps
 
 def test_render_on_a_bcc_and_an_fcc_lattice(tiny_study, tmp_path, capsys):
     images = {}
-    for lattice in ("cc", "bcc", "fcc"):
-        out = tmp_path / f"{lattice}.png"
+    for lattice, reconstruction in (("cc", "linear"), ("bcc", "linear"), ("fcc", "linear"), ("bcc", "box"),
+                                    ("fcc", "delaunay")):  # fmt: skip
+        out = tmp_path / f"{lattice}-{reconstruction}.png"
         assert main(["render", str(tiny_study / "dicom"), "--preset", "ct-soft-tissue", "--out", str(out), "--size",
-                     "32", "32", "--zoom", "1.5", "--lattice", lattice, "--reconstruction", "linear"]) == 0  # fmt: skip
-        assert re.search(rf"^lattice {lattice}: \d+ sites, unit", capsys.readouterr().out, re.MULTILINE)
-        images[lattice] = _read_png(out).astype(int)
+                     "32", "32", "--zoom", "1.5", "--lattice", lattice, "--reconstruction", reconstruction]) == 0  # fmt: skip
+        assert re.search(rf"^lattice {lattice}: \d+ sites, unit .*; {reconstruction} reconstruction",
+                         capsys.readouterr().out, re.MULTILINE)  # fmt: skip
+        images[lattice, reconstruction] = _read_png(out).astype(int)
     # The same CT, seen through three lattices of as many sites: the same picture, not the same pixels.
-    for lattice in ("bcc", "fcc"):
-        assert np.abs(images[lattice] - images["cc"]).mean() < 12 and images[lattice].max() > 50
+    for key in images:
+        assert np.abs(images[key] - images["cc", "linear"]).mean() < 12 and images[key].max() > 50
+    assert main(["render", str(tiny_study / "dicom"), "--out", str(tmp_path / "d.png"), "--lattice", "bcc",
+                 "--reconstruction", "delaunay"]) == 1  # FCC's; BCC has its box spline  # fmt: skip
     assert main(["render", str(tiny_study / "dicom"), "--out", str(tmp_path / "g.png"), "--reconstruction",
                  "gaussian"]) == 1  # a CT is trilinear; the Gaussian needs a lattice  # fmt: skip

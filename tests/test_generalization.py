@@ -235,11 +235,30 @@ def test_the_variation_range_covers_every_point_in_turn_and_bad_points_are_named
     assert parse_variation(["noise=low_dose", "position = prone"]) == {"noise": "low_dose", "position": "prone"}
     # Checked before any phantom is made; the message names what is wrong.
     for argv, words in ((["noise=loud"], ("loud", "noise")), (["noise"], ("axis=point",)),
-                        (["range", "noise=10"], ("range takes no other",)), (["gantry=tilted"], ("gantry",))):
+                        (["range", "noise=10"], ("range takes no other",)), (["mixed", "noise=10"], ("mixed takes no other",)),
+                        (["gantry=tilted"], ("gantry",))):  # fmt: skip
         assert main(["train", "--seeds", "0", "--variation", *argv, "--out", str(tmp_path / "d.json")]) == 1
         err = capsys.readouterr().err
         assert all(w in err for w in words), err
     assert not (tmp_path / "d.json").exists()
+
+
+def test_mixed_variation_draws_every_axis_at_once_from_the_seed():
+    from latticecad.pipeline.cli import _variation_points
+    from latticecad.synthetic_phantoms import EXPENSIVE_POINTS, VARIATION_AXES, mixed_variation, variation_options
+
+    points = [mixed_variation(seed) for seed in range(200)]
+    assert points == [mixed_variation(seed) for seed in range(200)]  # the same seed, the same point
+    sizes = [len(p) for p in points]
+    assert 3 <= np.mean(sizes) <= 7 and max(sizes) >= 7  # about half the axes off their default, together
+    covered = {(axis, value) for p in points for axis, value in p.items()}
+    every = {(axis, value) for axis, named in VARIATION_AXES.items() for value in list(named)[1:]}
+    assert covered == every - EXPENSIVE_POINTS  # every point turns up; the costly ones only when asked
+    assert EXPENSIVE_POINTS <= {(a, v) for s in range(200) for a, v in mixed_variation(s, expensive=True).items()}
+    for p in points[:4]:
+        variation_options("standard", **p)  # drawn combinations are valid phantom option sets
+    args = type("Args", (), {"variation": ["mixed"], "seeds": [5, 6], "expensive": False})()
+    assert _variation_points(args) == [mixed_variation(5), mixed_variation(6)]
 
 
 def test_gas_where_the_field_of_view_cuts_the_flank_is_inside_the_body():

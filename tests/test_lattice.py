@@ -429,3 +429,13 @@ def test_the_fcc_delaunay_interpolation_is_linear_on_its_tetrahedra_and_octahedr
     assert np.abs(moved - got).max() < 1e-7
     with pytest.raises(VolumeError, match="built for the FCC lattice"):
         reconstruct(LatticeVolume("bcc", rng.normal(size=(2, 4, 4, 4)), unit), inside[:2], filter="delaunay")
+    with pytest.raises(VolumeError, match="at least two FCC layers"):  # one layer: no odd sub-grid to read
+        reconstruct(LatticeVolume("fcc", rng.normal(size=(1, 4, 4)), unit), inside[:2], filter="delaunay")
+    from latticecad.rendering import OpenCLRayCaster, RenderSettings, TransferFunction, orbit_camera
+    from latticecad.rendering.errors import RenderError
+
+    one_layer = LatticeVolume("fcc", rng.normal(size=(1, 4, 4)).astype(np.float32), unit)
+    tf = TransferFunction([0, 1], [[1, 1, 1, 0.1], [1, 1, 1, 0.5]])
+    cam = orbit_camera(Volume(np.zeros((2, 4, 4), np.float32), (unit, unit, unit)), size=(4, 4))
+    with pytest.raises(RenderError, match="at least two FCC layers"):
+        OpenCLRayCaster(one_layer).render(tf, cam, RenderSettings(reconstruction="delaunay"))

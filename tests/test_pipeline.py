@@ -548,3 +548,22 @@ def test_a_cohort_of_20_with_2_broken_survives_kill_9_and_gives_18_results_exact
         if status == "ok":
             doc = json.loads((out / s / "candidates.json").read_text())
             assert sorted(c for st, c in candidates if st == s) == sorted(c["id"] for c in doc["candidates"])
+
+
+def test_the_size_filter_is_the_detectors_own_unless_the_config_names_one(monkeypatch):
+    """A detector trained with another size filter keeps it: the config's default does not override it."""
+    from dataclasses import replace
+
+    from latticecad.detection import load_default_detector
+    from latticecad.pipeline import stages
+
+    trained = replace(load_default_detector(), min_diameter_mm=7.0)
+    seen = []
+    monkeypatch.setattr(stages, "load_default_detector", lambda: trained)
+    monkeypatch.setattr(stages, "detect_polyps", lambda image, detector, *a, **k: seen.append(detector.min_diameter_mm) or [])
+    segmented = type("Segmented", (), {"cleansed": None})()
+    flattened = type("Flattened", (), {"segments": (None,), "labels": (1,)})()
+    assert stages.detect((None,), segmented, flattened, PipelineConfig()) == []
+    assert stages.detect((None,), segmented, flattened, PipelineConfig(min_patch_diameter_mm=4.0)) == []
+    assert seen == [7.0, 4.0]
+    assert PipelineConfig().min_patch_diameter_mm is None

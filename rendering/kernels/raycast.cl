@@ -132,15 +132,15 @@ ALWAYS_INLINE float bcc_box(__global const VOXEL_T *vol, int nx, int ny, int nz,
 
 #ifdef DELAUNAY
 /* One FCC site by its cubic-frame coordinates (a, b, c) (a + b + c even; see fcc_delaunay): layer c,
- * sub-grid c & 1. The sub-grids come padded to one size, nx x ny x nz each, by edge copies
- * (BOX_PAD on the low side), so no index is clamped: the copies are what clamping each index to its
- * own sub-grid reads (lattice_volume._fcc_sites). */
-ALWAYS_INLINE float fcc_site(__global const VOXEL_T *vol, int nx, int ny, int nz, int a, int b, int c)
+ * in the layered order (nz x ny x nx), padded by 2 BOX_PAD layers and BOX_PAD sites of copies on
+ * every side (the host's _padded_box_volume), so no index is clamped: the copies are what clamping
+ * each index to its own sub-grid (the layers of its parity) reads (lattice_volume._fcc_sites). */
+ALWAYS_INLINE float fcc_site(__global const VOXEL_T *vol, int nx, int ny, int a, int b, int c)
 {
     int p = c & 1;
-    BOX_INDEX_T k = (BOX_INDEX_T)((c >> 1) + BOX_PAD), j = (BOX_INDEX_T)(((a - b - p) >> 1) + BOX_PAD);
+    BOX_INDEX_T k = (BOX_INDEX_T)(c + 2 * BOX_PAD), j = (BOX_INDEX_T)(((a - b - p) >> 1) + BOX_PAD);
     BOX_INDEX_T i = (BOX_INDEX_T)(((a + b - p) >> 1) + BOX_PAD);
-    return (float)vol[(p ? (BOX_INDEX_T)nx * ny * nz : 0) + (k * ny + j) * nx + i];
+    return (float)vol[(k * ny + j) * nx + i];
 }
 
 /* The FCC lattice's linear interpolation on its Delaunay cells (lattice_volume.fcc_delaunay_cell), in
@@ -177,7 +177,7 @@ ALWAYS_INLINE float fcc_delaunay(__global const VOXEL_T *vol, int nx, int ny, in
     /* Cube offsets back in the unmirrored frame: o -> 1 - o where flipped. */
     int hx = (m == 1 || m == 4) ? 1 : 0, hy = (m == 2 || m == 4) ? 1 : 0, hz = (m == 3 || m == 4) ? 1 : 0;
     int fl = flip ? 1 : 0, sg = flip ? -1 : 1;
-#define FCC_AT(ox, oy, oz) fcc_site(vol, nx, ny, nz, ia + fl + sg * (ox), ib + fl + sg * (oy), ic + fl + sg * (oz))
+#define FCC_AT(ox, oy, oz) fcc_site(vol, nx, ny, ia + fl + sg * (ox), ib + fl + sg * (oy), ic + fl + sg * (oz))
     float v = w1 * FCC_AT(0, 1, 1) + w2 * FCC_AT(1, 0, 1) + w3 * FCC_AT(1, 1, 0) + w4 * FCC_AT(0, 0, 0);
     float outer = FCC_AT(3 * hx - 1, hy, hz) + FCC_AT(hx, 3 * hy - 1, hz) + FCC_AT(hx, hy, 3 * hz - 1);
 #undef FCC_AT

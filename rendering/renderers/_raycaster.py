@@ -373,7 +373,8 @@ class OpenCLRayCaster:
                 # (on CC the box spline is the trilinear "linear" path)
                 defines["BOX" if settings.reconstruction == "box" else "DELAUNAY"] = None
                 defines["BOX_PAD"] = str(BOX_PAD)
-                padded = len(self._grid_shapes) * int(np.prod(np.add(np.max(self._grid_shapes, axis=0), 2 * BOX_PAD)))
+                padded = sum(int(np.prod(np.add(shape, 2 * BOX_PAD))) for shape in self._grid_shapes)
+                padded += 2 * BOX_PAD * int(np.prod(np.add(self._grid_shapes[0][1:], 2 * BOX_PAD)))  # FCC's layers
                 defines["BOX_INDEX_T"] = "int" if padded < 2**31 else "long"
         start = time.perf_counter()
         # Building the gradient volume is part of the first shaded render that needs it (timed).
@@ -413,7 +414,7 @@ class OpenCLRayCaster:
         if "BOX" in defines or "DELAUNAY" in defines:
             volume_buf, shapes = self._padded_box_volume()
             nz, ny, nx = shapes[0]
-            _fill(params, "lat_n1", shapes[1][::-1])
+            _fill(params, "lat_n1", shapes[-1][::-1])
             params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
 
         def launch(width: int, height: int):
@@ -466,15 +467,22 @@ class OpenCLRayCaster:
         return RenderResult(image, elapsed, "opencl", stats)
 
     def _padded_box_volume(self):
-        """The sub-grids, each padded by :data:`BOX_PAD` copies of its edge sites on every side (on FCC
-        then to one size, by more copies on the high sides), on the device, and their padded (z, y, x)
-        shapes: the BCC box spline and the FCC Delaunay interpolation then read without clamping (the
-        copies are what clamping reads). Built on the first such render, kept with the volume."""
+        """The BCC sub-grids, each padded by :data:`BOX_PAD` copies of its edge sites on every side (FCC:
+        its layers, padded so), on the device, and their padded (z, y, x) shapes: the BCC box spline and
+        the FCC Delaunay interpolation then read without clamping (the copies are what clamping each
+        site to its sub-grid reads). Built on the first such render, kept with the volume."""
         if self._box_volume is None:
-            grids = [np.pad(np.asarray(v, np.float32), BOX_PAD, mode="edge") for _, _, v in self.lattice.sub_grids()]
-            if self.lattice.kind == "fcc":  # one size: the kernel picks a sub-grid by a site's layer parity
-                top = np.max([g.shape for g in grids], axis=0)
-                grids = [np.pad(g, [(0, int(t - n)) for t, n in zip(top, g.shape)], mode="edge") for g in grids]
+            if self.lattice.kind == "fcc":
+                # The layers in their own order (a site's layer is its index), 2 BOX_PAD more on each
+                # side, each a copy of the nearest layer of the same parity: its own sub-grid clamped.
+                layers = np.asarray(self.lattice.data, np.float32)
+                n = layers.shape[0]
+                c = np.arange(-2 * BOX_PAD, n + 2 * BOX_PAD)
+                parity = c % 2
+                source = 2 * np.clip((c - parity) // 2, 0, (n - parity + 1) // 2 - 1) + parity
+                grids = [np.pad(layers[source], ((0, 0), (BOX_PAD, BOX_PAD), (BOX_PAD, BOX_PAD)), mode="edge")]
+            else:
+                grids = [np.pad(np.asarray(v, np.float32), BOX_PAD, mode="edge") for _, _, v in self.lattice.sub_grids()]
             data = np.concatenate([g.ravel() for g in grids])
             self._box_volume = (upload_volume(data, self.backend), [g.shape for g in grids])
         device, shapes = self._box_volume
