@@ -123,6 +123,55 @@ def test_opencl_matches_reference_on_engine(shading, projection):
     assert diff.max() < 2e-2
 
 
+def _lanes_scenes():
+    """Scenes for the lanes kernel: the engine (perspective and orthographic, image widths that are
+    and are not a multiple of 16), extreme steps, opacity 0 and 1, constant and single-voxel volumes,
+    an eye inside the volume, rays that miss."""
+    engine = _engine_crop()
+    tf = transfer_function_preset("engine")
+    yield "engine perspective", engine, tf, orbit_camera(engine, azimuth_deg=35, elevation_deg=25, size=(37, 21)), 0.5
+    yield "engine ortho", engine, tf, orbit_camera(engine, azimuth_deg=10, elevation_deg=60, size=(48, 16),
+                                                   projection="orthographic"), 0.3  # fmt: skip
+    yield "engine step 4", engine, tf, orbit_camera(engine, size=(17, 17)), 4.0
+    yield "engine step 0.01", engine, tf, orbit_camera(engine, size=(5, 3)), 0.01
+    cube = Volume(np.zeros((21, 21, 21), np.float32), (1, 1, 1))
+    inside = Camera((10.0, 10.0, 10.0), (10.0, 10.0, 20.0), (0, -1, 0), 19, 9, "perspective", fov_y_deg=90)
+    yield "eye inside", cube, flat_tf(0.05), inside, 0.25
+    yield "opacity 1", cube, flat_tf(1.0), looking_down_z(cube, (20, 4)), 0.5
+    yield "opacity 0", cube, flat_tf(0.0), looking_down_z(cube, (20, 4)), 0.5
+    yield "single voxel", Volume(np.full((1, 1, 1), 3.0, np.float32), (1, 1, 1)), flat_tf(0.3), \
+        looking_down_z(Volume(np.zeros((1, 1, 1)), (1, 1, 1)), (18, 2), height_mm=3.0), 0.5
+    away = Camera((10.0, 10.0, -50.0), (10.0, 10.0, -100.0), (0, -1, 0), 16, 2, "perspective")
+    yield "looking away", cube, flat_tf(0.5), away, 0.5
+
+
+@pytest.mark.parametrize("scene", list(_lanes_scenes()), ids=lambda s: s[0])
+def test_the_lanes_kernel_gives_the_one_ray_kernels_image(scene):
+    """16 rays a work-item (raycast_lanes, the CPU default on the plain path) and one ray a work-item
+    give the same sample counts and the same image to float rounding (the compiler fuses multiply-adds
+    its own way in each; measured within 1.3e-6)."""
+    _, vol, tf, cam, step = scene
+    settings = RenderSettings(step, 0.99, ess_block=0)  # the plain path: no skipping
+    one = OpenCLRayCaster(vol, simd_lanes=1).render(tf, cam, settings)
+    lanes = OpenCLRayCaster(vol, simd_lanes=16).render(tf, cam, settings)
+    assert (one.stats["simd_lanes"], lanes.stats["simd_lanes"]) == (1, 16)
+    np.testing.assert_allclose(lanes.image, one.image, rtol=0, atol=5e-6)
+    assert lanes.stats["samples"] == one.stats["samples"]
+
+
+def test_the_lanes_kernel_serves_only_the_plain_path():
+    vol = _engine_crop()
+    tf, cam = transfer_function_preset("engine"), orbit_camera(vol, size=(8, 8))
+    caster = OpenCLRayCaster(vol, simd_lanes=16)
+    assert caster.render(tf, cam, RenderSettings(0.5, ess_block=0)).stats["simd_lanes"] == 16
+    for settings in (RenderSettings(0.5, ess_block=0, shading=ShadingModel()),
+                     RenderSettings(0.5, ess_block=0, classification="pre"),
+                     RenderSettings(0.5, skip_empty="always")):  # fmt: skip
+        assert caster.render(tf, cam, settings).stats["simd_lanes"] == 1
+    with pytest.raises(RenderError, match="simd_lanes"):
+        OpenCLRayCaster(vol, simd_lanes=8)
+
+
 def test_opencl_matches_reference_on_headsq():
     vol = load_volume(shared_data("headsq/headsq.mhd"))
     tf = TransferFunction([0, 500, 1100, 4000], [[0, 0, 0, 0], [0.9, 0.6, 0.5, 0.02], [1, 1, 0.9, 0.6], [1, 1, 1, 0.9]])

@@ -181,34 +181,7 @@ __kernel void biopsy(BIOPSY_ARGS)
 
 /* ---- 16 rays per work-item, in float16 lanes (CPU devices; no shading) ---- */
 
-/* The 16 values of p at the lanes' indices i, as floats. */
-#define GATHER16(p, i)                                                                                       \
-    (float16)((float)(p)[(i).s0], (float)(p)[(i).s1], (float)(p)[(i).s2], (float)(p)[(i).s3], (float)(p)[(i).s4], \
-              (float)(p)[(i).s5], (float)(p)[(i).s6], (float)(p)[(i).s7], (float)(p)[(i).s8], (float)(p)[(i).s9], \
-              (float)(p)[(i).sa], (float)(p)[(i).sb], (float)(p)[(i).sc], (float)(p)[(i).sd], (float)(p)[(i).se], \
-              (float)(p)[(i).sf])
-/* Component-wise min and max (vector comparisons select per lane; the builtins are calls in PoCL). */
-#define MINV(a, b) ((a) < (b) ? (a) : (b))
-#define MAXV(a, b) ((a) > (b) ? (a) : (b))
-
-ALWAYS_INLINE int16 ifloor16(float16 x)
-{
-    int16 i = convert_int16(x);
-    return i + (convert_float16(i) > x); /* a true comparison is -1 per lane */
-}
-
-ALWAYS_INLINE bool any16(int16 m)
-{
-    int8 a = m.lo | m.hi;
-    int4 b = a.lo | a.hi;
-    int2 c = b.lo | b.hi;
-    return (c.x | c.y) != 0;
-}
-
-/* Lane-wise: entry e's channel (x, y, z or w) of the 16 lanes' table entries t0..tf. */
-#define CHANNEL16(t, c)                                                                                              \
-    (float16)(t[0].c, t[1].c, t[2].c, t[3].c, t[4].c, t[5].c, t[6].c, t[7].c, t[8].c, t[9].c, t[10].c, t[11].c, t[12].c, \
-              t[13].c, t[14].c, t[15].c)
+/* (GATHER16, MINV, MAXV, ifloor16, any16 and CHANNEL16 are in common.cl.) */
 
 __kernel void biopsy_lanes(BIOPSY_ARGS)
 {

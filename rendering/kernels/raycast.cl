@@ -131,16 +131,15 @@ ALWAYS_INLINE float bcc_box(__global const VOXEL_T *vol, int nx, int ny, int nz,
 #endif
 
 #ifdef DELAUNAY
-/* One FCC site by its cubic-frame coordinates (a, b, c) (a + b + c even; see fcc_delaunay): layer c,
- * in the layered order (nz x ny x nx), padded by 2 BOX_PAD layers and BOX_PAD sites of copies on
- * every side (the host's _padded_box_volume), so no index is clamped: the copies are what clamping
- * each index to its own sub-grid (the layers of its parity) reads (lattice_volume._fcc_sites). */
-ALWAYS_INLINE float fcc_site(__global const VOXEL_T *vol, int nx, int ny, int a, int b, int c)
+/* The buffer offset from an FCC site to the site (da, db, dc) away in the cubic frame (see
+ * fcc_delaunay; a + b + c even at both). The layered storage (lattice_volume._fcc_sites) puts
+ * site (a, b, c) at layer c, row (a - b - p) / 2, column (a + b - p) / 2 with p = c & 1, so a step
+ * changes the row and column by halves of (da -+ db - dp), dp the change of parity: q = 1 - 2 p
+ * (+-1) where dc is odd. Small integers and one multiply-add, where the full index is three. */
+ALWAYS_INLINE BOX_INDEX_T fcc_step(int nx, int ny, int q, int da, int db, int dc)
 {
-    int p = c & 1;
-    BOX_INDEX_T k = (BOX_INDEX_T)(c + 2 * BOX_PAD), j = (BOX_INDEX_T)(((a - b - p) >> 1) + BOX_PAD);
-    BOX_INDEX_T i = (BOX_INDEX_T)(((a + b - p) >> 1) + BOX_PAD);
-    return (float)vol[(k * ny + j) * nx + i];
+    int dp = (dc & 1) ? q : 0;
+    return (BOX_INDEX_T)(dc * ny + ((da - db - dp) >> 1)) * nx + ((da + db - dp) >> 1);
 }
 
 /* The FCC lattice's linear interpolation on its Delaunay cells (lattice_volume.fcc_delaunay_cell), in
@@ -174,11 +173,17 @@ ALWAYS_INLINE float fcc_delaunay(__global const VOXEL_T *vol, int nx, int ny, in
     float w2 = 0.5f * (d2 - 1.0f) - D / 3.0f + ((m == 2) ? 5.0f * D / 6.0f : 0.0f);
     float w3 = 0.5f * (d3 - 1.0f) - D / 3.0f + ((m == 3) ? 5.0f * D / 6.0f : 0.0f);
     float w4 = 0.5f * (d4 - 1.0f) - D / 3.0f + ((m == 4) ? 5.0f * D / 6.0f : 0.0f);
-    /* Cube offsets back in the unmirrored frame: o -> 1 - o where flipped. */
+    /* Cube offsets back in the unmirrored frame: o -> 1 - o where flipped. The cube's corner S4 is a
+     * site: the others are steps from it. The layers come padded by 2 BOX_PAD layers and BOX_PAD sites
+     * of copies on every side (the host's _padded_box_volume), so no index is clamped: the copies are
+     * what clamping each index to its own sub-grid (the layers of its parity) reads. */
     int hx = (m == 1 || m == 4) ? 1 : 0, hy = (m == 2 || m == 4) ? 1 : 0, hz = (m == 3 || m == 4) ? 1 : 0;
     int fl = flip ? 1 : 0, sg = flip ? -1 : 1;
-#define FCC_AT(ox, oy, oz) fcc_site(vol, nx, ny, ia + fl + sg * (ox), ib + fl + sg * (oy), ic + fl + sg * (oz))
-    float v = w1 * FCC_AT(0, 1, 1) + w2 * FCC_AT(1, 0, 1) + w3 * FCC_AT(1, 1, 0) + w4 * FCC_AT(0, 0, 0);
+    int A = ia + fl, B = ib + fl, C = ic + fl, q = 1 - 2 * (C & 1);
+    __global const VOXEL_T *s4 = vol + ((BOX_INDEX_T)(C + 2 * BOX_PAD) * ny + (BOX_INDEX_T)(((A - B - (C & 1)) >> 1) + BOX_PAD)) *
+                                          nx + (BOX_INDEX_T)(((A + B - (C & 1)) >> 1) + BOX_PAD);
+#define FCC_AT(ox, oy, oz) ((float)s4[fcc_step(nx, ny, q, sg * (ox), sg * (oy), sg * (oz))])
+    float v = w1 * FCC_AT(0, 1, 1) + w2 * FCC_AT(1, 0, 1) + w3 * FCC_AT(1, 1, 0) + w4 * (float)s4[0];
     float outer = FCC_AT(3 * hx - 1, hy, hz) + FCC_AT(hx, 3 * hy - 1, hz) + FCC_AT(hx, hy, 3 * hz - 1);
 #undef FCC_AT
     return v + (D / 6.0f) * outer;
@@ -448,22 +453,15 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
 }
 #endif
 
-__kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
-                      __global const char4 *gradients,
-                      __global const float4 *tf, int tf_n,
-                      __global const float4 *pre, int pre_n,
-                      __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick,
-                      __constant float *P, int width, int height,
-                      __global float4 *image, __global int *sample_count)
+/* Pixel (px, py)'s ray: origin and direction in index space, its span through the volume's box
+ * (t_exit <= t_enter on a miss) and the constants of its segments and transfer function. */
+ALWAYS_INLINE void setup_ray(int px, int py, int width, int height, int tf_n, __constant float *P, Ray *ray)
 {
-    int px = get_global_id(0), py = get_global_id(1);
-    if (px >= width || py >= height) return;
     float u = ((float)px + 0.5f) / (float)width * 2.0f - 1.0f;
     float v = 1.0f - ((float)py + 0.5f) / (float)height * 2.0f;
 
     /* Ray in voxel index space: o + t d, t in mm; dw is its unit direction in LPS. */
-    Ray ray;
-    float *o = ray.o, *d = ray.d;
+    float *o = ray->o, *d = ray->d;
     float dw[3];
     if (P[P_ORTHO] > 0.5f) {
         for (int a = 0; a < 3; ++a) {
@@ -481,22 +479,37 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
         }
     }
     float2 span = box_interval(o, d, P);
-    ray.t_enter = span.x;
-    ray.t_exit = span.y;
-    ray.step = P[P_STEP];
-    ray.inv_step = 1.0f / ray.step;
-    ray.ert = P[P_ERT];
-    ray.tf_lo = P[P_TF_LO];
-    ray.tf_scale = P[P_TF_SCALE];
-    ray.tf_top = (float)(tf_n - 1);
+    ray->t_enter = span.x;
+    ray->t_exit = span.y;
+    ray->step = P[P_STEP];
+    ray->inv_step = 1.0f / ray->step;
+    ray->ert = P[P_ERT];
+    ray->tf_lo = P[P_TF_LO];
+    ray->tf_scale = P[P_TF_SCALE];
+    ray->tf_top = (float)(tf_n - 1);
 #ifdef SHADING
-    ray.to_eye = -(float3)(dw[0], dw[1], dw[2]);
-    ray.second = -(float3)(P[P_CAM_UP], P[P_CAM_UP + 1], P[P_CAM_UP + 2]);
-    ray.h2 = normalize(ray.to_eye + ray.second);
-    ray.a0 = (float3)(P[P_AINV], P[P_AINV + 1], P[P_AINV + 2]);
-    ray.a1 = (float3)(P[P_AINV + 3], P[P_AINV + 4], P[P_AINV + 5]);
-    ray.a2 = (float3)(P[P_AINV + 6], P[P_AINV + 7], P[P_AINV + 8]);
+    ray->to_eye = -(float3)(dw[0], dw[1], dw[2]);
+    ray->second = -(float3)(P[P_CAM_UP], P[P_CAM_UP + 1], P[P_CAM_UP + 2]);
+    ray->h2 = normalize(ray->to_eye + ray->second);
+    ray->a0 = (float3)(P[P_AINV], P[P_AINV + 1], P[P_AINV + 2]);
+    ray->a1 = (float3)(P[P_AINV + 3], P[P_AINV + 4], P[P_AINV + 5]);
+    ray->a2 = (float3)(P[P_AINV + 6], P[P_AINV + 7], P[P_AINV + 8]);
 #endif
+}
+
+/* The arguments of both kernels, declared once (the host sets them by name). */
+#define RAYCAST_ARGS                                                                                  \
+    __global const VOXEL_T *vol, int nx, int ny, int nz, __global const char4 *gradients,             \
+        __global const float4 *tf, int tf_n, __global const float4 *pre, int pre_n,                   \
+        __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick, __constant float *P, \
+        int width, int height, __global float4 *image, __global int *sample_count
+
+__kernel void raycast(RAYCAST_ARGS)
+{
+    int px = get_global_id(0), py = get_global_id(1);
+    if (px >= width || py >= height) return;
+    Ray ray;
+    setup_ray(px, py, width, height, tf_n, P, &ray);
     Accumulated acc = {0.0f, 0.0f, 0.0f, 0.0f, 0, -1, 0.0f};
     if (ray.t_exit > ray.t_enter) {
         int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
@@ -510,3 +523,118 @@ __kernel void raycast(__global const VOXEL_T *vol, int nx, int ny, int nz,
     image[(long)py * width + px] = (float4)(acc.r, acc.g, acc.b, acc.a);
     sample_count[(long)py * width + px] = acc.taken;
 }
+
+#if !defined(LATTICE) && !defined(SHADING) && !defined(PREINTEGRATED) && !defined(ESS)
+/* 16 neighbouring rays of a row per work-item in float16 lanes (CPU devices): the plain path only
+ * (a Cartesian volume, unshaded, post-classified, no skipping), the same operations lane by lane,
+ * so the same image as raycast to float rounding (the compiler fuses multiply-adds and rounds the
+ * last segment's pow its own way in each: within a few 1e-7, the same sample counts). A lane goes on until its ray is done or opaque; the work-item until
+ * all are. Indices are int: the host uses this kernel only for volumes under 2^31 voxels. */
+__kernel void raycast_lanes(RAYCAST_ARGS)
+{
+    int first = get_global_id(0) * 16, py = get_global_id(1);
+    if (py >= height || first >= width) return;
+    float o_[3][16], d_[3][16], enter_[16], exit_[16];
+    int n_seg_[16];
+    int n_max = 0;
+    Ray ray;
+    for (int l = 0; l < 16; ++l) {
+        int px = MINF(first + l, width - 1);
+        setup_ray(px, py, width, height, tf_n, P, &ray);
+        int n = (first + l < width && ray.t_exit > ray.t_enter) ? iceil((ray.t_exit - ray.t_enter) / ray.step) : 0;
+        for (int a = 0; a < 3; ++a) {
+            o_[a][l] = ray.o[a];
+            d_[a][l] = ray.d[a];
+        }
+        enter_[l] = ray.t_enter;
+        exit_[l] = ray.t_exit;
+        n_seg_[l] = n;
+        n_max = MAXF(n_max, n);
+    }
+    float16 ox = vload16(0, o_[0]), oy = vload16(0, o_[1]), oz = vload16(0, o_[2]);
+    float16 dx = vload16(0, d_[0]), dy = vload16(0, d_[1]), dz = vload16(0, d_[2]);
+    float16 t_enter = vload16(0, enter_), t_exit = vload16(0, exit_);
+    int16 n_seg = vload16(0, n_seg_);
+    float step = ray.step, inv_step = ray.inv_step, ert = ray.ert;
+    float tf_lo = ray.tf_lo, tf_scale = ray.tf_scale, tf_top = ray.tf_top;
+    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
+    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
+    int sx = (nx > 1) ? 1 : 0, sy = (ny > 1) ? nx : 0, sz = (nz > 1) ? nx * ny : 0;
+    int16 alive = n_seg > 0, taken = (int16)(0);
+    float16 r_acc = (float16)(0.0f), g_acc = r_acc, b_acc = r_acc, acc = r_acc;
+    for (int i = 0; i < n_max; ++i) {
+        alive &= (int16)(i) < n_seg;
+        if (!any16(alive)) break;
+        /* composite_segments' segment i, lane-wise. */
+        float16 ta = t_enter + (float)i * step;
+        float16 tb = MINV(ta + step, t_exit);
+        float16 tm = 0.5f * (ta + tb);
+        float16 x = ox + tm * dx, y = oy + tm * dy, z = oz + tm * dz;
+        /* sample_trilinear (trilinear_cell), lane-wise. */
+        float16 xc = MINV(MAXV(x, 0.0f), hx), yc = MINV(MAXV(y, 0.0f), hy), zc = MINV(MAXV(z, 0.0f), hz);
+        int16 x0 = MINV(convert_int16(xc), lx), y0 = MINV(convert_int16(yc), ly), z0 = MINV(convert_int16(zc), lz);
+        float16 fx = xc - convert_float16(x0), fy = yc - convert_float16(y0), fz = zc - convert_float16(z0);
+        int16 c = alive ? (z0 * ny + y0) * nx + x0 : (int16)(0);
+        float16 v0 = GATHER16(vol, c), v1 = GATHER16(vol, c + sx);
+        float16 c00 = v0 + fx * (v1 - v0);
+        v0 = GATHER16(vol, c + sy);
+        v1 = GATHER16(vol, c + sy + sx);
+        float16 c10 = v0 + fx * (v1 - v0);
+        v0 = GATHER16(vol, c + sz);
+        v1 = GATHER16(vol, c + sz + sx);
+        float16 c01 = v0 + fx * (v1 - v0);
+        v0 = GATHER16(vol, c + sz + sy);
+        v1 = GATHER16(vol, c + sz + sy + sx);
+        float16 c11 = v0 + fx * (v1 - v0);
+        float16 c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
+        float16 value = c0 + fz * (c1 - c0);
+        taken -= alive; /* a true comparison is -1 per lane */
+        /* tf_entry, lane-wise, and each lane's two table entries. */
+        float16 s = MINV(MAXV((value - tf_lo) * tf_scale, 0.0f), tf_top);
+        int16 e = MINV(convert_int16(s), tf_n - 2);
+        float16 fr = s - convert_float16(e);
+        e = alive ? e : (int16)(0);
+        float4 lo_[16], hi_[16];
+        int e_[16];
+        vstore16(e, 0, e_);
+        for (int l = 0; l < 16; ++l) {
+            lo_[l] = tf[e_[l]];
+            hi_[l] = tf[e_[l] + 1];
+        }
+        float16 a0 = CHANNEL16(lo_, w), a = a0 + fr * (CHANNEL16(hi_, w) - a0);
+        int16 hit = alive & (a > 0.0f);
+        if (!any16(hit)) continue;
+        /* The last, shorter segment: its opacity corrected to its length, lane by lane (once a ray). */
+        int16 short_seg = hit & ((tb - ta) < step);
+        if (any16(short_seg)) {
+            float a_[16], len_[16];
+            int m_[16];
+            vstore16(a, 0, a_);
+            vstore16(tb - ta, 0, len_);
+            vstore16(short_seg, 0, m_);
+                        for (int l = 0; l < 16; ++l)
+                if (m_[l]) a_[l] = 1.0f - pow(1.0f - a_[l], len_[l] * inv_step);
+            a = vload16(0, a_);
+        }
+        float16 w = hit ? (1.0f - acc) * a : (float16)(0.0f);
+        float16 r0 = CHANNEL16(lo_, x), g0 = CHANNEL16(lo_, y), b0 = CHANNEL16(lo_, z);
+        r_acc += w * (r0 + fr * (CHANNEL16(hi_, x) - r0));
+        g_acc += w * (g0 + fr * (CHANNEL16(hi_, y) - g0));
+        b_acc += w * (b0 + fr * (CHANNEL16(hi_, z) - b0));
+        acc += w;
+        alive &= ~(hit & (acc >= ert));
+    }
+    float out_[4][16];
+    int count_[16];
+    vstore16(r_acc, 0, out_[0]);
+    vstore16(g_acc, 0, out_[1]);
+    vstore16(b_acc, 0, out_[2]);
+    vstore16(acc, 0, out_[3]);
+    vstore16(taken, 0, count_);
+    long row = (long)py * width;
+    for (int l = 0; l < 16 && first + l < width; ++l) {
+        image[row + first + l] = (float4)(out_[0][l], out_[1][l], out_[2][l], out_[3][l]);
+        sample_count[row + first + l] = count_[l];
+    }
+}
+#endif

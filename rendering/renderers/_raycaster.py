@@ -61,6 +61,8 @@ BOX_PAD = 3
 SPECULAR_TABLE_SIZE = 1024
 SPECULAR_TABLE_MAX_SHININESS = 64.0
 _LOCAL_SIZE = (8, 8)
+# The lanes kernel: 16 rays a work-item, 4 rows of them a work-group (64 rays, as _LOCAL_SIZE).
+_LANES_LOCAL_SIZE = (1, 4)
 # The kernel's __constant float parameter block, declared once: (name, floats, meaning). The
 # offsets reach the kernel as -D P_<NAME>=<offset> (and P_COUNT); the host fills it by name.
 _PARAMETER_BLOCK = (
@@ -224,9 +226,19 @@ class OpenCLRayCaster:
         ``RenderSettings.reconstruction`` says (gradients on the fly).
     backend : OpenCLBackend, optional
         Defaults to :func:`~.backend.opencl_backend`.
+    simd_lanes : {None, 1, 16}
+        Rays per work-item on the plain path (a Cartesian volume, unshaded,
+        post-classified, no empty-space skipping): 16 share a work-item's
+        vector lanes (``raycast_lanes``, the same bits), 1 is one ray per
+        work-item. None: 16 on a CPU device, where PoCL runs one ray per
+        work-item as scalar code, 1 on a GPU.
     """
 
-    def __init__(self, volume: Volume | LatticeVolume, backend: OpenCLBackend | None = None):
+    def __init__(self, volume: Volume | LatticeVolume, backend: OpenCLBackend | None = None, *,
+                 simd_lanes: int | None = None):  # fmt: skip
+        if simd_lanes not in (None, 1, 16):
+            raise RenderError(f"simd_lanes must be None, 1 or 16, got {simd_lanes!r}")
+        self.simd_lanes = simd_lanes
 
         self.volume = volume
         self.lattice = volume if isinstance(volume, LatticeVolume) else None
@@ -395,9 +407,14 @@ class OpenCLRayCaster:
         else:
             classes_buf = self._no_buffer()
             bnz = bny = bnx = block = 1
+        # The plain path's rays share a work-item's vector lanes on a CPU device (see simd_lanes).
+        plain = self.lattice is None and gradients is None and settings.classification == "post" and not skipping
+        lanes = self.simd_lanes if self.simd_lanes is not None else (16 if self.backend.host_memory else 1)
+        lanes = 16 if lanes == 16 and plain and volume.data.size < 2**31 else 1
+        local = _LOCAL_SIZE if lanes == 1 else _LANES_LOCAL_SIZE
         build_start = time.perf_counter()  # a first build is compiling, not rendering: not timed
         program = build_program(self.backend, "raycast.cl", defines)
-        kernel = cl.Kernel(program, "raycast")
+        kernel = cl.Kernel(program, "raycast_lanes" if lanes == 16 else "raycast")
         start += time.perf_counter() - build_start
         if settings.classification == "pre":
             pre_buf, pre_n = self._preintegration(transfer_function, step)
@@ -424,10 +441,11 @@ class OpenCLRayCaster:
                 brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
                 width=width, height=height, image=image_buf, sample_count=count_buf,
             )
-            gsize = tuple(-(-n // l) * l for n, l in zip((width, height), _LOCAL_SIZE))
-            return cl.enqueue_nd_range_kernel(queue, kernel, gsize, _LOCAL_SIZE)
+            items = (-(-width // lanes), height)
+            gsize = tuple(-(-n // l) * l for n, l in zip(items, local))
+            return cl.enqueue_nd_range_kernel(queue, kernel, gsize, local)
 
-        key = tuple(sorted(defines.items(), key=lambda kv: kv[0]))
+        key = (lanes, *sorted(defines.items(), key=lambda kv: kv[0]))
         if key not in self._warm:
             # PoCL finishes compiling a kernel for its work-group size at the first launch:
             # do that on one tile, outside the timed render.
@@ -452,6 +470,7 @@ class OpenCLRayCaster:
             "gradients": gradients,
             "classification": settings.classification,
             "gradient_volume_bytes": self.gradient_volume_bytes if gradients == "volume" else 0,
+            "simd_lanes": lanes,
         }
         if self.lattice is not None:
             stats["lattice"] = self.lattice.kind
