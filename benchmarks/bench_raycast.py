@@ -235,6 +235,7 @@ def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: 
           f"({shaded.stats['samples'] / s_kernel / 1e6:.1f} M samples/s; unshaded {unshaded['seconds'] * 1e3:.1f} ms)")
 
     peer_settings = RenderSettings(**{**base, "ess_block": 0})
+    ours_no_ess = seen[tuple(sorted({**base, "ess_block": 0}.items()))]
     with tempfile.TemporaryDirectory() as tmp:
         peer_c = c_openmp_peer(caster, tf, cam, peer_settings, repeats, Path(tmp))
     c_row = None
@@ -242,7 +243,6 @@ def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: 
         print("gcc not found: no C/OpenMP figures")
     else:
         c_seconds, c_samples, c_image = peer_c
-        ours_no_ess = seen[tuple(sorted({**base, "ess_block": 0}.items()))]
         c_row = {
             "seconds": c_seconds,
             "samples": c_samples,
@@ -252,6 +252,23 @@ def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: 
         }
         print(f"C/OpenMP peer, no ESS: {c_seconds * 1e3:.1f} ms, {c_row['samples_per_second'] / 1e6:.1f} M samples/s "
               f"(OpenCL kernel at {c_row['opencl_over_c_samples_per_second']:.2f}x of it)")
+
+    # The plain path (no skipping) with one ray a work-item, against the default 16 rays in a
+    # work-item's vector lanes on a CPU device: the same image to float rounding.
+    one_ray = OpenCLRayCaster(volume, caster.backend, simd_lanes=1)
+    one_result, one_seconds, one_kernel = time_ours(one_ray, tf, cam, peer_settings, repeats)
+    lanes_default = caster.render(tf, cam, peer_settings)
+    lanes_row = {
+        "default_simd_lanes": lanes_default.stats["simd_lanes"],
+        "one_ray_seconds": one_seconds,
+        "one_ray_samples_per_second": one_result.stats["samples"] / one_kernel,
+        "default_samples_per_second": ours_no_ess["samples_per_second"],
+        "default_over_one_ray": ours_no_ess["samples_per_second"] / (one_result.stats["samples"] / one_kernel),
+        "max_abs_difference": float(np.abs(one_result.image - lanes_default.image).max()),
+    }
+    print(f"no ESS, one ray a work-item: {one_seconds * 1e3:.1f} ms, {lanes_row['one_ray_samples_per_second'] / 1e6:.1f} M "
+          f"samples/s; the default ({lanes_row['default_simd_lanes']} a work-item) at {lanes_row['default_over_one_ray']:.2f}x "
+          f"of it, images within {lanes_row['max_abs_difference']:.1e}")  # fmt: skip
 
     vtk_rows = []
     try:
@@ -310,6 +327,7 @@ def bench_dataset(name: str, size: int, repeats: int, truth_step: float, quick: 
         "ours_shaded": {"seconds": s_sec, "kernel_seconds": s_kernel, "samples": shaded.stats["samples"]},
         "vtk": vtk_rows,
         "c_openmp_no_ess": c_row,
+        "lanes_no_ess": lanes_row,
         "samples_per_second_without_ess": no_ess[0]["samples_per_second"] if no_ess else None,
         "summary": summary,
         "device": caster.backend.description,

@@ -27,7 +27,10 @@ The checks, in order, each with its reason:
 
 The thresholds are anatomical, deliberately lenient, and not fitted to this
 project's phantoms (every phantom preset passes by a wide margin; the real
-non-colonography scans in ``../shared/data`` fail, see the tests).
+non-colonography scans in ``../shared/data`` fail, see the tests). They do
+not separate everything: a phantom's under-distended colon in an obese body
+fills 1.2 % of it, the real non-insufflated abdomen's bowel gas 1.3 %, and
+both run over 600 mm (the README's generalization section).
 """
 
 from __future__ import annotations
