@@ -406,6 +406,34 @@ def _render_candidate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _choose_renderer(args: argparse.Namespace) -> str:
+    """``raycast`` or ``hybrid`` for ``--renderer`` (``auto``: the pure caster, saying why)."""
+    if args.renderer == "raycast":
+        return "raycast"
+    if args.backend != "opencl":
+        if args.renderer == "hybrid":
+            raise UsageError("--renderer hybrid casts on an OpenCL device: it does not take --backend reference")
+        return "raycast"
+    if args.lattice is not None:
+        if args.renderer == "hybrid":
+            raise UsageError("--renderer hybrid takes a Cartesian volume: leave out --lattice")
+        return "raycast"
+    if args.renderer == "hybrid":
+        if args.ess_block < 1:
+            raise UsageError("--renderer hybrid projects the min-max bricks: --ess-block must be at least 1")
+        return "hybrid"
+    from ..rendering import opencl_backend
+
+    on_cpu = opencl_backend().host_memory
+    # Measured (benchmarks/bench_hybrid.py): on a CPU device the host's ray determination shares the
+    # device's cores and leaves more samples than the kernel's own brick walk (0.44-0.79x on opaque
+    # views, 1.0-1.1x on translucent ones); no GPU has measured the hybrid yet.
+    why = ("on a CPU device the hybrid's host work shares the device's cores (bench_hybrid: slower on opaque views)"
+           if on_cpu else "the hybrid has not been measured faster on a GPU yet")  # fmt: skip
+    print(f"renderer: raycast (auto: {why})")
+    return "raycast"
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
@@ -445,7 +473,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
         reconstruction=args.reconstruction,
     )
     caster, choice = None, None
-    if args.backend == "opencl":
+    renderer = _choose_renderer(args)
+    if renderer == "hybrid":
+        from ..rendering import HybridRayCaster
+
+        caster = HybridRayCaster(field)
+    elif args.backend == "opencl":
         from ..rendering import OpenCLRayCaster
 
         caster = OpenCLRayCaster(field)
@@ -454,8 +487,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
         from ..rendering import step_for_error
 
-        choice = step_for_error(field, tf, camera, max_error=args.max_error, settings=settings,
-                                backend=args.backend, caster=caster)  # fmt: skip
+        choice = step_for_error(field, tf, camera, max_error=args.max_error, settings=settings, backend=args.backend,
+                                caster=caster.caster if renderer == "hybrid" else caster)  # fmt: skip
         settings = replace(settings, step_voxels=choice.step_voxels)
     result = caster.render(tf, camera, settings) if caster is not None else render(
         field, tf, camera, settings=settings, backend=args.backend)  # fmt: skip
@@ -468,6 +501,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
         print(f"step {choice.step_voxels:g} voxels: preview error {choice.error:.4f} {verdict} --max-error "
               f"{choice.max_error:g} (RMS over RGB on {choice.preview_size[0]}x{choice.preview_size[1]} against step "
               f"{choice.fine_step_voxels:g}; by step {tried})")  # fmt: skip
+    if renderer == "hybrid":
+        b = result.stats["hybrid"]
+        print(f"hybrid: host {b['host_seconds']:.3f} s (ray determination), device {b['device_seconds']:.3f} s; "
+              f"{b['tiles_with_nothing']} of {b['tiles']} tiles show nothing")  # fmt: skip
     print(f"render: {result.render_seconds:.3f} s ({result.stats['samples'] / 1e6:.2f} M samples)")
     print(f"wrote {out}")
     return 0
@@ -602,6 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classification", choices=("post", "pre"), default="post",
                    help="pre: pre-integrated classification (thin transfer-function features survive a larger step)")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
+    p.add_argument("--renderer", choices=("raycast", "hybrid", "auto"), default="raycast",
+                   help="raycast: the device casts and skips empty bricks itself; hybrid: the host finds where "
+                        "each 16x16 tile's rays can meet anything to show and the device casts there (section "
+                        "2.2; the same image); auto: the pure caster wherever the hybrid has not been measured "
+                        "faster (so far everywhere: benchmarks/bench_hybrid.py)")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.set_defaults(func=_cmd_render)
     return parser

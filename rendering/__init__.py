@@ -7,8 +7,9 @@ It depends on no other latticecad package; every stage builds on it. The face:
   :func:`reconstruct` samples it back;
 - :class:`Camera`, :func:`orbit_camera`; :class:`TransferFunction`, :func:`transfer_function_preset`,
   :func:`transfer_function_from_points`, :data:`TRANSFER_FUNCTION_PRESETS`;
-- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`
-  (the renderers live in :mod:`.renderers`),
+- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`,
+  :class:`HybridRayCaster` (host ray determination, device casting; the renderers live in
+  :mod:`.renderers`),
   :class:`RenderSettings`, :class:`ShadingModel`; :func:`step_for_error`: the ray step from an
   image-error target;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
@@ -49,6 +50,7 @@ _FACE = {
     "RenderSettings": "_scene",
     "ShadingModel": "_scene",
     "OpenCLRayCaster": "renderers._raycaster",
+    "HybridRayCaster": "renderers._hybrid",
     "render": "renderers._raycaster",
     "render_reference": "renderers._reference",
     "step_for_error": "renderers._step_choice",

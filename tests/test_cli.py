@@ -230,3 +230,26 @@ def test_render_on_a_bcc_and_an_fcc_lattice(tiny_study, tmp_path, capsys):
                  "--reconstruction", "delaunay"]) == 1  # FCC's; BCC has its box spline  # fmt: skip
     assert main(["render", str(tiny_study / "dicom"), "--out", str(tmp_path / "g.png"), "--reconstruction",
                  "gaussian"]) == 1  # a CT is trilinear; the Gaussian needs a lattice  # fmt: skip
+
+
+def test_render_with_the_hybrid_and_auto_renderers(tiny_study, tmp_path, capsys):
+    images = {}
+    for renderer in ("raycast", "hybrid", "auto"):
+        out = tmp_path / f"{renderer}.png"
+        assert main(["render", str(tiny_study / "dicom"), "--preset", "ct-soft-tissue", "--out", str(out), "--size",
+                     "40", "24", "--zoom", "1.5", "--renderer", renderer]) == 0  # fmt: skip
+        text = capsys.readouterr().out
+        assert re.search(r"^render: \d+\.\d{3} s", text, re.MULTILINE)
+        if renderer == "hybrid":
+            assert re.search(r"^hybrid: host \d+\.\d{3} s \(ray determination\), device \d+\.\d{3} s; \d+ of 6 tiles",
+                             text, re.MULTILINE)  # fmt: skip
+        if renderer == "auto":
+            assert "renderer: raycast (auto: " in text
+        images[renderer] = _read_png(out).astype(int)
+    assert images["raycast"].max() > 50
+    for renderer in ("hybrid", "auto"):
+        assert np.abs(images[renderer] - images["raycast"]).max() <= 1  # one image definition
+    for extra in (["--lattice", "bcc"], ["--backend", "reference"], ["--ess-block", "0"]):
+        assert main(["render", str(tiny_study / "dicom"), "--out", str(tmp_path / "x.png"), "--renderer", "hybrid",
+                     *extra]) != 0  # fmt: skip
+        assert "--renderer hybrid" in capsys.readouterr().err

@@ -12,6 +12,9 @@
  *   ESS       defined: skip min-max bricks classified empty for this transfer function;
  *             brick_skip holds each brick's chessboard distance (in bricks, capped at 255)
  *             to the nearest non-empty brick, 0 for the non-empty ones
+ *   TILE_START defined: each 16x16 tile of the image casts its rays over tile_span[tile] only (mm
+ *             along the ray; inf: the tile shows nothing): the depths outside which the host found
+ *             nothing to show (renderers/_hybrid.py); segments outside are not sampled (never with ESS)
  *   LATTICE   defined: the buffer holds a CC, BCC or FCC lattice volume as LATTICE_SUBGRIDS (1 or 2)
  *             rectangular sub-grids back to back (rendering/_lattice_volume.py); index space is the
  *             grid frame in lattice units. The field is the mean of trilinear interpolation on the
@@ -497,12 +500,33 @@ ALWAYS_INLINE void setup_ray(int px, int py, int width, int height, int tf_n, __
 #endif
 }
 
+#define TILE_PIXELS 16
+
+/* The segments [x, y) a ray of pixel (px, py) samples: all of them, or with TILE_START from the first
+ * whose midpoint may lie past its tile's start depth to the last whose midpoint may lie before its
+ * end depth (one segment more each way against rounding); none where the tile shows nothing. Every
+ * segment left out has its midpoint in empty bricks: it adds nothing. */
+ALWAYS_INLINE int2 segment_range(const Ray *ray, int n_seg, int px, int py, __global const float2 *tile_span, int tiles_x)
+{
+#ifdef TILE_START
+    float2 span = tile_span[(py / TILE_PIXELS) * tiles_x + px / TILE_PIXELS];
+    if (!(span.x < FAR_T)) return (int2)(n_seg, n_seg);
+    float a = MINF(MAXF((span.x - ray->t_enter) * ray->inv_step - 0.5f, -1.0f), (float)n_seg);
+    float b = MINF(MAXF((span.y - ray->t_enter) * ray->inv_step - 0.5f, -1.0f), (float)n_seg);
+    int first = MINF(MAXF(ifloor(a) - 1, 0), n_seg);
+    return (int2)(first, MAXF(first, MINF(iceil(b) + 2, n_seg)));
+#else
+    return (int2)(0, n_seg);
+#endif
+}
+
 /* The arguments of both kernels, declared once (the host sets them by name). */
 #define RAYCAST_ARGS                                                                                  \
     __global const VOXEL_T *vol, int nx, int ny, int nz, __global const char4 *gradients,             \
         __global const float4 *tf, int tf_n, __global const float4 *pre, int pre_n,                   \
         __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick, __constant float *P, \
-        int width, int height, __global float4 *image, __global int *sample_count
+        __global const float2 *tile_span, int tiles_x, int width, int height, __global float4 *image,   \
+        __global int *sample_count
 
 __kernel void raycast(RAYCAST_ARGS)
 {
@@ -517,7 +541,8 @@ __kernel void raycast(RAYCAST_ARGS)
         composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P, brick_skip,
                                         bnx, bny, bnz, brick);
 #else
-        composite_segments(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P);
+        int2 range = segment_range(&ray, n_seg, px, py, tile_span, tiles_x);
+        composite_segments(&ray, range.x, range.y, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P);
 #endif
     }
     image[(long)py * width + px] = (float4)(acc.r, acc.g, acc.b, acc.a);
@@ -535,8 +560,8 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
     int first = get_global_id(0) * 16, py = get_global_id(1);
     if (py >= height || first >= width) return;
     float o_[3][16], d_[3][16], enter_[16], exit_[16];
-    int n_seg_[16];
-    int n_max = 0;
+    int n_seg_[16], first_[16];
+    int n_max = 0, i_min = 1 << 30;
     Ray ray;
     for (int l = 0; l < 16; ++l) {
         int px = MINF(first + l, width - 1);
@@ -548,23 +573,29 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
         }
         enter_[l] = ray.t_enter;
         exit_[l] = ray.t_exit;
-        n_seg_[l] = n;
-        n_max = MAXF(n_max, n);
+        int2 range = segment_range(&ray, n, px, py, tile_span, tiles_x);
+        first_[l] = range.x;
+        n_seg_[l] = range.y; /* the lane stops after its last segment that may show */
+        n_max = MAXF(n_max, range.y);
+        if (range.x < range.y) i_min = MINF(i_min, range.x);
     }
     float16 ox = vload16(0, o_[0]), oy = vload16(0, o_[1]), oz = vload16(0, o_[2]);
     float16 dx = vload16(0, d_[0]), dy = vload16(0, d_[1]), dz = vload16(0, d_[2]);
     float16 t_enter = vload16(0, enter_), t_exit = vload16(0, exit_);
-    int16 n_seg = vload16(0, n_seg_);
+    int16 n_seg = vload16(0, n_seg_), first_seg = vload16(0, first_);
     float step = ray.step, inv_step = ray.inv_step, ert = ray.ert;
     float tf_lo = ray.tf_lo, tf_scale = ray.tf_scale, tf_top = ray.tf_top;
     float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
     int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
     int sx = (nx > 1) ? 1 : 0, sy = (ny > 1) ? nx : 0, sz = (nz > 1) ? nx * ny : 0;
-    int16 alive = n_seg > 0, taken = (int16)(0);
+    /* live: the lane's ray has segments left and is not opaque; alive: it samples segment i. */
+    int16 live = n_seg > first_seg, taken = (int16)(0);
     float16 r_acc = (float16)(0.0f), g_acc = r_acc, b_acc = r_acc, acc = r_acc;
-    for (int i = 0; i < n_max; ++i) {
-        alive &= (int16)(i) < n_seg;
-        if (!any16(alive)) break;
+    for (int i = i_min; i < n_max; ++i) {
+        live &= (int16)(i) < n_seg;
+        if (!any16(live)) break;
+        int16 alive = live & ((int16)(i) >= first_seg);
+        if (!any16(alive)) continue;
         /* composite_segments' segment i, lane-wise. */
         float16 ta = t_enter + (float)i * step;
         float16 tb = MINV(ta + step, t_exit);
@@ -622,7 +653,7 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
         g_acc += w * (g0 + fr * (CHANNEL16(hi_, y) - g0));
         b_acc += w * (b0 + fr * (CHANNEL16(hi_, z) - b0));
         acc += w;
-        alive &= ~(hit & (acc >= ert));
+        live &= ~(hit & (acc >= ert));
     }
     float out_[4][16];
     int count_[16];

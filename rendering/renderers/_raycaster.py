@@ -358,9 +358,15 @@ class OpenCLRayCaster:
         return self._classes[key]
 
     def render(
-        self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings()
+        self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
+        *, _tile_spans_mm: np.ndarray | None = None,
     ) -> RenderResult:
-        """Ray cast the resident volume; see :mod:`._scene` for what the image means."""
+        """Ray cast the resident volume; see :mod:`._scene` for what the image means.
+
+        ``_tile_spans_mm`` (the hybrid caster's, :mod:`._hybrid`): per 16x16 tile, the depths outside
+        which its rays meet nothing to show, ``(rows, cols, 2)``; the kernel casts between them and
+        walks no bricks.
+        """
         import pyopencl as cl
 
         ctx, queue = self.backend.context, self.backend.queue
@@ -400,6 +406,14 @@ class OpenCLRayCaster:
         if settings.ess_block > 0:
             classes, classes_buf, non_empty = self._brick_classes(transfer_function, lo, scale, table, settings, step)
             skipping = settings.skip_empty == "always" or non_empty <= SKIP_MAX_NONEMPTY
+        if _tile_spans_mm is not None:
+            if self.lattice is not None:
+                raise RenderError("tile depth spans are for a Cartesian volume")
+            tiles = (-(-camera.height // 16), -(-camera.width // 16), 2)
+            if np.shape(_tile_spans_mm) != tiles:
+                raise RenderError(f"tile depth spans must be {tiles} (16x16 tiles), got {np.shape(_tile_spans_mm)}")
+            defines["TILE_START"] = None
+            skipping = False  # the host has done the skipping
         if skipping:
             defines["ESS"] = None
             bnz, bny, bnx = classes.shape
@@ -424,6 +438,12 @@ class OpenCLRayCaster:
         _fill(params, "pre_scale", (pre_n - 1) / (hi - lo))
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
         w, h = camera.width, camera.height
+        if _tile_spans_mm is not None:
+            tile_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                 hostbuf=np.ascontiguousarray(_tile_spans_mm, dtype=np.float32))  # fmt: skip
+            tiles_x = int(np.shape(_tile_spans_mm)[1])
+        else:
+            tile_buf, tiles_x = self._no_buffer(), 1
         image_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
         count_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 4)
         nz, ny, nx = volume.shape if self.lattice is None else self._grid_shapes[0]
@@ -439,6 +459,7 @@ class OpenCLRayCaster:
                 kernel, vol=volume_buf, nx=nx, ny=ny, nz=nz, gradients=gradients_buf,
                 tf=table_buf, tf_n=TABLE_SIZE, pre=pre_buf, pre_n=pre_n,
                 brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
+                tile_span=tile_buf, tiles_x=tiles_x,
                 width=width, height=height, image=image_buf, sample_count=count_buf,
             )
             items = (-(-width // lanes), height)
