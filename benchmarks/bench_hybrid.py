@@ -3,8 +3,8 @@
 Dissertation §2.2, Table 2.2: the hybrid CPU-GPU caster was 16-94 % faster than pure GPU ray
 casting. Here, per data set (the engine, the bonsai, the abdomen CT), per transfer function (an
 opaque and a semi-transparent one) and per image size (512x512, 1024x1024): the pure
-``OpenCLRayCaster`` (its defaults: skipping where at most half the bricks hold something) and
-``HybridRayCaster`` (the host projects the coarse min-max cells and starts each tile's rays at the
+``OpenCLRayCaster`` (its defaults: skipping where at most half the bricks hold something) and the
+same with ``ray_determination="host"`` (the host projects the coarse min-max cells and starts each tile's rays at the
 nearest of them; the device casts without walking bricks, 16 rays a work-item on a CPU), rendered
 in turns, the median of ``--repeats``: time, samples, the host's and the device's seconds, and the
 largest difference between the two images.
@@ -27,8 +27,7 @@ import statistics
 import numpy as np
 from _results import save_result
 from bench_raycast import RESULTS, load
-from latticecad.rendering import (HybridRayCaster, OpenCLRayCaster, RenderSettings, TransferFunction,
-                                  orbit_camera, transfer_function_preset)
+from latticecad.rendering import OpenCLRayCaster, RenderSettings, TransferFunction, orbit_camera, transfer_function_preset
 
 VIEWS = {"engine": (35.0, 25.0), "bonsai": (20.0, 15.0), "ct": (30.0, 15.0)}
 
@@ -51,17 +50,18 @@ def transfer_functions(name: str) -> dict[str, TransferFunction]:
 
 def bench(name: str, sizes: list[int], repeats: int) -> list[dict]:
     volume = load(name)
-    pure, hybrid = OpenCLRayCaster(volume), HybridRayCaster(volume)
+    pure, hybrid = OpenCLRayCaster(volume), OpenCLRayCaster(volume)  # each keeps its own tables
     settings = RenderSettings(0.5, 0.99)
     rows = []
     for label, tf in transfer_functions(name).items():
         for size in sizes:
             cam = orbit_camera(volume, azimuth_deg=VIEWS[name][0], elevation_deg=VIEWS[name][1], size=(size, size))
-            a, b = pure.render(tf, cam, settings), hybrid.render(tf, cam, settings)  # warm (builds, tables)
+            a = pure.render(tf, cam, settings)  # warm (builds, tables)
+            b = hybrid.render(tf, cam, settings, ray_determination="host")
             ta, tb, host, device = [], [], [], []
             for _ in range(repeats):
                 a = pure.render(tf, cam, settings)
-                b = hybrid.render(tf, cam, settings)
+                b = hybrid.render(tf, cam, settings, ray_determination="host")
                 ta.append(a.render_seconds)
                 tb.append(b.render_seconds)
                 host.append(b.stats["hybrid"]["host_seconds"])

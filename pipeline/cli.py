@@ -474,11 +474,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     )
     caster, choice = None, None
     renderer = _choose_renderer(args)
-    if renderer == "hybrid":
-        from ..rendering import HybridRayCaster
-
-        caster = HybridRayCaster(field)
-    elif args.backend == "opencl":
+    if args.backend == "opencl":
         from ..rendering import OpenCLRayCaster
 
         caster = OpenCLRayCaster(field)
@@ -487,10 +483,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
         from ..rendering import step_for_error
 
-        choice = step_for_error(field, tf, camera, max_error=args.max_error, settings=settings, backend=args.backend,
-                                caster=caster.caster if renderer == "hybrid" else caster)  # fmt: skip
+        choice = step_for_error(field, tf, camera, max_error=args.max_error, settings=settings,
+                                backend=args.backend, caster=caster)  # fmt: skip
         settings = replace(settings, step_voxels=choice.step_voxels)
-    result = caster.render(tf, camera, settings) if caster is not None else render(
+    determination = "host" if renderer == "hybrid" else "device"
+    result = caster.render(tf, camera, settings, ray_determination=determination) if caster is not None else render(
         field, tf, camera, settings=settings, backend=args.backend)  # fmt: skip
     out = save_png(result.image, args.out)
     where = result.stats.get("device", "numpy float64")

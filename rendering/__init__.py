@@ -7,8 +7,8 @@ It depends on no other latticecad package; every stage builds on it. The face:
   :func:`reconstruct` samples it back;
 - :class:`Camera`, :func:`orbit_camera`; :class:`TransferFunction`, :func:`transfer_function_preset`,
   :func:`transfer_function_from_points`, :data:`TRANSFER_FUNCTION_PRESETS`;
-- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`,
-  :class:`HybridRayCaster` (host ray determination, device casting; the renderers live in
+- :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`
+  (its rays determined on the device or, the hybrid's way, on the host; the renderers live in
   :mod:`.renderers`),
   :class:`RenderSettings`, :class:`ShadingModel`; :func:`step_for_error`: the ray step from an
   image-error target;
@@ -50,7 +50,6 @@ _FACE = {
     "RenderSettings": "_scene",
     "ShadingModel": "_scene",
     "OpenCLRayCaster": "renderers._raycaster",
-    "HybridRayCaster": "renderers._hybrid",
     "render": "renderers._raycaster",
     "render_reference": "renderers._reference",
     "step_for_error": "renderers._step_choice",

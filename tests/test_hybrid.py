@@ -1,4 +1,4 @@
-"""The hybrid caster's ray determination (rendering/renderers/_hybrid.py) against the pure caster."""
+"""Host ray determination (the hybrid caster's first part, rendering/renderers/_hybrid.py) against the pure caster."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 
 from conftest import shared_data
 from latticecad.pipeline import load_volume
-from latticecad.rendering import (Camera, HybridRayCaster, OpenCLRayCaster, RenderSettings, ShadingModel,
-                                  TransferFunction, Volume, orbit_camera, resample_volume, transfer_function_preset)
+from latticecad.rendering import (Camera, OpenCLRayCaster, RenderSettings, ShadingModel, TransferFunction, Volume,
+                                  orbit_camera, resample_volume, transfer_function_preset)
 from latticecad.rendering._scene import index_frame
 from latticecad.rendering.errors import RenderError
 from latticecad.rendering.renderers._hybrid import TILE_PIXELS, _coarse_non_empty, tile_depth_spans
@@ -25,7 +25,8 @@ def flat_tf(alpha: float) -> TransferFunction:
 
 def _same_image(vol, tf, cam, settings, *, octree_factor=4):
     pure = OpenCLRayCaster(vol).render(tf, cam, settings)
-    hybrid = HybridRayCaster(vol, octree_factor=octree_factor).render(tf, cam, settings)
+    hybrid = OpenCLRayCaster(vol).render(tf, cam, settings, ray_determination="host", octree_factor=octree_factor)
+    assert hybrid.stats["ray_determination"] == "host"
     # The same image to float rounding (the lanes kernel fuses multiply-adds its own way; see test_rendering).
     np.testing.assert_allclose(hybrid.image, pure.image, rtol=0, atol=5e-6)
     return pure, hybrid
@@ -81,7 +82,7 @@ def test_an_eye_inside_the_volume_and_an_empty_view():
     inside = Camera(tuple(centre), tuple(centre + [0, 0, 30.0]), (0, -1, 0), 40, 24, "perspective", fov_y_deg=100)
     _same_image(vol, tf, inside, RenderSettings(0.5, 0.99))
     away = Camera(tuple(centre + [0, 0, -400.0]), tuple(centre + [0, 0, -800.0]), (0, -1, 0), 20, 20, "perspective")
-    result = HybridRayCaster(vol).render(tf, away, RenderSettings(0.5, 0.99))
+    result = OpenCLRayCaster(vol).render(tf, away, RenderSettings(0.5, 0.99), ray_determination="host")
     assert result.image.max() == 0 and result.stats["samples"] == 0
 
 
@@ -127,12 +128,17 @@ def test_coarse_cells_hold_any_non_empty_brick():
     assert cells.shape == (3, 2, 2) and cells.sum() == 1 and cells[2, 1, 1]
 
 
-def test_what_the_hybrid_refuses():
+def test_what_host_ray_determination_refuses():
     vol = _engine_crop()
+    tf, cam = transfer_function_preset("engine"), orbit_camera(vol, size=(8, 8))
+    lattice = OpenCLRayCaster(resample_volume(Volume(np.zeros((6, 6, 6), np.float32), (1, 1, 1)), "bcc"))
     with pytest.raises(RenderError, match="Cartesian"):
-        HybridRayCaster(resample_volume(Volume(np.zeros((6, 6, 6), np.float32), (1, 1, 1)), "bcc"))
-    with pytest.raises(RenderError, match="octree_factor"):
-        HybridRayCaster(vol, octree_factor=0)
+        lattice.render(tf, cam, RenderSettings(0.5), ray_determination="host")
+    caster = OpenCLRayCaster(vol)
+    for factor in (0, 2.5, True):
+        with pytest.raises(RenderError, match="octree_factor"):
+            caster.render(tf, cam, RenderSettings(0.5), ray_determination="host", octree_factor=factor)
     with pytest.raises(RenderError, match="ess_block"):
-        HybridRayCaster(vol).render(transfer_function_preset("engine"), orbit_camera(vol, size=(8, 8)),
-                                    RenderSettings(0.5, ess_block=0))  # fmt: skip
+        caster.render(tf, cam, RenderSettings(0.5, ess_block=0), ray_determination="host")
+    with pytest.raises(RenderError, match="ray_determination"):
+        caster.render(tf, cam, RenderSettings(0.5), ray_determination="gpu")

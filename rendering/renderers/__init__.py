@@ -2,8 +2,8 @@
 
 - :func:`render`, :class:`OpenCLRayCaster`: front-to-back ray casting of a CC volume
   (trilinear, optional Blinn-Phong shading, empty-space skipping by min-max bricks);
-- :class:`HybridRayCaster`: the host finds where each tile's rays can first meet anything to show
-  (the min-max cells projected onto the image), the device casts from there (§2.2, first part);
+  ``OpenCLRayCaster.render(..., ray_determination="host")``: the host finds between which depths each
+  tile's rays can meet anything to show, the device casts there (§2.2, first part; ``_hybrid``);
 - :func:`render_reference`: the same image in float64 numpy, the definition (``rendering/_scene.py``);
 - :func:`step_for_error`: the largest step whose image stays within an error target, measured on
   a preview of the view;
@@ -16,10 +16,9 @@ camera, settings and transfer functions. The rendering face re-exports these nam
 """
 
 from ._constrained_rays import BiopsyRenderer, BiopsySettings, field_gradient_directions
-from ._hybrid import HybridRayCaster
 from ._raycaster import OpenCLRayCaster, render
 from ._reference import render_reference
 from ._step_choice import StepChoice, step_for_error
 
-__all__ = ["render", "OpenCLRayCaster", "HybridRayCaster", "render_reference", "step_for_error", "StepChoice", "BiopsyRenderer",
+__all__ = ["render", "OpenCLRayCaster", "render_reference", "step_for_error", "StepChoice", "BiopsyRenderer",
            "BiopsySettings", "field_gradient_directions"]

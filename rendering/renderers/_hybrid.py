@@ -1,5 +1,7 @@
 """Hybrid ray casting, first part (dissertation §2.2): ray determination on the CPU, casting on the device.
 
+``OpenCLRayCaster.render(..., ray_determination="host")`` (``latticecad render --renderer hybrid``).
+
 The host finds, for each 16x16 tile of the image, between which depths its rays can meet anything
 the transfer function shows: it projects the non-empty cells of a coarse level of the
 min-max bricks (the octree level ``l_min``: ``octree_factor`` bricks a side) onto the image and
@@ -33,9 +35,9 @@ from .._scene import RenderResult, RenderSettings, index_box, index_frame
 from .._transfer import TransferFunction
 from .._volume import Volume
 from ..errors import RenderError
-from ._raycaster import BRICK_EMPTY, TABLE_SIZE, OpenCLRayCaster
+from ._raycaster import BRICK_EMPTY, TABLE_SIZE, OpenCLRayCaster  # (it calls back here lazily)
 
-__all__ = ["TILE_PIXELS", "HybridRayCaster", "tile_depth_spans"]
+__all__ = ["TILE_PIXELS", "HybridBalance", "render_host_determined", "tile_depth_spans"]
 
 #: A tile's side in pixels: 16, the lanes kernel's rays of a row.
 TILE_PIXELS = 16
@@ -131,46 +133,30 @@ class HybridBalance:
     tiles_with_nothing: int
 
 
-class HybridRayCaster:
-    """Ray determination on the host, casting on the device (see the module's note for what is built).
-
-    Parameters
-    ----------
-    volume : Volume
-        A Cartesian volume (lattices go through :class:`OpenCLRayCaster`).
-    backend : OpenCLBackend, optional
-    octree_factor : int
-        Bricks a side in one cell of the coarse level the host projects (the dissertation's ``l_min``).
-    """
-
-    def __init__(self, volume: Volume, backend=None, *, octree_factor: int = 4):
-        if not isinstance(volume, Volume):
-            raise RenderError(f"the hybrid caster takes a Cartesian Volume, not {type(volume).__name__}")
-        if int(octree_factor) != octree_factor or octree_factor < 1:
-            raise RenderError(f"octree_factor must be a whole number of bricks >= 1, got {octree_factor!r}")
-        self.caster = OpenCLRayCaster(volume, backend)
-        self.volume = volume
-        self.backend = self.caster.backend
-        self.octree_factor = int(octree_factor)
-        self._cells: dict[tuple, np.ndarray] = {}
-
-    def render(self, transfer_function: TransferFunction, camera: Camera,
-               settings: RenderSettings = RenderSettings()) -> RenderResult:  # fmt: skip
-        """The pure caster's image (skipping on), its rays started where the host found anything can show."""
-        if settings.ess_block < 1:
-            raise RenderError("the hybrid caster needs min-max bricks: RenderSettings.ess_block >= 1")
-        start = time.perf_counter()
-        step = settings.step_mm(self.volume)
-        lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
-        scale = (TABLE_SIZE - 1) / (hi - lo)
-        classes, _, _ = self.caster._brick_classes(transfer_function, lo, scale, table, settings, step)
-        key = (id(classes), self.octree_factor)
-        if key not in self._cells:
-            self._cells = {key: _coarse_non_empty(classes, self.octree_factor)}
-        spans = tile_depth_spans(self.volume, camera, self._cells[key], settings.ess_block * self.octree_factor)
-        host_seconds = time.perf_counter() - start
-        result = self.caster.render(transfer_function, camera, settings, _tile_spans_mm=spans)
-        balance = HybridBalance(host_seconds, result.stats["kernel_seconds"], spans.shape[0] * spans.shape[1],
-                                int(np.count_nonzero(~np.isfinite(spans[..., 0]))))  # fmt: skip
-        stats = {**result.stats, "hybrid": balance.__dict__}
-        return RenderResult(result.image, result.render_seconds + host_seconds, "opencl", stats)
+def render_host_determined(caster: OpenCLRayCaster, transfer_function: TransferFunction, camera: Camera,
+                           settings: RenderSettings, octree_factor: int) -> RenderResult:  # fmt: skip
+    """``OpenCLRayCaster.render(..., ray_determination="host")``: the pure caster's image, each tile's rays
+    cast over the depth span the host found (``stats["hybrid"]``: a :class:`HybridBalance`)."""
+    if not isinstance(caster.volume, Volume):
+        raise RenderError(f"host ray determination takes a Cartesian Volume, not {type(caster.volume).__name__}")
+    if isinstance(octree_factor, bool) or int(octree_factor) != octree_factor or octree_factor < 1:
+        raise RenderError(f"octree_factor must be a whole number of bricks >= 1, got {octree_factor!r}")
+    if settings.ess_block < 1:
+        raise RenderError("host ray determination projects min-max bricks: RenderSettings.ess_block must be >= 1")
+    start = time.perf_counter()
+    step = settings.step_mm(caster.volume)
+    lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
+    scale = (TABLE_SIZE - 1) / (hi - lo)
+    classes, _, _ = caster._brick_classes(transfer_function, lo, scale, table, settings, step)
+    key = (id(classes), int(octree_factor))
+    cache = caster.__dict__.setdefault("_coarse_cells", {})
+    if key not in cache:
+        cache.clear()  # keep only the current transfer function's
+        cache[key] = _coarse_non_empty(classes, int(octree_factor))
+    spans = tile_depth_spans(caster.volume, camera, cache[key], settings.ess_block * int(octree_factor))
+    host_seconds = time.perf_counter() - start
+    result = caster.render(transfer_function, camera, settings, _tile_spans_mm=spans)
+    balance = HybridBalance(host_seconds, result.stats["kernel_seconds"], spans.shape[0] * spans.shape[1],
+                            int(np.count_nonzero(~np.isfinite(spans[..., 0]))))  # fmt: skip
+    stats = {**result.stats, "ray_determination": "host", "hybrid": balance.__dict__}
+    return RenderResult(result.image, result.render_seconds + host_seconds, "opencl", stats)

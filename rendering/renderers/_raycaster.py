@@ -359,9 +359,16 @@ class OpenCLRayCaster:
 
     def render(
         self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
-        *, _tile_spans_mm: np.ndarray | None = None,
+        *, ray_determination: str = "device", octree_factor: int = 4, _tile_spans_mm: np.ndarray | None = None,
     ) -> RenderResult:
         """Ray cast the resident volume; see :mod:`._scene` for what the image means.
+
+        ``ray_determination="device"`` (the default): the kernel finds where rays meet anything to
+        show by walking the min-max bricks itself. ``"host"``: the hybrid caster's first part
+        (dissertation §2.2, :mod:`._hybrid`): the host projects the non-empty cells of a coarse level
+        (``octree_factor`` bricks a side) onto 16x16 tiles and the kernel casts each ray over its
+        tile's depth span only; the same image (a Cartesian volume, ``ess_block`` >= 1);
+        ``stats["hybrid"]`` says where the time went.
 
         ``_tile_spans_mm`` (the hybrid caster's, :mod:`._hybrid`): per 16x16 tile, the depths outside
         which its rays meet nothing to show, ``(rows, cols, 2)``; the kernel casts between them and
@@ -369,6 +376,12 @@ class OpenCLRayCaster:
         """
         import pyopencl as cl
 
+        if ray_determination == "host":
+            from ._hybrid import render_host_determined
+
+            return render_host_determined(self, transfer_function, camera, settings, octree_factor)
+        if ray_determination != "device":
+            raise RenderError(f"ray_determination must be 'device' or 'host', got {ray_determination!r}")
         ctx, queue = self.backend.context, self.backend.queue
         volume = self.volume
         defines = {"VOXEL_T": self.device_volume.voxel_type, **PARAMETER_DEFINES}
