@@ -27,7 +27,7 @@ def _same_image(vol, tf, cam, settings, *, octree_factor=4):
     pure = OpenCLRayCaster(vol).render(tf, cam, settings)
     hybrid = OpenCLRayCaster(vol).render(tf, cam, settings, ray_determination="host", octree_factor=octree_factor)
     assert hybrid.stats["ray_determination"] == "host"
-    # The same image to float rounding (the lanes kernel fuses multiply-adds its own way; see test_rendering).
+    # The same image to float rounding (the lanes kernel compiles apart from the one-ray one; see test_rendering).
     np.testing.assert_allclose(hybrid.image, pure.image, rtol=0, atol=5e-6)
     return pure, hybrid
 

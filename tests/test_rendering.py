@@ -148,8 +148,8 @@ def _lanes_scenes():
 @pytest.mark.parametrize("scene", list(_lanes_scenes()), ids=lambda s: s[0])
 def test_the_lanes_kernel_gives_the_one_ray_kernels_image(scene):
     """16 rays a work-item (raycast_lanes, the CPU default on the plain path) and one ray a work-item
-    give the same sample counts and the same image to float rounding (the compiler fuses multiply-adds
-    its own way in each; measured within 1.3e-6)."""
+    give the same sample counts and the same image to float rounding (they compile to different
+    instruction sequences; measured within 1.3e-6)."""
     _, vol, tf, cam, step = scene
     settings = RenderSettings(step, 0.99, ess_block=0)  # the plain path: no skipping
     one = OpenCLRayCaster(vol, simd_lanes=1).render(tf, cam, settings)

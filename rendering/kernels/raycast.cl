@@ -552,8 +552,9 @@ __kernel void raycast(RAYCAST_ARGS)
 #if !defined(LATTICE) && !defined(SHADING) && !defined(PREINTEGRATED) && !defined(ESS)
 /* 16 neighbouring rays of a row per work-item in float16 lanes (CPU devices): the plain path only
  * (a Cartesian volume, unshaded, post-classified, no skipping), the same operations lane by lane,
- * so the same image as raycast to float rounding (the compiler fuses multiply-adds and rounds the
- * last segment's pow its own way in each: within a few 1e-7, the same sample counts). A lane goes on until its ray is done or opaque; the work-item until
+ * so the same sample counts and the same image as raycast to float rounding (the two compile to
+ * different instruction sequences: identical on most views, within 1.3e-6 on some; FP_CONTRACT OFF
+ * did not make them identical). A lane goes on until its ray is done or opaque; the work-item until
  * all are. Indices are int: the host uses this kernel only for volumes under 2^31 voxels. */
 __kernel void raycast_lanes(RAYCAST_ARGS)
 {
