@@ -489,6 +489,9 @@ def test_a_worker_killed_mid_study_is_retried_and_nothing_is_lost(tiny_studies, 
     assert len(candidates) == len(set(candidates))
 
 
+# Slow (about 100 s on 2 cores of a 2.0 GHz Xeon, where the default set takes 20 minutes): the
+# worker-killed test below keeps the crash-and-rerun path in the default set.
+@pytest.mark.slow
 def test_kill_9_of_the_whole_run_and_a_rerun_gives_every_result_exactly_once(tiny_studies, tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "latticecad.pipeline.cli", "run", "--recursive", str(tiny_studies["root"]),
