@@ -181,7 +181,7 @@ __kernel void biopsy(BIOPSY_ARGS)
 
 /* ---- 16 rays per work-item, in float16 lanes (CPU devices; no shading) ---- */
 
-/* (GATHER16, MINV, MAXV, ifloor16, any16 and CHANNEL16 are in common.cl.) */
+/* (GATHER16, MINV, MAXV, ifloor16, any16, CHANNEL16, sample_trilinear16 and classify16 are in common.cl.) */
 
 __kernel void biopsy_lanes(BIOPSY_ARGS)
 {
@@ -205,9 +205,6 @@ __kernel void biopsy_lanes(BIOPSY_ARGS)
     int16 alive = valid, left_lumen = (int16)(0), taken = (int16)(0);
     float16 r_acc = (float16)(0.0f), g_acc = r_acc, b_acc = r_acc, acc = r_acc;
     float tf_top = (float)(tf_n - 1);
-    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
-    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
-    int sx = (nx > 1) ? 1 : 0, sy = (ny > 1) ? nx : 0, sz = (nz > 1) ? nx * ny : 0;
     for (int k = 0; k < max_steps && any16(alive); ++k) {
         float t = ((float)k + 0.5f) * step_mm;
         float16 x = ox + t * dx, y = oy + t * dy, z = oz + t * dz;
@@ -223,44 +220,15 @@ __kernel void biopsy_lanes(BIOPSY_ARGS)
         left_lumen |= sample;
 #endif
         if (!any16(sample)) continue;
-        /* sample_trilinear, lane-wise. */
-        float16 xc = MINV(MAXV(x, 0.0f), hx), yc = MINV(MAXV(y, 0.0f), hy), zc = MINV(MAXV(z, 0.0f), hz);
-        int16 x0 = MINV(convert_int16(xc), lx), y0 = MINV(convert_int16(yc), ly), z0 = MINV(convert_int16(zc), lz);
-        float16 fx = xc - convert_float16(x0), fy = yc - convert_float16(y0), fz = zc - convert_float16(z0);
-        int16 c = sample ? (z0 * ny + y0) * nx + x0 : (int16)(0);
-        float16 v0 = GATHER16(vol, c), v1 = GATHER16(vol, c + sx);
-        float16 c00 = v0 + fx * (v1 - v0);
-        v0 = GATHER16(vol, c + sy);
-        v1 = GATHER16(vol, c + sy + sx);
-        float16 c10 = v0 + fx * (v1 - v0);
-        v0 = GATHER16(vol, c + sz);
-        v1 = GATHER16(vol, c + sz + sx);
-        float16 c01 = v0 + fx * (v1 - v0);
-        v0 = GATHER16(vol, c + sz + sy);
-        v1 = GATHER16(vol, c + sz + sy + sx);
-        float16 c11 = v0 + fx * (v1 - v0);
-        float16 c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
-        float16 value = c0 + fz * (c1 - c0);
+        float16 value = sample_trilinear16(vol, nx, ny, nz, x, y, z, sample);
         taken -= sample;
-        /* tf_entry, lane-wise, and the two table entries of each lane. */
-        float16 s = MINV(MAXV((value - tf_lo) * tf_scale, 0.0f), tf_top);
-        int16 e = MINV(convert_int16(s), tf_n - 2);
-        float16 fr = s - convert_float16(e);
-        e = sample ? e : (int16)(0);
-        float4 lo_[16], hi_[16];
-        int e_[16];
-        vstore16(e, 0, e_);
-        for (int l = 0; l < 16; ++l) {
-            lo_[l] = tf[e_[l]];
-            hi_[l] = tf[e_[l] + 1];
-        }
-        float16 a0 = CHANNEL16(lo_, w), a = a0 + fr * (CHANNEL16(hi_, w) - a0);
+        Rgba16 col = classify16(tf, tf_n, value, tf_lo, tf_scale, tf_top, sample);
+        float16 a = col.a;
         int16 hit = sample & (a > 0.0f);
         float16 wgt = hit ? (1.0f - acc) * a : (float16)(0.0f);
-        float16 r0 = CHANNEL16(lo_, x), g0 = CHANNEL16(lo_, y), b0 = CHANNEL16(lo_, z);
-        r_acc += wgt * (r0 + fr * (CHANNEL16(hi_, x) - r0));
-        g_acc += wgt * (g0 + fr * (CHANNEL16(hi_, y) - g0));
-        b_acc += wgt * (b0 + fr * (CHANNEL16(hi_, z) - b0));
+        r_acc += wgt * col.r;
+        g_acc += wgt * col.g;
+        b_acc += wgt * col.b;
         acc += wgt;
         alive &= ~(hit & (acc >= ert));
     }

@@ -126,3 +126,59 @@ ALWAYS_INLINE bool any16(int16 m)
 #define CHANNEL16(t, c)                                                                                              \
     (float16)(t[0].c, t[1].c, t[2].c, t[3].c, t[4].c, t[5].c, t[6].c, t[7].c, t[8].c, t[9].c, t[10].c, t[11].c, t[12].c, \
               t[13].c, t[14].c, t[15].c)
+
+/* sample_trilinear (trilinear_cell), lane-wise; lanes off in `on` read voxel 0. int indices: the
+ * lanes kernels serve volumes under 2^31 voxels. */
+ALWAYS_INLINE float16 sample_trilinear16(__global const VOXEL_T *vol, int nx, int ny, int nz, float16 x, float16 y,
+                                         float16 z, int16 on)
+{
+    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
+    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
+    int sx = (nx > 1) ? 1 : 0, sy = (ny > 1) ? nx : 0, sz = (nz > 1) ? nx * ny : 0;
+    float16 xc = MINV(MAXV(x, 0.0f), hx), yc = MINV(MAXV(y, 0.0f), hy), zc = MINV(MAXV(z, 0.0f), hz);
+    int16 x0 = MINV(convert_int16(xc), lx), y0 = MINV(convert_int16(yc), ly), z0 = MINV(convert_int16(zc), lz);
+    float16 fx = xc - convert_float16(x0), fy = yc - convert_float16(y0), fz = zc - convert_float16(z0);
+    int16 c = on ? (z0 * ny + y0) * nx + x0 : (int16)(0);
+    float16 v0 = GATHER16(vol, c), v1 = GATHER16(vol, c + sx);
+    float16 c00 = v0 + fx * (v1 - v0);
+    v0 = GATHER16(vol, c + sy);
+    v1 = GATHER16(vol, c + sy + sx);
+    float16 c10 = v0 + fx * (v1 - v0);
+    v0 = GATHER16(vol, c + sz);
+    v1 = GATHER16(vol, c + sz + sx);
+    float16 c01 = v0 + fx * (v1 - v0);
+    v0 = GATHER16(vol, c + sz + sy);
+    v1 = GATHER16(vol, c + sz + sy + sx);
+    float16 c11 = v0 + fx * (v1 - v0);
+    float16 c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
+    return c0 + fz * (c1 - c0);
+}
+
+/* The transfer function's colour and opacity at 16 values (tf_entry and the table's linear
+ * interpolation, lane-wise); lanes off in `on` read entry 0. */
+typedef struct {
+    float16 r, g, b, a;
+} Rgba16;
+
+ALWAYS_INLINE Rgba16 classify16(__global const float4 *tf, int tf_n, float16 value, float tf_lo, float tf_scale,
+                                float tf_top, int16 on)
+{
+    float16 s = MINV(MAXV((value - tf_lo) * tf_scale, 0.0f), tf_top);
+    int16 e = MINV(convert_int16(s), tf_n - 2);
+    float16 fr = s - convert_float16(e);
+    e = on ? e : (int16)(0);
+    float4 lo_[16], hi_[16];
+    int e_[16];
+    vstore16(e, 0, e_);
+    for (int l = 0; l < 16; ++l) {
+        lo_[l] = tf[e_[l]];
+        hi_[l] = tf[e_[l] + 1];
+    }
+    Rgba16 out;
+    float16 a0 = CHANNEL16(lo_, w), r0 = CHANNEL16(lo_, x), g0 = CHANNEL16(lo_, y), b0 = CHANNEL16(lo_, z);
+    out.a = a0 + fr * (CHANNEL16(hi_, w) - a0);
+    out.r = r0 + fr * (CHANNEL16(hi_, x) - r0);
+    out.g = g0 + fr * (CHANNEL16(hi_, y) - g0);
+    out.b = b0 + fr * (CHANNEL16(hi_, z) - b0);
+    return out;
+}

@@ -586,9 +586,6 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
     int16 n_seg = vload16(0, n_seg_), first_seg = vload16(0, first_);
     float step = ray.step, inv_step = ray.inv_step, ert = ray.ert;
     float tf_lo = ray.tf_lo, tf_scale = ray.tf_scale, tf_top = ray.tf_top;
-    float hx = (float)(nx - 1), hy = (float)(ny - 1), hz = (float)(nz - 1);
-    int lx = MAXF(nx - 2, 0), ly = MAXF(ny - 2, 0), lz = MAXF(nz - 2, 0);
-    int sx = (nx > 1) ? 1 : 0, sy = (ny > 1) ? nx : 0, sz = (nz > 1) ? nx * ny : 0;
     /* live: the lane's ray has segments left and is not opaque; alive: it samples segment i. */
     int16 live = n_seg > first_seg, taken = (int16)(0);
     float16 r_acc = (float16)(0.0f), g_acc = r_acc, b_acc = r_acc, acc = r_acc;
@@ -602,38 +599,10 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
         float16 tb = MINV(ta + step, t_exit);
         float16 tm = 0.5f * (ta + tb);
         float16 x = ox + tm * dx, y = oy + tm * dy, z = oz + tm * dz;
-        /* sample_trilinear (trilinear_cell), lane-wise. */
-        float16 xc = MINV(MAXV(x, 0.0f), hx), yc = MINV(MAXV(y, 0.0f), hy), zc = MINV(MAXV(z, 0.0f), hz);
-        int16 x0 = MINV(convert_int16(xc), lx), y0 = MINV(convert_int16(yc), ly), z0 = MINV(convert_int16(zc), lz);
-        float16 fx = xc - convert_float16(x0), fy = yc - convert_float16(y0), fz = zc - convert_float16(z0);
-        int16 c = alive ? (z0 * ny + y0) * nx + x0 : (int16)(0);
-        float16 v0 = GATHER16(vol, c), v1 = GATHER16(vol, c + sx);
-        float16 c00 = v0 + fx * (v1 - v0);
-        v0 = GATHER16(vol, c + sy);
-        v1 = GATHER16(vol, c + sy + sx);
-        float16 c10 = v0 + fx * (v1 - v0);
-        v0 = GATHER16(vol, c + sz);
-        v1 = GATHER16(vol, c + sz + sx);
-        float16 c01 = v0 + fx * (v1 - v0);
-        v0 = GATHER16(vol, c + sz + sy);
-        v1 = GATHER16(vol, c + sz + sy + sx);
-        float16 c11 = v0 + fx * (v1 - v0);
-        float16 c0 = c00 + fy * (c10 - c00), c1 = c01 + fy * (c11 - c01);
-        float16 value = c0 + fz * (c1 - c0);
+        float16 value = sample_trilinear16(vol, nx, ny, nz, x, y, z, alive);
         taken -= alive; /* a true comparison is -1 per lane */
-        /* tf_entry, lane-wise, and each lane's two table entries. */
-        float16 s = MINV(MAXV((value - tf_lo) * tf_scale, 0.0f), tf_top);
-        int16 e = MINV(convert_int16(s), tf_n - 2);
-        float16 fr = s - convert_float16(e);
-        e = alive ? e : (int16)(0);
-        float4 lo_[16], hi_[16];
-        int e_[16];
-        vstore16(e, 0, e_);
-        for (int l = 0; l < 16; ++l) {
-            lo_[l] = tf[e_[l]];
-            hi_[l] = tf[e_[l] + 1];
-        }
-        float16 a0 = CHANNEL16(lo_, w), a = a0 + fr * (CHANNEL16(hi_, w) - a0);
+        Rgba16 col = classify16(tf, tf_n, value, tf_lo, tf_scale, tf_top, alive);
+        float16 a = col.a;
         int16 hit = alive & (a > 0.0f);
         if (!any16(hit)) continue;
         /* The last, shorter segment: its opacity corrected to its length, lane by lane (once a ray). */
@@ -644,15 +613,14 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
             vstore16(a, 0, a_);
             vstore16(tb - ta, 0, len_);
             vstore16(short_seg, 0, m_);
-                        for (int l = 0; l < 16; ++l)
+            for (int l = 0; l < 16; ++l)
                 if (m_[l]) a_[l] = 1.0f - pow(1.0f - a_[l], len_[l] * inv_step);
             a = vload16(0, a_);
         }
         float16 w = hit ? (1.0f - acc) * a : (float16)(0.0f);
-        float16 r0 = CHANNEL16(lo_, x), g0 = CHANNEL16(lo_, y), b0 = CHANNEL16(lo_, z);
-        r_acc += w * (r0 + fr * (CHANNEL16(hi_, x) - r0));
-        g_acc += w * (g0 + fr * (CHANNEL16(hi_, y) - g0));
-        b_acc += w * (b0 + fr * (CHANNEL16(hi_, z) - b0));
+        r_acc += w * col.r;
+        g_acc += w * col.g;
+        b_acc += w * col.b;
         acc += w;
         live &= ~(hit & (acc >= ert));
     }
