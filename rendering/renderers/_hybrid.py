@@ -149,7 +149,7 @@ def render_host_determined(caster: OpenCLRayCaster, transfer_function: TransferF
     scale = (TABLE_SIZE - 1) / (hi - lo)
     classes, _, _ = caster._brick_classes(transfer_function, lo, scale, table, settings, step)
     key = (id(classes), int(octree_factor))
-    cache = caster.__dict__.setdefault("_coarse_cells", {})
+    cache = caster._coarse_cells
     if key not in cache:
         cache.clear()  # keep only the current transfer function's
         cache[key] = _coarse_non_empty(classes, int(octree_factor))

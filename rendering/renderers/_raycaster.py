@@ -271,6 +271,7 @@ class OpenCLRayCaster:
         self._placeholder = None
         self._preintegrated: dict[tuple, tuple[object, int]] = {}
         self._box_volume = None  # the BCC sub-grids padded for the box spline, built by its first render
+        self._coarse_cells: dict[tuple, np.ndarray] = {}  # host ray determination's cells (_hybrid), current tf only
 
     @property
     def gradient_volume_bytes(self) -> int:
