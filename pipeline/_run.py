@@ -64,7 +64,7 @@ from ._artefacts import (
     write_ply,
     write_text_atomically,
 )
-from ._applicability import NOT_CTC, body_volume_ml, check_colon_length, check_distension, check_volume
+from ._applicability import NOT_CTC, body_volumes_ml, check_colon_length, check_distension, check_volume
 from ._colon_course import chain_segments, segment_centreline
 from ._config import PipelineConfig, stage_fields
 from ._dicom_io import scan_dicom_folder
@@ -454,8 +454,8 @@ def _run_ingest(run: _StudyRun):
 def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
     check_volume(ingested.volume)  # HU and coverage: a head CT or an 8-bit volume stops here
     seg = stages.segment(ingested, run.config)
-    body_ml = body_volume_ml(ingested.volume)
-    check_distension(seg.lumen_ml, body_ml)  # the gas of a bowel that was not insufflated stops here
+    body_ml, lean_ml = body_volumes_ml(ingested.volume)
+    check_distension(seg.lumen_ml, lean_ml, body_ml)  # the gas of a bowel that was not insufflated stops here
     artefacts: list[str] = []
     run.export("segmentation", "lumen_mask.nii.gz", lambda: write_nifti(seg.cleansed, run.out / "lumen_mask.nii.gz",
                                                                         seg.lumen_labels), artefacts)  # fmt: skip
@@ -472,7 +472,8 @@ def _run_segmentation(run: _StudyRun, ingested: stages.Ingested):
                             "skipped_segments": list(seg.skipped_segments),
                             "colon_cut_at": list(seg.colon_cut_at),
                             "tagged_removed_ml": round(seg.tagged_removed_ml, 2),
-                            "lumen_ml": round(seg.lumen_ml, 1), "body_ml": round(body_ml, 1)}  # fmt: skip
+                            "lumen_ml": round(seg.lumen_ml, 1), "body_ml": round(body_ml, 1),
+                            "lean_ml": round(lean_ml, 1)}  # fmt: skip
 
 
 def _write_surfaces(path: Path, surfaces) -> None:

@@ -23,7 +23,7 @@ from latticecad.rendering import Volume
 @pytest.mark.parametrize(
     "relative, reason",
     [
-        ("totalsegmentator_example/example_ct.nii.gz", "% of the body in the scan"),  # gas loops, not insufflated
+        ("totalsegmentator_example/example_ct.nii.gz", "% of the lean tissue in the scan"),  # gas loops, not insufflated
         ("totalsegmentator_example/example_ct_dicom", "the scan covers 38 mm"),  # a 20-slice abdominal slab
         ("headsq/headsq.mhd", "no values near -1000 HU"),  # a head CT stored without its rescale
         ("engine.nii.gz", "the data are unsigned (uint8)"),  # industrial CT
@@ -107,18 +107,45 @@ def test_the_checks_at_their_edges():
         with pytest.raises(NotColonographyError, match="distended colon found is"):
             check_colon_length(lengths)
     check_colon_length([150.0, 110.0])  # segments add up
-    check_distension(15.0, 1000.0)
-    with pytest.raises(NotColonographyError, match="fills 1.49 % of the body"):
-        check_distension(14.9, 1000.0)
+    check_distension(35.0, 1000.0)
+    with pytest.raises(NotColonographyError, match=r"is 3.49 % of the lean tissue in the scan \(1000 ml, of a 2500 ml body\)"):
+        check_distension(34.9, 1000.0, 2500.0)
+    with pytest.raises(NotColonographyError, match="is 0.00 %"):
+        check_distension(10.0, 0.0)  # no lean tissue at all: nothing to judge a colon by
 
 
-def test_the_body_volume_counts_the_gas_inside_it():
-    from latticecad.pipeline._applicability import body_volume_ml
+def test_the_body_volume_counts_the_gas_inside_it_and_the_lean_tissue_leaves_out_fat():
+    from latticecad.pipeline._applicability import body_volumes_ml
 
-    data = np.full((20, 60, 60), -1000, dtype=np.int16)
-    data[:, 10:50, 10:50] = 40  # a 40 x 40 mm body, 20 mm tall: 32 ml
-    data[:, 20:30, 20:30] = -1000  # with 2 ml of gas inside
-    assert body_volume_ml(Volume(data, (1.0, 1.0, 1.0))) == pytest.approx(32.0, rel=0.02)
+    rng = np.random.default_rng(5)
+    data = np.full((20, 120, 120), -1000, dtype=np.int16)
+    data[:, 10:110, 10:110] = -100  # a 100 x 100 mm body of fat, 20 mm tall: 200 ml
+    data[:, 30:90, 30:90] = 40  # around 60 x 60 mm of soft tissue: 72 ml
+    data[:, 50:70, 50:70] = -1000  # with 8 ml of gas inside
+    body, lean = body_volumes_ml(Volume(data, (1.0, 1.0, 1.0)))
+    # The lean measure loses one 2 mm block around the gas (its 6 mm mean reaches into the gas): 3.2 ml.
+    assert body == pytest.approx(200.0, rel=0.02) and lean == pytest.approx(72.0 - 8.0 - 3.2, rel=0.03)
+    # Low-dose noise (60 HU) on fat and tissue 140 HU apart: the 2 mm block means keep them apart.
+    noisy = np.where(data > -500, data + rng.normal(0.0, 60.0, data.shape), data).astype(np.int16)
+    body_n, lean_n = body_volumes_ml(Volume(noisy, (1.0, 1.0, 1.0)))
+    assert body_n == pytest.approx(body, rel=0.03) and lean_n == pytest.approx(lean, rel=0.15)
+    # Degenerate volumes: thinner than one block, or no body at all, measure 0, never fail.
+    assert body_volumes_ml(Volume(data[:, :1, :], (1.0, 1.0, 1.0))) == (0.0, 0.0)
+    assert body_volumes_ml(Volume(np.full((4, 8, 8), -1000, np.int16), (1.0, 1.0, 1.0))) == (0.0, 0.0)
+
+
+def test_an_under_distended_colon_in_an_obese_body_is_still_colonography():
+    # Fat does not make the colon larger: as a share of the whole body this colon would be 0.8 %
+    # (refused, as a bowel never insufflated is); of the lean tissue it is 7 %.
+    from latticecad.pipeline import stages
+    from latticecad.pipeline._applicability import body_volumes_ml
+    from latticecad.synthetic_phantoms import make_phantom, variation_options
+
+    phantom = make_phantom(0, "tiny", **variation_options("tiny", distension="under", habitus="obese", noise="low_dose"))
+    seg = stages.segment(stages.Ingested(phantom.volume, "", "", 1))
+    body, lean = body_volumes_ml(phantom.volume)
+    assert seg.lumen_ml / body < 0.015 and seg.lumen_ml / lean > 2 * 0.035
+    check_distension(seg.lumen_ml, lean, body)
 
 
 def test_a_segment_whose_flattening_fails_is_skipped_with_why_and_the_others_are_searched(tmp_path, monkeypatch):
