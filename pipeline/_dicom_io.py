@@ -37,6 +37,7 @@ from .errors import (
 
 __all__ = [
     "DicomFolderScan",
+    "DicomSeriesSlabs",
     "DicomStudy",
     "SeriesInfo",
     "load_dicom_study",
@@ -811,6 +812,22 @@ def default_max_voxels() -> int:
     return max(64 * 2**20, available // _PIPELINE_BYTES_PER_VOXEL)
 
 
+def _hu_slice(path: Path, shape: tuple[int, int], rescale: tuple[float, float]) -> tuple[np.ndarray, str]:
+    """One file's pixels in HU (float64: no integer wrap-around, whatever the slope) and their stored type;
+    a wrong shape or values no CT has raise :class:`DicomFileError` naming the file."""
+    pixels = _read_slice(path)
+    if pixels.shape != tuple(shape):
+        raise DicomFileError(f"{path}: pixel array {pixels.shape} != Rows x Columns {tuple(shape)}", path)
+    slope, intercept = rescale
+    hu = pixels.astype(np.float64) * slope + intercept
+    lo, hi = (float(hu.min()), float(hu.max())) if hu.size else (0.0, 0.0)
+    if lo < CT_VALUE_RANGE[0] or hi > CT_VALUE_RANGE[1]:
+        raise DicomFileError(
+            f"{path}: RescaleSlope {slope:g} and RescaleIntercept {intercept:g} give values {lo:g}..{hi:g}, "
+            f"outside any CT's range [{CT_VALUE_RANGE[0]:g}, {CT_VALUE_RANGE[1]:g}]", path)  # fmt: skip
+    return hu, str(pixels.dtype)
+
+
 def load_dicom_study(
     folder: str | os.PathLike,
     *,
@@ -882,22 +899,11 @@ def load_dicom_study(
     data = np.empty((n_slices, rows, columns), dtype=np.int16 if integral else np.float32)
     raw_dtype = "int16"
     for k, index in enumerate(geometry.order):
-        path = headers[index].path
-        pixels = _read_slice(path)
-        if pixels.shape != (rows, columns):
-            raise DicomFileError(f"{path}: pixel array {pixels.shape} != Rows x Columns {(rows, columns)}", path)
-        slope, intercept = rescales[k]  # type: ignore[misc]
-        hu = pixels.astype(np.float64) * slope + intercept  # float64: no integer wrap-around, whatever the slope
-        lo, hi = (float(hu.min()), float(hu.max())) if hu.size else (0.0, 0.0)
-        if lo < CT_VALUE_RANGE[0] or hi > CT_VALUE_RANGE[1]:
-            raise DicomFileError(
-                f"{path}: RescaleSlope {slope:g} and RescaleIntercept {intercept:g} give values {lo:g}..{hi:g}, "
-                f"outside any CT's range [{CT_VALUE_RANGE[0]:g}, {CT_VALUE_RANGE[1]:g}]", path)  # fmt: skip
-        if data.dtype == np.int16 and (lo < -32768 or hi > 32767):
+        hu, raw_dtype = _hu_slice(headers[index].path, (rows, columns), rescales[k])
+        if data.dtype == np.int16 and hu.size and (hu.min() < -32768 or hu.max() > 32767):
             data = data.astype(np.float32)  # the rare integral rescale beyond int16
         data[k] = hu
-        raw_dtype = str(pixels.dtype)
-        del pixels, hu
+        del hu
     if geometry.tilt_shift_px is not None:
         data = shift_slices(data, geometry.tilt_shift_px)
     if geometry.slice_offsets_mm is not None:
@@ -911,23 +917,35 @@ def load_dicom_study(
                       raw_dtype, geometry.spacings_mm)  # fmt: skip
 
 
-def equalize_slices(data: np.ndarray, offsets_mm: np.ndarray, spacing_mm: float) -> np.ndarray:
-    """Slices at ``offsets_mm`` (increasing, the first at 0) resampled every ``spacing_mm`` from the first to the
-    last, linearly between the two slices around each new one. Integer data stay integers (rounded)."""
+def _equalized_positions(offsets_mm: np.ndarray, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """For slices at ``offsets_mm`` (increasing, the first at 0) resampled every ``spacing_mm``: each new
+    slice's upper source slice and its weight (the lower one ``upper - 1`` takes ``1 - weight``)."""
     offsets = np.asarray(offsets_mm, dtype=np.float64)
     count = int(round(float(offsets[-1]) / spacing_mm)) + 1
     wanted = np.minimum(np.arange(count) * spacing_mm, offsets[-1])
     upper = np.clip(np.searchsorted(offsets, wanted, side="right"), 1, len(offsets) - 1)
     weight = (wanted - offsets[upper - 1]) / (offsets[upper] - offsets[upper - 1])
-    out = np.empty((count, *data.shape[1:]), dtype=data.dtype)
-    for k in range(count):
-        value = (1.0 - weight[k]) * data[upper[k] - 1].astype(np.float64) + weight[k] * data[upper[k]]
-        out[k] = np.rint(value) if data.dtype.kind in "iu" else value
+    return upper, weight
+
+
+def _blend(lower: np.ndarray, upper: np.ndarray, weight: float, dtype: np.dtype) -> np.ndarray:
+    value = (1.0 - weight) * lower.astype(np.float64) + weight * upper
+    return (np.rint(value) if np.dtype(dtype).kind in "iu" else value).astype(dtype)
+
+
+def equalize_slices(data: np.ndarray, offsets_mm: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """Slices at ``offsets_mm`` (increasing, the first at 0) resampled every ``spacing_mm`` from the first to the
+    last, linearly between the two slices around each new one. Integer data stay integers (rounded)."""
+    upper, weight = _equalized_positions(offsets_mm, spacing_mm)
+    out = np.empty((len(upper), *data.shape[1:]), dtype=data.dtype)
+    for k in range(len(upper)):
+        out[k] = _blend(data[upper[k] - 1], data[upper[k]], weight[k], data.dtype)
     return out
 
 
 def shift_slices(data: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
-    """Each slice ``k`` resampled at its pixels ``(r, c) + shift_px[k]`` (bilinear; outside: the data's minimum).
+    """Each slice ``k`` resampled at its pixels ``(r, c) + shift_px[k]`` (bilinear; outside: the slice's minimum,
+    so that a slice is corrected alike whether read with the whole series or alone).
 
     The gantry-tilt correction: a shear of the raw slices onto the orthogonal grid. Integer data stay
     integers (rounded), so a volume in HU keeps its type.
@@ -935,8 +953,8 @@ def shift_slices(data: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
     from scipy.ndimage import shift as nd_shift
 
     out = np.empty_like(data)
-    fill = float(data.min()) if data.size else 0.0
     for k in range(data.shape[0]):
+        fill = float(data[k].min()) if data[k].size else 0.0
         moved = nd_shift(data[k].astype(np.float64), -np.asarray(shift_px[k], dtype=np.float64), order=1,
                          mode="constant", cval=fill, prefilter=False)  # fmt: skip
         out[k] = np.rint(moved) if data.dtype.kind in "iu" else moved
@@ -950,6 +968,73 @@ def read_dicom_series(folder: str | os.PathLike, *, series_uid: str | None = Non
     returns only the volume.
     """
     return load_dicom_study(folder, series_uid=series_uid).volume
+
+
+class DicomSeriesSlabs:
+    """A folder's CT series read a slab of slices at a time: a :class:`~latticecad.rendering.SlabSource`
+    (``latticecad convert`` writes a store from it without holding the volume).
+
+    The same series, geometry, values and corrections as :func:`load_dicom_study` (gantry tilt sheared
+    slice by slice; several slice spacings resampled onto the finest from the two source slices around
+    each new one), so ``read_slab(0, n)`` is its volume. Values are int16 where the rescale is integral,
+    else float32; an integral rescale whose values leave int16 is refused before any slab is given
+    (a half-written store in two types is worse than none).
+    """
+
+    def __init__(self, folder: str | os.PathLike, *, series_uid: str | None = None,
+                 scan: DicomFolderScan | None = None) -> None:  # fmt: skip
+        scan = scan if scan is not None else scan_dicom_folder(folder)
+        info = scan.choose(series_uid)
+        headers = scan._headers[info.series_uid]
+        self.geometry = g = _series_geometry(scan.folder, info, headers)
+        self.paths = tuple(headers[i].path for i in g.order)
+        self.rescales = tuple(headers[i].rescale for i in g.order)
+        bad = [(p, r) for p, r in zip(self.paths, self.rescales, strict=True) if isinstance(r, str)]
+        if bad:
+            raise DicomFileError(f"{bad[0][0]}: {bad[0][1]}" + (f" (and {len(bad) - 1} more files)" if len(bad) > 1 else ""),
+                                 bad[0][0])  # fmt: skip
+        integral = all(float(a).is_integer() and float(b).is_integer() for a, b in self.rescales)  # type: ignore[misc]
+        self.dtype = np.dtype(np.int16 if integral else np.float32)
+        self._rows_columns = (int(headers[0].rows), int(headers[0].columns))
+        if g.slice_offsets_mm is not None:
+            self._upper, self._weight = _equalized_positions(g.slice_offsets_mm, g.spacing_mm[0])
+            n = len(self._upper)
+        else:
+            self._upper = self._weight = None
+            n = len(self.paths)
+        self.shape = (n, *self._rows_columns)
+        self.spacing_mm, self.origin_lps_mm, self.direction = g.spacing_mm, g.origin_lps_mm, g.direction
+        self.series = info
+        self._cache: dict[int, np.ndarray] = {}
+
+    def _source_slice(self, k: int) -> np.ndarray:
+        """Source slice ``k`` (slice order) in HU of the volume's type, tilt-corrected, as
+        :func:`load_dicom_study` has it before resampling; the last two are kept (an equalized slab
+        reads each source slice for two new ones)."""
+        if k not in self._cache:
+            hu, _ = _hu_slice(self.paths[k], self._rows_columns, self.rescales[k])  # type: ignore[arg-type]
+            if self.dtype == np.int16 and hu.size and (hu.min() < -32768 or hu.max() > 32767):
+                raise DicomFileError(f"{self.paths[k]}: values {hu.min():g}..{hu.max():g} leave int16, which the "
+                                     "series' integral rescale promised; read it with load_dicom_study (float32)",
+                                     self.paths[k])  # fmt: skip
+            one = hu.astype(self.dtype)[None]
+            if self.geometry.tilt_shift_px is not None:
+                one = shift_slices(one, self.geometry.tilt_shift_px[k : k + 1])
+            if len(self._cache) >= 2:
+                self._cache.pop(min(self._cache))
+            self._cache[k] = one[0]
+        return self._cache[k]
+
+    def read_slab(self, z0: int, z1: int) -> np.ndarray:
+        """Slices ``z0:z1`` of the volume, ``(z1 - z0, rows, columns)``."""
+        out = np.empty((z1 - z0, *self._rows_columns), dtype=self.dtype)
+        for i, k in enumerate(range(z0, z1)):
+            if self._upper is None:
+                out[i] = self._source_slice(k)
+            else:
+                up = int(self._upper[k])
+                out[i] = _blend(self._source_slice(up - 1), self._source_slice(up), float(self._weight[k]), self.dtype)
+        return out
 
 
 # --------------------------------------------------------------------------

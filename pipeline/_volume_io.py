@@ -27,6 +27,7 @@ __all__ = [
     "read_nifti",
     "read_nrrd",
     "volume_files",
+    "volume_slab_source",
 ]
 
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mhd")
@@ -349,3 +350,66 @@ def load_volume(path: str | Path, *, series_uid: str | None = None) -> Volume:
         return read_nrrd(path)
     raise VolumeFileError(f"{path}: unknown volume format; expected a DICOM folder, .nii, .nii.gz, .nrrd, .nhdr "
                           "or .mhd")  # fmt: skip
+
+
+class _NiftiSlabs:
+    """A NIfTI file read a slab of its third axis (the volume's slices) at a time, as :func:`read_nifti`
+    reads it whole: the same geometry, scaling and checks."""
+
+    def __init__(self, path: Path) -> None:
+        import nibabel as nib
+
+        try:
+            self._img = img = nib.load(str(path))
+        except Exception as exc:  # nibabel raises several types for bad files
+            raise VolumeFileError(f"{path}: not a readable NIfTI file ({exc})") from exc
+        shape = img.shape[:3] if len(img.shape) == 4 and img.shape[3] == 1 else img.shape
+        if len(shape) != 3 or min(shape) < 1:
+            raise VolumeFileError(f"{path}: expected a 3-D volume with voxels, got dimensions {img.shape}")
+        self._path, self._four = path, len(img.shape) == 4
+        affine = _RAS_TO_LPS @ img.affine[:3, :4]
+        if not np.all(np.isfinite(affine)):
+            raise VolumeFileError(f"{path}: the affine is not finite")
+        geometry = _volume_from_xyz(np.zeros((1, 1, 1), np.uint8), affine[:, :3], affine[:, 3], path)
+        self.spacing_mm, self.origin_lps_mm, self.direction = geometry.spacing_mm, geometry.origin_lps_mm, geometry.direction
+        self.shape = tuple(int(n) for n in shape[::-1])
+        slope, inter = (float(getattr(img.dataobj, name, default)) for name, default in (("slope", 1.0), ("inter", 0.0)))
+        raw = np.dtype(img.get_data_dtype())
+        scaled = not (slope == 1.0 and inter == 0.0)
+        self.dtype = raw if not scaled and raw.name in ("uint8", "int16", "uint16", "float32") else np.dtype(np.float32)
+
+    def read_slab(self, z0: int, z1: int) -> np.ndarray:
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                part = self._img.dataobj[:, :, z0:z1, 0] if self._four else self._img.dataobj[:, :, z0:z1]
+                data = np.asarray(part)
+        except Exception as exc:  # truncated or corrupt data
+            raise VolumeFileError(f"{self._path}: slices {z0}:{z1} cannot be read, the file may be truncated "
+                                  f"({type(exc).__name__}: {one_line(exc, 200)})") from None  # fmt: skip
+        if data.dtype.kind == "f" and not np.all(np.isfinite(data) & (np.abs(data) <= np.finfo(np.float32).max)):
+            raise VolumeFileError(f"{self._path}: slices {z0}:{z1} hold NaN or infinite values (in float32)")
+        return np.ascontiguousarray(data.transpose(2, 1, 0)).astype(self.dtype, copy=False)
+
+
+def volume_slab_source(path: str | Path, *, series_uid: str | None = None):
+    """The volume at ``path`` as a :class:`~latticecad.rendering.SlabSource`, for writing a store.
+
+    A DICOM folder and a NIfTI file are read a slab at a time (never the whole volume); NRRD and
+    MetaImage files are read whole first (their readers here have no partial read).
+    """
+    from ..rendering.store import volume_slabs
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    if path.is_dir():
+        from ._dicom_io import DicomSeriesSlabs
+
+        return DicomSeriesSlabs(path, series_uid=series_uid)
+    name = path.name.lower()
+    if path.is_file() and (name.endswith(".nii") or name.endswith(".nii.gz")):
+        return _NiftiSlabs(path)
+    return volume_slabs(load_volume(path))

@@ -434,6 +434,43 @@ def _choose_renderer(args: argparse.Namespace) -> str:
     return "raycast"
 
 
+class _ProgressBar:
+    """``[#####.....] 12/40 slabs`` on a terminal (redrawn in place), a line each tenth elsewhere."""
+
+    def __init__(self, what: str, stream=None) -> None:
+        self.what, self.stream = what, stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.last_tenth = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        tenth = 10 * done // max(total, 1)
+        if self.tty:
+            bar = "#" * (30 * done // max(total, 1))
+            end = "\n" if done >= total else ""
+            print(f"\r[{bar:<30}] {done}/{total} {self.what}", end=end, file=self.stream, flush=True)
+        elif tenth != self.last_tenth:
+            print(f"{done}/{total} {self.what}", file=self.stream, flush=True)
+        self.last_tenth = tenth
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from ..rendering.store import write_volume_store
+
+    from ._volume_io import volume_slab_source
+
+    source = volume_slab_source(args.volume, series_uid=args.series_uid)
+    z, y, x = source.shape
+    print(f"convert: {args.volume}: {x} x {y} x {z} voxels ({source.dtype.name}), cells of {args.cell_voxels}^3")
+    clock = time.perf_counter()
+    store = write_volume_store(args.out, source, cell_voxels=args.cell_voxels, overwrite=args.force,
+                               name=Path(args.volume).name, progress=_ProgressBar("slabs"))  # fmt: skip
+    seconds = time.perf_counter() - clock
+    stored = sum(f.stat().st_size for f in Path(args.out).rglob("*") if f.is_file())
+    levels = ", ".join("x".join(str(n) for n in s[::-1]) for s in store.shapes)
+    print(f"convert: wrote {args.out}: {store.levels} levels ({levels}), {stored / 2**20:.1f} MiB, in {seconds:.1f} s")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
@@ -598,6 +635,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
 
     from ..rendering import TRANSFER_FUNCTION_PRESETS
+
+    p = sub.add_parser("convert", help="write a DICOM folder, NIfTI, NRRD or MetaImage volume as an OME-Zarr store "
+                                       "of cells for volumes larger than memory (read a slab at a time)")
+    p.add_argument("volume", help="DICOM folder, .nii/.nii.gz, .nrrd or .mhd")
+    p.add_argument("out", help="store folder to write (OUT.zarr)")
+    p.add_argument("--cell-voxels", type=_integer(8, 512), default=64, metavar="N",
+                   help="cells (and chunks) of N^3 voxels (8 to 512; default 64)")
+    p.add_argument("--force", action="store_true", help="replace an existing store (once the new one is complete)")
+    p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
+    p.set_defaults(func=_cmd_convert)
 
     p = sub.add_parser("render", help="ray cast a DICOM folder, NIfTI or MetaImage volume to a PNG image")
     p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header (with --candidate: a study's "

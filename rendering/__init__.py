@@ -21,7 +21,8 @@ It depends on no other latticecad package; every stage builds on it. The face:
 
 Plumbing every package may import without the renderers: :mod:`.errors` (:class:`LatticeCADError`,
 the base of every error latticecad raises on purpose), :mod:`.files` (atomic writes),
-:mod:`.lazy`. The names load on first use.
+:mod:`.lazy`, :mod:`.store` (volumes larger than memory as OME-Zarr stores of cells). The names
+load on first use.
 """
 
 import logging

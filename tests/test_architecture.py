@@ -111,7 +111,7 @@ def test_one_stage_table_from_which_keys_and_parameters_derive():
 
 
 #: Modules of a package that other packages and users may import beyond its face.
-PUBLIC_MODULES = {"rendering": {"errors", "files", "lazy"}, "pipeline": {"errors", "stages", "cli"}}
+PUBLIC_MODULES = {"rendering": {"errors", "files", "lazy", "store"}, "pipeline": {"errors", "stages", "cli"}}
 
 
 @pytest.mark.parametrize("package", PACKAGES)

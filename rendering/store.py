@@ -1,0 +1,374 @@
+"""Volumes larger than memory: an OME-Zarr multiscale store of cells (dissertation §2.3).
+
+The store is an OME-Zarr image (NGFF 0.4, Zarr format 2: what napari, Fiji and neuroglancer read):
+level ``0`` is the volume, level ``l + 1`` the 2x2x2 means of level ``l`` (rounded to the stored
+type), down to the level that fits one cell. Every level is chunked in cells of ``cell_voxels``
+voxels a side (64 by default), the unit the large-volume renderer reads, classifies and caches.
+
+Beside the image, in ``latticecad/``, what the renderer needs that OME-Zarr has no place for:
+
+- ``minmax/<level>``: per cell, the least and greatest value over the cell grown by one voxel on
+  every side (the ghost voxels its trilinear samples and gradients at the faces read), so that a
+  cell is classified from these two numbers without reading it (the min-max octree's leaves; the
+  interior nodes are their reductions, :meth:`VolumeStore.min_max_octree`);
+- the patient geometry the volume carries (origin, direction and spacing in LPS mm: NGFF 0.4 has
+  scale and translation but no rotation), in the group's ``latticecad`` attributes.
+
+The store is written slab by slab (``cell_voxels`` slices at a time, plus the ghost slices), from
+any :class:`SlabSource`, so a volume never has to fit in memory; into a folder beside the target
+that is renamed into place when complete.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ._volume import Volume
+from .errors import LatticeCADError
+from .files import write_folder_atomically
+
+__all__ = ["CELL_VOXELS", "SlabSource", "StoreError", "VolumeStore", "open_volume_store", "volume_slabs",
+           "write_volume_store"]
+
+CELL_VOXELS = 64
+STORE_FORMAT = "latticecad volume store"
+STORE_VERSION = 1
+#: Value types a store holds (CT: int16; 8-bit scans: uint8; resampled or derived fields: float32).
+STORE_DTYPES = ("uint8", "int16", "uint16", "float32")
+
+
+class StoreError(LatticeCADError, ValueError):
+    """A store that cannot be written or read: names the path and what was expected."""
+
+
+class SlabSource(Protocol):
+    """What the writer reads a volume through, ``cell_voxels`` slices at a time.
+
+    ``shape`` is ``(z, y, x)``; ``read_slab(z0, z1)`` returns slices ``z0:z1`` as a
+    ``(z1 - z0, y, x)`` array of ``dtype``. A :class:`Volume` over a memory map or a lazily read
+    file is one (:func:`volume_slabs`).
+    """
+
+    shape: tuple[int, int, int]
+    dtype: np.dtype
+    spacing_mm: tuple[float, float, float]
+    origin_lps_mm: tuple[float, float, float]
+    direction: np.ndarray
+
+    def read_slab(self, z0: int, z1: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class _VolumeSlabs:
+    volume: Volume
+
+    @property
+    def shape(self):
+        return self.volume.shape
+
+    @property
+    def dtype(self):
+        return np.asarray(self.volume.data[:0]).dtype
+
+    @property
+    def spacing_mm(self):
+        return self.volume.spacing_mm
+
+    @property
+    def origin_lps_mm(self):
+        return self.volume.origin_lps_mm
+
+    @property
+    def direction(self):
+        return self.volume.direction
+
+    def read_slab(self, z0: int, z1: int) -> np.ndarray:
+        return np.asarray(self.volume.data[z0:z1])
+
+
+def volume_slabs(volume: Volume) -> SlabSource:
+    """A :class:`Volume` as a slab source (its data may be a memory map: only the slabs are read)."""
+    return _VolumeSlabs(volume)
+
+
+def _level_shapes(shape: tuple[int, int, int], cell: int) -> list[tuple[int, int, int]]:
+    """Level 0's shape, then each half (rounded up) until every axis fits one cell."""
+    shapes = [tuple(int(n) for n in shape)]
+    while max(shapes[-1]) > cell:
+        shapes.append(tuple(-(-n // 2) for n in shapes[-1]))
+    return shapes
+
+
+def _halved(block: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """2x2x2 means of a block (odd edges repeat their last voxel), rounded to ``dtype``."""
+    pad = [(0, n % 2) for n in block.shape]
+    # float32 sums of eight int16 or uint16 values are exact (below 2^24)
+    work = np.float32 if dtype.itemsize <= 2 else np.float64
+    b = block.astype(work, copy=False)
+    b = np.pad(b, pad, mode="edge") if any(p[1] for p in pad) else b
+    z, y, x = (n // 2 for n in b.shape)
+    mean = b.reshape(z, 2, y, 2, x, 2).mean(axis=(1, 3, 5))
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        return np.clip(np.rint(mean), info.min, info.max).astype(dtype)
+    return mean.astype(dtype)
+
+
+def _block_min_max(block: np.ndarray) -> tuple[float, float]:
+    """Least and greatest value, NaN ignored (a cell of only NaN: NaN, which no transfer function shows)."""
+    finite = block[np.isfinite(block)] if block.dtype.kind == "f" else block
+    if finite.size == 0:
+        return float("nan"), float("nan")
+    return float(finite.min()), float(finite.max())
+
+
+def _slab_min_max(grown: np.ndarray, cell: int, cells_yx: tuple[int, int]) -> np.ndarray:
+    """(cells_y, cells_x, 2) min and max of one row of cells from its slab grown by a ghost voxel
+    (``grown`` holds the slab's slices and the ghost slices the volume has; rows and columns whole)."""
+    ny, nx = grown.shape[1:]
+    out = np.empty(cells_yx + (2,), dtype=np.float64)
+    for cy in range(cells_yx[0]):
+        y0, y1 = max(cy * cell - 1, 0), min((cy + 1) * cell + 1, ny)
+        for cx in range(cells_yx[1]):
+            x0, x1 = max(cx * cell - 1, 0), min((cx + 1) * cell + 1, nx)
+            out[cy, cx] = _block_min_max(grown[:, y0:y1, x0:x1])
+    return out
+
+
+def _check_source(source: SlabSource) -> tuple[tuple[int, int, int], np.dtype]:
+    shape = tuple(int(n) for n in source.shape)
+    if len(shape) != 3 or min(shape) < 1:
+        raise StoreError(f"a volume store needs a (z, y, x) volume with at least one voxel, got shape {shape}")
+    dtype = np.dtype(source.dtype)
+    if dtype.name not in STORE_DTYPES:
+        raise StoreError(f"a volume store holds {', '.join(STORE_DTYPES)} values, got {dtype.name}")
+    return shape, dtype
+
+
+def _ngff_attrs(name: str, shapes, spacing, origin, direction, cell) -> dict:
+    """The OME-Zarr 0.4 multiscales metadata: axes in mm, each level's scale and translation.
+
+    NGFF 0.4 cannot rotate: the translation is the LPS origin where the volume's axes are LPS's,
+    else zero (the volume's own frame; the true geometry is in the ``latticecad`` attributes)."""
+    identity = np.allclose(direction, np.eye(3), atol=1e-9)
+    base = np.array(origin[::-1]) if identity else np.zeros(3)  # (z, y, x)
+    datasets = []
+    for level in range(len(shapes)):
+        factor = 2.0**level
+        scale = [float(s * factor) for s in spacing]
+        # A coarse voxel is the mean of 2^level fine ones: its centre lies half their span on.
+        offset = [float(b + (factor - 1.0) / 2.0 * s) for b, s in zip(base, spacing, strict=True)]
+        datasets.append({"path": str(level), "coordinateTransformations": [
+            {"type": "scale", "scale": scale}, {"type": "translation", "translation": offset}]})  # fmt: skip
+    return {"multiscales": [{
+        "version": "0.4", "name": name,
+        "axes": [{"name": a, "type": "space", "unit": "millimeter"} for a in ("z", "y", "x")],
+        "datasets": datasets, "type": "mean",
+        "metadata": {"description": "2x2x2 means of the level before, rounded to the stored type",
+                     "cell_voxels": cell},
+    }]}  # fmt: skip
+
+
+def write_volume_store(
+    out: str | os.PathLike,
+    source: SlabSource | Volume,
+    *,
+    cell_voxels: int = CELL_VOXELS,
+    name: str = "volume",
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> "VolumeStore":
+    """Write a volume as an OME-Zarr multiscale store of cells, slab by slab.
+
+    Parameters
+    ----------
+    out : path
+        The store's folder (``*.zarr``); written beside itself and renamed into place when complete.
+    source : SlabSource or Volume
+        The volume, read ``cell_voxels`` slices (plus two ghost slices) at a time.
+    cell_voxels : int
+        The cells' (and chunks') side in voxels, 8 to 512.
+    name : str
+        The image's name in the OME-Zarr metadata.
+    overwrite : bool
+        Replace an existing store (only once the new one is complete); else an existing ``out`` is refused.
+    progress : callable, optional
+        ``progress(done, total)`` after every slab written, over all levels.
+
+    Returns
+    -------
+    VolumeStore
+        The written store, opened.
+    """
+    import zarr
+
+    source = volume_slabs(source) if isinstance(source, Volume) else source
+    shape, dtype = _check_source(source)
+    cell = int(cell_voxels)
+    if not 8 <= cell <= 512:
+        raise StoreError(f"cell_voxels must be in [8, 512], got {cell_voxels}")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise StoreError(f"{out} exists; pass overwrite=True (--force) to replace it")
+    spacing = tuple(float(s) for s in source.spacing_mm)
+    origin = tuple(float(o) for o in source.origin_lps_mm)
+    direction = np.asarray(source.direction, dtype=np.float64)
+    Volume(np.zeros((1, 1, 1), np.uint8), spacing, origin, direction)  # the geometry's own checks
+    shapes = _level_shapes(shape, cell)
+    slabs = [-(-s[0] // cell) for s in shapes]
+    total, done = sum(slabs), 0
+
+    def build(folder: Path) -> None:
+        nonlocal done
+        root = zarr.open_group(str(folder), mode="w", zarr_format=2)
+        extra = root.create_group("latticecad")
+        minmax_group = extra.create_group("minmax")
+        previous = None
+        ranges = []
+        for level, lshape in enumerate(shapes):
+            array = root.create_array(str(level), shape=lshape, chunks=(cell,) * 3, dtype=dtype,
+                                      fill_value=0, chunk_key_encoding={"name": "v2", "separator": "/"})  # fmt: skip
+            cells = tuple(-(-n // cell) for n in lshape)
+            minmax = np.empty(cells + (2,), dtype=np.float64)
+            for cz in range(cells[0]):
+                g0, g1 = max(cz * cell - 1, 0), min((cz + 1) * cell + 1, lshape[0])  # grown by the ghost slices
+                if level == 0:
+                    grown = np.asarray(source.read_slab(g0, g1))
+                    if grown.shape != (g1 - g0,) + lshape[1:]:
+                        raise StoreError(f"the source gave slices {g0}:{g1} as shape {grown.shape}, expected "
+                                         f"{(g1 - g0,) + lshape[1:]}")  # fmt: skip
+                    grown = grown.astype(dtype, copy=False)
+                else:
+                    grown = _halved(previous[2 * g0 : 2 * g1], dtype)[: g1 - g0]
+                z0 = cz * cell - g0
+                array[cz * cell : min((cz + 1) * cell, lshape[0])] = grown[z0 : z0 + min(cell, lshape[0] - cz * cell)]
+                minmax[cz] = _slab_min_max(grown, cell, cells[1:])
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+            minmax_group.create_array(str(level), data=minmax, chunks=minmax.shape)
+            finite = minmax[np.isfinite(minmax[..., 0])]
+            ranges.append([float(finite[:, 0].min()), float(finite[:, 1].max())] if finite.size else [None, None])
+            previous = array
+        root.attrs.update(_ngff_attrs(name, shapes, spacing, origin, direction, cell))
+        root.attrs["latticecad"] = {
+            "format": STORE_FORMAT, "version": STORE_VERSION, "cell_voxels": cell,
+            "spacing_mm": list(spacing), "origin_lps_mm": list(origin), "direction": direction.tolist(),
+            "levels": [{"path": str(k), "shape_zyx": list(s), "value_range": r}
+                       for k, (s, r) in enumerate(zip(shapes, ranges, strict=True))],
+            "dtype": dtype.name,
+        }  # fmt: skip
+
+    write_folder_atomically(out, build)
+    return open_volume_store(out)
+
+
+@dataclass(frozen=True, eq=False)
+class VolumeStore:
+    """An opened store (:func:`open_volume_store`): its geometry, and reads of cells and their min-max.
+
+    Attributes
+    ----------
+    path : Path
+    cell_voxels : int
+    shapes : tuple of (z, y, x)
+        Each level's shape; level ``l``'s voxels are ``2**l`` level-0 voxels a side.
+    dtype : numpy dtype
+    spacing_mm, origin_lps_mm, direction
+        Level 0's geometry, as :class:`Volume` has it.
+    """
+
+    path: Path
+    cell_voxels: int
+    shapes: tuple[tuple[int, int, int], ...]
+    dtype: np.dtype
+    spacing_mm: tuple[float, float, float]
+    origin_lps_mm: tuple[float, float, float]
+    direction: np.ndarray
+    _arrays: tuple
+    _minmax: tuple
+
+    @property
+    def levels(self) -> int:
+        return len(self.shapes)
+
+    def level_spacing_mm(self, level: int) -> tuple[float, float, float]:
+        return tuple(s * 2.0**level for s in self.spacing_mm)
+
+    def read_level(self, level: int) -> Volume:
+        """A whole level read into memory as a :class:`Volume` (a coarse level, or a volume that fits)."""
+        factor = 2.0**level
+        offset = np.array([(factor - 1.0) / 2.0 * s for s in self.spacing_mm[::-1]])  # (x, y, z)
+        origin = np.asarray(self.origin_lps_mm) + self.direction @ offset
+        return Volume(np.asarray(self._arrays[level][...]), self.level_spacing_mm(level), tuple(origin), self.direction)
+
+    def cells(self, level: int = 0) -> tuple[int, int, int]:
+        """How many cells the level has along ``(z, y, x)``."""
+        return tuple(-(-n // self.cell_voxels) for n in self.shapes[level])
+
+    def min_max(self, level: int = 0) -> np.ndarray:
+        """(cz, cy, cx, 2) float64: each cell's least and greatest value, its ghost voxels included."""
+        return self._minmax[level]
+
+    def min_max_octree(self, level: int = 0) -> list[np.ndarray]:
+        """The min-max octree over the level's cells: the leaves (:meth:`min_max`), then each coarser
+        node the reduction of its (up to) 2x2x2 children, to one root."""
+        nodes = [self._minmax[level]]
+        while max(nodes[-1].shape[:3]) > 1:
+            m = nodes[-1]
+            pad = [(0, n % 2) for n in m.shape[:3]] + [(0, 0)]
+            m = np.pad(m, pad, mode="edge")
+            z, y, x = (n // 2 for n in m.shape[:3])
+            blocks = m.reshape(z, 2, y, 2, x, 2, 2)
+            with np.errstate(invalid="ignore"):
+                lo = np.nanmin(blocks[..., 0], axis=(1, 3, 5)) if np.isfinite(blocks[..., 0]).any() else blocks[..., 0].min(axis=(1, 3, 5))
+                hi = np.nanmax(blocks[..., 1], axis=(1, 3, 5)) if np.isfinite(blocks[..., 1]).any() else blocks[..., 1].max(axis=(1, 3, 5))
+            nodes.append(np.stack([lo, hi], axis=-1))
+        return nodes
+
+    def read_cell(self, level: int, cell_zyx: tuple[int, int, int], ghost: int = 1) -> np.ndarray:
+        """One cell with ``ghost`` voxels of its neighbours on every side, ``(N + 2 ghost)^3`` at most;
+        at the volume's faces the edge voxels repeat (as a clamped sample reads them)."""
+        n = self.cell_voxels
+        shape = self.shapes[level]
+        lo = [c * n - ghost for c in cell_zyx]
+        hi = [min((c + 1) * n, s) + ghost for c, s in zip(cell_zyx, shape, strict=True)]
+        if any(c < 0 or c * n >= s for c, s in zip(cell_zyx, shape, strict=True)):
+            raise StoreError(f"{self.path}: cell {tuple(cell_zyx)} is outside level {level}'s {self.cells(level)} cells")
+        inner = tuple(slice(max(a, 0), min(b, s)) for a, b, s in zip(lo, hi, shape, strict=True))
+        block = np.asarray(self._arrays[level][inner])
+        pad = [(max(0, -a), max(0, b - s)) for a, b, s in zip(lo, hi, shape, strict=True)]
+        return np.pad(block, pad, mode="edge") if any(p != (0, 0) for p in pad) else block
+
+
+def open_volume_store(path: str | os.PathLike) -> VolumeStore:
+    """Open a store :func:`write_volume_store` wrote; raises :class:`StoreError` naming what is missing."""
+    import zarr
+
+    path = Path(path)
+    if not path.is_dir():
+        raise StoreError(f"{path}: no volume store here (expected a folder written by latticecad convert)")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several kinds for a folder that is not a group
+        raise StoreError(f"{path}: not a Zarr group ({exc})") from None
+    meta = root.attrs.get("latticecad")
+    if not isinstance(meta, dict) or meta.get("format") != STORE_FORMAT:
+        raise StoreError(f"{path}: a Zarr group without latticecad's store attributes (written by another tool?)")
+    if meta.get("version") != STORE_VERSION:
+        raise StoreError(f"{path}: store version {meta.get('version')!r}; this latticecad reads {STORE_VERSION}")
+    levels = meta["levels"]
+    arrays = tuple(root[str(k)] for k in range(len(levels)))
+    minmax = tuple(np.asarray(root["latticecad"]["minmax"][str(k)][...]) for k in range(len(levels)))
+    shapes = tuple(tuple(int(n) for n in lv["shape_zyx"]) for lv in levels)
+    for k, (a, s) in enumerate(zip(arrays, shapes, strict=True)):
+        if tuple(a.shape) != s:
+            raise StoreError(f"{path}: level {k} has shape {tuple(a.shape)}, its attributes say {s}")
+    return VolumeStore(path, int(meta["cell_voxels"]), shapes, np.dtype(meta["dtype"]),
+                       tuple(meta["spacing_mm"]), tuple(meta["origin_lps_mm"]),
+                       np.asarray(meta["direction"], dtype=np.float64), arrays, minmax)  # fmt: skip

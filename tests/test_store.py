@@ -1,0 +1,208 @@
+"""Volume stores for volumes larger than memory: OME-Zarr multiscale of cells, written slab by slab."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from latticecad.rendering import Volume
+from latticecad.rendering.store import StoreError, open_volume_store, volume_slabs, write_volume_store
+
+ROTATED = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # index x runs along LPS y
+
+
+def _halved_reference(data: np.ndarray) -> np.ndarray:
+    """2x2x2 means, odd edges repeating their last voxel, rounded: voxel by voxel, in float64."""
+    out = np.empty(tuple(-(-n // 2) for n in data.shape))
+    for k, j, i in np.ndindex(out.shape):
+        block = [data[min(2 * k + a, data.shape[0] - 1), min(2 * j + b, data.shape[1] - 1), min(2 * i + c, data.shape[2] - 1)]
+                 for a in (0, 1) for b in (0, 1) for c in (0, 1)]  # fmt: skip
+        out[k, j, i] = np.mean(np.asarray(block, dtype=np.float64))
+    return np.rint(out)
+
+
+@pytest.fixture(scope="module")
+def volume():
+    rng = np.random.default_rng(3)
+    data = rng.integers(-1024, 2000, (37, 21, 45)).astype(np.int16)  # odd sizes: edges repeat
+    return Volume(data, (1.5, 0.7, 0.8), (-10.0, 20.0, 300.0), ROTATED)
+
+
+@pytest.fixture(scope="module")
+def store(volume, tmp_path_factory):
+    return write_volume_store(tmp_path_factory.mktemp("s") / "v.zarr", volume, cell_voxels=8)
+
+
+def test_levels_are_the_volume_and_its_rounded_two_by_two_means(volume, store):
+    assert store.shapes[0] == volume.shape and store.levels == len(store.shapes)
+    assert max(store.shapes[-1]) <= 8 < max(store.shapes[-2])  # down to the level that fits one cell
+    level = np.asarray(volume.data)
+    for k in range(store.levels):
+        got = store.read_level(k)
+        np.testing.assert_array_equal(got.data, level)
+        assert got.data.dtype == np.int16
+        # Geometry: a coarse voxel's centre is the centre of the fine voxels it averages.
+        fine = volume.index_to_lps(np.array([[0.0, 0.0, 0.0]]) + (2**k - 1) / 2.0)[0]
+        np.testing.assert_allclose(got.index_to_lps(np.zeros((1, 3)))[0], fine, atol=1e-9)
+        np.testing.assert_allclose(got.spacing_mm, np.array(volume.spacing_mm) * 2**k)
+        np.testing.assert_allclose(got.direction, volume.direction)
+        level = _halved_reference(level).astype(np.int16)
+
+
+def test_cell_min_max_covers_the_ghost_voxels_and_the_octree_reduces_it(volume, store):
+    data = np.asarray(volume.data)
+    minmax = store.min_max(0)
+    assert minmax.shape == (5, 3, 6, 2) == store.cells(0) + (2,)
+    for cz, cy, cx in np.ndindex(minmax.shape[:3]):
+        block = data[max(8 * cz - 1, 0) : 8 * cz + 9, max(8 * cy - 1, 0) : 8 * cy + 9, max(8 * cx - 1, 0) : 8 * cx + 9]
+        assert tuple(minmax[cz, cy, cx]) == (block.min(), block.max())
+    tree = store.min_max_octree(0)
+    assert tree[0] is minmax and tree[-1].shape[:3] == (1, 1, 1)
+    assert tuple(tree[-1][0, 0, 0]) == (data.min(), data.max())
+    for parent, child in zip(tree[1:], tree[:-1], strict=True):  # every node bounds its children
+        for idx in np.ndindex(child.shape[:3]):
+            p = parent[tuple(i // 2 for i in idx)]
+            assert p[0] <= child[idx][0] and child[idx][1] <= p[1]
+
+
+def test_a_cell_is_read_with_its_neighbours_ghost_voxels_and_clamped_at_the_faces(volume, store):
+    padded = np.pad(np.asarray(volume.data), 1, mode="edge")
+    for cell in [(0, 0, 0), (2, 1, 3), (4, 2, 5)]:
+        got = store.read_cell(0, cell)
+        lo = [8 * c for c in cell]  # in the padded array, the ghost voxel before the cell
+        hi = [min(8 * (c + 1), n) + 2 for c, n in zip(cell, volume.shape, strict=True)]
+        np.testing.assert_array_equal(got, padded[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
+    assert store.read_cell(0, (1, 1, 1), ghost=0).shape == (8, 8, 8)
+    with pytest.raises(StoreError, match=r"cell \(5, 0, 0\) is outside level 0's \(5, 3, 6\) cells"):
+        store.read_cell(0, (5, 0, 0))
+
+
+def test_the_store_is_ome_zarr_as_viewers_read_it(store):
+    models = pytest.importorskip("ome_zarr_models", reason="ome-zarr-models (the test extra) validates NGFF metadata")
+    import zarr
+
+    image = models.open_ome_zarr(zarr.open_group(str(store.path), mode="r"))
+    (multiscale,) = image.attributes.multiscales
+    assert [a.name for a in multiscale.axes] == ["z", "y", "x"] and {a.unit for a in multiscale.axes} == {"millimeter"}
+    for k, dataset in enumerate(multiscale.datasets):
+        scale, translation = dataset.coordinateTransformations
+        np.testing.assert_allclose(scale.scale, np.array(store.spacing_mm) * 2**k)
+        # A rotated volume: NGFF 0.4 cannot say so, the translation is in the volume's own frame.
+        np.testing.assert_allclose(translation.translation, (2**k - 1) / 2 * np.array(store.spacing_mm))
+        assert zarr.open_array(str(store.path / dataset.path), mode="r").chunks == (8, 8, 8)
+
+
+def test_the_writer_reads_a_slab_at_a_time_and_never_the_whole_volume(volume, tmp_path):
+    class Recording:
+        def __init__(self, inner):
+            self.inner, self.asked = inner, []
+            for name in ("shape", "dtype", "spacing_mm", "origin_lps_mm", "direction"):
+                setattr(self, name, getattr(inner, name))
+
+        def read_slab(self, z0, z1):
+            self.asked.append((z0, z1))
+            return self.inner.read_slab(z0, z1)
+
+    source = Recording(volume_slabs(volume))
+    seen = []
+    store = write_volume_store(tmp_path / "v.zarr", source, cell_voxels=8, progress=lambda done, total: seen.append((done, total)))
+    assert source.asked == [(0, 9), (7, 17), (15, 25), (23, 33), (31, 37)]  # 8 slices and the ghost slices
+    assert seen[-1][0] == seen[-1][1] == sum(-(-s[0] // 8) for s in store.shapes) and len(seen) == seen[-1][1]
+    np.testing.assert_array_equal(store.read_level(0).data, volume.data)
+
+
+def test_identity_geometry_puts_the_lps_origin_in_the_ngff_translation(tmp_path):
+    v = Volume(np.zeros((4, 4, 4), np.uint8), (2.0, 1.0, 0.5), (10.0, 20.0, 30.0))
+    write_volume_store(tmp_path / "v.zarr", v, cell_voxels=8)
+    attrs = json.loads((tmp_path / "v.zarr" / ".zattrs").read_text())
+    (translation,) = [t for t in attrs["multiscales"][0]["datasets"][0]["coordinateTransformations"] if t["type"] == "translation"]
+    assert translation["translation"] == [30.0, 20.0, 10.0]  # (z, y, x)
+    assert attrs["latticecad"]["origin_lps_mm"] == [10.0, 20.0, 30.0]
+
+
+def test_single_voxel_constant_and_nan_volumes(tmp_path):
+    one = write_volume_store(tmp_path / "one.zarr", Volume(np.full((1, 1, 1), 7, np.int16), (1.0, 1.0, 1.0)), cell_voxels=8)
+    assert one.shapes == ((1, 1, 1),) and tuple(one.min_max(0)[0, 0, 0]) == (7.0, 7.0)
+    assert one.read_cell(0, (0, 0, 0)).shape == (3, 3, 3) and np.all(one.read_cell(0, (0, 0, 0)) == 7)
+    data = np.zeros((16, 8, 8), np.float32)
+    data[:9] = np.nan  # the first cell and its ghost slice into the second: NaN only in the first
+    data[12, 3, 3] = 5.0
+    nan = write_volume_store(tmp_path / "nan.zarr", Volume(data, (1.0, 1.0, 1.0)), cell_voxels=8)
+    assert np.isnan(nan.min_max(0)[0, 0, 0]).all()  # nothing a transfer function can show
+    assert tuple(nan.min_max(0)[1, 0, 0]) == (0.0, 5.0)  # NaN ghost slice ignored
+    assert tuple(nan.min_max_octree(0)[-1][0, 0, 0]) == (0.0, 5.0)
+
+
+def test_bad_input_names_what_was_expected_and_leaves_nothing_half_written(volume, tmp_path):
+    out = tmp_path / "v.zarr"
+    with pytest.raises(StoreError, match="holds uint8, int16, uint16, float32 values, got int64"):
+        write_volume_store(out, Volume(np.zeros((2, 2, 2), np.int64), (1.0, 1.0, 1.0)))
+    with pytest.raises(StoreError, match=r"cell_voxels must be in \[8, 512\], got 4"):
+        write_volume_store(out, volume, cell_voxels=4)
+
+    class Failing:
+        shape, dtype = volume.shape, np.dtype(np.int16)
+        spacing_mm, origin_lps_mm, direction = volume.spacing_mm, volume.origin_lps_mm, volume.direction
+
+        def read_slab(self, z0, z1):
+            if z0 > 10:
+                raise OSError("the disk went away (a test)")
+            return np.asarray(volume.data[z0:z1])
+
+    with pytest.raises(OSError, match="the disk went away"):
+        write_volume_store(out, Failing(), cell_voxels=8)
+    assert list(tmp_path.iterdir()) == []  # no store, no staging folder
+    first = write_volume_store(out, volume, cell_voxels=8)
+    with pytest.raises(StoreError, match="exists; pass overwrite=True"):
+        write_volume_store(out, Volume(np.zeros((3, 3, 3), np.int16), (1.0, 1.0, 1.0)))
+    assert open_volume_store(out).shapes == first.shapes  # untouched
+    assert write_volume_store(out, Volume(np.zeros((3, 3, 3), np.int16), (1.0, 1.0, 1.0)), overwrite=True).shapes == ((3, 3, 3),)
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(StoreError, match="not a Zarr group"):
+        open_volume_store(tmp_path / "plain")
+    with pytest.raises(StoreError, match="no volume store here"):
+        open_volume_store(tmp_path / "missing.zarr")
+    import zarr
+
+    zarr.open_group(str(tmp_path / "other.zarr"), mode="w", zarr_format=2).attrs["x"] = 1
+    with pytest.raises(StoreError, match="without latticecad's store attributes"):
+        open_volume_store(tmp_path / "other.zarr")
+
+
+def test_a_dicom_series_read_by_slabs_is_the_series_read_whole_tilt_and_spacings_corrected():
+    from latticecad.pipeline import load_dicom_study
+    from latticecad.pipeline._dicom_io import DicomSeriesSlabs
+
+    ge = shared_data("dcm_qa_ct_GE")  # tilted 18.5 degrees, 4 mm then 7 mm slices
+    whole = load_dicom_study(ge).volume
+    source = DicomSeriesSlabs(ge)
+    assert source.shape == whole.shape and source.dtype == whole.data.dtype
+    assert source.spacing_mm == whole.spacing_mm and source.origin_lps_mm == whole.origin_lps_mm
+    pieces = np.concatenate([source.read_slab(z, min(z + 5, source.shape[0])) for z in range(0, source.shape[0], 5)])
+    np.testing.assert_array_equal(pieces, whole.data)
+
+
+def test_convert_writes_a_store_of_a_nifti_and_a_dicom_folder(tmp_path, capsys):
+    from latticecad.pipeline import load_dicom_study
+    from latticecad.pipeline._volume_io import read_nifti, volume_slab_source
+    from latticecad.pipeline.cli import main
+
+    nifti = shared_data("totalsegmentator_example/example_ct.nii.gz")
+    source = volume_slab_source(nifti)
+    np.testing.assert_array_equal(source.read_slab(0, source.shape[0]), read_nifti(nifti).data.astype(source.dtype))
+    assert main(["convert", str(nifti), str(tmp_path / "ab.zarr")]) == 0
+    assert "2 levels (122x101x112, 61x51x56)" in capsys.readouterr().out
+    ge = tmp_path / "ge"
+    shutil.copytree(shared_data("dcm_qa_ct_GE"), ge)
+    assert main(["convert", str(ge), str(tmp_path / "ge.zarr"), "--cell-voxels", "32"]) == 0
+    out = capsys.readouterr()
+    assert "37 voxels (int16), cells of 32^3" in out.out and "6/6 slabs" in out.err.replace("\r", "\n")
+    store = open_volume_store(tmp_path / "ge.zarr")
+    np.testing.assert_array_equal(store.read_level(0).data, load_dicom_study(ge).volume.data)
+    assert main(["convert", str(ge), str(tmp_path / "ge.zarr")]) == 1  # exists: refused, --force replaces
+    assert "exists" in capsys.readouterr().err
+    assert main(["convert", str(ge), str(tmp_path / "ge.zarr"), "--force"]) == 0
