@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -206,3 +207,101 @@ def test_convert_writes_a_store_of_a_nifti_and_a_dicom_folder(tmp_path, capsys):
     assert main(["convert", str(ge), str(tmp_path / "ge.zarr")]) == 1  # exists: refused, --force replaces
     assert "exists" in capsys.readouterr().err
     assert main(["convert", str(ge), str(tmp_path / "ge.zarr"), "--force"]) == 0
+
+
+@pytest.fixture(scope="module")
+def smooth_store(tmp_path_factory):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(1)
+    data = ndimage.gaussian_filter(rng.normal(0.0, 1.0, (20, 26, 30)), 2.0)
+    volume = Volume((data / data.std() * 400 + 100).astype(np.int16), (1.3, 0.9, 1.0), (5.0, -3.0, 2.0), ROTATED)
+    return volume, write_volume_store(tmp_path_factory.mktemp("c") / "v.zarr", volume, cell_voxels=8)
+
+
+def _cameras(volume):
+    from latticecad.rendering import Camera, orbit_camera
+
+    centre = volume.index_to_lps(np.array([[10.0, 13.0, 15.0]]))[0]
+    corner = volume.index_to_lps(np.array([[19.0, 25.0, 29.0]]))[0]
+    return {
+        "outside": orbit_camera(volume, azimuth_deg=30, elevation_deg=20, size=(14, 12)),
+        "orthographic": orbit_camera(volume, azimuth_deg=-50, elevation_deg=70, size=(14, 12), projection="orthographic"),
+        "inside": Camera(tuple(centre), tuple(centre + [10.0, 3.0, 2.0]), width=14, height=12, fov_y_deg=90),
+        "at a corner": Camera(tuple(corner), tuple(centre), width=14, height=12, fov_y_deg=60),
+    }
+
+
+@pytest.mark.parametrize("camera_name", ["outside", "orthographic", "inside", "at a corner"])
+def test_casting_cell_by_cell_in_layers_is_the_in_core_image(smooth_store, camera_name):
+    from latticecad.rendering import RenderSettings, ShadingModel, render_reference, transfer_function_preset
+    from latticecad.rendering.renderers._bricked import render_cells_reference
+
+    volume, store = smooth_store
+    camera = _cameras(volume)[camera_name]
+    tf = transfer_function_preset("ct-soft-tissue")
+    for settings in (RenderSettings(0.5, 0.99), RenderSettings(0.5, 1.0, shading=ShadingModel()),
+                     RenderSettings(0.01, 0.9), RenderSettings(4.0, 1.0)):  # fmt: skip
+        if settings.step_voxels < 0.05 and camera_name != "outside":
+            continue  # the tiny step once is enough (many samples), on fewer rays
+        view = camera if settings.step_voxels >= 0.05 else replace(camera, width=5, height=4)
+        want = render_reference(volume, tf, view, settings=settings)
+        got = render_cells_reference(store, tf, view, settings=settings)
+        np.testing.assert_allclose(got.image, want.image, rtol=0, atol=1e-12)
+        assert got.stats["samples"] == want.stats["samples"]  # the same samples, none twice, none lost
+
+
+def test_every_ray_meets_its_cells_in_increasing_layers(smooth_store):
+    from latticecad.rendering._scene import index_frame
+    from latticecad.rendering.renderers._bricked import cell_layers
+
+    volume, store = smooth_store
+    _, a_inv, origin = index_frame(volume)
+    for camera in _cameras(volume).values():
+        layers = cell_layers(store.cells(0), camera, volume, store.cell_voxels)
+        o, d = (x.reshape(-1, 3) for x in camera.rays())
+        o, d = (o - origin) @ a_inv.T, d @ a_inv.T
+        t = np.linspace(0.0, 80.0, 4000)
+        for ray in range(0, len(o), 7):
+            p = o[ray] + t[:, None] * d[ray]
+            inside = np.all((p >= 0) & (p <= np.array(volume.shape[::-1]) - 1), axis=1)
+            cells = np.floor(p[inside] / store.cell_voxels).astype(int)
+            met = layers[cells[:, 2], cells[:, 1], cells[:, 0]]
+            changes = met[1:][np.any(cells[1:] != cells[:-1], axis=1)]
+            assert np.all(np.diff(np.r_[met[:1], changes]) >= 1)
+
+
+def test_empty_cells_are_skipped_unread_and_opacity_extremes_hold(smooth_store, monkeypatch):
+    from latticecad.rendering import RenderSettings, render_reference, transfer_function_from_points
+    from latticecad.rendering.renderers._bricked import render_cells_reference
+
+    volume, store = smooth_store
+    camera = _cameras(volume)["outside"]
+    nothing = transfer_function_from_points("nothing", [(-2000, 0, 0, 0, 0), (4000, 0, 0, 0, 0)])
+    empty = render_cells_reference(store, nothing, camera)
+    assert not empty.image.any() and empty.stats["cells_read"] == 0 and empty.stats["cells_skipped_empty"] > 0
+    # Only the brightest values visible: the cells whose ghost-grown range stays below are never read.
+    bright = transfer_function_from_points("bright", [(-2000, 0, 0, 0, 0), (700, 0, 0, 0, 0), (701, 1, 1, 1, 1),
+                                                      (4000, 1, 1, 1, 1)])  # fmt: skip
+    reads = []
+    real = type(store).read_cell
+    monkeypatch.setattr(type(store), "read_cell", lambda self, *a, **k: reads.append(a) or real(self, *a, **k))
+    got = render_cells_reference(store, bright, camera, settings=RenderSettings(0.5, 1.0))
+    assert 0 < len(reads) == got.stats["cells_read"] < np.prod(store.cells(0))
+    assert all(store.min_max(0)[cell][1] > 700 for _, cell in reads)
+    np.testing.assert_allclose(got.image, render_reference(volume, bright, camera, settings=RenderSettings(0.5, 1.0)).image,
+                               rtol=0, atol=1e-12)  # fmt: skip
+    assert got.image[..., 3].max() == pytest.approx(1.0)  # opacity 1: opaque where it is hit
+
+
+def test_the_cell_renderer_refuses_what_it_does_not_define(smooth_store):
+    from latticecad.rendering import RenderSettings, transfer_function_preset
+    from latticecad.rendering.errors import RenderError
+    from latticecad.rendering.renderers._bricked import render_cells_reference
+
+    volume, store = smooth_store
+    tf, camera = transfer_function_preset("ct-bone"), _cameras(volume)["outside"]
+    with pytest.raises(RenderError, match="classification='post'"):
+        render_cells_reference(store, tf, camera, settings=RenderSettings(classification="pre"))
+    with pytest.raises(RenderError, match="level 9 is not in the store's levels 0..2"):
+        render_cells_reference(store, tf, camera, level=9)
