@@ -256,7 +256,8 @@ def test_mixed_variation_draws_every_axis_at_once_from_the_seed():
     assert covered == every - EXPENSIVE_POINTS  # every point turns up; the costly ones only when asked
     assert EXPENSIVE_POINTS <= {(a, v) for s in range(200) for a, v in mixed_variation(s, expensive=True).items()}
     for p in points[:4]:
-        variation_options("standard", **p)  # drawn combinations are valid phantom option sets
+        variation_options("tiny", **p)  # drawn combinations are valid phantom option sets (a redundant colon
+        # builds a seedless phantom for its natural length: the tiny one is quick)
     args = type("Args", (), {"variation": ["mixed"], "seeds": [5, 6], "expensive": False})()
     assert _variation_points(args) == [mixed_variation(5), mixed_variation(6)]
 
