@@ -305,3 +305,37 @@ def test_the_cell_renderer_refuses_what_it_does_not_define(smooth_store):
         render_cells_reference(store, tf, camera, settings=RenderSettings(classification="pre"))
     with pytest.raises(RenderError, match="level 9 is not in the store's levels 0..2"):
         render_cells_reference(store, tf, camera, level=9)
+
+
+@pytest.mark.parametrize("camera_name", ["outside", "orthographic", "inside", "at a corner"])
+def test_the_opencl_cell_caster_is_the_cell_by_cell_definition_in_float32(smooth_store, camera_name):
+    from latticecad.rendering import RenderSettings, ShadingModel, transfer_function_preset
+    from latticecad.rendering.renderers._bricked import render_cells, render_cells_reference
+
+    volume, store = smooth_store
+    camera = _cameras(volume)[camera_name]
+    tf = transfer_function_preset("ct-soft-tissue")
+    for settings in (RenderSettings(0.5, 0.99), RenderSettings(0.5, 1.0, shading=ShadingModel()),
+                     RenderSettings(3.0, 0.9), RenderSettings(0.5, 0.5)):  # fmt: skip
+        want = render_cells_reference(store, tf, camera, settings=settings)
+        got = render_cells(store, tf, camera, settings=settings)
+        np.testing.assert_allclose(got.image, want.image, rtol=0, atol=5e-5)
+        assert got.stats["samples"] == want.stats["samples"]  # each segment taken by exactly one cell
+
+
+def test_the_opencl_cell_caster_skips_cells_hidden_behind_opaque_ones_and_reads_no_empty_one(smooth_store, monkeypatch):
+    from latticecad.rendering import OpenCLRayCaster, RenderSettings, transfer_function_from_points
+    from latticecad.rendering.renderers._bricked import render_cells
+
+    volume, store = smooth_store
+    camera = _cameras(volume)["outside"]
+    opaque = transfer_function_from_points("opaque", [(-2000, 1, 1, 1, 1), (4000, 1, 1, 1, 1)])
+    settings = RenderSettings(0.5, 0.99)
+    got = render_cells(store, opaque, camera, settings=settings)
+    assert got.stats["cells_hidden"] > 0 and got.stats["cells_read"] + got.stats["cells_hidden"] <= np.prod(store.cells(0))
+    incore = OpenCLRayCaster(volume).render(opaque, camera, settings)
+    np.testing.assert_allclose(got.image, incore.image, rtol=0, atol=5e-5)
+    nothing = transfer_function_from_points("nothing", [(-2000, 0, 0, 0, 0), (4000, 0, 0, 0, 0)])
+    monkeypatch.setattr(type(store), "read_cell", lambda *a, **k: pytest.fail("an empty cell was read"))
+    empty = render_cells(store, nothing, camera)
+    assert not empty.image.any() and empty.stats["cells_read"] == 0

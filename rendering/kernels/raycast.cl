@@ -638,3 +638,69 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
     }
 }
 #endif
+
+#ifdef CELLS
+/* One cell of a volume store (renderers/_bricked.py; render_cells_reference is its float64 definition):
+ * the rays of the footprint rectangle x0.., y0.. take the segments whose midpoints lie in the cell,
+ * sampling the cell's buffer (its voxels and ghost voxels, `first` the volume index of its first
+ * one), and composite them onto what the layers before left in `image` (premultiplied RGBA).
+ *
+ * A segment belongs to the cell whose half-open box [cell_lo, cell_hi) holds its midpoint (the
+ * outer faces at +-FAR_T). The first and last of a ray's segments in the cell come from where the
+ * ray enters and leaves that box, computed in the volume's index space from the same planes a
+ * neighbour computes them from, so that each segment is taken by exactly one cell; the last,
+ * shorter segment of the ray (its midpoint short of the full step's) is placed by its own midpoint. */
+#define RAYCAST_CELL_ARGS                                                                                  \
+    __global const VOXEL_T *cell, int nx, int ny, int nz, float first_x, float first_y, float first_z,        \
+        float lo_x, float lo_y, float lo_z, float hi_x, float hi_y, float hi_z, int x0, int y0,           \
+        __global const float4 *tf, int tf_n, __constant float *P, int width, int height,                      \
+        __global float4 *image, __global int *sample_count
+
+__kernel void raycast_cell(RAYCAST_CELL_ARGS)
+{
+    int px = x0 + get_global_id(0), py = y0 + get_global_id(1);
+    if (px >= width || py >= height) return;
+    long pixel = (long)py * width + px;
+    Ray ray;
+    setup_ray(px, py, width, height, tf_n, P, &ray);
+    if (!(ray.t_exit > ray.t_enter)) return;
+    float4 before = image[pixel];
+    if (before.w >= ray.ert) return;
+    int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
+    /* The ray's interval in the cell's box, in volume index space. */
+    float lo[3] = {lo_x, lo_y, lo_z}, hi[3] = {hi_x, hi_y, hi_z};
+    float t_in = -FAR_T, t_out = FAR_T;
+    for (int a = 0; a < 3; ++a) {
+        if (ABSF(ray.d[a]) < 1e-30f) {
+            if (ray.o[a] < lo[a] || ray.o[a] >= hi[a]) return;
+        } else {
+            float ta = (lo[a] - ray.o[a]) / ray.d[a], tb = (hi[a] - ray.o[a]) / ray.d[a];
+            t_in = MAXF(t_in, MINF(ta, tb));
+            t_out = MINF(t_out, MAXF(ta, tb));
+        }
+    }
+    if (!(t_out > t_in)) return;
+    /* Segments i0 .. i1 - 1 of the full ones (0 .. n_seg - 2): nominal midpoints t_enter + (i + 1/2) step. */
+    float last = (float)(n_seg - 1);
+    float a_ = (t_in - ray.t_enter) * ray.inv_step - 0.5f, b_ = (t_out - ray.t_enter) * ray.inv_step - 0.5f;
+    int i0 = (a_ <= 0.0f) ? 0 : ((a_ > last) ? n_seg - 1 : iceil(a_));
+    int i1 = (b_ <= 0.0f) ? 0 : ((b_ > last) ? n_seg - 1 : iceil(b_));
+    /* The last segment, by its own midpoint. */
+    float ta_last = ray.t_enter + last * ray.step;
+    float tm_last = 0.5f * (ta_last + ray.t_exit);
+    bool owns_last = true;
+    for (int a = 0; a < 3; ++a) {
+        float m = ray.o[a] + tm_last * ray.d[a];
+        owns_last = owns_last && (m >= lo[a]) && (m < hi[a]);
+    }
+    /* Sample the cell's buffer: the ray in its index space. */
+    ray.o[0] -= first_x;
+    ray.o[1] -= first_y;
+    ray.o[2] -= first_z;
+    Accumulated acc = {before.x, before.y, before.z, before.w, 0, -1, 0.0f};
+    int next = composite_segments(&ray, i0, MAXF(i0, i1), n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
+    if (owns_last && next < n_seg) composite_segments(&ray, n_seg - 1, n_seg, n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
+    image[pixel] = (float4)(acc.r, acc.g, acc.b, acc.a);
+    sample_count[pixel] += acc.taken;
+}
+#endif

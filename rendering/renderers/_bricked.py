@@ -40,7 +40,7 @@ from .._transfer import TransferFunction
 from ..errors import RenderError
 from ._reference import shade_blinn_phong
 
-__all__ = ["cell_layers", "render_cells_reference"]
+__all__ = ["cell_layers", "render_cells", "render_cells_reference"]
 
 
 @dataclass(frozen=True)
@@ -194,3 +194,123 @@ def render_cells_reference(
     return RenderResult(image, time.perf_counter() - start, "reference (cells)",
                         {"samples": int(samples), "cells_read": read, "cells_skipped_empty": skipped,
                          "layers": int(layers.max()) + 1 if layers.size else 0, "step_mm": step})  # fmt: skip
+
+
+def render_cells(
+    store,
+    transfer_function: TransferFunction,
+    camera: Camera,
+    *,
+    level: int = 0,
+    settings: RenderSettings = RenderSettings(),
+    backend=None,
+) -> RenderResult:
+    """Ray cast a store level cell by cell on the OpenCL device (``kernels/raycast.cl``, ``raycast_cell``).
+
+    The image of :func:`render_cells_reference` in float32 (and so of the in-core caster): layer by
+    layer, each visible cell read with its ghost voxels, sent to the device and cast over its
+    footprint; a cell whose footprint is opaque already is not read (early ray termination across
+    cells, judged after each layer). One cell is on the device at a time in this first form.
+
+    Returns
+    -------
+    RenderResult
+        ``stats``: samples, cells read, skipped as empty and skipped as hidden, layers, and the seconds
+        spent reading cells and in kernels.
+    """
+    import pyopencl as cl
+
+    from .._backend import build_program, opencl_backend, set_kernel_arguments
+    from ._hybrid import cell_footprints
+    from ._raycaster import PARAMETER_DEFINES, SPECULAR_TABLE_MAX_SHININESS, TABLE_SIZE, parameter_block
+
+    if settings.classification != "post":
+        raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
+                          "segments reach into the next cell")  # fmt: skip
+    if not 0 <= level < store.levels:
+        raise RenderError(f"level {level} is not in the store's levels 0..{store.levels - 1}")
+    backend = backend or opencl_backend()
+    from .._backend import VOXEL_TYPES
+
+    if store.dtype not in VOXEL_TYPES:
+        raise RenderError(f"{store.path}: the kernels read {sorted(str(t) for t in VOXEL_TYPES)}, not {store.dtype}")
+    ctx, queue = backend.context, backend.queue
+    geometry = _level_geometry(store, level)
+    n_cell = store.cell_voxels
+    ghost = 2 if settings.shading is not None else 1
+    defines = {"VOXEL_T": VOXEL_TYPES[np.dtype(store.dtype)], "CELLS": None, **PARAMETER_DEFINES}
+    if settings.shading is not None:
+        defines["SHADING"] = None
+        if settings.shading.shininess <= SPECULAR_TABLE_MAX_SHININESS:
+            defines["SPECULAR_TABLE"] = None
+    build_start = time.perf_counter()
+    kernel = cl.Kernel(build_program(backend, "raycast.cl", defines), "raycast_cell")
+    start = time.perf_counter()
+    compile_seconds = start - build_start
+    step = settings.step_mm(geometry)
+    lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
+    scale = (TABLE_SIZE - 1) / (hi - lo)
+    mf = cl.mem_flags
+    table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+    params = parameter_block(geometry, camera, settings, step, lo, scale)
+    params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
+    w, h = camera.width, camera.height
+    image = np.zeros((h, w, 4), np.float32)
+    image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
+    count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
+    side = n_cell + 2 * ghost
+    cell_buf = cl.Buffer(ctx, mf.READ_ONLY, size=side**3 * np.dtype(store.dtype).itemsize)
+
+    cells = np.array(store.cells(level))  # (z, y, x)
+    minmax = store.min_max(level)
+    _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
+                                              np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
+    visible = (amax > 0) & np.isfinite(minmax[..., 0])
+    layers = cell_layers(tuple(cells), camera, geometry, n_cell)
+    zyx = np.argwhere(visible)
+    start_mm, end_mm, r0, r1, c0, c1 = cell_footprints(geometry, camera, zyx[:, ::-1], cells[::-1], n_cell)
+    on_image = (r1 >= r0) & (c1 >= c0)
+    zyx, r0, r1, c0, c1 = zyx[on_image], r0[on_image], r1[on_image], c0[on_image], c1[on_image]
+    cell_layer = layers[tuple(zyx.T)] if zyx.size else np.zeros(0, np.int64)
+    read_seconds = kernel_seconds = 0.0
+    read = hidden = 0
+    alpha = np.zeros((h, w), np.float32)
+    far = np.float32(3.0e38)
+    for layer in np.unique(cell_layer):
+        mine = np.flatnonzero(cell_layer == layer)
+        for i in mine:
+            cz, cy, cx = (int(v) for v in zyx[i])
+            if np.all(alpha[r0[i] : r1[i] + 1, c0[i] : c1[i] + 1] >= settings.ert_threshold):
+                hidden += 1  # every ray over it has terminated: not read
+                continue
+            clock = time.perf_counter()
+            block = np.ascontiguousarray(store.read_cell(level, (cz, cy, cx), ghost=ghost))
+            read_seconds += time.perf_counter() - clock
+            read += 1
+            clock = time.perf_counter()
+            cl.enqueue_copy(queue, cell_buf, block)
+            ijk = (cx, cy, cz)
+            low = [(-far if c == 0 else np.float32(c * n_cell)) for c in ijk]
+            high = [(far if c == n - 1 else np.float32((c + 1) * n_cell)) for c, n in zip(ijk, cells[::-1], strict=True)]
+            set_kernel_arguments(
+                kernel, cell=cell_buf, nx=block.shape[2], ny=block.shape[1], nz=block.shape[0],
+                first_x=cx * n_cell - ghost, first_y=cy * n_cell - ghost, first_z=cz * n_cell - ghost,
+                lo_x=low[0], lo_y=low[1], lo_z=low[2], hi_x=high[0], hi_y=high[1], hi_z=high[2],
+                x0=int(c0[i]), y0=int(r0[i]), tf=table_buf, tf_n=TABLE_SIZE, P=params_buf, width=w, height=h,
+                image=image_buf, sample_count=count_buf,
+            )  # fmt: skip
+            items = (int(c1[i] - c0[i] + 1), int(r1[i] - r0[i] + 1))
+            local = (8, 8)
+            cl.enqueue_nd_range_kernel(queue, kernel, tuple(-(-n // 8) * 8 for n in items), local).wait()
+            kernel_seconds += time.perf_counter() - clock
+        if settings.ert_threshold < 1.0 and mine.size:
+            cl.enqueue_copy(queue, image, image_buf)  # the opacity so far: which footprints are done
+            alpha = image[..., 3]
+    cl.enqueue_copy(queue, image, image_buf)
+    counts = np.empty(w * h, np.int32)
+    cl.enqueue_copy(queue, counts, count_buf)
+    stats = {"samples": int(counts.sum(dtype=np.int64)), "cells_read": read, "cells_hidden": hidden,
+             "cells_skipped_empty": int(np.count_nonzero(~visible)), "layers": int(layers.max()) + 1,
+             "read_seconds": read_seconds, "kernel_seconds": kernel_seconds, "compile_seconds": compile_seconds,
+             "step_mm": step, "device": backend.description}  # fmt: skip
+    return RenderResult(image, time.perf_counter() - start, "opencl (cells)", stats)

@@ -37,7 +37,7 @@ from .._volume import Volume
 from ..errors import RenderError
 from ._raycaster import BRICK_EMPTY, TABLE_SIZE, OpenCLRayCaster  # (it calls back here lazily)
 
-__all__ = ["TILE_PIXELS", "HybridBalance", "render_host_determined", "tile_depth_spans"]
+__all__ = ["TILE_PIXELS", "HybridBalance", "cell_footprints", "render_host_determined", "tile_depth_spans"]
 
 #: A tile's side in pixels: 16, the lanes kernel's rays of a row.
 TILE_PIXELS = 16
@@ -78,10 +78,30 @@ def tile_depth_spans(volume: Volume, camera: Camera, cells: np.ndarray, cell_vox
     zyx = np.argwhere(cells)
     if zyx.size == 0:
         return out
+    start, end, r0, r1, c0, c1 = cell_footprints(volume, camera, zyx[:, ::-1], np.array(cells.shape[::-1]), cell_voxels)
+    seen = (c1 >= c0) & (r1 >= r0)
+    for s, e, a0, a1, b0, b1 in zip(start[seen], end[seen], r0[seen].astype(int) // tile,
+                                    r1[seen].astype(int) // tile, c0[seen].astype(int) // tile,
+                                    c1[seen].astype(int) // tile, strict=True):  # fmt: skip
+        block = out[a0 : a1 + 1, b0 : b1 + 1]
+        np.minimum(block[..., 0], s, out=block[..., 0])
+        np.maximum(block[..., 1], e, out=block[..., 1])
+    return out
+
+
+def cell_footprints(volume, camera: Camera, ijk: np.ndarray, cells_xyz: np.ndarray, cell_voxels: int):
+    """Where cells ``ijk`` ((m, 3) indices, x y z, of a grid of ``cells_xyz`` cells of ``cell_voxels``
+    voxels; the first and last of an axis reach the ray box's faces) lie in the image and along its rays.
+
+    Returns ``(start, end, r0, r1, c0, c1)``, each (m,): the least and greatest distance along a ray
+    (mm) at which a ray can be inside the cell, and the rows and columns (inclusive; ``r1 < r0`` where
+    it is off the image) of its footprint with a pixel of margin for float32 rays; a cell with a corner
+    at or behind the eye's plane covers the whole image.
+    """
     lo, hi = index_box(volume)
     a, _, origin = index_frame(volume)
-    ijk = zyx[:, ::-1].astype(np.float64)  # (x, y, z) cell indices
-    top = np.array(cells.shape[::-1]) - 1
+    ijk = np.asarray(ijk, dtype=np.float64)
+    top = np.asarray(cells_xyz) - 1
     lower = np.where(ijk == 0, lo, ijk * cell_voxels)
     upper = np.where(ijk == top, hi, np.minimum((ijk + 1) * cell_voxels, hi))
     corners_idx = np.stack([np.where(np.array([(c >> k) & 1 for k in range(3)], bool), upper, lower)
@@ -102,7 +122,7 @@ def tile_depth_spans(volume: Volume, camera: Camera, cells: np.ndarray, cell_vox
         safe = np.where(depth > 1e-6, depth, 1.0)
         u, v = along_r / safe, along_u / safe
     else:
-        in_front = np.ones(len(zyx), bool)
+        in_front = np.ones(len(ijk), bool)
         u, v = along_r, along_u
     # Continuous pixel-centre coordinates (pixel c's centre at c), one pixel of margin for float32 rays.
     px = (u + 1.0) * 0.5 * camera.width - 0.5
@@ -113,14 +133,7 @@ def tile_depth_spans(volume: Volume, camera: Camera, cells: np.ndarray, cell_vox
     r1 = np.where(in_front, np.floor(py.max(axis=1)) + 1, camera.height - 1)
     c0, c1 = np.clip(c0, 0, camera.width - 1), np.clip(c1, -1, camera.width - 1)
     r0, r1 = np.clip(r0, 0, camera.height - 1), np.clip(r1, -1, camera.height - 1)
-    seen = (c1 >= c0) & (r1 >= r0)
-    for s, e, a0, a1, b0, b1 in zip(start[seen], end[seen], r0[seen].astype(int) // tile,
-                                    r1[seen].astype(int) // tile, c0[seen].astype(int) // tile,
-                                    c1[seen].astype(int) // tile, strict=True):  # fmt: skip
-        block = out[a0 : a1 + 1, b0 : b1 + 1]
-        np.minimum(block[..., 0], s, out=block[..., 0])
-        np.maximum(block[..., 1], e, out=block[..., 1])
-    return out
+    return start, end, r0.astype(np.int64), r1.astype(np.int64), c0.astype(np.int64), c1.astype(np.int64)
 
 
 @dataclass(frozen=True)

@@ -564,33 +564,39 @@ class OpenCLRayCaster:
         return self._placeholder
 
     def _parameters(self, camera: Camera, settings: RenderSettings, step: float, tf_lo: float, tf_scale: float):
-        a, a_inv, origin = index_frame(self.volume)
-        forward, right_half, up_half = camera.image_plane()
-        eye_idx = a_inv @ (np.array(camera.position_lps_mm) - origin)
-        lo, hi = index_box(self.volume)
-        p = np.zeros(_P["count"], np.float64)
-        for name, value in (("eye", eye_idx), ("f_idx", a_inv @ forward), ("r_idx", a_inv @ right_half),
-                            ("u_idx", a_inv @ up_half), ("f_w", forward), ("r_w", right_half), ("u_w", up_half),
-                            ("ainv", a_inv.reshape(-1)), ("lo", lo), ("hi", hi), ("step", step),
-                            ("ert", settings.ert_threshold), ("ortho", camera.projection == "orthographic"),
-                            ("tf_lo", tf_lo), ("tf_scale", tf_scale), ("cam_up", camera.basis()[2])):  # fmt: skip
-            _fill(p, name, value)
-        if self.lattice is not None:
-            lv = self.lattice
-            grids = lv.sub_grids()
-            _fill(p, "lat_step", grids[0][1] / lv.unit_mm)
-            if len(grids) == 2:
-                _fill(p, "lat_off1", grids[1][0] / lv.unit_mm)
-                _fill(p, "lat_n1", grids[1][2].shape[::-1])
-            _fill(p, "lat_nn", nearest_neighbour_distance_mm(lv.kind, lv.unit_mm) / lv.unit_mm)
-        if settings.shading is not None:
-            s = settings.shading
-            cosines = np.linspace(0.0, 1.0, SPECULAR_TABLE_SIZE)
-            for name, value in (("ka", s.ambient), ("kd", s.diffuse), ("ks", s.specular), ("shine", s.shininess),
-                                ("w2", s.second_light), ("specular", cosines**s.shininess)):  # fmt: skip
-                _fill(p, name, value)
-        return p.astype(np.float32)
+        return parameter_block(self.volume, camera, settings, step, tf_lo, tf_scale)
 
+
+def parameter_block(volume, camera: Camera, settings: RenderSettings, step: float, tf_lo: float,
+                    tf_scale: float) -> np.ndarray:  # fmt: skip
+    """The kernels' ``__constant float`` parameter block (``_PARAMETER_BLOCK``) for a view of ``volume``
+    (a Volume, a LatticeVolume, or a store level's geometry: what :func:`index_frame` reads)."""
+    a, a_inv, origin = index_frame(volume)
+    forward, right_half, up_half = camera.image_plane()
+    eye_idx = a_inv @ (np.array(camera.position_lps_mm) - origin)
+    lo, hi = index_box(volume)
+    p = np.zeros(_P["count"], np.float64)
+    for name, value in (("eye", eye_idx), ("f_idx", a_inv @ forward), ("r_idx", a_inv @ right_half),
+                        ("u_idx", a_inv @ up_half), ("f_w", forward), ("r_w", right_half), ("u_w", up_half),
+                        ("ainv", a_inv.reshape(-1)), ("lo", lo), ("hi", hi), ("step", step),
+                        ("ert", settings.ert_threshold), ("ortho", camera.projection == "orthographic"),
+                        ("tf_lo", tf_lo), ("tf_scale", tf_scale), ("cam_up", camera.basis()[2])):  # fmt: skip
+        _fill(p, name, value)
+    if isinstance(volume, LatticeVolume):
+        lv = volume
+        grids = lv.sub_grids()
+        _fill(p, "lat_step", grids[0][1] / lv.unit_mm)
+        if len(grids) == 2:
+            _fill(p, "lat_off1", grids[1][0] / lv.unit_mm)
+            _fill(p, "lat_n1", grids[1][2].shape[::-1])
+        _fill(p, "lat_nn", nearest_neighbour_distance_mm(lv.kind, lv.unit_mm) / lv.unit_mm)
+    if settings.shading is not None:
+        s = settings.shading
+        cosines = np.linspace(0.0, 1.0, SPECULAR_TABLE_SIZE)
+        for name, value in (("ka", s.ambient), ("kd", s.diffuse), ("ks", s.specular), ("shine", s.shininess),
+                            ("w2", s.second_light), ("specular", cosines**s.shininess)):  # fmt: skip
+            _fill(p, name, value)
+    return p.astype(np.float32)
 
 def render(
     volume: Volume | LatticeVolume,
