@@ -372,3 +372,69 @@ def open_volume_store(path: str | os.PathLike) -> VolumeStore:
     return VolumeStore(path, int(meta["cell_voxels"]), shapes, np.dtype(meta["dtype"]),
                        tuple(meta["spacing_mm"]), tuple(meta["origin_lps_mm"]),
                        np.asarray(meta["direction"], dtype=np.float64), arrays, minmax)  # fmt: skip
+
+
+class ChunkCache:
+    """The host level of the memory hierarchy: a store's decoded chunks (cells without ghost voxels),
+    least recently used first out, within ``budget_bytes``; a cell with its ghost voxels is put
+    together from its chunk and its neighbours' (which the cells beside it need anyway).
+
+    ``hits`` and ``misses`` count chunk reads; ``bytes_read`` the decoded bytes read from the store.
+    """
+
+    def __init__(self, store: VolumeStore, budget_bytes: int) -> None:
+        from collections import OrderedDict
+
+        self.store, self.budget_bytes = store, int(budget_bytes)
+        self._chunks: OrderedDict = OrderedDict()
+        self.bytes_held = self.peak_bytes = 0
+        self.hits = self.misses = self.bytes_read = 0
+
+    def chunk(self, level: int, index_zyx: tuple[int, int, int]) -> np.ndarray:
+        key = (level, *index_zyx)
+        if key in self._chunks:
+            self._chunks.move_to_end(key)
+            self.hits += 1
+            return self._chunks[key]
+        n = self.store.cell_voxels
+        sel = tuple(slice(c * n, min((c + 1) * n, s)) for c, s in zip(index_zyx, self.store.shapes[level], strict=True))
+        block = np.asarray(self.store._arrays[level][sel])
+        self.misses += 1
+        self.bytes_read += block.nbytes
+        self._chunks[key] = block
+        self.bytes_held += block.nbytes
+        while self.bytes_held > self.budget_bytes and len(self._chunks) > 1:
+            _, old = self._chunks.popitem(last=False)
+            self.bytes_held -= old.nbytes
+        self.peak_bytes = max(self.peak_bytes, self.bytes_held)
+        return block
+
+    def cell(self, level: int, cell_zyx: tuple[int, int, int], ghost: int = 1) -> np.ndarray:
+        """:meth:`VolumeStore.read_cell` from the cached chunks (ghost at most one cell)."""
+        n, shape = self.store.cell_voxels, self.store.shapes[level]
+        if not 0 <= ghost <= n:
+            raise StoreError(f"ghost must be in [0, {n}] voxels, got {ghost}")
+        lo = [c * n - ghost for c in cell_zyx]
+        hi = [min((c + 1) * n, s) + ghost for c, s in zip(cell_zyx, shape, strict=True)]
+        out = np.empty(tuple(b - a for a, b in zip(lo, hi, strict=True)), dtype=self.store.dtype)
+        clipped_lo = [max(a, 0) for a in lo]
+        clipped_hi = [min(b, s) for b, s in zip(hi, shape, strict=True)]
+        cells = self.store.cells(level)
+        ranges = [range(max(c - 1, 0), min(c + 1, m - 1) + 1) for c, m in zip(cell_zyx, cells, strict=True)]
+        for kz in ranges[0]:
+            for ky in ranges[1]:
+                for kx in ranges[2]:
+                    k = (kz, ky, kx)
+                    a = [max(clipped_lo[d], k[d] * n) for d in range(3)]
+                    b = [min(clipped_hi[d], (k[d] + 1) * n) for d in range(3)]
+                    if any(b[d] <= a[d] for d in range(3)):
+                        continue
+                    block = self.chunk(level, k)
+                    out[a[0] - lo[0] : b[0] - lo[0], a[1] - lo[1] : b[1] - lo[1], a[2] - lo[2] : b[2] - lo[2]] = block[
+                        a[0] - k[0] * n : b[0] - k[0] * n, a[1] - k[1] * n : b[1] - k[1] * n, a[2] - k[2] * n : b[2] - k[2] * n]
+        # At the volume's faces the ghost voxels repeat the edge (as a clamped sample reads them).
+        inner = tuple(slice(a - l, b - l) for a, b, l in zip(clipped_lo, clipped_hi, lo, strict=True))
+        pad = [(a - l, h - b) for a, b, l, h in zip(clipped_lo, clipped_hi, lo, hi, strict=True)]
+        if any(p != (0, 0) for p in pad):
+            out = np.pad(out[inner], pad, mode="edge")
+        return out

@@ -339,3 +339,47 @@ def test_the_opencl_cell_caster_skips_cells_hidden_behind_opaque_ones_and_reads_
     monkeypatch.setattr(type(store), "read_cell", lambda *a, **k: pytest.fail("an empty cell was read"))
     empty = render_cells(store, nothing, camera)
     assert not empty.image.any() and empty.stats["cells_read"] == 0
+
+
+def test_a_small_memory_budget_evicts_cells_and_keeps_the_image(smooth_store):
+    from latticecad.rendering import RenderSettings, transfer_function_preset
+    from latticecad.rendering.errors import RenderError
+    from latticecad.rendering.renderers._bricked import StoreRenderer, render_cells
+
+    volume, store = smooth_store
+    cameras = _cameras(volume)
+    tf, settings = transfer_function_preset("ct-soft-tissue"), RenderSettings(0.5, 0.99)
+    roomy = StoreRenderer(store)
+    first = roomy.render(tf, cameras["outside"], settings)
+    again = roomy.render(tf, cameras["outside"], settings)
+    assert first.stats["chunk_misses"] == np.prod(store.cells(0)) and again.stats["chunk_misses"] == 0  # warm
+    assert again.stats["cells_read"] == 0 and again.stats["device_hits"] == first.stats["cells_read"]
+    np.testing.assert_array_equal(again.image, first.image)
+    # The image, and 60 chunks' bytes: half for the device (15 cells of 10^3 with their ghost voxels), half
+    # (30 chunks) for the host: fewer than the 48 cells of the volume, more than the 27 a cell is made of.
+    camera = cameras["outside"]
+    budget_mb = (camera.width * camera.height * 20 + 60 * 8**3 * 2) / 2**20
+    tight = StoreRenderer(store, memory_budget_mb=budget_mb)
+    frames = [tight.render(tf, view, settings) for view in (camera, cameras["orthographic"], camera)]
+    np.testing.assert_array_equal(frames[0].image, first.image)  # the same casts, in the same order
+    np.testing.assert_array_equal(frames[2].image, first.image)
+    for frame in frames:
+        s = frame.stats
+        assert s["device_slots"] == 15 and s["image_bytes"] + s["device_pool_bytes"] + s["host_peak_bytes"] <= budget_mb * 2**20
+    assert frames[2].stats["cells_read"] > 0  # evicted from the device by the other view's cells: sent again
+    with pytest.raises(RenderError, match="cannot hold the 14x12 image, one cell of 10\\^3 on the device"):
+        render_cells(store, tf, camera, settings=settings, memory_budget_mb=0.01)
+
+
+def test_the_host_chunk_cache_puts_cells_together_as_the_store_reads_them_within_its_budget(volume, store):
+    from latticecad.rendering.store import ChunkCache
+
+    roomy = ChunkCache(store, 10**9)
+    for cell in np.ndindex(store.cells(0)):
+        for ghost in (0, 1, 2):
+            np.testing.assert_array_equal(roomy.cell(0, cell, ghost), store.read_cell(0, cell, ghost))
+    assert roomy.misses == np.prod(store.cells(0)) and roomy.bytes_read == volume.data.nbytes  # each chunk once
+    small = ChunkCache(store, 4 * 8**3 * 2)  # four chunks
+    for cell in np.ndindex(store.cells(0)):
+        np.testing.assert_array_equal(small.cell(0, cell, 1), store.read_cell(0, cell, 1))
+    assert small.peak_bytes <= 4 * 8**3 * 2 and small.misses > roomy.misses  # evicted, read again

@@ -643,7 +643,8 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
 /* One cell of a volume store (renderers/_bricked.py; render_cells_reference is its float64 definition):
  * the rays of the footprint rectangle x0.., y0.. take the segments whose midpoints lie in the cell,
  * sampling the cell's buffer (its voxels and ghost voxels, `first` the volume index of its first
- * one), and composite them onto what the layers before left in `image` (premultiplied RGBA).
+ * one; it sits in slot `slot` of the device's pool of cells), and composite them onto what the layers
+ * before left in `image` (premultiplied RGBA).
  *
  * A segment belongs to the cell whose half-open box [cell_lo, cell_hi) holds its midpoint (the
  * outer faces at +-FAR_T). The first and last of a ray's segments in the cell come from where the
@@ -651,7 +652,8 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
  * neighbour computes them from, so that each segment is taken by exactly one cell; the last,
  * shorter segment of the ray (its midpoint short of the full step's) is placed by its own midpoint. */
 #define RAYCAST_CELL_ARGS                                                                                  \
-    __global const VOXEL_T *cell, int nx, int ny, int nz, float first_x, float first_y, float first_z,        \
+    __global const VOXEL_T *slots, int slot, int slot_voxels, int nx, int ny, int nz,                       \
+        float first_x, float first_y, float first_z,                                                      \
         float lo_x, float lo_y, float lo_z, float hi_x, float hi_y, float hi_z, int x0, int y0,           \
         __global const float4 *tf, int tf_n, __constant float *P, int width, int height,                      \
         __global float4 *image, __global int *sample_count
@@ -698,6 +700,7 @@ __kernel void raycast_cell(RAYCAST_CELL_ARGS)
     ray.o[1] -= first_y;
     ray.o[2] -= first_z;
     Accumulated acc = {before.x, before.y, before.z, before.w, 0, -1, 0.0f};
+    __global const VOXEL_T *cell = slots + (long)slot * slot_voxels; /* this cell's slot of the device pool */
     int next = composite_segments(&ray, i0, MAXF(i0, i1), n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
     if (owns_last && next < n_seg) composite_segments(&ray, n_seg - 1, n_seg, n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
     image[pixel] = (float4)(acc.r, acc.g, acc.b, acc.a);

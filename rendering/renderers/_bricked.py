@@ -40,7 +40,7 @@ from .._transfer import TransferFunction
 from ..errors import RenderError
 from ._reference import shade_blinn_phong
 
-__all__ = ["cell_layers", "render_cells", "render_cells_reference"]
+__all__ = ["StoreRenderer", "cell_layers", "render_cells", "render_cells_reference"]
 
 
 @dataclass(frozen=True)
@@ -196,121 +196,205 @@ def render_cells_reference(
                          "layers": int(layers.max()) + 1 if layers.size else 0, "step_mm": step})  # fmt: skip
 
 
-def render_cells(
-    store,
-    transfer_function: TransferFunction,
-    camera: Camera,
-    *,
-    level: int = 0,
-    settings: RenderSettings = RenderSettings(),
-    backend=None,
-) -> RenderResult:
-    """Ray cast a store level cell by cell on the OpenCL device (``kernels/raycast.cl``, ``raycast_cell``).
+#: Bytes of a budget the image's accumulators do not take: half for the device's cells, half for the host's chunks.
+DEVICE_SHARE = 0.5
 
-    The image of :func:`render_cells_reference` in float32 (and so of the in-core caster): layer by
-    layer, each visible cell read with its ghost voxels, sent to the device and cast over its
-    footprint; a cell whose footprint is opaque already is not read (early ray termination across
-    cells, judged after each layer). One cell is on the device at a time in this first form.
 
-    Returns
-    -------
-    RenderResult
-        ``stats``: samples, cells read, skipped as empty and skipped as hidden, layers, and the seconds
-        spent reading cells and in kernels.
+class StoreRenderer:
+    """A volume store cast cell by cell on the OpenCL device, its memory pools kept from frame to frame.
+
+    The memory hierarchy (Fig. 2.8): a pool of cells (with their ghost voxels) on the device, a
+    cache of decoded chunks on the host (:class:`~latticecad.rendering.store.ChunkCache`), and the
+    store on disk; the least recently used goes first in both. ``memory_budget_mb`` bounds the two
+    pools and a frame's image accumulators together (default: room for every cell of level 0); a
+    slot is refilled only after the kernels queued before it have read it (the queue is in order),
+    and a host block stays referenced until its copy is done.
     """
-    import pyopencl as cl
 
-    from .._backend import build_program, opencl_backend, set_kernel_arguments
-    from ._hybrid import cell_footprints
-    from ._raycaster import PARAMETER_DEFINES, SPECULAR_TABLE_MAX_SHININESS, TABLE_SIZE, parameter_block
+    def __init__(self, store, *, memory_budget_mb: float | None = None, backend=None) -> None:
+        from .._backend import VOXEL_TYPES, opencl_backend
 
-    if settings.classification != "post":
-        raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
-                          "segments reach into the next cell")  # fmt: skip
-    if not 0 <= level < store.levels:
-        raise RenderError(f"level {level} is not in the store's levels 0..{store.levels - 1}")
-    backend = backend or opencl_backend()
-    from .._backend import VOXEL_TYPES
+        if np.dtype(store.dtype) not in VOXEL_TYPES:
+            raise RenderError(f"{store.path}: the kernels read {sorted(str(t) for t in VOXEL_TYPES)}, not {store.dtype}")
+        if memory_budget_mb is not None and not (np.isfinite(memory_budget_mb) and memory_budget_mb > 0):
+            raise RenderError(f"memory_budget_mb must be a positive number of MB, got {memory_budget_mb!r}")
+        self.store, self.memory_budget_mb = store, memory_budget_mb
+        self.backend = backend or opencl_backend()
+        self._pools: dict = {}  # (ghost, image bytes) -> the device pool and host cache for frames of that kind
 
-    if store.dtype not in VOXEL_TYPES:
-        raise RenderError(f"{store.path}: the kernels read {sorted(str(t) for t in VOXEL_TYPES)}, not {store.dtype}")
-    ctx, queue = backend.context, backend.queue
-    geometry = _level_geometry(store, level)
-    n_cell = store.cell_voxels
-    ghost = 2 if settings.shading is not None else 1
-    defines = {"VOXEL_T": VOXEL_TYPES[np.dtype(store.dtype)], "CELLS": None, **PARAMETER_DEFINES}
-    if settings.shading is not None:
-        defines["SHADING"] = None
-        if settings.shading.shininess <= SPECULAR_TABLE_MAX_SHININESS:
-            defines["SPECULAR_TABLE"] = None
-    build_start = time.perf_counter()
-    kernel = cl.Kernel(build_program(backend, "raycast.cl", defines), "raycast_cell")
-    start = time.perf_counter()
-    compile_seconds = start - build_start
-    step = settings.step_mm(geometry)
-    lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
-    scale = (TABLE_SIZE - 1) / (hi - lo)
-    mf = cl.mem_flags
-    table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
-    params = parameter_block(geometry, camera, settings, step, lo, scale)
-    params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
-    w, h = camera.width, camera.height
-    image = np.zeros((h, w, 4), np.float32)
-    image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
-    count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
-    side = n_cell + 2 * ghost
-    cell_buf = cl.Buffer(ctx, mf.READ_ONLY, size=side**3 * np.dtype(store.dtype).itemsize)
+    def _pools_for(self, ghost: int, image_bytes: int, w: int, h: int):
+        import pyopencl as cl
+        from collections import OrderedDict
 
-    cells = np.array(store.cells(level))  # (z, y, x)
-    minmax = store.min_max(level)
-    _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
-                                              np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
-    visible = (amax > 0) & np.isfinite(minmax[..., 0])
-    layers = cell_layers(tuple(cells), camera, geometry, n_cell)
-    zyx = np.argwhere(visible)
-    start_mm, end_mm, r0, r1, c0, c1 = cell_footprints(geometry, camera, zyx[:, ::-1], cells[::-1], n_cell)
-    on_image = (r1 >= r0) & (c1 >= c0)
-    zyx, r0, r1, c0, c1 = zyx[on_image], r0[on_image], r1[on_image], c0[on_image], c1[on_image]
-    cell_layer = layers[tuple(zyx.T)] if zyx.size else np.zeros(0, np.int64)
-    read_seconds = kernel_seconds = 0.0
-    read = hidden = 0
-    alpha = np.zeros((h, w), np.float32)
-    far = np.float32(3.0e38)
-    for layer in np.unique(cell_layer):
-        mine = np.flatnonzero(cell_layer == layer)
-        for i in mine:
-            cz, cy, cx = (int(v) for v in zyx[i])
-            if np.all(alpha[r0[i] : r1[i] + 1, c0[i] : c1[i] + 1] >= settings.ert_threshold):
-                hidden += 1  # every ray over it has terminated: not read
-                continue
-            clock = time.perf_counter()
-            block = np.ascontiguousarray(store.read_cell(level, (cz, cy, cx), ghost=ghost))
-            read_seconds += time.perf_counter() - clock
-            read += 1
-            clock = time.perf_counter()
-            cl.enqueue_copy(queue, cell_buf, block)
-            ijk = (cx, cy, cz)
-            low = [(-far if c == 0 else np.float32(c * n_cell)) for c in ijk]
-            high = [(far if c == n - 1 else np.float32((c + 1) * n_cell)) for c, n in zip(ijk, cells[::-1], strict=True)]
-            set_kernel_arguments(
-                kernel, cell=cell_buf, nx=block.shape[2], ny=block.shape[1], nz=block.shape[0],
-                first_x=cx * n_cell - ghost, first_y=cy * n_cell - ghost, first_z=cz * n_cell - ghost,
-                lo_x=low[0], lo_y=low[1], lo_z=low[2], hi_x=high[0], hi_y=high[1], hi_z=high[2],
-                x0=int(c0[i]), y0=int(r0[i]), tf=table_buf, tf_n=TABLE_SIZE, P=params_buf, width=w, height=h,
-                image=image_buf, sample_count=count_buf,
-            )  # fmt: skip
-            items = (int(c1[i] - c0[i] + 1), int(r1[i] - r0[i] + 1))
-            local = (8, 8)
-            cl.enqueue_nd_range_kernel(queue, kernel, tuple(-(-n // 8) * 8 for n in items), local).wait()
-            kernel_seconds += time.perf_counter() - clock
-        if settings.ert_threshold < 1.0 and mine.size:
-            cl.enqueue_copy(queue, image, image_buf)  # the opacity so far: which footprints are done
-            alpha = image[..., 3]
-    cl.enqueue_copy(queue, image, image_buf)
-    counts = np.empty(w * h, np.int32)
-    cl.enqueue_copy(queue, counts, count_buf)
-    stats = {"samples": int(counts.sum(dtype=np.int64)), "cells_read": read, "cells_hidden": hidden,
-             "cells_skipped_empty": int(np.count_nonzero(~visible)), "layers": int(layers.max()) + 1,
-             "read_seconds": read_seconds, "kernel_seconds": kernel_seconds, "compile_seconds": compile_seconds,
-             "step_mm": step, "device": backend.description}  # fmt: skip
-    return RenderResult(image, time.perf_counter() - start, "opencl (cells)", stats)
+        from ..store import ChunkCache
+
+        key = (ghost, image_bytes)
+        if key in self._pools:
+            return self._pools[key]
+        self._pools.clear()  # one kind of frame's pools at a time: the budget is for all of them
+        store = self.store
+        n_cell, itemsize = store.cell_voxels, np.dtype(store.dtype).itemsize
+        side = n_cell + 2 * ghost
+        slot_bytes = side**3 * itemsize
+        total_cells = int(np.prod(store.cells(0)))
+        if self.memory_budget_mb is None:
+            slots, host_bytes = total_cells, int(np.prod(store.shapes[0])) * itemsize
+        else:
+            left = float(self.memory_budget_mb) * 2**20 - image_bytes
+            slots = min(int(left * DEVICE_SHARE // slot_bytes), total_cells)
+            host_bytes = int(left - slots * slot_bytes)
+            # A cell with its ghost voxels is put together from up to 27 chunks: they must fit at once.
+            if slots < 1 or host_bytes < 27 * n_cell**3 * itemsize:
+                need = (image_bytes + slot_bytes / DEVICE_SHARE + 27 * n_cell**3 * itemsize) / 2**20
+                raise RenderError(f"a memory budget of {self.memory_budget_mb:g} MB cannot hold the {w}x{h} image, one "
+                                  f"cell of {side}^3 on the device and the 27 chunks around it on the host; it needs at "
+                                  f"least {need:.2f} MB")  # fmt: skip
+        pool = {"slots": slots, "side": side, "buffer": cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY,
+                                                                  size=slots * slot_bytes),
+                "resident": OrderedDict(), "free": list(range(slots)), "chunks": ChunkCache(store, host_bytes),
+                "host_bytes": host_bytes}  # fmt: skip
+        self._pools[key] = pool
+        return pool
+
+    def render(self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
+               *, level: int = 0) -> RenderResult:  # fmt: skip
+        """Ray cast a store level: the image of :func:`render_cells_reference` in float32 (and so of the
+        in-core caster), layer by layer, each visible cell cast over its footprint; a cell whose
+        footprint is opaque already is not read (early ray termination across cells, judged after
+        each layer).
+
+        Returns
+        -------
+        RenderResult
+            ``stats``: samples, cells read, skipped as empty and as hidden, layers; the pools' sizes,
+            hits and misses, the bytes read from the store, and the seconds spent reading and casting.
+        """
+        import pyopencl as cl
+
+        from .._backend import VOXEL_TYPES, build_program, set_kernel_arguments
+        from ._hybrid import cell_footprints
+        from ._raycaster import PARAMETER_DEFINES, SPECULAR_TABLE_MAX_SHININESS, TABLE_SIZE, parameter_block
+
+        store, backend = self.store, self.backend
+        if settings.classification != "post":
+            raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
+                              "segments reach into the next cell")  # fmt: skip
+        if not 0 <= level < store.levels:
+            raise RenderError(f"level {level} is not in the store's levels 0..{store.levels - 1}")
+        ctx, queue = backend.context, backend.queue
+        geometry = _level_geometry(store, level)
+        n_cell = store.cell_voxels
+        ghost = 2 if settings.shading is not None else 1
+        w, h = camera.width, camera.height
+        cells = np.array(store.cells(level))  # (z, y, x)
+        itemsize = np.dtype(store.dtype).itemsize
+        image_bytes = w * h * (16 + 4)
+        pool = self._pools_for(ghost, image_bytes, w, h)
+        side, slots = pool["side"], pool["slots"]
+        slot_voxels = side**3
+        resident, free, chunks = pool["resident"], pool["free"], pool["chunks"]
+        hits_before, misses_before, bytes_before = chunks.hits, chunks.misses, chunks.bytes_read
+        defines = {"VOXEL_T": VOXEL_TYPES[np.dtype(store.dtype)], "CELLS": None, **PARAMETER_DEFINES}
+        if settings.shading is not None:
+            defines["SHADING"] = None
+            if settings.shading.shininess <= SPECULAR_TABLE_MAX_SHININESS:
+                defines["SPECULAR_TABLE"] = None
+        build_start = time.perf_counter()
+        kernel = cl.Kernel(build_program(backend, "raycast.cl", defines), "raycast_cell")
+        start = time.perf_counter()
+        compile_seconds = start - build_start
+        step = settings.step_mm(geometry)
+        lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=step)
+        scale = (TABLE_SIZE - 1) / (hi - lo)
+        mf = cl.mem_flags
+        table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+        params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                               hostbuf=parameter_block(geometry, camera, settings, step, lo, scale))  # fmt: skip
+        image = np.zeros((h, w, 4), np.float32)
+        image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
+        count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
+        in_flight: list[np.ndarray] = []  # the host blocks queued copies read: alive until the layer's wait
+
+        minmax = store.min_max(level)
+        _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
+                                                  np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
+        visible = (amax > 0) & np.isfinite(minmax[..., 0])
+        layers = cell_layers(tuple(cells), camera, geometry, n_cell)
+        zyx = np.argwhere(visible)
+        _, _, r0, r1, c0, c1 = cell_footprints(geometry, camera, zyx[:, ::-1], cells[::-1], n_cell)
+        on_image = (r1 >= r0) & (c1 >= c0)
+        zyx, r0, r1, c0, c1 = zyx[on_image], r0[on_image], r1[on_image], c0[on_image], c1[on_image]
+        cell_layer = layers[tuple(zyx.T)] if zyx.size else np.zeros(0, np.int64)
+        read_seconds = 0.0
+        read = hidden = device_hits = 0
+        alpha = np.zeros((h, w), np.float32)
+        far = np.float32(3.0e38)
+        cast_start = time.perf_counter()
+        for layer in np.unique(cell_layer):
+            mine = np.flatnonzero(cell_layer == layer)
+            for i in mine:
+                cell = tuple(int(v) for v in zyx[i])
+                if np.all(alpha[r0[i] : r1[i] + 1, c0[i] : c1[i] + 1] >= settings.ert_threshold):
+                    hidden += 1  # every ray over it has terminated: not read
+                    continue
+                key = (level, cell)
+                if key in resident:
+                    resident.move_to_end(key)
+                    slot = resident[key]
+                    device_hits += 1
+                else:
+                    # A free slot, or the least recently used cell's (the queue is in order: read already).
+                    slot = free.pop() if free else resident.popitem(last=False)[1]
+                    clock = time.perf_counter()
+                    block = np.zeros((side, side, side), dtype=store.dtype)
+                    part = chunks.cell(level, cell, ghost=ghost)
+                    block[: part.shape[0], : part.shape[1], : part.shape[2]] = part
+                    read_seconds += time.perf_counter() - clock
+                    read += 1
+                    cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
+                                    is_blocking=False)  # fmt: skip
+                    in_flight.append(block)
+                    resident[key] = slot
+                cz, cy, cx = cell
+                ijk = (cx, cy, cz)
+                low = [(-far if c == 0 else np.float32(c * n_cell)) for c in ijk]
+                high = [(far if c == n - 1 else np.float32((c + 1) * n_cell))
+                        for c, n in zip(ijk, cells[::-1], strict=True)]  # fmt: skip
+                set_kernel_arguments(
+                    kernel, slots=pool["buffer"], slot=slot, slot_voxels=slot_voxels, nx=side, ny=side, nz=side,
+                    first_x=cx * n_cell - ghost, first_y=cy * n_cell - ghost, first_z=cz * n_cell - ghost,
+                    lo_x=low[0], lo_y=low[1], lo_z=low[2], hi_x=high[0], hi_y=high[1], hi_z=high[2],
+                    x0=int(c0[i]), y0=int(r0[i]), tf=table_buf, tf_n=TABLE_SIZE, P=params_buf, width=w, height=h,
+                    image=image_buf, sample_count=count_buf,
+                )  # fmt: skip
+                items = (int(c1[i] - c0[i] + 1), int(r1[i] - r0[i] + 1))
+                cl.enqueue_nd_range_kernel(queue, kernel, tuple(-(-n // 8) * 8 for n in items), (8, 8))
+            if mine.size:
+                if settings.ert_threshold < 1.0:
+                    cl.enqueue_copy(queue, image, image_buf)  # blocking: the layer's opacity says what is hidden
+                    alpha = image[..., 3]
+                else:
+                    queue.finish()
+                in_flight.clear()
+        queue.finish()
+        cast_seconds = time.perf_counter() - cast_start - read_seconds
+        cl.enqueue_copy(queue, image, image_buf)
+        counts = np.empty(w * h, np.int32)
+        cl.enqueue_copy(queue, counts, count_buf)
+        stats = {"samples": int(counts.sum(dtype=np.int64)), "cells_read": read, "cells_hidden": hidden,
+                 "cells_skipped_empty": int(np.count_nonzero(~visible)), "layers": int(layers.max()) + 1,
+                 "device_slots": slots, "device_hits": device_hits, "device_pool_bytes": slots * slot_voxels * itemsize,
+                 "host_pool_bytes": pool["host_bytes"], "host_peak_bytes": chunks.peak_bytes,
+                 "chunk_hits": chunks.hits - hits_before, "chunk_misses": chunks.misses - misses_before,
+                 "bytes_read": chunks.bytes_read - bytes_before, "image_bytes": image_bytes,
+                 "read_seconds": read_seconds, "cast_seconds": cast_seconds, "compile_seconds": compile_seconds,
+                 "step_mm": step, "device": backend.description}  # fmt: skip
+        return RenderResult(image, time.perf_counter() - start, "opencl (cells)", stats)
+
+
+def render_cells(store, transfer_function: TransferFunction, camera: Camera, *, level: int = 0,
+                 settings: RenderSettings = RenderSettings(), memory_budget_mb: float | None = None,
+                 backend=None) -> RenderResult:  # fmt: skip
+    """One frame of :class:`StoreRenderer` (its pools are not kept: for several frames, keep a renderer)."""
+    renderer = StoreRenderer(store, memory_budget_mb=memory_budget_mb, backend=backend)
+    return renderer.render(transfer_function, camera, settings, level=level)
