@@ -471,6 +471,50 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _is_volume_store(path: str) -> bool:
+    """A folder holding a latticecad volume store (OME-Zarr with its attributes), not a DICOM folder."""
+    folder = Path(path)
+    return folder.is_dir() and (folder / ".zattrs").is_file() and '"latticecad"' in (folder / ".zattrs").read_text()[:1 << 20]
+
+
+def _render_store(args: argparse.Namespace, tf) -> int:
+    """``latticecad render OUT.zarr``: cell by cell within a memory budget (rendering/renderers/_bricked.py)."""
+    from ..rendering import RenderSettings, ShadingModel, Volume, orbit_camera, save_png
+    from ..rendering.renderers._bricked import StoreRenderer
+    from ..rendering.store import open_volume_store
+
+    for flag, value, default in (("--lattice", args.lattice, None), ("--classification", args.classification, "post"),
+                                 ("--max-error", args.max_error, None), ("--renderer", args.renderer, "raycast"),
+                                 ("--backend", args.backend, "opencl")):  # fmt: skip
+        if value != default:
+            raise UsageError(f"{flag} {value} is not for a volume store: it is cast cell by cell, post-classified, "
+                             "on the OpenCL device")  # fmt: skip
+    store = open_volume_store(args.volume)
+    if not 0 <= args.level < store.levels:
+        raise UsageError(f"--level {args.level}: the store has levels 0..{store.levels - 1}")
+    # The camera sees level 0's box; no voxel is read for it (a zero-stride stand-in for the data).
+    shape = store.shapes[0]
+    frame = Volume(np.broadcast_to(np.zeros(1, np.uint8), shape), store.spacing_mm, store.origin_lps_mm, store.direction)
+    width, height = args.size
+    camera = orbit_camera(frame, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
+                          size=(width, height), projection=args.projection)  # fmt: skip
+    settings = RenderSettings(step_voxels=args.step if args.step is not None else 0.5, ert_threshold=args.ert,
+                              shading=ShadingModel() if args.shade else None)  # fmt: skip
+    renderer = StoreRenderer(store, memory_budget_mb=args.memory_budget_mb)
+    result = renderer.render(tf, camera, settings, level=args.level)
+    out = save_png(result.image, args.out)
+    s = result.stats
+    budget = f"budget {args.memory_budget_mb:g} MB" if args.memory_budget_mb is not None else "no budget"
+    print(f"store {args.volume}: level {args.level} {store.shapes[args.level]} (z, y, x); preset {tf.name}; "
+          f"{width}x{height} on {s['device']}; {budget}")  # fmt: skip
+    print(f"cells: {s['cells_read']} read, {s['cells_hidden']} hidden, {s['cells_skipped_empty']} empty; "
+          f"{s['bytes_read'] / 2**20:.1f} MiB read from the store; pools {s['device_pool_bytes'] / 2**20:.1f} MiB on "
+          f"the device, {s['host_peak_bytes'] / 2**20:.1f} MiB on the host")  # fmt: skip
+    print(f"render: {result.render_seconds:.3f} s ({s['samples'] / 1e6:.2f} M samples)")
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
@@ -486,6 +530,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from ..detection import COLON_TRANSFER_FUNCTIONS, colon_transfer_function
 
     tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
+    if _is_volume_store(args.volume):
+        return _render_store(args, tf)
+    if args.memory_budget_mb is not None or args.level != 0:
+        raise UsageError("--memory-budget-mb and --level are for a volume store (latticecad convert writes one); "
+                         f"{args.volume} is read into memory whole")  # fmt: skip
     volume = load_volume(args.volume, series_uid=args.series_uid)
     width, height = args.size
     field = volume
@@ -647,8 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_convert)
 
     p = sub.add_parser("render", help="ray cast a DICOM folder, NIfTI or MetaImage volume to a PNG image")
-    p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file or .mhd header (with --candidate: a study's "
-                                  "output folder from 'latticecad run')")  # fmt: skip
+    p.add_argument("volume", help="DICOM folder, .nii/.nii.gz file, .mhd header or a volume store from 'latticecad "
+                                  "convert' (with --candidate: a study's output folder from 'latticecad run')")  # fmt: skip
     p.add_argument("--candidate", default=None, metavar="ID", help="endoscopic view of this candidate (e.g. C1)")
     p.add_argument("--preset", type=_transfer_function_name, default="ct-bone",
                    help=f"transfer function: {', '.join(sorted(TRANSFER_FUNCTION_PRESETS))} (the rendering core's), or "
@@ -689,6 +738,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "2.2; the same image); auto: the pure caster wherever the hybrid has not been measured "
                         "faster (so far everywhere: benchmarks/bench_hybrid.py)")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
+    p.add_argument("--memory-budget-mb", type=_number(0.001, 1e7), default=None, metavar="MB",
+                   help="for a volume store (latticecad convert): the most memory its cells and the image may take")
+    p.add_argument("--level", type=_integer(0, 64), default=0,
+                   help="for a volume store: the resolution level to cast (0: the volume; each further one half)")
     p.set_defaults(func=_cmd_render)
     return parser
 

@@ -383,3 +383,29 @@ def test_the_host_chunk_cache_puts_cells_together_as_the_store_reads_them_within
     for cell in np.ndindex(store.cells(0)):
         np.testing.assert_array_equal(small.cell(0, cell, 1), store.read_cell(0, cell, 1))
     assert small.peak_bytes <= 4 * 8**3 * 2 and small.misses > roomy.misses  # evicted, read again
+
+
+def test_render_casts_a_store_within_its_budget_as_the_in_core_caster_does(smooth_store, tmp_path, capsys):
+    from PIL import Image
+
+    from latticecad.pipeline.cli import main
+    from latticecad.pipeline._volume_io import read_nifti
+    from latticecad.pipeline._artefacts import write_nifti
+
+    volume, store = smooth_store
+    common = ["--preset", "ct-soft-tissue", "--size", "40", "32", "--azimuth", "30", "--elevation", "20"]
+    assert main(["render", str(store.path), *common, "--out", str(tmp_path / "cells.png"), "--memory-budget-mb", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "budget 1 MB" in out and "cells: " in out and "render: " in out
+    nifti = tmp_path / "v.nii.gz"
+    write_nifti(volume, nifti)
+    np.testing.assert_array_equal(read_nifti(nifti).data, volume.data)
+    assert main(["render", str(nifti), *common, "--out", str(tmp_path / "in_core.png")]) == 0
+    cells, in_core = (np.asarray(Image.open(tmp_path / f"{n}.png")).astype(int) for n in ("cells", "in_core"))
+    assert np.abs(cells - in_core).max() <= 1  # one 8-bit level: float32 rounding
+    for extra, why in ((["--lattice", "bcc"], "--lattice bcc is not for a volume store"),
+                       (["--level", "7"], "--level 7: the store has levels 0..2")):  # fmt: skip
+        assert main(["render", str(store.path), *common, "--out", str(tmp_path / "x.png"), *extra]) == 1
+        assert why in capsys.readouterr().err
+    assert main(["render", str(nifti), *common, "--out", str(tmp_path / "x.png"), "--memory-budget-mb", "5"]) == 1
+    assert "are for a volume store" in capsys.readouterr().err
