@@ -318,9 +318,14 @@ def test_the_opencl_cell_caster_is_the_cell_by_cell_definition_in_float32(smooth
     for settings in (RenderSettings(0.5, 0.99), RenderSettings(0.5, 1.0, shading=ShadingModel()),
                      RenderSettings(3.0, 0.9), RenderSettings(0.5, 0.5)):  # fmt: skip
         want = render_cells_reference(store, tf, camera, settings=settings)
+        # Without skipping inside the cells: every segment taken, by exactly one cell.
+        plain = render_cells(store, tf, camera, settings=replace(settings, ess_block=0))
+        np.testing.assert_allclose(plain.image, want.image, rtol=0, atol=5e-5)
+        assert plain.stats["samples"] == want.stats["samples"]
+        # Skipping each cell's empty 4^3 bricks (the default): the same image from fewer samples.
         got = render_cells(store, tf, camera, settings=settings)
         np.testing.assert_allclose(got.image, want.image, rtol=0, atol=5e-5)
-        assert got.stats["samples"] == want.stats["samples"]  # each segment taken by exactly one cell
+        assert got.stats["samples"] <= want.stats["samples"]
 
 
 def test_the_opencl_cell_caster_skips_cells_hidden_behind_opaque_ones_and_reads_no_empty_one(smooth_store, monkeypatch):

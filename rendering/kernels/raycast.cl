@@ -376,11 +376,11 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
 }
 
 #ifdef ESS
-/* Composite the ray's segments brick by brick: walk the brick grid with a 3-D DDA
- * (Amanatides-Woo); per brick, sample every segment whose midpoint lies inside it, or pass it
+/* Composite the ray's segments i_start .. i_stop - 1 brick by brick: walk the brick grid with a 3-D
+ * DDA (Amanatides-Woo); per brick, sample every segment whose midpoint lies inside it, or pass it
  * when it is empty; from an empty brick at skip distance k > 1, jump out of the whole empty
  * cube of bricks within k - 1 and re-enter the grid there. */
-ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Accumulated *acc,
+ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int i_start, int i_stop, int n_seg, Accumulated *acc,
                                                    __global const VOXEL_T *vol, int nx, int ny, int nz,
                                                    __global const char4 *gradients,
                                                    __global const float4 *tf, int tf_n,
@@ -401,8 +401,8 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
     }
     float last = (float)(n_seg - 1);
     bool seed = true;
-    int i = 0;
-    while (i < n_seg) {
+    int i = i_start;
+    while (i < i_stop) {
         if (seed) {
             /* Find the brick of segment i's midpoint and its faces along the ray. */
             float ta0 = ray->t_enter + (float)i * ray->step;
@@ -422,7 +422,7 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
                 if (sgn[a] != 0) t_out = MINF(t_out, ((float)(b[a] + ((sgn[a] > 0) ? r + 1 : -r)) * fb - o[a]) * inv_d[a]);
             float next = (t_out - ray->t_enter) * ray->inv_step - 0.5f; /* first midpoint past it: ceil(next) */
             if (next > (float)i) {
-                i = (next > last) ? n_seg : iceil(next);
+                i = (next > last) ? i_stop : MINF(iceil(next), i_stop);
                 seed = true;
                 continue;
             }
@@ -449,9 +449,10 @@ ALWAYS_INLINE void composite_skipping_empty_bricks(const Ray *ray, int n_seg, Ac
             }
         } while (run_on && t_leave < ray->t_exit);
         float next = (t_leave - ray->t_enter) * ray->inv_step - 0.5f;
-        int i_end = (next > last) ? n_seg : MAXF(i, iceil(next));
+        int i_end = (next > last) ? i_stop : MINF(MAXF(i, iceil(next)), i_stop);
         i = (skip == 0) ? composite_segments(ray, i, i_end, n_seg, acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P)
                           : i_end;
+        if (i >= n_seg) return; /* opaque: early ray termination */
     }
 }
 #endif
@@ -538,8 +539,8 @@ __kernel void raycast(RAYCAST_ARGS)
     if (ray.t_exit > ray.t_enter) {
         int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
 #ifdef ESS
-        composite_skipping_empty_bricks(&ray, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P, brick_skip,
-                                        bnx, bny, bnz, brick);
+        composite_skipping_empty_bricks(&ray, 0, n_seg, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P,
+                                        brick_skip, bnx, bny, bnz, brick);
 #else
         int2 range = segment_range(&ray, n_seg, px, py, tile_span, tiles_x);
         composite_segments(&ray, range.x, range.y, n_seg, &acc, vol, nx, ny, nz, gradients, tf, tf_n, pre, pre_n, P);
@@ -656,7 +657,8 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
         float first_x, float first_y, float first_z,                                                      \
         float lo_x, float lo_y, float lo_z, float hi_x, float hi_y, float hi_z, int x0, int y0,           \
         __global const float4 *tf, int tf_n, __constant float *P, int width, int height,                      \
-        __global float4 *image, __global int *sample_count
+        __global float4 *image, __global int *sample_count, __global const uchar *brick_skip, int bricks,      \
+        int brick
 
 __kernel void raycast_cell(RAYCAST_CELL_ARGS)
 {
@@ -701,7 +703,15 @@ __kernel void raycast_cell(RAYCAST_CELL_ARGS)
     ray.o[2] -= first_z;
     Accumulated acc = {before.x, before.y, before.z, before.w, 0, -1, 0.0f};
     __global const VOXEL_T *cell = slots + (long)slot * slot_voxels; /* this cell's slot of the device pool */
+#ifdef ESS
+    /* The cell's own bricks (`bricks` a side of `brick` voxels over its buffer; slot `slot` of brick_skip):
+     * empty ones passed, as the in-core caster passes the volume's. */
+    composite_skipping_empty_bricks(&ray, i0, MAXF(i0, i1), n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P,
+                                    brick_skip + (long)slot * bricks * bricks * bricks, bricks, bricks, bricks, brick);
+    int next = (acc.a >= ray.ert) ? n_seg : i1;
+#else
     int next = composite_segments(&ray, i0, MAXF(i0, i1), n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
+#endif
     if (owns_last && next < n_seg) composite_segments(&ray, n_seg - 1, n_seg, n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
     image[pixel] = (float4)(acc.r, acc.g, acc.b, acc.a);
     sample_count[pixel] += acc.taken;

@@ -222,13 +222,13 @@ class StoreRenderer:
         self.backend = backend or opencl_backend()
         self._pools: dict = {}  # (ghost, image bytes) -> the device pool and host cache for frames of that kind
 
-    def _pools_for(self, ghost: int, image_bytes: int, w: int, h: int):
+    def _pools_for(self, ghost: int, image_bytes: int, w: int, h: int, brick: int):
         import pyopencl as cl
         from collections import OrderedDict
 
         from ..store import ChunkCache
 
-        key = (ghost, image_bytes)
+        key = (ghost, image_bytes, brick)
         if key in self._pools:
             return self._pools[key]
         self._pools.clear()  # one kind of frame's pools at a time: the budget is for all of them
@@ -236,23 +236,27 @@ class StoreRenderer:
         n_cell, itemsize = store.cell_voxels, np.dtype(store.dtype).itemsize
         side = n_cell + 2 * ghost
         slot_bytes = side**3 * itemsize
+        # Per slot on the host: its bricks' min and max (float32) and skip distances, for empty-space skipping.
+        bricks = max(1, -(-(side - 1) // brick)) if brick > 0 else 0
+        slot_host_bytes = 9 * bricks**3
         total_cells = int(np.prod(store.cells(0)))
         if self.memory_budget_mb is None:
             slots, host_bytes = total_cells, int(np.prod(store.shapes[0])) * itemsize
         else:
             left = float(self.memory_budget_mb) * 2**20 - image_bytes
             slots = min(int(left * DEVICE_SHARE // slot_bytes), total_cells)
-            host_bytes = int(left - slots * slot_bytes)
+            host_bytes = int(left - slots * (slot_bytes + slot_host_bytes))
             # A cell with its ghost voxels is put together from up to 27 chunks: they must fit at once.
             if slots < 1 or host_bytes < 27 * n_cell**3 * itemsize:
-                need = (image_bytes + slot_bytes / DEVICE_SHARE + 27 * n_cell**3 * itemsize) / 2**20
+                need = (image_bytes + slot_bytes / DEVICE_SHARE + slot_host_bytes + 27 * n_cell**3 * itemsize) / 2**20
                 raise RenderError(f"a memory budget of {self.memory_budget_mb:g} MB cannot hold the {w}x{h} image, one "
                                   f"cell of {side}^3 on the device and the 27 chunks around it on the host; it needs at "
                                   f"least {need:.2f} MB")  # fmt: skip
         pool = {"slots": slots, "side": side, "buffer": cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY,
                                                                   size=slots * slot_bytes),
                 "resident": OrderedDict(), "free": list(range(slots)), "chunks": ChunkCache(store, host_bytes),
-                "host_bytes": host_bytes}  # fmt: skip
+                "host_bytes": host_bytes, "slot_host_bytes": slot_host_bytes, "bricks": {}, "skip": None,
+                "skip_key": None}  # fmt: skip
         self._pools[key] = pool
         return pool
 
@@ -289,7 +293,7 @@ class StoreRenderer:
         cells = np.array(store.cells(level))  # (z, y, x)
         itemsize = np.dtype(store.dtype).itemsize
         image_bytes = w * h * (16 + 4)
-        pool = self._pools_for(ghost, image_bytes, w, h)
+        pool = self._pools_for(ghost, image_bytes, w, h, int(settings.ess_block))
         side, slots = pool["side"], pool["slots"]
         slot_voxels = side**3
         resident, free, chunks = pool["resident"], pool["free"], pool["chunks"]
@@ -299,6 +303,12 @@ class StoreRenderer:
             defines["SHADING"] = None
             if settings.shading.shininess <= SPECULAR_TABLE_MAX_SHININESS:
                 defines["SPECULAR_TABLE"] = None
+        # Empty-space skipping inside a cell: its own min-max bricks of ess_block voxels (a cell's buffer
+        # of `side` voxels has `bricks` a side), classified for this frame's transfer function.
+        brick = int(settings.ess_block)
+        bricks = max(1, -(-(side - 1) // brick)) if brick > 0 else 1
+        if brick > 0:
+            defines["ESS"] = None
         build_start = time.perf_counter()
         kernel = cl.Kernel(build_program(backend, "raycast.cl", defines), "raycast_cell")
         start = time.perf_counter()
@@ -310,6 +320,24 @@ class StoreRenderer:
         table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                hostbuf=parameter_block(geometry, camera, settings, step, lo, scale))  # fmt: skip
+        if brick > 0:
+            from ._raycaster import MinMaxBricks, build_minmax_bricks, classify_bricks, empty_skip_distance
+
+            tf_key = (transfer_function.scalars.tobytes(), transfer_function.rgba.tobytes(), step, brick, ghost)
+            if pool["skip"] is None:
+                pool["skip"] = cl.Buffer(ctx, mf.READ_ONLY, size=slots * bricks**3)
+                pool["skip_host"] = np.full((slots, bricks, bricks, bricks), 255, np.uint8)
+
+            def skip_map(slot_bricks: MinMaxBricks) -> np.ndarray:
+                classes = classify_bricks(slot_bricks, lo, scale, table[:, 3], settings.ert_threshold)
+                return empty_skip_distance(classes)
+
+            if pool["skip_key"] != tf_key:  # another transfer function: every resident cell's bricks again
+                for slot_index, slot_bricks in pool["bricks"].items():
+                    pool["skip_host"][slot_index] = skip_map(slot_bricks)
+                if pool["bricks"]:
+                    cl.enqueue_copy(queue, pool["skip"], pool["skip_host"])
+                pool["skip_key"] = tf_key
         image = np.zeros((h, w, 4), np.float32)
         image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
         count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
@@ -354,6 +382,14 @@ class StoreRenderer:
                     cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
                                     is_blocking=False)  # fmt: skip
                     in_flight.append(block)
+                    if brick > 0:
+                        slot_bricks = build_minmax_bricks(block, brick)
+                        slot_bricks = MinMaxBricks(brick, slot_bricks.minimum.astype(np.float32),
+                                                   slot_bricks.maximum.astype(np.float32))  # fmt: skip
+                        pool["bricks"][slot] = slot_bricks
+                        pool["skip_host"][slot] = skip_map(slot_bricks)
+                        cl.enqueue_copy(queue, pool["skip"], pool["skip_host"][slot], dst_offset=slot * bricks**3,
+                                        is_blocking=False)  # fmt: skip
                     resident[key] = slot
                 cz, cy, cx = cell
                 ijk = (cx, cy, cz)
@@ -365,7 +401,8 @@ class StoreRenderer:
                     first_x=cx * n_cell - ghost, first_y=cy * n_cell - ghost, first_z=cz * n_cell - ghost,
                     lo_x=low[0], lo_y=low[1], lo_z=low[2], hi_x=high[0], hi_y=high[1], hi_z=high[2],
                     x0=int(c0[i]), y0=int(r0[i]), tf=table_buf, tf_n=TABLE_SIZE, P=params_buf, width=w, height=h,
-                    image=image_buf, sample_count=count_buf,
+                    image=image_buf, sample_count=count_buf, brick_skip=pool["skip"] if brick > 0 else pool["buffer"],
+                    bricks=bricks, brick=max(brick, 1),
                 )  # fmt: skip
                 items = (int(c1[i] - c0[i] + 1), int(r1[i] - r0[i] + 1))
                 cl.enqueue_nd_range_kernel(queue, kernel, tuple(-(-n // 8) * 8 for n in items), (8, 8))
@@ -384,7 +421,8 @@ class StoreRenderer:
         stats = {"samples": int(counts.sum(dtype=np.int64)), "cells_read": read, "cells_hidden": hidden,
                  "cells_skipped_empty": int(np.count_nonzero(~visible)), "layers": int(layers.max()) + 1,
                  "device_slots": slots, "device_hits": device_hits, "device_pool_bytes": slots * slot_voxels * itemsize,
-                 "host_pool_bytes": pool["host_bytes"], "host_peak_bytes": chunks.peak_bytes,
+                 "host_pool_bytes": pool["host_bytes"],
+                 "host_peak_bytes": chunks.peak_bytes + len(pool["bricks"]) * pool["slot_host_bytes"],
                  "chunk_hits": chunks.hits - hits_before, "chunk_misses": chunks.misses - misses_before,
                  "bytes_read": chunks.bytes_read - bytes_before, "image_bytes": image_bytes,
                  "read_seconds": read_seconds, "cast_seconds": cast_seconds, "compile_seconds": compile_seconds,
