@@ -28,7 +28,10 @@ tissue and mottled with gas),
 ``log_area_scale`` (how much the flattening shrank the wall there against
 the study's median: polyps stick out), ``closeness`` (the mean cluster
 closeness of the biopsy pixels there, 0 for area-scale candidates),
-``cap_area_mm2`` and the region's size.
+``cap_area_mm2`` and the region's size, and the study's CT noise
+(``ct_noise_sd_hu``, :func:`ct_noise_sd_hu`), which the classifier takes off
+the spread beneath: at low dose the noise alone spreads the CT beneath a
+polyp as far as stool's texture does.
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ from ._clustering import ClusterModel, image_cluster_distance, suspicious_patche
 from ._shape import wall_shape
 from ._flat_wall import FlatWall
 
-__all__ = ["Candidate", "CandidateFeatures", "find_candidates", "protrusion_candidates", "wall_candidates"]
+__all__ = ["Candidate", "CandidateFeatures", "ct_noise_sd_hu", "find_candidates", "protrusion_candidates",
+           "wall_candidates"]
 
 CAP_SHAPE_INDEX = 0.875  # Koenderink's cap: SI in (7/8, 1]
 RIDGE_SHAPE_INDEX = 0.625  # ridge: SI in (5/8, 7/8]
@@ -62,6 +66,11 @@ SAMPLE_MM2 = 1.0  # one shape sample per mm² of wall ...
 MIN_SAMPLES, MAX_SAMPLES = 200, 3000  # ... within these bounds per region
 BENEATH_MM = (1.5, 2.5, 3.5)  # past the partial-volume blur of the surface, inside a 6 mm polyp
 GAS_HU = -400.0  # gas inside stool
+#: Where a study's noise is measured: fat and soft tissue (no gas, bone or tagged fluid), wide enough that
+#: 60 HU of noise on fat (-100 HU) or tissue (40 HU) stays inside it.
+NOISE_WINDOW_HU = (-250.0, 250.0)
+#: Voxels apart along a row in a pair: past the correlation a reconstruction kernel gives neighbours.
+NOISE_PAIR_STEP = 2
 
 
 @dataclass(frozen=True)
@@ -96,6 +105,8 @@ class CandidateFeatures:
     #: Set where the size is measured in 3D: the cap's extent the size replaced, and which size it is.
     cap_diameter_mm: float | None = None
     size_source: str | None = None
+    #: The study's CT noise (one sd, HU; :func:`ct_noise_sd_hu`), the same for all its candidates.
+    ct_noise_sd_hu: float = float("nan")
 
     def as_dict(self) -> dict:
         """The features as ``candidates.json`` writes them (``pixels`` or ``vertices`` for the region's size)."""
@@ -165,6 +176,32 @@ def _cap_groups(points: np.ndarray, cap: np.ndarray, link_mm: float) -> list[np.
     return [idx[comp == c] for c in range(comp.max() + 1)]
 
 
+def ct_noise_sd_hu(volume: Volume, *, pairs: int = 1_000_000, seed: int = 0) -> float:
+    """The CT's noise: one standard deviation (HU) of a voxel about its true value; NaN where the CT has
+    too little fat or soft tissue to tell (under 1000 pairs).
+
+    From seeded pairs of voxels :data:`NOISE_PAIR_STEP` apart along a row, both in
+    :data:`NOISE_WINDOW_HU`: away from edges their difference is noise alone (sd sqrt 2 times the
+    voxel's), and its median ignores the pairs that straddle an edge:
+    sd = median |a - b| / (0.6745 sqrt 2). Far enough apart that a reconstruction kernel's correlation
+    between neighbours (which differences of adjacent voxels would not see) has died out.
+    """
+    data = np.asarray(volume.data)
+    nx, step = data.shape[-1], NOISE_PAIR_STEP
+    if data.size == 0 or nx <= step:
+        return float("nan")
+    flat = data.reshape(-1)
+    rng = np.random.default_rng(seed)
+    first = rng.integers(0, flat.size, min(int(pairs), flat.size))
+    first = first[(first % nx) < nx - step]  # both in one row
+    a, b = flat[first].astype(np.float64), flat[first + step].astype(np.float64)
+    lo, hi = NOISE_WINDOW_HU
+    both = (a > lo) & (a < hi) & (b > lo) & (b < hi)
+    if both.sum() < 1000:
+        return float("nan")
+    return float(np.median(np.abs(a[both] - b[both]))) / (0.6745 * np.sqrt(2.0))
+
+
 def _ct_beneath(volume: Volume, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(n, depths) CT at each point moved 1.5, 2.5 and 3.5 mm along its normal (NaN outside the volume)."""
     out = np.full((len(points), len(BENEATH_MM)), np.nan)
@@ -201,6 +238,7 @@ def _describe_groups(groups: list[tuple[list[_Region], np.random.Generator]], vo
         return [[] for _ in groups]
     points = np.concatenate([r.points[ok][pick] for r, (ok, pick) in flat])
     shape = wall_shape(volume, points, sigma_mm=sigma_mm)
+    noise = ct_noise_sd_hu(volume)
     out, start = [], 0
     for group in sampled:
         found = []
@@ -208,7 +246,7 @@ def _describe_groups(groups: list[tuple[list[_Region], np.random.Generator]], vo
             part = slice(start, start + len(pick))
             start += len(pick)
             found += _describe_sampled(region, ok, pick, shape.shape_index[part], shape.curvedness_per_mm[part],
-                                       shape.normal_lps[part], volume)  # fmt: skip
+                                       shape.normal_lps[part], volume, noise)  # fmt: skip
         out.append(found)
     return out
 
@@ -218,7 +256,7 @@ def _describe_region(region: _Region, volume: Volume, rng: np.random.Generator, 
     return _describe_groups([([region], rng)], volume, sigma_mm)[0]
 
 
-def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume) -> list[dict]:
+def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume, noise_sd_hu: float) -> list[dict]:
     """One candidate per cap of the sampled region (or one for the region when it has none)."""
     points, area = region.points[ok], region.area_mm2[ok]
     total_area = float(area.sum())
@@ -283,6 +321,7 @@ def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume)
                     ct_std_hu=float(np.std(ct[np.isfinite(ct)])) if np.isfinite(ct).any() else float("nan"),
                     log_area_scale=_nan_mean(log_scale[near]),
                     closeness=near_closeness,
+                    ct_noise_sd_hu=noise_sd_hu,
                 ),
             )
         )

@@ -51,7 +51,7 @@ CANDIDATE_FEATURES = (
     "mean_shape_index",
     "mean_curvedness_per_mm",
     "ct_median_hu",
-    "ct_std_hu",
+    "ct_excess_std_hu",
     "ct_gas_fraction",
     "log_area_scale",
     "closeness",
@@ -78,6 +78,10 @@ def candidate_feature_matrix(candidates) -> np.ndarray:
         darkness = max(0.0, SOFT_TISSUE_HU - peak) / 100.0
         shallow = f.ct_median_by_depth_hu[0] if f.ct_median_by_depth_hu else np.nan
         shallow_dark = max(0.0, SOFT_TISSUE_HU - shallow) / 100.0 if np.isfinite(shallow) else 0.0
+        # The spread beneath that the study's noise does not explain (variances add): stool's texture,
+        # not the scanner's dose. Without a noise figure, the spread as measured.
+        noise = f.ct_noise_sd_hu
+        excess = np.sqrt(max(f.ct_std_hu**2 - noise**2, 0.0)) if np.isfinite(noise) else f.ct_std_hu
         rows.append(
             [
                 np.log(max(c.diameter_mm, 1e-3)),
@@ -87,7 +91,7 @@ def candidate_feature_matrix(candidates) -> np.ndarray:
                 f.mean_shape_index,
                 f.mean_curvedness_per_mm,
                 f.ct_median_hu / 100.0,
-                f.ct_std_hu / 100.0,
+                excess / 100.0,
                 f.ct_gas_fraction,
                 f.log_area_scale,
                 f.closeness,

@@ -872,3 +872,56 @@ def test_candidates_on_one_polyp_share_its_apex_and_one_survives():
 
     head, stalk, elsewhere = cand(1, [0.0, 0.0, 15.0], 6.0), cand(2, [1.5, 0.0, 2.0], 4.0), cand(3, [15.0, 15.0, -0.25], 6.0)
     assert [c.id for c in _one_per_polyp([head, stalk, elsewhere], vol)] == ["C1", "C3"]
+
+
+def test_the_ct_noise_is_the_voxels_sd_white_or_correlated_and_edges_do_not_count():
+    from scipy import ndimage
+
+    from latticecad.detection._candidates import ct_noise_sd_hu
+    from latticecad.rendering import Volume
+
+    rng = np.random.default_rng(11)
+    truth = np.full((24, 64, 128), -100.0)  # fat ...
+    truth[:, :, 40:88] = 40.0  # ... beside soft tissue (two edges in every row: 3 % of the pairs straddle one)
+    truth[:, 28:36, 60:68] = -1000.0  # and a gas tube: outside the window, never measured
+    for sd in (10.0, 30.0, 60.0):
+        white = rng.normal(0.0, sd, truth.shape)
+        assert ct_noise_sd_hu(Volume(np.rint(truth + white).astype(np.int16), (1.0, 1.0, 1.0))) == pytest.approx(sd, rel=0.05)
+        # Noise a reconstruction kernel correlated (0.7 voxel Gaussian), scaled to the same sd per voxel:
+        # pairs two voxels apart still see most of it (adjacent ones would see 63 %).
+        smooth = ndimage.gaussian_filter(rng.normal(0.0, 1.0, truth.shape), 0.7)
+        smooth *= sd / smooth.std()
+        estimate = ct_noise_sd_hu(Volume(np.rint(truth + smooth).astype(np.int16), (1.0, 1.0, 1.0)))
+        assert 0.88 * sd < estimate < 1.06 * sd
+    # Same seed, same figure; a noiseless CT has none; nothing to measure gives NaN, not an error.
+    noisy = Volume(np.rint(truth + rng.normal(0.0, 20.0, truth.shape)).astype(np.int16), (1.0, 1.0, 1.0))
+    assert ct_noise_sd_hu(noisy) == ct_noise_sd_hu(noisy)
+    assert ct_noise_sd_hu(Volume(truth.astype(np.int16), (1.0, 1.0, 1.0))) == 0.0
+    assert np.isnan(ct_noise_sd_hu(Volume(np.full((8, 8, 8), -1000, np.int16), (1.0, 1.0, 1.0))))  # all gas
+    assert np.isnan(ct_noise_sd_hu(Volume(np.zeros((8, 8, 2), np.int16), (1.0, 1.0, 1.0))))  # rows too short
+    assert np.isnan(ct_noise_sd_hu(Volume(np.zeros((1, 1, 1), np.int16), (1.0, 1.0, 1.0))))  # a single voxel
+
+
+def test_the_classifier_reads_the_spread_beneath_less_the_studys_noise():
+    from dataclasses import replace
+
+    from latticecad.detection import Candidate
+    from latticecad.detection._candidates import CandidateFeatures
+    from latticecad.detection._classifier import CANDIDATE_FEATURES, candidate_feature_matrix
+
+    base = CandidateFeatures(
+        source="biopsy image", region_area_mm2=50.0, region_diameter_mm=8.0, region_size=10, samples=100,
+        cap_area_mm2=20.0, cap_fraction=0.8, ridge_fraction=0.1, mean_shape_index=0.9, mean_curvedness_per_mm=0.2,
+        ct_mean_hu=20.0, ct_median_hu=25.0, ct_gas_fraction=0.0, ct_peak_hu=40.0,
+        ct_median_by_depth_hu=(20.0, 25.0, 30.0), ct_std_hu=50.0, log_area_scale=0.1, closeness=0.5,
+    )  # fmt: skip
+    column = CANDIDATE_FEATURES.index("ct_excess_std_hu")
+
+    def row(**changes):
+        c = Candidate("C1", (0.0, 0.0, 0.0), 7.0, 0.5, (0, 0, 1, 1), replace(base, **changes))
+        return candidate_feature_matrix([c])[0]
+
+    assert row(ct_noise_sd_hu=30.0)[column] == pytest.approx(0.40)  # sqrt(50^2 - 30^2) = 40 HU
+    assert row(ct_noise_sd_hu=60.0)[column] == 0.0  # all of it noise: never a negative variance
+    assert row()[column] == pytest.approx(0.50)  # no noise figure: as measured
+    assert np.isnan(row(ct_std_hu=float("nan"), ct_noise_sd_hu=30.0)[column])  # nothing beneath stays missing
