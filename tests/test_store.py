@@ -232,7 +232,12 @@ def _cameras(volume):
     }
 
 
-@pytest.mark.parametrize("camera_name", ["outside", "orthographic", "inside", "at a corner"])
+#: The cameras every cell-order test runs on; the other two (orthographic, at a corner) in the slow set.
+CELL_CAMERAS = ["outside", "inside", pytest.param("orthographic", marks=pytest.mark.slow),
+                pytest.param("at a corner", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("camera_name", CELL_CAMERAS)
 def test_casting_cell_by_cell_in_layers_is_the_in_core_image(smooth_store, camera_name):
     from latticecad.rendering import RenderSettings, ShadingModel, render_reference, transfer_function_preset
     from latticecad.rendering.renderers._bricked import render_cells_reference
@@ -307,7 +312,7 @@ def test_the_cell_renderer_refuses_what_it_does_not_define(smooth_store):
         render_cells_reference(store, tf, camera, level=9)
 
 
-@pytest.mark.parametrize("camera_name", ["outside", "orthographic", "inside", "at a corner"])
+@pytest.mark.parametrize("camera_name", CELL_CAMERAS)
 def test_the_opencl_cell_caster_is_the_cell_by_cell_definition_in_float32(smooth_store, camera_name):
     from latticecad.rendering import RenderSettings, ShadingModel, transfer_function_preset
     from latticecad.rendering.renderers._bricked import render_cells, render_cells_reference
