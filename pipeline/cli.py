@@ -459,15 +459,18 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     from ._volume_io import volume_slab_source
 
     source = volume_slab_source(args.volume, series_uid=args.series_uid)
+    labels = volume_slab_source(args.labels) if args.labels is not None else None
     z, y, x = source.shape
-    print(f"convert: {args.volume}: {x} x {y} x {z} voxels ({source.dtype.name}), cells of {args.cell_voxels}^3")
+    print(f"convert: {args.volume}: {x} x {y} x {z} voxels ({source.dtype.name}), cells of {args.cell_voxels}^3"
+          + (f"; labels from {args.labels}" if labels is not None else ""))  # fmt: skip
     clock = time.perf_counter()
     store = write_volume_store(args.out, source, cell_voxels=args.cell_voxels, overwrite=args.force,
-                               name=Path(args.volume).name, progress=_ProgressBar("slabs"))  # fmt: skip
+                               name=Path(args.volume).name, progress=_ProgressBar("slabs"), labels=labels)  # fmt: skip
     seconds = time.perf_counter() - clock
     stored = sum(f.stat().st_size for f in Path(args.out).rglob("*") if f.is_file())
     levels = ", ".join("x".join(str(n) for n in s[::-1]) for s in store.shapes)
-    print(f"convert: wrote {args.out}: {store.levels} levels ({levels}), {stored / 2**20:.1f} MiB, in {seconds:.1f} s")
+    print(f"convert: wrote {args.out}: {store.levels} levels ({levels}), {stored / 2**20:.1f} MiB, in {seconds:.1f} s"
+          + (f"; labels {list(store.label_values)}" if store.label_values else ""))  # fmt: skip
     return 0
 
 
@@ -501,7 +504,7 @@ def _render_store(args: argparse.Namespace, tf) -> int:
     settings = RenderSettings(step_voxels=args.step if args.step is not None else 0.5, ert_threshold=args.ert,
                               shading=ShadingModel() if args.shade else None)  # fmt: skip
     renderer = StoreRenderer(store, memory_budget_mb=args.memory_budget_mb)
-    result = renderer.render(tf, camera, settings, level=args.level)
+    result = renderer.render(tf, camera, settings, level=args.level, labels=args.labels)
     out = save_png(result.image, args.out)
     s = result.stats
     budget = f"budget {args.memory_budget_mb:g} MB" if args.memory_budget_mb is not None else "no budget"
@@ -532,9 +535,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
     tf = colon_transfer_function(args.preset) if args.preset in COLON_TRANSFER_FUNCTIONS else transfer_function_preset(args.preset)
     if _is_volume_store(args.volume):
         return _render_store(args, tf)
-    if args.memory_budget_mb is not None or args.level != 0:
-        raise UsageError("--memory-budget-mb and --level are for a volume store (latticecad convert writes one); "
-                         f"{args.volume} is read into memory whole")  # fmt: skip
+    if args.memory_budget_mb is not None or args.level != 0 or args.labels is not None:
+        raise UsageError("--memory-budget-mb, --level and --labels are for a volume store (latticecad convert writes "
+                         f"one); {args.volume} is read into memory whole")  # fmt: skip
     volume = load_volume(args.volume, series_uid=args.series_uid)
     width, height = args.size
     field = volume
@@ -692,6 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell-voxels", type=_integer(8, 512), default=64, metavar="N",
                    help="cells (and chunks) of N^3 voxels (8 to 512; default 64)")
     p.add_argument("--force", action="store_true", help="replace an existing store (once the new one is complete)")
+    p.add_argument("--labels", default=None, metavar="LABELS",
+                   help="a label volume of the same grid (e.g. a run's lumen_mask.nii.gz): written as the image's "
+                        "OME-Zarr labels, with which cells hold which label (render --labels casts only those)")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.set_defaults(func=_cmd_convert)
 
@@ -742,6 +748,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="for a volume store (latticecad convert): the most memory its cells and the image may take")
     p.add_argument("--level", type=_integer(0, 64), default=0,
                    help="for a volume store: the resolution level to cast (0: the volume; each further one half)")
+    p.add_argument("--labels", type=int, nargs="+", default=None, metavar="LABEL",
+                   help="for a volume store written with labels: cast only the cells that hold these labels")
     p.set_defaults(func=_cmd_render)
     return parser
 

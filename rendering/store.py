@@ -174,6 +174,61 @@ def _ngff_attrs(name: str, shapes, spacing, origin, direction, cell) -> dict:
     }]}  # fmt: skip
 
 
+#: Distinct labels (besides the background 0) a store indexes per cell.
+MAX_LABELS = 255
+
+
+def _write_labels(root, extra, labels: SlabSource, dtype: np.dtype, shapes, cell: int, spacing, origin, direction,
+                  tick) -> list[int]:  # fmt: skip
+    """The label image as OME-Zarr labels and, per level, which labels each ghost-grown cell holds."""
+    group = root.create_group("labels")
+    group.attrs["labels"] = ["labels"]
+    image = group.create_group("labels")
+    presence_group = extra.create_group("label_cells")
+    found: list[dict] = []
+    previous = None
+    for level, lshape in enumerate(shapes):
+        array = image.create_array(str(level), shape=lshape, chunks=(cell,) * 3, dtype=dtype, fill_value=0,
+                                   chunk_key_encoding={"name": "v2", "separator": "/"})  # fmt: skip
+        cells = tuple(-(-n // cell) for n in lshape)
+        per_cell: dict = {}
+        for cz in range(cells[0]):
+            g0, g1 = max(cz * cell - 1, 0), min((cz + 1) * cell + 1, lshape[0])
+            if level == 0:
+                grown = np.asarray(labels.read_slab(g0, g1))
+                if grown.shape != (g1 - g0,) + lshape[1:]:
+                    raise StoreError(f"the labels gave slices {g0}:{g1} as shape {grown.shape}, expected "
+                                     f"{(g1 - g0,) + lshape[1:]}")  # fmt: skip
+                grown = grown.astype(dtype, copy=False)
+            else:  # every second voxel: a label is a name, not a quantity to average
+                grown = np.asarray(previous[2 * g0 : 2 * g1 : 2, ::2, ::2])
+            z0 = cz * cell - g0
+            array[cz * cell : min((cz + 1) * cell, lshape[0])] = grown[z0 : z0 + min(cell, lshape[0] - cz * cell)]
+            ny, nx = lshape[1:]
+            for cy in range(cells[1]):
+                for cx in range(cells[2]):
+                    block = grown[:, max(cy * cell - 1, 0) : min((cy + 1) * cell + 1, ny),
+                                  max(cx * cell - 1, 0) : min((cx + 1) * cell + 1, nx)]  # fmt: skip
+                    values = np.unique(block)
+                    per_cell[(cz, cy, cx)] = values[values != 0]
+            tick()
+        found.append(per_cell)
+        previous = array
+    values = sorted({int(v) for per_cell in found for vs in per_cell.values() for v in vs})
+    if len(values) > MAX_LABELS:
+        raise StoreError(f"the labels hold {len(values)} distinct values besides 0; a store indexes at most {MAX_LABELS}")
+    index = {v: k for k, v in enumerate(values)}
+    for level, per_cell in enumerate(found):
+        cells = tuple(-(-n // cell) for n in shapes[level])
+        presence = np.zeros(cells + (max(len(values), 1),), dtype=bool)
+        for key, vs in per_cell.items():
+            presence[key + (slice(None),)][[index[int(v)] for v in vs]] = True
+        presence_group.create_array(str(level), data=presence, chunks=presence.shape)
+    image.attrs.update(_ngff_attrs("labels", shapes, spacing, origin, direction, cell))
+    image.attrs["image-label"] = {"version": "0.4", "source": {"image": "../../"}}
+    return values
+
+
 def write_volume_store(
     out: str | os.PathLike,
     source: SlabSource | Volume,
@@ -182,6 +237,7 @@ def write_volume_store(
     name: str = "volume",
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    labels: SlabSource | Volume | None = None,
 ) -> "VolumeStore":
     """Write a volume as an OME-Zarr multiscale store of cells, slab by slab.
 
@@ -199,6 +255,11 @@ def write_volume_store(
         Replace an existing store (only once the new one is complete); else an existing ``out`` is refused.
     progress : callable, optional
         ``progress(done, total)`` after every slab written, over all levels.
+    labels : SlabSource or Volume, optional
+        A label image of the same grid (integers, 0 the background; at most 255 labels besides),
+        written as the image's OME-Zarr labels (``labels/labels``, each coarser level every second
+        voxel) with, per cell and level, which labels its ghost-grown cell holds, so that a renderer
+        casts only the cells of chosen labels (:meth:`VolumeStore.cells_holding`).
 
     Returns
     -------
@@ -221,10 +282,22 @@ def write_volume_store(
     Volume(np.zeros((1, 1, 1), np.uint8), spacing, origin, direction)  # the geometry's own checks
     shapes = _level_shapes(shape, cell)
     slabs = [-(-s[0] // cell) for s in shapes]
-    total, done = sum(slabs), 0
+    if labels is not None:
+        labels = volume_slabs(labels) if isinstance(labels, Volume) else labels
+        if tuple(int(n) for n in labels.shape) != shape:
+            raise StoreError(f"the labels have shape {tuple(labels.shape)}, the volume {shape}: one grid is needed")
+        label_dtype = np.dtype(labels.dtype)
+        if label_dtype.name not in ("uint8", "int16", "uint16"):
+            raise StoreError(f"labels are uint8, int16 or uint16 integers, got {label_dtype.name}")
+    total, done = sum(slabs) * (2 if labels is not None else 1), 0
+
+    def _tick() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
 
     def build(folder: Path) -> None:
-        nonlocal done
         root = zarr.open_group(str(folder), mode="w", zarr_format=2)
         extra = root.create_group("latticecad")
         minmax_group = extra.create_group("minmax")
@@ -248,20 +321,23 @@ def write_volume_store(
                 z0 = cz * cell - g0
                 array[cz * cell : min((cz + 1) * cell, lshape[0])] = grown[z0 : z0 + min(cell, lshape[0] - cz * cell)]
                 minmax[cz] = _slab_min_max(grown, cell, cells[1:])
-                done += 1
-                if progress is not None:
-                    progress(done, total)
+                _tick()
             minmax_group.create_array(str(level), data=minmax, chunks=minmax.shape)
             finite = minmax[np.isfinite(minmax[..., 0])]
             ranges.append([float(finite[:, 0].min()), float(finite[:, 1].max())] if finite.size else [None, None])
             previous = array
         root.attrs.update(_ngff_attrs(name, shapes, spacing, origin, direction, cell))
+        label_values: list[int] = []
+        if labels is not None:
+            label_values = _write_labels(root, extra, labels, label_dtype, shapes, cell, spacing, origin, direction,
+                                         lambda: _tick())  # fmt: skip
         root.attrs["latticecad"] = {
             "format": STORE_FORMAT, "version": STORE_VERSION, "cell_voxels": cell,
             "spacing_mm": list(spacing), "origin_lps_mm": list(origin), "direction": direction.tolist(),
             "levels": [{"path": str(k), "shape_zyx": list(s), "value_range": r}
                        for k, (s, r) in enumerate(zip(shapes, ranges, strict=True))],
             "dtype": dtype.name,
+            "label_values": label_values,
         }  # fmt: skip
 
     write_folder_atomically(out, build)
@@ -292,6 +368,8 @@ class VolumeStore:
     direction: np.ndarray
     _arrays: tuple
     _minmax: tuple
+    label_values: tuple[int, ...] = ()
+    _label_cells: tuple = ()
 
     @property
     def levels(self) -> int:
@@ -331,6 +409,17 @@ class VolumeStore:
             nodes.append(np.stack([lo, hi], axis=-1))
         return nodes
 
+    def cells_holding(self, labels, level: int = 0) -> np.ndarray:
+        """(cz, cy, cx) bool: the cells whose ghost-grown box holds any of ``labels`` (label values)."""
+        if not self.label_values:
+            raise StoreError(f"{self.path}: the store has no labels (latticecad convert --labels writes them)")
+        wanted = [int(v) for v in labels]
+        unknown = sorted(set(wanted) - set(self.label_values))
+        if unknown:
+            raise StoreError(f"{self.path}: no label {unknown[0]}; the store's labels are {list(self.label_values)}")
+        columns = [self.label_values.index(v) for v in wanted]
+        return self._label_cells[level][..., columns].any(axis=-1)
+
     def read_cell(self, level: int, cell_zyx: tuple[int, int, int], ghost: int = 1) -> np.ndarray:
         """One cell with ``ghost`` voxels of its neighbours on every side, ``(N + 2 ghost)^3`` at most;
         at the volume's faces the edge voxels repeat (as a clamped sample reads them)."""
@@ -369,9 +458,13 @@ def open_volume_store(path: str | os.PathLike) -> VolumeStore:
     for k, (a, s) in enumerate(zip(arrays, shapes, strict=True)):
         if tuple(a.shape) != s:
             raise StoreError(f"{path}: level {k} has shape {tuple(a.shape)}, its attributes say {s}")
+    label_values = tuple(int(v) for v in meta.get("label_values", []))
+    label_cells = tuple(np.asarray(root["latticecad"]["label_cells"][str(k)][...]) for k in range(len(levels))) \
+        if label_values else ()  # fmt: skip
     return VolumeStore(path, int(meta["cell_voxels"]), shapes, np.dtype(meta["dtype"]),
                        tuple(meta["spacing_mm"]), tuple(meta["origin_lps_mm"]),
-                       np.asarray(meta["direction"], dtype=np.float64), arrays, minmax)  # fmt: skip
+                       np.asarray(meta["direction"], dtype=np.float64), arrays, minmax, label_values,
+                       label_cells)  # fmt: skip
 
 
 class ChunkCache:

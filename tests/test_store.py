@@ -419,3 +419,44 @@ def test_render_casts_a_store_within_its_budget_as_the_in_core_caster_does(smoot
         assert why in capsys.readouterr().err
     assert main(["render", str(nifti), *common, "--out", str(tmp_path / "x.png"), "--memory-budget-mb", "5"]) == 1
     assert "are for a volume store" in capsys.readouterr().err
+
+
+def test_a_labelled_store_casts_only_the_cells_of_the_chosen_labels(smooth_store, tmp_path, capsys):
+    from PIL import Image
+
+    from latticecad.pipeline._artefacts import write_nifti
+    from latticecad.pipeline.cli import main
+    from latticecad.rendering import RenderSettings, transfer_function_preset
+    from latticecad.rendering.renderers._bricked import render_cells
+
+    volume, _ = smooth_store
+    labels = np.zeros(volume.shape, np.uint8)
+    labels[2:6, 3:7, 4:9] = 1  # inside cell (0, 0, 0) and its neighbours' ghost voxels
+    labels[12:20, 18:26, 20:30] = 2
+    store = write_volume_store(tmp_path / "l.zarr", volume, cell_voxels=8, labels=Volume(labels, volume.spacing_mm))
+    assert store.label_values == (1, 2)
+    # Per cell and label, by brute force over the ghost-grown cell.
+    for want in ([1], [2], [1, 2]):
+        brute = np.zeros(store.cells(0), bool)
+        for cell in np.ndindex(brute.shape):
+            box = tuple(slice(max(8 * c - 1, 0), 8 * c + 9) for c in cell)
+            brute[cell] = np.isin(labels[box], want).any()
+        np.testing.assert_array_equal(store.cells_holding(want), brute)
+    camera = _cameras(volume)["outside"]
+    tf = transfer_function_preset("ct-soft-tissue")
+    every = render_cells(store, tf, camera, settings=RenderSettings(0.5, 1.0))
+    only = render_cells(store, tf, camera, settings=RenderSettings(0.5, 1.0), labels=[2])
+    assert 0 < only.stats["cells_read"] <= store.cells_holding([2]).sum() < every.stats["cells_read"]
+    assert only.image[..., 3].sum() < every.image[..., 3].sum()
+    with pytest.raises(StoreError, match=r"no label 5; the store's labels are \[1, 2\]"):
+        store.cells_holding([5])
+    # The command line: convert with a label volume, render one label.
+    write_nifti(volume, tmp_path / "v.nii.gz")
+    write_nifti(Volume(labels, volume.spacing_mm, volume.origin_lps_mm, volume.direction), tmp_path / "labels.nii.gz")
+    assert main(["convert", str(tmp_path / "v.nii.gz"), str(tmp_path / "c.zarr"), "--cell-voxels", "8",
+                 "--labels", str(tmp_path / "labels.nii.gz")]) == 0  # fmt: skip
+    assert "labels [1, 2]" in capsys.readouterr().out
+    common = ["--preset", "ct-soft-tissue", "--size", "14", "12", "--azimuth", "30", "--elevation", "20", "--ert", "1"]
+    assert main(["render", str(tmp_path / "c.zarr"), *common, "--labels", "2", "--out", str(tmp_path / "two.png")]) == 0
+    assert f"cells: {only.stats['cells_read']} read" in capsys.readouterr().out
+    assert np.asarray(Image.open(tmp_path / "two.png")).any()

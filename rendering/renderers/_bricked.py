@@ -261,11 +261,12 @@ class StoreRenderer:
         return pool
 
     def render(self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
-               *, level: int = 0) -> RenderResult:  # fmt: skip
+               *, level: int = 0, labels=None) -> RenderResult:  # fmt: skip
         """Ray cast a store level: the image of :func:`render_cells_reference` in float32 (and so of the
         in-core caster), layer by layer, each visible cell cast over its footprint; a cell whose
         footprint is opaque already is not read (early ray termination across cells, judged after
-        each layer).
+        each layer). With ``labels`` (label values of a store written with labels), only the cells
+        that hold one of them are cast (:meth:`~latticecad.rendering.store.VolumeStore.cells_holding`).
 
         Returns
         -------
@@ -347,6 +348,8 @@ class StoreRenderer:
         _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
                                                   np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
         visible = (amax > 0) & np.isfinite(minmax[..., 0])
+        if labels is not None:
+            visible &= store.cells_holding(labels, level)
         layers = cell_layers(tuple(cells), camera, geometry, n_cell)
         zyx = np.argwhere(visible)
         _, _, r0, r1, c0, c1 = cell_footprints(geometry, camera, zyx[:, ::-1], cells[::-1], n_cell)
@@ -432,7 +435,7 @@ class StoreRenderer:
 
 def render_cells(store, transfer_function: TransferFunction, camera: Camera, *, level: int = 0,
                  settings: RenderSettings = RenderSettings(), memory_budget_mb: float | None = None,
-                 backend=None) -> RenderResult:  # fmt: skip
+                 labels=None, backend=None) -> RenderResult:  # fmt: skip
     """One frame of :class:`StoreRenderer` (its pools are not kept: for several frames, keep a renderer)."""
     renderer = StoreRenderer(store, memory_budget_mb=memory_budget_mb, backend=backend)
-    return renderer.render(transfer_function, camera, settings, level=level)
+    return renderer.render(transfer_function, camera, settings, level=level, labels=labels)
