@@ -483,8 +483,7 @@ def _is_volume_store(path: str) -> bool:
 def _render_store(args: argparse.Namespace, tf) -> int:
     """``latticecad render OUT.zarr``: cell by cell within a memory budget (rendering/renderers/_bricked.py)."""
     from ..rendering import RenderSettings, ShadingModel, Volume, orbit_camera, save_png
-    from ..rendering.renderers._bricked import StoreRenderer
-    from ..rendering.store import open_volume_store
+    from ..rendering.store import StoreRenderer, open_volume_store
 
     for flag, value, default in (("--lattice", args.lattice, None), ("--classification", args.classification, "post"),
                                  ("--max-error", args.max_error, None), ("--renderer", args.renderer, "raycast"),

@@ -17,6 +17,9 @@ Beside the image, in ``latticecad/``, what the renderer needs that OME-Zarr has 
 The store is written slab by slab (``cell_voxels`` slices at a time, plus the ghost slices), from
 any :class:`SlabSource`, so a volume never has to fit in memory; into a folder beside the target
 that is renamed into place when complete.
+
+Its renderers (:class:`StoreRenderer`, :func:`render_cells`, :func:`render_cells_reference`; in
+``renderers/_bricked.py``) are handed out here too, loaded on first use.
 """
 
 from __future__ import annotations
@@ -32,8 +35,19 @@ from ._volume import Volume
 from .errors import LatticeCADError
 from .files import write_folder_atomically
 
-__all__ = ["CELL_VOXELS", "SlabSource", "StoreError", "VolumeStore", "open_volume_store", "volume_slabs",
-           "write_volume_store"]
+__all__ = ["CELL_VOXELS", "ChunkCache", "SlabSource", "StoreError", "StoreRenderer", "VolumeStore", "open_volume_store",
+           "render_cells", "render_cells_reference", "volume_slabs", "write_volume_store"]
+
+#: The renderers of a store (``renderers/_bricked.py``), handed out here with the store they read.
+_RENDERERS = ("StoreRenderer", "render_cells", "render_cells_reference")
+
+
+def __getattr__(name: str):
+    if name in _RENDERERS:  # loaded on first use: the store itself needs no OpenCL
+        from .renderers import _bricked
+
+        return getattr(_bricked, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 CELL_VOXELS = 64
 STORE_FORMAT = "latticecad volume store"
