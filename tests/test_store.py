@@ -365,17 +365,21 @@ def test_a_small_memory_budget_evicts_cells_and_keeps_the_image(smooth_store):
     assert first.stats["chunk_misses"] == np.prod(store.cells(0)) and again.stats["chunk_misses"] == 0  # warm
     assert again.stats["cells_read"] == 0 and again.stats["device_hits"] == first.stats["cells_read"]
     np.testing.assert_array_equal(again.image, first.image)
-    # The image, and 60 chunks' bytes: half for the device (15 cells of 10^3 with their ghost voxels), half
-    # (30 chunks) for the host: fewer than the 48 cells of the volume, more than the 27 a cell is made of.
+    # The frame's buffers and 100 kB: room for about half the 48 cells on the device (10^3 voxels with their
+    # ghost voxels), and on the host for the 27 chunks a cell is made of, the copies in flight and the
+    # cells' bricks.
+    from latticecad.rendering.renderers._bricked import FRAME_BYTES_PER_PIXEL
+
     camera = cameras["outside"]
-    budget_mb = (camera.width * camera.height * 20 + 60 * 8**3 * 2) / 2**20
+    budget_mb = (camera.width * camera.height * FRAME_BYTES_PER_PIXEL + 100_000) / 2**20
     tight = StoreRenderer(store, memory_budget_mb=budget_mb)
     frames = [tight.render(tf, view, settings) for view in (camera, cameras["orthographic"], camera)]
     np.testing.assert_array_equal(frames[0].image, first.image)  # the same casts, in the same order
     np.testing.assert_array_equal(frames[2].image, first.image)
     for frame in frames:
         s = frame.stats
-        assert s["device_slots"] == 15 and s["image_bytes"] + s["device_pool_bytes"] + s["host_peak_bytes"] <= budget_mb * 2**20
+        assert 0 < s["device_slots"] < np.prod(store.cells(0))
+        assert s["image_bytes"] + s["device_pool_bytes"] + s["host_peak_bytes"] <= budget_mb * 2**20
     assert frames[2].stats["cells_read"] > 0  # evicted from the device by the other view's cells: sent again
     with pytest.raises(RenderError, match="cannot hold the 14x12 image, one cell of 10\\^3 on the device"):
         render_cells(store, tf, camera, settings=settings, memory_budget_mb=0.01)

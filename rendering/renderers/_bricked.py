@@ -198,6 +198,10 @@ def render_cells_reference(
 
 #: Bytes of a budget the image's accumulators do not take: half for the device's cells, half for the host's chunks.
 DEVICE_SHARE = 0.5
+#: Cells whose copies to the device may be queued at once (their host blocks wait for them), within the budget.
+IN_FLIGHT_CELLS = 4
+#: Bytes per pixel of a frame: the premultiplied RGBA accumulator and the sample counts, on the host and the device.
+FRAME_BYTES_PER_PIXEL = 2 * (16 + 4)
 
 
 class StoreRenderer:
@@ -244,21 +248,38 @@ class StoreRenderer:
             slots, host_bytes = total_cells, int(np.prod(store.shapes[0])) * itemsize
         else:
             left = float(self.memory_budget_mb) * 2**20 - image_bytes
-            slots = min(int(left * DEVICE_SHARE // slot_bytes), total_cells)
-            host_bytes = int(left - slots * (slot_bytes + slot_host_bytes))
-            # A cell with its ghost voxels is put together from up to 27 chunks: they must fit at once.
-            if slots < 1 or host_bytes < 27 * n_cell**3 * itemsize:
-                need = (image_bytes + slot_bytes / DEVICE_SHARE + slot_host_bytes + 27 * n_cell**3 * itemsize) / 2**20
+            # The host must hold the 27 chunks a cell with its ghost voxels is put together from, the blocks
+            # of the copies in flight and the one being put together; the device takes up to its share of
+            # the rest, each slot with its bricks on the host.
+            host_min = 27 * n_cell**3 * itemsize + (IN_FLIGHT_CELLS + 2) * slot_bytes
+            per_slot = slot_bytes + slot_host_bytes
+            slots = min(int(left * DEVICE_SHARE // slot_bytes), int((left - host_min) // per_slot), total_cells)
+            if slots < 1:
+                need = (image_bytes + host_min + per_slot) / 2**20
                 raise RenderError(f"a memory budget of {self.memory_budget_mb:g} MB cannot hold the {w}x{h} image, one "
                                   f"cell of {side}^3 on the device and the 27 chunks around it on the host; it needs at "
                                   f"least {need:.2f} MB")  # fmt: skip
+            host_bytes = int(left - slots * per_slot - (IN_FLIGHT_CELLS + 2) * slot_bytes)
         pool = {"slots": slots, "side": side, "buffer": cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY,
                                                                   size=slots * slot_bytes),
                 "resident": OrderedDict(), "free": list(range(slots)), "chunks": ChunkCache(store, host_bytes),
                 "host_bytes": host_bytes, "slot_host_bytes": slot_host_bytes, "bricks": {}, "skip": None,
-                "skip_key": None}  # fmt: skip
+                "skip_key": None, "frame": 0, "used_in": {}}  # fmt: skip
         self._pools[key] = pool
         return pool
+
+    @staticmethod
+    def _evict(resident, used_in: dict, frame: int) -> int:
+        """The slot to refill (the queue is in order: the kernels queued before have read it). A cell this
+        frame has not used yet, the one used longest ago; else, when every resident cell served this
+        frame, the one used last: a frame visits its cells once, in about the order the next frame will,
+        so with more cells than slots, dropping the oldest would drop just those the next frame needs
+        first (every frame would miss every cell), while dropping the newest keeps the first ones."""
+        for key, slot in resident.items():  # least recently used first
+            if used_in[slot] < frame:
+                del resident[key]
+                return slot
+        return resident.popitem(last=True)[1]
 
     def render(self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
                *, level: int = 0, labels=None) -> RenderResult:  # fmt: skip
@@ -293,11 +314,13 @@ class StoreRenderer:
         w, h = camera.width, camera.height
         cells = np.array(store.cells(level))  # (z, y, x)
         itemsize = np.dtype(store.dtype).itemsize
-        image_bytes = w * h * (16 + 4)
+        image_bytes = w * h * FRAME_BYTES_PER_PIXEL
         pool = self._pools_for(ghost, image_bytes, w, h, int(settings.ess_block))
         side, slots = pool["side"], pool["slots"]
         slot_voxels = side**3
         resident, free, chunks = pool["resident"], pool["free"], pool["chunks"]
+        pool["frame"] += 1
+        frame = pool["frame"]
         hits_before, misses_before, bytes_before = chunks.hits, chunks.misses, chunks.bytes_read
         defines = {"VOXEL_T": VOXEL_TYPES[np.dtype(store.dtype)], "CELLS": None, **PARAMETER_DEFINES}
         if settings.shading is not None:
@@ -342,7 +365,7 @@ class StoreRenderer:
         image = np.zeros((h, w, 4), np.float32)
         image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
         count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
-        in_flight: list[np.ndarray] = []  # the host blocks queued copies read: alive until the layer's wait
+        in_flight: list = []  # (event, host block) of the queued copies: each block alive until its copy is done
 
         minmax = store.min_max(level)
         _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
@@ -372,19 +395,21 @@ class StoreRenderer:
                 if key in resident:
                     resident.move_to_end(key)
                     slot = resident[key]
+                    pool["used_in"][slot] = frame
                     device_hits += 1
                 else:
-                    # A free slot, or the least recently used cell's (the queue is in order: read already).
-                    slot = free.pop() if free else resident.popitem(last=False)[1]
+                    slot = free.pop() if free else self._evict(resident, pool["used_in"], frame)
                     clock = time.perf_counter()
                     block = np.zeros((side, side, side), dtype=store.dtype)
                     part = chunks.cell(level, cell, ghost=ghost)
                     block[: part.shape[0], : part.shape[1], : part.shape[2]] = part
                     read_seconds += time.perf_counter() - clock
                     read += 1
-                    cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
-                                    is_blocking=False)  # fmt: skip
-                    in_flight.append(block)
+                    if len(in_flight) >= IN_FLIGHT_CELLS:  # their blocks are in the budget: wait for the oldest
+                        in_flight.pop(0)[0].wait()
+                    copied = cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
+                                             is_blocking=False)  # fmt: skip
+                    in_flight.append((copied, block))
                     if brick > 0:
                         slot_bricks = build_minmax_bricks(block, brick)
                         slot_bricks = MinMaxBricks(brick, slot_bricks.minimum.astype(np.float32),
@@ -394,6 +419,7 @@ class StoreRenderer:
                         cl.enqueue_copy(queue, pool["skip"], pool["skip_host"][slot], dst_offset=slot * bricks**3,
                                         is_blocking=False)  # fmt: skip
                     resident[key] = slot
+                    pool["used_in"][slot] = frame
                 cz, cy, cx = cell
                 ijk = (cx, cy, cz)
                 low = [(-far if c == 0 else np.float32(c * n_cell)) for c in ijk]
