@@ -474,6 +474,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _level_choice(text: str):
+    """``--level``: a whole number 0..64 or ``auto``."""
+    if text == "auto":
+        return "auto"
+    return _integer(0, 64)(text)
+
+
 def _is_volume_store(path: str) -> bool:
     """A folder holding a latticecad volume store (OME-Zarr with its attributes), not a DICOM folder."""
     folder = Path(path)
@@ -492,7 +499,7 @@ def _render_store(args: argparse.Namespace, tf) -> int:
             raise UsageError(f"{flag} {value} is not for a volume store: it is cast cell by cell, post-classified, "
                              "on the OpenCL device")  # fmt: skip
     store = open_volume_store(args.volume)
-    if not 0 <= args.level < store.levels:
+    if args.level != "auto" and not 0 <= args.level < store.levels:
         raise UsageError(f"--level {args.level}: the store has levels 0..{store.levels - 1}")
     # The camera sees level 0's box; no voxel is read for it (a zero-stride stand-in for the data).
     shape = store.shapes[0]
@@ -507,7 +514,9 @@ def _render_store(args: argparse.Namespace, tf) -> int:
     out = save_png(result.image, args.out)
     s = result.stats
     budget = f"budget {args.memory_budget_mb:g} MB" if args.memory_budget_mb is not None else "no budget"
-    print(f"store {args.volume}: level {args.level} {store.shapes[args.level]} (z, y, x); preset {tf.name}; "
+    level = s["level"]
+    print(f"store {args.volume}: level {level}{' (auto)' if args.level == 'auto' else ''} {store.shapes[level]} (z, y, x); "
+          f"preset {tf.name}; "
           f"{width}x{height} on {s['device']}; {budget}")  # fmt: skip
     print(f"cells: {s['cells_read']} read, {s['cells_hidden']} hidden, {s['cells_skipped_empty']} empty; "
           f"{s['bytes_read'] / 2**20:.1f} MiB read from the store; pools {s['device_pool_bytes'] / 2**20:.1f} MiB on "
@@ -745,8 +754,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.add_argument("--memory-budget-mb", type=_number(0.001, 1e7), default=None, metavar="MB",
                    help="for a volume store (latticecad convert): the most memory its cells and the image may take")
-    p.add_argument("--level", type=_integer(0, 64), default=0,
-                   help="for a volume store: the resolution level to cast (0: the volume; each further one half)")
+    p.add_argument("--level", type=_level_choice, default=0,
+                   help="for a volume store: the resolution level to cast (0: the volume; each further one half), "
+                        "or auto: the coarsest whose voxels still cover a pixel each where the volume is nearest")
     p.add_argument("--labels", type=int, nargs="+", default=None, metavar="LABEL",
                    help="for a volume store written with labels: cast only the cells that hold these labels")
     p.set_defaults(func=_cmd_render)

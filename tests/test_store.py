@@ -464,3 +464,29 @@ def test_a_labelled_store_casts_only_the_cells_of_the_chosen_labels(smooth_store
     assert main(["render", str(tmp_path / "c.zarr"), *common, "--labels", "2", "--out", str(tmp_path / "two.png")]) == 0
     assert f"cells: {only.stats['cells_read']} read" in capsys.readouterr().out
     assert np.asarray(Image.open(tmp_path / "two.png")).any()
+
+
+def test_the_level_of_detail_takes_the_coarsest_level_whose_voxels_still_cover_a_pixel(smooth_store):
+    from latticecad.rendering import Camera, RenderSettings, orbit_camera, transfer_function_preset
+    from latticecad.rendering.renderers._bricked import StoreRenderer, auto_level
+
+    volume, store = smooth_store
+    near = orbit_camera(volume, azimuth_deg=30, elevation_deg=20, size=(64, 64))
+    assert auto_level(store, near) == 0  # 64 pixels over a 30 mm volume: pixels smaller than voxels
+    far = orbit_camera(volume, azimuth_deg=30, elevation_deg=20, size=(16, 16), zoom=0.1)
+    level = auto_level(store, far)
+    # By the definition: at the box's point nearest the eye a pixel spans the level's voxel, not the next's.
+    corners = volume.index_to_lps(np.array([[k, j, i] for k in (0, 19) for j in (0, 25) for i in (0, 29)], float))
+    eye = np.asarray(far.position_lps_mm)
+    d = np.linalg.norm(corners - eye, axis=1).min()  # the nearest corner: the eye is outside, off every face
+    footprint = 2 * d * np.tan(np.radians(far.fov_y_deg) / 2) / far.height
+    finest = min(volume.spacing_mm)
+    assert level >= 1 and 2**level * finest <= footprint * 1.05
+    assert level == store.levels - 1 or footprint < 2 ** (level + 1) * finest
+    centre = volume.index_to_lps(np.array([[9.5, 12.5, 14.5]]))[0]
+    inside = Camera(tuple(centre), tuple(centre + [1.0, 0.0, 0.0]), width=8, height=8)
+    assert auto_level(store, inside) == 0  # the eye inside the volume
+    ortho = orbit_camera(volume, size=(4, 4), projection="orthographic")
+    assert auto_level(store, ortho) >= 2  # 4 pixels over the whole volume
+    result = StoreRenderer(store).render(transfer_function_preset("ct-soft-tissue"), far, RenderSettings(), level="auto")
+    assert result.stats["level"] == level and result.image.shape == (16, 16, 4)

@@ -40,7 +40,7 @@ from .._transfer import TransferFunction
 from ..errors import RenderError
 from ._reference import shade_blinn_phong
 
-__all__ = ["StoreRenderer", "cell_layers", "render_cells", "render_cells_reference"]
+__all__ = ["StoreRenderer", "auto_level", "cell_layers", "render_cells", "render_cells_reference"]
 
 
 @dataclass(frozen=True)
@@ -204,6 +204,31 @@ IN_FLIGHT_CELLS = 4
 FRAME_BYTES_PER_PIXEL = 2 * (16 + 4)
 
 
+def auto_level(store, camera: Camera) -> int:
+    """The coarsest level whose voxels still cover at least a pixel each where the volume is nearest the
+    eye (the level of detail: finer voxels would be averaged away by the pixels anyway).
+
+    A pixel's footprint is ``2 d tan(fov / 2) / height`` at distance ``d`` (orthographic: ``ortho_height_mm /
+    height``), taken at the volume's box point nearest the eye (0 inside it: level 0); level ``l``'s
+    voxels are ``2**l`` times level 0's (the smallest spacing counts).
+    """
+    geometry = _level_geometry(store, 0)
+    if camera.projection == "orthographic":
+        footprint = camera.ortho_height_mm / camera.height
+    else:
+        _, a_inv, origin = index_frame(geometry)
+        lo, hi = index_box(geometry)
+        eye = a_inv @ (np.asarray(camera.position_lps_mm, dtype=np.float64) - origin)
+        nearest = np.clip(eye, lo, hi)
+        a = np.linalg.inv(a_inv)
+        distance = float(np.linalg.norm(a @ (eye - nearest)))
+        footprint = 2.0 * distance * np.tan(np.radians(camera.fov_y_deg) / 2.0) / camera.height
+    finest = min(store.spacing_mm)
+    if footprint <= finest:
+        return 0
+    return int(min(store.levels - 1, np.floor(np.log2(footprint / finest))))
+
+
 class StoreRenderer:
     """A volume store cast cell by cell on the OpenCL device, its memory pools kept from frame to frame.
 
@@ -282,8 +307,8 @@ class StoreRenderer:
         return resident.popitem(last=True)[1]
 
     def render(self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
-               *, level: int = 0, labels=None) -> RenderResult:  # fmt: skip
-        """Ray cast a store level: the image of :func:`render_cells_reference` in float32 (and so of the
+               *, level: int | str = 0, labels=None) -> RenderResult:  # fmt: skip
+        """Ray cast a store level (``"auto"``: :func:`auto_level`, the level of detail): the image of :func:`render_cells_reference` in float32 (and so of the
         in-core caster), layer by layer, each visible cell cast over its footprint; a cell whose
         footprint is opaque already is not read (early ray termination across cells, judged after
         each layer). With ``labels`` (label values of a store written with labels), only the cells
@@ -302,6 +327,8 @@ class StoreRenderer:
         from ._raycaster import PARAMETER_DEFINES, SPECULAR_TABLE_MAX_SHININESS, TABLE_SIZE, parameter_block
 
         store, backend = self.store, self.backend
+        if level == "auto":
+            level = auto_level(store, camera)
         if settings.classification != "post":
             raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
                               "segments reach into the next cell")  # fmt: skip
@@ -455,7 +482,7 @@ class StoreRenderer:
                  "chunk_hits": chunks.hits - hits_before, "chunk_misses": chunks.misses - misses_before,
                  "bytes_read": chunks.bytes_read - bytes_before, "image_bytes": image_bytes,
                  "read_seconds": read_seconds, "cast_seconds": cast_seconds, "compile_seconds": compile_seconds,
-                 "step_mm": step, "device": backend.description}  # fmt: skip
+                 "step_mm": step, "device": backend.description, "level": level}  # fmt: skip
         return RenderResult(image, time.perf_counter() - start, "opencl (cells)", stats)
 
 
