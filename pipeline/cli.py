@@ -474,6 +474,10 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``latticecad render STORE`` without --memory-budget-mb.
+DEFAULT_STORE_BUDGET_MB = 512.0
+
+
 def _level_choice(text: str):
     """``--level``: a whole number 0..64 or ``auto``."""
     if text == "auto":
@@ -509,11 +513,13 @@ def _render_store(args: argparse.Namespace, tf) -> int:
                           size=(width, height), projection=args.projection)  # fmt: skip
     settings = RenderSettings(step_voxels=args.step if args.step is not None else 0.5, ert_threshold=args.ert,
                               shading=ShadingModel() if args.shade else None)  # fmt: skip
-    renderer = StoreRenderer(store, memory_budget_mb=args.memory_budget_mb)
+    # Without a budget the pools would be sized for the whole store: a store is for volumes that may not fit.
+    budget_mb = args.memory_budget_mb if args.memory_budget_mb is not None else DEFAULT_STORE_BUDGET_MB
+    renderer = StoreRenderer(store, memory_budget_mb=budget_mb)
     result = renderer.render(tf, camera, settings, level=args.level, labels=args.labels)
     out = save_png(result.image, args.out)
     s = result.stats
-    budget = f"budget {args.memory_budget_mb:g} MB" if args.memory_budget_mb is not None else "no budget"
+    budget = f"budget {budget_mb:g} MB"
     level = s["level"]
     print(f"store {args.volume}: level {level}{' (auto)' if args.level == 'auto' else ''} {store.shapes[level]} (z, y, x); "
           f"preset {tf.name}; "
@@ -753,7 +759,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "faster (so far everywhere: benchmarks/bench_hybrid.py)")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.add_argument("--memory-budget-mb", type=_number(0.001, 1e7), default=None, metavar="MB",
-                   help="for a volume store (latticecad convert): the most memory its cells and the image may take")
+                   help="for a volume store (latticecad convert): the most memory its cells and the image may take "
+                        "(default 512)")
     p.add_argument("--level", type=_level_choice, default=0,
                    help="for a volume store: the resolution level to cast (0: the volume; each further one half), "
                         "or auto: the coarsest whose voxels still cover a pixel each where the volume is nearest")
