@@ -154,6 +154,32 @@ def _slab_min_max(grown: np.ndarray, cell: int, cells_yx: tuple[int, int]) -> np
     return out
 
 
+#: Ghost voxels of the stored padded cells (``latticecad/cells``): what trilinear samples read.
+GHOST = 1
+
+
+def _write_padded_row(padded, grown: np.ndarray, cz: int, cell: int, g0: int, shape) -> None:
+    """Cells ``(cz, *, *)`` with ``GHOST`` voxels of their neighbours (edge voxels repeated at the volume's
+    faces), each into its own chunk of ``padded``, from the slab ``grown`` (slices ``g0..``, ghost slices
+    included where the volume has them)."""
+    side = cell + 2 * GHOST
+    nz, ny, nx = shape
+    z0, z1 = cz * cell - GHOST, min((cz + 1) * cell, nz) + GHOST
+    # The slab's slices, edge-padded where the volume ends (grown holds g0 .. g0 + len - 1).
+    zs = np.clip(np.arange(z0, z1), 0, nz - 1) - g0
+    rows = grown[zs]
+    cells_y, cells_x = -(-ny // cell), -(-nx // cell)
+    ys = np.clip(np.arange(-GHOST, cells_y * cell + GHOST), 0, ny - 1)
+    xs = np.clip(np.arange(-GHOST, cells_x * cell + GHOST), 0, nx - 1)
+    full = rows[:, ys][:, :, xs]  # every cell of the row with its ghost voxels, edges repeated
+    out = np.zeros((side, cells_y * side, cells_x * side), dtype=grown.dtype)
+    for cy in range(cells_y):
+        for cx in range(cells_x):
+            block = full[:, cy * cell : cy * cell + side, cx * cell : cx * cell + side]
+            out[: block.shape[0], cy * side : cy * side + block.shape[1], cx * side : cx * side + block.shape[2]] = block
+    padded[cz * side : (cz + 1) * side] = out
+
+
 def _check_source(source: SlabSource) -> tuple[tuple[int, int, int], np.dtype]:
     shape = tuple(int(n) for n in source.shape)
     if len(shape) != 3 or min(shape) < 1:
@@ -315,6 +341,7 @@ def write_volume_store(
         root = zarr.open_group(str(folder), mode="w", zarr_format=2)
         extra = root.create_group("latticecad")
         minmax_group = extra.create_group("minmax")
+        padded_group = extra.create_group("cells")
         previous = None
         ranges = []
         for level, lshape in enumerate(shapes):
@@ -322,6 +349,12 @@ def write_volume_store(
                                       fill_value=0, chunk_key_encoding={"name": "v2", "separator": "/"})  # fmt: skip
             cells = tuple(-(-n // cell) for n in lshape)
             minmax = np.empty(cells + (2,), dtype=np.float64)
+            # Each cell again with its ghost voxels, one chunk a cell ((N + 2)^3, the dissertation's textures):
+            # a renderer reads a cell in one decode instead of putting it together from 27 chunks.
+            side = cell + 2 * GHOST
+            padded = padded_group.create_array(str(level), shape=tuple(c * side for c in cells), chunks=(side,) * 3,
+                                               dtype=dtype, fill_value=0,
+                                               chunk_key_encoding={"name": "v2", "separator": "/"})  # fmt: skip
             for cz in range(cells[0]):
                 g0, g1 = max(cz * cell - 1, 0), min((cz + 1) * cell + 1, lshape[0])  # grown by the ghost slices
                 if level == 0:
@@ -335,6 +368,7 @@ def write_volume_store(
                 z0 = cz * cell - g0
                 array[cz * cell : min((cz + 1) * cell, lshape[0])] = grown[z0 : z0 + min(cell, lshape[0] - cz * cell)]
                 minmax[cz] = _slab_min_max(grown, cell, cells[1:])
+                _write_padded_row(padded, grown, cz, cell, g0, lshape)
                 _tick()
             minmax_group.create_array(str(level), data=minmax, chunks=minmax.shape)
             finite = minmax[np.isfinite(minmax[..., 0])]
@@ -384,6 +418,7 @@ class VolumeStore:
     _minmax: tuple
     label_values: tuple[int, ...] = ()
     _label_cells: tuple = ()
+    _padded: tuple = ()  # per level, the cells with GHOST ghost voxels, one chunk each (empty: not stored)
 
     @property
     def levels(self) -> int:
@@ -472,13 +507,15 @@ def open_volume_store(path: str | os.PathLike) -> VolumeStore:
     for k, (a, s) in enumerate(zip(arrays, shapes, strict=True)):
         if tuple(a.shape) != s:
             raise StoreError(f"{path}: level {k} has shape {tuple(a.shape)}, its attributes say {s}")
+    group = root["latticecad"]
+    padded = tuple(group["cells"][str(k)] for k in range(len(levels))) if "cells" in group else ()
     label_values = tuple(int(v) for v in meta.get("label_values", []))
     label_cells = tuple(np.asarray(root["latticecad"]["label_cells"][str(k)][...]) for k in range(len(levels))) \
         if label_values else ()  # fmt: skip
     return VolumeStore(path, int(meta["cell_voxels"]), shapes, np.dtype(meta["dtype"]),
                        tuple(meta["spacing_mm"]), tuple(meta["origin_lps_mm"]),
                        np.asarray(meta["direction"], dtype=np.float64), arrays, minmax, label_values,
-                       label_cells)  # fmt: skip
+                       label_cells, padded)  # fmt: skip
 
 
 class ChunkCache:
@@ -506,6 +543,28 @@ class ChunkCache:
         n = self.store.cell_voxels
         sel = tuple(slice(c * n, min((c + 1) * n, s)) for c, s in zip(index_zyx, self.store.shapes[level], strict=True))
         block = np.asarray(self.store._arrays[level][sel])
+        self.misses += 1
+        self.bytes_read += block.nbytes
+        self._chunks[key] = block
+        self.bytes_held += block.nbytes
+        while self.bytes_held > self.budget_bytes and len(self._chunks) > 1:
+            _, old = self._chunks.popitem(last=False)
+            self.bytes_held -= old.nbytes
+        self.peak_bytes = max(self.peak_bytes, self.bytes_held)
+        return block
+
+    def padded_cell(self, level: int, cell_zyx: tuple[int, int, int]) -> np.ndarray | None:
+        """The cell with ``GHOST`` ghost voxels as the store keeps it, one decode: ``(N + 2)^3`` (zeros past
+        a partial cell's voxels), cached with the chunks; None for a store without padded cells."""
+        if not self.store._padded:
+            return None
+        key = ("padded", level, *cell_zyx)
+        if key in self._chunks:
+            self._chunks.move_to_end(key)
+            self.hits += 1
+            return self._chunks[key]
+        side = self.store.cell_voxels + 2 * GHOST
+        block = np.asarray(self.store._padded[level][tuple(slice(c * side, (c + 1) * side) for c in cell_zyx)])
         self.misses += 1
         self.bytes_read += block.nbytes
         self._chunks[key] = block

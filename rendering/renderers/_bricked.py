@@ -323,6 +323,7 @@ class StoreRenderer:
         import pyopencl as cl
 
         from .._backend import VOXEL_TYPES, build_program, set_kernel_arguments
+        from ..store import GHOST
         from ._hybrid import cell_footprints
         from ._raycaster import PARAMETER_DEFINES, SPECULAR_TABLE_MAX_SHININESS, TABLE_SIZE, parameter_block
 
@@ -427,9 +428,12 @@ class StoreRenderer:
                 else:
                     slot = free.pop() if free else self._evict(resident, pool["used_in"], frame)
                     clock = time.perf_counter()
-                    block = np.zeros((side, side, side), dtype=store.dtype)
-                    part = chunks.cell(level, cell, ghost=ghost)
-                    block[: part.shape[0], : part.shape[1], : part.shape[2]] = part
+                    # The stored padded cell (one decode) where its ghost voxels suffice, else put together.
+                    block = chunks.padded_cell(level, cell) if ghost == GHOST else None
+                    if block is None:
+                        block = np.zeros((side, side, side), dtype=store.dtype)
+                        part = chunks.cell(level, cell, ghost=ghost)
+                        block[: part.shape[0], : part.shape[1], : part.shape[2]] = part
                     read_seconds += time.perf_counter() - clock
                     read += 1
                     if len(in_flight) >= IN_FLIGHT_CELLS:  # their blocks are in the budget: wait for the oldest
