@@ -368,10 +368,10 @@ def test_a_small_memory_budget_evicts_cells_and_keeps_the_image(smooth_store):
     # The frame's buffers and 100 kB: room for about half the 48 cells on the device (10^3 voxels with their
     # ghost voxels), and on the host for the 27 chunks a cell is made of, the copies in flight and the
     # cells' bricks.
-    from latticecad.rendering.renderers._bricked import FRAME_BYTES_PER_PIXEL
+    from latticecad.rendering.renderers._bricked import FRAME_BYTES_PER_PIXEL, WORKING_SHARE
 
     camera = cameras["outside"]
-    budget_mb = (camera.width * camera.height * FRAME_BYTES_PER_PIXEL + 100_000) / 2**20
+    budget_mb = (camera.width * camera.height * FRAME_BYTES_PER_PIXEL + 100_000) / (1 - WORKING_SHARE) / 2**20
     tight = StoreRenderer(store, memory_budget_mb=budget_mb)
     frames = [tight.render(tf, view, settings) for view in (camera, cameras["orthographic"], camera)]
     np.testing.assert_array_equal(frames[0].image, first.image)  # the same casts, in the same order

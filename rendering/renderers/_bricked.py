@@ -202,6 +202,9 @@ DEVICE_SHARE = 0.5
 IN_FLIGHT_CELLS = 4
 #: Bytes per pixel of a frame: the premultiplied RGBA accumulator and the sample counts, on the host and the device.
 FRAME_BYTES_PER_PIXEL = 2 * (16 + 4)
+#: Share of a budget the pools leave for working memory: a chunk being decoded, the reader's buffers, the
+#: interpreter's passing arrays (measured: 8-11 MB above the pools at a 64 MB budget).
+WORKING_SHARE = 0.15
 
 
 def auto_level(store, camera: Camera) -> int:
@@ -272,7 +275,7 @@ class StoreRenderer:
         if self.memory_budget_mb is None:
             slots, host_bytes = total_cells, int(np.prod(store.shapes[0])) * itemsize
         else:
-            left = float(self.memory_budget_mb) * 2**20 - image_bytes
+            left = (1.0 - WORKING_SHARE) * float(self.memory_budget_mb) * 2**20 - image_bytes
             # The host must hold the 27 chunks a cell with its ghost voxels is put together from, the blocks
             # of the copies in flight and the one being put together; the device takes up to its share of
             # the rest, each slot with its bricks on the host.
@@ -280,7 +283,7 @@ class StoreRenderer:
             per_slot = slot_bytes + slot_host_bytes
             slots = min(int(left * DEVICE_SHARE // slot_bytes), int((left - host_min) // per_slot), total_cells)
             if slots < 1:
-                need = (image_bytes + host_min + per_slot) / 2**20
+                need = (image_bytes + host_min + per_slot) / (1.0 - WORKING_SHARE) / 2**20
                 raise RenderError(f"a memory budget of {self.memory_budget_mb:g} MB cannot hold the {w}x{h} image, one "
                                   f"cell of {side}^3 on the device and the 27 chunks around it on the host; it needs at "
                                   f"least {need:.2f} MB")  # fmt: skip
