@@ -296,7 +296,8 @@ def test_synthetic_gantry_tilt_is_corrected_by_shifting_each_slice_in_its_plane(
     assert v.spacing_mm == (2.0, 0.8, 0.7) and np.array_equal(v.direction, np.eye(3))
     for k in range(8):  # grid row r of slice k is raw row r - k of that slice; rows before it are fill
         assert np.array_equal(v.data[k, k:], raw[k, : 12 - k]), k
-        assert np.all(v.data[k, :k] == raw.min())
+        # The fill is the slice's own minimum: a slice is corrected alike read alone (by slabs) or with its series.
+        assert np.all(v.data[k, :k] == raw[k].min())
     # Every raw pixel keeps its patient position: slice k's first row sits at grid row k.
     np.testing.assert_allclose(v.lps_to_index(np.array([[0.0, 0.8 * 3, 2.0 * 3]])), [[3.0, 3.0, 0.0]], atol=1e-9)
 
