@@ -490,3 +490,16 @@ def test_the_level_of_detail_takes_the_coarsest_level_whose_voxels_still_cover_a
     assert auto_level(store, ortho) >= 2  # 4 pixels over the whole volume
     result = StoreRenderer(store).render(transfer_function_preset("ct-soft-tissue"), far, RenderSettings(), level="auto")
     assert result.stats["level"] == level and result.image.shape == (16, 16, 4)
+
+
+def test_a_cells_bricks_are_the_general_min_max_bricks():
+    from latticecad.rendering.renderers._bricked import cell_bricks
+    from latticecad.rendering.renderers._raycaster import build_minmax_bricks
+
+    rng = np.random.default_rng(4)
+    for shape in [(10, 10, 10), (7, 12, 5), (1, 3, 2), (13, 10, 11)]:
+        block = rng.integers(-1000, 1000, shape).astype(np.int16)
+        for brick in (1, 4, 8):
+            want, got = build_minmax_bricks(block, brick), cell_bricks(block, brick)
+            np.testing.assert_array_equal(got.minimum, want.minimum)
+            np.testing.assert_array_equal(got.maximum, want.maximum)

@@ -207,6 +207,29 @@ FRAME_BYTES_PER_PIXEL = 2 * (16 + 4)
 WORKING_SHARE = 0.15
 
 
+def cell_bricks(block: np.ndarray, brick: int):
+    """A cell block's min-max bricks as :func:`~._raycaster.build_minmax_bricks` makes them (brick ``b`` covers
+    voxels ``b*brick .. (b+1)*brick`` inclusive, edges repeated past the block), by strided slices: a cell
+    is read hundreds of times a frame, and the general reduction took 5 ms of it."""
+    from ._raycaster import MinMaxBricks
+
+    lo = hi = np.asarray(block)
+    for axis in range(3):
+        n = lo.shape[axis]
+        count = max(1, -(-(n - 1) // brick))
+        pad = [(0, 0)] * 3
+        pad[axis] = (0, count * brick + 1 - n)
+        lo, hi = (np.pad(a, pad, mode="edge") if pad[axis][1] > 0 else a for a in (lo, hi))
+        take = [slice(None)] * 3
+        views_lo, views_hi = [], []
+        for j in range(brick + 1):  # the brick + 1 voxels of each brick, as strided views
+            take[axis] = slice(j, j + (count - 1) * brick + 1, brick)
+            views_lo.append(lo[tuple(take)])
+            views_hi.append(hi[tuple(take)])
+        lo, hi = np.minimum.reduce(views_lo), np.maximum.reduce(views_hi)
+    return MinMaxBricks(brick, lo.astype(np.float32), hi.astype(np.float32))
+
+
 def auto_level(store, camera: Camera) -> int:
     """The coarsest level whose voxels still cover at least a pixel each where the volume is nearest the
     eye (the level of detail: finer voxels would be averaged away by the pixels anyway).
@@ -376,7 +399,7 @@ class StoreRenderer:
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                hostbuf=parameter_block(geometry, camera, settings, step, lo, scale))  # fmt: skip
         if brick > 0:
-            from ._raycaster import MinMaxBricks, build_minmax_bricks, classify_bricks, empty_skip_distance
+            from ._raycaster import BRICK_EMPTY, MinMaxBricks, classify_bricks
 
             tf_key = (transfer_function.scalars.tobytes(), transfer_function.rgba.tobytes(), step, brick, ghost)
             if pool["skip"] is None:
@@ -384,8 +407,10 @@ class StoreRenderer:
                 pool["skip_host"] = np.full((slots, bricks, bricks, bricks), 255, np.uint8)
 
             def skip_map(slot_bricks: MinMaxBricks) -> np.ndarray:
+                # Empty bricks passed one by one (skip 1): a cell is 17 bricks a side, where jumps over
+                # cubes of empty bricks (the in-core caster's distances) save little and cost a transform.
                 classes = classify_bricks(slot_bricks, lo, scale, table[:, 3], settings.ert_threshold)
-                return empty_skip_distance(classes)
+                return (classes == BRICK_EMPTY).astype(np.uint8)
 
             if pool["skip_key"] != tf_key:  # another transfer function: every resident cell's bricks again
                 for slot_index, slot_bricks in pool["bricks"].items():
@@ -445,9 +470,7 @@ class StoreRenderer:
                                              is_blocking=False)  # fmt: skip
                     in_flight.append((copied, block))
                     if brick > 0:
-                        slot_bricks = build_minmax_bricks(block, brick)
-                        slot_bricks = MinMaxBricks(brick, slot_bricks.minimum.astype(np.float32),
-                                                   slot_bricks.maximum.astype(np.float32))  # fmt: skip
+                        slot_bricks = cell_bricks(block, brick)
                         pool["bricks"][slot] = slot_bricks
                         pool["skip_host"][slot] = skip_map(slot_bricks)
                         cl.enqueue_copy(queue, pool["skip"], pool["skip_host"][slot], dst_offset=slot * bricks**3,
