@@ -660,9 +660,13 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
         __global float4 *image, __global int *sample_count, __global const uchar *brick_skip, int bricks,      \
         int brick
 
-__kernel void raycast_cell(RAYCAST_CELL_ARGS)
+/* One pixel's ray through one cell (the body of both kernels below). */
+ALWAYS_INLINE void cast_cell_ray(int px, int py, __global const VOXEL_T *slots, int slot, int slot_voxels, int nx, int ny,
+                                 int nz, float first_x, float first_y, float first_z, float lo_x, float lo_y, float lo_z,
+                                 float hi_x, float hi_y, float hi_z, __global const float4 *tf, int tf_n,
+                                 __constant float *P, int width, int height, __global float4 *image,
+                                 __global int *sample_count, __global const uchar *brick_skip, int bricks, int brick)
 {
-    int px = x0 + get_global_id(0), py = y0 + get_global_id(1);
     if (px >= width || py >= height) return;
     long pixel = (long)py * width + px;
     Ray ray;
@@ -683,7 +687,10 @@ __kernel void raycast_cell(RAYCAST_CELL_ARGS)
             t_out = MINF(t_out, MAXF(ta, tb));
         }
     }
-    if (!(t_out > t_in)) return;
+    /* Nothing of the ray's span in the volume inside the box (an outer cell's box runs to infinity,
+     * also behind the eye): no write at all, for the cells of a layer share a launch, and another cell
+     * of the layer may be compositing this pixel right now. */
+    if (!(t_out > t_in) || t_out <= ray.t_enter || t_in >= ray.t_exit) return;
     /* Segments i0 .. i1 - 1 of the full ones (0 .. n_seg - 2): nominal midpoints t_enter + (i + 1/2) step. */
     float last = (float)(n_seg - 1);
     float a_ = (t_in - ray.t_enter) * ray.inv_step - 0.5f, b_ = (t_out - ray.t_enter) * ray.inv_step - 0.5f;
@@ -713,7 +720,39 @@ __kernel void raycast_cell(RAYCAST_CELL_ARGS)
     int next = composite_segments(&ray, i0, MAXF(i0, i1), n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
 #endif
     if (owns_last && next < n_seg) composite_segments(&ray, n_seg - 1, n_seg, n_seg, &acc, cell, nx, ny, nz, 0, tf, tf_n, 0, 2, P);
-    image[pixel] = (float4)(acc.r, acc.g, acc.b, acc.a);
-    sample_count[pixel] += acc.taken;
+    /* Only the cell that took a segment of this ray writes it: no two cells of a layer hold a segment
+     * of one ray (their Manhattan distances rise along it), so the writes of a launch never collide. */
+    if (acc.taken > 0) {
+        image[pixel] = (float4)(acc.r, acc.g, acc.b, acc.a);
+        sample_count[pixel] += acc.taken;
+    }
+}
+
+/* All cells of a layer in one launch (a launch costs about as much as a small cell's rays on a CPU
+ * device): work-item (x, y, k) is pixel (x, y) of cell k's footprint; each cell's parameters come from
+ * the `cells` table, CELL_FIELDS ints a cell: slot, first (x, y, z), footprint x0, y0, x1, y1 (inclusive),
+ * and the box's faces as float bits, lo (x, y, z), hi (x, y, z). */
+#define CELL_FIELDS 14
+#define RAYCAST_CELLS_ARGS                                                                                 \
+    __global const VOXEL_T *slots, int slot_voxels, int nx, int ny, int nz, __global const int *cells,        \
+        __global const float4 *tf, int tf_n, __constant float *P, int width, int height,                      \
+        __global float4 *image, __global int *sample_count, __global const uchar *brick_skip, int bricks,      \
+        int brick
+
+__kernel void raycast_cells(RAYCAST_CELLS_ARGS)
+{
+    __global const int *c = cells + (long)get_global_id(2) * CELL_FIELDS;
+    int px = c[4] + get_global_id(0), py = c[5] + get_global_id(1);
+    if (px > c[6] || py > c[7]) return;
+    cast_cell_ray(px, py, slots, c[0], slot_voxels, nx, ny, nz, (float)c[1], (float)c[2], (float)c[3],
+                  as_float(c[8]), as_float(c[9]), as_float(c[10]), as_float(c[11]), as_float(c[12]), as_float(c[13]),
+                  tf, tf_n, P, width, height, image, sample_count, brick_skip, bricks, brick);
+}
+
+__kernel void raycast_cell(RAYCAST_CELL_ARGS)
+{
+    cast_cell_ray(x0 + get_global_id(0), y0 + get_global_id(1), slots, slot, slot_voxels, nx, ny, nz, first_x, first_y,
+                  first_z, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, tf, tf_n, P, width, height, image, sample_count,
+                  brick_skip, bricks, brick);
 }
 #endif

@@ -320,17 +320,21 @@ class StoreRenderer:
         return pool
 
     @staticmethod
-    def _evict(resident, used_in: dict, frame: int) -> int:
+    def _evict(resident, used_in: dict, frame: int, queued: set) -> int | None:
         """The slot to refill (the queue is in order: the kernels queued before have read it). A cell this
         frame has not used yet, the one used longest ago; else, when every resident cell served this
         frame, the one used last: a frame visits its cells once, in about the order the next frame will,
         so with more cells than slots, dropping the oldest would drop just those the next frame needs
-        first (every frame would miss every cell), while dropping the newest keeps the first ones."""
+        first (every frame would miss every cell), while dropping the newest keeps the first ones. A slot
+        whose cell waits in the layer's launch (``queued``) is never taken."""
         for key, slot in resident.items():  # least recently used first
-            if used_in[slot] < frame:
+            if used_in[slot] < frame and slot not in queued:
                 del resident[key]
                 return slot
-        return resident.popitem(last=True)[1]
+        for key in reversed(resident):  # the most recently used not waiting in this layer's launch
+            if resident[key] not in queued:
+                return resident.pop(key)
+        return None  # every slot waits in the launch: launch it first
 
     def render(self, transfer_function: TransferFunction, camera: Camera, settings: RenderSettings = RenderSettings(),
                *, level: int | str = 0, labels=None) -> RenderResult:  # fmt: skip
@@ -388,7 +392,7 @@ class StoreRenderer:
         if brick > 0:
             defines["ESS"] = None
         build_start = time.perf_counter()
-        kernel = cl.Kernel(build_program(backend, "raycast.cl", defines), "raycast_cell")
+        kernel = cl.Kernel(build_program(backend, "raycast.cl", defines), "raycast_cells")
         start = time.perf_counter()
         compile_seconds = start - build_start
         step = settings.step_mm(geometry)
@@ -440,6 +444,29 @@ class StoreRenderer:
         alpha = np.zeros((h, w), np.float32)
         far = np.float32(3.0e38)
         cast_start = time.perf_counter()
+        queued: list = []  # this layer's cells, a row of the kernel's cell table each
+        queued_slots: set = set()
+
+        def launch() -> None:
+            """Cast the queued cells in one launch (work-item (x, y, k): pixel (x, y) of cell k's footprint)."""
+            if not queued:
+                return
+            table_rows = np.ascontiguousarray(np.array(queued, dtype=np.int64).astype(np.int32))
+            cells_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=table_rows)
+            launches.append(cells_buf)  # alive until the queue is done with it
+            set_kernel_arguments(
+                kernel, slots=pool["buffer"], slot_voxels=slot_voxels, nx=side, ny=side, nz=side, cells=cells_buf,
+                tf=table_buf, tf_n=TABLE_SIZE, P=params_buf, width=w, height=h, image=image_buf,
+                sample_count=count_buf, brick_skip=pool["skip"] if brick > 0 else pool["buffer"], bricks=bricks,
+                brick=max(brick, 1),
+            )  # fmt: skip
+            wide = int((table_rows[:, 6] - table_rows[:, 4]).max()) + 1
+            tall = int((table_rows[:, 7] - table_rows[:, 5]).max()) + 1
+            cl.enqueue_nd_range_kernel(queue, kernel, (-(-wide // 8) * 8, -(-tall // 8) * 8, len(table_rows)), (8, 8, 1))
+            queued.clear()
+            queued_slots.clear()
+
+        launches: list = []
         for layer in np.unique(cell_layer):
             mine = np.flatnonzero(cell_layer == layer)
             for i in mine:
@@ -454,7 +481,10 @@ class StoreRenderer:
                     pool["used_in"][slot] = frame
                     device_hits += 1
                 else:
-                    slot = free.pop() if free else self._evict(resident, pool["used_in"], frame)
+                    slot = free.pop() if free else self._evict(resident, pool["used_in"], frame, queued_slots)
+                    if slot is None:  # every slot holds a cell of this layer's launch: launch, then refill
+                        launch()
+                        slot = self._evict(resident, pool["used_in"], frame, queued_slots)
                     clock = time.perf_counter()
                     # The stored padded cell (one decode) where its ghost voxels suffice, else put together.
                     block = chunks.padded_cell(level, cell) if ghost == GHOST else None
@@ -473,8 +503,8 @@ class StoreRenderer:
                         slot_bricks = cell_bricks(block, brick)
                         pool["bricks"][slot] = slot_bricks
                         pool["skip_host"][slot] = skip_map(slot_bricks)
-                        cl.enqueue_copy(queue, pool["skip"], pool["skip_host"][slot], dst_offset=slot * bricks**3,
-                                        is_blocking=False)  # fmt: skip
+                        # Blocking (5 kB): the host row is rewritten when the slot is refilled later this frame.
+                        cl.enqueue_copy(queue, pool["skip"], pool["skip_host"][slot], dst_offset=slot * bricks**3)
                     resident[key] = slot
                     pool["used_in"][slot] = frame
                 cz, cy, cx = cell
@@ -482,16 +512,10 @@ class StoreRenderer:
                 low = [(-far if c == 0 else np.float32(c * n_cell)) for c in ijk]
                 high = [(far if c == n - 1 else np.float32((c + 1) * n_cell))
                         for c, n in zip(ijk, cells[::-1], strict=True)]  # fmt: skip
-                set_kernel_arguments(
-                    kernel, slots=pool["buffer"], slot=slot, slot_voxels=slot_voxels, nx=side, ny=side, nz=side,
-                    first_x=cx * n_cell - ghost, first_y=cy * n_cell - ghost, first_z=cz * n_cell - ghost,
-                    lo_x=low[0], lo_y=low[1], lo_z=low[2], hi_x=high[0], hi_y=high[1], hi_z=high[2],
-                    x0=int(c0[i]), y0=int(r0[i]), tf=table_buf, tf_n=TABLE_SIZE, P=params_buf, width=w, height=h,
-                    image=image_buf, sample_count=count_buf, brick_skip=pool["skip"] if brick > 0 else pool["buffer"],
-                    bricks=bricks, brick=max(brick, 1),
-                )  # fmt: skip
-                items = (int(c1[i] - c0[i] + 1), int(r1[i] - r0[i] + 1))
-                cl.enqueue_nd_range_kernel(queue, kernel, tuple(-(-n // 8) * 8 for n in items), (8, 8))
+                queued.append([slot, cx * n_cell - ghost, cy * n_cell - ghost, cz * n_cell - ghost, int(c0[i]),
+                               int(r0[i]), int(c1[i]), int(r1[i]), *np.float32([*low, *high]).view(np.int32)])
+                queued_slots.add(slot)
+            launch()
             if mine.size:
                 if settings.ert_threshold < 1.0:
                     cl.enqueue_copy(queue, image, image_buf)  # blocking: the layer's opacity says what is hidden
