@@ -427,12 +427,15 @@ class VolumeStore:
     def level_spacing_mm(self, level: int) -> tuple[float, float, float]:
         return tuple(s * 2.0**level for s in self.spacing_mm)
 
+    def level_origin_lps_mm(self, level: int) -> tuple[float, float, float]:
+        """LPS centre of level ``level``'s first voxel: the mean of the ``2**level`` level-0 voxels a side it stands for."""
+        offset = np.array([(2.0**level - 1.0) / 2.0 * s for s in self.spacing_mm[::-1]])  # (x, y, z)
+        return tuple(float(v) for v in np.asarray(self.origin_lps_mm) + self.direction @ offset)
+
     def read_level(self, level: int) -> Volume:
         """A whole level read into memory as a :class:`Volume` (a coarse level, or a volume that fits)."""
-        factor = 2.0**level
-        offset = np.array([(factor - 1.0) / 2.0 * s for s in self.spacing_mm[::-1]])  # (x, y, z)
-        origin = np.asarray(self.origin_lps_mm) + self.direction @ offset
-        return Volume(np.asarray(self._arrays[level][...]), self.level_spacing_mm(level), tuple(origin), self.direction)
+        return Volume(np.asarray(self._arrays[level][...]), self.level_spacing_mm(level), self.level_origin_lps_mm(level),
+                      self.direction)  # fmt: skip
 
     def cells(self, level: int = 0) -> tuple[int, int, int]:
         """How many cells the level has along ``(z, y, x)``."""
@@ -534,15 +537,13 @@ class ChunkCache:
         self.bytes_held = self.peak_bytes = 0
         self.hits = self.misses = self.bytes_read = 0
 
-    def chunk(self, level: int, index_zyx: tuple[int, int, int]) -> np.ndarray:
-        key = (level, *index_zyx)
+    def _cached(self, key: tuple, read: Callable[[], np.ndarray]) -> np.ndarray:
+        """The block under ``key``, read (and counted) on a miss; the least recently used go past the budget."""
         if key in self._chunks:
             self._chunks.move_to_end(key)
             self.hits += 1
             return self._chunks[key]
-        n = self.store.cell_voxels
-        sel = tuple(slice(c * n, min((c + 1) * n, s)) for c, s in zip(index_zyx, self.store.shapes[level], strict=True))
-        block = np.asarray(self.store._arrays[level][sel])
+        block = read()
         self.misses += 1
         self.bytes_read += block.nbytes
         self._chunks[key] = block
@@ -553,27 +554,19 @@ class ChunkCache:
         self.peak_bytes = max(self.peak_bytes, self.bytes_held)
         return block
 
+    def chunk(self, level: int, index_zyx: tuple[int, int, int]) -> np.ndarray:
+        n = self.store.cell_voxels
+        sel = tuple(slice(c * n, min((c + 1) * n, s)) for c, s in zip(index_zyx, self.store.shapes[level], strict=True))
+        return self._cached((level, *index_zyx), lambda: np.asarray(self.store._arrays[level][sel]))
+
     def padded_cell(self, level: int, cell_zyx: tuple[int, int, int]) -> np.ndarray | None:
         """The cell with ``GHOST`` ghost voxels as the store keeps it, one decode: ``(N + 2)^3`` (zeros past
         a partial cell's voxels), cached with the chunks; None for a store without padded cells."""
         if not self.store._padded:
             return None
-        key = ("padded", level, *cell_zyx)
-        if key in self._chunks:
-            self._chunks.move_to_end(key)
-            self.hits += 1
-            return self._chunks[key]
         side = self.store.cell_voxels + 2 * GHOST
-        block = np.asarray(self.store._padded[level][tuple(slice(c * side, (c + 1) * side) for c in cell_zyx)])
-        self.misses += 1
-        self.bytes_read += block.nbytes
-        self._chunks[key] = block
-        self.bytes_held += block.nbytes
-        while self.bytes_held > self.budget_bytes and len(self._chunks) > 1:
-            _, old = self._chunks.popitem(last=False)
-            self.bytes_held -= old.nbytes
-        self.peak_bytes = max(self.peak_bytes, self.bytes_held)
-        return block
+        sel = tuple(slice(c * side, (c + 1) * side) for c in cell_zyx)
+        return self._cached(("padded", level, *cell_zyx), lambda: np.asarray(self.store._padded[level][sel]))
 
     def cell(self, level: int, cell_zyx: tuple[int, int, int], ghost: int = 1) -> np.ndarray:
         """:meth:`VolumeStore.read_cell` from the cached chunks (ghost at most one cell)."""

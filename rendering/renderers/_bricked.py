@@ -54,10 +54,26 @@ class _LevelGeometry:
 
 
 def _level_geometry(store, level: int) -> _LevelGeometry:
-    factor = 2.0**level
-    offset = np.array([(factor - 1.0) / 2.0 * s for s in store.spacing_mm[::-1]])  # (x, y, z)
-    origin = np.asarray(store.origin_lps_mm) + store.direction @ offset
-    return _LevelGeometry(store.shapes[level], store.level_spacing_mm(level), tuple(origin), store.direction)
+    return _LevelGeometry(store.shapes[level], store.level_spacing_mm(level), store.level_origin_lps_mm(level),
+                          store.direction)  # fmt: skip
+
+
+def _check_cell_request(store, settings: RenderSettings, level: int) -> None:
+    """What both cell-by-cell renderers refuse, with why."""
+    if settings.classification != "post":
+        raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
+                          "segments reach into the next cell")  # fmt: skip
+    if not 0 <= level < store.levels:
+        raise RenderError(f"level {level} is not in the store's levels 0..{store.levels - 1}")
+
+
+def _visible_cells(store, transfer_function: TransferFunction, level: int) -> np.ndarray:
+    """(cz, cy, cx) bool: cells whose ghost-grown value range the transfer function shows (a cell of only
+    NaN shows nothing)."""
+    minmax = store.min_max(level)
+    _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
+                                              np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
+    return (amax > 0) & np.isfinite(minmax[..., 0])
 
 
 def cell_layers(cells_zyx: tuple[int, int, int], camera: Camera, geometry, cell_voxels: int) -> np.ndarray:
@@ -114,11 +130,7 @@ def render_cells_reference(
         ``image`` ``(H, W, 4)`` float64 premultiplied RGBA; ``stats`` the samples, the cells read and
         those skipped as empty, and the layers.
     """
-    if settings.classification != "post":
-        raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
-                          "segments reach into the next cell")  # fmt: skip
-    if not 0 <= level < store.levels:
-        raise RenderError(f"level {level} is not in the store's levels 0..{store.levels - 1}")
+    _check_cell_request(store, settings, level)
     start = time.perf_counter()
     geometry = _level_geometry(store, level)
     n_cell = store.cell_voxels
@@ -144,10 +156,7 @@ def render_cells_reference(
     cell_xyz = np.clip(np.floor(mid / n_cell).astype(np.int64), 0, cells[::-1] - 1)
     cell_id = (cell_xyz[:, 2] * cells[1] + cell_xyz[:, 1]) * cells[2] + cell_xyz[:, 0]
 
-    minmax = store.min_max(level)
-    _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
-                                              np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
-    visible = (amax > 0).ravel() & np.isfinite(minmax[..., 0]).ravel()
+    visible = _visible_cells(store, transfer_function, level).ravel()
     layers = cell_layers(tuple(cells), camera, geometry, n_cell).ravel()
 
     colour = np.zeros((len(o), 3))
@@ -242,11 +251,10 @@ def auto_level(store, camera: Camera) -> int:
     if camera.projection == "orthographic":
         footprint = camera.ortho_height_mm / camera.height
     else:
-        _, a_inv, origin = index_frame(geometry)
+        a, a_inv, origin = index_frame(geometry)
         lo, hi = index_box(geometry)
         eye = a_inv @ (np.asarray(camera.position_lps_mm, dtype=np.float64) - origin)
         nearest = np.clip(eye, lo, hi)
-        a = np.linalg.inv(a_inv)
         distance = float(np.linalg.norm(a @ (eye - nearest)))
         footprint = 2.0 * distance * np.tan(np.radians(camera.fov_y_deg) / 2.0) / camera.height
     finest = min(store.spacing_mm)
@@ -360,11 +368,7 @@ class StoreRenderer:
         store, backend = self.store, self.backend
         if level == "auto":
             level = auto_level(store, camera)
-        if settings.classification != "post":
-            raise RenderError("the cell-by-cell renderer classifies samples (classification='post'); pre-integrated "
-                              "segments reach into the next cell")  # fmt: skip
-        if not 0 <= level < store.levels:
-            raise RenderError(f"level {level} is not in the store's levels 0..{store.levels - 1}")
+        _check_cell_request(store, settings, level)
         ctx, queue = backend.context, backend.queue
         geometry = _level_geometry(store, level)
         n_cell = store.cell_voxels
@@ -427,10 +431,7 @@ class StoreRenderer:
         count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
         in_flight: list = []  # (event, host block) of the queued copies: each block alive until its copy is done
 
-        minmax = store.min_max(level)
-        _, amax = transfer_function.opacity_range(np.nan_to_num(minmax[..., 0], nan=np.inf),
-                                                  np.nan_to_num(minmax[..., 1], nan=-np.inf))  # fmt: skip
-        visible = (amax > 0) & np.isfinite(minmax[..., 0])
+        visible = _visible_cells(store, transfer_function, level)
         if labels is not None:
             visible &= store.cells_holding(labels, level)
         layers = cell_layers(tuple(cells), camera, geometry, n_cell)
