@@ -521,6 +521,69 @@ def open_volume_store(path: str | os.PathLike) -> VolumeStore:
                        label_cells, padded)  # fmt: skip
 
 
+class _ChunkFiles:
+    """Reads a local Zarr format 2 array's chunks straight from their files: one file read and one
+    decode, without zarr's asynchronous machinery around them (3 ms of a 4 ms cell read, measured).
+
+    Only the plain layout latticecad writes (C order, no filters, a numcodecs compressor or none);
+    :meth:`for_array` returns None for anything else, and the reader falls back to zarr. A chunk
+    without a file holds the fill value, as the format says; edge chunks are stored whole and cut.
+    """
+
+    def __init__(self, folder: Path, meta: dict) -> None:
+        import numcodecs
+
+        self.folder = folder
+        self.shape = tuple(int(s) for s in meta["shape"])
+        self.chunks = tuple(int(c) for c in meta["chunks"])
+        self.dtype = np.dtype(meta["dtype"])
+        self.fill_value = meta.get("fill_value") or 0
+        self.separator = meta.get("dimension_separator") or "."
+        self.codec = numcodecs.get_codec(meta["compressor"]) if meta.get("compressor") else None
+
+    @classmethod
+    def for_array(cls, array) -> _ChunkFiles | None:
+        import json
+
+        store = getattr(array, "store", None)
+        root = getattr(store, "root", None)  # zarr's LocalStore: a folder on this machine
+        if root is None:
+            return None
+        folder = Path(root) / str(array.path)
+        try:
+            meta = json.loads((folder / ".zarray").read_text())
+        except (OSError, ValueError):
+            return None
+        if meta.get("zarr_format") != 2 or meta.get("order", "C") != "C" or meta.get("filters"):
+            return None
+        try:
+            return cls(folder, meta)
+        except (KeyError, TypeError, ValueError):  # a compressor numcodecs does not know
+            return None
+
+    def read(self, index: tuple[int, ...]) -> np.ndarray:
+        """Chunk ``index``, cut to the array's shape at its far edges (read-only: the cache shares it)."""
+        extent = tuple(min(c, s - i * c) for i, c, s in zip(index, self.chunks, self.shape, strict=True))
+        path = self.folder / self.separator.join(str(i) for i in index)
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            block = np.full(extent, self.fill_value, dtype=self.dtype)
+            block.flags.writeable = False
+            return block
+        try:
+            data = self.codec.decode(raw) if self.codec is not None else raw
+        except Exception as exc:  # numcodecs raises what its C library says (RuntimeError, ValueError)
+            raise StoreError(f"{path}: the chunk does not decode with {self.codec} ({exc})") from None
+        block = np.frombuffer(data, dtype=self.dtype)
+        if block.size != int(np.prod(self.chunks)):
+            raise StoreError(f"{path}: {block.size} values decoded, a chunk holds {int(np.prod(self.chunks))}")
+        block = block.reshape(self.chunks)
+        if extent != self.chunks:
+            block = block[tuple(slice(0, e) for e in extent)]
+        return block
+
+
 class ChunkCache:
     """The host level of the memory hierarchy: a store's decoded chunks (cells without ghost voxels),
     least recently used first out, within ``budget_bytes``; a cell with its ghost voxels is put
@@ -534,6 +597,7 @@ class ChunkCache:
 
         self.store, self.budget_bytes = store, int(budget_bytes)
         self._chunks: OrderedDict = OrderedDict()
+        self._files = {}  # per zarr array, its chunk-file reader (None: read through zarr)
         self.bytes_held = self.peak_bytes = 0
         self.hits = self.misses = self.bytes_read = 0
 
@@ -554,19 +618,25 @@ class ChunkCache:
         self.peak_bytes = max(self.peak_bytes, self.bytes_held)
         return block
 
+    def _read_chunk(self, array, index_zyx: tuple[int, int, int]) -> np.ndarray:
+        """One chunk of ``array`` (chunked in whole blocks), from its file where the layout allows."""
+        if id(array) not in self._files:
+            self._files[id(array)] = _ChunkFiles.for_array(array)
+        files = self._files[id(array)]
+        if files is not None:
+            return files.read(index_zyx)
+        sel = tuple(slice(c * k, min((c + 1) * k, s)) for c, k, s in zip(index_zyx, array.chunks, array.shape, strict=True))
+        return np.asarray(array[sel])
+
     def chunk(self, level: int, index_zyx: tuple[int, int, int]) -> np.ndarray:
-        n = self.store.cell_voxels
-        sel = tuple(slice(c * n, min((c + 1) * n, s)) for c, s in zip(index_zyx, self.store.shapes[level], strict=True))
-        return self._cached((level, *index_zyx), lambda: np.asarray(self.store._arrays[level][sel]))
+        return self._cached((level, *index_zyx), lambda: self._read_chunk(self.store._arrays[level], index_zyx))
 
     def padded_cell(self, level: int, cell_zyx: tuple[int, int, int]) -> np.ndarray | None:
         """The cell with ``GHOST`` ghost voxels as the store keeps it, one decode: ``(N + 2)^3`` (zeros past
         a partial cell's voxels), cached with the chunks; None for a store without padded cells."""
         if not self.store._padded:
             return None
-        side = self.store.cell_voxels + 2 * GHOST
-        sel = tuple(slice(c * side, (c + 1) * side) for c in cell_zyx)
-        return self._cached(("padded", level, *cell_zyx), lambda: np.asarray(self.store._padded[level][sel]))
+        return self._cached(("padded", level, *cell_zyx), lambda: self._read_chunk(self.store._padded[level], cell_zyx))
 
     def cell(self, level: int, cell_zyx: tuple[int, int, int], ghost: int = 1) -> np.ndarray:
         """:meth:`VolumeStore.read_cell` from the cached chunks (ghost at most one cell)."""

@@ -492,14 +492,69 @@ def test_the_level_of_detail_takes_the_coarsest_level_whose_voxels_still_cover_a
     assert result.stats["level"] == level and result.image.shape == (16, 16, 4)
 
 
-def test_a_cells_bricks_are_the_general_min_max_bricks():
-    from latticecad.rendering.renderers._bricked import cell_bricks
-    from latticecad.rendering.renderers._raycaster import build_minmax_bricks
+def test_the_device_finds_each_cells_bricks_as_the_host_defines_them_and_never_skips_a_visible_one(smooth_store):
+    import pyopencl as cl
 
-    rng = np.random.default_rng(4)
-    for shape in [(10, 10, 10), (7, 12, 5), (1, 3, 2), (13, 10, 11)]:
-        block = rng.integers(-1000, 1000, shape).astype(np.int16)
-        for brick in (1, 4, 8):
-            want, got = build_minmax_bricks(block, brick), cell_bricks(block, brick)
-            np.testing.assert_array_equal(got.minimum, want.minimum)
-            np.testing.assert_array_equal(got.maximum, want.maximum)
+    from latticecad.rendering import RenderSettings, transfer_function_from_points, transfer_function_preset
+    from latticecad.rendering.renderers._bricked import StoreRenderer
+    from latticecad.rendering.renderers._raycaster import (BRICK_EMPTY, TABLE_SIZE, MinMaxBricks, build_minmax_bricks,
+                                                           classify_bricks)  # fmt: skip
+
+    volume, store = smooth_store
+    camera = _cameras(volume)["outside"]
+    renderer = StoreRenderer(store)
+    settings = RenderSettings(0.5, 0.99, ess_block=4)
+    # A window over part of the values: some bricks empty, some not; then another, to classify again.
+    band = transfer_function_from_points("band", [(-2000, 0, 0, 0, 0), (250, 0, 0, 0, 0), (300, 1, 1, 1, 0.4),
+                                                  (4000, 1, 1, 1, 0.4)])  # fmt: skip
+    for tf in (band, transfer_function_preset("ct-bone")):
+        renderer.render(tf, camera, settings)
+        (pool,) = renderer._pools.values()
+        side, bricks, slots = pool["side"], -(-(pool["side"] - 1) // 4), pool["slots"]
+        queue = renderer.backend.queue
+        blocks = np.empty((slots, side, side, side), store.dtype)
+        ranges = np.empty((slots, bricks, bricks, bricks, 2), np.float32)
+        skip = np.empty((slots, bricks, bricks, bricks), np.uint8)
+        for buffer, host in ((pool["buffer"], blocks), (pool["ranges"], ranges), (pool["skip"], skip)):
+            cl.enqueue_copy(queue, host, buffer)
+        step = settings.step_mm(volume)
+        lo, hi, table = tf.table(TABLE_SIZE, step_mm=step)
+        scale = (TABLE_SIZE - 1) / (hi - lo)
+        assert pool["resident"]
+        for slot in pool["resident"].values():
+            want = build_minmax_bricks(blocks[slot], 4)
+            np.testing.assert_array_equal(ranges[slot, ..., 0], want.minimum)
+            np.testing.assert_array_equal(ranges[slot, ..., 1], want.maximum)
+            host_empty = classify_bricks(want, lo, scale, table[:, 3], settings.ert_threshold) == BRICK_EMPTY
+            wider = MinMaxBricks(4, want.minimum - 1.0 / scale, want.maximum + 1.0 / scale)  # one entry each side
+            assert not (skip[slot].astype(bool) & ~host_empty).any()  # a brick skipped is empty by the host's rule
+            wide_empty = classify_bricks(wider, lo, scale, table[:, 3], settings.ert_threshold) == BRICK_EMPTY
+            np.testing.assert_array_equal(skip[slot].astype(bool), wide_empty)
+        if tf is band:  # the test means something: some bricks skipped, some not
+            held = list(pool["resident"].values())
+            assert 0 < skip[held].sum() < skip[held].size
+
+
+def test_chunks_read_from_their_files_are_zarrs_chunks_fill_missing_ones_and_name_a_broken_one(volume, store, tmp_path):
+    from latticecad.rendering.store import ChunkCache, _ChunkFiles
+
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(store.path, copy)
+    opened = open_volume_store(copy)
+    files = _ChunkFiles.for_array(opened._arrays[0])
+    assert files is not None  # latticecad's own layout is read from the files
+    for index in np.ndindex(opened.cells(0)):
+        want = np.asarray(opened._arrays[0][tuple(slice(c * 8, (c + 1) * 8) for c in index)])
+        got = files.read(index)
+        assert got.shape == want.shape and not got.flags.writeable  # edge chunks cut; the cache's copy is shared
+        np.testing.assert_array_equal(got, want)
+    (copy / "0" / "0" / "0" / "0").unlink()  # a chunk without a file holds the fill value, as zarr reads it
+    np.testing.assert_array_equal(files.read((0, 0, 0)), np.asarray(opened._arrays[0][:8, :8, :8]))
+    assert not files.read((0, 0, 0)).any()
+    (copy / "0" / "0" / "0" / "1").write_bytes(b"not a blosc frame")
+    with pytest.raises(StoreError, match=r"0/0/0/1: the chunk does not decode"):
+        ChunkCache(opened, 10**6).chunk(0, (0, 0, 1))
+    meta = json.loads((copy / "0" / ".zarray").read_text())
+    meta["filters"] = [{"id": "delta", "dtype": "<i2"}]  # a layout latticecad does not write: zarr reads it
+    (copy / "0" / ".zarray").write_text(json.dumps(meta))
+    assert _ChunkFiles.for_array(open_volume_store(copy)._arrays[0]) is None

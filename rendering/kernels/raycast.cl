@@ -749,6 +749,54 @@ __kernel void raycast_cells(RAYCAST_CELLS_ARGS)
                   tf, tf_n, P, width, height, image, sample_count, brick_skip, bricks, brick);
 }
 
+/* Empty-space skipping inside the cells, on the device where the cells are: a slot's min-max bricks
+ * (build_minmax_bricks's definition: brick b covers voxels b*brick .. (b+1)*brick inclusive, clamped to
+ * the buffer) when a cell is copied in, and their classes for the frame's transfer function. A brick is
+ * empty when no table entry over [floor(lo), ceil(hi)] has opacity (`nonzero`: the table's running count
+ * of entries with opacity > 0, tf_n + 1 long), taken one entry wider each side than the host's float64
+ * classify_bricks so that float32 rounding can only sample a brick, never skip a non-empty one. */
+ALWAYS_INLINE uchar brick_is_empty(float2 range, float table_lo, float table_scale, int tf_n, __global const int *nonzero)
+{
+    int i_lo = clamp((int)floor((range.x - table_lo) * table_scale) - 1, 0, tf_n - 1);
+    int i_hi = clamp((int)ceil((range.y - table_lo) * table_scale) + 1, 0, tf_n - 1);
+    return (uchar)(nonzero[i_hi + 1] - nonzero[i_lo] == 0);
+}
+
+/* Work-item (b, k): brick b of slot fresh[k], filled just now. */
+__kernel void cell_brick_ranges(__global const VOXEL_T *slots, int slot_voxels, int nx, int ny, int nz,
+                                __global const int *fresh, int bricks, int brick, float table_lo, float table_scale,
+                                int tf_n, __global const int *nonzero, __global float2 *ranges, __global uchar *brick_skip)
+{
+    int b = get_global_id(0), per_slot = bricks * bricks * bricks;
+    if (b >= per_slot) return;
+    long slot = fresh[get_global_id(1)];
+    int bx = b % bricks, by = (b / bricks) % bricks, bz = b / (bricks * bricks);
+    __global const VOXEL_T *cell = slots + slot * slot_voxels;
+    float lo = FAR_T, hi = -FAR_T;
+    for (int z = bz * brick; z <= min(bz * brick + brick, nz - 1); ++z)
+        for (int y = by * brick; y <= min(by * brick + brick, ny - 1); ++y) {
+            __global const VOXEL_T *row = cell + ((long)z * ny + y) * nx;
+            for (int x = bx * brick; x <= min(bx * brick + brick, nx - 1); ++x) {
+                float v = (float)row[x];
+                lo = MINF(lo, v);
+                hi = MAXF(hi, v);
+            }
+        }
+    float2 range = (float2)(lo, hi);
+    ranges[slot * per_slot + b] = range;
+    brick_skip[slot * per_slot + b] = brick_is_empty(range, table_lo, table_scale, tf_n, nonzero);
+}
+
+/* Work-item (b, k): brick b of slot held[k] classified again (another transfer function or step). */
+__kernel void classify_cell_bricks(__global const int *held, int bricks, float table_lo, float table_scale, int tf_n,
+                                   __global const int *nonzero, __global const float2 *ranges, __global uchar *brick_skip)
+{
+    int b = get_global_id(0), per_slot = bricks * bricks * bricks;
+    if (b >= per_slot) return;
+    long i = (long)held[get_global_id(1)] * per_slot + b;
+    brick_skip[i] = brick_is_empty(ranges[i], table_lo, table_scale, tf_n, nonzero);
+}
+
 __kernel void raycast_cell(RAYCAST_CELL_ARGS)
 {
     cast_cell_ray(x0 + get_global_id(0), y0 + get_global_id(1), slots, slot, slot_voxels, nx, ny, nz, first_x, first_y,

@@ -216,29 +216,6 @@ FRAME_BYTES_PER_PIXEL = 2 * (16 + 4)
 WORKING_SHARE = 0.15
 
 
-def cell_bricks(block: np.ndarray, brick: int):
-    """A cell block's min-max bricks as :func:`~._raycaster.build_minmax_bricks` makes them (brick ``b`` covers
-    voxels ``b*brick .. (b+1)*brick`` inclusive, edges repeated past the block), by strided slices: a cell
-    is read hundreds of times a frame, and the general reduction took 5 ms of it."""
-    from ._raycaster import MinMaxBricks
-
-    lo = hi = np.asarray(block)
-    for axis in range(3):
-        n = lo.shape[axis]
-        count = max(1, -(-(n - 1) // brick))
-        pad = [(0, 0)] * 3
-        pad[axis] = (0, count * brick + 1 - n)
-        lo, hi = (np.pad(a, pad, mode="edge") if pad[axis][1] > 0 else a for a in (lo, hi))
-        take = [slice(None)] * 3
-        views_lo, views_hi = [], []
-        for j in range(brick + 1):  # the brick + 1 voxels of each brick, as strided views
-            take[axis] = slice(j, j + (count - 1) * brick + 1, brick)
-            views_lo.append(lo[tuple(take)])
-            views_hi.append(hi[tuple(take)])
-        lo, hi = np.minimum.reduce(views_lo), np.maximum.reduce(views_hi)
-    return MinMaxBricks(brick, lo.astype(np.float32), hi.astype(np.float32))
-
-
 def auto_level(store, camera: Camera) -> int:
     """The coarsest level whose voxels still cover at least a pixel each where the volume is nearest the
     eye (the level of detail: finer voxels would be averaged away by the pixels anyway).
@@ -299,9 +276,9 @@ class StoreRenderer:
         n_cell, itemsize = store.cell_voxels, np.dtype(store.dtype).itemsize
         side = n_cell + 2 * ghost
         slot_bytes = side**3 * itemsize
-        # Per slot on the host: its bricks' min and max (float32) and skip distances, for empty-space skipping.
+        # Per slot on the device, for empty-space skipping: its bricks' min and max (float2) and skip flags.
         bricks = max(1, -(-(side - 1) // brick)) if brick > 0 else 0
-        slot_host_bytes = 9 * bricks**3
+        slot_brick_bytes = 9 * bricks**3
         total_cells = int(np.prod(store.cells(0)))
         if self.memory_budget_mb is None:
             slots, host_bytes = total_cells, int(np.prod(store.shapes[0])) * itemsize
@@ -309,21 +286,24 @@ class StoreRenderer:
             left = (1.0 - WORKING_SHARE) * float(self.memory_budget_mb) * 2**20 - image_bytes
             # The host must hold the 27 chunks a cell with its ghost voxels is put together from, the blocks
             # of the copies in flight and the one being put together; the device takes up to its share of
-            # the rest, each slot with its bricks on the host.
+            # the rest, each slot with its bricks.
             host_min = 27 * n_cell**3 * itemsize + (IN_FLIGHT_CELLS + 2) * slot_bytes
-            per_slot = slot_bytes + slot_host_bytes
-            slots = min(int(left * DEVICE_SHARE // slot_bytes), int((left - host_min) // per_slot), total_cells)
+            per_slot = slot_bytes + slot_brick_bytes
+            slots = min(int(left * DEVICE_SHARE // per_slot), int((left - host_min) // per_slot), total_cells)
             if slots < 1:
                 need = (image_bytes + host_min + per_slot) / (1.0 - WORKING_SHARE) / 2**20
                 raise RenderError(f"a memory budget of {self.memory_budget_mb:g} MB cannot hold the {w}x{h} image, one "
                                   f"cell of {side}^3 on the device and the 27 chunks around it on the host; it needs at "
                                   f"least {need:.2f} MB")  # fmt: skip
             host_bytes = int(left - slots * per_slot - (IN_FLIGHT_CELLS + 2) * slot_bytes)
-        pool = {"slots": slots, "side": side, "buffer": cl.Buffer(self.backend.context, cl.mem_flags.READ_ONLY,
-                                                                  size=slots * slot_bytes),
+        ctx, mf = self.backend.context, cl.mem_flags
+        pool = {"slots": slots, "side": side, "buffer": cl.Buffer(ctx, mf.READ_ONLY, size=slots * slot_bytes),
                 "resident": OrderedDict(), "free": list(range(slots)), "chunks": ChunkCache(store, host_bytes),
-                "host_bytes": host_bytes, "slot_host_bytes": slot_host_bytes, "bricks": {}, "skip": None,
-                "skip_key": None, "frame": 0, "used_in": {}}  # fmt: skip
+                "host_bytes": host_bytes, "brick_bytes": slots * slot_brick_bytes, "skip_key": None, "frame": 0,
+                "used_in": {}}  # fmt: skip
+        if bricks:  # each slot's bricks: their value ranges and this frame's empty flags, filled by the device
+            pool["ranges"] = cl.Buffer(ctx, mf.READ_WRITE, size=slots * bricks**3 * 8)
+            pool["skip"] = cl.Buffer(ctx, mf.READ_WRITE, size=slots * bricks**3)
         self._pools[key] = pool
         return pool
 
@@ -406,26 +386,29 @@ class StoreRenderer:
         table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                hostbuf=parameter_block(geometry, camera, settings, step, lo, scale))  # fmt: skip
+        launches: list = []  # the buffers of queued launches (cell tables, slot lists), alive until the queue is done
         if brick > 0:
-            from ._raycaster import BRICK_EMPTY, MinMaxBricks, classify_bricks
+            # The table's running count of entries with opacity: a brick is empty where it does not rise.
+            nonzero = np.concatenate([[0], np.cumsum(table[:, 3] > 0)]).astype(np.int32)
+            nonzero_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=nonzero)
+            brick_kernels = {name: cl.Kernel(kernel.program, name) for name in ("cell_brick_ranges", "classify_cell_bricks")}
+            brick_args = {"bricks": bricks, "table_lo": lo, "table_scale": scale, "tf_n": TABLE_SIZE, "nonzero": nonzero_buf,
+                          "ranges": pool["ranges"], "brick_skip": pool["skip"]}  # fmt: skip
+
+            def bricks_of(name: str, slot_list: list) -> None:
+                """Work-item (b, k): brick b of slot slot_list[k] (filled, or classified again)."""
+                listed = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.asarray(slot_list, np.int32))
+                launches.append(listed)  # alive until the queue is done with it
+                extra = {"held": listed} if name == "classify_cell_bricks" else {
+                    "fresh": listed, "slots": pool["buffer"], "slot_voxels": slot_voxels, "nx": side, "ny": side,
+                    "nz": side, "brick": brick}  # fmt: skip
+                set_kernel_arguments(brick_kernels[name], **brick_args, **extra)
+                cl.enqueue_nd_range_kernel(queue, brick_kernels[name], (-(-bricks**3 // 64) * 64, len(slot_list)), (64, 1))
 
             tf_key = (transfer_function.scalars.tobytes(), transfer_function.rgba.tobytes(), step, brick, ghost)
-            if pool["skip"] is None:
-                pool["skip"] = cl.Buffer(ctx, mf.READ_ONLY, size=slots * bricks**3)
-                pool["skip_host"] = np.full((slots, bricks, bricks, bricks), 255, np.uint8)
-
-            def skip_map(slot_bricks: MinMaxBricks) -> np.ndarray:
-                # Empty bricks passed one by one (skip 1): a cell is 17 bricks a side, where jumps over
-                # cubes of empty bricks (the in-core caster's distances) save little and cost a transform.
-                classes = classify_bricks(slot_bricks, lo, scale, table[:, 3], settings.ert_threshold)
-                return (classes == BRICK_EMPTY).astype(np.uint8)
-
-            if pool["skip_key"] != tf_key:  # another transfer function: every resident cell's bricks again
-                for slot_index, slot_bricks in pool["bricks"].items():
-                    pool["skip_host"][slot_index] = skip_map(slot_bricks)
-                if pool["bricks"]:
-                    cl.enqueue_copy(queue, pool["skip"], pool["skip_host"])
-                pool["skip_key"] = tf_key
+            if pool["skip_key"] != tf_key and resident:  # another transfer function: every resident cell's bricks again
+                bricks_of("classify_cell_bricks", list(resident.values()))
+            pool["skip_key"] = tf_key
         image = np.zeros((h, w, 4), np.float32)
         image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
         count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
@@ -447,11 +430,15 @@ class StoreRenderer:
         cast_start = time.perf_counter()
         queued: list = []  # this layer's cells, a row of the kernel's cell table each
         queued_slots: set = set()
+        fresh: list = []  # slots filled for this launch, their bricks still to be found
 
         def launch() -> None:
             """Cast the queued cells in one launch (work-item (x, y, k): pixel (x, y) of cell k's footprint)."""
             if not queued:
                 return
+            if fresh and brick > 0:  # the bricks of the cells copied in for this launch, ahead of it in the queue
+                bricks_of("cell_brick_ranges", fresh)
+            fresh.clear()
             table_rows = np.ascontiguousarray(np.array(queued, dtype=np.int64).astype(np.int32))
             cells_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=table_rows)
             launches.append(cells_buf)  # alive until the queue is done with it
@@ -467,7 +454,6 @@ class StoreRenderer:
             queued.clear()
             queued_slots.clear()
 
-        launches: list = []
         for layer in np.unique(cell_layer):
             mine = np.flatnonzero(cell_layer == layer)
             for i in mine:
@@ -500,12 +486,7 @@ class StoreRenderer:
                     copied = cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
                                              is_blocking=False)  # fmt: skip
                     in_flight.append((copied, block))
-                    if brick > 0:
-                        slot_bricks = cell_bricks(block, brick)
-                        pool["bricks"][slot] = slot_bricks
-                        pool["skip_host"][slot] = skip_map(slot_bricks)
-                        # Blocking (5 kB): the host row is rewritten when the slot is refilled later this frame.
-                        cl.enqueue_copy(queue, pool["skip"], pool["skip_host"][slot], dst_offset=slot * bricks**3)
+                    fresh.append(slot)
                     resident[key] = slot
                     pool["used_in"][slot] = frame
                 cz, cy, cx = cell
@@ -533,7 +514,7 @@ class StoreRenderer:
                  "cells_skipped_empty": int(np.count_nonzero(~visible)), "layers": int(layers.max()) + 1,
                  "device_slots": slots, "device_hits": device_hits, "device_pool_bytes": slots * slot_voxels * itemsize,
                  "host_pool_bytes": pool["host_bytes"],
-                 "host_peak_bytes": chunks.peak_bytes + len(pool["bricks"]) * pool["slot_host_bytes"],
+                 "host_peak_bytes": chunks.peak_bytes, "device_brick_bytes": pool["brick_bytes"],
                  "chunk_hits": chunks.hits - hits_before, "chunk_misses": chunks.misses - misses_before,
                  "bytes_read": chunks.bytes_read - bytes_before, "image_bytes": image_bytes,
                  "read_seconds": read_seconds, "cast_seconds": cast_seconds, "compile_seconds": compile_seconds,
