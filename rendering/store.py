@@ -11,6 +11,9 @@ Beside the image, in ``latticecad/``, what the renderer needs that OME-Zarr has 
   every side (the ghost voxels its trilinear samples and gradients at the faces read), so that a
   cell is classified from these two numbers without reading it (the min-max octree's leaves; the
   interior nodes are their reductions, :meth:`VolumeStore.min_max_octree`);
+- ``bricks/<level>``: per cell, the value range of every brick of ``BRICK_VOXELS`` voxels over the
+  cell with its ghost voxels, as the renderer's empty-space skipping inside a cell reads them
+  (``build_minmax_bricks`` of the stored padded cell): found once here, not at every read;
 - the patient geometry the volume carries (origin, direction and spacing in LPS mm: NGFF 0.4 has
   scale and translation but no rotation), in the group's ``latticecad`` attributes.
 
@@ -158,10 +161,33 @@ def _slab_min_max(grown: np.ndarray, cell: int, cells_yx: tuple[int, int]) -> np
 GHOST = 1
 
 
-def _write_padded_row(padded, grown: np.ndarray, cz: int, cell: int, g0: int, shape) -> None:
+#: The bricks a store keeps each cell's value ranges for (``RenderSettings.ess_block``'s default).
+BRICK_VOXELS = 4
+
+
+def brick_ranges(block: np.ndarray, brick: int, axes: tuple[int, ...] = (0, 1, 2)) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max over the bricks of ``block`` along ``axes``: brick ``b`` covers voxels ``b*brick ..
+    (b+1)*brick`` inclusive, the last one ending at the block's edge (``build_minmax_bricks``'s
+    definition; the reduction here goes plane by plane, 10x faster on a cell than its general one)."""
+    lo = hi = np.asarray(block)
+    for axis in axes:
+        n = lo.shape[axis]
+        count = max(1, -(-(n - 1) // brick))
+        planes_lo, planes_hi = np.moveaxis(lo, axis, 0), np.moveaxis(hi, axis, 0)
+        out_lo = np.empty((count, *planes_lo.shape[1:]), dtype=lo.dtype)
+        out_hi = np.empty_like(out_lo)
+        for b in range(count):
+            first, stop = b * brick, min(b * brick + brick + 1, n)
+            np.fmin.reduce(planes_lo[first:stop], axis=0, out=out_lo[b])  # fmin: a NaN voxel does not hide the rest
+            np.fmax.reduce(planes_hi[first:stop], axis=0, out=out_hi[b])
+        lo, hi = np.moveaxis(out_lo, 0, axis), np.moveaxis(out_hi, 0, axis)
+    return lo, hi
+
+
+def _write_padded_row(padded, bricks, grown: np.ndarray, cz: int, cell: int, g0: int, shape) -> None:
     """Cells ``(cz, *, *)`` with ``GHOST`` voxels of their neighbours (edge voxels repeated at the volume's
     faces), each into its own chunk of ``padded``, from the slab ``grown`` (slices ``g0..``, ghost slices
-    included where the volume has them)."""
+    included where the volume has them); and each such cell's brick ranges into ``bricks``."""
     side = cell + 2 * GHOST
     nz, ny, nx = shape
     z0, z1 = cz * cell - GHOST, min((cz + 1) * cell, nz) + GHOST
@@ -178,6 +204,10 @@ def _write_padded_row(padded, grown: np.ndarray, cz: int, cell: int, g0: int, sh
             block = full[:, cy * cell : cy * cell + side, cx * cell : cx * cell + side]
             out[: block.shape[0], cy * side : cy * side + block.shape[1], cx * side : cx * side + block.shape[2]] = block
     padded[cz * side : (cz + 1) * side] = out
+    # The bricks of every cell of the row at once: the row as (z, cell y, y, cell x, x).
+    lo, hi = brick_ranges(out.reshape(side, cells_y, side, cells_x, side), BRICK_VOXELS, axes=(0, 2, 4))
+    ranges = np.stack([lo, hi], axis=-1).transpose(1, 3, 0, 2, 4, 5)  # (cell y, cell x, bz, by, bx, 2)
+    bricks[cz] = ranges.astype(np.float32)
 
 
 def _check_source(source: SlabSource) -> tuple[tuple[int, int, int], np.dtype]:
@@ -342,6 +372,7 @@ def write_volume_store(
         extra = root.create_group("latticecad")
         minmax_group = extra.create_group("minmax")
         padded_group = extra.create_group("cells")
+        bricks_group = extra.create_group("bricks")
         previous = None
         ranges = []
         for level, lshape in enumerate(shapes):
@@ -355,6 +386,10 @@ def write_volume_store(
             padded = padded_group.create_array(str(level), shape=tuple(c * side for c in cells), chunks=(side,) * 3,
                                                dtype=dtype, fill_value=0,
                                                chunk_key_encoding={"name": "v2", "separator": "/"})  # fmt: skip
+            per_side = max(1, -(-(side - 1) // BRICK_VOXELS))
+            bricks = bricks_group.create_array(str(level), shape=cells + (per_side,) * 3 + (2,),
+                                               chunks=(1, 1, 1) + (per_side,) * 3 + (2,), dtype=np.float32,
+                                               fill_value=0.0, chunk_key_encoding={"name": "v2", "separator": "/"})  # fmt: skip
             for cz in range(cells[0]):
                 g0, g1 = max(cz * cell - 1, 0), min((cz + 1) * cell + 1, lshape[0])  # grown by the ghost slices
                 if level == 0:
@@ -368,7 +403,7 @@ def write_volume_store(
                 z0 = cz * cell - g0
                 array[cz * cell : min((cz + 1) * cell, lshape[0])] = grown[z0 : z0 + min(cell, lshape[0] - cz * cell)]
                 minmax[cz] = _slab_min_max(grown, cell, cells[1:])
-                _write_padded_row(padded, grown, cz, cell, g0, lshape)
+                _write_padded_row(padded, bricks, grown, cz, cell, g0, lshape)
                 _tick()
             minmax_group.create_array(str(level), data=minmax, chunks=minmax.shape)
             finite = minmax[np.isfinite(minmax[..., 0])]
@@ -380,7 +415,7 @@ def write_volume_store(
             label_values = _write_labels(root, extra, labels, label_dtype, shapes, cell, spacing, origin, direction,
                                          lambda: _tick())  # fmt: skip
         root.attrs["latticecad"] = {
-            "format": STORE_FORMAT, "version": STORE_VERSION, "cell_voxels": cell,
+            "format": STORE_FORMAT, "version": STORE_VERSION, "cell_voxels": cell, "brick_voxels": BRICK_VOXELS,
             "spacing_mm": list(spacing), "origin_lps_mm": list(origin), "direction": direction.tolist(),
             "levels": [{"path": str(k), "shape_zyx": list(s), "value_range": r}
                        for k, (s, r) in enumerate(zip(shapes, ranges, strict=True))],
@@ -419,6 +454,8 @@ class VolumeStore:
     label_values: tuple[int, ...] = ()
     _label_cells: tuple = ()
     _padded: tuple = ()  # per level, the cells with GHOST ghost voxels, one chunk each (empty: not stored)
+    brick_voxels: int = 0  # the bricks whose ranges the store keeps for each padded cell (0: none kept)
+    _bricks: tuple = ()  # per level, (cz, cy, cx, b, b, b, 2) float32, a chunk a cell
 
     @property
     def levels(self) -> int:
@@ -512,13 +549,14 @@ def open_volume_store(path: str | os.PathLike) -> VolumeStore:
             raise StoreError(f"{path}: level {k} has shape {tuple(a.shape)}, its attributes say {s}")
     group = root["latticecad"]
     padded = tuple(group["cells"][str(k)] for k in range(len(levels))) if "cells" in group else ()
+    bricks = tuple(group["bricks"][str(k)] for k in range(len(levels))) if padded and "bricks" in group else ()
     label_values = tuple(int(v) for v in meta.get("label_values", []))
     label_cells = tuple(np.asarray(root["latticecad"]["label_cells"][str(k)][...]) for k in range(len(levels))) \
         if label_values else ()  # fmt: skip
     return VolumeStore(path, int(meta["cell_voxels"]), shapes, np.dtype(meta["dtype"]),
                        tuple(meta["spacing_mm"]), tuple(meta["origin_lps_mm"]),
                        np.asarray(meta["direction"], dtype=np.float64), arrays, minmax, label_values,
-                       label_cells, padded)  # fmt: skip
+                       label_cells, padded, int(meta.get("brick_voxels", 0)) if bricks else 0, bricks)  # fmt: skip
 
 
 class _ChunkFiles:
@@ -585,9 +623,15 @@ class _ChunkFiles:
 
 
 class ChunkCache:
-    """The host level of the memory hierarchy: a store's decoded chunks (cells without ghost voxels),
-    least recently used first out, within ``budget_bytes``; a cell with its ghost voxels is put
-    together from its chunk and its neighbours' (which the cells beside it need anyway).
+    """The host level of the memory hierarchy: a store's decoded chunks (cells without ghost voxels, and
+    cells with them), within ``budget_bytes``; a cell with its ghost voxels is put together from its
+    chunk and its neighbours' (which the cells beside it need anyway).
+
+    Least recently used first out; but a renderer that marks its frames (:meth:`begin_frame`) visits
+    its cells once a frame, in about the order the next frame will: there a block is dropped only
+    if no block of this frame took its place, and once every block held served this frame the new
+    ones pass uncached. A frame then finds the first ``budget`` of its blocks again, where plain LRU
+    over more blocks than it holds would find none.
 
     ``hits`` and ``misses`` count chunk reads; ``bytes_read`` the decoded bytes read from the store.
     """
@@ -596,24 +640,40 @@ class ChunkCache:
         from collections import OrderedDict
 
         self.store, self.budget_bytes = store, int(budget_bytes)
-        self._chunks: OrderedDict = OrderedDict()
+        self._chunks: OrderedDict = OrderedDict()  # key -> (block, the frame that used it last)
         self._files = {}  # per zarr array, its chunk-file reader (None: read through zarr)
+        self.frame: int | None = None  # None: plain LRU
         self.bytes_held = self.peak_bytes = 0
         self.hits = self.misses = self.bytes_read = 0
 
+    def begin_frame(self) -> None:
+        """A new frame begins: blocks not used since are the ones to drop (see the class)."""
+        self.frame = (self.frame or 0) + 1
+
     def _cached(self, key: tuple, read: Callable[[], np.ndarray]) -> np.ndarray:
-        """The block under ``key``, read (and counted) on a miss; the least recently used go past the budget."""
+        """The block under ``key``, read (and counted) on a miss, and kept as the class says."""
         if key in self._chunks:
             self._chunks.move_to_end(key)
+            block = self._chunks[key][0]
+            self._chunks[key] = (block, self.frame)
             self.hits += 1
-            return self._chunks[key]
+            return block
         block = read()
         self.misses += 1
         self.bytes_read += block.nbytes
-        self._chunks[key] = block
+        if self.frame is not None:
+            # Oldest first are the blocks used longest ago: once the oldest served this frame, all did.
+            while self._chunks and self.bytes_held + block.nbytes > self.budget_bytes:
+                oldest = next(iter(self._chunks))
+                if self._chunks[oldest][1] == self.frame:
+                    return block  # handed out, not kept
+                self.bytes_held -= self._chunks.pop(oldest)[0].nbytes
+            if self.bytes_held + block.nbytes > self.budget_bytes:
+                return block
+        self._chunks[key] = (block, self.frame)
         self.bytes_held += block.nbytes
         while self.bytes_held > self.budget_bytes and len(self._chunks) > 1:
-            _, old = self._chunks.popitem(last=False)
+            _, (old, _) = self._chunks.popitem(last=False)
             self.bytes_held -= old.nbytes
         self.peak_bytes = max(self.peak_bytes, self.bytes_held)
         return block
@@ -637,6 +697,15 @@ class ChunkCache:
         if not self.store._padded:
             return None
         return self._cached(("padded", level, *cell_zyx), lambda: self._read_chunk(self.store._padded[level], cell_zyx))
+
+    def padded_cell_bricks(self, level: int, cell_zyx: tuple[int, int, int]) -> np.ndarray | None:
+        """The value ranges of the padded cell's bricks (``(b, b, b, 2)`` float32: min, max), as the store
+        keeps them; None for a store without. Read, not cached: they go to the device with the cell."""
+        if not self.store._bricks:
+            return None
+        block = self._read_chunk(self.store._bricks[level], (*cell_zyx, 0, 0, 0, 0))[0, 0, 0]
+        self.bytes_read += block.nbytes
+        return block
 
     def cell(self, level: int, cell_zyx: tuple[int, int, int], ghost: int = 1) -> np.ndarray:
         """:meth:`VolumeStore.read_cell` from the cached chunks (ghost at most one cell)."""

@@ -492,7 +492,22 @@ def test_the_level_of_detail_takes_the_coarsest_level_whose_voxels_still_cover_a
     assert result.stats["level"] == level and result.image.shape == (16, 16, 4)
 
 
-def test_the_device_finds_each_cells_bricks_as_the_host_defines_them_and_never_skips_a_visible_one(smooth_store):
+def test_the_store_keeps_each_padded_cells_brick_ranges_as_the_renderer_defines_them(volume, store):
+    from latticecad.rendering.renderers._raycaster import build_minmax_bricks
+    from latticecad.rendering.store import BRICK_VOXELS, ChunkCache
+
+    cache = ChunkCache(store, 10**8)
+    assert store.brick_voxels == BRICK_VOXELS
+    for level in range(store.levels):
+        for cell in np.ndindex(store.cells(level)):  # partial cells too: their zeros past the volume count
+            want = build_minmax_bricks(cache.padded_cell(level, cell), BRICK_VOXELS)
+            got = cache.padded_cell_bricks(level, cell)
+            np.testing.assert_array_equal(got[..., 0], want.minimum)
+            np.testing.assert_array_equal(got[..., 1], want.maximum)
+
+
+@pytest.mark.parametrize("kept", [True, False], ids=["ranges kept in the store", "ranges found on the device"])
+def test_a_cells_bricks_on_the_device_are_the_hosts_and_never_skip_a_visible_one(smooth_store, kept):
     import pyopencl as cl
 
     from latticecad.rendering import RenderSettings, transfer_function_from_points, transfer_function_preset
@@ -501,6 +516,8 @@ def test_the_device_finds_each_cells_bricks_as_the_host_defines_them_and_never_s
                                                            classify_bricks)  # fmt: skip
 
     volume, store = smooth_store
+    if not kept:  # a store written without them (or bricks of another size): the device finds them
+        store = replace(store, brick_voxels=0, _bricks=())
     camera = _cameras(volume)["outside"]
     renderer = StoreRenderer(store)
     settings = RenderSettings(0.5, 0.99, ess_block=4)
@@ -508,7 +525,9 @@ def test_the_device_finds_each_cells_bricks_as_the_host_defines_them_and_never_s
     band = transfer_function_from_points("band", [(-2000, 0, 0, 0, 0), (250, 0, 0, 0, 0), (300, 1, 1, 1, 0.4),
                                                   (4000, 1, 1, 1, 0.4)])  # fmt: skip
     for tf in (band, transfer_function_preset("ct-bone")):
-        renderer.render(tf, camera, settings)
+        stats = renderer.render(tf, camera, settings).stats
+        if tf is band:  # the first frame reads every cell; the second finds them resident
+            assert (stats["cells_with_stored_bricks"] == stats["cells_read"] > 0) == kept
         (pool,) = renderer._pools.values()
         side, bricks, slots = pool["side"], -(-(pool["side"] - 1) // 4), pool["slots"]
         queue = renderer.backend.queue
@@ -558,3 +577,19 @@ def test_chunks_read_from_their_files_are_zarrs_chunks_fill_missing_ones_and_nam
     meta["filters"] = [{"id": "delta", "dtype": "<i2"}]  # a layout latticecad does not write: zarr reads it
     (copy / "0" / ".zarray").write_text(json.dumps(meta))
     assert _ChunkFiles.for_array(open_volume_store(copy)._arrays[0]) is None
+
+
+def test_a_frame_marking_cache_keeps_the_first_blocks_a_frame_reads_where_lru_would_keep_none(store):
+    from latticecad.rendering.store import ChunkCache
+
+    order = list(np.ndindex(store.cells(0)))  # every frame reads the cells in this order, more than it holds
+    held = 4
+    lru, framed = ChunkCache(store, held * 8**3 * 2), ChunkCache(store, held * 8**3 * 2)
+    for _ in range(3):
+        framed.begin_frame()
+        before = (lru.hits, framed.hits)
+        for cell in order:
+            np.testing.assert_array_equal(framed.chunk(0, cell), lru.chunk(0, cell))
+        assert framed.bytes_held <= held * 8**3 * 2
+    assert lru.hits == 0  # each block dropped before the frame comes back to it
+    assert framed.hits - before[1] == held and framed.hits == 2 * held  # the first four, from the second frame on

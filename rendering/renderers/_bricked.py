@@ -362,6 +362,7 @@ class StoreRenderer:
         slot_voxels = side**3
         resident, free, chunks = pool["resident"], pool["free"], pool["chunks"]
         pool["frame"] += 1
+        chunks.begin_frame()
         frame = pool["frame"]
         hits_before, misses_before, bytes_before = chunks.hits, chunks.misses, chunks.bytes_read
         defines = {"VOXEL_T": VOXEL_TYPES[np.dtype(store.dtype)], "CELLS": None, **PARAMETER_DEFINES}
@@ -412,7 +413,7 @@ class StoreRenderer:
         image = np.zeros((h, w, 4), np.float32)
         image_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=image)
         count_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(w * h, np.int32))
-        in_flight: list = []  # (event, host block) of the queued copies: each block alive until its copy is done
+        in_flight: list = []  # (events, host blocks) of a cell's queued copies: its blocks alive until they are done
 
         visible = _visible_cells(store, transfer_function, level)
         if labels is not None:
@@ -424,21 +425,27 @@ class StoreRenderer:
         zyx, r0, r1, c0, c1 = zyx[on_image], r0[on_image], r1[on_image], c0[on_image], c1[on_image]
         cell_layer = layers[tuple(zyx.T)] if zyx.size else np.zeros(0, np.int64)
         read_seconds = 0.0
-        read = hidden = device_hits = 0
+        read = hidden = device_hits = bricks_stored = 0
         alpha = np.zeros((h, w), np.float32)
         far = np.float32(3.0e38)
         cast_start = time.perf_counter()
         queued: list = []  # this layer's cells, a row of the kernel's cell table each
         queued_slots: set = set()
         fresh: list = []  # slots filled for this launch, their bricks still to be found
+        fresh_ranged: list = []  # slots filled with the store's brick ranges, still to be classified
+        stored_bricks = brick > 0 and ghost == GHOST and store.brick_voxels == brick
 
         def launch() -> None:
             """Cast the queued cells in one launch (work-item (x, y, k): pixel (x, y) of cell k's footprint)."""
             if not queued:
                 return
-            if fresh and brick > 0:  # the bricks of the cells copied in for this launch, ahead of it in the queue
+            # The bricks of the cells copied in for this launch, ahead of it in the queue.
+            if fresh:
                 bricks_of("cell_brick_ranges", fresh)
+            if fresh_ranged:
+                bricks_of("classify_cell_bricks", fresh_ranged)
             fresh.clear()
+            fresh_ranged.clear()
             table_rows = np.ascontiguousarray(np.array(queued, dtype=np.int64).astype(np.int32))
             cells_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=table_rows)
             launches.append(cells_buf)  # alive until the queue is done with it
@@ -479,14 +486,23 @@ class StoreRenderer:
                         block = np.zeros((side, side, side), dtype=store.dtype)
                         part = chunks.cell(level, cell, ghost=ghost)
                         block[: part.shape[0], : part.shape[1], : part.shape[2]] = part
+                    # The store's ranges of the cell's bricks where it keeps them for these bricks, else the
+                    # device finds them from the cell (cell_brick_ranges).
+                    stored = chunks.padded_cell_bricks(level, cell) if stored_bricks else None
                     read_seconds += time.perf_counter() - clock
                     read += 1
                     if len(in_flight) >= IN_FLIGHT_CELLS:  # their blocks are in the budget: wait for the oldest
-                        in_flight.pop(0)[0].wait()
-                    copied = cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
-                                             is_blocking=False)  # fmt: skip
-                    in_flight.append((copied, block))
-                    fresh.append(slot)
+                        cl.wait_for_events(in_flight.pop(0)[0])
+                    events = [cl.enqueue_copy(queue, pool["buffer"], block, dst_offset=slot * slot_voxels * itemsize,
+                                              is_blocking=False)]  # fmt: skip
+                    if stored is not None:
+                        events.append(cl.enqueue_copy(queue, pool["ranges"], stored, dst_offset=slot * bricks**3 * 8,
+                                                      is_blocking=False))  # fmt: skip
+                        fresh_ranged.append(slot)
+                        bricks_stored += 1
+                    elif brick > 0:
+                        fresh.append(slot)
+                    in_flight.append((events, (block, stored)))
                     resident[key] = slot
                     pool["used_in"][slot] = frame
                 cz, cy, cx = cell
@@ -511,7 +527,7 @@ class StoreRenderer:
         counts = np.empty(w * h, np.int32)
         cl.enqueue_copy(queue, counts, count_buf)
         stats = {"samples": int(counts.sum(dtype=np.int64)), "cells_read": read, "cells_hidden": hidden,
-                 "cells_skipped_empty": int(np.count_nonzero(~visible)), "layers": int(layers.max()) + 1,
+                 "cells_skipped_empty": int(np.count_nonzero(~visible)), "cells_with_stored_bricks": bricks_stored, "layers": int(layers.max()) + 1,
                  "device_slots": slots, "device_hits": device_hits, "device_pool_bytes": slots * slot_voxels * itemsize,
                  "host_pool_bytes": pool["host_bytes"],
                  "host_peak_bytes": chunks.peak_bytes, "device_brick_bytes": pool["brick_bytes"],
