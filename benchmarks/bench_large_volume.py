@@ -85,6 +85,23 @@ def build_store(path: Path, slices: int) -> dict:
             "disk_bytes": size, "write_seconds": seconds, "levels": store.levels}  # fmt: skip
 
 
+def reused_store(path: Path, slices: int) -> dict | None:
+    """The figures of a store this benchmark wrote before (same slices, with the brick ranges this
+    version keeps), or None where there is none to reuse: writing one takes minutes."""
+    from latticecad.rendering.store import BRICK_VOXELS, StoreError, open_volume_store
+
+    try:
+        store = open_volume_store(path)
+    except StoreError:
+        return None
+    if store.shapes[0] != (slices, 512, 512) or store.brick_voxels != BRICK_VOXELS:
+        return None
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    print(f"store {path.name}: reused ({size / 2**20:.0f} MiB on disk)")
+    return {"shape_zyx": list(store.shapes[0]), "voxel_bytes": int(np.prod(store.shapes[0]) * 2),
+            "disk_bytes": size, "write_seconds": None, "levels": store.levels, "reused": True}  # fmt: skip
+
+
 def _drop_page_cache() -> bool:
     try:
         os.sync()
@@ -156,6 +173,8 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=4)
     parser.add_argument("--size", type=int, nargs=2, default=(512, 1024), metavar=("W", "H"))
     parser.add_argument("--workdir", type=Path, default=None, help="where the stores go (default: a temporary folder)")
+    parser.add_argument("--reuse", action="store_true",
+                        help="render the stores already in --workdir where they are this benchmark's, of this version")
     parser.add_argument("--out", type=Path, default=RESULTS / "large_volume.json")
     parser.add_argument("--render", default=None, help=argparse.SUPPRESS)  # the child process's job
     args = parser.parse_args(argv)
@@ -166,7 +185,8 @@ def main(argv=None) -> int:
     cases = []
     for slices in [args.slices] + ([2 * args.slices] if args.big else []):
         path = work / f"stacked_{slices}.zarr"
-        built = build_store(path, slices)
+        built = reused_store(path, slices) if args.reuse else None
+        built = built or build_store(path, slices)
         child = subprocess.run([sys.executable, __file__, "--render", str(path), "--budget", str(args.budget),
                                 "--frames", str(args.frames), "--size", *map(str, args.size)],
                                capture_output=True, text=True, check=True)  # fmt: skip

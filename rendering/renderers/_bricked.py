@@ -209,8 +209,9 @@ def render_cells_reference(
 DEVICE_SHARE = 0.5
 #: Cells whose copies to the device may be queued at once (their host blocks wait for them), within the budget.
 IN_FLIGHT_CELLS = 4
-#: Bytes per pixel of a frame: the premultiplied RGBA accumulator and the sample counts, on the host and the device.
-FRAME_BYTES_PER_PIXEL = 2 * (16 + 4)
+#: Bytes per pixel of a frame: the premultiplied RGBA accumulator and the sample counts, on the host and the
+#: device, and a second host RGBA (the read-back in flight while the last one is judged).
+FRAME_BYTES_PER_PIXEL = 2 * (16 + 4) + 16
 #: Share of a budget the pools leave for working memory: a chunk being decoded, the reader's buffers, the
 #: interpreter's passing arrays (measured: 8-11 MB above the pools at a 64 MB budget).
 WORKING_SHARE = 0.15
@@ -461,6 +462,7 @@ class StoreRenderer:
             queued.clear()
             queued_slots.clear()
 
+        pending = None  # the last layer's opacity read-back: (event, image)
         for layer in np.unique(cell_layer):
             mine = np.flatnonzero(cell_layer == layer)
             for i in mine:
@@ -514,13 +516,17 @@ class StoreRenderer:
                                int(r0[i]), int(c1[i]), int(r1[i]), *np.float32([*low, *high]).view(np.int32)])
                 queued_slots.add(slot)
             launch()
-            if mine.size:
-                if settings.ert_threshold < 1.0:
-                    cl.enqueue_copy(queue, image, image_buf)  # blocking: the layer's opacity says what is hidden
-                    alpha = image[..., 3]
-                else:
-                    queue.finish()
-                in_flight.clear()
+            if mine.size and settings.ert_threshold < 1.0:
+                # The opacity after this layer, read back without waiting: the host goes on reading the next
+                # layer's cells while the device casts this one, and judges them by the opacity after the
+                # layer before (done by now). A cell so judged visible whose rays this layer terminates is
+                # cast for nothing (its rays return at once): the same image, at most a layer's culling late.
+                readback = np.empty((h, w, 4), np.float32)
+                event = cl.enqueue_copy(queue, readback, image_buf, is_blocking=False)
+                if pending is not None:
+                    pending[0].wait()
+                    alpha = pending[1][..., 3]
+                pending = (event, readback)
         queue.finish()
         cast_seconds = time.perf_counter() - cast_start - read_seconds
         cl.enqueue_copy(queue, image, image_buf)
