@@ -159,7 +159,8 @@ def render_case(store_path: str, budget_mb: float, frames: int, width: int, heig
                      "cells_empty": s["cells_skipped_empty"], "bytes_read": s["bytes_read"],
                      "chunk_hit_rate": s["chunk_hits"] / chunks if chunks else None, "samples": s["samples"],
                      "read_seconds": s["read_seconds"], "cast_seconds": s["cast_seconds"],
-                     "pools_bytes": s["image_bytes"] + s["device_pool_bytes"] + s["host_peak_bytes"]})  # fmt: skip
+                     "pools_bytes": s["image_bytes"] + s["device_pool_bytes"] + s["device_brick_bytes"]
+                                    + s["host_peak_bytes"]})  # fmt: skip
     peak_mb = _rss_mb("VmHWM")
     return {"budget_mb": budget_mb, "baseline_rss_mb": baseline_mb, "peak_rss_mb": peak_mb, "page_cache_dropped": dropped,
             "device": s["device"], "frames": rows, "image": [width, height]}  # fmt: skip

@@ -366,8 +366,8 @@ def test_a_small_memory_budget_evicts_cells_and_keeps_the_image(smooth_store):
     assert again.stats["cells_read"] == 0 and again.stats["device_hits"] == first.stats["cells_read"]
     np.testing.assert_array_equal(again.image, first.image)
     # The frame's buffers and 100 kB: room for about half the 48 cells on the device (10^3 voxels with their
-    # ghost voxels), and on the host for the 27 chunks a cell is made of, the copies in flight and the
-    # cells' bricks.
+    # ghost voxels) with their bricks, and on the host for the 27 chunks a cell is made of and the copies
+    # in flight.
     from latticecad.rendering.renderers._bricked import FRAME_BYTES_PER_PIXEL, WORKING_SHARE
 
     camera = cameras["outside"]
@@ -379,7 +379,8 @@ def test_a_small_memory_budget_evicts_cells_and_keeps_the_image(smooth_store):
     for frame in frames:
         s = frame.stats
         assert 0 < s["device_slots"] < np.prod(store.cells(0))
-        assert s["image_bytes"] + s["device_pool_bytes"] + s["host_peak_bytes"] <= budget_mb * 2**20
+        held = s["image_bytes"] + s["device_pool_bytes"] + s["device_brick_bytes"] + s["host_peak_bytes"]
+        assert s["device_brick_bytes"] > 0 and held <= budget_mb * 2**20
     assert frames[2].stats["cells_read"] > 0  # evicted from the device by the other view's cells: sent again
     with pytest.raises(RenderError, match="cannot hold the 14x12 image, one cell of 10\\^3 on the device"):
         render_cells(store, tf, camera, settings=settings, memory_budget_mb=0.01)
