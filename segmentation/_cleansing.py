@@ -28,7 +28,7 @@ from scipy import ndimage
 from ..rendering import Volume
 
 from ._morphology import dilate_box
-from ._intensity import _mode, check_ct_volume, local_median
+from ._intensity import _mode, check_ct_volume, local_median, wall_level_hu
 from ._lumen import AIR_TAGGED_LAYER, GAS, TAGGED, LumenResult
 from .errors import SegmentationError
 
@@ -187,7 +187,8 @@ def _tissue_ceiling(hu: np.ndarray, tagged: np.ndarray, band_median: np.ndarray,
     mean and the tagged threshold (the wall beside the fluid, not the fat behind it). Capped at a
     quarter of the way to the tagged mean (faint tagging leaves little room).
     """
-    tissue_hu, tagged_hu = model.tissue_hu, model.tagged_hu
+    # The wall's level, not a fat-dominated tissue mode (wall_level_hu): the wall beside the fluid is pure tissue.
+    tissue_hu, tagged_hu = wall_level_hu(model.tissue_hu), model.tagged_hu
     cap = tissue_hu + 0.25 * (tagged_hu - tissue_hu)
     interior = np.flatnonzero((tagged & ~dilate_box(~tagged, 2)).ravel())
     if interior.size >= 200:

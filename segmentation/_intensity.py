@@ -209,6 +209,16 @@ def estimate_gas_and_tissue(volume: Volume) -> tuple[_GasTissue, np.ndarray, np.
     return _GasTissue(gas_hu, tissue_hu, 0.5 * (gas_hu + tissue_hu), noise_sd), body, hu
 
 
+#: The least the colon wall's soft tissue is taken to be (HU; the wall is 20-60): tagging is told from it.
+WALL_FLOOR_HU = 20.0
+
+
+def wall_level_hu(tissue_hu: float) -> float:
+    """The wall's level that tagged fluid is told from: the tissue mode next to the gas, never below
+    :data:`WALL_FLOOR_HU` (a mode below it is fat seen through a thin wall)."""
+    return max(float(tissue_hu), WALL_FLOOR_HU)
+
+
 def estimate_tagging(
     hu: np.ndarray, colon_gas: np.ndarray, body: np.ndarray, base: _GasTissue, spacing_mm, near: np.ndarray | None = None
 ) -> tuple[float | None, float | None, np.ndarray]:
@@ -223,16 +233,19 @@ def estimate_tagging(
         near = dilate_box(colon_gas, np.maximum(2, np.ceil(4.0 / np.asarray(spacing_mm, dtype=float)).astype(int)))
     near = near & ~colon_gas & body
     empty = np.zeros(hu.shape, dtype=bool)
+    # Tagging is denser than the wall; a tissue mode below the wall's is fat seen through a thin wall
+    # (an obese patient at fine pixels: -68 HU measured), and the wall itself would pass for faint tagging.
+    tissue = wall_level_hu(base.tissue_hu)
     # Read noisy scans (low dose) through a 3x3x3 median: the seeds' threshold and their upper
     # quarter would otherwise sit on the noise's tail (60 HU of noise put a 370 HU pool at 600).
     noise = base.noise_sd
-    bright = near & (hu > base.tissue_hu + max(100.0, 2.0 * noise))
+    bright = near & (hu > tissue + max(100.0, 2.0 * noise))
     values = hu[bright]
     if noise > NOISY_SD_HU and bright.any():
         values = local_median(hu, bright)
         noise *= 0.3  # what is left of it after the median
     margin = max(100.0, 5.0 * noise)
-    keep = values > base.tissue_hu + margin
+    keep = values > tissue + margin
     seeds = empty.copy()
     seeds[bright] = keep
     values = values[keep]
@@ -251,27 +264,48 @@ def estimate_tagging(
     fluid = under_level[local]  # in `seeds` order, like `values`
     if fluid.sum() < 50:
         return None, None, empty
+    region_of = labels[local][fluid]  # before `local` (a view of seeds) loses the seeds off the level
     seeds[box] &= under_level
     values = values[fluid]
-    # Within 4 mm of the level the fluid is already pure below its blurred top layer:
-    # the seeds' upper quarter gives its intensity (refined later on the whole fluid).
-    peak = float(np.median(values[values >= np.percentile(values, 75)]))
-    if peak < base.tissue_hu + 1.5 * margin:
+    # Within 4 mm of the level the fluid is already pure below its blurred top layer: each region's
+    # upper quarter gives its intensity, pooled over the regions (refined later on the whole fluid).
+    peak = pooled_level_hu(values, region_of)
+    if peak < tissue + 1.5 * margin:
         return None, None, empty
-    return peak, 0.5 * (base.tissue_hu + peak), seeds
+    return peak, 0.5 * (tissue + peak), seeds
 
 
-def pure_material_hu(hu: np.ndarray, region: np.ndarray, noise_sd: float = 0.0) -> float:
+def pooled_level_hu(values: np.ndarray, region_of: np.ndarray) -> float:
+    """The level of a bright material over several regions: each region's upper-quarter median, and
+    the median of those weighted by the regions' sizes. The fluid is most of what lies under the gas;
+    bone under a thin wall is a smaller part, and a pooled upper quarter sat on it (938 HU read for
+    a 210 HU pool beside the sacrum)."""
+    ids, inverse = np.unique(region_of, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.searchsorted(inverse[order], np.arange(len(ids) + 1))
+    levels, sizes = np.empty(len(ids)), np.empty(len(ids))
+    for k in range(len(ids)):
+        v = values[order[bounds[k] : bounds[k + 1]]]
+        levels[k], sizes[k] = np.median(v[v >= np.percentile(v, 75)]), v.size
+    rank = np.argsort(levels)
+    cumulative = np.cumsum(sizes[rank])
+    return float(levels[rank][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+
+
+def pure_material_hu(hu: np.ndarray, region: np.ndarray, noise_sd: float = 0.0, labels: np.ndarray | None = None) -> float:
     """The pure intensity of a bright material from its voxels: the median of their upper quarter.
 
     Shallow pools are blurred all through, so their mode underestimates the
     contrast; the upper quarter is the least mixed part. Where the noise is
     high (``noise_sd`` above :data:`NOISY_SD_HU`) the values are 3x3x3 medians,
-    or the upper quarter would be the noise's tail.
+    or the upper quarter would be the noise's tail. With ``labels`` (the region's connected pieces),
+    each piece's level is found apart and the levels pooled (:func:`pooled_level_hu`).
     """
     core = ndimage.binary_erosion(region, iterations=1)
     where = core if core.sum() > 100 else region
     values = local_median(hu, where) if noise_sd > NOISY_SD_HU else hu[where]
+    if labels is not None:  # regions of one material apart: pooled as pooled_level_hu says
+        return pooled_level_hu(values, labels[where])
     return float(np.median(values[values >= np.percentile(values, 75)]))
 
 

@@ -23,7 +23,7 @@ from ..rendering import Volume
 
 from ._fluid_level import gas_above, gravity_direction, regions_under_gas
 from ._morphology import dilate_box, select_labels, within_steps
-from ._intensity import IntensityModel, estimate_gas_and_tissue, estimate_tagging, pure_material_hu
+from ._intensity import IntensityModel, estimate_gas_and_tissue, estimate_tagging, pure_material_hu, wall_level_hu
 from .errors import NoColonFoundError
 
 __all__ = ["GAS", "TAGGED", "AIR_TAGGED_LAYER", "LumenSegment", "DroppedGas", "LumenResult", "find_colon_lumen"]
@@ -127,8 +127,8 @@ def _fluid_in_box(hu, body, colon_gas, candidates, blabels, model, reach, materi
         # Refine the tagged intensity on the fluid itself (bone is out now), then the
         # fluid with the refined threshold: the first estimate can sit low enough to
         # take in the blurred edge of a submerged polyp.
-        refined = pure_material_hu(hu, tagged, noise_sd)
-        model = replace(model, tagged_hu=refined, tagged_threshold_hu=0.5 * (model.tissue_hu + refined))
+        refined = pure_material_hu(hu, tagged, noise_sd, labels=blabels)
+        model = replace(model, tagged_hu=refined, tagged_threshold_hu=0.5 * (wall_level_hu(model.tissue_hu) + refined))
         tagged &= hu > model.tagged_threshold_hu
     # A pool's noise pits are fluid too (else they stay behind as specks of "tissue" in the lumen).
     tagged = ndimage.binary_fill_holes(tagged)

@@ -317,3 +317,45 @@ def test_faint_tagging_is_measured_on_the_fluid_not_on_bone_beside_the_colon():
     hu[5:35, 24:30, 8:40] = 30.0
     hu[:, :, 42] = 30.0
     assert estimate_tagging(hu, gas, body, base, (1.0, 1.0, 1.0))[0] is None
+
+
+def test_faint_tagging_is_told_from_the_wall_where_fat_makes_the_tissue_mode():
+    """An obese patient at fine pixels: the ring beside the gas reaches through the thin wall into fat, and the
+    tissue mode reads -68 HU. The wall (40 HU) then passed for faint tagging, the threshold fell to -8 HU and
+    the 210 HU pools were lost (lumen Dice 0.976 on a mixed study)."""
+    from latticecad.segmentation._intensity import WALL_FLOOR_HU, _GasTissue, estimate_tagging
+
+    hu = np.full((40, 60, 48), -100.0, dtype=np.float32)  # fat
+    hu[3:37, 6:36, 6:42] = 40.0  # the wall, 2 voxels thick
+    gas = np.zeros(hu.shape, dtype=bool)
+    gas[5:35, 8:24, 8:40] = True
+    hu[gas] = -1000.0
+    hu[5:35, 24:34, 8:40] = 210.0  # a faint pool under the gas (y is down)
+    base = _GasTissue(-1000.0, -68.0, -534.0, 5.0)
+    peak, threshold, seeds = estimate_tagging(hu, gas, np.ones(hu.shape, dtype=bool), base, (1.0, 1.0, 1.0))
+    assert peak == pytest.approx(210.0) and threshold == pytest.approx(0.5 * (WALL_FLOOR_HU + 210.0))
+    assert seeds[20, 26, 20] and not seeds[20, 7, 20] and not seeds[4, 10, 20]  # the pool, not the wall
+
+
+def test_the_tagged_level_pools_regions_so_bone_under_a_thin_wall_does_not_set_it():
+    from latticecad.segmentation._intensity import pooled_level_hu
+
+    rng = np.random.default_rng(0)
+    pools = [rng.normal(210.0, 5.0, n) for n in (2000, 12000, 3000)]
+    bone = [rng.normal(600.0, 40.0, 5000), rng.normal(700.0, 40.0, 600)]  # a quarter of the voxels, the brightest
+    values = np.concatenate(pools + bone)
+    region_of = np.concatenate([np.full(v.size, k) for k, v in enumerate(pools + bone)])
+    assert float(np.median(values[values >= np.percentile(values, 75)])) > 550.0  # the pooled upper quarter: bone
+    assert pooled_level_hu(values, region_of) == pytest.approx(213.0, abs=5.0)  # each pool's upper quarter
+    assert pooled_level_hu(np.array([5.0]), np.array([3])) == 5.0  # one voxel, one region
+
+
+def test_an_obese_phantom_with_faint_tagging_at_fine_pixels_keeps_its_fluid():
+    from latticecad.synthetic_phantoms import make_phantom, variation_options
+
+    phantom = make_phantom(3, "tiny", **variation_options("tiny", habitus="obese", tagging="faint", pixel_spacing="0.98"))
+    result = find_colon_lumen(phantom.volume)
+    truth = phantom.truth.masks.lumen | phantom.truth.masks.tagged_fluid
+    dice = 2 * np.count_nonzero(result.mask & truth) / (result.mask.sum() + truth.sum())
+    assert result.model.tissue_hu < 0.0  # the fat-dominated mode this test is about
+    assert 190.0 < result.model.tagged_hu < 270.0 and dice > 0.997  # before: 0.994 (and 0.968 with bone's level)
