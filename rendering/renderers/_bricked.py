@@ -463,6 +463,7 @@ class StoreRenderer:
             queued_slots.clear()
 
         pending = None  # the last layer's opacity read-back: (event, image)
+        readbacks, readbacks_done = (image, np.empty_like(image)), 0
         for layer in np.unique(cell_layer):
             mine = np.flatnonzero(cell_layer == layer)
             for i in mine:
@@ -521,7 +522,10 @@ class StoreRenderer:
                 # layer's cells while the device casts this one, and judges them by the opacity after the
                 # layer before (done by now). A cell so judged visible whose rays this layer terminates is
                 # cast for nothing (its rays return at once): the same image, at most a layer's culling late.
-                readback = np.empty((h, w, 4), np.float32)
+                # Two host images in turn (the frame's own, free until the end, and one more): the one read
+                # into now is the one judged two layers ago, done with.
+                readback = readbacks[readbacks_done % 2]
+                readbacks_done += 1
                 event = cl.enqueue_copy(queue, readback, image_buf, is_blocking=False)
                 if pending is not None:
                     pending[0].wait()
