@@ -643,12 +643,16 @@ class ChunkCache:
         self._chunks: OrderedDict = OrderedDict()  # key -> (block, the frame that used it last)
         self._files = {}  # per zarr array, its chunk-file reader (None: read through zarr)
         self.frame: int | None = None  # None: plain LRU
+        self._frames = 0
         self.bytes_held = self.peak_bytes = 0
         self.hits = self.misses = self.bytes_read = 0
 
-    def begin_frame(self) -> None:
-        """A new frame begins: blocks not used since are the ones to drop (see the class)."""
-        self.frame = (self.frame or 0) + 1
+    def begin_frame(self, *, keep_first: bool = True) -> None:
+        """A new frame begins: blocks not used since are the ones to drop (see the class). Without
+        ``keep_first`` the frame is plain LRU: cells put together from chunks (two ghost voxels, or no
+        padded cells stored) share their neighbours' chunks, which a frame reuses at once."""
+        self._frames += 1
+        self.frame = self._frames if keep_first else None
 
     def _cached(self, key: tuple, read: Callable[[], np.ndarray]) -> np.ndarray:
         """The block under ``key``, read (and counted) on a miss, and kept as the class says."""

@@ -594,3 +594,12 @@ def test_a_frame_marking_cache_keeps_the_first_blocks_a_frame_reads_where_lru_wo
         assert framed.bytes_held <= held * 8**3 * 2
     assert lru.hits == 0  # each block dropped before the frame comes back to it
     assert framed.hits - before[1] == held and framed.hits == 2 * held  # the first four, from the second frame on
+    # Cells put together from chunks share them with their neighbours: such frames stay plain LRU.
+    shared = ChunkCache(store, 27 * 8**3 * 2)
+    shared.begin_frame(keep_first=False)
+    for cell in order:
+        shared.cell(0, cell, 1)
+    lru_shared = ChunkCache(store, 27 * 8**3 * 2)
+    for cell in order:
+        lru_shared.cell(0, cell, 1)
+    assert shared.hits == lru_shared.hits > 0 and shared.misses == lru_shared.misses

@@ -363,7 +363,8 @@ class StoreRenderer:
         slot_voxels = side**3
         resident, free, chunks = pool["resident"], pool["free"], pool["chunks"]
         pool["frame"] += 1
-        chunks.begin_frame()
+        # Padded cells are read once each a frame: keep the first ones; chunks put together are shared.
+        chunks.begin_frame(keep_first=ghost == GHOST and bool(store._padded))
         frame = pool["frame"]
         hits_before, misses_before, bytes_before = chunks.hits, chunks.misses, chunks.bytes_read
         defines = {"VOXEL_T": VOXEL_TYPES[np.dtype(store.dtype)], "CELLS": None, **PARAMETER_DEFINES}
