@@ -279,7 +279,9 @@ def pooled_level_hu(values: np.ndarray, region_of: np.ndarray) -> float:
     """The level of a bright material over several regions: each region's upper-quarter median, and
     the median of those weighted by the regions' sizes. The fluid is most of what lies under the gas;
     bone under a thin wall is a smaller part, and a pooled upper quarter sat on it (938 HU read for
-    a 210 HU pool beside the sacrum)."""
+    210 HU pools)."""
+    if values.size == 0:
+        raise ValueError("a material's level needs at least one value")
     ids, inverse = np.unique(region_of, return_inverse=True)
     order = np.argsort(inverse, kind="stable")
     bounds = np.searchsorted(inverse[order], np.arange(len(ids) + 1))

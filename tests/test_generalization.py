@@ -348,6 +348,8 @@ def test_the_tagged_level_pools_regions_so_bone_under_a_thin_wall_does_not_set_i
     assert float(np.median(values[values >= np.percentile(values, 75)])) > 550.0  # the pooled upper quarter: bone
     assert pooled_level_hu(values, region_of) == pytest.approx(213.0, abs=5.0)  # each pool's upper quarter
     assert pooled_level_hu(np.array([5.0]), np.array([3])) == 5.0  # one voxel, one region
+    with pytest.raises(ValueError, match="at least one value"):
+        pooled_level_hu(np.zeros(0), np.zeros(0, int))
 
 
 def test_an_obese_phantom_with_faint_tagging_at_fine_pixels_keeps_its_fluid():
