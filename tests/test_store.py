@@ -603,3 +603,30 @@ def test_a_frame_marking_cache_keeps_the_first_blocks_a_frame_reads_where_lru_wo
     for cell in order:
         lru_shared.cell(0, cell, 1)
     assert shared.hits == lru_shared.hits > 0 and shared.misses == lru_shared.misses
+
+
+def test_bricks_of_huge_values_are_classified_not_overflowed(tmp_path):
+    """A float store whose values run past int's range where scaled to the table (1e30): a brick holding
+    them is sampled where the transfer function shows its values (the conversion is clamped first)."""
+    import pyopencl as cl
+
+    from latticecad.rendering import RenderSettings, orbit_camera, transfer_function_from_points
+    from latticecad.rendering.renderers._bricked import StoreRenderer, render_cells_reference
+
+    data = np.zeros((12, 12, 12), np.float32)
+    data[2:6, 2:6, 2:6] = 1e30
+    volume = Volume(data, (1.0, 1.0, 1.0))
+    store = write_volume_store(tmp_path / "huge.zarr", volume, cell_voxels=8)
+    tf = transfer_function_from_points("top", [(0, 0, 0, 0, 0), (50, 0, 0, 0, 0), (100, 1, 1, 1, 1)])
+    camera = orbit_camera(volume, azimuth_deg=20, elevation_deg=10, size=(16, 16))
+    for kept in (True, False):  # the store's ranges, and the device's own
+        renderer = StoreRenderer(store if kept else replace(store, brick_voxels=0, _bricks=()))
+        got = renderer.render(tf, camera, RenderSettings(0.5, 0.99, ess_block=4))
+        (pool,) = renderer._pools.values()
+        skip = np.empty(pool["slots"] * 3**3, np.uint8)  # (8 + 2)^3 cells: 3 bricks of 4 a side
+        cl.enqueue_copy(renderer.backend.queue, skip, pool["skip"])
+        slot = pool["resident"][(0, (0, 0, 0))]
+        assert skip[slot * 27] == 0  # the brick at the cell's corner holds the 1e30 voxels
+        want = render_cells_reference(store, tf, camera, settings=RenderSettings(0.5, 0.99))
+        np.testing.assert_allclose(got.image, want.image, rtol=0, atol=5e-5)
+        assert got.image[..., 3].max() > 0.5

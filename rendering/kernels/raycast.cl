@@ -757,9 +757,13 @@ __kernel void raycast_cells(RAYCAST_CELLS_ARGS)
  * classify_bricks so that float32 rounding can only sample a brick, never skip a non-empty one. */
 ALWAYS_INLINE uchar brick_is_empty(float2 range, float table_lo, float table_scale, int tf_n, __global const int *nonzero)
 {
-    int i_lo = clamp((int)floor((range.x - table_lo) * table_scale) - 1, 0, tf_n - 1);
-    int i_hi = clamp((int)ceil((range.y - table_lo) * table_scale) + 1, 0, tf_n - 1);
-    return (uchar)(nonzero[i_hi + 1] - nonzero[i_lo] == 0);
+    /* Clamped as floats before the conversion: a float past int's range (a huge value, or the +-FAR_T of
+     * a brick of NaN voxels) has no defined int. A NaN range is never empty. */
+    if (isnan(range.x) || isnan(range.y)) return 0;
+    float top = (float)(tf_n - 1);
+    int i_lo = (int)clamp(floor((range.x - table_lo) * table_scale) - 1.0f, 0.0f, top);
+    int i_hi = (int)clamp(ceil((range.y - table_lo) * table_scale) + 1.0f, 0.0f, top);
+    return (uchar)(i_lo <= i_hi && nonzero[i_hi + 1] - nonzero[i_lo] == 0);
 }
 
 /* Work-item (b, k): brick b of slot fresh[k], filled just now. */
