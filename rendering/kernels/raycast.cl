@@ -642,7 +642,7 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
 
 #ifdef CELLS
 /* One cell of a volume store (renderers/_bricked.py; render_cells_reference is its float64 definition):
- * the rays of the footprint rectangle x0.., y0.. take the segments whose midpoints lie in the cell,
+ * the rays of its footprint rectangle take the segments whose midpoints lie in the cell,
  * sampling the cell's buffer (its voxels and ghost voxels, `first` the volume index of its first
  * one; it sits in slot `slot` of the device's pool of cells), and composite them onto what the layers
  * before left in `image` (premultiplied RGBA).
@@ -652,15 +652,7 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
  * ray enters and leaves that box, computed in the volume's index space from the same planes a
  * neighbour computes them from, so that each segment is taken by exactly one cell; the last,
  * shorter segment of the ray (its midpoint short of the full step's) is placed by its own midpoint. */
-#define RAYCAST_CELL_ARGS                                                                                  \
-    __global const VOXEL_T *slots, int slot, int slot_voxels, int nx, int ny, int nz,                       \
-        float first_x, float first_y, float first_z,                                                      \
-        float lo_x, float lo_y, float lo_z, float hi_x, float hi_y, float hi_z, int x0, int y0,           \
-        __global const float4 *tf, int tf_n, __constant float *P, int width, int height,                      \
-        __global float4 *image, __global int *sample_count, __global const uchar *brick_skip, int bricks,      \
-        int brick
-
-/* One pixel's ray through one cell (the body of both kernels below). */
+/* One pixel's ray through one cell (the body of raycast_cells). */
 ALWAYS_INLINE void cast_cell_ray(int px, int py, __global const VOXEL_T *slots, int slot, int slot_voxels, int nx, int ny,
                                  int nz, float first_x, float first_y, float first_z, float lo_x, float lo_y, float lo_z,
                                  float hi_x, float hi_y, float hi_z, __global const float4 *tf, int tf_n,
@@ -801,10 +793,4 @@ __kernel void classify_cell_bricks(__global const int *held, int bricks, float t
     brick_skip[i] = brick_is_empty(ranges[i], table_lo, table_scale, tf_n, nonzero);
 }
 
-__kernel void raycast_cell(RAYCAST_CELL_ARGS)
-{
-    cast_cell_ray(x0 + get_global_id(0), y0 + get_global_id(1), slots, slot, slot_voxels, nx, ny, nz, first_x, first_y,
-                  first_z, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, tf, tf_n, P, width, height, image, sample_count,
-                  brick_skip, bricks, brick);
-}
 #endif
