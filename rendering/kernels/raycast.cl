@@ -169,26 +169,39 @@ ALWAYS_INLINE float fcc_delaunay(__global const VOXEL_T *vol, int nx, int ny, in
     gz = flip ? 1.0f - gz : gz;
     float s = gx + gy + gz;
     float d1 = s + 1.0f - 2.0f * gx, d2 = s + 1.0f - 2.0f * gy, d3 = s + 1.0f - 2.0f * gz, d4 = 3.0f - s;
-    float dm = MINF(MINF(d1, d2), MINF(d3, d4));
-    int m = (dm == d1) ? 1 : ((dm == d2) ? 2 : ((dm == d3) ? 3 : 4));
-    float D = MAXF(1.0f - dm, 0.0f);
-    float w1 = 0.5f * (d1 - 1.0f) - D / 3.0f + ((m == 1) ? 5.0f * D / 6.0f : 0.0f);
-    float w2 = 0.5f * (d2 - 1.0f) - D / 3.0f + ((m == 2) ? 5.0f * D / 6.0f : 0.0f);
-    float w3 = 0.5f * (d3 - 1.0f) - D / 3.0f + ((m == 3) ? 5.0f * D / 6.0f : 0.0f);
-    float w4 = 0.5f * (d4 - 1.0f) - D / 3.0f + ((m == 4) ? 5.0f * D / 6.0f : 0.0f);
+    /* Any two of the d_j sum to 2 or more, so at most one is below 1: the octahedron's m, with
+     * D = 1 - d_m; in a tetrahedron none is and D = 0. D_j = max(1 - d_j, 0) is D at j = m and 0
+     * elsewhere, so the weights need no m. */
+    float D1 = MAXF(1.0f - d1, 0.0f), D2 = MAXF(1.0f - d2, 0.0f), D3 = MAXF(1.0f - d3, 0.0f), D4 = MAXF(1.0f - d4, 0.0f);
+    float D = D1 + D2 + D3 + D4, c0 = -0.5f - D / 3.0f;
+    float w1 = 0.5f * d1 + c0 + (5.0f / 6.0f) * D1;
+    float w2 = 0.5f * d2 + c0 + (5.0f / 6.0f) * D2;
+    float w3 = 0.5f * d3 + c0 + (5.0f / 6.0f) * D3;
+    float w4 = 0.5f * d4 + c0 + (5.0f / 6.0f) * D4;
     /* Cube offsets back in the unmirrored frame: o -> 1 - o where flipped. The cube's corner S4 is a
      * site: the others are steps from it. The layers come padded by 2 BOX_PAD layers and BOX_PAD sites
      * of copies on every side (the host's _padded_box_volume), so no index is clamped: the copies are
-     * what clamping each index to its own sub-grid (the layers of its parity) reads. */
-    int hx = (m == 1 || m == 4) ? 1 : 0, hy = (m == 2 || m == 4) ? 1 : 0, hz = (m == 3 || m == 4) ? 1 : 0;
+     * what clamping each index to its own sub-grid (the layers of its parity) reads. H_m: (1,0,0),
+     * (0,1,0), (0,0,1) or (1,1,1); in a tetrahedron (weight 0) H4's, so that every site read is one. */
     int fl = flip ? 1 : 0, sg = flip ? -1 : 1;
     int A = ia + fl, B = ib + fl, C = ic + fl, q = 1 - 2 * (C & 1);
     __global const VOXEL_T *s4 = vol + ((BOX_INDEX_T)(C + 2 * BOX_PAD) * ny + (BOX_INDEX_T)(((A - B - (C & 1)) >> 1) + BOX_PAD)) *
                                           nx + (BOX_INDEX_T)(((A + B - (C & 1)) >> 1) + BOX_PAD);
-#define FCC_AT(ox, oy, oz) ((float)s4[fcc_step(nx, ny, q, sg * (ox), sg * (oy), sg * (oz))])
-    float v = w1 * FCC_AT(0, 1, 1) + w2 * FCC_AT(1, 0, 1) + w3 * FCC_AT(1, 1, 0) + w4 * (float)s4[0];
-    float outer = FCC_AT(3 * hx - 1, hy, hz) + FCC_AT(hx, 3 * hy - 1, hz) + FCC_AT(hx, hy, 3 * hz - 1);
-#undef FCC_AT
+    /* S1 (0, 1, 1), S2 (1, 0, 1) and S3 (1, 1, 0) from S4 (fcc_step with its constants folded). */
+    int h = (sg - q) >> 1;
+    BOX_INDEX_T layer = (BOX_INDEX_T)sg * ny;
+    BOX_INDEX_T k1 = (layer + ((-sg - q) >> 1)) * nx + h, k2 = (layer + h) * nx + h, k3 = sg;
+    float v = w1 * (float)s4[k1] + w2 * (float)s4[k2] + w3 * (float)s4[k3] + w4 * (float)s4[0];
+    /* The octahedron's vertex beyond the cube along axis a, H_m + (2 H_m,a - 1) e_a, is the site
+     * H_m with a toggled (a corner of the cube) stepped by twice e_a, away from H_m: steps of two
+     * along one axis are the same in every layer (E_a below, sign by sg). H_m is (1,0,0), (0,1,0),
+     * (0,0,1) or (1,1,1); in a tetrahedron (weight 0) H4's, so that every site read is one. */
+    int o1 = D1 > 0.0f, o2 = D2 > 0.0f, o3 = D3 > 0.0f;
+    BOX_INDEX_T ex = (BOX_INDEX_T)sg * (nx + 1), ey = (BOX_INDEX_T)sg * (1 - nx), ez = (BOX_INDEX_T)sg * 2 * nx * ny;
+    BOX_INDEX_T kx = o1 ? ex : (o2 ? k3 - ex : (o3 ? k2 - ex : k1 + ex));
+    BOX_INDEX_T ky = o1 ? k3 - ey : (o2 ? ey : (o3 ? k1 - ey : k2 + ey));
+    BOX_INDEX_T kz = o1 ? k2 - ez : (o2 ? k1 - ez : (o3 ? ez : k3 + ez));
+    float outer = (float)s4[kx] + (float)s4[ky] + (float)s4[kz];
     return v + (D / 6.0f) * outer;
 }
 #endif
