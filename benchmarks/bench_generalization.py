@@ -18,6 +18,7 @@ Then ``--mixed`` studies (24 by default, seeds 100 on) varied on every axis at o
 Usage::
 
     python benchmarks/bench_generalization.py [--seeds 90] [--mixed 24] [--axes scan_range position ...] [--points ...]
+        [--keep DIR]  # keep the studies (DICOM and outputs) to look into a miss
 """
 
 from __future__ import annotations
@@ -156,10 +157,12 @@ def main(argv=None) -> int:
     parser.add_argument("--points", nargs="*", default=None, help="only these points (axis:point)")
     parser.add_argument("--no-real", action="store_true", help="skip the real non-colonography scans")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "generalization.json")
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="keep each study's DICOM series and outputs in this folder (default: a temporary one)")
     args = parser.parse_args(argv)
     rows, real, mixed = [], [], []
-    with tempfile.TemporaryDirectory(prefix="latticecad-generalization-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="latticecad-generalization-") as scratch:
+        tmp = Path(scratch) if args.keep is None else args.keep
         for axis in args.axes:
             for i, point in enumerate(VARIATION_AXES[axis]):
                 wanted = f"{axis}:{point}"
