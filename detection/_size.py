@@ -12,6 +12,12 @@ widest section. Below the wall's level the rays run inside the wall and
 meet no lumen, so the wall never counts; a stalk's cross-section is
 narrower than its head; a fold is a ridge, so rays along it find no lumen
 and only the chords across it count.
+
+A low protrusion (a flat lesion, closed sections over at most
+:data:`LOW_PROTRUSION_MM` of depth) is measured again with its sections bent
+to the colon's tube: on a curved wall a plane across the normal meets the wall
+before a flat lesion's rim and stops the straight sections about half way
+down. The larger of the two measures is its size.
 """
 
 from __future__ import annotations
@@ -37,6 +43,18 @@ SECTION_SHARE = 0.5
 SECTION_QUANTILE = 75.0
 #: The ball rolled inside the tissue to take the protrusions off the wall (heads up to twice as wide).
 OPENING_MM = 10.0
+#: A protrusion whose closed sections span at most this depth is low (a flat lesion): measured bent as well.
+LOW_PROTRUSION_MM = 2.5
+#: How far below the straight sections' last the bent sections of a low protrusion may go.
+FLAT_DEPTH_MM = 1.5
+#: The lumen within this distance gives the tube's axis and radius (bent sections).
+TUBE_REACH_MM = 25.0
+#: The smallest tube radius taken (a collapsed stretch would bend the sections round on themselves).
+MIN_TUBE_RADIUS_MM = 5.0
+#: Share of the fitted tube's curvature the bent sections follow. Measured on the 127 matched candidates
+#: of 24 mixed studies (bench_generalization --keep): half gave a size error p90 of 3.1 mm, three
+#: quarters 3.3, all of it 3.7 (small sessile heads and flat lesions over-measured), none 3.8.
+TUBE_BEND = 0.5
 #: How far from a candidate's point its protrusion's apex is looked for (a stalk's base to its head).
 APEX_SEARCH_MM = 18.0
 
@@ -70,19 +88,34 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     reach_mm : float
         How far around the point the lumen is looked for to find the wall's normal.
     """
+    straight, span, last = _widest_section(volume, position_lps_mm, reach_mm=reach_mm, bend=False,
+                                           max_depth_mm=MAX_DEPTH_MM)  # fmt: skip
+    if not np.isfinite(straight) or span > LOW_PROTRUSION_MM:
+        return straight
+    # A low protrusion (a flat lesion) follows the wall: on a tube a plane across its normal runs into
+    # the wall before it reaches the lesion's rim, so its sections are bent to the tube as well.
+    bent, _, _ = _widest_section(volume, position_lps_mm, reach_mm=reach_mm, bend=True,
+                                 max_depth_mm=min(last + FLAT_DEPTH_MM, MAX_DEPTH_MM))  # fmt: skip
+    return max(straight, bent) if np.isfinite(bent) else straight
+
+
+def _widest_section(volume: Volume, position_lps_mm, *, reach_mm: float, bend: bool,
+                    max_depth_mm: float) -> tuple[float, float, float]:  # fmt: skip
+    """(the widest counted section's width, the depth span of the counted sections, the depth of the
+    last), mm; NaN, 0, 0 where none."""
     p = np.asarray(position_lps_mm, dtype=np.float64)
     spacing = np.asarray(volume.spacing_mm, dtype=np.float64)
     if not np.all(np.isfinite(p)):
-        return float("nan")
+        return float("nan"), 0.0, 0.0
     centre_idx = volume.lps_to_index(p[None])[0]
     if np.any(centre_idx < 0) or np.any(centre_idx > np.array(volume.shape) - 1):
-        return float("nan")
+        return float("nan"), 0.0, 0.0
     radius_vox = (MAX_DEPTH_MM + MAX_HALF_CHORD_MM) / spacing
     # One box of the CT serves the threshold and every sample (the samples lie within its radius).
     box, box_origin = _neighbourhood(volume, centre_idx, radius_vox)
     threshold = _local_threshold(box)
     if not np.isfinite(threshold):
-        return float("nan")
+        return float("nan"), 0.0, 0.0
 
     def sample(points_lps: np.ndarray) -> np.ndarray:
         idx = (volume.lps_to_index(points_lps.reshape(-1, 3)) - box_origin).T
@@ -95,10 +128,10 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     offsets = offsets[(np.linalg.norm(offsets, axis=1) <= reach_mm) & (np.linalg.norm(offsets, axis=1) > 0)]
     gas = sample(p + offsets) < threshold
     if not gas.any() or gas.all():
-        return float("nan")
+        return float("nan"), 0.0, 0.0
     towards_lumen = (offsets[gas] / np.linalg.norm(offsets[gas], axis=1, keepdims=True)).mean(axis=0)
     if np.linalg.norm(towards_lumen) < 1e-6:
-        return float("nan")
+        return float("nan"), 0.0, 0.0
     normal = -towards_lumen / np.linalg.norm(towards_lumen)  # into the tissue
     helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(normal, helper)
@@ -106,10 +139,14 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     w = np.cross(normal, u)
     angles = np.arange(N_DIRECTIONS) * (2 * np.pi / N_DIRECTIONS)
     dirs = np.cos(angles)[:, None] * u + np.sin(angles)[:, None] * w  # (D, 3)
-    depths = np.arange(-1.0, MAX_DEPTH_MM + 1e-9, 0.5)
+    depths = np.arange(-1.0, max_depth_mm + 1e-9, 0.5)
     radii = np.arange(STEP_MM, MAX_HALF_CHORD_MM + 1e-9, STEP_MM)
     # (T, D, R, 3) sample points: depth t along the normal, then radius r along each direction.
-    pts = p + depths[:, None, None, None] * normal + radii[None, None, :, None] * dirs[None, :, None, :]
+    # Bent sections drop towards the lumen by kappa r^2 / 2 along each direction (the tube's curvature).
+    kappa = _tube_curvature(volume, box, box_origin, p, normal, dirs, threshold) if bend else np.zeros(N_DIRECTIONS)
+    drop = 0.5 * kappa[None, :, None, None] * (radii**2)[None, None, :, None]
+    pts = (p + depths[:, None, None, None] * normal + radii[None, None, :, None] * dirs[None, :, None, :]
+           - drop * normal)  # fmt: skip
     values = sample(pts)
     centre_tissue = sample(p + depths[:, None] * normal) >= threshold  # the line must be inside the protrusion
     inside = values >= threshold
@@ -124,7 +161,7 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     chords = (half + half_opposite)[:, : N_DIRECTIONS // 2]  # NaN where either side found no lumen
     chords[~centre_tissue] = np.nan
     if not np.isfinite(chords).any():
-        return float("nan")
+        return float("nan"), 0.0, 0.0
     # Only the protrusion counts: from the top down, as long as at least half of each section is
     # bounded by lumen. A section through the head is closed all round; a fold or a neighbouring
     # haustrum leaning against the head blocks some directions, and on a curved wall the section
@@ -135,13 +172,57 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     share = np.mean(np.isfinite(chords), axis=1)
     counted = share >= SECTION_SHARE
     if not counted.any():
-        return float("nan")
-    k = int(np.argmax(counted))
+        return float("nan"), 0.0, 0.0
+    first = k = int(np.argmax(counted))
     diameter = 0.0
     while k < len(depths) and counted[k]:
         diameter = max(diameter, float(np.percentile(chords[k][np.isfinite(chords[k])], SECTION_QUANTILE)))
         k += 1
-    return diameter
+    return diameter, float(depths[k - 1] - depths[first]), float(depths[k - 1])
+
+
+def _tube_curvature(volume: Volume, box: np.ndarray, box_origin: np.ndarray, p: np.ndarray, normal: np.ndarray,
+                    dirs: np.ndarray, threshold: float) -> np.ndarray:  # fmt: skip
+    """The wall's normal curvature (1/mm) along each of ``dirs`` at ``p``, the colon taken as a tube.
+
+    The tube's axis is the principal direction of the lumen within :data:`TUBE_REACH_MM`; its radius
+    that of a circle fitted to the lumen's boundary seen along the axis. The curvature is
+    :data:`TUBE_BEND` / radius across the axis, cos^2 of the angle times that between. Zeros where the
+    lumen there has no clear direction (a round pocket, a flexure) or too few voxels.
+    """
+    spacing = np.asarray(volume.spacing_mm, dtype=np.float64)
+    centre = volume.lps_to_index(p[None])[0] - box_origin
+    half = TUBE_REACH_MM / spacing
+    lo = np.maximum(np.floor(centre - half).astype(int), 0)
+    hi = np.minimum(np.ceil(centre + half).astype(int) + 1, np.array(box.shape))
+    sub = box[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] < threshold
+    gas = np.argwhere(sub) + lo + box_origin
+    points = volume.index_to_lps(gas.astype(np.float64))
+    near = np.linalg.norm(points - p, axis=1) <= TUBE_REACH_MM
+    if np.count_nonzero(near) < 100:
+        return np.zeros(len(dirs))
+    mean = points[near].mean(axis=0)
+    _, sv, vt = np.linalg.svd(points[near] - mean, full_matrices=False)
+    if sv[0] < 1.3 * sv[1]:
+        return np.zeros(len(dirs))
+    axis = vt[0]
+    across = np.cross(normal, axis)
+    if np.linalg.norm(across) < 1e-6:
+        return np.zeros(len(dirs))
+    across /= np.linalg.norm(across)
+    # The radius: a circle fitted (least squares, Kasa) to the lumen's boundary seen along the axis.
+    rim = sub & ~ndimage.binary_erosion(sub, border_value=1)  # the box's faces are not the wall
+    edge = volume.index_to_lps((np.argwhere(rim) + lo + box_origin).astype(np.float64))
+    edge = edge[np.linalg.norm(edge - p, axis=1) <= TUBE_REACH_MM]
+    e1 = np.cross(axis, across)
+    uv = np.stack([(edge - p) @ across, (edge - p) @ e1], axis=1)
+    if len(uv) < 20:
+        return np.zeros(len(dirs))
+    design = np.column_stack([2 * uv, np.ones(len(uv))])
+    (cu, cv, c), *_ = np.linalg.lstsq(design, (uv**2).sum(axis=1), rcond=None)
+    radius = float(np.sqrt(max(c + cu * cu + cv * cv, 0.0)))
+    radius = max(radius, MIN_TUBE_RADIUS_MM)
+    return TUBE_BEND * (dirs @ across) ** 2 / radius
 
 
 def protrusion_apex(volume: Volume, position_lps_mm, *, attach_mm: float = 2.5) -> np.ndarray:

@@ -210,6 +210,55 @@ def test_a_fold_touching_the_head_does_not_widen_it(head_mm):
     assert head_diameter_mm(volume, tip) == pytest.approx(head_mm, abs=1.0)
 
 
+def _tube_with_flat_lesion(diameter_mm: float, *, radius_mm: float = 14.0, height_mm: float = 3.0,
+                           spacing=(0.7, 0.7, 0.7)):  # fmt: skip
+    """A colon-like tube (gas inside radius ``radius_mm`` about the x axis, tissue outside) with a flat
+    lesion on its wall at -y: an ellipsoid plaque ``height_mm`` high, as the phantoms draw one."""
+    n = (60, 64, 64)
+    sp = np.asarray(spacing)
+    origin = -0.5 * (np.array(n[::-1]) - 1) * sp[::-1]
+    z, y, x = np.meshgrid(*(origin[::-1][a] + sp[a] * np.arange(n[a]) for a in range(3)), indexing="ij")
+    tissue = y**2 + z**2 >= radius_mm**2
+    c = height_mm / 0.7  # the generator's flat profile: the top 0.7 of an ellipsoid's half-axis shows
+    base_y = -radius_mm
+    centre_y = base_y - (height_mm - c)
+    tissue |= (x / (diameter_mm / 2)) ** 2 + (z / (diameter_mm / 2)) ** 2 + ((y - centre_y) / c) ** 2 < 1.0
+    from scipy.ndimage import gaussian_filter
+
+    hu = gaussian_filter(np.where(tissue, 40.0, -1000.0), 0.5 / sp[0]).astype(np.float32)
+    return Volume(hu, tuple(spacing), tuple(origin)), np.array([0.0, base_y + height_mm, 0.0])
+
+
+@pytest.mark.parametrize("radius_mm", [10.0, 14.0, 20.0])
+def test_a_flat_lesion_on_a_curved_wall_is_measured_at_its_visible_width(radius_mm):
+    """A low protrusion is measured with its sections bent to the tube as well as straight: either
+    way a flat lesion on a tube of any radius measures its width where it leaves the wall."""
+    from latticecad.detection import _size
+
+    for diameter in (10.0, 16.0, 20.0):
+        volume, tip = _tube_with_flat_lesion(diameter, radius_mm=radius_mm)
+        visible = diameter * np.sqrt(1 - 0.3**2)  # the ellipsoid's width where it leaves the wall
+        assert _size.head_diameter_mm(volume, tip) == pytest.approx(visible, abs=1.6), diameter
+
+
+def test_the_tube_curvature_is_the_lumen_radius_across_the_axis_and_none_along_it():
+    from latticecad.detection import _size
+
+    volume, _ = _tube_with_flat_lesion(0.1, radius_mm=14.0, height_mm=0.01)  # a plain tube along x
+    wall = np.array([0.0, -14.0, 0.0])  # a point on the wall; -y runs into the tissue
+    box = np.asarray(volume.data, dtype=np.float32)
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [np.sqrt(0.5), 0.0, np.sqrt(0.5)]])
+    kappa = _size._tube_curvature(volume, box, np.zeros(3, int), wall, np.array([0.0, -1.0, 0.0]), dirs, -480.0)
+    assert kappa[0] == pytest.approx(0.0, abs=0.01)  # along the axis: straight
+    assert kappa[1] == pytest.approx(_size.TUBE_BEND / 14.0, rel=0.15)  # across it: the circle
+    assert kappa[2] == pytest.approx(0.5 * kappa[1], rel=0.05)  # in between: cos^2
+    inside = ((np.indices((40, 40, 40)) - 19.5) ** 2).sum(axis=0) < 15**2  # a ball of gas, radius 15 mm
+    pocket = Volume(np.where(inside, -1000.0, 40.0).astype(np.float32), (1.0, 1.0, 1.0))
+    flat = _size._tube_curvature(pocket, np.asarray(pocket.data), np.zeros(3, int), np.array([19.5, 4.5, 19.5]),
+                                 np.array([0.0, -1.0, 0.0]), dirs, -480.0)  # fmt: skip
+    assert np.all(flat == 0)  # a round pocket has no tube direction: the sections stay straight
+
+
 def test_head_diameter_at_the_extremes():
     from latticecad.detection._size import head_diameter_mm
 
