@@ -15,9 +15,11 @@ and only the chords across it count.
 
 A low protrusion (a flat lesion, closed sections over at most
 :data:`LOW_PROTRUSION_MM` of depth) is measured again with its sections bent
-to the colon's tube: on a curved wall a plane across the normal meets the wall
-before a flat lesion's rim and stops the straight sections about half way
-down. The larger of the two measures is its size.
+to the colon's tube, and the larger of the two measures is its size. On the
+phantoms the straight sections of 14-20 mm flat lesions stopped about half
+way down, 4-6 mm short: across the tube a plane leaves a curved wall's
+surface, so fewer of its chords close. On a plain tube (the tests) both
+measures agree.
 """
 
 from __future__ import annotations
@@ -92,8 +94,8 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
                                            max_depth_mm=MAX_DEPTH_MM)  # fmt: skip
     if not np.isfinite(straight) or span > LOW_PROTRUSION_MM:
         return straight
-    # A low protrusion (a flat lesion) follows the wall: on a tube a plane across its normal runs into
-    # the wall before it reaches the lesion's rim, so its sections are bent to the tube as well.
+    # A low protrusion (a flat lesion) follows the wall: its sections are bent to the tube as well
+    # (its straight ones often stop half way down; see the module's note).
     bent, _, _ = _widest_section(volume, position_lps_mm, reach_mm=reach_mm, bend=True,
                                  max_depth_mm=min(last + FLAT_DEPTH_MM, MAX_DEPTH_MM))  # fmt: skip
     return max(straight, bent) if np.isfinite(bent) else straight

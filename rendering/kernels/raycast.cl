@@ -134,17 +134,6 @@ ALWAYS_INLINE float bcc_box(__global const VOXEL_T *vol, int nx, int ny, int nz,
 #endif
 
 #ifdef DELAUNAY
-/* The buffer offset from an FCC site to the site (da, db, dc) away in the cubic frame (see
- * fcc_delaunay; a + b + c even at both). The layered storage (lattice_volume._fcc_sites) puts
- * site (a, b, c) at layer c, row (a - b - p) / 2, column (a + b - p) / 2 with p = c & 1, so a step
- * changes the row and column by halves of (da -+ db - dp), dp the change of parity: q = 1 - 2 p
- * (+-1) where dc is odd. Small integers and one multiply-add, where the full index is three. */
-ALWAYS_INLINE BOX_INDEX_T fcc_step(int nx, int ny, int q, int da, int db, int dc)
-{
-    int dp = (dc & 1) ? q : 0;
-    return (BOX_INDEX_T)(dc * ny + ((da - db - dp) >> 1)) * nx + ((da + db - dp) >> 1);
-}
-
 /* The FCC lattice's linear interpolation on its Delaunay cells (lattice_volume.fcc_delaunay_cell), in
  * the cubic frame (a, b, c) = (x + y, x - y, sqrt(2) z) of the layered lattice, where the sites are the
  * integer points of even sum. The point's unit cube is mirrored (g = 1 - f where its first corner is
@@ -181,13 +170,15 @@ ALWAYS_INLINE float fcc_delaunay(__global const VOXEL_T *vol, int nx, int ny, in
     /* Cube offsets back in the unmirrored frame: o -> 1 - o where flipped. The cube's corner S4 is a
      * site: the others are steps from it. The layers come padded by 2 BOX_PAD layers and BOX_PAD sites
      * of copies on every side (the host's _padded_box_volume), so no index is clamped: the copies are
-     * what clamping each index to its own sub-grid (the layers of its parity) reads. H_m: (1,0,0),
-     * (0,1,0), (0,0,1) or (1,1,1); in a tetrahedron (weight 0) H4's, so that every site read is one. */
+     * what clamping each index to its own sub-grid (the layers of its parity) reads. */
     int fl = flip ? 1 : 0, sg = flip ? -1 : 1;
     int A = ia + fl, B = ib + fl, C = ic + fl, q = 1 - 2 * (C & 1);
     __global const VOXEL_T *s4 = vol + ((BOX_INDEX_T)(C + 2 * BOX_PAD) * ny + (BOX_INDEX_T)(((A - B - (C & 1)) >> 1) + BOX_PAD)) *
                                           nx + (BOX_INDEX_T)(((A + B - (C & 1)) >> 1) + BOX_PAD);
-    /* S1 (0, 1, 1), S2 (1, 0, 1) and S3 (1, 1, 0) from S4 (fcc_step with its constants folded). */
+    /* S1 (0, 1, 1), S2 (1, 0, 1) and S3 (1, 1, 0) as offsets from S4. The layered storage
+     * (lattice_volume._fcc_sites) puts site (a, b, c) at layer c, row (a - b - p) / 2, column
+     * (a + b - p) / 2 with p = c & 1, so a step (da, db, dc) changes the row and column by halves of
+     * da -+ db - dp, dp the change of parity: q (+-1, from C's parity) where dc is odd. */
     int h = (sg - q) >> 1;
     BOX_INDEX_T layer = (BOX_INDEX_T)sg * ny;
     BOX_INDEX_T k1 = (layer + ((-sg - q) >> 1)) * nx + h, k2 = (layer + h) * nx + h, k3 = sg;
