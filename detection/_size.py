@@ -24,6 +24,8 @@ measures agree.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 
@@ -90,50 +92,70 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
     reach_mm : float
         How far around the point the lumen is looked for to find the wall's normal.
     """
-    straight, span, last = _widest_section(volume, position_lps_mm, reach_mm=reach_mm, bend=False,
-                                           max_depth_mm=MAX_DEPTH_MM)  # fmt: skip
+    frame = _section_frame(volume, position_lps_mm, reach_mm)
+    if frame is None:
+        return float("nan")
+    straight, span, last = _widest_section(frame, np.zeros(N_DIRECTIONS), MAX_DEPTH_MM)
     if not np.isfinite(straight) or span > LOW_PROTRUSION_MM:
         return straight
     # A low protrusion (a flat lesion) follows the wall: its sections are bent to the tube as well
-    # (its straight ones often stop half way down; see the module's note).
-    bent, _, _ = _widest_section(volume, position_lps_mm, reach_mm=reach_mm, bend=True,
-                                 max_depth_mm=min(last + FLAT_DEPTH_MM, MAX_DEPTH_MM))  # fmt: skip
+    # (its straight ones often stop half way down; see the module's note). One frame serves both.
+    kappa = _tube_curvature(volume, frame.box, frame.box_origin, frame.p, frame.normal, frame.dirs, frame.threshold)
+    bent, _, _ = _widest_section(frame, kappa, min(last + FLAT_DEPTH_MM, MAX_DEPTH_MM))
     return max(straight, bent) if np.isfinite(bent) else straight
 
 
-def _widest_section(volume: Volume, position_lps_mm, *, reach_mm: float, bend: bool,
-                    max_depth_mm: float) -> tuple[float, float, float]:  # fmt: skip
-    """(the widest counted section's width, the depth span of the counted sections, the depth of the
-    last), mm; NaN, 0, 0 where none."""
+@dataclass(frozen=True)
+class _SectionFrame:
+    """What the sections through one point share: the CT around it and its gas/tissue threshold, the
+    wall's normal there (into the tissue) and the chords' directions across it."""
+
+    volume: Volume
+    p: np.ndarray
+    box: np.ndarray
+    box_origin: np.ndarray
+    threshold: float
+    normal: np.ndarray
+    dirs: np.ndarray  # (N_DIRECTIONS, 3)
+
+    def sample(self, points_lps: np.ndarray) -> np.ndarray:
+        return _sample_box(self.volume, self.box, self.box_origin, points_lps)
+
+
+def _sample_box(volume: Volume, box: np.ndarray, box_origin: np.ndarray, points_lps: np.ndarray) -> np.ndarray:
+    """The CT at LPS points (any leading shape), trilinear from ``box`` (its first voxel at ``box_origin``)."""
+    idx = (volume.lps_to_index(points_lps.reshape(-1, 3)) - box_origin).T
+    values = ndimage.map_coordinates(box, idx, order=1, mode="nearest")
+    return values.reshape(points_lps.shape[:-1])
+
+
+def _section_frame(volume: Volume, position_lps_mm, reach_mm: float) -> _SectionFrame | None:
+    """The sections' frame at ``position_lps_mm``; None where there is none (a point off the volume,
+    no threshold, only gas or only tissue around it)."""
     p = np.asarray(position_lps_mm, dtype=np.float64)
     spacing = np.asarray(volume.spacing_mm, dtype=np.float64)
     if not np.all(np.isfinite(p)):
-        return float("nan"), 0.0, 0.0
+        return None
     centre_idx = volume.lps_to_index(p[None])[0]
     if np.any(centre_idx < 0) or np.any(centre_idx > np.array(volume.shape) - 1):
-        return float("nan"), 0.0, 0.0
+        return None
     radius_vox = (MAX_DEPTH_MM + MAX_HALF_CHORD_MM) / spacing
     # One box of the CT serves the threshold and every sample (the samples lie within its radius).
     box, box_origin = _neighbourhood(volume, centre_idx, radius_vox)
     threshold = _local_threshold(box)
     if not np.isfinite(threshold):
-        return float("nan"), 0.0, 0.0
-
-    def sample(points_lps: np.ndarray) -> np.ndarray:
-        idx = (volume.lps_to_index(points_lps.reshape(-1, 3)) - box_origin).T
-        values = ndimage.map_coordinates(box, idx, order=1, mode="nearest")
-        return values.reshape(points_lps.shape[:-1])
+        return None
 
     # The normal: away from the lumen around the point (the mean direction to nearby gas, reversed).
     k = np.linspace(-reach_mm, reach_mm, 9)
     offsets = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
     offsets = offsets[(np.linalg.norm(offsets, axis=1) <= reach_mm) & (np.linalg.norm(offsets, axis=1) > 0)]
-    gas = sample(p + offsets) < threshold
+    gas = _sample_box(volume, box, box_origin, p + offsets) < threshold
     if not gas.any() or gas.all():
-        return float("nan"), 0.0, 0.0
+        return None
     towards_lumen = (offsets[gas] / np.linalg.norm(offsets[gas], axis=1, keepdims=True)).mean(axis=0)
     if np.linalg.norm(towards_lumen) < 1e-6:
-        return float("nan"), 0.0, 0.0
+        return None
     normal = -towards_lumen / np.linalg.norm(towards_lumen)  # into the tissue
     helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(normal, helper)
@@ -141,11 +163,18 @@ def _widest_section(volume: Volume, position_lps_mm, *, reach_mm: float, bend: b
     w = np.cross(normal, u)
     angles = np.arange(N_DIRECTIONS) * (2 * np.pi / N_DIRECTIONS)
     dirs = np.cos(angles)[:, None] * u + np.sin(angles)[:, None] * w  # (D, 3)
+    return _SectionFrame(volume, p, box, box_origin, threshold, normal, dirs)
+
+
+def _widest_section(frame: _SectionFrame, kappa: np.ndarray, max_depth_mm: float) -> tuple[float, float, float]:
+    """(the widest counted section's width, the depth span of the counted sections, the depth of the
+    last), mm, with the sections bent by ``kappa`` (1/mm per direction; zeros: straight); NaN, 0, 0
+    where none counts."""
     depths = np.arange(-1.0, max_depth_mm + 1e-9, 0.5)
     radii = np.arange(STEP_MM, MAX_HALF_CHORD_MM + 1e-9, STEP_MM)
     # (T, D, R, 3) sample points: depth t along the normal, then radius r along each direction.
     # Bent sections drop towards the lumen by kappa r^2 / 2 along each direction (the tube's curvature).
-    kappa = _tube_curvature(volume, box, box_origin, p, normal, dirs, threshold) if bend else np.zeros(N_DIRECTIONS)
+    p, normal, dirs, threshold, sample = frame.p, frame.normal, frame.dirs, frame.threshold, frame.sample
     drop = 0.5 * kappa[None, :, None, None] * (radii**2)[None, None, :, None]
     pts = (p + depths[:, None, None, None] * normal + radii[None, None, :, None] * dirs[None, :, None, :]
            - drop * normal)  # fmt: skip
