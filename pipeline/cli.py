@@ -498,7 +498,7 @@ def _render_store(args: argparse.Namespace, tf) -> int:
 
     for flag, value, default in (("--lattice", args.lattice, None), ("--classification", args.classification, "post"),
                                  ("--max-error", args.max_error, None), ("--renderer", args.renderer, "raycast"),
-                                 ("--backend", args.backend, "opencl")):  # fmt: skip
+                                 ("--backend", args.backend, "opencl"), ("--shadows", args.shadows, False)):  # fmt: skip
         if value != default:
             raise UsageError(f"{flag} {value} is not for a volume store: it is cast cell by cell, post-classified, "
                              "on the OpenCL device")  # fmt: skip
@@ -574,6 +574,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         gradients=args.gradients,
         classification=args.classification,
         reconstruction=args.reconstruction,
+        shadows=_shadows_option(args),
     )
     caster, choice = None, None
     renderer = _choose_renderer(args)
@@ -605,9 +606,35 @@ def _cmd_render(args: argparse.Namespace) -> int:
         b = result.stats["hybrid"]
         print(f"hybrid: host {b['host_seconds']:.3f} s (ray determination), device {b['device_seconds']:.3f} s; "
               f"{b['tiles_with_nothing']} of {b['tiles']} tiles show nothing")  # fmt: skip
+    lighting = result.stats.get("lighting")
+    if lighting is not None:
+        print(f"shadows: {lighting['mode']} lighting volume, {lighting['faces']} x "
+              f"{'x'.join(str(n) for n in lighting['cells'])} cells, {lighting['bytes'] / 2**20:.1f} MiB, built in "
+              f"{lighting['build_seconds']:.3f} s (part of the render)")  # fmt: skip
     print(f"render: {result.render_seconds:.3f} s ({result.stats['samples'] / 1e6:.2f} M samples)")
     print(f"wrote {out}")
     return 0
+
+
+def _shadows_option(args: argparse.Namespace):
+    """``RenderSettings.shadows`` from --shadows and its light options (None without --shadows)."""
+    light_options = (args.light_azimuth, args.light_elevation, args.light_position)
+    if not args.shadows:
+        if any(v is not None for v in light_options) or args.ambient != 0.25 or args.light_spacing != 1.0:
+            raise UsageError("--light-azimuth, --light-elevation, --light-position, --ambient and --light-spacing "
+                             "need --shadows")  # fmt: skip
+        return None
+    from ..rendering import Shadows
+
+    options = {"ambient": args.ambient, "light_spacing_voxels": args.light_spacing}
+    if args.light_position is not None:
+        if args.light_azimuth is not None or args.light_elevation is not None:
+            raise UsageError("--light-position places a point light; --light-azimuth/--light-elevation a "
+                             "directional one: give one or the other")  # fmt: skip
+        return Shadows.from_point(args.light_position, **options)
+    azimuth = args.light_azimuth if args.light_azimuth is not None else args.azimuth + 30.0
+    elevation = args.light_elevation if args.light_elevation is not None else min(args.elevation + 45.0, 90.0)
+    return Shadows.from_angles(azimuth, elevation, **options)
 
 
 # --------------------------------------------------------------------------
@@ -743,6 +770,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shade", action="store_true", help="Blinn-Phong shading with gradients")
     p.add_argument("--gradients", choices=("auto", "on_the_fly", "volume"), default="auto",
                    help="with --shade: gradients from a gradient volume built once (4 bytes a voxel) or on the fly")
+    p.add_argument("--shadows", action="store_true",
+                   help="light the volume by one light through itself (single scattering, a lighting volume of "
+                        "2 bytes a cell; section 3.2); with --shade, Blinn-Phong takes that light")
+    p.add_argument("--light-azimuth", type=_number(-360.0, 360.0), default=None, metavar="DEG",
+                   help="with --shadows: a directional light from where a camera at this azimuth would sit "
+                        "(default: 30 degrees left of the camera's)")
+    p.add_argument("--light-elevation", type=_number(-90.0, 90.0), default=None, metavar="DEG",
+                   help="with --shadows: the directional light's elevation (default: 45 degrees above the camera's)")
+    p.add_argument("--light-position", type=float, nargs=3, default=None, metavar=("L", "P", "S"),
+                   help="with --shadows: a point light at this LPS position in mm instead (inside the volume or out)")
+    p.add_argument("--ambient", type=_number(0.0, 1.0), default=0.25,
+                   help="with --shadows and no --shade: the share of a sample's colour kept in full shadow")
+    p.add_argument("--light-spacing", type=_number(0.1, 16.0), default=1.0, metavar="VOXELS",
+                   help="with --shadows: the lighting volume's slice spacing in voxels (2: 1/8 the memory and time)")
     p.add_argument("--lattice", choices=("cc", "bcc", "fcc"), default=None,
                    help="resample the volume onto this lattice at its sample count (windowed sinc) and render that")
     p.add_argument("--reconstruction", choices=("linear", "gaussian", "box", "delaunay"), default="linear",

@@ -10,7 +10,8 @@ It depends on no other latticecad package; every stage builds on it. The face:
 - :func:`render` (OpenCL), :func:`render_reference` (float64 numpy), :class:`OpenCLRayCaster`
   (its rays determined on the device or, the hybrid's way, on the host; the renderers live in
   :mod:`.renderers`),
-  :class:`RenderSettings`, :class:`ShadingModel`; :func:`step_for_error`: the ray step from an
+  :class:`RenderSettings`, :class:`ShadingModel`, :class:`Shadows` (single scattering from a
+  directional or point light, by a lighting volume); :func:`step_for_error`: the ray step from an
   image-error target;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
   directions (the electronic biopsy, §5.3); :func:`field_gradient_directions`;
@@ -50,6 +51,7 @@ _FACE = {
     "transfer_function_preset": "_transfer",
     "RenderSettings": "_scene",
     "ShadingModel": "_scene",
+    "Shadows": "_lighting",
     "OpenCLRayCaster": "renderers._raycaster",
     "render": "renderers._raycaster",
     "render_reference": "renderers._reference",

@@ -21,6 +21,9 @@ same definition, written once here:
 * Shading is computed only when ``shading`` is set: Blinn-Phong with a
   headlight and a second light opposite the view-up direction (section 2.2.5),
   two-sided, on gradients by central differences of the trilinear field.
+* Shadows are computed only when ``shadows`` is set (:class:`~._lighting.Shadows`): each sample is
+  lit by one light through the volume, its colour scaled by the transmittance between it and the
+  light (single scattering, section 3.2; the definition is in :mod:`._lighting`).
 * A :class:`~.lattice_volume.LatticeVolume` (CC, BCC or FCC) renders the same
   way in its own index space, the grid frame in lattice units: the box runs
   from the origin to its farthest site, the field is its reconstruction
@@ -33,6 +36,7 @@ same definition, written once here:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,6 +44,9 @@ from ._lattice_volume import LatticeVolume, reconstruct
 from ._sampling import trilinear
 from ._volume import Volume
 from .errors import RenderError, VolumeError
+
+if TYPE_CHECKING:  # (_lighting builds on this module)
+    from ._lighting import Shadows
 
 __all__ = ["RenderSettings", "RenderResult", "ShadingModel", "check_finite_volume"]
 
@@ -116,6 +123,10 @@ class RenderSettings:
         on the FCC lattice's Delaunay tetrahedra and octahedra, 7 samples. A
         :class:`~.volume.Volume` is always trilinear ("linear" or "box";
         resample it to a CC lattice for the others).
+    shadows : Shadows or None
+        None: no light volume is built. Set: the samples are lit by
+        ``shadows.light`` through the volume (:mod:`._lighting`); with
+        ``shading`` too, Blinn-Phong takes that light instead of the headlights.
     """
 
     step_voxels: float = 0.5
@@ -126,6 +137,7 @@ class RenderSettings:
     gradients: str = "auto"
     classification: str = "post"
     reconstruction: str = "linear"
+    shadows: "Shadows | None" = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.step_voxels) and self.step_voxels > 0):
@@ -142,6 +154,18 @@ class RenderSettings:
             raise RenderError(f"classification must be one of {CLASSIFICATIONS}, got {self.classification!r}")
         if self.reconstruction not in RECONSTRUCTIONS:
             raise RenderError(f"reconstruction must be one of {RECONSTRUCTIONS}, got {self.reconstruction!r}")
+        if self.shadows is not None:
+            from ._lighting import Shadows
+
+            if not isinstance(self.shadows, Shadows):
+                raise RenderError(f"shadows must be a Shadows or None, got {type(self.shadows).__name__}")
+
+    @property
+    def optical_model(self) -> str:
+        """What the scene computes: "emission-absorption", "+ shading", "+ shadows" or "+ shading + shadows"
+        (the renderers compute gradients only for shading, a lighting volume only for shadows)."""
+        parts = ["emission-absorption"] + ["shading"] * (self.shading is not None) + ["shadows"] * (self.shadows is not None)
+        return " + ".join(parts)
 
     def step_mm(self, volume: Volume | LatticeVolume) -> float:
         """The step in mm: ``step_voxels`` smallest spacings (a lattice: its CC-equivalent spacing)."""

@@ -253,3 +253,28 @@ def test_render_with_the_hybrid_and_auto_renderers(tiny_study, tmp_path, capsys)
         assert main(["render", str(tiny_study / "dicom"), "--out", str(tmp_path / "x.png"), "--renderer", "hybrid",
                      *extra]) != 0  # fmt: skip
         assert "--renderer hybrid" in capsys.readouterr().err
+
+
+def test_render_with_shadows_from_a_directional_and_a_point_light(tmp_path, capsys):
+    from conftest import shared_data
+
+    engine = shared_data("engine.nii.gz")
+    base = ["render", str(engine), "--preset", "engine", "--size", "48", "48", "--azimuth", "30", "--elevation", "20"]
+    assert main([*base, "--out", str(tmp_path / "plain.png")]) == 0
+    assert main([*base, "--shadows", "--light-azimuth", "80", "--light-elevation", "50", "--out",
+                 str(tmp_path / "lit.png")]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert re.search(r"^shadows: directional lighting volume, 1 x \d+x\d+x\d+ cells, \d+\.\d MiB", text, re.MULTILINE)
+    assert re.search(r"^render: \d+\.\d{3} s", text, re.MULTILINE)
+    plain, lit = _read_png(tmp_path / "plain.png").astype(int), _read_png(tmp_path / "lit.png").astype(int)
+    assert lit.sum() < plain.sum()  # shadows take light away
+    assert main([*base, "--shade", "--shadows", "--light-position", "128", "-200", "200", "--out",
+                 str(tmp_path / "lamp.png")]) == 0  # fmt: skip
+    assert "lighting volume" in capsys.readouterr().out
+    # Light options without --shadows, or both kinds of light, are usage errors that say what to change.
+    assert main([*base, "--light-azimuth", "10", "--out", str(tmp_path / "x.png")]) == 1
+    assert "need --shadows" in capsys.readouterr().err
+    assert main([*base, "--shadows", "--light-azimuth", "10", "--light-position", "0", "0", "0", "--out",
+                 str(tmp_path / "x.png")]) == 1  # fmt: skip
+    assert "one or the other" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()

@@ -542,7 +542,7 @@ def test_kernel_arguments_are_filled_by_name_from_the_kernel_signature():
     kernel = cl.Kernel(program, "raycast")
     buffer = cl.Buffer(backend.context, cl.mem_flags.READ_WRITE, size=64)
     values = dict(vol=buffer, nx=2, ny=2, nz=2, gradients=buffer, tf=buffer, tf_n=2, pre=buffer, pre_n=2,
-                  brick_skip=buffer, bnx=1, bny=1, bnz=1, brick=8, P=buffer, tile_span=buffer, tiles_x=1, width=1,
+                  brick_skip=buffer, bnx=1, bny=1, bnz=1, brick=8, P=buffer, tile_span=buffer, tiles_x=1, light=buffer, width=1,
                   height=1, image=buffer,
                   sample_count=buffer)  # fmt: skip
     set_kernel_arguments(kernel, **values)  # every name, in any order

@@ -15,6 +15,9 @@
  *   TILE_START defined: each 16x16 tile of the image casts its rays over tile_span[tile] only (mm
  *             along the ray; inf: the tile shows nothing): the depths outside which the host found
  *             nothing to show (renderers/_hybrid.py); segments outside are not sampled (never with ESS)
+ *   SHADOWS   defined: each sample is lit through the lighting volume `light` (lighting.cl, built
+ *             by its kernel light_rays): unshaded, its colour scaled by ambient + (1 - ambient) T;
+ *             with SHADING, Blinn-Phong with that one light, its diffuse and specular terms times T
  *   LATTICE   defined: the buffer holds a CC, BCC or FCC lattice volume as LATTICE_SUBGRIDS (1 or 2)
  *             rectangular sub-grids back to back (rendering/_lattice_volume.py); index space is the
  *             grid frame in lattice units. The field is the mean of trilinear interpolation on the
@@ -236,6 +239,10 @@ ALWAYS_INLINE float3 field_gradient_x2(__global const VOXEL_T *vol, int nx, int 
 #define field_gradient_x2(vol, nx, ny, nz, x, y, z, P) index_gradient_x2(vol, nx, ny, nz, x, y, z)
 #endif
 
+#ifdef SHADOWS
+#include "lighting.cl"
+#endif
+
 #ifdef SHADING
 /* c^shininess for a cosine c in [0, 1]. pow is a library call on CPU devices and was half of a
  * shaded sample's cost. With SPECULAR_TABLE (shininess up to 64): linear interpolation in the table
@@ -273,6 +280,9 @@ typedef struct {
     float tf_lo, tf_scale, tf_top;
 #ifdef SHADING
     float3 to_eye, second, h2, a0, a1, a2;
+#endif
+#ifdef SHADOWS
+    __global const ushort *light; /* the lighting volume */
 #endif
 } Ray;
 
@@ -349,6 +359,10 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
 #endif
         /* The last, shorter segment: its opacity corrected to its length (the colour stays). */
         if (tb - ta < ray->step) a = 1.0f - pow(1.0f - a, (tb - ta) * ray->inv_step);
+#ifdef SHADOWS
+        float3 to_light;
+        float lt = light_transmittance(ray->light, px_, py_, pz_, P, &to_light);
+#endif
 #ifdef SHADING
 #ifdef GRADIENT_VOLUME
         float3 gi = sample_gradient_volume(gradients, nx, ny, nz, px_, py_, pz_);
@@ -359,15 +373,31 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         float3 g = 0.5f * (gi.x * ray->a0 + gi.y * ray->a1 + gi.z * ray->a2);
         float gl2 = g.x * g.x + g.y * g.y + g.z * g.z;
         float3 n = (gl2 > 1e-24f) ? g * rsqrt(gl2) : ray->to_eye;
+#ifdef SHADOWS
+        /* The one light, reaching the sample through the volume. */
+        float3 hv = ray->to_eye + to_light;
+        float hl2 = hv.x * hv.x + hv.y * hv.y + hv.z * hv.z;
+        hv = (hl2 > 1e-24f) ? hv * rsqrt(hl2) : ray->to_eye;
+        float ndl = ABSF(n.x * to_light.x + n.y * to_light.y + n.z * to_light.z);
+        float ndh = ABSF(n.x * hv.x + n.y * hv.y + n.z * hv.z);
+        float lit = P[P_KA] + P[P_KD] * lt * ndl;
+        float spec = P[P_KS] * lt * power_of_cosine(ndh, P);
+#else
         float ndl1 = ABSF(n.x * ray->to_eye.x + n.y * ray->to_eye.y + n.z * ray->to_eye.z);
         float ndl2 = ABSF(n.x * ray->second.x + n.y * ray->second.y + n.z * ray->second.z);
         float ndh2 = ABSF(n.x * ray->h2.x + n.y * ray->h2.y + n.z * ray->h2.z);
         float w2 = P[P_W2];
         float lit = P[P_KA] + P[P_KD] * (ndl1 + w2 * ndl2);
         float spec = P[P_KS] * (power_of_cosine(ndl1, P) + w2 * power_of_cosine(ndh2, P));
+#endif
         cr = cr * lit + spec;
         cg = cg * lit + spec;
         cb = cb * lit + spec;
+#elif defined(SHADOWS)
+        float lit = P[P_LIGHT_AMBIENT] + (1.0f - P[P_LIGHT_AMBIENT]) * lt;
+        cr *= lit;
+        cg *= lit;
+        cb *= lit;
 #endif
         float w = (1.0f - acc->a) * a;
         acc->r += w * cr;
@@ -530,8 +560,8 @@ ALWAYS_INLINE int2 segment_range(const Ray *ray, int n_seg, int px, int py, __gl
     __global const VOXEL_T *vol, int nx, int ny, int nz, __global const char4 *gradients,             \
         __global const float4 *tf, int tf_n, __global const float4 *pre, int pre_n,                   \
         __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick, __constant float *P, \
-        __global const float2 *tile_span, int tiles_x, int width, int height, __global float4 *image,   \
-        __global int *sample_count
+        __global const float2 *tile_span, int tiles_x, __global const ushort *light, int width, int height, \
+        __global float4 *image, __global int *sample_count
 
 __kernel void raycast(RAYCAST_ARGS)
 {
@@ -539,6 +569,9 @@ __kernel void raycast(RAYCAST_ARGS)
     if (px >= width || py >= height) return;
     Ray ray;
     setup_ray(px, py, width, height, tf_n, P, &ray);
+#ifdef SHADOWS
+    ray.light = light;
+#endif
     Accumulated acc = {0.0f, 0.0f, 0.0f, 0.0f, 0, -1, 0.0f};
     if (ray.t_exit > ray.t_enter) {
         int n_seg = iceil((ray.t_exit - ray.t_enter) / ray.step);
@@ -554,7 +587,7 @@ __kernel void raycast(RAYCAST_ARGS)
     sample_count[(long)py * width + px] = acc.taken;
 }
 
-#if !defined(LATTICE) && !defined(SHADING) && !defined(PREINTEGRATED) && !defined(ESS)
+#if !defined(LATTICE) && !defined(SHADING) && !defined(PREINTEGRATED) && !defined(ESS) && !defined(SHADOWS)
 /* 16 neighbouring rays of a row per work-item in float16 lanes (CPU devices): the plain path only
  * (a Cartesian volume, unshaded, post-classified, no skipping), the same operations lane by lane,
  * so the same sample counts and the same image as raycast to float rounding (the two compile to

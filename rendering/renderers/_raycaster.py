@@ -27,6 +27,7 @@ import numpy as np
 from .._camera import Camera
 from .._backend import (OpenCLBackend, build_program, device_dtype, opencl_backend, resolve_backend,
                        set_kernel_arguments, upload_volume)
+from .._lighting import LightGrid, Shadows, light_grid
 from .._lattice_volume import GAUSSIAN_CUTOFF, LatticeVolume, nearest_neighbour_distance_mm
 from .._preintegration import preintegration_table
 from ._gradients import GRADIENT_BYTES_PER_VOXEL, build_gradient_volume
@@ -92,6 +93,20 @@ _PARAMETER_BLOCK = (
     ("lat_off1", 3, "lattice: origin of sub-grid 1 (x, y, z), lattice units"),
     ("lat_n1", 3, "lattice: sites of sub-grid 1 along x, y, z"),
     ("lat_nn", 1, "lattice: nearest-neighbour distance, lattice units (the Gaussian's r unit)"),
+    ("light_m", 9, "lighting: index space -> light frame (mm), row major (rotation @ A)"),
+    ("light_c", 3, "lighting: light-frame coordinates of index (0, 0, 0)"),
+    ("light_minv", 9, "lighting: light frame -> index space, row major (A^-1 @ rotation^T)"),
+    ("light_o_idx", 3, "lighting: index coordinates of the light frame's origin"),
+    ("light_rot", 9, "lighting: the light frame's axes in LPS, rows"),
+    ("light_lo", 3, "lighting: grid coordinates (s, t, r) of cell 0"),
+    ("light_d", 3, "lighting: grid spacing (s, t, r)"),
+    ("light_inv_d", 3, "lighting: 1 / grid spacing"),
+    ("light_n", 4, "lighting: cells along s, t, r, and faces"),
+    ("light_mode", 1, "lighting: 0 directional, 1 frustum, 2 cube (a point light)"),
+    ("light_box_lo", 3, "lighting: low corner (index space) of the box holding every sample with opacity"),
+    ("light_box_hi", 3, "lighting: its high corner"),
+    ("light_sub", 1, "lighting: samples a light ray takes between two slices (each at most a voxel apart)"),
+    ("light_ambient", 1, "lighting, unshaded: the share of a sample's colour kept in full shadow"),
     ("specular", SPECULAR_TABLE_SIZE, "c ** shininess at c = k / (SPECULAR_TABLE_SIZE - 1): specular by look-up"),
 )
 _SIZE = {name: size for name, size, _ in _PARAMETER_BLOCK}
@@ -272,6 +287,7 @@ class OpenCLRayCaster:
         self._preintegrated: dict[tuple, tuple[object, int]] = {}
         self._box_volume = None  # the BCC sub-grids padded for the box spline, built by its first render
         self._coarse_cells: dict[tuple, np.ndarray] = {}  # host ray determination's cells (_hybrid), current tf only
+        self._lighting: LightingVolume | None = None  # the last shadowed render's lighting volume
 
     @property
     def gradient_volume_bytes(self) -> int:
@@ -396,6 +412,11 @@ class OpenCLRayCaster:
         if settings.classification == "pre":
             defines["PREINTEGRATED"] = None
         check_reconstruction(volume, settings.reconstruction)
+        if settings.shadows is not None:
+            if self.lattice is not None:
+                raise RenderError("shadows are built for Cartesian volumes; render a LatticeVolume without "
+                                  "RenderSettings(shadows=...)")  # fmt: skip
+            defines["SHADOWS"] = None
         if self.lattice is not None:
             defines["LATTICE"] = None
             defines["LATTICE_SUBGRIDS"] = str(len(self._grid_shapes))
@@ -420,6 +441,11 @@ class OpenCLRayCaster:
         if settings.ess_block > 0:
             classes, classes_buf, non_empty = self._brick_classes(transfer_function, lo, scale, table, settings, step)
             skipping = settings.skip_empty == "always" or non_empty <= SKIP_MAX_NONEMPTY
+        lighting = None
+        if settings.shadows is not None:
+            # Built (and timed) when the light or the transfer function changed; a camera move reuses it.
+            lighting, compile_seconds = self.lighting_volume(transfer_function, settings)
+            start += compile_seconds
         if _tile_spans_mm is not None:
             if self.lattice is not None:
                 raise RenderError("tile depth spans are for a Cartesian volume")
@@ -436,7 +462,8 @@ class OpenCLRayCaster:
             classes_buf = self._no_buffer()
             bnz = bny = bnx = block = 1
         # The plain path's rays share a work-item's vector lanes on a CPU device (see simd_lanes).
-        plain = self.lattice is None and gradients is None and settings.classification == "post" and not skipping
+        plain = (self.lattice is None and gradients is None and settings.classification == "post" and not skipping
+                 and settings.shadows is None)
         lanes = self.simd_lanes if self.simd_lanes is not None else (16 if self.backend.host_memory else 1)
         lanes = 16 if lanes == 16 and plain and volume.data.size < 2**31 else 1
         local = _LOCAL_SIZE if lanes == 1 else _LANES_LOCAL_SIZE
@@ -450,6 +477,8 @@ class OpenCLRayCaster:
             pre_buf, pre_n = self._no_buffer(), 2
         params = self._parameters(camera, settings, step, lo, scale)
         _fill(params, "pre_scale", (pre_n - 1) / (hi - lo))
+        if lighting is not None:
+            fill_light_parameters(params, volume, lighting.grid, settings.shadows)
         params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
         w, h = camera.width, camera.height
         if _tile_spans_mm is not None:
@@ -473,7 +502,7 @@ class OpenCLRayCaster:
                 kernel, vol=volume_buf, nx=nx, ny=ny, nz=nz, gradients=gradients_buf,
                 tf=table_buf, tf_n=TABLE_SIZE, pre=pre_buf, pre_n=pre_n,
                 brick_skip=classes_buf, bnx=bnx, bny=bny, bnz=bnz, brick=block, P=params_buf,
-                tile_span=tile_buf, tiles_x=tiles_x,
+                tile_span=tile_buf, tiles_x=tiles_x, light=lighting.buffer if lighting is not None else self._no_buffer(),
                 width=width, height=height, image=image_buf, sample_count=count_buf,
             )
             items = (-(-width // lanes), height)
@@ -506,7 +535,13 @@ class OpenCLRayCaster:
             "classification": settings.classification,
             "gradient_volume_bytes": self.gradient_volume_bytes if gradients == "volume" else 0,
             "simd_lanes": lanes,
+            "optical_model": settings.optical_model,
         }
+        if lighting is not None:
+            stats["lighting"] = {"mode": lighting.grid.mode, "cells": list(lighting.grid.shape), "faces": lighting.grid.faces,
+                                 "bytes": lighting.grid.nbytes, "built": lighting.renders == 0,
+                                 "build_seconds": lighting.build_seconds}  # fmt: skip
+            lighting.renders += 1
         if self.lattice is not None:
             stats["lattice"] = self.lattice.kind
             stats["reconstruction"] = settings.reconstruction
@@ -519,6 +554,120 @@ class OpenCLRayCaster:
                 "opaque": int((classes == BRICK_OPAQUE).sum()),
             }
         return RenderResult(image, elapsed, "opencl", stats)
+
+    def lighting_volume(self, transfer_function: TransferFunction, settings: RenderSettings):
+        """The lighting volume of ``settings.shadows`` for ``transfer_function`` on the device (kernel
+        ``light_rays``, one work-item per light ray), and the seconds spent compiling it (not rendering).
+
+        Built when the light, its spacing or the transfer function changes; the last one is kept
+        (:meth:`release_lighting` frees it). Its size is ``.grid.nbytes`` (2 bytes a cell).
+        """
+        import pyopencl as cl
+
+        shadows = settings.shadows
+        key = (_transfer_key(transfer_function, 0.0), shadows.light, shadows.light_spacing_voxels, settings.ess_block)
+        if self._lighting is not None and self._lighting.key == key:
+            return self._lighting, 0.0
+        self.release_lighting()
+        grid = light_grid(self.volume, shadows)
+        if grid.nbytes > self.backend.max_alloc_bytes:
+            raise RenderError(
+                f"the lighting volume ({grid.faces} x {grid.shape} cells, {grid.nbytes / 2**30:.2f} GiB) exceeds the largest "
+                f"buffer of {self.backend.description} ({self.backend.max_alloc_bytes / 2**30:.2f} GiB); render with a "
+                "larger Shadows(light_spacing_voxels=...)"
+            )
+        start = time.perf_counter()
+        dr = float(grid.spacing[2])
+        lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=dr / grid.substeps)
+        scale = (TABLE_SIZE - 1) / (hi - lo)
+        defines = {"VOXEL_T": self.device_volume.voxel_type, "SHADOWS": None, **PARAMETER_DEFINES}
+        brick_skip, bnx, bny, bnz, block = self._no_buffer(), 1, 1, 1, 1
+        box_lo, box_hi = index_box(self.volume)
+        shown_lo, shown_hi = box_lo, box_hi
+        if settings.ess_block > 0:
+            view_step = settings.step_mm(self.volume)
+            v_lo, v_hi, v_table = transfer_function.table(TABLE_SIZE, step_mm=view_step)
+            classes, brick_skip, _ = self._brick_classes(transfer_function, v_lo, (TABLE_SIZE - 1) / (v_hi - v_lo),
+                                                         v_table, settings, view_step)  # fmt: skip
+            bnz, bny, bnx = classes.shape
+            block = settings.ess_block
+            defines["LIGHT_ESS"] = None
+            # The light ray samples only within the bricks that are not empty (their bounding box).
+            shown = np.argwhere(classes != BRICK_EMPTY)
+            if len(shown) == 0:
+                shown_lo, shown_hi = box_hi, box_lo  # nothing attenuates anywhere
+            else:
+                shown_lo = np.maximum(box_lo, shown.min(0)[::-1] * block)
+                shown_hi = np.minimum(box_hi, (shown.max(0)[::-1] + 1) * block)
+        compile_start = time.perf_counter()
+        program = build_program(self.backend, "raycast.cl", defines)
+        kernel = cl.Kernel(program, "light_rays")
+        compile_seconds = time.perf_counter() - compile_start
+        ctx, mf = self.backend.context, cl.mem_flags
+        params = np.zeros(_P["count"], np.float64)
+        _fill(params, "lo", box_lo)
+        _fill(params, "hi", box_hi)
+        _fill(params, "light_box_lo", shown_lo)
+        _fill(params, "light_box_hi", shown_hi)
+        _fill(params, "tf_lo", lo)
+        _fill(params, "tf_scale", scale)
+        fill_light_parameters(params, self.volume, grid, shadows)
+        params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params.astype(np.float32))
+        table_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(table))
+        light_buf = cl.Buffer(ctx, mf.READ_WRITE, size=max(grid.nbytes, 4))
+        nz, ny, nx = self.volume.shape
+        set_kernel_arguments(kernel, vol=self.device_volume.buffer, nx=nx, ny=ny, nz=nz, light_tf=table_buf,
+                             tf_n=TABLE_SIZE, brick_skip=brick_skip, bnx=bnx, bny=bny, bnz=bnz, brick=block,
+                             P=params_buf, light=light_buf)  # fmt: skip
+        warm_key = ("light_rays", *sorted(defines.items(), key=lambda kv: kv[0]))
+        if warm_key not in self._warm:
+            # PoCL compiles for the work-group size at the first launch: one ray, outside the timing.
+            warm_start = time.perf_counter()
+            cl.enqueue_nd_range_kernel(self.backend.queue, kernel, (1, 1, 1), None).wait()
+            self._warm.add(warm_key)
+            compile_seconds += time.perf_counter() - warm_start
+        ns, nt, _ = grid.shape
+        cl.enqueue_nd_range_kernel(self.backend.queue, kernel, (ns, nt, grid.faces), None).wait()
+        build_seconds = time.perf_counter() - start - compile_seconds
+        self._lighting = LightingVolume(key, grid, light_buf, build_seconds)
+        log.debug("lighting volume: %s %s x %d faces, %.1f MiB, %.3f s", grid.mode, grid.shape, grid.faces,
+                  grid.nbytes / 2**20, build_seconds)  # fmt: skip
+        return self._lighting, compile_seconds
+
+    def light_transmittance(self, transfer_function: TransferFunction, settings: RenderSettings,
+                            points_lps: np.ndarray) -> np.ndarray:
+        """The light's transmittance ``T`` at points (n, 3) in LPS mm, as the view rays read it from the
+        lighting volume of ``settings.shadows`` (built if needed); compare with
+        :func:`~latticecad.rendering._lighting.light_transmittance_reference`."""
+        import pyopencl as cl
+
+        if settings.shadows is None:
+            raise RenderError("light_transmittance needs RenderSettings(shadows=Shadows(light))")
+        lighting, _ = self.lighting_volume(transfer_function, settings)
+        points = np.asarray(points_lps, dtype=np.float64).reshape(-1, 3)
+        if points.size == 0:
+            return np.zeros(0)
+        _, a_inv, origin = index_frame(self.volume)
+        idx = np.ascontiguousarray((points - origin) @ a_inv.T, dtype=np.float32)
+        defines = {"VOXEL_T": self.device_volume.voxel_type, "SHADOWS": None, **PARAMETER_DEFINES}
+        kernel = cl.Kernel(build_program(self.backend, "raycast.cl", defines), "light_at_points")
+        params = np.zeros(_P["count"], np.float64)
+        fill_light_parameters(params, self.volume, lighting.grid, settings.shadows)
+        ctx, mf = self.backend.context, cl.mem_flags
+        params_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params.astype(np.float32))
+        points_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=idx)
+        out = np.empty(len(points), np.float32)
+        out_buf = cl.Buffer(ctx, mf.WRITE_ONLY, size=out.nbytes)
+        set_kernel_arguments(kernel, points=points_buf, n=len(points), P=params_buf, light=lighting.buffer, out=out_buf)
+        cl.enqueue_nd_range_kernel(self.backend.queue, kernel, (len(points),), None).wait()
+        cl.enqueue_copy(self.backend.queue, out, out_buf)
+        return out.astype(np.float64)
+
+    def release_lighting(self) -> None:
+        """Free the lighting volume (the next shadowed render builds it again)."""
+        if self._lighting is not None:
+            self._lighting.buffer.release()
+            self._lighting = None
 
     def _padded_box_volume(self):
         """The BCC sub-grids, each padded by :data:`BOX_PAD` copies of its edge sites on every side (FCC:
@@ -565,6 +714,35 @@ class OpenCLRayCaster:
 
     def _parameters(self, camera: Camera, settings: RenderSettings, step: float, tf_lo: float, tf_scale: float):
         return parameter_block(self.volume, camera, settings, step, tf_lo, tf_scale)
+
+
+@dataclass(eq=False)
+class LightingVolume:
+    """A lighting volume on the device: the light's transmittance on ``grid`` (half floats)."""
+
+    key: tuple
+    grid: LightGrid
+    buffer: object
+    build_seconds: float
+    renders: int = 0
+
+
+def fill_light_parameters(params: np.ndarray, volume, grid: LightGrid, shadows: Shadows) -> None:
+    """The parameter block's lighting entries for ``grid`` (see ``kernels/lighting.cl``)."""
+    a, a_inv, origin = index_frame(volume)
+    rot = grid.rotation
+    _fill(params, "light_m", (rot @ a).reshape(-1))
+    _fill(params, "light_c", rot @ (origin - grid.origin_lps_mm))
+    _fill(params, "light_minv", (a_inv @ rot.T).reshape(-1))
+    _fill(params, "light_o_idx", a_inv @ (grid.origin_lps_mm - origin))
+    _fill(params, "light_rot", rot.reshape(-1))
+    _fill(params, "light_lo", grid.lo)
+    _fill(params, "light_d", grid.spacing)
+    _fill(params, "light_inv_d", 1.0 / grid.spacing)
+    _fill(params, "light_n", [*grid.shape, grid.faces])
+    _fill(params, "light_mode", {"directional": 0, "frustum": 1, "cube": 2}[grid.mode])
+    _fill(params, "light_ambient", shadows.ambient)
+    _fill(params, "light_sub", grid.substeps)
 
 
 def parameter_block(volume, camera: Camera, settings: RenderSettings, step: float, tf_lo: float,

@@ -16,12 +16,13 @@ import numpy as np
 from .._camera import Camera
 from .._preintegration import segment_integral
 from .._lattice_volume import LatticeVolume
+from .._lighting import light_transmittance_reference, towards_light
 from .._scene import (RenderResult, RenderSettings, ShadingModel, check_finite_volume, field_sampler, index_box,
                       index_frame, intersect_box)
 from .._transfer import TransferFunction
 from .._volume import Volume
 
-__all__ = ["render_reference", "shade_blinn_phong"]
+__all__ = ["render_reference", "shade_blinn_phong", "shade_one_light"]
 
 
 def shade_blinn_phong(
@@ -49,6 +50,23 @@ def shade_blinn_phong(
     w2 = model.second_light
     diffuse = model.ambient + model.diffuse * (ndl1 + w2 * ndl2)
     specular = model.specular * (ndl1**model.shininess + w2 * ndh2**model.shininess)
+    return colour * diffuse[:, None] + specular[:, None]
+
+
+def shade_one_light(colour: np.ndarray, gradient_lps: np.ndarray, view_dir: np.ndarray, to_light: np.ndarray,
+                    transmittance: np.ndarray, model: ShadingModel) -> np.ndarray:
+    """Two-sided Blinn-Phong with one light (unit directions ``to_light``, (n, 3)) whose diffuse and
+    specular terms reach the sample through ``transmittance`` (a shadowed render)."""
+    g = np.asarray(gradient_lps, dtype=np.float64)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    to_eye = -view_dir
+    normal = np.where(norm > 1e-12, g / np.maximum(norm, 1e-300), to_eye)
+    half = to_eye + to_light
+    half = half / np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-300)
+    ndl = np.abs((normal * to_light).sum(-1))
+    ndh = np.abs((normal * half).sum(-1))
+    diffuse = model.ambient + model.diffuse * transmittance * ndl
+    specular = model.specular * transmittance * ndh**model.shininess
     return colour * diffuse[:, None] + specular[:, None]
 
 
@@ -113,11 +131,25 @@ def render_reference(
             rgba = transfer_function(value)
             seg_alpha = transfer_function.opacity_for_length(rgba[:, 3], tb - ta)
             c = rgba[:, :3]
+        shadows = settings.shadows
+        if shadows is not None:
+            # The light reaching each sample that shows (the others add nothing).
+            transmittance = np.ones(len(p))
+            shows = seg_alpha > 0
+            p_lps = p[shows] @ a.T + origin
+            transmittance[shows] = light_transmittance_reference(volume, transfer_function, shadows, p_lps,
+                                                                 sample=sample)
         if settings.shading is not None:
             g = np.stack(
                 [(sample(p + e) - sample(p - e)) / 2 for e in np.eye(3)], axis=-1
             )
-            c = shade_blinn_phong(c, g @ grad_to_lps.T, d_lps[active], cam_up, settings.shading)
+            if shadows is None:
+                c = shade_blinn_phong(c, g @ grad_to_lps.T, d_lps[active], cam_up, settings.shading)
+            else:
+                to_light, _ = towards_light(shadows, p @ a.T + origin)
+                c = shade_one_light(c, g @ grad_to_lps.T, d_lps[active], to_light, transmittance, settings.shading)
+        elif shadows is not None:
+            c = c * (shadows.ambient + (1.0 - shadows.ambient) * transmittance)[:, None]
         weight = (1 - alpha[active]) * seg_alpha
         colour[active] += weight[:, None] * c
         alpha[active] += weight

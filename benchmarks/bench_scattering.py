@@ -1,0 +1,222 @@
+"""Single scattering by a lighting volume (§3.2): each optical model's time and memory, the shadowed
+image's error, and VTK's volumetric-scattering mode as the peer.
+
+For each scene (the engine and a real abdomen CT at 512², step 0.5 voxel, ERT 0.99), in one process:
+
+* ours, each optical model on the same volume, camera and transfer function: emission-absorption,
+  + shading, + shadows, + shading + shadows. Shadowed models are timed twice: *camera moved* (the
+  lighting volume built before, reused) and *light moved* (its build included). Median of repeats;
+  memory: the volume, the gradient volume, the lighting volume;
+* the lighting volume's spacing (1 and 2 voxels): build time, memory, and the error it costs;
+* the error of each shadowed image against the float64 reference (``render_reference`` with the
+  same settings: every sample's light marched to the light in numpy, quarter-voxel steps), RMS and
+  maximum over premultiplied RGB, on a smaller image of the same view;
+* VTK 9's ``vtkGPUVolumeRayCastMapper`` (OpenGL; Mesa llvmpipe on a machine without a GPU) with
+  ``SetVolumetricScatteringBlending(2)`` (its volumetric shadows), shaded, and without (blending 0):
+  a timing peer with its own image definition, not the same image.
+
+Goal (issue 21): shadows at < 2x the unshadowed render (light volume included when the light moves;
+excluded when only the camera moves) and >= 3x VTK's volumetric-scattering mode.
+
+Usage::
+
+    python benchmarks/bench_scattering.py [--size 512] [--error-size 64] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from _results import save_result
+from bench_raycast import RESULTS, load
+from latticecad.rendering import (OpenCLRayCaster, RenderSettings, ShadingModel, Shadows, orbit_camera,
+                                  render_reference, transfer_function_preset)
+from latticecad.rendering._lighting import DirectionalLight
+
+BASE = {"step_voxels": 0.5, "ert_threshold": 0.99, "ess_block": 4}
+
+
+def image_error(fast: np.ndarray, reference: np.ndarray) -> dict:
+    diff = np.abs(fast[..., :3].astype(np.float64) - reference[..., :3])
+    return {"rmse": float(np.sqrt(np.mean(diff**2))), "max": float(diff.max())}
+
+
+def scenes():
+    yield "engine", load("engine"), "engine", (35.0, 25.0), (80.0, 50.0)
+    yield "abdomen CT", load("ct"), "ct-bone", (30.0, 15.0), (70.0, 45.0)
+
+
+class VTKScatteringPeer:
+    """vtkGPUVolumeRayCastMapper offscreen, set up like our render, with one directional light."""
+
+    def __init__(self, volume, tf, cam, light: DirectionalLight, blending: float, shading: ShadingModel):
+        import vtk
+        from vtk.util.numpy_support import numpy_to_vtk
+
+        self.vtk = vtk
+        nz, ny, nx = volume.shape
+        image = vtk.vtkImageData()
+        image.SetDimensions(nx, ny, nz)
+        image.SetSpacing(*volume.spacing_mm[::-1])
+        image.SetOrigin(0.0, 0.0, 0.0)
+        image.GetPointData().SetScalars(numpy_to_vtk(volume.data.ravel(), deep=1))
+        self.mapper = vtk.vtkGPUVolumeRayCastMapper()
+        self.mapper.SetInputData(image)
+        self.mapper.SetAutoAdjustSampleDistances(0)
+        self.mapper.SetVolumetricScatteringBlending(blending)
+        opacity, colour = vtk.vtkPiecewiseFunction(), vtk.vtkColorTransferFunction()
+        for s, (r, g, b, a) in zip(tf.scalars, tf.rgba):
+            opacity.AddPoint(float(s), float(a))
+            colour.AddRGBPoint(float(s), float(r), float(g), float(b))
+        prop = vtk.vtkVolumeProperty()
+        prop.SetScalarOpacity(opacity)
+        prop.SetColor(colour)
+        prop.SetInterpolationTypeToLinear()
+        prop.ShadeOn()
+        prop.SetAmbient(shading.ambient)
+        prop.SetDiffuse(shading.diffuse)
+        prop.SetSpecular(shading.specular)
+        prop.SetSpecularPower(shading.shininess)
+        prop.SetScalarOpacityUnitDistance(tf.unit_length_mm)
+        actor = vtk.vtkVolume()
+        actor.SetMapper(self.mapper)
+        actor.SetProperty(prop)
+        self.renderer = vtk.vtkRenderer()
+        self.renderer.AddVolume(actor)
+        self.renderer.SetBackground(0, 0, 0)
+        lamp = vtk.vtkLight()
+        lamp.SetLightTypeToSceneLight()
+        lamp.SetPositional(False)
+        centre = np.array(cam.look_at_lps_mm)
+        lamp.SetFocalPoint(*centre)
+        lamp.SetPosition(*(centre - 1000.0 * np.array(light.direction_lps)))
+        self.renderer.AutomaticLightCreationOff()
+        self.renderer.AddLight(lamp)
+        self.window = vtk.vtkRenderWindow()
+        self.window.SetOffScreenRendering(1)
+        self.window.AddRenderer(self.renderer)
+        self.window.SetSize(cam.width, cam.height)
+        c = self.renderer.GetActiveCamera()
+        c.SetPosition(*cam.position_lps_mm)
+        c.SetFocalPoint(*cam.look_at_lps_mm)
+        c.SetViewUp(*cam.basis()[2])
+        c.SetViewAngle(cam.fov_y_deg)
+        self.renderer.ResetCameraClippingRange()
+
+    def render(self, step_mm: float, repeats: int) -> float:
+        self.mapper.SetSampleDistance(step_mm)
+        self.window.Render()  # warm: uploads the volume, compiles the shaders
+        times = []
+        for _ in range(repeats):
+            self.renderer.GetActiveCamera().Azimuth(0.5)  # the camera moves a little each frame
+            start = time.perf_counter()
+            self.window.Render()
+            self.window.WaitForCompletion()
+            times.append(time.perf_counter() - start)
+        return statistics.median(times)
+
+
+def median_render(caster, tf, cam, settings, repeats, *, rebuild: bool):
+    """Median seconds of ``repeats`` renders; ``rebuild``: the lighting volume built anew in each (the light moved)."""
+    caster.render(tf, cam, settings)  # warm: kernels, bricks, gradient volume, lighting volume
+    runs = []
+    for _ in range(repeats):
+        if rebuild:
+            caster.release_lighting()
+        runs.append(caster.render(tf, cam, settings))
+    return runs[-1], statistics.median(r.render_seconds for r in runs)
+
+
+def bench_scene(name, volume, preset, view, light_angles, size, error_size, repeats) -> dict:
+    tf = transfer_function_preset(preset)
+    cam = orbit_camera(volume, azimuth_deg=view[0], elevation_deg=view[1], size=(size, size))
+    small = orbit_camera(volume, azimuth_deg=view[0], elevation_deg=view[1], size=(error_size, error_size))
+    light = DirectionalLight.from_angles(*light_angles)
+    print(f"\n== {name} {volume.shape[::-1]} (x, y, z) {volume.data.dtype}, {preset}, {size}x{size}, "
+          f"light from azimuth {light_angles[0]:g}, elevation {light_angles[1]:g}")
+    caster = OpenCLRayCaster(volume)
+    models = {
+        "emission-absorption": RenderSettings(**BASE),
+        "+ shading": RenderSettings(**BASE, shading=ShadingModel()),
+        "+ shadows": RenderSettings(**BASE, shadows=Shadows(light)),
+        "+ shading + shadows": RenderSettings(**BASE, shading=ShadingModel(), shadows=Shadows(light)),
+    }
+    rows = {}
+    for label, settings in models.items():
+        result, seconds = median_render(caster, tf, cam, settings, repeats, rebuild=False)
+        row = {"optical_model": settings.optical_model, "seconds": seconds, "samples": result.stats["samples"],
+               "volume_bytes": int(volume.data.nbytes), "gradient_bytes": result.stats["gradient_volume_bytes"]}
+        if settings.shadows is not None:
+            _, row["light_moved_seconds"] = median_render(caster, tf, cam, settings, repeats, rebuild=True)
+            lighting = caster.render(tf, cam, settings).stats["lighting"]
+            row["lighting_bytes"] = lighting["bytes"]
+            row["lighting_cells"] = [lighting["faces"], *lighting["cells"]]
+            row["lighting_build_seconds"] = lighting["build_seconds"]
+            reference = render_reference(volume, tf, small, settings=settings).image
+            row["error"] = image_error(caster.render(tf, small, settings).image, reference)
+        rows[label] = row
+        extra = ""
+        if "error" in row:
+            extra = (f"  light moved {row['light_moved_seconds'] * 1e3:7.1f} ms  lighting {row['lighting_bytes'] / 2**20:5.1f} "
+                     f"MiB  rmse {row['error']['rmse']:.2e}  max {row['error']['max']:.2e}")
+        print(f"ours  {label:<22}: {seconds * 1e3:7.1f} ms{extra}")
+    # The lighting volume's spacing: memory and build time against error.
+    spacing = {}
+    plain_shadows = models["+ shadows"]
+    reference = render_reference(volume, tf, small, settings=plain_shadows).image
+    for voxels in (1.0, 2.0):
+        settings = replace(plain_shadows, shadows=Shadows(light, light_spacing_voxels=voxels))
+        result, seconds = median_render(caster, tf, cam, settings, repeats, rebuild=True)
+        lighting = result.stats["lighting"]
+        spacing[f"{voxels:g}"] = {"light_moved_seconds": seconds, "build_seconds": lighting["build_seconds"],
+                                  "bytes": lighting["bytes"],
+                                  "error": image_error(caster.render(tf, small, settings).image, reference)}
+        s = spacing[f"{voxels:g}"]
+        print(f"light spacing {voxels:g} voxel: light moved {seconds * 1e3:7.1f} ms (build {s['build_seconds'] * 1e3:.0f} ms), "
+              f"{s['bytes'] / 2**20:.1f} MiB, rmse {s['error']['rmse']:.2e}")
+    vtk = {}
+    try:
+        step_mm = BASE["step_voxels"] * min(volume.spacing_mm)
+        for label, blending in (("shaded", 0.0), ("volumetric scattering", 2.0)):
+            vtk[label] = VTKScatteringPeer(volume, tf, cam, light, blending, ShadingModel()).render(step_mm, repeats)
+            print(f"vtk   {label:<22}: {vtk[label] * 1e3:7.1f} ms (vtkGPUVolumeRayCastMapper)")
+    except ImportError:
+        print("vtk is not installed (pip install vtk): no peer figures")
+    plain = rows["emission-absorption"]["seconds"]
+    ratios = {
+        "shadows_camera_moved_over_unshadowed": rows["+ shadows"]["seconds"] / plain,
+        "shadows_light_moved_over_unshadowed": rows["+ shadows"]["light_moved_seconds"] / plain,
+        "shaded_shadows_camera_moved_over_shaded": rows["+ shading + shadows"]["seconds"] / rows["+ shading"]["seconds"],
+        "shaded_shadows_light_moved_over_shaded": rows["+ shading + shadows"]["light_moved_seconds"] / rows["+ shading"]["seconds"],
+    }
+    if vtk:
+        scattering = vtk["volumetric scattering"]
+        ratios["vtk_scattering_over_ours_shaded_shadows_camera_moved"] = scattering / rows["+ shading + shadows"]["seconds"]
+        ratios["vtk_scattering_over_ours_shaded_shadows_light_moved"] = scattering / rows["+ shading + shadows"]["light_moved_seconds"]
+    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
+    return {"scene": name, "transfer_function": preset, "shape_xyz": list(volume.shape[::-1]),
+            "dtype": str(volume.data.dtype), "image": [size, size], "error_image": [error_size, error_size],
+            "light_direction_lps": list(light.direction_lps), "ours": rows, "light_spacing": spacing,
+            "vtk_seconds": vtk, "ratios": ratios, "device": caster.backend.description}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=512)
+    parser.add_argument("--error-size", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=RESULTS / "scattering.json")
+    args = parser.parse_args(argv)
+    results = [bench_scene(*scene, args.size, args.error_size, args.repeats) for scene in scenes()]
+    save_result({"benchmark": "scattering", "cpus": os.cpu_count(), "settings": BASE, "scenes": results}, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
