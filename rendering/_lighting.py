@@ -165,9 +165,9 @@ def face_axes(face: int, faces: int) -> tuple[int, int]:
     return face // 2, (1 if face % 2 == 0 else -1)
 
 
-def _box_corners_lps(volume) -> np.ndarray:
+def _box_corners_lps(volume, box=None) -> np.ndarray:
     a, _, origin = index_frame(volume)
-    lo, hi = index_box(volume)
+    lo, hi = index_box(volume) if box is None else box
     corners = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]] for k in (0, 1) for j in (0, 1) for i in (0, 1)])
     return corners @ a.T + origin
 
@@ -180,8 +180,13 @@ def _perpendicular_frame(forward: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, forward])
 
 
-def light_grid(volume, shadows: Shadows) -> LightGrid:
-    """The lighting volume's geometry for ``volume`` (a :class:`~.volume.Volume` or lattice volume) and a light.
+def light_grid(volume, shadows: Shadows, *, box: tuple[np.ndarray, np.ndarray] | None = None,
+               content_idx: np.ndarray | None = None) -> LightGrid:
+    """The lighting volume's geometry for ``volume`` (a :class:`~.volume.Volume` or lattice volume) and a light,
+    covering ``box`` (index space ``(lo, hi)``, ``(x, y, z)``; default the volume's box): where the samples
+    with any opacity lie, so that no cell is spent on empty space beyond them. ``content_idx`` ((n, 3)
+    index-space points, inside ``box``), where given, are corners whose convex hull holds every such
+    sample (the non-empty bricks' corners): the grid then spans their extent as the light sees it.
 
     Slices and rays are ``light_spacing_voxels`` smallest voxel spacings apart (a point light's rays
     that far apart half way through the box); between two slices a light ray samples the volume at
@@ -190,8 +195,11 @@ def light_grid(volume, shadows: Shadows) -> LightGrid:
     a, a_inv, origin = index_frame(volume)
     spacing_mm = float(np.min(np.linalg.norm(a, axis=0)))
     h = shadows.light_spacing_voxels * spacing_mm
-    corners = _box_corners_lps(volume)
+    box_lo, box_hi = index_box(volume) if box is None else (np.asarray(box[0], float), np.asarray(box[1], float))
+    corners = _box_corners_lps(volume, (box_lo, box_hi))
     centre = corners.mean(0)
+    if content_idx is not None and len(content_idx) > 0:
+        corners = np.asarray(content_idx, dtype=np.float64) @ a.T + origin
     light = shadows.light
     if isinstance(light, DirectionalLight):
         rotation = _perpendicular_frame(np.array(light.direction_lps))
@@ -202,7 +210,6 @@ def light_grid(volume, shadows: Shadows) -> LightGrid:
         return LightGrid("directional", rotation, centre, lo, spacing, shape, 1, _substeps(h, spacing_mm))
     position = np.array(light.position_lps_mm)
     # Nearest point of the box to the light (0 inside), in index space.
-    box_lo, box_hi = index_box(volume)
     p_idx = a_inv @ (position - origin)
     nearest = np.clip(p_idx, box_lo, box_hi) @ a.T + origin
     r_lo = float(np.linalg.norm(nearest - position))

@@ -14,6 +14,10 @@
  *             empty bricks, where a light ray takes no sample.
  */
 
+/* A light ray ends when less than this share of its light is left (under a quarter of an 8-bit level
+ * of any colour it lights): the cells beyond are in full shadow. */
+#define LIGHT_DARK 1e-3f
+
 /* Face a's axes: (a, a + 1, a + 2) mod 3 hold (major, s, t). */
 ALWAYS_INLINE void face_direction(int face, int faces, float s, float t, float *v)
 {
@@ -61,7 +65,7 @@ __kernel void light_rays(LIGHT_RAYS_ARGS)
         dp[a] = row[0] * dq[0] + row[1] * dq[1] + row[2] * dq[2];
     }
     long stride = (long)ns * nt;
-    long cell = (long)face * nr * stride + (long)j * ns + i;
+    __global ushort *cell = light + (long)face * nr * stride + (long)j * ns + i; /* cell k at cell[k * stride] */
     float tf_lo = P[P_TF_LO], tf_scale = P[P_TF_SCALE], tf_top = (float)(tf_n - 1);
     float transmittance = 1.0f;
     /* Between two cells, P_LIGHT_SUB segments of dr / P_LIGHT_SUB (at most a voxel: a coarse grid
@@ -89,14 +93,45 @@ __kernel void light_rays(LIGHT_RAYS_ARGS)
             r_out = t1;
         }
     }
-    for (int k = 0; k < nr; ++k, cell += stride) {
-        vstore_half(transmittance, cell, light);
-        float r_k = r_lo + (float)k * dr;
-        if (!(transmittance > 1e-6f)) {
-            transmittance = 0.0f;
-            continue;
+    /* Cells before the ray reaches that box keep all the light; from the cell past it on, the light
+     * left is stored unchanged. */
+    int k_in = (r_in < FAR_T) ? (int)MINF(MAXF(floor((r_in - r_lo) / dr) - 1.0f, 0.0f), (float)nr) : nr;
+    int k_out = (r_in < FAR_T) ? (int)MINF(MAXF(ceil((r_out - r_lo) / dr) + 1.0f, 0.0f), (float)nr) : 0;
+    int k = 0;
+    for (; k < k_in; ++k) vstore_half(1.0f, k * stride, cell);
+#ifdef LIGHT_ESS
+    /* An empty brick at chessboard distance d from the nearest non-empty one (brick_skip) leaves the
+     * ray (d - 1) bricks of empty space at least, whichever way it goes: that many mm over the
+     * fastest axis's index rate, whole cells of it passed without a sample. */
+    float fastest = MAXF(ABSF(dp[0]), MAXF(ABSF(dp[1]), ABSF(dp[2])));
+    float leap_cells_per_brick = (float)brick / MAXF(fastest * dr, 1e-30f);
+#endif
+    while (k < nr) {
+        vstore_half(transmittance, k * stride, cell);
+        if (!(transmittance > LIGHT_DARK) || k >= k_out) {
+            /* In full shadow, or past the box: the rest of the ray holds what is left. */
+            float rest = (transmittance > LIGHT_DARK) ? transmittance : 0.0f;
+            for (++k; k < nr; ++k) vstore_half(rest, k * stride, cell);
+            break;
         }
-        if (r_k + dr < r_in || r_k > r_out) continue; /* no sample of this step can attenuate */
+        float r_k = r_lo + (float)k * dr;
+#ifdef LIGHT_ESS
+        {
+            float x = p0[0] + r_k * dp[0], y = p0[1] + r_k * dp[1], z = p0[2] + r_k * dp[2];
+            int bx = MINF(MAXF(ifloor(x * inv_brick), 0), bnx - 1);
+            int by = MINF(MAXF(ifloor(y * inv_brick), 0), bny - 1);
+            int bz = MINF(MAXF(ifloor(z * inv_brick), 0), bnz - 1);
+            int d = brick_skip[((long)bz * bny + by) * bnx + bx];
+            int leap = (d > 1) ? (int)((float)(d - 1) * leap_cells_per_brick) : 0;
+            if (leap > 0) {
+                /* Cells k .. k + leap - 1 cross only empty bricks: the light is unchanged up to k + leap. */
+                int last = MINF(k + leap, nr);
+                for (int j = k + 1; j < last; ++j) vstore_half(transmittance, j * stride, cell);
+                k = last;
+                continue;
+            }
+        }
+#endif
         for (int m = 0; m < sub; ++m) {
             float rm = r_k + ((float)m + 0.5f) * h;
             float x = p0[0] + rm * dp[0], y = p0[1] + rm * dp[1], z = p0[2] + rm * dp[2];
@@ -115,6 +150,7 @@ __kernel void light_rays(LIGHT_RAYS_ARGS)
             float a = light_tf[e].w + fr * (light_tf[e + 1].w - light_tf[e].w);
             if (a > 0.0f) transmittance *= 1.0f - a;
         }
+        ++k;
     }
 }
 

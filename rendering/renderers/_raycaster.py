@@ -64,6 +64,11 @@ SPECULAR_TABLE_MAX_SHININESS = 64.0
 _LOCAL_SIZE = (8, 8)
 # The lanes kernel: 16 rays a work-item, 4 rows of them a work-group (64 rays, as _LOCAL_SIZE).
 _LANES_LOCAL_SIZE = (1, 4)
+# The lighting kernel: 64 neighbouring light rays of a row a work-group. On PoCL (2 cores) the build
+# took 30 ms on the engine and 90 ms on the CT, against 57 and 145 ms with the work-group size left
+# to the driver and 35-55 / 140-155 ms with 2-D groups (8x8, 16x4); on a GPU, rows of rays write
+# neighbouring cells (the light grid's rows are its fastest axis).
+_LIGHT_LOCAL_SIZE = (64, 1, 1)
 # The kernel's __constant float parameter block, declared once: (name, floats, meaning). The
 # offsets reach the kernel as -D P_<NAME>=<offset> (and P_COUNT); the host fills it by name.
 _PARAMETER_BLOCK = (
@@ -569,7 +574,35 @@ class OpenCLRayCaster:
         if self._lighting is not None and self._lighting.key == key:
             return self._lighting, 0.0
         self.release_lighting()
-        grid = light_grid(self.volume, shadows)
+        box_lo, box_hi = index_box(self.volume)
+        shown_lo, shown_hi = box_lo, box_hi
+        brick_skip, bnx, bny, bnz, block = self._no_buffer(), 1, 1, 1, 1
+        defines = {"VOXEL_T": self.device_volume.voxel_type, "SHADOWS": None, **PARAMETER_DEFINES}
+        if settings.ess_block > 0:
+            view_step = settings.step_mm(self.volume)
+            v_lo, v_hi, v_table = transfer_function.table(TABLE_SIZE, step_mm=view_step)
+            classes, brick_skip, _ = self._brick_classes(transfer_function, v_lo, (TABLE_SIZE - 1) / (v_hi - v_lo),
+                                                         v_table, settings, view_step)  # fmt: skip
+            bnz, bny, bnx = classes.shape
+            block = settings.ess_block
+            defines["LIGHT_ESS"] = None
+            # Only the non-empty bricks attenuate light or need it: the grid covers their bounding box
+            # and light rays sample only there.
+            non_empty = classes != BRICK_EMPTY
+            shown = np.argwhere(non_empty)
+            if len(shown) > 0:
+                shown_lo = np.maximum(box_lo, shown.min(0)[::-1] * block)
+                shown_hi = np.minimum(box_hi, (shown.max(0)[::-1] + 1) * block)
+                # The non-empty bricks' corners (x, y, z): as the light sees them, tighter than their box.
+                corners = np.zeros(np.add(non_empty.shape, 1), bool)
+                for dz, dy, dx in itertools.product((0, 1), repeat=3):
+                    corners[dz : dz + non_empty.shape[0], dy : dy + non_empty.shape[1], dx : dx + non_empty.shape[2]] |= non_empty
+                content = np.clip(np.argwhere(corners)[:, ::-1] * float(block), shown_lo, shown_hi)
+            else:  # nothing shows: a grid of one cell, no sample
+                shown_lo, shown_hi, content = box_lo, box_lo, None
+        else:
+            content = None
+        grid = light_grid(self.volume, shadows, box=(shown_lo, shown_hi), content_idx=content)
         if grid.nbytes > self.backend.max_alloc_bytes:
             raise RenderError(
                 f"the lighting volume ({grid.faces} x {grid.shape} cells, {grid.nbytes / 2**30:.2f} GiB) exceeds the largest "
@@ -580,25 +613,6 @@ class OpenCLRayCaster:
         dr = float(grid.spacing[2])
         lo, hi, table = transfer_function.table(TABLE_SIZE, step_mm=dr / grid.substeps)
         scale = (TABLE_SIZE - 1) / (hi - lo)
-        defines = {"VOXEL_T": self.device_volume.voxel_type, "SHADOWS": None, **PARAMETER_DEFINES}
-        brick_skip, bnx, bny, bnz, block = self._no_buffer(), 1, 1, 1, 1
-        box_lo, box_hi = index_box(self.volume)
-        shown_lo, shown_hi = box_lo, box_hi
-        if settings.ess_block > 0:
-            view_step = settings.step_mm(self.volume)
-            v_lo, v_hi, v_table = transfer_function.table(TABLE_SIZE, step_mm=view_step)
-            classes, brick_skip, _ = self._brick_classes(transfer_function, v_lo, (TABLE_SIZE - 1) / (v_hi - v_lo),
-                                                         v_table, settings, view_step)  # fmt: skip
-            bnz, bny, bnx = classes.shape
-            block = settings.ess_block
-            defines["LIGHT_ESS"] = None
-            # The light ray samples only within the bricks that are not empty (their bounding box).
-            shown = np.argwhere(classes != BRICK_EMPTY)
-            if len(shown) == 0:
-                shown_lo, shown_hi = box_hi, box_lo  # nothing attenuates anywhere
-            else:
-                shown_lo = np.maximum(box_lo, shown.min(0)[::-1] * block)
-                shown_hi = np.minimum(box_hi, (shown.max(0)[::-1] + 1) * block)
         compile_start = time.perf_counter()
         program = build_program(self.backend, "raycast.cl", defines)
         kernel = cl.Kernel(program, "light_rays")
@@ -623,11 +637,12 @@ class OpenCLRayCaster:
         if warm_key not in self._warm:
             # PoCL compiles for the work-group size at the first launch: one ray, outside the timing.
             warm_start = time.perf_counter()
-            cl.enqueue_nd_range_kernel(self.backend.queue, kernel, (1, 1, 1), None).wait()
+            cl.enqueue_nd_range_kernel(self.backend.queue, kernel, _LIGHT_LOCAL_SIZE, _LIGHT_LOCAL_SIZE).wait()
             self._warm.add(warm_key)
             compile_seconds += time.perf_counter() - warm_start
         ns, nt, _ = grid.shape
-        cl.enqueue_nd_range_kernel(self.backend.queue, kernel, (ns, nt, grid.faces), None).wait()
+        gsize = (-(-ns // _LIGHT_LOCAL_SIZE[0]) * _LIGHT_LOCAL_SIZE[0], nt, grid.faces)
+        cl.enqueue_nd_range_kernel(self.backend.queue, kernel, gsize, _LIGHT_LOCAL_SIZE).wait()
         build_seconds = time.perf_counter() - start - compile_seconds
         self._lighting = LightingVolume(key, grid, light_buf, build_seconds)
         log.debug("lighting volume: %s %s x %d faces, %.1f MiB, %.3f s", grid.mode, grid.shape, grid.faces,
