@@ -234,3 +234,16 @@ def test_bad_lights_and_volumes_are_refused_clearly():
     with pytest.raises(RenderError, match="Cartesian"):
         OpenCLRayCaster(lattice).render(_medium(), orbit_camera(_slab_volume(), size=(8, 8)),
                                         RenderSettings(shadows=Shadows(DirectionalLight((0, 0, 1)))))  # fmt: skip
+
+
+def test_shadows_on_the_plain_path_read_the_light_lane_by_lane():
+    """Without empty-space skipping a CPU device casts 16 rays a work-item (raycast_lanes): the same image."""
+    volume, tf, camera = _scene()
+    settings = RenderSettings(ess_block=0, shadows=Shadows(PointLight((16.0, 16.0, 45.0))))
+    lanes = OpenCLRayCaster(volume, simd_lanes=16).render(tf, camera, settings)
+    single = OpenCLRayCaster(volume, simd_lanes=1).render(tf, camera, settings)
+    assert lanes.stats["simd_lanes"] == 16 and single.stats["simd_lanes"] == 1
+    assert np.abs(lanes.image - single.image).max() < 1e-5
+    assert lanes.stats["samples"] == single.stats["samples"]
+    reference = render_reference(volume, tf, camera, settings=settings)
+    assert np.sqrt(np.mean((lanes.image - reference.image) ** 2)) < 0.025

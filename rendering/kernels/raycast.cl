@@ -587,9 +587,9 @@ __kernel void raycast(RAYCAST_ARGS)
     sample_count[(long)py * width + px] = acc.taken;
 }
 
-#if !defined(LATTICE) && !defined(SHADING) && !defined(PREINTEGRATED) && !defined(ESS) && !defined(SHADOWS)
+#if !defined(LATTICE) && !defined(SHADING) && !defined(PREINTEGRATED) && !defined(ESS)
 /* 16 neighbouring rays of a row per work-item in float16 lanes (CPU devices): the plain path only
- * (a Cartesian volume, unshaded, post-classified, no skipping), the same operations lane by lane,
+ * (a Cartesian volume, unshaded, post-classified, no skipping; shadows read lane by lane), the same operations lane by lane,
  * so the same sample counts and the same image as raycast to float rounding (the two compile to
  * different instruction sequences: identical on most views, within 1.3e-6 on some; FP_CONTRACT OFF
  * did not make them identical). A lane goes on until its ray is done or opaque; the work-item until
@@ -655,6 +655,27 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
                 if (m_[l]) a_[l] = 1.0f - pow(1.0f - a_[l], len_[l] * inv_step);
             a = vload16(0, a_);
         }
+#ifdef SHADOWS
+        {
+            /* The light at each showing sample, lane by lane from the lighting volume. */
+            float x_[16], y_[16], z_[16], lit_[16];
+            int h_[16];
+            vstore16(x, 0, x_);
+            vstore16(y, 0, y_);
+            vstore16(z, 0, z_);
+            vstore16(hit, 0, h_);
+            float ambient = P[P_LIGHT_AMBIENT];
+            for (int l = 0; l < 16; ++l) {
+                float3 to_light;
+                lit_[l] = h_[l] ? ambient + (1.0f - ambient) * light_transmittance(light, x_[l], y_[l], z_[l], P, &to_light)
+                                : 0.0f;
+            }
+            float16 lit = vload16(0, lit_);
+            col.r *= lit;
+            col.g *= lit;
+            col.b *= lit;
+        }
+#endif
         float16 w = hit ? (1.0f - acc) * a : (float16)(0.0f);
         r_acc += w * col.r;
         g_acc += w * col.g;

@@ -467,8 +467,7 @@ class OpenCLRayCaster:
             classes_buf = self._no_buffer()
             bnz = bny = bnx = block = 1
         # The plain path's rays share a work-item's vector lanes on a CPU device (see simd_lanes).
-        plain = (self.lattice is None and gradients is None and settings.classification == "post" and not skipping
-                 and settings.shadows is None)
+        plain = self.lattice is None and gradients is None and settings.classification == "post" and not skipping
         lanes = self.simd_lanes if self.simd_lanes is not None else (16 if self.backend.host_memory else 1)
         lanes = 16 if lanes == 16 and plain and volume.data.size < 2**31 else 1
         local = _LOCAL_SIZE if lanes == 1 else _LANES_LOCAL_SIZE
