@@ -15,6 +15,9 @@ For each scene (the engine and a real abdomen CT at 512², step 0.5 voxel, ERT 0
   ``SetVolumetricScatteringBlending(2)`` (its volumetric shadows), shaded, and without (blending 0):
   a timing peer with its own image definition, not the same image.
 
+* half-angle slicing of a smoke plume (§3.1.2, ``render_particles``): time against the slab count at
+  the same image size, and the error against the float64 reference on a small plume.
+
 Goal (issue 21): shadows at < 2x the unshadowed render (light volume included when the light moves;
 excluded when only the camera moves) and >= 3x VTK's volumetric-scattering mode.
 
@@ -206,15 +209,48 @@ def bench_scene(name, volume, preset, view, light_angles, size, error_size, repe
             "vtk_seconds": vtk, "ratios": ratios, "device": caster.backend.description}
 
 
+def bench_particles(n: int, size: int, repeats: int) -> dict:
+    """Half-angle slicing (§3.1.2) of a smoke plume: time against slabs at ``size``², and the error against
+    the float64 reference on a small plume (300 particles, 48x48), both with the light before and behind."""
+    from latticecad.rendering import Camera, render_particles
+    from latticecad.rendering.renderers import render_particles_reference
+    from latticecad.synthetic_phantoms import smoke_plume
+
+    def camera(plume, px):
+        c = plume.positions_lps_mm.mean(0)
+        return Camera(tuple(c + [0.0, -300.0, 0.0]), tuple(c), (0.0, 0.0, 1.0), px, px, "orthographic",
+                      ortho_height_mm=150.0)  # fmt: skip
+
+    plume = smoke_plume(7, n=n)
+    small = smoke_plume(7, n=300)
+    rows = {}
+    print(f"\n== smoke plume, {n} particles, {size}x{size} (OpenCL splats, binned by tile on the host); error: 300 particles, 48x48")
+    for label, angles in (("light before the scene", (60.0, 30.0)), ("light behind the scene", (200.0, 20.0))):
+        light = DirectionalLight.from_angles(*angles)
+        reference = render_particles_reference(small, camera(small, 48), light)
+        curve = []
+        for slabs in (4, 16, 64, 256):
+            seconds = statistics.median(render_particles(plume, camera(plume, size), light, slabs=slabs).render_seconds
+                                        for _ in range(repeats))  # fmt: skip
+            error = image_error(render_particles(small, camera(small, 48), light, slabs=slabs).image, reference.image)
+            curve.append({"slabs": slabs, "seconds": seconds, "error": error})
+            print(f"{label:<24} {slabs:4d} slabs: {seconds * 1e3:8.1f} ms  rmse {error['rmse']:.2e}  max {error['max']:.2e}")
+        rows[label] = {"light_angles_deg": list(angles), "curve": curve, "reference_seconds": reference.render_seconds}
+    return {"particles": n, "image": [size, size], "rows": rows}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--error-size", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--particles", type=int, default=100000, help="smoke particles for half-angle slicing (0: skip)")
     parser.add_argument("--out", type=Path, default=RESULTS / "scattering.json")
     args = parser.parse_args(argv)
     results = [bench_scene(*scene, args.size, args.error_size, args.repeats) for scene in scenes()]
-    save_result({"benchmark": "scattering", "cpus": os.cpu_count(), "settings": BASE, "scenes": results}, args.out)
+    particles = bench_particles(args.particles, args.size, args.repeats) if args.particles > 0 else None
+    save_result({"benchmark": "scattering", "cpus": os.cpu_count(), "settings": BASE, "scenes": results,
+                 "particles": particles}, args.out)  # fmt: skip
     return 0
 
 

@@ -532,9 +532,73 @@ def _render_store(args: argparse.Namespace, tf) -> int:
     return 0
 
 
+def _read_particles(path: Path):
+    """A point cloud of particles: ``.csv`` with a header naming ``x, y, z`` (LPS mm) and optionally
+    ``radius_mm`` and ``density`` (per mm), or ``.npz`` with ``positions_lps_mm`` (n, 3) and optionally
+    ``radius_mm`` and ``density``."""
+    from ..rendering import Particles
+
+    if not path.is_file():
+        raise FileNotFoundError(f"no point-cloud file at {path}")
+    try:
+        if path.suffix.lower() == ".npz":
+            with np.load(path) as doc:
+                if "positions_lps_mm" not in doc:
+                    raise UsageError(f"{path}: an .npz point cloud needs an array 'positions_lps_mm' (n, 3); it has "
+                                     f"{sorted(doc.files)}")  # fmt: skip
+                columns = {k: np.asarray(doc[k], np.float64) for k in ("positions_lps_mm", "radius_mm", "density") if k in doc}
+            options = {k: v for k, v in columns.items() if k != "positions_lps_mm"}
+            return Particles(columns["positions_lps_mm"], **options)
+        table = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64, ndmin=1)
+    except ValueError as exc:
+        raise UsageError(f"{path}: not a readable point cloud ({exc})") from exc
+    names = set(table.dtype.names or ())
+    if not {"x", "y", "z"} <= names:
+        raise UsageError(f"{path}: a .csv point cloud needs a header with columns x, y, z (LPS mm) and optionally "
+                         f"radius_mm, density; it has {sorted(names)}")  # fmt: skip
+    options = {k: table[k] for k in ("radius_mm", "density") if k in names}
+    return Particles(np.stack([table["x"], table["y"], table["z"]], axis=1), **options)
+
+
+def _render_particles(args: argparse.Namespace) -> int:
+    """``latticecad render CLOUD --renderer particles``: half-angle slicing with self-shadows (§3.1.2)."""
+    from ..rendering import Shadows, Volume, orbit_camera, render_particles, save_png
+
+    for flag, value, default in (("--lattice", args.lattice, None), ("--backend", args.backend, "opencl"),
+                                 ("--light-position", args.light_position, None), ("--shade", args.shade, False),
+                                 ("--classification", args.classification, "post")):  # fmt: skip
+        if value != default:
+            raise UsageError(f"{flag} is not for particles: they are splatted by half-angle slicing, lit by a "
+                             "directional light (--light-azimuth, --light-elevation)")  # fmt: skip
+    particles = _read_particles(Path(args.volume))
+    if len(particles) == 0:
+        raise UsageError(f"{args.volume}: the point cloud holds no particles")
+    p, r = particles.positions_lps_mm, particles.radius_mm
+    lo, hi = p.min(0) - 3 * r.max(), p.max(0) + 3 * r.max()
+    # The camera sees the cloud's box: a zero-stride stand-in volume frames it.
+    frame = Volume(np.broadcast_to(np.zeros(1, np.uint8), (2, 2, 2)), tuple((hi - lo)[::-1]), tuple(lo))
+    width, height = args.size
+    camera = orbit_camera(frame, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
+                          size=(width, height), projection=args.projection)  # fmt: skip
+    azimuth = args.light_azimuth if args.light_azimuth is not None else args.azimuth + 30.0
+    elevation = args.light_elevation if args.light_elevation is not None else min(args.elevation + 45.0, 90.0)
+    light = Shadows.from_angles(azimuth, elevation).light  # a directional light
+    result = render_particles(particles, camera, light, slabs=args.slabs, ambient=args.ambient)
+    out = save_png(result.image, args.out)
+    print(f"particles: {len(particles)} from {args.volume}; {args.slabs} slabs across the half vector, "
+          f"{result.stats['order']}; {width}x{height}")  # fmt: skip
+    print(f"render: {result.render_seconds:.3f} s")
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
+    if args.renderer == "particles":
+        return _render_particles(args)
+    if args.slabs != 64:
+        raise UsageError("--slabs is for --renderer particles")
     from ._volume_io import load_volume
     from ..rendering import (
         RenderSettings,
@@ -793,11 +857,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classification", choices=("post", "pre"), default="post",
                    help="pre: pre-integrated classification (thin transfer-function features survive a larger step)")
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
-    p.add_argument("--renderer", choices=("raycast", "hybrid", "auto"), default="raycast",
+    p.add_argument("--slabs", type=_integer(1, 4096), default=64,
+                   help="with --renderer particles: slabs across the half vector (more: less error, more time)")
+    p.add_argument("--renderer", choices=("raycast", "hybrid", "auto", "particles"), default="raycast",
                    help="raycast: the device casts and skips empty bricks itself; hybrid: the host finds where "
                         "each 16x16 tile's rays can meet anything to show and the device casts there (section "
                         "2.2; the same image); auto: the pure caster wherever the hybrid has not been measured "
-                        "faster (so far everywhere: benchmarks/bench_hybrid.py)")
+                        "faster (so far everywhere: benchmarks/bench_hybrid.py); particles: VOLUME is a point "
+                        "cloud (.csv with x, y, z[, radius_mm, density] or .npz), splatted with self-shadows by "
+                        "half-angle slicing (section 3.1.2)")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.add_argument("--memory-budget-mb", type=_number(0.001, 1e7), default=None, metavar="MB",
                    help="for a volume store (latticecad convert): the most memory its cells and the image may take "

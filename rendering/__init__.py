@@ -11,7 +11,8 @@ It depends on no other latticecad package; every stage builds on it. The face:
   (its rays determined on the device or, the hybrid's way, on the host; the renderers live in
   :mod:`.renderers`),
   :class:`RenderSettings`, :class:`ShadingModel`, :class:`Shadows` (single scattering from a
-  directional or point light, by a lighting volume); :func:`step_for_error`: the ray step from an
+  directional or point light, by a lighting volume); :class:`Particles`, :func:`render_particles`
+  (self-shadowed particles by half-angle slicing); :func:`step_for_error`: the ray step from an
   image-error target;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
   directions (the electronic biopsy, §5.3); :func:`field_gradient_directions`;
@@ -52,6 +53,8 @@ _FACE = {
     "RenderSettings": "_scene",
     "ShadingModel": "_scene",
     "Shadows": "_lighting",
+    "Particles": "renderers._particles",
+    "render_particles": "renderers._particles",
     "OpenCLRayCaster": "renderers._raycaster",
     "render": "renderers._raycaster",
     "render_reference": "renderers._reference",

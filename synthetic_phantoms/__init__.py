@@ -9,7 +9,8 @@ Depends only on :mod:`latticecad.rendering`.
   :func:`parse_variation`, :data:`EXPENSIVE_POINTS`: the ways real studies differ, as seeded axes
   (one at a time, or all at once);
 - :func:`write_phantom_study`, :func:`load_truth_masks`: a phantom as a DICOM study with its truth;
-- :func:`tube_mesh`: the analytic wall mesh of a tube (flattening's test surface).
+- :func:`tube_mesh`: the analytic wall mesh of a tube (flattening's test surface);
+- :func:`smoke_plume`: Gaussian smoke particles, the half-angle particle renderer's test scene.
 
 Errors: :class:`PhantomError`. The names load on first use (a command line that needs none of
 them imports none).
@@ -36,6 +37,7 @@ _FACE = {
     "write_phantom_study": "_study_io",
     "load_truth_masks": "_study_io",
     "tube_mesh": "_meshes",
+    "smoke_plume": "_smoke",
     "PhantomError": "errors",
 }
 __all__, __getattr__, __dir__ = lazy_face(__name__, _FACE)

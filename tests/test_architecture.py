@@ -153,7 +153,7 @@ def test_each_face_is_short_resolves_and_is_listed_in_the_readme(package):
 
     face = importlib.import_module(f"latticecad.{package}")
     names = list(face.__all__)
-    assert len(names) == len(set(names)) and len(names) <= 28, f"{package}: {len(names)} names"
+    assert len(names) == len(set(names)) and len(names) <= 30, f"{package}: {len(names)} names"
     for name in names:
         assert getattr(face, name) is not None, name
     assert sorted(_readme_faces()[package]) == sorted(names), "README's public faces and the package differ"
