@@ -82,9 +82,12 @@ def time_ours(caster, tf, cam, settings, repeats):
 
 
 class VTKPeer:
-    """vtkFixedPointVolumeRayCastMapper offscreen, set up like our render."""
+    """vtkFixedPointVolumeRayCastMapper offscreen, set up like our render (``mapper``: another VTK volume
+    mapper instead, e.g. vtkGPUVolumeRayCastMapper; ``light_direction_lps``: one directional scene light
+    instead of VTK's headlight)."""
 
-    def __init__(self, volume: Volume, tf, cam, shading: ShadingModel | None = None):
+    def __init__(self, volume: Volume, tf, cam, shading: ShadingModel | None = None, *, mapper=None,
+                 light_direction_lps=None):  # fmt: skip
         import vtk
         from vtk.util.numpy_support import numpy_to_vtk
 
@@ -95,7 +98,7 @@ class VTKPeer:
         image.SetSpacing(*volume.spacing_mm[::-1])
         image.SetOrigin(0.0, 0.0, 0.0)
         image.GetPointData().SetScalars(numpy_to_vtk(volume.data.ravel(), deep=1))
-        self.mapper = vtk.vtkFixedPointVolumeRayCastMapper()
+        self.mapper = mapper if mapper is not None else vtk.vtkFixedPointVolumeRayCastMapper()
         self.mapper.SetInputData(image)
         self.mapper.SetAutoAdjustSampleDistances(0)
         self.mapper.SetImageSampleDistance(1.0)
@@ -122,6 +125,15 @@ class VTKPeer:
         self.renderer = vtk.vtkRenderer()
         self.renderer.AddVolume(actor)
         self.renderer.SetBackground(0, 0, 0)
+        if light_direction_lps is not None:
+            lamp = vtk.vtkLight()
+            lamp.SetLightTypeToSceneLight()
+            lamp.SetPositional(False)
+            centre = np.array(cam.look_at_lps_mm)
+            lamp.SetFocalPoint(*centre)
+            lamp.SetPosition(*(centre - 1000.0 * np.asarray(light_direction_lps)))
+            self.renderer.AutomaticLightCreationOff()
+            self.renderer.AddLight(lamp)
         self.window = vtk.vtkRenderWindow()
         self.window.SetOffScreenRendering(1)
         self.window.AddRenderer(self.renderer)
@@ -133,7 +145,9 @@ class VTKPeer:
         c.SetViewAngle(cam.fov_y_deg)
         self.renderer.ResetCameraClippingRange()
 
-    def render(self, step_mm: float, repeats: int) -> tuple[np.ndarray, float]:
+    def render(self, step_mm: float, repeats: int, *, move_camera: bool = False) -> tuple[np.ndarray, float]:
+        """The image and the median seconds of ``repeats`` renders (``move_camera``: the camera turns half a
+        degree before each, so that nothing a view computes can be reused)."""
         from vtk.util.numpy_support import vtk_to_numpy
 
         self.mapper.SetSampleDistance(step_mm)
@@ -141,8 +155,11 @@ class VTKPeer:
         times = []
         for _ in range(repeats):
             self.mapper.Modified()
+            if move_camera:
+                self.renderer.GetActiveCamera().Azimuth(0.5)
             start = time.perf_counter()
             self.window.Render()
+            self.window.WaitForCompletion()
             times.append(time.perf_counter() - start)
         grab = self.vtk.vtkWindowToImageFilter()
         grab.SetInput(self.window)

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 from _results import save_result
-from bench_raycast import RESULTS, load
+from bench_raycast import RESULTS, VTKPeer, load
 from latticecad.rendering import (OpenCLRayCaster, RenderSettings, ShadingModel, Shadows, orbit_camera,
                                   render_reference, transfer_function_preset)
 from latticecad.rendering._lighting import DirectionalLight
@@ -55,74 +55,16 @@ def scenes():
     yield "abdomen CT", load("ct"), "ct-bone", (30.0, 15.0), (70.0, 45.0)
 
 
-class VTKScatteringPeer:
-    """vtkGPUVolumeRayCastMapper offscreen, set up like our render, with one directional light."""
+def vtk_scattering_seconds(volume, tf, cam, light: DirectionalLight, blending: float, step_mm: float,
+                           repeats: int) -> float:
+    """vtkGPUVolumeRayCastMapper, shaded, one directional light, ``SetVolumetricScatteringBlending(blending)``
+    (0: gradient shading only; 2: its volumetric shadows): median seconds, the camera moving each frame."""
+    import vtk
 
-    def __init__(self, volume, tf, cam, light: DirectionalLight, blending: float, shading: ShadingModel):
-        import vtk
-        from vtk.util.numpy_support import numpy_to_vtk
-
-        self.vtk = vtk
-        nz, ny, nx = volume.shape
-        image = vtk.vtkImageData()
-        image.SetDimensions(nx, ny, nz)
-        image.SetSpacing(*volume.spacing_mm[::-1])
-        image.SetOrigin(0.0, 0.0, 0.0)
-        image.GetPointData().SetScalars(numpy_to_vtk(volume.data.ravel(), deep=1))
-        self.mapper = vtk.vtkGPUVolumeRayCastMapper()
-        self.mapper.SetInputData(image)
-        self.mapper.SetAutoAdjustSampleDistances(0)
-        self.mapper.SetVolumetricScatteringBlending(blending)
-        opacity, colour = vtk.vtkPiecewiseFunction(), vtk.vtkColorTransferFunction()
-        for s, (r, g, b, a) in zip(tf.scalars, tf.rgba):
-            opacity.AddPoint(float(s), float(a))
-            colour.AddRGBPoint(float(s), float(r), float(g), float(b))
-        prop = vtk.vtkVolumeProperty()
-        prop.SetScalarOpacity(opacity)
-        prop.SetColor(colour)
-        prop.SetInterpolationTypeToLinear()
-        prop.ShadeOn()
-        prop.SetAmbient(shading.ambient)
-        prop.SetDiffuse(shading.diffuse)
-        prop.SetSpecular(shading.specular)
-        prop.SetSpecularPower(shading.shininess)
-        prop.SetScalarOpacityUnitDistance(tf.unit_length_mm)
-        actor = vtk.vtkVolume()
-        actor.SetMapper(self.mapper)
-        actor.SetProperty(prop)
-        self.renderer = vtk.vtkRenderer()
-        self.renderer.AddVolume(actor)
-        self.renderer.SetBackground(0, 0, 0)
-        lamp = vtk.vtkLight()
-        lamp.SetLightTypeToSceneLight()
-        lamp.SetPositional(False)
-        centre = np.array(cam.look_at_lps_mm)
-        lamp.SetFocalPoint(*centre)
-        lamp.SetPosition(*(centre - 1000.0 * np.array(light.direction_lps)))
-        self.renderer.AutomaticLightCreationOff()
-        self.renderer.AddLight(lamp)
-        self.window = vtk.vtkRenderWindow()
-        self.window.SetOffScreenRendering(1)
-        self.window.AddRenderer(self.renderer)
-        self.window.SetSize(cam.width, cam.height)
-        c = self.renderer.GetActiveCamera()
-        c.SetPosition(*cam.position_lps_mm)
-        c.SetFocalPoint(*cam.look_at_lps_mm)
-        c.SetViewUp(*cam.basis()[2])
-        c.SetViewAngle(cam.fov_y_deg)
-        self.renderer.ResetCameraClippingRange()
-
-    def render(self, step_mm: float, repeats: int) -> float:
-        self.mapper.SetSampleDistance(step_mm)
-        self.window.Render()  # warm: uploads the volume, compiles the shaders
-        times = []
-        for _ in range(repeats):
-            self.renderer.GetActiveCamera().Azimuth(0.5)  # the camera moves a little each frame
-            start = time.perf_counter()
-            self.window.Render()
-            self.window.WaitForCompletion()
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
+    mapper = vtk.vtkGPUVolumeRayCastMapper()
+    mapper.SetVolumetricScatteringBlending(blending)
+    peer = VTKPeer(volume, tf, cam, ShadingModel(), mapper=mapper, light_direction_lps=light.direction_lps)
+    return peer.render(step_mm, repeats, move_camera=True)[1]
 
 
 def median_render(caster, tf, cam, settings, repeats, *, rebuild: bool):
@@ -187,7 +129,7 @@ def bench_scene(name, volume, preset, view, light_angles, size, error_size, repe
     try:
         step_mm = BASE["step_voxels"] * min(volume.spacing_mm)
         for label, blending in (("shaded", 0.0), ("volumetric scattering", 2.0)):
-            vtk[label] = VTKScatteringPeer(volume, tf, cam, light, blending, ShadingModel()).render(step_mm, repeats)
+            vtk[label] = vtk_scattering_seconds(volume, tf, cam, light, blending, step_mm, repeats)
             print(f"vtk   {label:<22}: {vtk[label] * 1e3:7.1f} ms (vtkGPUVolumeRayCastMapper)")
     except ImportError:
         print("vtk is not installed (pip install vtk): no peer figures")

@@ -247,3 +247,12 @@ def test_shadows_on_the_plain_path_read_the_light_lane_by_lane():
     assert lanes.stats["samples"] == single.stats["samples"]
     reference = render_reference(volume, tf, camera, settings=settings)
     assert np.sqrt(np.mean((lanes.image - reference.image) ** 2)) < 0.025
+
+
+def test_the_hybrid_ray_determination_casts_the_same_shadowed_image():
+    volume, tf, camera = _scene()
+    caster = OpenCLRayCaster(volume)
+    settings = RenderSettings(shadows=Shadows.from_angles(20, 60))
+    pure = caster.render(tf, camera, settings).image
+    hybrid = caster.render(tf, camera, settings, ray_determination="host").image
+    assert pure.max() > 0.1 and np.abs(pure - hybrid).max() < 1e-6

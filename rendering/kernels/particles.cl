@@ -13,18 +13,21 @@
 #define TILE 16
 #define REACH2 9.0f /* SPLAT_REACH^2 in radii^2 */
 
-/* Bilinear in a (rows, cols) grid at continuous (col, row), clamped. */
-ALWAYS_INLINE float bilinear(__global const float *grid, int cols, int rows, float c, float r)
-{
-    c = MINF(MAXF(c, 0.0f), (float)(cols - 1));
-    r = MINF(MAXF(r, 0.0f), (float)(rows - 1));
-    int c0 = MINF((int)c, MAXF(cols - 2, 0)), r0 = MINF((int)r, MAXF(rows - 2, 0));
-    int c1 = MINF(c0 + 1, cols - 1), r1 = MINF(r0 + 1, rows - 1);
-    float fc = c - (float)c0, fr = r - (float)r0;
-    float top = grid[r0 * cols + c0] + fc * (grid[r0 * cols + c1] - grid[r0 * cols + c0]);
-    float bottom = grid[r1 * cols + c0] + fc * (grid[r1 * cols + c1] - grid[r1 * cols + c0]);
-    return top + fr * (bottom - top);
-}
+/* Bilinear in a (rows, cols) grid of T at continuous (col, row), clamped: bilinear1 (float), bilinear2 (float2). */
+#define DEFINE_BILINEAR(name, T)                                                                         \
+    ALWAYS_INLINE T name(__global const T *grid, int cols, int rows, float c, float r)                  \
+    {                                                                                                    \
+        c = MINF(MAXF(c, 0.0f), (float)(cols - 1));                                                      \
+        r = MINF(MAXF(r, 0.0f), (float)(rows - 1));                                                      \
+        int c0 = MINF((int)c, MAXF(cols - 2, 0)), r0 = MINF((int)r, MAXF(rows - 2, 0));                  \
+        int c1 = MINF(c0 + 1, cols - 1), r1 = MINF(r0 + 1, rows - 1);                                    \
+        float fc = c - (float)c0, fr = r - (float)r0;                                                    \
+        T top = grid[r0 * cols + c0] + fc * (grid[r0 * cols + c1] - grid[r0 * cols + c0]);              \
+        T bottom = grid[r1 * cols + c0] + fc * (grid[r1 * cols + c1] - grid[r1 * cols + c0]);           \
+        return top + fr * (bottom - top);                                                                \
+    }
+DEFINE_BILINEAR(bilinear1, float)
+DEFINE_BILINEAR(bilinear2, float2)
 
 /* The light each of a slab's particles scatters: ambient + (1 - ambient) * T * exp(-peak / 4), T the
  * light map at its place on the light's plane, exp(-peak / 4) what its own matter takes on the way in
@@ -36,7 +39,7 @@ __kernel void light_at_particles(__global const float *transmittance, int light_
     int i = get_global_id(0);
     if (i >= count) return;
     float4 s = light_splats[first + i];
-    float t = bilinear(transmittance, light_cols, light_rows, s.x, s.y);
+    float t = bilinear1(transmittance, light_cols, light_rows, s.x, s.y);
     lit[first + i] = ambient + (1.0f - ambient) * t * exp(-0.25f * s.w);
 }
 
@@ -68,14 +71,7 @@ __kernel void splat_level(__global const float4 *splats, __global const int *spl
 /* A level's value at a full-resolution cell: bilinear at ((c + 0.5) / 2^level - 0.5, ...). */
 ALWAYS_INLINE float2 level_value(__global const float2 *accum, int cols, int rows, int factor, int c, int r)
 {
-    float x = MINF(MAXF(((float)c + 0.5f) / (float)factor - 0.5f, 0.0f), (float)(cols - 1));
-    float y = MINF(MAXF(((float)r + 0.5f) / (float)factor - 0.5f, 0.0f), (float)(rows - 1));
-    int x0 = MINF((int)x, MAXF(cols - 2, 0)), y0 = MINF((int)y, MAXF(rows - 2, 0));
-    int x1 = MINF(x0 + 1, cols - 1), y1 = MINF(y0 + 1, rows - 1);
-    float fx = x - (float)x0, fy = y - (float)y0;
-    float2 top = accum[y0 * cols + x0] + fx * (accum[y0 * cols + x1] - accum[y0 * cols + x0]);
-    float2 bottom = accum[y1 * cols + x0] + fx * (accum[y1 * cols + x1] - accum[y1 * cols + x0]);
-    return top + fy * (bottom - top);
+    return bilinear2(accum, cols, rows, ((float)c + 0.5f) / (float)factor - 0.5f, ((float)r + 0.5f) / (float)factor - 0.5f);
 }
 
 /* The pyramid's levels (up to 4; factor 1, 2, 4, 8) summed at a full-resolution cell. */
