@@ -59,6 +59,12 @@ MIN_TUBE_RADIUS_MM = 5.0
 #: of 24 mixed studies (bench_generalization --keep): half gave a size error p90 of 3.1 mm, three
 #: quarters 3.3, all of it 3.7 (small sessile heads and flat lesions over-measured), none 3.8.
 TUBE_BEND = 0.5
+#: The dip of the CT down a head's axis (a share of its densest value above the gas/tissue threshold)
+#: that marks its neck: the sections below are not the head's.
+NECK_DIP = 0.4
+#: A section this much narrower than the widest one above it is a stalk's (a stalk as wide as a
+#: voxel's blur or wider shows as tissue, so by its width).
+NECK_WIDTH = 0.6
 #: How far from a candidate's point its protrusion's apex is looked for (a stalk's base to its head).
 APEX_SEARCH_MM = 18.0
 
@@ -179,7 +185,8 @@ def _widest_section(frame: _SectionFrame, kappa: np.ndarray, max_depth_mm: float
     pts = (p + depths[:, None, None, None] * normal + radii[None, None, :, None] * dirs[None, :, None, :]
            - drop * normal)  # fmt: skip
     values = sample(pts)
-    centre_tissue = sample(p + depths[:, None] * normal) >= threshold  # the line must be inside the protrusion
+    centre = sample(p + depths[:, None] * normal)
+    centre_tissue = centre >= threshold  # the line must be inside the protrusion
     inside = values >= threshold
     # Distance to the lumen along each ray: the first sample below the threshold (sub-sample by interpolation).
     exits = np.argmax(~inside, axis=2)  # first gas sample, 0 where none
@@ -206,8 +213,17 @@ def _widest_section(frame: _SectionFrame, kappa: np.ndarray, max_depth_mm: float
         return float("nan"), 0.0, 0.0
     first = k = int(np.argmax(counted))
     diameter = 0.0
+    densest = -np.inf
     while k < len(depths) and counted[k]:
-        diameter = max(diameter, float(np.percentile(chords[k][np.isfinite(chords[k])], SECTION_QUANTILE)))
+        # A head on a stalk: where the line down its axis leaves the head, the CT dips (the stalk is
+        # thinner than a voxel's blur); the sections from there on are the stalk's and its base's.
+        densest = max(densest, float(centre[k]))
+        if k > first and centre[k] < densest - NECK_DIP * (densest - threshold):
+            break
+        width = float(np.percentile(chords[k][np.isfinite(chords[k])], SECTION_QUANTILE))
+        if width < NECK_WIDTH * diameter:
+            break  # narrower than the head by far: its stalk, whose base may close wider again
+        diameter = max(diameter, width)
         k += 1
     return diameter, float(depths[k - 1] - depths[first]), float(depths[k - 1])
 

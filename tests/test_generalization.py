@@ -168,9 +168,11 @@ def test_habitus_grows_the_field_and_the_fat_not_the_colon():
 # --------------------------------------------------------------------------
 # 4. size as radiologists measure it
 # --------------------------------------------------------------------------
-def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, column_mm: float = 0.0, spacing=(0.7, 0.7, 0.7)):
-    """A flat wall (tissue below z = 0) with a sphere on it, optionally on a stalk or touched on one
-    side by an upright column of tissue ``column_mm`` across (a fold seen end-on); gas above."""
+def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, column_mm: float = 0.0, spacing=(0.7, 0.7, 0.7),
+               stalk_radius_mm: float | None = None):  # fmt: skip
+    """A flat wall (tissue below z = 0) with a sphere on it, optionally on a stalk (radius
+    ``stalk_radius_mm``, default a fifth of the head) or touched on one side by an upright column of
+    tissue ``column_mm`` across (a fold seen end-on); gas above."""
     n = 80
     sp = np.asarray(spacing)
     origin = -0.5 * (n - 1) * sp[::-1]
@@ -180,7 +182,8 @@ def _wall_with(head_mm: float, *, stalk_mm: float = 0.0, column_mm: float = 0.0,
     centre_z = stalk_mm + (r if stalk_mm else 0.6 * r)
     tissue |= x**2 + y**2 + (z - centre_z) ** 2 < r**2
     if stalk_mm:
-        tissue |= (x**2 + y**2 < (0.2 * head_mm) ** 2) & (z < centre_z)
+        stalk_r = 0.2 * head_mm if stalk_radius_mm is None else stalk_radius_mm
+        tissue |= (x**2 + y**2 < stalk_r**2) & (z < centre_z)
     if column_mm:
         tissue |= (x - (r + 0.5 * column_mm - 0.5)) ** 2 + y**2 < (0.5 * column_mm) ** 2
     from scipy.ndimage import gaussian_filter
@@ -197,6 +200,36 @@ def test_the_head_diameter_of_a_polyp_on_a_wall_is_its_largest_3d_diameter(head_
     measured = head_diameter_mm(volume, tip)
     # A sessile head sits 0.6 r above its centre: its widest closed section is a chord below the equator.
     assert measured == pytest.approx(head_mm, abs=1.0)
+
+
+@pytest.mark.parametrize("head_mm", [4.0, 8.0])
+def test_a_head_is_measured_above_its_neck_in_thick_slices(head_mm):
+    """2.5 mm slices along a stalk: below the head its sections narrow to the stalk's, then the stalk's
+    base, blurred into the wall, closes 12 mm wide. The head ends where the sections narrow."""
+    from latticecad.detection import _size
+
+    volume, tip = _wall_with(head_mm, stalk_mm=5.0, stalk_radius_mm=0.8, spacing=(2.5, 0.98, 0.98))
+    assert _size.head_diameter_mm(volume, tip) == pytest.approx(head_mm, abs=1.0)
+
+
+def test_a_faint_stalk_in_a_cuff_of_tissue_is_not_counted_as_head():
+    """A stalk thinner than the blur reads below tissue (a dip of the CT down the head's axis); where a
+    cuff of tissue (a haustral pocket) hugs its base, the sections there close wide. The head ends at the dip."""
+    from latticecad.detection import _size
+
+    n, sp = 70, 0.7
+    axis = (np.arange(n) - (n - 1) / 2) * sp
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    rho = np.hypot(x, y)
+    hu = np.full(z.shape, -1000.0)
+    hu[z < 0] = 40.0
+    hu[(rho > 0.8) & (rho < 5.0) & (z >= 0) & (z < 6.0)] = 40.0  # the cuff round the stalk, up to the head
+    hu[(rho <= 0.8) & (z >= 0) & (z < 6.0)] = -250.0  # the faint stalk
+    head = 4.0
+    hu[x**2 + y**2 + (z - 6.0 - head / 2) ** 2 < (head / 2) ** 2] = 40.0
+    volume = Volume(hu.astype(np.float32), (sp, sp, sp), (axis[0], axis[0], axis[0]))
+    tip = np.array([0.0, 0.0, 6.0 + head])
+    assert _size.head_diameter_mm(volume, tip) == pytest.approx(head, abs=1.0)
 
 
 @pytest.mark.parametrize("head_mm", [10.0, 14.0, 16.0])
