@@ -86,6 +86,8 @@ def test_bad_particles_and_options_are_refused_clearly():
         Particles(np.zeros((4, 2)))
     with pytest.raises(RenderError, match="particle 1 is not"):
         Particles(np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]))
+    with pytest.raises(RenderError, match="one per particle"):
+        Particles(np.zeros((3, 3)), radius_mm=[1.0, 2.0])
     with pytest.raises(RenderError, match="radii must be positive"):
         Particles(np.zeros((2, 3)), radius_mm=[1.0, -1.0])
     camera = _camera((0.0, 0.0, 0.0))

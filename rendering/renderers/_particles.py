@@ -55,8 +55,13 @@ class Particles:
         if p.ndim != 2 or p.shape[1] != 3:
             raise RenderError(f"particle positions must be an (n, 3) array, got shape {p.shape}")
         n = len(p)
-        r = np.broadcast_to(np.asarray(self.radius_mm, dtype=np.float64), (n,)).copy()
-        d = np.broadcast_to(np.asarray(self.density, dtype=np.float64), (n,)).copy()
+        columns = {}
+        for name in ("radius_mm", "density"):
+            a = np.asarray(getattr(self, name), dtype=np.float64)
+            if a.size not in (1, n) or a.ndim > 1:
+                raise RenderError(f"particle {name} must be one number or one per particle ({n}), got shape {a.shape}")
+            columns[name] = np.broadcast_to(a.reshape(-1) if a.ndim else a, (n,)).copy()
+        r, d = columns["radius_mm"], columns["density"]
         for name, a in (("positions_lps_mm", p), ("radius_mm", r), ("density", d)):
             bad = ~np.isfinite(a).reshape(n, -1).all(axis=1) if n else np.zeros(0, bool)
             if bad.any():

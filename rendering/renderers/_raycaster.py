@@ -64,10 +64,10 @@ SPECULAR_TABLE_MAX_SHININESS = 64.0
 _LOCAL_SIZE = (8, 8)
 # The lanes kernel: 16 rays a work-item, 4 rows of them a work-group (64 rays, as _LOCAL_SIZE).
 _LANES_LOCAL_SIZE = (1, 4)
-# The lighting kernel: 64 neighbouring light rays of a row a work-group. On PoCL (2 cores) the build
-# took 30 ms on the engine and 90 ms on the CT, against 57 and 145 ms with the work-group size left
-# to the driver and 35-55 / 140-155 ms with 2-D groups (8x8, 16x4); on a GPU, rows of rays write
-# neighbouring cells (the light grid's rows are its fastest axis).
+# The lighting kernel: 64 neighbouring light rays of a row a work-group. On PoCL (2 cores, measured
+# before light rays leapt over empty bricks) the build took 30 ms on the engine and 90 ms on the CT,
+# against 57 and 145 ms with the work-group size left to the driver and 35-55 / 140-155 ms with 2-D
+# groups (8x8, 16x4); on a GPU, rows of rays write neighbouring cells (the grid's fastest axis).
 _LIGHT_LOCAL_SIZE = (64, 1, 1)
 # The kernel's __constant float parameter block, declared once: (name, floats, meaning). The
 # offsets reach the kernel as -D P_<NAME>=<offset> (and P_COUNT); the host fills it by name.
