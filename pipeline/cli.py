@@ -847,7 +847,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ambient", type=_number(0.0, 1.0), default=0.25,
                    help="with --shadows and no --shade: the share of a sample's colour kept in full shadow")
     p.add_argument("--light-spacing", type=_number(0.1, 16.0), default=1.0, metavar="VOXELS",
-                   help="with --shadows: the lighting volume's slice spacing in voxels (2: 1/8 the memory, a quarter to a sixth of the build time)")
+                   help="with --shadows: the lighting volume's slice spacing in voxels (2: 1/8 the memory, a "
+                        "quarter to a sixth of the build time)")
     p.add_argument("--lattice", choices=("cc", "bcc", "fcc"), default=None,
                    help="resample the volume onto this lattice at its sample count (windowed sinc) and render that")
     p.add_argument("--reconstruction", choices=("linear", "gaussian", "box", "delaunay"), default="linear",
