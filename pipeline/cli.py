@@ -580,9 +580,7 @@ def _render_particles(args: argparse.Namespace) -> int:
     width, height = args.size
     camera = orbit_camera(frame, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
-    azimuth = args.light_azimuth if args.light_azimuth is not None else args.azimuth + 30.0
-    elevation = args.light_elevation if args.light_elevation is not None else min(args.elevation + 45.0, 90.0)
-    light = Shadows.from_angles(azimuth, elevation).light  # a directional light
+    light = Shadows.from_angles(*_light_angles(args)).light  # a directional light
     result = render_particles(particles, camera, light, slabs=args.slabs, ambient=args.ambient)
     out = save_png(result.image, args.out)
     print(f"particles: {len(particles)} from {args.volume}; {args.slabs} slabs across the half vector, "
@@ -696,9 +694,15 @@ def _shadows_option(args: argparse.Namespace):
             raise UsageError("--light-position places a point light; --light-azimuth/--light-elevation a "
                              "directional one: give one or the other")  # fmt: skip
         return Shadows.from_point(args.light_position, **options)
+    return Shadows.from_angles(*_light_angles(args), **options)
+
+
+def _light_angles(args: argparse.Namespace) -> tuple[float, float]:
+    """A directional light's azimuth and elevation: --light-azimuth/--light-elevation, or by default 30
+    degrees to the left of the camera and 45 above it."""
     azimuth = args.light_azimuth if args.light_azimuth is not None else args.azimuth + 30.0
     elevation = args.light_elevation if args.light_elevation is not None else min(args.elevation + 45.0, 90.0)
-    return Shadows.from_angles(azimuth, elevation, **options)
+    return azimuth, elevation
 
 
 # --------------------------------------------------------------------------

@@ -136,7 +136,8 @@ class LightGrid:
     coordinates ``(s, t, r)`` are ``q`` itself for a directional light (``mode`` "directional",
     the light travelling along +q_z); for a point light (at the frame's origin), ``r = |q|`` and
     ``(s, t) = (q_b, q_c) / q_a`` on the cube face whose axis ``a`` has the largest ``|q_a|``
-    ("cube", six faces: :func:`face_axes`), or on the +z face only ("frustum"). Cell ``(face, k, j, i)`` sits at ``lo + (i, j, k) * spacing``.
+    ("cube": faces +x, -x, +y, -y, +z, -z, numbered 2a and 2a + 1), or on the +z face only ("frustum").
+    Cell ``(face, k, j, i)`` sits at ``lo + (i, j, k) * spacing``.
     """
 
     mode: str
@@ -155,14 +156,6 @@ class LightGrid:
     @property
     def nbytes(self) -> int:
         return self.cells * LIGHT_CELL_BYTES
-
-
-def face_axes(face: int, faces: int) -> tuple[int, int]:
-    """``(axis, sign)`` of a cube face: the only face of a frustum is +z; a cube's faces are
-    +x, -x, +y, -y, +z, -z (face ``2 a`` and ``2 a + 1``)."""
-    if faces == 1:
-        return 2, 1
-    return face // 2, (1 if face % 2 == 0 else -1)
 
 
 def _box_corners_lps(volume, box=None) -> np.ndarray:

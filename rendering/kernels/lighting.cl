@@ -28,6 +28,19 @@ ALWAYS_INLINE void face_direction(int face, int faces, float s, float t, float *
     v[(a + 2) % 3] = t;
 }
 
+#ifdef LIGHT_ESS
+/* brick_skip at index-space point (x, y, z): 0 in a brick with something to show, else the
+ * chessboard distance in bricks to the nearest such brick (clamped to the brick grid). */
+ALWAYS_INLINE int brick_skip_at(__global const uchar *brick_skip, int bnx, int bny, int bnz, float inv_brick, float x,
+                                float y, float z)
+{
+    int bx = MINF(MAXF(ifloor(x * inv_brick), 0), bnx - 1);
+    int by = MINF(MAXF(ifloor(y * inv_brick), 0), bny - 1);
+    int bz = MINF(MAXF(ifloor(z * inv_brick), 0), bnz - 1);
+    return brick_skip[((long)bz * bny + by) * bnx + bx];
+}
+#endif
+
 #define LIGHT_RAYS_ARGS                                                                               \
     __global const VOXEL_T *vol, int nx, int ny, int nz, __global const float4 *light_tf, int tf_n,   \
         __global const uchar *brick_skip, int bnx, int bny, int bnz, int brick, __constant float *P, \
@@ -75,24 +88,8 @@ __kernel void light_rays(LIGHT_RAYS_ARGS)
     float inv_brick = 1.0f / (float)brick;
     /* Where the ray crosses the box that holds every sample with opacity (P_LIGHT_BOX_LO/HI, within
      * the volume's box): outside it the light passes unattenuated, and no sample is taken. */
-    float r_in = FAR_T, r_out = -FAR_T;
-    {
-        float t0 = -FAR_T, t1 = FAR_T;
-        for (int a = 0; a < 3; ++a) {
-            float lo = P[P_LIGHT_BOX_LO + a], hi = P[P_LIGHT_BOX_HI + a];
-            if (ABSF(dp[a]) < 1e-30f) {
-                if (p0[a] < lo || p0[a] > hi) t1 = -FAR_T;
-            } else {
-                float ta = (lo - p0[a]) / dp[a], tb = (hi - p0[a]) / dp[a];
-                t0 = MAXF(t0, MINF(ta, tb));
-                t1 = MINF(t1, MAXF(ta, tb));
-            }
-        }
-        if (t1 >= t0) {
-            r_in = t0;
-            r_out = t1;
-        }
-    }
+    float2 span = box_span(p0, dp, P + P_LIGHT_BOX_LO, P + P_LIGHT_BOX_HI, -FAR_T);
+    float r_in = (span.y >= span.x) ? span.x : FAR_T, r_out = (span.y >= span.x) ? span.y : -FAR_T;
     /* Cells before the ray reaches that box keep all the light; from the cell past it on, the light
      * left is stored unchanged. */
     int k_in = (r_in < FAR_T) ? (int)MINF(MAXF(floor((r_in - r_lo) / dr) - 1.0f, 0.0f), (float)nr) : nr;
@@ -117,11 +114,8 @@ __kernel void light_rays(LIGHT_RAYS_ARGS)
         float r_k = r_lo + (float)k * dr;
 #ifdef LIGHT_ESS
         {
-            float x = p0[0] + r_k * dp[0], y = p0[1] + r_k * dp[1], z = p0[2] + r_k * dp[2];
-            int bx = MINF(MAXF(ifloor(x * inv_brick), 0), bnx - 1);
-            int by = MINF(MAXF(ifloor(y * inv_brick), 0), bny - 1);
-            int bz = MINF(MAXF(ifloor(z * inv_brick), 0), bnz - 1);
-            int d = brick_skip[((long)bz * bny + by) * bnx + bx];
+            int d = brick_skip_at(brick_skip, bnx, bny, bnz, inv_brick, p0[0] + r_k * dp[0], p0[1] + r_k * dp[1],
+                                  p0[2] + r_k * dp[2]);
             int leap = (d > 1) ? (int)((float)(d - 1) * leap_cells_per_brick) : 0;
             if (leap > 0) {
                 /* Cells k .. k + leap - 1 cross only empty bricks: the light is unchanged up to k + leap. */
@@ -134,15 +128,10 @@ __kernel void light_rays(LIGHT_RAYS_ARGS)
 #endif
         for (int m = 0; m < sub; ++m) {
             float rm = r_k + ((float)m + 0.5f) * h;
+            if (rm < r_in || rm > r_out) continue; /* outside the box: nothing attenuates */
             float x = p0[0] + rm * dp[0], y = p0[1] + rm * dp[1], z = p0[2] + rm * dp[2];
-            if (x < P[P_LIGHT_BOX_LO] || y < P[P_LIGHT_BOX_LO + 1] || z < P[P_LIGHT_BOX_LO + 2] ||
-                x > P[P_LIGHT_BOX_HI] || y > P[P_LIGHT_BOX_HI + 1] || z > P[P_LIGHT_BOX_HI + 2])
-                continue; /* outside the box: nothing attenuates */
 #ifdef LIGHT_ESS
-            int bx = MINF(MAXF(ifloor(x * inv_brick), 0), bnx - 1);
-            int by = MINF(MAXF(ifloor(y * inv_brick), 0), bny - 1);
-            int bz = MINF(MAXF(ifloor(z * inv_brick), 0), bnz - 1);
-            if (brick_skip[((long)bz * bny + by) * bnx + bx] > 0) continue; /* empty: no opacity */
+            if (brick_skip_at(brick_skip, bnx, bny, bnz, inv_brick, x, y, z) > 0) continue; /* empty: no opacity */
 #endif
             float value = field_sample(vol, nx, ny, nz, x, y, z, P);
             float fr;
@@ -206,6 +195,12 @@ ALWAYS_INLINE float light_transmittance(__global const ushort *light, float x, f
     float a01 = v001 + f[0] * (v101 - v001), a11 = v011 + f[0] * (v111 - v011);
     float b0 = a00 + f[1] * (a10 - a00), b1 = a01 + f[1] * (a11 - a01);
     return b0 + f[2] * (b1 - b0);
+}
+
+/* An unshaded sample's share of its colour under light T: ambient + (1 - ambient) T. */
+ALWAYS_INLINE float unshaded_light(float transmittance, __constant float *P)
+{
+    return P[P_LIGHT_AMBIENT] + (1.0f - P[P_LIGHT_AMBIENT]) * transmittance;
 }
 
 /* T at n index-space points (x, y, z) (tests and tools: OpenCLRayCaster.light_transmittance). */

@@ -41,13 +41,14 @@
 #endif
 
 
-/* Entry and exit of the box [lo, hi], t >= 0; axis-parallel rays without NaN.
- * Returns t1 <= t0 on a miss. */
-ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant float *P)
+/* Entry and exit of the ray o + t d through the box [lo, hi], t >= t_min; axis-parallel rays without
+ * NaN. Returns t1 < t0 on a miss. */
+ALWAYS_INLINE float2 box_span(const float *o, const float *d, __constant float *box_lo, __constant float *box_hi,
+                              float t_min)
 {
-    float t0 = 0.0f, t1 = FAR_T;
+    float t0 = t_min, t1 = FAR_T;
     for (int a = 0; a < 3; ++a) {
-        float lo = P[P_LO + a], hi = P[P_HI + a];
+        float lo = box_lo[a], hi = box_hi[a];
         if (ABSF(d[a]) < 1e-30f) {
             if (o[a] < lo || o[a] > hi) return (float2)(1.0f, 0.0f);
         } else {
@@ -57,6 +58,12 @@ ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant flo
         }
     }
     return (float2)(t0, t1);
+}
+
+/* The volume's box [P_LO, P_HI] from t = 0 on. */
+ALWAYS_INLINE float2 box_interval(const float *o, const float *d, __constant float *P)
+{
+    return box_span(o, d, P + P_LO, P + P_HI, 0.0f);
 }
 
 #ifdef LATTICE
@@ -394,7 +401,7 @@ ALWAYS_INLINE int composite_segments(const Ray *ray, int i, int i_end, int n_seg
         cg = cg * lit + spec;
         cb = cb * lit + spec;
 #elif defined(SHADOWS)
-        float lit = P[P_LIGHT_AMBIENT] + (1.0f - P[P_LIGHT_AMBIENT]) * lt;
+        float lit = unshaded_light(lt, P);
         cr *= lit;
         cg *= lit;
         cb *= lit;
@@ -664,11 +671,9 @@ __kernel void raycast_lanes(RAYCAST_ARGS)
             vstore16(y, 0, y_);
             vstore16(z, 0, z_);
             vstore16(hit, 0, h_);
-            float ambient = P[P_LIGHT_AMBIENT];
             for (int l = 0; l < 16; ++l) {
                 float3 to_light;
-                lit_[l] = h_[l] ? ambient + (1.0f - ambient) * light_transmittance(light, x_[l], y_[l], z_[l], P, &to_light)
-                                : 0.0f;
+                lit_[l] = h_[l] ? unshaded_light(light_transmittance(light, x_[l], y_[l], z_[l], P, &to_light), P) : 0.0f;
             }
             float16 lit = vload16(0, lit_);
             col.r *= lit;

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._camera import Camera
-from .._lighting import DirectionalLight
+from .._lighting import DirectionalLight, _perpendicular_frame
 from .._scene import RenderResult
 from ..errors import RenderError
 
@@ -143,11 +143,7 @@ def _bin_splats(col: np.ndarray, row: np.ndarray, radius: np.ndarray, slab: np.n
 def _light_frame(light: DirectionalLight, points: np.ndarray, radii: np.ndarray, map_size: int):
     """The light map's frame: 2-D coordinates (pixels) of points on the plane across the light, the
     radius of a splat there (pixels) and the map's shape."""
-    travel = np.array(light.direction_lps)
-    helper = np.eye(3)[int(np.argmin(np.abs(travel)))]
-    e1 = np.cross(helper, travel)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(travel, e1)
+    e1, e2, _ = _perpendicular_frame(np.array(light.direction_lps))
     s, t = points @ e1, points @ e2
     margin = SPLAT_REACH * float(radii.max()) if len(radii) else 1.0
     lo_s, lo_t = s.min() - margin, t.min() - margin

@@ -25,6 +25,13 @@ from .._volume import Volume
 __all__ = ["render_reference", "shade_blinn_phong", "shade_one_light"]
 
 
+def _unit_normals(gradient_lps: np.ndarray, to_eye: np.ndarray) -> np.ndarray:
+    """Unit normals along the gradients; where a gradient vanishes, facing the viewer."""
+    g = np.asarray(gradient_lps, dtype=np.float64)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    return np.where(norm > 1e-12, g / np.maximum(norm, 1e-300), to_eye)
+
+
 def shade_blinn_phong(
     colour: np.ndarray,
     gradient_lps: np.ndarray,
@@ -37,10 +44,8 @@ def shade_blinn_phong(
     ``view_dir`` is the ray direction (unit, ``(n, 3)``). Where the gradient
     vanishes the sample is lit as if it faced the viewer.
     """
-    g = np.asarray(gradient_lps, dtype=np.float64)
-    norm = np.linalg.norm(g, axis=-1, keepdims=True)
     to_eye = -view_dir
-    normal = np.where(norm > 1e-12, g / np.maximum(norm, 1e-300), to_eye)
+    normal = _unit_normals(gradient_lps, to_eye)
     second = -np.asarray(camera_up, dtype=np.float64) / np.linalg.norm(camera_up)
     h2 = to_eye + second
     h2 = h2 / np.maximum(np.linalg.norm(h2, axis=-1, keepdims=True), 1e-300)
@@ -57,10 +62,8 @@ def shade_one_light(colour: np.ndarray, gradient_lps: np.ndarray, view_dir: np.n
                     transmittance: np.ndarray, model: ShadingModel) -> np.ndarray:
     """Two-sided Blinn-Phong with one light (unit directions ``to_light``, (n, 3)) whose diffuse and
     specular terms reach the sample through ``transmittance`` (a shadowed render)."""
-    g = np.asarray(gradient_lps, dtype=np.float64)
-    norm = np.linalg.norm(g, axis=-1, keepdims=True)
     to_eye = -view_dir
-    normal = np.where(norm > 1e-12, g / np.maximum(norm, 1e-300), to_eye)
+    normal = _unit_normals(gradient_lps, to_eye)
     half = to_eye + to_light
     half = half / np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-300)
     ndl = np.abs((normal * to_light).sum(-1))
@@ -134,10 +137,10 @@ def render_reference(
         shadows = settings.shadows
         if shadows is not None:
             # The light reaching each sample that shows (the others add nothing).
+            p_lps = p @ a.T + origin
             transmittance = np.ones(len(p))
             shows = seg_alpha > 0
-            p_lps = p[shows] @ a.T + origin
-            transmittance[shows] = light_transmittance_reference(volume, transfer_function, shadows, p_lps,
+            transmittance[shows] = light_transmittance_reference(volume, transfer_function, shadows, p_lps[shows],
                                                                  sample=sample)
         if settings.shading is not None:
             g = np.stack(
@@ -146,7 +149,7 @@ def render_reference(
             if shadows is None:
                 c = shade_blinn_phong(c, g @ grad_to_lps.T, d_lps[active], cam_up, settings.shading)
             else:
-                to_light, _ = towards_light(shadows, p @ a.T + origin)
+                to_light, _ = towards_light(shadows, p_lps)
                 c = shade_one_light(c, g @ grad_to_lps.T, d_lps[active], to_light, transmittance, settings.shading)
         elif shadows is not None:
             c = c * (shadows.ambient + (1.0 - shadows.ambient) * transmittance)[:, None]
