@@ -62,6 +62,14 @@ MIN_CAP_AREA_MM2 = 5.0
 # polyps >= 6 mm but doubled the false positives at the operating point (0.55 to 1.0 a study).
 MIN_REGION_DIAMETER_MM = 5.0
 NEIGHBOURHOOD_MM = 5.0
+#: A biopsy-image region with no cap wider than this is more than one polyp could be (a flat lesion whose
+#: colour merged with a wide patch of thick wall): it is described in pieces about PIECE_MM wide, not once
+#: at its centroid, which can lie 20 mm and more from the lesion. Measured on 36 mixed studies (seeds
+#: 100-135, offline on their kept stage outputs): 40/20 mm found one more flat lesion >= 6 mm (174 of
+#: 178) with one false positive fewer (27); 30/15 mm lost another flat lesion to the split. Area-scale
+#: regions are not split: split too (at 40/20), their wide capless folds added a false positive.
+SPLIT_REGION_MM = 40.0
+PIECE_MM = 20.0
 SAMPLE_MM2 = 1.0  # one shape sample per mm² of wall ...
 MIN_SAMPLES, MAX_SAMPLES = 200, 3000  # ... within these bounds per region
 BENEATH_MM = (1.5, 2.5, 3.5)  # past the partial-volume blur of the surface, inside a 6 mm polyp
@@ -256,8 +264,28 @@ def _describe_region(region: _Region, volume: Volume, rng: np.random.Generator, 
     return _describe_groups([([region], rng)], volume, sigma_mm)[0]
 
 
+def _pieces(sample: np.ndarray, total_area_mm2: float) -> list[np.ndarray]:
+    """The sample split into about PIECE_MM-wide pieces by k-means on position (deterministic start:
+    farthest-point seeds from the first sample)."""
+    k = max(2, int(np.ceil(total_area_mm2 / (np.pi * (PIECE_MM / 2) ** 2))))
+    seeds = [0]
+    d = np.linalg.norm(sample - sample[0], axis=1)
+    for _ in range(k - 1):
+        seeds.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(sample - sample[seeds[-1]], axis=1))
+    centres = sample[seeds].copy()
+    for _ in range(10):
+        label = cKDTree(centres).query(sample)[1]
+        for j in range(k):
+            if np.any(label == j):
+                centres[j] = sample[label == j].mean(axis=0)
+    label = cKDTree(centres).query(sample)[1]
+    return [np.flatnonzero(label == j) for j in range(k) if np.any(label == j)]
+
+
 def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume, noise_sd_hu: float) -> list[dict]:
-    """One candidate per cap of the sampled region (or one for the region when it has none)."""
+    """One candidate per cap of the sampled region; where it has none, one for the region, or one per
+    piece of a biopsy-image region wider than :data:`SPLIT_REGION_MM`."""
     points, area = region.points[ok], region.area_mm2[ok]
     total_area = float(area.sum())
     n = len(pick)
@@ -272,8 +300,15 @@ def _describe_sampled(region: _Region, ok, pick, si, cv, normal, volume: Volume,
     region_diameter = 2.0 * np.sqrt(total_area / np.pi)
     tree = cKDTree(sample)
     found = []
-    for group in groups or [None]:
-        if group is None:  # no cap: the region is one candidate
+    pieces = (_pieces(sample, total_area) if not groups and region_diameter > SPLIT_REGION_MM
+              and region.source == "biopsy image" else None)  # fmt: skip
+    for group in groups or pieces or [None]:
+        if pieces:  # no cap on a region too wide for one polyp: each piece is a candidate
+            centre = sample[group].mean(axis=0)
+            near = core = group
+            diameter = 2.0 * np.sqrt(group.size * sample_area / np.pi)
+            cap_area = 0.0
+        elif group is None:  # no cap: the region is one candidate
             centre = np.average(points, axis=0, weights=area)
             near = np.arange(n)
             core = near

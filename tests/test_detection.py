@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from latticecad.detection import colon_transfer_function
 from latticecad.detection import rasterize_flat_mesh
 from latticecad.detection.errors import RasterError
@@ -567,11 +568,11 @@ def test_the_shipped_detector_loads_and_records_how_it_was_made():
 # --------------------------------------------------------------------------
 # candidates split at their caps; the false-positive classifier
 # --------------------------------------------------------------------------
-def _bumpy_wall(bumps):
+def _bumpy_wall(bumps, n=64):
     """Tissue below the plane z = 0 (0 HU air above, 40 HU below) with spherical bumps on it."""
     from latticecad.rendering import Volume
 
-    n, h = 64, 0.5
+    h = 0.5
     z, y, x = (np.indices((n, n, n)) - n // 2) * h
     tissue = z < 0
     for cx, cy, r in bumps:
@@ -621,6 +622,32 @@ def test_a_region_holding_two_bumps_gives_a_candidate_on_each():
     # Nothing usable (NaN points) gives nothing.
     nan = _Region(np.full((5, 3), np.nan), np.ones(5), None, np.zeros(5), (0, 0, 1, 1), "area scale", 0)
     assert _describe_region(nan, flat_vol, np.random.default_rng(0), 1.0) == []
+
+
+def test_a_wide_capless_patch_of_the_image_is_described_in_pieces_that_cover_it():
+    from latticecad.detection._candidates import PIECE_MM, SPLIT_REGION_MM, _describe_region, _Region
+
+    vol = _bumpy_wall([], n=128)  # 64 mm of plain wall
+    pts, area = _wall_points([], spacing=0.5, half=24.0)  # a 48 mm square: wider than SPLIT_REGION_MM
+    assert 2 * np.sqrt(area.sum() / np.pi) > SPLIT_REGION_MM
+    wide = _Region(pts, area, np.full(len(pts), 0.5), np.zeros(len(pts)), (0, 0, 1, 1), "biopsy image", len(pts))
+    found = _describe_region(wide, vol, np.random.default_rng(0), sigma_mm=1.0)
+    # As many pieces as PIECE_MM-wide disks cover its area, each a candidate on the wall, near every point.
+    assert len(found) == int(np.ceil(area.sum() / (np.pi * (PIECE_MM / 2) ** 2)))
+    centres = np.array([c["position_lps_mm"] for c in found])
+    assert np.all(np.abs(centres[:, 2]) < 1e-9) and np.all(np.abs(centres[:, :2]) < 24.0)
+    assert np.max(cKDTree(centres).query(pts)[0]) < PIECE_MM
+    assert all(c["features"].cap_area_mm2 == 0 and c["diameter_mm"] < 1.5 * PIECE_MM for c in found)
+    assert all(c["features"].region_diameter_mm > SPLIT_REGION_MM for c in found)  # the region's, kept
+    # The same seed, the same pieces.
+    again = _describe_region(wide, vol, np.random.default_rng(0), sigma_mm=1.0)
+    np.testing.assert_array_equal(centres, np.array([c["position_lps_mm"] for c in again]))
+    # An area-scale region that wide (folds) and a narrower image patch stay one candidate.
+    folds = _Region(pts, area, None, np.zeros(len(pts)), (0, 0, 1, 1), "area scale", 0)
+    assert len(_describe_region(folds, vol, np.random.default_rng(0), sigma_mm=1.0)) == 1
+    pts, area = _wall_points([], spacing=0.5, half=15.0)  # 34 mm across: one polyp could be that wide
+    narrow = _Region(pts, area, np.full(len(pts), 0.5), np.zeros(len(pts)), (0, 0, 1, 1), "biopsy image", len(pts))
+    assert len(_describe_region(narrow, vol, np.random.default_rng(0), sigma_mm=1.0)) == 1
 
 
 def _logistic_objective(beta, a, t, w, l2):
