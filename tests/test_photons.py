@@ -1,0 +1,234 @@
+"""Diffuse photon tracing on FCC links (§4.4): tables, the entry link, the kernel against the reference,
+closed forms and extremes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from latticecad.rendering import LatticeCADError
+from latticecad.rendering._lattice import FCC_LINK_VECTORS
+from latticecad.rendering._lighting import DirectionalLight
+from latticecad.rendering.renderers._photons import (
+    PhotonMedium,
+    cuboctahedron_faces,
+    fcc_link_weights,
+    fcc_phase_table,
+    photon_medium,
+    schlick_phase,
+    trace_diffuse_photons,
+    trace_diffuse_photons_reference,
+    uniform_draws,
+)
+
+LINKS = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
+
+
+def _opencl_or_skip():
+    from latticecad.rendering import opencl_backend
+    from latticecad.rendering.errors import OpenCLUnavailableError
+
+    try:
+        opencl_backend()
+    except OpenCLUnavailableError as exc:
+        pytest.skip(f"no OpenCL device: {exc}")
+
+
+def test_schlick_integrates_to_one_and_leans_the_way_its_eccentricity_says():
+    mu = np.linspace(-1, 1, 200001)
+    for k in (-0.9, -0.3, 0.0, 0.5, 0.95):
+        p = schlick_phase(mu, k)
+        assert 2 * np.pi * np.trapezoid(p, mu) == pytest.approx(1.0, rel=1e-4)
+    assert schlick_phase(1.0, 0.5) > schlick_phase(-1.0, 0.5)
+    assert schlick_phase(1.0, -0.5) < schlick_phase(-1.0, -0.5)
+    for bad in (1.0, -1.0, float("nan")):
+        with pytest.raises(LatticeCADError, match="eccentricity"):
+            schlick_phase(0.0, bad)
+
+
+def test_the_phase_table_of_the_links_by_cone_integral_and_by_point_samples():
+    iso = fcc_phase_table(0.0)
+    np.testing.assert_allclose(iso, 1 / 12, atol=1e-3)  # 12 congruent cones
+    for k in (-0.7, 0.0, 0.4, 0.9):
+        for method in ("integral", "sampled"):
+            t = fcc_phase_table(k, method=method)
+            assert t.shape == (12, 12) and np.all(t >= 0)
+            np.testing.assert_allclose(t.sum(axis=1), 1.0, atol=1e-12)
+            # Symmetric under the lattice's symmetry: reversing both links keeps the probability.
+            np.testing.assert_allclose(t, t[::-1, ::-1], atol=2e-3)
+    forward, backward = fcc_phase_table(0.8), fcc_phase_table(-0.8)
+    assert np.all(np.argmax(forward, axis=1) == np.arange(12))  # on along the same link
+    assert np.all(np.argmax(backward, axis=1) == 11 - np.arange(12))  # back along the inverse link (11 - j)
+    # The integral converges with its quadrature; sampling the cones' axes is a different, cruder table.
+    fine, coarse = fcc_phase_table(0.8, samples=1 << 18), fcc_phase_table(0.8, samples=1 << 14)
+    assert np.abs(fine - coarse).max() < 2e-3
+    assert np.abs(fine - fcc_phase_table(0.8, method="sampled")).max() > 0.02
+    with pytest.raises(LatticeCADError, match="method"):
+        fcc_phase_table(0.0, method="nearest")
+
+
+def test_entry_link_weights_are_barycentric_on_the_cuboctahedron():
+    normals, offsets, verts = cuboctahedron_faces()
+    assert sorted((verts >= 0).sum(axis=1)) == [3] * 8 + [4] * 6
+    # Along a link: that link with certainty.
+    np.testing.assert_allclose(fcc_link_weights(FCC_LINK_VECTORS), np.eye(12), atol=1e-12)
+    # Through a face's centre: its vertices alike.
+    for f in range(14):
+        on = verts[f][verts[f] >= 0]
+        w = fcc_link_weights(FCC_LINK_VECTORS[on].mean(axis=0)[None])[0]
+        np.testing.assert_allclose(w[on], 1 / len(on), atol=1e-12)
+        assert w.sum() == pytest.approx(1.0) and np.count_nonzero(w) == len(on)
+    # Anywhere: a distribution over at most four links whose mean link points into the face hit,
+    # and continuous across the edges between faces.
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(5000, 3))
+    w = fcc_link_weights(d)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all(w >= -1e-15) and np.all((w > 0).sum(axis=1) <= 4)
+    mean = w @ FCC_LINK_VECTORS
+    assert np.all(np.einsum("ij,ij->i", mean, d / np.linalg.norm(d, axis=1, keepdims=True)) > 0.7)
+    edge = 0.5 * (FCC_LINK_VECTORS[0] + FCC_LINK_VECTORS[2])  # the midpoint of an edge of the hull
+    side = np.cross(edge, FCC_LINK_VECTORS[2] - FCC_LINK_VECTORS[0])
+    both = fcc_link_weights(np.array([edge + 1e-7 * side, edge - 1e-7 * side]))
+    np.testing.assert_allclose(both[0], both[1], atol=1e-5)
+    np.testing.assert_allclose(both[0][[0, 2]], 0.5, atol=1e-5)
+    with pytest.raises(LatticeCADError, match="non-zero"):
+        fcc_link_weights(np.zeros((1, 3)))
+
+
+def test_draws_are_uniform_and_fixed_by_their_counter():
+    u = uniform_draws(7, np.arange(200000), 3)
+    assert 0 <= u.min() and u.max() < 1
+    assert abs(u.mean() - 0.5) < 0.003 and abs(u.var() - 1 / 12) < 0.002
+    np.testing.assert_array_equal(u, uniform_draws(7, np.arange(200000), 3))
+    assert np.mean(u == uniform_draws(8, np.arange(200000), 3)) < 1e-3
+    assert np.mean(u == uniform_draws(7, np.arange(200000), 4)) < 1e-3
+    assert abs(np.corrcoef(u, uniform_draws(7, np.arange(200000), 4))[0, 1]) < 0.01
+
+
+def _random_medium(seed=0, shape=(16, 18, 20), unit=0.8):
+    rng = np.random.default_rng(seed)
+    return PhotonMedium(rng.uniform(0, 0.1, shape), rng.uniform(0, 0.4, shape), unit)
+
+
+@pytest.mark.parametrize("direction", [(0.3, -0.2, 1.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0)])
+def test_the_kernel_takes_the_references_paths(direction):
+    _opencl_or_skip()
+    med = _random_medium()
+    light = DirectionalLight(direction)
+    table = fcc_phase_table(0.5)
+    ref = trace_diffuse_photons_reference(med, light, 60000, phase_table=table, seed=3)
+    fast = trace_diffuse_photons(med, light, 60000, phase_table=table, seed=3, backend="opencl")
+    assert fast.backend == "opencl" and ref.backend == "reference"
+    # The same draws: only a comparison within float32 rounding of its threshold may differ.
+    differ = np.count_nonzero(ref.counts != fast.counts)
+    assert differ <= 1e-3 * ref.counts.size
+    assert abs(int(ref.counts.sum()) - int(fast.counts.sum())) <= 1e-4 * ref.counts.sum()
+    for name in ("entered", "absorbed", "escaped", "scattered"):
+        assert abs(getattr(ref, name) - getattr(fast, name)) <= max(2, 1e-4 * getattr(ref, name)), name
+    for r in (ref, fast):
+        assert r.entered == r.absorbed + r.escaped + r.stopped
+        assert r.steps == int(r.counts.sum())
+    assert fast.power_per_photon == pytest.approx(ref.power_per_photon)
+
+
+def test_the_same_seed_gives_the_same_bytes_and_launches_do_not_matter(monkeypatch):
+    _opencl_or_skip()
+    from latticecad.rendering.renderers import _photons
+
+    med = _random_medium(1)
+    light = DirectionalLight((0.2, 0.4, -1.0))
+    a = trace_diffuse_photons(med, light, 30000, seed=11, backend="opencl")
+    b = trace_diffuse_photons(med, light, 30000, seed=11, backend="opencl")
+    assert a.counts.tobytes() == b.counts.tobytes()
+    monkeypatch.setattr(_photons, "PHOTONS_PER_LAUNCH", 7000)  # five launches of one photon range
+    c = trace_diffuse_photons(med, light, 30000, seed=11, backend="opencl")
+    assert a.counts.tobytes() == c.counts.tobytes() and a.scattered == c.scattered
+    assert trace_diffuse_photons(med, light, 30000, seed=12, backend="opencl").counts.tobytes() != a.counts.tobytes()
+
+
+@pytest.mark.parametrize("backend", ["reference", "opencl"])
+def test_an_absorbing_medium_passes_photons_on_with_the_exact_survival_per_link(backend):
+    if backend == "opencl":
+        _opencl_or_skip()
+    sigma_a, unit, n = 0.05, 0.5, 40000
+    med = PhotonMedium(np.full((6, 5, 60), sigma_a), np.zeros((6, 5, 60)), unit)
+    r = trace_diffuse_photons(med, DirectionalLight((1.0, 0.0, 0.0)), n, seed=2, backend=backend)  # along link 0
+    assert r.scattered == 0 and r.stopped == 0
+    along = r.counts[..., 0].sum(axis=(0, 1)).astype(np.float64)  # photons reaching each column of sites
+    assert r.counts.sum() == along.sum()  # no photon leaves link 0
+    survive = np.exp(-sigma_a * unit)
+    expected = along[0] * survive ** np.arange(60)
+    sd = np.sqrt(along[0] * survive ** np.arange(60) * (1 - survive ** np.arange(60))) + 1
+    assert np.all(np.abs(along - expected) < 5 * sd)
+    assert r.absorbed + r.escaped == r.entered
+
+
+def test_light_between_links_enters_on_the_face_it_points_through():
+    med = PhotonMedium(np.zeros((8, 8, 8)), np.zeros((8, 8, 8)), 1.0)
+    r = trace_diffuse_photons_reference(med, DirectionalLight((0.0, 0.0, 1.0)), 40000, seed=4)
+    # Straight up: the square face of links 2-5 (vz with both signs of x and y), a quarter each.
+    # Every photon enters in the bottom layer and none comes back to it.
+    assert r.counts[0].sum() == r.entered
+    share = r.counts[0].sum(axis=(0, 1)) / r.entered
+    np.testing.assert_allclose(share[[2, 3, 4, 5]], 0.25, atol=0.01)
+    assert share[[0, 1, 6, 7, 8, 9, 10, 11]].sum() == 0
+    assert r.absorbed == 0 and r.scattered == 0 and r.escaped == r.entered
+
+
+@pytest.mark.parametrize("backend", ["reference", "opencl"])
+def test_extremes_no_medium_opaque_medium_endless_scattering_one_site_no_photons(backend):
+    if backend == "opencl":
+        _opencl_or_skip()
+    light = DirectionalLight((0.3, 0.5, 0.8))
+    empty = PhotonMedium(np.zeros((5, 6, 7)), np.zeros((5, 6, 7)), 1.0)
+    r = trace_diffuse_photons(empty, light, 5000, seed=1, backend=backend)
+    assert r.absorbed == 0 and r.scattered == 0 and r.escaped == r.entered > 0
+    opaque = PhotonMedium(np.full((5, 6, 7), 1e6), np.zeros((5, 6, 7)), 1.0)
+    r = trace_diffuse_photons(opaque, light, 5000, seed=1, backend=backend)
+    assert r.absorbed == r.entered and r.counts.sum() == r.entered  # each counted once, where it entered
+    milk = PhotonMedium(np.zeros((30, 30, 30)), np.full((30, 30, 30), 1e6), 1.0)  # scatters at every site, never absorbs
+    r = trace_diffuse_photons(milk, light, 2000, seed=1, max_steps=10, backend=backend)
+    assert r.absorbed == 0 and r.entered == r.escaped + r.stopped and r.stopped > 0
+    assert r.scattered == r.steps  # every visit scattered
+    one = PhotonMedium(np.full((1, 1, 1), 0.1), np.full((1, 1, 1), 0.1), 2.0)
+    r = trace_diffuse_photons(one, light, 3000, seed=1, backend=backend)
+    assert r.entered > 0 and r.counts.sum() == r.entered and r.escaped + r.absorbed == r.entered
+    none = trace_diffuse_photons(empty, light, 0, backend=backend)
+    assert none.counts.sum() == 0 and none.entered == 0
+
+
+def test_bad_media_and_options_are_refused_by_name():
+    with pytest.raises(LatticeCADError, match="sigma_a_per_mm must be finite"):
+        PhotonMedium(np.full((2, 2, 2), np.nan), np.zeros((2, 2, 2)), 1.0)
+    with pytest.raises(LatticeCADError, match="sigma_s_per_mm must be finite and >= 0"):
+        PhotonMedium(np.zeros((2, 2, 2)), np.full((2, 2, 2), -1.0), 1.0)
+    with pytest.raises(LatticeCADError, match="one 3-D"):
+        PhotonMedium(np.zeros((2, 2, 2)), np.zeros((2, 2, 3)), 1.0)
+    with pytest.raises(LatticeCADError, match="unit_mm"):
+        PhotonMedium(np.zeros((2, 2, 2)), np.zeros((2, 2, 2)), 0.0)
+    med = PhotonMedium(np.zeros((2, 2, 2)), np.zeros((2, 2, 2)), 1.0)
+    with pytest.raises(LatticeCADError, match="n_photons"):
+        trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), -1)
+    with pytest.raises(LatticeCADError, match="max_steps"):
+        trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), 10, max_steps=0)
+    with pytest.raises(LatticeCADError, match="phase_table"):
+        trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), 10, phase_table=np.ones((12, 12)))
+
+
+def test_a_ct_resampled_to_fcc_becomes_a_medium_and_a_cc_lattice_is_refused():
+    from latticecad.rendering import Volume, resample_volume
+
+    data = np.zeros((12, 12, 12), dtype=np.float32)
+    data[3:9, 3:9, 3:9] = 1.0
+    vol = Volume(data, (1.0, 1.0, 1.0))
+    lv = resample_volume(vol, "fcc")
+    assert lv.data.min() < 0  # the windowed sinc rings below zero beside the cube's faces
+    med = photon_medium(lv, absorption_per_mm=0.1, scattering_per_mm=0.5)
+    assert med.shape == lv.data.shape and med.unit_mm == lv.unit_mm
+    np.testing.assert_allclose(med.sigma_s_per_mm, 0.5 * np.clip(lv.data, 0, None), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(med.sigma_a_per_mm, 0.1 * np.clip(lv.data, 0, None), rtol=1e-6, atol=1e-7)
+    nan = type(lv)("fcc", np.where(lv.data > 0.5, np.nan, lv.data), lv.unit_mm)
+    with pytest.raises(LatticeCADError, match="NaN"):
+        photon_medium(nan, absorption_per_mm=0.1, scattering_per_mm=0.5)
+    with pytest.raises(LatticeCADError, match="FCC"):
+        photon_medium(resample_volume(vol, "bcc"), absorption_per_mm=0.1, scattering_per_mm=0.5)
