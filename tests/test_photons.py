@@ -115,9 +115,8 @@ def test_the_kernel_takes_the_references_paths(direction):
     _opencl_or_skip()
     med = _random_medium()
     light = DirectionalLight(direction)
-    table = fcc_phase_table(0.5)
-    ref = trace_diffuse_photons_reference(med, light, 60000, phase_table=table, seed=3)
-    fast = trace_diffuse_photons(med, light, 60000, phase_table=table, seed=3, backend="opencl")
+    ref = trace_diffuse_photons_reference(med, light, 60000, eccentricity=0.5, seed=3)
+    fast = trace_diffuse_photons(med, light, 60000, eccentricity=0.5, seed=3, backend="opencl")
     assert fast.backend == "opencl" and ref.backend == "reference"
     # The same draws: only a comparison within float32 rounding of its threshold may differ.
     differ = np.count_nonzero(ref.counts != fast.counts)
@@ -211,8 +210,10 @@ def test_bad_media_and_options_are_refused_by_name():
         trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), -1)
     with pytest.raises(LatticeCADError, match="max_steps"):
         trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), 10, max_steps=0)
-    with pytest.raises(LatticeCADError, match="phase_table"):
-        trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), 10, phase_table=np.ones((12, 12)))
+    with pytest.raises(LatticeCADError, match="eccentricity"):
+        trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), 10, eccentricity=1.0)
+    with pytest.raises(LatticeCADError, match="method"):
+        trace_diffuse_photons_reference(med, DirectionalLight((0, 0, 1)), 10, phase="exact")
 
 
 def test_a_ct_resampled_to_fcc_becomes_a_medium_and_a_cc_lattice_is_refused():
@@ -232,3 +233,101 @@ def test_a_ct_resampled_to_fcc_becomes_a_medium_and_a_cc_lattice_is_refused():
         photon_medium(nan, absorption_per_mm=0.1, scattering_per_mm=0.5)
     with pytest.raises(LatticeCADError, match="FCC"):
         photon_medium(resample_volume(vol, "bcc"), absorption_per_mm=0.1, scattering_per_mm=0.5)
+
+
+# --------------------------------------------------------------------------
+# pass 2: the radiance estimate (eq. 4.14) and the image
+# --------------------------------------------------------------------------
+def test_the_fluence_stencil_is_the_gaussian_over_the_sites_within_two_links():
+    from latticecad.rendering._lattice import fcc_site_position
+    from latticecad.rendering.renderers._photons import gaussian_stencil
+
+    for parity in (0, 1):
+        offsets, weights = gaussian_stencil(parity)
+        assert len(offsets) == 55  # 1 + 12 + 6 + 24 + 12: the shells at 1, sqrt 2, sqrt 3 and 2 links
+        centre = np.array([4, 4, 4 + parity])
+        r = np.linalg.norm(fcc_site_position(centre + offsets) - fcc_site_position(centre), axis=1)
+        np.testing.assert_allclose(weights, np.exp(-2 * r**2), rtol=1e-12)
+        assert r.max() <= 2 + 1e-9 and sorted(np.round(r**2, 6))[:13] == [0] + [1] * 12
+
+
+def _slab_photons(n=300000, sigma_a=0.02, sigma_s=0.0005, shape=(12, 12, 40), unit=1.0, backend="auto"):
+    med = PhotonMedium(np.full(shape, sigma_a), np.full(shape, sigma_s), unit)
+    return trace_diffuse_photons(med, DirectionalLight((1.0, 0.0, 0.0)), n, seed=0, backend=backend)
+
+
+def test_a_thin_slab_lit_along_a_link_scatters_what_the_closed_form_says():
+    """Light along link 0 through a thin, homogeneous, isotropic medium, seen from above: a pixel over
+    x sees sigma_s / (4 pi) E exp(-sigma_t x) (1 - exp(-sigma_t Z)) / sigma_t (single scattering; the
+    multiple scattering is under 1 % at this albedo)."""
+    from latticecad.rendering import Camera
+    from latticecad.rendering.renderers._photons import render_diffuse_photons
+
+    sa, ss, shape = 0.02, 0.0005, (12, 12, 40)
+    photons = _slab_photons(sigma_a=sa, sigma_s=ss, shape=shape)
+    cam = Camera((20, 5.5, 50), (20, 5.5, 0), up_lps=(0, 1, 0), width=40, height=10, projection="orthographic",
+                 ortho_height_mm=10)
+    image = render_diffuse_photons(photons, cam, step_links=0.25).radiance
+    st = sa + ss
+    x = np.arange(40) + 0.5  # pixel centres along x (mm): the view spans the box's 40 mm
+    thickness = shape[0] * np.sqrt(0.5)  # the medium's box: the layers and half a layer each side
+    expected = ss / (4 * np.pi) * np.exp(-st * x) * (1 - np.exp(-st * thickness)) / st
+    ratio = image[5, 2:-2] / expected[2:-2]  # the two columns at each end see the Gaussian's one-sided edge
+    assert np.all(np.abs(ratio - 1) < 0.03), ratio
+
+
+def test_the_image_kernel_takes_the_references_samples():
+    _opencl_or_skip()
+    from latticecad.rendering import Camera
+    from latticecad.rendering.renderers._photons import (fluence_estimate_reference, render_diffuse_photons,
+                                                         render_diffuse_photons_reference)
+
+    rng = np.random.default_rng(0)
+    rotated = np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]])
+    med = PhotonMedium(rng.uniform(0, 0.1, (16, 18, 20)), rng.uniform(0, 0.4, (16, 18, 20)), 0.8,
+                       origin_lps_mm=(3, -2, 5), direction=rotated)
+    photons = trace_diffuse_photons(med, DirectionalLight((0.3, -0.2, 1)), 50000, eccentricity=0.6, seed=1)
+    phi = fluence_estimate_reference(photons)
+    assert phi.shape == (16, 18, 20, 12) and np.all(phi >= 0) and phi.sum() > 0
+    for cam in (Camera((30, -40, 30), (0, 5, 10), width=40, height=30),
+                Camera((30, -40, 30), (0, 5, 10), width=33, height=20, projection="orthographic", ortho_height_mm=25)):
+        ref = render_diffuse_photons_reference(photons, cam, step_links=0.7, background=0.01)
+        fast = render_diffuse_photons(photons, cam, step_links=0.7, background=0.01, backend="opencl")
+        assert fast.radiance.shape == (cam.height, cam.width) and fast.backend == "opencl"
+        np.testing.assert_allclose(fast.radiance, ref, rtol=1e-4, atol=1e-5 * ref.max())
+        assert (ref > 0.0101).mean() > 0.2 and ref.min() == pytest.approx(0.01)  # the medium, and background beside it
+
+
+@pytest.mark.parametrize("backend", ["reference", "opencl"])
+def test_image_extremes_empty_opaque_tiny_and_huge_steps(backend):
+    if backend == "opencl":
+        _opencl_or_skip()
+    from latticecad.rendering import Camera
+    from latticecad.rendering.renderers._photons import render_diffuse_photons
+
+    cam = Camera((10, -30, 4), (10, 5, 4), width=24, height=16)
+    light = DirectionalLight((0.0, 1.0, -0.3))
+    empty = trace_diffuse_photons(PhotonMedium(np.zeros((6, 8, 20)), np.zeros((6, 8, 20)), 1.0), light, 2000,
+                                  backend=backend)  # fmt: skip
+    img = render_diffuse_photons(empty, cam, background=0.25, backend=backend).radiance
+    np.testing.assert_allclose(img, 0.25, rtol=1e-6)  # nothing scatters, nothing absorbs
+    black = trace_diffuse_photons(PhotonMedium(np.full((6, 8, 20), 50.0), np.zeros((6, 8, 20)), 1.0), light, 2000,
+                                  backend=backend)  # fmt: skip
+    img = render_diffuse_photons(black, cam, background=0.25, backend=backend).radiance
+    inside = img < 0.2
+    assert inside.mean() > 0.15 and np.all(img[inside] < 1e-3 * 0.25 + 1e-9)  # no scattering: a black wall
+    med = PhotonMedium(np.full((6, 8, 20), 0.05), np.full((6, 8, 20), 0.3), 1.0)
+    photons = trace_diffuse_photons(med, light, 20000, seed=2, backend=backend)
+    fine = render_diffuse_photons(photons, cam, step_links=0.05, min_transmittance=0.0, backend=backend).radiance
+    base = render_diffuse_photons(photons, cam, step_links=0.5, min_transmittance=0.0, backend=backend).radiance
+    coarse = render_diffuse_photons(photons, cam, step_links=16, min_transmittance=0.0, backend=backend).radiance
+    assert np.all(np.isfinite(coarse)) and np.all(coarse >= 0)
+    assert np.abs(base - fine).max() < 0.05 * fine.max()  # converging with the step
+    assert np.abs(coarse - fine).max() < 0.5 * fine.max()
+    with pytest.raises(LatticeCADError, match="step_links"):
+        render_diffuse_photons(photons, cam, step_links=0.0, backend=backend)
+    with pytest.raises(LatticeCADError, match="min_transmittance"):
+        render_diffuse_photons(photons, cam, min_transmittance=1.0, backend=backend)
+    flat = trace_diffuse_photons(PhotonMedium(np.zeros((1, 4, 4)), np.zeros((1, 4, 4)), 1.0), light, 10)
+    with pytest.raises(LatticeCADError, match="two of them"):
+        render_diffuse_photons(flat, cam, backend=backend)

@@ -124,3 +124,173 @@ __kernel void trace_photons(
     scattered[g] = n_scattered;
     visited[g] = step;
 }
+
+// ---------------------------------------------------------------------------------------------------
+// Pass 2 (§4.4, eq. 4.14): the fluence per link cone at every site, smoothed by the normalised
+// Gaussian over the sites within two links, then view rays through the FCC lattice.
+
+// One work-item per site (i, j, k): phi[site, link] = scale * sum_s g_s counts[site + s, link] / sum_s g_s
+// over the stencil sites inside the lattice (stencil_* for the site's layer parity: offsets and weights).
+__kernel void fluence_estimate(
+    __global const uint *counts,          // (nk, nj, ni, 12)
+    __global float *phi,                  // (nk, nj, ni, 12)
+    __constant const int4 *stencil_even,  // (di, dj, dk, 0)
+    __constant const int4 *stencil_odd,
+    __constant const float *weight_even,
+    __constant const float *weight_odd,
+    int stencil_size,
+    int ni, int nj, int nk,
+    float scale)                          // power per photon x link / site volume
+{
+    const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= ni || j >= nj || k >= nk) return;
+    __constant const int4 *offsets = (k & 1) ? stencil_odd : stencil_even;
+    __constant const float *weights = (k & 1) ? weight_odd : weight_even;
+    float acc[12];
+    for (int c = 0; c < 12; ++c) acc[c] = 0.0f;
+    float norm = 0.0f;
+    for (int s = 0; s < stencil_size; ++s) {
+        const int4 o = offsets[s];
+        const int ii = i + o.x, jj = j + o.y, kk = k + o.z;
+        if (ii < 0 || ii >= ni || jj < 0 || jj >= nj || kk < 0 || kk >= nk) continue;
+        const float w = weights[s];
+        __global const uint *src = counts + (((size_t)kk * nj + jj) * ni + ii) * 12;
+        for (int c = 0; c < 12; ++c) acc[c] += w * (float)src[c];
+        norm += w;
+    }
+    __global float *dst = phi + (((size_t)k * nj + j) * ni + i) * 12;
+    const float f = scale / norm;
+    for (int c = 0; c < 12; ++c) dst[c] = acc[c] * f;
+}
+
+// The layered (k, j, i) index of FCC site (a, b, c) of the cubic frame (a = x + y, b = x - y, c = sqrt(2) z;
+// a + b + c even), each index clamped to its own parity's layers (nk >= 2).
+inline size_t fcc_site_index(int a, int b, int c, int ni, int nj, int nk) {
+    const int p = c & 1;
+    const int k = clamp((c - p) >> 1, 0, ((nk - p + 1) >> 1) - 1) * 2 + p;
+    const int i = clamp((a + b - p) >> 1, 0, ni - 1);
+    const int j = clamp((a - b - p) >> 1, 0, nj - 1);
+    return ((size_t)k * nj + j) * ni + i;
+}
+
+// FCC linear interpolation on its Delaunay cells (the reference's fcc_delaunay_cell): the six sites
+// (a tetrahedron's four and two at weight 0, or an octahedron's six) and their weights.
+inline void fcc_delaunay(float3 p_links, int ni, int nj, int nk, size_t site[6], float weight[6]) {
+    const float3 abc = (float3)(p_links.x + p_links.y, p_links.x - p_links.y, 1.41421356f * p_links.z);
+    const float3 corner = floor(abc);
+    const float3 f = abc - corner;
+    const int ca = (int)corner.x, cb = (int)corner.y, cc = (int)corner.z;
+    const int parity = (ca + cb + cc) & 1;
+    // The cube's four corners that are not sites, and the L1 distance to each.
+    int hole[4][3];
+    float dist[4];
+    int n = 0;
+    for (int x = 0; x < 2; ++x)
+        for (int y = 0; y < 2; ++y)
+            for (int z = 0; z < 2; ++z)
+                if (((x + y + z + parity) & 1) == 1) {
+                    hole[n][0] = x; hole[n][1] = y; hole[n][2] = z;
+                    dist[n] = fabs(f.x - x) + fabs(f.y - y) + fabs(f.z - z);
+                    ++n;
+                }
+    int near = 0;
+    for (int h = 1; h < 4; ++h) if (dist[h] < dist[near]) near = h;
+    if (!(dist[near] < 1.0f)) {  // the tetrahedron: each site is the corner opposite a hole
+        for (int h = 0; h < 4; ++h) {
+            site[h] = fcc_site_index(ca + 1 - hole[h][0], cb + 1 - hole[h][1], cc + 1 - hole[h][2], ni, nj, nk);
+            weight[h] = 0.5f * (dist[h] - 1.0f);
+        }
+        site[4] = site[5] = site[0];
+        weight[4] = weight[5] = 0.0f;
+        return;
+    }
+    const int qa = hole[near][0], qb = hole[near][1], qc = hole[near][2];
+    const float3 d = f - (float3)(qa, qb, qc);
+    const float rest = (1.0f - fabs(d.x) - fabs(d.y) - fabs(d.z)) / 6.0f;
+    site[0] = fcc_site_index(ca + qa + 1, cb + qb, cc + qc, ni, nj, nk); weight[0] = fmax(d.x, 0.0f) + rest;
+    site[1] = fcc_site_index(ca + qa - 1, cb + qb, cc + qc, ni, nj, nk); weight[1] = fmax(-d.x, 0.0f) + rest;
+    site[2] = fcc_site_index(ca + qa, cb + qb + 1, cc + qc, ni, nj, nk); weight[2] = fmax(d.y, 0.0f) + rest;
+    site[3] = fcc_site_index(ca + qa, cb + qb - 1, cc + qc, ni, nj, nk); weight[3] = fmax(-d.y, 0.0f) + rest;
+    site[4] = fcc_site_index(ca + qa, cb + qb, cc + qc + 1, ni, nj, nk); weight[4] = fmax(d.z, 0.0f) + rest;
+    site[5] = fcc_site_index(ca + qa, cb + qb, cc + qc - 1, ni, nj, nk); weight[5] = fmax(-d.z, 0.0f) + rest;
+}
+
+// One work-item per pixel: the reference's render_diffuse_photons_reference, in float32.
+__kernel void render_photons(
+    __global const float *sigma_t,    // (nk, nj, ni) 1/mm
+    __global const float *sigma_s,
+    __global const float *phi,        // (nk, nj, ni, 12) fluence per link cone
+    __constant const float *links_lps,  // (12, 3) unit link directions in LPS
+    __global float *radiance,         // (height, width)
+    int width, int height,
+    int ni, int nj, int nk,
+    float unit_mm, float eccentricity, float step_links, float background, float min_transmittance,
+    int orthographic,
+    // The camera: LPS (for the phase) and the grid frame in links (for the samples).
+    float eye_x, float eye_y, float eye_z, float fwd_x, float fwd_y, float fwd_z,
+    float right_x, float right_y, float right_z, float up_x, float up_y, float up_z,
+    float geye_x, float geye_y, float geye_z, float gfwd_x, float gfwd_y, float gfwd_z,
+    float gright_x, float gright_y, float gright_z, float gup_x, float gup_y, float gup_z,
+    float box_lo_x, float box_lo_y, float box_lo_z, float box_hi_x, float box_hi_y, float box_hi_z)
+{
+    const int px = get_global_id(0), py = get_global_id(1);
+    if (px >= width || py >= height) return;
+    const float u = ((float)px + 0.5f) / width * 2.0f - 1.0f;
+    const float v = 1.0f - ((float)py + 0.5f) / height * 2.0f;
+    const float3 fwd = (float3)(fwd_x, fwd_y, fwd_z), right = (float3)(right_x, right_y, right_z), up = (float3)(up_x, up_y, up_z);
+    const float3 gfwd = (float3)(gfwd_x, gfwd_y, gfwd_z), gright = (float3)(gright_x, gright_y, gright_z), gup = (float3)(gup_x, gup_y, gup_z);
+    float3 d_lps, o, d;
+    if (orthographic) {
+        d_lps = fwd;
+        o = (float3)(geye_x, geye_y, geye_z) + u * gright + v * gup;
+        d = gfwd;
+    } else {
+        d_lps = fwd + u * right + v * up;
+        o = (float3)(geye_x, geye_y, geye_z);
+        d = gfwd + u * gright + v * gup;
+    }
+    d_lps = normalize(d_lps);
+    d = normalize(d);
+    // The box, clipped to t >= 0 (an axis-parallel ray: its slab is all or nothing).
+    const float3 lo = (float3)(box_lo_x, box_lo_y, box_lo_z), hi = (float3)(box_hi_x, box_hi_y, box_hi_z);
+    const float3 inv = 1.0f / d;
+    const float3 t0s = (lo - o) * inv, t1s = (hi - o) * inv;
+    const float3 tn = fmin(t0s, t1s), tf = fmax(t0s, t1s);
+    const float t0 = fmax(fmax(fmax(tn.x, tn.y), tn.z), 0.0f), t1 = fmin(fmin(tf.x, tf.y), tf.z);
+    float colour = 0.0f, trans = 1.0f;
+    if (t1 > t0) {
+        // The eye sees light travelling against the ray: each link's phase weight, once per ray.
+        float w[12];
+        const float k = eccentricity;
+        for (int c = 0; c < 12; ++c) {
+            const float cs = -(links_lps[3 * c] * d_lps.x + links_lps[3 * c + 1] * d_lps.y + links_lps[3 * c + 2] * d_lps.z);
+            const float den = 1.0f - k * cs;
+            w[c] = (1.0f - k * k) / (12.566370614f * den * den);
+        }
+        const int n_steps = (int)ceil((t1 - t0) / step_links);
+        for (int m = 0; m < n_steps && trans >= min_transmittance; ++m) {
+            const float start = t0 + m * step_links;
+            const float seg = fmin(step_links, t1 - start);
+            const float3 p = o + (start + 0.5f * seg) * d;
+            size_t site[6];
+            float weight[6];
+            fcc_delaunay(p, ni, nj, nk, site, weight);
+            float st = 0.0f, ss = 0.0f, source = 0.0f;
+            for (int s = 0; s < 6; ++s) {
+                const float ws = weight[s];
+                st += ws * sigma_t[site[s]];
+                ss += ws * sigma_s[site[s]];
+                __global const float *f = phi + site[s] * 12;
+                float lit = 0.0f;
+                for (int c = 0; c < 12; ++c) lit += w[c] * f[c];
+                source += ws * lit;
+            }
+            source *= ss;
+            const float length = seg * unit_mm;
+            const float absorbed = -expm1(-st * length);
+            colour += trans * (st * length > 1e-12f ? source * absorbed / st : source * length);
+            trans *= 1.0f - absorbed;
+        }
+    }
+    radiance[py * width + px] = colour + trans * background;
+}

@@ -53,6 +53,10 @@ __all__ = [
     "trace_diffuse_photons",
     "trace_diffuse_photons_reference",
     "PHOTONS_PER_LAUNCH",
+    "fluence_estimate_reference",
+    "render_diffuse_photons_reference",
+    "render_diffuse_photons",
+    "PhotonImage",
 ]
 
 #: Draws a photon may take per site: the roulette and the scattering link.
@@ -101,10 +105,12 @@ class PhotonMedium:
         return float(self.unit_mm**3 / np.sqrt(2.0))
 
     def box_mm(self) -> tuple[np.ndarray, np.ndarray]:
-        """The grid-frame box (x, y, z mm) that holds every site, and half a link around it."""
+        """The medium's grid-frame box (x, y, z mm): the sites' hull grown by half a link across the
+        layers and half a layer along z, so each boundary site's share of the light is its own cell's."""
         nk, nj, ni = self.shape
         hi = np.array([ni - 1 + (0.5 if nk > 1 else 0.0), nj - 1 + (0.5 if nk > 1 else 0.0), (nk - 1) * FCC_VZ[2]])
-        return np.full(3, -0.5) * self.unit_mm, (hi + 0.5) * self.unit_mm
+        margin = np.array([0.5, 0.5, 0.5 * FCC_VZ[2]])
+        return -margin * self.unit_mm, (hi + margin) * self.unit_mm
 
 
 def photon_medium(lattice_volume: LatticeVolume, *, absorption_per_mm: float, scattering_per_mm: float,
@@ -331,7 +337,7 @@ class DiffusePhotons:
     ``power_per_photon``: the light's power each carries (irradiance 1 across its rectangle);
     ``emitted`` (the rectangle's photons), ``entered`` (those that met the box), ``absorbed``,
     ``escaped``, ``stopped`` (after ``max_steps``), ``scattered`` (events), ``steps`` (sites visited);
-    ``seconds``, ``backend``.
+    ``seconds``, ``backend``; the ``medium`` and the phase function's ``eccentricity`` they were traced with.
     """
 
     counts: np.ndarray = field(repr=False)
@@ -346,6 +352,7 @@ class DiffusePhotons:
     seconds: float
     backend: str
     medium: PhotonMedium = field(repr=False)
+    eccentricity: float = 0.0
 
     @property
     def nbytes(self) -> int:
@@ -356,18 +363,14 @@ class DiffusePhotons:
         return self.counts * (self.power_per_photon * self.medium.unit_mm / self.medium.site_volume_mm3)
 
 
-def _check_trace(medium: PhotonMedium, n_photons: int, max_steps: int, phase_table) -> np.ndarray:
+def _check_trace(medium: PhotonMedium, n_photons: int, max_steps: int, eccentricity: float, phase: str) -> np.ndarray:
     if not isinstance(medium, PhotonMedium):
         raise RenderError(f"medium must be a PhotonMedium (photon_medium(...)), got {type(medium).__name__}")
     if not (isinstance(n_photons, (int, np.integer)) and 0 <= n_photons < 2**32):
         raise RenderError(f"n_photons must be an integer in [0, 2^32), got {n_photons!r}")
     if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
         raise RenderError(f"max_steps must be a positive integer, got {max_steps!r}")
-    table = np.asarray(phase_table, dtype=np.float64)
-    if table.shape != (12, 12) or not np.all(np.isfinite(table)) or np.any(table < 0) \
-            or not np.allclose(table.sum(axis=1), 1.0, atol=1e-6):  # fmt: skip
-        raise RenderError("phase_table must be 12 x 12, >= 0, each row summing to 1 (fcc_phase_table(...))")
-    return table
+    return fcc_phase_table(eccentricity, method=phase)
 
 
 def _sample_rows(cdf: np.ndarray, rows: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -376,11 +379,11 @@ def _sample_rows(cdf: np.ndarray, rows: np.ndarray, xi: np.ndarray) -> np.ndarra
 
 
 def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLight, n_photons: int, *,
-                                    phase_table: np.ndarray | None = None, seed: int = 0,
+                                    eccentricity: float = 0.0, phase: str = "integral", seed: int = 0,
                                     max_steps: int = 1 << 16) -> DiffusePhotons:  # fmt: skip
     """The float64 definition of :func:`trace_diffuse_photons`: all photons stepped together in numpy."""
     start = time.perf_counter()
-    table = _check_trace(medium, n_photons, max_steps, fcc_phase_table(0.0) if phase_table is None else phase_table)
+    table = _check_trace(medium, n_photons, max_steps, eccentricity, phase)
     cdf = np.cumsum(table, axis=1)
     emission = _emission(medium, light)
     photon = np.arange(n_photons, dtype=np.uint32)
@@ -427,7 +430,8 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
             alive[:] = False
         p, ijk, link = p[alive], ijk[alive], link[alive]
     return DiffusePhotons(counts, emission.area_mm2 / max(n_photons, 1), int(n_photons), int(hit.sum()), absorbed,
-                          escaped, stopped, scattered, steps, time.perf_counter() - start, "reference", medium)  # fmt: skip
+                          escaped, stopped, scattered, steps, time.perf_counter() - start, "reference", medium,
+                          float(eccentricity))  # fmt: skip
 
 
 #: Photons per kernel launch (bounds the per-photon outcome buffers: 9 bytes each).
@@ -435,8 +439,8 @@ PHOTONS_PER_LAUNCH = 1 << 20
 
 
 def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photons: int, *,
-                          phase_table: np.ndarray | None = None, seed: int = 0, max_steps: int = 1 << 16,
-                          backend: str = "auto") -> DiffusePhotons:  # fmt: skip
+                          eccentricity: float = 0.0, phase: str = "integral", seed: int = 0,
+                          max_steps: int = 1 << 16, backend: str = "auto") -> DiffusePhotons:  # fmt: skip
     """Trace ``n_photons`` from a directional light along the FCC links of ``medium`` (see the module).
 
     Parameters
@@ -447,8 +451,10 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
         Its rays' direction (LPS); irradiance 1 across the rectangle that covers the lattice's box.
     n_photons : int
         Photons started on that rectangle (those that miss the box are counted as emitted, not traced).
-    phase_table : (12, 12) ndarray, optional
-        :func:`fcc_phase_table`; default isotropic (``fcc_phase_table(0.0)``).
+    eccentricity : float
+        Schlick's ``k`` in (-1, 1): 0 isotropic, > 0 forward, < 0 backward scattering.
+    phase : {"integral", "sampled"}
+        How the link table is made (:func:`fcc_phase_table`).
     seed : int
         The same seed gives the same counts.
     max_steps : int
@@ -462,14 +468,14 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     from .._backend import resolve_backend
 
     if resolve_backend(backend) == "reference":
-        return trace_diffuse_photons_reference(medium, light, n_photons, phase_table=phase_table, seed=seed,
-                                               max_steps=max_steps)  # fmt: skip
+        return trace_diffuse_photons_reference(medium, light, n_photons, eccentricity=eccentricity, phase=phase,
+                                               seed=seed, max_steps=max_steps)  # fmt: skip
     import pyopencl as cl
 
     from .._backend import build_program, opencl_backend, set_kernel_arguments
 
     start = time.perf_counter()
-    table = _check_trace(medium, n_photons, max_steps, fcc_phase_table(0.0) if phase_table is None else phase_table)
+    table = _check_trace(medium, n_photons, max_steps, eccentricity, phase)
     ocl = opencl_backend()
     ctx, queue = ocl.context, ocl.queue
     emission = _emission(medium, light)
@@ -517,4 +523,251 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     queue.finish()
     return DiffusePhotons(counts, emission.area_mm2 / max(int(n_photons), 1), int(n_photons),
                           int(n_photons) - int(tallies[0]), int(tallies[1]), int(tallies[2]), int(tallies[3]),
-                          n_scattered, n_steps, time.perf_counter() - start, "opencl", medium)  # fmt: skip
+                          n_scattered, n_steps, time.perf_counter() - start, "opencl", medium, float(eccentricity))  # fmt: skip
+
+
+# -- pass 2: the radiance estimate (eq. 4.14) and the image --------------------------------------------
+
+#: The radiance estimate's smoothing filter: the normalised exp(-2 r^2) of ch. 4.3 (r in links) over
+#: the sites within this many links (55 of them; weight e^-8 = 3e-4 at the edge).
+GAUSSIAN_REACH_LINKS = 2.0
+
+
+@lru_cache(maxsize=2)
+def gaussian_stencil(parity: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sites within :data:`GAUSSIAN_REACH_LINKS` of a site in a layer of this parity: their
+    ``(di, dj, dk)`` offsets (m, 3) and weights ``exp(-2 r^2)`` (m,), not normalised."""
+    offsets, weights = [], []
+    for dk in range(-2, 3):
+        shift = 0.5 * (((parity + dk) & 1) - parity)  # odd layers sit half a diagonal over
+        for dj in range(-3, 4):
+            for di in range(-3, 4):
+                r2 = (di + shift) ** 2 + (dj + shift) ** 2 + (dk * FCC_VZ[2]) ** 2
+                if r2 <= GAUSSIAN_REACH_LINKS**2 + 1e-9:
+                    offsets.append((di, dj, dk))
+                    weights.append(np.exp(-2.0 * r2))
+    return np.array(offsets, dtype=np.int64), np.array(weights)
+
+
+def fluence_estimate_reference(photons: DiffusePhotons) -> np.ndarray:
+    """Eq. 4.14's inner sum at every site: the fluence rate per link cone (power / mm^2), ``(k, j, i, 12)``,
+    smoothed by the normalised Gaussian over the sites within two links (those of the lattice)."""
+    counts = photons.counts.astype(np.float64)
+    nk, nj, ni, _ = counts.shape
+    pad = 3
+    padded = np.zeros((nk + 4, nj + 2 * pad, ni + 2 * pad, 12))
+    padded[2:-2, pad:-pad, pad:-pad] = counts
+    inside = np.zeros((nk + 4, nj + 2 * pad, ni + 2 * pad))
+    inside[2:-2, pad:-pad, pad:-pad] = 1.0
+    out = np.zeros_like(counts)
+    for parity in (0, 1):
+        layers = np.arange(parity, nk, 2)
+        if layers.size == 0:
+            continue
+        acc = np.zeros((layers.size, nj, ni, 12))
+        norm = np.zeros((layers.size, nj, ni))
+        for (di, dj, dk), w in zip(*gaussian_stencil(parity), strict=True):
+            k = layers + dk + 2
+            acc += w * padded[k, pad + dj : pad + dj + nj, pad + di : pad + di + ni]
+            norm += w * inside[k, pad + dj : pad + dj + nj, pad + di : pad + di + ni]
+        out[layers] = acc / norm[..., None]
+    return out * (photons.power_per_photon * photons.medium.unit_mm / photons.medium.site_volume_mm3)
+
+
+def _delaunay_sites(shape: tuple[int, int, int], points_links: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """FCC Delaunay interpolation (:func:`~latticecad.rendering._lattice_volume.fcc_delaunay_cell`) at
+    grid-frame points in links (n, 3): the flat site indices (n, 6) into a layered ``(k, j, i)`` array,
+    each clamped to its own parity's layers as the lattice caster clamps, and their weights (n, 6)."""
+    from .._lattice_volume import fcc_delaunay_cell
+
+    nk, nj, ni = shape
+    x, y, z = points_links.T
+    abc = np.stack([x + y, x - y, np.sqrt(2.0) * z], axis=1)
+    corner = np.floor(abc)
+    offsets, weights = fcc_delaunay_cell(abc - corner, corner.sum(axis=1).astype(np.int64) % 2)
+    site = np.rint(corner[:, None, :] + offsets).astype(np.int64)
+    a, b, c = site[..., 0], site[..., 1], site[..., 2]
+    p = c & 1
+    k = np.clip((c - p) // 2, 0, (nk - p + 1) // 2 - 1) * 2 + p  # nk >= 2: both parities have layers
+    i = np.clip((a + b - p) // 2, 0, ni - 1)
+    j = np.clip((a - b - p) // 2, 0, nj - 1)
+    return (k * nj + j) * ni + i, weights
+
+
+def _check_render(photons: DiffusePhotons, step_links: float, min_transmittance: float) -> None:
+    if not isinstance(photons, DiffusePhotons):
+        raise RenderError(f"photons must come from trace_diffuse_photons, got {type(photons).__name__}")
+    if photons.medium.shape[0] < 2:
+        raise RenderError("rendering interpolates between FCC layers: the medium needs at least two of them")
+    if not (np.isfinite(step_links) and 0.01 <= step_links <= 16):
+        raise RenderError(f"step_links must lie in [0.01, 16] links, got {step_links!r}")
+    if not (np.isfinite(min_transmittance) and 0 <= min_transmittance < 1):
+        raise RenderError(f"min_transmittance must lie in [0, 1), got {min_transmittance!r}")
+
+
+def _grid_rays(photons: DiffusePhotons, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The camera's rays in the grid frame (links), and where each enters and leaves the sites' box."""
+    from .._scene import intersect_box
+
+    med = photons.medium
+    origins, directions = camera.rays()
+    a = med.direction * med.unit_mm  # LPS = origin + a @ (x, y, z) links
+    a_inv = np.linalg.inv(a)
+    o = (origins.reshape(-1, 3) - np.asarray(med.origin_lps_mm)) @ a_inv.T
+    d = directions.reshape(-1, 3) @ a_inv.T
+    d_len = np.linalg.norm(d, axis=1)  # links per mm along the ray
+    d = d / d_len[:, None]
+    lo, hi = med.box_mm()
+    t0, t1 = intersect_box(o, d, lo / med.unit_mm, hi / med.unit_mm)
+    return o, d, t0, t1
+
+
+def render_diffuse_photons_reference(photons: DiffusePhotons, camera, *, step_links: float = 0.5,
+                                     background: float = 0.0, min_transmittance: float = 1e-3) -> np.ndarray:  # fmt: skip
+    """The float64 definition of the photon image: radiance (power / mm^2 / sr) per pixel, ``(H, W)``.
+
+    Along each view ray, samples every ``step_links`` (links) from where it enters the medium's box
+    (:meth:`PhotonMedium.box_mm`, the one the photons entered; beyond the outer sites their values): at
+    each, ``sigma_t``, ``sigma_s`` and the fluence per link cone ``phi_j`` (:func:`fluence_estimate_reference`)
+    interpolated on FCC's Delaunay cells; the light scattered towards the eye is ``sigma_s sum_j
+    f(w_j . -d) phi_j`` (eq. 4.14, ``f`` the Schlick phase function of the trace, ``d`` the ray's
+    direction); segments composite front to back as emission-absorption with constant coefficients
+    (``L (1 - exp(-sigma_t h)) / sigma_t`` each) until the transmittance falls below
+    ``min_transmittance``. What the ray leaves untouched sees ``background``.
+    """
+    _check_render(photons, step_links, min_transmittance)
+    med = photons.medium
+    phi = fluence_estimate_reference(photons).reshape(-1, 12)
+    sigma_t = (med.sigma_a_per_mm.astype(np.float64) + med.sigma_s_per_mm).ravel()
+    sigma_s = med.sigma_s_per_mm.astype(np.float64).ravel()
+    links = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
+    o, d, t0, t1 = _grid_rays(photons, camera)
+    # The eye sees light travelling against the ray: the phase weight of each link, once per ray.
+    d_lps = camera.rays()[1].reshape(-1, 3)
+    grid_to_lps = med.direction
+    w = schlick_phase((links @ grid_to_lps.T) @ (-d_lps).T, photons.eccentricity).T  # (rays, 12)
+    colour = np.zeros(len(o))
+    trans = np.ones(len(o))
+    rays = np.flatnonzero(t1 > t0)
+    n_steps = np.ceil((t1[rays] - t0[rays]) / step_links).astype(np.int64)
+    for m in range(int(n_steps.max()) if rays.size else 0):  # segment m of every ray still going
+        live = rays[(n_steps > m) & (trans[rays] >= min_transmittance)]
+        seg = np.minimum(step_links, t1[live] - (t0[live] + m * step_links))  # the last segment is shorter
+        t = t0[live] + m * step_links + 0.5 * seg
+        idx, wt = _delaunay_sites(med.shape, o[live] + t[:, None] * d[live])
+        st = np.sum(wt * sigma_t[idx], axis=1)
+        ss = np.sum(wt * sigma_s[idx], axis=1)
+        phi_here = np.einsum("nk,nkc->nc", wt, phi[idx])
+        source = ss * np.sum(w[live] * phi_here, axis=1)
+        length = seg * med.unit_mm
+        with np.errstate(invalid="ignore", divide="ignore"):
+            absorbed = -np.expm1(-st * length)
+            emitted = np.where(st * length > 1e-12, source * absorbed / st, source * length)
+        colour[live] += trans[live] * emitted
+        trans[live] *= 1.0 - absorbed
+    return (colour + trans * background).reshape(camera.height, camera.width)
+
+
+@dataclass(frozen=True, eq=False)
+class PhotonImage:
+    """A rendered photon image: ``radiance`` (H, W) float32 (power / mm^2 / sr, irradiance 1 at the light),
+    the seconds of the fluence estimate and of the rays, and the backend."""
+
+    radiance: np.ndarray = field(repr=False)
+    fluence_seconds: float
+    render_seconds: float
+    backend: str
+
+    def rgba(self, *, exposure: float | None = None) -> np.ndarray:
+        """Grey RGBA (H, W, 4) for :func:`~latticecad.rendering.save_png`: radiance x ``exposure``
+        (default: the 99.5th percentile maps to 1), clipped, opaque."""
+        r = np.asarray(self.radiance, dtype=np.float64)
+        if exposure is None:
+            top = float(np.percentile(r, 99.5)) if r.size else 0.0
+            exposure = 1.0 / top if top > 0 else 1.0
+        g = np.clip(r * exposure, 0.0, 1.0)
+        return np.stack([g, g, g, np.ones_like(g)], axis=-1)
+
+
+def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float = 0.5, background: float = 0.0,
+                           min_transmittance: float = 1e-3, backend: str = "auto") -> PhotonImage:  # fmt: skip
+    """Pass 2: the image of traced photons through the camera (see :func:`render_diffuse_photons_reference`,
+    the definition; the kernels ``fluence_estimate`` and ``render_photons`` in ``kernels/photons.cl``).
+
+    Parameters
+    ----------
+    photons : DiffusePhotons
+    camera : Camera
+    step_links : float
+        The view rays' step, in links (0.01-16).
+    background : float
+        Radiance behind the medium.
+    min_transmittance : float
+        A ray stops once less of the background than this shows through (0: never).
+    backend : {"auto", "opencl", "reference"}
+    """
+    from .._backend import resolve_backend
+
+    _check_render(photons, step_links, min_transmittance)
+    if resolve_backend(backend) == "reference":
+        start = time.perf_counter()
+        radiance = render_diffuse_photons_reference(photons, camera, step_links=step_links, background=background,
+                                                    min_transmittance=min_transmittance)  # fmt: skip
+        return PhotonImage(radiance.astype(np.float32), 0.0, time.perf_counter() - start, "reference")
+    import pyopencl as cl
+
+    from .._backend import build_program, opencl_backend, set_kernel_arguments
+
+    ocl = opencl_backend()
+    ctx, queue = ocl.context, ocl.queue
+    mf = cl.mem_flags
+    med = photons.medium
+    nk, nj, ni = med.shape
+    program = build_program(ocl, "photons.cl", {})
+    start = time.perf_counter()
+    counts_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(photons.counts))
+    phi_buf = cl.Buffer(ctx, mf.READ_WRITE, nk * nj * ni * 12 * 4)
+    stencils = []
+    for parity in (0, 1):
+        offsets, weights = gaussian_stencil(parity)
+        packed = np.zeros((len(offsets), 4), dtype=np.int32)
+        packed[:, :3] = offsets
+        stencils += [cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=packed),
+                     cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=weights.astype(np.float32))]  # fmt: skip
+    estimate = cl.Kernel(program, "fluence_estimate")
+    set_kernel_arguments(estimate, counts=counts_buf, phi=phi_buf, stencil_even=stencils[0], stencil_odd=stencils[2],
+                         weight_even=stencils[1], weight_odd=stencils[3], stencil_size=len(gaussian_stencil(0)[0]),
+                         ni=ni, nj=nj, nk=nk,
+                         scale=photons.power_per_photon * med.unit_mm / med.site_volume_mm3)  # fmt: skip
+    cl.enqueue_nd_range_kernel(queue, estimate, (ni, nj, nk), None)
+    queue.finish()
+    fluence_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    sigma_t = (med.sigma_a_per_mm.astype(np.float64) + med.sigma_s_per_mm).astype(np.float32)
+    t_buf, s_buf = ocl.read_only_buffer(sigma_t), ocl.read_only_buffer(med.sigma_s_per_mm)
+    links = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
+    links_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=(links @ med.direction.T).astype(np.float32))
+    radiance = np.empty((camera.height, camera.width), dtype=np.float32)
+    out_buf = cl.Buffer(ctx, mf.WRITE_ONLY, radiance.nbytes)
+    forward, right_half, up_half = camera.image_plane()
+    eye = np.asarray(camera.position_lps_mm)
+    a_inv = np.linalg.inv(med.direction * med.unit_mm)  # LPS -> grid frame, links
+    geye = a_inv @ (eye - np.asarray(med.origin_lps_mm))
+    gfwd, gright, gup = a_inv @ forward, a_inv @ right_half, a_inv @ up_half
+    lo, hi = (b / med.unit_mm for b in med.box_mm())
+    kernel = cl.Kernel(program, "render_photons")
+    vectors = {}
+    for name, vec in (("eye", eye), ("fwd", forward), ("right", right_half), ("up", up_half), ("geye", geye),
+                      ("gfwd", gfwd), ("gright", gright), ("gup", gup), ("box_lo", lo), ("box_hi", hi)):  # fmt: skip
+        vectors.update({f"{name}_{axis}": float(c) for axis, c in zip("xyz", vec, strict=True)})
+    set_kernel_arguments(kernel, sigma_t=t_buf, sigma_s=s_buf, phi=phi_buf, links_lps=links_buf, radiance=out_buf,
+                         width=camera.width, height=camera.height, ni=ni, nj=nj, nk=nk, unit_mm=med.unit_mm,
+                         eccentricity=photons.eccentricity, step_links=step_links, background=background,
+                         min_transmittance=min_transmittance, orthographic=int(camera.projection == "orthographic"),
+                         **vectors)  # fmt: skip
+    tile = 8
+    cl.enqueue_nd_range_kernel(queue, kernel, (-(-camera.width // tile) * tile, -(-camera.height // tile) * tile),
+                               (tile, tile))  # fmt: skip
+    cl.enqueue_copy(queue, radiance, out_buf)
+    queue.finish()
+    return PhotonImage(radiance, fluence_seconds, time.perf_counter() - start, "opencl")
