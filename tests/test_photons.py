@@ -163,7 +163,7 @@ def test_an_absorbing_medium_passes_photons_on_with_the_exact_survival_per_link(
 
 
 def test_light_between_links_enters_on_the_face_it_points_through():
-    med = PhotonMedium(np.zeros((8, 8, 8)), np.zeros((8, 8, 8)), 1.0)
+    med = PhotonMedium(np.full((8, 8, 8), 0.002), np.zeros((8, 8, 8)), 1.0)  # a faint absorber: nothing turns
     r = trace_diffuse_photons_reference(med, DirectionalLight((0.0, 0.0, 1.0)), 40000, seed=4)
     # Straight up: the square face of links 2-5 (vz with both signs of x and y), a quarter each.
     # Every photon enters in the bottom layer and none comes back to it.
@@ -171,7 +171,7 @@ def test_light_between_links_enters_on_the_face_it_points_through():
     share = r.counts[0].sum(axis=(0, 1)) / r.entered
     np.testing.assert_allclose(share[[2, 3, 4, 5]], 0.25, atol=0.01)
     assert share[[0, 1, 6, 7, 8, 9, 10, 11]].sum() == 0
-    assert r.absorbed == 0 and r.scattered == 0 and r.escaped == r.entered
+    assert r.scattered == 0 and r.absorbed + r.escaped == r.entered and r.absorbed < 0.05 * r.entered
 
 
 @pytest.mark.parametrize("backend", ["reference", "opencl"])
@@ -181,7 +181,7 @@ def test_extremes_no_medium_opaque_medium_endless_scattering_one_site_no_photons
     light = DirectionalLight((0.3, 0.5, 0.8))
     empty = PhotonMedium(np.zeros((5, 6, 7)), np.zeros((5, 6, 7)), 1.0)
     r = trace_diffuse_photons(empty, light, 5000, seed=1, backend=backend)
-    assert r.absorbed == 0 and r.scattered == 0 and r.escaped == r.entered > 0
+    assert r.entered == 0 and r.counts.sum() == 0  # no medium to enter: every photon passes through
     opaque = PhotonMedium(np.full((5, 6, 7), 1e6), np.zeros((5, 6, 7)), 1.0)
     r = trace_diffuse_photons(opaque, light, 5000, seed=1, backend=backend)
     assert r.absorbed == r.entered and r.counts.sum() == r.entered  # each counted once, where it entered

@@ -2,7 +2,7 @@
 // rendering/renderers/_photons.py (trace_diffuse_photons_reference), which this follows step for step.
 //
 // One work-item per photon: its start on the light's rectangle, the site nearest to where it meets
-// the lattice's box (eq. 4.2-4.8), its entry link from the light direction's barycentric weights
+// the medium (eq. 4.2-4.8), its entry link from the light direction's barycentric weights
 // (eq. 4.10, the same for every photon of a directional light: entry_cdf), then from site to site
 // along the links (Table 4.1): counted at each site with its link, Russian roulette (eq. 4.11),
 // a new link from the phase table's row on scattering (eq. 4.13: phase_cdf).
@@ -33,8 +33,8 @@ inline int sample_cdf(__constant const float *cdf, float xi) {  // the first ent
 }
 
 __kernel void trace_photons(
-    __global const float *sigma_a,     // (nk, nj, ni) 1/mm
-    __global const float *sigma_t,     // sigma_a + sigma_s
+    __global const float2 *roulette,   // (nk, nj, ni): per site, the probabilities (absorbed, any event) a link
+    __global const float *sigma_t,     // sigma_a + sigma_s, 1/mm (where the medium begins)
     __global volatile uint *counts,    // (nk, nj, ni, 12)
     __global uchar *outcome,           // per photon: MISSED, ABSORBED, ESCAPED, STOPPED
     __global uint *scattered,          // per photon: scattering events
@@ -52,7 +52,9 @@ __kernel void trace_photons(
     uint seed_hash,                    // mix32(seed)
     uint first_photon,                 // this launch's first photon number
     uint n_photons,
-    uint max_steps)
+    uint max_steps,
+    float entry_step_mm,
+    float entry_min_depth)
 {
     const uint g = get_global_id(0);
     if (g >= n_photons) return;
@@ -73,23 +75,35 @@ __kernel void trace_photons(
         outcome[g] = MISSED;
         return;
     }
-    const float3 p = (o + fmax(near, 0.0f) * d) / unit_mm;
-
-    // The nearest site (eq. 4.2-4.8): the closer of the two layers' rounded sites (ties: the upper).
-    const float kz = p.z / LAYER_HEIGHT;
-    const int k0 = (int)floor(kz);
-    int best_i = 0, best_j = 0, best_k = 0;
-    float best_d2 = INFINITY;
-    for (int layer = 0; layer < 2; ++layer) {
-        const int k = k0 + layer;
-        const float shift = (k & 1) ? 0.5f : 0.0f;
-        const float xl = p.x - shift, yl = p.y - shift;
-        const int i = (int)floor(xl + 0.5f), j = (int)floor(yl + 0.5f);
-        const float dz = (kz - (float)k) * LAYER_HEIGHT;
-        const float d2 = (xl - i) * (xl - i) + (yl - j) * (yl - j) + dz * dz;
-        if (!(best_d2 < d2)) { best_i = i; best_j = j; best_k = k; best_d2 = d2; }
+    // Follow the exact ray to the medium (the reference's _entry): the first sample, every
+    // entry_step_mm, whose nearest site (eq. 4.2-4.8; ties: the upper layer) has an optical depth of
+    // entry_min_depth a link or more.
+    int i = 0, j = 0, k = 0;
+    bool found = false;
+    for (int m = 0; !found; ++m) {
+        const float s = fmax(near, 0.0f) + m * entry_step_mm;
+        if (!(s < far)) break;
+        const float3 p = (o + s * d) / unit_mm;
+        const float kz = p.z / LAYER_HEIGHT;
+        const int k0 = (int)floor(kz);
+        int best_i = 0, best_j = 0, best_k = 0;
+        float best_d2 = INFINITY;
+        for (int layer = 0; layer < 2; ++layer) {
+            const int kk = k0 + layer;
+            const float shift = (kk & 1) ? 0.5f : 0.0f;
+            const float xl = p.x - shift, yl = p.y - shift;
+            const int ii = (int)floor(xl + 0.5f), jj = (int)floor(yl + 0.5f);
+            const float dz = (kz - (float)kk) * LAYER_HEIGHT;
+            const float d2 = (xl - ii) * (xl - ii) + (yl - jj) * (yl - jj) + dz * dz;
+            if (!(best_d2 < d2)) { best_i = ii; best_j = jj; best_k = kk; best_d2 = d2; }
+        }
+        i = clamp(best_i, 0, ni - 1); j = clamp(best_j, 0, nj - 1); k = clamp(best_k, 0, nk - 1);
+        found = sigma_t[((size_t)k * nj + j) * ni + i] * unit_mm >= entry_min_depth;
     }
-    int i = clamp(best_i, 0, ni - 1), j = clamp(best_j, 0, nj - 1), k = clamp(best_k, 0, nk - 1);
+    if (!found) {
+        outcome[g] = MISSED;
+        return;
+    }
     int link = sample_cdf(entry_cdf, uniform(seed_hash, photon, 2u));
 
     // Table 4.1: (di, dj, dk) and whether the layer's parity adds to di and dj.
@@ -104,12 +118,10 @@ __kernel void trace_photons(
         atomic_inc(&counts[site * 12 + link]);
         const uint counter = 3u + 2u * step;
         const float xi = uniform(seed_hash, photon, counter);
-        const float st = sigma_t[site];
-        const float interact = -expm1(-st * unit_mm);
-        const float p_absorb = st > 0.0f ? interact * sigma_a[site] / st : 0.0f;
+        const float2 p = roulette[site];
         ++step;
-        if (xi < p_absorb) { end = ABSORBED; break; }
-        if (xi < interact) {
+        if (xi < p.x) { end = ABSORBED; break; }
+        if (xi < p.y) {
             link = sample_cdf(phase_cdf + 12 * link, uniform(seed_hash, photon, counter + 1u));
             ++n_scattered;
         }

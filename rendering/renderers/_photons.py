@@ -2,10 +2,11 @@
 
 A medium is an FCC :class:`~latticecad.rendering.LatticeVolume` of densities ``rho`` with
 absorption and scattering ``sigma_a = a rho``, ``sigma_s = s rho`` (1/mm, eq. 4.17). Photons leave
-a directional light, enter the lattice at the site nearest to where they meet its box, and move
+a directional light, enter the lattice at the site nearest to where they meet the medium, and move
 only along the 12 links between neighbouring sites (Table 4.1, one unit ``l`` long):
 
-1. **Entry** (eq. 4.10): the photon's direction ``w`` meets the cuboctahedron of the 12 link
+1. **Entry** (eq. 4.10): the photon follows its exact ray to the medium's boundary (the first site with
+   an optical depth of 1e-3 a link), the site there is its first; its direction ``w`` meets the cuboctahedron of the 12 link
    vectors at ``v`` on one of its 14 faces; the photon takes the face's link ``k`` with probability
    its barycentric weight (``w_k``: the product of the areas ``A(v, v_t, v_t+1)`` over the face's
    edges not at vertex ``k``; on a triangle the usual barycentric coordinates, on a square the
@@ -61,6 +62,10 @@ __all__ = [
 
 #: Draws a photon may take per site: the roulette and the scattering link.
 DRAWS_PER_STEP = 2
+#: A photon enters the medium at the first site along its exact ray with at least this optical depth a link,
+#: looked for in steps of ENTRY_STEP_LINKS (see ``_entry``).
+ENTRY_MIN_DEPTH = 1e-3
+ENTRY_STEP_LINKS = 0.5
 #: Bytes a site's counts take on the device (12 uint32).
 COUNT_BYTES_PER_SITE = 12 * 4
 
@@ -313,20 +318,38 @@ def _emission(medium: PhotonMedium, light: DirectionalLight) -> _Emission:
 
 
 def _entry(medium: PhotonMedium, emission: _Emission, origins: np.ndarray):
-    """Where each photon from ``origins`` first meets the box: (hit mask, the nearest site (n, 3) i j k)."""
+    """Where each photon from ``origins`` meets the medium: (mask, the site (n, 3) i j k).
+
+    From where it enters the box, the photon's exact ray is followed in steps of
+    :data:`ENTRY_STEP_LINKS` to the first sample whose nearest site holds medium (an optical depth of at
+    least :data:`ENTRY_MIN_DEPTH` a link); that site is its entry. Empty space is crossed in the light's
+    own direction: on links it would fan out by up to 35 degrees on its way to the medium.
+    """
     lo, hi = medium.box_mm()
     d = emission.direction
     with np.errstate(divide="ignore", invalid="ignore"):
         t0, t1 = (lo - origins) / d, (hi - origins) / d
-    near = np.nanmax(np.minimum(t0, t1), axis=1)
+    near = np.maximum(np.nanmax(np.minimum(t0, t1), axis=1), 0.0)
     far = np.nanmin(np.maximum(t0, t1), axis=1)
-    hit = far > np.maximum(near, 0.0)
-    point = origins + np.maximum(near, 0.0)[:, None] * d
-    site = fcc_nearest_site(point / medium.unit_mm)
     nk, nj, ni = medium.shape
-    # The box is half a link wider than the sites: clamp the nearest site into the lattice.
-    site = np.stack([np.clip(site[:, 0], 0, ni - 1), np.clip(site[:, 1], 0, nj - 1), np.clip(site[:, 2], 0, nk - 1)], 1)
-    return hit, site
+    depth = (medium.sigma_a_per_mm.astype(np.float64) + medium.sigma_s_per_mm) * medium.unit_mm
+    h = ENTRY_STEP_LINKS * medium.unit_mm
+    found = np.zeros(len(origins), dtype=bool)
+    site = np.zeros((len(origins), 3), dtype=np.int64)
+    todo = np.flatnonzero(far > near)
+    m = 0
+    while todo.size:
+        s = near[todo] + m * h
+        todo = todo[s < far[todo]]
+        s = near[todo] + m * h
+        at = fcc_nearest_site((origins[todo] + s[:, None] * d) / medium.unit_mm)
+        at = np.stack([np.clip(at[:, 0], 0, ni - 1), np.clip(at[:, 1], 0, nj - 1), np.clip(at[:, 2], 0, nk - 1)], 1)
+        dense = depth[at[:, 2], at[:, 1], at[:, 0]] >= ENTRY_MIN_DEPTH
+        found[todo[dense]] = True
+        site[todo[dense]] = at[dense]
+        todo = todo[~dense]
+        m += 1
+    return found, site
 
 
 @dataclass(frozen=True, eq=False)
@@ -335,7 +358,7 @@ class DiffusePhotons:
 
     ``counts[k, j, i, link]``: photons that arrived at the site along the link (uint32);
     ``power_per_photon``: the light's power each carries (irradiance 1 across its rectangle);
-    ``emitted`` (the rectangle's photons), ``entered`` (those that met the box), ``absorbed``,
+    ``emitted`` (the rectangle's photons), ``entered`` (those that met the medium), ``absorbed``,
     ``escaped``, ``stopped`` (after ``max_steps``), ``scattered`` (events), ``steps`` (sites visited);
     ``seconds``, ``backend``; the ``medium`` and the phase function's ``eccentricity`` they were traced with.
     """
@@ -373,6 +396,17 @@ def _check_trace(medium: PhotonMedium, n_photons: int, max_steps: int, eccentric
     return fcc_phase_table(eccentricity, method=phase)
 
 
+def _roulette(medium: PhotonMedium) -> tuple[np.ndarray, np.ndarray]:
+    """Per site, the probability of an event within one link, ``1 - exp(-sigma_t l)``, and of that event
+    being an absorption, ``sigma_a / sigma_t`` of it (eq. 4.11, float64)."""
+    sigma_a = medium.sigma_a_per_mm.astype(np.float64)
+    sigma_t = sigma_a + medium.sigma_s_per_mm
+    interact = -np.expm1(-sigma_t * medium.unit_mm)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        absorb = np.where(sigma_t > 0, interact * sigma_a / sigma_t, 0.0)
+    return interact, absorb
+
+
 def _sample_rows(cdf: np.ndarray, rows: np.ndarray, xi: np.ndarray) -> np.ndarray:
     """The first column whose cumulative probability exceeds ``xi``, per row of ``cdf`` picked by ``rows``."""
     return np.minimum((xi[:, None] >= cdf[rows]).sum(axis=1), cdf.shape[1] - 1)
@@ -398,8 +432,7 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
     link = _sample_rows(entry_cdf, np.zeros(len(p), dtype=np.int64), uniform_draws(seed, p, 2))
     from .._lattice import _NEIGHBOUR_TABLE
 
-    sigma_a = medium.sigma_a_per_mm.astype(np.float64)
-    sigma_t = sigma_a + medium.sigma_s_per_mm.astype(np.float64)
+    interact, absorb_p = _roulette(medium)
     absorbed = escaped = stopped = scattered = steps = 0
     step = 0
     while p.size:
@@ -408,12 +441,8 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
         steps += p.size
         counter = 3 + DRAWS_PER_STEP * step
         xi = uniform_draws(seed, p, counter)
-        st = sigma_t[k, j, i]
-        interact = -np.expm1(-st * medium.unit_mm)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            p_absorb = np.where(st > 0, interact * sigma_a[k, j, i] / st, 0.0)
-        absorb = xi < p_absorb
-        scatter = ~absorb & (xi < interact)
+        absorb = xi < absorb_p[k, j, i]
+        scatter = ~absorb & (xi < interact[k, j, i])
         absorbed += int(absorb.sum())
         scattered += int(scatter.sum())
         if scatter.any():
@@ -482,9 +511,11 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     lo, hi = medium.box_mm()
     nk, nj, ni = medium.shape
     mf = cl.mem_flags
-    sigma_t = (medium.sigma_a_per_mm.astype(np.float64) + medium.sigma_s_per_mm).astype(np.float32)
-    a_buf = ocl.read_only_buffer(medium.sigma_a_per_mm)
-    t_buf = ocl.read_only_buffer(sigma_t)
+    sigma_t = medium.sigma_a_per_mm.astype(np.float64) + medium.sigma_s_per_mm
+    interact, absorb = _roulette(medium)
+    roulette = np.ascontiguousarray(np.stack([absorb, interact], axis=-1), dtype=np.float32)
+    roulette_buf = ocl.read_only_buffer(roulette)
+    t_buf = ocl.read_only_buffer(sigma_t.astype(np.float32))
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
     counts_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=counts)
     phase_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.cumsum(table, axis=1).astype(np.float32))
@@ -504,12 +535,13 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
         n = min(per_launch, int(n_photons) - first)
         c, u, w, d = emission.corner, emission.u, emission.w, emission.direction
         set_kernel_arguments(
-            kernel, sigma_a=a_buf, sigma_t=t_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
+            kernel, roulette=roulette_buf, sigma_t=t_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
             visited=vis_buf, phase_cdf=phase_buf, entry_cdf=entry_buf, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
             box_lo_x=lo[0], box_lo_y=lo[1], box_lo_z=lo[2], box_hi_x=hi[0], box_hi_y=hi[1], box_hi_z=hi[2],
             corner_x=c[0], corner_y=c[1], corner_z=c[2], u_x=u[0], u_y=u[1], u_z=u[2], w_x=w[0], w_y=w[1], w_z=w[2],
             dir_x=d[0], dir_y=d[1], dir_z=d[2], seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
             first_photon=first, n_photons=n, max_steps=int(max_steps),
+            entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
         )  # fmt: skip
         cl.enqueue_nd_range_kernel(queue, kernel, (-(-n // 64) * 64,), None)
         cl.enqueue_copy(queue, outcome, out_buf)
