@@ -31,7 +31,7 @@ from ..rendering import Volume
 from ..rendering.files import write_json_atomically
 
 from ._biopsy_image import BiopsyImage
-from ._candidates import MIN_REGION_DIAMETER_MM, Candidate, wall_candidates
+from ._candidates import MIN_REGION_DIAMETER_MM, SPLIT_REGION_MM, Candidate, wall_candidates
 from ._size import head_diameter_mm, protrusion_apex
 from ._classifier import (
     BoostedTrees,
@@ -337,9 +337,12 @@ SAME_APEX_MM = 3.0
 
 def _one_per_polyp(candidates: list[Candidate], volume: Volume) -> list[Candidate]:
     """Best first, drop a candidate on the same protrusion as a better one (their apexes coincide: a
-    stalk and its head, two sides of one head) or on the better one's head."""
+    stalk and its head, two sides of one head), on the better one's head, or another piece of the same
+    wide capless patch of the image (its pieces stand for one flat lesion at most)."""
     kept: list[tuple[Candidate, np.ndarray]] = []
     for c in candidates:
+        if _is_piece(c) and any(_is_piece(k) and _same_region(c, k) for k, _ in kept):
+            continue
         q = np.asarray(c.position_lps_mm)
         if any(np.linalg.norm(q - np.asarray(k.position_lps_mm)) < max(MATCH_MARGIN_MM, 0.5 * k.diameter_mm + 2.0)
                for k, _ in kept):  # fmt: skip
@@ -348,6 +351,16 @@ def _one_per_polyp(candidates: list[Candidate], volume: Volume) -> list[Candidat
         if all(np.linalg.norm(apex - k_apex) >= SAME_APEX_MM for _, k_apex in kept):
             kept.append((c, apex))
     return [c for c, _ in kept]
+
+
+def _is_piece(c: Candidate) -> bool:
+    """A piece of a capless image patch too wide for one polyp (``_candidates.SPLIT_REGION_MM``)."""
+    f = c.features
+    return f.source == "biopsy image" and f.cap_area_mm2 == 0 and f.region_diameter_mm > SPLIT_REGION_MM
+
+
+def _same_region(a: Candidate, b: Candidate) -> bool:
+    return a.bbox == b.bbox and a.features.region_area_mm2 == b.features.region_area_mm2
 
 
 DEFAULT_DETECTOR = Path(__file__).with_name("models") / "default_detector.json"

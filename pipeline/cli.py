@@ -590,6 +590,48 @@ def _render_particles(args: argparse.Namespace) -> int:
     return 0
 
 
+def _render_photons(args: argparse.Namespace) -> int:
+    """``latticecad render VOLUME --renderer photons``: multiple scattering by diffuse photons on FCC links (§4.4)."""
+    from ._volume_io import load_volume
+    from ..rendering import orbit_camera, resample_volume, save_png, transfer_function_preset
+    from ..rendering._lighting import DirectionalLight
+    from ..rendering.renderers import photon_medium_from_transfer, render_diffuse_photons, trace_diffuse_photons
+    from ..rendering.renderers._photons import COUNT_BYTES_PER_SITE
+
+    for flag, value, default in (("--lattice", args.lattice, None), ("--shade", args.shade, False),
+                                 ("--shadows", args.shadows, False), ("--light-position", args.light_position, None),
+                                 ("--classification", args.classification, "post"), ("--max-error", args.max_error, None),
+                                 ("--reconstruction", args.reconstruction, "linear")):  # fmt: skip
+        if value != default:
+            raise UsageError(f"{flag} is not for --renderer photons: the volume is resampled to FCC, lit by a "
+                             "directional light (--light-azimuth, --light-elevation) through multiple scattering "
+                             "and seen through FCC's Delaunay cells")  # fmt: skip
+    volume = load_volume(args.volume, series_uid=args.series_uid)
+    tf = transfer_function_preset(args.preset)
+    lattice = resample_volume(volume, "fcc", unit_mm=args.link_mm)
+    medium = photon_medium_from_transfer(lattice, tf, albedo=args.albedo)
+    width, height = args.size
+    camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
+                          size=(width, height), projection=args.projection)  # fmt: skip
+    light = DirectionalLight.from_angles(*_light_angles(args))
+    photons = trace_diffuse_photons(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed,
+                                    backend="auto" if args.backend == "opencl" else args.backend)  # fmt: skip
+    step = args.step if args.step is not None else 0.5
+    image = render_diffuse_photons(photons, camera, step_links=step, backend="auto" if args.backend == "opencl"
+                                   else args.backend)  # fmt: skip
+    out = save_png(image.rgba(), args.out)
+    nk, nj, ni = medium.shape
+    print(f"photons: FCC {ni}x{nj}x{nk} sites, link {medium.unit_mm:.3f} mm (resampled by windowed sinc); preset "
+          f"{tf.name}, albedo {args.albedo:g}, eccentricity {args.eccentricity:g}; counts "
+          f"{medium.sigma_a_per_mm.size * COUNT_BYTES_PER_SITE / 2**20:.1f} MiB")  # fmt: skip
+    print(f"traced {photons.emitted} photons ({photons.entered} met the medium, {photons.scattered / max(photons.entered, 1):.2f} "
+          f"scatterings each, {photons.absorbed} absorbed) in {photons.seconds:.3f} s on {photons.backend}")  # fmt: skip
+    print(f"render: {image.fluence_seconds + image.render_seconds:.3f} s (fluence estimate {image.fluence_seconds:.3f} s; "
+          f"{width}x{height}, step {step:g} links)")  # fmt: skip
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     if args.candidate is not None:
         return _render_candidate(args)
@@ -597,6 +639,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
         return _render_particles(args)
     if args.slabs != 64:
         raise UsageError("--slabs is for --renderer particles")
+    if args.renderer == "photons":
+        return _render_photons(args)
+    photon_flags = (("--photons", args.photons, 1_000_000), ("--albedo", args.albedo, 0.9),
+                    ("--eccentricity", args.eccentricity, 0.0), ("--link-mm", args.link_mm, None),
+                    ("--seed", args.seed, 0))  # fmt: skip
+    for flag, value, default in photon_flags:
+        if value != default:
+            raise UsageError(f"{flag} is for --renderer photons")
     from ._volume_io import load_volume
     from ..rendering import (
         RenderSettings,
@@ -864,13 +914,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("opencl", "reference"), default="opencl")
     p.add_argument("--slabs", type=_integer(1, 4096), default=64,
                    help="with --renderer particles: slabs across the half vector (more: less error, more time)")
-    p.add_argument("--renderer", choices=("raycast", "hybrid", "auto", "particles"), default="raycast",
+    p.add_argument("--photons", type=_integer(0, 2**32 - 1), default=1_000_000,
+                   help="with --renderer photons: photons traced from the light")
+    p.add_argument("--albedo", type=_number(0.0, 1.0), default=0.9,
+                   help="with --renderer photons: the share of the transfer function's extinction that scatters")
+    p.add_argument("--eccentricity", type=_number(-0.99, 0.99), default=0.0,
+                   help="with --renderer photons: Schlick's phase function, > 0 forward, < 0 backward, 0 isotropic")
+    p.add_argument("--seed", type=int, default=0,
+                   help="with --renderer photons: the photons' random seed (the same seed, the same image)")
+    p.add_argument("--link-mm", type=_number(0.01, 100.0), default=None, metavar="MM",
+                   help="with --renderer photons: the FCC lattice's link length (default: as many sites as voxels)")
+    p.add_argument("--renderer", choices=("raycast", "hybrid", "auto", "particles", "photons"), default="raycast",
                    help="raycast: the device casts and skips empty bricks itself; hybrid: the host finds where "
                         "each 16x16 tile's rays can meet anything to show and the device casts there (section "
                         "2.2; the same image); auto: the pure caster wherever the hybrid has not been measured "
                         "faster (so far everywhere: benchmarks/bench_hybrid.py); particles: VOLUME is a point "
                         "cloud (.csv with x, y, z[, radius_mm, density] or .npz), splatted with self-shadows by "
-                        "half-angle slicing (section 3.1.2)")
+                        "half-angle slicing (section 3.1.2); photons: multiple scattering by diffuse photons traced on "
+                        "the FCC lattice's links (section 4.4), the image of their radiance estimate")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.add_argument("--memory-budget-mb", type=_number(0.001, 1e7), default=None, metavar="MB",
                    help="for a volume store (latticecad convert): the most memory its cells and the image may take "

@@ -47,6 +47,7 @@ from ..errors import RenderError
 __all__ = [
     "PhotonMedium",
     "photon_medium",
+    "photon_medium_from_transfer",
     "schlick_phase",
     "fcc_phase_table",
     "fcc_link_weights",
@@ -144,6 +145,25 @@ def photon_medium(lattice_volume: LatticeVolume, *, absorption_per_mm: float, sc
         raise RenderError(f"the densities hold {np.count_nonzero(~np.isfinite(rho))} NaN or Inf value(s)")
     rho = np.maximum(rho, 0.0)
     return PhotonMedium(absorption_per_mm * rho, scattering_per_mm * rho, float(lattice_volume.unit_mm),
+                        lattice_volume.origin_lps_mm, lattice_volume.direction)  # fmt: skip
+
+
+def photon_medium_from_transfer(lattice_volume: LatticeVolume, transfer_function, *, albedo: float) -> PhotonMedium:
+    """The medium a 1-D transfer function gives an FCC lattice of CT values (§4.6): ``sigma_t`` its
+    extinction at each site's value (``-ln(1 - opacity) / unit_length_mm``, an opacity of 1 taken as
+    1 - 1e-6), split by ``albedo`` (in [0, 1]) into ``sigma_s = albedo sigma_t`` and the rest absorbed.
+    The transfer function's colours are not used (one channel)."""
+    if lattice_volume.kind != "fcc":
+        raise RenderError(f"photons are traced on FCC links; got a {lattice_volume.kind.upper()} lattice "
+                          "(resample_volume(volume, 'fcc') first)")  # fmt: skip
+    if not (np.isfinite(albedo) and 0.0 <= albedo <= 1.0):
+        raise RenderError(f"albedo must lie in [0, 1], got {albedo!r}")
+    values = np.asarray(lattice_volume.data, dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        raise RenderError(f"the lattice holds {np.count_nonzero(~np.isfinite(values))} NaN or Inf value(s)")
+    alpha = np.clip(np.asarray(transfer_function(values), dtype=np.float64)[..., 3], 0.0, 1.0 - 1e-6)
+    sigma_t = -np.log1p(-alpha) / transfer_function.unit_length_mm
+    return PhotonMedium((1.0 - albedo) * sigma_t, albedo * sigma_t, float(lattice_volume.unit_mm),
                         lattice_volume.origin_lps_mm, lattice_volume.direction)  # fmt: skip
 
 
