@@ -900,6 +900,24 @@ def test_candidates_on_one_polyp_share_its_apex_and_one_survives():
     head, stalk, elsewhere = cand(1, [0.0, 0.0, 15.0], 6.0), cand(2, [1.5, 0.0, 2.0], 4.0), cand(3, [15.0, 15.0, -0.25], 6.0)
     assert [c.id for c in _one_per_polyp([head, stalk, elsewhere], vol)] == ["C1", "C3"]
 
+    # Pieces of one wide capless patch of the image stand for one lesion at most: the best is kept; a
+    # piece of another patch, or a capped candidate in the same patch, is judged on its own.
+    from dataclasses import replace
+
+    from latticecad.detection import CandidateFeatures
+    from latticecad.detection._candidates import SPLIT_REGION_MM
+
+    nan = float("nan")
+    wide = CandidateFeatures("biopsy image", 2000.0, SPLIT_REGION_MM + 10, 900, 50, 0.0, 0.0, 0.0, nan, nan, nan, nan,
+                             nan, nan, (nan, nan, nan), nan, 0.0, 0.5, 10.0)  # fmt: skip
+
+    def piece(i, x, y=-15.0, bbox=(0, 0, 50, 60), features=wide):
+        return Candidate(f"C{i}", (x, y, -0.25), 8.0, 1.0 - 0.1 * i, bbox, features)
+
+    pieces = [piece(1, -15.0), piece(2, -3.0), piece(3, 9.0, bbox=(0, 70, 40, 120)),
+              piece(4, 9.0, y=15.0, features=replace(wide, cap_area_mm2=12.0))]  # fmt: skip
+    assert [c.id for c in _one_per_polyp(pieces, vol)] == ["C1", "C3", "C4"]
+
 
 def test_the_ct_noise_is_the_voxels_sd_white_or_correlated_and_edges_do_not_count():
     from scipy import ndimage
