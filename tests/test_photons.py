@@ -331,3 +331,35 @@ def test_image_extremes_empty_opaque_tiny_and_huge_steps(backend):
     flat = trace_diffuse_photons(PhotonMedium(np.zeros((1, 4, 4)), np.zeros((1, 4, 4)), 1.0), light, 10)
     with pytest.raises(LatticeCADError, match="two of them"):
         render_diffuse_photons(flat, cam, backend=backend)
+
+
+def test_the_command_line_renders_a_volume_by_photons(tmp_path, capsys):
+    _opencl_or_skip()
+    import nibabel as nib
+    from latticecad.pipeline.cli import main
+
+    data = np.zeros((20, 24, 28), dtype=np.int16)
+    data[5:15, 6:18, 7:21] = 1200  # a block of "bone" for the ct-bone preset
+    path = tmp_path / "block.nii.gz"
+    nib.save(nib.Nifti1Image(data.transpose(2, 1, 0), np.diag([1.0, 1.0, 1.0, 1.0])), path)
+    out = tmp_path / "block.png"
+    argv = ["render", str(path), "--renderer", "photons", "--photons", "20000", "--size", "40", "32",
+            "--albedo", "0.8", "--eccentricity", "0.3", "--light-azimuth", "40", "--light-elevation", "30"]  # fmt: skip
+    assert main(argv + ["--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "photons: FCC" in text and "traced 20000 photons" in text and "render: " in text
+    import imageio.v3 as iio
+
+    image = iio.imread(out)
+    assert image.shape == (32, 40, 3) and image.max() > 100 and image.min() == 0
+    again = tmp_path / "again.png"
+    assert main(argv + ["--out", str(again)]) == 0
+    assert again.read_bytes() == out.read_bytes()  # the same seed, the same image
+    assert main(argv + ["--seed", "5", "--out", str(tmp_path / "other.png")]) == 0
+    assert (tmp_path / "other.png").read_bytes() != out.read_bytes()
+    capsys.readouterr()
+    assert main(["render", str(path), "--renderer", "photons", "--shade", "--out", str(tmp_path / "x.png")]) == 1
+    assert "not for --renderer photons" in capsys.readouterr().err
+    assert main(["render", str(path), "--albedo", "0.5", "--out", str(tmp_path / "y.png")]) == 1
+    assert "is for --renderer photons" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists() and not (tmp_path / "y.png").exists()
