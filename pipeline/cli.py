@@ -594,18 +594,19 @@ def _render_photons(args: argparse.Namespace) -> int:
     """``latticecad render VOLUME --renderer photons``: multiple scattering by diffuse photons on FCC links (§4.4)."""
     from ._volume_io import load_volume
     from ..rendering import orbit_camera, resample_volume, save_png, transfer_function_preset
-    from ..rendering._lighting import DirectionalLight
+    from ..rendering._lighting import DirectionalLight, PointLight
     from ..rendering.renderers import photon_medium_from_transfer, render_diffuse_photons, trace_diffuse_photons
     from ..rendering.renderers._photons import COUNT_BYTES_PER_SITE
 
     for flag, value, default in (("--lattice", args.lattice, None), ("--shade", args.shade, False),
-                                 ("--shadows", args.shadows, False), ("--light-position", args.light_position, None),
+                                 ("--shadows", args.shadows, False),
                                  ("--classification", args.classification, "post"), ("--max-error", args.max_error, None),
                                  ("--reconstruction", args.reconstruction, "linear")):  # fmt: skip
         if value != default:
             raise UsageError(f"{flag} is not for --renderer photons: the volume is resampled to FCC, lit by a "
-                             "directional light (--light-azimuth, --light-elevation) through multiple scattering "
-                             "and seen through FCC's Delaunay cells")  # fmt: skip
+                             "directional light (--light-azimuth, --light-elevation) or a point light "
+                             "(--light-position) through multiple scattering and seen through FCC's Delaunay "
+                             "cells")  # fmt: skip
     volume = load_volume(args.volume, series_uid=args.series_uid)
     tf = transfer_function_preset(args.preset)
     lattice = resample_volume(volume, "fcc", unit_mm=args.link_mm)
@@ -613,7 +614,13 @@ def _render_photons(args: argparse.Namespace) -> int:
     width, height = args.size
     camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
-    light = DirectionalLight.from_angles(*_light_angles(args))
+    if args.light_position is not None:
+        if args.light_azimuth is not None or args.light_elevation is not None:
+            raise UsageError("--light-position places a point light; --light-azimuth/--light-elevation a "
+                             "directional one: give one or the other")  # fmt: skip
+        light = PointLight(tuple(args.light_position))
+    else:
+        light = DirectionalLight.from_angles(*_light_angles(args))
     photons = trace_diffuse_photons(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed,
                                     backend="auto" if args.backend == "opencl" else args.backend)  # fmt: skip
     step = args.step if args.step is not None else 0.5

@@ -357,9 +357,54 @@ def test_the_command_line_renders_a_volume_by_photons(tmp_path, capsys):
     assert again.read_bytes() == out.read_bytes()  # the same seed, the same image
     assert main(argv + ["--seed", "5", "--out", str(tmp_path / "other.png")]) == 0
     assert (tmp_path / "other.png").read_bytes() != out.read_bytes()
+    lamp = ["render", str(path), "--renderer", "photons", "--photons", "20000", "--size", "40", "32",
+            "--light-position", "60", "-40", "50", "--out", str(tmp_path / "lamp.png")]  # fmt: skip
+    assert main(lamp) == 0 and iio.imread(tmp_path / "lamp.png").max() > 100
     capsys.readouterr()
     assert main(["render", str(path), "--renderer", "photons", "--shade", "--out", str(tmp_path / "x.png")]) == 1
     assert "not for --renderer photons" in capsys.readouterr().err
     assert main(["render", str(path), "--albedo", "0.5", "--out", str(tmp_path / "y.png")]) == 1
     assert "is for --renderer photons" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists() and not (tmp_path / "y.png").exists()
+
+
+def test_a_point_light_far_away_lights_as_a_directional_one_of_irradiance_one_over_d_squared():
+    from latticecad.rendering._lighting import PointLight
+
+    med = _random_medium(4, shape=(10, 12, 14))
+    lo, hi = med.box_mm()
+    centre = (lo + hi) / 2
+    direction = np.array([0.3, -0.4, 0.8]) / np.linalg.norm([0.3, -0.4, 0.8])
+    distance = 4000.0
+    far = trace_diffuse_photons_reference(med, PointLight(tuple(centre - distance * direction)), 40000, seed=6)
+    sun = trace_diffuse_photons_reference(med, DirectionalLight(tuple(direction)), 40000, seed=6)
+    # Power into the medium: the point light's intensity 1 at this distance is an irradiance of 1 / d^2.
+    point_power = far.counts.sum() * far.power_per_photon * distance**2
+    sun_power = sun.counts.sum() * sun.power_per_photon
+    assert point_power == pytest.approx(sun_power, rel=0.03)
+    # A light inside the box's sphere sends photons every way: all of them meet a medium that fills the box.
+    inside = trace_diffuse_photons_reference(med, PointLight(tuple(centre)), 5000, seed=6)
+    assert inside.entered == inside.emitted and inside.power_per_photon == pytest.approx(4 * np.pi / 5000)
+    # Every photon enters at the light's own site, along each link alike (12 cones of one solid angle).
+    from latticecad.rendering._lattice import fcc_nearest_site
+
+    i, j, k = fcc_nearest_site(centre / med.unit_mm)
+    at_light = inside.counts[k, j, i].astype(np.float64)
+    assert at_light.sum() >= inside.entered
+    assert np.all(np.abs(at_light / at_light.mean() - 1) < 0.2)
+
+
+@pytest.mark.parametrize("where", ["outside", "inside"])
+def test_the_kernel_takes_the_references_paths_from_a_point_light(where):
+    _opencl_or_skip()
+    from latticecad.rendering._lighting import PointLight
+
+    med = _random_medium(5)
+    lo, hi = med.box_mm()
+    position = (lo + hi) / 2 + (np.array([30.0, -25.0, 40.0]) if where == "outside" else np.array([1.0, -0.5, 0.7]))
+    light = PointLight(tuple(position))
+    ref = trace_diffuse_photons_reference(med, light, 40000, eccentricity=-0.4, seed=8)
+    fast = trace_diffuse_photons(med, light, 40000, eccentricity=-0.4, seed=8, backend="opencl")
+    assert np.count_nonzero(ref.counts != fast.counts) <= 2e-3 * ref.counts.size
+    assert abs(int(ref.counts.sum()) - int(fast.counts.sum())) <= 1e-3 * ref.counts.sum()
+    assert abs(ref.entered - fast.entered) <= 2 and fast.power_per_photon == pytest.approx(ref.power_per_photon)

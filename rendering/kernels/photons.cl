@@ -1,9 +1,9 @@
 // Diffuse photon tracing on the FCC lattice's links (dissertation §4.4); the definition is
 // rendering/renderers/_photons.py (trace_diffuse_photons_reference), which this follows step for step.
 //
-// One work-item per photon: its start on the light's rectangle, the site nearest to where it meets
-// the medium (eq. 4.2-4.8), its entry link from the light direction's barycentric weights
-// (eq. 4.10, the same for every photon of a directional light: entry_cdf), then from site to site
+// One work-item per photon: its start on the light's rectangle or in a point light's cone, the site
+// nearest to where it meets the medium (eq. 4.2-4.8), its entry link from its direction's barycentric
+// weights on the cuboctahedron (eq. 4.10), then from site to site
 // along the links (Table 4.1): counted at each site with its link, Russian roulette (eq. 4.11),
 // a new link from the phase table's row on scattering (eq. 4.13: phase_cdf).
 //
@@ -32,6 +32,43 @@ inline int sample_cdf(__constant const float *cdf, float xi) {  // the first ent
     return k;
 }
 
+// Eq. 4.10: the entry link for direction d (unit) drawn by xi from the barycentric weights of the point
+// where d leaves the cuboctahedron of the link vectors (the reference's fcc_link_weights).
+inline int entry_link(float3 d, float xi, __constant const float *face_normal, __constant const float *face_offset,
+                      __constant const int *face_links, __constant const float *link_vectors) {
+    int face = 0;
+    float best = -INFINITY;
+    for (int f = 0; f < 14; ++f) {
+        const float score = (face_normal[3 * f] * d.x + face_normal[3 * f + 1] * d.y + face_normal[3 * f + 2] * d.z)
+                            / face_offset[f];
+        if (score > best) { best = score; face = f; }
+    }
+    const float3 n = (float3)(face_normal[3 * face], face_normal[3 * face + 1], face_normal[3 * face + 2]);
+    const float3 v = d * (face_offset[face] / dot(d, n));
+    const int count = face_links[4 * face + 3] < 0 ? 3 : 4;
+    float3 corner[4];
+    for (int t = 0; t < count; ++t) {
+        const int l = face_links[4 * face + t];
+        corner[t] = (float3)(link_vectors[3 * l], link_vectors[3 * l + 1], link_vectors[3 * l + 2]);
+    }
+    float area[4], w[4], total = 0.0f;
+    for (int t = 0; t < count; ++t) area[t] = 0.5f * length(cross(corner[t] - v, corner[(t + 1) % count] - v));
+    for (int k = 0; k < count; ++k) {
+        w[k] = 1.0f;
+        for (int t = 0; t < count; ++t)
+            if (t != (k + count - 1) % count && t != k) w[k] *= area[t];
+        total += w[k];
+    }
+    // Drawn in the order of the links' numbers, as the reference's cumulative sum over all 12 runs.
+    float cdf = 0.0f;
+    for (int l = 0; l < 11; ++l) {
+        for (int k = 0; k < count; ++k)
+            if (face_links[4 * face + k] == l) cdf += w[k] / total;
+        if (xi < cdf) return l;
+    }
+    return 11;
+}
+
 __kernel void trace_photons(
     __global const float2 *roulette,   // (nk, nj, ni): per site, the probabilities (absorbed, any event) a link
     __global const float *sigma_t,     // sigma_a + sigma_s, 1/mm (where the medium begins)
@@ -40,7 +77,11 @@ __kernel void trace_photons(
     __global uint *scattered,          // per photon: scattering events
     __global uint *visited,            // per photon: sites counted
     __constant const float *phase_cdf, // (12, 12) cumulative rows
-    __constant const float *entry_cdf, // (12,) the light direction's link weights, cumulative
+    __constant const float *face_normal,   // the cuboctahedron's 14 faces: unit normals (14, 3),
+    __constant const float *face_offset,   // their distances from the centre (14,),
+    __constant const int *face_links,      // their links counter-clockwise (14, 4; -1 pads a triangle)
+    __constant const float *link_vectors,  // (12, 3), Table 4.1
+    int point_light,                   // 0: a directional light's rectangle; 1: a point light's cone
     int ni, int nj, int nk,
     float unit_mm,
     float box_lo_x, float box_lo_y, float box_lo_z,
@@ -49,6 +90,11 @@ __kernel void trace_photons(
     float u_x, float u_y, float u_z,
     float w_x, float w_y, float w_z,
     float dir_x, float dir_y, float dir_z,
+    float pos_x, float pos_y, float pos_z,
+    float axis_x, float axis_y, float axis_z,
+    float e1_x, float e1_y, float e1_z,
+    float e2_x, float e2_y, float e2_z,
+    float cos_max,
     uint seed_hash,                    // mix32(seed)
     uint first_photon,                 // this launch's first photon number
     uint n_photons,
@@ -60,10 +106,20 @@ __kernel void trace_photons(
     if (g >= n_photons) return;
     const uint photon = first_photon + g;
 
-    // Start on the rectangle, into the box.
+    // Start on the rectangle, or at the point light in its cone, towards the box.
     const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);
-    const float3 d = (float3)(dir_x, dir_y, dir_z);
-    const float3 o = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) + xw * (float3)(w_x, w_y, w_z);
+    float3 d, o;
+    if (point_light) {
+        const float cos_t = 1.0f - xu * (1.0f - cos_max);
+        const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));
+        const float phi = 6.283185307f * xw;
+        d = cos_t * (float3)(axis_x, axis_y, axis_z)
+            + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z));
+        o = (float3)(pos_x, pos_y, pos_z);
+    } else {
+        d = (float3)(dir_x, dir_y, dir_z);
+        o = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) + xw * (float3)(w_x, w_y, w_z);
+    }
     const float3 lo = (float3)(box_lo_x, box_lo_y, box_lo_z), hi = (float3)(box_hi_x, box_hi_y, box_hi_z);
     const float3 inv = 1.0f / d;  // an axis-parallel light gives +-inf: its slabs are all or nothing
     const float3 t0 = (lo - o) * inv, t1 = (hi - o) * inv;
@@ -104,7 +160,7 @@ __kernel void trace_photons(
         outcome[g] = MISSED;
         return;
     }
-    int link = sample_cdf(entry_cdf, uniform(seed_hash, photon, 2u));
+    int link = entry_link(d, uniform(seed_hash, photon, 2u), face_normal, face_offset, face_links, link_vectors);
 
     // Table 4.1: (di, dj, dk) and whether the layer's parity adds to di and dj.
     const int DI[12] = {1, 0, 0, -1, 0, -1, 0, -1, 0, -1, 0, -1};

@@ -41,7 +41,7 @@ import numpy as np
 
 from .._lattice import FCC_LINK_VECTORS, FCC_VZ, fcc_closest_link, fcc_nearest_site
 from .._lattice_volume import LatticeVolume
-from .._lighting import DirectionalLight
+from .._lighting import DirectionalLight, PointLight
 from ..errors import RenderError
 
 __all__ = [
@@ -311,34 +311,81 @@ def uniform_draws(seed: int, photon: np.ndarray, counter: np.ndarray) -> np.ndar
 
 @dataclass(frozen=True)
 class _Emission:
-    """Photons' starting rectangle across a directional light, in the grid frame (mm)."""
+    """Where a light's photons start and in which directions, in the grid frame (mm).
 
-    direction: np.ndarray  # travel direction, unit
-    corner: np.ndarray  # one corner of the rectangle, upstream of the box
-    u: np.ndarray  # edge vectors (mm)
+    A directional light: on a rectangle across its rays, upstream of the box (``corner``, edges ``u``
+    and ``w``), all along ``direction``. A point light: at ``position``, its directions uniform over
+    the cone around ``axis`` (``e1``, ``e2`` across it) whose half-angle has the cosine ``cos_max``
+    and holds the box (-1: the whole sphere, for a light inside the box's sphere). ``share`` is what a
+    photon carries of the light: the rectangle's area (irradiance 1) or the cone's solid angle
+    (intensity 1), over the photons.
+    """
+
+    kind: str  # "directional" or "point"
+    direction: np.ndarray
+    corner: np.ndarray
+    u: np.ndarray
     w: np.ndarray
+    position: np.ndarray
+    axis: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    cos_max: float
 
     @property
-    def area_mm2(self) -> float:
-        return float(np.linalg.norm(np.cross(self.u, self.w)))
+    def share(self) -> float:
+        if self.kind == "directional":
+            return float(np.linalg.norm(np.cross(self.u, self.w)))
+        return float(2.0 * np.pi * (1.0 - self.cos_max))
+
+    def start(self, xu: np.ndarray, xw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and unit directions (n, 3) of photons drawn ``xu``, ``xw`` in [0, 1)."""
+        if self.kind == "directional":
+            origins = self.corner + xu[:, None] * self.u + xw[:, None] * self.w
+            return origins, np.broadcast_to(self.direction, origins.shape)
+        cos_t = 1.0 - xu * (1.0 - self.cos_max)
+        sin_t = np.sqrt(np.maximum(1.0 - cos_t * cos_t, 0.0))
+        phi = 2.0 * np.pi * xw
+        d = cos_t[:, None] * self.axis + sin_t[:, None] * (np.cos(phi)[:, None] * self.e1 + np.sin(phi)[:, None] * self.e2)
+        return np.broadcast_to(self.position, d.shape), d
 
 
-def _emission(medium: PhotonMedium, light: DirectionalLight) -> _Emission:
-    d = medium.direction.T @ np.asarray(light.direction_lps, dtype=np.float64)  # LPS -> grid frame
-    d /= np.linalg.norm(d)
+def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
+def _emission(medium: PhotonMedium, light) -> _Emission:
     lo, hi = medium.box_mm()
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(d, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
-    a, b, t = corners @ e1, corners @ e2, corners @ d
-    corner = a.min() * e1 + b.min() * e2 + (t.min() - 1.0) * d
-    return _Emission(d, corner, (a.max() - a.min()) * e1, (b.max() - b.min()) * e2)
+    zero = np.zeros(3)
+    if isinstance(light, DirectionalLight):
+        d = medium.direction.T @ np.asarray(light.direction_lps, dtype=np.float64)  # LPS -> grid frame
+        d /= np.linalg.norm(d)
+        e1, e2 = _frame(d)
+        a, b, t = corners @ e1, corners @ e2, corners @ d
+        corner = a.min() * e1 + b.min() * e2 + (t.min() - 1.0) * d
+        return _Emission("directional", d, corner, (a.max() - a.min()) * e1, (b.max() - b.min()) * e2,
+                         zero, zero, zero, zero, 1.0)  # fmt: skip
+    if isinstance(light, PointLight):
+        position = medium.direction.T @ (np.asarray(light.position_lps_mm) - np.asarray(medium.origin_lps_mm))
+        centre = (lo + hi) / 2
+        radius = float(np.linalg.norm(hi - lo)) / 2
+        towards = centre - position
+        distance = float(np.linalg.norm(towards))
+        if distance <= radius * (1 + 1e-9):  # inside the box's sphere: every direction
+            axis, cos_max = np.array([0.0, 0.0, 1.0]), -1.0
+        else:
+            axis, cos_max = towards / distance, float(np.sqrt(1.0 - (radius / distance) ** 2))
+        e1, e2 = _frame(axis)
+        return _Emission("point", zero, zero, zero, zero, position, axis, e1, e2, cos_max)
+    raise RenderError(f"light must be a DirectionalLight or a PointLight, got {type(light).__name__}")
 
 
-def _entry(medium: PhotonMedium, emission: _Emission, origins: np.ndarray):
-    """Where each photon from ``origins`` meets the medium: (mask, the site (n, 3) i j k).
+def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
+    """Where each photon from ``origins`` along ``d`` (n, 3) meets the medium: (mask, the site (n, 3) i j k).
 
     From where it enters the box, the photon's exact ray is followed in steps of
     :data:`ENTRY_STEP_LINKS` to the first sample whose nearest site holds medium (an optical depth of at
@@ -346,7 +393,6 @@ def _entry(medium: PhotonMedium, emission: _Emission, origins: np.ndarray):
     own direction: on links it would fan out by up to 35 degrees on its way to the medium.
     """
     lo, hi = medium.box_mm()
-    d = emission.direction
     with np.errstate(divide="ignore", invalid="ignore"):
         t0, t1 = (lo - origins) / d, (hi - origins) / d
     near = np.maximum(np.nanmax(np.minimum(t0, t1), axis=1), 0.0)
@@ -362,7 +408,7 @@ def _entry(medium: PhotonMedium, emission: _Emission, origins: np.ndarray):
         s = near[todo] + m * h
         todo = todo[s < far[todo]]
         s = near[todo] + m * h
-        at = fcc_nearest_site((origins[todo] + s[:, None] * d) / medium.unit_mm)
+        at = fcc_nearest_site((origins[todo] + s[:, None] * d[todo]) / medium.unit_mm)
         at = np.stack([np.clip(at[:, 0], 0, ni - 1), np.clip(at[:, 1], 0, nj - 1), np.clip(at[:, 2], 0, nk - 1)], 1)
         dense = depth[at[:, 2], at[:, 1], at[:, 0]] >= ENTRY_MIN_DEPTH
         found[todo[dense]] = True
@@ -441,15 +487,14 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
     cdf = np.cumsum(table, axis=1)
     emission = _emission(medium, light)
     photon = np.arange(n_photons, dtype=np.uint32)
-    xu, xw = uniform_draws(seed, photon, 0), uniform_draws(seed, photon, 1)
-    origins = emission.corner + xu[:, None] * emission.u + xw[:, None] * emission.w
-    hit, site = _entry(medium, emission, origins)
-    entry_cdf = np.cumsum(fcc_link_weights(emission.direction[None]), axis=1)
+    origins, directions = emission.start(uniform_draws(seed, photon, 0), uniform_draws(seed, photon, 1))
+    hit, site = _entry(medium, origins, directions)
     nk, nj, ni = medium.shape
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
     p = photon[hit]
     ijk = site[hit]
-    link = _sample_rows(entry_cdf, np.zeros(len(p), dtype=np.int64), uniform_draws(seed, p, 2))
+    entry_cdf = np.cumsum(fcc_link_weights(directions[hit]), axis=1) if p.size else np.zeros((0, 12))
+    link = _sample_rows(entry_cdf, np.arange(len(p)), uniform_draws(seed, p, 2))
     from .._lattice import _NEIGHBOUR_TABLE
 
     interact, absorb_p = _roulette(medium)
@@ -478,7 +523,7 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
             stopped += int(alive.sum())
             alive[:] = False
         p, ijk, link = p[alive], ijk[alive], link[alive]
-    return DiffusePhotons(counts, emission.area_mm2 / max(n_photons, 1), int(n_photons), int(hit.sum()), absorbed,
+    return DiffusePhotons(counts, emission.share / max(n_photons, 1), int(n_photons), int(hit.sum()), absorbed,
                           escaped, stopped, scattered, steps, time.perf_counter() - start, "reference", medium,
                           float(eccentricity))  # fmt: skip
 
@@ -539,8 +584,11 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
     counts_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=counts)
     phase_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.cumsum(table, axis=1).astype(np.float32))
-    entry = np.cumsum(fcc_link_weights(emission.direction[None])[0]).astype(np.float32)
-    entry_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=entry)
+    normals, offsets, face_links = cuboctahedron_faces()
+    constant = {name: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, dtype=t))
+                for name, a, t in (("face_normal", normals, np.float32), ("face_offset", offsets, np.float32),
+                                   ("face_links", face_links, np.int32),
+                                   ("link_vectors", FCC_LINK_VECTORS, np.float32))}  # fmt: skip
     per_launch = min(max(int(n_photons), 1), PHOTONS_PER_LAUNCH)
     outcome = np.empty(per_launch, dtype=np.uint8)
     scattered = np.empty(per_launch, dtype=np.uint32)
@@ -553,13 +601,16 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     n_scattered = n_steps = 0
     for first in range(0, int(n_photons), per_launch):
         n = min(per_launch, int(n_photons) - first)
-        c, u, w, d = emission.corner, emission.u, emission.w, emission.direction
+        e = emission
+        vectors = {f"{name}_{axis}": float(c) for name, vec in (("corner", e.corner), ("u", e.u), ("w", e.w),
+                   ("dir", e.direction), ("pos", e.position), ("axis", e.axis), ("e1", e.e1), ("e2", e.e2))
+                   for axis, c in zip("xyz", vec, strict=True)}  # fmt: skip
         set_kernel_arguments(
             kernel, roulette=roulette_buf, sigma_t=t_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
-            visited=vis_buf, phase_cdf=phase_buf, entry_cdf=entry_buf, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
+            visited=vis_buf, phase_cdf=phase_buf, **constant, point_light=int(e.kind == "point"), cos_max=e.cos_max,
+            **vectors, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
             box_lo_x=lo[0], box_lo_y=lo[1], box_lo_z=lo[2], box_hi_x=hi[0], box_hi_y=hi[1], box_hi_z=hi[2],
-            corner_x=c[0], corner_y=c[1], corner_z=c[2], u_x=u[0], u_y=u[1], u_z=u[2], w_x=w[0], w_y=w[1], w_z=w[2],
-            dir_x=d[0], dir_y=d[1], dir_z=d[2], seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
+            seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
             first_photon=first, n_photons=n, max_steps=int(max_steps),
             entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
         )  # fmt: skip
@@ -573,7 +624,7 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
         n_steps += int(visited[:n].sum())
     cl.enqueue_copy(queue, counts, counts_buf)
     queue.finish()
-    return DiffusePhotons(counts, emission.area_mm2 / max(int(n_photons), 1), int(n_photons),
+    return DiffusePhotons(counts, emission.share / max(int(n_photons), 1), int(n_photons),
                           int(n_photons) - int(tallies[0]), int(tallies[1]), int(tallies[2]), int(tallies[3]),
                           n_scattered, n_steps, time.perf_counter() - start, "opencl", medium, float(eccentricity))  # fmt: skip
 
