@@ -72,6 +72,7 @@ inline int entry_link(float3 d, float xi, __constant const float *face_normal, _
 __kernel void trace_photons(
     __global const float2 *roulette,   // (nk, nj, ni): per site, the probabilities (absorbed, any event) a link
     __global const float *sigma_t,     // sigma_a + sigma_s, 1/mm (where the medium begins)
+    __global const float *empty_reach, // per site: links the entry march may leap (PhotonMedium.empty_reach_links)
     __global volatile uint *counts,    // (nk, nj, ni, 12)
     __global uchar *outcome,           // per photon: MISSED, ABSORBED, ESCAPED, STOPPED
     __global uint *scattered,          // per photon: scattering events
@@ -136,7 +137,8 @@ __kernel void trace_photons(
     // entry_min_depth a link or more.
     int i = 0, j = 0, k = 0;
     bool found = false;
-    for (int m = 0; !found; ++m) {
+    const float step_links = entry_step_mm / unit_mm;
+    for (int m = 0; !found;) {
         const float s = fmax(near, 0.0f) + m * entry_step_mm;
         if (!(s < far)) break;
         const float3 p = (o + s * d) / unit_mm;
@@ -154,7 +156,10 @@ __kernel void trace_photons(
             if (!(best_d2 < d2)) { best_i = ii; best_j = jj; best_k = kk; best_d2 = d2; }
         }
         i = clamp(best_i, 0, ni - 1); j = clamp(best_j, 0, nj - 1); k = clamp(best_k, 0, nk - 1);
-        found = sigma_t[((size_t)k * nj + j) * ni + i] * unit_mm >= entry_min_depth;
+        const size_t site = ((size_t)k * nj + j) * ni + i;
+        found = sigma_t[site] * unit_mm >= entry_min_depth;
+        // Leap over the samples that cannot meet the medium (the reference visits each; none is a hit).
+        m += max(1, (int)floor(empty_reach[site] / step_links));
     }
     if (!found) {
         outcome[g] = MISSED;

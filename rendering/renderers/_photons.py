@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -104,6 +104,20 @@ class PhotonMedium:
     @property
     def shape(self) -> tuple[int, int, int]:
         return tuple(int(n) for n in self.sigma_a_per_mm.shape)
+
+    @cached_property
+    def empty_reach_links(self) -> np.ndarray:
+        """Per site, how far (links) a photon's entry march may leap from a sample whose nearest site
+        this is without passing a sample that could meet the medium: the site's distance to the nearest
+        site holding medium (:data:`ENTRY_MIN_DEPTH`), measured on the layered index grid, less 3 links
+        (the grid's half-link shifts, twice, and a sample's reach to its nearest site). float32, >= 0."""
+        from scipy import ndimage
+
+        dense = (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm) * self.unit_mm >= ENTRY_MIN_DEPTH
+        if not dense.any():
+            return np.full(self.shape, 1e6, dtype=np.float32)
+        distance = ndimage.distance_transform_edt(~dense, sampling=(FCC_VZ[2], 1.0, 1.0))
+        return np.maximum(distance - 3.0, 0.0).astype(np.float32)
 
     @property
     def site_volume_mm3(self) -> float:
@@ -580,6 +594,7 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     interact, absorb = _roulette(medium)
     roulette = np.ascontiguousarray(np.stack([absorb, interact], axis=-1), dtype=np.float32)
     roulette_buf = ocl.read_only_buffer(roulette)
+    reach_buf = ocl.read_only_buffer(medium.empty_reach_links)
     t_buf = ocl.read_only_buffer(sigma_t.astype(np.float32))
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
     counts_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=counts)
@@ -606,7 +621,7 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
                    ("dir", e.direction), ("pos", e.position), ("axis", e.axis), ("e1", e.e1), ("e2", e.e2))
                    for axis, c in zip("xyz", vec, strict=True)}  # fmt: skip
         set_kernel_arguments(
-            kernel, roulette=roulette_buf, sigma_t=t_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
+            kernel, roulette=roulette_buf, sigma_t=t_buf, empty_reach=reach_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
             visited=vis_buf, phase_cdf=phase_buf, **constant, point_light=int(e.kind == "point"), cos_max=e.cos_max,
             **vectors, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
             box_lo_x=lo[0], box_lo_y=lo[1], box_lo_z=lo[2], box_hi_x=hi[0], box_hi_y=hi[1], box_hi_z=hi[2],
