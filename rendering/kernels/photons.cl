@@ -32,6 +32,29 @@ inline int sample_cdf(__constant const float *cdf, float xi) {  // the first ent
     return k;
 }
 
+// Eq. 4.2-4.8: the site nearest to p (links, grid frame): the closer of the two layers' rounded sites
+// (ties: the upper). It may lie outside the lattice: p is then outside the medium.
+inline int3 nearest_site(float3 p) {
+    const float kz = p.z / LAYER_HEIGHT;
+    const int k0 = (int)floor(kz);
+    int best_i = 0, best_j = 0, best_k = 0;
+    float best_d2 = INFINITY;
+    for (int layer = 0; layer < 2; ++layer) {
+        const int kk = k0 + layer;
+        const float shift = (kk & 1) ? 0.5f : 0.0f;
+        const float xl = p.x - shift, yl = p.y - shift;
+        const int ii = (int)floor(xl + 0.5f), jj = (int)floor(yl + 0.5f);
+        const float dz = (kz - (float)kk) * LAYER_HEIGHT;
+        const float d2 = (xl - ii) * (xl - ii) + (yl - jj) * (yl - jj) + dz * dz;
+        if (!(best_d2 < d2)) { best_i = ii; best_j = jj; best_k = kk; best_d2 = d2; }
+    }
+    return (int3)(best_i, best_j, best_k);
+}
+
+inline bool in_lattice(int3 s, int ni, int nj, int nk) {
+    return s.x >= 0 && s.x < ni && s.y >= 0 && s.y < nj && s.z >= 0 && s.z < nk;
+}
+
 // Eq. 4.10: the entry link for direction d (unit) drawn by xi from the barycentric weights of the point
 // where d leaves the cuboctahedron of the link vectors (the reference's fcc_link_weights).
 inline int entry_link(float3 d, float xi, __constant const float *face_normal, __constant const float *face_offset,
@@ -137,27 +160,17 @@ __kernel void trace_photons(
     // entry_min_depth a link or more.
     int i = 0, j = 0, k = 0;
     bool found = false;
+    float s_entry = 0.0f;
     const float step_links = entry_step_mm / unit_mm;
     for (int m = 0; !found;) {
-        const float s = fmax(near, 0.0f) + m * entry_step_mm;
+        const float s = fmax(near, 0.0f) + (m + 0.5f) * entry_step_mm;
         if (!(s < far)) break;
-        const float3 p = (o + s * d) / unit_mm;
-        const float kz = p.z / LAYER_HEIGHT;
-        const int k0 = (int)floor(kz);
-        int best_i = 0, best_j = 0, best_k = 0;
-        float best_d2 = INFINITY;
-        for (int layer = 0; layer < 2; ++layer) {
-            const int kk = k0 + layer;
-            const float shift = (kk & 1) ? 0.5f : 0.0f;
-            const float xl = p.x - shift, yl = p.y - shift;
-            const int ii = (int)floor(xl + 0.5f), jj = (int)floor(yl + 0.5f);
-            const float dz = (kz - (float)kk) * LAYER_HEIGHT;
-            const float d2 = (xl - ii) * (xl - ii) + (yl - jj) * (yl - jj) + dz * dz;
-            if (!(best_d2 < d2)) { best_i = ii; best_j = jj; best_k = kk; best_d2 = d2; }
-        }
-        i = clamp(best_i, 0, ni - 1); j = clamp(best_j, 0, nj - 1); k = clamp(best_k, 0, nk - 1);
+        const int3 at = nearest_site((o + s * d) / unit_mm);
+        if (!in_lattice(at, ni, nj, nk)) { ++m; continue; }  // outside the sites' cells
+        i = at.x; j = at.y; k = at.z;
         const size_t site = ((size_t)k * nj + j) * ni + i;
         found = sigma_t[site] * unit_mm >= entry_min_depth;
+        if (found) s_entry = s;
         // Leap over the samples that cannot meet the medium (the reference visits each; none is a hit).
         m += max(1, (int)floor(empty_reach[site] / step_links));
     }
@@ -172,6 +185,10 @@ __kernel void trace_photons(
     const int DJ[12] = {0, 1, 0, 0, -1, -1, 0, 0, -1, -1, -1, 0};
     const int DK[12] = {0, 0, 1, 1, 1, 1, -1, -1, -1, -1, 0, 0};
 
+    // The first flight follows the exact ray, a link's length a step, to the first scattering.
+    bool flying = true;
+    const float3 q0 = o + s_entry * d;
+    float flown = 0.0f;
     uint n_scattered = 0u, step = 0u;
     uchar end = STOPPED;
     while (step < max_steps) {
@@ -185,6 +202,14 @@ __kernel void trace_photons(
         if (xi < p.y) {
             link = sample_cdf(phase_cdf + 12 * link, uniform(seed_hash, photon, counter + 1u));
             ++n_scattered;
+            flying = false;
+        }
+        if (flying) {
+            flown += 1.0f;
+            const int3 at = nearest_site((q0 + (flown * unit_mm) * d) / unit_mm);
+            if (!in_lattice(at, ni, nj, nk)) { end = ESCAPED; break; }  // it left the medium
+            i = at.x; j = at.y; k = at.z;
+            continue;
         }
         const int parity = k & 1;
         const int diagonal = DK[link] != 0;

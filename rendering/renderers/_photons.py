@@ -6,11 +6,16 @@ a directional light, enter the lattice at the site nearest to where they meet th
 only along the 12 links between neighbouring sites (Table 4.1, one unit ``l`` long):
 
 1. **Entry** (eq. 4.10): the photon follows its exact ray to the medium's boundary (the first site with
-   an optical depth of 1e-3 a link), the site there is its first; its direction ``w`` meets the cuboctahedron of the 12 link
-   vectors at ``v`` on one of its 14 faces; the photon takes the face's link ``k`` with probability
-   its barycentric weight (``w_k``: the product of the areas ``A(v, v_t, v_t+1)`` over the face's
-   edges not at vertex ``k``; on a triangle the usual barycentric coordinates, on a square the
-   bilinear ones), so ``p_k = 1`` when ``w`` is link ``k``.
+   an optical depth of 1e-3 a link) and takes a link for its direction ``w``: ``w`` meets the
+   cuboctahedron of the 12 link vectors at ``v`` on one of its 14 faces; the photon takes the face's
+   link ``k`` with probability its barycentric weight (``w_k``: the product of the areas ``A(v, v_t,
+   v_t+1)`` over the face's edges not at vertex ``k``; on a triangle the usual barycentric coordinates,
+   on a square the bilinear ones), so ``p_k = 1`` when ``w`` is link ``k``. Until it first scatters,
+   the photon keeps to its exact ray, a link's length a step, counted at the site nearest each step
+   with that link. (The dissertation moves it on the link from the start. Then the light's first
+   flight, its direct illumination, zigzags at up to 35-45 degrees to its ray and is absorbed up to
+   1.4 times too fast with depth: against Mitsuba on a cloud, RMS error 0.22 and mean radiance -6 %;
+   with the exact first flight 0.08 and +0.5 %.)
 2. **At each site** (eq. 4.11, Russian roulette): the photon is counted there with its link,
    ``E(site, link) += 1``; then it is absorbed with probability ``P sigma_a / sigma_t``, scattered
    with ``P sigma_s / sigma_t`` and goes on along its link otherwise, ``P = 1 - exp(-sigma_t l)``
@@ -398,11 +403,21 @@ def _emission(medium: PhotonMedium, light) -> _Emission:
     raise RenderError(f"light must be a DirectionalLight or a PointLight, got {type(light).__name__}")
 
 
-def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
-    """Where each photon from ``origins`` along ``d`` (n, 3) meets the medium: (mask, the site (n, 3) i j k).
+def _in_lattice(ijk: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Which sites (n, 3) i j k lie in a lattice of ``shape`` (k, j, i). A point whose nearest site is
+    not one lies outside the medium (the union of the sites' Voronoi cells)."""
+    nk, nj, ni = shape
+    i, j, k = ijk[:, 0], ijk[:, 1], ijk[:, 2]
+    return (i >= 0) & (i < ni) & (j >= 0) & (j < nj) & (k >= 0) & (k < nk)
 
-    From where it enters the box, the photon's exact ray is followed in steps of
-    :data:`ENTRY_STEP_LINKS` to the first sample whose nearest site holds medium (an optical depth of at
+
+def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
+    """Where each photon from ``origins`` along ``d`` (n, 3) meets the medium: (mask, the site (n, 3) i j k,
+    the point (n, 3) grid mm).
+
+    From where it enters the box, the photon's exact ray is sampled at the middle of each step of
+    :data:`ENTRY_STEP_LINKS` (never on the box's face, where a light along an axis would meet the
+    sites' Voronoi faces at every link) to the first sample whose nearest site holds medium (an optical depth of at
     least :data:`ENTRY_MIN_DEPTH` a link); that site is its entry. Empty space is crossed in the light's
     own direction: on links it would fan out by up to 35 degrees on its way to the medium.
     """
@@ -416,20 +431,24 @@ def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
     h = ENTRY_STEP_LINKS * medium.unit_mm
     found = np.zeros(len(origins), dtype=bool)
     site = np.zeros((len(origins), 3), dtype=np.int64)
+    at_s = np.zeros(len(origins))
     todo = np.flatnonzero(far > near)
     m = 0
     while todo.size:
-        s = near[todo] + m * h
+        s = near[todo] + (m + 0.5) * h
         todo = todo[s < far[todo]]
-        s = near[todo] + m * h
+        s = near[todo] + (m + 0.5) * h
         at = fcc_nearest_site((origins[todo] + s[:, None] * d[todo]) / medium.unit_mm)
-        at = np.stack([np.clip(at[:, 0], 0, ni - 1), np.clip(at[:, 1], 0, nj - 1), np.clip(at[:, 2], 0, nk - 1)], 1)
-        dense = depth[at[:, 2], at[:, 1], at[:, 0]] >= ENTRY_MIN_DEPTH
+        inside = _in_lattice(at, medium.shape)
+        near_site = np.stack([np.clip(at[:, 0], 0, ni - 1), np.clip(at[:, 1], 0, nj - 1), np.clip(at[:, 2], 0, nk - 1)], 1)
+        dense = inside & (depth[near_site[:, 2], near_site[:, 1], near_site[:, 0]] >= ENTRY_MIN_DEPTH)
+        at = near_site
         found[todo[dense]] = True
         site[todo[dense]] = at[dense]
+        at_s[todo[dense]] = s[dense]
         todo = todo[~dense]
         m += 1
-    return found, site
+    return found, site, origins + at_s[:, None] * d
 
 
 @dataclass(frozen=True, eq=False)
@@ -502,11 +521,15 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
     emission = _emission(medium, light)
     photon = np.arange(n_photons, dtype=np.uint32)
     origins, directions = emission.start(uniform_draws(seed, photon, 0), uniform_draws(seed, photon, 1))
-    hit, site = _entry(medium, origins, directions)
+    hit, site, entry_point = _entry(medium, origins, directions)
     nk, nj, ni = medium.shape
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
     p = photon[hit]
     ijk = site[hit]
+    # The first flight follows the exact ray, a link's length a step, to the first scattering.
+    flying = np.ones(len(p), dtype=bool)
+    start_point, direction = entry_point[hit], np.ascontiguousarray(directions[hit])
+    flight = np.zeros(len(p))  # links flown
     entry_cdf = np.cumsum(fcc_link_weights(directions[hit]), axis=1) if p.size else np.zeros((0, 12))
     link = _sample_rows(entry_cdf, np.arange(len(p)), uniform_draws(seed, p, 2))
     from .._lattice import _NEIGHBOUR_TABLE
@@ -526,10 +549,17 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
         scattered += int(scatter.sum())
         if scatter.any():
             link[scatter] = _sample_rows(cdf, link[scatter], uniform_draws(seed, p[scatter], counter + 1))
+        flying &= ~scatter
         row = _NEIGHBOUR_TABLE[link]
         parity = k & 1
         ijk = ijk + np.stack([row[:, 0] + row[:, 3] * parity, row[:, 1] + row[:, 4] * parity, row[:, 2]], axis=1)
         out = (ijk[:, 0] < 0) | (ijk[:, 0] >= ni) | (ijk[:, 1] < 0) | (ijk[:, 1] >= nj) | (ijk[:, 2] < 0) | (ijk[:, 2] >= nk)
+        if flying.any():  # on the exact ray: the site nearest the next point a link on (none: it left)
+            flight[flying] += 1.0
+            q = start_point[flying] + (flight[flying] * medium.unit_mm)[:, None] * direction[flying]
+            at = fcc_nearest_site(q / medium.unit_mm)
+            ijk[flying] = at
+            out[flying] = ~_in_lattice(at, medium.shape)
         escaped += int((out & ~absorb).sum())
         alive = ~absorb & ~out
         step += 1
@@ -537,6 +567,7 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
             stopped += int(alive.sum())
             alive[:] = False
         p, ijk, link = p[alive], ijk[alive], link[alive]
+        flying, start_point, direction, flight = flying[alive], start_point[alive], direction[alive], flight[alive]
     return DiffusePhotons(counts, emission.share / max(n_photons, 1), int(n_photons), int(hit.sum()), absorbed,
                           escaped, stopped, scattered, steps, time.perf_counter() - start, "reference", medium,
                           float(eccentricity))  # fmt: skip
