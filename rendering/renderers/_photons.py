@@ -124,6 +124,22 @@ class PhotonMedium:
         distance = ndimage.distance_transform_edt(~dense, sampling=(FCC_VZ[2], 1.0, 1.0))
         return np.maximum(distance - 3.0, 0.0).astype(np.float32)
 
+    @cached_property
+    def medium_box_mm(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The part of :meth:`box_mm` that holds every site with medium (:data:`ENTRY_MIN_DEPTH`), a link
+        around them: the light's photons are aimed at it (a photon outside it meets no medium); None
+        where no site holds any."""
+        dense = (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm) * self.unit_mm >= ENTRY_MIN_DEPTH
+        if not dense.any():
+            return None
+        k, j, i = np.nonzero(dense)
+        shift = 0.5 * (k & 1)
+        x, y, z = i + shift, j + shift, k * FCC_VZ[2]
+        lo_box, hi_box = self.box_mm()
+        lo = np.array([x.min(), y.min(), z.min()]) - 1.0
+        hi = np.array([x.max(), y.max(), z.max()]) + 1.0
+        return np.maximum(lo * self.unit_mm, lo_box), np.minimum(hi * self.unit_mm, hi_box)
+
     @property
     def site_volume_mm3(self) -> float:
         """The Voronoi cell of a site (a rhombic dodecahedron): ``l^3 / sqrt(2)``."""
@@ -377,7 +393,7 @@ def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _emission(medium: PhotonMedium, light) -> _Emission:
-    lo, hi = medium.box_mm()
+    lo, hi = medium.medium_box_mm or medium.box_mm()
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     zero = np.zeros(3)
     if isinstance(light, DirectionalLight):
@@ -415,13 +431,15 @@ def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
     """Where each photon from ``origins`` along ``d`` (n, 3) meets the medium: (mask, the site (n, 3) i j k,
     the point (n, 3) grid mm).
 
-    From where it enters the box, the photon's exact ray is sampled at the middle of each step of
-    :data:`ENTRY_STEP_LINKS` (never on the box's face, where a light along an axis would meet the
-    sites' Voronoi faces at every link) to the first sample whose nearest site holds medium (an optical depth of at
-    least :data:`ENTRY_MIN_DEPTH` a link); that site is its entry. Empty space is crossed in the light's
-    own direction: on links it would fan out by up to 35 degrees on its way to the medium.
+    From where it enters the box around the medium (:attr:`PhotonMedium.medium_box_mm`), the photon's
+    exact ray is sampled at the middle of each step of :data:`ENTRY_STEP_LINKS` (never on the box's
+    face, where a light along an axis would meet the sites' Voronoi faces at every link) to the first
+    sample whose nearest site is one of the lattice's and holds medium (an optical depth of at least
+    :data:`ENTRY_MIN_DEPTH` a link); that site is its entry.
     """
-    lo, hi = medium.box_mm()
+    if medium.medium_box_mm is None:
+        return np.zeros(len(origins), dtype=bool), np.zeros((len(origins), 3), dtype=np.int64), origins
+    lo, hi = medium.medium_box_mm
     with np.errstate(divide="ignore", invalid="ignore"):
         t0, t1 = (lo - origins) / d, (hi - origins) / d
     near = np.maximum(np.nanmax(np.minimum(t0, t1), axis=1), 0.0)
@@ -618,7 +636,7 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     ocl = opencl_backend()
     ctx, queue = ocl.context, ocl.queue
     emission = _emission(medium, light)
-    lo, hi = medium.box_mm()
+    lo, hi = medium.medium_box_mm or (np.zeros(3), np.zeros(3))  # none: every photon misses
     nk, nj, ni = medium.shape
     mf = cl.mem_flags
     sigma_t = medium.sigma_a_per_mm.astype(np.float64) + medium.sigma_s_per_mm
