@@ -33,7 +33,7 @@ from ._transfer import TransferFunction
 from ._volume import Volume
 from .errors import RenderError
 
-__all__ = ["DirectionalLight", "PointLight", "Shadows", "LightGrid", "light_grid", "light_transmittance_reference"]
+__all__ = ["DirectionalLight", "PointLight", "AreaLight", "Shadows", "LightGrid", "light_grid", "light_transmittance_reference"]
 
 #: A point light outside the box gets one frustum of rays while every corner of the box lies within
 #: this angle of the direction to its centre (tan 60 deg); wider, or inside, a cube of six.
@@ -82,6 +82,30 @@ class PointLight:
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise RenderError(f"position_lps_mm must be three finite numbers, got {self.position_lps_mm!r}")
         object.__setattr__(self, "position_lps_mm", tuple(float(c) for c in p))
+
+
+@dataclass(frozen=True)
+class AreaLight:
+    """A one-sided rectangular light: corner ``corner_lps_mm``, edges ``edge_u_mm`` and ``edge_v_mm``
+    (LPS mm), shining towards ``edge_u x edge_v`` with radiance 1, alike in every direction of that
+    hemisphere (Lambertian). Photons only (:func:`~latticecad.rendering.renderers.trace_diffuse_photons`)."""
+
+    corner_lps_mm: tuple[float, float, float]
+    edge_u_mm: tuple[float, float, float]
+    edge_v_mm: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        for name in ("corner_lps_mm", "edge_u_mm", "edge_v_mm"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise RenderError(f"{name} must be three finite numbers, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, tuple(float(c) for c in v))
+        if np.linalg.norm(np.cross(self.edge_u_mm, self.edge_v_mm)) < 1e-12:
+            raise RenderError("an area light's edges must span a rectangle (they are parallel or zero)")
+
+    @property
+    def area_mm2(self) -> float:
+        return float(np.linalg.norm(np.cross(self.edge_u_mm, self.edge_v_mm)))
 
 
 @dataclass(frozen=True)

@@ -410,3 +410,31 @@ def test_the_kernel_takes_the_references_paths_from_a_point_light(where):
     assert np.count_nonzero(ref.counts != fast.counts) <= 2e-3 * ref.counts.size
     assert abs(int(ref.counts.sum()) - int(fast.counts.sum())) <= 1e-3 * ref.counts.sum()
     assert abs(ref.entered - fast.entered) <= 2 and fast.power_per_photon == pytest.approx(ref.power_per_photon)
+
+
+def test_a_small_area_light_far_away_lights_as_a_point_light_of_its_area():
+    from latticecad.rendering._lighting import AreaLight, PointLight
+
+    med = _random_medium(7, shape=(10, 12, 14))
+    lo, hi = med.box_mm()
+    centre = (lo + hi) / 2
+    above = centre + np.array([0.0, 0.0, 60.0])
+    side = 2.0  # mm: a 4 mm^2 lamp facing down at the medium, 60 mm away
+    lamp = AreaLight(tuple(above + [-side / 2, -side / 2, 0.0]), (0.0, side, 0.0), (side, 0.0, 0.0))  # normal -z
+    assert lamp.area_mm2 == pytest.approx(4.0)
+    area = trace_diffuse_photons_reference(med, lamp, 400000, seed=3)
+    point = trace_diffuse_photons_reference(med, PointLight(tuple(above)), 40000, seed=3)
+    # A Lambertian lamp of radiance 1 seen along its normal has the intensity of its area.
+    area_power = area.counts.sum() * area.power_per_photon
+    point_power = point.counts.sum() * point.power_per_photon * lamp.area_mm2
+    assert area_power == pytest.approx(point_power, rel=0.04)  # the medium spans +-7 degrees: cos > 0.99
+    assert area.power_per_photon == pytest.approx(np.pi * 4.0 / 400000)
+    # Facing away, it lights nothing.
+    away = AreaLight(tuple(above + [-side / 2, -side / 2, 0.0]), (side, 0.0, 0.0), (0.0, side, 0.0))  # normal +z
+    assert trace_diffuse_photons_reference(med, away, 2000, seed=3).entered == 0
+    with pytest.raises(LatticeCADError, match="span a rectangle"):
+        AreaLight((0, 0, 0), (1, 0, 0), (2, 0, 0))
+    _opencl_or_skip()
+    fast = trace_diffuse_photons(med, lamp, 400000, seed=3, backend="opencl")
+    assert abs(int(area.counts.sum()) - int(fast.counts.sum())) <= 1e-3 * area.counts.sum() + 5
+    assert np.count_nonzero(area.counts != fast.counts) <= 2e-3 * area.counts.size

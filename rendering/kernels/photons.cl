@@ -105,7 +105,7 @@ __kernel void trace_photons(
     __constant const float *face_offset,   // their distances from the centre (14,),
     __constant const int *face_links,      // their links counter-clockwise (14, 4; -1 pads a triangle)
     __constant const float *link_vectors,  // (12, 3), Table 4.1
-    int point_light,                   // 0: a directional light's rectangle; 1: a point light's cone
+    int light_kind,                    // 0: a directional light's rectangle; 1: a point light's cone; 2: an area light
     int ni, int nj, int nk,
     float unit_mm,
     float box_lo_x, float box_lo_y, float box_lo_z,
@@ -133,7 +133,13 @@ __kernel void trace_photons(
     // Start on the rectangle, or at the point light in its cone, towards the box.
     const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);
     float3 d, o;
-    if (point_light) {
+    if (light_kind == 2) {  // on the area light, cosine-weighted about its normal (axis)
+        const float xa = uniform(seed_hash, photon, 0xFFFFFFF0u), xb = uniform(seed_hash, photon, 0xFFFFFFF1u);
+        const float sin_t = sqrt(xa), cos_t = sqrt(fmax(1.0f - xa, 0.0f)), phi = 6.283185307f * xb;
+        d = cos_t * (float3)(axis_x, axis_y, axis_z)
+            + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z));
+        o = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) + xw * (float3)(w_x, w_y, w_z);
+    } else if (light_kind == 1) {
         const float cos_t = 1.0f - xu * (1.0f - cos_max);
         const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));
         const float phi = 6.283185307f * xw;

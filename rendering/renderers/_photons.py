@@ -46,7 +46,7 @@ import numpy as np
 
 from .._lattice import FCC_LINK_VECTORS, FCC_VZ, fcc_closest_link, fcc_nearest_site
 from .._lattice_volume import LatticeVolume
-from .._lighting import DirectionalLight, PointLight
+from .._lighting import AreaLight, DirectionalLight, PointLight
 from ..errors import RenderError
 
 __all__ = [
@@ -66,6 +66,8 @@ __all__ = [
     "PhotonImage",
 ]
 
+#: The counters of an area light's two direction draws (apart from the steps' 3, 4, 5, ...).
+AREA_DRAWS = (0xFFFFFFF0, 0xFFFFFFF1)
 #: Draws a photon may take per site: the roulette and the scattering link.
 DRAWS_PER_STEP = 2
 #: A photon enters the medium at the first site along its exact ray with at least this optical depth a link,
@@ -349,14 +351,15 @@ class _Emission:
     """Where a light's photons start and in which directions, in the grid frame (mm).
 
     A directional light: on a rectangle across its rays, upstream of the box (``corner``, edges ``u``
-    and ``w``), all along ``direction``. A point light: at ``position``, its directions uniform over
+    and ``w``), all along ``direction``. An area light: on its own rectangle (the same fields), its
+    directions cosine-weighted about ``axis`` (its normal; ``e1``, ``e2`` across it). A point light: at ``position``, its directions uniform over
     the cone around ``axis`` (``e1``, ``e2`` across it) whose half-angle has the cosine ``cos_max``
     and holds the box (-1: the whole sphere, for a light inside the box's sphere). ``share`` is what a
-    photon carries of the light: the rectangle's area (irradiance 1) or the cone's solid angle
-    (intensity 1), over the photons.
+    photon carries of the light: the rectangle's area (irradiance 1), the cone's solid angle
+    (intensity 1) or the area light's power (radiance 1: pi x its area), over the photons.
     """
 
-    kind: str  # "directional" or "point"
+    kind: str  # "directional", "point" or "area"
     direction: np.ndarray
     corner: np.ndarray
     u: np.ndarray
@@ -371,13 +374,22 @@ class _Emission:
     def share(self) -> float:
         if self.kind == "directional":
             return float(np.linalg.norm(np.cross(self.u, self.w)))
+        if self.kind == "area":
+            return float(np.pi * np.linalg.norm(np.cross(self.u, self.w)))
         return float(2.0 * np.pi * (1.0 - self.cos_max))
 
-    def start(self, xu: np.ndarray, xw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Origins and unit directions (n, 3) of photons drawn ``xu``, ``xw`` in [0, 1)."""
+    def start(self, xu: np.ndarray, xw: np.ndarray, xa=None, xb=None) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and unit directions (n, 3) of photons drawn ``xu``, ``xw`` (and, for an area light's
+        direction, ``xa``, ``xb``) in [0, 1)."""
         if self.kind == "directional":
             origins = self.corner + xu[:, None] * self.u + xw[:, None] * self.w
             return origins, np.broadcast_to(self.direction, origins.shape)
+        if self.kind == "area":  # cosine-weighted: sin^2 of the angle to the normal uniform
+            origins = self.corner + xu[:, None] * self.u + xw[:, None] * self.w
+            sin_t, phi = np.sqrt(xa), 2.0 * np.pi * xb
+            cos_t = np.sqrt(np.maximum(1.0 - xa, 0.0))
+            d = cos_t[:, None] * self.axis + sin_t[:, None] * (np.cos(phi)[:, None] * self.e1 + np.sin(phi)[:, None] * self.e2)
+            return origins, d
         cos_t = 1.0 - xu * (1.0 - self.cos_max)
         sin_t = np.sqrt(np.maximum(1.0 - cos_t * cos_t, 0.0))
         phi = 2.0 * np.pi * xw
@@ -416,7 +428,15 @@ def _emission(medium: PhotonMedium, light) -> _Emission:
             axis, cos_max = towards / distance, float(np.sqrt(1.0 - (radius / distance) ** 2))
         e1, e2 = _frame(axis)
         return _Emission("point", zero, zero, zero, zero, position, axis, e1, e2, cos_max)
-    raise RenderError(f"light must be a DirectionalLight or a PointLight, got {type(light).__name__}")
+    if isinstance(light, AreaLight):
+        to_grid = medium.direction.T
+        corner = to_grid @ (np.asarray(light.corner_lps_mm) - np.asarray(medium.origin_lps_mm))
+        u, w = to_grid @ np.asarray(light.edge_u_mm), to_grid @ np.asarray(light.edge_v_mm)
+        axis = np.cross(u, w)
+        axis /= np.linalg.norm(axis)
+        e1 = u / np.linalg.norm(u)
+        return _Emission("area", zero, corner, u, w, zero, axis, e1, np.cross(axis, e1), 0.0)
+    raise RenderError(f"light must be a DirectionalLight, PointLight or AreaLight, got {type(light).__name__}")
 
 
 def _in_lattice(ijk: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
@@ -538,7 +558,7 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
     cdf = np.cumsum(table, axis=1)
     emission = _emission(medium, light)
     photon = np.arange(n_photons, dtype=np.uint32)
-    origins, directions = emission.start(uniform_draws(seed, photon, 0), uniform_draws(seed, photon, 1))
+    origins, directions = emission.start(*(uniform_draws(seed, photon, c) for c in (0, 1, *AREA_DRAWS)))
     hit, site, entry_point = _entry(medium, origins, directions)
     nk, nj, ni = medium.shape
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
@@ -604,8 +624,11 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     ----------
     medium : PhotonMedium
         From :func:`photon_medium`.
-    light : DirectionalLight
-        Its rays' direction (LPS); irradiance 1 across the rectangle that covers the lattice's box.
+    light : DirectionalLight, PointLight or AreaLight
+        A directional light of irradiance 1 (its photons start on a rectangle across its rays that
+        covers the medium), a point light of intensity 1 (its photons leave it over the cone that holds
+        the medium, or every way from within), or an area light of radiance 1 (from its rectangle,
+        cosine-weighted).
     n_photons : int
         Photons started on that rectangle (those that miss the box are counted as emitted, not traced).
     eccentricity : float
@@ -671,7 +694,8 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
                    for axis, c in zip("xyz", vec, strict=True)}  # fmt: skip
         set_kernel_arguments(
             kernel, roulette=roulette_buf, sigma_t=t_buf, empty_reach=reach_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
-            visited=vis_buf, phase_cdf=phase_buf, **constant, point_light=int(e.kind == "point"), cos_max=e.cos_max,
+            visited=vis_buf, phase_cdf=phase_buf, **constant, cos_max=e.cos_max,
+            light_kind={"directional": 0, "point": 1, "area": 2}[e.kind],
             **vectors, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
             box_lo_x=lo[0], box_lo_y=lo[1], box_lo_z=lo[2], box_hi_x=hi[0], box_hi_y=hi[1], box_hi_z=hi[2],
             seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
