@@ -2,8 +2,9 @@
 
 A medium is an FCC :class:`~latticecad.rendering.LatticeVolume` of densities ``rho`` with
 absorption and scattering ``sigma_a = a rho``, ``sigma_s = s rho`` (1/mm, eq. 4.17). Photons leave
-a directional light, enter the lattice at the site nearest to where they meet the medium, and move
-only along the 12 links between neighbouring sites (Table 4.1, one unit ``l`` long):
+a directional, point or area light, enter the lattice at the site nearest to where they meet the
+medium, and, once scattered, move only along the 12 links between neighbouring sites (Table 4.1, one
+unit ``l`` long):
 
 1. **Entry** (eq. 4.10): the photon follows its exact ray to the medium's boundary (the first site with
    an optical depth of 1e-3 a link) and takes a link for its direction ``w``: ``w`` meets the
@@ -25,8 +26,10 @@ only along the 12 links between neighbouring sites (Table 4.1, one unit ``l`` lo
    Schlick phase function integrated over the cone of directions whose closest link is ``k``
    (:func:`fcc_phase_table`; eq. 4.12's normalised point samples as ``method="sampled"``).
 
-A photon carries the power ``irradiance x area / n_photons`` of the light's rectangle across the
-lattice's box, so a count is a track-length estimate of the fluence: ``E(site, link) x power x l /
+A photon carries its share of the light's power (a directional light's irradiance 1 over the
+rectangle across its rays that covers the medium, a point light's intensity 1 over the cone that
+holds it, an area light's radiance 1 over its rectangle and hemisphere), so a count is a
+track-length estimate of the fluence: ``E(site, link) x power x l /
 V_site`` is the fluence rate along that link's cone (``V_site = l^3 / sqrt(2)``, the Voronoi cell).
 Photons stop when they leave the lattice, are absorbed, or after ``max_steps`` links (counted apart).
 
@@ -113,6 +116,11 @@ class PhotonMedium:
         return tuple(int(n) for n in self.sigma_a_per_mm.shape)
 
     @cached_property
+    def holds_medium(self) -> np.ndarray:
+        """Sites with an optical depth of at least :data:`ENTRY_MIN_DEPTH` a link: where photons enter."""
+        return (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm) * self.unit_mm >= ENTRY_MIN_DEPTH
+
+    @cached_property
     def empty_reach_links(self) -> np.ndarray:
         """Per site, how far (links) a photon's entry march may leap from a sample whose nearest site
         this is without passing a sample that could meet the medium: the site's distance to the nearest
@@ -120,7 +128,7 @@ class PhotonMedium:
         (the grid's half-link shifts, twice, and a sample's reach to its nearest site). float32, >= 0."""
         from scipy import ndimage
 
-        dense = (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm) * self.unit_mm >= ENTRY_MIN_DEPTH
+        dense = self.holds_medium
         if not dense.any():
             return np.full(self.shape, 1e6, dtype=np.float32)
         distance = ndimage.distance_transform_edt(~dense, sampling=(FCC_VZ[2], 1.0, 1.0))
@@ -131,7 +139,7 @@ class PhotonMedium:
         """The part of :meth:`box_mm` that holds every site with medium (:data:`ENTRY_MIN_DEPTH`), a link
         around them: the light's photons are aimed at it (a photon outside it meets no medium); None
         where no site holds any."""
-        dense = (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm) * self.unit_mm >= ENTRY_MIN_DEPTH
+        dense = self.holds_medium
         if not dense.any():
             return None
         k, j, i = np.nonzero(dense)
@@ -465,7 +473,7 @@ def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
     near = np.maximum(np.nanmax(np.minimum(t0, t1), axis=1), 0.0)
     far = np.nanmin(np.maximum(t0, t1), axis=1)
     nk, nj, ni = medium.shape
-    depth = (medium.sigma_a_per_mm.astype(np.float64) + medium.sigma_s_per_mm) * medium.unit_mm
+    dense_site = medium.holds_medium
     h = ENTRY_STEP_LINKS * medium.unit_mm
     found = np.zeros(len(origins), dtype=bool)
     site = np.zeros((len(origins), 3), dtype=np.int64)
@@ -479,7 +487,7 @@ def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
         at = fcc_nearest_site((origins[todo] + s[:, None] * d[todo]) / medium.unit_mm)
         inside = _in_lattice(at, medium.shape)
         near_site = np.stack([np.clip(at[:, 0], 0, ni - 1), np.clip(at[:, 1], 0, nj - 1), np.clip(at[:, 2], 0, nk - 1)], 1)
-        dense = inside & (depth[near_site[:, 2], near_site[:, 1], near_site[:, 0]] >= ENTRY_MIN_DEPTH)
+        dense = inside & dense_site[near_site[:, 2], near_site[:, 1], near_site[:, 0]]
         at = near_site
         found[todo[dense]] = True
         site[todo[dense]] = at[dense]
