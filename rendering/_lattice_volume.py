@@ -35,6 +35,8 @@ __all__ = [
     "equal_count_unit_mm",
     "nearest_neighbour_distance_mm",
     "marschner_lobb",
+    "voxelize_mesh",
+    "VOXELIZE_WIDTH",
 ]
 
 _KINDS = ("cc", "bcc", "fcc")
@@ -428,6 +430,59 @@ def _fcc_delaunay(lv: LatticeVolume, flat_mm: np.ndarray) -> np.ndarray:
     offsets, weights = fcc_delaunay_cell(abc - corner, corner.sum(axis=1).astype(np.int64) % 2)
     values = _fcc_sites(lv, corner[:, None, :] + offsets)
     return np.sum(weights * values, axis=1)
+
+
+#: Eq. 4.16's box filter width in lattice units: 2 sqrt(3) on CC (Huang et al.), 2 on FCC (the dissertation).
+VOXELIZE_WIDTH = {"cc": 2.0 * np.sqrt(3.0), "fcc": 2.0}
+
+
+def voxelize_mesh(vertices_lps_mm, faces, kind: str, unit_mm: float, *, width: float | None = None) -> LatticeVolume:
+    """A closed triangle mesh as densities on a CC or FCC lattice by eq. 4.16's oriented box filter.
+
+    Each site's density comes from its signed distance ``d`` to the surface (negative inside, by the
+    winding number: libigl): 1 where ``d < -W``, 0 where ``d > W``, ``0.5 (1 - d / W)`` between, ``W``
+    the filter's width in lattice units (:data:`VOXELIZE_WIDTH`: 2 on FCC, 2 sqrt(3) on CC). The interior
+    needs no seed growing: the sign says it. The lattice covers the mesh's box and ``W`` plus a unit around
+    it, in the mesh's LPS frame (identity direction).
+
+    Raises
+    ------
+    VolumeError
+        For no triangles, faces naming no vertex, non-finite vertices, or a lattice kind other than CC/FCC.
+    """
+    import igl
+
+    if kind not in VOXELIZE_WIDTH:
+        raise VolumeError(f"meshes are voxelised onto the CC or FCC lattice, not {kind!r}")
+    v = np.asarray(vertices_lps_mm, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
+        raise VolumeError(f"vertices must be finite (n, 3) LPS mm, got shape {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise VolumeError(f"faces must be (m, 3) vertex indices with m >= 1, got shape {f.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise VolumeError(f"faces name vertices {f.min()}..{f.max()}; the mesh has {len(v)}")
+    if not (np.isfinite(unit_mm) and unit_mm > 0):
+        raise VolumeError(f"unit_mm must be finite and positive, got {unit_mm!r}")
+    w = VOXELIZE_WIDTH[kind] if width is None else float(width)
+    if not (np.isfinite(w) and w > 0):
+        raise VolumeError(f"width must be finite and positive, got {width!r}")
+    # Degenerate triangles (zero area) carry no surface: left out, the distance is the rest's.
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    f = f[area > 1e-12 * max(float(np.ptp(v, axis=0).max()) ** 2, 1e-300)]
+    if len(f) == 0:
+        raise VolumeError("every triangle of the mesh is degenerate (zero area)")
+    margin = (w + 1.0) * unit_mm
+    origin = v.min(axis=0) - margin
+    extent = v.max(axis=0) + margin - origin
+
+    def density(points_mm):
+        flat = points_mm.reshape(-1, 3) + origin
+        d = igl.signed_distance(flat, v, f, sign_type=igl.SIGNED_DISTANCE_TYPE_WINDING_NUMBER)[0] / unit_mm
+        return np.clip(0.5 * (1.0 - d / w), 0.0, 1.0).reshape(points_mm.shape[:-1])
+
+    lv = sample_function(kind, tuple(extent), float(unit_mm), density)
+    return LatticeVolume(kind, lv.data, lv.unit_mm, tuple(float(c) for c in origin), np.eye(3))
 
 
 def marschner_lobb(points: np.ndarray, f_m: float = 6.0, alpha: float = 0.25) -> np.ndarray:

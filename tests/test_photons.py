@@ -438,3 +438,40 @@ def test_a_small_area_light_far_away_lights_as_a_point_light_of_its_area():
     fast = trace_diffuse_photons(med, lamp, 400000, seed=3, backend="opencl")
     assert abs(int(area.counts.sum()) - int(fast.counts.sum())) <= 1e-3 * area.counts.sum() + 5
     assert np.count_nonzero(area.counts != fast.counts) <= 2e-3 * area.counts.size
+
+
+@pytest.mark.parametrize("kind, unit", [("fcc", 0.7), ("cc", 0.6)])
+def test_a_mesh_voxelised_by_the_box_filter_holds_the_solid_and_its_filter_moment(kind, unit):
+    """Eq. 4.16 on a sphere of radius R: density 1 inside, 0 outside, the ramp across 2 W; its mass is
+    the solid's volume plus the ramp's first moment on the curved surface, 4 pi R W^2 / 3 (exactly)."""
+    import trimesh
+    from latticecad.rendering._lattice_volume import VOXELIZE_WIDTH, voxelize_mesh
+
+    sphere = trimesh.creation.icosphere(4, 10.0)
+    lv = voxelize_mesh(sphere.vertices + 5.0, sphere.faces, kind, unit)
+    site_volume = unit**3 / np.sqrt(2) if kind == "fcc" else unit**3
+    w_mm = VOXELIZE_WIDTH[kind] * unit
+    radius = np.cbrt(3 * sphere.volume / (4 * np.pi))
+    assert lv.data.sum() * site_volume == pytest.approx(sphere.volume + 4 * np.pi * radius * w_mm**2 / 3, rel=5e-3)
+    assert lv.data.max() == 1.0 and lv.data.min() == 0.0
+    np.testing.assert_allclose(lv.origin_lps_mm, sphere.vertices.min(axis=0) + 5.0 - (VOXELIZE_WIDTH[kind] + 1) * unit)
+    # Degenerate triangles carry no surface; they change nothing.
+    faces = np.vstack([sphere.faces, [[0, 0, 1], [2, 2, 2]]])
+    np.testing.assert_allclose(voxelize_mesh(sphere.vertices + 5.0, faces, kind, unit).data, lv.data, atol=1e-9)
+    if kind == "fcc":  # a medium photons can be traced in
+        med = photon_medium(lv, absorption_per_mm=0.1, scattering_per_mm=0.5)
+        r = trace_diffuse_photons_reference(med, DirectionalLight((0, 0, -1)), 2000, seed=0)
+        assert r.entered > 0.5 * r.emitted
+
+
+def test_bad_meshes_are_refused_by_name():
+    from latticecad.rendering._lattice_volume import voxelize_mesh
+
+    tri = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    for vertices, faces, kind, match in ((tri, np.zeros((0, 3), int), "fcc", "m >= 1"),
+                                         (tri, [[0, 1, 5]], "fcc", "has 3"),
+                                         (np.full((3, 3), np.nan), [[0, 1, 2]], "fcc", "finite"),
+                                         (tri, [[0, 0, 1]], "fcc", "degenerate"),
+                                         (tri, [[0, 1, 2]], "bcc", "CC or FCC")):  # fmt: skip
+        with pytest.raises(LatticeCADError, match=match):
+            voxelize_mesh(vertices, faces, kind, 1.0)
