@@ -14,18 +14,20 @@ For each scene, in one process:
   density on a CC grid over the same box (the cloud sampled from its formula; the engine's own voxels),
   the same camera, light, albedo and phase function; its image at ``--truth-spp`` samples per pixel is
   the truth, and at 1-64 spp its error-time curve;
-* error: RMS of radiance over the image, relative to the truth's mean; one error-time plot
-  (``results/photons.png``).
+* error: RMS of radiance over the image, relative to the truth's mean, at the error size (the truth is
+  two independent halves, so its own noise is measured and drawn); one error-time plot
+  (``results/photons.png``) for the full image size: ours measured (tracing + image), Mitsuba's time
+  scaled from the error size by the pixel count (its cost is per pixel sample; ours per photon and ray).
 
 Specular photon tracing (§4.5, the O-buffer) is not built; its rows are absent.
 
 Goal (issue 22): 1 M diffuse photons traced in < 1 s, a 512² image in < 2 s, and a lower error than
 Mitsuba at equal time up to 10 s.
 
-Usage::
+Usage (Mitsuba's LLVM variant needs a libLLVM >= 16, found in the system's library folders or named by
+``DRJIT_LIBLLVM_PATH``; Debian: ``apt install libllvm19``)::
 
-    DRJIT_LIBLLVM_PATH=/usr/lib/x86_64-linux-gnu/libLLVM-19.so python benchmarks/bench_photons.py \
-        [--size 512] [--error-size 128] [--truth-spp 1024] [--photons 0.1 1 10] [--scenes cloud engine]
+    python benchmarks/bench_photons.py [--size 512] [--error-size 128] [--truth-spp 1024] [--photons 0.1 1 10] [--scenes cloud engine]
 """
 
 from __future__ import annotations
@@ -119,6 +121,24 @@ def mitsuba_render(mi, cam: Camera, medium, grid, grid_box, sigma_a, sigma_s, sp
     return image, time.perf_counter() - start
 
 
+def _llvm_for_drjit() -> bool:
+    """Point Dr.Jit at a libLLVM it can compile with (16 or newer: 14 and 15 abort on ``fminimum``), unless
+    ``DRJIT_LIBLLVM_PATH`` says one; False where there is none (Mitsuba's scalar variant then)."""
+    if os.environ.get("DRJIT_LIBLLVM_PATH"):
+        return True
+    found = []
+    for folder in (Path("/usr/lib/x86_64-linux-gnu"), Path("/usr/lib64"), Path("/usr/lib")):
+        for lib in folder.glob("libLLVM-*.so*") if folder.is_dir() else []:
+            major = lib.name.removeprefix("libLLVM-").split(".")[0]
+            if major.isdigit() and int(major) >= 16:
+                found.append((int(major), str(lib)))
+    if not found:
+        print("no libLLVM >= 16 (Debian: apt install libllvm19): Mitsuba's scalar variant, slower")
+        return False
+    os.environ["DRJIT_LIBLLVM_PATH"] = max(found)[1]
+    return True
+
+
 def relative_rmse(image: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean((image - truth) ** 2)) / max(truth.mean(), 1e-300))
 
@@ -133,13 +153,12 @@ def main() -> None:
     parser.add_argument("--scenes", nargs="+", default=["cloud", "engine"])
     parser.add_argument("--out", type=Path, default=RESULTS / "photons.json")
     args = parser.parse_args()
+    variant = "llvm_ad_rgb" if _llvm_for_drjit() else "scalar_rgb"
     import mitsuba as mi
 
-    variant = "llvm_ad_rgb"
     try:
         mi.set_variant(variant)
-        mi.load_dict({"type": "scene"})
-    except Exception as exc:  # no libLLVM: the scalar variant works anywhere, slowly
+    except Exception as exc:
         print(f"mitsuba {variant} unavailable ({str(exc).splitlines()[0][:120]}); using scalar_rgb")
         variant = "scalar_rgb"
         mi.set_variant(variant)
@@ -153,10 +172,16 @@ def main() -> None:
               f"({COUNT_BYTES_PER_SITE} bytes a site)")  # fmt: skip
         small, big = camera_for(medium, args.error_size), camera_for(medium, args.size)
         trace_diffuse_photons(medium, LIGHT, 1000, seed=99)  # build the kernel outside the timing
-        truth, truth_s = mitsuba_render(mi, small, medium, grid, grid_box, sigma_a, sigma_s, args.truth_spp, seed=7)
-        print(f"  mitsuba truth {args.truth_spp} spp at {args.error_size}^2: {truth_s:.1f} s")
+        # The truth: two independent halves, so that its own noise is measured too.
+        half_a, ta = mitsuba_render(mi, small, medium, grid, grid_box, sigma_a, sigma_s, args.truth_spp // 2, seed=7)
+        half_b, tb = mitsuba_render(mi, small, medium, grid, grid_box, sigma_a, sigma_s, args.truth_spp // 2, seed=8)
+        truth = 0.5 * (half_a + half_b)
+        truth_noise = float(np.sqrt(np.mean((half_a - half_b) ** 2)) / 2 / max(truth.mean(), 1e-300))
+        print(f"  mitsuba truth {args.truth_spp} spp at {args.error_size}^2: {ta + tb:.1f} s, its own noise "
+              f"{truth_noise:.4f} (RMS / mean)")  # fmt: skip
+        scale = (args.size / args.error_size) ** 2  # Mitsuba's time grows with the pixels; ours with the rays only
         row = {"sites": sites, "link_mm": medium.unit_mm, "counts_mib": sites * COUNT_BYTES_PER_SITE / 2**20,
-               "mitsuba_truth_seconds": truth_s, "ours": [], "mitsuba": []}
+               "mitsuba_truth_seconds": ta + tb, "truth_noise": truth_noise, "ours": [], "mitsuba": []}
         for millions in args.photons:
             n = int(round(millions * 1e6))
             photons = trace_diffuse_photons(medium, LIGHT, n, seed=1)
@@ -169,6 +194,7 @@ def main() -> None:
                 "fluence_seconds_full": full.fluence_seconds, "render_seconds_small":
                 image.fluence_seconds + image.render_seconds, "relative_rmse": err, "mean_ratio": mean_ratio}  # fmt: skip
             entry["seconds_small"] = entry["trace_seconds"] + entry["render_seconds_small"]
+            entry["seconds_full"] = entry["trace_seconds"] + entry["render_seconds_full"]
             row["ours"].append(entry)
             print(f"  ours {millions:g} M photons: traced {photons.seconds:.2f} s ({entry['scattered_per_photon']:.2f} "
                   f"scatterings a photon); image {args.size}^2 {entry['render_seconds_full']:.2f} s (fluence "
@@ -176,8 +202,10 @@ def main() -> None:
         for spp in args.mitsuba_spp:
             image, seconds = mitsuba_render(mi, small, medium, grid, grid_box, sigma_a, sigma_s, spp, seed=1)
             err = relative_rmse(image, truth)
-            row["mitsuba"].append({"spp": spp, "seconds": seconds, "relative_rmse": err})
-            print(f"  mitsuba {spp} spp: {seconds:.2f} s, error {err:.4f}")
+            row["mitsuba"].append({"spp": spp, "seconds": seconds, "seconds_full_scaled": seconds * scale,
+                                   "relative_rmse": err})  # fmt: skip
+            print(f"  mitsuba {spp} spp: {seconds:.2f} s at {args.error_size}^2 ({seconds * scale:.1f} s at "
+                  f"{args.size}^2, scaled by the pixels), error {err:.4f}")  # fmt: skip
         doc["scenes"][name] = row
     _plot(doc, args.out.with_suffix(".png"))
     save_result(doc, args.out)
@@ -192,15 +220,16 @@ def _plot(doc: dict, path: Path) -> None:
     except ImportError:
         print("matplotlib missing: no plot")
         return
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for (name, row), colour in zip(doc["scenes"].items(), ("C0", "C1", "C2"), strict=False):
         ours = row["ours"]
-        ax.loglog([o["seconds_small"] for o in ours], [o["relative_rmse"] for o in ours], "o-", color=colour,
+        ax.loglog([o["seconds_full"] for o in ours], [o["relative_rmse"] for o in ours], "o-", color=colour,
                   label=f"{name}: photons on FCC links")  # fmt: skip
         m = row["mitsuba"]
-        ax.loglog([e["seconds"] for e in m], [e["relative_rmse"] for e in m], "s--", color=colour,
-                  label=f"{name}: Mitsuba volpath")  # fmt: skip
-    ax.set_xlabel(f"seconds ({doc['error_size']}² image, 2 cores)")
+        ax.loglog([e["seconds_full_scaled"] for e in m], [e["relative_rmse"] for e in m], "s--", color=colour,
+                  label=f"{name}: Mitsuba volpath (time scaled from {doc['error_size']}²)")  # fmt: skip
+        ax.axhline(row["truth_noise"], color=colour, lw=0.6, ls=":")
+    ax.set_xlabel(f"seconds for a {doc['size']}² image (2 cores); error measured at {doc['error_size']}²")
     ax.set_ylabel(f"RMS error / mean (truth: Mitsuba {doc['truth_spp']} spp)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
