@@ -27,7 +27,7 @@ Mitsuba at equal time up to 10 s.
 Usage (Mitsuba's LLVM variant needs a libLLVM >= 16, found in the system's library folders or named by
 ``DRJIT_LIBLLVM_PATH``; Debian: ``apt install libllvm19``)::
 
-    python benchmarks/bench_photons.py [--size 512] [--error-size 128] [--truth-spp 1024] [--photons 0.1 1 10] [--scenes cloud engine]
+    python benchmarks/bench_photons.py [--size 512] [--error-size 128] [--truth-spp 8192] [--photons 0.1 1 10] [--scenes cloud engine]
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--error-size", type=int, default=128)
-    parser.add_argument("--truth-spp", type=int, default=1024)
+    parser.add_argument("--truth-spp", type=int, default=8192)
     parser.add_argument("--photons", type=float, nargs="+", default=[0.1, 1.0, 10.0], help="millions")
     parser.add_argument("--mitsuba-spp", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--scenes", nargs="+", default=["cloud", "engine"])
