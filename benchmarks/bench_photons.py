@@ -6,7 +6,8 @@ For each scene, in one process:
 * **cloud**: 30 seeded Gaussian puffs inside a 60 x 60 x 50 mm box, sampled exactly on an FCC lattice
   (0.75 mm links); **engine**: the dissertation's engine (``../shared/data/engine.nii.gz``, density
   = value / 255) resampled to FCC at 136 x 136 x 98-like site counts (links of 256/136 mm, Fig. 4.10).
-  Isotropic phase function, albedo 0.94 (cloud) and 0.9 (engine), one directional light;
+  Isotropic phase function, albedo 0.94 (cloud: sigma_t 0.32/mm at density 1) and 0.9 (engine: 0.1/mm),
+  one directional light;
 * ours: diffuse photon tracing at 0.1, 1 and 10 M photons (``trace_diffuse_photons``, OpenCL), the
   counts' memory, and the image (``render_diffuse_photons``: the fluence estimate and the rays) at
   512 x 512 and at the error size;
@@ -27,7 +28,7 @@ Mitsuba at equal time up to 10 s.
 Usage (Mitsuba's LLVM variant needs a libLLVM >= 16, found in the system's library folders or named by
 ``DRJIT_LIBLLVM_PATH``; Debian: ``apt install libllvm19``)::
 
-    python benchmarks/bench_photons.py [--size 512] [--error-size 128] [--truth-spp 8192] [--photons 0.1 1 10] [--scenes cloud engine]
+    python benchmarks/bench_photons.py [--size 512] [--error-size 96] [--truth-spp 8192] [--photons 0.1 1 10] [--scenes cloud engine]
 """
 
 from __future__ import annotations
@@ -77,12 +78,12 @@ def engine_scene():
     volume = load("engine")
     density = volume.with_data(np.asarray(volume.data, dtype=np.float32) / 255.0)
     lv = resample_volume(density, "fcc", unit_mm=256.0 / 136.0)
-    medium = photon_medium(lv, absorption_per_mm=0.05, scattering_per_mm=0.45)
+    medium = photon_medium(lv, absorption_per_mm=0.01, scattering_per_mm=0.09)
     # Mitsuba reads the engine's own voxels; its grid's voxel centres sit at (i + 0.5) / n of its box.
     sz, sy, sx = density.spacing_mm
     n = np.array(density.shape[::-1])
     sp = np.array([sx, sy, sz])
-    return medium, np.asarray(density.data, np.float64), (-0.5 * sp, (n - 0.5) * sp), 0.05, 0.45
+    return medium, np.asarray(density.data, np.float64), (-0.5 * sp, (n - 0.5) * sp), 0.01, 0.09
 
 
 def camera_for(medium, size: int) -> Camera:
@@ -146,7 +147,7 @@ def relative_rmse(image: np.ndarray, truth: np.ndarray) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=512)
-    parser.add_argument("--error-size", type=int, default=128)
+    parser.add_argument("--error-size", type=int, default=96)
     parser.add_argument("--truth-spp", type=int, default=8192)
     parser.add_argument("--photons", type=float, nargs="+", default=[0.1, 1.0, 10.0], help="millions")
     parser.add_argument("--mitsuba-spp", type=int, nargs="+", default=[1, 4, 16, 64])

@@ -356,7 +356,8 @@ def _one_per_polyp(candidates: list[Candidate], volume: Volume) -> list[Candidat
 def _is_piece(c: Candidate) -> bool:
     """A piece of a capless image patch too wide for one polyp (``_candidates.SPLIT_REGION_MM``)."""
     f = c.features
-    return f is not None and f.source == "biopsy image" and f.cap_area_mm2 == 0 and f.region_diameter_mm > SPLIT_REGION_MM
+    return (f is not None and f.source == "biopsy image" and f.cap_area_mm2 == 0
+            and f.region_diameter_mm > SPLIT_REGION_MM)  # fmt: skip
 
 
 def _same_region(a: Candidate, b: Candidate) -> bool:

@@ -360,7 +360,8 @@ class _Emission:
 
     A directional light: on a rectangle across its rays, upstream of the box (``corner``, edges ``u``
     and ``w``), all along ``direction``. An area light: on its own rectangle (the same fields), its
-    directions cosine-weighted about ``axis`` (its normal; ``e1``, ``e2`` across it). A point light: at ``position``, its directions uniform over
+    directions cosine-weighted about ``axis`` (its normal; ``e1``, ``e2`` across it). A point light:
+    at ``position``, its directions uniform over
     the cone around ``axis`` (``e1``, ``e2`` across it) whose half-angle has the cosine ``cos_max``
     and holds the box (-1: the whole sphere, for a light inside the box's sphere). ``share`` is what a
     photon carries of the light: the rectangle's area (irradiance 1), the cone's solid angle
@@ -394,15 +395,15 @@ class _Emission:
             return origins, np.broadcast_to(self.direction, origins.shape)
         if self.kind == "area":  # cosine-weighted: sin^2 of the angle to the normal uniform
             origins = self.corner + xu[:, None] * self.u + xw[:, None] * self.w
-            sin_t, phi = np.sqrt(xa), 2.0 * np.pi * xb
-            cos_t = np.sqrt(np.maximum(1.0 - xa, 0.0))
-            d = cos_t[:, None] * self.axis + sin_t[:, None] * (np.cos(phi)[:, None] * self.e1 + np.sin(phi)[:, None] * self.e2)
-            return origins, d
-        cos_t = 1.0 - xu * (1.0 - self.cos_max)
-        sin_t = np.sqrt(np.maximum(1.0 - cos_t * cos_t, 0.0))
-        phi = 2.0 * np.pi * xw
-        d = cos_t[:, None] * self.axis + sin_t[:, None] * (np.cos(phi)[:, None] * self.e1 + np.sin(phi)[:, None] * self.e2)
+            return origins, self._around(np.sqrt(np.maximum(1.0 - xa, 0.0)), 2.0 * np.pi * xb)
+        d = self._around(1.0 - xu * (1.0 - self.cos_max), 2.0 * np.pi * xw)
         return np.broadcast_to(self.position, d.shape), d
+
+    def _around(self, cos_t: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Unit directions at angle ``arccos(cos_t)`` from ``axis`` and azimuth ``phi`` about it."""
+        sin_t = np.sqrt(np.maximum(1.0 - cos_t * cos_t, 0.0))
+        across = np.cos(phi)[:, None] * self.e1 + np.sin(phi)[:, None] * self.e2
+        return cos_t[:, None] * self.axis + sin_t[:, None] * across
 
 
 def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -486,7 +487,7 @@ def _entry(medium: PhotonMedium, origins: np.ndarray, d: np.ndarray):
         s = near[todo] + (m + 0.5) * h
         at = fcc_nearest_site((origins[todo] + s[:, None] * d[todo]) / medium.unit_mm)
         inside = _in_lattice(at, medium.shape)
-        near_site = np.stack([np.clip(at[:, 0], 0, ni - 1), np.clip(at[:, 1], 0, nj - 1), np.clip(at[:, 2], 0, nk - 1)], 1)
+        near_site = np.clip(at, 0, np.array([ni - 1, nj - 1, nk - 1]))
         dense = inside & dense_site[near_site[:, 2], near_site[:, 1], near_site[:, 0]]
         at = near_site
         found[todo[dense]] = True
@@ -599,7 +600,7 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
         row = _NEIGHBOUR_TABLE[link]
         parity = k & 1
         ijk = ijk + np.stack([row[:, 0] + row[:, 3] * parity, row[:, 1] + row[:, 4] * parity, row[:, 2]], axis=1)
-        out = (ijk[:, 0] < 0) | (ijk[:, 0] >= ni) | (ijk[:, 1] < 0) | (ijk[:, 1] >= nj) | (ijk[:, 2] < 0) | (ijk[:, 2] >= nk)
+        out = ~_in_lattice(ijk, medium.shape)
         if flying.any():  # on the exact ray: the site nearest the next point a link on (none: it left)
             flight[flying] += 1.0
             q = start_point[flying] + (flight[flying] * medium.unit_mm)[:, None] * direction[flying]
@@ -701,7 +702,8 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
                    ("dir", e.direction), ("pos", e.position), ("axis", e.axis), ("e1", e.e1), ("e2", e.e2))
                    for axis, c in zip("xyz", vec, strict=True)}  # fmt: skip
         set_kernel_arguments(
-            kernel, roulette=roulette_buf, sigma_t=t_buf, empty_reach=reach_buf, counts=counts_buf, outcome=out_buf, scattered=scat_buf,
+            kernel, roulette=roulette_buf, sigma_t=t_buf, empty_reach=reach_buf, counts=counts_buf, outcome=out_buf,
+            scattered=scat_buf,
             visited=vis_buf, phase_cdf=phase_buf, **constant, cos_max=e.cos_max,
             light_kind={"directional": 0, "point": 1, "area": 2}[e.kind],
             **vectors, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
@@ -722,7 +724,8 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     queue.finish()
     return DiffusePhotons(counts, emission.share / max(int(n_photons), 1), int(n_photons),
                           int(n_photons) - int(tallies[0]), int(tallies[1]), int(tallies[2]), int(tallies[3]),
-                          n_scattered, n_steps, time.perf_counter() - start, "opencl", medium, float(eccentricity))  # fmt: skip
+                          n_scattered, n_steps, time.perf_counter() - start, "opencl", medium,
+                          float(eccentricity))  # fmt: skip
 
 
 # -- pass 2: the radiance estimate (eq. 4.14) and the image --------------------------------------------
@@ -821,8 +824,8 @@ def _grid_rays(photons: DiffusePhotons, camera) -> tuple[np.ndarray, np.ndarray,
     return o, d, t0, t1
 
 
-def render_diffuse_photons_reference(photons: DiffusePhotons, camera, *, step_links: float = 0.5,
-                                     background: float = 0.0, min_transmittance: float = 1e-3) -> np.ndarray:  # fmt: skip
+def render_diffuse_photons_reference(photons: DiffusePhotons, camera, *, step_links: float = 0.5, background: float = 0.0,
+                                     min_transmittance: float = 1e-3) -> np.ndarray:  # fmt: skip
     """The float64 definition of the photon image: radiance (power / mm^2 / sr) per pixel, ``(H, W)``.
 
     Along each view ray, samples every ``step_links`` (links) from where it enters the medium's box
