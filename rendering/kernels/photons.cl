@@ -120,7 +120,7 @@ __kernel void trace_photons(
     float e2_x, float e2_y, float e2_z,
     float cos_max,
     uint seed_hash,                    // mix32(seed)
-    uint first_photon,                 // this launch's first photon number
+    __global const uint *order,        // the photon numbers in the order work-items take them (neighbours together)
     uint n_photons,
     uint max_steps,
     float entry_step_mm,
@@ -128,7 +128,7 @@ __kernel void trace_photons(
 {
     const uint g = get_global_id(0);
     if (g >= n_photons) return;
-    const uint photon = first_photon + g;
+    const uint photon = order[g];
 
     // Start on the rectangle, or at the point light in its cone, towards the box.
     const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);

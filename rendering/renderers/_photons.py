@@ -695,8 +695,17 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     kernel = cl.Kernel(build_program(ocl, "photons.cl", {}), "trace_photons")
     tallies = np.zeros(4, dtype=np.int64)
     n_scattered = n_steps = 0
+    order_buf = cl.Buffer(ctx, mf.READ_ONLY, 4 * per_launch)
     for first in range(0, int(n_photons), per_launch):
         n = min(per_launch, int(n_photons) - first)
+        # Work-items take a launch's photons by where they start (a 64 x 64 grid on the rectangle or the
+        # cone), so that a work-group's photons fly side by side through the same sites. Each photon's
+        # draws are its number's: the counts do not depend on the order.
+        numbers = np.arange(first, first + n, dtype=np.uint32)
+        cell = (np.minimum(uniform_draws(seed, numbers, 0) * 64, 63).astype(np.uint16) * 64
+                + np.minimum(uniform_draws(seed, numbers, 1) * 64, 63).astype(np.uint16))  # fmt: skip
+        order = numbers[np.argsort(cell, kind="stable")]  # a radix sort on 16-bit keys
+        cl.enqueue_copy(queue, order_buf, order)
         e = emission
         vectors = {f"{name}_{axis}": float(c) for name, vec in (("corner", e.corner), ("u", e.u), ("w", e.w),
                    ("dir", e.direction), ("pos", e.position), ("axis", e.axis), ("e1", e.e1), ("e2", e.e2))
@@ -709,7 +718,7 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
             **vectors, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
             box_lo_x=lo[0], box_lo_y=lo[1], box_lo_z=lo[2], box_hi_x=hi[0], box_hi_y=hi[1], box_hi_z=hi[2],
             seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
-            first_photon=first, n_photons=n, max_steps=int(max_steps),
+            order=order_buf, n_photons=n, max_steps=int(max_steps),
             entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
         )  # fmt: skip
         cl.enqueue_nd_range_kernel(queue, kernel, (-(-n // 64) * 64,), None)
