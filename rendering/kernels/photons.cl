@@ -130,7 +130,7 @@ __kernel void trace_photons(
     if (g >= n_photons) return;
     const uint photon = order[g];
 
-    // Start on the rectangle, or at the point light in its cone, towards the box.
+    // Start on the directional light's rectangle, at the point light in its cone, or on the area light.
     const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);
     float3 d, o;
     if (light_kind == 2) {  // on the area light, cosine-weighted about its normal (axis)

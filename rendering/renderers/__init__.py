@@ -9,7 +9,8 @@
   slicing (§3.1.2), numpy splats; :func:`render_particles_reference`, its float64 definition;
 - :func:`trace_diffuse_photons`, :func:`render_diffuse_photons`: multiple scattering by photons traced
   on the FCC lattice's links (§4.4) and the image of their radiance estimate; the medium from
-  :func:`photon_medium` (densities) or :func:`photon_medium_from_transfer` (a transfer function);
+  :func:`photon_medium` (densities) or :func:`photon_medium_from_transfer` (a transfer function),
+  lit by a :class:`DirectionalLight`, :class:`PointLight` or :class:`AreaLight`;
   float64 references beside them (``_photons``);
 - :func:`step_for_error`: the largest step whose image stays within an error target, measured on
   a preview of the view;
@@ -29,8 +30,9 @@ from ._reference import render_reference
 from ._step_choice import StepChoice, step_for_error
 from ._photons import (DiffusePhotons, PhotonImage, PhotonMedium, fcc_phase_table, photon_medium,
                        photon_medium_from_transfer, render_diffuse_photons, trace_diffuse_photons)
+from .._lighting import AreaLight, DirectionalLight, PointLight
 
 __all__ = ["render", "OpenCLRayCaster", "render_reference", "step_for_error", "StepChoice", "BiopsyRenderer",
            "BiopsySettings", "field_gradient_directions", "Particles", "render_particles", "render_particles_reference",
            "PhotonMedium", "photon_medium", "photon_medium_from_transfer", "fcc_phase_table", "trace_diffuse_photons",
-           "DiffusePhotons", "render_diffuse_photons", "PhotonImage"]
+           "DiffusePhotons", "render_diffuse_photons", "PhotonImage", "DirectionalLight", "PointLight", "AreaLight"]
