@@ -135,6 +135,15 @@ class PhotonMedium:
         return np.maximum(distance - 3.0, 0.0).astype(np.float32)
 
     @cached_property
+    def kernel_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """What the photon kernel reads per site, float32, made once per medium: the roulette's
+        probabilities (absorbed, any event) within a link, (k, j, i, 2), and ``sigma_t`` (k, j, i)."""
+        interact, absorb = _roulette(self)
+        roulette = np.ascontiguousarray(np.stack([absorb, interact], axis=-1), dtype=np.float32)
+        sigma_t = (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm).astype(np.float32)
+        return roulette, sigma_t
+
+    @cached_property
     def medium_box_mm(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The part of :meth:`box_mm` that holds every site with medium (:data:`ENTRY_MIN_DEPTH`), a link
         around them: the light's photons are aimed at it (a photon outside it meets no medium); None
@@ -671,14 +680,13 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     lo, hi = medium.medium_box_mm or (np.zeros(3), np.zeros(3))  # none: every photon misses
     nk, nj, ni = medium.shape
     mf = cl.mem_flags
-    sigma_t = medium.sigma_a_per_mm.astype(np.float64) + medium.sigma_s_per_mm
-    interact, absorb = _roulette(medium)
-    roulette = np.ascontiguousarray(np.stack([absorb, interact], axis=-1), dtype=np.float32)
+    roulette, sigma_t = medium.kernel_tables
     roulette_buf = ocl.read_only_buffer(roulette)
     reach_buf = ocl.read_only_buffer(medium.empty_reach_links)
-    t_buf = ocl.read_only_buffer(sigma_t.astype(np.float32))
-    counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
-    counts_buf = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=counts)
+    t_buf = ocl.read_only_buffer(sigma_t)
+    counts = np.empty((nk, nj, ni, 12), dtype=np.uint32)
+    counts_buf = cl.Buffer(ctx, mf.READ_WRITE, counts.nbytes)
+    cl.enqueue_fill_buffer(queue, counts_buf, np.uint32(0), 0, counts.nbytes)
     phase_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.cumsum(table, axis=1).astype(np.float32))
     normals, offsets, face_links = cuboctahedron_faces()
     constant = {name: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, dtype=t))
