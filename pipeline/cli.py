@@ -594,9 +594,8 @@ def _render_photons(args: argparse.Namespace) -> int:
     """``latticecad render VOLUME --renderer photons``: multiple scattering by diffuse photons on FCC links (§4.4)."""
     from ._volume_io import load_volume
     from ..rendering import orbit_camera, resample_volume, save_png, transfer_function_preset
-    from ..rendering._lighting import DirectionalLight, PointLight
-    from ..rendering.renderers import photon_medium_from_transfer, render_diffuse_photons, trace_diffuse_photons
-    from ..rendering.renderers._photons import COUNT_BYTES_PER_SITE
+    from ..rendering.photons import (DirectionalLight, PointLight, photon_medium_from_transfer,
+                                     render_diffuse_photons, trace_diffuse_photons)
 
     for flag, value, default in (("--lattice", args.lattice, None), ("--shade", args.shade, False),
                                  ("--shadows", args.shadows, False),
@@ -630,7 +629,7 @@ def _render_photons(args: argparse.Namespace) -> int:
     nk, nj, ni = medium.shape
     print(f"photons: FCC {ni}x{nj}x{nk} sites, link {medium.unit_mm:.3f} mm (resampled by windowed sinc); preset "
           f"{tf.name}, albedo {args.albedo:g}, eccentricity {args.eccentricity:g}; counts "
-          f"{medium.sigma_a_per_mm.size * COUNT_BYTES_PER_SITE / 2**20:.1f} MiB")  # fmt: skip
+          f"{photons.nbytes / 2**20:.1f} MiB")  # fmt: skip
     print(f"traced {photons.emitted} photons ({photons.entered} met the medium, {photons.scattered / max(photons.entered, 1):.2f} "
           f"scatterings each, {photons.absorbed} absorbed) in {photons.seconds:.3f} s on {photons.backend}")  # fmt: skip
     print(f"render: {image.fluence_seconds + image.render_seconds:.3f} s (fluence estimate {image.fluence_seconds:.3f} s; "

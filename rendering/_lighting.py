@@ -88,7 +88,7 @@ class PointLight:
 class AreaLight:
     """A one-sided rectangular light: corner ``corner_lps_mm``, edges ``edge_u_mm`` and ``edge_v_mm``
     (LPS mm), shining towards ``edge_u x edge_v`` with radiance 1, alike in every direction of that
-    hemisphere (Lambertian). Photons only (:func:`~latticecad.rendering.renderers.trace_diffuse_photons`)."""
+    hemisphere (Lambertian). Photons only (:func:`~latticecad.rendering.photons.trace_diffuse_photons`)."""
 
     corner_lps_mm: tuple[float, float, float]
     edge_u_mm: tuple[float, float, float]

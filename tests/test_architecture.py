@@ -111,7 +111,9 @@ def test_one_stage_table_from_which_keys_and_parameters_derive():
 
 
 #: Modules of a package that other packages and users may import beyond its face.
-PUBLIC_MODULES = {"rendering": {"errors", "files", "lazy", "store"}, "pipeline": {"errors", "stages", "cli"}}
+#: Public modules beside each face: the plumbing, the entry points, and two renderers' faces that would
+#: overflow the core's 30 names (volumes larger than memory; multiple scattering by photons).
+PUBLIC_MODULES = {"rendering": {"errors", "files", "lazy", "store", "photons"}, "pipeline": {"errors", "stages", "cli"}}
 
 
 @pytest.mark.parametrize("package", PACKAGES)

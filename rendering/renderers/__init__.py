@@ -7,11 +7,6 @@
 - :func:`render_reference`: the same image in float64 numpy, the definition (``rendering/_scene.py``);
 - :class:`Particles`, :func:`render_particles`: Gaussian particles with self-shadows by half-angle
   slicing (§3.1.2), numpy splats; :func:`render_particles_reference`, its float64 definition;
-- :func:`trace_diffuse_photons`, :func:`render_diffuse_photons`: multiple scattering by photons traced
-  on the FCC lattice's links (§4.4) and the image of their radiance estimate; the medium from
-  :func:`photon_medium` (densities) or :func:`photon_medium_from_transfer` (a transfer function),
-  lit by a :class:`DirectionalLight`, :class:`PointLight` or :class:`AreaLight`;
-  float64 references beside them (``_photons``);
 - :func:`step_for_error`: the largest step whose image stays within an error target, measured on
   a preview of the view;
 - :class:`BiopsyRenderer`, :class:`BiopsySettings`: constrained rays from given points in given
@@ -19,8 +14,7 @@
   :func:`field_gradient_directions` gives rays along a field's gradient.
 
 They share the core's device volume (:func:`~latticecad.rendering._backend.upload_volume`), the
-camera, settings and transfer functions. The rendering face re-exports these names but the photons',
-which are imported from here.
+camera, settings and transfer functions. The rendering face re-exports these names.
 """
 
 from ._particles import Particles, render_particles, render_particles_reference
@@ -28,11 +22,6 @@ from ._constrained_rays import BiopsyRenderer, BiopsySettings, field_gradient_di
 from ._raycaster import OpenCLRayCaster, render
 from ._reference import render_reference
 from ._step_choice import StepChoice, step_for_error
-from ._photons import (DiffusePhotons, PhotonImage, PhotonMedium, fcc_phase_table, photon_medium,
-                       photon_medium_from_transfer, render_diffuse_photons, trace_diffuse_photons)
-from .._lighting import AreaLight, DirectionalLight, PointLight
 
 __all__ = ["render", "OpenCLRayCaster", "render_reference", "step_for_error", "StepChoice", "BiopsyRenderer",
-           "BiopsySettings", "field_gradient_directions", "Particles", "render_particles", "render_particles_reference",
-           "PhotonMedium", "photon_medium", "photon_medium_from_transfer", "fcc_phase_table", "trace_diffuse_photons",
-           "DiffusePhotons", "render_diffuse_photons", "PhotonImage", "DirectionalLight", "PointLight", "AreaLight"]
+           "BiopsySettings", "field_gradient_directions", "Particles", "render_particles", "render_particles_reference"]

@@ -1,0 +1,50 @@
+"""Multiple scattering by diffuse photons traced on the FCC lattice's links (dissertation ch. 4.4).
+
+The face of the photon renderer (``renderers/_photons.py``, ``kernels/photons.cl``), public beside the
+core's face as :mod:`.store` is for volumes larger than memory. In order of use:
+
+- a medium: :func:`photon_medium` (an FCC lattice of densities, eq. 4.17),
+  :func:`photon_medium_from_transfer` (a transfer function's extinction split by an albedo), or
+  :func:`voxelize_mesh` (a closed triangle mesh by eq. 4.16's box filter) -> :class:`PhotonMedium`;
+- a light: :class:`DirectionalLight` (irradiance 1), :class:`PointLight` (intensity 1),
+  :class:`AreaLight` (radiance 1);
+- pass 1, :func:`trace_diffuse_photons` -> :class:`DiffusePhotons` (counts per site and link);
+  :func:`fcc_phase_table`, the Schlick phase function on the 12 links;
+- pass 2, :func:`render_diffuse_photons` -> :class:`PhotonImage` (the radiance estimate of eq. 4.14
+  through FCC's Delaunay cells).
+
+The float64 references the kernels are tested against are :func:`trace_diffuse_photons_reference`
+and :func:`render_diffuse_photons_reference`.
+"""
+
+from ._lattice_volume import voxelize_mesh
+from ._lighting import AreaLight, DirectionalLight, PointLight
+from .renderers._photons import (
+    DiffusePhotons,
+    PhotonImage,
+    PhotonMedium,
+    fcc_phase_table,
+    photon_medium,
+    photon_medium_from_transfer,
+    render_diffuse_photons,
+    render_diffuse_photons_reference,
+    trace_diffuse_photons,
+    trace_diffuse_photons_reference,
+)
+
+__all__ = [
+    "PhotonMedium",
+    "photon_medium",
+    "photon_medium_from_transfer",
+    "voxelize_mesh",
+    "DirectionalLight",
+    "PointLight",
+    "AreaLight",
+    "fcc_phase_table",
+    "trace_diffuse_photons",
+    "trace_diffuse_photons_reference",
+    "DiffusePhotons",
+    "render_diffuse_photons",
+    "render_diffuse_photons_reference",
+    "PhotonImage",
+]
