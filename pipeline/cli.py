@@ -496,12 +496,12 @@ def _render_store(args: argparse.Namespace, tf) -> int:
     from ..rendering import RenderSettings, ShadingModel, Volume, orbit_camera, save_png
     from ..rendering.store import StoreRenderer, open_volume_store
 
-    for flag, value, default in (("--lattice", args.lattice, None), ("--classification", args.classification, "post"),
-                                 ("--max-error", args.max_error, None), ("--renderer", args.renderer, "raycast"),
-                                 ("--backend", args.backend, "opencl"), ("--shadows", args.shadows, False)):  # fmt: skip
-        if value != default:
-            raise UsageError(f"{flag} {value} is not for a volume store: it is cast cell by cell, post-classified, "
-                             "on the OpenCL device")  # fmt: skip
+    given = _first_set((("--lattice", args.lattice, None), ("--classification", args.classification, "post"),
+                        ("--max-error", args.max_error, None), ("--renderer", args.renderer, "raycast"),
+                        ("--backend", args.backend, "opencl"), ("--shadows", args.shadows, False)))  # fmt: skip
+    if given:
+        raise UsageError(f"{given[0]} {given[1]} is not for a volume store: it is cast cell by cell, post-classified, "
+                         "on the OpenCL device")  # fmt: skip
     store = open_volume_store(args.volume)
     if args.level != "auto" and not 0 <= args.level < store.levels:
         raise UsageError(f"--level {args.level}: the store has levels 0..{store.levels - 1}")
@@ -560,16 +560,21 @@ def _read_particles(path: Path):
     return Particles(np.stack([table["x"], table["y"], table["z"]], axis=1), **options)
 
 
+def _first_set(flags) -> tuple[str, object] | None:
+    """The first ``(flag, value)`` of ``(flag, value, default)`` rows given other than its default."""
+    return next(((flag, value) for flag, value, default in flags if value != default), None)
+
+
 def _render_particles(args: argparse.Namespace) -> int:
     """``latticecad render CLOUD --renderer particles``: half-angle slicing with self-shadows (§3.1.2)."""
     from ..rendering import Shadows, Volume, orbit_camera, render_particles, save_png
 
-    for flag, value, default in (("--lattice", args.lattice, None), ("--backend", args.backend, "opencl"),
-                                 ("--light-position", args.light_position, None), ("--shade", args.shade, False),
-                                 ("--classification", args.classification, "post")):  # fmt: skip
-        if value != default:
-            raise UsageError(f"{flag} is not for particles: they are splatted by half-angle slicing, lit by a "
-                             "directional light (--light-azimuth, --light-elevation)")  # fmt: skip
+    given = _first_set((("--lattice", args.lattice, None), ("--backend", args.backend, "opencl"),
+                        ("--light-position", args.light_position, None), ("--shade", args.shade, False),
+                        ("--classification", args.classification, "post")))  # fmt: skip
+    if given:
+        raise UsageError(f"{given[0]} is not for particles: they are splatted by half-angle slicing, lit by a "
+                         "directional light (--light-azimuth, --light-elevation)")  # fmt: skip
     particles = _read_particles(Path(args.volume))
     if len(particles) == 0:
         raise UsageError(f"{args.volume}: the point cloud holds no particles")
@@ -597,15 +602,13 @@ def _render_photons(args: argparse.Namespace) -> int:
     from ..rendering.photons import (DirectionalLight, PointLight, photon_medium_from_transfer,
                                      render_diffuse_photons, trace_diffuse_photons)
 
-    for flag, value, default in (("--lattice", args.lattice, None), ("--shade", args.shade, False),
-                                 ("--shadows", args.shadows, False),
-                                 ("--classification", args.classification, "post"), ("--max-error", args.max_error, None),
-                                 ("--reconstruction", args.reconstruction, "linear")):  # fmt: skip
-        if value != default:
-            raise UsageError(f"{flag} is not for --renderer photons: the volume is resampled to FCC, lit by a "
-                             "directional light (--light-azimuth, --light-elevation) or a point light "
-                             "(--light-position) through multiple scattering and seen through FCC's Delaunay "
-                             "cells")  # fmt: skip
+    given = _first_set((("--lattice", args.lattice, None), ("--shade", args.shade, False),
+                        ("--shadows", args.shadows, False), ("--classification", args.classification, "post"),
+                        ("--max-error", args.max_error, None), ("--reconstruction", args.reconstruction, "linear")))
+    if given:
+        raise UsageError(f"{given[0]} is not for --renderer photons: the volume is resampled to FCC, lit by a "
+                         "directional light (--light-azimuth, --light-elevation) or a point light "
+                         "(--light-position) through multiple scattering and seen through FCC's Delaunay cells")
     volume = load_volume(args.volume, series_uid=args.series_uid)
     tf = transfer_function_preset(args.preset)
     lattice = resample_volume(volume, "fcc", unit_mm=args.link_mm)
@@ -620,11 +623,11 @@ def _render_photons(args: argparse.Namespace) -> int:
         light = PointLight(tuple(args.light_position))
     else:
         light = DirectionalLight.from_angles(*_light_angles(args))
+    backend = "auto" if args.backend == "opencl" else args.backend
     photons = trace_diffuse_photons(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed,
-                                    backend="auto" if args.backend == "opencl" else args.backend)  # fmt: skip
+                                    backend=backend)  # fmt: skip
     step = args.step if args.step is not None else 0.5
-    image = render_diffuse_photons(photons, camera, step_links=step, backend="auto" if args.backend == "opencl"
-                                   else args.backend)  # fmt: skip
+    image = render_diffuse_photons(photons, camera, step_links=step, backend=backend)
     out = save_png(image.rgba(), args.out)
     nk, nj, ni = medium.shape
     print(f"photons: FCC {ni}x{nj}x{nk} sites, link {medium.unit_mm:.3f} mm (resampled by windowed sinc); preset "
@@ -647,12 +650,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise UsageError("--slabs is for --renderer particles")
     if args.renderer == "photons":
         return _render_photons(args)
-    photon_flags = (("--photons", args.photons, 1_000_000), ("--albedo", args.albedo, 0.9),
-                    ("--eccentricity", args.eccentricity, 0.0), ("--link-mm", args.link_mm, None),
-                    ("--seed", args.seed, 0))  # fmt: skip
-    for flag, value, default in photon_flags:
-        if value != default:
-            raise UsageError(f"{flag} is for --renderer photons")
+    given = _first_set((("--photons", args.photons, 1_000_000), ("--albedo", args.albedo, 0.9),
+                        ("--eccentricity", args.eccentricity, 0.0), ("--link-mm", args.link_mm, None),
+                        ("--seed", args.seed, 0)))  # fmt: skip
+    if given:
+        raise UsageError(f"{given[0]} is for --renderer photons")
     from ._volume_io import load_volume
     from ..rendering import (
         RenderSettings,

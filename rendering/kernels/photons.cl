@@ -55,6 +55,15 @@ inline bool in_lattice(int3 s, int ni, int nj, int nk) {
     return s.x >= 0 && s.x < ni && s.y >= 0 && s.y < nj && s.z >= 0 && s.z < nk;
 }
 
+// Where the ray o + t d enters and leaves the box [lo, hi] (t_near may be negative; a miss: far <= near).
+// An axis-parallel ray gives +-inf on that axis: its slab is all or nothing (fmin/fmax drop a NaN).
+inline float2 ray_box(float3 o, float3 d, float3 lo, float3 hi) {
+    const float3 inv = 1.0f / d;
+    const float3 t0 = (lo - o) * inv, t1 = (hi - o) * inv;
+    const float3 tmin = fmin(t0, t1), tmax = fmax(t0, t1);
+    return (float2)(fmax(fmax(tmin.x, tmin.y), tmin.z), fmin(fmin(tmax.x, tmax.y), tmax.z));
+}
+
 // Eq. 4.10: the entry link for direction d (unit) drawn by xi from the barycentric weights of the point
 // where d leaves the cuboctahedron of the link vectors (the reference's fcc_link_weights).
 inline int entry_link(float3 d, float xi, __constant const float *face_normal, __constant const float *face_offset,
@@ -132,29 +141,26 @@ __kernel void trace_photons(
 
     // Start on the directional light's rectangle, at the point light in its cone, or on the area light.
     const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);
+    const float3 on_rectangle = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z)
+                                + xw * (float3)(w_x, w_y, w_z);
     float3 d, o;
-    if (light_kind == 2) {  // on the area light, cosine-weighted about its normal (axis)
-        const float xa = uniform(seed_hash, photon, 0xFFFFFFF0u), xb = uniform(seed_hash, photon, 0xFFFFFFF1u);
-        const float sin_t = sqrt(xa), cos_t = sqrt(fmax(1.0f - xa, 0.0f)), phi = 6.283185307f * xb;
-        d = cos_t * (float3)(axis_x, axis_y, axis_z)
-            + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z));
-        o = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) + xw * (float3)(w_x, w_y, w_z);
-    } else if (light_kind == 1) {
-        const float cos_t = 1.0f - xu * (1.0f - cos_max);
-        const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));
-        const float phi = 6.283185307f * xw;
-        d = cos_t * (float3)(axis_x, axis_y, axis_z)
-            + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z));
-        o = (float3)(pos_x, pos_y, pos_z);
-    } else {
+    if (light_kind == 0) {
         d = (float3)(dir_x, dir_y, dir_z);
-        o = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) + xw * (float3)(w_x, w_y, w_z);
+        o = on_rectangle;
+    } else {
+        // About the axis: a point light's cone (cos uniform down to cos_max) or, on the area light,
+        // cosine-weighted about its normal (sin^2 uniform).
+        const bool area = light_kind == 2;
+        const float cos_t = area ? sqrt(fmax(1.0f - uniform(seed_hash, photon, 0xFFFFFFF0u), 0.0f))
+                                 : 1.0f - xu * (1.0f - cos_max);
+        const float phi = 6.283185307f * (area ? uniform(seed_hash, photon, 0xFFFFFFF1u) : xw);
+        const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));
+        d = cos_t * (float3)(axis_x, axis_y, axis_z)
+            + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z));
+        o = area ? on_rectangle : (float3)(pos_x, pos_y, pos_z);
     }
-    const float3 lo = (float3)(box_lo_x, box_lo_y, box_lo_z), hi = (float3)(box_hi_x, box_hi_y, box_hi_z);
-    const float3 inv = 1.0f / d;  // an axis-parallel light gives +-inf: its slabs are all or nothing
-    const float3 t0 = (lo - o) * inv, t1 = (hi - o) * inv;
-    const float3 tmin = fmin(t0, t1), tmax = fmax(t0, t1);
-    const float near = fmax(fmax(tmin.x, tmin.y), tmin.z), far = fmin(fmin(tmax.x, tmax.y), tmax.z);
+    const float2 span = ray_box(o, d, (float3)(box_lo_x, box_lo_y, box_lo_z), (float3)(box_hi_x, box_hi_y, box_hi_z));
+    const float near = span.x, far = span.y;
     scattered[g] = 0u;
     visited[g] = 0u;
     if (!(far > fmax(near, 0.0f))) {
@@ -222,7 +228,7 @@ __kernel void trace_photons(
         i += DI[link] + (diagonal ? parity : 0);
         j += DJ[link] + (diagonal ? parity : 0);
         k += DK[link];
-        if (i < 0 || i >= ni || j < 0 || j >= nj || k < 0 || k >= nk) { end = ESCAPED; break; }
+        if (!in_lattice((int3)(i, j, k), ni, nj, nk)) { end = ESCAPED; break; }
     }
     outcome[g] = end;
     scattered[g] = n_scattered;
@@ -356,11 +362,8 @@ __kernel void render_photons(
     d_lps = normalize(d_lps);
     d = normalize(d);
     // The box, clipped to t >= 0 (an axis-parallel ray: its slab is all or nothing).
-    const float3 lo = (float3)(box_lo_x, box_lo_y, box_lo_z), hi = (float3)(box_hi_x, box_hi_y, box_hi_z);
-    const float3 inv = 1.0f / d;
-    const float3 t0s = (lo - o) * inv, t1s = (hi - o) * inv;
-    const float3 tn = fmin(t0s, t1s), tf = fmax(t0s, t1s);
-    const float t0 = fmax(fmax(fmax(tn.x, tn.y), tn.z), 0.0f), t1 = fmin(fmin(tf.x, tf.y), tf.z);
+    const float2 span = ray_box(o, d, (float3)(box_lo_x, box_lo_y, box_lo_z), (float3)(box_hi_x, box_hi_y, box_hi_z));
+    const float t0 = fmax(span.x, 0.0f), t1 = span.y;
     float colour = 0.0f, trans = 1.0f;
     if (t1 > t0) {
         // The eye sees light travelling against the ray: each link's phase weight, once per ray.

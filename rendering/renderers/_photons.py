@@ -47,7 +47,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
-from .._lattice import FCC_LINK_VECTORS, FCC_VZ, fcc_closest_link, fcc_nearest_site
+from .._lattice import FCC_LINK_VECTORS, FCC_VZ, fcc_closest_link, fcc_nearest_site, fcc_site_position
 from .._lattice_volume import LatticeVolume
 from .._lighting import AreaLight, DirectionalLight, PointLight
 from ..errors import RenderError
@@ -77,6 +77,8 @@ DRAWS_PER_STEP = 2
 #: looked for in steps of ENTRY_STEP_LINKS (see ``_entry``).
 ENTRY_MIN_DEPTH = 1e-3
 ENTRY_STEP_LINKS = 0.5
+#: The 12 link directions, unit length (Table 4.1's vectors are already 1 long; normalised against rounding).
+LINK_DIRECTIONS = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
 #: Bytes a site's counts take on the device (12 uint32).
 COUNT_BYTES_PER_SITE = 12 * 4
 
@@ -116,9 +118,14 @@ class PhotonMedium:
         return tuple(int(n) for n in self.sigma_a_per_mm.shape)
 
     @cached_property
+    def sigma_t_per_mm(self) -> np.ndarray:
+        """Extinction ``sigma_a + sigma_s`` at every site, float64 (the sum of the float32 coefficients)."""
+        return self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm
+
+    @cached_property
     def holds_medium(self) -> np.ndarray:
         """Sites with an optical depth of at least :data:`ENTRY_MIN_DEPTH` a link: where photons enter."""
-        return (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm) * self.unit_mm >= ENTRY_MIN_DEPTH
+        return self.sigma_t_per_mm * self.unit_mm >= ENTRY_MIN_DEPTH
 
     @cached_property
     def empty_reach_links(self) -> np.ndarray:
@@ -140,8 +147,7 @@ class PhotonMedium:
         probabilities (absorbed, any event) within a link, (k, j, i, 2), and ``sigma_t`` (k, j, i)."""
         interact, absorb = _roulette(self)
         roulette = np.ascontiguousarray(np.stack([absorb, interact], axis=-1), dtype=np.float32)
-        sigma_t = (self.sigma_a_per_mm.astype(np.float64) + self.sigma_s_per_mm).astype(np.float32)
-        return roulette, sigma_t
+        return roulette, self.sigma_t_per_mm.astype(np.float32)
 
     @cached_property
     def medium_box_mm(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -152,11 +158,9 @@ class PhotonMedium:
         if not dense.any():
             return None
         k, j, i = np.nonzero(dense)
-        shift = 0.5 * (k & 1)
-        x, y, z = i + shift, j + shift, k * FCC_VZ[2]
+        sites = fcc_site_position(np.stack([i, j, k], axis=1))
         lo_box, hi_box = self.box_mm()
-        lo = np.array([x.min(), y.min(), z.min()]) - 1.0
-        hi = np.array([x.max(), y.max(), z.max()]) + 1.0
+        lo, hi = sites.min(axis=0) - 1.0, sites.max(axis=0) + 1.0
         return np.maximum(lo * self.unit_mm, lo_box), np.minimum(hi * self.unit_mm, hi_box)
 
     @property
@@ -173,6 +177,17 @@ class PhotonMedium:
         return -margin * self.unit_mm, (hi + margin) * self.unit_mm
 
 
+def _fcc_values(lattice_volume: LatticeVolume, what: str) -> np.ndarray:
+    """The lattice's values as float64, refusing a lattice other than FCC and NaN or Inf values."""
+    if lattice_volume.kind != "fcc":
+        raise RenderError(f"photons are traced on FCC links; got a {lattice_volume.kind.upper()} lattice "
+                          "(resample_volume(volume, 'fcc') first)")  # fmt: skip
+    values = np.asarray(lattice_volume.data, dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        raise RenderError(f"the {what} hold {np.count_nonzero(~np.isfinite(values))} NaN or Inf value(s)")
+    return values
+
+
 def photon_medium(lattice_volume: LatticeVolume, *, absorption_per_mm: float, scattering_per_mm: float,
                   density_scale: float = 1.0) -> PhotonMedium:  # fmt: skip
     """The medium of an FCC lattice of densities (eq. 4.17): ``sigma = coefficient x density_scale x rho``.
@@ -187,17 +202,11 @@ def photon_medium(lattice_volume: LatticeVolume, *, absorption_per_mm: float, sc
     density_scale : float
         Multiplies the densities (a CT in HU: ``1 / 1000`` and an offset applied beforehand).
     """
-    if lattice_volume.kind != "fcc":
-        raise RenderError(f"photons are traced on FCC links; got a {lattice_volume.kind.upper()} lattice "
-                          "(resample_volume(volume, 'fcc') first)")  # fmt: skip
     for name, v in (("absorption_per_mm", absorption_per_mm), ("scattering_per_mm", scattering_per_mm),
                     ("density_scale", density_scale)):  # fmt: skip
         if not (np.isfinite(v) and v >= 0):
             raise RenderError(f"{name} must be finite and >= 0, got {v!r}")
-    rho = np.asarray(lattice_volume.data, dtype=np.float64) * density_scale
-    if not np.all(np.isfinite(rho)):
-        raise RenderError(f"the densities hold {np.count_nonzero(~np.isfinite(rho))} NaN or Inf value(s)")
-    rho = np.maximum(rho, 0.0)
+    rho = np.maximum(_fcc_values(lattice_volume, "densities") * density_scale, 0.0)
     return PhotonMedium(absorption_per_mm * rho, scattering_per_mm * rho, float(lattice_volume.unit_mm),
                         lattice_volume.origin_lps_mm, lattice_volume.direction)  # fmt: skip
 
@@ -207,14 +216,9 @@ def photon_medium_from_transfer(lattice_volume: LatticeVolume, transfer_function
     extinction at each site's value (``-ln(1 - opacity) / unit_length_mm``, an opacity of 1 taken as
     1 - 1e-6), split by ``albedo`` (in [0, 1]) into ``sigma_s = albedo sigma_t`` and the rest absorbed.
     The transfer function's colours are not used (one channel)."""
-    if lattice_volume.kind != "fcc":
-        raise RenderError(f"photons are traced on FCC links; got a {lattice_volume.kind.upper()} lattice "
-                          "(resample_volume(volume, 'fcc') first)")  # fmt: skip
+    values = _fcc_values(lattice_volume, "lattice's values")
     if not (np.isfinite(albedo) and 0.0 <= albedo <= 1.0):
         raise RenderError(f"albedo must lie in [0, 1], got {albedo!r}")
-    values = np.asarray(lattice_volume.data, dtype=np.float64)
-    if not np.all(np.isfinite(values)):
-        raise RenderError(f"the lattice holds {np.count_nonzero(~np.isfinite(values))} NaN or Inf value(s)")
     alpha = np.clip(np.asarray(transfer_function(values), dtype=np.float64)[..., 3], 0.0, 1.0 - 1e-6)
     sigma_t = -np.log1p(-alpha) / transfer_function.unit_length_mm
     return PhotonMedium((1.0 - albedo) * sigma_t, albedo * sigma_t, float(lattice_volume.unit_mm),
@@ -257,7 +261,7 @@ def fcc_phase_table(eccentricity: float, *, method: str = "integral", samples: i
     link is ``k`` (a quadrature over ``samples`` directions), each row normalised; ``"sampled"``
     (eq. 4.12): the phase function at the 12 links, normalised.
     """
-    links = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
+    links = LINK_DIRECTIONS
     if method == "sampled":
         table = schlick_phase(links @ links.T, eccentricity)
     elif method == "integral":
@@ -554,11 +558,10 @@ def _check_trace(medium: PhotonMedium, n_photons: int, max_steps: int, eccentric
 def _roulette(medium: PhotonMedium) -> tuple[np.ndarray, np.ndarray]:
     """Per site, the probability of an event within one link, ``1 - exp(-sigma_t l)``, and of that event
     being an absorption, ``sigma_a / sigma_t`` of it (eq. 4.11, float64)."""
-    sigma_a = medium.sigma_a_per_mm.astype(np.float64)
-    sigma_t = sigma_a + medium.sigma_s_per_mm
+    sigma_t = medium.sigma_t_per_mm
     interact = -np.expm1(-sigma_t * medium.unit_mm)
     with np.errstate(invalid="ignore", divide="ignore"):
-        absorb = np.where(sigma_t > 0, interact * sigma_a / sigma_t, 0.0)
+        absorb = np.where(sigma_t > 0, interact * medium.sigma_a_per_mm / sigma_t, 0.0)
     return interact, absorb
 
 
@@ -576,7 +579,8 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
     cdf = np.cumsum(table, axis=1)
     emission = _emission(medium, light)
     photon = np.arange(n_photons, dtype=np.uint32)
-    origins, directions = emission.start(*(uniform_draws(seed, photon, c) for c in (0, 1, *AREA_DRAWS)))
+    counters = (0, 1, *AREA_DRAWS) if emission.kind == "area" else (0, 1)  # an area light's direction: two more
+    origins, directions = emission.start(*(uniform_draws(seed, photon, c) for c in counters))
     hit, site, entry_point = _entry(medium, origins, directions)
     nk, nj, ni = medium.shape
     counts = np.zeros((nk, nj, ni, 12), dtype=np.uint32)
@@ -627,6 +631,11 @@ def trace_diffuse_photons_reference(medium: PhotonMedium, light: DirectionalLigh
     return DiffusePhotons(counts, emission.share / max(n_photons, 1), int(n_photons), int(hit.sum()), absorbed,
                           escaped, stopped, scattered, steps, time.perf_counter() - start, "reference", medium,
                           float(eccentricity))  # fmt: skip
+
+
+def _xyz_arguments(**vectors) -> dict[str, float]:
+    """Kernel arguments ``name_x``, ``name_y``, ``name_z`` for each 3-vector (the kernels take floats)."""
+    return {f"{name}_{axis}": float(c) for name, vec in vectors.items() for axis, c in zip("xyz", vec, strict=True)}
 
 
 #: Photons per kernel launch (bounds the per-photon outcome buffers: 9 bytes each).
@@ -704,6 +713,9 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     tallies = np.zeros(4, dtype=np.int64)
     n_scattered = n_steps = 0
     order_buf = cl.Buffer(ctx, mf.READ_ONLY, 4 * per_launch)
+    e = emission
+    vectors = _xyz_arguments(corner=e.corner, u=e.u, w=e.w, dir=e.direction, pos=e.position, axis=e.axis, e1=e.e1,
+                             e2=e.e2, box_lo=lo, box_hi=hi)  # fmt: skip
     for first in range(0, int(n_photons), per_launch):
         n = min(per_launch, int(n_photons) - first)
         # Work-items take a launch's photons by where they start (a 64 x 64 grid on the rectangle or the
@@ -714,18 +726,11 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
                 + np.minimum(uniform_draws(seed, numbers, 1) * 64, 63).astype(np.uint16))  # fmt: skip
         order = numbers[np.argsort(cell, kind="stable")]  # a radix sort on 16-bit keys
         cl.enqueue_copy(queue, order_buf, order)
-        e = emission
-        vectors = {f"{name}_{axis}": float(c) for name, vec in (("corner", e.corner), ("u", e.u), ("w", e.w),
-                   ("dir", e.direction), ("pos", e.position), ("axis", e.axis), ("e1", e.e1), ("e2", e.e2))
-                   for axis, c in zip("xyz", vec, strict=True)}  # fmt: skip
         set_kernel_arguments(
             kernel, roulette=roulette_buf, sigma_t=t_buf, empty_reach=reach_buf, counts=counts_buf, outcome=out_buf,
-            scattered=scat_buf,
-            visited=vis_buf, phase_cdf=phase_buf, **constant, cos_max=e.cos_max,
-            light_kind={"directional": 0, "point": 1, "area": 2}[e.kind],
-            **vectors, ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
-            box_lo_x=lo[0], box_lo_y=lo[1], box_lo_z=lo[2], box_hi_x=hi[0], box_hi_y=hi[1], box_hi_z=hi[2],
-            seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
+            scattered=scat_buf, visited=vis_buf, phase_cdf=phase_buf, **constant, cos_max=e.cos_max,
+            light_kind={"directional": 0, "point": 1, "area": 2}[e.kind], **vectors, ni=ni, nj=nj, nk=nk,
+            unit_mm=medium.unit_mm, seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
             order=order_buf, n_photons=n, max_steps=int(max_steps),
             entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
         )  # fmt: skip
@@ -857,14 +862,13 @@ def render_diffuse_photons_reference(photons: DiffusePhotons, camera, *, step_li
     _check_render(photons, step_links, min_transmittance)
     med = photons.medium
     phi = fluence_estimate_reference(photons).reshape(-1, 12)
-    sigma_t = (med.sigma_a_per_mm.astype(np.float64) + med.sigma_s_per_mm).ravel()
+    sigma_t = med.sigma_t_per_mm.ravel()
     sigma_s = med.sigma_s_per_mm.astype(np.float64).ravel()
-    links = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
     o, d, t0, t1 = _grid_rays(photons, camera)
     # The eye sees light travelling against the ray: the phase weight of each link, once per ray.
     d_lps = camera.rays()[1].reshape(-1, 3)
     grid_to_lps = med.direction
-    w = schlick_phase((links @ grid_to_lps.T) @ (-d_lps).T, photons.eccentricity).T  # (rays, 12)
+    w = schlick_phase((LINK_DIRECTIONS @ grid_to_lps.T) @ (-d_lps).T, photons.eccentricity).T  # (rays, 12)
     colour = np.zeros(len(o))
     trans = np.ones(len(o))
     rays = np.flatnonzero(t1 > t0)
@@ -962,10 +966,9 @@ def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float
     queue.finish()
     fluence_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    sigma_t = (med.sigma_a_per_mm.astype(np.float64) + med.sigma_s_per_mm).astype(np.float32)
-    t_buf, s_buf = ocl.read_only_buffer(sigma_t), ocl.read_only_buffer(med.sigma_s_per_mm)
-    links = FCC_LINK_VECTORS / np.linalg.norm(FCC_LINK_VECTORS, axis=1, keepdims=True)
-    links_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=(links @ med.direction.T).astype(np.float32))
+    t_buf, s_buf = ocl.read_only_buffer(med.kernel_tables[1]), ocl.read_only_buffer(med.sigma_s_per_mm)
+    links_lps = (LINK_DIRECTIONS @ med.direction.T).astype(np.float32)
+    links_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=links_lps)
     radiance = np.empty((camera.height, camera.width), dtype=np.float32)
     out_buf = cl.Buffer(ctx, mf.WRITE_ONLY, radiance.nbytes)
     forward, right_half, up_half = camera.image_plane()
@@ -975,10 +978,8 @@ def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float
     gfwd, gright, gup = a_inv @ forward, a_inv @ right_half, a_inv @ up_half
     lo, hi = (b / med.unit_mm for b in med.box_mm())
     kernel = cl.Kernel(program, "render_photons")
-    vectors = {}
-    for name, vec in (("eye", eye), ("fwd", forward), ("right", right_half), ("up", up_half), ("geye", geye),
-                      ("gfwd", gfwd), ("gright", gright), ("gup", gup), ("box_lo", lo), ("box_hi", hi)):  # fmt: skip
-        vectors.update({f"{name}_{axis}": float(c) for axis, c in zip("xyz", vec, strict=True)})
+    vectors = _xyz_arguments(eye=eye, fwd=forward, right=right_half, up=up_half, geye=geye, gfwd=gfwd, gright=gright,
+                             gup=gup, box_lo=lo, box_hi=hi)  # fmt: skip
     set_kernel_arguments(kernel, sigma_t=t_buf, sigma_s=s_buf, phi=phi_buf, links_lps=links_buf, radiance=out_buf,
                          width=camera.width, height=camera.height, ni=ni, nj=nj, nk=nk, unit_mm=med.unit_mm,
                          eccentricity=photons.eccentricity, step_links=step_links, background=background,
