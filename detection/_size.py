@@ -20,6 +20,17 @@ phantoms the straight sections of 14-20 mm flat lesions stopped about half
 way down, 4-6 mm short: across the tube a plane leaves a curved wall's
 surface, so fewer of its chords close. On a plain tube (the tests) both
 measures agree.
+
+Where even the straight sections barely close (over at most
+:data:`BARELY_CLOSED_MM` of depth) the chords have not found the lesion's rim:
+a flat lesion in a haustral pocket sits in a cup, the wall round it rising
+above its edge. Such a lesion is measured once more on its elevation map:
+the lumen's radius round the tube's axis, on a grid along the axis and
+round it, less a smooth wall fitted through the samples that do not
+protrude. The lesion is the region round the point higher than
+:data:`EDGE_SHARE` of its height above the wall, cut from folds and other
+protrusions at the valleys between them (a watershed), and its size the
+largest distance across it.
 """
 
 from __future__ import annotations
@@ -59,6 +70,25 @@ MIN_TUBE_RADIUS_MM = 5.0
 #: of 24 mixed studies (bench_generalization --keep): half gave a size error p90 of 3.1 mm, three
 #: quarters 3.3, all of it 3.7 (small sessile heads and flat lesions over-measured), none 3.8.
 TUBE_BEND = 0.5
+#: Closed straight sections over at most this depth: the chords barely found the lesion, which is
+#: measured on its elevation map as well (the larger measure is its size). Chosen on the 125 matched
+#: candidates of mixed studies 100-123: 1 mm moved the size error's p90 from 2.50 to 2.29 mm and the
+#: categories right from 91.2 to 93.6 %; 1.5 and 2.5 mm moved large sessile heads up too (p90 2.38, 3.27).
+BARELY_CLOSED_MM = 1.0
+#: The elevation map: its half-width along the tube and round it, and its cell.
+ELEVATION_HALF_MM = 14.0
+ELEVATION_CELL_MM = 0.5
+#: A lesion's edge on the elevation map: this share of its height above the wall round it (0.1 ran
+#: into the wall's waves, p90 2.60 mm on studies 100-123; 0.3 cut the rim off, 2.38 mm).
+EDGE_SHARE = 0.2
+#: Elevation maxima less prominent than this are no protrusion of their own (the wall's noise).
+RIDGE_PROMINENCE_MM = 0.5
+#: A flank's foot: where its descent has levelled off to this share of its steepest so far, once that
+#: was at least MIN_FLANK_SLOPE (mm of height a mm: a lesion's top is level too).
+FOOT_SLOPE_SHARE = 0.25
+MIN_FLANK_SLOPE = 0.2
+#: Samples protruding from the fitted wall by more than this (or 2 robust sds of the fit) leave the fit.
+WALL_FIT_MM = 0.3
 #: The dip of the CT down a head's axis (a share of its densest value above the gas/tissue threshold)
 #: that marks its neck: the sections below are not the head's.
 NECK_DIP = 0.4
@@ -106,9 +136,16 @@ def head_diameter_mm(volume: Volume, position_lps_mm, *, reach_mm: float = 8.0) 
         return straight
     # A low protrusion (a flat lesion) follows the wall: its sections are bent to the tube as well
     # (its straight ones often stop half way down; see the module's note). One frame serves both.
-    kappa = _tube_curvature(volume, frame.box, frame.box_origin, frame.p, frame.normal, frame.dirs, frame.threshold)
+    tube = _local_tube(volume, frame.box, frame.box_origin, frame.p, frame.threshold)
+    kappa = _tube_curvature(tube, frame.normal, frame.dirs)
     bent, _, _ = _widest_section(frame, kappa, min(last + FLAT_DEPTH_MM, MAX_DEPTH_MM))
-    return max(straight, bent) if np.isfinite(bent) else straight
+    size = max(straight, bent) if np.isfinite(bent) else straight
+    if span <= BARELY_CLOSED_MM and tube is not None:
+        # The chords barely closed: a lesion in a pocket of the wall (see the module's note).
+        elevated = _elevation_diameter(frame, tube)
+        if np.isfinite(elevated):
+            size = max(size, elevated)
+    return size
 
 
 @dataclass(frozen=True)
@@ -228,14 +265,21 @@ def _widest_section(frame: _SectionFrame, kappa: np.ndarray, max_depth_mm: float
     return diameter, float(depths[k - 1] - depths[first]), float(depths[k - 1])
 
 
-def _tube_curvature(volume: Volume, box: np.ndarray, box_origin: np.ndarray, p: np.ndarray, normal: np.ndarray,
-                    dirs: np.ndarray, threshold: float) -> np.ndarray:  # fmt: skip
-    """The wall's normal curvature (1/mm) along each of ``dirs`` at ``p``, the colon taken as a tube.
+@dataclass(frozen=True)
+class _Tube:
+    """The colon near a point taken as a straight tube: its axis (unit), a point on the axis, its radius (mm)."""
 
-    The tube's axis is the principal direction of the lumen within :data:`TUBE_REACH_MM`; its radius
-    that of a circle fitted to the lumen's boundary seen along the axis. The curvature is
-    :data:`TUBE_BEND` / radius across the axis, cos^2 of the angle times that between. Zeros where the
-    lumen there has no clear direction (a round pocket, a flexure) or too few voxels.
+    axis: np.ndarray
+    centre: np.ndarray
+    radius_mm: float
+
+
+def _local_tube(volume: Volume, box: np.ndarray, box_origin: np.ndarray, p: np.ndarray, threshold: float) -> _Tube | None:
+    """The tube the lumen within :data:`TUBE_REACH_MM` of ``p`` forms, or None where it has no clear
+    direction (a round pocket, a flexure) or too few voxels.
+
+    The axis is the lumen's principal direction; the centre and radius those of a circle fitted
+    (least squares, Kasa) to the lumen's boundary seen along the axis.
     """
     spacing = np.asarray(volume.spacing_mm, dtype=np.float64)
     centre = volume.lps_to_index(p[None])[0] - box_origin
@@ -247,29 +291,155 @@ def _tube_curvature(volume: Volume, box: np.ndarray, box_origin: np.ndarray, p: 
     points = volume.index_to_lps(gas.astype(np.float64))
     near = np.linalg.norm(points - p, axis=1) <= TUBE_REACH_MM
     if np.count_nonzero(near) < 100:
-        return np.zeros(len(dirs))
+        return None
     mean = points[near].mean(axis=0)
     _, sv, vt = np.linalg.svd(points[near] - mean, full_matrices=False)
     if sv[0] < 1.3 * sv[1]:
-        return np.zeros(len(dirs))
+        return None
     axis = vt[0]
-    across = np.cross(normal, axis)
-    if np.linalg.norm(across) < 1e-6:
-        return np.zeros(len(dirs))
-    across /= np.linalg.norm(across)
-    # The radius: a circle fitted (least squares, Kasa) to the lumen's boundary seen along the axis.
     rim = sub & ~ndimage.binary_erosion(sub, border_value=1)  # the box's faces are not the wall
     edge = volume.index_to_lps((np.argwhere(rim) + lo + box_origin).astype(np.float64))
     edge = edge[np.linalg.norm(edge - p, axis=1) <= TUBE_REACH_MM]
-    e1 = np.cross(axis, across)
-    uv = np.stack([(edge - p) @ across, (edge - p) @ e1], axis=1)
-    if len(uv) < 20:
-        return np.zeros(len(dirs))
+    if len(edge) < 20:
+        return None
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    uv = np.stack([(edge - p) @ e1, (edge - p) @ e2], axis=1)
     design = np.column_stack([2 * uv, np.ones(len(uv))])
     (cu, cv, c), *_ = np.linalg.lstsq(design, (uv**2).sum(axis=1), rcond=None)
     radius = float(np.sqrt(max(c + cu * cu + cv * cv, 0.0)))
-    radius = max(radius, MIN_TUBE_RADIUS_MM)
+    return _Tube(axis=axis, centre=p + cu * e1 + cv * e2, radius_mm=radius)
+
+
+def _tube_curvature(tube: _Tube | None, normal: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """The wall's normal curvature (1/mm) along each of ``dirs`` at a point whose normal is ``normal``.
+
+    :data:`TUBE_BEND` / radius across the tube's axis, cos^2 of the angle times that between; zeros
+    where there is no tube (see :func:`_local_tube`) or the normal runs along its axis.
+    """
+    if tube is None:
+        return np.zeros(len(dirs))
+    across = np.cross(normal, tube.axis)
+    if np.linalg.norm(across) < 1e-6:
+        return np.zeros(len(dirs))
+    across /= np.linalg.norm(across)
+    radius = max(tube.radius_mm, MIN_TUBE_RADIUS_MM)
     return TUBE_BEND * (dirs @ across) ** 2 / radius
+
+
+def _elevation_map(frame: _SectionFrame, tube: _Tube) -> tuple[np.ndarray, np.ndarray] | None:
+    """(elevation, surface): how far the lumen's surface stands in from a smooth wall (mm, NaN where a
+    ray found no surface) on a grid along the tube's axis and round it, centred on the point, and the
+    surface points (LPS mm) themselves; None where the rays found too little wall.
+
+    Rays run out from the tube's axis; the surface is each ray's first entry into tissue after gas.
+    The wall is a quadric in the grid's two coordinates, fitted again and again to the samples that
+    do not protrude from the last fit (the lesion and folds stand in from it; the wall's pockets do not).
+    """
+    a = tube.axis
+    offset = frame.p - tube.centre
+    e1 = offset - (offset @ a) * a
+    p_radius = float(np.linalg.norm(e1))
+    if p_radius < 1e-6:
+        return None
+    e1 /= p_radius
+    e2 = np.cross(a, e1)
+    along0 = float(offset @ a)
+    grid = np.arange(-ELEVATION_HALF_MM, ELEVATION_HALF_MM + 1e-9, ELEVATION_CELL_MM)
+    along, arc = np.meshgrid(grid, grid, indexing="ij")
+    angle = arc / max(p_radius, MIN_TUBE_RADIUS_MM)  # arc length at the point's radius
+    radial = np.cos(angle)[..., None] * e1 + np.sin(angle)[..., None] * e2
+    rho = np.arange(0.0, p_radius + 10.0, STEP_MM)
+    points = (tube.centre + (along0 + along)[..., None, None] * a
+              + rho[None, None, :, None] * radial[..., None, :])  # fmt: skip
+    values = frame.sample(points)
+    tissue = values >= frame.threshold
+    after_gas = np.cumsum(~tissue, axis=-1) > 0  # a ray starting in tissue (a fold across the axis) waits for gas
+    entry = tissue[..., 1:] & ~tissue[..., :-1] & after_gas[..., :-1]
+    found = entry.any(axis=-1)
+    k = np.argmax(entry, axis=-1)[..., None]
+    before = np.take_along_axis(values, k, -1)[..., 0]
+    after = np.take_along_axis(values, k + 1, -1)[..., 0]
+    frac = np.clip((frame.threshold - before) / np.maximum(after - before, 1e-6), 0.0, 1.0)
+    radius = np.where(found, rho[k[..., 0]] + frac * STEP_MM, np.nan)
+    ok = np.isfinite(radius)
+    if np.count_nonzero(ok) < 0.25 * ok.size:
+        return None
+    design = np.stack([along * along, along * arc, arc * arc, along, arc, np.ones_like(along)], axis=-1)
+    fit_on = ok
+    for _ in range(10):
+        coef, *_ = np.linalg.lstsq(design[fit_on], radius[fit_on], rcond=None)
+        elevation = design @ coef - radius
+        residual = elevation[fit_on]
+        sd = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+        fit_on = ok & (elevation < max(WALL_FIT_MM, 2.0 * sd))
+        if np.count_nonzero(fit_on) < 6:
+            return None
+    surface = tube.centre + (along0 + along)[..., None] * a + np.nan_to_num(radius)[..., None] * radial
+    return np.where(ok, elevation, np.nan), surface
+
+
+def _elevation_diameter(frame: _SectionFrame, tube: _Tube) -> float:
+    """The largest diameter (mm) of the protrusion at the point on its elevation map; NaN where none shows.
+
+    The protrusion's top is the highest cell of the smoothed map within 3 mm of the point. Profiles
+    run from it in :data:`N_DIRECTIONS` directions; each falls to the protrusion's foot, its lowest
+    point before the map rises again by :data:`RIDGE_PROMINENCE_MM` (a fold or the wall's next wave),
+    and the protrusion's edge on it is where the profile first falls below :data:`EDGE_SHARE` of the
+    top's height over that foot. The local foot, not one level for the map, is what makes a wall that
+    the quadric follows only roughly harmless. The size is an upper quantile of the chords the
+    profiles make with their opposites (:data:`SECTION_QUANTILE`, as for the sections).
+    """
+    mapped = _elevation_map(frame, tube)
+    if mapped is None:
+        return float("nan")
+    elevation, surface = mapped
+    cells = int(round(ELEVATION_HALF_MM / ELEVATION_CELL_MM))
+    grid = (np.arange(2 * cells + 1) - cells) * ELEVATION_CELL_MM
+    near = np.hypot(grid[:, None], grid[None, :]) <= 3.0
+    if not np.isfinite(elevation[near]).any():
+        return float("nan")
+    filled = np.where(np.isfinite(elevation), elevation, -ELEVATION_HALF_MM)  # no surface: far below the wall
+    smooth = ndimage.gaussian_filter(filled, 1.0)
+    top = np.array(np.unravel_index(np.argmax(np.where(near, smooth, -np.inf)), smooth.shape), dtype=np.float64)
+    angles = np.arange(N_DIRECTIONS) * (2 * np.pi / N_DIRECTIONS)
+    radii = np.arange(0.0, 2 * ELEVATION_HALF_MM, STEP_MM)
+    cell = top[None, None, :] + (radii[None, :, None] / ELEVATION_CELL_MM) * np.stack(
+        [np.cos(angles), np.sin(angles)], axis=1)[:, None, :]  # fmt: skip
+    profile = ndimage.map_coordinates(smooth, cell.reshape(-1, 2).T, order=1, mode="constant", cval=np.nan)
+    profile = profile.reshape(N_DIRECTIONS, len(radii))
+    peak = profile[:, :1]
+    # The foot: where the flank's descent levels off (below FOOT_SLOPE_SHARE of its steepest), or the
+    # lowest point before the profile rises again by RIDGE_PROMINENCE_MM, whichever comes first.
+    rows = np.arange(N_DIRECTIONS)
+    running_min = np.fmin.accumulate(np.where(np.isfinite(profile), profile, np.inf), axis=1)
+    descent = -np.diff(profile, axis=1, append=np.nan) / STEP_MM
+    steepest = np.maximum.accumulate(np.nan_to_num(descent, nan=0.0), axis=1)  # the flank's so far
+    levelled = (steepest >= MIN_FLANK_SLOPE) & (descent < FOOT_SLOPE_SHARE * steepest)
+    rises = np.isfinite(profile) & (profile > running_min + RIDGE_PROMINENCE_MM)
+    stop = np.argmax(levelled | rises | ~np.isfinite(profile), axis=1)  # the foot, or the map's end
+    foot = running_min[rows, np.maximum(stop - 1, 0)]
+    edge = foot + EDGE_SHARE * (peak[:, 0] - foot)
+    below = np.isfinite(profile) & (profile < edge[:, None])
+    reached = below.any(axis=1) & (peak[:, 0] > foot + RIDGE_PROMINENCE_MM)
+    k = np.argmax(below, axis=1)
+    before = profile[np.arange(N_DIRECTIONS), np.maximum(k - 1, 0)]
+    after = profile[np.arange(N_DIRECTIONS), k]
+    frac = np.clip((before - edge) / np.maximum(before - after, 1e-6), 0.0, 1.0)
+    half = np.where(reached & (k > 0), radii[np.maximum(k - 1, 0)] + frac * STEP_MM, np.nan)
+    # The chords are measured on the surface in 3D: round the axis, the map's lengths are those at
+    # the point's radius, shorter than the wall's below a lesion's top.
+    ends = top + (np.nan_to_num(half) / ELEVATION_CELL_MM)[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    edge_points = np.stack([ndimage.map_coordinates(surface[..., a], ends.T, order=1, mode="nearest")
+                            for a in range(3)], axis=1)  # fmt: skip
+    chords = np.linalg.norm(edge_points - np.roll(edge_points, -N_DIRECTIONS // 2, axis=0), axis=1)
+    chords = np.where(np.isfinite(half) & np.isfinite(np.roll(half, -N_DIRECTIONS // 2)), chords, np.nan)
+    chords = chords[: N_DIRECTIONS // 2]
+    if np.mean(np.isfinite(chords)) < SECTION_SHARE:
+        return float("nan")
+    return float(np.percentile(chords[np.isfinite(chords)], SECTION_QUANTILE))
 
 
 def protrusion_apex(volume: Volume, position_lps_mm, *, attach_mm: float = 2.5) -> np.ndarray:

@@ -274,6 +274,72 @@ def test_a_flat_lesion_on_a_curved_wall_is_measured_at_its_visible_width(radius_
         assert _size.head_diameter_mm(volume, tip) == pytest.approx(visible, abs=1.6), diameter
 
 
+def _haustral_tube_with_flat_lesion(diameter_mm: float, *, radius_mm: float, pocket_mm: float,
+                                    period_mm: float = 24.0, height_mm: float = 3.0, spacing_mm: float = 0.7):  # fmt: skip
+    """A tube along x whose radius swells by ``pocket_mm`` between haustral folds ``period_mm`` apart
+    (radius_mm + pocket_mm cos(2 pi x / period)), with the phantoms' flat lesion at the bottom of the
+    pocket at x = 0: the wall round the lesion rises above its rim."""
+    n = (64, 64, 70)
+    origin = -0.5 * (np.array(n[::-1]) - 1) * spacing_mm
+    z, y, x = np.meshgrid(*(origin[::-1][a] + spacing_mm * np.arange(n[a]) for a in range(3)), indexing="ij")
+    tissue = y**2 + z**2 >= (radius_mm + pocket_mm * np.cos(2 * np.pi * x / period_mm)) ** 2
+    c = height_mm / 0.7
+    base_y = -(radius_mm + pocket_mm)
+    tissue |= (x / (diameter_mm / 2)) ** 2 + (z / (diameter_mm / 2)) ** 2 + ((y - base_y + height_mm - c) / c) ** 2 < 1.0
+    from scipy.ndimage import gaussian_filter
+
+    hu = gaussian_filter(np.where(tissue, 40.0, -1000.0), 0.5 / spacing_mm).astype(np.float32)
+    return Volume(hu, (spacing_mm,) * 3, tuple(origin)), np.array([0.0, base_y + height_mm, 0.0])
+
+
+@pytest.mark.parametrize("radius_mm", [10.0, 14.0, 20.0])
+def test_the_elevation_map_measures_a_flat_lesion_at_its_visible_width(radius_mm):
+    """On a plain tube the elevation map (the lumen's radius round the tube's axis less a fitted wall)
+    measures a flat lesion at its visible width, as the chords do."""
+    from latticecad.detection import _size
+
+    for diameter in (8.0, 12.0, 16.0):
+        volume, tip = _haustral_tube_with_flat_lesion(diameter, radius_mm=radius_mm, pocket_mm=0.0)
+        frame = _size._section_frame(volume, tip, 8.0)
+        tube = _size._local_tube(volume, frame.box, frame.box_origin, frame.p, frame.threshold)
+        assert tube is not None
+        visible = diameter * np.sqrt(1 - 0.3**2)
+        assert _size._elevation_diameter(frame, tube) == pytest.approx(visible, abs=1.0), diameter
+
+
+# At 10 mm a 3 mm pocket is a third of the radius: the bent sections measure 13.7 mm there, the map 12.7.
+@pytest.mark.parametrize("radius_mm", [14.0, 20.0])
+def test_a_flat_lesion_in_a_deep_haustral_pocket_is_measured_on_its_elevation_map(radius_mm, monkeypatch):
+    """In a deep pocket the wall round a 16 mm flat lesion rises above its rim: the straight chords
+    barely close (over at most BARELY_CLOSED_MM of depth) and stop 1.5-3 mm short of its visible
+    width. The elevation map measures it within 2.3 mm, and the size is never below the chords'."""
+    from latticecad.detection import _size
+
+    volume, tip = _haustral_tube_with_flat_lesion(16.0, radius_mm=radius_mm, pocket_mm=3.0)
+    visible = 16.0 * np.sqrt(1 - 0.3**2)
+    frame = _size._section_frame(volume, tip, 8.0)
+    chords, span, _ = _size._widest_section(frame, np.zeros(_size.N_DIRECTIONS), _size.MAX_DEPTH_MM)
+    assert span <= _size.BARELY_CLOSED_MM and chords < visible - 1.5
+    tube = _size._local_tube(volume, frame.box, frame.box_origin, frame.p, frame.threshold)
+    assert _size._elevation_diameter(frame, tube) == pytest.approx(visible, abs=2.3)
+    measured = _size.head_diameter_mm(volume, tip)
+    assert measured == pytest.approx(visible, abs=2.3)
+    monkeypatch.setattr(_size, "BARELY_CLOSED_MM", -1.0)  # the chords alone (straight and bent)
+    assert _size.head_diameter_mm(volume, tip) <= measured
+
+
+def test_the_elevation_map_at_the_extremes():
+    """No tube, a point on the axis, a tube without a lesion: no size, and no error."""
+    from latticecad.detection import _size
+
+    volume, tip = _haustral_tube_with_flat_lesion(0.1, radius_mm=14.0, pocket_mm=0.0, height_mm=0.01)
+    frame = _size._section_frame(volume, np.array([0.0, -14.0, 0.0]), 8.0)
+    tube = _size._local_tube(volume, frame.box, frame.box_origin, frame.p, frame.threshold)
+    assert np.isnan(_size._elevation_diameter(frame, tube))  # a plain wall: nothing stands in from it
+    on_axis = _size._Tube(axis=tube.axis, centre=frame.p.copy(), radius_mm=tube.radius_mm)
+    assert _size._elevation_map(frame, on_axis) is None  # the point on the axis: no direction round it
+
+
 def test_the_tube_curvature_is_the_lumen_radius_across_the_axis_and_none_along_it():
     from latticecad.detection import _size
 
@@ -281,14 +347,18 @@ def test_the_tube_curvature_is_the_lumen_radius_across_the_axis_and_none_along_i
     wall = np.array([0.0, -14.0, 0.0])  # a point on the wall; -y runs into the tissue
     box = np.asarray(volume.data, dtype=np.float32)
     dirs = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [np.sqrt(0.5), 0.0, np.sqrt(0.5)]])
-    kappa = _size._tube_curvature(volume, box, np.zeros(3, int), wall, np.array([0.0, -1.0, 0.0]), dirs, -480.0)
+    tube = _size._local_tube(volume, box, np.zeros(3, int), wall, -480.0)
+    assert abs(tube.axis[0]) == pytest.approx(1.0, abs=0.01) and tube.radius_mm == pytest.approx(14.0, rel=0.05)
+    assert np.hypot(*tube.centre[1:]) == pytest.approx(0.0, abs=0.5)  # the axis runs through the tube's centre
+    kappa = _size._tube_curvature(tube, np.array([0.0, -1.0, 0.0]), dirs)
     assert kappa[0] == pytest.approx(0.0, abs=0.01)  # along the axis: straight
     assert kappa[1] == pytest.approx(_size.TUBE_BEND / 14.0, rel=0.15)  # across it: the circle
     assert kappa[2] == pytest.approx(0.5 * kappa[1], rel=0.05)  # in between: cos^2
     inside = ((np.indices((40, 40, 40)) - 19.5) ** 2).sum(axis=0) < 15**2  # a ball of gas, radius 15 mm
     pocket = Volume(np.where(inside, -1000.0, 40.0).astype(np.float32), (1.0, 1.0, 1.0))
-    flat = _size._tube_curvature(pocket, np.asarray(pocket.data), np.zeros(3, int), np.array([19.5, 4.5, 19.5]),
-                                 np.array([0.0, -1.0, 0.0]), dirs, -480.0)  # fmt: skip
+    assert _size._local_tube(pocket, np.asarray(pocket.data), np.zeros(3, int), np.array([19.5, 4.5, 19.5]),
+                             -480.0) is None  # fmt: skip
+    flat = _size._tube_curvature(None, np.array([0.0, -1.0, 0.0]), dirs)
     assert np.all(flat == 0)  # a round pocket has no tube direction: the sections stay straight
 
 
