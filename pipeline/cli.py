@@ -596,11 +596,12 @@ def _render_particles(args: argparse.Namespace) -> int:
 
 
 def _render_photons(args: argparse.Namespace) -> int:
-    """``latticecad render VOLUME --renderer photons``: multiple scattering by diffuse photons on FCC links (§4.4)."""
+    """``latticecad render VOLUME --renderer photons [--specular]``: multiple scattering by photons on FCC (§4.4-4.5)."""
     from ._volume_io import load_volume
     from ..rendering import orbit_camera, resample_volume, save_png, transfer_function_preset
     from ..rendering.photons import (DirectionalLight, PointLight, photon_medium_from_transfer,
-                                     render_diffuse_photons, trace_diffuse_photons)
+                                     render_diffuse_photons, render_specular_photons, trace_diffuse_photons,
+                                     trace_specular_photons)
 
     given = _first_set((("--lattice", args.lattice, None), ("--shade", args.shade, False),
                         ("--shadows", args.shadows, False), ("--classification", args.classification, "post"),
@@ -624,18 +625,22 @@ def _render_photons(args: argparse.Namespace) -> int:
     else:
         light = DirectionalLight.from_angles(*_light_angles(args))
     backend = "auto" if args.backend == "opencl" else args.backend
-    photons = trace_diffuse_photons(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed,
-                                    backend=backend)  # fmt: skip
+    trace, render = ((trace_specular_photons, render_specular_photons) if args.specular
+                     else (trace_diffuse_photons, render_diffuse_photons))  # fmt: skip
+    photons = trace(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed, backend=backend)
     step = args.step if args.step is not None else 0.5
-    image = render_diffuse_photons(photons, camera, step_links=step, backend=backend)
+    image = render(photons, camera, step_links=step, backend=backend)
     out = save_png(image.rgba(), args.out)
     nk, nj, ni = medium.shape
-    print(f"photons: FCC {ni}x{nj}x{nk} sites, link {medium.unit_mm:.3f} mm (resampled by windowed sinc); preset "
-          f"{tf.name}, albedo {args.albedo:g}, eccentricity {args.eccentricity:g}; counts "
-          f"{photons.nbytes / 2**20:.1f} MiB")  # fmt: skip
+    storage = (f"O-buffer {photons.nbytes / 2**20:.1f} MiB ({len(photons.records)} photons stored, 6 bytes each, "
+               f"and 4 bytes a site)" if args.specular else f"counts {photons.nbytes / 2**20:.1f} MiB")  # fmt: skip
+    print(f"photons ({'specular' if args.specular else 'diffuse'}): FCC {ni}x{nj}x{nk} sites, link "
+          f"{medium.unit_mm:.3f} mm (resampled by windowed sinc); preset {tf.name}, albedo {args.albedo:g}, "
+          f"eccentricity {args.eccentricity:g}; {storage}")  # fmt: skip
     print(f"traced {photons.emitted} photons ({photons.entered} met the medium, {photons.scattered / max(photons.entered, 1):.2f} "
           f"scatterings each, {photons.absorbed} absorbed) in {photons.seconds:.3f} s on {photons.backend}")  # fmt: skip
-    print(f"render: {image.fluence_seconds + image.render_seconds:.3f} s (fluence estimate {image.fluence_seconds:.3f} s; "
+    estimate = "radiance estimate" if args.specular else "fluence estimate"
+    print(f"render: {image.fluence_seconds + image.render_seconds:.3f} s ({estimate} {image.fluence_seconds:.3f} s; "
           f"{width}x{height}, step {step:g} links)")  # fmt: skip
     print(f"wrote {out}")
     return 0
@@ -652,7 +657,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         return _render_photons(args)
     given = _first_set((("--photons", args.photons, 1_000_000), ("--albedo", args.albedo, 0.9),
                         ("--eccentricity", args.eccentricity, 0.0), ("--link-mm", args.link_mm, None),
-                        ("--seed", args.seed, 0)))  # fmt: skip
+                        ("--seed", args.seed, 0), ("--specular", args.specular, False)))  # fmt: skip
     if given:
         raise UsageError(f"{given[0]} is for --renderer photons")
     from ._volume_io import load_volume
@@ -930,6 +935,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --renderer photons: Schlick's phase function, > 0 forward, < 0 backward, 0 isotropic")
     p.add_argument("--seed", type=int, default=0,
                    help="with --renderer photons: the photons' random seed (the same seed, the same image)")
+    p.add_argument("--specular", action="store_true",
+                   help="with --renderer photons: specular photons (exact directions, stored in an FCC O-buffer, "
+                        "section 4.5) instead of diffuse ones on the links: no ray effect, slower")
     p.add_argument("--link-mm", type=_number(0.01, 100.0), default=None, metavar="MM",
                    help="with --renderer photons: the FCC lattice's link length (default: as many sites as voxels)")
     p.add_argument("--renderer", choices=("raycast", "hybrid", "auto", "particles", "photons"), default="raycast",
@@ -938,8 +946,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "2.2; the same image); auto: the pure caster wherever the hybrid has not been measured "
                         "faster (so far everywhere: benchmarks/bench_hybrid.py); particles: VOLUME is a point "
                         "cloud (.csv with x, y, z[, radius_mm, density] or .npz), splatted with self-shadows by "
-                        "half-angle slicing (section 3.1.2); photons: multiple scattering by diffuse photons traced on "
-                        "the FCC lattice's links (section 4.4), the image of their radiance estimate")
+                        "half-angle slicing (section 3.1.2); photons: multiple scattering by photons traced on "
+                        "the FCC lattice (diffuse on its links, section 4.4; --specular, 4.5), the image of their "
+                        "radiance estimate")
     p.add_argument("--series-uid", default=None, help="for a DICOM folder: read this SeriesInstanceUID")
     p.add_argument("--memory-budget-mb", type=_number(0.001, 1e7), default=None, metavar="MB",
                    help="for a volume store (latticecad convert): the most memory its cells and the image may take "

@@ -1,6 +1,7 @@
-"""Multiple scattering by diffuse photons traced on the FCC lattice's links (dissertation ch. 4.4).
+"""Multiple scattering by photons traced on the FCC lattice (dissertation ch. 4.4-4.5).
 
-The face of the photon renderer (``renderers/_photons.py``, ``kernels/photons.cl``), public beside the
+The face of the photon renderers (``renderers/_photons.py``, ``renderers/_specular_photons.py``,
+``kernels/photons.cl``), public beside the
 core's face as :mod:`.store` is for volumes larger than memory. In order of use:
 
 - a medium: :func:`photon_medium` (an FCC lattice of densities, eq. 4.17),
@@ -10,11 +11,14 @@ core's face as :mod:`.store` is for volumes larger than memory. In order of use:
   :class:`AreaLight` (radiance 1);
 - pass 1, :func:`trace_diffuse_photons` -> :class:`DiffusePhotons` (counts per site and link);
   :func:`fcc_phase_table`, the Schlick phase function on the 12 links;
-- pass 2, :func:`render_diffuse_photons` -> :class:`PhotonImage` (the radiance estimate of eq. 4.14
-  through FCC's Delaunay cells).
+  or :func:`trace_specular_photons` -> :class:`SpecularPhotons` (exact directions, stored at their
+  scatterings in an FCC O-buffer of 6 bytes a photon, §4.5);
+- pass 2, :func:`render_diffuse_photons` / :func:`render_specular_photons` -> :class:`PhotonImage`
+  (the radiance estimates of eq. 4.14 / 4.15 through FCC's Delaunay cells: one image definition).
 
-The float64 references the kernels are tested against are :func:`trace_diffuse_photons_reference`
-and :func:`render_diffuse_photons_reference`.
+The float64 references the kernels are tested against are :func:`trace_diffuse_photons_reference`,
+:func:`render_diffuse_photons_reference`, :func:`trace_specular_photons_reference` and
+:func:`render_specular_photons_reference`.
 """
 
 from ._lattice_volume import voxelize_mesh
@@ -30,6 +34,13 @@ from .renderers._photons import (
     render_diffuse_photons_reference,
     trace_diffuse_photons,
     trace_diffuse_photons_reference,
+)
+from .renderers._specular_photons import (
+    SpecularPhotons,
+    render_specular_photons,
+    render_specular_photons_reference,
+    trace_specular_photons,
+    trace_specular_photons_reference,
 )
 
 __all__ = [
@@ -47,4 +58,9 @@ __all__ = [
     "render_diffuse_photons",
     "render_diffuse_photons_reference",
     "PhotonImage",
+    "trace_specular_photons",
+    "trace_specular_photons_reference",
+    "SpecularPhotons",
+    "render_specular_photons",
+    "render_specular_photons_reference",
 ]

@@ -347,7 +347,7 @@ def test_the_command_line_renders_a_volume_by_photons(tmp_path, capsys):
             "--albedo", "0.8", "--eccentricity", "0.3", "--light-azimuth", "40", "--light-elevation", "30"]  # fmt: skip
     assert main(argv + ["--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "photons: FCC" in text and "traced 20000 photons" in text and "render: " in text
+    assert "photons (diffuse): FCC" in text and "traced 20000 photons" in text and "render: " in text
     import imageio.v3 as iio
 
     image = iio.imread(out)
@@ -361,6 +361,16 @@ def test_the_command_line_renders_a_volume_by_photons(tmp_path, capsys):
             "--light-position", "60", "-40", "50", "--out", str(tmp_path / "lamp.png")]  # fmt: skip
     assert main(lamp) == 0 and iio.imread(tmp_path / "lamp.png").max() > 100
     capsys.readouterr()
+    specular = tmp_path / "specular.png"
+    assert main(argv + ["--specular", "--out", str(specular)]) == 0
+    text = capsys.readouterr().out
+    assert "photons (specular): FCC" in text and "O-buffer" in text and "6 bytes each" in text
+    assert "radiance estimate" in text and iio.imread(specular).max() > 100
+    assert main(argv + ["--specular", "--out", str(tmp_path / "specular2.png")]) == 0
+    assert (tmp_path / "specular2.png").read_bytes() == specular.read_bytes()
+    capsys.readouterr()
+    assert main(["render", str(path), "--specular", "--out", str(tmp_path / "y.png")]) == 1
+    assert "--specular is for --renderer photons" in capsys.readouterr().err
     assert main(["render", str(path), "--renderer", "photons", "--shade", "--out", str(tmp_path / "x.png")]) == 1
     assert "not for --renderer photons" in capsys.readouterr().err
     assert main(["render", str(path), "--albedo", "0.5", "--out", str(tmp_path / "y.png")]) == 1

@@ -101,6 +101,68 @@ inline int entry_link(float3 d, float xi, __constant const float *face_normal, _
     return 11;
 }
 
+// The light's argument block, shared by both tracers (the host's _Emission, in the grid frame, mm).
+#define LIGHT_ARGS                                                                                     \
+    int light_kind, /* 0: a directional light's rectangle; 1: a point light's cone; 2: an area light */ \
+        int ni, int nj, int nk, float unit_mm, float box_lo_x, float box_lo_y, float box_lo_z,          \
+        float box_hi_x, float box_hi_y, float box_hi_z, float corner_x, float corner_y, float corner_z, \
+        float u_x, float u_y, float u_z, float w_x, float w_y, float w_z, float dir_x, float dir_y,      \
+        float dir_z, float pos_x, float pos_y, float pos_z, float axis_x, float axis_y, float axis_z,   \
+        float e1_x, float e1_y, float e1_z, float e2_x, float e2_y, float e2_z, float cos_max,          \
+        uint seed_hash, /* mix32(seed) */                                                               \
+        __global const uint *order, /* the photons in the order work-items take them */                 \
+        uint n_photons, uint max_steps, float entry_step_mm, float entry_min_depth
+
+// A photon's start and direction (the reference's _Emission.start): on the directional light's
+// rectangle, at the point light in its cone, or on the area light.
+#define PHOTON_START(photon, o, d)                                                                     \
+    do {                                                                                               \
+        const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);         \
+        const float3 on_rectangle = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) \
+                                    + xw * (float3)(w_x, w_y, w_z);                                    \
+        if (light_kind == 0) {                                                                         \
+            d = (float3)(dir_x, dir_y, dir_z);                                                         \
+            o = on_rectangle;                                                                          \
+        } else {                                                                                       \
+            /* About the axis: a point light's cone (cos uniform down to cos_max) or, on the area     \
+             * light, cosine-weighted about its normal (sin^2 uniform). */                             \
+            const bool area = light_kind == 2;                                                         \
+            const float cos_t = area ? sqrt(fmax(1.0f - uniform(seed_hash, photon, 0xFFFFFFF0u), 0.0f)) \
+                                     : 1.0f - xu * (1.0f - cos_max);                                   \
+            const float phi = 6.283185307f * (area ? uniform(seed_hash, photon, 0xFFFFFFF1u) : xw);    \
+            const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));                               \
+            d = cos_t * (float3)(axis_x, axis_y, axis_z)                                               \
+                + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z)); \
+            o = area ? on_rectangle : (float3)(pos_x, pos_y, pos_z);                                   \
+        }                                                                                              \
+    } while (0)
+
+// Follow the exact ray o + s d (mm) to the medium (the reference's _entry): the first sample, every
+// entry_step_mm from where it enters the box, whose nearest site (eq. 4.2-4.8; ties: the upper layer)
+// has an optical depth of entry_min_depth a link or more. Returns whether one was met; its site and s.
+inline bool enter_medium(float3 o, float3 d, float3 box_lo, float3 box_hi, __global const float *sigma_t,
+                         __global const float *empty_reach, int ni, int nj, int nk, float unit_mm,
+                         float entry_step_mm, float entry_min_depth, int3 *site, float *s_entry) {
+    const float2 span = ray_box(o, d, box_lo, box_hi);
+    const float near = span.x, far = span.y;
+    if (!(far > fmax(near, 0.0f))) return false;
+    const float step_links = entry_step_mm / unit_mm;
+    for (int m = 0;;) {
+        const float s = fmax(near, 0.0f) + (m + 0.5f) * entry_step_mm;
+        if (!(s < far)) return false;
+        const int3 at = nearest_site((o + s * d) / unit_mm);
+        if (!in_lattice(at, ni, nj, nk)) { ++m; continue; }  // outside the sites' cells
+        const size_t flat = ((size_t)at.z * nj + at.y) * ni + at.x;
+        if (sigma_t[flat] * unit_mm >= entry_min_depth) {
+            *site = at;
+            *s_entry = s;
+            return true;
+        }
+        // Leap over the samples that cannot meet the medium (the reference visits each; none is a hit).
+        m += max(1, (int)floor(empty_reach[flat] / step_links));
+    }
+}
+
 __kernel void trace_photons(
     __global const float2 *roulette,   // (nk, nj, ni): per site, the probabilities (absorbed, any event) a link
     __global const float *sigma_t,     // sigma_a + sigma_s, 1/mm (where the medium begins)
@@ -114,82 +176,23 @@ __kernel void trace_photons(
     __constant const float *face_offset,   // their distances from the centre (14,),
     __constant const int *face_links,      // their links counter-clockwise (14, 4; -1 pads a triangle)
     __constant const float *link_vectors,  // (12, 3), Table 4.1
-    int light_kind,                    // 0: a directional light's rectangle; 1: a point light's cone; 2: an area light
-    int ni, int nj, int nk,
-    float unit_mm,
-    float box_lo_x, float box_lo_y, float box_lo_z,
-    float box_hi_x, float box_hi_y, float box_hi_z,
-    float corner_x, float corner_y, float corner_z,
-    float u_x, float u_y, float u_z,
-    float w_x, float w_y, float w_z,
-    float dir_x, float dir_y, float dir_z,
-    float pos_x, float pos_y, float pos_z,
-    float axis_x, float axis_y, float axis_z,
-    float e1_x, float e1_y, float e1_z,
-    float e2_x, float e2_y, float e2_z,
-    float cos_max,
-    uint seed_hash,                    // mix32(seed)
-    __global const uint *order,        // the photon numbers in the order work-items take them (neighbours together)
-    uint n_photons,
-    uint max_steps,
-    float entry_step_mm,
-    float entry_min_depth)
+    LIGHT_ARGS)
 {
     const uint g = get_global_id(0);
     if (g >= n_photons) return;
     const uint photon = order[g];
-
-    // Start on the directional light's rectangle, at the point light in its cone, or on the area light.
-    const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);
-    const float3 on_rectangle = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z)
-                                + xw * (float3)(w_x, w_y, w_z);
-    float3 d, o;
-    if (light_kind == 0) {
-        d = (float3)(dir_x, dir_y, dir_z);
-        o = on_rectangle;
-    } else {
-        // About the axis: a point light's cone (cos uniform down to cos_max) or, on the area light,
-        // cosine-weighted about its normal (sin^2 uniform).
-        const bool area = light_kind == 2;
-        const float cos_t = area ? sqrt(fmax(1.0f - uniform(seed_hash, photon, 0xFFFFFFF0u), 0.0f))
-                                 : 1.0f - xu * (1.0f - cos_max);
-        const float phi = 6.283185307f * (area ? uniform(seed_hash, photon, 0xFFFFFFF1u) : xw);
-        const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));
-        d = cos_t * (float3)(axis_x, axis_y, axis_z)
-            + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z));
-        o = area ? on_rectangle : (float3)(pos_x, pos_y, pos_z);
-    }
-    const float2 span = ray_box(o, d, (float3)(box_lo_x, box_lo_y, box_lo_z), (float3)(box_hi_x, box_hi_y, box_hi_z));
-    const float near = span.x, far = span.y;
+    float3 o, d;
+    PHOTON_START(photon, o, d);
     scattered[g] = 0u;
     visited[g] = 0u;
-    if (!(far > fmax(near, 0.0f))) {
-        outcome[g] = MISSED;
-        return;
-    }
-    // Follow the exact ray to the medium (the reference's _entry): the first sample, every
-    // entry_step_mm, whose nearest site (eq. 4.2-4.8; ties: the upper layer) has an optical depth of
-    // entry_min_depth a link or more.
-    int i = 0, j = 0, k = 0;
-    bool found = false;
+    int3 entry;
     float s_entry = 0.0f;
-    const float step_links = entry_step_mm / unit_mm;
-    for (int m = 0; !found;) {
-        const float s = fmax(near, 0.0f) + (m + 0.5f) * entry_step_mm;
-        if (!(s < far)) break;
-        const int3 at = nearest_site((o + s * d) / unit_mm);
-        if (!in_lattice(at, ni, nj, nk)) { ++m; continue; }  // outside the sites' cells
-        i = at.x; j = at.y; k = at.z;
-        const size_t site = ((size_t)k * nj + j) * ni + i;
-        found = sigma_t[site] * unit_mm >= entry_min_depth;
-        if (found) s_entry = s;
-        // Leap over the samples that cannot meet the medium (the reference visits each; none is a hit).
-        m += max(1, (int)floor(empty_reach[site] / step_links));
-    }
-    if (!found) {
+    if (!enter_medium(o, d, (float3)(box_lo_x, box_lo_y, box_lo_z), (float3)(box_hi_x, box_hi_y, box_hi_z), sigma_t,
+                      empty_reach, ni, nj, nk, unit_mm, entry_step_mm, entry_min_depth, &entry, &s_entry)) {
         outcome[g] = MISSED;
         return;
     }
+    int i = entry.x, j = entry.y, k = entry.z;
     int link = entry_link(d, uniform(seed_hash, photon, 2u), face_normal, face_offset, face_links, link_vectors);
 
     // Table 4.1: (di, dj, dk) and whether the layer's parity adds to di and dj.
@@ -233,6 +236,153 @@ __kernel void trace_photons(
     outcome[g] = end;
     scattered[g] = n_scattered;
     visited[g] = step;
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Specular photons (§4.5; the definition is _specular_photons.py's trace_specular_photons_reference):
+// exact directions stepped by step_links, events placed exactly within a step, each scattering stored
+// (site, photon, event, quantised offset) in keys and its incoming direction's 16-bit code in dirs.
+
+inline float3 site_position(int3 s) {  // eq. 4.1, links
+    const float shift = (s.z & 1) ? 0.5f : 0.0f;
+    return (float3)((float)s.x + shift, (float)s.y + shift, (float)s.z * LAYER_HEIGHT);
+}
+
+inline uint offset_code(float v, float reach) {  // 256 levels over [-reach, reach]
+    return (uint)clamp(rint((v / reach + 1.0f) * 127.5f), 0.0f, 255.0f);
+}
+
+inline ushort direction_code(float3 w) {  // the polar angle's 8 bits, then the azimuth's
+    const float theta = acos(clamp(w.z, -1.0f, 1.0f));
+    float phi = atan2(w.y, w.x);
+    if (phi < 0.0f) phi += 6.283185307f;
+    const uint t = (uint)clamp(rint(theta / 3.14159265f * 255.0f), 0.0f, 255.0f);
+    const uint p = ((uint)rint(phi / 6.283185307f * 256.0f)) & 255u;
+    return (ushort)((t << 8) | p);
+}
+
+// A direction at angle acos(cos_t) from w and azimuth phi about it (the reference's _turn).
+inline float3 turn(float3 w, float cos_t, float phi) {
+    const float3 helper = fabs(w.x) < 0.9f ? (float3)(1.0f, 0.0f, 0.0f) : (float3)(0.0f, 1.0f, 0.0f);
+    const float3 e1 = normalize(cross(w, helper));
+    const float3 e2 = cross(w, e1);
+    const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));
+    return normalize(cos_t * w + sin_t * (cos(phi) * e1 + sin(phi) * e2));
+}
+
+__kernel void trace_specular(
+    __global const float *sigma_t,      // (nk, nj, ni) 1/mm
+    __global const float *absorb_share, // sigma_a / sigma_t (0 where no medium)
+    __global const float *empty_reach,  // links a step through an empty site may leap
+    __global uint4 *keys,               // per stored photon: (site, photon, event, offset bytes x | y << 8 | z << 16)
+    __global ushort *dirs,              // per stored photon: its incoming direction's code
+    __global volatile uint *stored,     // photons stored so far (may pass capacity: the host runs the launch again)
+    uint capacity,
+    __global uchar *outcome,            // per photon: MISSED, ABSORBED, ESCAPED, STOPPED
+    __global uint *visited,             // per photon: steps
+    float eccentricity, float step_links,
+    LIGHT_ARGS)
+{
+    const uint g = get_global_id(0);
+    if (g >= n_photons) return;
+    const uint photon = order[g];
+    float3 o, w;
+    PHOTON_START(photon, o, w);
+    visited[g] = 0u;
+    int3 site;
+    float s_entry = 0.0f;
+    if (!enter_medium(o, w, (float3)(box_lo_x, box_lo_y, box_lo_z), (float3)(box_hi_x, box_hi_y, box_hi_z), sigma_t,
+                      empty_reach, ni, nj, nk, unit_mm, entry_step_mm, entry_min_depth, &site, &s_entry)) {
+        outcome[g] = MISSED;
+        return;
+    }
+    float3 x = (o + s_entry * w) / unit_mm;  // links
+    const float k = eccentricity;
+    uint step = 0u, events = 0u;
+    uchar end = STOPPED;
+    while (step < max_steps) {
+        const size_t flat = ((size_t)site.z * nj + site.y) * ni + site.x;
+        const float st = sigma_t[flat] * unit_mm;  // per link
+        const uint counter = 3u + 4u * step;
+        const float xi = uniform(seed_hash, photon, counter);
+        const float event_at = st > 0.0f ? -log1p(-xi) / st : INFINITY;
+        const bool event = event_at < step_links;
+        const float advance = event ? event_at
+                                    : (st > 0.0f ? step_links : fmax(1.0f, floor(empty_reach[flat] / step_links)) * step_links);
+        x += advance * w;
+        ++step;
+        if (event && uniform(seed_hash, photon, counter + 1u) < absorb_share[flat]) { end = ABSORBED; break; }
+        const int3 at = nearest_site(x);
+        const bool inside = in_lattice(at, ni, nj, nk);
+        if (event) {
+            if (inside) {
+                const uint slot = atomic_inc(stored);
+                if (slot < capacity) {
+                    const float3 off = x - site_position(at);
+                    const float reach = 0.70710678f;
+                    keys[slot] = (uint4)((uint)(((size_t)at.z * nj + at.y) * ni + at.x), photon, events,
+                                         offset_code(off.x, reach) | (offset_code(off.y, reach) << 8)
+                                             | (offset_code(off.z, reach) << 16));
+                    dirs[slot] = direction_code(w);
+                }
+                ++events;
+            }
+            const float xc = uniform(seed_hash, photon, counter + 2u);
+            const float cos_t = clamp((2.0f * xc - 1.0f + k) / (2.0f * k * xc + 1.0f - k), -1.0f, 1.0f);
+            w = turn(w, cos_t, 6.283185307f * uniform(seed_hash, photon, counter + 3u));
+        }
+        if (!inside) { end = ESCAPED; break; }
+        site = at;
+    }
+    outcome[g] = end;
+    visited[g] = step;
+}
+
+// Eq. 4.15 at every site towards the eye (the reference's specular_source_reference): one work-item a
+// site, over the stored photons of the sites within radius + sqrt(2)/2 (stencil_*), those within the
+// radius weighted by exp(-2 r^2) and the Schlick phase function between their direction and the eye's.
+__kernel void specular_estimate(
+    __global const uint *starts,          // (sites + 1): each site's first stored photon
+    __global const uint *offsets,         // per stored photon: offset bytes x | y << 8 | z << 16
+    __global const ushort *codes,         // per stored photon: direction code
+    __global const float *direction_table,  // (65536, 3) unit directions of the codes
+    __constant const int4 *stencil_even,  // (di, dj, dk, 0)
+    __constant const int4 *stencil_odd,
+    int stencil_size_even, int stencil_size_odd,
+    __global float *source,               // (nk, nj, ni) power / mm^3 / sr
+    int ni, int nj, int nk,
+    float radius_links, float offset_reach, float eccentricity, float scale, int orthographic,
+    float geye_x, float geye_y, float geye_z,  // the eye, grid frame, links
+    float back_x, float back_y, float back_z)  // towards a parallel camera, grid frame
+{
+    const int i = get_global_id(0), j = get_global_id(1), kk0 = get_global_id(2);
+    if (i >= ni || j >= nj || kk0 >= nk) return;
+    const float3 here = site_position((int3)(i, j, kk0));
+    float3 w_o = orthographic ? (float3)(back_x, back_y, back_z) : (float3)(geye_x, geye_y, geye_z) - here;
+    w_o = w_o / fmax(length(w_o), 1e-30f);
+    const bool odd = kk0 & 1;
+    __constant const int4 *stencil = odd ? stencil_odd : stencil_even;
+    const int n_stencil = odd ? stencil_size_odd : stencil_size_even;
+    const float k = eccentricity, r2_max = radius_links * radius_links;
+    const float level = offset_reach / 127.5f;
+    float acc = 0.0f;
+    for (int s = 0; s < n_stencil; ++s) {
+        const int4 o = stencil[s];
+        const int3 n = (int3)(i + o.x, j + o.y, kk0 + o.z);
+        if (!in_lattice(n, ni, nj, nk)) continue;
+        const size_t flat = ((size_t)n.z * nj + n.y) * ni + n.x;
+        const float3 base = site_position(n) - here - (float3)(offset_reach, offset_reach, offset_reach);
+        for (uint r = starts[flat]; r < starts[flat + 1]; ++r) {
+            const uint c = offsets[r];
+            const float3 dx = base + level * (float3)((float)(c & 255u), (float)((c >> 8) & 255u), (float)((c >> 16) & 255u));
+            const float r2 = dot(dx, dx);
+            if (r2 > r2_max) continue;
+            __global const float *wp = direction_table + 3 * (uint)codes[r];
+            const float den = 1.0f - k * (wp[0] * w_o.x + wp[1] * w_o.y + wp[2] * w_o.z);
+            acc += exp(-2.0f * r2) * (1.0f - k * k) / (12.566370614f * den * den);
+        }
+    }
+    source[((size_t)kk0 * nj + j) * ni + i] = acc * scale;
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -329,7 +479,7 @@ inline void fcc_delaunay(float3 p_links, int ni, int nj, int nk, size_t site[6],
 __kernel void render_photons(
     __global const float *sigma_t,    // (nk, nj, ni) 1/mm
     __global const float *sigma_s,
-    __global const float *phi,        // (nk, nj, ni, 12) fluence per link cone
+    __global const float *phi,        // (nk, nj, ni, 12) fluence per link cone (SOURCE_AT_SITES: (nk, nj, ni) source)
     __constant const float *links_lps,  // (12, 3) unit link directions in LPS
     __global float *radiance,         // (height, width)
     int width, int height,
@@ -366,6 +516,7 @@ __kernel void render_photons(
     const float t0 = fmax(span.x, 0.0f), t1 = span.y;
     float colour = 0.0f, trans = 1.0f;
     if (t1 > t0) {
+#ifndef SOURCE_AT_SITES
         // The eye sees light travelling against the ray: each link's phase weight, once per ray.
         float w[12];
         const float k = eccentricity;
@@ -374,6 +525,7 @@ __kernel void render_photons(
             const float den = 1.0f - k * cs;
             w[c] = (1.0f - k * k) / (12.566370614f * den * den);
         }
+#endif
         const int n_steps = (int)ceil((t1 - t0) / step_links);
         for (int m = 0; m < n_steps && trans >= min_transmittance; ++m) {
             const float start = t0 + m * step_links;
@@ -386,13 +538,19 @@ __kernel void render_photons(
             for (int s = 0; s < 6; ++s) {
                 const float ws = weight[s];
                 st += ws * sigma_t[site[s]];
+#ifdef SOURCE_AT_SITES
+                source += ws * phi[site[s]];  // the light scattered towards the eye, per site (specular photons)
+#else
                 ss += ws * sigma_s[site[s]];
                 __global const float *f = phi + site[s] * 12;
                 float lit = 0.0f;
                 for (int c = 0; c < 12; ++c) lit += w[c] * f[c];
                 source += ws * lit;
+#endif
             }
+#ifndef SOURCE_AT_SITES
             source *= ss;
+#endif
             const float length = seg * unit_mm;
             const float absorbed = -expm1(-st * length);
             colour += trans * (st * length > 1e-12f ? source * absorbed / st : source * length);

@@ -821,7 +821,11 @@ def _delaunay_sites(shape: tuple[int, int, int], points_links: np.ndarray) -> tu
 def _check_render(photons: DiffusePhotons, step_links: float, min_transmittance: float) -> None:
     if not isinstance(photons, DiffusePhotons):
         raise RenderError(f"photons must come from trace_diffuse_photons, got {type(photons).__name__}")
-    if photons.medium.shape[0] < 2:
+    _check_render_step(photons.medium, step_links, min_transmittance)
+
+
+def _check_render_step(medium: PhotonMedium, step_links: float, min_transmittance: float) -> None:
+    if medium.shape[0] < 2:
         raise RenderError("rendering interpolates between FCC layers: the medium needs at least two of them")
     if not (np.isfinite(step_links) and 0.01 <= step_links <= 16):
         raise RenderError(f"step_links must lie in [0.01, 16] links, got {step_links!r}")
@@ -829,11 +833,10 @@ def _check_render(photons: DiffusePhotons, step_links: float, min_transmittance:
         raise RenderError(f"min_transmittance must lie in [0, 1), got {min_transmittance!r}")
 
 
-def _grid_rays(photons: DiffusePhotons, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _grid_rays(med: PhotonMedium, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The camera's rays in the grid frame (links), and where each enters and leaves the sites' box."""
     from .._scene import intersect_box
 
-    med = photons.medium
     origins, directions = camera.rays()
     a = med.direction * med.unit_mm  # LPS = origin + a @ (x, y, z) links
     a_inv = np.linalg.inv(a)
@@ -862,13 +865,30 @@ def render_diffuse_photons_reference(photons: DiffusePhotons, camera, *, step_li
     _check_render(photons, step_links, min_transmittance)
     med = photons.medium
     phi = fluence_estimate_reference(photons).reshape(-1, 12)
-    sigma_t = med.sigma_t_per_mm.ravel()
     sigma_s = med.sigma_s_per_mm.astype(np.float64).ravel()
-    o, d, t0, t1 = _grid_rays(photons, camera)
     # The eye sees light travelling against the ray: the phase weight of each link, once per ray.
     d_lps = camera.rays()[1].reshape(-1, 3)
     grid_to_lps = med.direction
     w = schlick_phase((LINK_DIRECTIONS @ grid_to_lps.T) @ (-d_lps).T, photons.eccentricity).T  # (rays, 12)
+
+    def source(idx, wt, live):
+        ss = np.sum(wt * sigma_s[idx], axis=1)
+        phi_here = np.einsum("nk,nkc->nc", wt, phi[idx])
+        return ss * np.sum(w[live] * phi_here, axis=1)
+
+    return march_sources_reference(med, camera, source, step_links=step_links, background=background,
+                                   min_transmittance=min_transmittance)  # fmt: skip
+
+
+def march_sources_reference(med: PhotonMedium, camera, source, *, step_links: float, background: float,
+                            min_transmittance: float) -> np.ndarray:  # fmt: skip
+    """The view rays of every photon image, float64: (H, W) radiance. Each ray is sampled every
+    ``step_links`` from where it enters the medium's box; at each sample ``sigma_t`` is interpolated on
+    FCC's Delaunay cells and ``source(sites, weights, rays)`` gives the light scattered towards the eye
+    (power / mm^3 / sr) from the same cells; segments composite front to back as emission-absorption
+    with constant coefficients until the transmittance falls below ``min_transmittance``."""
+    sigma_t = med.sigma_t_per_mm.ravel()
+    o, d, t0, t1 = _grid_rays(med, camera)
     colour = np.zeros(len(o))
     trans = np.ones(len(o))
     rays = np.flatnonzero(t1 > t0)
@@ -879,13 +899,11 @@ def render_diffuse_photons_reference(photons: DiffusePhotons, camera, *, step_li
         t = t0[live] + m * step_links + 0.5 * seg
         idx, wt = _delaunay_sites(med.shape, o[live] + t[:, None] * d[live])
         st = np.sum(wt * sigma_t[idx], axis=1)
-        ss = np.sum(wt * sigma_s[idx], axis=1)
-        phi_here = np.einsum("nk,nkc->nc", wt, phi[idx])
-        source = ss * np.sum(w[live] * phi_here, axis=1)
+        here = source(idx, wt, live)
         length = seg * med.unit_mm
         with np.errstate(invalid="ignore", divide="ignore"):
             absorbed = -np.expm1(-st * length)
-            emitted = np.where(st * length > 1e-12, source * absorbed / st, source * length)
+            emitted = np.where(st * length > 1e-12, here * absorbed / st, here * length)
         colour[live] += trans[live] * emitted
         trans[live] *= 1.0 - absorbed
     return (colour + trans * background).reshape(camera.height, camera.width)
@@ -965,6 +983,26 @@ def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float
     cl.enqueue_nd_range_kernel(queue, estimate, (ni, nj, nk), None)
     queue.finish()
     fluence_seconds = time.perf_counter() - start
+    image = render_site_sources(med, camera, phi_buf, step_links=step_links, background=background,
+                                min_transmittance=min_transmittance, eccentricity=photons.eccentricity)  # fmt: skip
+    return PhotonImage(image.radiance, fluence_seconds, image.render_seconds, "opencl")
+
+
+def render_site_sources(med: PhotonMedium, camera, site_buf, *, step_links: float, background: float,
+                        min_transmittance: float, eccentricity: float | None = None) -> PhotonImage:  # fmt: skip
+    """The view rays of a photon image on the device (kernel ``render_photons``, the definition
+    :func:`march_sources_reference`), reading per site either the fluence per link cone (``site_buf``
+    (k, j, i, 12), weighted by the phase function of ``eccentricity`` and ``sigma_s``: diffuse photons) or,
+    with ``eccentricity`` None, the light scattered towards the eye itself ((k, j, i): specular photons)."""
+    import pyopencl as cl
+
+    from .._backend import build_program, opencl_backend, set_kernel_arguments
+
+    ocl = opencl_backend()
+    ctx, queue = ocl.context, ocl.queue
+    mf = cl.mem_flags
+    nk, nj, ni = med.shape
+    program = build_program(ocl, "photons.cl", {} if eccentricity is not None else {"SOURCE_AT_SITES": None})
     start = time.perf_counter()
     t_buf, s_buf = ocl.read_only_buffer(med.kernel_tables[1]), ocl.read_only_buffer(med.sigma_s_per_mm)
     links_lps = (LINK_DIRECTIONS @ med.direction.T).astype(np.float32)
@@ -980,9 +1018,10 @@ def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float
     kernel = cl.Kernel(program, "render_photons")
     vectors = _xyz_arguments(eye=eye, fwd=forward, right=right_half, up=up_half, geye=geye, gfwd=gfwd, gright=gright,
                              gup=gup, box_lo=lo, box_hi=hi)  # fmt: skip
-    set_kernel_arguments(kernel, sigma_t=t_buf, sigma_s=s_buf, phi=phi_buf, links_lps=links_buf, radiance=out_buf,
+    set_kernel_arguments(kernel, sigma_t=t_buf, sigma_s=s_buf, phi=site_buf, links_lps=links_buf, radiance=out_buf,
                          width=camera.width, height=camera.height, ni=ni, nj=nj, nk=nk, unit_mm=med.unit_mm,
-                         eccentricity=photons.eccentricity, step_links=step_links, background=background,
+                         eccentricity=0.0 if eccentricity is None else eccentricity, step_links=step_links,
+                         background=background,
                          min_transmittance=min_transmittance, orthographic=int(camera.projection == "orthographic"),
                          **vectors)  # fmt: skip
     tile = 8
@@ -990,4 +1029,4 @@ def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float
                                (tile, tile))  # fmt: skip
     cl.enqueue_copy(queue, radiance, out_buf)
     queue.finish()
-    return PhotonImage(radiance, fluence_seconds, time.perf_counter() - start, "opencl")
+    return PhotonImage(radiance, 0.0, time.perf_counter() - start, "opencl")
