@@ -20,7 +20,9 @@ For each scene, in one process:
   (``results/photons.png``) for the full image size: ours measured (tracing + image), Mitsuba's time
   scaled from the error size by the pixel count (its cost is per pixel sample; ours per photon and ray).
 
-Specular photon tracing (§4.5, the O-buffer) is not built; its rows are absent.
+* ours, specular photon tracing at 0.1 and 1 M photons (``trace_specular_photons``: exact directions,
+  stored at their scatterings in the FCC O-buffer), the O-buffer's measured bytes (per stored photon and
+  per site), and its image (``render_specular_photons``: eq. 4.15 at the sites, then the same rays).
 
 Goal (issue 22): 1 M diffuse photons traced in < 1 s, a 512² image in < 2 s, and a lower error than
 Mitsuba at equal time up to 10 s.
@@ -28,7 +30,8 @@ Mitsuba at equal time up to 10 s.
 Usage (Mitsuba's LLVM variant needs a libLLVM >= 16, found in the system's library folders or named by
 ``DRJIT_LIBLLVM_PATH``; Debian: ``apt install libllvm19``)::
 
-    python benchmarks/bench_photons.py [--size 512] [--error-size 96] [--truth-spp 8192] [--photons 0.1 1 10] [--scenes cloud engine]
+    python benchmarks/bench_photons.py [--size 512] [--error-size 96] [--truth-spp 8192] [--photons 0.1 1 10]
+        [--specular-photons 0.1 1] [--scenes cloud engine]
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from latticecad.rendering._lattice_volume import sample_function
 from latticecad.rendering._lighting import DirectionalLight
 from latticecad.rendering.renderers._photons import (COUNT_BYTES_PER_SITE, photon_medium, render_diffuse_photons,
                                                      trace_diffuse_photons)
+from latticecad.rendering.renderers._specular_photons import render_specular_photons, trace_specular_photons
 
 LIGHT = DirectionalLight((0.4, 0.5, -0.8))
 
@@ -150,6 +154,7 @@ def main() -> None:
     parser.add_argument("--error-size", type=int, default=96)
     parser.add_argument("--truth-spp", type=int, default=8192)
     parser.add_argument("--photons", type=float, nargs="+", default=[0.1, 1.0, 10.0], help="millions")
+    parser.add_argument("--specular-photons", type=float, nargs="*", default=[0.1, 1.0], help="millions")
     parser.add_argument("--mitsuba-spp", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--scenes", nargs="+", default=["cloud", "engine"])
     parser.add_argument("--out", type=Path, default=RESULTS / "photons.json")
@@ -200,6 +205,34 @@ def main() -> None:
             print(f"  ours {millions:g} M photons: traced {photons.seconds:.2f} s ({entry['scattered_per_photon']:.2f} "
                   f"scatterings a photon); image {args.size}^2 {entry['render_seconds_full']:.2f} s (fluence "
                   f"{full.fluence_seconds:.2f}); {args.error_size}^2 error {err:.4f} (mean x{mean_ratio:.3f})")  # fmt: skip
+        trace_specular_photons(medium, LIGHT, 1000, seed=99)  # build the kernels outside the timing
+        render_specular_photons(trace_specular_photons(medium, LIGHT, 1000, seed=99), camera_for(medium, 8))
+        row["specular"] = []
+        for millions in args.specular_photons:
+            n = int(round(millions * 1e6))
+            photons = trace_specular_photons(medium, LIGHT, n, seed=1)
+            image = render_specular_photons(photons, small)
+            full = render_specular_photons(photons, big)
+            err = relative_rmse(image.radiance.astype(np.float64), truth)
+            stored = len(photons.records)
+            diffuse_trace = next((o["trace_seconds"] for o in row["ours"] if o["photons"] == n), None)
+            entry = {"photons": n, "trace_seconds": photons.seconds, "stored_photons": stored,
+                     "o_buffer_bytes": photons.nbytes, "bytes_per_stored_photon": photons.records.nbytes / max(stored, 1),
+                     "bytes_per_site": photons.starts.nbytes / len(photons.starts),
+                     "trace_over_diffuse": photons.seconds / diffuse_trace if diffuse_trace else None,
+                     "render_seconds_full": full.fluence_seconds + full.render_seconds,
+                     "estimate_seconds_full": full.fluence_seconds,
+                     "render_seconds_small": image.fluence_seconds + image.render_seconds, "relative_rmse": err,
+                     "mean_ratio": float(image.radiance.mean() / truth.mean())}  # fmt: skip
+            entry["seconds_small"] = entry["trace_seconds"] + entry["render_seconds_small"]
+            entry["seconds_full"] = entry["trace_seconds"] + entry["render_seconds_full"]
+            row["specular"].append(entry)
+            ratio = f", {entry['trace_over_diffuse']:.1f}x the diffuse trace" if diffuse_trace else ""
+            print(f"  ours specular {millions:g} M photons: traced {photons.seconds:.2f} s{ratio}; O-buffer "
+                  f"{photons.nbytes / 2**20:.1f} MiB ({stored} stored, {entry['bytes_per_stored_photon']:.0f} bytes each, "
+                  f"{entry['bytes_per_site']:.0f} a site); image {args.size}^2 {entry['render_seconds_full']:.2f} s "
+                  f"(estimate {full.fluence_seconds:.2f}); {args.error_size}^2 error {err:.4f} "
+                  f"(mean x{entry['mean_ratio']:.3f})")  # fmt: skip
         for spp in args.mitsuba_spp:
             image, seconds = mitsuba_render(mi, small, medium, grid, grid_box, sigma_a, sigma_s, spp, seed=1)
             err = relative_rmse(image, truth)
@@ -225,7 +258,11 @@ def _plot(doc: dict, path: Path) -> None:
     for (name, row), colour in zip(doc["scenes"].items(), ("C0", "C1", "C2"), strict=False):
         ours = row["ours"]
         ax.loglog([o["seconds_full"] for o in ours], [o["relative_rmse"] for o in ours], "o-", color=colour,
-                  label=f"{name}: photons on FCC links")  # fmt: skip
+                  label=f"{name}: diffuse photons on FCC links")  # fmt: skip
+        if row.get("specular"):
+            spec = row["specular"]
+            ax.loglog([o["seconds_full"] for o in spec], [o["relative_rmse"] for o in spec], "^-.", color=colour,
+                      label=f"{name}: specular photons, FCC O-buffer")  # fmt: skip
         m = row["mitsuba"]
         ax.loglog([e["seconds_full_scaled"] for e in m], [e["relative_rmse"] for e in m], "s--", color=colour,
                   label=f"{name}: Mitsuba volpath (time scaled from {doc['error_size']}²)")  # fmt: skip
