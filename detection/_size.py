@@ -27,10 +27,11 @@ a flat lesion in a haustral pocket sits in a cup, the wall round it rising
 above its edge. Such a lesion is measured once more on its elevation map:
 the lumen's radius round the tube's axis, on a grid along the axis and
 round it, less a smooth wall fitted through the samples that do not
-protrude. The lesion is the region round the point higher than
-:data:`EDGE_SHARE` of its height above the wall, cut from folds and other
-protrusions at the valleys between them (a watershed), and its size the
-largest distance across it.
+protrude. Profiles run from the map's top down each flank to its foot
+(where the descent levels off, or before a fold rises again); the edge on
+each is at :data:`EDGE_SHARE` of the top's height over that foot, and the
+size is an upper quantile of the chords between opposite edges, measured
+on the surface in 3D. The larger of the measures is kept.
 """
 
 from __future__ import annotations
@@ -71,15 +72,16 @@ MIN_TUBE_RADIUS_MM = 5.0
 #: quarters 3.3, all of it 3.7 (small sessile heads and flat lesions over-measured), none 3.8.
 TUBE_BEND = 0.5
 #: Closed straight sections over at most this depth: the chords barely found the lesion, which is
-#: measured on its elevation map as well (the larger measure is its size). Chosen on the 125 matched
-#: candidates of mixed studies 100-123: 1 mm moved the size error's p90 from 2.50 to 2.29 mm and the
-#: categories right from 91.2 to 93.6 %; 1.5 and 2.5 mm moved large sessile heads up too (p90 2.38, 3.27).
+#: measured on its elevation map as well (the larger measure is its size). Chosen with a first version
+#: of the map (a watershed region) on the 125 matched candidates of mixed studies 100-123: 1 mm moved
+#: the size error's p90 from 2.50 to 2.29 mm; 1.5 and 2.5 mm moved large sessile heads up too (p90 2.38,
+#: 3.27). With the profiles kept here: 2.50 mm there (unchanged), 3.45 -> 2.80 mm on studies 124-135.
 BARELY_CLOSED_MM = 1.0
 #: The elevation map: its half-width along the tube and round it, and its cell.
 ELEVATION_HALF_MM = 14.0
 ELEVATION_CELL_MM = 0.5
-#: A lesion's edge on the elevation map: this share of its height above the wall round it (0.1 ran
-#: into the wall's waves, p90 2.60 mm on studies 100-123; 0.3 cut the rim off, 2.38 mm).
+#: A lesion's edge on the elevation map: this share of its height above the wall round it (with the
+#: first version, on studies 100-123: 0.1 ran into the wall's waves, p90 2.60 mm; 0.3 cut the rim off, 2.38).
 EDGE_SHARE = 0.2
 #: Elevation maxima less prominent than this are no protrusion of their own (the wall's noise).
 RIDGE_PROMINENCE_MM = 0.5
@@ -332,7 +334,8 @@ def _tube_curvature(tube: _Tube | None, normal: np.ndarray, dirs: np.ndarray) ->
 def _elevation_map(frame: _SectionFrame, tube: _Tube) -> tuple[np.ndarray, np.ndarray] | None:
     """(elevation, surface): how far the lumen's surface stands in from a smooth wall (mm, NaN where a
     ray found no surface) on a grid along the tube's axis and round it, centred on the point, and the
-    surface points (LPS mm) themselves; None where the rays found too little wall.
+    surface points (LPS mm) themselves (the fitted wall's where a ray found none); None where the rays
+    found too little wall.
 
     Rays run out from the tube's axis; the surface is each ray's first entry into tissue after gas.
     The wall is a quadric in the grid's two coordinates, fitted again and again to the samples that
@@ -377,7 +380,8 @@ def _elevation_map(frame: _SectionFrame, tube: _Tube) -> tuple[np.ndarray, np.nd
         fit_on = ok & (elevation < max(WALL_FIT_MM, 2.0 * sd))
         if np.count_nonzero(fit_on) < 6:
             return None
-    surface = tube.centre + (along0 + along)[..., None] * a + np.nan_to_num(radius)[..., None] * radial
+    wall = np.where(ok, radius, design @ coef)  # no surface found: the fitted wall's place
+    surface = tube.centre + (along0 + along)[..., None] * a + wall[..., None] * radial
     return np.where(ok, elevation, np.nan), surface
 
 
@@ -385,10 +389,11 @@ def _elevation_diameter(frame: _SectionFrame, tube: _Tube) -> float:
     """The largest diameter (mm) of the protrusion at the point on its elevation map; NaN where none shows.
 
     The protrusion's top is the highest cell of the smoothed map within 3 mm of the point. Profiles
-    run from it in :data:`N_DIRECTIONS` directions; each falls to the protrusion's foot, its lowest
-    point before the map rises again by :data:`RIDGE_PROMINENCE_MM` (a fold or the wall's next wave),
-    and the protrusion's edge on it is where the profile first falls below :data:`EDGE_SHARE` of the
-    top's height over that foot. The local foot, not one level for the map, is what makes a wall that
+    run from it in :data:`N_DIRECTIONS` directions; each falls to the protrusion's foot, where its
+    descent levels off (:data:`FOOT_SLOPE_SHARE` of the steepest so far) or its lowest point before the
+    map rises again by :data:`RIDGE_PROMINENCE_MM` (a fold or the wall's next wave), and the
+    protrusion's edge on it is where the profile first falls below :data:`EDGE_SHARE` of the top's
+    height over that foot. The local foot, not one level for the map, is what makes a wall that
     the quadric follows only roughly harmless. The size is an upper quantile of the chords the
     profiles make with their opposites (:data:`SECTION_QUANTILE`, as for the sections).
     """

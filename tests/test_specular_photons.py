@@ -49,6 +49,9 @@ def test_an_o_buffer_photon_is_six_bytes_and_its_codes_round_trip():
     angle = np.degrees(np.arccos(np.clip(np.sum(back * d, axis=1), -1, 1)))
     assert angle.max() < 0.8  # half a step of 8 bits of polar angle (0.71 degrees) and of azimuth (1.41 degrees)
     assert np.allclose(np.linalg.norm(back, axis=1), 1.0)
+    # The estimate's kernel is normalised over its ball: exp(-2 r^2) integrated numerically.
+    r = np.linspace(0, sp.GATHER_RADIUS_LINKS, 200001)
+    assert sp.gather_normalisation() == pytest.approx(np.trapezoid(4 * np.pi * r**2 * np.exp(-2 * r**2), r), rel=1e-8)
 
 
 @pytest.mark.parametrize("k", [-0.6, 0.0, 0.8])

@@ -440,7 +440,7 @@ def gather_normalisation() -> float:
 
     r = GATHER_RADIUS_LINKS
     a = np.sqrt(2.0)
-    # int_0^R 4 pi r^2 exp(-2 r^2) dr = pi [sqrt(pi/2) erf(sqrt 2 R) / (2 sqrt 2) ... ] in closed form:
+    # int_0^R r^2 exp(-a^2 r^2) dr = sqrt(pi) erf(a R) / (4 a^3) - R exp(-a^2 R^2) / (2 a^2), a^2 = 2
     return float(4 * np.pi * (np.sqrt(np.pi) * erf(a * r) / (4 * a**3) - r * np.exp(-2 * r * r) / (2 * a * a)))
 
 
