@@ -912,7 +912,8 @@ def march_sources_reference(med: PhotonMedium, camera, source, *, step_links: fl
 @dataclass(frozen=True, eq=False)
 class PhotonImage:
     """A rendered photon image: ``radiance`` (H, W) float32 (power / mm^2 / sr, irradiance 1 at the light),
-    the seconds of the fluence estimate and of the rays, and the backend."""
+    the seconds of the estimate at the sites (``fluence_seconds``: the fluence per link for diffuse
+    photons, eq. 4.15 for specular ones) and of the rays, and the backend."""
 
     radiance: np.ndarray = field(repr=False)
     fluence_seconds: float
