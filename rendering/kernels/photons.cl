@@ -7,7 +7,8 @@
 // along the links (Table 4.1): counted at each site with its link, Russian roulette (eq. 4.11),
 // a new link from the phase table's row on scattering (eq. 4.13: phase_cdf).
 //
-// Draws are counter-based (uniform(seed, photon, counter)), the same hash as the reference's.
+// Draws are counter-based (draw(mix32(seed_hash ^ photon), counter)), the same hash as the reference's
+// uniform_draws(seed, photon, counter).
 
 #define LAYER_HEIGHT 0.70710678f  // FCC's vz.z: sqrt(2)/2 (links one unit long)
 
@@ -22,9 +23,11 @@ inline uint mix32(uint x) {  // Wellons' lowbias32
     return x;
 }
 
-inline float uniform(uint seed_hash, uint photon, uint counter) {  // [0, 1) on a 2^-24 grid
-    return (float)(mix32(mix32(seed_hash ^ photon) ^ counter) >> 8) * 5.9604645e-8f;
+// A photon's draws: its stream mix32(seed_hash ^ photon), hashed once, then each counter's number.
+inline float draw(uint stream, uint counter) {  // [0, 1) on a 2^-24 grid
+    return (float)(mix32(stream ^ counter) >> 8) * 5.9604645e-8f;
 }
+
 
 inline int sample_cdf(__constant const float *cdf, float xi) {  // the first entry above xi (12 of them)
     int k = 0;
@@ -115,9 +118,9 @@ inline int entry_link(float3 d, float xi, __constant const float *face_normal, _
 
 // A photon's start and direction (the reference's _Emission.start): on the directional light's
 // rectangle, at the point light in its cone, or on the area light.
-#define PHOTON_START(photon, o, d)                                                                     \
+#define PHOTON_START(stream, o, d)                                                                     \
     do {                                                                                               \
-        const float xu = uniform(seed_hash, photon, 0u), xw = uniform(seed_hash, photon, 1u);         \
+        const float xu = draw(stream, 0u), xw = draw(stream, 1u);                                     \
         const float3 on_rectangle = (float3)(corner_x, corner_y, corner_z) + xu * (float3)(u_x, u_y, u_z) \
                                     + xw * (float3)(w_x, w_y, w_z);                                    \
         if (light_kind == 0) {                                                                         \
@@ -127,9 +130,9 @@ inline int entry_link(float3 d, float xi, __constant const float *face_normal, _
             /* About the axis: a point light's cone (cos uniform down to cos_max) or, on the area     \
              * light, cosine-weighted about its normal (sin^2 uniform). */                             \
             const bool area = light_kind == 2;                                                         \
-            const float cos_t = area ? sqrt(fmax(1.0f - uniform(seed_hash, photon, 0xFFFFFFF0u), 0.0f)) \
+            const float cos_t = area ? sqrt(fmax(1.0f - draw(stream, 0xFFFFFFF0u), 0.0f))           \
                                      : 1.0f - xu * (1.0f - cos_max);                                   \
-            const float phi = 6.283185307f * (area ? uniform(seed_hash, photon, 0xFFFFFFF1u) : xw);    \
+            const float phi = 6.283185307f * (area ? draw(stream, 0xFFFFFFF1u) : xw);              \
             const float sin_t = sqrt(fmax(1.0f - cos_t * cos_t, 0.0f));                               \
             d = cos_t * (float3)(axis_x, axis_y, axis_z)                                               \
                 + sin_t * (cos(phi) * (float3)(e1_x, e1_y, e1_z) + sin(phi) * (float3)(e2_x, e2_y, e2_z)); \
@@ -163,6 +166,11 @@ inline bool enter_medium(float3 o, float3 d, float3 box_lo, float3 box_hi, __glo
     }
 }
 
+// Table 4.1: each link's (di, dj, dk); on a diagonal link (dk != 0) the layer's parity adds to di and dj.
+__constant int DI[12] = {1, 0, 0, -1, 0, -1, 0, -1, 0, -1, 0, -1};
+__constant int DJ[12] = {0, 1, 0, 0, -1, -1, 0, 0, -1, -1, -1, 0};
+__constant int DK[12] = {0, 0, 1, 1, 1, 1, -1, -1, -1, -1, 0, 0};
+
 __kernel void trace_photons(
     __global const float2 *roulette,   // (nk, nj, ni): per site, the probabilities (absorbed, any event) a link
     __global const float *sigma_t,     // sigma_a + sigma_s, 1/mm (where the medium begins)
@@ -181,8 +189,9 @@ __kernel void trace_photons(
     const uint g = get_global_id(0);
     if (g >= n_photons) return;
     const uint photon = order[g];
+    const uint stream = mix32(seed_hash ^ photon);
     float3 o, d;
-    PHOTON_START(photon, o, d);
+    PHOTON_START(stream, o, d);
     scattered[g] = 0u;
     visited[g] = 0u;
     int3 entry;
@@ -193,12 +202,7 @@ __kernel void trace_photons(
         return;
     }
     int i = entry.x, j = entry.y, k = entry.z;
-    int link = entry_link(d, uniform(seed_hash, photon, 2u), face_normal, face_offset, face_links, link_vectors);
-
-    // Table 4.1: (di, dj, dk) and whether the layer's parity adds to di and dj.
-    const int DI[12] = {1, 0, 0, -1, 0, -1, 0, -1, 0, -1, 0, -1};
-    const int DJ[12] = {0, 1, 0, 0, -1, -1, 0, 0, -1, -1, -1, 0};
-    const int DK[12] = {0, 0, 1, 1, 1, 1, -1, -1, -1, -1, 0, 0};
+    int link = entry_link(d, draw(stream, 2u), face_normal, face_offset, face_links, link_vectors);
 
     // The first flight follows the exact ray, a link's length a step, to the first scattering.
     bool flying = true;
@@ -210,12 +214,12 @@ __kernel void trace_photons(
         const size_t site = ((size_t)k * nj + j) * ni + i;
         atomic_inc(&counts[site * 12 + link]);
         const uint counter = 3u + 2u * step;
-        const float xi = uniform(seed_hash, photon, counter);
+        const float xi = draw(stream, counter);
         const float2 p = roulette[site];
         ++step;
         if (xi < p.x) { end = ABSORBED; break; }
         if (xi < p.y) {
-            link = sample_cdf(phase_cdf + 12 * link, uniform(seed_hash, photon, counter + 1u));
+            link = sample_cdf(phase_cdf + 12 * link, draw(stream, counter + 1u));
             ++n_scattered;
             flying = false;
         }
@@ -286,8 +290,9 @@ __kernel void trace_specular(
     const uint g = get_global_id(0);
     if (g >= n_photons) return;
     const uint photon = order[g];
+    const uint stream = mix32(seed_hash ^ photon);
     float3 o, w;
-    PHOTON_START(photon, o, w);
+    PHOTON_START(stream, o, w);
     visited[g] = 0u;
     int3 site;
     float s_entry = 0.0f;
@@ -304,14 +309,14 @@ __kernel void trace_specular(
         const size_t flat = ((size_t)site.z * nj + site.y) * ni + site.x;
         const float st = sigma_t[flat] * unit_mm;  // per link
         const uint counter = 3u + 4u * step;
-        const float xi = uniform(seed_hash, photon, counter);
+        const float xi = draw(stream, counter);
         const float event_at = st > 0.0f ? -log1p(-xi) / st : INFINITY;
         const bool event = event_at < step_links;
         const float advance = event ? event_at
                                     : (st > 0.0f ? step_links : fmax(1.0f, floor(empty_reach[flat] / step_links)) * step_links);
         x += advance * w;
         ++step;
-        if (event && uniform(seed_hash, photon, counter + 1u) < absorb_share[flat]) { end = ABSORBED; break; }
+        if (event && draw(stream, counter + 1u) < absorb_share[flat]) { end = ABSORBED; break; }
         const int3 at = nearest_site(x);
         const bool inside = in_lattice(at, ni, nj, nk);
         if (event) {
@@ -327,9 +332,9 @@ __kernel void trace_specular(
                 }
                 ++events;
             }
-            const float xc = uniform(seed_hash, photon, counter + 2u);
+            const float xc = draw(stream, counter + 2u);
             const float cos_t = clamp((2.0f * xc - 1.0f + k) / (2.0f * k * xc + 1.0f - k), -1.0f, 1.0f);
-            w = turn(w, cos_t, 6.283185307f * uniform(seed_hash, photon, counter + 3u));
+            w = turn(w, cos_t, 6.283185307f * draw(stream, counter + 3u));
         }
         if (!inside) { end = ESCAPED; break; }
         site = at;

@@ -261,6 +261,13 @@ def fcc_phase_table(eccentricity: float, *, method: str = "integral", samples: i
     link is ``k`` (a quadrature over ``samples`` directions), each row normalised; ``"sampled"``
     (eq. 4.12): the phase function at the 12 links, normalised.
     """
+    table = _phase_table(float(eccentricity), method, int(samples))
+    table.setflags(write=False)  # shared by every trace with these arguments
+    return table
+
+
+@lru_cache(maxsize=32)
+def _phase_table(eccentricity: float, method: str, samples: int) -> np.ndarray:
     links = LINK_DIRECTIONS
     if method == "sampled":
         table = schlick_phase(links @ links.T, eccentricity)
