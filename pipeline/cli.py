@@ -600,7 +600,8 @@ def _render_photons(args: argparse.Namespace) -> int:
     from ._volume_io import load_volume
     from ..rendering import orbit_camera, resample_volume, save_png, transfer_function_preset
     from ..rendering.photons import (DirectionalLight, PointLight, photon_medium_from_transfer,
-                                     render_diffuse_photons, render_specular_photons, trace_diffuse_photons,
+                                     photon_medium_from_transfer_rgb, render_diffuse_photons, render_rgb_photons,
+                                     render_specular_photons, trace_diffuse_photons, trace_rgb_photons,
                                      trace_specular_photons)
 
     given = _first_set((("--lattice", args.lattice, None), ("--shade", args.shade, False),
@@ -613,7 +614,7 @@ def _render_photons(args: argparse.Namespace) -> int:
     volume = load_volume(args.volume, series_uid=args.series_uid)
     tf = transfer_function_preset(args.preset)
     lattice = resample_volume(volume, "fcc", unit_mm=args.link_mm)
-    medium = photon_medium_from_transfer(lattice, tf, albedo=args.albedo)
+    medium = (photon_medium_from_transfer_rgb if args.rgb else photon_medium_from_transfer)(lattice, tf, albedo=args.albedo)
     width, height = args.size
     camera = orbit_camera(volume, azimuth_deg=args.azimuth, elevation_deg=args.elevation, zoom=args.zoom,
                           size=(width, height), projection=args.projection)  # fmt: skip
@@ -625,16 +626,24 @@ def _render_photons(args: argparse.Namespace) -> int:
     else:
         light = DirectionalLight.from_angles(*_light_angles(args))
     backend = "auto" if args.backend == "opencl" else args.backend
-    trace, render = ((trace_specular_photons, render_specular_photons) if args.specular
-                     else (trace_diffuse_photons, render_diffuse_photons))  # fmt: skip
-    photons = trace(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed, backend=backend)
+    if args.rgb:  # a third of the photons in each channel, the transfer function's colour scattering
+        photons = trace_rgb_photons(medium, light, args.photons, specular=args.specular, eccentricity=args.eccentricity,
+                                    seed=args.seed, backend=backend)  # fmt: skip
+        render = render_rgb_photons
+    else:
+        trace, render = ((trace_specular_photons, render_specular_photons) if args.specular
+                         else (trace_diffuse_photons, render_diffuse_photons))  # fmt: skip
+        photons = trace(medium, light, args.photons, eccentricity=args.eccentricity, seed=args.seed, backend=backend)
     step = args.step if args.step is not None else 0.5
     image = render(photons, camera, step_links=step, backend=backend)
     out = save_png(image.rgba(), args.out)
     nk, nj, ni = medium.shape
-    storage = (f"O-buffer {photons.nbytes / 2**20:.1f} MiB ({len(photons.records)} photons stored, 6 bytes each, "
+    stored = sum(len(c.records) for c in photons.channels) if args.rgb and args.specular else (
+        len(photons.records) if args.specular else 0)  # fmt: skip
+    storage = (f"O-buffer {photons.nbytes / 2**20:.1f} MiB ({stored} photons stored, 6 bytes each, "
                f"and 4 bytes a site)" if args.specular else f"counts {photons.nbytes / 2**20:.1f} MiB")  # fmt: skip
-    print(f"photons ({'specular' if args.specular else 'diffuse'}): FCC {ni}x{nj}x{nk} sites, link "
+    kind = ("specular" if args.specular else "diffuse") + (", red, green and blue" if args.rgb else "")
+    print(f"photons ({kind}): FCC {ni}x{nj}x{nk} sites, link "
           f"{medium.unit_mm:.3f} mm (resampled by windowed sinc); preset {tf.name}, albedo {args.albedo:g}, "
           f"eccentricity {args.eccentricity:g}; {storage}")  # fmt: skip
     print(f"traced {photons.emitted} photons ({photons.entered} met the medium, {photons.scattered / max(photons.entered, 1):.2f} "
@@ -657,7 +666,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         return _render_photons(args)
     given = _first_set((("--photons", args.photons, 1_000_000), ("--albedo", args.albedo, 0.9),
                         ("--eccentricity", args.eccentricity, 0.0), ("--link-mm", args.link_mm, None),
-                        ("--seed", args.seed, 0), ("--specular", args.specular, False)))  # fmt: skip
+                        ("--seed", args.seed, 0), ("--specular", args.specular, False),
+                        ("--rgb", args.rgb, False)))  # fmt: skip
     if given:
         raise UsageError(f"{given[0]} is for --renderer photons")
     from ._volume_io import load_volume
@@ -938,6 +948,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--specular", action="store_true",
                    help="with --renderer photons: specular photons (exact directions, stored in an FCC O-buffer, "
                         "section 4.5) instead of diffuse ones on the links: no ray effect, slower")
+    p.add_argument("--rgb", action="store_true",
+                   help="with --renderer photons: a chromatic medium (section 4.6): the transfer function's colour "
+                        "scatters (x --albedo) in each channel, a third of the photons red, green and blue")
     p.add_argument("--link-mm", type=_number(0.01, 100.0), default=None, metavar="MM",
                    help="with --renderer photons: the FCC lattice's link length (default: as many sites as voxels)")
     p.add_argument("--renderer", choices=("raycast", "hybrid", "auto", "particles", "photons"), default="raycast",

@@ -14,7 +14,10 @@ core's face as :mod:`.store` is for volumes larger than memory. In order of use:
   or :func:`trace_specular_photons` -> :class:`SpecularPhotons` (exact directions, stored at their
   scatterings in an FCC O-buffer of 6 bytes a photon, §4.5);
 - pass 2, :func:`render_diffuse_photons` / :func:`render_specular_photons` -> :class:`PhotonImage`
-  (the radiance estimates of eq. 4.14 / 4.15 through FCC's Delaunay cells: one image definition).
+  (the radiance estimates of eq. 4.14 / 4.15 through FCC's Delaunay cells: one image definition);
+- chromatic media (§4.6): :func:`photon_medium_rgb` / :func:`photon_medium_from_transfer_rgb` ->
+  :class:`RGBMedium`, :func:`trace_rgb_photons` -> :class:`RGBPhotons`, :func:`render_rgb_photons`
+  (radiance per channel).
 
 The float64 references the kernels are tested against are :func:`trace_diffuse_photons_reference`,
 :func:`render_diffuse_photons_reference`, :func:`trace_specular_photons_reference` and
@@ -34,6 +37,16 @@ from .renderers._photons import (
     render_diffuse_photons_reference,
     trace_diffuse_photons,
     trace_diffuse_photons_reference,
+)
+from .renderers._rgb_photons import (
+    RGBMedium,
+    RGBPhotons,
+    photon_medium_from_transfer_rgb,
+    photon_medium_rgb,
+    render_rgb_photons,
+    render_rgb_photons_reference,
+    trace_rgb_photons,
+    trace_rgb_photons_reference,
 )
 from .renderers._specular_photons import (
     SpecularPhotons,
@@ -63,4 +76,12 @@ __all__ = [
     "SpecularPhotons",
     "render_specular_photons",
     "render_specular_photons_reference",
+    "RGBMedium",
+    "photon_medium_rgb",
+    "photon_medium_from_transfer_rgb",
+    "trace_rgb_photons",
+    "trace_rgb_photons_reference",
+    "RGBPhotons",
+    "render_rgb_photons",
+    "render_rgb_photons_reference",
 ]

@@ -369,6 +369,13 @@ def test_the_command_line_renders_a_volume_by_photons(tmp_path, capsys):
     assert main(argv + ["--specular", "--out", str(tmp_path / "specular2.png")]) == 0
     assert (tmp_path / "specular2.png").read_bytes() == specular.read_bytes()
     capsys.readouterr()
+    coloured = tmp_path / "rgb.png"
+    assert main(argv + ["--rgb", "--out", str(coloured)]) == 0
+    text = capsys.readouterr().out
+    assert "red, green and blue" in text
+    rgb_image = iio.imread(coloured)
+    assert rgb_image.shape == (32, 40, 3) and rgb_image.max() > 100
+    capsys.readouterr()
     assert main(["render", str(path), "--specular", "--out", str(tmp_path / "y.png")]) == 1
     assert "--specular is for --renderer photons" in capsys.readouterr().err
     assert main(["render", str(path), "--renderer", "photons", "--shade", "--out", str(tmp_path / "x.png")]) == 1

@@ -918,7 +918,8 @@ def march_sources_reference(med: PhotonMedium, camera, source, *, step_links: fl
 
 @dataclass(frozen=True, eq=False)
 class PhotonImage:
-    """A rendered photon image: ``radiance`` (H, W) float32 (power / mm^2 / sr, irradiance 1 at the light),
+    """A rendered photon image: ``radiance`` (H, W) float32, or (H, W, 3) for a chromatic medium (power / mm^2 /
+    sr, irradiance 1 at the light),
     the seconds of the estimate at the sites (``fluence_seconds``: the fluence per link for diffuse
     photons, eq. 4.15 for specular ones) and of the rays, and the backend."""
 
@@ -928,14 +929,16 @@ class PhotonImage:
     backend: str
 
     def rgba(self, *, exposure: float | None = None) -> np.ndarray:
-        """Grey RGBA (H, W, 4) for :func:`~latticecad.rendering.save_png`: radiance x ``exposure``
-        (default: the 99.5th percentile maps to 1), clipped, opaque."""
+        """RGBA (H, W, 4) for :func:`~latticecad.rendering.save_png`: radiance x ``exposure`` (default: the
+        99.5th percentile of every channel maps to 1), clipped, opaque; grey for a grey image, the three
+        channels' radiance for a chromatic one (H, W, 3)."""
         r = np.asarray(self.radiance, dtype=np.float64)
         if exposure is None:
             top = float(np.percentile(r, 99.5)) if r.size else 0.0
             exposure = 1.0 / top if top > 0 else 1.0
         g = np.clip(r * exposure, 0.0, 1.0)
-        return np.stack([g, g, g, np.ones_like(g)], axis=-1)
+        rgb = g if g.ndim == 3 else np.stack([g, g, g], axis=-1)
+        return np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,))], axis=-1)
 
 
 def render_diffuse_photons(photons: DiffusePhotons, camera, *, step_links: float = 0.5, background: float = 0.0,
