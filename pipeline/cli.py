@@ -626,7 +626,7 @@ def _render_photons(args: argparse.Namespace) -> int:
     else:
         light = DirectionalLight.from_angles(*_light_angles(args))
     backend = "auto" if args.backend == "opencl" else args.backend
-    if args.rgb:  # a third of the photons in each channel, the transfer function's colour scattering
+    if args.rgb:  # a third of the photons a channel, the transfer function's colour scattering (grey: one set)
         photons = trace_rgb_photons(medium, light, args.photons, specular=args.specular, eccentricity=args.eccentricity,
                                     seed=args.seed, backend=backend)  # fmt: skip
         render = render_rgb_photons
@@ -638,11 +638,12 @@ def _render_photons(args: argparse.Namespace) -> int:
     image = render(photons, camera, step_links=step, backend=backend)
     out = save_png(image.rgba(), args.out)
     nk, nj, ni = medium.shape
-    stored = sum(len(c.records) for c in photons.channels) if args.rgb and args.specular else (
-        len(photons.records) if args.specular else 0)  # fmt: skip
+    stored = sum(len(c.records) for c in getattr(photons, "channels", (photons,))) if args.specular else 0
     storage = (f"O-buffer {photons.nbytes / 2**20:.1f} MiB ({stored} photons stored, 6 bytes each, "
                f"and 4 bytes a site)" if args.specular else f"counts {photons.nbytes / 2**20:.1f} MiB")  # fmt: skip
-    kind = ("specular" if args.specular else "diffuse") + (", red, green and blue" if args.rgb else "")
+    kind = ("specular" if args.specular else "diffuse") + (
+        "" if not args.rgb else (", grey: one set of photons for the three channels" if photons.grey
+                                 else ", red, green and blue"))  # fmt: skip
     print(f"photons ({kind}): FCC {ni}x{nj}x{nk} sites, link "
           f"{medium.unit_mm:.3f} mm (resampled by windowed sinc); preset {tf.name}, albedo {args.albedo:g}, "
           f"eccentricity {args.eccentricity:g}; {storage}")  # fmt: skip

@@ -72,6 +72,22 @@ def test_a_chromatic_slab_scatters_each_channel_by_its_closed_form():
     assert image[..., 2].mean() > 3 * image[..., 0].mean()
 
 
+def test_a_grey_medium_is_traced_once_for_every_channel():
+    """Three equal channels need no colour: all the photons through the one medium, a grey image, the
+    memory of one trace."""
+    _opencl_or_skip()
+    grey = _slabs(sigma_s=(0.001, 0.001, 0.001))
+    assert grey.is_grey and not _slabs().is_grey
+    photons = rgb.trace_rgb_photons(grey, LIGHT, 30000, seed=7)
+    assert photons.grey and photons.emitted == 30000
+    one = trace_diffuse_photons(grey.channels[0], LIGHT, 30000, seed=rgb.channel_seed(7, 0))
+    assert photons.nbytes == one.nbytes and np.array_equal(photons.channels[0].counts, one.counts)
+    image = rgb.render_rgb_photons(photons, CAMERA, background=(0.0, 0.0, 0.5)).radiance
+    np.testing.assert_array_equal(image[..., 0], image[..., 1])
+    np.testing.assert_array_equal(image[..., 0], render_diffuse_photons(one, CAMERA).radiance)
+    assert image[..., 2].min() > image[..., 0].min()  # each channel still takes its own background
+
+
 def test_the_kernels_match_the_reference_per_channel():
     _opencl_or_skip()
     medium = _slabs(sigma_a=(0.01, 0.05, 0.0), sigma_s=(0.3, 0.05, 0.0))  # blue: no medium at all

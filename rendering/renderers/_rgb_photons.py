@@ -9,6 +9,10 @@ blue (the same expectation, without the noise of drawing the colour), each chann
 seed (a hash of the study's seed and the channel), so one seed still gives the same bytes. A white light
 of irradiance (intensity, radiance) 1 in every channel.
 
+Where the three channels are one medium (a grey transfer function's colours), the scene needs no
+colour: all the photons are traced once, through it, and stand for every channel (no colour noise, a
+third of the memory), the image grey.
+
 The image is each channel's image through its own extinction: the transmittance is per channel, where
 eq. 4.18 composites with the channels' mean extinction (exact only where the three are equal, as for a
 transfer function's medium: :func:`photon_medium_from_transfer_rgb`). Specular photons carry their
@@ -83,6 +87,13 @@ class RGBMedium:
     def unit_mm(self) -> float:
         return self.channels[0].unit_mm
 
+    @property
+    def is_grey(self) -> bool:
+        """The three channels are one medium: the same absorption and scattering at every site."""
+        r = self.channels[0]
+        return all(np.array_equal(r.sigma_a_per_mm, c.sigma_a_per_mm) and np.array_equal(r.sigma_s_per_mm, c.sigma_s_per_mm)
+                   for c in self.channels[1:])  # fmt: skip
+
 
 def _triple(name: str, value) -> tuple[float, float, float]:
     v = np.asarray(value, dtype=np.float64).reshape(-1)
@@ -132,8 +143,13 @@ class RGBPhotons:
     def kind(self) -> str:
         return "specular" if isinstance(self.channels[0], SpecularPhotons) else "diffuse"
 
+    @property
+    def grey(self) -> bool:
+        """One set of photons for every channel (the medium's three channels were one)."""
+        return self.channels[0] is self.channels[1] is self.channels[2]
+
     def _sum(self, name: str):
-        return sum(getattr(c, name) for c in self.channels)
+        return sum(getattr(c, name) for c in ({id(c): c for c in self.channels}.values()))
 
     @property
     def emitted(self) -> int:
@@ -182,6 +198,9 @@ def _trace(medium: RGBMedium, light, n_photons: int, specular: bool, reference: 
         trace = trace_specular_photons_reference if reference else trace_specular_photons
     else:
         trace = trace_diffuse_photons_reference if reference else trace_diffuse_photons
+    if medium.is_grey:  # one medium in the three channels: no colour to trace
+        photons = trace(medium.channels[0], light, int(n_photons), seed=channel_seed(seed, 0), **options)
+        return RGBPhotons((photons, photons, photons))
     traced = []
     for c, (channel, n) in enumerate(zip(medium.channels, _channel_counts(int(n_photons)), strict=True)):
         photons = trace(channel, light, n, seed=channel_seed(seed, c), **options)
@@ -229,12 +248,15 @@ def render_rgb_photons(photons: RGBPhotons, camera, *, step_links: float = 0.5, 
     the grey renderers draw them; ``radiance`` (H, W, 3). ``background``: one value or three."""
     _check_photons(photons)
     back = _triple("background", background)
-    images = []
+    images, drawn = [], {}
     for c, channel in enumerate(photons.channels):
-        render = render_specular_photons if isinstance(channel, SpecularPhotons) else render_diffuse_photons
-        images.append(render(channel, camera, step_links=step_links, background=back[c],
-                             min_transmittance=min_transmittance, backend=backend))  # fmt: skip
-    radiance = np.stack([im.radiance for im in images], axis=-1)
+        key = (id(channel), back[c])  # grey photons are drawn once for every channel of one background
+        if key not in drawn:
+            render = render_specular_photons if isinstance(channel, SpecularPhotons) else render_diffuse_photons
+            drawn[key] = render(channel, camera, step_links=step_links, background=back[c],
+                                min_transmittance=min_transmittance, backend=backend)  # fmt: skip
+            images.append(drawn[key])
+    radiance = np.stack([drawn[(id(channel), back[c])].radiance for c, channel in enumerate(photons.channels)], axis=-1)
     return PhotonImage(radiance, sum(im.fluence_seconds for im in images), sum(im.render_seconds for im in images),
                        images[0].backend)  # fmt: skip
 
