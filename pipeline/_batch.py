@@ -147,23 +147,13 @@ def find_study_folders(root: str | os.PathLike) -> list[Path]:
     return found
 
 
-def _child_setup(memory_bytes: int | None):
-    """What the study's process sets before it starts (Linux; runs in the child before exec)."""
-
-    def setup() -> None:  # pragma: no cover - runs in the child
-        import resource
-        import signal
-
-        try:  # SIGKILL when its worker dies, so a retry never races a leftover
-            import ctypes
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-        if memory_bytes:  # the worker's memory limit holds for the study's own process too
-            resource.setrlimit(resource.RLIMIT_DATA, (memory_bytes, memory_bytes))
-
-    return setup
+#: What the study's process is asked to set up first thing (``_study_process.guard_process``): the worker's
+#: process id (it dies with it) and a memory limit in bytes. In the environment, not a ``preexec_fn``:
+#: Python code between fork and exec can deadlock in a threaded worker (a lock another thread held at
+#: the fork stays taken in the child), and did: a study's process hung before its first line, its
+#: batch with it.
+PARENT_PID_ENV = "LATTICECAD_PARENT_PID"
+MEMORY_BYTES_ENV = "LATTICECAD_MEMORY_BYTES"
 
 
 def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memory_bytes: int | None = None) -> dict:
@@ -184,8 +174,8 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
     outcome_path = out / ".outcome.json"
     outcome_path.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "latticecad.pipeline._study_process", dicom_dir, out_dir, json.dumps(config)]
-    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                          preexec_fn=_child_setup(memory_bytes) if sys.platform.startswith("linux") else None)  # fmt: skip
+    env = {**os.environ, PARENT_PID_ENV: str(os.getpid()), MEMORY_BYTES_ENV: str(memory_bytes or "")}
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     seconds = time.perf_counter() - start
     try:
         doc = json.loads(outcome_path.read_text())

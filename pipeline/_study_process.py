@@ -14,6 +14,30 @@ import sys
 from pathlib import Path
 
 
+def guard_process() -> None:
+    """What the batch runner asks of this process, set before anything else (see ``_batch.PARENT_PID_ENV``):
+    on Linux, SIGKILL when its worker dies (so a retry never races a leftover; a worker already gone
+    ends it here), and the worker's memory limit on its data segment."""
+    import os
+
+    parent = os.environ.get("LATTICECAD_PARENT_PID", "")
+    if parent.isdigit() and sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+        if os.getppid() != int(parent):  # the worker died before the guard was set
+            os._exit(1)
+    limit = os.environ.get("LATTICECAD_MEMORY_BYTES", "")
+    if limit.isdigit() and int(limit) > 0:
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_DATA, (int(limit), int(limit)))
+
+
 def main(argv: list[str]) -> int:
     from ._artefacts import write_text_atomically
     from ._config import config_from_dict
@@ -45,4 +69,5 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    guard_process()
     sys.exit(main(sys.argv[1:]))

@@ -570,3 +570,26 @@ def test_the_size_filter_is_the_detectors_own_unless_the_config_names_one(monkey
     assert stages.detect((None,), segmented, flattened, PipelineConfig(min_patch_diameter_mm=4.0)) == []
     assert seen == [7.0, 4.0]
     assert PipelineConfig().min_patch_diameter_mm is None
+
+
+def test_a_study_process_guards_itself_after_exec_not_in_a_preexec_fn():
+    """The batch runner's study process sets its own parent-death signal and memory limit (Python code
+    between fork and exec deadlocked in a threaded worker): a process whose worker is already gone ends
+    at once, and the limit holds for what it allocates."""
+    import subprocess
+    import sys
+
+    from latticecad.pipeline import _batch
+
+    probe = ("from latticecad.pipeline._study_process import guard_process; guard_process(); "
+             "import sys; n = int(sys.argv[1]); b = bytearray(n); print('alive', len(b))")  # fmt: skip
+    env = {**os.environ, _batch.PARENT_PID_ENV: str(os.getpid()), _batch.MEMORY_BYTES_ENV: ""}
+    ok = subprocess.run([sys.executable, "-c", probe, "1000"], env=env, capture_output=True, text=True)
+    assert ok.returncode == 0 and "alive 1000" in ok.stdout
+    orphan = subprocess.run([sys.executable, "-c", probe, "1000"], capture_output=True, text=True,
+                            env={**env, _batch.PARENT_PID_ENV: "1"})  # not its parent: its worker is gone
+    assert orphan.returncode == 1 and "alive" not in orphan.stdout
+    limited = subprocess.run([sys.executable, "-c", probe, str(2**31)], capture_output=True, text=True,
+                             env={**env, _batch.MEMORY_BYTES_ENV: str(400 * 2**20)})  # fmt: skip
+    assert limited.returncode != 0 and "MemoryError" in limited.stderr
+    assert not hasattr(_batch, "_child_setup")  # no preexec_fn left to deadlock
