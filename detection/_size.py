@@ -331,6 +331,12 @@ def _tube_curvature(tube: _Tube | None, normal: np.ndarray, dirs: np.ndarray) ->
     return TUBE_BEND * (dirs @ across) ** 2 / radius
 
 
+def _elevation_grid() -> np.ndarray:
+    """The elevation map's cell centres along each of its two axes (mm from the point)."""
+    cells = int(round(ELEVATION_HALF_MM / ELEVATION_CELL_MM))
+    return (np.arange(2 * cells + 1) - cells) * ELEVATION_CELL_MM
+
+
 def _elevation_map(frame: _SectionFrame, tube: _Tube) -> tuple[np.ndarray, np.ndarray] | None:
     """(elevation, surface): how far the lumen's surface stands in from a smooth wall (mm, NaN where a
     ray found no surface) on a grid along the tube's axis and round it, centred on the point, and the
@@ -350,7 +356,7 @@ def _elevation_map(frame: _SectionFrame, tube: _Tube) -> tuple[np.ndarray, np.nd
     e1 /= p_radius
     e2 = np.cross(a, e1)
     along0 = float(offset @ a)
-    grid = np.arange(-ELEVATION_HALF_MM, ELEVATION_HALF_MM + 1e-9, ELEVATION_CELL_MM)
+    grid = _elevation_grid()
     along, arc = np.meshgrid(grid, grid, indexing="ij")
     angle = arc / max(p_radius, MIN_TUBE_RADIUS_MM)  # arc length at the point's radius
     radial = np.cos(angle)[..., None] * e1 + np.sin(angle)[..., None] * e2
@@ -401,8 +407,7 @@ def _elevation_diameter(frame: _SectionFrame, tube: _Tube) -> float:
     if mapped is None:
         return float("nan")
     elevation, surface = mapped
-    cells = int(round(ELEVATION_HALF_MM / ELEVATION_CELL_MM))
-    grid = (np.arange(2 * cells + 1) - cells) * ELEVATION_CELL_MM
+    grid = _elevation_grid()
     near = np.hypot(grid[:, None], grid[None, :]) <= 3.0
     if not np.isfinite(elevation[near]).any():
         return float("nan")
@@ -430,8 +435,8 @@ def _elevation_diameter(frame: _SectionFrame, tube: _Tube) -> float:
     below = np.isfinite(profile) & (profile < edge[:, None])
     reached = below.any(axis=1) & (peak[:, 0] > foot + RIDGE_PROMINENCE_MM)
     k = np.argmax(below, axis=1)
-    before = profile[np.arange(N_DIRECTIONS), np.maximum(k - 1, 0)]
-    after = profile[np.arange(N_DIRECTIONS), k]
+    before = profile[rows, np.maximum(k - 1, 0)]
+    after = profile[rows, k]
     frac = np.clip((before - edge) / np.maximum(before - after, 1e-6), 0.0, 1.0)
     half = np.where(reached & (k > 0), radii[np.maximum(k - 1, 0)] + frac * STEP_MM, np.nan)
     # The chords are measured on the surface in 3D: round the axis, the map's lengths are those at

@@ -32,6 +32,7 @@ from ._config import PipelineConfig
 from ._logs import one_line
 from ._results_db import RESULTS_DB, StudyRecord, record_study
 from ._run import NOT_CTC, OK, OK_WITH_WARNINGS, STAGES, software_version
+from ._study_process import MEMORY_BYTES_ENV, PARENT_PID_ENV
 from .errors import BatchError
 
 __all__ = ["BatchSummary", "StudyOutcome", "find_study_folders", "output_name", "output_names", "run_batch"]
@@ -147,15 +148,6 @@ def find_study_folders(root: str | os.PathLike) -> list[Path]:
     return found
 
 
-#: What the study's process is asked to set up first thing (``_study_process.guard_process``): the worker's
-#: process id (it dies with it) and a memory limit in bytes. In the environment, not a ``preexec_fn``:
-#: Python code between fork and exec can deadlock in a threaded worker (a lock another thread held at
-#: the fork stays taken in the child), and did: a study's process hung before its first line, its
-#: batch with it.
-PARENT_PID_ENV = "LATTICECAD_PARENT_PID"
-MEMORY_BYTES_ENV = "LATTICECAD_MEMORY_BYTES"
-
-
 def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memory_bytes: int | None = None) -> dict:
     """Runs in a Dask worker: one study in its own process, then its database rows. Never raises for a failed study.
 
@@ -174,6 +166,10 @@ def _study_task(dicom_dir: str, out_dir: str, config: dict, database: str, memor
     outcome_path = out / ".outcome.json"
     outcome_path.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "latticecad.pipeline._study_process", dicom_dir, out_dir, json.dumps(config)]
+    # What the study's process sets up first thing (``_study_process.guard_process``: it dies with its
+    # worker, and the memory limit) is handed to it in the environment, not done in a ``preexec_fn``:
+    # Python code between fork and exec can deadlock in a threaded worker (a lock another thread held at
+    # the fork stays taken in the child), and did: a study's process hung before its first line.
     env = {**os.environ, PARENT_PID_ENV: str(os.getpid()), MEMORY_BYTES_ENV: str(memory_bytes or "")}
     proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     seconds = time.perf_counter() - start

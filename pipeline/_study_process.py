@@ -14,13 +14,19 @@ import sys
 from pathlib import Path
 
 
+#: What the batch runner (``_batch._study_task``) hands this process in its environment: its worker's
+#: process id, and a memory limit in bytes ("" for none).
+PARENT_PID_ENV = "LATTICECAD_PARENT_PID"
+MEMORY_BYTES_ENV = "LATTICECAD_MEMORY_BYTES"
+
+
 def guard_process() -> None:
-    """What the batch runner asks of this process, set before anything else (see ``_batch.PARENT_PID_ENV``):
+    """What the batch runner asks of this process, set before anything else (see ``_batch._study_task``):
     on Linux, SIGKILL when its worker dies (so a retry never races a leftover; a worker already gone
     ends it here), and the worker's memory limit on its data segment."""
     import os
 
-    parent = os.environ.get("LATTICECAD_PARENT_PID", "")
+    parent = os.environ.get(PARENT_PID_ENV, "")
     if parent.isdigit() and sys.platform.startswith("linux"):
         import ctypes
         import signal
@@ -31,7 +37,7 @@ def guard_process() -> None:
             pass
         if os.getppid() != int(parent):  # the worker died before the guard was set
             os._exit(1)
-    limit = os.environ.get("LATTICECAD_MEMORY_BYTES", "")
+    limit = os.environ.get(MEMORY_BYTES_ENV, "")
     if limit.isdigit() and int(limit) > 0:
         import resource
 

@@ -142,6 +142,13 @@ class PhotonMedium:
         return np.maximum(distance - 3.0, 0.0).astype(np.float32)
 
     @cached_property
+    def absorption_share(self) -> np.ndarray:
+        """``sigma_a / sigma_t`` at every site, float64 (0 where there is no medium): an event's chance of
+        being an absorption (the specular tracer's roulette)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.sigma_t_per_mm > 0, self.sigma_a_per_mm / self.sigma_t_per_mm, 0.0)
+
+    @cached_property
     def kernel_tables(self) -> tuple[np.ndarray, np.ndarray]:
         """What the photon kernel reads per site, float32, made once per medium: the roulette's
         probabilities (absorbed, any event) within a link, (k, j, i, 2), and ``sigma_t`` (k, j, i)."""
@@ -552,13 +559,22 @@ class DiffusePhotons:
         return self.counts * (self.power_per_photon * self.medium.unit_mm / self.medium.site_volume_mm3)
 
 
-def _check_trace(medium: PhotonMedium, n_photons: int, max_steps: int, eccentricity: float, phase: str) -> np.ndarray:
-    if not isinstance(medium, PhotonMedium):
-        raise RenderError(f"medium must be a PhotonMedium (photon_medium(...)), got {type(medium).__name__}")
+def check_photon_count(n_photons) -> None:
     if not (isinstance(n_photons, (int, np.integer)) and 0 <= n_photons < 2**32):
         raise RenderError(f"n_photons must be an integer in [0, 2^32), got {n_photons!r}")
+
+
+def check_trace_inputs(medium: PhotonMedium, n_photons: int, max_steps: int) -> None:
+    """What every tracer checks: a :class:`PhotonMedium`, a photon count, a step limit."""
+    if not isinstance(medium, PhotonMedium):
+        raise RenderError(f"medium must be a PhotonMedium (photon_medium(...)), got {type(medium).__name__}")
+    check_photon_count(n_photons)
     if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
         raise RenderError(f"max_steps must be a positive integer, got {max_steps!r}")
+
+
+def _check_trace(medium: PhotonMedium, n_photons: int, max_steps: int, eccentricity: float, phase: str) -> np.ndarray:
+    check_trace_inputs(medium, n_photons, max_steps)
     return fcc_phase_table(eccentricity, method=phase)
 
 
@@ -649,6 +665,31 @@ def _xyz_arguments(**vectors) -> dict[str, float]:
 PHOTONS_PER_LAUNCH = 1 << 20
 
 
+def launch_order(seed: int, first: int, n: int) -> np.ndarray:
+    """Photons ``first .. first + n - 1`` in the order a launch's work-items take them: by where they start
+    (a 64 x 64 grid on the rectangle or the cone), so that a work-group's photons fly side by side through
+    the same sites. Each photon's draws are its number's: what is traced does not depend on the order."""
+    numbers = np.arange(first, first + n, dtype=np.uint32)
+    cell = (np.minimum(uniform_draws(seed, numbers, 0) * 64, 63).astype(np.uint16) * 64
+            + np.minimum(uniform_draws(seed, numbers, 1) * 64, 63).astype(np.uint16))  # fmt: skip
+    return numbers[np.argsort(cell, kind="stable")]  # a radix sort on 16-bit keys
+
+
+def light_arguments(medium: PhotonMedium, emission: _Emission, seed: int, max_steps: int) -> dict:
+    """The kernels' light argument block (``LIGHT_ARGS`` in ``kernels/photons.cl``) but for ``order`` and
+    ``n_photons``, which each launch sets."""
+    lo, hi = medium.medium_box_mm or (np.zeros(3), np.zeros(3))  # none: every photon misses
+    nk, nj, ni = medium.shape
+    e = emission
+    return dict(
+        light_kind={"directional": 0, "point": 1, "area": 2}[e.kind], ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm,
+        **_xyz_arguments(corner=e.corner, u=e.u, w=e.w, dir=e.direction, pos=e.position, axis=e.axis, e1=e.e1,
+                         e2=e.e2, box_lo=lo, box_hi=hi),
+        cos_max=e.cos_max, seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))), max_steps=int(max_steps),
+        entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
+    )  # fmt: skip
+
+
 def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photons: int, *,
                           eccentricity: float = 0.0, phase: str = "integral", seed: int = 0,
                           max_steps: int = 1 << 16, backend: str = "auto") -> DiffusePhotons:  # fmt: skip
@@ -693,7 +734,6 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     ocl = opencl_backend()
     ctx, queue = ocl.context, ocl.queue
     emission = _emission(medium, light)
-    lo, hi = medium.medium_box_mm or (np.zeros(3), np.zeros(3))  # none: every photon misses
     nk, nj, ni = medium.shape
     mf = cl.mem_flags
     roulette, sigma_t = medium.kernel_tables
@@ -720,26 +760,14 @@ def trace_diffuse_photons(medium: PhotonMedium, light: DirectionalLight, n_photo
     tallies = np.zeros(4, dtype=np.int64)
     n_scattered = n_steps = 0
     order_buf = cl.Buffer(ctx, mf.READ_ONLY, 4 * per_launch)
-    e = emission
-    vectors = _xyz_arguments(corner=e.corner, u=e.u, w=e.w, dir=e.direction, pos=e.position, axis=e.axis, e1=e.e1,
-                             e2=e.e2, box_lo=lo, box_hi=hi)  # fmt: skip
+    light_args = light_arguments(medium, emission, seed, max_steps)
     for first in range(0, int(n_photons), per_launch):
         n = min(per_launch, int(n_photons) - first)
-        # Work-items take a launch's photons by where they start (a 64 x 64 grid on the rectangle or the
-        # cone), so that a work-group's photons fly side by side through the same sites. Each photon's
-        # draws are its number's: the counts do not depend on the order.
-        numbers = np.arange(first, first + n, dtype=np.uint32)
-        cell = (np.minimum(uniform_draws(seed, numbers, 0) * 64, 63).astype(np.uint16) * 64
-                + np.minimum(uniform_draws(seed, numbers, 1) * 64, 63).astype(np.uint16))  # fmt: skip
-        order = numbers[np.argsort(cell, kind="stable")]  # a radix sort on 16-bit keys
-        cl.enqueue_copy(queue, order_buf, order)
+        cl.enqueue_copy(queue, order_buf, launch_order(seed, first, n))
         set_kernel_arguments(
             kernel, roulette=roulette_buf, sigma_t=t_buf, empty_reach=reach_buf, counts=counts_buf, outcome=out_buf,
-            scattered=scat_buf, visited=vis_buf, phase_cdf=phase_buf, **constant, cos_max=e.cos_max,
-            light_kind={"directional": 0, "point": 1, "area": 2}[e.kind], **vectors, ni=ni, nj=nj, nk=nk,
-            unit_mm=medium.unit_mm, seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
-            order=order_buf, n_photons=n, max_steps=int(max_steps),
-            entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
+            scattered=scat_buf, visited=vis_buf, phase_cdf=phase_buf, **constant, **light_args, order=order_buf,
+            n_photons=n,
         )  # fmt: skip
         cl.enqueue_nd_range_kernel(queue, kernel, (-(-n // 64) * 64,), None)
         cl.enqueue_copy(queue, outcome, out_buf)

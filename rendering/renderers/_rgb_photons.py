@@ -32,6 +32,7 @@ from ._photons import (
     PhotonMedium,
     _fcc_values,
     _mix32,
+    check_photon_count,
     photon_medium,
     render_diffuse_photons,
     render_diffuse_photons_reference,
@@ -192,8 +193,7 @@ def _channel_counts(n_photons: int) -> list[int]:
 def _trace(medium: RGBMedium, light, n_photons: int, specular: bool, reference: bool, seed: int, **options) -> RGBPhotons:
     if not isinstance(medium, RGBMedium):
         raise RenderError(f"medium must be an RGBMedium (photon_medium_rgb(...)), got {type(medium).__name__}")
-    if not (isinstance(n_photons, (int, np.integer)) and 0 <= n_photons < 2**32):
-        raise RenderError(f"n_photons must be an integer in [0, 2^32), got {n_photons!r}")
+    check_photon_count(n_photons)  # before it is split between the channels
     if specular:
         trace = trace_specular_photons_reference if reference else trace_specular_photons
     else:

@@ -48,8 +48,6 @@ from .._lattice import FCC_VZ, fcc_nearest_site, fcc_site_position
 from ..errors import RenderError
 from ._photons import (
     AREA_DRAWS,
-    ENTRY_MIN_DEPTH,
-    ENTRY_STEP_LINKS,
     PHOTONS_PER_LAUNCH,
     PhotonImage,
     PhotonMedium,
@@ -57,8 +55,10 @@ from ._photons import (
     _emission,
     _entry,
     _in_lattice,
-    _mix32,
     _xyz_arguments,
+    check_trace_inputs,
+    launch_order,
+    light_arguments,
     march_sources_reference,
     render_site_sources,
     schlick_phase,
@@ -201,19 +201,20 @@ def _turn(w: np.ndarray, cos_t: np.ndarray, phi: np.ndarray) -> np.ndarray:
 
 
 def _check_trace(medium, n_photons, max_steps, eccentricity, step_links) -> None:
-    if not isinstance(medium, PhotonMedium):
-        raise RenderError(f"medium must be a PhotonMedium (photon_medium(...)), got {type(medium).__name__}")
-    if not (isinstance(n_photons, (int, np.integer)) and 0 <= n_photons < 2**32):
-        raise RenderError(f"n_photons must be an integer in [0, 2^32), got {n_photons!r}")
-    if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
-        raise RenderError(f"max_steps must be a positive integer, got {max_steps!r}")
+    check_trace_inputs(medium, n_photons, max_steps)
     if not (np.isfinite(step_links) and 0.01 <= step_links <= 16):
         raise RenderError(f"step_links must lie in [0.01, 16] links, got {step_links!r}")
     schlick_phase(0.0, eccentricity)  # names a bad eccentricity
 
 
-def _o_buffer(shape, site, photon, event, offset_codes, direction_codes) -> tuple[np.ndarray, np.ndarray]:
-    """The O-buffer (starts, records) of stored photons: ordered by site, then photon, then event."""
+def _o_buffer(shape, parts: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The O-buffer (starts, records) of stored photons, from ``parts``: per field (``site``, ``photon``,
+    ``event``, ``offset`` (n, 3) codes, ``direction`` codes) the arrays of each batch of steps or launches;
+    ordered by site, then photon, then event."""
+    empty = {"offset": np.zeros((0, 3), np.uint8), "direction": np.zeros(0, np.uint16)}
+    cat = {key: np.concatenate(v) if v else empty.get(key, np.zeros(0, np.int64)) for key, v in parts.items()}
+    site, photon, event = (cat[key].astype(np.int64) for key in ("site", "photon", "event"))
+    offset_codes, direction_codes = cat["offset"].astype(np.uint8), cat["direction"].astype(np.uint16)
     order = np.lexsort((event, photon, site))
     records = np.zeros(len(order), dtype=O_BUFFER_DTYPE)
     records["offset"] = offset_codes[order]
@@ -241,8 +242,7 @@ def trace_specular_photons_reference(medium: PhotonMedium, light, n_photons: int
     ijk = site[hit]
     nk, nj, ni = medium.shape
     sigma_t = medium.sigma_t_per_mm
-    with np.errstate(invalid="ignore", divide="ignore"):
-        absorb_share = np.where(sigma_t > 0, medium.sigma_a_per_mm / sigma_t, 0.0)
+    absorb_share = medium.absorption_share
     reach = medium.empty_reach_links
     h = float(step_links)
     stored = {"site": [], "photon": [], "event": [], "offset": [], "direction": []}
@@ -289,11 +289,7 @@ def trace_specular_photons_reference(medium: PhotonMedium, light, n_photons: int
             stopped += int(alive.sum())
             alive[:] = False
         p, x, w, ijk, events = p[alive], x[alive], w[alive], at[alive], events[alive]
-    cat = {key: (np.concatenate(v) if v else np.zeros((0, 3) if key == "offset" else 0, dtype=np.int64))
-           for key, v in stored.items()}  # fmt: skip
-    starts, records = _o_buffer(medium.shape, cat["site"].astype(np.int64), cat["photon"].astype(np.int64),
-                                cat["event"].astype(np.int64), cat["offset"].astype(np.uint8),
-                                cat["direction"].astype(np.uint16))  # fmt: skip
+    starts, records = _o_buffer(medium.shape, stored)
     return SpecularPhotons(starts, records, emission.share / max(n_photons, 1), int(n_photons), int(hit.sum()),
                            absorbed, escaped, stopped, scattered, steps, time.perf_counter() - start, "reference",
                            medium, float(eccentricity), float(step_links))  # fmt: skip
@@ -338,13 +334,8 @@ def trace_specular_photons(medium: PhotonMedium, light, n_photons: int, *, eccen
     ocl = opencl_backend()
     ctx, queue, mf = ocl.context, ocl.queue, cl.mem_flags
     emission = _emission(medium, light)
-    lo, hi = medium.medium_box_mm or (np.zeros(3), np.zeros(3))
-    nk, nj, ni = medium.shape
-    sigma_t = medium.kernel_tables[1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        absorb_share = np.where(sigma_t > 0, medium.sigma_a_per_mm / medium.sigma_t_per_mm, 0.0).astype(np.float32)
-    t_buf = ocl.read_only_buffer(sigma_t)
-    a_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=absorb_share)
+    t_buf = ocl.read_only_buffer(medium.kernel_tables[1])
+    a_buf = ocl.read_only_buffer(medium.absorption_share.astype(np.float32))
     reach_buf = ocl.read_only_buffer(medium.empty_reach_links)
     kernel = cl.Kernel(build_program(ocl, "photons.cl", {}), "trace_specular")
     per_launch = min(max(int(n_photons), 1), PHOTONS_PER_LAUNCH)
@@ -355,9 +346,7 @@ def trace_specular_photons(medium: PhotonMedium, light, n_photons: int, *, eccen
     order_buf = cl.Buffer(ctx, mf.READ_ONLY, 4 * per_launch)
     counter = np.zeros(1, dtype=np.uint32)
     counter_buf = cl.Buffer(ctx, mf.READ_WRITE, 4)
-    e = emission
-    vectors = _xyz_arguments(corner=e.corner, u=e.u, w=e.w, dir=e.direction, pos=e.position, axis=e.axis, e1=e.e1,
-                             e2=e.e2, box_lo=lo, box_hi=hi)  # fmt: skip
+    light_args = light_arguments(medium, emission, seed, max_steps)
     capacity = 4 * per_launch + 1024  # photons stored a launch; a launch that overflows runs again
     keys_buf = dirs_buf = None
     parts = {"site": [], "photon": [], "event": [], "offset": [], "direction": []}
@@ -365,10 +354,7 @@ def trace_specular_photons(medium: PhotonMedium, light, n_photons: int, *, eccen
     n_steps = 0
     for first in range(0, int(n_photons), per_launch):
         n = min(per_launch, int(n_photons) - first)
-        numbers = np.arange(first, first + n, dtype=np.uint32)
-        cell = (np.minimum(uniform_draws(seed, numbers, 0) * 64, 63).astype(np.uint16) * 64
-                + np.minimum(uniform_draws(seed, numbers, 1) * 64, 63).astype(np.uint16))  # fmt: skip
-        cl.enqueue_copy(queue, order_buf, numbers[np.argsort(cell, kind="stable")])
+        cl.enqueue_copy(queue, order_buf, launch_order(seed, first, n))
         while True:
             if keys_buf is None:
                 keys_buf = cl.Buffer(ctx, mf.WRITE_ONLY, 16 * capacity)
@@ -377,11 +363,8 @@ def trace_specular_photons(medium: PhotonMedium, light, n_photons: int, *, eccen
             set_kernel_arguments(
                 kernel, sigma_t=t_buf, absorb_share=a_buf, empty_reach=reach_buf, keys=keys_buf, dirs=dirs_buf,
                 stored=counter_buf, capacity=capacity, outcome=out_buf, visited=vis_buf,
-                light_kind={"directional": 0, "point": 1, "area": 2}[e.kind], cos_max=e.cos_max, **vectors,
-                ni=ni, nj=nj, nk=nk, unit_mm=medium.unit_mm, eccentricity=float(eccentricity),
-                step_links=float(step_links), seed_hash=int(_mix32(np.uint32(seed & 0xFFFFFFFF))),
-                order=order_buf, n_photons=n, max_steps=int(max_steps),
-                entry_step_mm=ENTRY_STEP_LINKS * medium.unit_mm, entry_min_depth=ENTRY_MIN_DEPTH,
+                eccentricity=float(eccentricity), step_links=float(step_links), **light_args, order=order_buf,
+                n_photons=n,
             )  # fmt: skip
             cl.enqueue_nd_range_kernel(queue, kernel, (-(-n // 64) * 64,), None)
             cl.enqueue_copy(queue, counter, counter_buf)
@@ -407,10 +390,7 @@ def trace_specular_photons(medium: PhotonMedium, light, n_photons: int, *, eccen
         parts["direction"].append(dirs)
         tallies += np.bincount(outcome[:n], minlength=4)[:4]
         n_steps += int(visited[:n].sum())
-    cat = {key: (np.concatenate(v) if v else np.zeros((0, 3) if key == "offset" else 0, dtype=np.int64))
-           for key, v in parts.items()}  # fmt: skip
-    starts, records = _o_buffer(medium.shape, cat["site"], cat["photon"], cat["event"], cat["offset"].astype(np.uint8),
-                                cat["direction"].astype(np.uint16))  # fmt: skip
+    starts, records = _o_buffer(medium.shape, parts)
     return SpecularPhotons(starts, records, emission.share / max(int(n_photons), 1), int(n_photons),
                            int(n_photons) - int(tallies[MISSED]), int(tallies[ABSORBED]), int(tallies[ESCAPED]),
                            int(tallies[STOPPED]), len(records), n_steps, time.perf_counter() - start, "opencl",
@@ -444,6 +424,11 @@ def gather_normalisation() -> float:
     return float(4 * np.pi * (np.sqrt(np.pi) * erf(a * r) / (4 * a**3) - r * np.exp(-2 * r * r) / (2 * a * a)))
 
 
+def _estimate_scale(photons: SpecularPhotons) -> float:
+    """Eq. 4.15's factor for each weighted photon: its power over the kernel's normalisation (per mm^3)."""
+    return photons.power_per_photon / (gather_normalisation() * photons.medium.unit_mm**3)
+
+
 def _towards_eye(photons: SpecularPhotons, camera, site_lps: np.ndarray) -> np.ndarray:
     """Unit directions (n, 3, grid frame) from sites towards the eye (a parallel camera: against its axis)."""
     med = photons.medium
@@ -469,7 +454,7 @@ def specular_source_reference(photons: SpecularPhotons, camera) -> np.ndarray:
     home = photons.sites()
     hk, rest = np.divmod(home, nj * ni)
     hj, hi = np.divmod(rest, ni)
-    scale = photons.power_per_photon / (gather_normalisation() * med.unit_mm**3)
+    scale = _estimate_scale(photons)
     for parity in (0, 1):
         mine = (hk & 1) == parity
         for di, dj, dk in gather_stencil(parity):
@@ -554,7 +539,7 @@ def render_specular_photons(photons: SpecularPhotons, camera, *, step_links: flo
                          stencil_size_odd=len(gather_stencil(1)), source=source_buf, ni=ni, nj=nj, nk=nk,
                          radius_links=GATHER_RADIUS_LINKS, offset_reach=OFFSET_REACH_LINKS,
                          eccentricity=photons.eccentricity,
-                         scale=photons.power_per_photon / (gather_normalisation() * med.unit_mm**3),
+                         scale=_estimate_scale(photons),
                          orthographic=int(camera.projection == "orthographic"),
                          **_xyz_arguments(geye=geye, back=back))  # fmt: skip
     cl.enqueue_nd_range_kernel(queue, kernel, (ni, nj, nk), None)
